@@ -1,0 +1,35 @@
+"""sphcore -- weakly-compressible SPH after Nishiura, Furuichi & Sakaguchi (2015), Cython/OpenMP kernels.
+
+    import sphcore
+    scene = sphcore.scenes.dam_break(dim=2, dx=0.01)
+    sim = sphcore.Simulation(scene, strategy="reftable", precision="float64")
+    sim.run(t_end=0.5, output="out.h5", every=0.01)
+    res = sphcore.load("out.h5")
+"""
+__version__ = "0.1.0"
+
+from . import scenes  # noqa: E402
+from ._openmp import effective_threads, openmp_info  # noqa: E402
+from .scene import Physics, Run, Scene  # noqa: E402
+from .simulation import Cancelled, Simulation, SimulationDiverged  # noqa: E402
+from .state import ParticleState  # noqa: E402
+
+
+def load(path):
+    """Open a results file written by Simulation.run (lazy: frames are read on demand)."""
+    from .io import load as _load
+
+    return _load(path)
+
+
+def build_info() -> dict:
+    """How the extensions were built (flags, OpenMP) and what OpenMP reports now."""
+    try:
+        from ._build_info import BUILD_INFO
+    except ImportError:  # pragma: no cover - source tree without a build
+        BUILD_INFO = {}
+    return {**BUILD_INFO, **openmp_info()}
+
+
+__all__ = ["Cancelled", "ParticleState", "Physics", "Run", "Scene", "Simulation", "SimulationDiverged",
+           "build_info", "effective_threads", "load", "openmp_info", "scenes", "__version__"]

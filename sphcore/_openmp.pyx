@@ -1,0 +1,33 @@
+"""OpenMP facts and the one thread-count function every kernel call goes through.
+
+Kernels never touch global OpenMP state (no omp_set_num_threads): the thread count is
+resolved here once per call and handed to each ``prange`` as ``num_threads``.
+"""
+import os
+
+cpdef int effective_threads(object n_threads=None):
+    """Number of threads a kernel call will use.
+
+    ``None`` means every core OpenMP offers (``OMP_NUM_THREADS`` is honoured because
+    omp_get_max_threads reads it); a positive int is capped at that; without OpenMP it is 1.
+    """
+    cdef int avail
+    if not SPHCORE_OPENMP_ENABLED:
+        return 1
+    avail = omp_get_max_threads()
+    if n_threads is None:
+        return max(1, avail)
+    n = int(n_threads)
+    if n < 1:
+        raise ValueError(f"threads must be >= 1 (got {n_threads})")
+    return min(n, max(1, avail))
+
+
+def openmp_info():
+    """Dict with whether OpenMP is compiled in and how many threads a run uses by default."""
+    return {
+        "openmp": bool(SPHCORE_OPENMP_ENABLED),
+        "max_threads": int(effective_threads(None)),
+        "num_procs": int(omp_get_num_procs()),
+        "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS"),
+    }

@@ -1,0 +1,207 @@
+# cython: freethreading_compatible = True
+"""Module 1a -- the sorted-particle cell list.
+
+Why it is built this way
+------------------------
+The paper's neighbour search bins particles into cells of edge >= the interaction cutoff, sorts
+the particles by cell (counting sort) and then reorders every particle array, so that particles
+that interact sit close together in memory and the 27 (9 in 2D) cells around a particle are a few
+contiguous index ranges.  Everything after this module walks arrays in that order.
+
+Memory must stay bounded when a few particles sit in a huge box (1e9 potential cells): the grid is
+never allocated densely then.  Only *occupied* cells are kept, as sorted keys with start offsets;
+a cell's neighbours are found by direct lookup in a dense key->slot map when the grid is small
+(<= 4 N + 4096 cells) and by binary search in the sorted occupied keys otherwise.  Particles
+outside the grid on a non-periodic axis are clamped into its edge cells; clamping never separates
+two particles closer than the cutoff by more than one cell, so no pair is lost.
+
+The counting sort is stable and parallel (per-thread histograms over contiguous chunks), so the
+order -- and every result downstream -- does not depend on the number of threads.
+"""
+import numpy as np
+cimport numpy as cnp
+from cython.parallel cimport prange, parallel
+from cython cimport floating
+from libc.math cimport floor
+from libc.stdint cimport int64_t, int32_t
+
+from ._openmp cimport omp_get_thread_num
+
+cnp.import_array()
+
+
+cdef inline int64_t _clamp_cell(double coord, double inv_cs, int64_t n) noexcept nogil:
+    cdef double f = floor(coord * inv_cs)
+    if f < 0:
+        return 0
+    if f > n - 1:
+        return n - 1
+    return <int64_t> f
+
+
+def cell_keys(const floating[:, ::1] x, double[::1] inv_cs, int64_t[::1] ncell, int threads):
+    """IN x (N, 3) local coordinates; inv_cs (3) 1/cell size; ncell (3) cells per axis.
+    OUT keys (N,) int64, x-fastest linear cell index (clamped into the grid)."""
+    cdef Py_ssize_t n = x.shape[0], i
+    cdef int64_t[::1] keys = np.empty(n, dtype=np.int64)
+    with nogil:
+        for i in prange(n, schedule="static", num_threads=threads):
+            keys[i] = (_clamp_cell(x[i, 2], inv_cs[2], ncell[2]) * ncell[1]
+                       + _clamp_cell(x[i, 1], inv_cs[1], ncell[1])) * ncell[0] + _clamp_cell(x[i, 0], inv_cs[0], ncell[0])
+    return np.asarray(keys)
+
+
+def counting_sort(const int64_t[::1] keys, int64_t total, int threads):
+    """Stable parallel counting sort of dense keys in [0, total).
+    OUT order (N,) int64 (sorted position -> original index), ukeys (M,) occupied keys,
+    ustart (M + 1,) int64 start of each occupied cell in sorted order."""
+    cdef Py_ssize_t n = keys.shape[0], i, t, c
+    cdef int nt = max(1, min(threads, <int> (n // 4096) + 1))
+    cdef int64_t[:, ::1] hist = np.zeros((nt, total), dtype=np.int64)
+    cdef int64_t[::1] order = np.empty(n, dtype=np.int64)
+    cdef int64_t[::1] start = np.empty(total + 1, dtype=np.int64)
+    cdef int64_t acc, cnt
+    cdef Py_ssize_t lo, hi
+    with nogil:
+        for t in prange(nt, schedule="static", num_threads=nt):
+            lo = n * t // nt
+            hi = n * (t + 1) // nt
+            for i in range(lo, hi):
+                hist[t, keys[i]] += 1
+        acc = 0
+        for c in range(total):
+            start[c] = acc
+            for t in range(nt):
+                cnt = hist[t, c]
+                hist[t, c] = acc
+                acc = acc + cnt
+        start[total] = acc
+        for t in prange(nt, schedule="static", num_threads=nt):
+            lo = n * t // nt
+            hi = n * (t + 1) // nt
+            for i in range(lo, hi):
+                order[hist[t, keys[i]]] = i
+                hist[t, keys[i]] += 1
+    start_np = np.asarray(start)
+    counts = np.diff(start_np)
+    ukeys = np.flatnonzero(counts).astype(np.int64)
+    ustart = np.empty(len(ukeys) + 1, dtype=np.int64)
+    ustart[:-1] = start_np[ukeys]
+    ustart[-1] = n
+    return np.asarray(order), ukeys, ustart
+
+
+cdef inline Py_ssize_t _find(const int64_t[::1] ukeys, const int32_t[::1] dense, int use_dense,
+                             int64_t key) noexcept nogil:
+    cdef Py_ssize_t lo = 0, hi = ukeys.shape[0], mid
+    if use_dense:
+        return dense[key]
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if ukeys[mid] < key:
+            lo = mid + 1
+        else:
+            hi = mid
+    if lo < ukeys.shape[0] and ukeys[lo] == key:
+        return lo
+    return -1
+
+
+def cell_neighbours(const int64_t[::1] ukeys, int64_t[::1] ncell, int[::1] periodic, bint use_dense, int threads):
+    """IN ukeys (M,) sorted occupied keys; ncell (3); periodic (3).
+    OUT nbr (M, 27) int32 slots of the occupied neighbour cells (self included), ascending and without
+    duplicates, padded with -1; nnb (M,) int32 how many."""
+    cdef Py_ssize_t m = ukeys.shape[0], s, q, r
+    cdef int32_t[::1] dense
+    cdef int32_t[:, ::1] nbr = np.full((m, 27), -1, dtype=np.int32)
+    cdef int32_t[::1] nnb = np.zeros(m, dtype=np.int32)
+    cdef int64_t total = ncell[0] * ncell[1] * ncell[2]
+    cdef int64_t key, cx, cy, cz, nx, ny, nz
+    cdef int ox, oy, oz, k, ok, dup
+    cdef int32_t slot, tmp
+    if use_dense:
+        dense_np = np.full(total, -1, dtype=np.int32)
+        dense_np[np.asarray(ukeys)] = np.arange(m, dtype=np.int32)
+        dense = dense_np
+    else:
+        dense = np.zeros(1, dtype=np.int32)
+    with nogil:
+        for s in prange(m, schedule="static", num_threads=threads):
+            key = ukeys[s]
+            cx = key % ncell[0]
+            cy = (key // ncell[0]) % ncell[1]
+            cz = key // (ncell[0] * ncell[1])
+            k = 0
+            for oz in range(-1, 2):
+                for oy in range(-1, 2):
+                    for ox in range(-1, 2):
+                        nx = cx + ox
+                        ny = cy + oy
+                        nz = cz + oz
+                        ok = 1
+                        if nx < 0 or nx >= ncell[0]:
+                            if periodic[0]:
+                                nx = (nx + ncell[0]) % ncell[0]
+                            else:
+                                ok = 0
+                        if ny < 0 or ny >= ncell[1]:
+                            if periodic[1]:
+                                ny = (ny + ncell[1]) % ncell[1]
+                            else:
+                                ok = 0
+                        if nz < 0 or nz >= ncell[2]:
+                            if periodic[2]:
+                                nz = (nz + ncell[2]) % ncell[2]
+                            else:
+                                ok = 0
+                        if not ok:
+                            continue
+                        slot = <int32_t> _find(ukeys, dense, use_dense, (nz * ncell[1] + ny) * ncell[0] + nx)
+                        if slot < 0:
+                            continue
+                        dup = 0
+                        for q in range(k):
+                            if nbr[s, q] == slot:
+                                dup = 1
+                        if not dup:
+                            nbr[s, k] = slot
+                            k = k + 1
+            # insertion sort: neighbour cells in ascending order (fixed, thread-independent walk order)
+            for q in range(1, k):
+                tmp = nbr[s, q]
+                r = q - 1
+                while r >= 0 and nbr[s, r] > tmp:
+                    nbr[s, r + 1] = nbr[s, r]
+                    r = r - 1
+                nbr[s, r + 1] = tmp
+            nnb[s] = k
+    return np.asarray(nbr), np.asarray(nnb)
+
+
+def gather_rows(arr, const int64_t[::1] order, int threads):
+    """out[k] = arr[order[k]] for a 1-D or (N, 3) array, in parallel (the reorder step)."""
+    cdef Py_ssize_t n = order.shape[0], i, a
+    out = np.empty_like(arr)
+    if arr.ndim == 2 and arr.dtype == np.float64:
+        _gather2_d(arr, out, order, threads)
+    elif arr.ndim == 2 and arr.dtype == np.float32:
+        _gather2_f(arr, out, order, threads)
+    else:
+        np.take(arr, order, axis=0, out=out)
+    return out
+
+
+cdef void _gather2_d(const double[:, ::1] src, double[:, ::1] dst, const int64_t[::1] order, int threads) noexcept:
+    cdef Py_ssize_t i, a, n = order.shape[0], w = src.shape[1]
+    with nogil:
+        for i in prange(n, schedule="static", num_threads=threads):
+            for a in range(w):
+                dst[i, a] = src[order[i], a]
+
+
+cdef void _gather2_f(const float[:, ::1] src, float[:, ::1] dst, const int64_t[::1] order, int threads) noexcept:
+    cdef Py_ssize_t i, a, n = order.shape[0], w = src.shape[1]
+    with nogil:
+        for i in prange(n, schedule="static", num_threads=threads):
+            for a in range(w):
+                dst[i, a] = src[order[i], a]

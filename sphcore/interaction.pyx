@@ -1,0 +1,315 @@
+# cython: freethreading_compatible = True
+"""Module 2 -- the interaction: dv/dt (Eq. 3 + body force) and drho/dt (Eq. 4) for every particle.
+
+Why it is built this way
+------------------------
+Every strategy evaluates the same per-pair expression (``_pair``), for pair (i, j), r = r_i - r_j:
+
+    grad_i W = gradc (|r|/2h - 1)^3 r                                  (Eq. 2; zero beyond 2h)
+    s        = -(P_i/rho_i^2 + P_j/rho_j^2)
+               + [viscous] 4 xi (mu_i/rho_i)(mu_j/rho_j)/(mu_i + mu_j) (v_ij . r)/(r^2 + eta^2)
+    a_i += m_j s grad_i W,  a_j -= m_i s grad_i W                      (Eq. 3, F_ji = -F_ij)
+    drho_i += m_j v_ij . grad_i W,  drho_j += m_i v_ij . grad_i W      (Eq. 4)
+
+and differs only in how the two halves reach the particles, which is the paper's subject:
+
+  reftable  (the paper's) each pair once into pair buffers F_k = m_i m_j s grad W, G_k = m_i m_j v.gradW
+            while the owner i sums its row; then each particle adds its reference-table entries
+            (-F, +G) and divides by its mass.  No two threads write one address; the order of every
+            sum is fixed by the list, so the result is bitwise independent of the thread count.
+  atomic    half list, each pair once, the j-half added with `omp atomic`.
+  private   half list, each pair once, the j-half added into a thread-private copy of the
+            accumulators, reduced over threads afterwards (memory grows with the thread count).
+  gather    no pair list: each particle walks its 27 (9) neighbour cells and computes every pair
+            from its own side -- twice the arithmetic, no pair storage, fixed order.
+
+Physics switches are decided once per call, outside the loops: with zero viscosity the viscous
+term is never evaluated, with no gravity no body force is added; wall-wall pairs are not in the
+half list and are skipped by gather.  P/rho^2 and mu/rho come precomputed per particle (update
+module's EOS pass).  Every kernel is fused over float32/float64 and releases the GIL for one
+parallel region per pass; inputs are validated by the Python caller (sphcore.simulation), and
+nothing inside a prange can raise.
+"""
+import numpy as np
+cimport numpy as cnp
+from cython.parallel cimport prange, threadid
+from cython cimport floating
+from libc.stdint cimport int64_t, int32_t, int8_t
+
+from ._openmp cimport sphcore_atomic_add_d, sphcore_atomic_add_f
+from .kernel cimport Geometry, PairConst, pair_delta, grad_factor
+
+cnp.import_array()
+
+
+cdef Geometry _geometry(box, periodic, double cutoff):
+    cdef Geometry g
+    cdef int a
+    for a in range(3):
+        g.box[a] = box[a]
+        g.half[a] = 0.5 * box[a]
+        g.periodic[a] = 1 if periodic[a] else 0
+    g.cut2 = cutoff * cutoff
+    return g
+
+
+cdef PairConst _const(dict c):
+    cdef PairConst pc
+    cdef int a
+    pc.inv2h = c["inv2h"]
+    pc.gradc = c["gradc"]
+    pc.eta2 = c["eta2"]
+    pc.xi4 = c["xi4"]
+    pc.viscous = 1 if c["viscous"] else 0
+    pc.gravity = 1 if c["gravity"] else 0
+    for a in range(3):
+        pc.g[a] = c["g"][a]
+    return pc
+
+
+cdef inline void _pair(const floating[:, ::1] v, const floating[::1] pr, const floating[::1] qm,
+                       const floating[::1] mu, Py_ssize_t i, Py_ssize_t j, floating dx, floating dy,
+                       floating dz, floating r2, const PairConst* pc, floating* sf, floating* fd) noexcept nogil:
+    """OUT sf: s * gradc (q-1)^3 (a_i += m_j sf r_ij); fd: v_ij . grad_i W (drho_i += m_j fd)."""
+    cdef floating fk = grad_factor(r2, <floating> pc.inv2h, <floating> pc.gradc)
+    cdef floating vr = (v[i, 0] - v[j, 0]) * dx + (v[i, 1] - v[j, 1]) * dy + (v[i, 2] - v[j, 2]) * dz
+    cdef floating s = -(pr[i] + pr[j])
+    cdef floating musum
+    if pc.viscous:
+        musum = mu[i] + mu[j]
+        if musum > 0:
+            s = s + (<floating> pc.xi4) * qm[i] * qm[j] * vr / (musum * (r2 + <floating> pc.eta2))
+    sf[0] = fk * s
+    fd[0] = fk * vr
+
+
+cdef inline void _finish(floating[:, ::1] acc, const int8_t[::1] kind, Py_ssize_t i, const PairConst* pc) noexcept nogil:
+    if pc.gravity and kind[i] == 0:
+        acc[i, 0] += <floating> pc.g[0]
+        acc[i, 1] += <floating> pc.g[1]
+        acc[i, 2] += <floating> pc.g[2]
+
+
+def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::1] mass,
+             const floating[::1] pr, const floating[::1] qm, const floating[::1] mu, const int8_t[::1] kind,
+             const int64_t[::1] off, const int32_t[::1] pj, const int64_t[::1] roff, const int32_t[::1] rev,
+             floating[:, ::1] fbuf, floating[::1] gbuf, box, periodic, dict consts,
+             floating[:, ::1] acc, floating[::1] drho, int threads):
+    """The paper's reference-table summation.
+    IN  x, v (N, 3); mass, pr = P/rho^2, qm = mu/rho, mu, kind (N,); off/pj half list; roff/rev table.
+    WORK fbuf (n_pairs, 3), gbuf (n_pairs,) pair buffers.
+    OUT acc (N, 3) dv/dt, drho (N,) drho/dt."""
+    cdef Geometry geo = _geometry(box, periodic, 0.0)
+    cdef PairConst pc = _const(consts)
+    cdef Py_ssize_t n = x.shape[0], i, j, k, q
+    cdef floating dx, dy, dz, r2, sf, fd, mi, mm, fx, fy, fz, g
+    cdef floating ax, ay, az, dr, inv_m
+    with nogil:
+        # phase 1: every pair once, into the pair buffers; the owner i sums its own row
+        for i in prange(n, schedule="guided", num_threads=threads):
+            mi = mass[i]
+            dx = 0; dy = 0; dz = 0; sf = 0; fd = 0  # assigned here so Cython makes them thread-private
+            ax = 0
+            ay = 0
+            az = 0
+            dr = 0
+            for k in range(off[i], off[i + 1]):
+                j = pj[k]
+                r2 = pair_delta(x, i, j, &geo, &dx, &dy, &dz)
+                _pair(v, pr, qm, mu, i, j, dx, dy, dz, r2, &pc, &sf, &fd)
+                mm = mi * mass[j]
+                fx = mm * sf * dx
+                fy = mm * sf * dy
+                fz = mm * sf * dz
+                g = mm * fd
+                fbuf[k, 0] = fx
+                fbuf[k, 1] = fy
+                fbuf[k, 2] = fz
+                gbuf[k] = g
+                ax = ax + fx
+                ay = ay + fy
+                az = az + fz
+                dr = dr + g
+            acc[i, 0] = ax
+            acc[i, 1] = ay
+            acc[i, 2] = az
+            drho[i] = dr
+        # phase 2: each particle adds the pairs it is the second member of, through the table
+        for i in prange(n, schedule="static", num_threads=threads):
+            ax = acc[i, 0]
+            ay = acc[i, 1]
+            az = acc[i, 2]
+            dr = drho[i]
+            for q in range(roff[i], roff[i + 1]):
+                k = rev[q]
+                ax = ax - fbuf[k, 0]
+                ay = ay - fbuf[k, 1]
+                az = az - fbuf[k, 2]
+                dr = dr + gbuf[k]
+            inv_m = 1 / mass[i]
+            acc[i, 0] = ax * inv_m
+            acc[i, 1] = ay * inv_m
+            acc[i, 2] = az * inv_m
+            drho[i] = dr * inv_m
+            _finish(acc, kind, i, &pc)
+
+
+def atomic(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::1] mass,
+           const floating[::1] pr, const floating[::1] qm, const floating[::1] mu, const int8_t[::1] kind,
+           const int64_t[::1] off, const int32_t[::1] pj, box, periodic, dict consts,
+           floating[:, ::1] acc, floating[::1] drho, int threads):
+    """Half list, each pair once, the partner's half through `omp atomic` adds.
+    IN as reftable (no table, no buffers); OUT acc (N, 3), drho (N,)."""
+    cdef Geometry geo = _geometry(box, periodic, 0.0)
+    cdef PairConst pc = _const(consts)
+    cdef Py_ssize_t n = x.shape[0], i, j, k
+    cdef floating dx, dy, dz, r2, sf, fd, mi, mj, ax, ay, az, dr, cj
+    with nogil:
+        for i in prange(n, schedule="static", num_threads=threads):
+            acc[i, 0] = 0
+            acc[i, 1] = 0
+            acc[i, 2] = 0
+            drho[i] = 0
+        for i in prange(n, schedule="guided", num_threads=threads):
+            mi = mass[i]
+            dx = 0; dy = 0; dz = 0; sf = 0; fd = 0  # assigned here so Cython makes them thread-private
+            ax = 0
+            ay = 0
+            az = 0
+            dr = 0
+            for k in range(off[i], off[i + 1]):
+                j = pj[k]
+                r2 = pair_delta(x, i, j, &geo, &dx, &dy, &dz)
+                _pair(v, pr, qm, mu, i, j, dx, dy, dz, r2, &pc, &sf, &fd)
+                mj = mass[j]
+                ax = ax + mj * sf * dx
+                ay = ay + mj * sf * dy
+                az = az + mj * sf * dz
+                dr = dr + mj * fd
+                cj = mi * sf
+                if floating is double:
+                    sphcore_atomic_add_d(&acc[j, 0], -cj * dx)
+                    sphcore_atomic_add_d(&acc[j, 1], -cj * dy)
+                    sphcore_atomic_add_d(&acc[j, 2], -cj * dz)
+                    sphcore_atomic_add_d(&drho[j], mi * fd)
+                else:
+                    sphcore_atomic_add_f(&acc[j, 0], -cj * dx)
+                    sphcore_atomic_add_f(&acc[j, 1], -cj * dy)
+                    sphcore_atomic_add_f(&acc[j, 2], -cj * dz)
+                    sphcore_atomic_add_f(&drho[j], mi * fd)
+            if floating is double:
+                sphcore_atomic_add_d(&acc[i, 0], ax)
+                sphcore_atomic_add_d(&acc[i, 1], ay)
+                sphcore_atomic_add_d(&acc[i, 2], az)
+                sphcore_atomic_add_d(&drho[i], dr)
+            else:
+                sphcore_atomic_add_f(&acc[i, 0], ax)
+                sphcore_atomic_add_f(&acc[i, 1], ay)
+                sphcore_atomic_add_f(&acc[i, 2], az)
+                sphcore_atomic_add_f(&drho[i], dr)
+        for i in prange(n, schedule="static", num_threads=threads):
+            _finish(acc, kind, i, &pc)
+
+
+def private(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::1] mass,
+            const floating[::1] pr, const floating[::1] qm, const floating[::1] mu, const int8_t[::1] kind,
+            const int64_t[::1] off, const int32_t[::1] pj, box, periodic, dict consts,
+            floating[:, :, ::1] work, floating[:, ::1] acc, floating[::1] drho, int threads):
+    """Half list, each pair once, both halves into thread-private accumulators, then reduced.
+    WORK work (threads, N, 4); OUT acc (N, 3), drho (N,)."""
+    cdef Geometry geo = _geometry(box, periodic, 0.0)
+    cdef PairConst pc = _const(consts)
+    cdef Py_ssize_t n = x.shape[0], i, j, k, t
+    cdef int nt = work.shape[0], tid
+    cdef floating dx, dy, dz, r2, sf, fd, mi, mj, ax, ay, az, dr, cj
+    with nogil:
+        for i in prange(n, schedule="static", num_threads=threads):
+            for t in range(nt):
+                work[t, i, 0] = 0
+                work[t, i, 1] = 0
+                work[t, i, 2] = 0
+                work[t, i, 3] = 0
+        for i in prange(n, schedule="guided", num_threads=threads):
+            tid = threadid()
+            mi = mass[i]
+            dx = 0; dy = 0; dz = 0; sf = 0; fd = 0  # assigned here so Cython makes them thread-private
+            ax = 0
+            ay = 0
+            az = 0
+            dr = 0
+            for k in range(off[i], off[i + 1]):
+                j = pj[k]
+                r2 = pair_delta(x, i, j, &geo, &dx, &dy, &dz)
+                _pair(v, pr, qm, mu, i, j, dx, dy, dz, r2, &pc, &sf, &fd)
+                mj = mass[j]
+                ax = ax + mj * sf * dx
+                ay = ay + mj * sf * dy
+                az = az + mj * sf * dz
+                dr = dr + mj * fd
+                cj = mi * sf
+                work[tid, j, 0] -= cj * dx
+                work[tid, j, 1] -= cj * dy
+                work[tid, j, 2] -= cj * dz
+                work[tid, j, 3] += mi * fd
+            work[tid, i, 0] += ax
+            work[tid, i, 1] += ay
+            work[tid, i, 2] += az
+            work[tid, i, 3] += dr
+        for i in prange(n, schedule="static", num_threads=threads):
+            ax = 0
+            ay = 0
+            az = 0
+            dr = 0
+            for t in range(nt):
+                ax = ax + work[t, i, 0]
+                ay = ay + work[t, i, 1]
+                az = az + work[t, i, 2]
+                dr = dr + work[t, i, 3]
+            acc[i, 0] = ax
+            acc[i, 1] = ay
+            acc[i, 2] = az
+            drho[i] = dr
+            _finish(acc, kind, i, &pc)
+
+
+def gather(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::1] mass,
+           const floating[::1] pr, const floating[::1] qm, const floating[::1] mu, const int8_t[::1] kind,
+           const int64_t[::1] ustart, const int32_t[:, ::1] nbr, const int32_t[::1] nnb,
+           box, periodic, double support, dict consts,
+           floating[:, ::1] acc, floating[::1] drho, int threads):
+    """Every pair computed from both sides, straight from the cell list; no pair storage.
+    IN cells: ustart (M + 1,), nbr (M, 27), nnb (M,); support = 2h.  OUT acc (N, 3), drho (N,)."""
+    cdef Geometry geo = _geometry(box, periodic, support)
+    cdef PairConst pc = _const(consts)
+    cdef Py_ssize_t m = nnb.shape[0], s, i, j, q, c
+    cdef floating dx, dy, dz, r2, sf, fd, mj, ax, ay, az, dr
+    cdef floating cut2 = <floating> geo.cut2
+    cdef int wall_i
+    with nogil:
+        for s in prange(m, schedule="guided", num_threads=threads):
+            for i in range(ustart[s], ustart[s + 1]):
+                wall_i = kind[i] != 0
+                dx = 0; dy = 0; dz = 0; sf = 0; fd = 0  # assigned here so Cython makes them thread-private
+                ax = 0
+                ay = 0
+                az = 0
+                dr = 0
+                for q in range(nnb[s]):
+                    c = nbr[s, q]
+                    for j in range(ustart[c], ustart[c + 1]):
+                        if j == i or (wall_i and kind[j] != 0):
+                            continue
+                        r2 = pair_delta(x, i, j, &geo, &dx, &dy, &dz)
+                        if r2 >= cut2:
+                            continue
+                        _pair(v, pr, qm, mu, i, j, dx, dy, dz, r2, &pc, &sf, &fd)
+                        mj = mass[j]
+                        ax = ax + mj * sf * dx
+                        ay = ay + mj * sf * dy
+                        az = az + mj * sf * dz
+                        dr = dr + mj * fd
+                acc[i, 0] = ax
+                acc[i, 1] = ay
+                acc[i, 2] = az
+                drho[i] = dr
+                _finish(acc, kind, i, &pc)

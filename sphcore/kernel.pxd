@@ -1,0 +1,72 @@
+# Wendland C2 kernel (paper Eq. 1-2) and the shared pair geometry, inlined into every kernel module.
+#
+#   W(r)      = norm (1 - r/2h)^4 (2r/h + 1),            0 <= r <= 2h
+#   grad_i W  = (5 norm / h^2) (r/2h - 1)^3 r_ij           (= 105/(16 pi h^5) ... in 3D)
+#   norm      = 21/(16 pi h^3) in 3D,  7/(4 pi h^2) in 2D
+#
+# Positions are stored as (N, 3) in every dimension (z = 0 in 2D), so one code path serves both.
+# `pair_delta` applies the minimum image on the periodic axes (positions are wrapped into [0, L)).
+
+from libc.math cimport sqrt
+from cython cimport floating
+
+ctypedef struct Geometry:
+    double box[3]        # domain lengths
+    double half[3]       # half lengths (minimum image threshold)
+    int periodic[3]      # 1 on periodic axes
+    double cut2          # (list cutoff)^2 = (2h (1 + skin))^2
+
+
+ctypedef struct PairConst:
+    double inv2h         # 1 / 2h
+    double gradc         # 5 norm / h^2: grad_i W = gradc (r/2h - 1)^3 r_ij
+    double eta2          # (eta h)^2
+    double xi4           # 4 xi (Eq. 3 viscous prefactor with the harmonic-mean 4)
+    int viscous          # 0 skips the viscous term entirely
+    int gravity          # 0 adds no body force
+    double g[3]          # body force per unit mass
+
+
+cdef inline floating wendland_w(floating r, floating inv2h, floating norm) noexcept nogil:
+    cdef floating q = r * inv2h
+    cdef floating t
+    if q >= 1:
+        return 0
+    t = 1 - q
+    return norm * t * t * t * t * (4 * q + 1)
+
+
+cdef inline floating grad_factor(floating r2, floating inv2h, floating gradc) noexcept nogil:
+    """grad_i W_ij = grad_factor * r_ij; zero outside the support (so skin pairs add nothing)."""
+    cdef floating t = sqrt(r2) * inv2h - 1
+    if t > 0:
+        t = 0
+    return gradc * t * t * t
+
+
+cdef inline floating pair_delta(const floating[:, ::1] x, Py_ssize_t i, Py_ssize_t j, const Geometry* geo,
+                                floating* dx, floating* dy, floating* dz) noexcept nogil:
+    """(dx, dy, dz) = x_i - x_j with the minimum image on periodic axes; returns |x_i - x_j|^2.
+    Scalars, not a C array: arrays declared outside a prange are shared between threads."""
+    cdef floating a = x[i, 0] - x[j, 0]
+    cdef floating b = x[i, 1] - x[j, 1]
+    cdef floating c = x[i, 2] - x[j, 2]
+    if geo.periodic[0]:
+        if a > geo.half[0]:
+            a = a - <floating> geo.box[0]
+        elif a < -geo.half[0]:
+            a = a + <floating> geo.box[0]
+    if geo.periodic[1]:
+        if b > geo.half[1]:
+            b = b - <floating> geo.box[1]
+        elif b < -geo.half[1]:
+            b = b + <floating> geo.box[1]
+    if geo.periodic[2]:
+        if c > geo.half[2]:
+            c = c - <floating> geo.box[2]
+        elif c < -geo.half[2]:
+            c = c + <floating> geo.box[2]
+    dx[0] = a
+    dy[0] = b
+    dz[0] = c
+    return a * a + b * b + c * c

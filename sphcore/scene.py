@@ -1,0 +1,210 @@
+"""Scene model: everything needed to reproduce a run, as one JSON document.
+
+A Scene is either *built* (``builder`` names a function in :mod:`sphcore.scenes` plus its
+parameters, so the JSON stays small and the particles are regenerated exactly) or *explicit*
+(``particles`` carries the arrays, as made by :func:`sphcore.scenes.from_arrays`).  The JSON
+(``model_dump_json`` / ``model_validate_json``) is what the job service accepts, what the HDF5
+file stores, and what a resumed run checks its physics against.
+
+Validation names the field and the bound.  Limits that depend on who is asking (the job
+service allows fewer particles than a workstation) come through the validation context:
+``Scene.model_validate_json(text, context={"max_particles": 100_000})``.
+"""
+from __future__ import annotations
+
+import math
+from typing import Any, Literal, Optional
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
+
+#: default ceiling on the particle count of one scene (a setting of the service lowers it)
+DEFAULT_MAX_PARTICLES = 20_000_000
+#: the paper's calibrated viscous constant in 3D (Cleary 1998); 2D uses the continuum value d + 2
+XI_3D = 4.96333
+XI_2D = 4.0
+STRATEGIES = ("reftable", "atomic", "private", "gather")
+PRECISIONS = ("float64", "float32")
+INTEGRATORS = ("symplectic", "kdk")
+H_OVER_DX_RANGE = (0.5, 4.0)
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class Physics(_Strict):
+    """Fluid model.  Work a term needs is done only when the term is on."""
+
+    rho0: float = Field(1000.0, gt=0, description="reference density [kg/m^3]")
+    c0: float = Field(..., gt=0, description="numerical sound speed [m/s] (Tait EOS, Eq. 5)")
+    gamma: float = Field(7.0, ge=1.0, le=10.0, description="Tait exponent (paper: 7)")
+    viscosity: float = Field(0.0, ge=0, description="dynamic viscosity mu [Pa s]; 0 skips the viscous term")
+    gravity: Optional[list[float]] = Field(None, description="body force per unit mass [m/s^2], one per axis; None = off")
+    xi: Optional[float] = Field(None, gt=0, description="viscous constant of Eq. 3; default 4.96333 (3D) / 4 (2D)")
+    eta_over_h: float = Field(0.01, gt=0, le=1.0, description="eta / h, singularity smoothing of Eq. 3 (paper: 0.01)")
+    wall_rho_floor: bool = Field(True, description="dynamic boundary particles keep rho >= rho0 (DualSPHysics)")
+
+    @field_validator("gravity")
+    @classmethod
+    def _finite_gravity(cls, g):
+        if g is not None and not all(math.isfinite(x) for x in g):
+            raise ValueError("gravity components must be finite")
+        return g
+
+
+class Run(_Strict):
+    """How to integrate.  Every field may be overridden per run (CLI --set, service options)."""
+
+    t_end: float = Field(1.0, gt=0, description="end time [s]")
+    integrator: Literal["symplectic", "kdk"] = Field(
+        "symplectic", description="symplectic: DualSPHysics' 2-evaluation symplectic scheme; kdk: 1-evaluation leapfrog"
+    )
+    cfl: float = Field(0.2, gt=0, le=2.0, description="Courant number of the adaptive time step")
+    dt: Optional[float] = Field(None, gt=0, description="fixed time step [s]; None = adaptive (CFL, force, viscous)")
+    every: Optional[float] = Field(None, gt=0, description="output interval in simulated time; None = t_end / 20")
+    strategy: Literal["reftable", "atomic", "private", "gather"] = "reftable"
+    precision: Literal["float64", "float32"] = "float64"
+    skin: float = Field(0.0, ge=0, le=1.0, description="neighbour-list skin as a fraction of 2h; 0 = rebuild every evaluation")
+    rho_band: float = Field(0.5, gt=0, lt=1.0, description="divergence if |rho/rho0 - 1| exceeds this")
+    dt_floor: float = Field(1e-12, gt=0, description="divergence if the adaptive dt falls below this")
+    checkpoint_every: Optional[int] = Field(None, ge=1, description="write a restart checkpoint every this many steps")
+    max_steps: Optional[int] = Field(None, ge=1, description="stop after this many steps")
+
+
+class Particles(_Strict):
+    """Explicit particle arrays (lists in JSON).  v, rho, mass, kind default sensibly."""
+
+    x: list[list[float]]
+    v: Optional[list[list[float]]] = None
+    rho: Optional[list[float]] = None
+    mass: Optional[list[float]] = None
+    kind: Optional[list[int]] = None
+    mu: Optional[list[float]] = Field(None, description="per-particle dynamic viscosity [Pa s]; None = physics.viscosity")
+
+
+class Builder(_Strict):
+    name: str
+    params: dict[str, Any] = Field(default_factory=dict)
+
+
+class Scene(_Strict):
+    """One SPH problem: geometry, particles (explicit or built), physics and run settings."""
+
+    name: str = "custom"
+    dim: Literal[2, 3] = 3
+    domain_lo: list[float]
+    domain_hi: list[float]
+    periodic: list[int] = Field(default_factory=list, description="periodic axes (0 = x, 1 = y, 2 = z)")
+    h: float = Field(..., gt=0, description="smoothing length [m] (kernel support 2h)")
+    dx: float = Field(..., gt=0, description="initial particle spacing [m]")
+    physics: Physics
+    run: Run = Field(default_factory=Run)
+    builder: Optional[Builder] = None
+    particles: Optional[Particles] = None
+    diagnostics: list[str] = Field(default_factory=list, description="extra diagnostics, e.g. 'front' (dam break)")
+
+    # ---- validation -------------------------------------------------------------------------
+    @model_validator(mode="after")
+    def _check(self, info: ValidationInfo):
+        d = self.dim
+        for field in ("domain_lo", "domain_hi"):
+            vals = getattr(self, field)
+            if len(vals) != d:
+                raise ValueError(f"{field} must have {d} entries (dim={d}), got {len(vals)}")
+            if not all(math.isfinite(v) for v in vals):
+                raise ValueError(f"{field} must be finite")
+        for a in range(d):
+            if not self.domain_hi[a] > self.domain_lo[a]:
+                raise ValueError(f"domain_hi[{a}] must be > domain_lo[{a}]")
+        if any(a < 0 or a >= d for a in self.periodic) or len(set(self.periodic)) != len(self.periodic):
+            raise ValueError(f"periodic axes must be distinct integers in [0, {d - 1}]")
+        ratio = self.h / self.dx
+        lo, hi = H_OVER_DX_RANGE
+        if not lo <= ratio <= hi:
+            raise ValueError(f"h/dx = {ratio:.4g} is outside the supported range [{lo}, {hi}]")
+        for a in self.periodic:
+            length = self.domain_hi[a] - self.domain_lo[a]
+            if length < 2.0 * 2.0 * self.h * (1.0 + self.run.skin):
+                raise ValueError(
+                    f"periodic axis {a}: domain length {length:.6g} must be >= 2 x kernel support "
+                    f"(4h(1+skin) = {4 * self.h * (1 + self.run.skin):.6g})"
+                )
+        if self.physics.gravity is not None and len(self.physics.gravity) != d:
+            raise ValueError(f"physics.gravity must have {d} entries (dim={d})")
+        if (self.builder is None) == (self.particles is None):
+            raise ValueError("exactly one of 'builder' and 'particles' must be given")
+        if self.builder is not None:
+            from . import scenes as _scenes
+
+            if self.builder.name not in _scenes.BUILDERS:
+                raise ValueError(f"builder.name: unknown scene {self.builder.name!r}; known: {sorted(_scenes.BUILDERS)}")
+        else:
+            self._check_particles()
+        limit = DEFAULT_MAX_PARTICLES
+        if info.context and info.context.get("max_particles") is not None:
+            limit = int(info.context["max_particles"])
+        n = self.estimated_particles()
+        if n > limit:
+            raise ValueError(f"particles: {n} particles exceed the limit of {limit}")
+        return self
+
+    def _check_particles(self):
+        p = self.particles
+        n = len(p.x)
+        d = self.dim
+        if any(len(row) != d for row in p.x):
+            raise ValueError(f"particles.x must be a list of {d}-vectors")
+        for field in ("v",):
+            arr = getattr(p, field)
+            if arr is not None and (len(arr) != n or any(len(row) != d for row in arr)):
+                raise ValueError(f"particles.{field} must be {n} x {d}")
+        for field in ("rho", "mass", "kind", "mu"):
+            arr = getattr(p, field)
+            if arr is not None and len(arr) != n:
+                raise ValueError(f"particles.{field} must have {n} entries")
+
+    def estimated_particles(self) -> int:
+        if self.particles is not None:
+            return len(self.particles.x)
+        from . import scenes as _scenes
+
+        return int(_scenes.BUILDERS[self.builder.name].estimate(self))
+
+    # ---- derived ----------------------------------------------------------------------------
+    @property
+    def xi(self) -> float:
+        if self.physics.xi is not None:
+            return self.physics.xi
+        return XI_3D if self.dim == 3 else XI_2D
+
+    def with_run(self, **changes) -> "Scene":
+        """A copy with run settings changed (validated)."""
+        run = self.run.model_copy(update=changes)
+        Run.model_validate(run.model_dump())
+        return self.model_copy(update={"run": run})
+
+    def make_particles(self) -> dict[str, np.ndarray]:
+        """Materialise the particle arrays: x (N, dim), v (N, dim), rho, mass, kind (int8)."""
+        if self.builder is not None:
+            from . import scenes as _scenes
+
+            arrays = _scenes.BUILDERS[self.builder.name].particles(self)
+        else:
+            p = self.particles
+            arrays = {"x": np.asarray(p.x, dtype=np.float64).reshape(-1, self.dim)}
+            n = arrays["x"].shape[0]
+            arrays["v"] = (
+                np.zeros((n, self.dim)) if p.v is None else np.asarray(p.v, dtype=np.float64).reshape(n, self.dim)
+            )
+            arrays["rho"] = np.full(n, self.physics.rho0) if p.rho is None else np.asarray(p.rho, dtype=np.float64)
+            vol = self.dx**self.dim
+            arrays["mass"] = (
+                np.full(n, self.physics.rho0 * vol) if p.mass is None else np.asarray(p.mass, dtype=np.float64)
+            )
+            arrays["kind"] = np.zeros(n, np.int8) if p.kind is None else np.asarray(p.kind, dtype=np.int8)
+            if p.mu is not None:
+                arrays["mu"] = np.asarray(p.mu, dtype=np.float64)
+        if "mu" not in arrays:
+            arrays["mu"] = np.full(arrays["x"].shape[0], self.physics.viscosity)
+        return arrays

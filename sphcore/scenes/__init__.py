@@ -1,0 +1,106 @@
+"""Scene builders.  Every builder returns a :class:`sphcore.Scene`; ``BUILDERS`` maps a name to
+the builder's entry (``make``, ``particles``, ``estimate``, ``params`` with defaults, ``doc``).
+
+A built scene stores only the builder name and its parameters; :meth:`Scene.make_particles`
+calls the builder's ``particles`` to regenerate the arrays deterministically.
+"""
+from __future__ import annotations
+
+import inspect
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+BUILDERS: dict[str, "Entry"] = {}
+
+
+@dataclass(frozen=True)
+class Entry:
+    name: str
+    make: Callable
+    particles: Callable
+    estimate: Callable
+    doc: str
+
+    @property
+    def params(self) -> dict:
+        """Builder parameters and their defaults."""
+        sig = inspect.signature(self.make)
+        return {k: p.default for k, p in sig.parameters.items() if p.default is not inspect.Parameter.empty}
+
+
+def register(make, particles, estimate):
+    entry = Entry(make.__name__, make, particles, estimate, inspect.getdoc(make) or "")
+    BUILDERS[entry.name] = entry
+    return make
+
+
+def get(name: str) -> Entry:
+    try:
+        return BUILDERS[name]
+    except KeyError:
+        raise KeyError(f"unknown scene {name!r}; known: {sorted(BUILDERS)}") from None
+
+
+def build(name: str, **params):
+    """Scene from a builder name and parameters (what the CLI and the service call)."""
+    entry = get(name)
+    allowed = entry.params
+    unknown = sorted(set(params) - set(allowed))
+    if unknown:
+        raise ValueError(f"scene {name!r}: unknown parameter(s) {unknown}; known: {sorted(allowed)}")
+    return entry.make(**params)
+
+
+def from_arrays(x, v=None, rho=None, mass=None, kind=None, *, h, domain, periodic=(), rho0=1000.0, c0=None,
+                gamma=7.0, viscosity=0.0, gravity=None, dx=None, name="custom", **run):
+    """A Scene for any particle set.
+
+    x: (N, dim) positions; v: (N, dim); rho, mass: (N,) (defaults rho0 and rho0 dx^dim);
+    kind: (N,) 0 = fluid, 1 = wall (walls keep their velocity); viscosity: dynamic mu [Pa s],
+    scalar or (N,); domain: (lo, hi) sequences of dim floats; periodic: axes; dx: spacing
+    (default h / 1.3); c0 default 10 x a velocity scale (max |v|, or 1 m/s); run: Run fields.
+    """
+    from ..scene import Particles, Physics, Run, Scene
+
+    x = np.asarray(x, dtype=np.float64)
+    if x.ndim != 2 or x.shape[1] not in (2, 3):
+        raise ValueError(f"x must have shape (N, 2) or (N, 3), got {x.shape}")
+    n, dim = x.shape
+    lo, hi = domain
+    dx = float(h) / 1.3 if dx is None else float(dx)
+
+    def _opt(a, shape, field):
+        if a is None:
+            return None
+        a = np.asarray(a, dtype=np.float64)
+        if a.shape != shape:
+            raise ValueError(f"{field} must have shape {shape}, got {a.shape}")
+        return a.tolist()
+
+    mu = np.asarray(viscosity, dtype=np.float64)
+    if mu.ndim == 0:
+        mu_list, mu_scalar = None, float(mu)
+    else:
+        mu_list, mu_scalar = _opt(mu, (n,), "viscosity"), float(mu.max(initial=0.0))
+    if c0 is None:
+        vmax = float(np.abs(np.asarray(v)).max(initial=0.0)) if v is not None else 0.0
+        c0 = 10.0 * max(vmax, 1.0)
+    particles = Particles(
+        x=x.tolist(), v=_opt(v, (n, dim), "v"), rho=_opt(rho, (n,), "rho"), mass=_opt(mass, (n,), "mass"),
+        kind=None if kind is None else np.asarray(kind, dtype=int).tolist(), mu=mu_list,
+    )
+    physics = Physics(rho0=rho0, c0=c0, gamma=gamma, viscosity=mu_scalar,
+                      gravity=None if gravity is None else [float(g) for g in gravity])
+    return Scene(name=name, dim=dim, domain_lo=[float(a) for a in lo], domain_hi=[float(a) for a in hi],
+                 periodic=list(periodic), h=float(h), dx=dx, physics=physics, run=Run(**run), particles=particles)
+
+
+from . import dam_break as _dam_break  # noqa: E402,F401  (registers)
+from . import periodic_box as _periodic_box  # noqa: E402,F401
+
+dam_break = _dam_break.dam_break
+periodic_box = _periodic_box.periodic_box
+
+__all__ = ["BUILDERS", "build", "from_arrays", "get", "register"] + sorted(BUILDERS)

@@ -1,0 +1,81 @@
+"""Dam break: a water column of width a and height 2a collapsing in a tank (Martin & Moyce 1952;
+Ritter's shallow-water front speed 2 sqrt(g H) bounds the surge).  2D or 3D."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from . import register
+from ._geometry import count_lattice, count_tank_walls, hydrostatic_density, lattice, tank_walls, wall_layers
+
+G = 9.81
+
+
+def dam_break(dim: int = 2, dx: float = 0.02, a: float = 0.25, column_height: float | None = None,
+              tank_length: float | None = None, tank_height: float | None = None, tank_width: float | None = None,
+              h_over_dx: float = 1.3, c0_factor: float = 10.0, viscosity: float = 0.0, t_end: float = 1.0,
+              **run):
+    """Water column [0, a] x [0, 2a] (x [0, tank_width] in 3D) at rest, released at t = 0 in an open tank
+    [0, tank_length] x [0, tank_height] with dynamic boundary walls.  c0 = c0_factor sqrt(2 g H).
+    Defaults: column_height = 2a, tank_length = 4a, tank_height = 3a, tank_width = a (3D).
+    The 'front' diagnostic is the largest x of the fluid."""
+    from ..scene import Builder, Physics, Run, Scene
+
+    H = 2 * a if column_height is None else column_height
+    L = 4 * a if tank_length is None else tank_length
+    top = 3 * a if tank_height is None else tank_height
+    W = a if tank_width is None else tank_width
+    h = h_over_dx * dx
+    layers = wall_layers(h, dx)
+    t = layers * dx
+    lo = [-t - 2 * dx] * dim
+    hi = [L + t + 2 * dx, top] if dim == 2 else [L + t + 2 * dx, W + t + 2 * dx, top]
+    if dim == 3:
+        lo = [-t - 2 * dx, -t - 2 * dx, -t - 2 * dx]
+    c0 = c0_factor * math.sqrt(2 * G * H)
+    params = dict(dim=dim, dx=dx, a=a, column_height=H, tank_length=L, tank_height=top, tank_width=W,
+                  h_over_dx=h_over_dx, c0_factor=c0_factor, viscosity=viscosity)
+    grav = [0.0] * dim
+    grav[-1] = -G
+    return Scene(name="dam_break", dim=dim, domain_lo=lo, domain_hi=hi, h=h, dx=dx,
+                 physics=Physics(rho0=1000.0, c0=c0, viscosity=viscosity, gravity=grav),
+                 run=Run(t_end=t_end, **run), builder=Builder(name="dam_break", params=params),
+                 diagnostics=["front"])
+
+
+def _boxes(p):
+    d = p["dim"]
+    if d == 2:
+        col = ([0.0, 0.0], [p["a"], p["column_height"]])
+        tank = ([0.0, 0.0], [p["tank_length"], p["tank_height"]])
+    else:
+        col = ([0.0, 0.0, 0.0], [p["a"], p["tank_width"], p["column_height"]])
+        tank = ([0.0, 0.0, 0.0], [p["tank_length"], p["tank_width"], p["tank_height"]])
+    return col, tank
+
+
+def particles(scene):
+    p = scene.builder.params
+    dx = p["dx"]
+    (clo, chi), (tlo, thi) = _boxes(p)
+    fluid = lattice(clo, chi, dx)
+    walls = tank_walls(tlo, thi, dx, wall_layers(scene.h, dx), open_top=True)
+    x = np.concatenate([fluid, walls])
+    n_f = len(fluid)
+    kind = np.zeros(len(x), np.int8)
+    kind[n_f:] = 1
+    ph = scene.physics
+    rho = np.full(len(x), ph.rho0)
+    rho[:n_f] = hydrostatic_density(p["column_height"] - fluid[:, -1], ph.rho0, ph.c0, ph.gamma, G)
+    mass = np.full(len(x), ph.rho0 * dx ** scene.dim)
+    return {"x": x, "v": np.zeros_like(x), "rho": rho, "mass": mass, "kind": kind}
+
+
+def estimate(scene):
+    p = scene.builder.params
+    (clo, chi), (tlo, thi) = _boxes(p)
+    return count_lattice(clo, chi, p["dx"]) + count_tank_walls(tlo, thi, p["dx"], wall_layers(scene.h, p["dx"]))
+
+
+register(dam_break, particles, estimate)

@@ -1,0 +1,549 @@
+"""The step loop: the paper's three modules per force evaluation, each timed on its own.
+
+    neighbour    cell keys -> stable counting sort -> reorder every array -> neighbour cells ->
+                 half pair list (+ reference table for `reftable`); skipped while a skin-extended
+                 list is still valid (no particle moved more than half the skin since it was built)
+    interaction  one of the four strategies (sphcore.interaction)
+    update       EOS, integrator stages, periodic wrap, the per-step reductions for dt and health
+
+Everything the kernels receive is validated and coerced here first (shape, dtype, finite values,
+ranges, domain, periodic box), so the kernels themselves never raise.
+"""
+from __future__ import annotations
+
+import math
+import time as _time
+from dataclasses import dataclass, field
+from typing import Callable, Optional
+
+import numpy as np
+
+from . import cells as _cells
+from . import interaction as _inter
+from . import pairs as _pairs
+from . import update as _update
+from ._openmp import effective_threads
+from .scene import INTEGRATORS, PRECISIONS, STRATEGIES, Scene
+from .state import ParticleState, validate_particles
+
+MODULES = ("neighbour", "interaction", "update", "output")
+#: dense cell grids up to this many cells per particle (plus a constant); sparser boxes use the
+#: compact occupied-cell list with binary search
+DENSE_CELLS_PER_PARTICLE = 4
+MAX_TOTAL_CELLS = 2**62
+
+
+class SimulationDiverged(RuntimeError):
+    """The run became unphysical; carries where and why."""
+
+    def __init__(self, step, time, reason, ids=None, values=None):
+        self.step, self.time, self.reason = int(step), float(time), reason
+        self.ids = [] if ids is None else [int(i) for i in ids]
+        self.values = [] if values is None else [float(v) for v in values]
+        extra = f"; particles {self.ids[:5]} values {self.values[:5]}" if self.ids else ""
+        super().__init__(f"simulation diverged at step {self.step}, t = {self.time:.6g}: {reason}{extra}")
+
+
+class Cancelled(RuntimeError):
+    pass
+
+
+@dataclass
+class _Lists:
+    ukeys: np.ndarray
+    ustart: np.ndarray
+    nbr: np.ndarray
+    nnb: np.ndarray
+    off: Optional[np.ndarray] = None
+    pj: Optional[np.ndarray] = None
+    roff: Optional[np.ndarray] = None
+    rev: Optional[np.ndarray] = None
+    x_built: Optional[np.ndarray] = None
+    n_pairs: int = 0
+    builds: int = 0
+
+
+@dataclass
+class Diagnostics:
+    """Per-step time series (kept in memory, written with the results)."""
+
+    cols: dict = field(default_factory=lambda: {k: [] for k in ("t", "dt", "step", "ke", "vmax", "rho_min", "rho_max")})
+
+    def add(self, **row):
+        for k, v in row.items():
+            self.cols.setdefault(k, []).append(v)
+
+    def arrays(self):
+        return {k: np.asarray(v) for k, v in self.cols.items()}
+
+
+class Simulation:
+    """A WCSPH run of one Scene.
+
+    strategy: reftable | atomic | private | gather (default: the scene's run.strategy)
+    precision: float64 | float32 (default: the scene's); threads: None = all cores.
+    """
+
+    def __init__(self, scene: Scene, strategy: Optional[str] = None, precision: Optional[str] = None,
+                 threads: Optional[int] = None):
+        if not isinstance(scene, Scene):
+            raise TypeError(f"scene must be a sphcore.Scene, got {type(scene).__name__}")
+        strategy = scene.run.strategy if strategy is None else strategy
+        precision = scene.run.precision if precision is None else precision
+        if strategy not in STRATEGIES:
+            raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+        if scene.run.integrator not in INTEGRATORS:
+            raise ValueError(f"run.integrator must be one of {INTEGRATORS}")
+        self.scene = scene
+        self.strategy = strategy
+        self.precision = precision
+        self.dtype = np.dtype(precision)
+        self.threads = effective_threads(threads)
+        self.dim = scene.dim
+        self._setup_geometry()
+        arrays = validate_particles(scene.make_particles(), scene.dim, scene.domain_lo, scene.domain_hi,
+                                    scene.periodic)
+        self._load_arrays(arrays)
+        self.time = 0.0
+        self.steps = 0
+        self.dt = None
+        self.evaluations = 0
+        self.timings = {k: 0.0 for k in MODULES}
+        self.last_timings = {k: 0.0 for k in MODULES}
+        self.diagnostics = Diagnostics()
+        self._lists: Optional[_Lists] = None
+        self._rates_valid = False   # acc/drho belong to the current state (kdk reuses them)
+        self._last_stats = None
+
+    # ------------------------------------------------------------------ set-up
+    def _setup_geometry(self):
+        sc = self.scene
+        d = self.dim
+        self.origin = np.zeros(3)
+        self.origin[:d] = sc.domain_lo
+        box = np.ones(3)
+        box[:d] = np.asarray(sc.domain_hi) - np.asarray(sc.domain_lo)
+        self.box = box
+        self.periodic = np.zeros(3, dtype=np.int32)
+        for a in sc.periodic:
+            self.periodic[a] = 1
+        self.support = 2.0 * sc.h
+        self.skin = sc.run.skin * self.support
+        self.cutoff = self.support + self.skin
+        ncell = np.ones(3, dtype=np.int64)
+        for a in range(d):
+            ncell[a] = max(1, int(math.floor(box[a] / self.cutoff)))
+        total = 1
+        for a in range(3):
+            total *= int(ncell[a])
+        if total >= MAX_TOTAL_CELLS:
+            raise ValueError(f"domain: {total} potential cells exceed the limit of {MAX_TOTAL_CELLS}; "
+                             f"the domain is too large for h = {sc.h}")
+        self.ncell = ncell
+        self.total_cells = total
+        self.inv_cs = ncell / box
+        self.inv_cs[d:] = 0.0
+        # local-origin domain bounds for the outside-the-domain check
+        self._lo_bound = np.zeros(3)
+        self._hi_bound = box.copy()
+        if d == 2:
+            self._lo_bound[2], self._hi_bound[2] = -1.0, 1.0
+        ph = sc.physics
+        h = sc.h
+        norm = 21.0 / (16.0 * math.pi * h**3) if d == 3 else 7.0 / (4.0 * math.pi * h**2)
+        self.kernel_norm = norm
+        mu_on = False  # decided from the particle arrays in _load_arrays
+        g = [0.0, 0.0, 0.0]
+        if ph.gravity is not None:
+            g[:d] = ph.gravity
+        self.consts = {
+            "inv2h": 1.0 / (2.0 * h),
+            "gradc": 5.0 * norm / h**2,
+            "eta2": (ph.eta_over_h * h) ** 2,
+            "xi4": 4.0 * sc.xi,
+            "viscous": mu_on,
+            "gravity": any(x != 0.0 for x in g),
+            "g": g,
+        }
+
+    def _load_arrays(self, a: dict):
+        n = a["x"].shape[0]
+        d = self.dim
+        dt = self.dtype
+        self.n = n
+        x = np.zeros((n, 3), dtype=np.float64)
+        x[:, :d] = a["x"]
+        x -= self.origin
+        self.x = np.ascontiguousarray(x, dtype=dt)
+        if self.periodic.any():
+            _update.wrap(self.x, self.box, self.periodic, self.threads)
+        self.v = np.zeros((n, 3), dtype=dt)
+        self.v[:, :d] = a["v"]
+        self.rho = np.ascontiguousarray(a["rho"], dtype=dt)
+        self.mass = np.ascontiguousarray(a["mass"], dtype=dt)
+        self.mu = np.ascontiguousarray(a["mu"], dtype=dt)
+        self.kind = np.ascontiguousarray(a["kind"], dtype=np.int8)
+        self.id = np.arange(n, dtype=np.int64)
+        self.p = np.zeros(n, dtype=dt)
+        self.pr = np.zeros(n, dtype=dt)
+        self.qm = np.zeros(n, dtype=dt)
+        self.acc = np.zeros((n, 3), dtype=dt)
+        self.drho = np.zeros(n, dtype=dt)
+        self.v_n = np.zeros((n, 3), dtype=dt)
+        self.rho_n = np.zeros(n, dtype=dt)
+        self.consts["viscous"] = bool(n and float(self.mu.max()) > 0.0)
+        self.has_walls = bool(n and (self.kind != 0).any())
+        self._work = None
+        self._fbuf = None
+        self._gbuf = None
+
+    # ------------------------------------------------------------------ public views
+    @property
+    def state(self) -> ParticleState:
+        d = self.dim
+        return ParticleState(
+            x=self.x[:, :d].astype(np.float64) + self.origin[:d],
+            v=self.v[:, :d].copy(), rho=self.rho.copy(), p=self.p.copy(), mass=self.mass.copy(),
+            mu=self.mu.copy(), kind=self.kind.copy(), id=self.id.copy(),
+        )
+
+    @property
+    def n_pairs(self) -> int:
+        return 0 if self._lists is None else self._lists.n_pairs
+
+    def info(self) -> dict:
+        return {"n_particles": self.n, "dim": self.dim, "strategy": self.strategy, "precision": self.precision,
+                "threads": self.threads, "n_pairs": self.n_pairs, "cells": int(self.total_cells),
+                "viscous": self.consts["viscous"], "gravity": self.consts["gravity"], "walls": self.has_walls,
+                "integrator": self.scene.run.integrator}
+
+    # ------------------------------------------------------------------ module 1
+    _SORTED = ("x", "v", "rho", "mass", "mu", "kind", "id", "acc", "drho", "v_n", "rho_n")
+
+    def _lists_valid(self) -> bool:
+        L = self._lists
+        if L is None or self.skin <= 0.0 or L.x_built is None:
+            return False
+        d2 = _update.max_displacement2(self.x, L.x_built, self.box, self.periodic, self.threads)
+        return d2 < (0.5 * self.skin) ** 2
+
+    def _neighbour(self):
+        if self._lists_valid():
+            return
+        T = self.threads
+        n = self.n
+        keys = _cells.cell_keys(self.x, self.inv_cs, self.ncell, T)
+        dense = self.total_cells <= DENSE_CELLS_PER_PARTICLE * n + 4096
+        if dense:
+            order, ukeys, ustart = _cells.counting_sort(keys, self.total_cells, T)
+        else:
+            order = np.argsort(keys, kind="stable")
+            sk = keys[order]
+            ukeys, first = np.unique(sk, return_index=True)
+            ustart = np.append(first, n).astype(np.int64)
+            ukeys = ukeys.astype(np.int64)
+        if not np.array_equal(order, np.arange(n)):
+            for name in self._SORTED:
+                setattr(self, name, _cells.gather_rows(getattr(self, name), order, T))
+        nbr, nnb = _cells.cell_neighbours(ukeys, self.ncell, self.periodic, dense, T)
+        L = _Lists(ukeys=ukeys, ustart=ustart, nbr=nbr, nnb=nnb,
+                   builds=(self._lists.builds if self._lists else 0) + 1)
+        if self.strategy != "gather":
+            L.off, L.pj = _pairs.build_half_list(self.x, self.kind, ustart, nbr, nnb, self.box, self.periodic,
+                                                 self.cutoff, T)
+            L.n_pairs = len(L.pj)
+            if self.strategy == "reftable":
+                L.roff, L.rev = _pairs.build_reftable(L.pj, n, T)
+                npairs = max(L.n_pairs, 1)
+                if self._fbuf is None or self._fbuf.shape[0] < npairs:
+                    self._fbuf = np.empty((int(npairs * 1.1) + 16, 3), dtype=self.dtype)
+                    self._gbuf = np.empty(self._fbuf.shape[0], dtype=self.dtype)
+        else:
+            L.n_pairs = 0
+        if self.skin > 0.0:
+            L.x_built = self.x.copy()
+        self._lists = L
+
+    # ------------------------------------------------------------------ module 2
+    def _interaction(self):
+        T = self.threads
+        L = self._lists
+        args = (self.x, self.v, self.mass, self.pr, self.qm, self.mu, self.kind)
+        if self.strategy == "reftable":
+            _inter.reftable(*args, L.off, L.pj, L.roff, L.rev, self._fbuf, self._gbuf, self.box, self.periodic,
+                            self.consts, self.acc, self.drho, T)
+        elif self.strategy == "atomic":
+            _inter.atomic(*args, L.off, L.pj, self.box, self.periodic, self.consts, self.acc, self.drho, T)
+        elif self.strategy == "private":
+            if self._work is None or self._work.shape[:2] != (T, self.n):
+                self._work = np.empty((T, self.n, 4), dtype=self.dtype)
+            _inter.private(*args, L.off, L.pj, self.box, self.periodic, self.consts, self._work, self.acc,
+                           self.drho, T)
+        else:
+            _inter.gather(*args, L.ustart, L.nbr, L.nnb, self.box, self.periodic, self.support, self.consts,
+                          self.acc, self.drho, T)
+
+    def _eos(self):
+        ph = self.scene.physics
+        _update.eos(self.rho, self.mu, self.p, self.pr, self.qm, ph.rho0, ph.c0, ph.gamma,
+                    self.consts["viscous"], self.threads)
+
+    def _evaluate_rates(self, tm):
+        """Neighbour + EOS + interaction at the current state; tm accumulates module times."""
+        t0 = _time.perf_counter()
+        self._neighbour()
+        t1 = _time.perf_counter()
+        self._eos()
+        t2 = _time.perf_counter()
+        if self.n:
+            self._interaction()
+        t3 = _time.perf_counter()
+        tm["neighbour"] += t1 - t0
+        tm["update"] += t2 - t1
+        tm["interaction"] += t3 - t2
+        self.evaluations += 1
+        self._rates_valid = True
+
+    def evaluate(self):
+        """(dv/dt (N, dim), drho/dt (N,)) for the current state, in ``sim.state`` order; no time advance.
+        Wall rows hold the fluid's force on the wall per unit mass (no body force)."""
+        tm = {k: 0.0 for k in MODULES}
+        self._evaluate_rates(tm)
+        self._add_timings(tm)
+        return self.acc[:, : self.dim].astype(np.float64), self.drho.astype(np.float64)
+
+    # ------------------------------------------------------------------ module 3
+    def _stats(self):
+        return _update.stats(self.v, self.acc, self.rho, self.mass, self.x, self.kind, self._lo_bound,
+                             self._hi_bound, self.periodic, self.threads)
+
+    def _time_step(self, st) -> float:
+        run = self.scene.run
+        if run.dt is not None:
+            return float(run.dt)
+        ph = self.scene.physics
+        h = self.scene.h
+        rho_max = st["rho_max"] if st["n_fluid"] else ph.rho0
+        c_max = ph.c0 * (max(rho_max, 1e-30) / ph.rho0) ** (0.5 * (ph.gamma - 1.0))
+        dt = run.cfl * h / (c_max + math.sqrt(st["vmax2"]))
+        amax = math.sqrt(st["amax2"])
+        if amax > 0:
+            dt = min(dt, run.cfl * math.sqrt(h / amax))
+        if self.consts["viscous"]:
+            nu_max = float(self.mu.max()) / ph.rho0
+            dt = min(dt, 0.125 * h * h / nu_max)
+        return dt
+
+    def _check_health(self, st, dt):
+        run = self.scene.run
+        ph = self.scene.physics
+        if st["nonfinite"]:
+            bad = ~(np.isfinite(self.rho) & np.isfinite(self.x).all(1) & np.isfinite(self.v).all(1)
+                    & np.isfinite(self.acc).all(1))
+            ids = self.id[bad][:10]
+            raise SimulationDiverged(self.steps, self.time, f"{st['nonfinite']} particles have NaN/Inf fields",
+                                     ids, self.rho[bad][:10])
+        if st["n_fluid"]:
+            band = run.rho_band
+            lo, hi = ph.rho0 * (1 - band), ph.rho0 * (1 + band)
+            if st["rho_min"] < lo or st["rho_max"] > hi:
+                fl = self.kind == 0
+                badm = fl & ((self.rho < lo) | (self.rho > hi))
+                raise SimulationDiverged(
+                    self.steps, self.time,
+                    f"density left the band rho0 (1 +- {band}) = [{lo:.6g}, {hi:.6g}]: "
+                    f"min {st['rho_min']:.6g}, max {st['rho_max']:.6g}", self.id[badm][:10], self.rho[badm][:10])
+        if st["outside"]:
+            d = self.dim
+            out = np.zeros(self.n, bool)
+            for a in range(d):
+                if not self.periodic[a]:
+                    out |= (self.x[:, a] < 0) | (self.x[:, a] > self.box[a])
+            out &= self.kind == 0
+            raise SimulationDiverged(self.steps, self.time, f"{st['outside']} fluid particles left the domain",
+                                     self.id[out][:10], self.x[out, 0][:10] + self.origin[0])
+        if run.dt is None and dt < run.dt_floor:
+            raise SimulationDiverged(self.steps, self.time,
+                                     f"time step collapsed: dt = {dt:.3e} < dt_floor = {run.dt_floor:.3e}")
+
+    def _wrap(self):
+        if self.periodic.any():
+            _update.wrap(self.x, self.box, self.periodic, self.threads)
+
+    # ------------------------------------------------------------------ stepping
+    def _add_timings(self, tm):
+        for k in MODULES:
+            self.timings[k] += tm[k]
+        self.last_timings = dict(tm)
+
+    def _one_step(self):
+        tm = {k: 0.0 for k in MODULES}
+        ph = self.scene.physics
+        floor = bool(ph.wall_rho_floor)
+        T = self.threads
+        integ = self.scene.run.integrator
+        if integ == "symplectic" or not self._rates_valid:
+            self._evaluate_rates(tm)
+        t0 = _time.perf_counter()
+        st = self._stats()
+        dt = self._time_step(st)
+        self._last_stats = st
+        self._check_health(st, dt)
+        self.diagnostics.add(t=self.time, dt=dt, step=self.steps, ke=st["ke"], vmax=math.sqrt(st["vmax2"]),
+                             rho_min=st["rho_min"], rho_max=st["rho_max"])
+        if integ == "symplectic":
+            _update.symplectic_predict(self.x, self.v, self.rho, self.acc, self.drho, self.v_n, self.rho_n,
+                                       self.kind, dt, ph.rho0, floor, T)
+            self._wrap()
+            tm["update"] += _time.perf_counter() - t0
+            self._evaluate_rates(tm)
+            t0 = _time.perf_counter()
+            _update.symplectic_correct(self.x, self.v, self.rho, self.acc, self.drho, self.v_n, self.rho_n,
+                                       self.kind, dt, ph.rho0, floor, T)
+            self._wrap()
+            self._rates_valid = False
+        else:
+            _update.kick(self.v, self.rho, self.acc, self.drho, self.kind, 0.5 * dt, ph.rho0, floor, T)
+            _update.drift(self.x, self.v, dt, T)
+            self._wrap()
+            tm["update"] += _time.perf_counter() - t0
+            self._evaluate_rates(tm)
+            t0 = _time.perf_counter()
+            _update.kick(self.v, self.rho, self.acc, self.drho, self.kind, 0.5 * dt, ph.rho0, floor, T)
+        tm["update"] += _time.perf_counter() - t0
+        self.dt = dt
+        self.time += dt
+        self.steps += 1
+        self._add_timings(tm)
+
+    def step(self, n: int = 1):
+        """Advance n time steps."""
+        n = int(n)
+        if n < 0:
+            raise ValueError(f"n must be >= 0, got {n}")
+        for _ in range(n):
+            self._one_step()
+        return self
+
+    def check(self):
+        """Health check of the current state (raises SimulationDiverged)."""
+        if not self._rates_valid:
+            tm = {k: 0.0 for k in MODULES}
+            self._evaluate_rates(tm)
+        st = self._stats()
+        self._check_health(st, self._time_step(st))
+        return st
+
+    # ------------------------------------------------------------------ output helpers
+    def frame_fields(self) -> dict:
+        """Current fields in input (id) order, as written to the results file."""
+        d = self.dim
+        inv = np.empty(self.n, dtype=np.int64)
+        inv[self.id] = np.arange(self.n)
+        self._eos()
+        return {
+            "x": (self.x[inv, :d].astype(np.float64) + self.origin[:d]),
+            "v": self.v[inv, :d].copy(), "rho": self.rho[inv].copy(), "p": self.p[inv].copy(),
+            "kind": self.kind[inv].copy(), "id": self.id[inv].copy(),
+        }
+
+    def front(self) -> float:
+        """Largest x of the fluid (the dam-break surge front)."""
+        fl = self.kind == 0
+        if not fl.any():
+            return float("nan")
+        return float(self.x[fl, 0].max()) + self.origin[0]
+
+    def run(self, t_end: Optional[float] = None, output: Optional[str] = None, every: Optional[float] = None,
+            progress: Optional[Callable[[dict], Optional[bool]]] = None, max_steps: Optional[int] = None,
+            cancel: Optional[Callable[[], bool]] = None, checkpoint_every: Optional[int] = None):
+        """Integrate until ``time >= t_end`` (no step is shortened, so runs split anywhere match bitwise)
+        or ``max_steps`` more steps.  With ``output`` frames go to an HDF5 file every ``every`` seconds of
+        simulated time.  ``progress(info)`` is called after each frame; returning False, or ``cancel()``
+        returning True, stops the run cleanly (Cancelled is raised after the file is finalised).
+        A diverging run raises SimulationDiverged after the frames so far and a last diagnostic frame
+        are written.  Returns self."""
+        run = self.scene.run
+        t_end = run.t_end if t_end is None else float(t_end)
+        if not t_end > 0 or not math.isfinite(t_end):
+            raise ValueError(f"t_end must be a finite number > 0, got {t_end}")
+        every = (run.every if run.every is not None else t_end / 20.0) if every is None else float(every)
+        if not every > 0:
+            raise ValueError(f"every must be > 0, got {every}")
+        max_steps = run.max_steps if max_steps is None else max_steps
+        checkpoint_every = run.checkpoint_every if checkpoint_every is None else checkpoint_every
+        writer = None
+        if output is not None:
+            from . import io as _io
+
+            writer = _io.ResultWriter.for_simulation(self, output)
+        wall0 = _time.perf_counter()
+        step0 = self.steps
+        status, reason = "done", None
+        next_out = self.time
+        ck_next = None if not checkpoint_every else self.steps + checkpoint_every
+
+        def emit():
+            if writer is not None:
+                t0 = _time.perf_counter()
+                writer.write_frame(self)
+                dt_out = _time.perf_counter() - t0
+                self.timings["output"] += dt_out
+                self.last_timings["output"] = dt_out
+
+        def report():
+            if progress is None:
+                return True
+            el = _time.perf_counter() - wall0
+            frac = min(1.0, self.time / t_end) if t_end else 0.0
+            if max_steps:
+                frac = max(frac, (self.steps - step0) / max_steps)
+            info = {"step": self.steps, "time": self.time, "t_end": t_end, "fraction": frac, "dt": self.dt,
+                    "elapsed": el, "eta": (el / frac - el) if frac > 0 else None,
+                    "timings": dict(self.timings), "steps_per_s": (self.steps - step0) / el if el > 0 else 0.0}
+            return progress(info) is not False
+
+        try:
+            if writer is not None and writer.frames_written == 0:
+                emit()
+            next_out = self.time + every
+            while self.time < t_end and (max_steps is None or self.steps - step0 < max_steps):
+                if cancel is not None and cancel():
+                    raise Cancelled("cancelled")
+                self._one_step()
+                if "front" in self.scene.diagnostics:
+                    self.diagnostics.add(front=self.front())
+                if self.time >= next_out - 1e-12 * every:
+                    emit()
+                    while next_out <= self.time + 1e-12 * every:
+                        next_out += every
+                    if not report():
+                        raise Cancelled("stopped by the progress callback")
+                if ck_next is not None and self.steps >= ck_next and writer is not None:
+                    writer.write_checkpoint(self)
+                    ck_next = self.steps + checkpoint_every
+            try:
+                self.check()
+            except SimulationDiverged:
+                raise
+            if writer is not None and writer.last_frame_step != self.steps:
+                emit()
+            report()
+        except SimulationDiverged as exc:
+            status, reason = "diverged", str(exc)
+            if writer is not None:
+                writer.write_frame(self, diagnostic=True)
+            raise
+        except (Cancelled, KeyboardInterrupt) as exc:
+            status, reason = "cancelled", str(exc) or "interrupted"
+            if writer is not None and writer.last_frame_step != self.steps:
+                emit()
+            if writer is not None:
+                writer.write_checkpoint(self)
+            raise
+        finally:
+            if writer is not None:
+                writer.close(self, status=status, reason=reason)
+        return self

@@ -1,0 +1,201 @@
+# cython: freethreading_compatible = True
+"""Module 3 -- update of particle information: equation of state, time integration, periodic wrap,
+the numbers the time step and the health checks need.
+
+Why it is built this way
+------------------------
+Everything here is one pass over the particle arrays, so each function is a single parallel loop
+that does all the per-particle work of its stage at once (numpy would stream the arrays once per
+operation).  Wall particles (kind != 0) are dynamic boundary particles as in DualSPHysics: they
+move only with their prescribed velocity (``v`` of a wall is its motion, never integrated), their
+density follows the continuity equation and, by default, never drops below rho0, so they repel
+the fluid and cannot suck it in.
+
+Integrators (the paper is silent; both are standard in WCSPH):
+  symplectic  DualSPHysics' symplectic position-Verlet (Leimkuhler 1996; Monaghan 2005), second
+              order, two force evaluations per step:
+                 x' = x + dt/2 v,  v' = v + dt/2 a,  rho' = rho + dt/2 D          (predict)
+                 a', D' at (x', v', rho')
+                 v+ = v + dt a',  x+ = x' + dt/2 v+,  rho+ = rho (2 - e)/(2 + e), e = -D'/rho' dt
+  kdk         kick-drift-kick leapfrog, one force evaluation per step (a, D reused from the previous
+              step): v' = v + dt/2 a, rho' = rho + dt/2 D, x+ = x + dt v'; a+, D+ at (x+, v', rho');
+              v+ = v' + dt/2 a+, rho+ = rho' + dt/2 D+.
+"""
+import numpy as np
+cimport numpy as cnp
+from cython.parallel cimport prange
+from cython cimport floating
+from libc.math cimport pow, sqrt, isfinite, floor
+from libc.stdint cimport int8_t
+
+cnp.import_array()
+
+
+cdef inline floating _tait_ratio(floating r, double gamma) noexcept nogil:
+    cdef floating r2
+    if gamma == 7.0:
+        r2 = r * r
+        return r2 * r2 * r2 * r
+    return <floating> pow(r, gamma)
+
+
+def eos(const floating[::1] rho, const floating[::1] mu, floating[::1] p, floating[::1] pr, floating[::1] qm,
+        double rho0, double c0, double gamma, bint viscous, int threads):
+    """Tait EOS (Eq. 5).  IN rho, mu (N,).  OUT p, pr = P/rho^2, qm = mu/rho (only when viscous)."""
+    cdef Py_ssize_t n = rho.shape[0], i
+    cdef floating b = <floating> (c0 * c0 * rho0 / gamma)
+    cdef floating inv_rho0 = <floating> (1.0 / rho0)
+    cdef floating r, pi
+    with nogil:
+        for i in prange(n, schedule="static", num_threads=threads):
+            r = rho[i]
+            pi = b * (_tait_ratio(r * inv_rho0, gamma) - 1)
+            p[i] = pi
+            pr[i] = pi / (r * r)
+            if viscous:
+                qm[i] = mu[i] / r
+
+
+def stats(const floating[:, ::1] v, const floating[:, ::1] acc, const floating[::1] rho,
+          const floating[::1] mass, const floating[:, ::1] x, const int8_t[::1] kind,
+          double[::1] lo_bound, double[::1] hi_bound, int[::1] periodic, int threads):
+    """Per-step reductions over the particles.
+    OUT dict: vmax2, amax2 (fluid), rho_min, rho_max (fluid), ke (fluid), nonfinite (any particle, any
+    field), outside (fluid outside the domain on a non-periodic axis), n_fluid."""
+    cdef Py_ssize_t n = rho.shape[0], i
+    cdef double vmax2 = 0, amax2 = 0, rmin = 1e300, rmax = -1e300, ke = 0, v2, a2, r
+    cdef Py_ssize_t bad = 0, outside = 0, nfluid = 0
+    cdef int a, out
+    with nogil:
+        for i in prange(n, schedule="static", num_threads=threads):
+            v2 = v[i, 0] * v[i, 0] + v[i, 1] * v[i, 1] + v[i, 2] * v[i, 2]
+            a2 = acc[i, 0] * acc[i, 0] + acc[i, 1] * acc[i, 1] + acc[i, 2] * acc[i, 2]
+            r = rho[i]
+            if not (isfinite(v2) and isfinite(a2) and isfinite(r)
+                    and isfinite(x[i, 0]) and isfinite(x[i, 1]) and isfinite(x[i, 2])):
+                bad += 1
+                continue
+            if kind[i] != 0:
+                continue
+            nfluid += 1
+            vmax2 = max(vmax2, v2)
+            amax2 = max(amax2, a2)
+            rmin = min(rmin, r)
+            rmax = max(rmax, r)
+            ke += 0.5 * mass[i] * v2
+            out = 0
+            for a in range(3):
+                if not periodic[a] and (x[i, a] < lo_bound[a] or x[i, a] > hi_bound[a]):
+                    out = 1
+            outside += out
+    return {"vmax2": vmax2, "amax2": amax2, "rho_min": rmin, "rho_max": rmax, "ke": ke,
+            "nonfinite": int(bad), "outside": int(outside), "n_fluid": int(nfluid)}
+
+
+cdef inline floating _wall_rho(floating r, int8_t kind, floating rho0, bint floor_on) noexcept nogil:
+    if kind != 0 and floor_on and r < rho0:
+        return rho0
+    return r
+
+
+def symplectic_predict(floating[:, ::1] x, floating[:, ::1] v, floating[::1] rho,
+                       const floating[:, ::1] acc, const floating[::1] drho,
+                       floating[:, ::1] v_n, floating[::1] rho_n, const int8_t[::1] kind,
+                       double dt, double rho0, bint wall_floor, int threads):
+    """IN/OUT x, v, rho at t -> predicted half step; OUT v_n, rho_n copies at t (for the corrector)."""
+    cdef Py_ssize_t n = rho.shape[0], i
+    cdef int a
+    cdef floating hdt = <floating> (0.5 * dt), r0 = <floating> rho0
+    with nogil:
+        for i in prange(n, schedule="static", num_threads=threads):
+            rho_n[i] = rho[i]
+            for a in range(3):
+                v_n[i, a] = v[i, a]
+                x[i, a] = x[i, a] + hdt * v[i, a]
+                if kind[i] == 0:
+                    v[i, a] = v[i, a] + hdt * acc[i, a]
+            rho[i] = _wall_rho(rho[i] + hdt * drho[i], kind[i], r0, wall_floor)
+
+
+def symplectic_correct(floating[:, ::1] x, floating[:, ::1] v, floating[::1] rho,
+                       const floating[:, ::1] acc, const floating[::1] drho,
+                       const floating[:, ::1] v_n, const floating[::1] rho_n, const int8_t[::1] kind,
+                       double dt, double rho0, bint wall_floor, int threads):
+    """IN/OUT x, v, rho at the half step -> t + dt, from the half-step rates acc, drho."""
+    cdef Py_ssize_t n = rho.shape[0], i
+    cdef int a
+    cdef floating fdt = <floating> dt, hdt = <floating> (0.5 * dt), r0 = <floating> rho0, eps
+    with nogil:
+        for i in prange(n, schedule="static", num_threads=threads):
+            for a in range(3):
+                if kind[i] == 0:
+                    v[i, a] = v_n[i, a] + fdt * acc[i, a]
+                x[i, a] = x[i, a] + hdt * v[i, a]
+            eps = -drho[i] / rho[i] * fdt
+            rho[i] = _wall_rho(rho_n[i] * (2 - eps) / (2 + eps), kind[i], r0, wall_floor)
+
+
+def kick(floating[:, ::1] v, floating[::1] rho, const floating[:, ::1] acc, const floating[::1] drho,
+         const int8_t[::1] kind, double half_dt, double rho0, bint wall_floor, int threads):
+    """IN/OUT v (fluid only), rho: v += half_dt a, rho += half_dt D."""
+    cdef Py_ssize_t n = rho.shape[0], i
+    cdef int a
+    cdef floating hdt = <floating> half_dt, r0 = <floating> rho0
+    with nogil:
+        for i in prange(n, schedule="static", num_threads=threads):
+            if kind[i] == 0:
+                for a in range(3):
+                    v[i, a] = v[i, a] + hdt * acc[i, a]
+            rho[i] = _wall_rho(rho[i] + hdt * drho[i], kind[i], r0, wall_floor)
+
+
+def drift(floating[:, ::1] x, const floating[:, ::1] v, double dt, int threads):
+    """IN/OUT x += dt v (walls move with their prescribed velocity)."""
+    cdef Py_ssize_t n = x.shape[0], i
+    cdef int a
+    cdef floating fdt = <floating> dt
+    with nogil:
+        for i in prange(n, schedule="static", num_threads=threads):
+            for a in range(3):
+                x[i, a] = x[i, a] + fdt * v[i, a]
+
+
+def wrap(floating[:, ::1] x, double[::1] box, int[::1] periodic, int threads):
+    """IN/OUT x: coordinates on periodic axes mapped back into [0, L)."""
+    cdef Py_ssize_t n = x.shape[0], i
+    cdef int a
+    cdef floating L, c
+    with nogil:
+        for i in prange(n, schedule="static", num_threads=threads):
+            for a in range(3):
+                if periodic[a]:
+                    L = <floating> box[a]
+                    c = x[i, a]
+                    if c < 0 or c >= L:
+                        c = c - L * <floating> floor(c / L)
+                        if c >= L:
+                            c = c - L
+                        if c < 0:
+                            c = 0
+                        x[i, a] = c
+
+
+def max_displacement2(const floating[:, ::1] x, const floating[:, ::1] x_ref, double[::1] box, int[::1] periodic,
+                      int threads):
+    """Largest squared displacement since x_ref, minimum image on periodic axes (list-reuse test)."""
+    cdef Py_ssize_t n = x.shape[0], i
+    cdef int a
+    cdef double d, d2, best = 0
+    with nogil:
+        for i in prange(n, schedule="static", num_threads=threads):
+            d2 = 0
+            for a in range(3):
+                d = x[i, a] - x_ref[i, a]
+                if periodic[a]:
+                    if d > 0.5 * box[a]:
+                        d = d - box[a]
+                    elif d < -0.5 * box[a]:
+                        d = d + box[a]
+                d2 = d2 + d * d
+            best = max(best, d2)
+    return best

@@ -1,0 +1,60 @@
+"""O(N^2) numpy references for the tests: pair sets and the paper's Eq. 2-5 evaluated directly."""
+import math
+
+import numpy as np
+
+
+def min_image(d, box, periodic):
+    d = d.copy()
+    for a in periodic:
+        L = box[a]
+        d[..., a] -= L * np.round(d[..., a] / L)
+    return d
+
+
+def pair_set(x, cutoff, box, periodic, kind=None):
+    """All unordered pairs (i, j), i < j, |r_ij| < cutoff (input indices), wall-wall excluded."""
+    n = len(x)
+    out = set()
+    for i in range(n):
+        d = min_image(x[i] - x[i + 1:], box, periodic)
+        r2 = (d * d).sum(1)
+        for j in np.flatnonzero(r2 < cutoff * cutoff) + i + 1:
+            if kind is not None and kind[i] != 0 and kind[j] != 0:
+                continue
+            out.add((i, int(j)))
+    return out
+
+
+def rates(x, v, rho, mass, mu, kind, *, h, dim, rho0, c0, gamma, xi, eta_over_h=0.01, gravity=None,
+          box=None, periodic=()):
+    """dv/dt, drho/dt by the paper's equations, every ordered pair from i's side (float64)."""
+    n = len(x)
+    norm = 21 / (16 * math.pi * h**3) if dim == 3 else 7 / (4 * math.pi * h**2)
+    gradc = 5 * norm / h**2
+    eta2 = (eta_over_h * h) ** 2
+    p = c0**2 * rho0 / gamma * ((rho / rho0) ** gamma - 1)
+    acc = np.zeros((n, dim))
+    drho = np.zeros(n)
+    box = np.ones(dim) if box is None else np.asarray(box)
+    for i in range(n):
+        d = min_image(x[i] - x, box, periodic)
+        r2 = (d * d).sum(1)
+        r = np.sqrt(r2)
+        m = (r < 2 * h) & (np.arange(n) != i)
+        if kind[i] != 0:
+            m &= kind == 0
+        j = np.flatnonzero(m)
+        gw = gradc * (r[j] / (2 * h) - 1) ** 3
+        grad = gw[:, None] * d[j]
+        vij = v[i] - v[j]
+        vr = (vij * d[j]).sum(1)
+        s = -(p[j] / rho[j] ** 2 + p[i] / rho[i] ** 2)
+        musum = mu[i] + mu[j]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            visc = np.where(musum > 0, xi / (rho[i] * rho[j]) * 4 * mu[i] * mu[j] / musum * vr / (r2[j] + eta2), 0.0)
+        acc[i] = (mass[j][:, None] * (s + visc)[:, None] * grad).sum(0)
+        drho[i] = (mass[j] * (vij * grad).sum(1)).sum()
+        if gravity is not None and kind[i] == 0:
+            acc[i] += gravity
+    return acc, drho
