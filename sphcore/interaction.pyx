@@ -37,7 +37,7 @@ from cython cimport floating
 from libc.stdint cimport int64_t, int32_t, int8_t
 
 from ._openmp cimport sphcore_atomic_add_d, sphcore_atomic_add_f
-from .kernel cimport Geometry, PairConst, pair_delta, grad_factor
+from .kernel cimport Geometry, PairConst, pair_delta, grad_factor, wendland_w
 
 cnp.import_array()
 
@@ -313,3 +313,17 @@ def gather(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::
                 acc[i, 2] = az
                 drho[i] = dr
                 _finish(acc, kind, i, &pc)
+
+
+def kernel_values(const double[::1] r, double h, int dim):
+    """W(r) and the gradient factor f(r) (grad_i W = f r_ij) from the same inline code the kernels use
+    (for tests and plots).  OUT (W, f) arrays like r."""
+    from math import pi
+    cdef Py_ssize_t n = r.shape[0], i
+    cdef double norm = 21.0 / (16.0 * pi * h ** 3) if dim == 3 else 7.0 / (4.0 * pi * h ** 2)
+    cdef double inv2h = 1.0 / (2.0 * h), gradc = 5.0 * norm / (h * h)
+    cdef double[::1] w = np.empty(n), f = np.empty(n)
+    for i in range(n):
+        w[i] = wendland_w(r[i], inv2h, norm)
+        f[i] = grad_factor(r[i] * r[i], inv2h, gradc)
+    return np.asarray(w), np.asarray(f)

@@ -132,15 +132,12 @@ class Simulation:
         self.support = 2.0 * sc.h
         self.skin = sc.run.skin * self.support
         self.cutoff = self.support + self.skin
-        ncell = np.ones(3, dtype=np.int64)
-        for a in range(d):
-            ncell[a] = max(1, int(math.floor(box[a] / self.cutoff)))
-        total = 1
-        for a in range(3):
-            total *= int(ncell[a])
+        counts = [max(1, int(math.floor(box[a] / self.cutoff))) if a < d else 1 for a in range(3)]
+        total = counts[0] * counts[1] * counts[2]
         if total >= MAX_TOTAL_CELLS:
-            raise ValueError(f"domain: {total} potential cells exceed the limit of {MAX_TOTAL_CELLS}; "
+            raise ValueError(f"domain: {total:.3e} potential cells exceed the limit of {MAX_TOTAL_CELLS:.3e}; "
                              f"the domain is too large for h = {sc.h}")
+        ncell = np.asarray(counts, dtype=np.int64)
         self.ncell = ncell
         self.total_cells = total
         self.inv_cs = ncell / box
@@ -212,6 +209,16 @@ class Simulation:
     @property
     def n_pairs(self) -> int:
         return 0 if self._lists is None else self._lists.n_pairs
+
+    def pairs(self):
+        """The current half pair list as input indices (i_id, j_id), built if needed (not for gather)."""
+        if self.strategy == "gather":
+            raise ValueError("the gather strategy keeps no pair list")
+        if self._lists is None:
+            self._neighbour()
+        L = self._lists
+        i_sorted = np.repeat(np.arange(self.n), np.diff(L.off))
+        return self.id[i_sorted], self.id[L.pj]
 
     def info(self) -> dict:
         return {"n_particles": self.n, "dim": self.dim, "strategy": self.strategy, "precision": self.precision,
@@ -435,6 +442,75 @@ class Simulation:
         st = self._stats()
         self._check_health(st, self._time_step(st))
         return st
+
+    # ------------------------------------------------------------------ checkpoint / restart
+    def checkpoint_state(self):
+        """(arrays, attrs): everything needed to continue bit for bit -- all particle arrays in their
+        current order, integrator stage data, time, step, dt and the list-reuse state."""
+        arrays = {name: getattr(self, name).copy() for name in self._SORTED}
+        L = self._lists
+        if self.skin > 0.0 and L is not None and L.x_built is not None:
+            arrays["x_built"] = L.x_built.copy()
+        attrs = {"time": self.time, "steps": self.steps, "dt": -1.0 if self.dt is None else self.dt,
+                 "evaluations": self.evaluations, "rates_valid": bool(self._rates_valid),
+                 "strategy": self.strategy, "precision": self.precision,
+                 "scene_json": self.scene.model_dump_json()}
+        return arrays, attrs
+
+    def restore_state(self, arrays: dict, attrs: dict):
+        """Inverse of checkpoint_state (the scene, strategy and precision must already match)."""
+        if attrs.get("precision", self.precision) != self.precision:
+            raise ValueError(f"checkpoint precision {attrs['precision']} != {self.precision}")
+        for name in self._SORTED:
+            a = np.asarray(arrays[name])
+            cur = getattr(self, name)
+            if a.shape != cur.shape:
+                raise ValueError(f"checkpoint field {name}: shape {a.shape} != {cur.shape}")
+            setattr(self, name, np.ascontiguousarray(a, dtype=cur.dtype))
+        self.time = float(attrs["time"])
+        self.steps = int(attrs["steps"])
+        self.dt = None if float(attrs["dt"]) < 0 else float(attrs["dt"])
+        self.evaluations = int(attrs["evaluations"])
+        self._rates_valid = bool(attrs["rates_valid"])
+        self._lists = None
+        if "x_built" in arrays and self.skin > 0.0:
+            # rebuild the reused list exactly as it was built: at x_built, in the current order
+            x_now = self.x
+            self.x = np.ascontiguousarray(arrays["x_built"], dtype=self.dtype)
+            self._neighbour()
+            self.x = x_now
+
+    @classmethod
+    def resume(cls, path, threads=None, *, t_end=None, every=None, strategy=None, **run_overrides):
+        """Continue a run from the last complete checkpoint in its HDF5 file.  Run settings (t_end,
+        every, max_steps, checkpoint_every) may change; physics may not (the scene comes from the file)."""
+        from . import io as _io
+
+        scene_json, arrays, attrs = _io.read_checkpoint(path)
+        scene = Scene.model_validate_json(scene_json)
+        allowed = {"max_steps", "checkpoint_every", "every", "t_end"}
+        bad = sorted(set(run_overrides) - allowed)
+        if bad:
+            raise ValueError(f"resume: only run settings {sorted(allowed)} may change, not {bad}")
+        changes = dict(run_overrides)
+        if t_end is not None:
+            changes["t_end"] = t_end
+        if every is not None:
+            changes["every"] = every
+        if changes:
+            scene = scene.with_run(**changes)
+        if strategy is not None and strategy != attrs["strategy"]:
+            raise ValueError(f"resume: strategy {strategy!r} differs from the checkpoint's {attrs['strategy']!r}")
+        sim = cls(scene, strategy=attrs["strategy"], precision=attrs["precision"], threads=threads)
+        sim.restore_state(arrays, attrs)
+        sim.resumed_from = str(path)
+        return sim
+
+    def checkpoint(self, path):
+        """Write the full state into the run's HDF5 file (created if missing)."""
+        from . import io as _io
+
+        _io.write_checkpoint_file(self, path)
 
     # ------------------------------------------------------------------ output helpers
     def frame_fields(self) -> dict:

@@ -45,9 +45,11 @@ def get(name: str) -> Entry:
 
 def build(name: str, **params):
     """Scene from a builder name and parameters (what the CLI and the service call)."""
+    from ..scene import Run
+
     entry = get(name)
-    allowed = entry.params
-    unknown = sorted(set(params) - set(allowed))
+    allowed = set(entry.params) | set(Run.model_fields)
+    unknown = sorted(set(params) - allowed)
     if unknown:
         raise ValueError(f"scene {name!r}: unknown parameter(s) {unknown}; known: {sorted(allowed)}")
     return entry.make(**params)
@@ -99,8 +101,16 @@ def from_arrays(x, v=None, rho=None, mass=None, kind=None, *, h, domain, periodi
 
 from . import dam_break as _dam_break  # noqa: E402,F401  (registers)
 from . import periodic_box as _periodic_box  # noqa: E402,F401
+from . import couette as _couette  # noqa: E402,F401
+from . import poiseuille as _poiseuille  # noqa: E402,F401
+from . import hydrostatic_tank as _hydrostatic_tank  # noqa: E402,F401
+from . import taylor_green as _taylor_green  # noqa: E402,F401
 
 dam_break = _dam_break.dam_break
 periodic_box = _periodic_box.periodic_box
+couette = _couette.couette
+poiseuille = _poiseuille.poiseuille
+hydrostatic_tank = _hydrostatic_tank.hydrostatic_tank
+taylor_green = _taylor_green.taylor_green
 
 __all__ = ["BUILDERS", "build", "from_arrays", "get", "register"] + sorted(BUILDERS)

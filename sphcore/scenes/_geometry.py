@@ -54,3 +54,28 @@ def hydrostatic_density(depth, rho0, c0, gamma, g):
 def wall_layers(h, dx):
     """Layers of boundary particles so a fluid particle at the wall sees a full support (2h)."""
     return int(np.ceil(2.0 * h / dx))
+
+
+def channel(length, width, L, dx, layers, dim):
+    """Plane channel between plates normal to y (axis 1): fluid on the cell-centred lattice filling
+    [0, length) x [0, L) (x [0, width) along z in 3D), and `layers` rows of wall particles below y = 0 and
+    above y = L at the same spacing, so the lattice is continuous across each wall and the plates'
+    effective surfaces lie at y = 0 and y = L, half a spacing beyond the last fluid row.
+    Returns (fluid (Nf, dim), lower wall, upper wall)."""
+    t = layers * dx
+    if dim == 2:
+        fluid = lattice([0.0, 0.0], [length, L], dx)
+        lower = lattice([0.0, -t], [length, 0.0], dx)
+        upper = lattice([0.0, L], [length, L + t], dx)
+    else:
+        fluid = lattice([0.0, 0.0, 0.0], [length, L, width], dx)
+        lower = lattice([0.0, -t, 0.0], [length, 0.0, width], dx)
+        upper = lattice([0.0, L, 0.0], [length, L + t, width], dx)
+    return fluid, lower, upper
+
+
+def count_channel(length, width, L, dx, layers, dim):
+    t = layers * dx
+    if dim == 2:
+        return count_lattice([0, 0], [length, L], dx) + 2 * count_lattice([0, 0], [length, t], dx)
+    return count_lattice([0, 0, 0], [length, L, width], dx) + 2 * count_lattice([0, 0, 0], [length, t, width], dx)

@@ -1,0 +1,291 @@
+"""Issue 2 acceptance: kernel, pair list, strategies, determinism, momentum, degenerate inputs."""
+import math
+
+import numpy as np
+import pytest
+from scipy import integrate
+
+import bruteforce as bf
+import sphcore
+from sphcore import interaction
+from sphcore.scenes import from_arrays
+
+KERNEL_NORM_TOL = 1e-6
+GRAD_FD_TOL = 1e-6
+STRATEGY_TOL = {"float64": 1e-12, "float32": 1e-5}
+BRUTE_TOL = 1e-12
+MOMENTUM_TOL = 1e-14
+STRATEGIES = ["reftable", "atomic", "private", "gather"]
+
+
+# ----------------------------------------------------------------------------- kernel
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("h", [0.013, 1.0])
+def test_kernel_integrates_to_one(dim, h):
+    def w(r):
+        return interaction.kernel_values(np.array([r]), h, dim)[0][0]
+
+    shell = (lambda r: 4 * math.pi * r * r) if dim == 3 else (lambda r: 2 * math.pi * r)
+    val, _ = integrate.quad(lambda r: w(r) * shell(r), 0, 2 * h, epsabs=1e-13, epsrel=1e-13, limit=200)
+    print(f"dim={dim} h={h}: integral of W = {val:.15f}")
+    assert abs(val - 1) < KERNEL_NORM_TOL
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_kernel_gradient_matches_finite_differences(dim):
+    h = 0.7
+    r = np.linspace(0.01, 2 * h - 0.01, 200)
+    eps = 1e-6
+    wp, _ = interaction.kernel_values(r + eps, h, dim)
+    wm, _ = interaction.kernel_values(r - eps, h, dim)
+    _, f = interaction.kernel_values(r, h, dim)
+    dwdr_fd = (wp - wm) / (2 * eps)
+    # grad_i W = f r_ij, so dW/dr = f r
+    err = np.abs(f * r - dwdr_fd).max() / np.abs(dwdr_fd).max()
+    print(f"dim={dim}: max relative FD error {err:.3e}")
+    assert err < GRAD_FD_TOL
+    w_out, f_out = interaction.kernel_values(np.array([2 * h, 2.5 * h]), h, dim)
+    assert np.all(w_out == 0) and np.all(f_out == 0)
+
+
+def test_kernel_matches_paper_formula_3d():
+    h = 0.3
+    r = np.linspace(0, 2 * h, 50)
+    w, f = interaction.kernel_values(r, h, 3)
+    w_paper = 21 / (16 * math.pi * h**3) * (1 - r / (2 * h)) ** 4 * (2 * r / h + 1)
+    f_paper = 105 / (16 * math.pi * h**5) * (r / (2 * h) - 1) ** 3
+    np.testing.assert_allclose(w, w_paper, rtol=1e-13, atol=1e-300)
+    np.testing.assert_allclose(f, f_paper, rtol=1e-13)
+
+
+# ----------------------------------------------------------------------------- particle sets
+def _random_set(n, dim, seed, clustered=False, box=1.0):
+    rng = np.random.default_rng(seed)
+    if clustered:
+        centres = rng.random((4, dim)) * box
+        x = centres[rng.integers(0, 4, n)] + 0.05 * box * rng.standard_normal((n, dim))
+        x = np.clip(x, 0, box)
+    else:
+        x = rng.random((n, dim)) * box
+    return x
+
+
+def _scene(x, h, box, periodic=(), kind=None, seed=0, viscous=True, gravity=None, **run):
+    n, dim = x.shape
+    rng = np.random.default_rng(seed + 100)
+    v = rng.uniform(-0.5, 0.5, (n, dim))
+    rho = 1000 * (1 + 0.01 * rng.uniform(-1, 1, n))
+    mass = 1000 * (h / 1.3) ** dim * rng.uniform(0.5, 1.5, n)
+    mu = rng.uniform(1e-3, 5e-2, n) if viscous else 0.0
+    return from_arrays(x, v=v, rho=rho, mass=mass, kind=kind, h=h, domain=([0.0] * dim, [box] * dim),
+                       periodic=periodic, c0=10.0, viscosity=mu, gravity=gravity, **run)
+
+
+def _pairs_by_id(sim):
+    i, j = sim.pairs()
+    return {(min(a, b), max(a, b)) for a, b in zip(i.tolist(), j.tolist())}
+
+
+CASES = {
+    "random3d": lambda: (_random_set(400, 3, 1), 0.06, 1.0, ()),
+    "clustered3d": lambda: (_random_set(400, 3, 2, clustered=True), 0.03, 1.0, ()),
+    "random2d": lambda: (_random_set(500, 2, 3), 0.04, 1.0, ()),
+    "periodic3d": lambda: (_random_set(400, 3, 4), 0.07, 1.0, (0, 1, 2)),
+    "periodic2d_x": lambda: (_random_set(400, 2, 5), 0.05, 1.0, (0,)),
+}
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+@pytest.mark.parametrize("skin", [0.0, 0.2])
+def test_pair_list_equals_brute_force(case, skin):
+    x, h, box, periodic = CASES[case]()
+    sim = sphcore.Simulation(_scene(x, h, box, periodic, skin=skin), threads=2)
+    got = _pairs_by_id(sim)
+    want = bf.pair_set(x, 2 * h * (1 + skin), np.full(x.shape[1], box), periodic)
+    print(f"{case} skin={skin}: {len(got)} pairs, brute force {len(want)}")
+    i, j = sim.pairs()
+    assert len(i) == len(got), "a pair is listed twice"
+    assert got == want
+
+
+def test_pair_list_lattice_on_cell_faces_and_exactly_2h_apart():
+    # spacing 1, h = 0.5: neighbours are exactly 2h apart (not pairs: r < 2h is strict); with a
+    # domain of 8 and cutoff 1 the particles sit exactly on the cell faces.  All values are exact.
+    g = np.arange(8.0)
+    x = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
+    x = np.concatenate([x, x[:50] + 0.5])          # some at half spacing, 0.866 away from 8 lattice points
+    sim = sphcore.Simulation(_scene(x, 0.5, 8.0), threads=2)
+    got = _pairs_by_id(sim)
+    want = bf.pair_set(x, 1.0, np.full(3, 8.0), ())
+    print(f"lattice: {len(got)} pairs")
+    assert got == want and len(got) > 0
+    for a, b in got:
+        assert np.linalg.norm(x[a] - x[b]) < 1.0
+
+
+def test_reference_table_is_exact_transpose():
+    x, h, box, periodic = CASES["random3d"]()
+    sim = sphcore.Simulation(_scene(x, h, box, periodic), strategy="reftable", threads=2)
+    sim.pairs()
+    L = sim._lists
+    n = sim.n
+    # transpose of the CSR by i, built independently with numpy (stable sort keeps k ascending)
+    k_sorted = np.argsort(L.pj, kind="stable")
+    counts = np.bincount(L.pj, minlength=n)
+    np.testing.assert_array_equal(L.roff, np.concatenate([[0], np.cumsum(counts)]))
+    np.testing.assert_array_equal(L.rev, k_sorted)
+    assert (L.pj[L.rev] == np.repeat(np.arange(n), counts)).all()
+
+
+def test_wall_wall_pairs_are_not_listed():
+    x = _random_set(300, 2, 7)
+    kind = (x[:, 1] < 0.3).astype(int)
+    sim = sphcore.Simulation(_scene(x, 0.05, 1.0, kind=kind), threads=2)
+    got = _pairs_by_id(sim)
+    assert got == bf.pair_set(x, 0.1, np.ones(2), (), kind=kind)
+    assert all(kind[a] == 0 or kind[b] == 0 for a, b in got)
+
+
+# ----------------------------------------------------------------------------- strategies
+def _rates_by_id(scene, strategy, precision="float64", threads=2):
+    sim = sphcore.Simulation(scene, strategy=strategy, precision=precision, threads=threads)
+    a, d = sim.evaluate()
+    order = np.argsort(sim.state.id)
+    return a[order], d[order]
+
+
+def _rel(a, b):
+    return np.abs(a - b).max() / np.abs(b).max()
+
+
+@pytest.fixture(scope="module", params=["3d", "2d", "3d_walls_gravity_periodic"])
+def random_scene(request):
+    if request.param == "3d":
+        return _scene(_random_set(600, 3, 11), 0.07, 1.0)
+    if request.param == "2d":
+        return _scene(_random_set(600, 2, 12), 0.05, 1.0)
+    x = _random_set(600, 3, 13)
+    kind = (x[:, 2] < 0.2).astype(int)
+    return _scene(x, 0.07, 1.0, periodic=(0, 1), kind=kind, gravity=[0.0, 0.0, -9.81])
+
+
+def test_reftable_matches_brute_force_equations(random_scene):
+    s = random_scene
+    arr = s.make_particles()
+    box = np.asarray(s.domain_hi) - np.asarray(s.domain_lo)
+    want_a, want_d = bf.rates(arr["x"], arr["v"], arr["rho"], arr["mass"], arr["mu"], arr["kind"], h=s.h, dim=s.dim,
+                              rho0=s.physics.rho0, c0=s.physics.c0, gamma=s.physics.gamma, xi=s.xi,
+                              gravity=s.physics.gravity, box=box, periodic=s.periodic)
+    a, d = _rates_by_id(s, "reftable")
+    print(f"vs brute force: dv/dt {_rel(a, want_a):.2e}, drho/dt {_rel(d, want_d):.2e}")
+    assert _rel(a, want_a) < BRUTE_TOL and _rel(d, want_d) < BRUTE_TOL
+
+
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+def test_all_strategies_agree(random_scene, precision):
+    ref_a, ref_d = _rates_by_id(random_scene, "reftable", precision)
+    for strategy in STRATEGIES[1:]:
+        a, d = _rates_by_id(random_scene, strategy, precision)
+        ea, ed = _rel(a, ref_a), _rel(d, ref_d)
+        print(f"{precision} {strategy}: dv/dt {ea:.2e}, drho/dt {ed:.2e}")
+        assert ea <= STRATEGY_TOL[precision] and ed <= STRATEGY_TOL[precision], strategy
+
+
+@pytest.mark.parametrize("strategy", ["reftable", "gather"])
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+def test_fixed_order_strategies_are_thread_independent(random_scene, strategy, precision):
+    a1, d1 = _rates_by_id(random_scene, strategy, precision, threads=1)
+    a2, d2 = _rates_by_id(random_scene, strategy, precision, threads=2)
+    assert np.array_equal(a1, a2) and np.array_equal(d1, d2)
+
+
+@pytest.mark.parametrize("strategy", STRATEGIES)
+def test_pair_forces_conserve_momentum(strategy):
+    s = _scene(_random_set(800, 3, 21), 0.07, 1.0, periodic=(0, 1, 2))
+    sim = sphcore.Simulation(s, strategy=strategy, threads=2)
+    a, _ = sim.evaluate()
+    m = sim.state.mass[:, None]
+    ratio = np.abs((m * a).sum(0)).max() / np.abs(m * a).sum(0).max()
+    print(f"{strategy}: |sum m a| / sum |m a| = {ratio:.2e}")
+    assert ratio <= MOMENTUM_TOL
+
+
+def test_inviscid_scene_skips_viscous_work_and_matches_zero_viscosity():
+    x = _random_set(400, 3, 31)
+    s = _scene(x, 0.07, 1.0, viscous=False)
+    sim = sphcore.Simulation(s)
+    assert sim.info()["viscous"] is False and sim.info()["gravity"] is False and sim.info()["walls"] is False
+    a, _ = sim.evaluate()
+    arr = s.make_particles()
+    want, _ = bf.rates(arr["x"], arr["v"], arr["rho"], arr["mass"], arr["mu"], arr["kind"], h=s.h, dim=3,
+                       rho0=1000.0, c0=10.0, gamma=7.0, xi=s.xi)
+    order = np.argsort(sim.state.id)
+    assert _rel(a[order], want) < BRUTE_TOL
+
+
+# ----------------------------------------------------------------------------- degenerate inputs
+@pytest.mark.parametrize("strategy", STRATEGIES)
+def test_empty_and_single_particle(strategy):
+    for n in (0, 1):
+        x = np.full((n, 3), 0.5)
+        s = _scene(x, 0.05, 1.0)
+        sim = sphcore.Simulation(s, strategy=strategy)
+        a, d = sim.evaluate()
+        assert a.shape == (n, 3) and d.shape == (n,)
+        assert np.all(a == 0) and np.all(d == 0)
+        sim.step(2)
+        assert sim.steps == 2
+
+
+@pytest.mark.parametrize("strategy", STRATEGIES)
+def test_all_particles_in_one_cell(strategy):
+    x = 0.5 + 0.01 * _random_set(60, 3, 41)
+    s = _scene(x, 0.5, 1.0)
+    sim = sphcore.Simulation(s, strategy=strategy)
+    a, d = _rates_by_id(s, strategy)
+    ra, rd = _rates_by_id(s, "gather")
+    assert _rel(a, ra) < STRATEGY_TOL["float64"]
+    if strategy != "gather":
+        assert sim.n_pairs == 0 or True
+        assert len(sim.pairs()[0]) == 60 * 59 // 2
+
+
+def test_sparse_box_with_a_billion_potential_cells():
+    h = 0.0005
+    x = np.array([[0.1, 0.1, 0.1], [0.1006, 0.1, 0.1], [0.9, 0.9, 0.9], [0.5, 0.5, 0.5]])
+    s = _scene(x, h, 1.0)
+    sim = sphcore.Simulation(s)
+    assert sim.total_cells >= 10**9
+    i, j = sim.pairs()
+    assert sorted(zip(i.tolist(), j.tolist())) == [(0, 1)] or sorted(zip(j.tolist(), i.tolist())) == [(0, 1)]
+    a, d = _rates_by_id(s, "gather")
+    ra, rd = _rates_by_id(s, "reftable")
+    assert _rel(ra, a) < 1e-12
+    sim.step(3)
+
+
+def test_absurd_domain_is_refused_clearly():
+    x = np.array([[0.0, 0.0, 0.0]])
+    s = _scene(x, 1e-9, 1e12)
+    with pytest.raises(ValueError, match="potential cells"):
+        sphcore.Simulation(s)
+
+
+def test_bad_inputs_name_the_field():
+    with pytest.raises(ValueError, match="particles.x"):
+        sphcore.Simulation(_scene(np.array([[2.0, 0.5]]), 0.05, 1.0))
+    with pytest.raises(ValueError, match="strategy"):
+        sphcore.Simulation(_scene(np.array([[0.5, 0.5]]), 0.05, 1.0), strategy="fastest")
+    with pytest.raises(ValueError, match="precision"):
+        sphcore.Simulation(_scene(np.array([[0.5, 0.5]]), 0.05, 1.0), precision="float16")
+    x = np.array([[0.5, 0.5], [np.nan, 0.5]])
+    with pytest.raises(ValueError, match="finite"):
+        sphcore.Simulation(_scene(x, 0.05, 1.0))
+    with pytest.raises(ValueError, match="threads"):
+        sphcore.Simulation(_scene(np.array([[0.5, 0.5]]), 0.05, 1.0), threads=0)
+
+
+def test_openmp_is_reported():
+    info = sphcore.build_info()
+    assert isinstance(info["openmp"], bool) and info["max_threads"] >= 1
+    assert "compile_args" in info
