@@ -37,20 +37,9 @@ from cython cimport floating
 from libc.stdint cimport int64_t, int32_t, int8_t
 
 from ._openmp cimport sphcore_atomic_add_d, sphcore_atomic_add_f
-from .kernel cimport Geometry, PairConst, pair_delta, grad_factor, wendland_w
+from .kernel cimport Geometry, PairConst, pair_delta, grad_factor, wendland_w, make_geometry
 
 cnp.import_array()
-
-
-cdef Geometry _geometry(box, periodic, double cutoff):
-    cdef Geometry g
-    cdef int a
-    for a in range(3):
-        g.box[a] = box[a]
-        g.half[a] = 0.5 * box[a]
-        g.periodic[a] = 1 if periodic[a] else 0
-    g.cut2 = cutoff * cutoff
-    return g
 
 
 cdef PairConst _const(dict c):
@@ -67,12 +56,13 @@ cdef PairConst _const(dict c):
     return pc
 
 
-cdef inline void _pair(const floating[:, ::1] v, const floating[::1] pr, const floating[::1] qm,
-                       const floating[::1] mu, Py_ssize_t i, Py_ssize_t j, floating dx, floating dy,
-                       floating dz, floating r2, const PairConst* pc, floating* sf, floating* fd) noexcept nogil:
+cdef inline void _pair(const floating* v, const floating* pr, const floating* qm, const floating* mu,
+                       Py_ssize_t i, Py_ssize_t j, floating dx, floating dy, floating dz, floating r2,
+                       const PairConst* pc, floating* sf, floating* fd) noexcept nogil:
     """OUT sf: s * gradc (q-1)^3 (a_i += m_j sf r_ij); fd: v_ij . grad_i W (drho_i += m_j fd)."""
     cdef floating fk = grad_factor(r2, <floating> pc.inv2h, <floating> pc.gradc)
-    cdef floating vr = (v[i, 0] - v[j, 0]) * dx + (v[i, 1] - v[j, 1]) * dy + (v[i, 2] - v[j, 2]) * dz
+    cdef floating vr = ((v[3 * i] - v[3 * j]) * dx + (v[3 * i + 1] - v[3 * j + 1]) * dy
+                        + (v[3 * i + 2] - v[3 * j + 2]) * dz)
     cdef floating s = -(pr[i] + pr[j])
     cdef floating musum
     if pc.viscous:
@@ -83,11 +73,11 @@ cdef inline void _pair(const floating[:, ::1] v, const floating[::1] pr, const f
     fd[0] = fk * vr
 
 
-cdef inline void _finish(floating[:, ::1] acc, const int8_t[::1] kind, Py_ssize_t i, const PairConst* pc) noexcept nogil:
+cdef inline void _body_force(floating* acc, const int8_t* kind, Py_ssize_t i, const PairConst* pc) noexcept nogil:
     if pc.gravity and kind[i] == 0:
-        acc[i, 0] += <floating> pc.g[0]
-        acc[i, 1] += <floating> pc.g[1]
-        acc[i, 2] += <floating> pc.g[2]
+        acc[3 * i] += <floating> pc.g[0]
+        acc[3 * i + 1] += <floating> pc.g[1]
+        acc[3 * i + 2] += <floating> pc.g[2]
 
 
 def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::1] mass,
@@ -97,61 +87,85 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
              floating[:, ::1] acc, floating[::1] drho, int threads):
     """The paper's reference-table summation.
     IN  x, v (N, 3); mass, pr = P/rho^2, qm = mu/rho, mu, kind (N,); off/pj half list; roff/rev table.
-    WORK fbuf (n_pairs, 3), gbuf (n_pairs,) pair buffers.
+    WORK fbuf (>= n_pairs, 3), gbuf (>= n_pairs,) pair buffers.
     OUT acc (N, 3) dv/dt, drho (N,) drho/dt."""
-    cdef Geometry geo = _geometry(box, periodic, 0.0)
+    cdef Geometry geo = make_geometry(box, periodic, 0.0)
     cdef PairConst pc = _const(consts)
     cdef Py_ssize_t n = x.shape[0], i, j, k, q
     cdef floating dx, dy, dz, r2, sf, fd, mi, mm, fx, fy, fz, g
     cdef floating ax, ay, az, dr, inv_m
+    if n == 0:
+        return
+    cdef const floating* xp = &x[0, 0]
+    cdef const floating* vp = &v[0, 0]
+    cdef const floating* mp = &mass[0]
+    cdef const floating* prp = &pr[0]
+    cdef const floating* qmp = &qm[0]
+    cdef const floating* mup = &mu[0]
+    cdef const int8_t* kp = &kind[0]
+    cdef const int64_t* offp = &off[0]
+    cdef const int32_t* pjp = &pj[0]
+    cdef const int64_t* roffp = &roff[0]
+    cdef const int32_t* revp = &rev[0]
+    cdef floating* fb = &fbuf[0, 0]
+    cdef floating* gb = &gbuf[0]
+    cdef floating* ap = &acc[0, 0]
+    cdef floating* dp = &drho[0]
     with nogil:
         # phase 1: every pair once, into the pair buffers; the owner i sums its own row
         for i in prange(n, schedule="guided", num_threads=threads):
-            mi = mass[i]
+            mi = mp[i]
             dx = 0; dy = 0; dz = 0; sf = 0; fd = 0  # assigned here so Cython makes them thread-private
             ax = 0
             ay = 0
             az = 0
             dr = 0
-            for k in range(off[i], off[i + 1]):
-                j = pj[k]
-                r2 = pair_delta(x, i, j, &geo, &dx, &dy, &dz)
-                _pair(v, pr, qm, mu, i, j, dx, dy, dz, r2, &pc, &sf, &fd)
-                mm = mi * mass[j]
+            for k in range(offp[i], offp[i + 1]):
+                j = pjp[k]
+                r2 = pair_delta(xp, i, j, &geo, &dx, &dy, &dz)
+                _pair(vp, prp, qmp, mup, i, j, dx, dy, dz, r2, &pc, &sf, &fd)
+                mm = mi * mp[j]
                 fx = mm * sf * dx
                 fy = mm * sf * dy
                 fz = mm * sf * dz
                 g = mm * fd
-                fbuf[k, 0] = fx
-                fbuf[k, 1] = fy
-                fbuf[k, 2] = fz
-                gbuf[k] = g
+                fb[3 * k] = fx
+                fb[3 * k + 1] = fy
+                fb[3 * k + 2] = fz
+                gb[k] = g
                 ax = ax + fx
                 ay = ay + fy
                 az = az + fz
                 dr = dr + g
-            acc[i, 0] = ax
-            acc[i, 1] = ay
-            acc[i, 2] = az
-            drho[i] = dr
+            ap[3 * i] = ax
+            ap[3 * i + 1] = ay
+            ap[3 * i + 2] = az
+            dp[i] = dr
         # phase 2: each particle adds the pairs it is the second member of, through the table
         for i in prange(n, schedule="static", num_threads=threads):
-            ax = acc[i, 0]
-            ay = acc[i, 1]
-            az = acc[i, 2]
-            dr = drho[i]
-            for q in range(roff[i], roff[i + 1]):
-                k = rev[q]
-                ax = ax - fbuf[k, 0]
-                ay = ay - fbuf[k, 1]
-                az = az - fbuf[k, 2]
-                dr = dr + gbuf[k]
-            inv_m = 1 / mass[i]
-            acc[i, 0] = ax * inv_m
-            acc[i, 1] = ay * inv_m
-            acc[i, 2] = az * inv_m
-            drho[i] = dr * inv_m
-            _finish(acc, kind, i, &pc)
+            ax = ap[3 * i]
+            ay = ap[3 * i + 1]
+            az = ap[3 * i + 2]
+            dr = dp[i]
+            for q in range(roffp[i], roffp[i + 1]):
+                k = revp[q]
+                ax = ax - fb[3 * k]
+                ay = ay - fb[3 * k + 1]
+                az = az - fb[3 * k + 2]
+                dr = dr + gb[k]
+            inv_m = 1 / mp[i]
+            ap[3 * i] = ax * inv_m
+            ap[3 * i + 1] = ay * inv_m
+            ap[3 * i + 2] = az * inv_m
+            dp[i] = dr * inv_m
+            _body_force(ap, kp, i, &pc)
+
+
+cdef inline void _atomic_add(floating* p, floating val) noexcept nogil:
+    if floating is double:
+        sphcore_atomic_add_d(p, val)
+    else:
+        sphcore_atomic_add_f(p, val)
 
 
 def atomic(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::1] mass,
@@ -160,55 +174,56 @@ def atomic(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::
            floating[:, ::1] acc, floating[::1] drho, int threads):
     """Half list, each pair once, the partner's half through `omp atomic` adds.
     IN as reftable (no table, no buffers); OUT acc (N, 3), drho (N,)."""
-    cdef Geometry geo = _geometry(box, periodic, 0.0)
+    cdef Geometry geo = make_geometry(box, periodic, 0.0)
     cdef PairConst pc = _const(consts)
     cdef Py_ssize_t n = x.shape[0], i, j, k
     cdef floating dx, dy, dz, r2, sf, fd, mi, mj, ax, ay, az, dr, cj
+    if n == 0:
+        return
+    cdef const floating* xp = &x[0, 0]
+    cdef const floating* vp = &v[0, 0]
+    cdef const floating* mp = &mass[0]
+    cdef const floating* prp = &pr[0]
+    cdef const floating* qmp = &qm[0]
+    cdef const floating* mup = &mu[0]
+    cdef const int8_t* kp = &kind[0]
+    cdef const int64_t* offp = &off[0]
+    cdef const int32_t* pjp = &pj[0]
+    cdef floating* ap = &acc[0, 0]
+    cdef floating* dp = &drho[0]
     with nogil:
         for i in prange(n, schedule="static", num_threads=threads):
-            acc[i, 0] = 0
-            acc[i, 1] = 0
-            acc[i, 2] = 0
-            drho[i] = 0
+            ap[3 * i] = 0
+            ap[3 * i + 1] = 0
+            ap[3 * i + 2] = 0
+            dp[i] = 0
         for i in prange(n, schedule="guided", num_threads=threads):
-            mi = mass[i]
+            mi = mp[i]
             dx = 0; dy = 0; dz = 0; sf = 0; fd = 0  # assigned here so Cython makes them thread-private
             ax = 0
             ay = 0
             az = 0
             dr = 0
-            for k in range(off[i], off[i + 1]):
-                j = pj[k]
-                r2 = pair_delta(x, i, j, &geo, &dx, &dy, &dz)
-                _pair(v, pr, qm, mu, i, j, dx, dy, dz, r2, &pc, &sf, &fd)
-                mj = mass[j]
+            for k in range(offp[i], offp[i + 1]):
+                j = pjp[k]
+                r2 = pair_delta(xp, i, j, &geo, &dx, &dy, &dz)
+                _pair(vp, prp, qmp, mup, i, j, dx, dy, dz, r2, &pc, &sf, &fd)
+                mj = mp[j]
                 ax = ax + mj * sf * dx
                 ay = ay + mj * sf * dy
                 az = az + mj * sf * dz
                 dr = dr + mj * fd
                 cj = mi * sf
-                if floating is double:
-                    sphcore_atomic_add_d(&acc[j, 0], -cj * dx)
-                    sphcore_atomic_add_d(&acc[j, 1], -cj * dy)
-                    sphcore_atomic_add_d(&acc[j, 2], -cj * dz)
-                    sphcore_atomic_add_d(&drho[j], mi * fd)
-                else:
-                    sphcore_atomic_add_f(&acc[j, 0], -cj * dx)
-                    sphcore_atomic_add_f(&acc[j, 1], -cj * dy)
-                    sphcore_atomic_add_f(&acc[j, 2], -cj * dz)
-                    sphcore_atomic_add_f(&drho[j], mi * fd)
-            if floating is double:
-                sphcore_atomic_add_d(&acc[i, 0], ax)
-                sphcore_atomic_add_d(&acc[i, 1], ay)
-                sphcore_atomic_add_d(&acc[i, 2], az)
-                sphcore_atomic_add_d(&drho[i], dr)
-            else:
-                sphcore_atomic_add_f(&acc[i, 0], ax)
-                sphcore_atomic_add_f(&acc[i, 1], ay)
-                sphcore_atomic_add_f(&acc[i, 2], az)
-                sphcore_atomic_add_f(&drho[i], dr)
+                _atomic_add(&ap[3 * j], -cj * dx)
+                _atomic_add(&ap[3 * j + 1], -cj * dy)
+                _atomic_add(&ap[3 * j + 2], -cj * dz)
+                _atomic_add(&dp[j], mi * fd)
+            _atomic_add(&ap[3 * i], ax)
+            _atomic_add(&ap[3 * i + 1], ay)
+            _atomic_add(&ap[3 * i + 2], az)
+            _atomic_add(&dp[i], dr)
         for i in prange(n, schedule="static", num_threads=threads):
-            _finish(acc, kind, i, &pc)
+            _body_force(ap, kp, i, &pc)
 
 
 def private(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::1] mass,
@@ -217,59 +232,75 @@ def private(const floating[:, ::1] x, const floating[:, ::1] v, const floating[:
             floating[:, :, ::1] work, floating[:, ::1] acc, floating[::1] drho, int threads):
     """Half list, each pair once, both halves into thread-private accumulators, then reduced.
     WORK work (threads, N, 4); OUT acc (N, 3), drho (N,)."""
-    cdef Geometry geo = _geometry(box, periodic, 0.0)
+    cdef Geometry geo = make_geometry(box, periodic, 0.0)
     cdef PairConst pc = _const(consts)
     cdef Py_ssize_t n = x.shape[0], i, j, k, t
     cdef int nt = work.shape[0], tid
     cdef floating dx, dy, dz, r2, sf, fd, mi, mj, ax, ay, az, dr, cj
+    cdef floating* w
+    if n == 0:
+        return
+    cdef const floating* xp = &x[0, 0]
+    cdef const floating* vp = &v[0, 0]
+    cdef const floating* mp = &mass[0]
+    cdef const floating* prp = &pr[0]
+    cdef const floating* qmp = &qm[0]
+    cdef const floating* mup = &mu[0]
+    cdef const int8_t* kp = &kind[0]
+    cdef const int64_t* offp = &off[0]
+    cdef const int32_t* pjp = &pj[0]
+    cdef floating* wp = &work[0, 0, 0]
+    cdef floating* ap = &acc[0, 0]
+    cdef floating* dp = &drho[0]
     with nogil:
         for i in prange(n, schedule="static", num_threads=threads):
             for t in range(nt):
-                work[t, i, 0] = 0
-                work[t, i, 1] = 0
-                work[t, i, 2] = 0
-                work[t, i, 3] = 0
+                wp[4 * (t * n + i)] = 0
+                wp[4 * (t * n + i) + 1] = 0
+                wp[4 * (t * n + i) + 2] = 0
+                wp[4 * (t * n + i) + 3] = 0
         for i in prange(n, schedule="guided", num_threads=threads):
             tid = threadid()
-            mi = mass[i]
+            w = wp + 4 * n * tid
+            mi = mp[i]
             dx = 0; dy = 0; dz = 0; sf = 0; fd = 0  # assigned here so Cython makes them thread-private
             ax = 0
             ay = 0
             az = 0
             dr = 0
-            for k in range(off[i], off[i + 1]):
-                j = pj[k]
-                r2 = pair_delta(x, i, j, &geo, &dx, &dy, &dz)
-                _pair(v, pr, qm, mu, i, j, dx, dy, dz, r2, &pc, &sf, &fd)
-                mj = mass[j]
+            for k in range(offp[i], offp[i + 1]):
+                j = pjp[k]
+                r2 = pair_delta(xp, i, j, &geo, &dx, &dy, &dz)
+                _pair(vp, prp, qmp, mup, i, j, dx, dy, dz, r2, &pc, &sf, &fd)
+                mj = mp[j]
                 ax = ax + mj * sf * dx
                 ay = ay + mj * sf * dy
                 az = az + mj * sf * dz
                 dr = dr + mj * fd
                 cj = mi * sf
-                work[tid, j, 0] -= cj * dx
-                work[tid, j, 1] -= cj * dy
-                work[tid, j, 2] -= cj * dz
-                work[tid, j, 3] += mi * fd
-            work[tid, i, 0] += ax
-            work[tid, i, 1] += ay
-            work[tid, i, 2] += az
-            work[tid, i, 3] += dr
+                w[4 * j] -= cj * dx
+                w[4 * j + 1] -= cj * dy
+                w[4 * j + 2] -= cj * dz
+                w[4 * j + 3] += mi * fd
+            w[4 * i] += ax
+            w[4 * i + 1] += ay
+            w[4 * i + 2] += az
+            w[4 * i + 3] += dr
         for i in prange(n, schedule="static", num_threads=threads):
             ax = 0
             ay = 0
             az = 0
             dr = 0
             for t in range(nt):
-                ax = ax + work[t, i, 0]
-                ay = ay + work[t, i, 1]
-                az = az + work[t, i, 2]
-                dr = dr + work[t, i, 3]
-            acc[i, 0] = ax
-            acc[i, 1] = ay
-            acc[i, 2] = az
-            drho[i] = dr
-            _finish(acc, kind, i, &pc)
+                ax = ax + wp[4 * (t * n + i)]
+                ay = ay + wp[4 * (t * n + i) + 1]
+                az = az + wp[4 * (t * n + i) + 2]
+                dr = dr + wp[4 * (t * n + i) + 3]
+            ap[3 * i] = ax
+            ap[3 * i + 1] = ay
+            ap[3 * i + 2] = az
+            dp[i] = dr
+            _body_force(ap, kp, i, &pc)
 
 
 def gather(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::1] mass,
@@ -279,40 +310,54 @@ def gather(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::
            floating[:, ::1] acc, floating[::1] drho, int threads):
     """Every pair computed from both sides, straight from the cell list; no pair storage.
     IN cells: ustart (M + 1,), nbr (M, 27), nnb (M,); support = 2h.  OUT acc (N, 3), drho (N,)."""
-    cdef Geometry geo = _geometry(box, periodic, support)
+    cdef Geometry geo = make_geometry(box, periodic, support)
     cdef PairConst pc = _const(consts)
-    cdef Py_ssize_t m = nnb.shape[0], s, i, j, q, c
+    cdef Py_ssize_t n = x.shape[0], m = nnb.shape[0], s, i, j, q, c
     cdef floating dx, dy, dz, r2, sf, fd, mj, ax, ay, az, dr
     cdef floating cut2 = <floating> geo.cut2
     cdef int wall_i
+    if n == 0:
+        return
+    cdef const floating* xp = &x[0, 0]
+    cdef const floating* vp = &v[0, 0]
+    cdef const floating* mp = &mass[0]
+    cdef const floating* prp = &pr[0]
+    cdef const floating* qmp = &qm[0]
+    cdef const floating* mup = &mu[0]
+    cdef const int8_t* kp = &kind[0]
+    cdef const int64_t* up = &ustart[0]
+    cdef const int32_t* nb = &nbr[0, 0]
+    cdef const int32_t* nn = &nnb[0]
+    cdef floating* ap = &acc[0, 0]
+    cdef floating* dp = &drho[0]
     with nogil:
         for s in prange(m, schedule="guided", num_threads=threads):
-            for i in range(ustart[s], ustart[s + 1]):
-                wall_i = kind[i] != 0
+            for i in range(up[s], up[s + 1]):
+                wall_i = kp[i] != 0
                 dx = 0; dy = 0; dz = 0; sf = 0; fd = 0  # assigned here so Cython makes them thread-private
                 ax = 0
                 ay = 0
                 az = 0
                 dr = 0
-                for q in range(nnb[s]):
-                    c = nbr[s, q]
-                    for j in range(ustart[c], ustart[c + 1]):
-                        if j == i or (wall_i and kind[j] != 0):
+                for q in range(nn[s]):
+                    c = nb[27 * s + q]
+                    for j in range(up[c], up[c + 1]):
+                        if j == i or (wall_i and kp[j] != 0):
                             continue
-                        r2 = pair_delta(x, i, j, &geo, &dx, &dy, &dz)
+                        r2 = pair_delta(xp, i, j, &geo, &dx, &dy, &dz)
                         if r2 >= cut2:
                             continue
-                        _pair(v, pr, qm, mu, i, j, dx, dy, dz, r2, &pc, &sf, &fd)
-                        mj = mass[j]
+                        _pair(vp, prp, qmp, mup, i, j, dx, dy, dz, r2, &pc, &sf, &fd)
+                        mj = mp[j]
                         ax = ax + mj * sf * dx
                         ay = ay + mj * sf * dy
                         az = az + mj * sf * dz
                         dr = dr + mj * fd
-                acc[i, 0] = ax
-                acc[i, 1] = ay
-                acc[i, 2] = az
-                drho[i] = dr
-                _finish(acc, kind, i, &pc)
+                ap[3 * i] = ax
+                ap[3 * i + 1] = ay
+                ap[3 * i + 2] = az
+                dp[i] = dr
+                _body_force(ap, kp, i, &pc)
 
 
 def kernel_values(const double[::1] r, double h, int dim):

@@ -14,6 +14,7 @@ ctypedef struct Geometry:
     double box[3]        # domain lengths
     double half[3]       # half lengths (minimum image threshold)
     int periodic[3]      # 1 on periodic axes
+    int any_periodic
     double cut2          # (list cutoff)^2 = (2h (1 + skin))^2
 
 
@@ -44,29 +45,45 @@ cdef inline floating grad_factor(floating r2, floating inv2h, floating gradc) no
     return gradc * t * t * t
 
 
-cdef inline floating pair_delta(const floating[:, ::1] x, Py_ssize_t i, Py_ssize_t j, const Geometry* geo,
+cdef inline floating pair_delta(const floating* x, Py_ssize_t i, Py_ssize_t j, const Geometry* geo,
                                 floating* dx, floating* dy, floating* dz) noexcept nogil:
     """(dx, dy, dz) = x_i - x_j with the minimum image on periodic axes; returns |x_i - x_j|^2.
-    Scalars, not a C array: arrays declared outside a prange are shared between threads."""
-    cdef floating a = x[i, 0] - x[j, 0]
-    cdef floating b = x[i, 1] - x[j, 1]
-    cdef floating c = x[i, 2] - x[j, 2]
-    if geo.periodic[0]:
-        if a > geo.half[0]:
-            a = a - <floating> geo.box[0]
-        elif a < -geo.half[0]:
-            a = a + <floating> geo.box[0]
-    if geo.periodic[1]:
-        if b > geo.half[1]:
-            b = b - <floating> geo.box[1]
-        elif b < -geo.half[1]:
-            b = b + <floating> geo.box[1]
-    if geo.periodic[2]:
-        if c > geo.half[2]:
-            c = c - <floating> geo.box[2]
-        elif c < -geo.half[2]:
-            c = c + <floating> geo.box[2]
+    x is the raw (N, 3) row-major block: hot helpers take pointers, never memoryview slices (a
+    slice argument is a 200-byte struct, copied per call unless the compiler inlines it).
+    Outputs are scalars, not a C array: arrays declared outside a prange are shared between threads."""
+    cdef floating a = x[3 * i] - x[3 * j]
+    cdef floating b = x[3 * i + 1] - x[3 * j + 1]
+    cdef floating c = x[3 * i + 2] - x[3 * j + 2]
+    if geo.any_periodic:
+        if geo.periodic[0]:
+            if a > geo.half[0]:
+                a = a - <floating> geo.box[0]
+            elif a < -geo.half[0]:
+                a = a + <floating> geo.box[0]
+        if geo.periodic[1]:
+            if b > geo.half[1]:
+                b = b - <floating> geo.box[1]
+            elif b < -geo.half[1]:
+                b = b + <floating> geo.box[1]
+        if geo.periodic[2]:
+            if c > geo.half[2]:
+                c = c - <floating> geo.box[2]
+            elif c < -geo.half[2]:
+                c = c + <floating> geo.box[2]
     dx[0] = a
     dy[0] = b
     dz[0] = c
     return a * a + b * b + c * c
+
+
+cdef inline Geometry make_geometry(box, periodic, double cutoff):
+    cdef Geometry g
+    cdef int a
+    g.any_periodic = 0
+    for a in range(3):
+        g.box[a] = box[a]
+        g.half[a] = 0.5 * box[a]
+        g.periodic[a] = 1 if periodic[a] else 0
+        g.any_periodic = g.any_periodic or g.periodic[a]
+    g.cut2 = cutoff * cutoff
+    return g

@@ -11,9 +11,12 @@ indices k with ``pj[k] == j``, in ascending k.  Summing a particle's row (+F) an
 (-F) touches only that particle's accumulator, so threads never write the same address -- no
 atomics, no locks, and a summation order fixed by the list, not by the thread schedule.
 
-Both arrays are built lock-free in two passes: count per particle (parallel over cells), prefix
-sum, fill (parallel, every particle writes its own slice).  The distance test is repeated in the
-fill pass; that costs less than the per-thread buffers and the copy that a one-pass build needs.
+The list is built lock-free with one distance test per candidate: chunks of cells (several per
+thread, taken dynamically) write their rows into private growing buffers with a branch-free
+compaction (store every candidate, advance the cursor only for a pair -- no mispredicted branch
+per candidate); a prefix sum over the row lengths then places every chunk, and the chunks are
+copied into the final array in parallel.  (Counting first and filling second doubles the distance
+tests; measured 2x slower.)
 Wall-wall pairs are never listed (dynamic boundary particles interact with fluid only).
 
 Pair indices into ``pj``/``rev`` are int32: more than 2^31 - 1 pairs is refused with an error
@@ -24,76 +27,124 @@ cimport numpy as cnp
 from cython.parallel cimport prange
 from cython cimport floating
 from libc.stdint cimport int64_t, int32_t, int8_t
+from libc.stdlib cimport malloc, realloc, calloc, free
+from libc.string cimport memcpy
 
-from .kernel cimport Geometry, pair_delta
+from .kernel cimport Geometry, pair_delta, make_geometry
 
 cnp.import_array()
 
 MAX_PAIRS = 2**31 - 1
 
 
-cdef Geometry make_geometry(box, periodic, double cutoff):
-    cdef Geometry g
-    cdef int a
-    for a in range(3):
-        g.box[a] = box[a]
-        g.half[a] = 0.5 * box[a]
-        g.periodic[a] = 1 if periodic[a] else 0
-    g.cut2 = cutoff * cutoff
-    return g
-
-
-cdef inline int64_t _row(const floating[:, ::1] x, const int8_t[::1] kind, const int64_t[::1] ustart,
-                         const int32_t[:, ::1] nbr, const int32_t[::1] nnb, Py_ssize_t s, Py_ssize_t i,
-                         const Geometry* geo, int32_t* out, int64_t pos) noexcept nogil:
-    """Count (out == NULL) or write the partners j > i of particle i (in cell slot s) within the cutoff."""
+cdef inline int64_t _row(const floating* x, const int8_t* kind, const int64_t* ustart, const int32_t* nbr,
+                         int nnb_s, Py_ssize_t s, Py_ssize_t i, const Geometry* geo, int32_t* out) noexcept nogil:
+    """Write the partners j > i of particle i (in cell slot s) within the cutoff to out; return how many.
+    Branch-free compaction: every candidate is stored and the cursor advances only for a pair, so out
+    must hold as many entries as there are candidates.  nbr points at the 27 neighbour slots of s."""
     cdef int64_t cnt = 0
     cdef Py_ssize_t q, j, j0, c
     cdef floating dx, dy, dz, r2
+    cdef floating cut2 = <floating> geo.cut2
     cdef int wall_i = kind[i] != 0
-    for q in range(nnb[s]):
-        c = nbr[s, q]
+    cdef int keep
+    for q in range(nnb_s):
+        c = nbr[q]
         if c < s:
             continue
         j0 = ustart[c]
         if c == s:
             j0 = i + 1
         for j in range(j0, ustart[c + 1]):
-            if wall_i and kind[j] != 0:
-                continue
             r2 = pair_delta(x, i, j, geo, &dx, &dy, &dz)
-            if r2 < geo.cut2:
-                if out != NULL:
-                    out[pos + cnt] = <int32_t> j
-                cnt = cnt + 1
+            keep = (r2 < cut2) & (1 - (wall_i & (kind[j] != 0)))
+            out[cnt] = <int32_t> j
+            cnt = cnt + keep
     return cnt
 
 
 def build_half_list(const floating[:, ::1] x, const int8_t[::1] kind, const int64_t[::1] ustart,
                     const int32_t[:, ::1] nbr, const int32_t[::1] nnb, box, periodic, double cutoff, int threads):
     """IN x (N, 3) sorted by cell; kind (N,); ustart (M + 1,), nbr (M, 27), nnb (M,) from cells.
-    OUT off (N + 1,) int64, pj (n_pairs,) int32: the half list as CSR by i."""
+    OUT off (N + 1,) int64, pj (n_pairs,) int32: the half list as CSR by i.
+
+    One distance pass: the cells are cut into chunks (several per thread, taken dynamically); each
+    chunk's rows go into its own growing buffer, then a prefix sum places every chunk and the
+    buffers are copied into pj in parallel."""
     cdef Geometry geo = make_geometry(box, periodic, cutoff)
-    cdef Py_ssize_t n = x.shape[0], m = nnb.shape[0], s, i
+    cdef Py_ssize_t n = x.shape[0], m = nnb.shape[0], s, i, c, q, s0, s1
     cdef int64_t[::1] off = np.zeros(n + 1, dtype=np.int64)
     cdef int32_t[::1] pj
-    cdef int32_t* pj_ptr
+    if n == 0:
+        return np.asarray(off), np.zeros(0, dtype=np.int32)
+    cdef Py_ssize_t nchunk = max(1, min(m, 32 * threads))
+    cdef int32_t** bufs = <int32_t**> calloc(nchunk, sizeof(int32_t*))
+    cdef int64_t* used = <int64_t*> calloc(nchunk, sizeof(int64_t))
+    cdef int failed = 0
+    cdef int64_t cap, u, bound, cnt
+    cdef int32_t* buf
+    cdef int32_t* grown
+    cdef const floating* xp = &x[0, 0]
+    cdef const int8_t* kp = &kind[0]
+    cdef const int64_t* up = &ustart[0]
+    cdef const int32_t* nb = &nbr[0, 0]
+    cdef const int32_t* nn = &nnb[0]
+    if bufs == NULL or used == NULL:
+        free(bufs)
+        free(used)
+        raise MemoryError("pair list: cannot allocate chunk tables")
     with nogil:
-        for s in prange(m, schedule="dynamic", chunksize=16, num_threads=threads):
-            for i in range(ustart[s], ustart[s + 1]):
-                off[i + 1] = _row(x, kind, ustart, nbr, nnb, s, i, &geo, NULL, 0)
+        for c in prange(nchunk, schedule="dynamic", chunksize=1, num_threads=threads):
+            s0 = m * c // nchunk
+            s1 = m * (c + 1) // nchunk
+            cap = 64 * (up[s1] - up[s0]) + 1024
+            buf = <int32_t*> malloc(cap * sizeof(int32_t))
+            u = 0
+            for s in range(s0, s1):
+                if buf == NULL:
+                    break
+                bound = 0
+                for q in range(nn[s]):
+                    if nb[27 * s + q] >= s:
+                        bound = bound + up[nb[27 * s + q] + 1] - up[nb[27 * s + q]]
+                for i in range(up[s], up[s + 1]):
+                    if u + bound > cap:
+                        cap = max(2 * cap, u + bound)
+                        grown = <int32_t*> realloc(buf, cap * sizeof(int32_t))
+                        if grown == NULL:
+                            free(buf)
+                            buf = NULL
+                            break
+                        buf = grown
+                    cnt = _row(xp, kp, up, nb + 27 * s, nn[s], s, i, &geo, buf + u)
+                    off[i + 1] = cnt
+                    u = u + cnt
+            if buf == NULL:
+                failed = 1
+            bufs[c] = buf
+            used[c] = u
     off_np = np.asarray(off)
     np.cumsum(off_np, out=off_np)
     n_pairs = int(off_np[n])
-    if n_pairs > MAX_PAIRS:
+    if failed or n_pairs > MAX_PAIRS:
+        for c in range(nchunk):
+            free(bufs[c])
+        free(bufs)
+        free(used)
+        if failed:
+            raise MemoryError("pair list: out of memory while building the half list")
         raise MemoryError(f"pair list: {n_pairs} pairs exceed the int32 index limit of {MAX_PAIRS}; "
                           f"use fewer particles or a smaller h/dx")
     pj = np.empty(max(n_pairs, 1), dtype=np.int32)
-    pj_ptr = &pj[0]
+    cdef int32_t* pjp = &pj[0]
     with nogil:
-        for s in prange(m, schedule="dynamic", chunksize=16, num_threads=threads):
-            for i in range(ustart[s], ustart[s + 1]):
-                _row(x, kind, ustart, nbr, nnb, s, i, &geo, pj_ptr, off[i])
+        for c in prange(nchunk, schedule="static", num_threads=threads):
+            s0 = m * c // nchunk
+            if used[c] > 0:
+                memcpy(pjp + off[up[s0]], bufs[c], used[c] * sizeof(int32_t))
+            free(bufs[c])
+    free(bufs)
+    free(used)
     return off_np, np.asarray(pj)[:n_pairs]
 
 

@@ -56,26 +56,70 @@ def wall_layers(h, dx):
     return int(np.ceil(2.0 * h / dx))
 
 
-def channel(length, width, L, dx, layers, dim):
-    """Plane channel between plates normal to y (axis 1): fluid on the cell-centred lattice filling
-    [0, length) x [0, L) (x [0, width) along z in 3D), and `layers` rows of wall particles below y = 0 and
-    above y = L at the same spacing, so the lattice is continuous across each wall and the plates'
-    effective surfaces lie at y = 0 and y = L, half a spacing beyond the last fluid row.
-    Returns (fluid (Nf, dim), lower wall, upper wall)."""
-    t = layers * dx
-    if dim == 2:
-        fluid = lattice([0.0, 0.0], [length, L], dx)
-        lower = lattice([0.0, -t], [length, 0.0], dx)
-        upper = lattice([0.0, L], [length, L + t], dx)
-    else:
-        fluid = lattice([0.0, 0.0, 0.0], [length, L, width], dx)
-        lower = lattice([0.0, -t, 0.0], [length, 0.0, width], dx)
-        upper = lattice([0.0, L, 0.0], [length, L + t, width], dx)
+
+def _channel_rows(L, dx, layers, wall_gap):
+    """y of the fluid rows and of the lower / upper wall rows (see channel)."""
+    n = int(round(L / dx))
+    first = (1.0 - wall_gap) * dx
+    nf = int(round((L - 2 * first) / dx)) + 1
+    fluid = first + dx * np.arange(max(nf, 0))
+    lower = -wall_gap * dx - dx * np.arange(layers)
+    upper = L + wall_gap * dx + dx * np.arange(layers)
+    assert n >= 1
     return fluid, lower, upper
 
 
-def count_channel(length, width, L, dx, layers, dim):
-    t = layers * dx
+def _extrude(rows, length, width, dx, dim):
+    nx = int(round(length / dx))
+    xs = (np.arange(nx) + 0.5) * dx
     if dim == 2:
-        return count_lattice([0, 0], [length, L], dx) + 2 * count_lattice([0, 0], [length, t], dx)
-    return count_lattice([0, 0, 0], [length, L, width], dx) + 2 * count_lattice([0, 0, 0], [length, t, width], dx)
+        X, Y = np.meshgrid(xs, rows, indexing="ij")
+        return np.stack([X.ravel(), Y.ravel()], axis=1)
+    nz = int(round(width / dx))
+    zs = (np.arange(nz) + 0.5) * dx
+    X, Y, Z = np.meshgrid(xs, rows, zs, indexing="ij")
+    return np.stack([X.ravel(), Y.ravel(), Z.ravel()], axis=1)
+
+
+def channel(length, width, L, dx, layers, dim, wall_gap=0.0):
+    """Plane channel between plates normal to y (axis 1) whose surfaces are y = 0 and y = L, on one
+    lattice of spacing dx: `layers` rows of wall particles per plate, the first at distance wall_gap dx
+    beyond the surface (y = -wall_gap dx and L + wall_gap dx, then outwards every dx), and fluid rows
+    every dx in between, the outermost at (1 - wall_gap) dx from each surface.  wall_gap = 0: wall
+    particles on the surface, L/dx - 1 fluid rows; wall_gap = 0.5: surface midway between the last fluid
+    and the first wall row, L/dx fluid rows.  Along x (and z in 3D) cell-centred columns over
+    [0, length) ([0, width)).  Returns (fluid, lower wall, upper wall) as (N, dim) arrays."""
+    f, lo, up = _channel_rows(L, dx, layers, wall_gap)
+    return _extrude(f, length, width, dx, dim), _extrude(lo, length, width, dx, dim), _extrude(up, length, width, dx, dim)
+
+
+def count_channel(length, width, L, dx, layers, dim, wall_gap=0.0):
+    f, lo, up = _channel_rows(L, dx, layers, wall_gap)
+    per_row = int(round(length / dx)) * (1 if dim == 2 else int(round(width / dx)))
+    return per_row * (len(f) + len(lo) + len(up))
+
+
+def lattice_shear_factor(dim, h_over_dx):
+    """nu_eff / nu of the SPH viscous term (Eq. 3, Wendland kernel, support 2h) for a shear flow on the
+    square / cubic lattice of spacing dx with xi = 1:  sum_j V_j |F(r)| x^2 y^2 / r^2, where
+    grad W = F(r) r_ij.  The continuum (integral) value is 1/(dim + 2), hence the textbook xi = dim + 2;
+    on a lattice with h/dx = 1.3 the sum is 19 % (2D) / 13 % (3D) smaller."""
+    import itertools
+    import math
+
+    h = float(h_over_dx)
+    norm = 21.0 / (16.0 * math.pi * h**3) if dim == 3 else 7.0 / (4.0 * math.pi * h**2)
+    gradc = 5.0 * norm / h**2
+    R = int(math.ceil(2 * h))
+    o = np.array(list(itertools.product(range(-R, R + 1), repeat=dim)), dtype=float)
+    r = np.sqrt((o**2).sum(1))
+    o, r = o[(r > 0) & (r < 2 * h)], r[(r > 0) & (r < 2 * h)]
+    F = gradc * (r / (2 * h) - 1) ** 3
+    return float(np.sum(-F * o[:, 0] ** 2 * o[:, 1] ** 2 / r**2))
+
+
+def lattice_xi(dim, h_over_dx):
+    """xi that makes the viscous term exact for shear on the initial lattice (the calibration the paper
+    does against Couette flow, done analytically): 1 / lattice_shear_factor.  h/dx = 1.3: 4.947 (2D),
+    5.756 (3D); tends to 4 / 5 as h/dx grows."""
+    return 1.0 / lattice_shear_factor(dim, h_over_dx)

@@ -1,0 +1,501 @@
+"""The ``sphcore`` command.
+
+    sphcore run SCENE|scene.json [--set key=value ...] [--t-end T] [--strategy S] [--precision P]
+                [--threads N] [--every DT] [-o out.h5] [--resume out.h5] [--checkpoint-every K]
+    sphcore scenes                  builders with their parameters and defaults
+    sphcore info [out.h5]           a results file's summary (without a file: how sphcore was built)
+    sphcore plot out.h5 [--frame K] [--field p] [-o frame.png] [--size WxH] | --series
+    sphcore serve [--host H] [--port P] [--data-dir DIR]
+    sphcore bench ...               bench/bench.py with the remaining arguments
+
+Exit codes: 0 success, 2 bad input (the message names the field), 3 the run diverged, 130 interrupted,
+1 anything else.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import signal
+import sys
+import time as _time
+from pathlib import Path
+
+EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_DIVERGED, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+
+
+class UsageError(Exception):
+    """Bad input: printed as one line, exit code 2."""
+
+
+def _err(msg: str):
+    print(f"sphcore: error: {msg}", file=sys.stderr)
+
+
+def _validation_message(exc) -> str:
+    """One line naming the field(s) of a pydantic ValidationError."""
+    parts = []
+    for e in exc.errors():
+        loc = ".".join(str(p) for p in e.get("loc", ()) if p != "__root__")
+        msg = e.get("msg", "")
+        if msg.startswith("Value error, "):
+            msg = msg[len("Value error, "):]
+        parts.append(f"{loc}: {msg}" if loc else msg)
+    return "; ".join(parts)
+
+
+# ---------------------------------------------------------------------------------------------- scenes
+def _parse_value(text: str):
+    try:
+        return json.loads(text)
+    except ValueError:
+        return text
+
+
+def parse_sets(items) -> dict:
+    """['dim=2', 'dx=0.01', 'physics.c0=20'] -> {'dim': 2, 'dx': 0.01, 'physics.c0': 20}."""
+    out = {}
+    for item in items or []:
+        if "=" not in item:
+            raise UsageError(f"--set {item!r}: expected key=value")
+        k, v = item.split("=", 1)
+        k = k.strip()
+        if not k:
+            raise UsageError(f"--set {item!r}: empty key")
+        out[k] = _parse_value(v.strip())
+    return out
+
+
+def _apply_dotted(data: dict, dotted: dict) -> dict:
+    for key, value in dotted.items():
+        parts = key.split(".")
+        node = data
+        for p in parts[:-1]:
+            if not isinstance(node.get(p), dict):
+                raise UsageError(f"--set {key}: {p!r} is not a section of the scene")
+            node = node[p]
+        node[parts[-1]] = value
+    return data
+
+
+def load_scene(spec: str, sets: dict):
+    """A Scene from a builder name or a Scene JSON file, with --set overrides.  Builder parameters and
+    Run fields are plain keys (dim=2, t_end=0.5); any scene field can be set by its dotted path
+    (physics.c0=20, run.cfl=0.1).  For a JSON file a plain Run field goes to run.<key>."""
+    from pydantic import ValidationError
+
+    import sphcore
+    from sphcore.scene import Run, Scene
+
+    plain = {k: v for k, v in sets.items() if "." not in k}
+    dotted = {k: v for k, v in sets.items() if "." in k}
+    try:
+        if spec in sphcore.scenes.BUILDERS:
+            entry = sphcore.scenes.BUILDERS[spec]
+            allowed = set(entry.params) | set(Run.model_fields)
+            unknown = sorted(set(plain) - allowed)
+            if unknown:
+                raise UsageError(f"--set {unknown[0]}: unknown parameter of scene {spec!r}; known: "
+                                 f"{', '.join(sorted(allowed))}")
+            scene = sphcore.scenes.build(spec, **plain)
+        else:
+            p = Path(spec)
+            if not p.exists():
+                if p.suffix.lower() == ".json":
+                    raise UsageError(f"scene: file {spec!r} not found")
+                raise UsageError(f"scene: unknown scene {spec!r}; known: {', '.join(sorted(sphcore.scenes.BUILDERS))} "
+                                 f"(or a Scene JSON file)")
+            try:
+                data = json.loads(p.read_text())
+            except ValueError as exc:
+                raise UsageError(f"scene: {spec} is not valid JSON ({exc})") from None
+            if not isinstance(data, dict):
+                raise UsageError(f"scene: {spec} must hold a JSON object")
+            for k, v in plain.items():
+                if k in Run.model_fields:
+                    data.setdefault("run", {})[k] = v
+                else:
+                    data[k] = v
+            scene = Scene.model_validate(data)
+        if dotted:
+            scene = Scene.model_validate(_apply_dotted(json.loads(scene.model_dump_json()), dotted))
+        return scene
+    except ValidationError as exc:
+        raise UsageError(f"scene: {_validation_message(exc)}") from None
+    except TypeError as exc:
+        raise UsageError(f"scene {spec!r}: {exc}") from None
+    except (ValueError, KeyError) as exc:
+        raise UsageError(str(exc).strip("'\"")) from None
+
+
+# ---------------------------------------------------------------------------------------------- progress
+class _Progress:
+    """tqdm bar over simulated time on a terminal, plain log lines (at most one per second) otherwise."""
+
+    def __init__(self, t_end, t0=0.0, tty=None, quiet=False, stream=None):
+        self.stream = sys.stderr if stream is None else stream
+        self.tty = self.stream.isatty() if tty is None else tty
+        self.quiet = quiet
+        self.t_end = t_end
+        self.bar = None
+        self.last_log = 0.0
+        self.last_step = None
+        if self.tty and not quiet:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=t_end, initial=min(t0, t_end), unit="s(sim)", unit_scale=False,
+                            file=self.stream, dynamic_ncols=True,
+                            bar_format="{l_bar}{bar}| t={n:.4g}/{total:.4g} s [{elapsed}<{remaining}{postfix}]")
+
+    def __call__(self, info):
+        if self.quiet:
+            return True
+        if self.bar is not None:
+            self.bar.n = min(info["time"], self.t_end)
+            self.bar.set_postfix_str(f"step {info['step']}, {info['steps_per_s']:.1f} steps/s", refresh=False)
+            self.bar.refresh()
+        else:
+            now = _time.monotonic()
+            if info["step"] == self.last_step:
+                return True
+            if now - self.last_log >= 1.0 or info["time"] >= self.t_end:
+                self.last_step = info["step"]
+                self.last_log = now
+                eta = info.get("eta")
+                eta_s = f"{eta:.1f} s" if eta is not None and math.isfinite(eta) else "?"
+                print(f"step {info['step']}  t = {info['time']:.6g} / {self.t_end:.6g} s  "
+                      f"({100 * info['fraction']:.1f}%)  {info['steps_per_s']:.1f} steps/s  ETA {eta_s}",
+                      file=self.stream, flush=True)
+        return True
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+
+
+def _summary(sim, out, wall, steps0, status):
+    steps = sim.steps - steps0
+    t = sim.timings
+    total = sum(t.values()) or 1e-30
+    lines = [f"{status}: {sim.scene.name} ({sim.dim}D, {sim.n} particles, {sim.strategy}, {sim.precision}, "
+             f"{sim.threads} thread{'s' if sim.threads != 1 else ''})",
+             f"  {steps} steps to t = {sim.time:.6g} s in {wall:.2f} s wall"
+             f" ({steps / wall if wall > 0 else 0.0:.1f} steps/s), {sim.n_pairs} pairs"]
+    lines.append("  timings: " + ", ".join(f"{k} {v:.3f} s ({100 * v / total:.0f}%)" for k, v in t.items()))
+    if out:
+        xmf = Path(out).with_suffix(".xmf")
+        lines.append(f"  results: {out}" + (f" (ParaView: {xmf})" if xmf.exists() else ""))
+    return "\n".join(lines)
+
+
+def _picture(out) -> None:
+    try:
+        from .plot import plot_frame
+
+        png = plot_frame(out)
+        print(f"  picture: {png}")
+    except Exception as exc:  # matplotlib missing / no frames: the run itself succeeded
+        print(f"  (no picture: {exc})", file=sys.stderr)
+
+
+def cmd_run(args) -> int:
+    import sphcore
+
+    if args.compress:
+        os.environ["SPHCORE_COMPRESSION"] = args.compress
+        from .io import _compression_opts
+
+        try:
+            _compression_opts(args.compress)
+        except ValueError as exc:
+            raise UsageError(f"--compress: {exc}") from None
+    for name in ("t_end", "every"):
+        v = getattr(args, name)
+        if v is not None and not (v > 0 and math.isfinite(v)):
+            raise UsageError(f"--{name.replace('_', '-')}: must be a finite number > 0, got {v}")
+    if args.threads is not None and args.threads < 1:
+        raise UsageError(f"--threads: must be >= 1, got {args.threads}")
+    if args.checkpoint_every is not None and args.checkpoint_every < 1:
+        raise UsageError(f"--checkpoint-every: must be >= 1, got {args.checkpoint_every}")
+    if args.max_steps is not None and args.max_steps < 1:
+        raise UsageError(f"--max-steps: must be >= 1, got {args.max_steps}")
+    if args.resume:
+        if args.scene is not None or args.set:
+            raise UsageError("--resume: the scene comes from the checkpoint; drop SCENE and --set")
+        if args.precision is not None:
+            raise UsageError("--precision: cannot change on resume")
+        if not Path(args.resume).exists():
+            raise UsageError(f"--resume: file {args.resume!r} not found")
+        from .io import CheckpointError, ResultsFileError
+
+        try:
+            sim = sphcore.Simulation.resume(args.resume, threads=args.threads, t_end=args.t_end, every=args.every,
+                                            strategy=args.strategy)
+        except (CheckpointError, ResultsFileError) as exc:
+            raise UsageError(f"--resume: {exc}") from None
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
+        out = args.output or args.resume
+    else:
+        if args.scene is None:
+            raise UsageError("scene: give a scene name or a Scene JSON file (see `sphcore scenes`), or --resume")
+        scene = load_scene(args.scene, parse_sets(args.set))
+        try:
+            sim = sphcore.Simulation(scene, strategy=args.strategy, precision=args.precision, threads=args.threads)
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
+        out = args.output or f"{Path(args.scene).stem if scene.name == 'custom' else scene.name}.h5"
+    t_end = sim.scene.run.t_end if args.t_end is None else args.t_end
+    if sim.time >= t_end and args.max_steps is None:
+        raise UsageError(f"--t-end: the run is already at t = {sim.time:.6g} >= t_end = {t_end:.6g}")
+    steps0 = sim.steps
+    bar = _Progress(t_end, t0=sim.time, quiet=args.quiet)
+    if not args.quiet:
+        what = f"resuming {args.resume} at step {sim.steps}, t = {sim.time:.6g} s" if args.resume else \
+            f"running {sim.scene.name}"
+        print(f"{what}: {sim.n} particles, {sim.dim}D, {sim.strategy}/{sim.precision}, {sim.threads} "
+              f"thread{'s' if sim.threads != 1 else ''}, t_end = {t_end:.6g} s -> {out}", file=sys.stderr, flush=True)
+
+    # SIGTERM (a job scheduler, `kill`) stops as cleanly as Ctrl-C
+    def _term(signum, frame):
+        raise KeyboardInterrupt("terminated")
+
+    old = signal.signal(signal.SIGTERM, _term) if hasattr(signal, "SIGTERM") else None
+    try:   # Ctrl-C must reach us even when started from a shell that ignores SIGINT for background jobs
+        old_int = signal.signal(signal.SIGINT, signal.default_int_handler)
+    except ValueError:  # pragma: no cover - not the main thread
+        old_int = None
+    wall0 = _time.perf_counter()
+    code, status = EXIT_OK, "done"
+    try:
+        sim.run(t_end=t_end, output=out, every=args.every, progress=bar, max_steps=args.max_steps,
+                checkpoint_every=args.checkpoint_every)
+    except sphcore.SimulationDiverged as exc:
+        bar.close()
+        print(f"sphcore: diverged: {exc}", file=sys.stderr)
+        code, status = EXIT_DIVERGED, "diverged"
+    except (KeyboardInterrupt, sphcore.Cancelled):
+        bar.close()
+        print(f"\nsphcore: interrupted at step {sim.steps}, t = {sim.time:.6g} s; {out} finalised "
+              f"(continue with: sphcore run --resume {out})", file=sys.stderr)
+        code, status = EXIT_INTERRUPTED, "interrupted"
+    finally:
+        bar.close()
+        if old is not None:
+            signal.signal(signal.SIGTERM, old)
+        if old_int is not None:
+            signal.signal(signal.SIGINT, old_int)
+    wall = _time.perf_counter() - wall0
+    print(_summary(sim, out, wall, steps0, status))
+    if not args.no_plot and Path(out).exists():
+        _picture(out)
+    return code
+
+
+# ---------------------------------------------------------------------------------------------- others
+def cmd_scenes(args) -> int:
+    import sphcore
+
+    if args.json:
+        print(json.dumps({name: {"params": e.params, "doc": e.doc} for name, e in sphcore.scenes.BUILDERS.items()},
+                         indent=2, default=str))
+        return EXIT_OK
+    for name in sorted(sphcore.scenes.BUILDERS):
+        e = sphcore.scenes.BUILDERS[name]
+        print(name)
+        for line in (e.doc or "").splitlines():
+            print(f"    {line}")
+        for k, v in e.params.items():
+            print(f"    --set {k}={json.dumps(v)}")
+        print()
+    from sphcore.scene import Run
+
+    print("run settings (any scene): " + ", ".join(f"{k}={json.dumps(f.default)}" for k, f in Run.model_fields.items()))
+    return EXIT_OK
+
+
+def _open_result(path):
+    from .io import ResultsFileError, load
+
+    if not Path(path).exists():
+        raise UsageError(f"file {path!r} not found")
+    try:
+        return load(path)
+    except ResultsFileError as exc:
+        raise UsageError(str(exc)) from None
+
+
+def cmd_info(args) -> int:
+    import sphcore
+
+    if args.file is None:
+        print(json.dumps({"sphcore": sphcore.__version__, **sphcore.build_info()}, indent=2, default=str))
+        return EXIT_OK
+    res = _open_result(args.file)
+    if args.xdmf:
+        from .io import write_xdmf
+
+        print(f"wrote {write_xdmf(args.file)}")
+    s = res.summary()
+    if args.json:
+        print(json.dumps(s, indent=2, default=str))
+        return EXIT_OK
+    print(f"{s['path']}: {s['scene']} ({s['dim']}D, {s['n_particles']} particles), {s['strategy']}/{s['precision']}, "
+          f"{s['threads']} threads, sphcore {s['version']}")
+    status = s["status"]
+    if status == "running":
+        status += " (not finalised: the writer was killed or is still running)"
+    print(f"  status: {status}" + (f" -- {s['reason']}" if s["reason"] else ""))
+    if len(res):
+        print(f"  frames: {len(res)}, t = {s['t_first']:.6g} .. {s['t_last']:.6g} s, steps {int(res.steps[0])} .. "
+              f"{int(res.steps[-1])}")
+    else:
+        print("  frames: none")
+    if s["checkpoints"]:
+        print("  checkpoints: " + ", ".join(f"step {c['step']} (t = {c['time']:.6g})" for c in s["checkpoints"]))
+    if s["resumes"]:
+        print("  resumed at steps: " + ", ".join(str(r["step"]) for r in s["resumes"]))
+    from .io import MODULES
+
+    t = {k: s["timings"][k] for k in MODULES if k in s["timings"]}
+    total = sum(t.values()) or 1e-30
+    print("  timings: " + ", ".join(f"{k} {v:.3f} s ({100 * v / total:.0f}%)" for k, v in t.items()))
+    print(f"  created {s['created']}, finished {s['finished'] or '-'}, cpu {s['cpu']}")
+    return EXIT_OK
+
+
+def cmd_plot(args) -> int:
+    from .plot import parse_size, plot_frame, plot_series
+
+    res = _open_result(args.file)
+    try:
+        size = parse_size(args.size) if args.size else None
+        if args.series:
+            png = plot_series(res, out=args.output, **({"size": size} if size else {}))
+        else:
+            n = len(res)
+            if n == 0:
+                raise UsageError(f"{args.file}: the file holds no frames")
+            if not -n <= args.frame < n:
+                raise UsageError(f"--frame: {args.frame} out of range, the file has {n} frames (0..{n - 1})")
+            png = plot_frame(res, frame=args.frame, field=args.field, out=args.output,
+                             **({"size": size} if size else {}))
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    print(png)
+    return EXIT_OK
+
+
+def cmd_serve(args) -> int:
+    try:
+        from service.main import serve
+    except ImportError as exc:
+        _err(f"the job service is not available ({exc})")
+        return EXIT_ERROR
+    serve(host=args.host, port=args.port, data_dir=args.data_dir)
+    return EXIT_OK
+
+
+def cmd_bench(rest) -> int:
+    import runpy
+
+    script = Path(os.environ.get("SPHCORE_BENCH_SCRIPT")
+                  or Path(__file__).resolve().parent.parent / "bench" / "bench.py")
+    if not script.exists():
+        _err(f"bench: {script} not found (the benchmark ships with the source tree)")
+        return EXIT_USAGE
+    argv = sys.argv
+    sys.argv = [str(script)] + list(rest)
+    try:
+        runpy.run_path(str(script), run_name="__main__")
+    except SystemExit as exc:
+        return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+    finally:
+        sys.argv = argv
+    return EXIT_OK
+
+
+# ---------------------------------------------------------------------------------------------- parser
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2 (argparse's own format prints usage first)
+        self.exit(EXIT_USAGE, f"sphcore: error: {message} (see {self.prog} --help)\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    import sphcore
+    from sphcore.scene import PRECISIONS, STRATEGIES
+
+    p = _Parser(prog="sphcore", description="Weakly-compressible SPH (Cython/OpenMP): run scenes, look at results.")
+    p.add_argument("--version", action="version", version=f"sphcore {sphcore.__version__}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+
+    r = sub.add_parser("run", help="run a scene and write an HDF5 results file")
+    r.add_argument("scene", nargs="?", help="a builder name (see `sphcore scenes`) or a Scene JSON file")
+    r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="builder parameter or run setting (JSON literal), e.g. --set dim=2 --set dx=0.01; "
+                        "dotted paths reach any scene field, e.g. --set physics.c0=30")
+    r.add_argument("--t-end", type=float, help="end time [s] (default: the scene's run.t_end)")
+    r.add_argument("--strategy", choices=STRATEGIES)
+    r.add_argument("--precision", choices=PRECISIONS)
+    r.add_argument("--threads", type=int, help="OpenMP threads (default: all cores)")
+    r.add_argument("--every", type=float, help="output interval in simulated time (default t_end / 20)")
+    r.add_argument("--max-steps", type=int, help="stop after this many steps")
+    r.add_argument("-o", "--output", help="results file (default <scene>.h5; with --resume the resumed file)")
+    r.add_argument("--resume", metavar="OUT.H5", help="continue from the last checkpoint in this file")
+    r.add_argument("--checkpoint-every", type=int, metavar="K", help="write a restart checkpoint every K steps")
+    r.add_argument("--compress", metavar="gzip[:N]|lzf", help="compress the datasets")
+    r.add_argument("--no-plot", action="store_true", help="do not write <out>.png")
+    r.add_argument("-q", "--quiet", action="store_true", help="no progress output")
+    r.set_defaults(func=cmd_run)
+
+    s = sub.add_parser("scenes", help="list scene builders with their parameters and defaults")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=cmd_scenes)
+
+    i = sub.add_parser("info", help="summary of a results file (without one: build information)")
+    i.add_argument("file", nargs="?")
+    i.add_argument("--json", action="store_true")
+    i.add_argument("--xdmf", action="store_true", help="(re)write the XDMF sidecar, e.g. after a crash")
+    i.set_defaults(func=cmd_info)
+
+    pl = sub.add_parser("plot", help="picture of a frame (or of the diagnostics with --series)")
+    pl.add_argument("file")
+    pl.add_argument("--frame", type=int, default=-1, help="frame index (default: the last; negative from the end)")
+    pl.add_argument("--field", default="p", help="p | rho | v (|v|) | vx | vy | vz | kind | id (default p)")
+    pl.add_argument("--series", action="store_true", help="diagnostics over time instead of a frame")
+    pl.add_argument("-o", "--output", help="PNG file (default <file>.png / <file>_series.png)")
+    pl.add_argument("--size", help="WIDTHxHEIGHT in pixels (default 1200x800; series 1200x900)")
+    pl.set_defaults(func=cmd_plot)
+
+    sv = sub.add_parser("serve", help="start the HTTP job service")
+    sv.add_argument("--host", default="127.0.0.1")
+    sv.add_argument("--port", type=int, default=8000)
+    sv.add_argument("--data-dir", default=None)
+    sv.set_defaults(func=cmd_serve)
+
+    sub.add_parser("bench", help="run bench/bench.py with the remaining arguments", add_help=False)
+    return p
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] == "bench":
+        return cmd_bench(argv[1:])
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "func", None) is None:
+        parser.print_help()
+        return EXIT_USAGE
+    try:
+        return args.func(args)
+    except UsageError as exc:
+        _err(str(exc))
+        return EXIT_USAGE
+    except BrokenPipeError:  # `sphcore scenes | head`
+        return EXIT_OK
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

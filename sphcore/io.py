@@ -1,0 +1,737 @@
+"""Results files: one HDF5 file per run (h5py), an XDMF sidecar for ParaView, checkpoints, a lazy reader.
+
+Layout of ``out.h5``::
+
+    /                      attrs: format, format_version, sphcore_version, scene_json, scene, dim,
+                           n_particles, strategy, precision, threads, provenance (JSON), status, reason,
+                           created, finished, steps, time, frames, resumes (JSON list)
+    /frames/000000/        one group per output frame; attrs time, step, hash (sha256), diagnostic
+        x (N, dim) float64 absolute positions; v (N, dim), rho (N,), p (N,) in the run precision;
+        kind (N,) int8; id (N,) int64 -- all in input (id) order
+    /diagnostics/<col>     1-D time series (t, dt, step, ke, vmax, rho_min, rho_max[, front]), resizable
+    /timings               attrs: seconds per module (neighbour, interaction, update, output)
+    /checkpoints/000000/   the arrays of Simulation.checkpoint_state(), its attrs, and a sha256 checksum
+    /xdmf/connectivity     (N, 1) int64 0..N-1, the Polyvertex topology the sidecar points at
+
+Crash safety: the file uses the HDF5 default (earliest) format -- with ``libver="latest"`` a file whose
+writer was killed refuses to open ("file is already open for write ... h5clear") -- and it is flushed
+after every frame and every checkpoint, so a SIGKILL leaves a file holding every completed frame.
+Space freed by deleting an old checkpoint is flushed out of the metadata at once, before anything
+new can reuse it.
+
+Compression: ``ResultWriter(..., compression="gzip")`` / ``"gzip:4"`` / ``"lzf"``, or the environment
+variable ``SPHCORE_COMPRESSION`` (what the CLI's ``--compress`` sets).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+import sys
+import time as _time
+import warnings
+import xml.etree.ElementTree as ET
+from pathlib import Path
+from typing import Optional
+
+import h5py
+import numpy as np
+
+FORMAT = "sphcore-results"
+FORMAT_VERSION = 1
+FIELDS = ("x", "v", "rho", "p", "kind", "id")
+MODULES = ("neighbour", "interaction", "update", "output")
+STATUSES = ("running", "done", "diverged", "cancelled", "failed", "checkpoint")
+#: checkpoints kept in a file (the newest ones; at least 2 so a corrupt last one has a fallback)
+KEEP_CHECKPOINTS = 2
+COMPRESSION_ENV = "SPHCORE_COMPRESSION"
+FINAL_CHECKPOINT_ENV = "SPHCORE_FINAL_CHECKPOINT"
+
+
+class CheckpointError(RuntimeError):
+    """No usable checkpoint in a file."""
+
+
+class ResultsFileError(ValueError):
+    """A file that is not (or no longer) a readable sphcore results file."""
+
+
+# ---------------------------------------------------------------------------------------------- helpers
+def _hash_update(hsh, name: str, a) -> None:
+    a = np.ascontiguousarray(a)
+    hsh.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
+    hsh.update(a.tobytes())
+
+
+def frame_hash(fields: dict, time: float, step: int) -> str:
+    """sha256 of one frame's state: time, step and the fields (name, dtype, shape, bytes) in FIELDS order.
+    Two runs are bitwise identical at a frame iff the hashes are equal."""
+    hsh = hashlib.sha256()
+    hsh.update(np.float64(time).tobytes())
+    hsh.update(np.int64(step).tobytes())
+    for name in FIELDS:
+        _hash_update(hsh, name, fields[name])
+    return hsh.hexdigest()
+
+
+def _plain(v):
+    """h5py attribute value -> plain Python."""
+    if isinstance(v, bytes):
+        return v.decode()
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, np.generic):
+        return v.item()
+    return v
+
+
+def checkpoint_checksum(arrays: dict, attrs: dict) -> str:
+    """sha256 over every array (sorted by name: name, dtype, shape, bytes) and the attrs as sorted JSON."""
+    hsh = hashlib.sha256()
+    for name in sorted(arrays):
+        _hash_update(hsh, name, arrays[name])
+    hsh.update(json.dumps({k: _plain(v) for k, v in attrs.items()}, sort_keys=True).encode())
+    return hsh.hexdigest()
+
+
+def _cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.lower().startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def provenance() -> dict:
+    """Where and how a run was made: build flags + OpenMP (sphcore.build_info()), CPU, platform, versions."""
+    import sphcore
+
+    try:
+        build = sphcore.build_info()
+    except Exception as exc:  # pragma: no cover - broken build
+        build = {"error": repr(exc)}
+    return {
+        "build": build,
+        "cpu": _cpu_model(),
+        "cpu_count": os.cpu_count(),
+        "platform": platform.platform(),
+        "python": sys.version.split()[0],
+        "numpy": np.__version__,
+        "h5py": h5py.__version__,
+        "hdf5": h5py.version.hdf5_version,
+        "sphcore": sphcore.__version__,
+    }
+
+
+def _compression_opts(compression) -> dict:
+    """'gzip' | 'gzip:N' | 'lzf' | None/'none' -> h5py create_dataset keywords."""
+    if compression is None:
+        compression = os.environ.get(COMPRESSION_ENV) or None
+    if compression in (None, "", "none", "no", "0", False):
+        return {}
+    c = str(compression).lower()
+    if c.startswith("gzip"):
+        level = 4
+        if ":" in c:
+            try:
+                level = int(c.split(":", 1)[1])
+            except ValueError:
+                raise ValueError(f"compression: bad gzip level in {compression!r}") from None
+            if not 0 <= level <= 9:
+                raise ValueError(f"compression: gzip level must be 0..9, got {level}")
+        return {"compression": "gzip", "compression_opts": level, "shuffle": True}
+    if c == "lzf":
+        return {"compression": "lzf", "shuffle": True}
+    raise ValueError(f"compression: expected 'gzip', 'gzip:N', 'lzf' or 'none', got {compression!r}")
+
+
+def _create(group, name, data, comp: dict):
+    data = np.ascontiguousarray(data)
+    if comp and data.size:
+        return group.create_dataset(name, data=data, chunks=data.shape, **comp)
+    return group.create_dataset(name, data=data)
+
+
+def _now() -> str:
+    return _time.strftime("%Y-%m-%dT%H:%M:%SZ", _time.gmtime())
+
+
+def _same_path(a, b) -> bool:
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return os.path.realpath(a) == os.path.realpath(b)
+
+
+def _sorted_groups(g) -> list:
+    return sorted(g.keys()) if g is not None else []
+
+
+def _xmf_path(path) -> Path:
+    return Path(path).with_suffix(".xmf")
+
+
+def _check_format(f, path):
+    if f.attrs.get("format") != FORMAT:
+        raise ResultsFileError(f"{path}: not a sphcore results file (attribute 'format' missing)")
+
+
+# ---------------------------------------------------------------------------------------------- checkpoints
+def _write_checkpoint_group(f, sim, comp: dict, frames_written: Optional[int] = None) -> str:
+    arrays, attrs = sim.checkpoint_state()
+    attrs = dict(attrs)
+    attrs["threads"] = int(sim.threads)
+    attrs["written"] = _now()
+    if frames_written is not None:
+        attrs["frames_written"] = int(frames_written)
+    cps = f.require_group("checkpoints")
+    names = _sorted_groups(cps)
+    index = int(names[-1]) + 1 if names else 0
+    name = f"{index:06d}"
+    g = cps.create_group(name)
+    for k, a in arrays.items():
+        _create(g, k, a, comp)
+    for k, v in attrs.items():
+        g.attrs[k] = v
+    # the checksum goes last: a group without it is an incomplete checkpoint
+    g.attrs["sha256"] = checkpoint_checksum(arrays, attrs)
+    f.flush()
+    old = names[: max(0, len(names) + 1 - KEEP_CHECKPOINTS)]
+    if old:
+        for n in old:
+            del cps[n]
+        f.flush()
+    return name
+
+
+def _read_checkpoint_group(g):
+    """(arrays, attrs) of one checkpoint group; raises ValueError naming what is wrong."""
+    if "sha256" not in g.attrs:
+        raise ValueError("no checksum (incomplete write)")
+    want = _plain(g.attrs["sha256"])
+    attrs = {k: _plain(v) for k, v in g.attrs.items() if k != "sha256"}
+    arrays = {}
+    for k in g.keys():
+        try:
+            arrays[k] = g[k][()]
+        except Exception as exc:
+            raise ValueError(f"dataset {k!r} unreadable: {exc}") from None
+    for req in ("x", "v", "rho", "id"):
+        if req not in arrays:
+            raise ValueError(f"dataset {req!r} missing")
+    if "scene_json" not in attrs:
+        raise ValueError("attribute 'scene_json' missing")
+    got = checkpoint_checksum(arrays, attrs)
+    if got != want:
+        raise ValueError("checksum mismatch")
+    return arrays, attrs
+
+
+def _valid_checkpoint(f, path, warn=True):
+    """(name, arrays, attrs) of the newest checkpoint that verifies, warning about newer corrupt ones."""
+    cps = f.get("checkpoints")
+    names = _sorted_groups(cps)
+    if not names:
+        raise CheckpointError(f"{path}: no checkpoint in the file (run with checkpoint_every=K, or call "
+                              f"sim.checkpoint(path))")
+    bad = []
+    for name in reversed(names):
+        try:
+            arrays, attrs = _read_checkpoint_group(cps[name])
+        except Exception as exc:
+            bad.append(f"checkpoint {name}: {exc}")
+            continue
+        if bad and warn:
+            warnings.warn(f"{path}: {'; '.join(bad)} -- using checkpoint {name} (step {attrs.get('steps')})",
+                          RuntimeWarning, stacklevel=3)
+        return name, arrays, attrs
+    raise CheckpointError(f"{path}: no valid checkpoint ({'; '.join(bad)})")
+
+
+def read_checkpoint(path):
+    """(scene_json, arrays, attrs) of the newest checkpoint in ``path`` whose checksum verifies.  A corrupt
+    or truncated newest checkpoint is skipped with a warning; CheckpointError if none is usable."""
+    path = str(path)
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"{path}: no such file")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as exc:
+        raise CheckpointError(f"{path}: cannot open as HDF5 ({exc})") from None
+    with f:
+        _name, arrays, attrs = _valid_checkpoint(f, path)
+    scene_json = attrs.pop("scene_json")
+    return scene_json, arrays, attrs
+
+
+def _init_file_attrs(f, sim, status):
+    import sphcore
+
+    a = f.attrs
+    a["format"] = FORMAT
+    a["format_version"] = FORMAT_VERSION
+    a["sphcore_version"] = sphcore.__version__
+    a["scene_json"] = sim.scene.model_dump_json()
+    a["scene"] = sim.scene.name
+    a["dim"] = int(sim.dim)
+    a["n_particles"] = int(sim.n)
+    a["strategy"] = sim.strategy
+    a["precision"] = sim.precision
+    a["threads"] = int(sim.threads)
+    a["integrator"] = sim.scene.run.integrator
+    a["provenance"] = json.dumps(provenance(), sort_keys=True, default=str)
+    a["created"] = _now()
+    a["status"] = status
+    a["reason"] = ""
+    a["resumes"] = "[]"
+    a["steps"] = int(sim.steps)
+    a["time"] = float(sim.time)
+    a["frames"] = 0
+
+
+def write_checkpoint_file(sim, path, compression=None):
+    """Write a checkpoint of ``sim`` into the results file ``path`` (created if missing; frames kept)."""
+    path = str(path)
+    comp = _compression_opts(compression)
+    if os.path.exists(path):
+        try:
+            f = h5py.File(path, "a")
+        except OSError as exc:
+            raise ResultsFileError(f"{path}: cannot open for writing ({exc})") from None
+        with f:
+            _check_format(f, path)
+            if int(f.attrs.get("n_particles", sim.n)) != sim.n or f.attrs.get("precision") != sim.precision:
+                raise ResultsFileError(f"{path}: holds a different run (particles/precision differ)")
+            n = len(f["frames"]) if "frames" in f else 0
+            _write_checkpoint_group(f, sim, comp, frames_written=n)
+        return path
+    with h5py.File(path, "w") as f:
+        _init_file_attrs(f, sim, "checkpoint")
+        f.create_group("frames")
+        _write_checkpoint_group(f, sim, comp, frames_written=0)
+    return path
+
+
+# ---------------------------------------------------------------------------------------------- writer
+class ResultWriter:
+    """Incremental writer of one run's results file (see the module docstring for the layout)."""
+
+    def __init__(self, path, sim, *, append: bool = False, compression=None, final_checkpoint=None):
+        self.path = str(path)
+        self.comp = _compression_opts(compression)
+        if final_checkpoint is None:
+            final_checkpoint = os.environ.get(FINAL_CHECKPOINT_ENV, "1") not in ("0", "false", "no", "")
+        self.final_checkpoint = bool(final_checkpoint)
+        self.frames_written = 0
+        self.last_frame_step: Optional[int] = None
+        self.last_checkpoint_step: Optional[int] = None
+        self.closed = False
+        self._diag_base = {}      # rows kept from before a resume, per column
+        self._diag_sim = {}       # rows of sim.diagnostics already written, per column
+        self._timings_base = {k: 0.0 for k in MODULES}
+        if append:
+            self.f = h5py.File(self.path, "a")
+            try:
+                self._open_append(sim)
+            except Exception:
+                self.f.close()
+                raise
+        else:
+            self.f = h5py.File(self.path, "w")
+            _init_file_attrs(self.f, sim, "running")
+            self.f.create_group("frames")
+            self.f.create_group("diagnostics")
+            tg = self.f.create_group("timings")
+            for k in MODULES:
+                tg.attrs[k] = 0.0
+            self.f.flush()
+
+    @classmethod
+    def for_simulation(cls, sim, path, compression=None, **kw):
+        """Create/truncate ``path``; a simulation resumed from this same file appends to it instead."""
+        src = getattr(sim, "resumed_from", None)
+        append = src is not None and os.path.exists(str(path)) and _same_path(src, path)
+        return cls(path, sim, append=append, compression=compression, **kw)
+
+    # ------------------------------------------------------------------ resume
+    def _open_append(self, sim):
+        f = self.f
+        _check_format(f, self.path)
+        if int(f.attrs["n_particles"]) != sim.n or f.attrs["precision"] != sim.precision:
+            raise ResultsFileError(f"{self.path}: holds a different run (particles/precision differ)")
+        step = int(sim.steps)
+        frames = f.require_group("frames")
+        # frames written after the checkpoint we resume from (a killed run) are recomputed: drop them
+        names = _sorted_groups(frames)
+        kept = []
+        for n in names:
+            g = frames[n]
+            if int(g.attrs["step"]) > step or bool(g.attrs.get("diagnostic", False)):
+                del frames[n]
+            else:
+                kept.append(n)
+        # renumber nothing: kept frames are a prefix of the numbering (steps grow with the index)
+        self.frames_written = len(kept)
+        if kept:
+            self.last_frame_step = int(frames[kept[-1]].attrs["step"])
+            if kept != [f"{i:06d}" for i in range(len(kept))]:
+                raise ResultsFileError(f"{self.path}: frame numbering has gaps; cannot append")
+        cps = f.get("checkpoints")
+        for n in _sorted_groups(cps):
+            if int(cps[n].attrs.get("steps", -1)) > step or "sha256" not in cps[n].attrs:
+                del cps[n]
+        # diagnostics rows from steps the resumed run will redo are dropped too
+        dg = f.require_group("diagnostics")
+        if "step" in dg:
+            keep_rows = int(np.count_nonzero(dg["step"][()] < step))
+        else:
+            keep_rows = 0
+        for col in list(dg.keys()):
+            ds = dg[col]
+            m = min(keep_rows, ds.shape[0])
+            if ds.maxshape[0] is None:
+                ds.resize((m,))
+            else:
+                data = ds[:m]
+                del dg[col]
+                dg.create_dataset(col, data=data, maxshape=(None,), chunks=(1024,))
+            self._diag_base[col] = m
+        tg = f.require_group("timings")
+        for k in MODULES:
+            self._timings_base[k] = float(tg.attrs.get(k, 0.0))
+        resumes = json.loads(_plain(f.attrs.get("resumes", "[]")) or "[]")
+        resumes.append({"step": step, "time": float(sim.time), "threads": int(sim.threads), "at": _now()})
+        f.attrs["resumes"] = json.dumps(resumes)
+        f.attrs["scene_json"] = sim.scene.model_dump_json()
+        f.attrs["threads"] = int(sim.threads)
+        f.attrs["status"] = "running"
+        f.attrs["reason"] = ""
+        f.attrs["frames"] = self.frames_written
+        f.flush()
+
+    # ------------------------------------------------------------------ frames
+    def write_frame(self, sim, diagnostic: bool = False):
+        fields = sim.frame_fields()
+        name = f"{self.frames_written:06d}"
+        g = self.f["frames"].create_group(name)
+        for k in FIELDS:
+            _create(g, k, fields[k], self.comp)
+        g.attrs["time"] = float(sim.time)
+        g.attrs["step"] = int(sim.steps)
+        g.attrs["diagnostic"] = bool(diagnostic)
+        g.attrs["hash"] = frame_hash(fields, sim.time, sim.steps)
+        if "connectivity" not in self.f.get("xdmf", {}):
+            self.f.require_group("xdmf").create_dataset(
+                "connectivity", data=np.arange(sim.n, dtype=np.int64).reshape(-1, 1))
+        self.frames_written += 1
+        self.last_frame_step = int(sim.steps)
+        self.f.flush()
+        self._write_series(sim)
+        self.f.flush()
+        return name
+
+    def _write_series(self, sim):
+        f = self.f
+        f.attrs["frames"] = self.frames_written
+        f.attrs["steps"] = int(sim.steps)
+        f.attrs["time"] = float(sim.time)
+        tg = f["timings"]
+        for k in MODULES:
+            tg.attrs[k] = self._timings_base[k] + float(sim.timings.get(k, 0.0))
+        dg = f["diagnostics"]
+        for col, arr in sim.diagnostics.arrays().items():
+            arr = np.asarray(arr)
+            if arr.ndim != 1:
+                continue
+            if arr.dtype == object:
+                arr = arr.astype(np.float64)
+            done = self._diag_sim.get(col, 0)
+            base = self._diag_base.get(col, 0)
+            if len(arr) <= done:
+                continue
+            if col not in dg:
+                dg.create_dataset(col, shape=(base,), maxshape=(None,), chunks=(1024,),
+                                  dtype=np.int64 if arr.dtype.kind in "iub" else np.float64)
+            ds = dg[col]
+            new = arr[done:]
+            ds.resize((base + len(arr),))
+            ds[base + done:] = new
+            self._diag_sim[col] = len(arr)
+
+    # ------------------------------------------------------------------ checkpoints
+    def write_checkpoint(self, sim):
+        name = _write_checkpoint_group(self.f, sim, self.comp, frames_written=self.frames_written)
+        self.last_checkpoint_step = int(sim.steps)
+        return name
+
+    # ------------------------------------------------------------------ close
+    def close(self, sim=None, status: str = "done", reason: Optional[str] = None):
+        """Final attributes, timings, diagnostics; then the XDMF sidecar.  Idempotent and safe after an
+        exception (an unexpected exception in flight turns status 'done' into 'failed')."""
+        if self.closed:
+            return
+        self.closed = True
+        exc = sys.exc_info()[1]
+        if status == "done" and exc is not None and not _is_expected(exc):
+            status, reason = "failed", f"{type(exc).__name__}: {exc}"
+        try:
+            if self.f.id.valid:
+                if sim is not None:
+                    try:
+                        self._write_series(sim)
+                    except Exception:
+                        pass
+                    if (status == "done" and self.final_checkpoint
+                            and self.last_checkpoint_step != int(sim.steps)):
+                        try:
+                            self.write_checkpoint(sim)
+                        except Exception as e:  # pragma: no cover - disk full etc.
+                            warnings.warn(f"{self.path}: final checkpoint not written: {e}", RuntimeWarning)
+                self.f.attrs["status"] = status
+                self.f.attrs["reason"] = "" if reason is None else str(reason)
+                self.f.attrs["finished"] = _now()
+                self.f.flush()
+        finally:
+            try:
+                self.f.close()
+            except Exception:
+                pass
+        try:
+            write_xdmf(self.path)
+        except Exception as e:
+            warnings.warn(f"{self.path}: XDMF sidecar not written: {e}", RuntimeWarning)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, et, ev, tb):
+        self.close(status="done" if et is None else ("cancelled" if _is_cancel(ev) else "failed"),
+                   reason=None if ev is None else str(ev))
+
+
+def _is_cancel(exc) -> bool:
+    from .simulation import Cancelled
+
+    return isinstance(exc, (Cancelled, KeyboardInterrupt))
+
+
+def _is_expected(exc) -> bool:
+    from .simulation import SimulationDiverged
+
+    return _is_cancel(exc) or isinstance(exc, SimulationDiverged)
+
+
+# ---------------------------------------------------------------------------------------------- XDMF
+_XDMF_TYPES = {"f8": ("Float", "8"), "f4": ("Float", "4"), "i8": ("Int", "8"), "i4": ("Int", "4"),
+               "i1": ("Int", "1"), "u1": ("UInt", "1")}
+
+
+def _data_item(parent, h5name, path, ds):
+    kind, prec = _XDMF_TYPES[ds.dtype.str[1:]]
+    item = ET.SubElement(parent, "DataItem", Dimensions=" ".join(str(s) for s in ds.shape), DataType=kind,
+                         Precision=prec, Format="HDF")
+    item.text = f"{h5name}:{path}"
+    return item
+
+
+def write_xdmf(path, xmf_path=None) -> Path:
+    """Write the XDMF 3 sidecar (``out.h5`` -> ``out.xmf``): a temporal collection of Polyvertex grids,
+    one per frame, whose geometry and attributes point at the HDF5 datasets.  Written atomically."""
+    path = Path(path)
+    xmf = _xmf_path(path) if xmf_path is None else Path(xmf_path)
+    rel = os.path.relpath(path.resolve(), xmf.resolve().parent)
+    root = ET.Element("Xdmf", Version="3.0")
+    dom = ET.SubElement(root, "Domain")
+    coll = ET.SubElement(dom, "Grid", Name="particles", GridType="Collection", CollectionType="Temporal")
+    with h5py.File(path, "r") as f:
+        dim = int(f.attrs["dim"])
+        frames = f.get("frames")
+        conn = f.get("xdmf/connectivity")
+        for name in _sorted_groups(frames):
+            g = frames[name]
+            if "x" not in g:
+                continue
+            n = g["x"].shape[0]
+            grid = ET.SubElement(coll, "Grid", Name=f"frame_{name}", GridType="Uniform")
+            ET.SubElement(grid, "Time", Value=repr(float(g.attrs["time"])))
+            topo = ET.SubElement(grid, "Topology", TopologyType="Polyvertex", NumberOfElements=str(n),
+                                 NodesPerElement="1")
+            if conn is not None and conn.shape[0] == n:
+                _data_item(topo, rel, "/xdmf/connectivity", conn)
+            geo = ET.SubElement(grid, "Geometry", GeometryType="XYZ" if dim == 3 else "XY")
+            _data_item(geo, rel, f"/frames/{name}/x", g["x"])
+            for fld in FIELDS[1:]:
+                if fld not in g:
+                    continue
+                ds = g[fld]
+                att = ET.SubElement(grid, "Attribute", Name=fld, Center="Node",
+                                    AttributeType="Vector" if ds.ndim == 2 else "Scalar")
+                _data_item(att, rel, f"/frames/{name}/{fld}", ds)
+    ET.indent(root)
+    tmp = xmf.with_name(xmf.name + ".tmp")
+    with open(tmp, "w") as fh:
+        fh.write('<?xml version="1.0" ?>\n')
+        fh.write(ET.tostring(root, encoding="unicode"))
+        fh.write("\n")
+    os.replace(tmp, xmf)
+    return xmf
+
+
+# ---------------------------------------------------------------------------------------------- reader
+class Frame:
+    """One output frame; the fields (x, v, rho, p, kind, id) are read from disk on first access."""
+
+    __slots__ = ("_path", "_group", "index", "time", "step", "hash", "diagnostic", "_cache")
+
+    def __init__(self, path, group, index, time, step, hash, diagnostic):
+        self._path, self._group, self.index = path, group, index
+        self.time, self.step, self.hash, self.diagnostic = time, step, hash, diagnostic
+        self._cache = {}
+
+    def __getattr__(self, name):
+        if name in FIELDS:
+            cache = object.__getattribute__(self, "_cache")
+            if name not in cache:
+                with h5py.File(object.__getattribute__(self, "_path"), "r") as f:
+                    cache[name] = f[object.__getattribute__(self, "_group")][name][()]
+            return cache[name]
+        raise AttributeError(name)
+
+    def fields(self) -> dict:
+        """All fields at once (one file open)."""
+        missing = [k for k in FIELDS if k not in self._cache]
+        if missing:
+            with h5py.File(self._path, "r") as f:
+                g = f[self._group]
+                for k in missing:
+                    self._cache[k] = g[k][()]
+        return {k: self._cache[k] for k in FIELDS}
+
+    def verify(self) -> bool:
+        """True if the stored hash matches the stored fields."""
+        return frame_hash(self.fields(), self.time, self.step) == self.hash
+
+    def __repr__(self):
+        return f"<Frame {self.index} step={self.step} t={self.time:.6g}{' diagnostic' if self.diagnostic else ''}>"
+
+
+class Result:
+    """A results file opened for reading.  Small metadata is read at once; frames, diagnostics and
+    checkpoints stay on disk until asked for.  The file is not held open between accesses."""
+
+    def __init__(self, path):
+        self.path = str(path)
+        try:
+            f = h5py.File(self.path, "r")
+        except FileNotFoundError:
+            raise
+        except OSError as exc:
+            raise ResultsFileError(f"{self.path}: cannot open as HDF5 ({exc})") from None
+        with f:
+            _check_format(f, self.path)
+            self.attrs = {k: _plain(v) for k, v in f.attrs.items()}
+            frames = f.get("frames")
+            self._frames = []
+            for i, name in enumerate(_sorted_groups(frames)):
+                a = frames[name].attrs
+                if "hash" not in a:   # a frame cut off mid-write
+                    continue
+                self._frames.append((f"/frames/{name}", float(a["time"]), int(a["step"]), _plain(a["hash"]),
+                                     bool(a.get("diagnostic", False))))
+            tg = f.get("timings")
+            self.timings = {k: float(v) for k, v in tg.attrs.items()} if tg is not None else {}
+            cps = f.get("checkpoints")
+            self.checkpoints = [(n, int(cps[n].attrs.get("steps", -1)), float(cps[n].attrs.get("time", np.nan)))
+                                for n in _sorted_groups(cps)]
+        self.times = np.array([t for _, t, _, _, _ in self._frames], dtype=np.float64)
+        self.steps = np.array([s for _, _, s, _, _ in self._frames], dtype=np.int64)
+        self.hashes = [h for _, _, _, h, _ in self._frames]
+        self._diagnostics = None
+        self._scene = None
+
+    # metadata
+    status = property(lambda self: self.attrs.get("status"))
+    reason = property(lambda self: self.attrs.get("reason") or None)
+    strategy = property(lambda self: self.attrs.get("strategy"))
+    precision = property(lambda self: self.attrs.get("precision"))
+    threads = property(lambda self: self.attrs.get("threads"))
+    dim = property(lambda self: self.attrs.get("dim"))
+    n_particles = property(lambda self: self.attrs.get("n_particles"))
+    version = property(lambda self: self.attrs.get("sphcore_version"))
+
+    @property
+    def provenance(self) -> dict:
+        return json.loads(self.attrs.get("provenance") or "{}")
+
+    @property
+    def resumes(self) -> list:
+        return json.loads(self.attrs.get("resumes") or "[]")
+
+    @property
+    def scene(self):
+        if self._scene is None:
+            from .scene import Scene
+
+            self._scene = Scene.model_validate_json(self.attrs["scene_json"])
+        return self._scene
+
+    @property
+    def diagnostics(self) -> dict:
+        if self._diagnostics is None:
+            with h5py.File(self.path, "r") as f:
+                dg = f.get("diagnostics")
+                self._diagnostics = {k: dg[k][()] for k in dg.keys()} if dg is not None else {}
+        return self._diagnostics
+
+    # frames
+    def __len__(self):
+        return len(self._frames)
+
+    def frame(self, k: int) -> Frame:
+        n = len(self._frames)
+        if not -n <= k < n:
+            raise IndexError(f"frame {k} out of range: the file has {n} frames")
+        k %= n
+        group, t, s, h, diag = self._frames[k]
+        return Frame(self.path, group, k, t, s, h, diag)
+
+    __getitem__ = frame
+
+    def __iter__(self):
+        return (self.frame(k) for k in range(len(self)))
+
+    def verify(self) -> list:
+        """Indices of frames whose stored hash does not match their stored data (empty = all good)."""
+        return [fr.index for fr in self if not fr.verify()]
+
+    def summary(self) -> dict:
+        return {
+            "path": self.path, "scene": self.attrs.get("scene"), "dim": self.dim, "n_particles": self.n_particles,
+            "strategy": self.strategy, "precision": self.precision, "threads": self.threads,
+            "status": self.status, "reason": self.reason, "frames": len(self),
+            "t_first": float(self.times[0]) if len(self) else None,
+            "t_last": float(self.times[-1]) if len(self) else None,
+            "steps": self.attrs.get("steps"), "time": self.attrs.get("time"),
+            "checkpoints": [{"name": n, "step": s, "time": t} for n, s, t in self.checkpoints],
+            "timings": self.timings, "version": self.version, "created": self.attrs.get("created"),
+            "finished": self.attrs.get("finished"), "resumes": self.resumes,
+            "cpu": self.provenance.get("cpu"),
+        }
+
+    def __repr__(self):
+        return f"<sphcore.Result {self.path!r}: {len(self)} frames, status {self.status}>"
+
+
+def load(path) -> Result:
+    """Open a results file lazily (see Result)."""
+    if not os.path.exists(str(path)):
+        raise FileNotFoundError(f"{path}: no such file")
+    return Result(path)
+
+
+__all__ = ["CheckpointError", "FIELDS", "Frame", "Result", "ResultWriter", "ResultsFileError", "frame_hash",
+           "load", "provenance", "read_checkpoint", "write_checkpoint_file", "write_xdmf"]

@@ -1,0 +1,174 @@
+"""Pictures of results files (matplotlib, Agg; no pyplot global state, safe in servers and threads).
+
+    plot_frame("out.h5", frame=-1, field="p", out="frame.png", size=(1200, 800))
+    plot_series("out.h5", out="series.png")
+
+Fluid particles are coloured by the field; walls (kind 1) are drawn in grey underneath.  2D runs are
+shown as they are, 3D runs projected onto the x-z plane (gravity points along the last axis).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional, Union
+
+import numpy as np
+
+#: field name (and aliases) -> (label, function of a Frame giving one value per particle)
+FIELD_ALIASES = {"pressure": "p", "density": "rho", "velocity": "v", "speed": "v", "|v|": "v"}
+
+
+def _field_values(frame, field: str):
+    f = FIELD_ALIASES.get(field, field)
+    if f in ("p", "rho", "kind", "id"):
+        labels = {"p": "pressure p [Pa]", "rho": "density rho [kg/m^3]", "kind": "kind", "id": "id"}
+        return np.asarray(getattr(frame, f), dtype=np.float64), labels[f]
+    if f == "v":
+        return np.linalg.norm(np.asarray(frame.v, dtype=np.float64), axis=1), "|v| [m/s]"
+    if len(f) == 2 and f[0] == "v" and f[1] in "xyz":
+        axis = "xyz".index(f[1])
+        v = np.asarray(frame.v, dtype=np.float64)
+        if axis >= v.shape[1]:
+            raise ValueError(f"field: {field!r} needs a {axis + 1}D run, this one is {v.shape[1]}D")
+        return v[:, axis], f"{f} [m/s]"
+    if len(f) == 1 and f in "xyz":
+        axis = "xyz".index(f)
+        x = np.asarray(frame.x)
+        if axis >= x.shape[1]:
+            raise ValueError(f"field: {field!r} needs a {axis + 1}D run, this one is {x.shape[1]}D")
+        return x[:, axis], f"{f} [m]"
+    raise ValueError(f"field: unknown field {field!r}; use one of {', '.join(FIELDS)}")
+
+
+FIELDS = ("p", "rho", "v", "vx", "vy", "vz", "x", "y", "z", "kind", "id")
+
+
+def _figure(size, dpi):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    w, h = size
+    if not (w > 0 and h > 0):
+        raise ValueError(f"size: width and height must be > 0, got {w}x{h}")
+    fig = Figure(figsize=(w / dpi, h / dpi), dpi=dpi)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _open(result):
+    if isinstance(result, (str, Path)):
+        from .io import load
+
+        return load(result)
+    return result
+
+
+def parse_size(text: str) -> tuple:
+    """'1200x800' -> (1200, 800)."""
+    try:
+        w, h = (int(s) for s in str(text).lower().split("x"))
+    except ValueError:
+        raise ValueError(f"size: expected WIDTHxHEIGHT in pixels (e.g. 1200x800), got {text!r}") from None
+    if w < 50 or h < 50 or w > 20000 or h > 20000:
+        raise ValueError(f"size: {w}x{h} pixels is outside 50..20000")
+    return w, h
+
+
+def plot_frame(result, frame: int = -1, field: str = "p", out: Union[str, Path, None] = None,
+               size=(1200, 800), dpi: int = 100, cmap: str = "viridis") -> Path:
+    """Particles of one frame coloured by ``field`` (p, rho, v = |v|, vx, vy, vz, kind, id); walls grey.
+    Writes a PNG of exactly ``size`` pixels and returns its path."""
+    res = _open(result)
+    if len(res) == 0:
+        raise ValueError(f"{res.path}: the file holds no frames")
+    fr = res.frame(frame)
+    values, label = _field_values(fr, field)
+    x = np.asarray(fr.x, dtype=np.float64)
+    kind = np.asarray(fr.kind)
+    dim = x.shape[1]
+    ax_h = 1 if dim == 2 else 2
+    scene = None
+    try:
+        scene = res.scene
+    except Exception:  # pragma: no cover - a file with an unreadable scene still plots
+        pass
+    fig = _figure(size, dpi)
+    ax = fig.add_axes([0.08, 0.1, 0.78, 0.8])
+    cax = fig.add_axes([0.88, 0.1, 0.025, 0.8])
+    if scene is not None:
+        lo, hi = scene.domain_lo, scene.domain_hi
+        xlim, ylim = (lo[0], hi[0]), (lo[ax_h], hi[ax_h])
+    else:
+        xlim = (x[:, 0].min(), x[:, 0].max())
+        ylim = (x[:, ax_h].min(), x[:, ax_h].max())
+    ax.set_xlim(*xlim)
+    ax.set_ylim(*ylim)
+    ax.set_aspect("equal", adjustable="box")
+    # marker diameter ~ particle spacing in screen points
+    dx = scene.dx if scene is not None else (xlim[1] - xlim[0]) / max(np.sqrt(len(x)), 1)
+    bbox = ax.get_position()
+    sx = bbox.width * size[0] / (xlim[1] - xlim[0])
+    sy = bbox.height * size[1] / (ylim[1] - ylim[0])
+    pts = max(0.5, 0.9 * dx * min(sx, sy) * 72.0 / dpi)
+    s = pts**2
+    wall = kind != 0
+    order = np.argsort(x[:, 1]) if dim == 3 else slice(None)   # 3D: draw the far side (large y) first
+    xs, vals, walls = x[order], values[order], wall[order]
+    if walls.any():
+        ax.scatter(xs[walls, 0], xs[walls, ax_h], s=s, c="0.6", marker="s", linewidths=0, label="walls")
+    fl = ~walls
+    if fl.any():
+        vf = vals[fl]
+        finite = np.isfinite(vf)
+        vmin, vmax = (float(vf[finite].min()), float(vf[finite].max())) if finite.any() else (0.0, 1.0)
+        if vmin == vmax:
+            vmin, vmax = vmin - 0.5, vmax + 0.5
+        sc = ax.scatter(xs[fl, 0], xs[fl, ax_h], s=s, c=vf, cmap=cmap, vmin=vmin, vmax=vmax, linewidths=0)
+        fig.colorbar(sc, cax=cax, label=label)
+    else:
+        cax.set_axis_off()
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]" if dim == 2 else "z [m] (x-z projection)")
+    name = res.attrs.get("scene", "")
+    tag = " (diagnostic: last state of a diverged run)" if fr.diagnostic else ""
+    ax.set_title(f"{name}  t = {fr.time:.4g} s  step {fr.step}  frame {fr.index}/{len(res) - 1}{tag}")
+    out = Path(out) if out is not None else Path(res.path).with_suffix(".png")
+    fig.savefig(out, dpi=dpi)
+    return out
+
+
+SERIES = (("ke", "kinetic energy [J]"), ("vmax", "max |v| [m/s]"), ("rho", "density [kg/m^3]"),
+          ("dt", "dt [s]"), ("front", "front x [m]"))
+
+
+def plot_series(result, out: Union[str, Path, None] = None, size=(1200, 900), dpi: int = 100) -> Path:
+    """Diagnostics over simulated time: kinetic energy, max |v|, density range, dt, front (if any)."""
+    res = _open(result)
+    d = res.diagnostics
+    if "t" not in d or len(d["t"]) == 0:
+        raise ValueError(f"{res.path}: the file holds no diagnostics")
+    t = np.asarray(d["t"])
+    panels = [(k, lab) for k, lab in SERIES if k in d or (k == "rho" and "rho_min" in d)]
+    fig = _figure(size, dpi)
+    axes = fig.subplots(len(panels), 1, sharex=True, squeeze=False)[:, 0]
+    for ax, (k, lab) in zip(axes, panels):
+        if k == "rho":
+            ax.plot(t, d["rho_min"], label="min")
+            ax.plot(t, d["rho_max"], label="max")
+            ax.legend(loc="best", fontsize="small")
+        elif k == "front":
+            y = np.asarray(d["front"])   # recorded after each step: at t + dt
+            m = min(len(y), len(t))
+            tt = t[:m] + (np.asarray(d["dt"])[:m] if "dt" in d and len(d["dt"]) >= m else 0.0)
+            ax.plot(tt, y[:m])
+        else:
+            ax.plot(t, d[k])
+        ax.set_ylabel(lab, fontsize="small")
+        ax.grid(True, alpha=0.3)
+    axes[-1].set_xlabel("t [s]")
+    fig.suptitle(f"{res.attrs.get('scene', '')}: {len(t)} steps, status {res.status}")
+    out = Path(out) if out is not None else Path(res.path).with_name(Path(res.path).stem + "_series.png")
+    fig.savefig(out, dpi=dpi)
+    return out
+
+
+__all__ = ["FIELDS", "parse_size", "plot_frame", "plot_series"]

@@ -1,0 +1,97 @@
+"""Water at rest under gravity in an open walled tank: the check of pressure, wall repulsion and long-time
+stillness (reference :func:`sphcore.reference.hydrostatic_pressure`).  2D or 3D."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from . import register
+from ._geometry import count_lattice, count_tank_walls, hydrostatic_density, lattice, tank_walls, wall_layers
+
+G = 9.81
+
+
+def hydrostatic_tank(dim: int = 2, n: int = 20, H: float = 1.0, width: float | None = None,
+                     depth: float | None = None, tank_height: float | None = None, rho0: float = 1000.0,
+                     g: float = G, h_over_dx: float = 1.3, c0_factor: float = 10.0, nu: float | None = None,
+                     t_end: float = 2.0, **run):
+    """Fluid block [0, width] x [0, H] (x [0, depth] in 3D) at rest in an open tank with dynamic boundary
+    walls (floor and side walls, ceil(2h/dx) particle rows), gravity -g along the last axis.
+
+    Parameters:
+      dim          2 or 3
+      n            fluid particles over the depth H (dx = H / n)                                [20]
+      H            fluid depth [m]                                                               [1.0]
+      width        tank (and fluid) width along x [m]; None = H                                  [None]
+      depth        tank width along y in 3D [m]; None = width                                    [None]
+      tank_height  height of the side walls [m]; None = 1.25 H                                   [None]
+      rho0         reference density [kg/m^3]                                                    [1000]
+      g            gravitational acceleration [m/s^2]                                            [9.81]
+      h_over_dx    smoothing length / spacing                                                    [1.3]
+      c0_factor    c0 = c0_factor sqrt(g H)                                                      [10]
+      nu           kinematic viscosity [m^2/s]; None = 0.05 h c0 (the damping that lets the
+                   start-up pressure waves settle; it does not change the equilibrium)           [None]
+      t_end        end time [s]                                                                  [2.0]
+      **run        any sphcore.Run field
+
+    Fluid and wall particles start on one lattice (the wall surfaces are half a spacing beyond the
+    outermost fluid particles: x = 0, x = width, z = 0) with the Tait-consistent hydrostatic density
+    of their depth below z = H (walls below the floor get the density of their depth too, so the start
+    is in equilibrium up to the kernel's discretisation error).
+    """
+    from ..scene import Builder, Physics, Run, Scene
+
+    if dim not in (2, 3):
+        raise ValueError(f"dim must be 2 or 3, got {dim}")
+    W = H if width is None else float(width)
+    D = W if depth is None else float(depth)
+    top = 1.25 * H if tank_height is None else float(tank_height)
+    dx = H / int(n)
+    h = h_over_dx * dx
+    c0 = c0_factor * math.sqrt(g * H)
+    nu_ = 0.05 * h * c0 if nu is None else float(nu)
+    t = wall_layers(h, dx) * dx
+    if dim == 2:
+        lo, hi = [-t - 2 * dx, -t - 2 * dx], [W + t + 2 * dx, top + 2 * dx]
+        grav = [0.0, -g]
+    else:
+        lo, hi = [-t - 2 * dx, -t - 2 * dx, -t - 2 * dx], [W + t + 2 * dx, D + t + 2 * dx, top + 2 * dx]
+        grav = [0.0, 0.0, -g]
+    params = dict(dim=dim, n=int(n), H=H, width=W, depth=D, tank_height=top, rho0=rho0, g=g, h_over_dx=h_over_dx,
+                  c0_factor=c0_factor, nu=nu_)
+    return Scene(name="hydrostatic_tank", dim=dim, domain_lo=lo, domain_hi=hi, h=h, dx=dx,
+                 physics=Physics(rho0=rho0, c0=c0, viscosity=rho0 * nu_, gravity=grav),
+                 run=Run(t_end=t_end, **run), builder=Builder(name="hydrostatic_tank", params=params))
+
+
+def _boxes(p):
+    if p["dim"] == 2:
+        return ([0.0, 0.0], [p["width"], p["H"]]), ([0.0, 0.0], [p["width"], p["tank_height"]])
+    return (([0.0, 0.0, 0.0], [p["width"], p["depth"], p["H"]]),
+            ([0.0, 0.0, 0.0], [p["width"], p["depth"], p["tank_height"]]))
+
+
+def particles(scene):
+    p = scene.builder.params
+    dx = p["H"] / p["n"]
+    (flo, fhi), (tlo, thi) = _boxes(p)
+    fluid = lattice(flo, fhi, dx)
+    walls = tank_walls(tlo, thi, dx, wall_layers(scene.h, dx), open_top=True)
+    x = np.concatenate([fluid, walls])
+    kind = np.zeros(len(x), np.int8)
+    kind[len(fluid):] = 1
+    ph = scene.physics
+    rho = hydrostatic_density(p["H"] - x[:, -1], ph.rho0, ph.c0, ph.gamma, p["g"])
+    mass = np.full(len(x), ph.rho0 * dx ** scene.dim)
+    return {"x": x, "v": np.zeros_like(x), "rho": rho, "mass": mass, "kind": kind}
+
+
+def estimate(scene):
+    p = scene.builder.params
+    dx = p["H"] / p["n"]
+    (flo, fhi), (tlo, thi) = _boxes(p)
+    return count_lattice(flo, fhi, dx) + count_tank_walls(tlo, thi, dx, wall_layers(scene.h, dx))
+
+
+register(hydrostatic_tank, particles, estimate)

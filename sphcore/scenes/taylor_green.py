@@ -1,0 +1,67 @@
+"""2D Taylor-Green vortex in a fully periodic square, decaying by viscosity
+(reference :func:`sphcore.reference.taylor_green_kinetic_energy`)."""
+from __future__ import annotations
+
+import numpy as np
+
+from . import register
+from ._geometry import count_lattice, lattice
+
+
+def taylor_green(dim: int = 2, Re: float = 100.0, n: int = 40, L: float = 1.0, U: float = 1.0,
+                 rho0: float = 1000.0, h_over_dx: float = 1.3, c0_factor: float = 10.0, t_end: float = 0.5,
+                 **run):
+    """Periodic box [0, L)^2 with u = -U cos(kx) sin(ky), v = U sin(kx) cos(ky), k = 2 pi / L, and the
+    matching pressure -rho0 U^2/4 (cos 2kx + cos 2ky) as Tait density; viscosity nu = U L / Re.
+
+    Parameters:
+      dim        2 (the only supported value; the vortex is two-dimensional)
+      Re         Reynolds number U L / nu                                             [100]
+      n          particles per side (dx = L / n)                                      [40]
+      L          box side [m]                                                         [1.0]
+      U          velocity amplitude [m/s]                                             [1.0]
+      rho0       reference density [kg/m^3]                                           [1000]
+      h_over_dx  smoothing length / spacing                                           [1.3]
+      c0_factor  c0 = c0_factor U                                                     [10]
+      t_end      end time [s]                                                         [0.5]
+      **run      any sphcore.Run field
+    Kinetic energy decays as exp(-4 nu k^2 t) = exp(-16 pi^2 t U / (L Re)).
+    """
+    from ..scene import Builder, Physics, Run, Scene
+
+    if dim != 2:
+        raise ValueError(f"taylor_green: dim must be 2, got {dim}")
+    if not Re > 0:
+        raise ValueError(f"taylor_green: Re must be > 0, got {Re}")
+    dx = L / int(n)
+    nu = U * L / Re
+    c0 = c0_factor * U
+    params = dict(dim=2, Re=Re, n=int(n), L=L, U=U, rho0=rho0, h_over_dx=h_over_dx, c0_factor=c0_factor)
+    return Scene(name="taylor_green", dim=2, domain_lo=[0.0, 0.0], domain_hi=[L, L], periodic=[0, 1],
+                 h=h_over_dx * dx, dx=dx, physics=Physics(rho0=rho0, c0=c0, viscosity=rho0 * nu),
+                 run=Run(t_end=t_end, **run), builder=Builder(name="taylor_green", params=params))
+
+
+def particles(scene):
+    from ..reference import taylor_green_pressure, taylor_green_velocity
+
+    p = scene.builder.params
+    L, U = p["L"], p["U"]
+    dx = L / p["n"]
+    x = lattice([0.0, 0.0], [L, L], dx)
+    nu = U * L / p["Re"]
+    u, v = taylor_green_velocity(x[:, 0], x[:, 1], 0.0, U=U, L=L, nu=nu)
+    ph = scene.physics
+    pr = taylor_green_pressure(x[:, 0], x[:, 1], 0.0, U=U, L=L, nu=nu, rho0=ph.rho0)
+    b = ph.c0**2 * ph.rho0 / ph.gamma
+    rho = ph.rho0 * (1.0 + pr / b) ** (1.0 / ph.gamma)
+    mass = np.full(len(x), ph.rho0 * dx * dx)
+    return {"x": x, "v": np.stack([u, v], axis=1), "rho": rho, "mass": mass, "kind": np.zeros(len(x), np.int8)}
+
+
+def estimate(scene):
+    p = scene.builder.params
+    return count_lattice([0.0, 0.0], [p["L"], p["L"]], p["L"] / p["n"])
+
+
+register(taylor_green, particles, estimate)

@@ -1,0 +1,276 @@
+"""Results files: round trip, frame hashes, crash safety (SIGKILL), XDMF in a real reader, compression."""
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import h5py
+import numpy as np
+import pytest
+
+import sphcore
+from sphcore import io as sio
+
+EVERY_STEP = 1e-6     # smaller than any dt of these scenes: one frame per step
+
+
+def dam2(**kw):
+    return sphcore.scenes.dam_break(dim=2, dx=0.05, **kw)
+
+
+def box3(**kw):
+    return sphcore.scenes.periodic_box(dim=3, n_side=6, **kw)
+
+
+def run_capture(scene, path, precision="float64", steps=12, every=EVERY_STEP, **kw):
+    """Run with output and capture, at every frame, what the simulation had (independently of the file)."""
+    sim = sphcore.Simulation(scene, precision=precision, threads=1, **kw)
+    captured = [(sim.time, sim.steps, sim.frame_fields())]
+
+    def progress(info):
+        captured.append((sim.time, sim.steps, sim.frame_fields()))
+
+    sim.run(t_end=1e9, max_steps=steps, output=str(path), every=every, progress=progress)
+    return sim, captured
+
+
+def _independent_hash(fields, t, step):
+    h = hashlib.sha256()
+    h.update(np.float64(t).tobytes())
+    h.update(np.int64(step).tobytes())
+    for k in ("x", "v", "rho", "p", "kind", "id"):
+        a = np.ascontiguousarray(fields[k])
+        h.update(f"{k}|{a.dtype.str}|{a.shape}|".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+def test_round_trip_every_field(tmp_path, precision):
+    path = tmp_path / "out.h5"
+    sim, captured = run_capture(dam2(), path, precision=precision)
+    res = sphcore.load(path)
+    # one frame per step, 0..12 (the progress callback runs after each emitted frame; the end-of-run
+    # report duplicates the last one)
+    assert list(res.steps) == list(range(13))
+    assert len(res) == 13
+    by_step = {s: (t, f) for t, s, f in captured}
+    for k in range(len(res)):
+        fr = res.frame(k)
+        t, ref = by_step[fr.step]
+        assert fr.time == t and res.times[k] == t
+        for name in sio.FIELDS:
+            got = getattr(fr, name)
+            assert got.dtype == ref[name].dtype, name
+            assert got.shape == ref[name].shape, name
+            assert np.array_equal(got, ref[name]), name
+        assert fr.hash == _independent_hash(ref, t, fr.step)
+    f0 = res.frame(0)
+    assert f0.x.dtype == np.float64 and f0.v.dtype == np.dtype(precision) and f0.rho.dtype == np.dtype(precision)
+    assert f0.kind.dtype == np.int8 and f0.id.dtype == np.int64
+    assert np.array_equal(f0.id, np.arange(sim.n))
+    assert res.verify() == []
+    # file-level metadata
+    assert res.scene == sim.scene
+    assert res.attrs["scene_json"] == sim.scene.model_dump_json()
+    assert res.version == sphcore.__version__
+    assert (res.strategy, res.precision, res.threads, res.dim, res.n_particles) == \
+        (sim.strategy, sim.precision, sim.threads, 2, sim.n)
+    assert res.status == "done" and res.reason is None
+    prov = res.provenance
+    assert prov["build"]["openmp"] == sphcore.build_info()["openmp"]
+    assert prov["cpu"] and prov["platform"]
+    # timings and diagnostics are the simulation's, exactly
+    assert res.timings == {k: sim.timings[k] for k in sio.MODULES}
+    assert sim.timings["output"] > 0
+    diag = sim.diagnostics.arrays()
+    assert set(res.diagnostics) == set(diag)
+    assert "front" in res.diagnostics
+    for k, a in diag.items():
+        assert np.array_equal(res.diagnostics[k], a), k
+    assert res.diagnostics["step"].dtype.kind == "i"
+
+
+def test_tampered_frame_fails_verification(tmp_path):
+    path = tmp_path / "out.h5"
+    run_capture(dam2(), path, steps=3)
+    with h5py.File(path, "a") as f:
+        f["frames/000002/rho"][5] += 1e-9
+    res = sphcore.load(path)
+    assert res.verify() == [2]
+
+
+def test_hashes_equal_for_identical_runs_and_differ_for_other_scene(tmp_path):
+    a, b, c = (tmp_path / n for n in ("a.h5", "b.h5", "c.h5"))
+    run_capture(dam2(), a, steps=8)
+    run_capture(dam2(), b, steps=8)
+    run_capture(dam2(c0_factor=12.0), c, steps=8)
+    ha, hb, hc = (sphcore.load(p).hashes for p in (a, b, c))
+    assert len(ha) == 9 and len(set(ha)) == 9
+    assert ha == hb
+    assert all(x != y for x, y in zip(ha, hc))
+
+
+def test_diverged_run_marks_status_and_diagnostic_frame(tmp_path):
+    path = tmp_path / "div.h5"
+    sim = sphcore.Simulation(dam2(rho_band=0.001), threads=1)
+    with pytest.raises(sphcore.SimulationDiverged) as ei:
+        sim.run(t_end=0.05, output=str(path))
+    res = sphcore.load(path)
+    assert res.status == "diverged"
+    assert "density" in res.reason and res.reason == str(ei.value)
+    assert res.frame(-1).diagnostic and not res.frame(0).diagnostic
+    assert (tmp_path / "div.xmf").exists()
+
+
+def test_close_after_unexpected_exception_is_failed_and_idempotent(tmp_path):
+    path = tmp_path / "x.h5"
+    sim = sphcore.Simulation(dam2(), threads=1)
+    w = sio.ResultWriter.for_simulation(sim, str(path))
+    w.write_frame(sim)
+    try:
+        raise OSError("disk on fire")
+    except OSError:
+        w.close(sim, status="done")
+    w.close(sim, status="done")   # second close: no-op
+    res = sphcore.load(path)
+    assert res.status == "failed" and "disk on fire" in res.reason
+    assert len(res) == 1 and res.verify() == []
+
+
+def test_reader_is_lazy_and_does_not_hold_the_file(tmp_path):
+    path = tmp_path / "out.h5"
+    run_capture(dam2(), path, steps=3)
+    res = sphcore.load(path)
+    fr = res.frame(1)
+    assert fr._cache == {}           # nothing read yet
+    # the file is not held open: another writer can open it
+    with h5py.File(path, "a") as f:
+        f.attrs["touched"] = 1
+    _ = fr.rho
+    assert set(fr._cache) == {"rho"}
+    with pytest.raises(IndexError):
+        res.frame(len(res))
+    assert res.frame(-1).step == res.steps[-1]
+    with pytest.raises(FileNotFoundError):
+        sphcore.load(tmp_path / "missing.h5")
+    with h5py.File(tmp_path / "other.h5", "w") as f:
+        f["a"] = 1
+    with pytest.raises(sio.ResultsFileError, match="not a sphcore results file"):
+        sphcore.load(tmp_path / "other.h5")
+
+
+@pytest.mark.parametrize("how", ["keyword", "env"])
+def test_compression(tmp_path, monkeypatch, how):
+    sim = sphcore.Simulation(box3(), threads=1)
+    path = tmp_path / "c.h5"
+    if how == "env":
+        monkeypatch.setenv(sio.COMPRESSION_ENV, "gzip:6")
+        w = sio.ResultWriter.for_simulation(sim, str(path))
+    else:
+        w = sio.ResultWriter.for_simulation(sim, str(path), compression="gzip:6")
+    ref = sim.frame_fields()
+    w.write_frame(sim)
+    w.close(sim)
+    with h5py.File(path, "r") as f:
+        assert f["frames/000000/x"].compression == "gzip"
+        assert f["frames/000000/x"].compression_opts == 6
+        assert f["checkpoints/000000/acc"].compression == "gzip"
+    fr = sphcore.load(path).frame(0)
+    for k in sio.FIELDS:
+        assert np.array_equal(getattr(fr, k), ref[k])
+    with pytest.raises(ValueError, match="compression"):
+        sio.ResultWriter(str(tmp_path / "bad.h5"), sim, compression="zstd")
+
+
+CHILD = textwrap.dedent("""
+    import sys, sphcore
+    scene = sphcore.scenes.dam_break(dim=2, dx=0.05)
+    sim = sphcore.Simulation(scene, threads=1)
+    def progress(info):
+        print(info["step"], flush=True)
+    sim.run(t_end=1e9, max_steps=10**7, output=sys.argv[1], every=1e-6, progress=progress,
+            checkpoint_every=int(sys.argv[2]) if len(sys.argv) > 2 else None)
+""")
+
+
+def start_child(tmp_path, out, *extra):
+    script = tmp_path / "child.py"
+    script.write_text(CHILD)
+    return subprocess.Popen([sys.executable, str(script), str(out), *map(str, extra)], stdout=subprocess.PIPE,
+                            text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+
+
+def kill_after(proc, n_lines, timeout=60):
+    """SIGKILL the child once it has reported n_lines frames; return the last reported step."""
+    t0 = time.monotonic()
+    last = None
+    for _ in range(n_lines):
+        line = proc.stdout.readline()
+        assert line, "child ended early"
+        last = int(line)
+        assert time.monotonic() - t0 < timeout
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    assert proc.returncode == -signal.SIGKILL
+    return last
+
+
+def test_sigkill_mid_run_leaves_a_readable_file(tmp_path):
+    out = tmp_path / "killed.h5"
+    proc = start_child(tmp_path, out)
+    last = kill_after(proc, 40)
+    # truly reopens: plain h5py read and append, and our reader
+    with h5py.File(out, "r") as f:
+        assert f.attrs["format"] == sio.FORMAT
+    with h5py.File(out, "a"):
+        pass
+    res = sphcore.load(out)
+    assert res.status == "running"            # never finalised
+    # every completed frame is there: frame 0 plus one per reported step (maybe one more written
+    # before the kill but not yet reported)
+    assert len(res) >= last + 1
+    assert list(res.steps) == list(range(len(res)))
+    assert res.verify() == []
+    assert len(res.diagnostics["t"]) >= last
+    # the sidecar can be made afterwards
+    xmf = sio.write_xdmf(out)
+    import meshio
+
+    with meshio.xdmf.TimeSeriesReader(str(xmf)) as r:
+        assert r.num_steps == len(res)
+
+
+def _geometry(reader, k):
+    grid = reader.collection[k]
+    geo = [c for c in grid if c.tag == "Geometry"][0]
+    return reader._read_data_item(list(geo)[0])
+
+
+@pytest.mark.parametrize("scene", [dam2(), box3()], ids=["dam2d", "box3d"])
+def test_xdmf_loads_in_meshio(tmp_path, scene):
+    import meshio
+
+    path = tmp_path / "out.h5"
+    sim, _ = run_capture(scene, path, steps=4)
+    res = sphcore.load(path)
+    xmf = tmp_path / "out.xmf"
+    assert xmf.exists()
+    with meshio.xdmf.TimeSeriesReader(str(xmf)) as reader:
+        points, cells = reader.read_points_cells()
+        assert points.shape == (sim.n, sim.dim)
+        assert len(cells) == 1 and cells[0].type == "vertex" and len(cells[0].data) == sim.n
+        assert reader.num_steps == len(res) == 5
+        for k in range(reader.num_steps):
+            t, point_data, _cell_data = reader.read_data(k)
+            fr = res.frame(k)
+            assert t == fr.time
+            assert set(point_data) == {"v", "rho", "p", "kind", "id"}
+            for name, a in point_data.items():
+                assert np.array_equal(a, getattr(fr, name)), name
+            assert np.array_equal(_geometry(reader, k), fr.x)
+        assert np.array_equal(points, res.frame(0).x)

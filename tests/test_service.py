@@ -1,0 +1,141 @@
+"""Job service, quick end-to-end: a real uvicorn server in a subprocess, talked to over HTTP."""
+from __future__ import annotations
+
+import json
+
+import h5py
+import pytest
+
+from service_fixtures import dam, make_server, server  # noqa: F401  (fixtures)
+
+MODULES = {"neighbour", "interaction", "update", "output"}
+
+
+def test_submit_run_download(server, tmp_path):
+    job = server.submit(dam(t_end=0.05), every=0.01, threads=1)
+    assert job["status"] in ("queued", "running")
+    assert len(job["id"]) == 32 and job["n_particles"] > 100
+    assert job["options"]["t_end"] == 0.05 and job["options"]["every"] == 0.01
+    assert job["options"]["threads"] == 1 and job["options"]["strategy"] == "reftable"
+
+    done = server.wait(job["id"], timeout=60)
+    assert done["status"] == "done", done
+    assert MODULES <= set(done["timings"]), done["timings"]
+    assert done["timings"]["neighbour"] > 0
+    assert done["progress"]["fraction"] == pytest.approx(1.0)
+    assert done["progress"]["time"] >= 0.05 and done["progress"]["step"] > 0
+    assert done["error"] is None and done["worker_pid"] is None
+    assert done["result"]["h5"] == f"/jobs/{job['id']}/result"
+
+    r = server.client.get(done["result"]["h5"])
+    assert r.status_code == 200 and r.headers["content-type"] == "application/x-hdf5"
+    path = tmp_path / "dl.h5"
+    path.write_bytes(r.content)
+    with h5py.File(path, "r") as f:
+        assert len(f["frames"]) >= 5
+        last = f["frames"][sorted(f["frames"])[-1]]
+        assert last["x"].shape == (job["n_particles"], 2)
+
+    r = server.client.get(f"/jobs/{job['id']}/result.xmf")
+    assert r.status_code == 200 and "<Xdmf" in r.text and f"{job['id']}.h5:" in r.text
+
+    listed = server.client.get("/jobs", params={"status": "done"}).json()
+    assert job["id"] in [j["id"] for j in listed["jobs"]] and listed["total"] >= 1
+
+
+def test_info_endpoints(server):
+    h = server.client.get("/health").json()
+    assert h["ok"] is True and h["version"] and "openmp" in h["openmp"] and h["queue_length"] == 0
+    scenes = server.client.get("/scenes").json()
+    names = {s["name"]: s for s in scenes}
+    assert "dam_break" in names and "dx" in names["dam_break"]["params"] and names["dam_break"]["doc"]
+    assert server.client.get("/docs").status_code == 200
+    assert "/jobs" in server.client.get("/openapi.json").json()["paths"]
+
+
+def _detail(r):
+    return json.dumps(r.json()["detail"])
+
+
+def test_bad_input_is_4xx(make_server):
+    s = make_server(max_particles=1000, max_steps=5000, max_body_bytes=64 * 1024)
+    c = s.client
+    # malformed JSON, unknown fields, out-of-range values -> 422 naming the field
+    r = c.post("/jobs", content=b'{"scene": ', headers={"content-type": "application/json"})
+    assert r.status_code == 422 and "json" in _detail(r).lower()
+    r = c.post("/jobs", json={"scene": dam(), "colour": "red"})
+    assert r.status_code == 422 and "colour" in _detail(r)
+    bad = dam()
+    bad["h"] = -1.0
+    r = c.post("/jobs", json={"scene": bad})
+    assert r.status_code == 422 and '"h"' in _detail(r)
+    r = c.post("/jobs", json={"scene": dam(), "strategy": "magic"})
+    assert r.status_code == 422 and "strategy" in _detail(r)
+    r = c.post("/jobs", json={"scene": dam(), "t_end": -1})
+    assert r.status_code == 422 and "t_end" in _detail(r)
+    bad = dam()
+    bad["builder"]["params"] = {}
+    r = c.post("/jobs", json={"scene": bad})
+    assert r.status_code == 422 and "params" in _detail(r)
+    # limits -> 422 naming the limit
+    r = c.post("/jobs", json={"scene": dam(dx=0.01)})
+    assert r.status_code == 422 and "limit" in _detail(r) and "1000" in _detail(r)
+    r = c.post("/jobs", json={"scene": dam(t_end=100.0)})
+    assert r.status_code == 422 and "max_steps=5000" in _detail(r)
+    r = c.post("/jobs", json={"scene": dam(), "max_steps": 10**6})
+    assert r.status_code == 422 and "max_steps=5000" in _detail(r)
+    r = c.post("/jobs", json={"scene": dam(), "every": 1e-9})
+    assert r.status_code == 422 and "max_frames" in _detail(r)
+    # oversized body -> 413, with and without Content-Length
+    r = c.post("/jobs", content=b" " * (65 * 1024), headers={"content-type": "application/json"})
+    assert r.status_code == 413 and "max_body_bytes" in r.text
+
+    def chunks():
+        for _ in range(70):
+            yield b" " * 1024
+
+    r = c.post("/jobs", content=chunks(), headers={"content-type": "application/json"})
+    assert r.status_code == 413
+    # unknown ids and path tricks -> 404
+    for jid in ("0" * 32, "nope", "..", "..%2F..%2Fjobs.sqlite", "%2e%2e", "0" * 31 + "G"):
+        for suffix in ("", "/result", "/result.xmf"):
+            r = c.get(f"/jobs/{jid}{suffix}")
+            assert r.status_code == 404, (jid, suffix, r.status_code)
+        assert c.delete(f"/jobs/{jid}").status_code == 404
+    assert c.get("/jobs/../jobs.sqlite").status_code == 404
+    assert c.get("/jobs", params={"status": "bogus"}).status_code == 422
+    assert c.get("/jobs", params={"limit": 0}).status_code == 422
+    # nothing was queued by any of this
+    assert c.get("/jobs").json()["total"] == 0
+
+
+def test_cancel_queued_and_running(server, tmp_path):
+    """Timings are reported while running; a queued job cancelled never starts; a running one stops at the
+    next step and keeps its frames."""
+    a = server.submit(dam(t_end=20.0), every=0.05, threads=1)
+    b = server.submit(dam(t_end=0.05))
+    running = server.wait(a["id"], timeout=30,
+                          check=lambda j: j["status"] == "running" and j["progress"] and j["progress"]["step"] > 0
+                          and j["timings"].get("neighbour", 0) > 0 and j["worker_pid"])
+    assert MODULES <= set(running["timings"])
+    assert running["progress"]["fraction"] < 1 and running["progress"]["eta"] is not None
+    assert server.client.get(f"/jobs/{a['id']}/result").status_code == 409
+
+    cb = server.client.delete(f"/jobs/{b['id']}")
+    assert cb.status_code == 200 and cb.json()["status"] == "cancelled"
+    ca = server.client.delete(f"/jobs/{a['id']}")
+    assert ca.status_code == 200 and ca.json()["cancel_requested"] is True
+    a_end = server.wait(a["id"], timeout=30)
+    assert a_end["status"] == "cancelled", a_end
+    assert 0 < a_end["progress"]["time"] < 20.0 and MODULES <= set(a_end["timings"])
+    r = server.client.get(f"/jobs/{a['id']}/result")
+    assert r.status_code == 200
+    (tmp_path / "a.h5").write_bytes(r.content)
+    with h5py.File(tmp_path / "a.h5", "r") as f:
+        assert len(f["frames"]) >= 1
+
+    b_end = server.job(b["id"])
+    assert b_end["status"] == "cancelled" and b_end["started"] is None and b_end["attempt"] == 0
+    assert server.client.get(f"/jobs/{b['id']}/result").status_code == 404
+    # idempotent on finished jobs
+    assert server.client.delete(f"/jobs/{b['id']}").json()["status"] == "cancelled"

@@ -1,0 +1,121 @@
+"""Job service reliability: restarts (SIGTERM / SIGKILL of the server), worker crashes, divergence,
+concurrent submissions.  Real uvicorn server in a subprocess; every wait is bounded."""
+from __future__ import annotations
+
+import os
+import signal
+import threading
+
+import h5py
+import httpx
+import pytest
+
+from service_fixtures import dam, make_server  # noqa: F401  (fixtures)
+
+pytestmark = pytest.mark.slow
+LONG = 20.0  # s of simulated time: ~50k steps, far longer than any test waits
+
+
+def _running(server, job_id, timeout=30):
+    return server.wait(job_id, timeout=timeout,
+                       check=lambda j: j["status"] == "running" and j["worker_pid"] and j["progress"]
+                       and j["progress"]["step"] > 0 and j["progress"]["time"] > 0.02)
+
+
+def _frames(server, job_id, tmp_path) -> int:
+    r = server.client.get(f"/jobs/{job_id}/result")
+    assert r.status_code == 200, r.text
+    p = tmp_path / f"{job_id}.h5"
+    p.write_bytes(r.content)
+    with h5py.File(p, "r") as f:
+        return len(f["frames"])
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL], ids=["sigterm", "sigkill"])
+def test_restart_keeps_jobs(make_server, tmp_path, sig):
+    s = make_server()
+    a = s.submit(dam(t_end=LONG), every=0.01)
+    b = s.submit(dam(t_end=0.05))
+    c = s.submit(dam(t_end=0.05))
+    a_run = _running(s, a["id"])
+    assert s.job(b["id"])["status"] == "queued"
+    s.stop(sig)
+    s.start()
+    a_after = s.job(a["id"])
+    assert a_after["status"] == "interrupted", a_after
+    assert "server" in a_after["error"]["reason"]
+    assert a_after["error"]["step"] >= a_run["progress"]["step"]
+    for j in (b, c):
+        assert s.wait(j["id"], timeout=60)["status"] == "done"
+    assert _frames(s, a["id"], tmp_path) >= 1  # the partial file of the interrupted run is readable
+    assert s.client.get("/jobs").json()["total"] == 3
+
+
+def test_requeue_interrupted(make_server):
+    s = make_server(requeue_interrupted=True)
+    a = s.submit(dam(t_end=1.0), every=0.1)
+    _running(s, a["id"], timeout=30)
+    s.stop(signal.SIGKILL)
+    s.start()
+    end = s.wait(a["id"], timeout=90)
+    assert end["status"] == "done" and end["attempt"] == 2, end
+    assert "re-queued" in (end["note"] or "") or end["attempt"] == 2
+
+
+def test_worker_sigkill_fails_job_and_next_runs(make_server):
+    s = make_server()
+    a = s.submit(dam(t_end=LONG))
+    b = s.submit(dam(t_end=0.05))
+    pid = _running(s, a["id"])["worker_pid"]
+    os.kill(pid, signal.SIGKILL)
+    a_end = s.wait(a["id"], timeout=30)
+    assert a_end["status"] == "failed" and "SIGKILL" in a_end["error"]["reason"], a_end
+    assert s.wait(b["id"], timeout=60)["status"] == "done"
+    assert s.client.get("/health").json()["ok"] is True
+
+
+def test_divergence_fails_with_step_time_reason(make_server, tmp_path):
+    s = make_server()
+    j = s.submit(dam(t_end=50.0, dt=1.0), every=1.0)
+    end = s.wait(j["id"], timeout=60)
+    assert end["status"] == "failed", end
+    err = end["error"]
+    assert "diverged" in err["reason"] and err["step"] >= 1 and err["time"] > 0
+    assert _frames(s, j["id"], tmp_path) >= 1
+
+
+def test_200_concurrent_submissions(make_server):
+    s = make_server(max_queued=40)
+    url = s.url
+    results = [None] * 200
+    barrier = threading.Barrier(50)
+
+    def submit(k):
+        with httpx.Client(base_url=url, timeout=60) as c:
+            if k < 50:
+                barrier.wait(timeout=30)
+            try:
+                r = c.post("/jobs", json={"scene": dam(t_end=LONG)})
+                results[k] = (r.status_code, r.json())
+            except httpx.HTTPError as exc:  # a transport error would be a lost request: fail below
+                results[k] = (None, repr(exc))
+
+    threads = [threading.Thread(target=submit, args=(k,)) for k in range(200)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=120)
+    assert all(r is not None for r in results)
+    codes = [r[0] for r in results]
+    assert set(codes) <= {202, 429, 503}, sorted(set(map(str, codes)))
+    accepted = [r[1]["id"] for r in results if r[0] == 202]
+    assert len(accepted) == len(set(accepted))
+    assert 40 <= len(accepted) <= 40 + 4, len(accepted)  # max_queued plus the few the supervisor started
+    assert codes.count(429) + codes.count(503) == 200 - len(accepted)
+    listed = s.client.get("/jobs", params={"limit": 1000}).json()
+    assert listed["total"] == len(accepted)
+    assert {j["id"] for j in listed["jobs"]} == set(accepted)
+    for jid in accepted:
+        assert s.client.delete(f"/jobs/{jid}").status_code == 200
+    for jid in accepted:
+        assert s.wait(jid, timeout=30)["status"] == "cancelled"
