@@ -63,6 +63,61 @@ cdef inline int64_t _row(const floating* x, const int8_t* kind, const int64_t* u
     return cnt
 
 
+cdef inline int64_t _row_count(const floating* x, const int8_t* kind, const int64_t* ustart, const int32_t* nbr,
+                               int nnb_s, Py_ssize_t s, Py_ssize_t i, const Geometry* geo) noexcept nogil:
+    """Number of partners j > i of particle i within the cutoff (no storage)."""
+    cdef int64_t cnt = 0
+    cdef Py_ssize_t q, j, j0, c
+    cdef floating dx, dy, dz, r2
+    cdef floating cut2 = <floating> geo.cut2
+    cdef int wall_i = kind[i] != 0
+    for q in range(nnb_s):
+        c = nbr[q]
+        if c < s:
+            continue
+        j0 = ustart[c]
+        if c == s:
+            j0 = i + 1
+        for j in range(j0, ustart[c + 1]):
+            r2 = pair_delta(x, i, j, geo, &dx, &dy, &dz)
+            cnt = cnt + ((r2 < cut2) & (1 - (wall_i & (kind[j] != 0))))
+    return cnt
+
+
+def count_pairs(const floating[:, ::1] x, const int8_t[::1] kind, const int64_t[::1] ustart,
+                const int32_t[:, ::1] nbr, const int32_t[::1] nnb, box, periodic, double cutoff, int threads):
+    """Number of half-list pairs, without storing any (the guard before a list that may not fit)."""
+    cdef Geometry geo = make_geometry(box, periodic, cutoff)
+    cdef Py_ssize_t n = x.shape[0], m = nnb.shape[0], s, i
+    cdef int64_t total = 0
+    if n == 0:
+        return 0
+    cdef const floating* xp = &x[0, 0]
+    cdef const int8_t* kp = &kind[0]
+    cdef const int64_t* up = &ustart[0]
+    cdef const int32_t* nb = &nbr[0, 0]
+    cdef const int32_t* nn = &nnb[0]
+    with nogil:
+        for s in prange(m, schedule="dynamic", chunksize=4, num_threads=threads):
+            for i in range(up[s], up[s + 1]):
+                total += _row_count(xp, kp, up, nb + 27 * s, nn[s], s, i, &geo)
+    return int(total)
+
+
+def candidate_bound(const int64_t[::1] ustart, const int32_t[:, ::1] nbr, const int32_t[::1] nnb):
+    """Upper bound on the half-list candidates: sum over cells of count(s) x (particles in cells >= s)."""
+    cdef Py_ssize_t m = nnb.shape[0], s, q
+    cdef int64_t total = 0, b, c
+    for s in range(m):
+        b = 0
+        for q in range(nnb[s]):
+            c = nbr[s, q]
+            if c >= s:
+                b += ustart[c + 1] - ustart[c]
+        total += (ustart[s + 1] - ustart[s]) * b
+    return int(total)
+
+
 def build_half_list(const floating[:, ::1] x, const int8_t[::1] kind, const int64_t[::1] ustart,
                     const int32_t[:, ::1] nbr, const int32_t[::1] nnb, box, periodic, double cutoff, int threads):
     """IN x (N, 3) sorted by cell; kind (N,); ustart (M + 1,), nbr (M, 27), nnb (M,) from cells.
@@ -93,6 +148,14 @@ def build_half_list(const floating[:, ::1] x, const int8_t[::1] kind, const int6
         free(bufs)
         free(used)
         raise MemoryError("pair list: cannot allocate chunk tables")
+    if candidate_bound(ustart, nbr, nnb) > MAX_PAIRS:
+        # the buffers could outgrow the int32 index space: count first, refuse before allocating
+        n_req = count_pairs(x, kind, ustart, nbr, nnb, box, periodic, cutoff, threads)
+        if n_req > MAX_PAIRS:
+            free(bufs)
+            free(used)
+            raise MemoryError(f"pair list: {n_req} pairs exceed the int32 index limit of {MAX_PAIRS}; "
+                              f"use fewer particles or a smaller h/dx")
     with nogil:
         for c in prange(nchunk, schedule="dynamic", chunksize=1, num_threads=threads):
             s0 = m * c // nchunk

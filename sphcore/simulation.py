@@ -69,12 +69,22 @@ class Diagnostics:
 
     cols: dict = field(default_factory=lambda: {k: [] for k in ("t", "dt", "step", "ke", "vmax", "rho_min", "rho_max")})
 
+    frames: dict = field(default_factory=lambda: {k: [] for k in ("frame_t", "frame_step", "wall_penetrations")})
+
     def add(self, **row):
         for k, v in row.items():
             self.cols.setdefault(k, []).append(v)
 
+    def add_frame(self, **row):
+        for k, v in row.items():
+            self.frames.setdefault(k, []).append(v)
+
     def arrays(self):
-        return {k: np.asarray(v) for k, v in self.cols.items()}
+        """Per-step series (t, dt, step, ke, vmax, rho_min, rho_max[, front]) and per-frame series
+        (frame_t, frame_step, wall_penetrations), as 1-D arrays."""
+        out = {k: np.asarray(v) for k, v in self.cols.items()}
+        out.update({k: np.asarray(v) for k, v in self.frames.items()})
+        return out
 
 
 class Simulation:
@@ -265,7 +275,8 @@ class Simulation:
                 L.roff, L.rev = _pairs.build_reftable(L.pj, n, T)
                 npairs = max(L.n_pairs, 1)
                 if self._fbuf is None or self._fbuf.shape[0] < npairs:
-                    self._fbuf = np.empty((int(npairs * 1.1) + 16, 3), dtype=self.dtype)
+                    grow = 1.0 if self._fbuf is None else 1.1   # exact first, headroom once it grows
+                    self._fbuf = np.empty((int(npairs * grow) + 16, 3), dtype=self.dtype)
                     self._gbuf = np.empty(self._fbuf.shape[0], dtype=self.dtype)
         else:
             L.n_pairs = 0
@@ -525,6 +536,17 @@ class Simulation:
             "kind": self.kind[inv].copy(), "id": self.id[inv].copy(),
         }
 
+    def wall_penetrations(self) -> np.ndarray:
+        """Ids of fluid particles closer than dx/2 to a wall particle (they went through the wall layer)."""
+        if not self.has_walls or self.n == 0:
+            return np.zeros(0, dtype=np.int64)
+        if self._lists is None:
+            self._neighbour()
+        L = self._lists
+        flags = _update.wall_contacts(self.x, self.kind, L.ustart, L.nbr, L.nnb, self.box, self.periodic,
+                                      0.5 * self.scene.dx, self.threads)
+        return self.id[flags.astype(bool)]
+
     def front(self) -> float:
         """Largest x of the fluid (the dam-break surge front)."""
         fl = self.kind == 0
@@ -564,6 +586,8 @@ class Simulation:
         def emit():
             if writer is not None:
                 t0 = _time.perf_counter()
+                self.diagnostics.add_frame(frame_t=self.time, frame_step=self.steps,
+                                           wall_penetrations=len(self.wall_penetrations()))
                 writer.write_frame(self)
                 dt_out = _time.perf_counter() - t0
                 self.timings["output"] += dt_out

@@ -26,7 +26,7 @@ cimport numpy as cnp
 from cython.parallel cimport prange
 from cython cimport floating
 from libc.math cimport pow, sqrt, isfinite, floor
-from libc.stdint cimport int8_t
+from libc.stdint cimport int8_t, int64_t, int32_t
 
 cnp.import_array()
 
@@ -178,6 +178,39 @@ def wrap(floating[:, ::1] x, double[::1] box, int[::1] periodic, int threads):
                         if c < 0:
                             c = 0
                         x[i, a] = c
+
+
+def wall_contacts(const floating[:, ::1] x, const int8_t[::1] kind, const int64_t[::1] ustart,
+                  const int32_t[:, ::1] nbr, const int32_t[::1] nnb, double[::1] box, int[::1] periodic,
+                  double r_min, int threads):
+    """Fluid particles closer than r_min to a wall particle (wall penetration), from the cell list.
+    OUT flags (N,) uint8, 1 for a penetrating fluid particle."""
+    cdef Py_ssize_t n = x.shape[0], m = nnb.shape[0], s, i, j, q, c
+    cdef cnp.uint8_t[::1] flag = np.zeros(n, dtype=np.uint8)
+    cdef double d, r2, lim2 = r_min * r_min
+    cdef int a
+    with nogil:
+        for s in prange(m, schedule="guided", num_threads=threads):
+            for i in range(ustart[s], ustart[s + 1]):
+                if kind[i] != 0:
+                    continue
+                for q in range(nnb[s]):
+                    c = nbr[s, q]
+                    for j in range(ustart[c], ustart[c + 1]):
+                        if kind[j] == 0:
+                            continue
+                        r2 = 0
+                        for a in range(3):
+                            d = x[i, a] - x[j, a]
+                            if periodic[a]:
+                                if d > 0.5 * box[a]:
+                                    d = d - box[a]
+                                elif d < -0.5 * box[a]:
+                                    d = d + box[a]
+                            r2 = r2 + d * d
+                        if r2 < lim2:
+                            flag[i] = 1
+    return np.asarray(flag)
 
 
 def max_displacement2(const floating[:, ::1] x, const floating[:, ::1] x_ref, double[::1] box, int[::1] periodic,

@@ -2,6 +2,7 @@
 concurrent submissions.  Real uvicorn server in a subprocess; every wait is bounded."""
 from __future__ import annotations
 
+import json
 import os
 import signal
 import threading
@@ -86,25 +87,28 @@ def test_divergence_fails_with_step_time_reason(make_server, tmp_path):
 
 def test_200_concurrent_submissions(make_server):
     s = make_server(max_queued=40)
-    url = s.url
+    body = json.dumps({"scene": dam(t_end=LONG)}).encode()
     results = [None] * 200
     barrier = threading.Barrier(50)
+    # one client shared by all threads (httpx.Client is thread-safe), one connection per thread
+    client = httpx.Client(base_url=s.url, timeout=60,
+                          limits=httpx.Limits(max_connections=200, max_keepalive_connections=200))
 
     def submit(k):
-        with httpx.Client(base_url=url, timeout=60) as c:
-            if k < 50:
-                barrier.wait(timeout=30)
-            try:
-                r = c.post("/jobs", json={"scene": dam(t_end=LONG)})
-                results[k] = (r.status_code, r.json())
-            except httpx.HTTPError as exc:  # a transport error would be a lost request: fail below
-                results[k] = (None, repr(exc))
+        if k < 50:
+            barrier.wait(timeout=30)
+        try:
+            r = client.post("/jobs", content=body, headers={"content-type": "application/json"})
+            results[k] = (r.status_code, r.json())
+        except httpx.HTTPError as exc:  # a transport error would be a lost request: fail below
+            results[k] = (None, repr(exc))
 
     threads = [threading.Thread(target=submit, args=(k,)) for k in range(200)]
     for t in threads:
         t.start()
     for t in threads:
         t.join(timeout=120)
+    client.close()
     assert all(r is not None for r in results)
     codes = [r[0] for r in results]
     assert set(codes) <= {202, 429, 503}, sorted(set(map(str, codes)))

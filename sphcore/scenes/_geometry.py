@@ -59,13 +59,11 @@ def wall_layers(h, dx):
 
 def _channel_rows(L, dx, layers, wall_gap):
     """y of the fluid rows and of the lower / upper wall rows (see channel)."""
-    n = int(round(L / dx))
-    first = (1.0 - wall_gap) * dx
-    nf = int(round((L - 2 * first) / dx)) + 1
-    fluid = first + dx * np.arange(max(nf, 0))
-    lower = -wall_gap * dx - dx * np.arange(layers)
-    upper = L + wall_gap * dx + dx * np.arange(layers)
-    assert n >= 1
+    m = int(round((L + 2 * wall_gap * dx) / dx))
+    y0 = -wall_gap * dx
+    fluid = y0 + dx * np.arange(1, m)
+    lower = y0 - dx * np.arange(layers)
+    upper = y0 + m * dx + dx * np.arange(layers)
     return fluid, lower, upper
 
 
@@ -83,12 +81,12 @@ def _extrude(rows, length, width, dx, dim):
 
 def channel(length, width, L, dx, layers, dim, wall_gap=0.0):
     """Plane channel between plates normal to y (axis 1) whose surfaces are y = 0 and y = L, on one
-    lattice of spacing dx: `layers` rows of wall particles per plate, the first at distance wall_gap dx
-    beyond the surface (y = -wall_gap dx and L + wall_gap dx, then outwards every dx), and fluid rows
-    every dx in between, the outermost at (1 - wall_gap) dx from each surface.  wall_gap = 0: wall
-    particles on the surface, L/dx - 1 fluid rows; wall_gap = 0.5: surface midway between the last fluid
-    and the first wall row, L/dx fluid rows.  Along x (and z in 3D) cell-centred columns over
-    [0, length) ([0, width)).  Returns (fluid, lower wall, upper wall) as (N, dim) arrays."""
+    lattice of spacing dx (L + 2 wall_gap dx must be a multiple of dx): `layers` rows of wall particles
+    per plate, the first at distance wall_gap dx beyond the surface (y = -wall_gap dx and
+    L + wall_gap dx, then outwards every dx; negative = inside the gap), and fluid rows every dx in
+    between.  wall_gap = 0: wall particles on the surface; 0.5: surface midway between the last fluid and
+    the first wall row.  Along x (and z in 3D) cell-centred columns over [0, length) ([0, width)).
+    Returns (fluid, lower wall, upper wall) as (N, dim) arrays."""
     f, lo, up = _channel_rows(L, dx, layers, wall_gap)
     return _extrude(f, length, width, dx, dim), _extrude(lo, length, width, dx, dim), _extrude(up, length, width, dx, dim)
 
@@ -123,3 +121,52 @@ def lattice_xi(dim, h_over_dx):
     does against Couette flow, done analytically): 1 / lattice_shear_factor.  h/dx = 1.3: 4.947 (2D),
     5.756 (3D); tends to 4 / 5 as h/dx grows."""
     return 1.0 / lattice_shear_factor(dim, h_over_dx)
+
+
+def _row_coefficients(dim, h_over_dx):
+    """c[k], k = 0..R: shear coupling sum_{offsets with y-offset k} |F(r)| x^2 / r^2 (units dx = 1)."""
+    import itertools
+    import math
+
+    h = float(h_over_dx)
+    norm = 21.0 / (16.0 * math.pi * h**3) if dim == 3 else 7.0 / (4.0 * math.pi * h**2)
+    gradc = 5.0 * norm / h**2
+    R = int(math.ceil(2 * h))
+    o = np.array(list(itertools.product(range(-R, R + 1), repeat=dim)), dtype=float)
+    r = np.sqrt((o**2).sum(1))
+    keep = (r > 0) & (r < 2 * h)
+    o, r = o[keep], r[keep]
+    w = -gradc * (r / (2 * h) - 1) ** 3 * o[:, 0] ** 2 / r**2
+    c = np.zeros(R + 1)
+    np.add.at(c, np.abs(o[:, 1]).astype(int), w)
+    return c
+
+
+def lattice_wall_offset(dim, h_over_dx, layers=None, rows=200):
+    """Where dynamic boundary particles put the no-slip wall for shear flow, in dx beyond the first wall
+    row: the steady discrete Couette problem (fluid rows 1..rows-1 between wall rows <= 0 at rest and
+    >= rows moving, the SPH viscous term summed over the lattice) solved exactly, its linear interior
+    profile extrapolated to zero velocity.  Independent of xi; 0.011 (2D) at h/dx = 1.3, growing with h."""
+    c = _row_coefficients(dim, h_over_dx)
+    R = len(c) - 1
+    nl = int(np.ceil(2.0 * h_over_dx)) if layers is None else int(layers)
+    nf = rows - 1
+    A = np.zeros((nf, nf))
+    b = np.zeros(nf)
+    for i in range(1, rows):
+        for k in range(-R, R + 1):
+            if k == 0:
+                continue
+            j = i + k
+            ck = c[abs(k)]
+            A[i - 1, i - 1] += ck
+            if 1 <= j <= rows - 1:
+                A[i - 1, j - 1] -= ck
+            elif rows <= j <= rows + nl - 1:
+                b[i - 1] += ck  # moving wall rows at velocity 1
+            # lower wall rows (velocity 0) and rows beyond the wall layers add nothing to b
+    u = np.linalg.solve(A, b)
+    y = np.arange(1, rows, dtype=float)
+    mid = slice(rows // 4, 3 * rows // 4)
+    slope, icpt = np.polyfit(y[mid], u[mid], 1)
+    return float(icpt / slope)   # zero crossing is at y = -icpt/slope; offset beyond row 0 = icpt/slope

@@ -14,7 +14,7 @@ G = 9.81
 
 def hydrostatic_tank(dim: int = 2, n: int = 20, H: float = 1.0, width: float | None = None,
                      depth: float | None = None, tank_height: float | None = None, rho0: float = 1000.0,
-                     g: float = G, h_over_dx: float = 1.3, c0_factor: float = 10.0, nu: float | None = None,
+                     g: float = G, h_over_dx: float = 1.5, c0_factor: float = 10.0, nu: float | None = None,
                      t_end: float = 2.0, **run):
     """Fluid block [0, width] x [0, H] (x [0, depth] in 3D) at rest in an open tank with dynamic boundary
     walls (floor and side walls, ceil(2h/dx) particle rows), gravity -g along the last axis.
@@ -28,7 +28,9 @@ def hydrostatic_tank(dim: int = 2, n: int = 20, H: float = 1.0, width: float | N
       tank_height  height of the side walls [m]; None = 1.25 H                                   [None]
       rho0         reference density [kg/m^3]                                                    [1000]
       g            gravitational acceleration [m/s^2]                                            [9.81]
-      h_over_dx    smoothing length / spacing                                                    [1.3]
+      h_over_dx    smoothing length / spacing.  The lattice sum of the pressure-gradient term,
+                   sum_j V_j |F(r)| z^2 (continuum 1), is 0.974 (2D) / 0.979 (3D) at h/dx = 1.3 and
+                   0.997 / 1.001 at 1.5: at 1.3 the settled pressure gradient is 2.7 % too steep   [1.5]
       c0_factor    c0 = c0_factor sqrt(g H)                                                      [10]
       nu           kinematic viscosity [m^2/s]; None = 0.05 h c0 (the damping that lets the
                    start-up pressure waves settle; it does not change the equilibrium)           [None]
@@ -38,7 +40,9 @@ def hydrostatic_tank(dim: int = 2, n: int = 20, H: float = 1.0, width: float | N
     Fluid and wall particles start on one lattice (the wall surfaces are half a spacing beyond the
     outermost fluid particles: x = 0, x = width, z = 0) with the Tait-consistent hydrostatic density
     of their depth below z = H (walls below the floor get the density of their depth too, so the start
-    is in equilibrium up to the kernel's discretisation error).
+    is in equilibrium up to the kernel's discretisation error), and mass rho dx^dim (each particle fills
+    its cell; mass rho0 dx^dim would make m / rho short by the compression, 1 / c0_factor^2 at the
+    floor, and steepen the settled pressure by that much).
     """
     from ..scene import Builder, Physics, Run, Scene
 
@@ -83,7 +87,7 @@ def particles(scene):
     kind[len(fluid):] = 1
     ph = scene.physics
     rho = hydrostatic_density(p["H"] - x[:, -1], ph.rho0, ph.c0, ph.gamma, p["g"])
-    mass = np.full(len(x), ph.rho0 * dx ** scene.dim)
+    mass = rho * dx ** scene.dim  # each particle fills its lattice cell: m / rho = dx^dim exactly
     return {"x": x, "v": np.zeros_like(x), "rho": rho, "mass": mass, "kind": kind}
 
 

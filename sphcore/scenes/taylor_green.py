@@ -9,7 +9,8 @@ from ._geometry import count_lattice, lattice
 
 
 def taylor_green(dim: int = 2, Re: float = 100.0, n: int = 40, L: float = 1.0, U: float = 1.0,
-                 rho0: float = 1000.0, h_over_dx: float = 1.3, c0_factor: float = 10.0, t_end: float = 0.5,
+                 rho0: float = 1000.0, h_over_dx: float = 1.3, c0_factor: float = 10.0, background: float = 1.0,
+                 t_end: float = 0.5,
                  **run):
     """Periodic box [0, L)^2 with u = -U cos(kx) sin(ky), v = U sin(kx) cos(ky), k = 2 pi / L, and the
     matching pressure -rho0 U^2/4 (cos 2kx + cos 2ky) as Tait density; viscosity nu = U L / Re.
@@ -23,6 +24,11 @@ def taylor_green(dim: int = 2, Re: float = 100.0, n: int = 40, L: float = 1.0, U
       rho0       reference density [kg/m^3]                                           [1000]
       h_over_dx  smoothing length / spacing                                           [1.3]
       c0_factor  c0 = c0_factor U                                                     [10]
+      background background pressure p_b / (rho0 U^2), set through the initial density (the
+                 particles' masses are rho dx^2, so the mean density stays above rho0 and the
+                 pressure above zero: the vortex' own pressure lies in +-rho0 U^2 / 2).  Without it
+                 (0) the negative pressures make the lattice clump (tensile instability): at n = 30
+                 the kinetic energy falls to 3 % of its initial value by t = 0.5 instead of 45 %  [1.0]
       t_end      end time [s]                                                         [0.5]
       **run      any sphcore.Run field
     Kinetic energy decays as exp(-4 nu k^2 t) = exp(-16 pi^2 t U / (L Re)).
@@ -36,7 +42,8 @@ def taylor_green(dim: int = 2, Re: float = 100.0, n: int = 40, L: float = 1.0, U
     dx = L / int(n)
     nu = U * L / Re
     c0 = c0_factor * U
-    params = dict(dim=2, Re=Re, n=int(n), L=L, U=U, rho0=rho0, h_over_dx=h_over_dx, c0_factor=c0_factor)
+    params = dict(dim=2, Re=Re, n=int(n), L=L, U=U, rho0=rho0, h_over_dx=h_over_dx, c0_factor=c0_factor,
+                  background=background)
     return Scene(name="taylor_green", dim=2, domain_lo=[0.0, 0.0], domain_hi=[L, L], periodic=[0, 1],
                  h=h_over_dx * dx, dx=dx, physics=Physics(rho0=rho0, c0=c0, viscosity=rho0 * nu),
                  run=Run(t_end=t_end, **run), builder=Builder(name="taylor_green", params=params))
@@ -54,8 +61,9 @@ def particles(scene):
     ph = scene.physics
     pr = taylor_green_pressure(x[:, 0], x[:, 1], 0.0, U=U, L=L, nu=nu, rho0=ph.rho0)
     b = ph.c0**2 * ph.rho0 / ph.gamma
+    pr = pr + p["background"] * ph.rho0 * U * U
     rho = ph.rho0 * (1.0 + pr / b) ** (1.0 / ph.gamma)
-    mass = np.full(len(x), ph.rho0 * dx * dx)
+    mass = rho * dx * dx  # m / rho = dx^2: the lattice is the initial volume partition
     return {"x": x, "v": np.stack([u, v], axis=1), "rho": rho, "mass": mass, "kind": np.zeros(len(x), np.int8)}
 
 

@@ -1,0 +1,418 @@
+#!/usr/bin/env python
+"""sphcore benchmark: strategies x threads x N x precision x dimension, per-module times, and the
+speed-vs-accuracy trade.  It reports; it never fails on a slow machine.
+
+    python bench/bench.py                                  # quick table (3D periodic box, 1e4 and 1e5)
+    python bench/bench.py --scene dam_break --n 1e4,1e5,1e6 --strategies all --threads 1,2 --json out.json
+    python bench/bench.py --yardstick /tmp/ys/build/sph_limit_d_x86-64 --lattice 47   # side by side, same input
+    python bench/bench.py --reuse                           # neighbour-list reuse with a skin
+    python bench/bench.py --physics                         # "model only what the scene needs"
+    python bench/bench.py --trade --plot trade.png          # accuracy vs wall time, Pareto front
+
+Effective GFLOP/s (as the paper reports it) = FLOP_PER_PAIR x unique pairs x evaluations / interaction
+time, with FLOP_PER_PAIR counted on the reference-table pair kernel (fma = 2, sqrt = div = 1):
+geometry 8, kernel gradient 6, v_ij . r_ij 8, pressure 1, viscous 8, scaling 2, pair mass 1, pair
+force 7, the two summations 8 -> 49 with viscosity, 41 without.  Every strategy is credited with
+the same useful work, so `gather`'s doubled arithmetic shows as a lower effective rate.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+import tracemalloc
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.dirname(HERE))
+
+import sphcore  # noqa: E402
+from sphcore.scenes import from_arrays  # noqa: E402
+
+FLOP_PER_PAIR = {True: 49, False: 41}
+STRATEGIES = ["reftable", "atomic", "private", "gather"]
+
+
+# ----------------------------------------------------------------------------- scenes of a given size
+def make_scene(name: str, dim: int, n: float, **kw):
+    n = int(n)
+    if name == "periodic_box":
+        side = max(4, int(round(n ** (1.0 / dim))))
+        return sphcore.scenes.periodic_box(dim=dim, n_side=side, **kw)
+    if name == "dam_break":
+        # fluid a x 2a (x a in 3D); pick dx for ~n fluid particles, walls come on top
+        a = 0.25
+        vol = a * 2 * a * (a if dim == 3 else 1.0)
+        dx = (vol / n) ** (1.0 / dim)
+        return sphcore.scenes.dam_break(dim=dim, dx=dx, a=a, **kw)
+    raise SystemExit(f"unknown bench scene {name!r} (periodic_box, dam_break)")
+
+
+def cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+# ----------------------------------------------------------------------------- one configuration
+def run_config(scene, strategy, precision, threads, steps, warmup=1):
+    tracemalloc.start()
+    tracemalloc.reset_peak()
+    base_mem = tracemalloc.get_traced_memory()[0]
+    sim = sphcore.Simulation(scene, strategy=strategy, precision=precision, threads=threads)
+    sim.step(warmup)
+    t0 = {k: sim.timings[k] for k in sim.timings}
+    e0 = sim.evaluations
+    w0 = time.perf_counter()
+    sim.step(steps)
+    wall = time.perf_counter() - w0
+    peak = tracemalloc.get_traced_memory()[1] - base_mem
+    tracemalloc.stop()
+    tm = {k: sim.timings[k] - t0[k] for k in sim.timings}
+    evals = sim.evaluations - e0
+    n = sim.n
+    pairs = sim.n_pairs
+    if strategy == "gather":  # no list: count the pairs once for the statistics
+        probe = sphcore.Simulation(scene, strategy="reftable", precision=precision, threads=threads)
+        probe.step(warmup)
+        pairs = probe.n_pairs
+    total = tm["neighbour"] + tm["interaction"] + tm["update"]
+    viscous = sim.consts["viscous"]
+    rec = {
+        "scene": scene.name, "dim": scene.dim, "n_particles": n, "n_pairs": int(pairs),
+        "neighbours_per_particle": 2.0 * pairs / max(n, 1), "strategy": strategy, "precision": precision,
+        "threads": sim.threads, "steps": steps, "evaluations": evals, "integrator": scene.run.integrator,
+        "neighbour_s": tm["neighbour"], "interaction_s": tm["interaction"], "update_s": tm["update"],
+        "total_s": total, "wall_s": wall,
+        "ns_per_particle_step": 1e9 * total / max(n * steps, 1),
+        "ns_per_particle_eval": 1e9 * total / max(n * evals, 1),
+        "interaction_ns_per_particle_eval": 1e9 * tm["interaction"] / max(n * evals, 1),
+        "neighbour_ns_per_particle_eval": 1e9 * tm["neighbour"] / max(n * evals, 1),
+        "ns_per_pair": 1e9 * tm["interaction"] / max(pairs * evals, 1),
+        "gflops": FLOP_PER_PAIR[viscous] * pairs * evals / max(tm["interaction"], 1e-12) / 1e9,
+        "peak_bytes_per_particle": peak / max(n, 1), "viscous": viscous, "list_builds": sim._lists.builds,
+    }
+    return rec
+
+
+def add_efficiency(records):
+    base = {}
+    for r in records:
+        if r["threads"] == 1:
+            base[(r["scene"], r["dim"], r["n_particles"], r["strategy"], r["precision"])] = r
+    for r in records:
+        b = base.get((r["scene"], r["dim"], r["n_particles"], r["strategy"], r["precision"]))
+        if b is not None:
+            r["parallel_efficiency_interaction"] = b["interaction_s"] / (r["threads"] * r["interaction_s"])
+            r["parallel_efficiency_total"] = b["total_s"] / (r["threads"] * r["total_s"])
+
+
+def print_table(records, file=sys.stdout):
+    cols = [("scene", "{:<12}"), ("dim", "{:>3}"), ("n_particles", "{:>9}"), ("strategy", "{:<8}"),
+            ("precision", "{:<7}"), ("threads", "{:>2}"), ("neighbour_ns_per_particle_eval", "{:>8.0f}"),
+            ("interaction_ns_per_particle_eval", "{:>8.0f}"), ("ns_per_particle_step", "{:>9.0f}"),
+            ("ns_per_pair", "{:>6.1f}"), ("neighbours_per_particle", "{:>5.1f}"), ("gflops", "{:>6.2f}"),
+            ("parallel_efficiency_interaction", "{:>5}"), ("peak_bytes_per_particle", "{:>7.0f}")]
+    heads = ["scene", "dim", "N", "strategy", "prec", "T", "nb ns/pe", "int ns/pe", "ns/p-step", "ns/pr",
+             "nbrs", "GF/s", "eff", "B/part"]
+    print("  ".join(h for h in heads), file=file)
+    for r in records:
+        out = []
+        for (k, fmt) in cols:
+            v = r.get(k)
+            if k == "parallel_efficiency_interaction":
+                out.append(f"{v:5.2f}" if v is not None else "    -")
+            elif k == "precision":
+                out.append(fmt.format(v.replace("float", "f")))
+            else:
+                out.append(fmt.format(v))
+        print("  ".join(out), file=file)
+    print("(nb / int ns/pe: neighbour / interaction ns per particle per force evaluation; eff: parallel "
+          "efficiency of the interaction vs 1 thread)", file=file)
+
+
+# ----------------------------------------------------------------------------- yardstick side by side
+def yardstick(binary, lattice, threads, reps, precision):
+    """Run the C yardstick, dump its input, time sphcore's modules on that identical input."""
+    tmp = tempfile.mkdtemp()
+    prefix = os.path.join(tmp, "ys")
+    mask = 1 + 8 + 16 + 32 + 128
+    out = subprocess.run([binary, "-l", str(lattice), "-t", str(threads), "-r", str(reps), "-v", str(mask),
+                          "-dump", prefix], capture_output=True, text=True, check=True).stdout
+    ys = {}
+    for line in out.splitlines():
+        if line.startswith("RESULT,"):
+            f = line.split(",")
+            ys[f[5]] = {"median_s": float(f[6]), "ns_per_particle": float(f[9]), "pairs": int(f[12])}
+    meta = {}
+    with open(prefix + ".txt") as fh:
+        for line in fh:
+            if "=" in line:
+                k, v = line.split("=", 1)
+                meta[k.strip()] = v.strip()
+    n = int(meta["n"])
+    prec_ys = meta.get("precision_of_run", "double")
+    fdt = np.float64 if prec_ys == "double" else np.float32
+    raw = np.fromfile(prefix + ".bin", dtype=fdt, count=13 * n).reshape(13, n)
+    x = raw[0:3].T.astype(np.float64)
+    v = raw[3:6].T.astype(np.float64)
+    rho, m, mu = raw[6].astype(np.float64), raw[7].astype(np.float64), raw[8].astype(np.float64)
+    ref_a, ref_d = raw[9:12].T.astype(np.float64), raw[12].astype(np.float64)
+    h = float(meta["h"])
+    L = float(meta["dx"]) * lattice
+    g = [float(s) for s in meta["g"].split()]
+    scene = from_arrays(x, v=v, rho=rho, mass=m, h=h, domain=([0.0] * 3, [L] * 3), c0=float(meta["c0"]),
+                        rho0=float(meta["rho0"]), viscosity=mu, gravity=g, precision=precision)
+    res = {"yardstick": ys, "n": n}
+    for strategy in STRATEGIES:
+        sim = sphcore.Simulation(scene, strategy=strategy, precision=precision, threads=threads)
+        a, d = sim.evaluate()
+        order = np.argsort(sim.state.id)
+        err = float(np.abs(a[order] - ref_a).max() / np.abs(ref_a).max())
+        nb, it = [], []
+        for _ in range(reps):
+            sim._lists = None
+            tm = {k: 0.0 for k in sphcore.simulation.MODULES}
+            sim._evaluate_rates(tm)
+            nb.append(tm["neighbour"])
+            it.append(tm["interaction"])
+        res[strategy] = {"neighbour_ns_per_particle": 1e9 * float(np.median(nb)) / n,
+                         "interaction_ns_per_particle": 1e9 * float(np.median(it)) / n,
+                         "max_rel_diff_vs_yardstick": err, "pairs": sim.n_pairs}
+    return res
+
+
+def print_yardstick(res, file=sys.stdout):
+    ys = res["yardstick"]
+    print(f"side by side on the yardstick's own input (N = {res['n']}), ns per particle:", file=file)
+    for k, v in ys.items():
+        print(f"  yardstick {k:<16} {v['ns_per_particle']:8.1f}", file=file)
+    for s in STRATEGIES:
+        r = res[s]
+        print(f"  sphcore   {s:<9} neighbour {r['neighbour_ns_per_particle']:8.1f}  interaction "
+              f"{r['interaction_ns_per_particle']:8.1f}  (max rel diff vs yardstick forces {r['max_rel_diff_vs_yardstick']:.1e})",
+              file=file)
+    if "B-half-ref" in ys:
+        print(f"  ratio reftable interaction / B-half-ref = "
+              f"{res['reftable']['interaction_ns_per_particle'] / ys['B-half-ref']['ns_per_particle']:.2f}", file=file)
+    if "B-list-build" in ys:
+        print(f"  ratio reftable neighbour / B-list-build = "
+              f"{res['reftable']['neighbour_ns_per_particle'] / ys['B-list-build']['ns_per_particle']:.2f}", file=file)
+    best_ys = min(v["ns_per_particle"] for k, v in ys.items() if k.startswith("C"))
+    best = min(res[s]["neighbour_ns_per_particle"] + res[s]["interaction_ns_per_particle"] for s in STRATEGIES)
+    print(f"  ratio fastest sphcore strategy (neighbour + interaction) / best yardstick C variant = {best / best_ys:.2f}",
+          file=file)
+
+
+# ----------------------------------------------------------------------------- list reuse
+def reuse_study(scene, threads, steps, skins=(0.0, 0.1, 0.2, 0.4)):
+    rows = []
+    ref_state = None
+    for skin in skins:
+        sc = scene.with_run(skin=skin)
+        sim = sphcore.Simulation(sc, threads=threads)
+        t0 = time.perf_counter()
+        sim.step(steps)
+        wall = time.perf_counter() - t0
+        a_list, d_list = sim.evaluate()
+        # the same state with an exact-cutoff list: forces must match to rounding
+        exact = sphcore.Simulation(sc.with_run(skin=0.0), threads=threads)
+        exact.restore_state(*_state_without_list(sim))
+        a_ex, d_ex = exact.evaluate()
+        oa, ob = np.argsort(sim.state.id), np.argsort(exact.state.id)
+        diff = float(np.abs(a_list[oa] - a_ex[ob]).max() / max(np.abs(a_ex).max(), 1e-300))
+        rows.append({"skin": skin, "builds": sim._lists.builds, "evaluations": sim.evaluations,
+                     "neighbour_s": sim.timings["neighbour"], "interaction_s": sim.timings["interaction"],
+                     "total_s": wall, "pairs": sim.n_pairs, "force_rel_diff_vs_exact_cutoff": diff})
+        ref_state = ref_state or rows[-1]
+    return rows
+
+
+def _state_without_list(sim):
+    arrays, attrs = sim.checkpoint_state()
+    arrays.pop("x_built", None)
+    return arrays, attrs
+
+
+# ----------------------------------------------------------------------------- physics switches
+def physics_study(dim, n, threads, steps):
+    rows = []
+    for label, kw in [("inviscid periodic", dict(viscosity=0.0)), ("viscous periodic", dict(viscosity=1e-3))]:
+        sc = make_scene("periodic_box", dim, n, **kw)
+        rows.append({"case": label, **run_config(sc, "reftable", "float64", threads, steps)})
+    for label, kw in [("dam break inviscid", dict(viscosity=0.0)), ("dam break viscous", dict(viscosity=1e-3))]:
+        sc = make_scene("dam_break", dim, n, **kw)
+        rows.append({"case": label, **run_config(sc, "reftable", "float64", threads, steps)})
+    return rows
+
+
+# ----------------------------------------------------------------------------- accuracy trade
+def trade_study(threads, quick=False):
+    """Error against exact or fine references vs wall time; see sphcore.tradeoff for the cases."""
+    from sphcore import tradeoff
+
+    return tradeoff.sweep(threads=threads, quick=quick)
+
+
+def pareto(points):
+    """Indices of the non-dominated (time, error) points, by increasing time."""
+    order = sorted(range(len(points)), key=lambda i: (points[i][0], points[i][1]))
+    front, best = [], math.inf
+    for i in order:
+        if points[i][1] < best:
+            front.append(i)
+            best = points[i][1]
+    return front
+
+
+def knee(points, front):
+    """The Pareto point farthest from the chord joining the front's ends in log-log space."""
+    if len(front) < 3:
+        return front[-1] if front else None
+    p = np.log10(np.array([points[i] for i in front], dtype=float))
+    a, b = p[0], p[-1]
+    d = np.abs(np.cross(b - a, p - a)) / max(np.linalg.norm(b - a), 1e-300)
+    return front[int(np.argmax(d))]
+
+
+# ----------------------------------------------------------------------------- main
+def parse_list(s, typ=str):
+    return [typ(float(x)) if typ is int else typ(x) for x in s.split(",") if x]
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scene", default="periodic_box", help="periodic_box | dam_break (comma list)")
+    ap.add_argument("--dim", default="3", help="dimensions, comma list")
+    ap.add_argument("--n", default="1e4,1e5", help="particle counts, comma list (e.g. 1e4,1e5,2e6)")
+    ap.add_argument("--strategies", default="all", help="comma list or 'all'")
+    ap.add_argument("--threads", default=None, help="comma list (default 1..nproc)")
+    ap.add_argument("--precision", default="float64,float32")
+    ap.add_argument("--steps", type=int, default=3)
+    ap.add_argument("--integrator", default="kdk", help="kdk (1 evaluation/step) or symplectic (2)")
+    ap.add_argument("--json", default=None, help="write one record per configuration to this file")
+    ap.add_argument("--yardstick", default=None, help="path to a built yardstick binary (side-by-side run)")
+    ap.add_argument("--lattice", type=int, default=47, help="yardstick lattice side (47 -> 103,823 particles)")
+    ap.add_argument("--reps", type=int, default=5)
+    ap.add_argument("--reuse", action="store_true", help="neighbour-list reuse study")
+    ap.add_argument("--physics", action="store_true", help="inviscid vs viscous, walls vs periodic")
+    ap.add_argument("--trade", action="store_true", help="accuracy vs speed sweep")
+    ap.add_argument("--quick", action="store_true", help="smallest sizes, for smoke tests")
+    ap.add_argument("--plot", default=None, help="PNG for the --trade Pareto plot")
+    args = ap.parse_args(argv)
+
+    nproc = sphcore.effective_threads(None)
+    threads = parse_list(args.threads, int) if args.threads else list(range(1, nproc + 1))
+    out = {"machine": {"cpu": cpu_model(), "nproc": os.cpu_count(), "python": platform.python_version(),
+                       "sphcore": sphcore.__version__, "build": sphcore.build_info()},
+           "command": " ".join(sys.argv), "records": []}
+    print(f"sphcore {sphcore.__version__} on {out['machine']['cpu']} ({nproc} threads available), "
+          f"OpenMP {'on' if sphcore.build_info()['openmp'] else 'off'}")
+
+    if args.yardstick:
+        for prec in parse_list(args.precision):
+            for T in threads:
+                res = yardstick(args.yardstick, args.lattice, T, args.reps, prec)
+                res.update(precision=prec, threads=T)
+                print(f"\n[{prec}, {T} thread(s)]")
+                print_yardstick(res)
+                out.setdefault("yardstick", []).append(res)
+    elif args.reuse:
+        sc = make_scene(args.scene.split(",")[0], int(args.dim.split(",")[0]), parse_list(args.n, int)[0],
+                        integrator=args.integrator)
+        rows = reuse_study(sc, threads[-1], args.steps)
+        print("skin  builds/evals  neighbour_s  interaction_s  total_s  pairs  force diff vs exact cutoff")
+        for r in rows:
+            print(f"{r['skin']:4.2f}  {r['builds']:>3}/{r['evaluations']:<5} {r['neighbour_s']:10.3f}  "
+                  f"{r['interaction_s']:12.3f}  {r['total_s']:7.3f}  {r['pairs']:>8}  {r['force_rel_diff_vs_exact_cutoff']:.1e}")
+        out["reuse"] = rows
+    elif args.physics:
+        rows = physics_study(int(args.dim.split(",")[0]), parse_list(args.n, int)[0], threads[-1], args.steps)
+        for r in rows:
+            print(f"{r['case']:<22} N={r['n_particles']:>8}  interaction {r['interaction_ns_per_particle_eval']:7.0f} "
+                  f"ns/particle/eval  ({r['ns_per_pair']:.1f} ns/pair)")
+        out["physics"] = rows
+    elif args.trade:
+        rows = trade_study(threads[-1], quick=args.quick)
+        out["trade"] = rows
+        for case in sorted({r["case"] for r in rows}):
+            sub = [r for r in rows if r["case"] == case]
+            pts = [(r["wall_s"], r["error"]) for r in sub]
+            front = pareto(pts)
+            k = knee(pts, front)
+            print(f"\n{case}: error vs wall time ({len(sub)} runs)")
+            for i, r in enumerate(sub):
+                mark = "*" if i in front else " "
+                mark += "K" if i == k else " "
+                print(f" {mark} {r['label']:<40} wall {r['wall_s']:8.2f} s  error {r['error']:.3e}")
+            if k is not None:
+                print(f"  knee: {sub[k]['label']}")
+                for r in sub:
+                    r["knee"] = r is sub[k]
+                    r["pareto"] = sub.index(r) in front
+        if args.plot:
+            _plot_trade(rows, args.plot)
+            print(f"wrote {args.plot}")
+    else:
+        strategies = STRATEGIES if args.strategies == "all" else parse_list(args.strategies)
+        ns = parse_list(args.n, int) if not args.quick else [2000]
+        for name in parse_list(args.scene):
+            for dim in parse_list(args.dim, int):
+                for n in ns:
+                    sc = make_scene(name, dim, n, integrator=args.integrator)
+                    for prec in parse_list(args.precision):
+                        for strategy in strategies:
+                            for T in threads:
+                                rec = run_config(sc, strategy, prec, T, args.steps)
+                                out["records"].append(rec)
+                                print(f"  {name} {dim}D N={rec['n_particles']} {strategy} {prec} T={T}: "
+                                      f"{rec['ns_per_particle_step']:.0f} ns/particle-step", flush=True)
+        add_efficiency(out["records"])
+        print()
+        print_table(out["records"])
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=1, default=float)
+        print(f"wrote {args.json}")
+    return 0
+
+
+def _plot_trade(rows, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cases = sorted({r["case"] for r in rows})
+    fig, axes = plt.subplots(1, len(cases), figsize=(5 * len(cases), 4), squeeze=False)
+    for ax, case in zip(axes[0], cases):
+        sub = [r for r in rows if r["case"] == case]
+        pts = [(r["wall_s"], r["error"]) for r in sub]
+        front = pareto(pts)
+        ax.loglog([p[0] for p in pts], [p[1] for p in pts], "o", color="0.6", label="runs")
+        ax.loglog([pts[i][0] for i in front], [pts[i][1] for i in front], "-o", color="C0", label="Pareto front")
+        k = knee(pts, front)
+        if k is not None:
+            ax.loglog([pts[k][0]], [pts[k][1]], "*", ms=16, color="C3", label=f"knee: {sub[k]['label']}")
+        ax.set_xlabel("wall time [s]")
+        ax.set_ylabel("error")
+        ax.set_title(case)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

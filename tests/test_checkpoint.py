@@ -1,0 +1,307 @@
+"""Checkpoint/restart reproduces the continuous run bit for bit (issue 8)."""
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+import warnings
+
+import h5py
+import numpy as np
+import pytest
+
+import sphcore
+from sphcore import io as sio
+
+EVERY_STEP = 1e-6   # one frame per step (smaller than any dt here)
+K = 6
+
+SCENES = {
+    "dam2d": lambda: sphcore.scenes.dam_break(dim=2, dx=0.05),                    # walls, gravity
+    "dam3d": lambda: sphcore.scenes.dam_break(dim=3, dx=0.05, a=0.1),             # walls, 3D
+    "box2d": lambda: sphcore.scenes.periodic_box(dim=2, n_side=12),               # periodic, viscous
+    "box3d": lambda: sphcore.scenes.periodic_box(dim=3, n_side=8),                # periodic, 3D
+}
+
+
+def run_frames(scene, path, strategy, precision, threads, steps, **kw):
+    sim = sphcore.Simulation(scene, strategy=strategy, precision=precision, threads=threads)
+    sim.run(t_end=1e9, max_steps=steps, output=str(path), every=EVERY_STEP, **kw)
+    return sim
+
+
+def split_vs_continuous(tmp_path, scene, strategy, precision, t_before, t_after, k=K):
+    a, b = tmp_path / "continuous.h5", tmp_path / "split.h5"
+    cont = run_frames(scene, a, strategy, precision, t_before, 2 * k)
+    run_frames(scene, b, strategy, precision, t_before, k, checkpoint_every=k)
+    sim = sphcore.Simulation.resume(b, threads=t_after)
+    assert sim.steps == k and sim.threads == sphcore.effective_threads(t_after)
+    sim.run(t_end=1e9, max_steps=k, output=str(b), every=EVERY_STEP)
+    ra, rb = sphcore.load(a), sphcore.load(b)
+    assert list(ra.steps) == list(range(2 * k + 1))
+    assert list(rb.steps) == list(ra.steps)
+    assert rb.hashes == ra.hashes
+    assert rb.verify() == []
+    # the complete internal state agrees too, not only the written fields
+    sa, ta = cont.checkpoint_state()
+    sb, tb = sim.checkpoint_state()
+    for name in sa:
+        assert np.array_equal(sa[name], sb[name]), name
+    assert (ta["time"], ta["steps"], ta["dt"], ta["evaluations"]) == (tb["time"], tb["steps"], tb["dt"], tb["evaluations"])
+    # the diagnostics series of the appended file equals the continuous one
+    for col, arr in ra.diagnostics.items():
+        assert np.array_equal(rb.diagnostics[col], arr), col
+    assert len(rb.resumes) == 1 and rb.resumes[0]["step"] == k
+    return ra, rb
+
+
+def _stats_reduction_bug() -> bool:
+    """True while sphcore.update.stats (the per-step max/min reductions behind dt and the health checks)
+    depends on the thread count: in the prange loop `vmax2 = max(vmax2, v2)` is a lastprivate
+    assignment, not a reduction (Cython only reduces in-place operators), so with 2 threads it returns
+    the value of one thread's chunk.  max_displacement2 has the same pattern."""
+    from sphcore import update
+
+    if sphcore.effective_threads(2) < 2:
+        return False
+    n = 1000
+    v = np.zeros((n, 3))
+    v[:, 0] = np.linspace(0.0, 1.0, n)
+    v[10, 0] = 5.0
+    z = np.zeros((n, 3))
+    args = (z, np.full(n, 1000.0), np.ones(n), np.full((n, 3), 0.5), np.zeros(n, np.int8), np.zeros(3),
+            np.ones(3), np.zeros(3, np.int32))
+    return update.stats(v, *args, 1)["vmax2"] != update.stats(v, *args, 2)["vmax2"]
+
+
+STATS_BUG = _stats_reduction_bug()
+THREAD_SWITCH_XFAIL = pytest.mark.xfail(
+    STATS_BUG, strict=True,
+    reason="core bug: update.stats min/max in prange are not reductions, so dt depends on the thread count")
+
+MATRIX = [(s, st, p, th) for s in SCENES for st in ("reftable", "gather") for p in ("float64", "float32")
+          for th in ((1, 2), (2, 1), (1, 1), (2, 2))]
+QUICK = {("dam2d", "reftable", "float64"), ("box3d", "gather", "float32"), ("dam3d", "reftable", "float32"),
+         ("box2d", "gather", "float64")}
+
+
+def _marks(m):
+    marks = [] if m[:3] in QUICK else [pytest.mark.slow]
+    if m[3][0] != m[3][1]:
+        marks.append(THREAD_SWITCH_XFAIL)
+    return marks
+
+
+@pytest.mark.parametrize(
+    "scene,strategy,precision,threads", [pytest.param(*m, marks=_marks(m)) for m in MATRIX],
+    ids=[f"{s}-{st}-{p}-{a}to{b}" for s, st, p, (a, b) in MATRIX])
+def test_restart_is_bitwise(tmp_path, scene, strategy, precision, threads):
+    """k steps, checkpoint, resume (maybe with another thread count), k steps == 2k steps, bitwise."""
+    split_vs_continuous(tmp_path, SCENES[scene](), strategy, precision, *threads)
+
+
+@pytest.mark.xfail(strict=True, reason="core bug: update.stats (and max_displacement2) min/max in prange are "
+                                       "lastprivate assignments, not reductions; fix in update.pyx")
+def test_core_step_is_thread_count_independent():
+    """The premise of restarting on another thread count: reftable/gather runs do not depend on it."""
+    assert not STATS_BUG
+    scene = SCENES["dam2d"]()
+    a = sphcore.Simulation(scene, strategy="reftable", threads=1).step(3)
+    b = sphcore.Simulation(scene, strategy="reftable", threads=2).step(3)
+    assert a.dt == b.dt and np.array_equal(a.x, b.x)
+
+
+@pytest.mark.parametrize("variant", ["kdk", "skin"])
+def test_restart_is_bitwise_kdk_and_reused_lists(tmp_path, variant):
+    # kdk carries the rates across steps; a skin keeps the neighbour list across steps
+    if variant == "kdk":
+        scene = sphcore.scenes.dam_break(dim=2, dx=0.05, integrator="kdk")
+    else:
+        scene = sphcore.scenes.periodic_box(dim=2, n_side=12, skin=0.3)
+    split_vs_continuous(tmp_path, scene, "reftable", "float64", 1, 1, k=7)
+
+
+def test_checkpoint_api_step_and_resume_full_state(tmp_path):
+    scene = SCENES["box3d"]()
+    ref = sphcore.Simulation(scene, strategy="gather", threads=1).step(2 * K)
+    sim = sphcore.Simulation(scene, strategy="gather", threads=1).step(K)
+    path = tmp_path / "ck.h5"
+    sim.checkpoint(path)                       # creates a file holding only the checkpoint
+    assert sphcore.load(path).status == "checkpoint" and len(sphcore.load(path)) == 0
+    again = sphcore.Simulation.resume(path, threads=1).step(K)
+    a, _ = ref.checkpoint_state()
+    b, _ = again.checkpoint_state()
+    for name in a:
+        assert np.array_equal(a[name], b[name]), name
+    assert again.time == ref.time and again.steps == ref.steps
+
+
+def test_resume_to_a_new_file_and_final_checkpoint(tmp_path):
+    scene = SCENES["dam2d"]()
+    b, c = tmp_path / "b.h5", tmp_path / "c.h5"
+    run_frames(scene, b, "reftable", "float64", 1, K)        # no checkpoint_every: the clean end writes one
+    assert [s for _, s, _ in sphcore.load(b).checkpoints] == [K]
+    sim = sphcore.Simulation.resume(b, threads=1)
+    sim.run(t_end=1e9, max_steps=K, output=str(c), every=EVERY_STEP)
+    rb, rc = sphcore.load(b), sphcore.load(c)
+    assert list(rc.steps) == list(range(K, 2 * K + 1))
+    assert rc.hashes[0] == rb.hashes[-1]                      # the resumed state is the checkpointed one
+    assert len(rb) == K + 1                                   # the source file is untouched
+
+
+def test_checkpoint_cadence_keeps_the_previous_one(tmp_path):
+    path = tmp_path / "ck.h5"
+    run_frames(SCENES["dam2d"](), path, "reftable", "float64", 1, 17, checkpoint_every=4)
+    res = sphcore.load(path)
+    # checkpoints at 4, 8, 12, 16 and the clean stop at 17; the newest KEEP_CHECKPOINTS are kept
+    assert [s for _, s, _ in res.checkpoints] == [16, 17][-sio.KEEP_CHECKPOINTS:]
+    scene_json, arrays, attrs = sio.read_checkpoint(path)
+    assert attrs["steps"] == 17 and scene_json == res.attrs["scene_json"]
+
+
+def _two_checkpoints(tmp_path):
+    path = tmp_path / "two.h5"
+    run_frames(SCENES["dam2d"](), path, "reftable", "float64", 1, 2 * K, checkpoint_every=K)
+    assert [s for _, s, _ in sphcore.load(path).checkpoints] == [K, 2 * K]
+    return path
+
+
+def _corrupt_overwrite(g):
+    x = g["x"][()]
+    x[3, 0] += 1e-12
+    g["x"][...] = x
+
+
+def _corrupt_truncate(g):
+    data = g["v"][()]
+    del g["v"]
+    g["v"] = data[:-1]
+
+
+def _corrupt_incomplete(g):
+    del g.attrs["sha256"]
+
+
+def _corrupt_attr(g):
+    g.attrs["time"] = g.attrs["time"] * (1 + 1e-15)
+
+
+@pytest.mark.parametrize("corrupt", [_corrupt_overwrite, _corrupt_truncate, _corrupt_incomplete, _corrupt_attr],
+                         ids=["overwritten", "truncated", "incomplete", "attr"])
+def test_corrupt_last_checkpoint_falls_back_with_warning(tmp_path, corrupt):
+    path = _two_checkpoints(tmp_path)
+    ref = sphcore.load(path).hashes
+    with h5py.File(path, "a") as f:
+        corrupt(f["checkpoints/000001"])
+    with pytest.warns(RuntimeWarning, match=r"checkpoint 000001: .* using checkpoint 000000"):
+        _, _, attrs = sio.read_checkpoint(path)
+    assert attrs["steps"] == K
+    with pytest.warns(RuntimeWarning):
+        sim = sphcore.Simulation.resume(path, threads=2)
+    assert sim.steps == K
+    sim.run(t_end=1e9, max_steps=K, output=str(path), every=EVERY_STEP)
+    res = sphcore.load(path)
+    assert list(res.steps) == list(range(2 * K + 1))
+    assert res.hashes == ref                                   # recomputed frames are the same bits
+    # the corrupt checkpoint was dropped on append; the new ones verify
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        _, _, attrs = sio.read_checkpoint(path)
+    assert attrs["steps"] == 2 * K
+
+
+def test_no_valid_checkpoint_is_a_clear_error(tmp_path):
+    path = _two_checkpoints(tmp_path)
+    with h5py.File(path, "a") as f:
+        for n in ("000000", "000001"):
+            _corrupt_overwrite(f[f"checkpoints/{n}"])
+    with pytest.raises(sio.CheckpointError, match="no valid checkpoint"):
+        sio.read_checkpoint(path)
+    bare = tmp_path / "bare.h5"
+    sim = sphcore.Simulation(SCENES["dam2d"](), threads=1)
+    w = sio.ResultWriter(str(bare), sim, final_checkpoint=False)
+    w.write_frame(sim)
+    w.close(sim)
+    with pytest.raises(sio.CheckpointError, match="no checkpoint"):
+        sphcore.Simulation.resume(bare)
+    with pytest.raises(FileNotFoundError):
+        sio.read_checkpoint(tmp_path / "nope.h5")
+
+
+def test_resume_refuses_physics_and_strategy_changes(tmp_path):
+    path = _two_checkpoints(tmp_path)
+    with pytest.raises(ValueError, match="only run settings"):
+        sphcore.Simulation.resume(path, viscosity=1e-3)
+    with pytest.raises(ValueError, match="strategy"):
+        sphcore.Simulation.resume(path, strategy="gather")
+    sim = sphcore.Simulation.resume(path, t_end=0.5, every=0.01)      # run settings may change
+    assert sim.scene.run.t_end == 0.5 and sim.scene.run.every == 0.01
+
+
+def test_write_checkpoint_file_keeps_frames_and_rejects_foreign_files(tmp_path):
+    path = tmp_path / "r.h5"
+    sim = run_frames(SCENES["dam2d"](), path, "reftable", "float64", 1, 3)
+    before = sphcore.load(path).hashes
+    sim.step(2)
+    sim.checkpoint(path)
+    res = sphcore.load(path)
+    assert res.hashes == before and res.checkpoints[-1][1] == 5
+    foreign = tmp_path / "foreign.h5"
+    with h5py.File(foreign, "w") as f:
+        f["data"] = np.arange(3)
+    with pytest.raises(sio.ResultsFileError):
+        sim.checkpoint(foreign)
+
+
+CHILD = textwrap.dedent("""
+    import sys, time, sphcore
+    scene = sphcore.scenes.dam_break(dim=2, dx=0.05)
+    sim = sphcore.Simulation(scene, threads=1)
+    def progress(info):
+        print(info["step"], flush=True)
+        time.sleep(0.01)
+    sim.run(t_end=1e9, max_steps=10**7, output=sys.argv[1], every=1e-6, progress=progress, checkpoint_every=5)
+""")
+
+
+def test_sigkill_between_checkpoints_resumes_from_the_last_complete_one(tmp_path):
+    out = tmp_path / "killed.h5"
+    script = tmp_path / "child.py"
+    script.write_text(CHILD)
+    proc = subprocess.Popen([sys.executable, str(script), str(out)], stdout=subprocess.PIPE, text=True,
+                            env={**os.environ, "OMP_NUM_THREADS": "1"})
+    t0 = time.monotonic()
+    while True:   # kill between checkpoints: after step 23 is reported (checkpoints at 5, 10, 15, 20)
+        line = proc.stdout.readline()
+        assert line and time.monotonic() - t0 < 120
+        if int(line) >= 23:
+            break
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    killed = sphcore.load(out)
+    assert killed.status == "running" and killed.steps[-1] >= 23
+    _, _, attrs = sio.read_checkpoint(out)
+    last_ck = attrs["steps"]
+    assert last_ck % 5 == 0 and 20 <= last_ck <= killed.steps[-1]
+    total = 40
+    sim = sphcore.Simulation.resume(out, threads=2)
+    assert sim.steps == last_ck
+    sim.run(t_end=1e9, max_steps=total - last_ck, output=str(out), every=EVERY_STEP)
+    ref = tmp_path / "ref.h5"
+    run_frames(sphcore.scenes.dam_break(dim=2, dx=0.05), ref, "reftable", "float64", 1, total)
+    res, rr = sphcore.load(out), sphcore.load(ref)
+    assert list(res.steps) == list(range(total + 1))
+    assert res.hashes == rr.hashes
+    assert res.status == "done"
+
+
+@pytest.mark.xfail(strict=True, reason="core: Simulation.run restarts the output grid at the resume time "
+                                       "(next_out = time + every); see the io/cli report")
+def test_resume_keeps_the_output_cadence(tmp_path):
+    scene = SCENES["dam2d"]()
+    a, b = tmp_path / "a.h5", tmp_path / "b.h5"
+    sphcore.Simulation(scene, threads=1).run(t_end=0.1, output=str(a), every=0.005)
+    sphcore.Simulation(scene, threads=1).run(t_end=0.05, output=str(b), every=0.005)
+    sphcore.Simulation.resume(b, threads=1, t_end=0.1).run(output=str(b))
+    assert list(sphcore.load(b).steps) == list(sphcore.load(a).steps)
