@@ -301,7 +301,7 @@ def main(argv=None):
     ap.add_argument("--threads", default=None, help="comma list (default 1..nproc)")
     ap.add_argument("--precision", default="float64,float32")
     ap.add_argument("--steps", type=int, default=3)
-    ap.add_argument("--integrator", default="kdk", help="kdk (1 evaluation/step) or symplectic (2)")
+    ap.add_argument("--integrator", default="pec", help="pec (1 evaluation/step) or symplectic (2)")
     ap.add_argument("--json", default=None, help="write one record per configuration to this file")
     ap.add_argument("--yardstick", default=None, help="path to a built yardstick binary (side-by-side run)")
     ap.add_argument("--lattice", type=int, default=47, help="yardstick lattice side (47 -> 103,823 particles)")

@@ -384,21 +384,24 @@ class ResultWriter:
         for n in _sorted_groups(cps):
             if int(cps[n].attrs.get("steps", -1)) > step or "sha256" not in cps[n].attrs:
                 del cps[n]
-        # diagnostics rows from steps the resumed run will redo are dropped too
+        # diagnostics rows from steps the resumed run will redo are dropped too: per-step series keep
+        # the rows of steps < step (the resumed run records step `step` again), per-frame series the
+        # rows of frames at steps <= step (those frames are kept)
         dg = f.require_group("diagnostics")
-        if "step" in dg:
-            keep_rows = int(np.count_nonzero(dg["step"][()] < step))
-        else:
-            keep_rows = 0
+        keep_step = int(np.count_nonzero(dg["step"][()] < step)) if "step" in dg else 0
+        keep_frame = (int(np.count_nonzero(dg["frame_step"][()] <= step)) if "frame_step" in dg
+                      else self.frames_written)
         for col in list(dg.keys()):
             ds = dg[col]
-            m = min(keep_rows, ds.shape[0])
+            per = _plain(ds.attrs.get("per", "frame" if col.startswith("frame_") else "step"))
+            m = min(keep_frame if per == "frame" else keep_step, ds.shape[0])
             if ds.maxshape[0] is None:
                 ds.resize((m,))
             else:
                 data = ds[:m]
                 del dg[col]
-                dg.create_dataset(col, data=data, maxshape=(None,), chunks=(1024,))
+                ds = dg.create_dataset(col, data=data, maxshape=(None,), chunks=(1024,))
+                ds.attrs["per"] = per
             self._diag_base[col] = m
         tg = f.require_group("timings")
         for k in MODULES:
@@ -443,6 +446,8 @@ class ResultWriter:
         for k in MODULES:
             tg.attrs[k] = self._timings_base[k] + float(sim.timings.get(k, 0.0))
         dg = f["diagnostics"]
+        # which series are per frame rather than per step (Diagnostics.frames in the core)
+        per_frame = set(getattr(sim.diagnostics, "frames", None) or ())
         for col, arr in sim.diagnostics.arrays().items():
             arr = np.asarray(arr)
             if arr.ndim != 1:
@@ -454,8 +459,9 @@ class ResultWriter:
             if len(arr) <= done:
                 continue
             if col not in dg:
-                dg.create_dataset(col, shape=(base,), maxshape=(None,), chunks=(1024,),
-                                  dtype=np.int64 if arr.dtype.kind in "iub" else np.float64)
+                ds = dg.create_dataset(col, shape=(base,), maxshape=(None,), chunks=(1024,),
+                                       dtype=np.int64 if arr.dtype.kind in "iub" else np.float64)
+                ds.attrs["per"] = "frame" if col in per_frame else "step"
             ds = dg[col]
             new = arr[done:]
             ds.resize((base + len(arr),))

@@ -25,7 +25,7 @@ XI_3D = 4.96333
 XI_2D = 4.0
 STRATEGIES = ("reftable", "atomic", "private", "gather")
 PRECISIONS = ("float64", "float32")
-INTEGRATORS = ("symplectic", "kdk")
+INTEGRATORS = ("symplectic", "pec")
 H_OVER_DX_RANGE = (0.5, 4.0)
 
 
@@ -57,8 +57,10 @@ class Run(_Strict):
     """How to integrate.  Every field may be overridden per run (CLI --set, service options)."""
 
     t_end: float = Field(1.0, gt=0, description="end time [s]")
-    integrator: Literal["symplectic", "kdk"] = Field(
-        "symplectic", description="symplectic: DualSPHysics' 2-evaluation symplectic scheme; kdk: 1-evaluation leapfrog"
+    integrator: Literal["symplectic", "pec"] = Field(
+        "symplectic",
+        description="symplectic: DualSPHysics' symplectic predictor-corrector, 2 force evaluations per step; "
+        "pec: the same scheme with the previous midpoint rates in the predictor, 1 evaluation per step",
     )
     cfl: float = Field(0.2, gt=0, le=2.0, description="Courant number of the adaptive time step")
     dt: Optional[float] = Field(None, gt=0, description="fixed time step [s]; None = adaptive (CFL, force, viscous)")

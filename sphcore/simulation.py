@@ -31,6 +31,10 @@ MODULES = ("neighbour", "interaction", "update", "output")
 #: compact occupied-cell list with binary search
 DENSE_CELLS_PER_PARTICLE = 4
 MAX_TOTAL_CELLS = 2**62
+#: viscous time-step condition dt <= VISCOUS_DT_FACTOR h^2 / nu_max.  Morris et al. (1997) give 0.125 for
+#: their form; with the paper's Cleary form (xi, harmonic mean) the creeping-flow dam break (Re ~ 0.08)
+#: diverged at 0.125 and was stable at 0.08 (symplectic) / 0.05 (pec), so 0.04 keeps a margin
+VISCOUS_DT_FACTOR = 0.04
 
 
 class SimulationDiverged(RuntimeError):
@@ -351,7 +355,7 @@ class Simulation:
             dt = min(dt, run.cfl * math.sqrt(h / amax))
         if self.consts["viscous"]:
             nu_max = float(self.mu.max()) / ph.rho0
-            dt = min(dt, 0.125 * h * h / nu_max)
+            dt = min(dt, VISCOUS_DT_FACTOR * h * h / nu_max)
         return dt
 
     def _check_health(self, st, dt):
@@ -423,13 +427,18 @@ class Simulation:
             self._wrap()
             self._rates_valid = False
         else:
-            _update.kick(self.v, self.rho, self.acc, self.drho, self.kind, 0.5 * dt, ph.rho0, floor, T)
-            _update.drift(self.x, self.v, dt, T)
+            # pec: the same predictor-corrector, with the previous step's midpoint rates standing in
+            # for the start-of-step evaluation (one evaluation per step)
+            _update.symplectic_predict(self.x, self.v, self.rho, self.acc, self.drho, self.v_n, self.rho_n,
+                                       self.kind, dt, ph.rho0, floor, T)
             self._wrap()
             tm["update"] += _time.perf_counter() - t0
             self._evaluate_rates(tm)
             t0 = _time.perf_counter()
-            _update.kick(self.v, self.rho, self.acc, self.drho, self.kind, 0.5 * dt, ph.rho0, floor, T)
+            _update.symplectic_correct(self.x, self.v, self.rho, self.acc, self.drho, self.v_n, self.rho_n,
+                                       self.kind, dt, ph.rho0, floor, T)
+            self._wrap()
+            self._rates_valid = True   # the midpoint rates feed the next predictor
         tm["update"] += _time.perf_counter() - t0
         self.dt = dt
         self.time += dt

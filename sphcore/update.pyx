@@ -17,9 +17,11 @@ Integrators (the paper is silent; both are standard in WCSPH):
                  x' = x + dt/2 v,  v' = v + dt/2 a,  rho' = rho + dt/2 D          (predict)
                  a', D' at (x', v', rho')
                  v+ = v + dt a',  x+ = x' + dt/2 v+,  rho+ = rho (2 - e)/(2 + e), e = -D'/rho' dt
-  kdk         kick-drift-kick leapfrog, one force evaluation per step (a, D reused from the previous
-              step): v' = v + dt/2 a, rho' = rho + dt/2 D, x+ = x + dt v'; a+, D+ at (x+, v', rho');
-              v+ = v' + dt/2 a+, rho+ = rho' + dt/2 D+.
+  pec         the same predictor and corrector with one force evaluation per step: the predictor
+              uses the previous step's midpoint rates a', D' instead of a fresh a, D (PySPH's
+              predict-evaluate-correct).  A kick-drift-kick leapfrog was tried first and rejected:
+              its density lags the positions by half a step, the pressure response is delayed, and
+              the dam break diverged at every CFL number down to 0.2.
 """
 import numpy as np
 cimport numpy as cnp

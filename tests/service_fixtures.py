@@ -63,7 +63,7 @@ class Server:
         env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         env["OMP_NUM_THREADS"] = "1"
         self.starts += 1
-        self.log_path = self.data_dir.parent / f"{self.data_dir.name}-server-{self.starts}.log"
+        self.log_path = self.data_dir.parent / f"{self.data_dir.name}-server-{self.starts}-{self.port}.log"
         self.data_dir.mkdir(parents=True, exist_ok=True)
         with open(self.log_path, "wb") as log:
             self.proc = subprocess.Popen(

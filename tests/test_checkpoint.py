@@ -198,7 +198,7 @@ def test_corrupt_last_checkpoint_falls_back_with_warning(tmp_path, corrupt):
         _, _, attrs = sio.read_checkpoint(path)
     assert attrs["steps"] == K
     with pytest.warns(RuntimeWarning):
-        sim = sphcore.Simulation.resume(path, threads=2)
+        sim = sphcore.Simulation.resume(path, threads=1)
     assert sim.steps == K
     sim.run(t_end=1e9, max_steps=K, output=str(path), every=EVERY_STEP)
     res = sphcore.load(path)
@@ -285,7 +285,7 @@ def test_sigkill_between_checkpoints_resumes_from_the_last_complete_one(tmp_path
     last_ck = attrs["steps"]
     assert last_ck % 5 == 0 and 20 <= last_ck <= killed.steps[-1]
     total = 40
-    sim = sphcore.Simulation.resume(out, threads=2)
+    sim = sphcore.Simulation.resume(out, threads=1)
     assert sim.steps == last_ck
     sim.run(t_end=1e9, max_steps=total - last_ck, output=str(out), every=EVERY_STEP)
     ref = tmp_path / "ref.h5"

@@ -139,3 +139,13 @@ def test_cancel_queued_and_running(server, tmp_path):
     assert server.client.get(f"/jobs/{b['id']}/result").status_code == 404
     # idempotent on finished jobs
     assert server.client.delete(f"/jobs/{b['id']}").json()["status"] == "cancelled"
+
+
+def test_one_server_per_data_dir(server):
+    from service_fixtures import Server
+
+    other = Server(server.data_dir)
+    with pytest.raises(RuntimeError, match="in use by another"):
+        other.start(timeout=30)
+    other.stop()
+    assert server.client.get("/health").status_code == 200

@@ -60,19 +60,22 @@ def test_requeue_interrupted(make_server):
     s.start()
     end = s.wait(a["id"], timeout=90)
     assert end["status"] == "done" and end["attempt"] == 2, end
-    assert "re-queued" in (end["note"] or "") or end["attempt"] == 2
+    assert "re-queued" in end["note"]
+    assert end["progress"]["fraction"] == pytest.approx(1.0)
 
 
-def test_worker_sigkill_fails_job_and_next_runs(make_server):
+def test_worker_sigkill_fails_job_and_next_runs(make_server, tmp_path):
     s = make_server()
-    a = s.submit(dam(t_end=LONG))
+    a = s.submit(dam(t_end=LONG), every=0.01)
     b = s.submit(dam(t_end=0.05))
     pid = _running(s, a["id"])["worker_pid"]
     os.kill(pid, signal.SIGKILL)
     a_end = s.wait(a["id"], timeout=30)
     assert a_end["status"] == "failed" and "SIGKILL" in a_end["error"]["reason"], a_end
+    assert a_end["error"]["step"] > 0
     assert s.wait(b["id"], timeout=60)["status"] == "done"
     assert s.client.get("/health").json()["ok"] is True
+    assert _frames(s, a["id"], tmp_path) >= 1  # frames up to the crash stay downloadable
 
 
 def test_divergence_fails_with_step_time_reason(make_server, tmp_path):
@@ -123,3 +126,42 @@ def test_200_concurrent_submissions(make_server):
         assert s.client.delete(f"/jobs/{jid}").status_code == 200
     for jid in accepted:
         assert s.wait(jid, timeout=30)["status"] == "cancelled"
+
+
+def test_max_concurrent_two(make_server):
+    s = make_server(max_concurrent=2)
+    a = s.submit(dam(t_end=LONG))
+    b = s.submit(dam(t_end=LONG))
+    c = s.submit(dam(t_end=0.05))
+    pa, pb = _running(s, a["id"])["worker_pid"], _running(s, b["id"])["worker_pid"]
+    assert pa != pb and s.job(c["id"])["status"] == "queued"
+    assert s.client.get("/health").json()["running"] == 2
+    s.client.delete(f"/jobs/{a['id']}")
+    assert s.wait(a["id"], timeout=30)["status"] == "cancelled"
+    assert s.wait(c["id"], timeout=60)["status"] == "done"
+    s.client.delete(f"/jobs/{b['id']}")
+    assert s.wait(b["id"], timeout=30)["status"] == "cancelled"
+
+
+def test_restart_stops_orphaned_worker(make_server):
+    """A worker that outlived its server (here a stand-in process whose command line names the job) is
+    stopped before the restarted server settles the job, so two workers never write one file."""
+    import sqlite3
+    import subprocess
+    import sys
+
+    s = make_server()
+    a = s.submit(dam(t_end=LONG))
+    _running(s, a["id"])
+    s.stop(signal.SIGKILL)
+    orphan = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)", "service.worker", a["id"]])
+    try:
+        with sqlite3.connect(s.data_dir / "jobs.sqlite", timeout=30) as c:
+            c.execute("UPDATE jobs SET worker_pid = ? WHERE id = ?", (orphan.pid, a["id"]))
+        s.start()
+        assert orphan.wait(timeout=30) == -signal.SIGTERM
+        assert s.job(a["id"])["status"] == "interrupted"
+    finally:
+        if orphan.poll() is None:
+            orphan.kill()
+            orphan.wait()

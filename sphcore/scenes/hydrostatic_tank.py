@@ -23,9 +23,9 @@ def hydrostatic_tank(dim: int = 2, n: int = 20, H: float = 1.0, width: float | N
       dim          2 or 3
       n            fluid particles over the depth H (dx = H / n)                                [20]
       H            fluid depth [m]                                                               [1.0]
-      width        tank (and fluid) width along x [m]; None = H                                  [None]
+      width        tank (and fluid) width along x [m], rounded to whole dx; None = H             [None]
       depth        tank width along y in 3D [m]; None = width                                    [None]
-      tank_height  height of the side walls [m]; None = 1.25 H                                   [None]
+      tank_height  height of the side walls [m], rounded up to whole rows; None = 1.25 H         [None]
       rho0         reference density [kg/m^3]                                                    [1000]
       g            gravitational acceleration [m/s^2]                                            [9.81]
       h_over_dx    smoothing length / spacing.  The lattice sum of the pressure-gradient term,
@@ -52,6 +52,9 @@ def hydrostatic_tank(dim: int = 2, n: int = 20, H: float = 1.0, width: float | N
     D = W if depth is None else float(depth)
     top = 1.25 * H if tank_height is None else float(tank_height)
     dx = H / int(n)
+    top = dx * math.ceil(top / dx - 1e-9)  # whole lattice rows
+    W = dx * max(1, round(W / dx))
+    D = dx * max(1, round(D / dx))
     h = h_over_dx * dx
     c0 = c0_factor * math.sqrt(g * H)
     nu_ = 0.05 * h * c0 if nu is None else float(nu)

@@ -9,8 +9,8 @@ from ._geometry import count_lattice, lattice
 
 
 def taylor_green(dim: int = 2, Re: float = 100.0, n: int = 40, L: float = 1.0, U: float = 1.0,
-                 rho0: float = 1000.0, h_over_dx: float = 1.3, c0_factor: float = 10.0, background: float = 1.0,
-                 t_end: float = 0.5,
+                 rho0: float = 1000.0, h_over_dx: float = 3.0, c0_factor: float = 10.0, background: float = 0.0,
+                 t_end: float = 0.25,
                  **run):
     """Periodic box [0, L)^2 with u = -U cos(kx) sin(ky), v = U sin(kx) cos(ky), k = 2 pi / L, and the
     matching pressure -rho0 U^2/4 (cos 2kx + cos 2ky) as Tait density; viscosity nu = U L / Re.
@@ -22,16 +22,22 @@ def taylor_green(dim: int = 2, Re: float = 100.0, n: int = 40, L: float = 1.0, U
       L          box side [m]                                                         [1.0]
       U          velocity amplitude [m/s]                                             [1.0]
       rho0       reference density [kg/m^3]                                           [1000]
-      h_over_dx  smoothing length / spacing                                           [1.3]
+      h_over_dx  smoothing length / spacing (large: see the limitation below)        [3.0]
       c0_factor  c0 = c0_factor U                                                     [10]
-      background background pressure p_b / (rho0 U^2), set through the initial density (the
-                 particles' masses are rho dx^2, so the mean density stays above rho0 and the
-                 pressure above zero: the vortex' own pressure lies in +-rho0 U^2 / 2).  Without it
-                 (0) the negative pressures make the lattice clump (tensile instability): at n = 30
-                 the kinetic energy falls to 3 % of its initial value by t = 0.5 instead of 45 %  [1.0]
-      t_end      end time [s]                                                         [0.5]
+      background background pressure p_b / (rho0 U^2), set through the initial density (masses
+                 rho dx^2, so the mean density and pressure stay raised; the vortex' own pressure
+                 lies in +-rho0 U^2 / 2).  It does not cure the lattice breakdown described below
+                 (measured n = 30, h/dx = 2: KE at t = 0.5 is 14.6 % of KE0 without, 13.8 % with
+                 p_b = rho0 U^2; exact 45 %)                                                       [0]
+      t_end      end time [s]                                                         [0.25]
       **run      any sphcore.Run field
     Kinetic energy decays as exp(-4 nu k^2 t) = exp(-16 pi^2 t U / (L Re)).
+
+    Limitation (of the plain WCSPH scheme, no particle shifting): the hyperbolic stagnation points
+    stretch the initial lattice (strain rate k U), and once it is too anisotropic for the kernel sums
+    the density near the stagnation points drifts and the kinetic energy collapses.  With
+    h/dx = 1.3 that happens at t U / L ~ 0.1, with h/dx = 2 at ~ 0.15, with h/dx = 3 at ~ 0.25
+    (inviscid and Re = 100 alike); before it the decay rate is within 1 % of exact at h/dx = 3.
     """
     from ..scene import Builder, Physics, Run, Scene
 

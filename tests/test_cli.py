@@ -1,0 +1,273 @@
+"""The `sphcore` command: run (subprocess, as users call it), errors, scenes, info, plot, resume, signals."""
+import json
+import os
+import signal
+import struct
+import subprocess
+import sys
+import time
+import types
+
+import numpy as np
+import pytest
+
+import sphcore
+from sphcore import cli
+
+ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
+TINY = ["dam_break", "--set", "dim=2", "--set", "dx=0.05"]
+
+
+def sphcore_cmd(*args, cwd=None, timeout=120):
+    """Run the installed console script (falls back to `python -m sphcore.cli`)."""
+    exe = [sys.executable, "-m", "sphcore.cli"]
+    return subprocess.run(exe + [str(a) for a in args], capture_output=True, text=True, cwd=cwd, env=ENV,
+                          timeout=timeout)
+
+
+def png_size(path):
+    with open(path, "rb") as fh:
+        head = fh.read(24)
+    assert head[:8] == b"\x89PNG\r\n\x1a\n"
+    return struct.unpack(">II", head[16:24])
+
+
+def test_console_script_is_installed():
+    import shutil
+
+    exe = shutil.which("sphcore")
+    assert exe is not None
+    r = subprocess.run([exe, "--version"], capture_output=True, text=True, env=ENV, timeout=60)
+    assert r.returncode == 0 and r.stdout.strip() == f"sphcore {sphcore.__version__}"
+
+
+def test_run_tiny_dam_break_end_to_end(tmp_path):
+    r = sphcore_cmd("run", *TINY, "--t-end", "0.05", "-o", "tmp.h5", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    h5, xmf, png = tmp_path / "tmp.h5", tmp_path / "tmp.xmf", tmp_path / "tmp.png"
+    assert h5.exists() and xmf.exists() and png.exists()
+    assert "picture: tmp.png" in r.stdout
+    for module in ("neighbour", "interaction", "update", "output"):
+        assert module in r.stdout
+    assert "Traceback" not in r.stderr
+    res = sphcore.load(h5)
+    assert res.status == "done"
+    assert res.times[0] == 0.0 and 0.05 <= res.times[-1] < 0.05 + 0.001
+    assert len(res) == 21                                   # every t_end / 20 from t = 0
+    assert res.scene.dim == 2 and res.scene.dx == 0.05
+    assert res.verify() == []
+    # non-TTY: plain log lines, no progress bar escape codes
+    assert "step" in r.stderr and "\r" not in r.stderr
+
+
+def test_run_scene_json_with_overrides(tmp_path):
+    scene = sphcore.scenes.periodic_box(dim=2, n_side=8)
+    (tmp_path / "box.json").write_text(scene.model_dump_json())
+    r = sphcore_cmd("run", "box.json", "--set", "cfl=0.1", "--set", "physics.viscosity=0.002", "--max-steps", "5",
+                    "--strategy", "gather", "--precision", "float32", "--threads", "1", "--no-plot", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    res = sphcore.load(tmp_path / "periodic_box.h5")
+    assert res.scene.run.cfl == 0.1 and res.scene.physics.viscosity == 0.002
+    assert (res.strategy, res.precision, res.threads) == ("gather", "float32", 1)
+    assert res.steps[-1] == 5
+    assert not (tmp_path / "periodic_box.png").exists()
+
+
+@pytest.fixture(scope="module")
+def inputs_dir(tmp_path_factory):
+    import h5py
+
+    d = tmp_path_factory.mktemp("inputs")
+    (d / "bad.json").write_text("{not json")
+    (d / "incomplete.json").write_text(json.dumps(
+        {"dim": 2, "domain_lo": [0, 0], "h": 0.013, "dx": 0.01, "physics": {"c0": 10},
+         "builder": {"name": "dam_break"}}))
+    with h5py.File(d / "notresults.h5", "w") as f:
+        f["x"] = 1
+    sim = sphcore.Simulation(sphcore.scenes.dam_break(dim=2, dx=0.05), threads=1)
+    w = sphcore.io.ResultWriter(str(d / "nockpt.h5"), sim, final_checkpoint=False)
+    w.write_frame(sim)
+    w.close(sim)
+    sim.run(t_end=0.005, output=str(d / "ok.h5"))
+    return d
+
+
+@pytest.mark.parametrize("args,field", [
+    (["run", "nosuchscene"], "nosuchscene"),
+    (["run", "dam_break", "--set", "bogus=1"], "bogus"),
+    (["run", "dam_break", "--set", "dx=-1"], "dx"),
+    (["run", "dam_break", "--set", "dim=4"], "dim"),
+    (["run", "dam_break", "--set", "physics.c0=-3"], "physics.c0"),
+    (["run", "dam_break", "--set", "novalue"], "novalue"),
+    (["run", "bad.json"], "bad.json"),
+    (["run", "incomplete.json"], "domain_hi"),
+    (["run", "dam_break", "--strategy", "fastest"], "--strategy"),
+    (["run", "dam_break", "--t-end", "-1"], "--t-end"),
+    (["run", "dam_break", "--threads", "0"], "--threads"),
+    (["run", "--resume", "missing.h5"], "--resume"),
+    (["run", "--resume", "nockpt.h5"], "checkpoint"),
+    (["plot", "missing.h5"], "missing.h5"),
+    (["plot", "ok.h5", "--field", "temperature"], "field"),
+    (["plot", "ok.h5", "--size", "big"], "size"),
+    (["plot", "ok.h5", "--frame", "99"], "--frame"),
+    (["info", "notresults.h5"], "not a sphcore results file"),
+])
+def test_bad_input_exits_2_naming_the_field(inputs_dir, args, field):
+    r = sphcore_cmd(*args, cwd=inputs_dir)
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    err = r.stderr.strip()
+    assert "Traceback" not in err
+    assert len(err.splitlines()) == 1, err
+    assert err.startswith("sphcore: error:")
+    assert field in err
+
+
+def test_divergence_exits_3_with_the_reason(tmp_path):
+    r = sphcore_cmd("run", *TINY, "--set", "rho_band=0.001", "--t-end", "0.05", "-o", "div.h5", cwd=tmp_path)
+    assert r.returncode == 3
+    assert "diverged" in r.stderr and "density left the band" in r.stderr
+    assert "Traceback" not in r.stderr
+    res = sphcore.load(tmp_path / "div.h5")
+    assert res.status == "diverged" and res.frame(-1).diagnostic
+
+
+def test_ctrl_c_stops_cleanly_and_finalises(tmp_path):
+    proc = subprocess.Popen([sys.executable, "-m", "sphcore.cli", "run", *TINY, "--t-end", "100", "--every", "0.01",
+                             "-o", "int.h5", "--no-plot", "--threads", "1"], cwd=tmp_path, env=ENV, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    t0 = time.monotonic()
+    while True:   # wait for the first progress line (the file is open and frames flow)
+        line = proc.stderr.readline()
+        assert line and time.monotonic() - t0 < 60
+        if line.startswith("step"):
+            break
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert "interrupted" in err and "--resume int.h5" in err
+    assert "Traceback" not in err
+    res = sphcore.load(tmp_path / "int.h5")
+    assert res.status == "cancelled"
+    assert res.checkpoints and res.checkpoints[-1][1] == res.steps[-1]      # a checkpoint at the stop
+    assert (tmp_path / "int.xmf").exists()
+
+
+def test_resume_continues_appending_to_the_same_file(tmp_path):
+    r = sphcore_cmd("run", *TINY, "--t-end", "0.02", "-o", "a.h5", "--no-plot", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    first = sphcore.load(tmp_path / "a.h5")
+    r = sphcore_cmd("run", "--resume", "a.h5", "--t-end", "0.04", "--no-plot", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    r = sphcore_cmd("run", *TINY, "--t-end", "0.04", "-o", "ref.h5", "--no-plot", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    res, ref = sphcore.load(tmp_path / "a.h5"), sphcore.load(tmp_path / "ref.h5")
+    n = len(first)
+    assert len(res) > n and res.hashes[:n] == first.hashes            # old frames untouched
+    assert np.all(np.diff(res.steps) > 0) and res.times[-1] >= 0.04
+    assert res.status == "done" and res.resumes[0]["step"] == first.steps[-1]
+    assert res.hashes[-1] == ref.hashes[-1]                             # same end state, bit for bit
+    assert res.steps[-1] == ref.steps[-1]
+    # physics cannot change on resume
+    r = sphcore_cmd("run", "dam_break", "--resume", "a.h5", cwd=tmp_path)
+    assert r.returncode == 2 and "--resume" in r.stderr
+
+
+def test_scenes_lists_builders_with_defaults():
+    r = sphcore_cmd("scenes")
+    assert r.returncode == 0
+    for name, entry in sphcore.scenes.BUILDERS.items():
+        assert f"\n{name}\n" in f"\n{r.stdout}"
+        for k, v in entry.params.items():
+            assert f"--set {k}={json.dumps(v)}" in r.stdout
+    r = sphcore_cmd("scenes", "--json")
+    data = json.loads(r.stdout)
+    assert set(data) == set(sphcore.scenes.BUILDERS)
+    assert data["dam_break"]["params"]["dx"] == sphcore.scenes.BUILDERS["dam_break"].params["dx"]
+
+
+def test_info(tmp_path):
+    sim = sphcore.Simulation(sphcore.scenes.dam_break(dim=2, dx=0.05), threads=1)
+    sim.run(t_end=0.01, output=str(tmp_path / "o.h5"), every=0.005, checkpoint_every=10)
+    r = sphcore_cmd("info", "o.h5", cwd=tmp_path)
+    assert r.returncode == 0
+    res = sphcore.load(tmp_path / "o.h5")
+    assert f"frames: {len(res)}" in r.stdout and "status: done" in r.stdout
+    for k, v in res.timings.items():
+        assert f"{k} {v:.3f} s" in r.stdout
+    r = sphcore_cmd("info", "o.h5", "--json", cwd=tmp_path)
+    s = json.loads(r.stdout)
+    assert s["frames"] == len(res) and s["n_particles"] == sim.n and s["timings"] == res.timings
+    r = sphcore_cmd("info")
+    assert r.returncode == 0
+    assert json.loads(r.stdout)["openmp"] == sphcore.build_info()["openmp"]
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_plot_writes_png_of_the_requested_size(tmp_path, dim, capsys, monkeypatch):
+    scene = (sphcore.scenes.dam_break(dim=2, dx=0.05) if dim == 2 else
+             sphcore.scenes.dam_break(dim=3, dx=0.05, a=0.1))
+    sphcore.Simulation(scene, threads=1).run(t_end=0.01, output=str(tmp_path / "o.h5"))
+    monkeypatch.chdir(tmp_path)
+    images = {}
+    for field in ("p", "rho", "v"):
+        out = tmp_path / f"{field}.png"
+        assert cli.main(["plot", "o.h5", "--frame", "-1", "--field", field, "-o", out.name, "--size", "640x480"]) == 0
+        assert capsys.readouterr().out.strip() == out.name
+        assert png_size(out) == (640, 480)
+        images[field] = out.read_bytes()
+    assert images["p"] != images["rho"]                    # the colouring follows the field
+    assert cli.main(["plot", "o.h5", "--frame", "0", "-o", "f0.png"]) == 0
+    assert png_size(tmp_path / "f0.png") == (1200, 800)
+    # the console script itself, once
+    r = sphcore_cmd("plot", "o.h5", "--series", "-o", "series.png", "--size", "800x1000", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert png_size(tmp_path / "series.png") == (800, 1000)
+    assert (tmp_path / "series.png").stat().st_size > 10_000
+
+
+def test_plot_pixels_show_fluid_and_grey_walls(tmp_path):
+    from matplotlib.image import imread
+
+    from sphcore.plot import plot_frame
+
+    sphcore.Simulation(sphcore.scenes.dam_break(dim=2, dx=0.05), threads=1).run(t_end=0.005,
+                                                                               output=str(tmp_path / "o.h5"))
+    png = plot_frame(tmp_path / "o.h5", out=tmp_path / "f.png", size=(600, 400))
+    img = imread(png)[..., :3]
+    assert img.shape == (400, 600, 3)
+    grey = np.all(np.abs(img - 0.6) < 0.02, axis=-1)
+    coloured = (img.max(-1) - img.min(-1)) > 0.2
+    assert grey.sum() > 1000 and coloured.sum() > 1000
+
+
+def test_serve_calls_the_service(monkeypatch, tmp_path):
+    calls = []
+    fake = types.ModuleType("service.main")
+    fake.serve = lambda **kw: calls.append(kw)
+    pkg = types.ModuleType("service")
+    pkg.main = fake
+    monkeypatch.setitem(sys.modules, "service", pkg)
+    monkeypatch.setitem(sys.modules, "service.main", fake)
+    assert cli.main(["serve", "--port", "8123", "--data-dir", str(tmp_path)]) == 0
+    assert calls == [{"host": "127.0.0.1", "port": 8123, "data_dir": str(tmp_path)}]
+
+
+def test_bench_forwards_the_remaining_arguments(monkeypatch, tmp_path):
+    script = tmp_path / "bench.py"
+    script.write_text("import sys, json\nopen(sys.argv[-1], 'w').write(json.dumps(sys.argv[1:-1]))\n"
+                      "sys.exit(7 if '--fail' in sys.argv else 0)\n")
+    monkeypatch.setenv("SPHCORE_BENCH_SCRIPT", str(script))
+    out = tmp_path / "args.json"
+    assert cli.main(["bench", "--json", "x.json", "--threads", "1", str(out)]) == 0
+    assert json.loads(out.read_text()) == ["--json", "x.json", "--threads", "1"]
+    assert cli.main(["bench", "--fail", str(out)]) == 7
+    monkeypatch.setenv("SPHCORE_BENCH_SCRIPT", str(tmp_path / "none.py"))
+    assert cli.main(["bench"]) == 2
+
+
+def test_set_values_are_json_literals():
+    assert cli.parse_sets(["dim=2", "dx=0.01", "name=abc", "gravity=[0, -9.81]", "skin=null"]) == \
+        {"dim": 2, "dx": 0.01, "name": "abc", "gravity": [0, -9.81], "skin": None}
+    scene = cli.load_scene("dam_break", cli.parse_sets(["dim=2", "dx=0.05", "run.cfl=0.1", "t_end=0.3"]))
+    assert scene == sphcore.scenes.dam_break(dim=2, dx=0.05, cfl=0.1, t_end=0.3)

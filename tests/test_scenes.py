@@ -1,0 +1,201 @@
+"""Scene builders: JSON round trip, documented parameters, geometry, and validation errors that name the
+field and the bound."""
+import math
+
+import numpy as np
+import pydantic
+import pytest
+
+import sphcore
+from sphcore import Scene
+from sphcore.scenes._geometry import lattice_shear_factor, lattice_wall_offset, lattice_xi
+
+BUILT = {
+    "couette2": lambda: sphcore.scenes.couette(dim=2),
+    "couette3": lambda: sphcore.scenes.couette(dim=3, n=8, xi="lattice"),
+    "poiseuille2": lambda: sphcore.scenes.poiseuille(dim=2, wall_gap=0.5),
+    "poiseuille3": lambda: sphcore.scenes.poiseuille(dim=3, n=8),
+    "tank2": lambda: sphcore.scenes.hydrostatic_tank(dim=2),
+    "tank3": lambda: sphcore.scenes.hydrostatic_tank(dim=3, n=6),
+    "taylor_green": lambda: sphcore.scenes.taylor_green(n=16),
+    "dam_break2": lambda: sphcore.scenes.dam_break(dim=2, dx=0.05),
+}
+NEW = ("couette", "poiseuille", "hydrostatic_tank", "taylor_green")
+
+
+@pytest.mark.parametrize("key", sorted(BUILT))
+def test_json_round_trip_is_exact(key):
+    s = BUILT[key]()
+    text = s.model_dump_json()
+    back = Scene.model_validate_json(text)
+    assert back == s
+    assert back.model_dump_json() == text
+    a, b = s.make_particles(), back.make_particles()
+    assert a.keys() == b.keys()
+    for k in a:
+        assert np.array_equal(a[k], b[k]), k
+    assert s.estimated_particles() == len(a["x"])
+
+
+@pytest.mark.parametrize("name", NEW)
+def test_registered_and_documented(name):
+    entry = sphcore.scenes.get(name)
+    assert name in sphcore.scenes.BUILDERS and getattr(sphcore.scenes, name) is entry.make
+    for param in entry.params:
+        if param in ("dim",):
+            continue
+        assert param in entry.doc, f"{name}: parameter {param!r} not documented"
+    # the service / CLI path
+    s = sphcore.scenes.build(name, t_end=0.1)
+    assert s.run.t_end == 0.1 and s.builder.name == name
+
+
+def test_couette_geometry_walls_where_the_exact_solution_puts_them():
+    s = sphcore.scenes.couette(dim=2, n=20)
+    p = s.builder.params
+    a = s.make_particles()
+    x, kind, v = a["x"], a["kind"], a["v"]
+    gap = -lattice_wall_offset(2, 1.3, p["layers"])
+    assert p["wall_gap"] == pytest.approx(gap)
+    ys = np.unique(np.round(x[:, 1] / s.dx, 9))
+    assert np.allclose(np.diff(ys), 1.0)  # one lattice across fluid and walls
+    fl, lo, up = kind == 0, (kind == 1) & (x[:, 1] < 0.5 * p["L"]), (kind == 1) & (x[:, 1] > 0.5 * p["L"])
+    # effective no-slip planes (first wall row + offset) are the plates y = 0, y = L
+    off = lattice_wall_offset(2, 1.3, p["layers"]) * s.dx
+    assert x[lo, 1].max() - off == pytest.approx(0.0, abs=1e-12)
+    assert x[up, 1].min() + off == pytest.approx(p["L"], rel=1e-12)
+    assert np.all(v[up, 0] == p["V0"]) and np.all(v[lo] == 0) and np.all(v[fl] == 0)
+    assert len(np.unique(np.round(x[lo, 1], 12))) == p["layers"] == math.ceil(2 * 1.3)
+    assert s.periodic == [0] and s.domain_hi[0] - s.domain_lo[0] >= 4 * s.h
+    assert s.physics.viscosity == pytest.approx(1000.0 * 1e-6)
+    # midway placement
+    m = sphcore.scenes.couette(dim=2, n=20, wall_gap=0.5)
+    xm, km = m.make_particles()["x"], m.make_particles()["kind"]
+    assert xm[(km == 1) & (xm[:, 1] < 0), 1].max() == pytest.approx(-0.5 * m.dx)
+    assert xm[km == 0, 1].min() == pytest.approx(0.5 * m.dx)
+
+
+def test_couette_3d_periodic_across():
+    s = sphcore.scenes.couette(dim=3, n=8)
+    assert s.periodic == [0, 2] and s.xi == pytest.approx(4.96333)
+
+
+def test_poiseuille_body_force_and_still_walls():
+    s = sphcore.scenes.poiseuille(dim=2, F=3e-4)
+    assert s.physics.gravity == [3e-4, 0.0]
+    a = s.make_particles()
+    assert np.all(a["v"] == 0)
+
+
+def test_lattice_calibration_constants():
+    """The viscous lattice sum tends to its continuum value 1/(d+2) as h/dx grows; at h/dx = 1.3 the
+    2D calibrated xi is close to the paper's 4.96333."""
+    assert lattice_shear_factor(2, 4.0) == pytest.approx(1 / 4, rel=0.01)
+    assert lattice_shear_factor(3, 4.0) == pytest.approx(1 / 5, rel=0.01)
+    assert lattice_xi(2, 1.3) == pytest.approx(4.947, abs=2e-3)
+    assert lattice_xi(3, 1.3) == pytest.approx(5.756, abs=2e-3)
+    assert 0 < lattice_wall_offset(2, 1.3) < lattice_wall_offset(2, 2.0) < lattice_wall_offset(2, 3.0)
+
+
+def test_hydrostatic_tank_initial_state():
+    s = sphcore.scenes.hydrostatic_tank(dim=2, n=10)
+    a = s.make_particles()
+    p = s.builder.params
+    fl = a["kind"] == 0
+    assert fl.sum() == 10 * 10
+    assert s.physics.gravity == [0.0, -9.81]
+    assert s.physics.c0 == pytest.approx(10 * math.sqrt(9.81 * p["H"]))
+    # Tait-consistent hydrostatic density, mass = rho dx^d
+    b = s.physics.c0**2 * 1000.0 / 7.0
+    pr = b * ((a["rho"][fl] / 1000.0) ** 7 - 1)
+    assert np.allclose(pr, 1000 * 9.81 * (p["H"] - a["x"][fl, 1]), rtol=1e-10)
+    assert np.allclose(a["mass"], a["rho"] * s.dx**2)
+
+
+def test_taylor_green_initial_state():
+    s = sphcore.scenes.taylor_green(n=16, Re=100)
+    a = s.make_particles()
+    assert s.periodic == [0, 1] and not (a["kind"] != 0).any()
+    assert s.physics.viscosity == pytest.approx(1000 * 1.0 * 1.0 / 100)
+    assert np.abs(a["v"]).max() <= 1.0 + 1e-12
+    assert np.mean(a["v"], axis=0) == pytest.approx([0, 0], abs=1e-12)
+    with pytest.raises(ValueError, match="dim"):
+        sphcore.scenes.taylor_green(dim=3)
+
+
+# ------------------------------------------------------------------------------ invalid values
+def _dump(s):
+    return s.model_dump()
+
+
+def _expect(d, *words, context=None):
+    with pytest.raises((pydantic.ValidationError, ValueError)) as ei:
+        Scene.model_validate(d, context=context)
+    msg = str(ei.value)
+    print("error message:", msg.splitlines()[0], "|", " ".join(msg.split()[:40]))
+    for w in words:
+        assert w in msg, f"{w!r} not in {msg!r}"
+
+
+@pytest.mark.parametrize("dx", [0.0, -1e-3])
+def test_dx_must_be_positive(dx):
+    d = _dump(sphcore.scenes.couette())
+    d["dx"] = dx
+    _expect(d, "dx", "greater than 0")
+
+
+@pytest.mark.parametrize("ratio", [0.3, 5.0])
+def test_h_over_dx_range(ratio):
+    s = sphcore.scenes.couette()
+    d = _dump(s)
+    d["h"] = ratio * s.dx
+    _expect(d, "h/dx", "[0.5, 4.0]")
+
+
+@pytest.mark.parametrize("t_end", [0.0, -1.0])
+def test_t_end_must_be_positive(t_end):
+    d = _dump(sphcore.scenes.poiseuille())
+    d["run"]["t_end"] = t_end
+    _expect(d, "run.t_end", "greater than 0")
+
+
+def test_unknown_strategy():
+    d = _dump(sphcore.scenes.taylor_green(n=16))
+    d["run"]["strategy"] = "magic"
+    _expect(d, "run.strategy", "reftable")
+    with pytest.raises(ValueError, match="strategy"):
+        sphcore.Simulation(sphcore.scenes.taylor_green(n=16), strategy="magic")
+
+
+def test_too_many_particles_for_the_context_limit():
+    s = sphcore.scenes.hydrostatic_tank(n=10)
+    _expect(s.model_dump(), "particles", "limit of 10", context={"max_particles": 10})
+    with pytest.raises(pydantic.ValidationError, match="limit of 10"):
+        Scene.model_validate_json(s.model_dump_json(), context={"max_particles": 10})
+    Scene.model_validate_json(s.model_dump_json(), context={"max_particles": s.estimated_particles()})
+
+
+def test_builder_parameter_errors():
+    with pytest.raises(ValueError, match="unknown parameter"):
+        sphcore.scenes.build("couette", nonsense=1)
+    with pytest.raises(ValueError, match="xi"):
+        sphcore.scenes.couette(xi="calibrated")
+    with pytest.raises(ValueError, match="n must be"):
+        sphcore.scenes.poiseuille(n=1)
+
+
+def _outside_scene():
+    return sphcore.scenes.from_arrays(np.array([[0.5, 0.5], [2.0, 0.5]]), h=0.13, dx=0.1,
+                                      domain=([0.0, 0.0], [1.0, 1.0]))
+
+
+def test_fluid_outside_the_domain_is_rejected_by_the_simulation():
+    with pytest.raises(ValueError, match=r"particles\.x.*outside the domain on axis 0.*\[0\.0, 1\.0\]"):
+        sphcore.Simulation(_outside_scene())
+
+
+@pytest.mark.xfail(strict=True, reason="scene.py does not check particle positions against the domain "
+                   "(only Simulation does); the service accepts such JSON")
+def test_fluid_outside_the_domain_is_rejected_by_scene_validation():
+    with pytest.raises((pydantic.ValidationError, ValueError), match="outside the domain"):
+        _outside_scene()

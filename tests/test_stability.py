@@ -1,0 +1,184 @@
+"""Issue 7: numerical stability at the extremes -- detected early, failed clearly, nothing lost."""
+import math
+import os
+import sys
+
+import numpy as np
+import pytest
+
+import sphcore
+from sphcore.scenes import from_arrays
+
+#: CFL numbers up to which the 2D dam break (dx = 0.025, h = 1.3 dx) stays stable, per integrator
+#: (measured: symplectic diverges at 0.8, pec at 0.6); documented in the README
+STABLE_CFL = {"symplectic": 0.6, "pec": 0.4}
+UNSTABLE_CFL = 2.0
+DT_CONDITION_TOL = 1e-9          # the adaptive dt equals its governing condition to rounding
+FLOAT32_SHIFT_TOL = 1e-4         # positions equal within this fraction of dx after the run
+HYDROSTATIC_KE_BOUND = 1e-4      # kinetic energy / (m g H) of the tank at rest after 1e5 steps
+LARGE_N = 2_000_000
+LARGE_N_BYTES_PER_PARTICLE = 2048
+
+
+def dam(dx=0.025, **kw):
+    return sphcore.scenes.dam_break(dim=2, dx=dx, **kw)
+
+
+# ----------------------------------------------------------------------------- CFL
+@pytest.mark.parametrize("integrator", ["symplectic", "pec"])
+def test_beyond_the_cfl_limit_divergence_is_detected(integrator):
+    sim = sphcore.Simulation(dam(cfl=UNSTABLE_CFL, integrator=integrator), threads=1)
+    with pytest.raises(sphcore.SimulationDiverged) as err:
+        sim.run(t_end=0.4)
+    e = err.value
+    print(f"{integrator} cfl={UNSTABLE_CFL}: {e}")
+    assert e.step > 0 and e.time > 0 and e.reason and e.ids
+    assert "step" in str(e) and "t =" in str(e)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("integrator", ["symplectic", "pec"])
+def test_stable_up_to_the_documented_cfl(integrator):
+    sim = sphcore.Simulation(dam(cfl=STABLE_CFL[integrator], integrator=integrator), threads=1)
+    sim.run(t_end=0.4)
+    st = sim.check()
+    print(f"{integrator} cfl={STABLE_CFL[integrator]}: {sim.steps} steps, front {sim.front():.3f}, "
+          f"rho [{st['rho_min']:.1f}, {st['rho_max']:.1f}]")
+    assert st["nonfinite"] == 0 and sim.time >= 0.4
+
+
+# ----------------------------------------------------------------------------- sound speed
+def _cfl_dt(sim):
+    st = sim._stats()
+    ph = sim.scene.physics
+    c = ph.c0 * (st["rho_max"] / ph.rho0) ** 3
+    dt = sim.scene.run.cfl * sim.scene.h / (c + math.sqrt(st["vmax2"]))
+    if st["amax2"] > 0:
+        dt = min(dt, sim.scene.run.cfl * math.sqrt(sim.scene.h / math.sqrt(st["amax2"])))
+    return dt
+
+
+@pytest.mark.parametrize("c0_factor", [100.0, 3.0])
+def test_stiff_and_soft_fluids_are_stable_with_the_dt_they_demand(c0_factor):
+    # c0 = c0_factor x sqrt(2 g H), the largest velocity of the collapse
+    sim = sphcore.Simulation(dam(dx=0.05, c0_factor=c0_factor, integrator="pec"), threads=1)
+    sim.run(t_end=0.15)
+    st = sim.check()
+    vmax = math.sqrt(st["vmax2"])
+    # dt of the next step equals the CFL/force condition
+    assert abs(sim._time_step(st) - _cfl_dt(sim)) <= DT_CONDITION_TOL * _cfl_dt(sim)
+    dts = sim.diagnostics.arrays()["dt"]
+    print(f"c0 = {c0_factor} x: {sim.steps} steps, dt {dts.min():.2e}..{dts.max():.2e}, vmax {vmax:.2f}, "
+          f"rho [{st['rho_min']:.1f}, {st['rho_max']:.1f}]")
+    assert st["nonfinite"] == 0
+
+
+@pytest.mark.parametrize("mu", [0.0, 1e-3, 10.0, 1e4])
+def test_viscosity_from_zero_to_creeping_flow(mu):
+    sim = sphcore.Simulation(dam(dx=0.05, viscosity=mu, integrator="pec"), threads=1)
+    sim.run(t_end=0.05)
+    st = sim.check()
+    h = sim.scene.h
+    dt_visc = sphcore.simulation.VISCOUS_DT_FACTOR * h * h * 1000.0 / mu if mu > 0 else math.inf
+    re = 1000.0 * math.sqrt(2 * 9.81 * 0.5) * 0.25 / mu if mu > 0 else math.inf
+    print(f"mu = {mu}: Re = {re:.3g}, dt {sim.dt:.3e} (viscous limit {dt_visc:.3e}), vmax {math.sqrt(st['vmax2']):.3f}")
+    assert st["nonfinite"] == 0
+    assert sim.dt <= dt_visc * (1 + 1e-12)
+    if mu >= 1e4:
+        assert sim.dt == pytest.approx(dt_visc, rel=1e-12)   # the viscous condition governs
+        assert math.sqrt(st["vmax2"]) < math.sqrt(2 * 9.81 * 0.5)   # creeping: slower than free fall
+
+
+# ----------------------------------------------------------------------------- close particles
+@pytest.mark.parametrize("strategy", ["reftable", "atomic", "private", "gather"])
+@pytest.mark.parametrize("gap", [0.0, 1e-12, 1e-6])
+def test_coincident_particles_give_finite_forces(strategy, gap):
+    rng = np.random.default_rng(3)
+    x = 0.5 + 0.05 * rng.random((40, 3))
+    x[1] = x[0] + gap
+    x[2] = x[0]
+    v = rng.uniform(-1, 1, x.shape)
+    s = from_arrays(x, v=v, h=0.02, domain=([0.0] * 3, [1.0] * 3), c0=10.0, viscosity=1e-3)
+    sim = sphcore.Simulation(s, strategy=strategy)
+    a, d = sim.evaluate()
+    assert np.isfinite(a).all() and np.isfinite(d).all()
+    sim.step(3)
+    assert np.isfinite(sim.state.x).all()
+
+
+# ----------------------------------------------------------------------------- float32 far away
+def test_float32_far_from_the_origin_matches_the_unshifted_run():
+    base = dam(dx=0.05, precision="float32", integrator="pec")
+    arr = base.make_particles()
+    lo, hi = np.array(base.domain_lo), np.array(base.domain_hi)
+    shift = 1e4 * (hi - lo)
+
+    def explicit(offset):
+        return from_arrays(arr["x"] + offset, v=arr["v"], rho=arr["rho"], mass=arr["mass"], kind=arr["kind"],
+                           h=base.h, dx=base.dx, domain=(lo + offset, hi + offset), c0=base.physics.c0,
+                           gravity=base.physics.gravity, precision="float32", integrator="pec")
+
+    runs = []
+    for offset in (np.zeros(2), shift):
+        sim = sphcore.Simulation(explicit(offset), threads=1)
+        sim.step(60)
+        st = sim.state.by_id()
+        runs.append((st.x - offset, st.v, st.rho))
+    dxmax = np.abs(runs[0][0] - runs[1][0]).max() / base.dx
+    dvmax = np.abs(runs[0][1] - runs[1][1]).max()
+    print(f"shift {shift}: max position difference {dxmax:.2e} dx, velocity {dvmax:.2e} m/s")
+    assert dxmax <= FLOAT32_SHIFT_TOL
+    # and the naive alternative really would have failed: float32 cannot even hold the shifted positions
+    naive = (arr["x"] + shift).astype(np.float32).astype(np.float64) - shift
+    assert np.abs(naive - arr["x"]).max() / base.dx > 10 * FLOAT32_SHIFT_TOL
+
+
+# ----------------------------------------------------------------------------- degenerate sizes
+@pytest.mark.slow
+def test_more_than_2_31_pairs_is_a_clear_error_not_an_overflow():
+    n = 66_000                                    # all in one cell: n (n - 1) / 2 = 2.18e9 pairs
+    rng = np.random.default_rng(0)
+    x = 0.5 + 1e-3 * rng.random((n, 3))
+    s = from_arrays(x, h=0.1, domain=([0.0] * 3, [1.0] * 3), c0=10.0)
+    sim = sphcore.Simulation(s)
+    with pytest.raises(MemoryError, match="int32 index limit"):
+        sim.evaluate()
+    sim_g = sphcore.Simulation(s, strategy="gather")     # no list: gather still works
+    assert sim_g.total_cells >= 1
+
+
+# ----------------------------------------------------------------------------- long and large runs
+@pytest.mark.slow
+def test_hydrostatic_tank_stays_at_rest_for_1e5_steps():
+    if "hydrostatic_tank" not in sphcore.scenes.BUILDERS:
+        pytest.skip("hydrostatic_tank scene not available")
+    sc = sphcore.scenes.build("hydrostatic_tank", dim=2)
+    sc = sc.with_run(integrator="pec")
+    sim = sphcore.Simulation(sc, threads=1)
+    n_f = int((sim.kind == 0).sum())
+    m0 = float(sim.mass.sum())
+    depth = float(sim.state.x[sim.kind == 0, -1].max() - sim.state.x[sim.kind == 0, -1].min())
+    steps = 100_000
+    sim.run(t_end=1e9, max_steps=steps)
+    diag = sim.diagnostics.arrays()
+    e_ref = float(sim.mass[sim.kind == 0].sum()) * 9.81 * depth
+    ke = diag["ke"] / e_ref
+    late = ke[len(ke) // 2:]
+    print(f"hydrostatic tank, {n_f} fluid particles, {steps} steps to t = {sim.time:.3f}: KE/(mgH) max "
+          f"{ke.max():.2e}, second half max {late.max():.2e}, final {ke[-1]:.2e}")
+    assert sim.steps == steps
+    assert late.max() < HYDROSTATIC_KE_BOUND
+    assert float(sim.mass.sum()) == m0
+
+
+@pytest.mark.slow
+def test_two_million_particles_run_within_the_benchmarked_memory():
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "bench"))
+    import bench
+
+    sc = bench.make_scene("periodic_box", 3, LARGE_N, integrator="pec", viscosity=0.0)
+    rec = bench.run_config(sc, "reftable", "float64", None, steps=2, warmup=1)
+    print(f"N = {rec['n_particles']}: {rec['steps']} steps, {rec['ns_per_particle_step']:.0f} ns/particle-step, "
+          f"peak {rec['peak_bytes_per_particle']:.0f} B/particle")
+    assert rec["n_particles"] >= LARGE_N
+    assert rec["peak_bytes_per_particle"] <= LARGE_N_BYTES_PER_PARTICLE

@@ -1,0 +1,208 @@
+"""Validation of the built-in scenes against exact solutions (issue 3 acceptance).
+
+Every tolerance is a named constant; every test prints what it measured (pytest -s, or -rA).
+Runs longer than ~20 s are marked slow.  Resolutions and the reasons for them are stated per test;
+see the scene docstrings for the measured effect of the alternatives."""
+import math
+
+import numpy as np
+import pytest
+
+import sphcore
+from sphcore import reference as ref
+
+THREADS = 1
+
+# --- tolerances -----------------------------------------------------------------------------
+#: relative L2 error of the Couette velocity profile (issue: 3 %)
+COUETTE_TOL = 0.03
+#: relative L2 error of the steady Poiseuille profile (issue: 3 %) and of one transient time (5 %)
+POISEUILLE_STEADY_TOL = 0.03
+POISEUILLE_TRANSIENT_TOL = 0.05
+#: hydrostatic pressure, |p - rho0 g d| / (rho0 g d) away from walls and free surface (issue: 3 %)
+HYDROSTATIC_P_TOL = 0.03
+#: max |v| over the whole run, as a fraction of sqrt(g H) (issue: 1 %)
+HYDROSTATIC_V_TOL = 0.01
+#: Taylor-Green kinetic-energy decay rate, relative (issue: 10 %)
+TGV_RATE_TOL = 0.10
+#: convergence: the error must fall at every refinement, with an observed order above this
+MIN_ORDER = 1.0
+#: dam break: the front may not recede by more than this (front = max x of the fluid) [m]
+FRONT_RECEDE_TOL = 0.0
+
+
+def _profile_error(sim, exact):
+    st = sim.state
+    f = st.kind == 0
+    y, u = st.x[f, 1], st.v[f, 0]
+    return ref.relative_l2(u, exact(y, sim.time))
+
+
+def _channel_errors(scene, times):
+    p = scene.builder.params
+    if scene.builder.name == "couette":
+        def exact(y, t):
+            return ref.couette_velocity(y, t, p["L"], p["V0"], p["nu"])
+    else:
+        def exact(y, t):
+            return ref.poiseuille_velocity(y, t, p["L"], p["F"], p["nu"])
+    sim = sphcore.Simulation(scene, threads=THREADS)
+    out = []
+    for t in times:
+        sim.run(t_end=t)
+        out.append((sim.time, _profile_error(sim, exact)))
+    st = sim.state
+    assert np.abs(st.v[st.kind == 0, 1]).max() < 1e-3 * np.abs(st.v[:, 0]).max()  # stays a plane flow
+    return out
+
+
+def _report(label, errs, tol):
+    for t, e in errs:
+        print(f"{label}: t = {t:.4f} s  relative L2 error = {e:.4%}  (tol {tol:.0%})")
+
+
+# --- 1. Couette ------------------------------------------------------------------------------
+#: Three times: early transient (boundary layer ~ 0.2 L), mid transient, steady (first mode e^-10).
+COUETTE_TIMES = (0.05, 0.2, 1.0)
+
+
+@pytest.mark.slow
+def test_couette_3d_paper_xi():
+    """3D, xi = 4.96333 (the paper's).  h/dx = 2.0 because the viscous term's lattice sum at the
+    default 1.3 gives nu_eff = 0.86 nu with this xi (transient error ~ 6 %); at 2.0 it is 0.974.
+    n = 16 (15 fluid rows), 17 x 17 periodic columns."""
+    s = sphcore.scenes.couette(dim=3, n=16, h_over_dx=2.0)
+    assert s.xi == pytest.approx(4.96333)
+    errs = _channel_errors(s, COUETTE_TIMES)
+    _report("Couette 3D xi=4.96333 h/dx=2 n=16", errs, COUETTE_TOL)
+    assert all(e <= COUETTE_TOL for _, e in errs)
+
+
+@pytest.mark.slow
+def test_couette_3d_lattice_xi():
+    """3D at the default h/dx = 1.3 with the lattice-calibrated xi (5.756), n = 16."""
+    s = sphcore.scenes.couette(dim=3, n=16, xi="lattice")
+    errs = _channel_errors(s, COUETTE_TIMES)
+    _report(f"Couette 3D xi={s.xi:.4f} h/dx=1.3 n=16", errs, COUETTE_TOL)
+    assert all(e <= COUETTE_TOL for _, e in errs)
+
+
+@pytest.mark.parametrize("xi", ["lattice", 4.96333])
+def test_couette_2d(xi):
+    """2D, h/dx = 1.3, n = 20.  Its calibrated xi is 4.947 (lattice), within 0.3 % of the paper's value;
+    the continuum xi = 4 gives nu_eff = 0.81 nu here (8-9 % transient error)."""
+    s = sphcore.scenes.couette(dim=2, n=20, xi=xi)
+    errs = _channel_errors(s, (0.02, 0.1, 0.5))
+    _report(f"Couette 2D xi={s.xi:.5f} n=20", errs, COUETTE_TOL)
+    assert all(e <= COUETTE_TOL for _, e in errs)
+
+
+# --- 2. Poiseuille ---------------------------------------------------------------------------
+def test_poiseuille_2d():
+    """2D, h/dx = 1.3, n = 20, lattice xi; transient at t = 0.1 s, steady at t = 1 s."""
+    s = sphcore.scenes.poiseuille(dim=2, n=20, xi="lattice")
+    (t1, e1), (t2, e2) = _channel_errors(s, (0.1, 1.0))
+    print(f"Poiseuille 2D: transient t = {t1:.4f} s error {e1:.4%} (tol {POISEUILLE_TRANSIENT_TOL:.0%}); "
+          f"steady t = {t2:.4f} s error {e2:.4%} (tol {POISEUILLE_STEADY_TOL:.0%})")
+    assert e1 <= POISEUILLE_TRANSIENT_TOL
+    assert e2 <= POISEUILLE_STEADY_TOL
+
+
+# --- 6. convergence --------------------------------------------------------------------------
+CONVERGENCE_N = (10, 20, 40)
+
+
+@pytest.mark.parametrize("name,t", [("couette", 0.05), ("poiseuille", 0.1)])
+def test_convergence_2d(name, t):
+    """Error at one transient time for n = 10, 20, 40 (dx halves; h/dx = 1.3, lattice xi, walls 'auto')."""
+    errs = []
+    for n in CONVERGENCE_N:
+        s = getattr(sphcore.scenes, name)(dim=2, n=n, xi="lattice")
+        errs.append(_channel_errors(s, (t,))[0][1])
+    orders = [math.log2(errs[i] / errs[i + 1]) for i in range(len(errs) - 1)]
+    print(f"{name} 2D convergence at t = {t}: n = {CONVERGENCE_N}, errors = "
+          f"{', '.join(f'{e:.3e}' for e in errs)}, observed orders = {', '.join(f'{o:.2f}' for o in orders)}")
+    assert all(errs[i + 1] < errs[i] for i in range(len(errs) - 1))
+    assert min(orders) > MIN_ORDER
+
+
+# --- 3. hydrostatic tank ---------------------------------------------------------------------
+@pytest.mark.slow
+def test_hydrostatic_tank_2d():
+    """2D, n = 20 over H = 1 m (h/dx = 1.5), settled for 1 s (~ 30 acoustic periods), run to 3 s."""
+    s = sphcore.scenes.hydrostatic_tank(dim=2, n=20)
+    p = s.builder.params
+    H, W, g, rho0 = p["H"], p["width"], p["g"], s.physics.rho0
+    sim = sphcore.Simulation(s, threads=THREADS)
+    m0 = sim.state.by_id().mass.copy()
+    n_fluid = int((sim.state.kind == 0).sum())
+    sim.run(t_end=1.0)
+    st = sim.state
+    f = st.kind == 0
+    x, z = st.x[f, 0], st.x[f, -1]
+    away = (x > 2 * s.h) & (x < W - 2 * s.h) & (z > 2 * s.h) & (H - z > 2 * s.h)
+    d = H - z[away]
+    rel = np.abs(st.p[f][away] - rho0 * g * d) / (rho0 * g * d)
+    print(f"hydrostatic 2D at t = {sim.time:.3f}: {away.sum()} particles away from walls and surface, "
+          f"max |p - rho0 g d| / (rho0 g d) = {rel.max():.4%}, mean {rel.mean():.4%} (tol {HYDROSTATIC_P_TOL:.0%})")
+    sim.run(t_end=3.0)
+    vmax = sim.diagnostics.arrays()["vmax"].max() / math.sqrt(g * H)
+    st = sim.state
+    print(f"hydrostatic 2D to t = {sim.time:.3f} ({sim.steps} steps): max |v| / sqrt(gH) = {vmax:.4%} "
+          f"(tol {HYDROSTATIC_V_TOL:.0%})")
+    assert rel.max() <= HYDROSTATIC_P_TOL
+    assert vmax < HYDROSTATIC_V_TOL
+    assert int((st.kind == 0).sum()) == n_fluid
+    assert np.array_equal(st.by_id().mass, m0)  # masses never change: total mass exactly conserved
+    assert st.mass.sum() == m0.sum()
+    assert sim.check()["outside"] == 0
+
+
+# --- 4. Taylor-Green -------------------------------------------------------------------------
+def test_taylor_green_decay_rate():
+    """Re = 100, n = 40 (40 x 40 particles), h/dx = 3, c0 = 10 U; rate fitted over t in [0.02, 0.25]
+    (KE falls to 67 %), before the lattice breakdown described in the scene docstring."""
+    s = sphcore.scenes.taylor_green(Re=100, n=40, h_over_dx=3.0, t_end=0.25)
+    p = s.builder.params
+    sim = sphcore.Simulation(s, threads=THREADS)
+    sim.run()
+    dg = sim.diagnostics.arrays()
+    t, ke = dg["t"], dg["ke"]
+    keep = t > 0.02
+    rate = -np.polyfit(t[keep], np.log(ke[keep]), 1)[0]
+    exact = ref.taylor_green_decay_rate(p["L"], p["U"] * p["L"] / p["Re"])
+    err = abs(rate - exact) / exact
+    print(f"Taylor-Green Re=100 n=40: KE decay rate {rate:.4f} vs exact {exact:.4f}: relative error {err:.3%} "
+          f"(tol {TGV_RATE_TOL:.0%}); KE(t={t[-1]:.3f})/KE0 = {ke[-1] / ke[0]:.4f} vs {math.exp(-exact * t[-1]):.4f}")
+    assert err <= TGV_RATE_TOL
+
+
+# --- 5. dam break ----------------------------------------------------------------------------
+def test_dam_break_2d(tmp_path):
+    """2D, a = 0.25 m, column 2a, tank 4a, dx = 0.02 m, to t = 0.3 s (before the surge reaches the wall)."""
+    s = sphcore.scenes.dam_break(dim=2, dx=0.02)
+    p = s.builder.params
+    sim = sphcore.Simulation(s, threads=THREADS)
+    m0 = sim.state.mass.sum()
+    n_fluid = int((sim.state.kind == 0).sum())
+    out = tmp_path / "dam.h5"
+    sim.run(t_end=0.3, output=str(out), every=0.05)
+    dg = sim.diagnostics.arrays()
+    front = dg["front"]
+    t_after = dg["t"] + dg["dt"]       # front is recorded after each step
+    ritter = ref.ritter_front(t_after, p["a"], p["column_height"])
+    recede = -np.diff(front).min()
+    margin = (ritter - front).min()
+    st = sim.state
+    f = st.kind == 0
+    x, z = st.x[f, 0], st.x[f, 1]
+    print(f"dam break 2D: front {front[0]:.4f} -> {front[-1]:.4f} m at t = {sim.time:.3f}; largest recession "
+          f"{max(recede, 0):.2e} m (tol {FRONT_RECEDE_TOL}); min (Ritter - front) = {margin:.4f} m; "
+          f"fluid x in [{x.min():.4f}, {x.max():.4f}], z in [{z.min():.4f}, {z.max():.4f}]")
+    assert recede <= FRONT_RECEDE_TOL
+    assert front[-1] > front[0] + 0.2                        # it did advance
+    assert margin > 0                                        # behind Ritter's bound throughout
+    assert x.min() >= 0 and x.max() <= p["tank_length"] and z.min() >= 0 and z.max() <= p["tank_height"]
+    assert int(f.sum()) == n_fluid and st.mass.sum() == m0
+    res = sphcore.load(str(out))
+    assert np.array_equal(res.diagnostics["front"], front)   # the front history is in the results
