@@ -258,20 +258,28 @@ def cmd_run(args) -> int:
         print(f"{what}: {sim.n} particles, {sim.dim}D, {sim.strategy}/{sim.precision}, {sim.threads} "
               f"thread{'s' if sim.threads != 1 else ''}, t_end = {t_end:.6g} s -> {out}", file=sys.stderr, flush=True)
 
-    # SIGTERM (a job scheduler, `kill`) stops as cleanly as Ctrl-C
-    def _term(signum, frame):
-        raise KeyboardInterrupt("terminated")
+    # Ctrl-C / SIGTERM ask the run to stop at the next step boundary (a consistent state for the final
+    # frame and checkpoint); a second one interrupts at once.
+    stop = []
 
-    old = signal.signal(signal.SIGTERM, _term) if hasattr(signal, "SIGTERM") else None
-    try:   # Ctrl-C must reach us even when started from a shell that ignores SIGINT for background jobs
-        old_int = signal.signal(signal.SIGINT, signal.default_int_handler)
-    except ValueError:  # pragma: no cover - not the main thread
-        old_int = None
+    def _on_signal(signum, frame):
+        if stop:
+            raise KeyboardInterrupt("interrupted twice")
+        stop.append(signum)
+        print("\nsphcore: stopping after this step (again to abort)", file=sys.stderr, flush=True)
+
+    old = {}
+    for sig in (signal.SIGINT, getattr(signal, "SIGTERM", None)):
+        if sig is not None:
+            try:
+                old[sig] = signal.signal(sig, _on_signal)
+            except ValueError:  # pragma: no cover - not the main thread
+                pass
     wall0 = _time.perf_counter()
     code, status = EXIT_OK, "done"
     try:
         sim.run(t_end=t_end, output=out, every=args.every, progress=bar, max_steps=args.max_steps,
-                checkpoint_every=args.checkpoint_every)
+                checkpoint_every=args.checkpoint_every, cancel=lambda: bool(stop))
     except sphcore.SimulationDiverged as exc:
         bar.close()
         print(f"sphcore: diverged: {exc}", file=sys.stderr)
@@ -283,10 +291,8 @@ def cmd_run(args) -> int:
         code, status = EXIT_INTERRUPTED, "interrupted"
     finally:
         bar.close()
-        if old is not None:
-            signal.signal(signal.SIGTERM, old)
-        if old_int is not None:
-            signal.signal(signal.SIGINT, old_int)
+        for sig, h in old.items():
+            signal.signal(sig, h)
     wall = _time.perf_counter() - wall0
     print(_summary(sim, out, wall, steps0, status))
     if not args.no_plot and Path(out).exists():

@@ -32,9 +32,10 @@ nothing inside a prange can raise.
 """
 import numpy as np
 cimport numpy as cnp
-from cython.parallel cimport prange, threadid
+from cython.parallel cimport prange, threadid, parallel
 from cython cimport floating
 from libc.stdint cimport int64_t, int32_t, int8_t
+from libc.stdlib cimport malloc, free
 
 from ._openmp cimport sphcore_atomic_add_d, sphcore_atomic_add_f
 from .kernel cimport Geometry, PairConst, pair_delta, grad_factor, wendland_w, make_geometry
@@ -104,11 +105,11 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
     cdef const floating* mup = &mu[0]
     cdef const int8_t* kp = &kind[0]
     cdef const int64_t* offp = &off[0]
-    cdef const int32_t* pjp = &pj[0]
+    cdef const int32_t* pjp = &pj[0] if pj.shape[0] > 0 else NULL
     cdef const int64_t* roffp = &roff[0]
-    cdef const int32_t* revp = &rev[0]
-    cdef floating* fb = &fbuf[0, 0]
-    cdef floating* gb = &gbuf[0]
+    cdef const int32_t* revp = &rev[0] if rev.shape[0] > 0 else NULL
+    cdef floating* fb = &fbuf[0, 0] if fbuf.shape[0] > 0 else NULL
+    cdef floating* gb = &gbuf[0] if gbuf.shape[0] > 0 else NULL
     cdef floating* ap = &acc[0, 0]
     cdef floating* dp = &drho[0]
     with nogil:
@@ -188,7 +189,7 @@ def atomic(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::
     cdef const floating* mup = &mu[0]
     cdef const int8_t* kp = &kind[0]
     cdef const int64_t* offp = &off[0]
-    cdef const int32_t* pjp = &pj[0]
+    cdef const int32_t* pjp = &pj[0] if pj.shape[0] > 0 else NULL
     cdef floating* ap = &acc[0, 0]
     cdef floating* dp = &drho[0]
     with nogil:
@@ -248,7 +249,7 @@ def private(const floating[:, ::1] x, const floating[:, ::1] v, const floating[:
     cdef const floating* mup = &mu[0]
     cdef const int8_t* kp = &kind[0]
     cdef const int64_t* offp = &off[0]
-    cdef const int32_t* pjp = &pj[0]
+    cdef const int32_t* pjp = &pj[0] if pj.shape[0] > 0 else NULL
     cdef floating* wp = &work[0, 0, 0]
     cdef floating* ap = &acc[0, 0]
     cdef floating* dp = &drho[0]
@@ -309,15 +310,23 @@ def gather(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::
            box, periodic, double support, dict consts,
            floating[:, ::1] acc, floating[::1] drho, int threads):
     """Every pair computed from both sides, straight from the cell list; no pair storage.
+    Per particle the candidates of its 27 (9) cells are first compacted branch-free into a
+    thread-private neighbour buffer, then the pair terms run over real neighbours only (a branch
+    on r < 2h per candidate mispredicts for most of them).
     IN cells: ustart (M + 1,), nbr (M, 27), nnb (M,); support = 2h.  OUT acc (N, 3), drho (N,)."""
     cdef Geometry geo = make_geometry(box, periodic, support)
     cdef PairConst pc = _const(consts)
-    cdef Py_ssize_t n = x.shape[0], m = nnb.shape[0], s, i, j, q, c
+    cdef Py_ssize_t n = x.shape[0], m = nnb.shape[0], s, i, j, q, c, t
     cdef floating dx, dy, dz, r2, sf, fd, mj, ax, ay, az, dr
     cdef floating cut2 = <floating> geo.cut2
-    cdef int wall_i
+    cdef int wall_i, keep
+    cdef int64_t cnt
+    cdef int32_t* nbuf
     if n == 0:
         return
+    counts = np.diff(np.asarray(ustart))
+    nb_np = np.asarray(nbr)
+    cdef int64_t maxcand = int(np.where(nb_np >= 0, counts[np.maximum(nb_np, 0)], 0).sum(axis=1).max()) + 1
     cdef const floating* xp = &x[0, 0]
     cdef const floating* vp = &v[0, 0]
     cdef const floating* mp = &mass[0]
@@ -330,34 +339,47 @@ def gather(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::
     cdef const int32_t* nn = &nnb[0]
     cdef floating* ap = &acc[0, 0]
     cdef floating* dp = &drho[0]
-    with nogil:
-        for s in prange(m, schedule="guided", num_threads=threads):
+    cdef int failed[1]   # a C array is shared between the threads (a scalar would be private)
+    failed[0] = 0
+    with nogil, parallel(num_threads=threads):
+        nbuf = <int32_t*> malloc(maxcand * sizeof(int32_t))
+        if nbuf == NULL:
+            failed[0] = 1
+        for s in prange(m, schedule="guided"):
+            if nbuf == NULL:
+                continue
             for i in range(up[s], up[s + 1]):
                 wall_i = kp[i] != 0
                 dx = 0; dy = 0; dz = 0; sf = 0; fd = 0  # assigned here so Cython makes them thread-private
+                cnt = 0
+                for q in range(nn[s]):
+                    c = nb[27 * s + q]
+                    for j in range(up[c], up[c + 1]):
+                        r2 = pair_delta(xp, i, j, &geo, &dx, &dy, &dz)
+                        keep = (r2 < cut2) & (j != i) & (1 - (wall_i & (kp[j] != 0)))
+                        nbuf[cnt] = <int32_t> j
+                        cnt = cnt + keep
                 ax = 0
                 ay = 0
                 az = 0
                 dr = 0
-                for q in range(nn[s]):
-                    c = nb[27 * s + q]
-                    for j in range(up[c], up[c + 1]):
-                        if j == i or (wall_i and kp[j] != 0):
-                            continue
-                        r2 = pair_delta(xp, i, j, &geo, &dx, &dy, &dz)
-                        if r2 >= cut2:
-                            continue
-                        _pair(vp, prp, qmp, mup, i, j, dx, dy, dz, r2, &pc, &sf, &fd)
-                        mj = mp[j]
-                        ax = ax + mj * sf * dx
-                        ay = ay + mj * sf * dy
-                        az = az + mj * sf * dz
-                        dr = dr + mj * fd
+                for t in range(cnt):
+                    j = nbuf[t]
+                    r2 = pair_delta(xp, i, j, &geo, &dx, &dy, &dz)
+                    _pair(vp, prp, qmp, mup, i, j, dx, dy, dz, r2, &pc, &sf, &fd)
+                    mj = mp[j]
+                    ax = ax + mj * sf * dx
+                    ay = ay + mj * sf * dy
+                    az = az + mj * sf * dz
+                    dr = dr + mj * fd
                 ap[3 * i] = ax
                 ap[3 * i + 1] = ay
                 ap[3 * i + 2] = az
                 dp[i] = dr
                 _body_force(ap, kp, i, &pc)
+        free(nbuf)
+    if failed[0]:
+        raise MemoryError("gather: cannot allocate the per-thread neighbour buffer")
 
 
 def kernel_values(const double[::1] r, double h, int dim):

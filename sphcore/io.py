@@ -24,11 +24,14 @@ variable ``SPHCORE_COMPRESSION`` (what the CLI's ``--compress`` sets).
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
 import platform
+import signal
 import sys
+import threading
 import time as _time
 import warnings
 import xml.etree.ElementTree as ET
@@ -154,6 +157,35 @@ def _create(group, name, data, comp: dict):
     if comp and data.size:
         return group.create_dataset(name, data=data, chunks=data.shape, **comp)
     return group.create_dataset(name, data=data)
+
+
+@contextlib.contextmanager
+def _deferred_signals():
+    """Hold SIGINT/SIGTERM until the block is done, so Ctrl-C never leaves a half-written frame or
+    checkpoint in the open file (the signal's handler runs right after).  Main thread only."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    got = []
+    old = {}
+    for sig in (signal.SIGINT, getattr(signal, "SIGTERM", None)):
+        if sig is None:
+            continue
+        try:
+            old[sig] = signal.signal(sig, lambda n, frame: got.append((n, frame)))
+        except (ValueError, OSError):  # pragma: no cover - embedded interpreters
+            pass
+    try:
+        yield
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)
+        for n, frame in got:
+            h = old.get(n)
+            if callable(h):
+                h(n, frame)
+            elif h == signal.SIG_DFL:
+                os.kill(os.getpid(), n)
 
 
 def _now() -> str:
@@ -419,8 +451,16 @@ class ResultWriter:
     # ------------------------------------------------------------------ frames
     def write_frame(self, sim, diagnostic: bool = False):
         fields = sim.frame_fields()
+        with _deferred_signals():
+            return self._write_frame(sim, fields, diagnostic)
+
+    def _write_frame(self, sim, fields, diagnostic):
         name = f"{self.frames_written:06d}"
-        g = self.f["frames"].create_group(name)
+        frames = self.f["frames"]
+        if name in frames:   # left over from a write cut short by an exception
+            del frames[name]
+            self.f.flush()
+        g = frames.create_group(name)
         for k in FIELDS:
             _create(g, k, fields[k], self.comp)
         g.attrs["time"] = float(sim.time)
@@ -470,7 +510,8 @@ class ResultWriter:
 
     # ------------------------------------------------------------------ checkpoints
     def write_checkpoint(self, sim):
-        name = _write_checkpoint_group(self.f, sim, self.comp, frames_written=self.frames_written)
+        with _deferred_signals():
+            name = _write_checkpoint_group(self.f, sim, self.comp, frames_written=self.frames_written)
         self.last_checkpoint_step = int(sim.steps)
         return name
 
@@ -480,8 +521,11 @@ class ResultWriter:
         exception (an unexpected exception in flight turns status 'done' into 'failed')."""
         if self.closed:
             return
+        with _deferred_signals():
+            self._close(sim, status, reason, sys.exc_info()[1])
+
+    def _close(self, sim, status, reason, exc):
         self.closed = True
-        exc = sys.exc_info()[1]
         if status == "done" and exc is not None and not _is_expected(exc):
             status, reason = "failed", f"{type(exc).__name__}: {exc}"
         try:

@@ -146,7 +146,11 @@ class Scene(_Strict):
         limit = DEFAULT_MAX_PARTICLES
         if info.context and info.context.get("max_particles") is not None:
             limit = int(info.context["max_particles"])
-        n = self.estimated_particles()
+        try:
+            n = self.estimated_particles()
+        except (KeyError, TypeError, ValueError, ZeroDivisionError, OverflowError) as exc:
+            raise ValueError(f"builder.params: invalid parameters for scene {self.builder.name!r}: "
+                             f"{type(exc).__name__}: {exc}") from None
         if n > limit:
             raise ValueError(f"particles: {n} particles exceed the limit of {limit}")
         return self

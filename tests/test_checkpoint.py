@@ -112,11 +112,14 @@ def test_core_step_is_thread_count_independent():
     assert a.dt == b.dt and np.array_equal(a.x, b.x)
 
 
-@pytest.mark.parametrize("variant", ["kdk", "skin"])
-def test_restart_is_bitwise_kdk_and_reused_lists(tmp_path, variant):
-    # kdk carries the rates across steps; a skin keeps the neighbour list across steps
-    if variant == "kdk":
-        scene = sphcore.scenes.dam_break(dim=2, dx=0.05, integrator="kdk")
+OTHER_INTEGRATORS = [i for i in __import__("sphcore.scene").scene.INTEGRATORS if i != "symplectic"]
+
+
+@pytest.mark.parametrize("variant", OTHER_INTEGRATORS + ["skin"])
+def test_restart_is_bitwise_other_integrators_and_reused_lists(tmp_path, variant):
+    # other integrators may carry rates across steps; a skin keeps the neighbour list across steps
+    if variant != "skin":
+        scene = sphcore.scenes.dam_break(dim=2, dx=0.05, integrator=variant)
     else:
         scene = sphcore.scenes.periodic_box(dim=2, n_side=12, skin=0.3)
     split_vs_continuous(tmp_path, scene, "reftable", "float64", 1, 1, k=7)

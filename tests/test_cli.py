@@ -151,6 +151,16 @@ def test_ctrl_c_stops_cleanly_and_finalises(tmp_path):
     assert res.status == "cancelled"
     assert res.checkpoints and res.checkpoints[-1][1] == res.steps[-1]      # a checkpoint at the stop
     assert (tmp_path / "int.xmf").exists()
+    assert res.verify() == []
+    # the stop happened at a step boundary: resuming continues the uninterrupted run bit for bit
+    stopped = int(res.steps[-1])
+    r = sphcore_cmd("run", "--resume", "int.h5", "--max-steps", "5", "--threads", "1", "--no-plot", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    ref = sphcore.Simulation(sphcore.scenes.dam_break(dim=2, dx=0.05), threads=1)
+    ref.run(t_end=1e9, max_steps=stopped + 5, output=str(tmp_path / "ref.h5"), every=1.0)
+    a, b = sphcore.load(tmp_path / "int.h5"), sphcore.load(tmp_path / "ref.h5")
+    assert a.steps[-1] == b.steps[-1] == stopped + 5
+    assert a.hashes[-1] == b.hashes[-1]
 
 
 def test_resume_continues_appending_to_the_same_file(tmp_path):

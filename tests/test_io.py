@@ -274,3 +274,25 @@ def test_xdmf_loads_in_meshio(tmp_path, scene):
                 assert np.array_equal(a, getattr(fr, name)), name
             assert np.array_equal(_geometry(reader, k), fr.x)
         assert np.array_equal(points, res.frame(0).x)
+
+
+def test_ctrl_c_inside_write_frame_is_deferred_until_the_frame_is_complete(tmp_path, monkeypatch):
+    sim = sphcore.Simulation(dam2(), threads=1)
+    path = tmp_path / "int.h5"
+    w = sio.ResultWriter.for_simulation(sim, str(path))
+    real = sio.frame_hash
+
+    def interrupted_hash(*a):
+        os.kill(os.getpid(), signal.SIGINT)      # Ctrl-C in the middle of writing the frame
+        return real(*a)
+
+    monkeypatch.setattr(sio, "frame_hash", interrupted_hash)
+    with pytest.raises(KeyboardInterrupt):
+        w.write_frame(sim)
+    monkeypatch.setattr(sio, "frame_hash", real)
+    assert w.frames_written == 1
+    sim.step(1)
+    w.write_frame(sim)
+    w.close(sim, status="cancelled")
+    res = sphcore.load(path)
+    assert list(res.steps) == [0, 1] and res.verify() == [] and res.status == "cancelled"

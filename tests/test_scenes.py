@@ -75,9 +75,13 @@ def test_couette_geometry_walls_where_the_exact_solution_puts_them():
     assert xm[km == 0, 1].min() == pytest.approx(0.5 * m.dx)
 
 
-def test_couette_3d_periodic_across():
+def test_couette_3d_periodic_across_and_xi_choices():
     s = sphcore.scenes.couette(dim=3, n=8)
-    assert s.periodic == [0, 2] and s.xi == pytest.approx(4.96333)
+    assert s.periodic == [0, 2]
+    assert s.xi == pytest.approx(lattice_xi(3, 1.3)) and s.builder.params["xi"] == "lattice"
+    assert sphcore.scenes.couette(dim=3, n=8, xi=None).xi == pytest.approx(4.96333)
+    assert sphcore.scenes.couette(dim=2, n=8, xi=None).xi == pytest.approx(4.0)
+    assert sphcore.scenes.couette(dim=3, n=8, xi=4.96333).physics.xi == 4.96333
 
 
 def test_poiseuille_body_force_and_still_walls():

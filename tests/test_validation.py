@@ -71,8 +71,7 @@ def test_couette_3d_paper_xi():
     """3D, xi = 4.96333 (the paper's).  h/dx = 2.0 because the viscous term's lattice sum at the
     default 1.3 gives nu_eff = 0.86 nu with this xi (transient error ~ 6 %); at 2.0 it is 0.974.
     n = 16 (15 fluid rows), 17 x 17 periodic columns."""
-    s = sphcore.scenes.couette(dim=3, n=16, h_over_dx=2.0)
-    assert s.xi == pytest.approx(4.96333)
+    s = sphcore.scenes.couette(dim=3, n=16, h_over_dx=2.0, xi=4.96333)
     errs = _channel_errors(s, COUETTE_TIMES)
     _report("Couette 3D xi=4.96333 h/dx=2 n=16", errs, COUETTE_TOL)
     assert all(e <= COUETTE_TOL for _, e in errs)
@@ -81,7 +80,7 @@ def test_couette_3d_paper_xi():
 @pytest.mark.slow
 def test_couette_3d_lattice_xi():
     """3D at the default h/dx = 1.3 with the lattice-calibrated xi (5.756), n = 16."""
-    s = sphcore.scenes.couette(dim=3, n=16, xi="lattice")
+    s = sphcore.scenes.couette(dim=3, n=16)  # xi = 'lattice' is the builder default
     errs = _channel_errors(s, COUETTE_TIMES)
     _report(f"Couette 3D xi={s.xi:.4f} h/dx=1.3 n=16", errs, COUETTE_TOL)
     assert all(e <= COUETTE_TOL for _, e in errs)
@@ -95,6 +94,18 @@ def test_couette_2d(xi):
     errs = _channel_errors(s, (0.02, 0.1, 0.5))
     _report(f"Couette 2D xi={s.xi:.5f} n=20", errs, COUETTE_TOL)
     assert all(e <= COUETTE_TOL for _, e in errs)
+
+
+def test_error_measures_detect_known_defects():
+    """The acceptance measures are sensitive: the continuum xi = 4 in 2D (nu_eff = 0.81 nu on the
+    h/dx = 1.3 lattice) and the plate surface put midway between fluid and wall rows both exceed the
+    tolerances.  (If the core ever corrects the viscous lattice error, the first check will flip.)"""
+    (_, e_xi4), = _channel_errors(sphcore.scenes.couette(dim=2, n=20, xi=4.0), (0.05,))
+    (_, e_pois), = _channel_errors(sphcore.scenes.poiseuille(dim=2, n=20, xi=4.0), (1.0,))
+    (_, e_mid), = _channel_errors(sphcore.scenes.poiseuille(dim=2, n=20, xi="lattice", wall_gap=0.5), (1.0,))
+    print(f"xi = 4: Couette t = 0.05 error {e_xi4:.2%}, Poiseuille steady {e_pois:.2%}; "
+          f"midway walls: Poiseuille steady {e_mid:.2%}")
+    assert e_xi4 > COUETTE_TOL and e_pois > POISEUILLE_STEADY_TOL and e_mid > POISEUILLE_STEADY_TOL
 
 
 # --- 2. Poiseuille ---------------------------------------------------------------------------
@@ -156,6 +167,31 @@ def test_hydrostatic_tank_2d():
     assert np.array_equal(st.by_id().mass, m0)  # masses never change: total mass exactly conserved
     assert st.mass.sum() == m0.sum()
     assert sim.check()["outside"] == 0
+
+
+@pytest.mark.slow
+def test_hydrostatic_tank_3d():
+    """3D, n = 10 over H = 1 m (h/dx = 1.5), settled for 1 s."""
+    s = sphcore.scenes.hydrostatic_tank(dim=3, n=10)
+    p = s.builder.params
+    H, W, D, g, rho0 = p["H"], p["width"], p["depth"], p["g"], s.physics.rho0
+    sim = sphcore.Simulation(s, threads=THREADS)
+    m0 = sim.state.mass.sum()
+    sim.run(t_end=1.0)
+    st = sim.state
+    f = st.kind == 0
+    x, y, z = st.x[f, 0], st.x[f, 1], st.x[f, 2]
+    m = 2 * s.h
+    away = (x > m) & (x < W - m) & (y > m) & (y < D - m) & (z > m) & (H - z > m)
+    d = H - z[away]
+    rel = np.abs(st.p[f][away] - rho0 * g * d) / (rho0 * g * d)
+    vmax = sim.diagnostics.arrays()["vmax"].max() / math.sqrt(g * H)
+    print(f"hydrostatic 3D at t = {sim.time:.3f}: {away.sum()} particles away from walls and surface, "
+          f"max |p - rho0 g d| / (rho0 g d) = {rel.max():.4%} (tol {HYDROSTATIC_P_TOL:.0%}); "
+          f"max |v| / sqrt(gH) = {vmax:.4%} (tol {HYDROSTATIC_V_TOL:.0%})")
+    assert away.sum() >= 64
+    assert rel.max() <= HYDROSTATIC_P_TOL and vmax < HYDROSTATIC_V_TOL
+    assert st.mass.sum() == m0
 
 
 # --- 4. Taylor-Green -------------------------------------------------------------------------

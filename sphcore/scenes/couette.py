@@ -105,7 +105,7 @@ def channel_estimate(scene):
 
 def couette(dim: int = 2, n: int = 20, L: float = 1e-3, V0: float = 1.25e-5, nu: float = 1e-6,
             rho0: float = 1000.0, h_over_dx: float = 1.3, periodic_cells: int | None = None,
-            c0: float | None = None, c0_factor: float = 10.0, xi: float | str | None = None,
+            c0: float | None = None, c0_factor: float = 10.0, xi: float | str | None = "lattice",
             layers: int | None = None, wall_gap: float | str = "auto", t_end: float = 0.5, **run):
     """Plate-driven start-up Couette flow.
 
@@ -124,9 +124,12 @@ def couette(dim: int = 2, n: int = 20, L: float = 1e-3, V0: float = 1.25e-5, nu:
       c0              sound speed [m/s]; None = c0_factor sqrt(max(V0^2, nu V0 / L)) (Morris'
                       rule, density variation 1 / c0_factor^2)                                 [None]
       c0_factor       see c0                                                                   [10]
-      xi              viscous constant of Eq. 3; None = the Scene default (4.96333 3D, 4 2D);
-                      'lattice' = lattice_xi(dim, h_over_dx), the value that makes the viscous
-                      term exact for shear on the lattice (4.947 2D / 5.756 3D at h/dx = 1.3)  [None]
+      xi              viscous constant of Eq. 3; 'lattice' = lattice_xi(dim, h_over_dx), the value
+                      that makes the viscous term exact for shear on the initial lattice (the
+                      paper's calibration against Couette flow, done analytically: 4.947 2D /
+                      5.756 3D at h/dx = 1.3); None = the Scene default (4.96333 3D, 4 2D),
+                      which on the h/dx = 1.3 lattice gives nu_eff = 0.81 nu (2D) / 0.86 nu (3D)
+                      and transient errors of 9 % / 6 %; or a number                          ['lattice']
       layers          wall particle rows per plate; None = ceil(2h/dx) (full kernel support)  [None]
       wall_gap        distance of the first wall row beyond the plate surface, in dx (negative =
                       inside the gap; 0 = on the surface; 0.5 = surface midway between fluid and

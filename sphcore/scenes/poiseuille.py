@@ -9,7 +9,7 @@ from .couette import channel_estimate, channel_scene, plate_particles, sound_spe
 
 def poiseuille(dim: int = 2, n: int = 20, L: float = 1e-3, F: float = 2e-4, nu: float = 1e-6,
                rho0: float = 1000.0, h_over_dx: float = 1.3, periodic_cells: int | None = None,
-               c0: float | None = None, c0_factor: float = 10.0, xi: float | str | None = None,
+               c0: float | None = None, c0_factor: float = 10.0, xi: float | str | None = "lattice",
                layers: int | None = None, wall_gap: float | str = "auto", t_end: float = 0.5, **run):
     """Body-force-driven start-up flow between fixed plates.
 
@@ -25,8 +25,9 @@ def poiseuille(dim: int = 2, n: int = 20, L: float = 1e-3, F: float = 2e-4, nu: 
       c0              sound speed [m/s]; None = c0_factor sqrt(max(V^2, nu V / L, F L)),
                       V = F L^2 / (8 nu) (Morris' rule)                                        [None]
       c0_factor       see c0                                                                   [10]
-      xi              viscous constant; None = Scene default (4.96333 3D, 4 2D); 'lattice' =
-                      lattice_xi(dim, h_over_dx) (see couette)                                 [None]
+      xi              viscous constant; 'lattice' = lattice_xi(dim, h_over_dx) (see couette);
+                      None = Scene default (4.96333 3D, 4 2D: steady profile 23 % too fast in
+                      2D at h/dx = 1.3); or a number                                           ['lattice']
       layers          wall rows per plate; None = ceil(2h/dx)                                  [None]
       wall_gap        first wall row beyond the plate surface, in dx; 'auto' = the effective
                       no-slip offset of dynamic boundary particles (see couette)               ['auto']

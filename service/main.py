@@ -1,0 +1,117 @@
+"""The FastAPI app (``create_app``) and its launcher (``serve``, what ``sphcore serve`` calls).
+
+    python -m service --host 127.0.0.1 --port 8000 --data-dir DIR
+"""
+from __future__ import annotations
+
+import logging
+import os
+from contextlib import asynccontextmanager
+from pathlib import Path
+from typing import Optional
+
+from fastapi import FastAPI
+from fastapi.concurrency import run_in_threadpool
+from fastapi.openapi.utils import get_openapi
+
+from . import errors
+from .middleware import BodyLimitMiddleware
+from .models import JobRequest
+from .routers import health, jobs, scenes
+from .settings import Settings
+from .store import JobStore
+from .supervisor import Supervisor
+
+log = logging.getLogger("sphcore.service")
+
+
+def _lock_data_dir(data_dir: Path):
+    """One server per data directory: a second one would mark the first one's running jobs interrupted.
+    The lock (flock) dies with the process, SIGKILL included; workers do not inherit it."""
+    import fcntl
+
+    f = open(data_dir / "server.lock", "a+")
+    try:
+        fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        f.close()
+        raise RuntimeError(f"data directory {data_dir} is in use by another sphcore server") from None
+    f.seek(0)
+    f.truncate()
+    f.write(f"{os.getpid()}\n")
+    f.flush()
+    return f
+
+
+def create_app(settings: Optional[Settings] = None) -> FastAPI:
+    settings = settings if settings is not None else Settings()
+    settings = settings.model_copy(update={"data_dir": Path(settings.data_dir).expanduser().resolve()})
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        Path(settings.data_dir, "jobs").mkdir(parents=True, exist_ok=True)
+        lock = _lock_data_dir(Path(settings.data_dir))
+        store = JobStore(settings.db_path)
+        supervisor = Supervisor(settings, store)
+        await run_in_threadpool(supervisor.recover)
+        app.state.store = store
+        app.state.supervisor = supervisor
+        supervisor.start()
+        log.info("sphcore service: data in %s", Path(settings.data_dir).resolve())
+        try:
+            yield
+        finally:
+            await run_in_threadpool(supervisor.stop)
+            lock.close()
+
+    import sphcore
+
+    app = FastAPI(
+        title="sphcore job service",
+        version=sphcore.__version__,
+        description="Queue SPH runs, watch their progress and per-module timings, download the HDF5 results.",
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    app.include_router(jobs.router)
+    app.include_router(scenes.router)
+    app.include_router(health.router)
+    errors.install(app)
+    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
+
+    def openapi():
+        if app.openapi_schema:
+            return app.openapi_schema
+        schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+        req = JobRequest.model_json_schema(ref_template="#/components/schemas/{model}")
+        comps = schema.setdefault("components", {}).setdefault("schemas", {})
+        comps.update(req.pop("$defs", {}))
+        comps["JobRequest"] = req
+        app.openapi_schema = schema
+        return schema
+
+    app.openapi = openapi
+    return app
+
+
+def serve(host: str = "127.0.0.1", port: int = 8000, data_dir=None, **settings) -> None:
+    """Run the service with uvicorn until SIGINT / SIGTERM (other settings from SPHCORE_* variables)."""
+    import uvicorn
+
+    if data_dir is not None:
+        settings["data_dir"] = Path(data_dir)
+    app = create_app(Settings(**settings))
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    uvicorn.run(app, host=host, port=int(port), log_level="info")
+
+
+def main(argv=None) -> None:
+    import argparse
+
+    p = argparse.ArgumentParser(prog="python -m service", description="sphcore job service")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--data-dir", default=None,
+                   help="job database and results (default: $SPHCORE_DATA_DIR or ./sphcore-data)")
+    a = p.parse_args(argv)
+    serve(host=a.host, port=a.port, data_dir=a.data_dir)

@@ -1,0 +1,129 @@
+"""Request and response models of the job service."""
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any, Literal, Optional
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from sphcore import Scene
+
+Status = Literal["queued", "running", "done", "failed", "cancelled", "interrupted"]
+Strategy = Literal["reftable", "atomic", "private", "gather"]
+Precision = Literal["float64", "float32"]
+
+
+def _example() -> dict:
+    import json
+
+    from sphcore import scenes
+
+    return {"scene": json.loads(scenes.dam_break(dim=2, dx=0.05, t_end=0.02).model_dump_json()),
+            "every": 0.01, "threads": 1}
+
+
+class JobRequest(BaseModel):
+    """A run: a Scene (the same JSON `sphcore run scene.json` takes) and optional run overrides."""
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [_example()]})
+
+    scene: Scene
+    t_end: Optional[float] = Field(None, gt=0, allow_inf_nan=False, description="end time [s]; default scene.run.t_end")
+    strategy: Optional[Strategy] = Field(None, description="interaction strategy; default scene.run.strategy")
+    precision: Optional[Precision] = Field(None, description="default scene.run.precision")
+    threads: Optional[int] = Field(None, ge=1, le=4096,
+                                   description="OpenMP threads; capped by the server's threads_per_job and the cores")
+    every: Optional[float] = Field(None, gt=0, allow_inf_nan=False,
+                                   description="output interval [s]; default scene.run.every or t_end / 20")
+    max_steps: Optional[int] = Field(None, ge=1, le=2**62, description="stop after this many steps")
+
+
+class JobOptions(BaseModel):
+    t_end: float
+    every: float
+    strategy: Strategy
+    precision: Precision
+    threads: int
+    max_steps: int = Field(description="hard step limit of the run (requested, or the server's max_steps)")
+    estimated_steps: Optional[int] = None
+
+
+class Progress(BaseModel):
+    step: int
+    time: Optional[float] = None
+    t_end: Optional[float] = None
+    fraction: Optional[float] = None
+    eta: Optional[float] = Field(None, description="estimated seconds of wall time left")
+    elapsed: Optional[float] = Field(None, description="wall seconds since the run started")
+    steps_per_s: Optional[float] = None
+    dt: Optional[float] = None
+
+
+class JobError(BaseModel):
+    reason: str
+    step: Optional[int] = None
+    time: Optional[float] = None
+
+
+class ResultLinks(BaseModel):
+    h5: Optional[str] = Field(None, description="URL of the HDF5 results (when the file exists)")
+    xmf: Optional[str] = Field(None, description="URL of the XDMF sidecar (when it exists)")
+
+
+class Job(BaseModel):
+    id: str
+    status: Status
+    created: datetime
+    started: Optional[datetime] = None
+    finished: Optional[datetime] = None
+    updated: Optional[datetime] = None
+    scene_name: str
+    n_particles: int
+    options: JobOptions
+    progress: Optional[Progress] = None
+    timings: dict[str, float] = Field(
+        default_factory=dict, description="cumulative seconds per module: neighbour, interaction, update, output")
+    error: Optional[JobError] = None
+    note: Optional[str] = None
+    cancel_requested: bool = False
+    attempt: int = 0
+    worker_pid: Optional[int] = Field(None, description="pid of the worker process while running")
+    result: ResultLinks = Field(default_factory=ResultLinks)
+
+
+class JobList(BaseModel):
+    jobs: list[Job]
+    total: int
+    limit: int
+    offset: int
+
+
+class SceneInfo(BaseModel):
+    name: str
+    params: dict[str, Any]
+    doc: str
+
+
+class Health(BaseModel):
+    ok: bool
+    version: str
+    openmp: dict[str, Any]
+    cpu_count: int
+    queue_length: int
+    running: int
+    max_concurrent: int
+    counts: dict[str, int]
+
+
+class Message(BaseModel):
+    detail: str
+
+
+class ValidationItem(BaseModel):
+    loc: list[str | int]
+    msg: str
+    type: str
+
+
+class ValidationMessage(BaseModel):
+    detail: list[ValidationItem]

@@ -1,0 +1,209 @@
+"""/jobs: submit, list, inspect, cancel, download results."""
+from __future__ import annotations
+
+import math
+from typing import Optional
+
+from fastapi import APIRouter, Depends, HTTPException, Query, Request
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import FileResponse, JSONResponse, Response
+from pydantic import ValidationError
+
+from ..dependencies import get_settings, get_store, get_supervisor, job_row
+from ..models import Job, JobList, JobRequest, Message, Status, ValidationMessage
+from ..settings import Settings
+from ..store import JobStore
+
+router = APIRouter(prefix="/jobs", tags=["jobs"])
+
+NOT_FOUND = {404: {"model": Message, "description": "unknown job id"}}
+REQUEST_BODY = {
+    "requestBody": {
+        "required": True,
+        "content": {"application/json": {"schema": {"$ref": "#/components/schemas/JobRequest"}}},
+    }
+}
+
+
+LINKS = {
+    name: {"operationId": op, "parameters": {"job_id": "$response.body#/id"}}
+    for name, op in (("GetJob", "get_job"), ("CancelJob", "cancel_job"), ("GetResult", "get_result"),
+                     ("GetResultXmf", "get_result_xmf"))
+}
+
+
+class Invalid(Exception):
+    """422 in FastAPI's validation-error shape: [{loc, msg, type}]."""
+
+    def __init__(self, items: list[dict]):
+        super().__init__(items)
+        self.items = items
+
+
+def _invalid(loc, msg, type_="value_error") -> Invalid:
+    return Invalid([{"loc": ["body", *loc], "msg": msg, "type": type_}])
+
+
+def job_out(row: dict, settings: Settings) -> Job:
+    d = settings.job_dir(row["id"])
+    links = {}
+    if (d / "out.h5").exists():
+        links["h5"] = f"/jobs/{row['id']}/result"
+    if (d / "out.xmf").exists():
+        links["xmf"] = f"/jobs/{row['id']}/result.xmf"
+    return Job.model_validate({**row, "result": links})
+
+
+def _estimated_steps(scene, t_end: float) -> Optional[float]:
+    """Steps to t_end at the initial time step (fixed dt, or the acoustic CFL limit; the real adaptive
+    step is never larger, so this is a lower bound of the run's length)."""
+    run = scene.run
+    dt = run.dt if run.dt is not None else run.cfl * scene.h / scene.physics.c0
+    n = t_end / dt if dt > 0 else math.inf
+    return n if math.isfinite(n) else math.inf
+
+
+def validate_request(body: bytes, settings: Settings) -> tuple[JobRequest, dict]:
+    try:
+        req = JobRequest.model_validate_json(body, context={"max_particles": settings.max_particles})
+    except ValidationError as exc:
+        raise Invalid([{"loc": ["body", *e["loc"]], "msg": e["msg"], "type": e["type"]}
+                       for e in exc.errors(include_url=False, include_context=False, include_input=False)])
+    except Exception as exc:  # e.g. a builder's estimate choking on parameters it does not know
+        raise _invalid(["scene", "builder", "params"], f"invalid scene: {type(exc).__name__}: {exc}"[:500])
+    scene = req.scene
+    run = scene.run
+    t_end = req.t_end if req.t_end is not None else run.t_end
+    every = req.every if req.every is not None else (run.every if run.every is not None else t_end / 20.0)
+    if not (every > 0 and math.isfinite(every)):
+        raise _invalid(["every"], f"output interval every = {every!r} must be a positive number "
+                                  f"(t_end = {t_end!r} is too small for the default t_end / 20)")
+    frames = t_end / every
+    if not frames <= settings.max_frames:
+        raise _invalid(["every"], f"t_end / every = {frames:.4g} output frames exceed the limit "
+                                  f"max_frames={settings.max_frames}")
+    try:
+        scene.with_run(t_end=t_end, every=every)
+    except (ValidationError, ValueError) as exc:
+        raise _invalid(["t_end"], f"invalid run settings: {exc}"[:500])
+    n = scene.estimated_particles()
+    if n > settings.max_particles:  # (the Scene validator already checks this through the context)
+        raise _invalid(["scene", "particles"], f"{n} particles exceed the limit max_particles={settings.max_particles}")
+    est = _estimated_steps(scene, t_end)
+    if req.max_steps is not None:
+        max_steps, where = req.max_steps, ["max_steps"]
+    elif run.max_steps is not None:
+        max_steps, where = run.max_steps, ["scene", "run", "max_steps"]
+    else:
+        max_steps, where = None, None
+    if max_steps is not None and max_steps > settings.max_steps:
+        raise _invalid(where, f"max_steps = {max_steps} exceeds the limit max_steps={settings.max_steps}")
+    if max_steps is None:
+        if est > settings.max_steps:
+            raise _invalid(["t_end"], f"the run needs at least ~{est:.4g} steps (t_end / dt), over the limit "
+                                      f"max_steps={settings.max_steps}; shorten t_end or set max_steps")
+        max_steps = settings.max_steps
+    options = {
+        "t_end": t_end, "every": every,
+        "strategy": req.strategy or run.strategy, "precision": req.precision or run.precision,
+        "threads": settings.effective_threads(req.threads), "max_steps": int(max_steps),
+        "estimated_steps": int(min(est, 2**62)),
+    }
+    return req, {"scene_name": scene.name, "n_particles": int(n), "scene_json": scene.model_dump_json(),
+                 "options": options}
+
+
+def _submit(body: bytes, settings: Settings, store: JobStore) -> Job:
+    _, fields = validate_request(body, settings)
+    row = store.submit(**fields, max_queued=settings.max_queued)
+    return job_out(row, settings)
+
+
+@router.post(
+    "", status_code=202, response_model=Job, summary="Submit a run", operation_id="submit_job",
+    openapi_extra=REQUEST_BODY,
+    responses={
+        202: {"description": "the job, queued", "links": LINKS},
+        413: {"model": Message, "description": "body over max_body_bytes"},
+        422: {"model": ValidationMessage, "description": "invalid scene or options, or over a limit (named)"},
+        429: {"model": Message, "description": "queue full (max_queued); retry later"},
+    },
+)
+async def submit_job(request: Request, settings: Settings = Depends(get_settings),
+                     store: JobStore = Depends(get_store), supervisor=Depends(get_supervisor)):
+    """Queue a Scene for a run.  Returns 202 with the job; poll `GET /jobs/{id}`."""
+    body = await request.body()
+    try:
+        job = await run_in_threadpool(_submit, body, settings, store)
+    except Invalid as exc:
+        return JSONResponse(status_code=422, content={"detail": exc.items})
+    supervisor.wake()
+    return job
+
+
+@router.get("", response_model=JobList, operation_id="list_jobs", summary="List jobs (oldest first)")
+def list_jobs(status: Optional[Status] = Query(None, description="only jobs in this state"),
+              limit: int = Query(100, ge=1, le=1000), offset: int = Query(0, ge=0, le=2**31),
+              settings: Settings = Depends(get_settings), store: JobStore = Depends(get_store)):
+    rows, total = store.list(status, limit, offset)
+    return JobList(jobs=[job_out(r, settings) for r in rows], total=total, limit=limit, offset=offset)
+
+
+@router.get("/{job_id}", response_model=Job, operation_id="get_job", responses=NOT_FOUND,
+            summary="A job's state, progress and timings")
+def get_job(job_id: str, settings: Settings = Depends(get_settings), store: JobStore = Depends(get_store)):
+    return job_out(job_row(job_id, store), settings)
+
+
+@router.delete("/{job_id}", response_model=Job, operation_id="cancel_job", responses=NOT_FOUND,
+               summary="Cancel a job")
+def cancel_job(job_id: str, settings: Settings = Depends(get_settings), store: JobStore = Depends(get_store),
+               supervisor=Depends(get_supervisor)):
+    """A queued job becomes `cancelled` and never starts.  A running job gets `cancel_requested`; its worker
+    stops at the next step, keeps the frames written so far and the job becomes `cancelled`.  Finished
+    jobs are left as they are (the call is idempotent)."""
+    job_row(job_id, store)
+    row = store.cancel(job_id)
+    if row is None:
+        raise HTTPException(status_code=404, detail=f"no job with id {job_id!r}")
+    supervisor.wake()
+    return job_out(row, settings)
+
+
+def _result_path(job_id: str, name: str, settings: Settings, store: JobStore):
+    row = job_row(job_id, store)
+    if row["status"] in ("queued", "running"):
+        raise HTTPException(status_code=409, detail=f"job {job_id} is {row['status']}: its results are served "
+                                                    "once it has stopped (done, failed, cancelled or interrupted)")
+    path = settings.job_dir(job_id) / name
+    if not path.is_file():
+        raise HTTPException(status_code=404, detail=f"job {job_id} ({row['status']}) has no {name}")
+    return path
+
+
+RESULT_RESPONSES = {
+    **NOT_FOUND,
+    409: {"model": Message, "description": "the job is queued or running"},
+}
+
+
+@router.get("/{job_id}/result", response_class=FileResponse, operation_id="get_result",
+            summary="The HDF5 results file",
+            responses={200: {"content": {"application/x-hdf5": {}}, "description": "HDF5 file"},
+                       **RESULT_RESPONSES})
+def get_result(job_id: str, settings: Settings = Depends(get_settings), store: JobStore = Depends(get_store)):
+    """Streams `out.h5` once the job has stopped.  Failed, cancelled and interrupted jobs serve the frames
+    written so far (the writer flushes after each frame and finalises on stop)."""
+    path = _result_path(job_id, "out.h5", settings, store)
+    return FileResponse(path, media_type="application/x-hdf5", filename=f"{job_id}.h5")
+
+
+@router.get("/{job_id}/result.xmf", operation_id="get_result_xmf", summary="The XDMF sidecar (ParaView)",
+            responses={200: {"content": {"application/xml": {}}, "description": "XDMF file"}, **RESULT_RESPONSES})
+def get_result_xmf(job_id: str, settings: Settings = Depends(get_settings), store: JobStore = Depends(get_store)):
+    """The XDMF sidecar, with its references to `out.h5` renamed to `<id>.h5` (the download name of
+    `/jobs/{id}/result`), so both files saved side by side open in ParaView."""
+    path = _result_path(job_id, "out.xmf", settings, store)
+    text = path.read_text(encoding="utf-8", errors="replace").replace("out.h5:", f"{job_id}.h5:")
+    return Response(text, media_type="application/xml",
+                    headers={"content-disposition": f'attachment; filename="{job_id}.xmf"'})

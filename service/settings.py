@@ -1,0 +1,45 @@
+"""Service settings (pydantic-settings; environment variables prefixed ``SPHCORE_``, e.g.
+``SPHCORE_MAX_PARTICLES=50000``).  Every limit has a safe default."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="SPHCORE_", extra="ignore")
+
+    data_dir: Path = Field(Path("sphcore-data"), description="job database (jobs.sqlite) and result files (jobs/<id>/)")
+    max_particles: int = Field(200_000, ge=1, description="largest scene accepted (estimated particle count)")
+    max_steps: int = Field(1_000_000, ge=1, description="longest run accepted (estimated or requested steps); "
+                                                        "also a hard stop in the worker")
+    max_frames: int = Field(10_000, ge=1, description="most output frames per run (t_end / every)")
+    max_queued: int = Field(100, ge=0, description="queued jobs beyond this are refused with 429")
+    max_body_bytes: int = Field(1 << 20, ge=1024, description="request bodies over this get 413")
+    max_concurrent: int = Field(1, ge=1, description="jobs running at the same time (one worker process each)")
+    threads_per_job: Optional[int] = Field(None, ge=1, description="thread cap per job; None = all cores")
+    requeue_interrupted: bool = Field(False, description="jobs interrupted by a server stop run again from the "
+                                                         "start on the next start (else they stay 'interrupted')")
+    poll_interval: float = Field(0.2, gt=0, le=10, description="supervisor poll period [s]")
+    progress_interval: float = Field(0.25, gt=0, le=60, description="worker progress / cancel-flag poll period [s]")
+    cancel_grace: float = Field(30.0, gt=0, description="seconds a running job gets to stop after a cancel "
+                                                          "before its worker is killed")
+    shutdown_grace: float = Field(10.0, ge=0, description="seconds a worker gets to finalise its file on shutdown")
+
+    @property
+    def db_path(self) -> Path:
+        return Path(self.data_dir) / "jobs.sqlite"
+
+    def job_dir(self, job_id: str) -> Path:
+        return Path(self.data_dir) / "jobs" / job_id
+
+    def effective_threads(self, requested: Optional[int]) -> int:
+        """A job's thread count: its request, capped by threads_per_job and the machine's cores."""
+        import os
+
+        cores = os.cpu_count() or 1
+        cap = min(self.threads_per_job or cores, cores)
+        return max(1, min(requested or cap, cap))

@@ -1,0 +1,274 @@
+"""SQLite (WAL) job store shared by the API process, its supervisor thread and the worker processes.
+
+One connection per thread (``threading.local``); every multi-statement change runs in a
+``BEGIN IMMEDIATE`` transaction, so the queue limit and the claim of the next job are atomic across
+threads and processes.  Worker writes are guarded by ``attempt`` and ``status = 'running'``: a stale
+worker (from before a restart) can never overwrite a newer state.
+"""
+from __future__ import annotations
+
+import json
+import math
+import re
+import sqlite3
+import threading
+import uuid
+from contextlib import contextmanager
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Iterator, Optional
+
+STATUSES = ("queued", "running", "done", "failed", "cancelled", "interrupted")
+TERMINAL = ("done", "failed", "cancelled", "interrupted")
+ID_RE = re.compile(r"[0-9a-f]{32}")
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS jobs (
+    seq          INTEGER PRIMARY KEY AUTOINCREMENT,
+    id           TEXT NOT NULL UNIQUE,
+    status       TEXT NOT NULL,
+    created      TEXT NOT NULL,
+    started      TEXT,
+    finished     TEXT,
+    updated      TEXT,
+    scene_name   TEXT NOT NULL,
+    n_particles  INTEGER NOT NULL,
+    scene_json   TEXT NOT NULL,
+    options_json TEXT NOT NULL,
+    progress_json TEXT,
+    timings_json TEXT,
+    error_json   TEXT,
+    note         TEXT,
+    cancel       TEXT,          -- NULL | 'user' | 'shutdown'
+    attempt      INTEGER NOT NULL DEFAULT 0,
+    worker_pid   INTEGER
+);
+CREATE INDEX IF NOT EXISTS jobs_status_seq ON jobs (status, seq);
+"""
+
+
+class QueueFull(Exception):
+    def __init__(self, limit: int):
+        super().__init__(f"queue full: {limit} jobs already queued (max_queued={limit}); retry later")
+        self.limit = limit
+
+
+def now() -> str:
+    return datetime.now(timezone.utc).isoformat()
+
+
+def new_id() -> str:
+    return uuid.uuid4().hex
+
+
+def valid_id(job_id: str) -> bool:
+    return isinstance(job_id, str) and ID_RE.fullmatch(job_id) is not None
+
+
+def finite(x):
+    """JSON-safe number: NaN / inf -> None (the API never emits NaN)."""
+    if x is None:
+        return None
+    try:
+        x = float(x)
+    except (TypeError, ValueError):
+        return None
+    return x if math.isfinite(x) else None
+
+
+def clean(obj):
+    if isinstance(obj, dict):
+        return {str(k): clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [clean(v) for v in obj]
+    if isinstance(obj, bool) or obj is None or isinstance(obj, str):
+        return obj
+    if isinstance(obj, int):
+        return obj
+    return finite(obj)
+
+
+def _dumps(obj) -> Optional[str]:
+    return None if obj is None else json.dumps(clean(obj), allow_nan=False)
+
+
+class JobStore:
+    def __init__(self, path: Path | str):
+        self.path = str(path)
+        self._local = threading.local()
+        self._write_lock = threading.Lock()
+        Path(self.path).parent.mkdir(parents=True, exist_ok=True)
+        c = self.conn()
+        c.execute("PRAGMA journal_mode=WAL")
+        c.executescript(SCHEMA)
+
+    # ---------------------------------------------------------------- connections
+    def conn(self) -> sqlite3.Connection:
+        c = getattr(self._local, "conn", None)
+        if c is None:
+            c = sqlite3.connect(self.path, timeout=60.0, isolation_level=None, check_same_thread=False)
+            c.row_factory = sqlite3.Row
+            c.execute("PRAGMA busy_timeout=60000")
+            c.execute("PRAGMA synchronous=FULL")
+            self._local.conn = c
+        return c
+
+    def close(self):
+        c = getattr(self._local, "conn", None)
+        if c is not None:
+            c.close()
+            self._local.conn = None
+
+    @contextmanager
+    def tx(self) -> Iterator[sqlite3.Connection]:
+        """A write transaction.  Threads of this process queue on a lock (cheaper and fairer than
+        SQLite's busy back-off); other processes are serialised by BEGIN IMMEDIATE."""
+        c = self.conn()
+        with self._write_lock:
+            c.execute("BEGIN IMMEDIATE")
+            try:
+                yield c
+            except BaseException:
+                c.execute("ROLLBACK")
+                raise
+            else:
+                c.execute("COMMIT")
+
+    # ---------------------------------------------------------------- API side
+    def submit(self, *, scene_name: str, n_particles: int, scene_json: str, options: dict, max_queued: int) -> dict:
+        job_id = new_id()
+        with self.tx() as c:
+            (n,) = c.execute("SELECT COUNT(*) FROM jobs WHERE status = 'queued'").fetchone()
+            if n >= max_queued:
+                raise QueueFull(max_queued)
+            c.execute(
+                "INSERT INTO jobs (id, status, created, updated, scene_name, n_particles, scene_json, options_json)"
+                " VALUES (?, 'queued', ?, ?, ?, ?, ?, ?)",
+                (job_id, now(), now(), scene_name, int(n_particles), scene_json, _dumps(options)),
+            )
+        return self.get(job_id)
+
+    def get(self, job_id: str) -> Optional[dict]:
+        row = self.conn().execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone()
+        return None if row is None else self._row(row)
+
+    def get_raw(self, job_id: str) -> Optional[sqlite3.Row]:
+        return self.conn().execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone()
+
+    def list(self, status: Optional[str] = None, limit: int = 100, offset: int = 0) -> tuple[list[dict], int]:
+        c = self.conn()
+        if status:
+            total = c.execute("SELECT COUNT(*) FROM jobs WHERE status = ?", (status,)).fetchone()[0]
+            rows = c.execute("SELECT * FROM jobs WHERE status = ? ORDER BY seq LIMIT ? OFFSET ?",
+                             (status, limit, offset)).fetchall()
+        else:
+            total = c.execute("SELECT COUNT(*) FROM jobs").fetchone()[0]
+            rows = c.execute("SELECT * FROM jobs ORDER BY seq LIMIT ? OFFSET ?", (limit, offset)).fetchall()
+        return [self._row(r) for r in rows], total
+
+    def counts(self) -> dict:
+        rows = self.conn().execute("SELECT status, COUNT(*) FROM jobs GROUP BY status").fetchall()
+        out = {s: 0 for s in STATUSES}
+        out.update({r[0]: r[1] for r in rows})
+        return out
+
+    def cancel(self, job_id: str) -> Optional[dict]:
+        """Queued -> cancelled (never starts); running -> cancel flag for the worker; else unchanged."""
+        with self.tx() as c:
+            row = c.execute("SELECT status FROM jobs WHERE id = ?", (job_id,)).fetchone()
+            if row is None:
+                return None
+            if row["status"] == "queued":
+                c.execute("UPDATE jobs SET status = 'cancelled', finished = ?, updated = ?, note = ?"
+                          " WHERE id = ?", (now(), now(), "cancelled before it started", job_id))
+            elif row["status"] == "running":
+                c.execute("UPDATE jobs SET cancel = 'user', updated = ? WHERE id = ? AND cancel IS NULL",
+                          (now(), job_id))
+        return self.get(job_id)
+
+    # ---------------------------------------------------------------- supervisor side
+    def claim_next(self) -> Optional[tuple[str, int]]:
+        with self.tx() as c:
+            row = c.execute("SELECT id, attempt FROM jobs WHERE status = 'queued' ORDER BY seq LIMIT 1").fetchone()
+            if row is None:
+                return None
+            attempt = row["attempt"] + 1
+            c.execute("UPDATE jobs SET status = 'running', started = ?, updated = ?, finished = NULL,"
+                      " attempt = ?, cancel = NULL, progress_json = NULL, timings_json = NULL, error_json = NULL,"
+                      " worker_pid = NULL WHERE id = ?", (now(), now(), attempt, row["id"]))
+        return row["id"], attempt
+
+    def set_worker_pid(self, job_id: str, attempt: int, pid: int):
+        self.conn().execute("UPDATE jobs SET worker_pid = ?, updated = ? WHERE id = ? AND attempt = ?",
+                            (pid, now(), job_id, attempt))
+
+    def request_stop(self, job_id: str, attempt: int):
+        """Shutdown: ask the worker to stop (it keeps its frames); the supervisor then marks the job."""
+        self.conn().execute("UPDATE jobs SET cancel = 'shutdown' WHERE id = ? AND attempt = ? AND status = 'running'"
+                            " AND cancel IS NULL", (job_id, attempt))
+
+    def running(self) -> list[sqlite3.Row]:
+        return self.conn().execute("SELECT * FROM jobs WHERE status = 'running' ORDER BY seq").fetchall()
+
+    def interrupt(self, job_id: str, attempt: Optional[int], reason: str, requeue: bool) -> bool:
+        """A running job whose worker is gone because the server stopped: interrupted, or queued again."""
+        with self.tx() as c:
+            row = c.execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone()
+            if row is None or row["status"] != "running" or (attempt is not None and row["attempt"] != attempt):
+                return False
+            prog = json.loads(row["progress_json"]) if row["progress_json"] else {}
+            err = {"reason": reason, "step": prog.get("step"), "time": prog.get("time")}
+            if requeue:
+                c.execute("UPDATE jobs SET status = 'queued', updated = ?, worker_pid = NULL, cancel = NULL,"
+                          " note = ? WHERE id = ?",
+                          (now(), f"re-queued after: {reason} (attempt {row['attempt']})", job_id))
+            else:
+                c.execute("UPDATE jobs SET status = 'interrupted', finished = ?, updated = ?, worker_pid = NULL,"
+                          " error_json = ? WHERE id = ?", (now(), now(), _dumps(err), job_id))
+        return True
+
+    # ---------------------------------------------------------------- worker side
+    def poll(self, job_id: str, attempt: int) -> tuple[Optional[str], bool]:
+        """(cancel flag, still mine): the worker stops if the flag is set or the row moved on."""
+        row = self.conn().execute("SELECT status, attempt, cancel FROM jobs WHERE id = ?", (job_id,)).fetchone()
+        if row is None:
+            return "gone", False
+        mine = row["status"] == "running" and row["attempt"] == attempt
+        return row["cancel"], mine
+
+    def progress(self, job_id: str, attempt: int, progress: dict, timings: dict):
+        self.conn().execute(
+            "UPDATE jobs SET progress_json = ?, timings_json = ?, updated = ? WHERE id = ? AND attempt = ?"
+            " AND status = 'running'", (_dumps(progress), _dumps(timings), now(), job_id, attempt))
+
+    def finish(self, job_id: str, attempt: int, status: str, *, progress=None, timings=None, error=None,
+               note=None) -> bool:
+        assert status in TERMINAL
+        sets = ["status = ?", "finished = ?", "updated = ?", "worker_pid = NULL"]
+        args: list[Any] = [status, now(), now()]
+        for col, val in (("progress_json", progress), ("timings_json", timings), ("error_json", error)):
+            if val is not None:
+                sets.append(f"{col} = ?")
+                args.append(_dumps(val))
+        if note is not None:
+            sets.append("note = ?")
+            args.append(note)
+        cur = self.conn().execute(
+            f"UPDATE jobs SET {', '.join(sets)} WHERE id = ? AND attempt = ? AND status = 'running'",
+            (*args, job_id, attempt))
+        return cur.rowcount == 1
+
+    # ---------------------------------------------------------------- rows
+    @staticmethod
+    def _row(r: sqlite3.Row) -> dict:
+        def j(col):
+            return json.loads(r[col]) if r[col] else None
+
+        return {
+            "id": r["id"], "status": r["status"], "created": r["created"], "started": r["started"],
+            "finished": r["finished"], "updated": r["updated"], "scene_name": r["scene_name"],
+            "n_particles": r["n_particles"], "options": j("options_json"), "progress": j("progress_json"),
+            "timings": {k: v for k, v in (j("timings_json") or {}).items()
+                        if isinstance(v, (int, float)) and not isinstance(v, bool)}, "error": j("error_json"), "note": r["note"],
+            "cancel_requested": r["cancel"] is not None, "attempt": r["attempt"], "worker_pid": r["worker_pid"],
+        }

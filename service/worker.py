@@ -1,0 +1,151 @@
+"""Worker process: runs one job and records its progress in the job store.
+
+    python -m service.worker --db DATA/jobs.sqlite --job ID --attempt N --parent PID --out DATA/jobs/ID/out.h5
+
+The supervisor starts one per job.  The worker writes progress (step, time, fraction, ETA, per-module
+timings) into the job row, polls the row's cancel flag through ``Simulation.run(cancel=...)`` and records
+the final state: done, failed (divergence or error, with step, time and reason) or cancelled.  When the
+server stops (cancel flag 'shutdown', SIGTERM, or the parent process dying -- PR_SET_PDEATHSIG) it
+finalises the HDF5 file and exits with EXIT_INTERRUPTED, leaving the job to the supervisor (or the next
+server start), which marks it interrupted or re-queues it.
+"""
+from __future__ import annotations
+
+import argparse
+import ctypes
+import json
+import os
+import signal
+import sys
+import time
+import traceback
+
+from .store import JobStore, clean
+
+EXIT_INTERRUPTED = 75  # EX_TEMPFAIL
+PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent():
+    """Linux: SIGTERM this process when the thread that started it (the supervisor) goes away."""
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+    except (OSError, AttributeError):  # pragma: no cover - not Linux
+        pass
+
+
+def run_job(db: str, job_id: str, attempt: int, parent: int, out: str, progress_interval: float = 0.25) -> int:
+    stop = {"why": None}
+
+    def on_term(signum, frame):
+        stop["why"] = f"signal {signal.Signals(signum).name}"
+
+    signal.signal(signal.SIGTERM, on_term)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C in the server's terminal is the server's business
+    _die_with_parent()
+    if parent and os.getppid() != parent:
+        return EXIT_INTERRUPTED
+
+    store = JobStore(db)
+    row = store.get_raw(job_id)
+    if row is None or row["status"] != "running" or row["attempt"] != attempt:
+        return 0
+    import sphcore
+
+    opts = json.loads(row["options_json"])
+    t_end, every, max_steps = float(opts["t_end"]), float(opts["every"]), int(opts["max_steps"])
+    state = {"sim": None, "last": 0.0, "wall0": time.perf_counter(), "cancel": None}
+
+    def live_progress(sim):
+        el = time.perf_counter() - state["wall0"]
+        frac = min(1.0, sim.time / t_end) if t_end > 0 else 0.0
+        frac = max(frac, min(1.0, sim.steps / max_steps))
+        return {"step": sim.steps, "time": sim.time, "t_end": t_end, "fraction": frac, "dt": sim.dt,
+                "elapsed": el, "eta": (el / frac - el) if frac > 0 else None,
+                "steps_per_s": sim.steps / el if el > 0 else None}
+
+    def write_progress(force=False):
+        sim = state["sim"]
+        t = time.monotonic()
+        if sim is None or (not force and t - state["last"] < progress_interval):
+            return False
+        state["last"] = t
+        store.progress(job_id, attempt, live_progress(sim), dict(sim.timings))
+        return True
+
+    def progress(info):
+        write_progress()
+        return None
+
+    def cancel():
+        if stop["why"] is not None:
+            return True
+        if not write_progress():
+            return False
+        if parent and os.getppid() != parent:
+            stop["why"] = "server process gone"
+            return True
+        flag, mine = store.poll(job_id, attempt)
+        if not mine:
+            stop["why"] = "job no longer assigned to this worker"
+            return True
+        if flag == "shutdown":
+            stop["why"] = "server shutdown"
+            return True
+        if flag is not None:
+            state["cancel"] = flag
+            return True
+        return False
+
+    try:
+        scene = sphcore.Scene.model_validate_json(row["scene_json"])
+        scene = scene.with_run(t_end=t_end, every=every)
+        sim = sphcore.Simulation(scene, strategy=opts["strategy"], precision=opts["precision"],
+                                 threads=int(opts["threads"]))
+        state["sim"] = sim
+        store.progress(job_id, attempt, live_progress(sim), dict(sim.timings))
+        sim.run(t_end=t_end, output=out, every=every, progress=progress, cancel=cancel, max_steps=max_steps)
+    except sphcore.Cancelled:
+        sim = state["sim"]
+        if stop["why"] is not None:  # the server is stopping: it (or the next start) marks the job
+            store.progress(job_id, attempt, live_progress(sim), dict(sim.timings))
+            return EXIT_INTERRUPTED
+        store.finish(job_id, attempt, "cancelled", progress=live_progress(sim), timings=dict(sim.timings),
+                     note=f"cancelled at step {sim.steps}, t = {sim.time:.6g}; frames so far kept")
+        return 0
+    except sphcore.SimulationDiverged as exc:
+        sim = state["sim"]
+        err = {"reason": f"simulation diverged: {exc.reason}", "step": int(exc.step), "time": float(exc.time)}
+        store.finish(job_id, attempt, "failed", progress=live_progress(sim), timings=dict(sim.timings), error=err)
+        return 0
+    except Exception as exc:  # any other failure is the job's, reported with its reason
+        traceback.print_exc()
+        sim = state["sim"]
+        err = {"reason": f"{type(exc).__name__}: {exc}"[:2000],
+               "step": None if sim is None else sim.steps, "time": None if sim is None else sim.time}
+        store.finish(job_id, attempt, "failed", error=clean(err),
+                     progress=None if sim is None else live_progress(sim),
+                     timings=None if sim is None else dict(sim.timings))
+        return 0
+    note = None
+    if sim.time < t_end:
+        note = f"stopped at max_steps = {max_steps} before t_end (t = {sim.time:.6g} of {t_end:.6g})"
+    store.finish(job_id, attempt, "done", progress=live_progress(sim), timings=dict(sim.timings), note=note)
+    return 0
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m service.worker")
+    p.add_argument("--db", required=True)
+    p.add_argument("--job", required=True)
+    p.add_argument("--attempt", type=int, required=True)
+    p.add_argument("--parent", type=int, default=0)
+    p.add_argument("--out", required=True)
+    p.add_argument("--progress-interval", type=float, default=0.25)
+    a = p.parse_args(argv)
+    return run_job(a.db, a.job, a.attempt, a.parent, a.out, a.progress_interval)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

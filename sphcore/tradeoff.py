@@ -1,0 +1,117 @@
+"""The speed-vs-accuracy trade, measured: one knob at a time around a baseline, error against an exact
+solution (Couette, Poiseuille: Morris et al. 1997 series) or a fine run (dam-break front), and the
+wall time of each run.  Used by ``python bench/bench.py --trade``.
+
+Knobs: precision, resolution, CFL number, h/dx, sound-speed factor, neighbour-list reuse (skin) and
+integrator.  Each case is small enough that the whole sweep takes minutes on two cores.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from . import reference, scenes
+from .simulation import Simulation, SimulationDiverged
+
+
+def _channel_error(sim, kind):
+    p = sim.scene.builder.params
+    st = sim.state
+    fl = st.kind == 0
+    y = st.x[fl, 1]
+    vx = st.v[fl, 0]
+    if kind == "couette":
+        exact = reference.couette_velocity(y, sim.time, L=p["L"], V0=p["V0"], nu=p["nu"])
+    else:
+        exact = reference.poiseuille_velocity(y, sim.time, L=p["L"], F=p["F"], nu=p["nu"])
+    return reference.relative_l2(vx, exact)
+
+
+def _channel_case(name, t_end):
+    builder = scenes.BUILDERS[name].make
+    base = dict(dim=2, n=16, h_over_dx=1.3, c0_factor=10.0)
+    knobs = [
+        ("baseline", {}, {}),
+        ("float32", {}, {"precision": "float32"}),
+        ("n=8", {"n": 8}, {}),
+        ("n=32", {"n": 32}, {}),
+        ("h/dx=1.1", {"h_over_dx": 1.1}, {}),
+        ("h/dx=1.7", {"h_over_dx": 1.7}, {}),
+        ("c0 x5", {"c0_factor": 5.0}, {}),
+        ("c0 x20", {"c0_factor": 20.0}, {}),
+        ("adaptive dt cfl=0.2", {}, {"dt": None, "cfl": 0.2}),
+        ("adaptive dt cfl=0.4", {}, {"dt": None, "cfl": 0.4}),
+        ("skin=0.2", {}, {"skin": 0.2}),
+        ("pec integrator", {}, {"integrator": "pec"}),
+    ]
+    for label, params, run in knobs:
+        kw = {**base, **params}
+        scene = builder(**kw, t_end=t_end)
+        if run:
+            scene = scene.with_run(**run)
+        yield label, scene, (lambda sim, _n=name: _channel_error(sim, _n))
+
+
+def _dam_case(t_end):
+    a = 0.25
+    fine = scenes.dam_break(dim=2, dx=0.00625, a=a, integrator="pec")
+    base = dict(dim=2, dx=0.0125, a=a)
+    knobs = [
+        ("baseline", {}, {}),
+        ("float32", {}, {"precision": "float32"}),
+        ("dx=0.025", {"dx": 0.025}, {}),
+        ("cfl=0.1", {}, {"cfl": 0.1}),
+        ("cfl=0.4", {}, {"cfl": 0.4}),
+        ("h/dx=1.7", {"h_over_dx": 1.7}, {}),
+        ("c0 x5", {"c0_factor": 5.0}, {}),
+        ("c0 x20", {"c0_factor": 20.0}, {}),
+        ("skin=0.2", {}, {"skin": 0.2}),
+        ("pec integrator", {}, {"integrator": "pec"}),
+    ]
+    ref = {}
+
+    def error(sim):
+        if "front" not in ref:
+            s = Simulation(fine, threads=sim.threads)
+            s.run(t_end=t_end)
+            ref["front"] = s.front()
+            ref["time"] = s.time
+        return abs(sim.front() - ref["front"]) / a
+
+    for label, params, run in knobs:
+        scene = scenes.dam_break(**{**base, **params}, t_end=t_end)
+        if run:
+            scene = scene.with_run(**run)
+        yield label, scene, error
+
+
+def cases(quick=False):
+    scale = 0.25 if quick else 1.0
+    out = []
+    if "couette" in scenes.BUILDERS:
+        out.append(("couette 2D (L2 vs exact)", _channel_case("couette", 0.1 * scale)))
+    if "poiseuille" in scenes.BUILDERS:
+        out.append(("poiseuille 2D (L2 vs exact)", _channel_case("poiseuille", 0.1 * scale)))
+    out.append(("dam break 2D (front vs fine run)", _dam_case(0.2 * scale)))
+    return out
+
+
+def sweep(threads=None, quick=False):
+    """Run every case; one record per run: case, label, wall_s, error, steps, n_particles."""
+    rows = []
+    for case, runs in cases(quick):
+        for label, scene, error in runs:
+            sim = Simulation(scene, threads=threads)
+            t0 = time.perf_counter()
+            try:
+                sim.run()
+                wall = time.perf_counter() - t0
+                err = float(error(sim))
+            except SimulationDiverged as exc:
+                wall, err = time.perf_counter() - t0, float("inf")
+                label = f"{label} (diverged: {exc.reason[:40]})"
+            rows.append({"case": case, "label": label, "wall_s": wall, "error": err, "steps": sim.steps,
+                         "n_particles": sim.n, "precision": sim.precision})
+            print(f"  {case}: {label:<24} {wall:7.2f} s  error {err:.3e}", flush=True)
+    return rows
