@@ -67,7 +67,22 @@ def cpu_model() -> str:
 
 
 # ----------------------------------------------------------------------------- one configuration
+def _rss_bytes():
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except OSError:
+        return 0
+
+
+def _maxrss_bytes():
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+
 def run_config(scene, strategy, precision, threads, steps, warmup=1):
+    rss0 = _rss_bytes()
     tracemalloc.start()
     tracemalloc.reset_peak()
     base_mem = tracemalloc.get_traced_memory()[0]
@@ -102,7 +117,11 @@ def run_config(scene, strategy, precision, threads, steps, warmup=1):
         "neighbour_ns_per_particle_eval": 1e9 * tm["neighbour"] / max(n * evals, 1),
         "ns_per_pair": 1e9 * tm["interaction"] / max(pairs * evals, 1),
         "gflops": FLOP_PER_PAIR[viscous] * pairs * evals / max(tm["interaction"], 1e-12) / 1e9,
-        "peak_bytes_per_particle": peak / max(n, 1), "viscous": viscous, "list_builds": sim._lists.builds,
+        "peak_bytes_per_particle": peak / max(n, 1),
+        # process high-water mark over the RSS before this configuration: also counts the C-level
+        # buffers of the list build; meaningful when configurations run in increasing size
+        "rss_peak_bytes_per_particle": max(_maxrss_bytes() - rss0, 0) / max(n, 1),
+        "viscous": viscous, "list_builds": sim._lists.builds,
     }
     return rec
 

@@ -188,6 +188,17 @@ def _deferred_signals():
                 os.kill(os.getpid(), n)
 
 
+def _open_read(path):
+    """h5py.File(path, "r"); a file another process is still writing (and so holds locked) is opened
+    without file locking -- its flushed frames are readable, the newest may be missing."""
+    try:
+        return h5py.File(path, "r")
+    except OSError as exc:
+        if "lock" not in str(exc).lower():
+            raise
+        return h5py.File(path, "r", locking=False)
+
+
 def _now() -> str:
     return _time.strftime("%Y-%m-%dT%H:%M:%SZ", _time.gmtime())
 
@@ -291,7 +302,7 @@ def read_checkpoint(path):
     if not os.path.exists(path):
         raise FileNotFoundError(f"{path}: no such file")
     try:
-        f = h5py.File(path, "r")
+        f = _open_read(path)
     except OSError as exc:
         raise CheckpointError(f"{path}: cannot open as HDF5 ({exc})") from None
     with f:
@@ -406,6 +417,7 @@ class ResultWriter:
                 del frames[n]
             else:
                 kept.append(n)
+        f.flush()   # freed space must leave the on-disk metadata before anything can reuse it
         # renumber nothing: kept frames are a prefix of the numbering (steps grow with the index)
         self.frames_written = len(kept)
         if kept:
@@ -416,6 +428,7 @@ class ResultWriter:
         for n in _sorted_groups(cps):
             if int(cps[n].attrs.get("steps", -1)) > step or "sha256" not in cps[n].attrs:
                 del cps[n]
+        f.flush()
         # diagnostics rows from steps the resumed run will redo are dropped too: per-step series keep
         # the rows of steps < step (the resumed run records step `step` again), per-frame series the
         # rows of frames at steps <= step (those frames are kept)
@@ -435,6 +448,7 @@ class ResultWriter:
                 ds = dg.create_dataset(col, data=data, maxshape=(None,), chunks=(1024,))
                 ds.attrs["per"] = per
             self._diag_base[col] = m
+        f.flush()
         tg = f.require_group("timings")
         for k in MODULES:
             self._timings_base[k] = float(tg.attrs.get(k, 0.0))
@@ -646,7 +660,7 @@ class Frame:
         if name in FIELDS:
             cache = object.__getattribute__(self, "_cache")
             if name not in cache:
-                with h5py.File(object.__getattribute__(self, "_path"), "r") as f:
+                with _open_read(object.__getattribute__(self, "_path")) as f:
                     cache[name] = f[object.__getattribute__(self, "_group")][name][()]
             return cache[name]
         raise AttributeError(name)
@@ -655,7 +669,7 @@ class Frame:
         """All fields at once (one file open)."""
         missing = [k for k in FIELDS if k not in self._cache]
         if missing:
-            with h5py.File(self._path, "r") as f:
+            with _open_read(self._path) as f:
                 g = f[self._group]
                 for k in missing:
                     self._cache[k] = g[k][()]
@@ -676,7 +690,7 @@ class Result:
     def __init__(self, path):
         self.path = str(path)
         try:
-            f = h5py.File(self.path, "r")
+            f = _open_read(self.path)
         except FileNotFoundError:
             raise
         except OSError as exc:
@@ -732,7 +746,7 @@ class Result:
     @property
     def diagnostics(self) -> dict:
         if self._diagnostics is None:
-            with h5py.File(self.path, "r") as f:
+            with _open_read(self.path) as f:
                 dg = f.get("diagnostics")
                 self._diagnostics = {k: dg[k][()] for k in dg.keys()} if dg is not None else {}
         return self._diagnostics

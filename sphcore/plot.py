@@ -9,7 +9,7 @@ shown as they are, 3D runs projected onto the x-z plane (gravity points along th
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional, Union
+from typing import Union
 
 import numpy as np
 

@@ -20,9 +20,13 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validat
 
 #: default ceiling on the particle count of one scene (a setting of the service lowers it)
 DEFAULT_MAX_PARTICLES = 20_000_000
-#: the paper's calibrated viscous constant in 3D (Cleary 1998); 2D uses the continuum value d + 2
+#: the paper's calibrated viscous constant in 3D (Cleary 1998).  2D has no value in the paper: its
+#: default is calibrated the way the paper's was -- the xi that makes the viscous term exact for shear
+#: (Couette) flow on the particle lattice at the scene's h/dx (4.947 at h/dx = 1.3, tending to the
+#: continuum value d + 2 = 4 for large h/dx); the continuum value itself leaves the effective viscosity
+#: 19 % low at h/dx = 1.3 (measured in Couette flow)
 XI_3D = 4.96333
-XI_2D = 4.0
+XI_2D_CONTINUUM = 4.0
 STRATEGIES = ("reftable", "atomic", "private", "gather")
 PRECISIONS = ("float64", "float32")
 INTEGRATORS = ("symplectic", "pec")
@@ -41,7 +45,8 @@ class Physics(_Strict):
     gamma: float = Field(7.0, ge=1.0, le=10.0, description="Tait exponent (paper: 7)")
     viscosity: float = Field(0.0, ge=0, description="dynamic viscosity mu [Pa s]; 0 skips the viscous term")
     gravity: Optional[list[float]] = Field(None, description="body force per unit mass [m/s^2], one per axis; None = off")
-    xi: Optional[float] = Field(None, gt=0, description="viscous constant of Eq. 3; default 4.96333 (3D) / 4 (2D)")
+    xi: Optional[float] = Field(None, gt=0, description="viscous constant of Eq. 3; default 4.96333 (3D, the paper) / "
+                                "the lattice-calibrated value for the scene's h/dx (2D, 4.947 at 1.3)")
     eta_over_h: float = Field(0.01, gt=0, le=1.0, description="eta / h, singularity smoothing of Eq. 3 (paper: 0.01)")
     wall_rho_floor: bool = Field(True, description="dynamic boundary particles keep rho >= rho0 (DualSPHysics)")
 
@@ -161,6 +166,18 @@ class Scene(_Strict):
         d = self.dim
         if any(len(row) != d for row in p.x):
             raise ValueError(f"particles.x must be a list of {d}-vectors")
+        if n:
+            x = np.asarray(p.x, dtype=np.float64)
+            if not np.isfinite(x).all():
+                raise ValueError("particles.x must be finite")
+            for a in range(d):
+                if a in self.periodic:
+                    continue
+                out = (x[:, a] < self.domain_lo[a]) | (x[:, a] > self.domain_hi[a])
+                if out.any():
+                    i = int(np.argmax(out))
+                    raise ValueError(f"particles.x: particle {i} lies outside the domain on axis {a} "
+                                     f"({x[i, a]} not in [{self.domain_lo[a]}, {self.domain_hi[a]}])")
         for field in ("v",):
             arr = getattr(p, field)
             if arr is not None and (len(arr) != n or any(len(row) != d for row in arr)):
@@ -182,7 +199,11 @@ class Scene(_Strict):
     def xi(self) -> float:
         if self.physics.xi is not None:
             return self.physics.xi
-        return XI_3D if self.dim == 3 else XI_2D
+        if self.dim == 3:
+            return XI_3D
+        from .scenes._geometry import lattice_xi
+
+        return float(lattice_xi(2, self.h / self.dx))
 
     def with_run(self, **changes) -> "Scene":
         """A copy with run settings changed (validated)."""

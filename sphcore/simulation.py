@@ -12,6 +12,8 @@ ranges, domain, periodic box), so the kernels themselves never raise.
 from __future__ import annotations
 
 import math
+import signal
+import threading
 import time as _time
 from dataclasses import dataclass, field
 from typing import Callable, Optional
@@ -214,6 +216,7 @@ class Simulation:
     @property
     def state(self) -> ParticleState:
         d = self.dim
+        self._eos()   # p follows rho (no stale pressure before the first evaluation)
         return ParticleState(
             x=self.x[:, :d].astype(np.float64) + self.origin[:d],
             v=self.v[:, :d].copy(), rho=self.rho.copy(), p=self.p.copy(), mass=self.mass.copy(),
@@ -241,7 +244,10 @@ class Simulation:
                 "integrator": self.scene.run.integrator}
 
     # ------------------------------------------------------------------ module 1
-    _SORTED = ("x", "v", "rho", "mass", "mu", "kind", "id", "acc", "drho", "v_n", "rho_n")
+    #: arrays reordered with the particles (acc/drho are always recomputed after a reorder)
+    _SORTED = ("x", "v", "rho", "mass", "mu", "kind", "id", "v_n", "rho_n")
+    #: arrays a checkpoint holds (pec feeds the last rates into the next predictor)
+    _STATE = _SORTED + ("acc", "drho")
 
     def _lists_valid(self) -> bool:
         L = self._lists
@@ -467,7 +473,7 @@ class Simulation:
     def checkpoint_state(self):
         """(arrays, attrs): everything needed to continue bit for bit -- all particle arrays in their
         current order, integrator stage data, time, step, dt and the list-reuse state."""
-        arrays = {name: getattr(self, name).copy() for name in self._SORTED}
+        arrays = {name: getattr(self, name).copy() for name in self._STATE}
         L = self._lists
         if self.skin > 0.0 and L is not None and L.x_built is not None:
             arrays["x_built"] = L.x_built.copy()
@@ -481,7 +487,7 @@ class Simulation:
         """Inverse of checkpoint_state (the scene, strategy and precision must already match)."""
         if attrs.get("precision", self.precision) != self.precision:
             raise ValueError(f"checkpoint precision {attrs['precision']} != {self.precision}")
-        for name in self._SORTED:
+        for name in self._STATE:
             a = np.asarray(arrays[name])
             cur = getattr(self, name)
             if a.shape != cur.shape:
@@ -589,7 +595,6 @@ class Simulation:
         wall0 = _time.perf_counter()
         step0 = self.steps
         status, reason = "done", None
-        next_out = self.time
         ck_next = None if not checkpoint_every else self.steps + checkpoint_every
 
         def emit():
@@ -614,29 +619,48 @@ class Simulation:
                     "timings": dict(self.timings), "steps_per_s": (self.steps - step0) / el if el > 0 else 0.0}
             return progress(info) is not False
 
+        def next_output_time(t):
+            # a fixed grid k * every: a resumed run writes its frames at the same steps as the continuous run
+            return (math.floor(t / every * (1 + 1e-12)) + 1) * every
+
+        # Ctrl-C stops at the next step boundary (a second Ctrl-C interrupts at once): a state caught
+        # half-way through a step is never written as a frame or a checkpoint
+        interrupted = []
+        old_handler = None
+        if threading.current_thread() is threading.main_thread():
+            def _on_sigint(signum, frame):
+                if interrupted:
+                    raise KeyboardInterrupt
+                interrupted.append(signum)
+
+            try:
+                old_handler = signal.signal(signal.SIGINT, _on_sigint)
+            except ValueError:  # pragma: no cover - not the main interpreter
+                old_handler = None
+        clean_stop = True
         try:
             if writer is not None and writer.frames_written == 0:
                 emit()
-            next_out = self.time + every
+            next_out = next_output_time(self.time)
             while self.time < t_end and (max_steps is None or self.steps - step0 < max_steps):
+                if interrupted:
+                    raise Cancelled("interrupted (SIGINT)")
                 if cancel is not None and cancel():
                     raise Cancelled("cancelled")
+                clean_stop = False
                 self._one_step()
+                clean_stop = True
                 if "front" in self.scene.diagnostics:
                     self.diagnostics.add(front=self.front())
                 if self.time >= next_out - 1e-12 * every:
                     emit()
-                    while next_out <= self.time + 1e-12 * every:
-                        next_out += every
+                    next_out = next_output_time(self.time)
                     if not report():
                         raise Cancelled("stopped by the progress callback")
                 if ck_next is not None and self.steps >= ck_next and writer is not None:
                     writer.write_checkpoint(self)
                     ck_next = self.steps + checkpoint_every
-            try:
-                self.check()
-            except SimulationDiverged:
-                raise
+            self.check()
             if writer is not None and writer.last_frame_step != self.steps:
                 emit()
             report()
@@ -647,12 +671,17 @@ class Simulation:
             raise
         except (Cancelled, KeyboardInterrupt) as exc:
             status, reason = "cancelled", str(exc) or "interrupted"
-            if writer is not None and writer.last_frame_step != self.steps:
-                emit()
-            if writer is not None:
+            if clean_stop and writer is not None:
+                if writer.last_frame_step != self.steps:
+                    emit()
                 writer.write_checkpoint(self)
             raise
+        except BaseException as exc:
+            status, reason = "failed", f"{type(exc).__name__}: {exc}"
+            raise
         finally:
+            if old_handler is not None:
+                signal.signal(signal.SIGINT, old_handler)
             if writer is not None:
                 writer.close(self, status=status, reason=reason)
         return self

@@ -58,40 +58,77 @@ def eos(const floating[::1] rho, const floating[::1] mu, floating[::1] p, floati
                 qm[i] = mu[i] / r
 
 
+DEF NBLOCK = 256
+
+
 def stats(const floating[:, ::1] v, const floating[:, ::1] acc, const floating[::1] rho,
           const floating[::1] mass, const floating[:, ::1] x, const int8_t[::1] kind,
           double[::1] lo_bound, double[::1] hi_bound, int[::1] periodic, int threads):
     """Per-step reductions over the particles.
     OUT dict: vmax2, amax2 (fluid), rho_min, rho_max (fluid), ke (fluid), nonfinite (any particle, any
-    field), outside (fluid outside the domain on a non-periodic axis), n_fluid."""
-    cdef Py_ssize_t n = rho.shape[0], i
-    cdef double vmax2 = 0, amax2 = 0, rmin = 1e300, rmax = -1e300, ke = 0, v2, a2, r
-    cdef Py_ssize_t bad = 0, outside = 0, nfluid = 0
+    field), outside (fluid outside the domain on a non-periodic axis), n_fluid.
+    The particles are cut into a fixed number of blocks, each reduced serially, and the blocks are
+    combined in order: the result (the sum in ke included) does not depend on the thread count.
+    (A max() inside a prange is not a reduction in Cython; only in-place operators are.)"""
+    cdef Py_ssize_t n = rho.shape[0], i, blk, lo, hi
+    cdef double[:, ::1] part = np.zeros((NBLOCK, 5))
+    cdef int64_t[:, ::1] cnt = np.zeros((NBLOCK, 3), dtype=np.int64)
+    cdef double vmax2, amax2, rmin, rmax, ke, v2, a2, r
+    cdef int64_t bad, outside, nfluid
     cdef int a, out
     with nogil:
-        for i in prange(n, schedule="static", num_threads=threads):
-            v2 = v[i, 0] * v[i, 0] + v[i, 1] * v[i, 1] + v[i, 2] * v[i, 2]
-            a2 = acc[i, 0] * acc[i, 0] + acc[i, 1] * acc[i, 1] + acc[i, 2] * acc[i, 2]
-            r = rho[i]
-            if not (isfinite(v2) and isfinite(a2) and isfinite(r)
-                    and isfinite(x[i, 0]) and isfinite(x[i, 1]) and isfinite(x[i, 2])):
-                bad += 1
-                continue
-            if kind[i] != 0:
-                continue
-            nfluid += 1
-            vmax2 = max(vmax2, v2)
-            amax2 = max(amax2, a2)
-            rmin = min(rmin, r)
-            rmax = max(rmax, r)
-            ke += 0.5 * mass[i] * v2
-            out = 0
-            for a in range(3):
-                if not periodic[a] and (x[i, a] < lo_bound[a] or x[i, a] > hi_bound[a]):
-                    out = 1
-            outside += out
-    return {"vmax2": vmax2, "amax2": amax2, "rho_min": rmin, "rho_max": rmax, "ke": ke,
-            "nonfinite": int(bad), "outside": int(outside), "n_fluid": int(nfluid)}
+        for blk in prange(NBLOCK, schedule="static", num_threads=threads):
+            lo = n * blk // NBLOCK
+            hi = n * (blk + 1) // NBLOCK
+            vmax2 = 0
+            amax2 = 0
+            rmin = 1e300
+            rmax = -1e300
+            ke = 0
+            bad = 0
+            outside = 0
+            nfluid = 0
+            for i in range(lo, hi):
+                v2 = v[i, 0] * v[i, 0] + v[i, 1] * v[i, 1] + v[i, 2] * v[i, 2]
+                a2 = acc[i, 0] * acc[i, 0] + acc[i, 1] * acc[i, 1] + acc[i, 2] * acc[i, 2]
+                r = rho[i]
+                if not (isfinite(v2) and isfinite(a2) and isfinite(r)
+                        and isfinite(x[i, 0]) and isfinite(x[i, 1]) and isfinite(x[i, 2])):
+                    bad = bad + 1
+                    continue
+                if kind[i] != 0:
+                    continue
+                nfluid = nfluid + 1
+                if v2 > vmax2:
+                    vmax2 = v2
+                if a2 > amax2:
+                    amax2 = a2
+                if r < rmin:
+                    rmin = r
+                if r > rmax:
+                    rmax = r
+                ke = ke + 0.5 * mass[i] * v2
+                out = 0
+                for a in range(3):
+                    if not periodic[a] and (x[i, a] < lo_bound[a] or x[i, a] > hi_bound[a]):
+                        out = 1
+                outside = outside + out
+            part[blk, 0] = vmax2
+            part[blk, 1] = amax2
+            part[blk, 2] = rmin
+            part[blk, 3] = rmax
+            part[blk, 4] = ke
+            cnt[blk, 0] = bad
+            cnt[blk, 1] = outside
+            cnt[blk, 2] = nfluid
+    p = np.asarray(part)
+    c = np.asarray(cnt)
+    ke_total = 0.0
+    for blk in range(NBLOCK):
+        ke_total += p[blk, 4]
+    return {"vmax2": float(p[:, 0].max()), "amax2": float(p[:, 1].max()), "rho_min": float(p[:, 2].min()),
+            "rho_max": float(p[:, 3].max()), "ke": ke_total, "nonfinite": int(c[:, 0].sum()),
+            "outside": int(c[:, 1].sum()), "n_fluid": int(c[:, 2].sum())}
 
 
 cdef inline floating _wall_rho(floating r, int8_t kind, floating rho0, bint floor_on) noexcept nogil:
@@ -217,20 +254,28 @@ def wall_contacts(const floating[:, ::1] x, const int8_t[::1] kind, const int64_
 
 def max_displacement2(const floating[:, ::1] x, const floating[:, ::1] x_ref, double[::1] box, int[::1] periodic,
                       int threads):
-    """Largest squared displacement since x_ref, minimum image on periodic axes (list-reuse test)."""
-    cdef Py_ssize_t n = x.shape[0], i
+    """Largest squared displacement since x_ref, minimum image on periodic axes (list-reuse test).
+    Per-block maxima combined afterwards (a max() in a prange is not a reduction)."""
+    cdef Py_ssize_t n = x.shape[0], i, blk, lo, hi
     cdef int a
-    cdef double d, d2, best = 0
+    cdef double d, d2, best
+    cdef double[::1] part = np.zeros(NBLOCK)
     with nogil:
-        for i in prange(n, schedule="static", num_threads=threads):
-            d2 = 0
-            for a in range(3):
-                d = x[i, a] - x_ref[i, a]
-                if periodic[a]:
-                    if d > 0.5 * box[a]:
-                        d = d - box[a]
-                    elif d < -0.5 * box[a]:
-                        d = d + box[a]
-                d2 = d2 + d * d
-            best = max(best, d2)
-    return best
+        for blk in prange(NBLOCK, schedule="static", num_threads=threads):
+            lo = n * blk // NBLOCK
+            hi = n * (blk + 1) // NBLOCK
+            best = 0
+            for i in range(lo, hi):
+                d2 = 0
+                for a in range(3):
+                    d = x[i, a] - x_ref[i, a]
+                    if periodic[a]:
+                        if d > 0.5 * box[a]:
+                            d = d - box[a]
+                        elif d < -0.5 * box[a]:
+                            d = d + box[a]
+                    d2 = d2 + d * d
+                if d2 > best:
+                    best = d2
+            part[blk] = best
+    return float(np.asarray(part).max())

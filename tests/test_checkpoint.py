@@ -101,8 +101,6 @@ def test_restart_is_bitwise(tmp_path, scene, strategy, precision, threads):
     split_vs_continuous(tmp_path, SCENES[scene](), strategy, precision, *threads)
 
 
-@pytest.mark.xfail(strict=True, reason="core bug: update.stats (and max_displacement2) min/max in prange are "
-                                       "lastprivate assignments, not reductions; fix in update.pyx")
 def test_core_step_is_thread_count_independent():
     """The premise of restarting on another thread count: reftable/gather runs do not depend on it."""
     assert not STATS_BUG
@@ -299,8 +297,6 @@ def test_sigkill_between_checkpoints_resumes_from_the_last_complete_one(tmp_path
     assert res.status == "done"
 
 
-@pytest.mark.xfail(strict=True, reason="core: Simulation.run restarts the output grid at the resume time "
-                                       "(next_out = time + every); see the io/cli report")
 def test_resume_keeps_the_output_cadence(tmp_path):
     scene = SCENES["dam2d"]()
     a, b = tmp_path / "a.h5", tmp_path / "b.h5"

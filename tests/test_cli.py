@@ -281,3 +281,22 @@ def test_set_values_are_json_literals():
         {"dim": 2, "dx": 0.01, "name": "abc", "gravity": [0, -9.81], "skin": None}
     scene = cli.load_scene("dam_break", cli.parse_sets(["dim=2", "dx=0.05", "run.cfl=0.1", "t_end=0.3"]))
     assert scene == sphcore.scenes.dam_break(dim=2, dx=0.05, cfl=0.1, t_end=0.3)
+
+
+def test_progress_bar_on_a_tty_and_log_lines_otherwise():
+    import io as _io
+
+    info = {"step": 10, "time": 0.25, "t_end": 1.0, "fraction": 0.25, "dt": 1e-3, "elapsed": 1.0, "eta": 3.0,
+            "timings": {}, "steps_per_s": 10.0}
+    buf = _io.StringIO()
+    bar = cli._Progress(1.0, tty=True, stream=buf)
+    bar(info)
+    bar(dict(info, step=20, time=0.5, steps_per_s=20.0))
+    bar.close()
+    text = buf.getvalue()
+    assert "t=0.5/1 s" in text and "step 20, 20.0 steps/s" in text and "\r" in text
+    buf = _io.StringIO()
+    log = cli._Progress(1.0, tty=False, stream=buf)
+    log(info)
+    log(info)                                   # the same step is not logged twice
+    assert buf.getvalue() == "step 10  t = 0.25 / 1 s  (25.0%)  10.0 steps/s  ETA 3.0 s\n"

@@ -1,6 +1,5 @@
 """Results files: round trip, frame hashes, crash safety (SIGKILL), XDMF in a real reader, compression."""
 import hashlib
-import json
 import os
 import signal
 import subprocess

@@ -98,7 +98,8 @@ def test_taylor_green_identities():
     kk = np.fft.fftfreq(n, d=Lb / n) * 2 * math.pi
     div = np.fft.ifft2(1j * kk[:, None] * np.fft.fft2(u) + 1j * kk[None, :] * np.fft.fft2(v)).real
     ke = 0.5 * rho0 * np.mean(u**2 + v**2) * Lb**2
-    print(f"TGV: max |div u| = {np.abs(div).max():.1e}; KE {ke:.6f} vs {ref.taylor_green_kinetic_energy(t, U, Lb, nu, rho0):.6f}")
+    ke_exact = ref.taylor_green_kinetic_energy(t, U, Lb, nu, rho0)
+    print(f"TGV: max |div u| = {np.abs(div).max():.1e}; KE {ke:.6f} vs {ke_exact:.6f}")
     assert np.abs(div).max() < 1e-10
     assert ke == pytest.approx(ref.taylor_green_kinetic_energy(t, U, Lb, nu, rho0), rel=1e-12)
     assert ref.taylor_green_decay_rate(Lb, nu) == pytest.approx(4 * nu * k * k)

@@ -80,7 +80,7 @@ def test_couette_3d_periodic_across_and_xi_choices():
     assert s.periodic == [0, 2]
     assert s.xi == pytest.approx(lattice_xi(3, 1.3)) and s.builder.params["xi"] == "lattice"
     assert sphcore.scenes.couette(dim=3, n=8, xi=None).xi == pytest.approx(4.96333)
-    assert sphcore.scenes.couette(dim=2, n=8, xi=None).xi == pytest.approx(4.0)
+    assert sphcore.scenes.couette(dim=2, n=8, xi=None).xi == pytest.approx(lattice_xi(2, 1.3))  # the 2D default
     assert sphcore.scenes.couette(dim=3, n=8, xi=4.96333).physics.xi == 4.96333
 
 
@@ -198,8 +198,6 @@ def test_fluid_outside_the_domain_is_rejected_by_the_simulation():
         sphcore.Simulation(_outside_scene())
 
 
-@pytest.mark.xfail(strict=True, reason="scene.py does not check particle positions against the domain "
-                   "(only Simulation does); the service accepts such JSON")
 def test_fluid_outside_the_domain_is_rejected_by_scene_validation():
     with pytest.raises((pydantic.ValidationError, ValueError), match="outside the domain"):
         _outside_scene()

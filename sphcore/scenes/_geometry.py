@@ -88,7 +88,7 @@ def channel(length, width, L, dx, layers, dim, wall_gap=0.0):
     the first wall row.  Along x (and z in 3D) cell-centred columns over [0, length) ([0, width)).
     Returns (fluid, lower wall, upper wall) as (N, dim) arrays."""
     f, lo, up = _channel_rows(L, dx, layers, wall_gap)
-    return _extrude(f, length, width, dx, dim), _extrude(lo, length, width, dx, dim), _extrude(up, length, width, dx, dim)
+    return tuple(_extrude(rows, length, width, dx, dim) for rows in (f, lo, up))
 
 
 def count_channel(length, width, L, dx, layers, dim, wall_gap=0.0):

@@ -10,13 +10,15 @@ import math
 import numpy as np
 
 from . import register
-from ._geometry import channel, count_channel, lattice_wall_offset, lattice_xi, wall_layers
+from ._geometry import channel, count_channel, lattice_wall_offset, lattice_xi
 
-#: fixed-step coefficient of the viscous limit dt = VISCOUS_DT (4 / xi) h^2 / nu.  The explicit
-#: symplectic scheme is stable for dt <= 2 / lambda_max of the SPH viscous operator (Eq. 3, Wendland,
-#: h = 1.3 dx): lambda_max h^2 / nu = 17.4 (2D, xi = 4) / 17.9 (3D, xi = 4.96333), i.e. dt <= 0.115 /
-#: 0.112 h^2 / nu.  The core's adaptive 0.125 h^2 / nu is above that (a 2D Couette run at n = 20 diverges
-#: at t ~ 0.1 s; 0.107 h^2 / nu is stable), so these scenes fix dt.  lambda_max grows in proportion to xi.
+#: fixed-step coefficient of the viscous limit dt = VISCOUS_DT (4 / xi) h^2 / nu (symplectic integrator;
+#: half of it for pec).  For dv/dt = -lambda v the symplectic scheme is stable for lambda dt <= 2, pec (the
+#: previous midpoint rates in the predictor) for lambda dt <= 1; the SPH viscous operator (Eq. 3,
+#: Wendland, h = 1.3 dx, Fourier analysis on the lattice) has lambda_max h^2 / nu = 17.4 (2D, xi = 4) /
+#: 17.9 (3D, xi = 4.96333), growing in proportion to xi: symplectic dt <= 0.115 (4 / xi) h^2 / nu.  Measured:
+#: 2D Couette n = 20, xi = 4: diverges at dt = 0.125 h^2/nu, stable at 0.107.  A fixed step keeps these
+#: viscosity-dominated runs at 87 % of the limit (the core's adaptive factor is a general-purpose 0.04).
 VISCOUS_DT = 0.1
 
 
@@ -26,9 +28,10 @@ def sound_speed(V, L, nu, F=0.0, c0_factor=10.0):
     return c0_factor * math.sqrt(max(V * V, nu * V / L, abs(F) * L))
 
 
-def viscous_dt(h, nu, c0, xi, cfl=0.2):
-    """Fixed time step min(VISCOUS_DT (4 / xi) h^2 / nu, cfl h / c0)."""
-    return min(VISCOUS_DT * (4.0 / max(xi, 4.0)) * h * h / nu, cfl * h / c0)
+def viscous_dt(h, nu, c0, xi, cfl=0.2, integrator="symplectic"):
+    """Fixed time step min(VISCOUS_DT (4 / xi) h^2 / nu, cfl h / c0); the viscous part halved for pec."""
+    f = VISCOUS_DT * (0.5 if integrator == "pec" else 1.0)
+    return min(f * (4.0 / max(xi, 4.0)) * h * h / nu, cfl * h / c0)
 
 
 def resolve_xi(xi, dim, h_over_dx):
@@ -66,7 +69,7 @@ def channel_scene(name, *, dim, n, L, nu, rho0, h_over_dx, periodic_cells, c0, x
     xi_value = resolve_xi(xi, dim, h_over_dx)
     xi_eff = xi_value if xi_value is not None else (4.96333 if dim == 3 else 4.0)
     run = dict(run)
-    run.setdefault("dt", viscous_dt(h, nu, c0, xi_eff, run.get("cfl", 0.2)))
+    run.setdefault("dt", viscous_dt(h, nu, c0, xi_eff, run.get("cfl", 0.2), run.get("integrator", "symplectic")))
     if periodic_cells is None:
         periodic_cells = int(math.ceil(4.0 * h_over_dx - 1e-9)) + 1
     length = periodic_cells * dx
@@ -136,7 +139,7 @@ def couette(dim: int = 2, n: int = 20, L: float = 1e-3, V0: float = 1.25e-5, nu:
                       wall rows); 'auto' = -lattice_wall_offset(dim, h_over_dx, layers)        ['auto']
       t_end           end time [s]                                                             [0.5]
       **run           any sphcore.Run field (integrator, strategy, ...); dt defaults to the fixed
-                      step viscous_dt = min(0.1 (4/xi) h^2 / nu, 0.2 h / c0)
+                      step viscous_dt = min(0.1 (4/xi) h^2 / nu, 0.2 h / c0) (0.05 for pec)
 
     Wall placement: dynamic boundary particles (velocity prescribed, never integrated) enforce no-slip
     not midway between fluid and wall rows but slightly beyond the first wall row: the steady discrete

@@ -12,7 +12,7 @@ from ._geometry import count_lattice, count_tank_walls, hydrostatic_density, lat
 G = 9.81
 
 
-def dam_break(dim: int = 2, dx: float = 0.02, a: float = 0.25, column_height: float | None = None,
+def dam_break(dim: int = 2, dx: float = 0.0125, a: float = 0.25, column_height: float | None = None,
               tank_length: float | None = None, tank_height: float | None = None, tank_width: float | None = None,
               h_over_dx: float = 1.3, c0_factor: float = 10.0, viscosity: float = 0.0, t_end: float = 1.0,
               **run):
@@ -68,7 +68,7 @@ def particles(scene):
     ph = scene.physics
     rho = np.full(len(x), ph.rho0)
     rho[:n_f] = hydrostatic_density(p["column_height"] - fluid[:, -1], ph.rho0, ph.c0, ph.gamma, G)
-    mass = np.full(len(x), ph.rho0 * dx ** scene.dim)
+    mass = rho * dx ** scene.dim          # consistent with the initial (hydrostatic) density
     return {"x": x, "v": np.zeros_like(x), "rho": rho, "mass": mass, "kind": kind}
 
 
