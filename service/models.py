@@ -88,6 +88,9 @@ class Job(BaseModel):
     cancel_requested: bool = False
     attempt: int = 0
     worker_pid: Optional[int] = Field(None, description="pid of the worker process while running")
+    resumed_from_step: Optional[int] = Field(
+        None, description="this attempt (a re-queued job) continued from the checkpoint at this step of its "
+                          "results file; None: it ran from t = 0")
     result: ResultLinks = Field(default_factory=ResultLinks)
 
 

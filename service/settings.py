@@ -21,8 +21,14 @@ class Settings(BaseSettings):
     max_body_bytes: int = Field(1 << 20, ge=1024, description="request bodies over this get 413")
     max_concurrent: int = Field(1, ge=1, description="jobs running at the same time (one worker process each)")
     threads_per_job: Optional[int] = Field(None, ge=1, description="thread cap per job; None = all cores")
-    requeue_interrupted: bool = Field(False, description="jobs interrupted by a server stop run again from the "
-                                                         "start on the next start (else they stay 'interrupted')")
+    requeue_interrupted: bool = Field(False, description="jobs interrupted by a server stop are queued again on the "
+                                                         "next start (else they stay 'interrupted'); they resume "
+                                                         "from their last checkpoint (see checkpoint_every)")
+    checkpoint_every: Optional[int] = Field(200, ge=0, description="a running job writes a checkpoint into its "
+                                                                   "out.h5 every this many steps (and at a clean "
+                                                                   "stop); a re-queued job resumes from it.  0 / "
+                                                                   "None: no checkpoints, re-queued jobs start "
+                                                                   "again from t = 0")
     poll_interval: float = Field(0.2, gt=0, le=10, description="supervisor poll period [s]")
     progress_interval: float = Field(0.25, gt=0, le=60, description="worker progress / cancel-flag poll period [s]")
     cancel_grace: float = Field(30.0, gt=0, description="seconds a running job gets to stop after a cancel "

@@ -41,10 +41,13 @@ CREATE TABLE IF NOT EXISTS jobs (
     note         TEXT,
     cancel       TEXT,          -- NULL | 'user' | 'shutdown'
     attempt      INTEGER NOT NULL DEFAULT 0,
-    worker_pid   INTEGER
+    worker_pid   INTEGER,
+    resumed_from_step INTEGER   -- this attempt continued from the checkpoint at this step (NULL: from t = 0)
 );
 CREATE INDEX IF NOT EXISTS jobs_status_seq ON jobs (status, seq);
 """
+#: columns added after the first release: (name, declaration), added to an older database on open
+MIGRATIONS = (("resumed_from_step", "INTEGER"),)
 
 
 class QueueFull(Exception):
@@ -101,6 +104,18 @@ class JobStore:
         c = self.conn()
         c.execute("PRAGMA journal_mode=WAL")
         c.executescript(SCHEMA)
+        self._migrate(c)
+
+    @staticmethod
+    def _migrate(c: sqlite3.Connection):
+        have = {r[1] for r in c.execute("PRAGMA table_info(jobs)").fetchall()}
+        for name, decl in MIGRATIONS:
+            if name not in have:
+                try:
+                    c.execute(f"ALTER TABLE jobs ADD COLUMN {name} {decl}")
+                except sqlite3.OperationalError as exc:  # another process added it first
+                    if "duplicate column" not in str(exc).lower():
+                        raise
 
     # ---------------------------------------------------------------- connections
     def conn(self) -> sqlite3.Connection:
@@ -195,7 +210,7 @@ class JobStore:
             attempt = row["attempt"] + 1
             c.execute("UPDATE jobs SET status = 'running', started = ?, updated = ?, finished = NULL,"
                       " attempt = ?, cancel = NULL, progress_json = NULL, timings_json = NULL, error_json = NULL,"
-                      " worker_pid = NULL WHERE id = ?", (now(), now(), attempt, row["id"]))
+                      " worker_pid = NULL, resumed_from_step = NULL WHERE id = ?", (now(), now(), attempt, row["id"]))
         return row["id"], attempt
 
     def set_worker_pid(self, job_id: str, attempt: int, pid: int):
@@ -236,6 +251,15 @@ class JobStore:
         mine = row["status"] == "running" and row["attempt"] == attempt
         return row["cancel"], mine
 
+    def set_start(self, job_id: str, attempt: int, resumed_from_step: Optional[int], note: str):
+        """How this attempt started: from the checkpoint at ``resumed_from_step``, or (None) from t = 0.
+        ``note`` is appended to the row's note (which names the re-queue)."""
+        self.conn().execute(
+            "UPDATE jobs SET resumed_from_step = ?, updated = ?,"
+            " note = CASE WHEN note IS NULL OR note = '' THEN ? ELSE note || '; ' || ? END"
+            " WHERE id = ? AND attempt = ? AND status = 'running'",
+            (resumed_from_step, now(), note, note, job_id, attempt))
+
     def progress(self, job_id: str, attempt: int, progress: dict, timings: dict):
         self.conn().execute(
             "UPDATE jobs SET progress_json = ?, timings_json = ?, updated = ? WHERE id = ? AND attempt = ?"
@@ -271,4 +295,5 @@ class JobStore:
             "timings": {k: v for k, v in (j("timings_json") or {}).items()
                         if isinstance(v, (int, float)) and not isinstance(v, bool)}, "error": j("error_json"), "note": r["note"],
             "cancel_requested": r["cancel"] is not None, "attempt": r["attempt"], "worker_pid": r["worker_pid"],
+            "resumed_from_step": r["resumed_from_step"] if "resumed_from_step" in r.keys() else None,
         }

@@ -167,13 +167,7 @@ class Supervisor:
     def _spawn(self, job_id: str, attempt: int):
         d = self.settings.job_dir(job_id)
         d.mkdir(parents=True, exist_ok=True)
-        out = d / "out.h5"
-        if attempt > 1:  # a re-queued job runs again from the start
-            for f in (out, d / "out.xmf"):
-                try:
-                    f.unlink()
-                except FileNotFoundError:
-                    pass
+        out = d / "out.h5"  # a re-queued job's old file stays: the worker resumes from it or replaces it
         row = self.store.get(job_id)
         threads = int(row["options"]["threads"]) if row else 1
         log_path = d / "worker.log"
@@ -182,7 +176,8 @@ class Supervisor:
         env["PYTHONPATH"] = _ROOT + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         cmd = [sys.executable, "-m", "service.worker", "--db", str(self.store.path), "--job", job_id,
                "--attempt", str(attempt), "--parent", str(os.getpid()), "--out", str(out),
-               "--progress-interval", str(self.settings.progress_interval)]
+               "--progress-interval", str(self.settings.progress_interval),
+               "--checkpoint-every", str(self.settings.checkpoint_every or 0)]
         with open(log_path, "ab") as logf:
             proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=logf, stderr=subprocess.STDOUT,
                                     env=env, start_new_session=True, close_fds=True)

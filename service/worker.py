@@ -1,13 +1,15 @@
 """Worker process: runs one job and records its progress in the job store.
 
-    python -m service.worker --db DATA/jobs.sqlite --job ID --attempt N --parent PID --out DATA/jobs/ID/out.h5
+    python -m service.worker --db DATA/jobs.sqlite --job ID --attempt N --parent PID --out DATA/jobs/ID/out.h5 \
+        [--checkpoint-every K]
 
 The supervisor starts one per job.  The worker writes progress (step, time, fraction, ETA, per-module
 timings) into the job row, polls the row's cancel flag through ``Simulation.run(cancel=...)`` and records
 the final state: done, failed (divergence or error, with step, time and reason) or cancelled.  When the
 server stops (cancel flag 'shutdown', SIGTERM, or the parent process dying -- PR_SET_PDEATHSIG) it
 finalises the HDF5 file and exits with EXIT_INTERRUPTED, leaving the job to the supervisor (or the next
-server start), which marks it interrupted or re-queues it.
+server start), which marks it interrupted or re-queues it.  With ``--checkpoint-every K`` the run writes a
+checkpoint every K steps, and a re-queued job (attempt > 1) resumes from its old file (resume_or_start).
 """
 from __future__ import annotations
 
@@ -19,6 +21,7 @@ import signal
 import sys
 import time
 import traceback
+import warnings
 
 from .store import JobStore, clean
 
@@ -35,7 +38,77 @@ def _die_with_parent():
         pass
 
 
-def run_job(db: str, job_id: str, attempt: int, parent: int, out: str, progress_interval: float = 0.25) -> int:
+def _remove_results(out: str):
+    for f in (out, os.path.splitext(out)[0] + ".xmf"):
+        try:
+            os.unlink(f)
+        except FileNotFoundError:
+            pass
+
+
+def _resume_from(sphcore, out: str, name: str, threads: int, t_end: float, every: float):
+    """Simulation.resume(out) from the checkpoint group ``name`` instead of the newest one."""
+    from sphcore import io as sio
+
+    with sio._open_read(out) as f:
+        arrays, attrs = sio._read_checkpoint_group(f["checkpoints"][name])  # verifies the checksum
+    scene = sphcore.Scene.model_validate_json(attrs.pop("scene_json")).with_run(t_end=t_end, every=every)
+    sim = sphcore.Simulation(scene, strategy=attrs["strategy"], precision=attrs["precision"], threads=threads)
+    sim.restore_state(arrays, attrs)
+    sim.resumed_from = str(out)  # run(output=out) appends to the file, dropping what follows the checkpoint
+    return sim
+
+
+def resume_or_start(sphcore, out: str, scene, opts: dict):
+    """(sim, resumed_from_step, how) for a re-queued job: the run continued from the last usable checkpoint
+    in its old ``out``, or (resumed_from_step None) a fresh Simulation when there is none.
+
+    A clean stop (the server stopping it) writes a frame *and* a checkpoint at the stop step; that frame is
+    off the output grid, and a resume from that checkpoint keeps it, so the file would hold one frame more
+    than the uninterrupted run.  Such a checkpoint is skipped: the run resumes from the one before it
+    (at most checkpoint_every steps earlier; the frames after it are recomputed, bit for bit)."""
+    t_end, every, threads = float(opts["t_end"]), float(opts["every"]), int(opts["threads"])
+
+    def fresh(why):
+        _remove_results(out)
+        sim = sphcore.Simulation(scene, strategy=opts["strategy"], precision=opts["precision"], threads=threads)
+        return sim, None, f"started again from t = 0 ({why})"
+
+    if not os.path.exists(out):
+        return fresh("no results file")
+    try:
+        res = sphcore.load(out)
+    except Exception as exc:
+        return fresh(f"results file unreadable: {type(exc).__name__}: {exc}")
+    cps = list(res.checkpoints)   # [(name, step, time)], oldest first
+    if not cps:
+        return fresh("no checkpoint in the results file")
+    last_frame_step = int(res.steps[-1]) if len(res.steps) else None
+    skip_newest = res.status == "cancelled" and last_frame_step is not None and cps[-1][1] == last_frame_step
+    try:
+        if skip_newest:
+            older = [c for c in cps if c[1] < last_frame_step]
+            if not older:
+                return fresh(f"no checkpoint before the clean-stop frame at step {last_frame_step}")
+            sim = _resume_from(sphcore, out, older[-1][0], threads, t_end, every)
+        else:
+            with warnings.catch_warnings(record=True) as caught:  # a corrupt newest checkpoint is skipped
+                warnings.simplefilter("always")
+                sim = sphcore.Simulation.resume(out, threads=threads, t_end=t_end, every=every)
+            for w in caught:
+                print(f"resume: {w.message}", file=sys.stderr, flush=True)
+    except Exception as exc:
+        return fresh(f"no usable checkpoint: {type(exc).__name__}: {exc}"[:500])
+    want = scene.with_run(t_end=t_end, every=every)
+    if (sim.scene.model_dump() != want.model_dump() or sim.strategy != opts["strategy"]
+            or sim.precision != opts["precision"]):
+        return fresh("the checkpoint belongs to a different run")
+    how = f"resumed from the checkpoint at step {sim.steps} (t = {sim.time:.6g})"
+    return sim, int(sim.steps), how
+
+
+def run_job(db: str, job_id: str, attempt: int, parent: int, out: str, progress_interval: float = 0.25,
+            checkpoint_every: int = 0) -> int:
     stop = {"why": None}
 
     def on_term(signum, frame):
@@ -55,15 +128,19 @@ def run_job(db: str, job_id: str, attempt: int, parent: int, out: str, progress_
 
     opts = json.loads(row["options_json"])
     t_end, every, max_steps = float(opts["t_end"]), float(opts["every"]), int(opts["max_steps"])
-    state = {"sim": None, "last": 0.0, "wall0": time.perf_counter(), "cancel": None}
+    state = {"sim": None, "last": 0.0, "wall0": time.perf_counter(), "cancel": None, "step0": 0, "f0": 0.0}
+
+    def fraction(steps, t):
+        frac = min(1.0, t / t_end) if t_end > 0 else 0.0
+        return max(frac, min(1.0, steps / max_steps))
 
     def live_progress(sim):
         el = time.perf_counter() - state["wall0"]
-        frac = min(1.0, sim.time / t_end) if t_end > 0 else 0.0
-        frac = max(frac, min(1.0, sim.steps / max_steps))
+        frac = fraction(sim.steps, sim.time)
+        f0 = state["f0"]  # a resumed attempt starts part-way: rates and ETA count this attempt's work
         return {"step": sim.steps, "time": sim.time, "t_end": t_end, "fraction": frac, "dt": sim.dt,
-                "elapsed": el, "eta": (el / frac - el) if frac > 0 else None,
-                "steps_per_s": sim.steps / el if el > 0 else None}
+                "elapsed": el, "eta": (el * (1.0 - frac) / (frac - f0)) if frac > f0 else None,
+                "steps_per_s": (sim.steps - state["step0"]) / el if el > 0 else None}
 
     def write_progress(force=False):
         sim = state["sim"]
@@ -78,34 +155,56 @@ def run_job(db: str, job_id: str, attempt: int, parent: int, out: str, progress_
         write_progress()
         return None
 
-    def cancel():
-        if stop["why"] is not None:
-            return True
+    def user_cancel():
+        """Poll the row (every progress_interval): True for a user's cancel; a server stop sets stop['why']."""
         if not write_progress():
             return False
         if parent and os.getppid() != parent:
             stop["why"] = "server process gone"
-            return True
+            return False
         flag, mine = store.poll(job_id, attempt)
         if not mine:
             stop["why"] = "job no longer assigned to this worker"
-            return True
-        if flag == "shutdown":
+        elif flag == "shutdown":
             stop["why"] = "server shutdown"
-            return True
-        if flag is not None:
+        elif flag is not None:
             state["cancel"] = flag
             return True
         return False
 
+    def on_periodic_checkpoint(sim):
+        k = int(checkpoint_every or 0)
+        return k > 0 and sim.steps > state["step0"] and (sim.steps - state["step0"]) % k == 0
+
+    def cancel():
+        if stop["why"] is None and user_cancel():
+            return True
+        if stop["why"] is None:
+            return False
+        # a server stop: the run stops cleanly (a frame and a checkpoint at this step).  Not on the step of
+        # a periodic checkpoint, though: a resume needs a checkpoint older than the clean-stop frame (see
+        # resume_or_start), so the stop waits one step there.
+        return not on_periodic_checkpoint(state["sim"])
+
     try:
         scene = sphcore.Scene.model_validate_json(row["scene_json"])
         scene = scene.with_run(t_end=t_end, every=every)
-        sim = sphcore.Simulation(scene, strategy=opts["strategy"], precision=opts["precision"],
-                                 threads=int(opts["threads"]))
-        state["sim"] = sim
+        if attempt > 1 and checkpoint_every:  # re-queued: continue from the checkpoint in the old file
+            sim, resumed, how = resume_or_start(sphcore, out, scene, opts)
+            print(f"job {job_id} attempt {attempt}: {how}", flush=True)
+            store.set_start(job_id, attempt, resumed, f"attempt {attempt} {how}")
+        else:
+            if attempt > 1:
+                _remove_results(out)
+                store.set_start(job_id, attempt, None, f"attempt {attempt} started again from t = 0 "
+                                                        f"(checkpoints disabled)")
+            sim = sphcore.Simulation(scene, strategy=opts["strategy"], precision=opts["precision"],
+                                     threads=int(opts["threads"]))
+        state["sim"], state["step0"], state["f0"] = sim, sim.steps, fraction(sim.steps, sim.time)
         store.progress(job_id, attempt, live_progress(sim), dict(sim.timings))
-        sim.run(t_end=t_end, output=out, every=every, progress=progress, cancel=cancel, max_steps=max_steps)
+        # max_steps bounds the whole job: a resumed attempt gets what the earlier ones left
+        sim.run(t_end=t_end, output=out, every=every, progress=progress, cancel=cancel,
+                max_steps=max(0, max_steps - sim.steps), checkpoint_every=int(checkpoint_every or 0))
     except sphcore.Cancelled:
         sim = state["sim"]
         if stop["why"] is not None:  # the server is stopping: it (or the next start) marks the job
@@ -143,8 +242,9 @@ def main(argv=None) -> int:
     p.add_argument("--parent", type=int, default=0)
     p.add_argument("--out", required=True)
     p.add_argument("--progress-interval", type=float, default=0.25)
+    p.add_argument("--checkpoint-every", type=int, default=0)
     a = p.parse_args(argv)
-    return run_job(a.db, a.job, a.attempt, a.parent, a.out, a.progress_interval)
+    return run_job(a.db, a.job, a.attempt, a.parent, a.out, a.progress_interval, a.checkpoint_every)
 
 
 if __name__ == "__main__":

@@ -23,8 +23,12 @@ and differs only in how the two halves reach the particles, which is the paper's
   gather    no pair list: each particle walks its 27 (9) neighbour cells and computes every pair
             from its own side -- twice the arithmetic, no pair storage, fixed order.
 
+Optional delta-SPH density diffusion (Molteni & Colagrossi 2009) adds, on fluid-fluid pairs,
+drho_i += 2 delta h c0 (m_j/rho_j)(rho_j - rho_i) |grad W| r/(r^2 + eta^2); in `reftable` it is a third
+pair buffer H_k, summed with the sign of the pair side and weighted by rho/m.
+
 Physics switches are decided once per call, outside the loops: with zero viscosity the viscous
-term is never evaluated, with no gravity no body force is added; wall-wall pairs are not in the
+term is never evaluated, with no gravity no body force is added, with delta = 0 no diffusion; wall-wall pairs are not in the
 half list and are skipped by gather.  P/rho^2 and mu/rho come precomputed per particle (update
 module's EOS pass).  Every kernel is fused over float32/float64 and releases the GIL for one
 parallel region per pass; inputs are validated by the Python caller (sphcore.simulation), and
@@ -52,15 +56,19 @@ cdef PairConst _const(dict c):
     pc.xi4 = c["xi4"]
     pc.viscous = 1 if c["viscous"] else 0
     pc.gravity = 1 if c["gravity"] else 0
+    pc.diffusion = 1 if c.get("delta", 0.0) > 0 else 0
+    pc.delta2hc0 = 2.0 * c.get("delta", 0.0) * c.get("h", 0.0) * c.get("c0", 0.0)
     for a in range(3):
         pc.g[a] = c["g"][a]
     return pc
 
 
 cdef inline void _pair(const floating* v, const floating* pr, const floating* qm, const floating* mu,
-                       Py_ssize_t i, Py_ssize_t j, floating dx, floating dy, floating dz, floating r2,
-                       const PairConst* pc, floating* sf, floating* fd) noexcept nogil:
-    """OUT sf: s * gradc (q-1)^3 (a_i += m_j sf r_ij); fd: v_ij . grad_i W (drho_i += m_j fd)."""
+                       const int8_t* kind, Py_ssize_t i, Py_ssize_t j, floating dx, floating dy, floating dz,
+                       floating r2, const PairConst* pc, floating* sf, floating* fd, floating* dd) noexcept nogil:
+    """OUT sf: s * gradc (q-1)^3 (a_i += m_j sf r_ij); fd: v_ij . grad_i W (drho_i += m_j fd);
+    dd: density-diffusion factor, symmetric in i and j (drho_i += dd m_j/rho_j (rho_j - rho_i)),
+    -2 delta h c0 (grad W . r_ij / r^2) for fluid-fluid pairs, 0 otherwise or when delta-SPH is off."""
     cdef floating fk = grad_factor(r2, <floating> pc.inv2h, <floating> pc.gradc)
     cdef floating vr = ((v[3 * i] - v[3 * j]) * dx + (v[3 * i + 1] - v[3 * j + 1]) * dy
                         + (v[3 * i + 2] - v[3 * j + 2]) * dz)
@@ -72,6 +80,9 @@ cdef inline void _pair(const floating* v, const floating* pr, const floating* qm
             s = s + (<floating> pc.xi4) * qm[i] * qm[j] * vr / (musum * (r2 + <floating> pc.eta2))
     sf[0] = fk * s
     fd[0] = fk * vr
+    dd[0] = 0
+    if pc.diffusion and kind[i] == 0 and kind[j] == 0:
+        dd[0] = -(<floating> pc.delta2hc0) * fk * r2 / (r2 + <floating> pc.eta2)
 
 
 cdef inline void _body_force(floating* acc, const int8_t* kind, Py_ssize_t i, const PairConst* pc) noexcept nogil:
@@ -81,25 +92,28 @@ cdef inline void _body_force(floating* acc, const int8_t* kind, Py_ssize_t i, co
         acc[3 * i + 2] += <floating> pc.g[2]
 
 
-def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::1] mass,
+def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::1] rho, const floating[::1] mass,
              const floating[::1] pr, const floating[::1] qm, const floating[::1] mu, const int8_t[::1] kind,
              const int64_t[::1] off, const int32_t[::1] pj, const int64_t[::1] roff, const int32_t[::1] rev,
-             floating[:, ::1] fbuf, floating[::1] gbuf, box, periodic, dict consts,
+             floating[:, ::1] fbuf, floating[::1] gbuf, floating[::1] hbuf, box, periodic, dict consts,
              floating[:, ::1] acc, floating[::1] drho, int threads):
     """The paper's reference-table summation.
     IN  x, v (N, 3); mass, pr = P/rho^2, qm = mu/rho, mu, kind (N,); off/pj half list; roff/rev table.
-    WORK fbuf (>= n_pairs, 3), gbuf (>= n_pairs,) pair buffers.
+    WORK fbuf (>= n_pairs, 3), gbuf (>= n_pairs,) pair buffers; hbuf (>= n_pairs,) the density-diffusion
+         pair term H_k = m_i m_j dd (rho_j - rho_i)/(rho_i rho_j) (only read when delta-SPH is on):
+         rho_i H_k / m_i goes to i and -rho_j H_k / m_j to j.
     OUT acc (N, 3) dv/dt, drho (N,) drho/dt."""
     cdef Geometry geo = make_geometry(box, periodic, 0.0)
     cdef PairConst pc = _const(consts)
     cdef Py_ssize_t n = x.shape[0], i, j, k, q
-    cdef floating dx, dy, dz, r2, sf, fd, mi, mm, fx, fy, fz, g
+    cdef floating dd, dx, dy, dz, r2, sf, fd, mi, mm, fx, fy, fz, g
     cdef floating ax, ay, az, dr, inv_m
     if n == 0:
         return
     cdef const floating* xp = &x[0, 0]
     cdef const floating* vp = &v[0, 0]
     cdef const floating* mp = &mass[0]
+    cdef const floating* rhop = &rho[0]
     cdef const floating* prp = &pr[0]
     cdef const floating* qmp = &qm[0]
     cdef const floating* mup = &mu[0]
@@ -110,13 +124,17 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
     cdef const int32_t* revp = &rev[0] if rev.shape[0] > 0 else NULL
     cdef floating* fb = &fbuf[0, 0] if fbuf.shape[0] > 0 else NULL
     cdef floating* gb = &gbuf[0] if gbuf.shape[0] > 0 else NULL
+    cdef floating* hb = &hbuf[0] if hbuf.shape[0] > 0 else NULL
+    cdef floating hh, hs
     cdef floating* ap = &acc[0, 0]
     cdef floating* dp = &drho[0]
     with nogil:
         # phase 1: every pair once, into the pair buffers; the owner i sums its own row
         for i in prange(n, schedule="guided", num_threads=threads):
             mi = mp[i]
-            dx = 0; dy = 0; dz = 0; sf = 0; fd = 0  # assigned here so Cython makes them thread-private
+            dx = 0; dy = 0; dz = 0; sf = 0; fd = 0; dd = 0  # assigned here so Cython makes them thread-private
+            hh = 0
+            hs = 0
             ax = 0
             ay = 0
             az = 0
@@ -124,7 +142,7 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
             for k in range(offp[i], offp[i + 1]):
                 j = pjp[k]
                 r2 = pair_delta(xp, i, j, &geo, &dx, &dy, &dz)
-                _pair(vp, prp, qmp, mup, i, j, dx, dy, dz, r2, &pc, &sf, &fd)
+                _pair(vp, prp, qmp, mup, kp, i, j, dx, dy, dz, r2, &pc, &sf, &fd, &dd)
                 mm = mi * mp[j]
                 fx = mm * sf * dx
                 fy = mm * sf * dy
@@ -134,6 +152,10 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
                 fb[3 * k + 1] = fy
                 fb[3 * k + 2] = fz
                 gb[k] = g
+                if pc.diffusion:
+                    hh = mm * dd * (rhop[j] - rhop[i]) / (rhop[i] * rhop[j])
+                    hb[k] = hh
+                    hs = hs + hh
                 ax = ax + fx
                 ay = ay + fy
                 az = az + fz
@@ -141,7 +163,7 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
             ap[3 * i] = ax
             ap[3 * i + 1] = ay
             ap[3 * i + 2] = az
-            dp[i] = dr
+            dp[i] = dr + rhop[i] * hs
         # phase 2: each particle adds the pairs it is the second member of, through the table
         for i in prange(n, schedule="static", num_threads=threads):
             ax = ap[3 * i]
@@ -154,6 +176,8 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
                 ay = ay - fb[3 * k + 1]
                 az = az - fb[3 * k + 2]
                 dr = dr + gb[k]
+                if pc.diffusion:
+                    dr = dr - rhop[i] * hb[k]
             inv_m = 1 / mp[i]
             ap[3 * i] = ax * inv_m
             ap[3 * i + 1] = ay * inv_m
@@ -169,7 +193,7 @@ cdef inline void _atomic_add(floating* p, floating val) noexcept nogil:
         sphcore_atomic_add_f(p, val)
 
 
-def atomic(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::1] mass,
+def atomic(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::1] rho, const floating[::1] mass,
            const floating[::1] pr, const floating[::1] qm, const floating[::1] mu, const int8_t[::1] kind,
            const int64_t[::1] off, const int32_t[::1] pj, box, periodic, dict consts,
            floating[:, ::1] acc, floating[::1] drho, int threads):
@@ -178,12 +202,13 @@ def atomic(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::
     cdef Geometry geo = make_geometry(box, periodic, 0.0)
     cdef PairConst pc = _const(consts)
     cdef Py_ssize_t n = x.shape[0], i, j, k
-    cdef floating dx, dy, dz, r2, sf, fd, mi, mj, ax, ay, az, dr, cj
+    cdef floating dd, dx, dy, dz, r2, sf, fd, mi, mj, ax, ay, az, dr, cj
     if n == 0:
         return
     cdef const floating* xp = &x[0, 0]
     cdef const floating* vp = &v[0, 0]
     cdef const floating* mp = &mass[0]
+    cdef const floating* rhop = &rho[0]
     cdef const floating* prp = &pr[0]
     cdef const floating* qmp = &qm[0]
     cdef const floating* mup = &mu[0]
@@ -200,7 +225,7 @@ def atomic(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::
             dp[i] = 0
         for i in prange(n, schedule="guided", num_threads=threads):
             mi = mp[i]
-            dx = 0; dy = 0; dz = 0; sf = 0; fd = 0  # assigned here so Cython makes them thread-private
+            dx = 0; dy = 0; dz = 0; sf = 0; fd = 0; dd = 0  # assigned here so Cython makes them thread-private
             ax = 0
             ay = 0
             az = 0
@@ -208,7 +233,7 @@ def atomic(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::
             for k in range(offp[i], offp[i + 1]):
                 j = pjp[k]
                 r2 = pair_delta(xp, i, j, &geo, &dx, &dy, &dz)
-                _pair(vp, prp, qmp, mup, i, j, dx, dy, dz, r2, &pc, &sf, &fd)
+                _pair(vp, prp, qmp, mup, kp, i, j, dx, dy, dz, r2, &pc, &sf, &fd, &dd)
                 mj = mp[j]
                 ax = ax + mj * sf * dx
                 ay = ay + mj * sf * dy
@@ -218,7 +243,11 @@ def atomic(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::
                 _atomic_add(&ap[3 * j], -cj * dx)
                 _atomic_add(&ap[3 * j + 1], -cj * dy)
                 _atomic_add(&ap[3 * j + 2], -cj * dz)
-                _atomic_add(&dp[j], mi * fd)
+                if pc.diffusion:
+                    dr = dr + dd * mj / rhop[j] * (rhop[j] - rhop[i])
+                    _atomic_add(&dp[j], mi * fd + dd * mi / rhop[i] * (rhop[i] - rhop[j]))
+                else:
+                    _atomic_add(&dp[j], mi * fd)
             _atomic_add(&ap[3 * i], ax)
             _atomic_add(&ap[3 * i + 1], ay)
             _atomic_add(&ap[3 * i + 2], az)
@@ -227,7 +256,7 @@ def atomic(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::
             _body_force(ap, kp, i, &pc)
 
 
-def private(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::1] mass,
+def private(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::1] rho, const floating[::1] mass,
             const floating[::1] pr, const floating[::1] qm, const floating[::1] mu, const int8_t[::1] kind,
             const int64_t[::1] off, const int32_t[::1] pj, box, periodic, dict consts,
             floating[:, :, ::1] work, floating[:, ::1] acc, floating[::1] drho, int threads):
@@ -237,13 +266,14 @@ def private(const floating[:, ::1] x, const floating[:, ::1] v, const floating[:
     cdef PairConst pc = _const(consts)
     cdef Py_ssize_t n = x.shape[0], i, j, k, t
     cdef int nt = work.shape[0], tid
-    cdef floating dx, dy, dz, r2, sf, fd, mi, mj, ax, ay, az, dr, cj
+    cdef floating dd, dx, dy, dz, r2, sf, fd, mi, mj, ax, ay, az, dr, cj
     cdef floating* w
     if n == 0:
         return
     cdef const floating* xp = &x[0, 0]
     cdef const floating* vp = &v[0, 0]
     cdef const floating* mp = &mass[0]
+    cdef const floating* rhop = &rho[0]
     cdef const floating* prp = &pr[0]
     cdef const floating* qmp = &qm[0]
     cdef const floating* mup = &mu[0]
@@ -264,7 +294,7 @@ def private(const floating[:, ::1] x, const floating[:, ::1] v, const floating[:
             tid = threadid()
             w = wp + 4 * n * tid
             mi = mp[i]
-            dx = 0; dy = 0; dz = 0; sf = 0; fd = 0  # assigned here so Cython makes them thread-private
+            dx = 0; dy = 0; dz = 0; sf = 0; fd = 0; dd = 0  # assigned here so Cython makes them thread-private
             ax = 0
             ay = 0
             az = 0
@@ -272,7 +302,7 @@ def private(const floating[:, ::1] x, const floating[:, ::1] v, const floating[:
             for k in range(offp[i], offp[i + 1]):
                 j = pjp[k]
                 r2 = pair_delta(xp, i, j, &geo, &dx, &dy, &dz)
-                _pair(vp, prp, qmp, mup, i, j, dx, dy, dz, r2, &pc, &sf, &fd)
+                _pair(vp, prp, qmp, mup, kp, i, j, dx, dy, dz, r2, &pc, &sf, &fd, &dd)
                 mj = mp[j]
                 ax = ax + mj * sf * dx
                 ay = ay + mj * sf * dy
@@ -283,6 +313,9 @@ def private(const floating[:, ::1] x, const floating[:, ::1] v, const floating[:
                 w[4 * j + 1] -= cj * dy
                 w[4 * j + 2] -= cj * dz
                 w[4 * j + 3] += mi * fd
+                if pc.diffusion:
+                    dr = dr + dd * mj / rhop[j] * (rhop[j] - rhop[i])
+                    w[4 * j + 3] += dd * mi / rhop[i] * (rhop[i] - rhop[j])
             w[4 * i] += ax
             w[4 * i + 1] += ay
             w[4 * i + 2] += az
@@ -304,7 +337,7 @@ def private(const floating[:, ::1] x, const floating[:, ::1] v, const floating[:
             _body_force(ap, kp, i, &pc)
 
 
-def gather(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::1] mass,
+def gather(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::1] rho, const floating[::1] mass,
            const floating[::1] pr, const floating[::1] qm, const floating[::1] mu, const int8_t[::1] kind,
            const int64_t[::1] ustart, const int32_t[:, ::1] nbr, const int32_t[::1] nnb,
            box, periodic, double support, dict consts,
@@ -317,7 +350,7 @@ def gather(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::
     cdef Geometry geo = make_geometry(box, periodic, support)
     cdef PairConst pc = _const(consts)
     cdef Py_ssize_t n = x.shape[0], m = nnb.shape[0], s, i, j, q, c, t
-    cdef floating dx, dy, dz, r2, sf, fd, mj, ax, ay, az, dr
+    cdef floating dd, dx, dy, dz, r2, sf, fd, mj, ax, ay, az, dr
     cdef floating cut2 = <floating> geo.cut2
     cdef int wall_i, keep
     cdef int64_t cnt
@@ -330,6 +363,7 @@ def gather(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::
     cdef const floating* xp = &x[0, 0]
     cdef const floating* vp = &v[0, 0]
     cdef const floating* mp = &mass[0]
+    cdef const floating* rhop = &rho[0]
     cdef const floating* prp = &pr[0]
     cdef const floating* qmp = &qm[0]
     cdef const floating* mup = &mu[0]
@@ -350,7 +384,7 @@ def gather(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::
                 continue
             for i in range(up[s], up[s + 1]):
                 wall_i = kp[i] != 0
-                dx = 0; dy = 0; dz = 0; sf = 0; fd = 0  # assigned here so Cython makes them thread-private
+                dx = 0; dy = 0; dz = 0; sf = 0; fd = 0; dd = 0  # assigned here so Cython makes them thread-private
                 cnt = 0
                 for q in range(nn[s]):
                     c = nb[27 * s + q]
@@ -366,12 +400,14 @@ def gather(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::
                 for t in range(cnt):
                     j = nbuf[t]
                     r2 = pair_delta(xp, i, j, &geo, &dx, &dy, &dz)
-                    _pair(vp, prp, qmp, mup, i, j, dx, dy, dz, r2, &pc, &sf, &fd)
+                    _pair(vp, prp, qmp, mup, kp, i, j, dx, dy, dz, r2, &pc, &sf, &fd, &dd)
                     mj = mp[j]
                     ax = ax + mj * sf * dx
                     ay = ay + mj * sf * dy
                     az = az + mj * sf * dz
                     dr = dr + mj * fd
+                    if pc.diffusion:
+                        dr = dr + dd * mj / rhop[j] * (rhop[j] - rhop[i])
                 ap[3 * i] = ax
                 ap[3 * i + 1] = ay
                 ap[3 * i + 2] = az

@@ -25,6 +25,8 @@ ctypedef struct PairConst:
     double xi4           # 4 xi (Eq. 3 viscous prefactor with the harmonic-mean 4)
     int viscous          # 0 skips the viscous term entirely
     int gravity          # 0 adds no body force
+    int diffusion        # delta-SPH density diffusion (Molteni & Colagrossi 2009) on fluid-fluid pairs
+    double delta2hc0     # 2 delta h c0
     double g[3]          # body force per unit mass
 
 

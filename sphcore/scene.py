@@ -48,6 +48,8 @@ class Physics(_Strict):
     xi: Optional[float] = Field(None, gt=0, description="viscous constant of Eq. 3; default 4.96333 (3D, the paper) / "
                                 "the lattice-calibrated value for the scene's h/dx (2D, 4.947 at 1.3)")
     eta_over_h: float = Field(0.01, gt=0, le=1.0, description="eta / h, singularity smoothing of Eq. 3 (paper: 0.01)")
+    delta: float = Field(0.0, ge=0.0, le=1.0, description="delta-SPH density diffusion coefficient (Molteni & "
+                         "Colagrossi 2009; 0.1 is usual); 0 = off")
     wall_rho_floor: bool = Field(True, description="dynamic boundary particles keep rho >= rho0 (DualSPHysics)")
 
     @field_validator("gravity")

@@ -179,6 +179,7 @@ class Simulation:
             "viscous": mu_on,
             "gravity": any(x != 0.0 for x in g),
             "g": g,
+            "delta": float(ph.delta), "h": float(h), "c0": float(ph.c0),
         }
 
     def _load_arrays(self, a: dict):
@@ -211,6 +212,7 @@ class Simulation:
         self._work = None
         self._fbuf = None
         self._gbuf = None
+        self._hbuf = None
 
     # ------------------------------------------------------------------ public views
     @property
@@ -241,6 +243,7 @@ class Simulation:
         return {"n_particles": self.n, "dim": self.dim, "strategy": self.strategy, "precision": self.precision,
                 "threads": self.threads, "n_pairs": self.n_pairs, "cells": int(self.total_cells),
                 "viscous": self.consts["viscous"], "gravity": self.consts["gravity"], "walls": self.has_walls,
+                "delta_sph": self.consts["delta"] > 0,
                 "integrator": self.scene.run.integrator}
 
     # ------------------------------------------------------------------ module 1
@@ -261,6 +264,8 @@ class Simulation:
             return
         T = self.threads
         n = self.n
+        builds = (self._lists.builds if self._lists else 0) + 1
+        self._lists = None            # free the old list before the new one is built (peak memory)
         keys = _cells.cell_keys(self.x, self.inv_cs, self.ncell, T)
         dense = self.total_cells <= DENSE_CELLS_PER_PARTICLE * n + 4096
         if dense:
@@ -275,8 +280,8 @@ class Simulation:
             for name in self._SORTED:
                 setattr(self, name, _cells.gather_rows(getattr(self, name), order, T))
         nbr, nnb = _cells.cell_neighbours(ukeys, self.ncell, self.periodic, dense, T)
-        L = _Lists(ukeys=ukeys, ustart=ustart, nbr=nbr, nnb=nnb,
-                   builds=(self._lists.builds if self._lists else 0) + 1)
+        del keys, order
+        L = _Lists(ukeys=ukeys, ustart=ustart, nbr=nbr, nnb=nnb, builds=builds)
         if self.strategy != "gather":
             L.off, L.pj = _pairs.build_half_list(self.x, self.kind, ustart, nbr, nnb, self.box, self.periodic,
                                                  self.cutoff, T)
@@ -288,6 +293,8 @@ class Simulation:
                     grow = 1.0 if self._fbuf is None else 1.1   # exact first, headroom once it grows
                     self._fbuf = np.empty((int(npairs * grow) + 16, 3), dtype=self.dtype)
                     self._gbuf = np.empty(self._fbuf.shape[0], dtype=self.dtype)
+                    # the diffusion buffer exists only when the scene asks for delta-SPH
+                    self._hbuf = np.empty(self._fbuf.shape[0] if self.consts["delta"] > 0 else 0, dtype=self.dtype)
         else:
             L.n_pairs = 0
         if self.skin > 0.0:
@@ -298,10 +305,10 @@ class Simulation:
     def _interaction(self):
         T = self.threads
         L = self._lists
-        args = (self.x, self.v, self.mass, self.pr, self.qm, self.mu, self.kind)
+        args = (self.x, self.v, self.rho, self.mass, self.pr, self.qm, self.mu, self.kind)
         if self.strategy == "reftable":
-            _inter.reftable(*args, L.off, L.pj, L.roff, L.rev, self._fbuf, self._gbuf, self.box, self.periodic,
-                            self.consts, self.acc, self.drho, T)
+            _inter.reftable(*args, L.off, L.pj, L.roff, L.rev, self._fbuf, self._gbuf, self._hbuf, self.box,
+                            self.periodic, self.consts, self.acc, self.drho, T)
         elif self.strategy == "atomic":
             _inter.atomic(*args, L.off, L.pj, self.box, self.periodic, self.consts, self.acc, self.drho, T)
         elif self.strategy == "private":

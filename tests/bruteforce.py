@@ -27,7 +27,7 @@ def pair_set(x, cutoff, box, periodic, kind=None):
 
 
 def rates(x, v, rho, mass, mu, kind, *, h, dim, rho0, c0, gamma, xi, eta_over_h=0.01, gravity=None,
-          box=None, periodic=()):
+          box=None, periodic=(), delta=0.0):
     """dv/dt, drho/dt by the paper's equations, every ordered pair from i's side (float64)."""
     n = len(x)
     norm = 21 / (16 * math.pi * h**3) if dim == 3 else 7 / (4 * math.pi * h**2)
@@ -55,6 +55,11 @@ def rates(x, v, rho, mass, mu, kind, *, h, dim, rho0, c0, gamma, xi, eta_over_h=
             visc = np.where(musum > 0, xi / (rho[i] * rho[j]) * 4 * mu[i] * mu[j] / musum * vr / (r2[j] + eta2), 0.0)
         acc[i] = (mass[j][:, None] * (s + visc)[:, None] * grad).sum(0)
         drho[i] = (mass[j] * (vij * grad).sum(1)).sum()
+        if delta > 0 and kind[i] == 0:
+            # Molteni & Colagrossi: 2 delta h c0 sum_j m_j/rho_j (rho_j - rho_i) (r_ji . grad_i W) / r^2
+            f = kind[j] == 0
+            psi = 2 * (rho[j] - rho[i]) * (-(d[j] * grad).sum(1)) / (r2[j] + eta2)
+            drho[i] += delta * h * c0 * (mass[j] / rho[j] * psi * f).sum()
         if gravity is not None and kind[i] == 0:
             acc[i] += gravity
     return acc, drho

@@ -70,7 +70,7 @@ def _random_set(n, dim, seed, clustered=False, box=1.0):
     return x
 
 
-def _scene(x, h, box, periodic=(), kind=None, seed=0, viscous=True, gravity=None, **run):
+def _scene(x, h, box, periodic=(), kind=None, seed=0, viscous=True, gravity=None, delta=0.0, **run):
     n, dim = x.shape
     rng = np.random.default_rng(seed + 100)
     v = rng.uniform(-0.5, 0.5, (n, dim))
@@ -78,7 +78,7 @@ def _scene(x, h, box, periodic=(), kind=None, seed=0, viscous=True, gravity=None
     mass = 1000 * (h / 1.3) ** dim * rng.uniform(0.5, 1.5, n)
     mu = rng.uniform(1e-3, 5e-2, n) if viscous else 0.0
     return from_arrays(x, v=v, rho=rho, mass=mass, kind=kind, h=h, domain=([0.0] * dim, [box] * dim),
-                       periodic=periodic, c0=10.0, viscosity=mu, gravity=gravity, **run)
+                       periodic=periodic, c0=10.0, viscosity=mu, gravity=gravity, delta=delta, **run)
 
 
 def _pairs_by_id(sim):
@@ -158,12 +158,15 @@ def _rel(a, b):
     return np.abs(a - b).max() / np.abs(b).max()
 
 
-@pytest.fixture(scope="module", params=["3d", "2d", "3d_walls_gravity_periodic"])
+@pytest.fixture(scope="module", params=["3d", "2d", "3d_walls_gravity_periodic", "2d_walls_delta_sph"])
 def random_scene(request):
     if request.param == "3d":
         return _scene(_random_set(600, 3, 11), 0.07, 1.0)
     if request.param == "2d":
         return _scene(_random_set(600, 2, 12), 0.05, 1.0)
+    if request.param == "2d_walls_delta_sph":
+        x = _random_set(600, 2, 14)
+        return _scene(x, 0.05, 1.0, periodic=(0,), kind=(x[:, 1] < 0.2).astype(int), delta=0.1)
     x = _random_set(600, 3, 13)
     kind = (x[:, 2] < 0.2).astype(int)
     return _scene(x, 0.07, 1.0, periodic=(0, 1), kind=kind, gravity=[0.0, 0.0, -9.81])
@@ -175,7 +178,7 @@ def test_reftable_matches_brute_force_equations(random_scene):
     box = np.asarray(s.domain_hi) - np.asarray(s.domain_lo)
     want_a, want_d = bf.rates(arr["x"], arr["v"], arr["rho"], arr["mass"], arr["mu"], arr["kind"], h=s.h, dim=s.dim,
                               rho0=s.physics.rho0, c0=s.physics.c0, gamma=s.physics.gamma, xi=s.xi,
-                              gravity=s.physics.gravity, box=box, periodic=s.periodic)
+                              gravity=s.physics.gravity, box=box, periodic=s.periodic, delta=s.physics.delta)
     a, d = _rates_by_id(s, "reftable")
     print(f"vs brute force: dv/dt {_rel(a, want_a):.2e}, drho/dt {_rel(d, want_d):.2e}")
     assert _rel(a, want_a) < BRUTE_TOL and _rel(d, want_d) < BRUTE_TOL
@@ -208,6 +211,25 @@ def test_pair_forces_conserve_momentum(strategy):
     ratio = np.abs((m * a).sum(0)).max() / np.abs(m * a).sum(0).max()
     print(f"{strategy}: |sum m a| / sum |m a| = {ratio:.2e}")
     assert ratio <= MOMENTUM_TOL
+
+
+def test_delta_sph_diffuses_density_and_conserves_total_mass_rate():
+    # equal masses: sum_i m_i/rho_i ... the diffusion part of drho/dt is antisymmetric in (V_i, V_j)
+    # weighting; with uniform density it vanishes, with a density bump it lowers the peak
+    x = _random_set(500, 2, 51)
+    base = _scene(x, 0.05, 1.0, periodic=(0, 1), viscous=False)
+    arr = base.make_particles()
+    rho = 1000.0 * (1 + 0.05 * np.exp(-((x - 0.5) ** 2).sum(1) / 0.01))
+    def rates(delta):
+        s = from_arrays(x, v=np.zeros_like(x), rho=rho, mass=arr["mass"], h=0.05, domain=([0.0] * 2, [1.0] * 2),
+                        periodic=(0, 1), c0=10.0, delta=delta)
+        return _rates_by_id(s, "reftable")[1]
+    diff = rates(0.1) - rates(0.0)
+    peak = np.argmax(rho)
+    assert diff[peak] < 0                      # the bump is flattened
+    vol = arr["mass"] / rho
+    # sum_i V_i * (rho_i/m_i ...): the pair terms m_i m_j dd (rho_j - rho_i)/(rho_i rho_j) cancel in sum_i V_i D_i
+    assert abs((vol * diff).sum()) <= 1e-12 * np.abs(vol * diff).sum()
 
 
 def test_inviscid_scene_skips_viscous_work_and_matches_zero_viscosity():

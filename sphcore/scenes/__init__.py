@@ -56,11 +56,11 @@ def build(name: str, **params):
 
 
 def from_arrays(x, v=None, rho=None, mass=None, kind=None, *, h, domain, periodic=(), rho0=1000.0, c0=None,
-                gamma=7.0, viscosity=0.0, gravity=None, dx=None, name="custom", **run):
+                gamma=7.0, viscosity=0.0, gravity=None, delta=0.0, dx=None, name="custom", **run):
     """A Scene for any particle set.
 
     x: (N, dim) positions; v: (N, dim); rho, mass: (N,) (defaults rho0 and rho0 dx^dim);
-    kind: (N,) 0 = fluid, 1 = wall (walls keep their velocity); viscosity: dynamic mu [Pa s],
+    kind: (N,) 0 = fluid, 1 = wall (walls keep their velocity); delta: delta-SPH coefficient; viscosity: dynamic mu [Pa s],
     scalar or (N,); domain: (lo, hi) sequences of dim floats; periodic: axes; dx: spacing
     (default h / 1.3); c0 default 10 x a velocity scale (max |v|, or 1 m/s); run: Run fields.
     """
@@ -93,7 +93,7 @@ def from_arrays(x, v=None, rho=None, mass=None, kind=None, *, h, domain, periodi
         x=x.tolist(), v=_opt(v, (n, dim), "v"), rho=_opt(rho, (n,), "rho"), mass=_opt(mass, (n,), "mass"),
         kind=None if kind is None else np.asarray(kind, dtype=int).tolist(), mu=mu_list,
     )
-    physics = Physics(rho0=rho0, c0=c0, gamma=gamma, viscosity=mu_scalar,
+    physics = Physics(rho0=rho0, c0=c0, gamma=gamma, viscosity=mu_scalar, delta=delta,
                       gravity=None if gravity is None else [float(g) for g in gravity])
     return Scene(name=name, dim=dim, domain_lo=[float(a) for a in lo], domain_hi=[float(a) for a in hi],
                  periodic=list(periodic), h=float(h), dx=dx, physics=physics, run=Run(**run), particles=particles)
