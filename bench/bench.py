@@ -302,7 +302,8 @@ def knee(points, front):
         return front[-1] if front else None
     p = np.log10(np.array([points[i] for i in front], dtype=float))
     a, b = p[0], p[-1]
-    d = np.abs(np.cross(b - a, p - a)) / max(np.linalg.norm(b - a), 1e-300)
+    u, w = b - a, p - a
+    d = np.abs(u[0] * w[:, 1] - u[1] * w[:, 0]) / max(np.linalg.norm(u), 1e-300)
     return front[int(np.argmax(d))]
 
 

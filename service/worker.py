@@ -46,27 +46,11 @@ def _remove_results(out: str):
             pass
 
 
-def _resume_from(sphcore, out: str, name: str, threads: int, t_end: float, every: float):
-    """Simulation.resume(out) from the checkpoint group ``name`` instead of the newest one."""
-    from sphcore import io as sio
-
-    with sio._open_read(out) as f:
-        arrays, attrs = sio._read_checkpoint_group(f["checkpoints"][name])  # verifies the checksum
-    scene = sphcore.Scene.model_validate_json(attrs.pop("scene_json")).with_run(t_end=t_end, every=every)
-    sim = sphcore.Simulation(scene, strategy=attrs["strategy"], precision=attrs["precision"], threads=threads)
-    sim.restore_state(arrays, attrs)
-    sim.resumed_from = str(out)  # run(output=out) appends to the file, dropping what follows the checkpoint
-    return sim
-
-
 def resume_or_start(sphcore, out: str, scene, opts: dict):
     """(sim, resumed_from_step, how) for a re-queued job: the run continued from the last usable checkpoint
-    in its old ``out``, or (resumed_from_step None) a fresh Simulation when there is none.
-
-    A clean stop (the server stopping it) writes a frame *and* a checkpoint at the stop step; that frame is
-    off the output grid, and a resume from that checkpoint keeps it, so the file would hold one frame more
-    than the uninterrupted run.  Such a checkpoint is skipped: the run resumes from the one before it
-    (at most checkpoint_every steps earlier; the frames after it are recomputed, bit for bit)."""
+    in its old ``out``, or (resumed_from_step None) a fresh Simulation when there is none.  A clean stop's
+    frame sits off the output grid; resuming from the checkpoint at that step drops it (sphcore.io), so
+    the file ends with exactly the frames of the uninterrupted run."""
     t_end, every, threads = float(opts["t_end"]), float(opts["every"]), int(opts["threads"])
 
     def fresh(why):
@@ -77,26 +61,11 @@ def resume_or_start(sphcore, out: str, scene, opts: dict):
     if not os.path.exists(out):
         return fresh("no results file")
     try:
-        res = sphcore.load(out)
-    except Exception as exc:
-        return fresh(f"results file unreadable: {type(exc).__name__}: {exc}")
-    cps = list(res.checkpoints)   # [(name, step, time)], oldest first
-    if not cps:
-        return fresh("no checkpoint in the results file")
-    last_frame_step = int(res.steps[-1]) if len(res.steps) else None
-    skip_newest = res.status == "cancelled" and last_frame_step is not None and cps[-1][1] == last_frame_step
-    try:
-        if skip_newest:
-            older = [c for c in cps if c[1] < last_frame_step]
-            if not older:
-                return fresh(f"no checkpoint before the clean-stop frame at step {last_frame_step}")
-            sim = _resume_from(sphcore, out, older[-1][0], threads, t_end, every)
-        else:
-            with warnings.catch_warnings(record=True) as caught:  # a corrupt newest checkpoint is skipped
-                warnings.simplefilter("always")
-                sim = sphcore.Simulation.resume(out, threads=threads, t_end=t_end, every=every)
-            for w in caught:
-                print(f"resume: {w.message}", file=sys.stderr, flush=True)
+        with warnings.catch_warnings(record=True) as caught:  # a corrupt newest checkpoint is skipped
+            warnings.simplefilter("always")
+            sim = sphcore.Simulation.resume(out, threads=threads, t_end=t_end, every=every)
+        for w in caught:
+            print(f"resume: {w.message}", file=sys.stderr, flush=True)
     except Exception as exc:
         return fresh(f"no usable checkpoint: {type(exc).__name__}: {exc}"[:500])
     want = scene.with_run(t_end=t_end, every=every)
@@ -172,19 +141,10 @@ def run_job(db: str, job_id: str, attempt: int, parent: int, out: str, progress_
             return True
         return False
 
-    def on_periodic_checkpoint(sim):
-        k = int(checkpoint_every or 0)
-        return k > 0 and sim.steps > state["step0"] and (sim.steps - state["step0"]) % k == 0
-
     def cancel():
         if stop["why"] is None and user_cancel():
             return True
-        if stop["why"] is None:
-            return False
-        # a server stop: the run stops cleanly (a frame and a checkpoint at this step).  Not on the step of
-        # a periodic checkpoint, though: a resume needs a checkpoint older than the clean-stop frame (see
-        # resume_or_start), so the stop waits one step there.
-        return not on_periodic_checkpoint(state["sim"])
+        return stop["why"] is not None   # a server stop: the run stops cleanly (stop frame + checkpoint)
 
     try:
         scene = sphcore.Scene.model_validate_json(row["scene_json"])

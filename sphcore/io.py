@@ -413,7 +413,9 @@ class ResultWriter:
         kept = []
         for n in names:
             g = frames[n]
-            if int(g.attrs["step"]) > step or bool(g.attrs.get("diagnostic", False)):
+            fstep = int(g.attrs["step"])
+            if (fstep > step or bool(g.attrs.get("diagnostic", False))
+                    or (fstep == step and bool(g.attrs.get("stop", False)))):
                 del frames[n]
             else:
                 kept.append(n)
@@ -434,8 +436,8 @@ class ResultWriter:
         # rows of frames at steps <= step (those frames are kept)
         dg = f.require_group("diagnostics")
         keep_step = int(np.count_nonzero(dg["step"][()] < step)) if "step" in dg else 0
-        keep_frame = (int(np.count_nonzero(dg["frame_step"][()] <= step)) if "frame_step" in dg
-                      else self.frames_written)
+        # one per-frame row per regular frame (emit() writes both); diagnostic and stop frames were dropped
+        keep_frame = self.frames_written
         for col in list(dg.keys()):
             ds = dg[col]
             per = _plain(ds.attrs.get("per", "frame" if col.startswith("frame_") else "step"))
@@ -463,12 +465,15 @@ class ResultWriter:
         f.flush()
 
     # ------------------------------------------------------------------ frames
-    def write_frame(self, sim, diagnostic: bool = False):
+    def write_frame(self, sim, diagnostic: bool = False, stop: bool = False):
+        """One frame.  diagnostic: the last state of a diverged run; stop: the state at a clean stop
+        (cancel, Ctrl-C), off the output grid -- a resume from the checkpoint at that step drops it, so a
+        stopped-and-resumed run holds exactly the frames of the continuous run."""
         fields = sim.frame_fields()
         with _deferred_signals():
-            return self._write_frame(sim, fields, diagnostic)
+            return self._write_frame(sim, fields, diagnostic, stop)
 
-    def _write_frame(self, sim, fields, diagnostic):
+    def _write_frame(self, sim, fields, diagnostic, stop=False):
         name = f"{self.frames_written:06d}"
         frames = self.f["frames"]
         if name in frames:   # left over from a write cut short by an exception
@@ -480,6 +485,7 @@ class ResultWriter:
         g.attrs["time"] = float(sim.time)
         g.attrs["step"] = int(sim.steps)
         g.attrs["diagnostic"] = bool(diagnostic)
+        g.attrs["stop"] = bool(stop)
         g.attrs["hash"] = frame_hash(fields, sim.time, sim.steps)
         if "connectivity" not in self.f.get("xdmf", {}):
             self.f.require_group("xdmf").create_dataset(

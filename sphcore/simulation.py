@@ -604,12 +604,12 @@ class Simulation:
         status, reason = "done", None
         ck_next = None if not checkpoint_every else self.steps + checkpoint_every
 
-        def emit():
+        def emit(stop=False):
             if writer is not None:
                 t0 = _time.perf_counter()
                 self.diagnostics.add_frame(frame_t=self.time, frame_step=self.steps,
                                            wall_penetrations=len(self.wall_penetrations()))
-                writer.write_frame(self)
+                writer.write_frame(self, stop=stop)
                 dt_out = _time.perf_counter() - t0
                 self.timings["output"] += dt_out
                 self.last_timings["output"] = dt_out
@@ -680,7 +680,7 @@ class Simulation:
             status, reason = "cancelled", str(exc) or "interrupted"
             if clean_stop and writer is not None:
                 if writer.last_frame_step != self.steps:
-                    emit()
+                    emit(stop=True)      # off the output grid: dropped again by a resume from here
                 writer.write_checkpoint(self)
             raise
         except BaseException as exc:

@@ -46,10 +46,10 @@ def _channel_case(name, t_end):
         ("pec integrator", {}, {"integrator": "pec"}),
     ]
     for label, params, run in knobs:
-        kw = {**base, **params}
-        scene = builder(**kw, t_end=t_end)
-        if run:
-            scene = scene.with_run(**run)
+        # run settings go through the builder, which picks its fixed dt for the integrator
+        scene = builder(**{**base, **params}, t_end=t_end, **{k: v for k, v in run.items() if k != "dt"})
+        if "dt" in run:
+            scene = scene.with_run(dt=run["dt"])
         yield label, scene, (lambda sim, _n=name: _channel_error(sim, _n))
 
 

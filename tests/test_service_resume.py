@@ -59,7 +59,8 @@ def test_requeued_job_resumes_from_its_checkpoint(make_server, tmp_path, how):
     assert end["status"] == "done" and end["attempt"] == 2, end
     step_at_stop = run["progress"]["step"]
     assert end["resumed_from_step"] is not None and end["resumed_from_step"] >= CK, end
-    assert end["resumed_from_step"] % CK == 0, end   # a periodic checkpoint, not the clean-stop one
+    if how == "server-and-worker-sigkill":
+        assert end["resumed_from_step"] % CK == 0, end   # a crash leaves only the periodic checkpoints
     assert "re-queued" in end["note"] and f"resumed from the checkpoint at step {end['resumed_from_step']}" \
         in end["note"], end["note"]
     assert end["progress"]["fraction"] == pytest.approx(1.0)
@@ -90,9 +91,10 @@ def _stopped_at(path, stop_step, opts, checkpoint_every=20):
 
 
 # stop steps: before the first checkpoint, on a frame, between frames, on a periodic checkpoint, just after one
-@pytest.mark.parametrize("stop_step,resumed", [(10, None), (25, 20), (37, 20), (40, None), (41, 40)])
-def test_resume_after_a_clean_stop_skips_its_off_grid_frame(tmp_path, stop_step, resumed):
-    """The worker's choice of checkpoint, in-process: the result always equals the uninterrupted run."""
+@pytest.mark.parametrize("stop_step", [10, 25, 37, 40, 41])
+def test_resume_after_a_clean_stop_drops_its_off_grid_frame(tmp_path, stop_step):
+    """Resuming from the clean-stop checkpoint drops the stop frame: the result equals the uninterrupted run."""
+    resumed = stop_step
     opts = {"t_end": 0.05, "every": EVERY, "threads": 1, "strategy": "reftable", "precision": "float64",
             "max_steps": 10**6}
     ref = _uninterrupted(tmp_path / "ref.h5", opts, checkpoint_every=20)
