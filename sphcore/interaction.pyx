@@ -42,9 +42,19 @@ from libc.stdint cimport int64_t, int32_t, int8_t
 from libc.stdlib cimport malloc, free
 
 from ._openmp cimport sphcore_atomic_add_d, sphcore_atomic_add_f
-from .kernel cimport Geometry, PairConst, pair_delta, grad_factor, wendland_w, make_geometry
+from .kernel cimport Geometry, PairConst, delta_s, grad_factor, wendland_w, make_geometry
 
 cnp.import_array()
+
+cdef extern from "_pairrow.h" nogil:
+    void sphcore_row_d(const double* x, const double* v, const double* mass, const double* pr, const double* qm,
+                       const double* mu, const int32_t* pj, int64_t k0, int64_t k1, int64_t i, double inv2h,
+                       double gradc, double eta2, double xi4, int viscous, int periodic, const double* box,
+                       double* fb, double* gb, double* acc3, double* drho1) noexcept
+    void sphcore_row_f(const float* x, const float* v, const float* mass, const float* pr, const float* qm,
+                       const float* mu, const int32_t* pj, int64_t k0, int64_t k1, int64_t i, float inv2h,
+                       float gradc, float eta2, float xi4, int viscous, int periodic, const double* box,
+                       float* fb, float* gb, float* acc3, float* drho1) noexcept
 
 
 cdef PairConst _const(dict c):
@@ -63,25 +73,26 @@ cdef PairConst _const(dict c):
     return pc
 
 
-cdef inline void _pair(const floating* v, const floating* pr, const floating* qm, const floating* mu,
-                       const int8_t* kind, Py_ssize_t i, Py_ssize_t j, floating dx, floating dy, floating dz,
+cdef inline void _pair(floating vxi, floating vyi, floating vzi, floating pri, floating qmi, floating mui,
+                       int fluid_i, const floating* v, const floating* pr, const floating* qm, const floating* mu,
+                       const int8_t* kind, Py_ssize_t j, floating dx, floating dy, floating dz,
                        floating r2, const PairConst* pc, floating* sf, floating* fd, floating* dd) noexcept nogil:
-    """OUT sf: s * gradc (q-1)^3 (a_i += m_j sf r_ij); fd: v_ij . grad_i W (drho_i += m_j fd);
+    """The pair terms of (i, j); particle i's values come in as scalars (loaded once per row).
+    OUT sf: s * gradc (q-1)^3 (a_i += m_j sf r_ij); fd: v_ij . grad_i W (drho_i += m_j fd);
     dd: density-diffusion factor, symmetric in i and j (drho_i += dd m_j/rho_j (rho_j - rho_i)),
     -2 delta h c0 (grad W . r_ij / r^2) for fluid-fluid pairs, 0 otherwise or when delta-SPH is off."""
     cdef floating fk = grad_factor(r2, <floating> pc.inv2h, <floating> pc.gradc)
-    cdef floating vr = ((v[3 * i] - v[3 * j]) * dx + (v[3 * i + 1] - v[3 * j + 1]) * dy
-                        + (v[3 * i + 2] - v[3 * j + 2]) * dz)
-    cdef floating s = -(pr[i] + pr[j])
+    cdef floating vr = (vxi - v[3 * j]) * dx + (vyi - v[3 * j + 1]) * dy + (vzi - v[3 * j + 2]) * dz
+    cdef floating s = -(pri + pr[j])
     cdef floating musum
     if pc.viscous:
-        musum = mu[i] + mu[j]
+        musum = mui + mu[j]
         if musum > 0:
-            s = s + (<floating> pc.xi4) * qm[i] * qm[j] * vr / (musum * (r2 + <floating> pc.eta2))
+            s = s + (<floating> pc.xi4) * qmi * qm[j] * vr / (musum * (r2 + <floating> pc.eta2))
     sf[0] = fk * s
     fd[0] = fk * vr
     dd[0] = 0
-    if pc.diffusion and kind[i] == 0 and kind[j] == 0:
+    if pc.diffusion and fluid_i and kind[j] == 0:
         dd[0] = -(<floating> pc.delta2hc0) * fk * r2 / (r2 + <floating> pc.eta2)
 
 
@@ -106,6 +117,8 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
     cdef Geometry geo = make_geometry(box, periodic, 0.0)
     cdef PairConst pc = _const(consts)
     cdef Py_ssize_t n = x.shape[0], i, j, k, q
+    cdef floating xi, yi, zi, vxi, vyi, vzi, pri, qmi, mui
+    cdef int fluid_i
     cdef floating dd, dx, dy, dz, r2, sf, fd, mi, mm, fx, fy, fz, g
     cdef floating ax, ay, az, dr, inv_m
     if n == 0:
@@ -128,10 +141,24 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
     cdef floating hh, hs
     cdef floating* ap = &acc[0, 0]
     cdef floating* dp = &drho[0]
+    cdef int permask = geo.periodic[0] + 2 * geo.periodic[1] + 4 * geo.periodic[2]
     with nogil:
+        if not pc.diffusion:
+            # phase 1 (common case): the C row kernel (restrict + omp simd), same arithmetic
+            for i in prange(n, schedule="guided", num_threads=threads):
+                if floating is double:
+                    sphcore_row_d(xp, vp, mp, prp, qmp, mup, pjp, offp[i], offp[i + 1], i, pc.inv2h, pc.gradc,
+                                  pc.eta2, pc.xi4, pc.viscous, permask, geo.box, fb, gb, ap + 3 * i, dp + i)
+                else:
+                    sphcore_row_f(xp, vp, mp, prp, qmp, mup, pjp, offp[i], offp[i + 1], i, <float> pc.inv2h,
+                                  <float> pc.gradc, <float> pc.eta2, <float> pc.xi4, pc.viscous, permask, geo.box,
+                                  fb, gb, ap + 3 * i, dp + i)
         # phase 1: every pair once, into the pair buffers; the owner i sums its own row
-        for i in prange(n, schedule="guided", num_threads=threads):
+        for i in prange(n if pc.diffusion else 0, schedule="guided", num_threads=threads):
             mi = mp[i]
+            xi = xp[3 * i]; yi = xp[3 * i + 1]; zi = xp[3 * i + 2]
+            vxi = vp[3 * i]; vyi = vp[3 * i + 1]; vzi = vp[3 * i + 2]
+            pri = prp[i]; qmi = qmp[i]; mui = mup[i]; fluid_i = kp[i] == 0
             dx = 0; dy = 0; dz = 0; sf = 0; fd = 0; dd = 0  # assigned here so Cython makes them thread-private
             hh = 0
             hs = 0
@@ -141,8 +168,8 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
             dr = 0
             for k in range(offp[i], offp[i + 1]):
                 j = pjp[k]
-                r2 = pair_delta(xp, i, j, &geo, &dx, &dy, &dz)
-                _pair(vp, prp, qmp, mup, kp, i, j, dx, dy, dz, r2, &pc, &sf, &fd, &dd)
+                r2 = delta_s(xi, yi, zi, xp, j, &geo, &dx, &dy, &dz)
+                _pair(vxi, vyi, vzi, pri, qmi, mui, fluid_i, vp, prp, qmp, mup, kp, j, dx, dy, dz, r2, &pc, &sf, &fd, &dd)
                 mm = mi * mp[j]
                 fx = mm * sf * dx
                 fy = mm * sf * dy
@@ -202,6 +229,8 @@ def atomic(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::
     cdef Geometry geo = make_geometry(box, periodic, 0.0)
     cdef PairConst pc = _const(consts)
     cdef Py_ssize_t n = x.shape[0], i, j, k
+    cdef floating xi, yi, zi, vxi, vyi, vzi, pri, qmi, mui
+    cdef int fluid_i
     cdef floating dd, dx, dy, dz, r2, sf, fd, mi, mj, ax, ay, az, dr, cj
     if n == 0:
         return
@@ -225,6 +254,9 @@ def atomic(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::
             dp[i] = 0
         for i in prange(n, schedule="guided", num_threads=threads):
             mi = mp[i]
+            xi = xp[3 * i]; yi = xp[3 * i + 1]; zi = xp[3 * i + 2]
+            vxi = vp[3 * i]; vyi = vp[3 * i + 1]; vzi = vp[3 * i + 2]
+            pri = prp[i]; qmi = qmp[i]; mui = mup[i]; fluid_i = kp[i] == 0
             dx = 0; dy = 0; dz = 0; sf = 0; fd = 0; dd = 0  # assigned here so Cython makes them thread-private
             ax = 0
             ay = 0
@@ -232,8 +264,8 @@ def atomic(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::
             dr = 0
             for k in range(offp[i], offp[i + 1]):
                 j = pjp[k]
-                r2 = pair_delta(xp, i, j, &geo, &dx, &dy, &dz)
-                _pair(vp, prp, qmp, mup, kp, i, j, dx, dy, dz, r2, &pc, &sf, &fd, &dd)
+                r2 = delta_s(xi, yi, zi, xp, j, &geo, &dx, &dy, &dz)
+                _pair(vxi, vyi, vzi, pri, qmi, mui, fluid_i, vp, prp, qmp, mup, kp, j, dx, dy, dz, r2, &pc, &sf, &fd, &dd)
                 mj = mp[j]
                 ax = ax + mj * sf * dx
                 ay = ay + mj * sf * dy
@@ -266,6 +298,8 @@ def private(const floating[:, ::1] x, const floating[:, ::1] v, const floating[:
     cdef PairConst pc = _const(consts)
     cdef Py_ssize_t n = x.shape[0], i, j, k, t
     cdef int nt = work.shape[0], tid
+    cdef floating xi, yi, zi, vxi, vyi, vzi, pri, qmi, mui
+    cdef int fluid_i
     cdef floating dd, dx, dy, dz, r2, sf, fd, mi, mj, ax, ay, az, dr, cj
     cdef floating* w
     if n == 0:
@@ -294,6 +328,9 @@ def private(const floating[:, ::1] x, const floating[:, ::1] v, const floating[:
             tid = threadid()
             w = wp + 4 * n * tid
             mi = mp[i]
+            xi = xp[3 * i]; yi = xp[3 * i + 1]; zi = xp[3 * i + 2]
+            vxi = vp[3 * i]; vyi = vp[3 * i + 1]; vzi = vp[3 * i + 2]
+            pri = prp[i]; qmi = qmp[i]; mui = mup[i]; fluid_i = kp[i] == 0
             dx = 0; dy = 0; dz = 0; sf = 0; fd = 0; dd = 0  # assigned here so Cython makes them thread-private
             ax = 0
             ay = 0
@@ -301,8 +338,8 @@ def private(const floating[:, ::1] x, const floating[:, ::1] v, const floating[:
             dr = 0
             for k in range(offp[i], offp[i + 1]):
                 j = pjp[k]
-                r2 = pair_delta(xp, i, j, &geo, &dx, &dy, &dz)
-                _pair(vp, prp, qmp, mup, kp, i, j, dx, dy, dz, r2, &pc, &sf, &fd, &dd)
+                r2 = delta_s(xi, yi, zi, xp, j, &geo, &dx, &dy, &dz)
+                _pair(vxi, vyi, vzi, pri, qmi, mui, fluid_i, vp, prp, qmp, mup, kp, j, dx, dy, dz, r2, &pc, &sf, &fd, &dd)
                 mj = mp[j]
                 ax = ax + mj * sf * dx
                 ay = ay + mj * sf * dy
@@ -350,6 +387,8 @@ def gather(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::
     cdef Geometry geo = make_geometry(box, periodic, support)
     cdef PairConst pc = _const(consts)
     cdef Py_ssize_t n = x.shape[0], m = nnb.shape[0], s, i, j, q, c, t
+    cdef floating xi, yi, zi, vxi, vyi, vzi, pri, qmi, mui
+    cdef int fluid_i
     cdef floating dd, dx, dy, dz, r2, sf, fd, mj, ax, ay, az, dr
     cdef floating cut2 = <floating> geo.cut2
     cdef int wall_i, keep
@@ -384,12 +423,15 @@ def gather(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::
                 continue
             for i in range(up[s], up[s + 1]):
                 wall_i = kp[i] != 0
+                xi = xp[3 * i]; yi = xp[3 * i + 1]; zi = xp[3 * i + 2]
+                vxi = vp[3 * i]; vyi = vp[3 * i + 1]; vzi = vp[3 * i + 2]
+                pri = prp[i]; qmi = qmp[i]; mui = mup[i]; fluid_i = kp[i] == 0
                 dx = 0; dy = 0; dz = 0; sf = 0; fd = 0; dd = 0  # assigned here so Cython makes them thread-private
                 cnt = 0
                 for q in range(nn[s]):
                     c = nb[27 * s + q]
                     for j in range(up[c], up[c + 1]):
-                        r2 = pair_delta(xp, i, j, &geo, &dx, &dy, &dz)
+                        r2 = delta_s(xi, yi, zi, xp, j, &geo, &dx, &dy, &dz)
                         keep = (r2 < cut2) & (j != i) & (1 - (wall_i & (kp[j] != 0)))
                         nbuf[cnt] = <int32_t> j
                         cnt = cnt + keep
@@ -399,8 +441,8 @@ def gather(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::
                 dr = 0
                 for t in range(cnt):
                     j = nbuf[t]
-                    r2 = pair_delta(xp, i, j, &geo, &dx, &dy, &dz)
-                    _pair(vp, prp, qmp, mup, kp, i, j, dx, dy, dz, r2, &pc, &sf, &fd, &dd)
+                    r2 = delta_s(xi, yi, zi, xp, j, &geo, &dx, &dy, &dz)
+                    _pair(vxi, vyi, vzi, pri, qmi, mui, fluid_i, vp, prp, qmp, mup, kp, j, dx, dy, dz, r2, &pc, &sf, &fd, &dd)
                     mj = mp[j]
                     ax = ax + mj * sf * dx
                     ay = ay + mj * sf * dy

@@ -78,6 +78,35 @@ cdef inline floating pair_delta(const floating* x, Py_ssize_t i, Py_ssize_t j, c
     return a * a + b * b + c * c
 
 
+cdef inline floating delta_s(floating xi, floating yi, floating zi, const floating* x, Py_ssize_t j,
+                             const Geometry* geo, floating* dx, floating* dy, floating* dz) noexcept nogil:
+    """pair_delta with particle i's coordinates already in registers (loaded once per row: the
+    compiler cannot keep them across the loop itself, since the pair-buffer stores might alias)."""
+    cdef floating a = xi - x[3 * j]
+    cdef floating b = yi - x[3 * j + 1]
+    cdef floating c = zi - x[3 * j + 2]
+    if geo.any_periodic:
+        if geo.periodic[0]:
+            if a > geo.half[0]:
+                a = a - <floating> geo.box[0]
+            elif a < -geo.half[0]:
+                a = a + <floating> geo.box[0]
+        if geo.periodic[1]:
+            if b > geo.half[1]:
+                b = b - <floating> geo.box[1]
+            elif b < -geo.half[1]:
+                b = b + <floating> geo.box[1]
+        if geo.periodic[2]:
+            if c > geo.half[2]:
+                c = c - <floating> geo.box[2]
+            elif c < -geo.half[2]:
+                c = c + <floating> geo.box[2]
+    dx[0] = a
+    dy[0] = b
+    dz[0] = c
+    return a * a + b * b + c * c
+
+
 cdef inline Geometry make_geometry(box, periodic, double cutoff):
     cdef Geometry g
     cdef int a

@@ -30,7 +30,7 @@ from libc.stdint cimport int64_t, int32_t, int8_t
 from libc.stdlib cimport malloc, realloc, calloc, free
 from libc.string cimport memcpy
 
-from .kernel cimport Geometry, pair_delta, make_geometry
+from .kernel cimport Geometry, delta_s, make_geometry
 
 cnp.import_array()
 
@@ -48,6 +48,7 @@ cdef inline int64_t _row(const floating* x, const int8_t* kind, const int64_t* u
     cdef floating cut2 = <floating> geo.cut2
     cdef int wall_i = kind[i] != 0
     cdef int keep
+    cdef floating xi = x[3 * i], yi = x[3 * i + 1], zi = x[3 * i + 2]
     for q in range(nnb_s):
         c = nbr[q]
         if c < s:
@@ -56,7 +57,7 @@ cdef inline int64_t _row(const floating* x, const int8_t* kind, const int64_t* u
         if c == s:
             j0 = i + 1
         for j in range(j0, ustart[c + 1]):
-            r2 = pair_delta(x, i, j, geo, &dx, &dy, &dz)
+            r2 = delta_s(xi, yi, zi, x, j, geo, &dx, &dy, &dz)
             keep = (r2 < cut2) & (1 - (wall_i & (kind[j] != 0)))
             out[cnt] = <int32_t> j
             cnt = cnt + keep
@@ -71,6 +72,7 @@ cdef inline int64_t _row_count(const floating* x, const int8_t* kind, const int6
     cdef floating dx, dy, dz, r2
     cdef floating cut2 = <floating> geo.cut2
     cdef int wall_i = kind[i] != 0
+    cdef floating xi = x[3 * i], yi = x[3 * i + 1], zi = x[3 * i + 2]
     for q in range(nnb_s):
         c = nbr[q]
         if c < s:
@@ -79,7 +81,7 @@ cdef inline int64_t _row_count(const floating* x, const int8_t* kind, const int6
         if c == s:
             j0 = i + 1
         for j in range(j0, ustart[c + 1]):
-            r2 = pair_delta(x, i, j, geo, &dx, &dy, &dz)
+            r2 = delta_s(xi, yi, zi, x, j, geo, &dx, &dy, &dz)
             cnt = cnt + ((r2 < cut2) & (1 - (wall_i & (kind[j] != 0))))
     return cnt
 
