@@ -182,9 +182,8 @@ def yardstick(binary, lattice, threads, reps, precision):
                 k, v = line.split("=", 1)
                 meta[k.strip()] = v.strip()
     n = int(meta["n"])
-    prec_ys = meta.get("precision_of_run", "double")
-    fdt = np.float64 if prec_ys == "double" else np.float32
-    raw = np.fromfile(prefix + ".bin", dtype=fdt, count=13 * n).reshape(13, n)
+    # the dump is float64 whatever the run's precision ("bin_float64 = x y z ...")
+    raw = np.fromfile(prefix + ".bin", dtype=np.float64, count=13 * n).reshape(13, n)
     x = raw[0:3].T.astype(np.float64)
     v = raw[3:6].T.astype(np.float64)
     rho, m, mu = raw[6].astype(np.float64), raw[7].astype(np.float64), raw[8].astype(np.float64)

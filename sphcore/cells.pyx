@@ -23,7 +23,7 @@ cimport numpy as cnp
 from cython.parallel cimport prange, parallel
 from cython cimport floating
 from libc.math cimport floor
-from libc.stdint cimport int64_t, int32_t
+from libc.stdint cimport int64_t, int32_t, int8_t
 
 from ._openmp cimport omp_get_thread_num
 
@@ -109,16 +109,22 @@ cdef inline Py_ssize_t _find(const int64_t[::1] ukeys, const int32_t[::1] dense,
 
 def cell_neighbours(const int64_t[::1] ukeys, int64_t[::1] ncell, int[::1] periodic, bint use_dense, int threads):
     """IN ukeys (M,) sorted occupied keys; ncell (3); periodic (3).
-    OUT nbr (M, 27) int32 slots of the occupied neighbour cells (self included), ascending and without
-    duplicates, padded with -1; nnb (M,) int32 how many."""
+    OUT nbr (M, 27) int32 slots of the occupied neighbour cells (self included), padded with -1;
+    nnb (M,) int32 how many; nshift (M, 27) int8 the periodic image of each: code (sx+1) + 3(sy+1) + 9(sz+1),
+    where s = +1 / -1 means the neighbour was reached across the low / high face, so the pair distance
+    is (x_i + s L) - x_j without any per-pair minimum image.  Entries are sorted by (slot, code) and
+    unique as pairs: with 2 cells on a periodic axis the other cell is a neighbour twice, once directly
+    and once across the face, and both images are needed."""
     cdef Py_ssize_t m = ukeys.shape[0], s, q, r
     cdef int32_t[::1] dense
     cdef int32_t[:, ::1] nbr = np.full((m, 27), -1, dtype=np.int32)
+    cdef int8_t[:, ::1] nsh = np.full((m, 27), 13, dtype=np.int8)
     cdef int32_t[::1] nnb = np.zeros(m, dtype=np.int32)
     cdef int64_t total = ncell[0] * ncell[1] * ncell[2]
     cdef int64_t key, cx, cy, cz, nx, ny, nz
-    cdef int ox, oy, oz, k, ok, dup
+    cdef int ox, oy, oz, k, ok, dup, sx, sy, sz, code
     cdef int32_t slot, tmp
+    cdef int8_t tmpc
     if use_dense:
         dense_np = np.full(total, -1, dtype=np.int32)
         dense_np[np.asarray(ukeys)] = np.arange(m, dtype=np.int32)
@@ -139,18 +145,24 @@ def cell_neighbours(const int64_t[::1] ukeys, int64_t[::1] ncell, int[::1] perio
                         ny = cy + oy
                         nz = cz + oz
                         ok = 1
+                        sx = 0
+                        sy = 0
+                        sz = 0
                         if nx < 0 or nx >= ncell[0]:
                             if periodic[0]:
+                                sx = 1 if nx < 0 else -1
                                 nx = (nx + ncell[0]) % ncell[0]
                             else:
                                 ok = 0
                         if ny < 0 or ny >= ncell[1]:
                             if periodic[1]:
+                                sy = 1 if ny < 0 else -1
                                 ny = (ny + ncell[1]) % ncell[1]
                             else:
                                 ok = 0
                         if nz < 0 or nz >= ncell[2]:
                             if periodic[2]:
+                                sz = 1 if nz < 0 else -1
                                 nz = (nz + ncell[2]) % ncell[2]
                             else:
                                 ok = 0
@@ -159,23 +171,28 @@ def cell_neighbours(const int64_t[::1] ukeys, int64_t[::1] ncell, int[::1] perio
                         slot = <int32_t> _find(ukeys, dense, use_dense, (nz * ncell[1] + ny) * ncell[0] + nx)
                         if slot < 0:
                             continue
+                        code = (sx + 1) + 3 * (sy + 1) + 9 * (sz + 1)
                         dup = 0
                         for q in range(k):
-                            if nbr[s, q] == slot:
+                            if nbr[s, q] == slot and nsh[s, q] == code:
                                 dup = 1
                         if not dup:
                             nbr[s, k] = slot
+                            nsh[s, k] = <int8_t> code
                             k = k + 1
-            # insertion sort: neighbour cells in ascending order (fixed, thread-independent walk order)
+            # insertion sort by (slot, code): a fixed, thread-independent walk order
             for q in range(1, k):
                 tmp = nbr[s, q]
+                tmpc = nsh[s, q]
                 r = q - 1
-                while r >= 0 and nbr[s, r] > tmp:
+                while r >= 0 and (nbr[s, r] > tmp or (nbr[s, r] == tmp and nsh[s, r] > tmpc)):
                     nbr[s, r + 1] = nbr[s, r]
+                    nsh[s, r + 1] = nsh[s, r]
                     r = r - 1
                 nbr[s, r + 1] = tmp
+                nsh[s, r + 1] = tmpc
             nnb[s] = k
-    return np.asarray(nbr), np.asarray(nnb)
+    return np.asarray(nbr), np.asarray(nnb), np.asarray(nsh)
 
 
 def gather_rows(arr, const int64_t[::1] order, int threads):

@@ -42,7 +42,7 @@ from libc.stdint cimport int64_t, int32_t, int8_t
 from libc.stdlib cimport malloc, free
 
 from ._openmp cimport sphcore_atomic_add_d, sphcore_atomic_add_f
-from .kernel cimport Geometry, PairConst, delta_s, grad_factor, wendland_w, make_geometry
+from .kernel cimport Geometry, MinImage, PairConst, delta_s, grad_factor, wendland_w, make_geometry, min_image
 
 cnp.import_array()
 
@@ -116,6 +116,7 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
     OUT acc (N, 3) dv/dt, drho (N,) drho/dt."""
     cdef Geometry geo = make_geometry(box, periodic, 0.0)
     cdef PairConst pc = _const(consts)
+    cdef MinImage mim = min_image(&geo)
     cdef Py_ssize_t n = x.shape[0], i, j, k, q
     cdef floating xi, yi, zi, vxi, vyi, vzi, pri, qmi, mui
     cdef int fluid_i
@@ -168,7 +169,7 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
             dr = 0
             for k in range(offp[i], offp[i + 1]):
                 j = pjp[k]
-                r2 = delta_s(xi, yi, zi, xp, j, &geo, &dx, &dy, &dz)
+                r2 = delta_s(xi, yi, zi, xp, j, &mim, &dx, &dy, &dz)
                 _pair(vxi, vyi, vzi, pri, qmi, mui, fluid_i, vp, prp, qmp, mup, kp, j, dx, dy, dz, r2, &pc, &sf, &fd, &dd)
                 mm = mi * mp[j]
                 fx = mm * sf * dx
@@ -228,6 +229,7 @@ def atomic(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::
     IN as reftable (no table, no buffers); OUT acc (N, 3), drho (N,)."""
     cdef Geometry geo = make_geometry(box, periodic, 0.0)
     cdef PairConst pc = _const(consts)
+    cdef MinImage mim = min_image(&geo)
     cdef Py_ssize_t n = x.shape[0], i, j, k
     cdef floating xi, yi, zi, vxi, vyi, vzi, pri, qmi, mui
     cdef int fluid_i
@@ -264,7 +266,7 @@ def atomic(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::
             dr = 0
             for k in range(offp[i], offp[i + 1]):
                 j = pjp[k]
-                r2 = delta_s(xi, yi, zi, xp, j, &geo, &dx, &dy, &dz)
+                r2 = delta_s(xi, yi, zi, xp, j, &mim, &dx, &dy, &dz)
                 _pair(vxi, vyi, vzi, pri, qmi, mui, fluid_i, vp, prp, qmp, mup, kp, j, dx, dy, dz, r2, &pc, &sf, &fd, &dd)
                 mj = mp[j]
                 ax = ax + mj * sf * dx
@@ -296,6 +298,7 @@ def private(const floating[:, ::1] x, const floating[:, ::1] v, const floating[:
     WORK work (threads, N, 4); OUT acc (N, 3), drho (N,)."""
     cdef Geometry geo = make_geometry(box, periodic, 0.0)
     cdef PairConst pc = _const(consts)
+    cdef MinImage mim = min_image(&geo)
     cdef Py_ssize_t n = x.shape[0], i, j, k, t
     cdef int nt = work.shape[0], tid
     cdef floating xi, yi, zi, vxi, vyi, vzi, pri, qmi, mui
@@ -338,7 +341,7 @@ def private(const floating[:, ::1] x, const floating[:, ::1] v, const floating[:
             dr = 0
             for k in range(offp[i], offp[i + 1]):
                 j = pjp[k]
-                r2 = delta_s(xi, yi, zi, xp, j, &geo, &dx, &dy, &dz)
+                r2 = delta_s(xi, yi, zi, xp, j, &mim, &dx, &dy, &dz)
                 _pair(vxi, vyi, vzi, pri, qmi, mui, fluid_i, vp, prp, qmp, mup, kp, j, dx, dy, dz, r2, &pc, &sf, &fd, &dd)
                 mj = mp[j]
                 ax = ax + mj * sf * dx
@@ -377,15 +380,17 @@ def private(const floating[:, ::1] x, const floating[:, ::1] v, const floating[:
 def gather(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::1] rho, const floating[::1] mass,
            const floating[::1] pr, const floating[::1] qm, const floating[::1] mu, const int8_t[::1] kind,
            const int64_t[::1] ustart, const int32_t[:, ::1] nbr, const int32_t[::1] nnb,
-           box, periodic, double support, dict consts,
+           const int8_t[:, ::1] nshift, box, periodic, double support, dict consts,
            floating[:, ::1] acc, floating[::1] drho, int threads):
     """Every pair computed from both sides, straight from the cell list; no pair storage.
     Per particle the candidates of its 27 (9) cells are first compacted branch-free into a
     thread-private neighbour buffer, then the pair terms run over real neighbours only (a branch
     on r < 2h per candidate mispredicts for most of them).
-    IN cells: ustart (M + 1,), nbr (M, 27), nnb (M,); support = 2h.  OUT acc (N, 3), drho (N,)."""
+    IN cells: ustart (M + 1,), nbr (M, 27), nnb (M,), nshift (M, 27) periodic image codes; support = 2h.
+    OUT acc (N, 3), drho (N,)."""
     cdef Geometry geo = make_geometry(box, periodic, support)
     cdef PairConst pc = _const(consts)
+    cdef MinImage mim = min_image(&geo)
     cdef Py_ssize_t n = x.shape[0], m = nnb.shape[0], s, i, j, q, c, t
     cdef floating xi, yi, zi, vxi, vyi, vzi, pri, qmi, mui
     cdef int fluid_i
@@ -414,12 +419,18 @@ def gather(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::
     cdef floating* dp = &drho[0]
     cdef int failed[1]   # a C array is shared between the threads (a scalar would be private)
     failed[0] = 0
+    cdef const int8_t* nsp = &nshift[0, 0]
+    cdef floating Lx = <floating> geo.pbox[0], Ly = <floating> geo.pbox[1], Lz = <floating> geo.pbox[2]
+    cdef floating xs, ys, zs
+    cdef int code
+    cdef int8_t* nimg
     with nogil, parallel(num_threads=threads):
         nbuf = <int32_t*> malloc(maxcand * sizeof(int32_t))
-        if nbuf == NULL:
+        nimg = <int8_t*> malloc(maxcand * sizeof(int8_t))
+        if nbuf == NULL or nimg == NULL:
             failed[0] = 1
         for s in prange(m, schedule="guided"):
-            if nbuf == NULL:
+            if nbuf == NULL or nimg == NULL:
                 continue
             for i in range(up[s], up[s + 1]):
                 wall_i = kp[i] != 0
@@ -430,10 +441,18 @@ def gather(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::
                 cnt = 0
                 for q in range(nn[s]):
                     c = nb[27 * s + q]
+                    code = nsp[27 * s + q]          # the cell's periodic image: shift i, not each pair
+                    xs = xi + (code % 3 - 1) * Lx
+                    ys = yi + ((code // 3) % 3 - 1) * Ly
+                    zs = zi + (code // 9 - 1) * Lz
                     for j in range(up[c], up[c + 1]):
-                        r2 = delta_s(xi, yi, zi, xp, j, &geo, &dx, &dy, &dz)
+                        dx = xs - xp[3 * j]
+                        dy = ys - xp[3 * j + 1]
+                        dz = zs - xp[3 * j + 2]
+                        r2 = dx * dx + dy * dy + dz * dz
                         keep = (r2 < cut2) & (j != i) & (1 - (wall_i & (kp[j] != 0)))
                         nbuf[cnt] = <int32_t> j
+                        nimg[cnt] = <int8_t> code
                         cnt = cnt + keep
                 ax = 0
                 ay = 0
@@ -441,7 +460,11 @@ def gather(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::
                 dr = 0
                 for t in range(cnt):
                     j = nbuf[t]
-                    r2 = delta_s(xi, yi, zi, xp, j, &geo, &dx, &dy, &dz)
+                    code = nimg[t]
+                    dx = xi + (code % 3 - 1) * Lx - xp[3 * j]
+                    dy = yi + ((code // 3) % 3 - 1) * Ly - xp[3 * j + 1]
+                    dz = zi + (code // 9 - 1) * Lz - xp[3 * j + 2]
+                    r2 = dx * dx + dy * dy + dz * dz
                     _pair(vxi, vyi, vzi, pri, qmi, mui, fluid_i, vp, prp, qmp, mup, kp, j, dx, dy, dz, r2, &pc, &sf, &fd, &dd)
                     mj = mp[j]
                     ax = ax + mj * sf * dx
@@ -456,6 +479,7 @@ def gather(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::
                 dp[i] = dr
                 _body_force(ap, kp, i, &pc)
         free(nbuf)
+        free(nimg)
     if failed[0]:
         raise MemoryError("gather: cannot allocate the per-thread neighbour buffer")
 

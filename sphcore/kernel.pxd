@@ -14,8 +14,16 @@ ctypedef struct Geometry:
     double box[3]        # domain lengths
     double half[3]       # half lengths (minimum image threshold)
     int periodic[3]      # 1 on periodic axes
+    double pbox[3]       # box length on periodic axes, 0 elsewhere (branch-free minimum image)
     int any_periodic
     double cut2          # (list cutoff)^2 = (2h (1 + skin))^2
+
+
+ctypedef struct MinImage:
+    # a by-value copy of the minimum-image constants, kept in a local of the hot loop
+    double L[3]          # periodic box length, 0 on non-periodic axes
+    double half[3]
+    int any
 
 
 ctypedef struct PairConst:
@@ -57,21 +65,11 @@ cdef inline floating pair_delta(const floating* x, Py_ssize_t i, Py_ssize_t j, c
     cdef floating b = x[3 * i + 1] - x[3 * j + 1]
     cdef floating c = x[3 * i + 2] - x[3 * j + 2]
     if geo.any_periodic:
-        if geo.periodic[0]:
-            if a > geo.half[0]:
-                a = a - <floating> geo.box[0]
-            elif a < -geo.half[0]:
-                a = a + <floating> geo.box[0]
-        if geo.periodic[1]:
-            if b > geo.half[1]:
-                b = b - <floating> geo.box[1]
-            elif b < -geo.half[1]:
-                b = b + <floating> geo.box[1]
-        if geo.periodic[2]:
-            if c > geo.half[2]:
-                c = c - <floating> geo.box[2]
-            elif c < -geo.half[2]:
-                c = c + <floating> geo.box[2]
+        # branch-free minimum image: near a periodic face the crossing pairs are too frequent and too
+        # irregular for branch prediction (a small periodic box was 1.6x slower per pair with branches)
+        a = a - (<floating> geo.pbox[0]) * ((a > geo.half[0]) - (a < -geo.half[0]))
+        b = b - (<floating> geo.pbox[1]) * ((b > geo.half[1]) - (b < -geo.half[1]))
+        c = c - (<floating> geo.pbox[2]) * ((c > geo.half[2]) - (c < -geo.half[2]))
     dx[0] = a
     dy[0] = b
     dz[0] = c
@@ -79,32 +77,37 @@ cdef inline floating pair_delta(const floating* x, Py_ssize_t i, Py_ssize_t j, c
 
 
 cdef inline floating delta_s(floating xi, floating yi, floating zi, const floating* x, Py_ssize_t j,
-                             const Geometry* geo, floating* dx, floating* dy, floating* dz) noexcept nogil:
+                             const MinImage* mi, floating* dx, floating* dy, floating* dz) noexcept nogil:
     """pair_delta with particle i's coordinates already in registers (loaded once per row: the
-    compiler cannot keep them across the loop itself, since the pair-buffer stores might alias)."""
+    compiler cannot keep them across the loop itself, since the pair-buffer stores might alias --
+    Python extensions build with -fno-strict-aliasing).  mi: the minimum-image constants, copied by
+    the caller into a local struct for the same reason.  Branch-free: near a periodic face crossing
+    pairs are too frequent and irregular for branch prediction."""
     cdef floating a = xi - x[3 * j]
     cdef floating b = yi - x[3 * j + 1]
     cdef floating c = zi - x[3 * j + 2]
-    if geo.any_periodic:
-        if geo.periodic[0]:
-            if a > geo.half[0]:
-                a = a - <floating> geo.box[0]
-            elif a < -geo.half[0]:
-                a = a + <floating> geo.box[0]
-        if geo.periodic[1]:
-            if b > geo.half[1]:
-                b = b - <floating> geo.box[1]
-            elif b < -geo.half[1]:
-                b = b + <floating> geo.box[1]
-        if geo.periodic[2]:
-            if c > geo.half[2]:
-                c = c - <floating> geo.box[2]
-            elif c < -geo.half[2]:
-                c = c + <floating> geo.box[2]
+    if mi.any:
+        # selects, no int->float conversion (cvtsi2sd's false dependency made the arithmetic form slow)
+        a = a - <floating> mi.L[0] if a > mi.half[0] else a
+        a = a + <floating> mi.L[0] if a < -mi.half[0] else a
+        b = b - <floating> mi.L[1] if b > mi.half[1] else b
+        b = b + <floating> mi.L[1] if b < -mi.half[1] else b
+        c = c - <floating> mi.L[2] if c > mi.half[2] else c
+        c = c + <floating> mi.L[2] if c < -mi.half[2] else c
     dx[0] = a
     dy[0] = b
     dz[0] = c
     return a * a + b * b + c * c
+
+
+cdef inline MinImage min_image(const Geometry* geo) noexcept nogil:
+    cdef MinImage m
+    cdef int a
+    m.any = geo.any_periodic
+    for a in range(3):
+        m.L[a] = geo.pbox[a]
+        m.half[a] = geo.half[a]
+    return m
 
 
 cdef inline Geometry make_geometry(box, periodic, double cutoff):
@@ -115,6 +118,7 @@ cdef inline Geometry make_geometry(box, periodic, double cutoff):
         g.box[a] = box[a]
         g.half[a] = 0.5 * box[a]
         g.periodic[a] = 1 if periodic[a] else 0
+        g.pbox[a] = box[a] if periodic[a] else 0.0
         g.any_periodic = g.any_periodic or g.periodic[a]
     g.cut2 = cutoff * cutoff
     return g

@@ -30,7 +30,7 @@ from libc.stdint cimport int64_t, int32_t, int8_t
 from libc.stdlib cimport malloc, realloc, calloc, free
 from libc.string cimport memcpy
 
-from .kernel cimport Geometry, delta_s, make_geometry
+from .kernel cimport Geometry, make_geometry
 
 cnp.import_array()
 
@@ -38,7 +38,8 @@ MAX_PAIRS = 2**31 - 1
 
 
 cdef inline int64_t _row(const floating* x, const int8_t* kind, const int64_t* ustart, const int32_t* nbr,
-                         int nnb_s, Py_ssize_t s, Py_ssize_t i, const Geometry* geo, int32_t* out) noexcept nogil:
+                         const int8_t* nsh, int nnb_s, Py_ssize_t s, Py_ssize_t i, const Geometry* geo,
+                         int32_t* out) noexcept nogil:
     """Write the partners j > i of particle i (in cell slot s) within the cutoff to out; return how many.
     Branch-free compaction: every candidate is stored and the cursor advances only for a pair, so out
     must hold as many entries as there are candidates.  nbr points at the 27 neighbour slots of s."""
@@ -48,7 +49,9 @@ cdef inline int64_t _row(const floating* x, const int8_t* kind, const int64_t* u
     cdef floating cut2 = <floating> geo.cut2
     cdef int wall_i = kind[i] != 0
     cdef int keep
-    cdef floating xi = x[3 * i], yi = x[3 * i + 1], zi = x[3 * i + 2]
+    cdef floating xi0 = x[3 * i], yi0 = x[3 * i + 1], zi0 = x[3 * i + 2], xi, yi, zi
+    cdef floating Lx = <floating> geo.pbox[0], Ly = <floating> geo.pbox[1], Lz = <floating> geo.pbox[2]
+    cdef int code
     for q in range(nnb_s):
         c = nbr[q]
         if c < s:
@@ -56,8 +59,16 @@ cdef inline int64_t _row(const floating* x, const int8_t* kind, const int64_t* u
         j0 = ustart[c]
         if c == s:
             j0 = i + 1
+        # the neighbour cell's periodic image: shift i instead of a minimum image per candidate
+        code = nsh[q]
+        xi = xi0 + (code % 3 - 1) * Lx
+        yi = yi0 + ((code // 3) % 3 - 1) * Ly
+        zi = zi0 + (code // 9 - 1) * Lz
         for j in range(j0, ustart[c + 1]):
-            r2 = delta_s(xi, yi, zi, x, j, geo, &dx, &dy, &dz)
+            dx = xi - x[3 * j]
+            dy = yi - x[3 * j + 1]
+            dz = zi - x[3 * j + 2]
+            r2 = dx * dx + dy * dy + dz * dz
             keep = (r2 < cut2) & (1 - (wall_i & (kind[j] != 0)))
             out[cnt] = <int32_t> j
             cnt = cnt + keep
@@ -65,14 +76,17 @@ cdef inline int64_t _row(const floating* x, const int8_t* kind, const int64_t* u
 
 
 cdef inline int64_t _row_count(const floating* x, const int8_t* kind, const int64_t* ustart, const int32_t* nbr,
-                               int nnb_s, Py_ssize_t s, Py_ssize_t i, const Geometry* geo) noexcept nogil:
+                               const int8_t* nsh, int nnb_s, Py_ssize_t s, Py_ssize_t i,
+                               const Geometry* geo) noexcept nogil:
     """Number of partners j > i of particle i within the cutoff (no storage)."""
     cdef int64_t cnt = 0
     cdef Py_ssize_t q, j, j0, c
     cdef floating dx, dy, dz, r2
     cdef floating cut2 = <floating> geo.cut2
     cdef int wall_i = kind[i] != 0
-    cdef floating xi = x[3 * i], yi = x[3 * i + 1], zi = x[3 * i + 2]
+    cdef floating xi0 = x[3 * i], yi0 = x[3 * i + 1], zi0 = x[3 * i + 2], xi, yi, zi
+    cdef floating Lx = <floating> geo.pbox[0], Ly = <floating> geo.pbox[1], Lz = <floating> geo.pbox[2]
+    cdef int code
     for q in range(nnb_s):
         c = nbr[q]
         if c < s:
@@ -80,14 +94,23 @@ cdef inline int64_t _row_count(const floating* x, const int8_t* kind, const int6
         j0 = ustart[c]
         if c == s:
             j0 = i + 1
+        # the neighbour cell's periodic image: shift i instead of a minimum image per candidate
+        code = nsh[q]
+        xi = xi0 + (code % 3 - 1) * Lx
+        yi = yi0 + ((code // 3) % 3 - 1) * Ly
+        zi = zi0 + (code // 9 - 1) * Lz
         for j in range(j0, ustart[c + 1]):
-            r2 = delta_s(xi, yi, zi, x, j, geo, &dx, &dy, &dz)
+            dx = xi - x[3 * j]
+            dy = yi - x[3 * j + 1]
+            dz = zi - x[3 * j + 2]
+            r2 = dx * dx + dy * dy + dz * dz
             cnt = cnt + ((r2 < cut2) & (1 - (wall_i & (kind[j] != 0))))
     return cnt
 
 
 def count_pairs(const floating[:, ::1] x, const int8_t[::1] kind, const int64_t[::1] ustart,
-                const int32_t[:, ::1] nbr, const int32_t[::1] nnb, box, periodic, double cutoff, int threads):
+                const int32_t[:, ::1] nbr, const int32_t[::1] nnb, const int8_t[:, ::1] nshift, box, periodic,
+                double cutoff, int threads):
     """Number of half-list pairs, without storing any (the guard before a list that may not fit)."""
     cdef Geometry geo = make_geometry(box, periodic, cutoff)
     cdef Py_ssize_t n = x.shape[0], m = nnb.shape[0], s, i
@@ -99,10 +122,11 @@ def count_pairs(const floating[:, ::1] x, const int8_t[::1] kind, const int64_t[
     cdef const int64_t* up = &ustart[0]
     cdef const int32_t* nb = &nbr[0, 0]
     cdef const int32_t* nn = &nnb[0]
+    cdef const int8_t* ns = &nshift[0, 0]
     with nogil:
         for s in prange(m, schedule="dynamic", chunksize=4, num_threads=threads):
             for i in range(up[s], up[s + 1]):
-                total += _row_count(xp, kp, up, nb + 27 * s, nn[s], s, i, &geo)
+                total += _row_count(xp, kp, up, nb + 27 * s, ns + 27 * s, nn[s], s, i, &geo)
     return int(total)
 
 
@@ -121,8 +145,9 @@ def candidate_bound(const int64_t[::1] ustart, const int32_t[:, ::1] nbr, const 
 
 
 def build_half_list(const floating[:, ::1] x, const int8_t[::1] kind, const int64_t[::1] ustart,
-                    const int32_t[:, ::1] nbr, const int32_t[::1] nnb, box, periodic, double cutoff, int threads):
-    """IN x (N, 3) sorted by cell; kind (N,); ustart (M + 1,), nbr (M, 27), nnb (M,) from cells.
+                    const int32_t[:, ::1] nbr, const int32_t[::1] nnb, const int8_t[:, ::1] nshift, box, periodic,
+                    double cutoff, int threads):
+    """IN x (N, 3) sorted by cell; kind (N,); ustart (M + 1,), nbr (M, 27), nnb (M,), nshift (M, 27) from cells.
     OUT off (N + 1,) int64, pj (n_pairs,) int32: the half list as CSR by i.
 
     One distance pass: the cells are cut into chunks (several per thread, taken dynamically); each
@@ -146,13 +171,14 @@ def build_half_list(const floating[:, ::1] x, const int8_t[::1] kind, const int6
     cdef const int64_t* up = &ustart[0]
     cdef const int32_t* nb = &nbr[0, 0]
     cdef const int32_t* nn = &nnb[0]
+    cdef const int8_t* ns = &nshift[0, 0]
     if bufs == NULL or used == NULL:
         free(bufs)
         free(used)
         raise MemoryError("pair list: cannot allocate chunk tables")
     if candidate_bound(ustart, nbr, nnb) > MAX_PAIRS:
         # the buffers could outgrow the int32 index space: count first, refuse before allocating
-        n_req = count_pairs(x, kind, ustart, nbr, nnb, box, periodic, cutoff, threads)
+        n_req = count_pairs(x, kind, ustart, nbr, nnb, nshift, box, periodic, cutoff, threads)
         if n_req > MAX_PAIRS:
             free(bufs)
             free(used)
@@ -181,7 +207,7 @@ def build_half_list(const floating[:, ::1] x, const int8_t[::1] kind, const int6
                             buf = NULL
                             break
                         buf = grown
-                    cnt = _row(xp, kp, up, nb + 27 * s, nn[s], s, i, &geo, buf + u)
+                    cnt = _row(xp, kp, up, nb + 27 * s, ns + 27 * s, nn[s], s, i, &geo, buf + u)
                     off[i + 1] = cnt
                     u = u + cnt
             if buf == NULL:

@@ -60,6 +60,7 @@ class _Lists:
     ustart: np.ndarray
     nbr: np.ndarray
     nnb: np.ndarray
+    nshift: Optional[np.ndarray] = None
     off: Optional[np.ndarray] = None
     pj: Optional[np.ndarray] = None
     roff: Optional[np.ndarray] = None
@@ -279,12 +280,12 @@ class Simulation:
         if not np.array_equal(order, np.arange(n)):
             for name in self._SORTED:
                 setattr(self, name, _cells.gather_rows(getattr(self, name), order, T))
-        nbr, nnb = _cells.cell_neighbours(ukeys, self.ncell, self.periodic, dense, T)
+        nbr, nnb, nshift = _cells.cell_neighbours(ukeys, self.ncell, self.periodic, dense, T)
         del keys, order
-        L = _Lists(ukeys=ukeys, ustart=ustart, nbr=nbr, nnb=nnb, builds=builds)
+        L = _Lists(ukeys=ukeys, ustart=ustart, nbr=nbr, nnb=nnb, nshift=nshift, builds=builds)
         if self.strategy != "gather":
-            L.off, L.pj = _pairs.build_half_list(self.x, self.kind, ustart, nbr, nnb, self.box, self.periodic,
-                                                 self.cutoff, T)
+            L.off, L.pj = _pairs.build_half_list(self.x, self.kind, ustart, nbr, nnb, nshift, self.box,
+                                                 self.periodic, self.cutoff, T)
             L.n_pairs = len(L.pj)
             if self.strategy == "reftable":
                 L.roff, L.rev = _pairs.build_reftable(L.pj, n, T)
@@ -317,7 +318,7 @@ class Simulation:
             _inter.private(*args, L.off, L.pj, self.box, self.periodic, self.consts, self._work, self.acc,
                            self.drho, T)
         else:
-            _inter.gather(*args, L.ustart, L.nbr, L.nnb, self.box, self.periodic, self.support, self.consts,
+            _inter.gather(*args, L.ustart, L.nbr, L.nnb, L.nshift, self.box, self.periodic, self.support, self.consts,
                           self.acc, self.drho, T)
 
     def _eos(self):
