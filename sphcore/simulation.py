@@ -429,30 +429,18 @@ class Simulation:
         self._check_health(st, dt)
         self.diagnostics.add(t=self.time, dt=dt, step=self.steps, ke=st["ke"], vmax=math.sqrt(st["vmax2"]),
                              rho_min=st["rho_min"], rho_max=st["rho_max"])
-        if integ == "symplectic":
-            _update.symplectic_predict(self.x, self.v, self.rho, self.acc, self.drho, self.v_n, self.rho_n,
-                                       self.kind, dt, ph.rho0, floor, T)
-            self._wrap()
-            tm["update"] += _time.perf_counter() - t0
-            self._evaluate_rates(tm)
-            t0 = _time.perf_counter()
-            _update.symplectic_correct(self.x, self.v, self.rho, self.acc, self.drho, self.v_n, self.rho_n,
-                                       self.kind, dt, ph.rho0, floor, T)
-            self._wrap()
-            self._rates_valid = False
-        else:
-            # pec: the same predictor-corrector, with the previous step's midpoint rates standing in
-            # for the start-of-step evaluation (one evaluation per step)
-            _update.symplectic_predict(self.x, self.v, self.rho, self.acc, self.drho, self.v_n, self.rho_n,
-                                       self.kind, dt, ph.rho0, floor, T)
-            self._wrap()
-            tm["update"] += _time.perf_counter() - t0
-            self._evaluate_rates(tm)
-            t0 = _time.perf_counter()
-            _update.symplectic_correct(self.x, self.v, self.rho, self.acc, self.drho, self.v_n, self.rho_n,
-                                       self.kind, dt, ph.rho0, floor, T)
-            self._wrap()
-            self._rates_valid = True   # the midpoint rates feed the next predictor
+        # predict, evaluate at the midpoint, correct (DualSPHysics' symplectic scheme).  `pec` skips the
+        # start-of-step evaluation above: the previous midpoint rates feed the predictor (one evaluation/step)
+        _update.symplectic_predict(self.x, self.v, self.rho, self.acc, self.drho, self.v_n, self.rho_n,
+                                   self.kind, dt, ph.rho0, floor, T)
+        self._wrap()
+        tm["update"] += _time.perf_counter() - t0
+        self._evaluate_rates(tm)
+        t0 = _time.perf_counter()
+        _update.symplectic_correct(self.x, self.v, self.rho, self.acc, self.drho, self.v_n, self.rho_n,
+                                   self.kind, dt, ph.rho0, floor, T)
+        self._wrap()
+        self._rates_valid = integ == "pec"
         tm["update"] += _time.perf_counter() - t0
         self.dt = dt
         self.time += dt
