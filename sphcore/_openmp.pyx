@@ -12,14 +12,15 @@ cpdef int effective_threads(object n_threads=None):
     omp_get_max_threads reads it); a positive int is capped at that; without OpenMP it is 1.
     """
     cdef int avail
+    if n_threads is not None:
+        n = int(n_threads)
+        if n < 1:
+            raise ValueError(f"threads must be >= 1 (got {n_threads})")
     if not SPHCORE_OPENMP_ENABLED:
         return 1
     avail = omp_get_max_threads()
     if n_threads is None:
         return max(1, avail)
-    n = int(n_threads)
-    if n < 1:
-        raise ValueError(f"threads must be >= 1 (got {n_threads})")
     return min(n, max(1, avail))
 
 
