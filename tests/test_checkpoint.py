@@ -76,9 +76,6 @@ def _stats_reduction_bug() -> bool:
 
 
 STATS_BUG = _stats_reduction_bug()
-THREAD_SWITCH_XFAIL = pytest.mark.xfail(
-    STATS_BUG, strict=True,
-    reason="core bug: update.stats min/max in prange are not reductions, so dt depends on the thread count")
 
 MATRIX = [(s, st, p, th) for s in SCENES for st in ("reftable", "gather") for p in ("float64", "float32")
           for th in ((1, 2), (2, 1), (1, 1), (2, 2))]
@@ -87,10 +84,7 @@ QUICK = {("dam2d", "reftable", "float64"), ("box3d", "gather", "float32"), ("dam
 
 
 def _marks(m):
-    marks = [] if m[:3] in QUICK else [pytest.mark.slow]
-    if m[3][0] != m[3][1]:
-        marks.append(THREAD_SWITCH_XFAIL)
-    return marks
+    return [] if m[:3] in QUICK else [pytest.mark.slow]
 
 
 @pytest.mark.parametrize(
