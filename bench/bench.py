@@ -81,11 +81,22 @@ def _maxrss_bytes():
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 
 
-def run_config(scene, strategy, precision, threads, steps, warmup=1):
-    rss0 = _rss_bytes()
+def _peak_bytes(scene, strategy, precision, threads, warmup):
+    """Python-level allocation high-water mark of building the simulation and stepping it (a separate
+    pass: tracemalloc slows every allocation, so it must not run while the timed steps do)."""
     tracemalloc.start()
     tracemalloc.reset_peak()
-    base_mem = tracemalloc.get_traced_memory()[0]
+    base = tracemalloc.get_traced_memory()[0]
+    sim = sphcore.Simulation(scene, strategy=strategy, precision=precision, threads=threads)
+    sim.step(warmup + 1)
+    peak = tracemalloc.get_traced_memory()[1] - base
+    tracemalloc.stop()
+    del sim
+    return peak
+
+
+def run_config(scene, strategy, precision, threads, steps, warmup=1):
+    rss0 = _rss_bytes()
     sim = sphcore.Simulation(scene, strategy=strategy, precision=precision, threads=threads)
     sim.step(warmup)
     t0 = {k: sim.timings[k] for k in sim.timings}
@@ -93,8 +104,7 @@ def run_config(scene, strategy, precision, threads, steps, warmup=1):
     w0 = time.perf_counter()
     sim.step(steps)
     wall = time.perf_counter() - w0
-    peak = tracemalloc.get_traced_memory()[1] - base_mem
-    tracemalloc.stop()
+    rss_peak = max(_maxrss_bytes() - rss0, 0)
     tm = {k: sim.timings[k] - t0[k] for k in sim.timings}
     evals = sim.evaluations - e0
     n = sim.n
@@ -117,10 +127,10 @@ def run_config(scene, strategy, precision, threads, steps, warmup=1):
         "neighbour_ns_per_particle_eval": 1e9 * tm["neighbour"] / max(n * evals, 1),
         "ns_per_pair": 1e9 * tm["interaction"] / max(pairs * evals, 1),
         "gflops": FLOP_PER_PAIR[viscous] * pairs * evals / max(tm["interaction"], 1e-12) / 1e9,
-        "peak_bytes_per_particle": peak / max(n, 1),
+        "peak_bytes_per_particle": _peak_bytes(scene, strategy, precision, threads, warmup) / max(n, 1),
         # process high-water mark over the RSS before this configuration: also counts the C-level
         # buffers of the list build; meaningful when configurations run in increasing size
-        "rss_peak_bytes_per_particle": max(_maxrss_bytes() - rss0, 0) / max(n, 1),
+        "rss_peak_bytes_per_particle": rss_peak / max(n, 1),
         "viscous": viscous, "list_builds": sim._lists.builds,
     }
     return rec

@@ -121,14 +121,26 @@ def stats(const floating[:, ::1] v, const floating[:, ::1] acc, const floating[:
             cnt[blk, 0] = bad
             cnt[blk, 1] = outside
             cnt[blk, 2] = nfluid
-    p = np.asarray(part)
-    c = np.asarray(cnt)
-    ke_total = 0.0
+    # combine the blocks in order (serial, in C: deterministic and cheap)
+    vmax2 = 0
+    amax2 = 0
+    rmin = 1e300
+    rmax = -1e300
+    ke = 0
+    bad = 0
+    outside = 0
+    nfluid = 0
     for blk in range(NBLOCK):
-        ke_total += p[blk, 4]
-    return {"vmax2": float(p[:, 0].max()), "amax2": float(p[:, 1].max()), "rho_min": float(p[:, 2].min()),
-            "rho_max": float(p[:, 3].max()), "ke": ke_total, "nonfinite": int(c[:, 0].sum()),
-            "outside": int(c[:, 1].sum()), "n_fluid": int(c[:, 2].sum())}
+        vmax2 = max(vmax2, part[blk, 0])
+        amax2 = max(amax2, part[blk, 1])
+        rmin = min(rmin, part[blk, 2])
+        rmax = max(rmax, part[blk, 3])
+        ke = ke + part[blk, 4]
+        bad = bad + cnt[blk, 0]
+        outside = outside + cnt[blk, 1]
+        nfluid = nfluid + cnt[blk, 2]
+    return {"vmax2": vmax2, "amax2": amax2, "rho_min": rmin, "rho_max": rmax, "ke": ke,
+            "nonfinite": int(bad), "outside": int(outside), "n_fluid": int(nfluid)}
 
 
 cdef inline floating _wall_rho(floating r, int8_t kind, floating rho0, bint floor_on) noexcept nogil:
