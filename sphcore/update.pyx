@@ -186,31 +186,6 @@ def symplectic_correct(floating[:, ::1] x, floating[:, ::1] v, floating[::1] rho
             rho[i] = _wall_rho(rho_n[i] * (2 - eps) / (2 + eps), kind[i], r0, wall_floor)
 
 
-def kick(floating[:, ::1] v, floating[::1] rho, const floating[:, ::1] acc, const floating[::1] drho,
-         const int8_t[::1] kind, double half_dt, double rho0, bint wall_floor, int threads):
-    """IN/OUT v (fluid only), rho: v += half_dt a, rho += half_dt D."""
-    cdef Py_ssize_t n = rho.shape[0], i
-    cdef int a
-    cdef floating hdt = <floating> half_dt, r0 = <floating> rho0
-    with nogil:
-        for i in prange(n, schedule="static", num_threads=threads):
-            if kind[i] == 0:
-                for a in range(3):
-                    v[i, a] = v[i, a] + hdt * acc[i, a]
-            rho[i] = _wall_rho(rho[i] + hdt * drho[i], kind[i], r0, wall_floor)
-
-
-def drift(floating[:, ::1] x, const floating[:, ::1] v, double dt, int threads):
-    """IN/OUT x += dt v (walls move with their prescribed velocity)."""
-    cdef Py_ssize_t n = x.shape[0], i
-    cdef int a
-    cdef floating fdt = <floating> dt
-    with nogil:
-        for i in prange(n, schedule="static", num_threads=threads):
-            for a in range(3):
-                x[i, a] = x[i, a] + fdt * v[i, a]
-
-
 def wrap(floating[:, ::1] x, double[::1] box, int[::1] periodic, int threads):
     """IN/OUT x: coordinates on periodic axes mapped back into [0, L)."""
     cdef Py_ssize_t n = x.shape[0], i
