@@ -76,6 +76,7 @@ extensions = [
         extra_compile_args=compile_args,
         extra_link_args=link_args,
         define_macros=macros,
+        depends=["sphcore/kernel.pxd", "sphcore/_pairrow.h", "sphcore/_stencil.h", "sphcore/_stencil_impl.h"],
     )
     for name in MODULES
 ]

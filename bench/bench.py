@@ -37,7 +37,7 @@ import sphcore  # noqa: E402
 from sphcore.scenes import from_arrays  # noqa: E402
 
 FLOP_PER_PAIR = {True: 49, False: 41}
-STRATEGIES = ["reftable", "atomic", "private", "gather"]
+STRATEGIES = ["reftable", "atomic", "private", "gather", "stencil"]
 
 
 # ----------------------------------------------------------------------------- scenes of a given size
@@ -109,7 +109,7 @@ def run_config(scene, strategy, precision, threads, steps, warmup=1):
     evals = sim.evaluations - e0
     n = sim.n
     pairs = sim.n_pairs
-    if strategy == "gather":  # no list: count the pairs once for the statistics
+    if strategy in ("gather", "stencil"):  # no list: count the pairs once for the statistics
         probe = sphcore.Simulation(scene, strategy="reftable", precision=precision, threads=threads)
         probe.step(warmup)
         pairs = probe.n_pairs
@@ -203,9 +203,16 @@ def yardstick(binary, lattice, threads, reps, precision):
     g = [float(s) for s in meta["g"].split()]
     scene = from_arrays(x, v=v, rho=rho, mass=m, h=h, domain=([0.0] * 3, [L] * 3), c0=float(meta["c0"]),
                         rho0=float(meta["rho0"]), viscosity=mu, gravity=g, precision=precision)
-    res = {"yardstick": ys, "n": n}
-    for strategy in STRATEGIES:
+    res = {"yardstick": ys, "n": n, "stencil_isa": sphcore.interaction.stencil_isa()}
+    variants = [(s, None) for s in STRATEGIES]
+    # the stencil kernel's instruction-set variants below the best one (compare like with like:
+    # generic against the portable yardstick build, avx512 against the -march=native one)
+    isas = sphcore.interaction.STENCIL_ISAS
+    best_isa = sphcore.interaction.stencil_isa()
+    variants += [("stencil", i) for i in isas[: isas.index(best_isa)]]
+    for strategy, isa in variants:
         sim = sphcore.Simulation(scene, strategy=strategy, precision=precision, threads=threads)
+        sim.stencil_isa = isa
         a, d = sim.evaluate()
         order = np.argsort(sim.state.id)
         err = float(np.abs(a[order] - ref_a).max() / np.abs(ref_a).max())
@@ -216,7 +223,8 @@ def yardstick(binary, lattice, threads, reps, precision):
             sim._evaluate_rates(tm)
             nb.append(tm["neighbour"])
             it.append(tm["interaction"])
-        res[strategy] = {"neighbour_ns_per_particle": 1e9 * float(np.median(nb)) / n,
+        key = strategy if isa is None else f"{strategy}/{isa}"
+        res[key] = {"neighbour_ns_per_particle": 1e9 * float(np.median(nb)) / n,
                          "interaction_ns_per_particle": 1e9 * float(np.median(it)) / n,
                          "max_rel_diff_vs_yardstick": err, "pairs": sim.n_pairs}
     return res
@@ -227,9 +235,11 @@ def print_yardstick(res, file=sys.stdout):
     print(f"side by side on the yardstick's own input (N = {res['n']}), ns per particle:", file=file)
     for k, v in ys.items():
         print(f"  yardstick {k:<16} {v['ns_per_particle']:8.1f}", file=file)
-    for s in STRATEGIES:
+    for s in [k for k in res if k in STRATEGIES or k.startswith("stencil/")]:
         r = res[s]
-        print(f"  sphcore   {s:<9} neighbour {r['neighbour_ns_per_particle']:8.1f}  interaction "
+        if s == "stencil":
+            s = f"stencil ({res['stencil_isa']})"
+        print(f"  sphcore   {s:<18} neighbour {r['neighbour_ns_per_particle']:8.1f}  interaction "
               f"{r['interaction_ns_per_particle']:8.1f}  (max rel diff vs yardstick forces {r['max_rel_diff_vs_yardstick']:.1e})",
               file=file)
     if "B-half-ref" in ys:

@@ -9,7 +9,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from sphcore import Scene
 
 Status = Literal["queued", "running", "done", "failed", "cancelled", "interrupted"]
-Strategy = Literal["reftable", "atomic", "private", "gather"]
+Strategy = Literal["reftable", "atomic", "private", "gather", "stencil"]
 Precision = Literal["float64", "float32"]
 
 

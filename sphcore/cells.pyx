@@ -22,8 +22,9 @@ import numpy as np
 cimport numpy as cnp
 from cython.parallel cimport prange, parallel
 from cython cimport floating
-from libc.math cimport floor
 from libc.stdint cimport int64_t, int32_t, int8_t
+from libc.stdlib cimport malloc, free
+from libc.string cimport memcpy
 
 from ._openmp cimport omp_get_thread_num
 
@@ -31,10 +32,12 @@ cnp.import_array()
 
 
 cdef inline int64_t _clamp_cell(double coord, double inv_cs, int64_t n) noexcept nogil:
-    cdef double f = floor(coord * inv_cs)
-    if f < 0:
+    # truncation is floor for f >= 0 (baseline x86-64 has no inline floor); `not f >= 0` also sends a
+    # NaN coordinate to cell 0 instead of an out-of-range key
+    cdef double f = coord * inv_cs
+    if not f >= 0:
         return 0
-    if f > n - 1:
+    if f >= n:
         return n - 1
     return <int64_t> f
 
@@ -125,6 +128,12 @@ def cell_neighbours(const int64_t[::1] ukeys, int64_t[::1] ncell, int[::1] perio
     cdef int ox, oy, oz, k, ok, dup, sx, sy, sz, code
     cdef int32_t slot, tmp
     cdef int8_t tmpc
+    # a neighbour cell can come up twice (directly and across the face) only with < 3 cells on a
+    # periodic axis; the duplicate test is skipped otherwise
+    cdef int maybe_dup = 0, axis
+    for axis in range(3):
+        if periodic[axis] and ncell[axis] < 3:
+            maybe_dup = 1
     if use_dense:
         dense_np = np.full(total, -1, dtype=np.int32)
         dense_np[np.asarray(ukeys)] = np.arange(m, dtype=np.int32)
@@ -173,9 +182,10 @@ def cell_neighbours(const int64_t[::1] ukeys, int64_t[::1] ncell, int[::1] perio
                             continue
                         code = (sx + 1) + 3 * (sy + 1) + 9 * (sz + 1)
                         dup = 0
-                        for q in range(k):
-                            if nbr[s, q] == slot and nsh[s, q] == code:
-                                dup = 1
+                        if maybe_dup:
+                            for q in range(k):
+                                if nbr[s, q] == slot and nsh[s, q] == code:
+                                    dup = 1
                         if not dup:
                             nbr[s, k] = slot
                             nsh[s, k] = <int8_t> code
@@ -195,30 +205,66 @@ def cell_neighbours(const int64_t[::1] ukeys, int64_t[::1] ncell, int[::1] perio
     return np.asarray(nbr), np.asarray(nnb), np.asarray(nsh)
 
 
-def gather_rows(arr, const int64_t[::1] order, int threads):
-    """out[k] = arr[order[k]] for a 1-D or (N, 3) array, in parallel (the reorder step)."""
-    cdef Py_ssize_t n = order.shape[0], i, a
-    out = np.empty_like(arr)
-    if arr.ndim == 2 and arr.dtype == np.float64:
-        _gather2_d(arr, out, order, threads)
-    elif arr.ndim == 2 and arr.dtype == np.float32:
-        _gather2_f(arr, out, order, threads)
-    else:
-        np.take(arr, order, axis=0, out=out)
-    return out
-
-
-cdef void _gather2_d(const double[:, ::1] src, double[:, ::1] dst, const int64_t[::1] order, int threads) noexcept:
-    cdef Py_ssize_t i, a, n = order.shape[0], w = src.shape[1]
+def sort_cells_by_x(const floating[:, ::1] x, const int64_t[::1] ustart, int64_t[::1] order, int threads):
+    """Order the particles of every cell by x (ties by index), in place in `order` (sorted position ->
+    original index, as counting_sort returns it; x in original order).  The stencil strategy's x-windows
+    need it.  Insertion sort per cell: cells hold ~10-30 particles and arrive mostly sorted when the
+    list is rebuilt every few steps."""
+    cdef Py_ssize_t m = ustart.shape[0] - 1, s, k, r
+    cdef int64_t o
+    cdef double key
     with nogil:
-        for i in prange(n, schedule="static", num_threads=threads):
-            for a in range(w):
-                dst[i, a] = src[order[i], a]
+        for s in prange(m, schedule="static", num_threads=threads):
+            for k in range(ustart[s] + 1, ustart[s + 1]):
+                o = order[k]
+                key = x[o, 0]
+                r = k - 1
+                while r >= ustart[s] and (x[order[r], 0] > key or (x[order[r], 0] == key and order[r] > o)):
+                    order[r + 1] = order[r]
+                    r = r - 1
+                order[r + 1] = o
 
 
-cdef void _gather2_f(const float[:, ::1] src, float[:, ::1] dst, const int64_t[::1] order, int threads) noexcept:
-    cdef Py_ssize_t i, a, n = order.shape[0], w = src.shape[1]
-    with nogil:
-        for i in prange(n, schedule="static", num_threads=threads):
-            for a in range(w):
-                dst[i, a] = src[order[i], a]
+def reorder_rows(arrays, const int64_t[::1] order, int threads):
+    """[a[order] for a in arrays] in one parallel pass (the reorder step moves every particle array;
+    one pass instead of one per array).  Arrays: C-contiguous, first axis N, rows of 1..64 bytes."""
+    cdef Py_ssize_t n = order.shape[0], na = len(arrays), i, a, b, rb
+    outs = [np.empty_like(arr) for arr in arrays]
+    if n == 0 or na == 0:
+        return outs
+    cdef char** src = <char**> malloc(na * sizeof(char*))
+    cdef char** dst = <char**> malloc(na * sizeof(char*))
+    cdef Py_ssize_t* rows = <Py_ssize_t*> malloc(na * sizeof(Py_ssize_t))
+    cdef cnp.ndarray arr, out
+    cdef const char* sp
+    cdef char* dp
+    if src == NULL or dst == NULL or rows == NULL:
+        free(src); free(dst); free(rows)
+        raise MemoryError("reorder: cannot allocate the array table")
+    try:
+        for a in range(na):
+            arr = arrays[a]
+            out = outs[a]
+            if not arr.flags.c_contiguous or arr.shape[0] != n or arr.nbytes // n > 64:
+                raise ValueError(f"reorder: array {a} must be C-contiguous with {n} rows of <= 64 bytes")
+            src[a] = <char*> cnp.PyArray_DATA(arr)
+            dst[a] = <char*> cnp.PyArray_DATA(out)
+            rows[a] = arr.nbytes // n
+        with nogil:
+            for i in prange(n, schedule="static", num_threads=threads):
+                for a in range(na):
+                    rb = rows[a]
+                    sp = src[a] + order[i] * rb
+                    dp = dst[a] + i * rb
+                    if rb == 8:
+                        (<int64_t*> dp)[0] = (<const int64_t*> sp)[0]
+                    elif rb == 24:
+                        (<int64_t*> dp)[0] = (<const int64_t*> sp)[0]
+                        (<int64_t*> dp)[1] = (<const int64_t*> sp)[1]
+                        (<int64_t*> dp)[2] = (<const int64_t*> sp)[2]
+                    else:
+                        memcpy(dp, sp, rb)
+    finally:
+        free(src); free(dst); free(rows)
+    return outs
+

@@ -22,6 +22,10 @@ and differs only in how the two halves reach the particles, which is the paper's
             accumulators, reduced over threads afterwards (memory grows with the thread count).
   gather    no pair list: each particle walks its 27 (9) neighbour cells and computes every pair
             from its own side -- twice the arithmetic, no pair storage, fixed order.
+  stencil   no pair list either: each particle walks its half stencil (own cell j > i, the later
+            neighbour cells) with x-windows on x-sorted cells, each pair once, the partner's half
+            into a thread-private accumulator -- the least memory traffic of all (a C kernel,
+            _stencil.h, with run-time AVX2 / AVX-512 dispatch; see there for the design).
 
 Optional delta-SPH density diffusion (Molteni & Colagrossi 2009) adds, on fluid-fluid pairs,
 drho_i += 2 delta h c0 (m_j/rho_j)(rho_j - rho_i) |grad W| r/(r^2 + eta^2); in `reftable` it is a third
@@ -55,6 +59,32 @@ cdef extern from "_pairrow.h" nogil:
                        const float* mu, const int32_t* pj, int64_t k0, int64_t k1, int64_t i, float inv2h,
                        float gradc, float eta2, float xi4, int viscous, int periodic, const double* box,
                        float* fb, float* gb, float* acc3, float* drho1) noexcept
+
+cdef extern from "_stencil.h" nogil:
+    ctypedef struct sph_stencil_const:
+        double inv2h, gradc, eta2, xi4, delta2hc0, cut2, window
+        double g[3]
+        double L[3]
+        int viscous, gravity, diffusion, walls, any_periodic
+    int sphcore_stencil_isa() noexcept
+    int sphcore_stencil_d(int isa, int64_t n, int64_t m, const double* x, const double* v, const double* rho,
+                          const double* mass, const double* pr, const double* qm, const double* mu,
+                          const int8_t* kind, const int64_t* ustart, const int32_t* nbr, const int32_t* nnb,
+                          const int8_t* nshift, const sph_stencil_const* c, double* work, double* acc,
+                          double* drho, int threads) noexcept
+    int sphcore_stencil_f(int isa, int64_t n, int64_t m, const float* x, const float* v, const float* rho,
+                          const float* mass, const float* pr, const float* qm, const float* mu,
+                          const int8_t* kind, const int64_t* ustart, const int32_t* nbr, const int32_t* nnb,
+                          const int8_t* nshift, const sph_stencil_const* c, float* work, float* acc,
+                          float* drho, int threads) noexcept
+
+#: instruction-set variants of the stencil kernel, in sphcore_stencil_isa()'s numbering
+STENCIL_ISAS = ("generic", "avx2", "avx512")
+
+
+def stencil_isa():
+    """The best instruction set of the stencil kernel on this CPU: 'generic', 'avx2' or 'avx512'."""
+    return STENCIL_ISAS[sphcore_stencil_isa()]
 
 
 cdef PairConst _const(dict c):
@@ -482,6 +512,63 @@ def gather(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::
         free(nimg)
     if failed[0]:
         raise MemoryError("gather: cannot allocate the per-thread neighbour buffer")
+
+
+def stencil(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::1] rho, const floating[::1] mass,
+            const floating[::1] pr, const floating[::1] qm, const floating[::1] mu, const int8_t[::1] kind,
+            const int64_t[::1] ustart, const int32_t[:, ::1] nbr, const int32_t[::1] nnb,
+            const int8_t[:, ::1] nshift, box, periodic, double support, double window, dict consts,
+            floating[:, :, ::1] work, floating[:, ::1] acc, floating[::1] drho, int threads, isa=None):
+    """Half-stencil cell pairs, each pair once, thread-private accumulators, no pair list.
+    IN  particles sorted by cell and by x inside each cell (cells.sort_cells_by_x); cells as for
+        gather; support = 2h (pairs beyond it are skipped); window >= support: the cell-list cutoff
+        (2h + skin when the cell list is reused, see _stencil.h).
+    WORK work (>= threads, N, 4).  isa: None (best available) or one of STENCIL_ISAS (capped at the CPU's).
+    OUT acc (N, 3), drho (N,)."""
+    cdef Py_ssize_t n = x.shape[0], m = nnb.shape[0]
+    cdef sph_stencil_const c
+    cdef PairConst pc = _const(consts)
+    cdef int a, rc, isa_i
+    if work.shape[0] < threads or work.shape[1] != n or work.shape[2] != 4:
+        raise ValueError(f"stencil: work must have shape (>= {threads}, {n}, 4), got {tuple(work.shape)}")
+    if window < support:
+        raise ValueError(f"stencil: window {window} must be >= support {support}")
+    if isa is None:
+        isa_i = -1
+    elif isa in STENCIL_ISAS:
+        isa_i = STENCIL_ISAS.index(isa)
+    else:
+        raise ValueError(f"stencil: isa must be None or one of {STENCIL_ISAS}, got {isa!r}")
+    if n == 0:
+        return
+    c.inv2h = pc.inv2h
+    c.gradc = pc.gradc
+    c.eta2 = pc.eta2
+    c.xi4 = pc.xi4
+    c.delta2hc0 = pc.delta2hc0
+    c.cut2 = support * support
+    c.window = window
+    c.viscous = pc.viscous
+    c.gravity = pc.gravity
+    c.diffusion = pc.diffusion
+    walls = consts.get("walls")
+    c.walls = 1 if (np.any(np.asarray(kind) != 0) if walls is None else walls) else 0
+    c.any_periodic = 0
+    for a in range(3):
+        c.g[a] = pc.g[a]
+        c.L[a] = float(box[a]) if periodic[a] else 0.0
+        c.any_periodic = c.any_periodic or (1 if periodic[a] else 0)
+    with nogil:
+        if floating is double:
+            rc = sphcore_stencil_d(isa_i, n, m, &x[0, 0], &v[0, 0], &rho[0], &mass[0], &pr[0], &qm[0], &mu[0],
+                                   &kind[0], &ustart[0], &nbr[0, 0], &nnb[0], &nshift[0, 0], &c, &work[0, 0, 0],
+                                   &acc[0, 0], &drho[0], threads)
+        else:
+            rc = sphcore_stencil_f(isa_i, n, m, &x[0, 0], &v[0, 0], &rho[0], &mass[0], &pr[0], &qm[0], &mu[0],
+                                   &kind[0], &ustart[0], &nbr[0, 0], &nnb[0], &nshift[0, 0], &c, &work[0, 0, 0],
+                                   &acc[0, 0], &drho[0], threads)
+    if rc != 0:
+        raise MemoryError("stencil: cannot allocate the per-thread work buffers")
 
 
 def kernel_values(const double[::1] r, double h, int dim):

@@ -27,7 +27,7 @@ DEFAULT_MAX_PARTICLES = 20_000_000
 #: 19 % low at h/dx = 1.3 (measured in Couette flow)
 XI_3D = 4.96333
 XI_2D_CONTINUUM = 4.0
-STRATEGIES = ("reftable", "atomic", "private", "gather")
+STRATEGIES = ("reftable", "atomic", "private", "gather", "stencil")
 PRECISIONS = ("float64", "float32")
 INTEGRATORS = ("symplectic", "pec")
 H_OVER_DX_RANGE = (0.5, 4.0)
@@ -72,7 +72,7 @@ class Run(_Strict):
     cfl: float = Field(0.2, gt=0, le=2.0, description="Courant number of the adaptive time step")
     dt: Optional[float] = Field(None, gt=0, description="fixed time step [s]; None = adaptive (CFL, force, viscous)")
     every: Optional[float] = Field(None, gt=0, description="output interval in simulated time; None = t_end / 20")
-    strategy: Literal["reftable", "atomic", "private", "gather"] = "reftable"
+    strategy: Literal["reftable", "atomic", "private", "gather", "stencil"] = "reftable"
     precision: Literal["float64", "float32"] = "float64"
     skin: float = Field(0.0, ge=0, le=1.0, description="neighbour-list skin as a fraction of 2h; 0 = rebuild every evaluation")
     rho_band: float = Field(0.5, gt=0, lt=1.0, description="divergence if |rho/rho0 - 1| exceeds this")

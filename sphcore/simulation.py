@@ -12,6 +12,7 @@ ranges, domain, periodic box), so the kernels themselves never raise.
 from __future__ import annotations
 
 import math
+import os
 import signal
 import threading
 import time as _time
@@ -97,8 +98,10 @@ class Diagnostics:
 class Simulation:
     """A WCSPH run of one Scene.
 
-    strategy: reftable | atomic | private | gather (default: the scene's run.strategy)
+    strategy: reftable | atomic | private | gather | stencil (default: the scene's run.strategy)
     precision: float64 | float32 (default: the scene's); threads: None = all cores.
+    The stencil kernel picks the best instruction set at run time; SPHCORE_SIMD=generic|avx2|avx512
+    caps it (for comparisons and tests).
     """
 
     def __init__(self, scene: Scene, strategy: Optional[str] = None, precision: Optional[str] = None,
@@ -118,6 +121,11 @@ class Simulation:
         self.precision = precision
         self.dtype = np.dtype(precision)
         self.threads = effective_threads(threads)
+        simd = os.environ.get("SPHCORE_SIMD") or None
+        if simd is not None and simd not in _inter.STENCIL_ISAS:
+            raise ValueError(f"SPHCORE_SIMD must be one of {_inter.STENCIL_ISAS}, got {simd!r}")
+        #: instruction set of the stencil kernel: the requested cap or the best the CPU has
+        self.stencil_isa = simd
         self.dim = scene.dim
         self._setup_geometry()
         arrays = validate_particles(scene.make_particles(), scene.dim, scene.domain_lo, scene.domain_hi,
@@ -143,6 +151,7 @@ class Simulation:
         box = np.ones(3)
         box[:d] = np.asarray(sc.domain_hi) - np.asarray(sc.domain_lo)
         self.box = box
+        self._no_periodic = np.zeros(3, dtype=np.int32)
         self.periodic = np.zeros(3, dtype=np.int32)
         for a in sc.periodic:
             self.periodic[a] = 1
@@ -210,7 +219,9 @@ class Simulation:
         self.rho_n = np.zeros(n, dtype=dt)
         self.consts["viscous"] = bool(n and float(self.mu.max()) > 0.0)
         self.has_walls = bool(n and (self.kind != 0).any())
+        self.consts["walls"] = self.has_walls
         self._work = None
+        self._cell_cache = None
         self._fbuf = None
         self._gbuf = None
         self._hbuf = None
@@ -232,8 +243,8 @@ class Simulation:
 
     def pairs(self):
         """The current half pair list as input indices (i_id, j_id), built if needed (not for gather)."""
-        if self.strategy == "gather":
-            raise ValueError("the gather strategy keeps no pair list")
+        if self.strategy in ("gather", "stencil"):
+            raise ValueError(f"the {self.strategy} strategy keeps no pair list")
         if self._lists is None:
             self._neighbour()
         L = self._lists
@@ -245,7 +256,15 @@ class Simulation:
                 "threads": self.threads, "n_pairs": self.n_pairs, "cells": int(self.total_cells),
                 "viscous": self.consts["viscous"], "gravity": self.consts["gravity"], "walls": self.has_walls,
                 "delta_sph": self.consts["delta"] > 0,
+                "simd": self._simd_used(),
                 "integrator": self.scene.run.integrator}
+
+    def _simd_used(self):
+        if self.strategy != "stencil":
+            return None
+        best = _inter.stencil_isa()
+        isas = _inter.STENCIL_ISAS
+        return best if self.stencil_isa is None else isas[min(isas.index(self.stencil_isa), isas.index(best))]
 
     # ------------------------------------------------------------------ module 1
     #: arrays reordered with the particles (acc/drho are always recomputed after a reorder)
@@ -257,7 +276,10 @@ class Simulation:
         L = self._lists
         if L is None or self.skin <= 0.0 or L.x_built is None:
             return False
-        d2 = _update.max_displacement2(self.x, L.x_built, self.box, self.periodic, self.threads)
+        # stencil: no minimum image, so a particle wrapped across a periodic face (x jumped by L, which
+        # breaks the x-windows of its cell) forces a rebuild
+        per = self._no_periodic if self.strategy == "stencil" else self.periodic
+        d2 = _update.max_displacement2(self.x, L.x_built, self.box, per, self.threads)
         return d2 < (0.5 * self.skin) ** 2
 
     def _neighbour(self):
@@ -277,13 +299,23 @@ class Simulation:
             ukeys, first = np.unique(sk, return_index=True)
             ustart = np.append(first, n).astype(np.int64)
             ukeys = ukeys.astype(np.int64)
+        if self.strategy == "stencil":
+            order = np.ascontiguousarray(order, dtype=np.int64)
+            _cells.sort_cells_by_x(self.x, ustart, order, T)   # the x-windows need x order inside cells
         if not np.array_equal(order, np.arange(n)):
-            for name in self._SORTED:
-                setattr(self, name, _cells.gather_rows(getattr(self, name), order, T))
-        nbr, nnb, nshift = _cells.cell_neighbours(ukeys, self.ncell, self.periodic, dense, T)
+            order = np.ascontiguousarray(order, dtype=np.int64)
+            moved = _cells.reorder_rows([getattr(self, name) for name in self._SORTED], order, T)
+            for name, arr in zip(self._SORTED, moved):
+                setattr(self, name, arr)
+        cached = self._cell_cache
+        if cached is not None and np.array_equal(cached[0], ukeys):
+            nbr, nnb, nshift = cached[1:]   # same occupied cells as last time: same neighbour table
+        else:
+            nbr, nnb, nshift = _cells.cell_neighbours(ukeys, self.ncell, self.periodic, dense, T)
+            self._cell_cache = (ukeys, nbr, nnb, nshift)
         del keys, order
         L = _Lists(ukeys=ukeys, ustart=ustart, nbr=nbr, nnb=nnb, nshift=nshift, builds=builds)
-        if self.strategy != "gather":
+        if self.strategy not in ("gather", "stencil"):
             L.off, L.pj = _pairs.build_half_list(self.x, self.kind, ustart, nbr, nnb, nshift, self.box,
                                                  self.periodic, self.cutoff, T)
             L.n_pairs = len(L.pj)
@@ -313,13 +345,21 @@ class Simulation:
         elif self.strategy == "atomic":
             _inter.atomic(*args, L.off, L.pj, self.box, self.periodic, self.consts, self.acc, self.drho, T)
         elif self.strategy == "private":
-            if self._work is None or self._work.shape[:2] != (T, self.n):
-                self._work = np.empty((T, self.n, 4), dtype=self.dtype)
-            _inter.private(*args, L.off, L.pj, self.box, self.periodic, self.consts, self._work, self.acc,
+            _inter.private(*args, L.off, L.pj, self.box, self.periodic, self.consts, self._private_work(), self.acc,
                            self.drho, T)
+        elif self.strategy == "stencil":
+            _inter.stencil(*args, L.ustart, L.nbr, L.nnb, L.nshift, self.box, self.periodic, self.support,
+                           self.cutoff, self.consts, self._private_work(), self.acc, self.drho, T, self.stencil_isa)
         else:
             _inter.gather(*args, L.ustart, L.nbr, L.nnb, L.nshift, self.box, self.periodic, self.support, self.consts,
                           self.acc, self.drho, T)
+
+    def _private_work(self):
+        """Thread-private accumulators (threads, N, 4) of the private and stencil strategies."""
+        T = self.threads
+        if self._work is None or self._work.shape[:2] != (T, self.n):
+            self._work = np.empty((T, self.n, 4), dtype=self.dtype)
+        return self._work
 
     def _eos(self):
         ph = self.scene.physics
