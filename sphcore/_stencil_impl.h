@@ -163,7 +163,8 @@ SPH_ATTR static inline __attribute__((always_inline)) void SPH_FN(sph_pairs)(
 SPH_ATTR static int SPH_CAT(sph_stencil, SPH_SUF)(int64_t n, int64_t m, const SPH_T *x, const SPH_T *v,
                                                  const SPH_T *rho, const SPH_T *mass, const SPH_T *pr,
                                                  const SPH_T *qm, const SPH_T *mu, const int8_t *kind,
-                                                 const int64_t *ustart, const int32_t *nbr,
+                                                 const int64_t *ukeys, int64_t ncx, const int64_t *ustart,
+                                                 const int32_t *nbr,
                                                  const int32_t *nnb, const int8_t *nshift,
                                                  const sph_stencil_const *c, SPH_T *work, SPH_T *acc,
                                                  SPH_T *drho, int threads) {
@@ -272,6 +273,7 @@ SPH_ATTR static int SPH_CAT(sph_stencil, SPH_SUF)(int64_t n, int64_t m, const SP
     int self[27], fluid[27];
     for (int64_t s = c0; s < c1 && nb; s++) {
       int nq = 0;
+      int64_t lastkey = -2;
       const int cell_fluid = nfl[s] > 0;
       for (int q = 0; q < nnb[s]; q++) {
         const int32_t cc = nbr[27 * s + q];
@@ -282,8 +284,10 @@ SPH_ATTR static int SPH_CAT(sph_stencil, SPH_SUF)(int64_t n, int64_t m, const SP
                     oz = (SPH_T)((code / 9 - 1) * c->L[2]);
         /* cells next to each other in x with the same image are one contiguous, x-sorted range
            (a row of up to 3 cells): merge them, so the filter runs over fewer, longer ranges */
-        if (nq > 0 && re[nq - 1] == ustart[cc] && sx[nq - 1] == ox && sy[nq - 1] == oy && sz[nq - 1] == oz &&
-            cc != s) { /* (a merged own cell keeps its j > i lower bound) */
+        if (nq > 0 && re[nq - 1] == ustart[cc] && ukeys[cc] == lastkey + 1 && ukeys[cc] / ncx == lastkey / ncx &&
+            sx[nq - 1] == ox && sy[nq - 1] == oy && sz[nq - 1] == oz &&
+            cc != s) { /* x-neighbours in one row (a merged own cell keeps its j > i lower bound) */
+          lastkey = ukeys[cc];
           re[nq - 1] = ustart[cc + 1];
           fluid[nq - 1] |= nfl[cc] > 0;
           continue;
@@ -296,6 +300,7 @@ SPH_ATTR static int SPH_CAT(sph_stencil, SPH_SUF)(int64_t n, int64_t m, const SP
         sz[nq] = oz;
         self[nq] = cc == s;
         fluid[nq] = nfl[cc] > 0;
+        lastkey = ukeys[cc];
         nq++;
       }
       for (int64_t i = ustart[s]; i < ustart[s + 1]; i++) {

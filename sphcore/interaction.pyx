@@ -69,12 +69,14 @@ cdef extern from "_stencil.h" nogil:
     int sphcore_stencil_isa() noexcept
     int sphcore_stencil_d(int isa, int64_t n, int64_t m, const double* x, const double* v, const double* rho,
                           const double* mass, const double* pr, const double* qm, const double* mu,
-                          const int8_t* kind, const int64_t* ustart, const int32_t* nbr, const int32_t* nnb,
+                          const int8_t* kind, const int64_t* ukeys, int64_t ncx, const int64_t* ustart,
+                          const int32_t* nbr, const int32_t* nnb,
                           const int8_t* nshift, const sph_stencil_const* c, double* work, double* acc,
                           double* drho, int threads) noexcept
     int sphcore_stencil_f(int isa, int64_t n, int64_t m, const float* x, const float* v, const float* rho,
                           const float* mass, const float* pr, const float* qm, const float* mu,
-                          const int8_t* kind, const int64_t* ustart, const int32_t* nbr, const int32_t* nnb,
+                          const int8_t* kind, const int64_t* ukeys, int64_t ncx, const int64_t* ustart,
+                          const int32_t* nbr, const int32_t* nnb,
                           const int8_t* nshift, const sph_stencil_const* c, float* work, float* acc,
                           float* drho, int threads) noexcept
 
@@ -516,12 +518,13 @@ def gather(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::
 
 def stencil(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::1] rho, const floating[::1] mass,
             const floating[::1] pr, const floating[::1] qm, const floating[::1] mu, const int8_t[::1] kind,
-            const int64_t[::1] ustart, const int32_t[:, ::1] nbr, const int32_t[::1] nnb,
-            const int8_t[:, ::1] nshift, box, periodic, double support, double window, dict consts,
-            floating[:, :, ::1] work, floating[:, ::1] acc, floating[::1] drho, int threads, isa=None):
+            const int64_t[::1] ukeys, int64_t ncx, const int64_t[::1] ustart, const int32_t[:, ::1] nbr,
+            const int32_t[::1] nnb, const int8_t[:, ::1] nshift, box, periodic, double support, double window,
+            dict consts, floating[:, :, ::1] work, floating[:, ::1] acc, floating[::1] drho, int threads, isa=None):
     """Half-stencil cell pairs, each pair once, thread-private accumulators, no pair list.
     IN  particles sorted by cell and by x inside each cell (cells.sort_cells_by_x); cells as for
-        gather; support = 2h (pairs beyond it are skipped); window >= support: the cell-list cutoff
+        gather, plus ukeys (M,) the cells' x-fastest keys and ncx the cells along x (to merge the cells
+        of a row into one x-sorted range); support = 2h (pairs beyond it are skipped); window >= support: the cell-list cutoff
         (2h + skin when the cell list is reused, see _stencil.h).
     WORK work (>= threads, N, 4).  isa: None (best available) or one of STENCIL_ISAS (capped at the CPU's).
     OUT acc (N, 3), drho (N,)."""
@@ -529,6 +532,8 @@ def stencil(const floating[:, ::1] x, const floating[:, ::1] v, const floating[:
     cdef sph_stencil_const c
     cdef PairConst pc = _const(consts)
     cdef int a, rc, isa_i
+    if ukeys.shape[0] != m or ustart.shape[0] != m + 1 or nbr.shape[0] != m or nshift.shape[0] != m or ncx < 1:
+        raise ValueError(f"stencil: inconsistent cell arrays for {m} cells")
     if work.shape[0] < threads or work.shape[1] != n or work.shape[2] != 4:
         raise ValueError(f"stencil: work must have shape (>= {threads}, {n}, 4), got {tuple(work.shape)}")
     if window < support:
@@ -561,11 +566,11 @@ def stencil(const floating[:, ::1] x, const floating[:, ::1] v, const floating[:
     with nogil:
         if floating is double:
             rc = sphcore_stencil_d(isa_i, n, m, &x[0, 0], &v[0, 0], &rho[0], &mass[0], &pr[0], &qm[0], &mu[0],
-                                   &kind[0], &ustart[0], &nbr[0, 0], &nnb[0], &nshift[0, 0], &c, &work[0, 0, 0],
+                                   &kind[0], &ukeys[0] if m > 0 else NULL, ncx, &ustart[0], &nbr[0, 0], &nnb[0], &nshift[0, 0], &c, &work[0, 0, 0],
                                    &acc[0, 0], &drho[0], threads)
         else:
             rc = sphcore_stencil_f(isa_i, n, m, &x[0, 0], &v[0, 0], &rho[0], &mass[0], &pr[0], &qm[0], &mu[0],
-                                   &kind[0], &ustart[0], &nbr[0, 0], &nnb[0], &nshift[0, 0], &c, &work[0, 0, 0],
+                                   &kind[0], &ukeys[0] if m > 0 else NULL, ncx, &ustart[0], &nbr[0, 0], &nnb[0], &nshift[0, 0], &c, &work[0, 0, 0],
                                    &acc[0, 0], &drho[0], threads)
     if rc != 0:
         raise MemoryError("stencil: cannot allocate the per-thread work buffers")

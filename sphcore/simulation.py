@@ -348,7 +348,7 @@ class Simulation:
             _inter.private(*args, L.off, L.pj, self.box, self.periodic, self.consts, self._private_work(), self.acc,
                            self.drho, T)
         elif self.strategy == "stencil":
-            _inter.stencil(*args, L.ustart, L.nbr, L.nnb, L.nshift, self.box, self.periodic, self.support,
+            _inter.stencil(*args, L.ukeys, int(self.ncell[0]), L.ustart, L.nbr, L.nnb, L.nshift, self.box, self.periodic, self.support,
                            self.cutoff, self.consts, self._private_work(), self.acc, self.drho, T, self.stencil_isa)
         else:
             _inter.gather(*args, L.ustart, L.nbr, L.nnb, L.nshift, self.box, self.periodic, self.support, self.consts,

@@ -117,6 +117,13 @@ def test_restart_is_bitwise_other_integrators_and_reused_lists(tmp_path, variant
     split_vs_continuous(tmp_path, scene, "reftable", "float64", 1, 1, k=7)
 
 
+@pytest.mark.parametrize("skin", [0.0, 0.3])
+def test_restart_is_bitwise_stencil(tmp_path, skin):
+    # the stencil strategy orders particles by x inside cells and may keep its cell list across steps
+    scene = sphcore.scenes.periodic_box(dim=3, n_side=8, skin=skin)
+    split_vs_continuous(tmp_path, scene, "stencil", "float64", 1, 1, k=7)
+
+
 def test_checkpoint_api_step_and_resume_full_state(tmp_path):
     scene = SCENES["box3d"]()
     ref = sphcore.Simulation(scene, strategy="gather", threads=1).step(2 * K)

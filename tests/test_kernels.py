@@ -15,7 +15,7 @@ GRAD_FD_TOL = 1e-6
 STRATEGY_TOL = {"float64": 1e-12, "float32": 1e-5}
 BRUTE_TOL = 1e-12
 MOMENTUM_TOL = 1e-14
-STRATEGIES = ["reftable", "atomic", "private", "gather"]
+STRATEGIES = ["reftable", "atomic", "private", "gather", "stencil"]
 
 
 # ----------------------------------------------------------------------------- kernel
@@ -267,8 +267,7 @@ def test_all_particles_in_one_cell(strategy):
     a, d = _rates_by_id(s, strategy)
     ra, rd = _rates_by_id(s, "gather")
     assert _rel(a, ra) < STRATEGY_TOL["float64"]
-    if strategy != "gather":
-        assert sim.n_pairs == 0 or True
+    if strategy not in ("gather", "stencil"):
         assert len(sim.pairs()[0]) == 60 * 59 // 2
 
 

@@ -90,7 +90,7 @@ def test_viscosity_from_zero_to_creeping_flow(mu):
 
 
 # ----------------------------------------------------------------------------- close particles
-@pytest.mark.parametrize("strategy", ["reftable", "atomic", "private", "gather"])
+@pytest.mark.parametrize("strategy", ["reftable", "atomic", "private", "gather", "stencil"])
 @pytest.mark.parametrize("gap", [0.0, 1e-12, 1e-6])
 def test_coincident_particles_give_finite_forces(strategy, gap):
     rng = np.random.default_rng(3)

@@ -1,0 +1,204 @@
+"""The `stencil` strategy (half-stencil cell pairs, no pair list): every instruction-set variant against
+the brute-force equations, the x-windows under cell-list reuse and periodic wraps, its helpers
+(x order inside cells, the fused reorder), and the kernel's own input checks."""
+import numpy as np
+import pytest
+
+import bruteforce as bf
+import sphcore
+from sphcore import cells, interaction
+from test_kernels import _random_set, _rel, _scene
+
+BRUTE_TOL = {"float64": 1e-12, "float32": 1e-4}   # float32: reftable itself is 2e-5 off here (pressure cancellation)
+ISAS = interaction.STENCIL_ISAS[: interaction.STENCIL_ISAS.index(interaction.stencil_isa()) + 1]
+
+SCENES = {
+    "3d": lambda: _scene(_random_set(700, 3, 61), 0.07, 1.0),
+    "2d": lambda: _scene(_random_set(700, 2, 62), 0.05, 1.0),
+    "3d_walls_gravity_periodic": lambda: _walls3d(),
+    "2d_walls_delta_periodic": lambda: _walls2d(),
+    "3d_clustered": lambda: _scene(_random_set(700, 3, 63, clustered=True), 0.03, 1.0),
+    "3d_inviscid_periodic_small_box": lambda: _scene(_random_set(300, 3, 64), 0.12, 0.5, periodic=(0, 1, 2),
+                                                     viscous=False),
+}
+
+
+def _walls3d():
+    x = _random_set(700, 3, 65)
+    return _scene(x, 0.07, 1.0, periodic=(0, 1), kind=(x[:, 2] < 0.25).astype(int), gravity=[0.0, 0.0, -9.81])
+
+
+def _walls2d():
+    x = _random_set(700, 2, 66)
+    return _scene(x, 0.05, 1.0, periodic=(0,), kind=(x[:, 1] < 0.25).astype(int), delta=0.1)
+
+
+def _brute(s):
+    arr = s.make_particles()
+    box = np.asarray(s.domain_hi) - np.asarray(s.domain_lo)
+    return bf.rates(arr["x"], arr["v"], arr["rho"], arr["mass"], arr["mu"], arr["kind"], h=s.h, dim=s.dim,
+                    rho0=s.physics.rho0, c0=s.physics.c0, gamma=s.physics.gamma, xi=s.xi,
+                    gravity=s.physics.gravity, box=box, periodic=s.periodic, delta=s.physics.delta)
+
+
+def _stencil_rates(s, isa, precision="float64", threads=2):
+    sim = sphcore.Simulation(s, strategy="stencil", precision=precision, threads=threads)
+    sim.stencil_isa = isa
+    a, d = sim.evaluate()
+    order = np.argsort(sim.state.id)
+    return a[order], d[order], sim
+
+
+@pytest.fixture(scope="module", params=sorted(SCENES))
+def scene_and_reference(request):
+    s = SCENES[request.param]()
+    return request.param, s, _brute(s)
+
+
+@pytest.mark.parametrize("isa", ISAS)
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+@pytest.mark.parametrize("threads", [1, 2])
+def test_every_isa_matches_the_brute_force_equations(scene_and_reference, isa, precision, threads):
+    name, s, (want_a, want_d) = scene_and_reference
+    a, d, sim = _stencil_rates(s, isa, precision, threads)
+    ea = _rel(a, want_a)
+    ed = _rel(d, want_d) if np.abs(want_d).max() > 0 else np.abs(d).max()
+    print(f"{name} {isa} {precision} T={threads} (runs {sim.info()['simd']}): dv/dt {ea:.2e}, drho/dt {ed:.2e}")
+    assert ea < BRUTE_TOL[precision] and ed < BRUTE_TOL[precision]
+
+
+def test_isa_request_is_capped_and_reported():
+    s = SCENES["3d"]()
+    sim = sphcore.Simulation(s, strategy="stencil")
+    assert sim.info()["simd"] == interaction.stencil_isa()
+    sim.stencil_isa = "generic"
+    assert sim.info()["simd"] == "generic"
+    assert sphcore.Simulation(s, strategy="reftable").info()["simd"] is None
+
+
+def test_simd_environment_switch(monkeypatch):
+    s = SCENES["2d"]()
+    monkeypatch.setenv("SPHCORE_SIMD", "generic")
+    assert sphcore.Simulation(s, strategy="stencil").info()["simd"] == "generic"
+    monkeypatch.setenv("SPHCORE_SIMD", "sse9")
+    with pytest.raises(ValueError, match="SPHCORE_SIMD"):
+        sphcore.Simulation(s, strategy="stencil")
+
+
+def test_lattice_exactly_2h_apart_and_on_cell_faces():
+    # spacing 1, h = 0.5: lattice neighbours sit exactly at r = 2h (no pair: the kernel is zero there)
+    # and on cell faces; the extra half-spacing particles have real neighbours
+    g = np.arange(8.0)
+    x = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
+    x = np.concatenate([x, x[:50] + 0.5])
+    s = _scene(x, 0.5, 8.0)
+    want_a, want_d = _brute(s)
+    for isa in ISAS:
+        a, d, _ = _stencil_rates(s, isa)
+        assert _rel(a, want_a) < BRUTE_TOL["float64"] and _rel(d, want_d) < BRUTE_TOL["float64"], isa
+
+
+def test_more_threads_than_cells():
+    x = 0.5 + 0.01 * _random_set(60, 3, 67)       # every particle in one cell
+    s = _scene(x, 0.5, 1.0)
+    want_a, want_d = _brute(s)
+    sim = sphcore.Simulation(s, strategy="stencil", threads=1)
+    sim._neighbour()
+    sim._eos()
+    L = sim._lists
+    for threads in (1, 3, 7):
+        acc = np.zeros((sim.n, 3))
+        drho = np.zeros(sim.n)
+        work = np.empty((threads, sim.n, 4))
+        interaction.stencil(sim.x, sim.v, sim.rho, sim.mass, sim.pr, sim.qm, sim.mu, sim.kind, L.ukeys,
+                            int(sim.ncell[0]), L.ustart, L.nbr, L.nnb, L.nshift, sim.box, sim.periodic, sim.support, sim.cutoff, sim.consts, work,
+                            acc, drho, threads)
+        order = np.argsort(sim.id)
+        assert _rel(acc[order], want_a) < BRUTE_TOL["float64"], threads
+
+
+def test_kernel_input_checks():
+    s = SCENES["2d"]()
+    sim = sphcore.Simulation(s, strategy="stencil", threads=2)
+    sim._neighbour()
+    L = sim._lists
+    args = (sim.x, sim.v, sim.rho, sim.mass, sim.pr, sim.qm, sim.mu, sim.kind, L.ukeys, int(sim.ncell[0]), L.ustart,
+            L.nbr, L.nnb, L.nshift,
+            sim.box, sim.periodic)
+    acc, drho = np.zeros((sim.n, 3)), np.zeros(sim.n)
+    with pytest.raises(ValueError, match="work must have shape"):
+        interaction.stencil(*args, sim.support, sim.cutoff, sim.consts, np.empty((1, sim.n, 4)), acc, drho, 2)
+    with pytest.raises(ValueError, match="window"):
+        interaction.stencil(*args, sim.support, 0.5 * sim.support, sim.consts, np.empty((2, sim.n, 4)), acc, drho, 2)
+    with pytest.raises(ValueError, match="isa"):
+        interaction.stencil(*args, sim.support, sim.cutoff, sim.consts, np.empty((2, sim.n, 4)), acc, drho, 2,
+                            isa="mmx")
+    with pytest.raises(ValueError, match="no pair list"):
+        sim.pairs()
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_reused_cell_list_with_skin_stays_exact_through_periodic_wraps(dim):
+    # a periodic box with fast particles and a wide skin: the cell list is kept for several steps
+    # (x order inside cells no longer exact, windows widened to the cutoff) and particles wrap across
+    # the faces (which must force a rebuild); at the end the forces must equal the brute force
+    s = sphcore.scenes.periodic_box(dim=dim, n_side=12 if dim == 3 else 20, v_scale=1.0, skin=0.4)
+    sim = sphcore.Simulation(s, strategy="stencil", threads=2)
+    x0 = sim.state.by_id().x
+    sim.step(150)
+    for _ in range(50):      # end on a reused list whose particles have moved since it was built
+        if sim._lists_valid() and np.abs(sim.x - sim._lists.x_built).max() > 0.05 * sim.skin:
+            break
+        sim.step(1)
+    st = sim.state.by_id()
+    builds = sim._lists.builds
+    evals = sim.evaluations
+    box = np.asarray(s.domain_hi) - np.asarray(s.domain_lo)
+    raw = np.abs(st.x - x0)
+    wrapped = int((raw > 0.5 * box).any(axis=1).sum())
+    print(f"dim {dim}: {builds} cell-list builds for {evals} evaluations, {wrapped} particles wrapped")
+    assert 1 < builds < evals            # reused, and rebuilt
+    assert wrapped > 0
+    assert sim._lists_valid()            # the check below really runs on a reused list
+    a, d = sim.evaluate()
+    assert sim._lists.builds == builds
+    order = np.argsort(sim.state.id)
+    want_a, want_d = bf.rates(st.x, st.v, st.rho, st.mass, st.mu, st.kind, h=s.h, dim=dim, rho0=s.physics.rho0,
+                              c0=s.physics.c0, gamma=s.physics.gamma, xi=s.xi, gravity=s.physics.gravity, box=box,
+                              periodic=s.periodic, delta=s.physics.delta)
+    assert _rel(a[order], want_a) < BRUTE_TOL["float64"] and _rel(d[order], want_d) < BRUTE_TOL["float64"]
+
+
+def test_particles_are_x_sorted_inside_cells():
+    s = sphcore.scenes.periodic_box(dim=3, n_side=12, jitter=0.5)
+    sim = sphcore.Simulation(s, strategy="stencil", threads=2)
+    sim._neighbour()
+    L = sim._lists
+    keys = cells.cell_keys(sim.x, sim.inv_cs, sim.ncell, 1)
+    assert (np.diff(keys) >= 0).all()                      # still sorted by cell
+    for lo, hi in zip(L.ustart[:-1], L.ustart[1:]):
+        assert (np.diff(sim.x[lo:hi, 0]) >= 0).all()
+    # the other strategies keep the plain stable cell order
+    ref = sphcore.Simulation(s, strategy="reftable", threads=2)
+    ref._neighbour()
+    assert sorted(ref.id.tolist()) == sorted(sim.id.tolist())
+
+
+def test_reorder_rows_equals_fancy_indexing():
+    rng = np.random.default_rng(5)
+    n = 1000
+    arrays = [rng.random((n, 3)), rng.random(n).astype(np.float32), rng.integers(0, 3, n).astype(np.int8),
+              rng.integers(0, 10**9, n), rng.random((n, 3)).astype(np.float32), rng.random((n, 2, 4))]
+    order = rng.permutation(n).astype(np.int64)
+    for got, arr in zip(cells.reorder_rows(arrays, order, 2), arrays):
+        assert got.dtype == arr.dtype and np.array_equal(got, arr[order])
+    with pytest.raises(ValueError, match="C-contiguous"):
+        cells.reorder_rows([rng.random((n, 3))[:, :2]], order, 2)
+    with pytest.raises(ValueError, match="rows"):
+        cells.reorder_rows([rng.random((n, 9))], order, 2)
+
+
+def test_nan_position_does_not_corrupt_the_cell_sort():
+    x = np.array([[0.5, 0.5, 0.5], [np.nan, 0.2, 0.2], [-5.0, 2.0, 0.1]])
+    keys = cells.cell_keys(x, np.full(3, 4.0), np.full(3, 4, dtype=np.int64), 1)
+    assert ((keys >= 0) & (keys < 64)).all()
