@@ -173,18 +173,26 @@ def print_table(records, file=sys.stdout):
 
 
 # ----------------------------------------------------------------------------- yardstick side by side
-def yardstick(binary, lattice, threads, reps, precision):
-    """Run the C yardstick, dump its input, time sphcore's modules on that identical input."""
-    tmp = tempfile.mkdtemp()
-    prefix = os.path.join(tmp, "ys")
+def _run_yardstick(binary, lattice, threads, reps, dump=None):
     mask = 1 + 8 + 16 + 32 + 128
-    out = subprocess.run([binary, "-l", str(lattice), "-t", str(threads), "-r", str(reps), "-v", str(mask),
-                          "-dump", prefix], capture_output=True, text=True, check=True).stdout
-    ys = {}
+    cmd = [binary, "-l", str(lattice), "-t", str(threads), "-r", str(reps), "-v", str(mask)]
+    out = subprocess.run(cmd + (["-dump", dump] if dump else []), capture_output=True, text=True, check=True).stdout
+    ys, build = {}, "?"
     for line in out.splitlines():
         if line.startswith("RESULT,"):
             f = line.split(",")
+            build = f[2]
             ys[f[5]] = {"median_s": float(f[6]), "ns_per_particle": float(f[9]), "pairs": int(f[12])}
+    return ys, build
+
+
+def yardstick(binaries, lattice, threads, reps, precision, rounds=3):
+    """Run the C yardstick(s), dump the input, time sphcore's modules on that identical input.
+    The machine's speed drifts (shared host): yardstick and sphcore runs alternate for `rounds`
+    rounds and each figure is the best round's median, so the ratios compare like with like."""
+    tmp = tempfile.mkdtemp()
+    prefix = os.path.join(tmp, "ys")
+    _run_yardstick(binaries[0], lattice, threads, 1, dump=prefix)
     meta = {}
     with open(prefix + ".txt") as fh:
         for line in fh:
@@ -197,61 +205,86 @@ def yardstick(binary, lattice, threads, reps, precision):
     x = raw[0:3].T.astype(np.float64)
     v = raw[3:6].T.astype(np.float64)
     rho, m, mu = raw[6].astype(np.float64), raw[7].astype(np.float64), raw[8].astype(np.float64)
-    ref_a, ref_d = raw[9:12].T.astype(np.float64), raw[12].astype(np.float64)
+    ref_a = raw[9:12].T.astype(np.float64)
     h = float(meta["h"])
     L = float(meta["dx"]) * lattice
     g = [float(s) for s in meta["g"].split()]
     scene = from_arrays(x, v=v, rho=rho, mass=m, h=h, domain=([0.0] * 3, [L] * 3), c0=float(meta["c0"]),
                         rho0=float(meta["rho0"]), viscosity=mu, gravity=g, precision=precision)
-    res = {"yardstick": ys, "n": n, "stencil_isa": sphcore.interaction.stencil_isa()}
-    variants = [(s, None) for s in STRATEGIES]
-    # the stencil kernel's instruction-set variants below the best one (compare like with like:
-    # generic against the portable yardstick build, avx512 against the -march=native one)
     isas = sphcore.interaction.STENCIL_ISAS
     best_isa = sphcore.interaction.stencil_isa()
-    variants += [("stencil", i) for i in isas[: isas.index(best_isa)]]
+    res = {"yardsticks": {}, "n": n, "stencil_isa": best_isa, "rounds": rounds}
+    # the stencil kernel's instruction-set variants below the best one (compare like with like:
+    # generic against the portable yardstick build, the best one against the -march=native build)
+    variants = [(s, None) for s in STRATEGIES] + [("stencil", i) for i in isas[: isas.index(best_isa)]]
+    sims = {}
     for strategy, isa in variants:
         sim = sphcore.Simulation(scene, strategy=strategy, precision=precision, threads=threads)
         sim.stencil_isa = isa
-        a, d = sim.evaluate()
+        a, _ = sim.evaluate()
         order = np.argsort(sim.state.id)
-        err = float(np.abs(a[order] - ref_a).max() / np.abs(ref_a).max())
-        nb, it = [], []
-        for _ in range(reps):
-            sim._lists = None
-            tm = {k: 0.0 for k in sphcore.simulation.MODULES}
-            sim._evaluate_rates(tm)
-            nb.append(tm["neighbour"])
-            it.append(tm["interaction"])
         key = strategy if isa is None else f"{strategy}/{isa}"
-        res[key] = {"neighbour_ns_per_particle": 1e9 * float(np.median(nb)) / n,
-                         "interaction_ns_per_particle": 1e9 * float(np.median(it)) / n,
-                         "max_rel_diff_vs_yardstick": err, "pairs": sim.n_pairs}
+        sims[key] = sim
+        res[key] = {"max_rel_diff_vs_yardstick": float(np.abs(a[order] - ref_a).max() / np.abs(ref_a).max()),
+                    "pairs": sim.n_pairs, "neighbour_ns_per_particle": np.inf, "interaction_ns_per_particle": np.inf}
+    for _ in range(rounds):
+        for binary in binaries:
+            ys, build = _run_yardstick(binary, lattice, threads, reps)
+            cur = res["yardsticks"].setdefault(binary, {"build": build, "variants": {}})["variants"]
+            for k, val in ys.items():
+                if k not in cur or val["ns_per_particle"] < cur[k]["ns_per_particle"]:
+                    cur[k] = val
+        for key, sim in sims.items():
+            nb, it = [], []
+            for _ in range(reps):
+                sim._lists = None
+                tm = {k: 0.0 for k in sphcore.simulation.MODULES}
+                sim._evaluate_rates(tm)
+                nb.append(tm["neighbour"])
+                it.append(tm["interaction"])
+            r = res[key]
+            tot = 1e9 * (float(np.median(nb)) + float(np.median(it))) / n
+            if tot < r["neighbour_ns_per_particle"] + r["interaction_ns_per_particle"]:
+                r["neighbour_ns_per_particle"] = 1e9 * float(np.median(nb)) / n
+                r["interaction_ns_per_particle"] = 1e9 * float(np.median(it)) / n
     return res
 
 
 def print_yardstick(res, file=sys.stdout):
-    ys = res["yardstick"]
-    print(f"side by side on the yardstick's own input (N = {res['n']}), ns per particle:", file=file)
-    for k, v in ys.items():
-        print(f"  yardstick {k:<16} {v['ns_per_particle']:8.1f}", file=file)
-    for s in [k for k in res if k in STRATEGIES or k.startswith("stencil/")]:
+    print(f"side by side on the yardstick's own input (N = {res['n']}), ns per particle, best of "
+          f"{res['rounds']} alternating rounds:", file=file)
+    keys = [k for k in res if k in STRATEGIES or k.startswith("stencil/")]
+    for s in keys:
         r = res[s]
-        if s == "stencil":
-            s = f"stencil ({res['stencil_isa']})"
-        print(f"  sphcore   {s:<18} neighbour {r['neighbour_ns_per_particle']:8.1f}  interaction "
+        label = f"stencil ({res['stencil_isa']})" if s == "stencil" else s
+        print(f"  sphcore   {label:<18} neighbour {r['neighbour_ns_per_particle']:8.1f}  interaction "
               f"{r['interaction_ns_per_particle']:8.1f}  (max rel diff vs yardstick forces {r['max_rel_diff_vs_yardstick']:.1e})",
               file=file)
-    if "B-half-ref" in ys:
-        print(f"  ratio reftable interaction / B-half-ref = "
-              f"{res['reftable']['interaction_ns_per_particle'] / ys['B-half-ref']['ns_per_particle']:.2f}", file=file)
-    if "B-list-build" in ys:
-        print(f"  ratio reftable neighbour / B-list-build = "
-              f"{res['reftable']['neighbour_ns_per_particle'] / ys['B-list-build']['ns_per_particle']:.2f}", file=file)
-    best_ys = min(v["ns_per_particle"] for k, v in ys.items() if k.startswith("C"))
-    best = min(res[s]["neighbour_ns_per_particle"] + res[s]["interaction_ns_per_particle"] for s in STRATEGIES)
-    print(f"  ratio fastest sphcore strategy (neighbour + interaction) / best yardstick C variant = {best / best_ys:.2f}",
-          file=file)
+
+    def total(k):
+        return res[k]["neighbour_ns_per_particle"] + res[k]["interaction_ns_per_particle"]
+
+    res["ratios"] = {}
+    for binary, yb in res["yardsticks"].items():
+        ys, build = yb["variants"], yb["build"]
+        print(f"  yardstick {os.path.basename(binary)} (build {build}):", file=file)
+        for k, v in ys.items():
+            print(f"    {k:<16} {v['ns_per_particle']:8.1f}", file=file)
+        rat = {}
+        if "B-half-ref" in ys:
+            rat["reftable_interaction/B-half-ref"] = res["reftable"]["interaction_ns_per_particle"] / ys["B-half-ref"]["ns_per_particle"]
+        if "B-list-build" in ys:
+            rat["reftable_neighbour/B-list-build"] = res["reftable"]["neighbour_ns_per_particle"] / ys["B-list-build"]["ns_per_particle"]
+        best_ys = min(v["ns_per_particle"] for k, v in ys.items() if k.startswith("C"))
+        # like with like: against a portable build the stencil kernel runs its generic variant
+        portable = build != "native" and res["stencil_isa"] != "generic"
+        pool = [k for k in keys if not (portable and (k == "stencil" or k.startswith("stencil/avx")))]
+        fastest = min(pool, key=total)
+        rat["fastest/best-C"] = total(fastest) / best_ys
+        rat["fastest"] = fastest
+        for k, v in rat.items():
+            print(f"    ratio {k} = {v:.2f}" if not isinstance(v, str) else f"    fastest sphcore: {v}", file=file)
+        res["ratios"][binary] = rat
 
 
 # ----------------------------------------------------------------------------- list reuse
@@ -342,7 +375,9 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=3)
     ap.add_argument("--integrator", default="pec", help="pec (1 evaluation/step) or symplectic (2)")
     ap.add_argument("--json", default=None, help="write one record per configuration to this file")
-    ap.add_argument("--yardstick", default=None, help="path to a built yardstick binary (side-by-side run)")
+    ap.add_argument("--yardstick", default=None,
+                    help="built yardstick binaries, comma list (side-by-side run; e.g. the _x86-64 and _native builds)")
+    ap.add_argument("--rounds", type=int, default=3, help="alternating yardstick/sphcore rounds (best round counts)")
     ap.add_argument("--lattice", type=int, default=47, help="yardstick lattice side (47 -> 103,823 particles)")
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--reuse", action="store_true", help="neighbour-list reuse study")
@@ -363,7 +398,7 @@ def main(argv=None):
     if args.yardstick:
         for prec in parse_list(args.precision):
             for T in threads:
-                res = yardstick(args.yardstick, args.lattice, T, args.reps, prec)
+                res = yardstick(parse_list(args.yardstick), args.lattice, T, args.reps, prec, args.rounds)
                 res.update(precision=prec, threads=T)
                 print(f"\n[{prec}, {T} thread(s)]")
                 print_yardstick(res)

@@ -39,10 +39,12 @@ MAX_PAIRS = 2**31 - 1
 
 cdef inline int64_t _row(const floating* x, const int8_t* kind, const int64_t* ustart, const int32_t* nbr,
                          const int8_t* nsh, int nnb_s, Py_ssize_t s, Py_ssize_t i, const Geometry* geo,
-                         int32_t* out) noexcept nogil:
+                         const int32_t* nfl, int32_t* out) noexcept nogil:
     """Write the partners j > i of particle i (in cell slot s) within the cutoff to out; return how many.
     Branch-free compaction: every candidate is stored and the cursor advances only for a pair, so out
-    must hold as many entries as there are candidates.  nbr points at the 27 neighbour slots of s."""
+    must hold as many entries as there are candidates.  nbr points at the 27 neighbour slots of s;
+    nfl: fluid particles per cell (wall particles skip wall-only cells: in a thick tank most of their
+    candidates are walls)."""
     cdef int64_t cnt = 0
     cdef Py_ssize_t q, j, j0, c
     cdef floating dx, dy, dz, r2
@@ -54,7 +56,7 @@ cdef inline int64_t _row(const floating* x, const int8_t* kind, const int64_t* u
     cdef int code
     for q in range(nnb_s):
         c = nbr[q]
-        if c < s:
+        if c < s or (wall_i and nfl[c] == 0):   # a wall particle has no partner in a wall-only cell
             continue
         j0 = ustart[c]
         if c == s:
@@ -77,7 +79,7 @@ cdef inline int64_t _row(const floating* x, const int8_t* kind, const int64_t* u
 
 cdef inline int64_t _row_count(const floating* x, const int8_t* kind, const int64_t* ustart, const int32_t* nbr,
                                const int8_t* nsh, int nnb_s, Py_ssize_t s, Py_ssize_t i,
-                               const Geometry* geo) noexcept nogil:
+                               const Geometry* geo, const int32_t* nfl) noexcept nogil:
     """Number of partners j > i of particle i within the cutoff (no storage)."""
     cdef int64_t cnt = 0
     cdef Py_ssize_t q, j, j0, c
@@ -89,7 +91,7 @@ cdef inline int64_t _row_count(const floating* x, const int8_t* kind, const int6
     cdef int code
     for q in range(nnb_s):
         c = nbr[q]
-        if c < s:
+        if c < s or (wall_i and nfl[c] == 0):   # a wall particle has no partner in a wall-only cell
             continue
         j0 = ustart[c]
         if c == s:
@@ -108,6 +110,20 @@ cdef inline int64_t _row_count(const floating* x, const int8_t* kind, const int6
     return cnt
 
 
+def fluid_per_cell(const int8_t[::1] kind, const int64_t[::1] ustart, int threads):
+    """OUT (M,) int32: the fluid particles of every cell."""
+    cdef Py_ssize_t m = ustart.shape[0] - 1, s, p
+    cdef int32_t[::1] out = np.zeros(max(m, 1), dtype=np.int32)
+    cdef int32_t f
+    with nogil:
+        for s in prange(m, schedule="static", num_threads=threads):
+            f = 0
+            for p in range(ustart[s], ustart[s + 1]):
+                f = f + (kind[p] == 0)
+            out[s] = f
+    return np.asarray(out)
+
+
 def count_pairs(const floating[:, ::1] x, const int8_t[::1] kind, const int64_t[::1] ustart,
                 const int32_t[:, ::1] nbr, const int32_t[::1] nnb, const int8_t[:, ::1] nshift, box, periodic,
                 double cutoff, int threads):
@@ -123,10 +139,12 @@ def count_pairs(const floating[:, ::1] x, const int8_t[::1] kind, const int64_t[
     cdef const int32_t* nb = &nbr[0, 0]
     cdef const int32_t* nn = &nnb[0]
     cdef const int8_t* ns = &nshift[0, 0]
+    cdef int32_t[::1] nfl = fluid_per_cell(kind, ustart, threads)
+    cdef const int32_t* flp = &nfl[0]
     with nogil:
         for s in prange(m, schedule="dynamic", chunksize=4, num_threads=threads):
             for i in range(up[s], up[s + 1]):
-                total += _row_count(xp, kp, up, nb + 27 * s, ns + 27 * s, nn[s], s, i, &geo)
+                total += _row_count(xp, kp, up, nb + 27 * s, ns + 27 * s, nn[s], s, i, &geo, flp)
     return int(total)
 
 
@@ -172,6 +190,8 @@ def build_half_list(const floating[:, ::1] x, const int8_t[::1] kind, const int6
     cdef const int32_t* nb = &nbr[0, 0]
     cdef const int32_t* nn = &nnb[0]
     cdef const int8_t* ns = &nshift[0, 0]
+    cdef int32_t[::1] nfl = fluid_per_cell(kind, ustart, threads)
+    cdef const int32_t* flp = &nfl[0]
     if bufs == NULL or used == NULL:
         free(bufs)
         free(used)
@@ -207,7 +227,7 @@ def build_half_list(const floating[:, ::1] x, const int8_t[::1] kind, const int6
                             buf = NULL
                             break
                         buf = grown
-                    cnt = _row(xp, kp, up, nb + 27 * s, ns + 27 * s, nn[s], s, i, &geo, buf + u)
+                    cnt = _row(xp, kp, up, nb + 27 * s, ns + 27 * s, nn[s], s, i, &geo, flp, buf + u)
                     off[i + 1] = cnt
                     u = u + cnt
             if buf == NULL:
