@@ -214,9 +214,12 @@ def yardstick(binaries, lattice, threads, reps, precision, rounds=3):
     isas = sphcore.interaction.STENCIL_ISAS
     best_isa = sphcore.interaction.stencil_isa()
     res = {"yardsticks": {}, "n": n, "stencil_isa": best_isa, "rounds": rounds}
-    # the stencil kernel's instruction-set variants below the best one (compare like with like:
-    # generic against the portable yardstick build, the best one against the -march=native build)
-    variants = [(s, None) for s in STRATEGIES] + [("stencil", i) for i in isas[: isas.index(best_isa)]]
+    # the cell walk (list build, stencil) picks its instruction set at run time; compare like with like:
+    # the generic variant against the portable yardstick build, the best one against -march=native
+    variants = [(s, None) for s in STRATEGIES]
+    if best_isa != "generic":
+        variants += [(s, "generic") for s in STRATEGIES if s != "gather"]
+        variants += [("stencil", i) for i in isas[1: isas.index(best_isa)]]
     sims = {}
     for strategy, isa in variants:
         sim = sphcore.Simulation(scene, strategy=strategy, precision=precision, threads=threads)
@@ -253,7 +256,7 @@ def yardstick(binaries, lattice, threads, reps, precision, rounds=3):
 def print_yardstick(res, file=sys.stdout):
     print(f"side by side on the yardstick's own input (N = {res['n']}), ns per particle, best of "
           f"{res['rounds']} alternating rounds:", file=file)
-    keys = [k for k in res if k in STRATEGIES or k.startswith("stencil/")]
+    keys = [k for k in res if k in STRATEGIES or "/" in k]
     for s in keys:
         r = res[s]
         label = f"stencil ({res['stencil_isa']})" if s == "stencil" else s
@@ -271,14 +274,18 @@ def print_yardstick(res, file=sys.stdout):
         for k, v in ys.items():
             print(f"    {k:<16} {v['ns_per_particle']:8.1f}", file=file)
         rat = {}
-        if "B-half-ref" in ys:
-            rat["reftable_interaction/B-half-ref"] = res["reftable"]["interaction_ns_per_particle"] / ys["B-half-ref"]["ns_per_particle"]
-        if "B-list-build" in ys:
-            rat["reftable_neighbour/B-list-build"] = res["reftable"]["neighbour_ns_per_particle"] / ys["B-list-build"]["ns_per_particle"]
-        best_ys = min(v["ns_per_particle"] for k, v in ys.items() if k.startswith("C"))
-        # like with like: against a portable build the stencil kernel runs its generic variant
+        # like with like: against a portable build, sphcore's cell walk runs its generic variant
         portable = build != "native" and res["stencil_isa"] != "generic"
-        pool = [k for k in keys if not (portable and (k == "stencil" or k.startswith("stencil/avx")))]
+        ref = "reftable/generic" if portable else "reftable"
+        if "B-half-ref" in ys:
+            rat["reftable_interaction/B-half-ref"] = res[ref]["interaction_ns_per_particle"] / ys["B-half-ref"]["ns_per_particle"]
+        if "B-list-build" in ys:
+            rat["reftable_neighbour/B-list-build"] = res[ref]["neighbour_ns_per_particle"] / ys["B-list-build"]["ns_per_particle"]
+        best_ys = min(v["ns_per_particle"] for k, v in ys.items() if k.startswith("C"))
+        if portable:
+            pool = [k for k in keys if k.endswith("/generic") or k == "gather"]
+        else:
+            pool = [k for k in keys if "/" not in k]
         fastest = min(pool, key=total)
         rat["fastest/best-C"] = total(fastest) / best_ys
         rat["fastest"] = fastest

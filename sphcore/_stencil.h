@@ -1,4 +1,5 @@
-/* The `stencil` interaction: half-stencil cell pairs, each pair once, no pair list.
+/* The half-stencil cell walk: the `stencil` interaction (each pair once, no pair list) and the
+ * half pair list build of module 1b (sphcore_halflist_cell_*) share it.
  *
  * Why it exists, and why it is C: the paper's strategies all go through a stored pair list, and on
  * this kind of machine building that list costs more than the force evaluation itself (the list
@@ -142,5 +143,30 @@ static int sphcore_stencil_isa(void) {
 #endif
 SPH_DISPATCH(double, d)
 SPH_DISPATCH(float, f)
+
+/* The half-list rows of one cell (module 1b), same walk and filter; isa: as returned by
+   sphcore_stencil_isa() (the caller resolves it once per build). */
+#define SPH_LIST_ARGS(T)                                                                                \
+  int64_t s, const T *xs, const T *ys, const T *zs, const int8_t *kind, int walls, const int64_t *ukeys, \
+      int64_t ncx, const int64_t *ustart, const int32_t *nbr, const int32_t *nnb, const int8_t *nshift,  \
+      const int32_t *nfl, const double *L, double window, double cut2, int32_t **buf, int64_t *cap,      \
+      int64_t *used, int64_t *rowlen
+#define SPH_LIST_PASS s, xs, ys, zs, kind, walls, ukeys, ncx, ustart, nbr, nnb, nshift, nfl, L, window, cut2, buf, cap, used, rowlen
+#if SPH_X86_DISPATCH
+#define SPH_LIST_DISPATCH(T, P)                                                                         \
+  static int sphcore_halflist_cell_##P(int isa, SPH_LIST_ARGS(T)) {                                     \
+    if (isa == SPH_ISA_AVX512) return sph_halflist_cell_##P##_avx512(SPH_LIST_PASS);                    \
+    if (isa == SPH_ISA_AVX2) return sph_halflist_cell_##P##_avx2(SPH_LIST_PASS);                        \
+    return sph_halflist_cell_##P##_generic(SPH_LIST_PASS);                                              \
+  }
+#else
+#define SPH_LIST_DISPATCH(T, P)                                                                         \
+  static int sphcore_halflist_cell_##P(int isa, SPH_LIST_ARGS(T)) {                                     \
+    (void)isa;                                                                                          \
+    return sph_halflist_cell_##P##_generic(SPH_LIST_PASS);                                              \
+  }
+#endif
+SPH_LIST_DISPATCH(double, d)
+SPH_LIST_DISPATCH(float, f)
 
 #endif

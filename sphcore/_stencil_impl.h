@@ -154,8 +154,121 @@ SPH_ATTR static inline __attribute__((always_inline)) void SPH_FN(sph_pairs)(
   out4[3] = dr;
 }
 
-/* IN  n particles sorted by cell and by x inside each cell; m occupied cells: ustart (m + 1),
- *     nbr / nnb / nshift (m, 27) from cells.cell_neighbours; x, v (n, 3); rho, mass, pr = P/rho^2,
+/* The half stencil of cell s as candidate ranges ("entries"): own cell (j > i), then the later
+ * neighbour cells; x-neighbours of one row with the same periodic image merged into one x-sorted
+ * range; wall-only cells dropped when s is wall-only too. */
+typedef struct {
+  int64_t rs[27], re[27], wl[27], wu[27]; /* range, window ends */
+  SPH_T sx[27], sy[27], sz[27];          /* periodic image shift of i for this range */
+  int self[27], fluid[27];                /* own cell (j > i); holds fluid */
+  int nq;
+} SPH_FN(sph_walk);
+
+SPH_ATTR static inline void SPH_FN(sph_walk_cell)(SPH_FN(sph_walk) *restrict e, int64_t s,
+                                                  const int64_t *ukeys, int64_t ncx, const int64_t *ustart,
+                                                  const int32_t *nbr, const int32_t *nnb,
+                                                  const int8_t *nshift, const int32_t *nfl, const double *L) {
+  int nq = 0;
+  int64_t lastkey = -2;
+  const int cell_fluid = nfl[s] > 0;
+  for (int q = 0; q < nnb[s]; q++) {
+    const int32_t cc = nbr[27 * s + q];
+    if (cc < s) continue;
+    if (!cell_fluid && nfl[cc] == 0) continue; /* wall-only with wall-only */
+    const int code = nshift[27 * s + q];
+    const SPH_T ox = (SPH_T)((code % 3 - 1) * L[0]), oy = (SPH_T)(((code / 3) % 3 - 1) * L[1]),
+                oz = (SPH_T)((code / 9 - 1) * L[2]);
+    /* cells next to each other in x with the same image are one contiguous, x-sorted range
+       (a row of up to 3 cells): merge them, so the filter runs over fewer, longer ranges */
+    if (nq > 0 && e->re[nq - 1] == ustart[cc] && ukeys[cc] == lastkey + 1 && ukeys[cc] / ncx == lastkey / ncx &&
+        e->sx[nq - 1] == ox && e->sy[nq - 1] == oy && e->sz[nq - 1] == oz &&
+        cc != s) { /* x-neighbours in one row (a merged own cell keeps its j > i lower bound) */
+      lastkey = ukeys[cc];
+      e->re[nq - 1] = ustart[cc + 1];
+      e->fluid[nq - 1] |= nfl[cc] > 0;
+      continue;
+    }
+    e->rs[nq] = ustart[cc];
+    e->re[nq] = ustart[cc + 1];
+    e->wl[nq] = e->wu[nq] = e->rs[nq];
+    e->sx[nq] = ox;
+    e->sy[nq] = oy;
+    e->sz[nq] = oz;
+    e->self[nq] = cc == s;
+    e->fluid[nq] = nfl[cc] > 0;
+    lastkey = ukeys[cc];
+    nq++;
+  }
+  e->nq = nq;
+}
+
+/* Upper bound of the candidates of one particle of the walked cell. */
+SPH_ATTR static inline int64_t SPH_FN(sph_walk_bound)(const SPH_FN(sph_walk) *e) {
+  int64_t b = 0;
+  for (int q = 0; q < e->nq; q++) b += e->re[q] - e->rs[q];
+  return b;
+}
+
+/* The partners of particle i (the next one up its cell): window ends advanced, ranges filtered into
+ * nb; returns how many.  W: window half width, cut2: squared pair cutoff. */
+SPH_ATTR static inline int SPH_FN(sph_walk_particle)(SPH_FN(sph_walk) *restrict e, int64_t i,
+                                                     const SPH_T *restrict xs, const SPH_T *restrict ys,
+                                                     const SPH_T *restrict zs, const int8_t *restrict kind,
+                                                     int walls, SPH_T W, SPH_T cut2, int32_t *restrict nb) {
+  const SPH_T xi0 = xs[i], yi0 = ys[i], zi0 = zs[i];
+  const int wall_i = walls && kind[i] != 0;
+  int nn = 0;
+  for (int q = 0; q < e->nq; q++) {
+    if (wall_i && !e->fluid[q]) continue; /* (its window ends catch up at the next fluid i) */
+    const SPH_T xi = xi0 + e->sx[q], yi = yi0 + e->sy[q], zi = zi0 + e->sz[q];
+    const SPH_T xlo = xi - W, xhi = xi + W;
+    int64_t l = e->wl[q], u = e->wu[q], end = e->re[q];
+    if (e->self[q] && l < i + 1) l = i + 1;
+    while (l < end && xs[l] <= xlo) l++;
+    if (u < l) u = l;
+    while (u < end && xs[u] < xhi) u++;
+    e->wl[q] = l;
+    e->wu[q] = u;
+    nn = SPH_FN(sph_filter)(xs, ys, zs, kind, wall_i, l, u, xi, yi, zi, cut2, nb, nn);
+  }
+  return nn;
+}
+
+/* Module 1b's half list, one cell at a time: the rows of the particles of cell s (partners j of the
+ * half stencil with r^2 < cut2, no wall-wall pair) appended to *buf, grown with realloc when needed;
+ * rowlen[k] = row length of particle ustart[s] + k.  xs/ys/zs: positions as three arrays; nfl: fluid
+ * particles per cell; L: periodic lengths (0 elsewhere).  Returns 0, or -1 when out of memory (*buf
+ * then still holds the rows so far and must be freed by the caller). */
+SPH_ATTR static int SPH_CAT(sph_halflist_cell, SPH_SUF)(int64_t s, const SPH_T *xs, const SPH_T *ys,
+                                                       const SPH_T *zs, const int8_t *kind, int walls,
+                                                       const int64_t *ukeys, int64_t ncx,
+                                                       const int64_t *ustart, const int32_t *nbr,
+                                                       const int32_t *nnb, const int8_t *nshift,
+                                                       const int32_t *nfl, const double *L, double window,
+                                                       double cut2, int32_t **buf, int64_t *cap,
+                                                       int64_t *used, int64_t *rowlen) {
+  SPH_FN(sph_walk) e;
+  SPH_FN(sph_walk_cell)(&e, s, ukeys, ncx, ustart, nbr, nnb, nshift, nfl, L);
+  const int64_t bound = SPH_FN(sph_walk_bound)(&e) + 32; /* + the vector stores' overhang */
+  for (int64_t i = ustart[s]; i < ustart[s + 1]; i++) {
+    if (*used + bound > *cap) {
+      int64_t nc = 2 * *cap > *used + bound ? 2 * *cap : *used + bound;
+      int32_t *g = (int32_t *)realloc(*buf, sizeof(int32_t) * (size_t)nc);
+      if (!g) return -1;
+      *buf = g;
+      *cap = nc;
+    }
+    const int nn = SPH_FN(sph_walk_particle)(&e, i, xs, ys, zs, kind, walls, (SPH_T)window, (SPH_T)cut2,
+                                             *buf + *used);
+    rowlen[i - ustart[s]] = nn;
+    *used += nn;
+  }
+  return 0;
+}
+
+/* IN  n particles sorted by cell and by x inside each cell; m occupied cells: ukeys (m) their
+ *     x-fastest keys (ncx cells along x), ustart (m + 1), nbr / nnb / nshift (m, 27) from
+ *     cells.cell_neighbours; x, v (n, 3); rho, mass, pr = P/rho^2,
  *     qm = mu/rho, mu, kind (n).
  * WORK work (threads, n, 4) private accumulators (only each thread's reachable span is touched).
  * OUT acc (n, 3) dv/dt incl. body force on fluid; drho (n) drho/dt.  Returns 0, or -1 when a work buffer could not
@@ -267,59 +380,11 @@ SPH_ATTR static int SPH_CAT(sph_stencil, SPH_SUF)(int64_t n, int64_t m, const SP
       SPH_PRAGMA(omp atomic write)
       failed = 1;
     }
-    /* per neighbour cell of the current cell: candidate range, image shift, window ends */
-    int64_t rs[27], re[27], wl[27], wu[27];
-    SPH_T sx[27], sy[27], sz[27];
-    int self[27], fluid[27];
+    SPH_FN(sph_walk) e;
     for (int64_t s = c0; s < c1 && nb; s++) {
-      int nq = 0;
-      int64_t lastkey = -2;
-      const int cell_fluid = nfl[s] > 0;
-      for (int q = 0; q < nnb[s]; q++) {
-        const int32_t cc = nbr[27 * s + q];
-        if (cc < s) continue;
-        if (!cell_fluid && nfl[cc] == 0) continue; /* wall-only with wall-only */
-        const int code = nshift[27 * s + q];
-        const SPH_T ox = (SPH_T)((code % 3 - 1) * c->L[0]), oy = (SPH_T)(((code / 3) % 3 - 1) * c->L[1]),
-                    oz = (SPH_T)((code / 9 - 1) * c->L[2]);
-        /* cells next to each other in x with the same image are one contiguous, x-sorted range
-           (a row of up to 3 cells): merge them, so the filter runs over fewer, longer ranges */
-        if (nq > 0 && re[nq - 1] == ustart[cc] && ukeys[cc] == lastkey + 1 && ukeys[cc] / ncx == lastkey / ncx &&
-            sx[nq - 1] == ox && sy[nq - 1] == oy && sz[nq - 1] == oz &&
-            cc != s) { /* x-neighbours in one row (a merged own cell keeps its j > i lower bound) */
-          lastkey = ukeys[cc];
-          re[nq - 1] = ustart[cc + 1];
-          fluid[nq - 1] |= nfl[cc] > 0;
-          continue;
-        }
-        rs[nq] = ustart[cc];
-        re[nq] = ustart[cc + 1];
-        wl[nq] = wu[nq] = rs[nq];
-        sx[nq] = ox;
-        sy[nq] = oy;
-        sz[nq] = oz;
-        self[nq] = cc == s;
-        fluid[nq] = nfl[cc] > 0;
-        lastkey = ukeys[cc];
-        nq++;
-      }
+      SPH_FN(sph_walk_cell)(&e, s, ukeys, ncx, ustart, nbr, nnb, nshift, nfl, c->L);
       for (int64_t i = ustart[s]; i < ustart[s + 1]; i++) {
-        const SPH_T xi0 = xs[i], yi0 = ys[i], zi0 = zs[i];
-        const int wall_i = walls && kind[i] != 0;
-        int nn = 0;
-        for (int q = 0; q < nq; q++) {
-          if (wall_i && !fluid[q]) continue; /* (its window ends catch up at the next fluid i) */
-          const SPH_T xi = xi0 + sx[q], yi = yi0 + sy[q], zi = zi0 + sz[q];
-          const SPH_T xlo = xi - W, xhi = xi + W;
-          int64_t l = wl[q], u = wu[q], e = re[q];
-          if (self[q] && l < i + 1) l = i + 1;
-          while (l < e && xs[l] <= xlo) l++;
-          if (u < l) u = l;
-          while (u < e && xs[u] < xhi) u++;
-          wl[q] = l;
-          wu[q] = u;
-          nn = SPH_FN(sph_filter)(xs, ys, zs, kind, wall_i, l, u, xi, yi, zi, cut2, nb, nn);
-        }
+        const int nn = SPH_FN(sph_walk_particle)(&e, i, xs, ys, zs, kind, walls, W, cut2, nb);
         SPH_T o[4];
         if (c->viscous) {
           if (c->diffusion)

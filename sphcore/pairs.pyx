@@ -12,12 +12,14 @@ indices k with ``pj[k] == j``, in ascending k.  Summing a particle's row (+F) an
 atomics, no locks, and a summation order fixed by the list, not by the thread schedule.
 
 The list is built lock-free with one distance test per candidate: chunks of cells (several per
-thread, taken dynamically) write their rows into private growing buffers with a branch-free
-compaction (store every candidate, advance the cursor only for a pair -- no mispredicted branch
-per candidate); a prefix sum over the row lengths then places every chunk, and the chunks are
-copied into the final array in parallel.  (Counting first and filling second doubles the distance
-tests; measured 2x slower.)
-Wall-wall pairs are never listed (dynamic boundary particles interact with fluid only).
+thread, taken dynamically) write their rows into private growing buffers; a prefix sum over the
+row lengths then places every chunk, and the chunks are copied into the final array in parallel.
+(Counting first and filling second doubles the distance tests; measured 2x slower.)  The rows
+themselves come from the cell walk in _stencil.h, shared with the stencil interaction: particles
+are x-sorted inside cells, so each half-stencil row of cells is one x-sorted range of which only
+the window |x_j - x_i| < cutoff is tested, with a branch-free (AVX-512: compress) filter chosen at
+run time.  Wall-wall pairs are never listed (dynamic boundary particles interact with fluid only),
+and wall particles skip wall-only cells.
 
 Pair indices into ``pj``/``rev`` are int32: more than 2^31 - 1 pairs is refused with an error
 before anything is allocated (offsets are int64).
@@ -32,49 +34,24 @@ from libc.string cimport memcpy
 
 from .kernel cimport Geometry, make_geometry
 
+cdef extern from "_stencil.h" nogil:
+    int sphcore_stencil_isa() noexcept
+    int sphcore_halflist_cell_d(int isa, int64_t s, const double* xs, const double* ys, const double* zs,
+                                const int8_t* kind, int walls, const int64_t* ukeys, int64_t ncx,
+                                const int64_t* ustart, const int32_t* nbr, const int32_t* nnb, const int8_t* nshift,
+                                const int32_t* nfl, const double* L, double window, double cut2, int32_t** buf,
+                                int64_t* cap, int64_t* used, int64_t* rowlen) noexcept
+    int sphcore_halflist_cell_f(int isa, int64_t s, const float* xs, const float* ys, const float* zs,
+                                const int8_t* kind, int walls, const int64_t* ukeys, int64_t ncx,
+                                const int64_t* ustart, const int32_t* nbr, const int32_t* nnb, const int8_t* nshift,
+                                const int32_t* nfl, const double* L, double window, double cut2, int32_t** buf,
+                                int64_t* cap, int64_t* used, int64_t* rowlen) noexcept
+
+ISAS = ("generic", "avx2", "avx512")
+
 cnp.import_array()
 
 MAX_PAIRS = 2**31 - 1
-
-
-cdef inline int64_t _row(const floating* x, const int8_t* kind, const int64_t* ustart, const int32_t* nbr,
-                         const int8_t* nsh, int nnb_s, Py_ssize_t s, Py_ssize_t i, const Geometry* geo,
-                         const int32_t* nfl, int32_t* out) noexcept nogil:
-    """Write the partners j > i of particle i (in cell slot s) within the cutoff to out; return how many.
-    Branch-free compaction: every candidate is stored and the cursor advances only for a pair, so out
-    must hold as many entries as there are candidates.  nbr points at the 27 neighbour slots of s;
-    nfl: fluid particles per cell (wall particles skip wall-only cells: in a thick tank most of their
-    candidates are walls)."""
-    cdef int64_t cnt = 0
-    cdef Py_ssize_t q, j, j0, c
-    cdef floating dx, dy, dz, r2
-    cdef floating cut2 = <floating> geo.cut2
-    cdef int wall_i = kind[i] != 0
-    cdef int keep
-    cdef floating xi0 = x[3 * i], yi0 = x[3 * i + 1], zi0 = x[3 * i + 2], xi, yi, zi
-    cdef floating Lx = <floating> geo.pbox[0], Ly = <floating> geo.pbox[1], Lz = <floating> geo.pbox[2]
-    cdef int code
-    for q in range(nnb_s):
-        c = nbr[q]
-        if c < s or (wall_i and nfl[c] == 0):   # a wall particle has no partner in a wall-only cell
-            continue
-        j0 = ustart[c]
-        if c == s:
-            j0 = i + 1
-        # the neighbour cell's periodic image: shift i instead of a minimum image per candidate
-        code = nsh[q]
-        xi = xi0 + (code % 3 - 1) * Lx
-        yi = yi0 + ((code // 3) % 3 - 1) * Ly
-        zi = zi0 + (code // 9 - 1) * Lz
-        for j in range(j0, ustart[c + 1]):
-            dx = xi - x[3 * j]
-            dy = yi - x[3 * j + 1]
-            dz = zi - x[3 * j + 2]
-            r2 = dx * dx + dy * dy + dz * dz
-            keep = (r2 < cut2) & (1 - (wall_i & (kind[j] != 0)))
-            out[cnt] = <int32_t> j
-            cnt = cnt + keep
-    return cnt
 
 
 cdef inline int64_t _row_count(const floating* x, const int8_t* kind, const int64_t* ustart, const int32_t* nbr,
@@ -162,40 +139,73 @@ def candidate_bound(const int64_t[::1] ustart, const int32_t[:, ::1] nbr, const 
     return int(total)
 
 
-def build_half_list(const floating[:, ::1] x, const int8_t[::1] kind, const int64_t[::1] ustart,
-                    const int32_t[:, ::1] nbr, const int32_t[::1] nnb, const int8_t[:, ::1] nshift, box, periodic,
-                    double cutoff, int threads):
-    """IN x (N, 3) sorted by cell; kind (N,); ustart (M + 1,), nbr (M, 27), nnb (M,), nshift (M, 27) from cells.
+def build_half_list(const floating[:, ::1] x, const int8_t[::1] kind, const int64_t[::1] ukeys, int64_t ncx,
+                    const int64_t[::1] ustart, const int32_t[:, ::1] nbr, const int32_t[::1] nnb,
+                    const int8_t[:, ::1] nshift, box, periodic, double cutoff, int threads, isa=None):
+    """IN x (N, 3) sorted by cell and by x inside every cell (cells.sort_cells_by_x); kind (N,);
+       ukeys (M,) the occupied cells' x-fastest keys, ncx cells along x; ustart (M + 1,), nbr (M, 27),
+       nnb (M,), nshift (M, 27) from cells; isa: None (best) or one of ISAS, capped at the CPU's.
     OUT off (N + 1,) int64, pj (n_pairs,) int32: the half list as CSR by i.
 
-    One distance pass: the cells are cut into chunks (several per thread, taken dynamically); each
-    chunk's rows go into its own growing buffer, then a prefix sum places every chunk and the
-    buffers are copied into pj in parallel."""
+    The rows come from the same half-stencil walk as the stencil interaction (_stencil.h: x-windows
+    on the x-sorted rows of cells, branch-free / AVX-512 compress filter).  One distance pass: the
+    cells are cut into chunks (several per thread, taken dynamically); each chunk's rows go into its
+    own growing buffer, then a prefix sum places every chunk and the buffers are copied into pj in
+    parallel."""
     cdef Geometry geo = make_geometry(box, periodic, cutoff)
-    cdef Py_ssize_t n = x.shape[0], m = nnb.shape[0], s, i, c, q, s0, s1
+    cdef Py_ssize_t n = x.shape[0], m = nnb.shape[0], s, i, c, s0, s1
     cdef int64_t[::1] off = np.zeros(n + 1, dtype=np.int64)
     cdef int32_t[::1] pj
     if n == 0:
         return np.asarray(off), np.zeros(0, dtype=np.int32)
+    if ukeys.shape[0] != m or ustart.shape[0] != m + 1 or ncx < 1:
+        raise ValueError(f"pair list: inconsistent cell arrays for {m} cells")
+    cdef int isa_i = sphcore_stencil_isa()
+    if isa is not None:
+        if isa not in ISAS:
+            raise ValueError(f"pair list: isa must be None or one of {ISAS}, got {isa!r}")
+        isa_i = min(isa_i, ISAS.index(isa))
     cdef Py_ssize_t nchunk = max(1, min(m, 32 * threads))
     cdef int32_t** bufs = <int32_t**> calloc(nchunk, sizeof(int32_t*))
     cdef int64_t* used = <int64_t*> calloc(nchunk, sizeof(int64_t))
-    cdef int failed = 0
-    cdef int64_t cap, u, bound, cnt
+    cdef int flags[2]        # [failed, unsorted]: C array, shared by the threads (a scalar would be private)
+    flags[0] = 0
+    flags[1] = 0
+    cdef int64_t cap, u
     cdef int32_t* buf
-    cdef int32_t* grown
-    cdef const floating* xp = &x[0, 0]
     cdef const int8_t* kp = &kind[0]
     cdef const int64_t* up = &ustart[0]
+    cdef const int64_t* kyp = &ukeys[0]
     cdef const int32_t* nb = &nbr[0, 0]
     cdef const int32_t* nn = &nnb[0]
     cdef const int8_t* ns = &nshift[0, 0]
+    cdef int64_t* offp = &off[0]
     cdef int32_t[::1] nfl = fluid_per_cell(kind, ustart, threads)
     cdef const int32_t* flp = &nfl[0]
+    cdef int walls = 1 if np.any(np.asarray(kind) != 0) else 0
+    cdef double L[3]
+    cdef int a
+    for a in range(3):
+        L[a] = geo.pbox[a]
+    soa = np.ascontiguousarray(np.asarray(x).T)        # positions as three arrays for the filter
+    cdef const floating[:, ::1] xs = soa
+    cdef const floating* x0 = &xs[0, 0]
+    cdef const floating* y0 = &xs[1, 0]
+    cdef const floating* z0 = &xs[2, 0]
     if bufs == NULL or used == NULL:
         free(bufs)
         free(used)
         raise MemoryError("pair list: cannot allocate chunk tables")
+    with nogil:
+        # the windows need x order inside every cell: check it (one pass), never trust it
+        for s in prange(m, schedule="static", num_threads=threads):
+            for i in range(up[s] + 1, up[s + 1]):
+                if x0[i] < x0[i - 1]:
+                    flags[1] = 1
+    if flags[1]:
+        free(bufs)
+        free(used)
+        raise ValueError("pair list: particles must be sorted by x inside every cell (cells.sort_cells_by_x)")
     if candidate_bound(ustart, nbr, nnb) > MAX_PAIRS:
         # the buffers could outgrow the int32 index space: count first, refuse before allocating
         n_req = count_pairs(x, kind, ustart, nbr, nnb, nshift, box, periodic, cutoff, threads)
@@ -214,35 +224,29 @@ def build_half_list(const floating[:, ::1] x, const int8_t[::1] kind, const int6
             for s in range(s0, s1):
                 if buf == NULL:
                     break
-                bound = 0
-                for q in range(nn[s]):
-                    if nb[27 * s + q] >= s:
-                        bound = bound + up[nb[27 * s + q] + 1] - up[nb[27 * s + q]]
-                for i in range(up[s], up[s + 1]):
-                    if u + bound > cap:
-                        cap = max(2 * cap, u + bound)
-                        grown = <int32_t*> realloc(buf, cap * sizeof(int32_t))
-                        if grown == NULL:
-                            free(buf)
-                            buf = NULL
-                            break
-                        buf = grown
-                    cnt = _row(xp, kp, up, nb + 27 * s, ns + 27 * s, nn[s], s, i, &geo, flp, buf + u)
-                    off[i + 1] = cnt
-                    u = u + cnt
+                if floating is double:
+                    if sphcore_halflist_cell_d(isa_i, s, x0, y0, z0, kp, walls, kyp, ncx, up, nb, nn, ns, flp, L,
+                                               cutoff, geo.cut2, &buf, &cap, &u, offp + up[s] + 1) != 0:
+                        flags[0] = 1
+                        break
+                else:
+                    if sphcore_halflist_cell_f(isa_i, s, x0, y0, z0, kp, walls, kyp, ncx, up, nb, nn, ns, flp, L,
+                                               cutoff, geo.cut2, &buf, &cap, &u, offp + up[s] + 1) != 0:
+                        flags[0] = 1
+                        break
             if buf == NULL:
-                failed = 1
+                flags[0] = 1
             bufs[c] = buf
             used[c] = u
     off_np = np.asarray(off)
     np.cumsum(off_np, out=off_np)
     n_pairs = int(off_np[n])
-    if failed or n_pairs > MAX_PAIRS:
+    if flags[0] or n_pairs > MAX_PAIRS:
         for c in range(nchunk):
             free(bufs[c])
         free(bufs)
         free(used)
-        if failed:
+        if flags[0]:
             raise MemoryError("pair list: out of memory while building the half list")
         raise MemoryError(f"pair list: {n_pairs} pairs exceed the int32 index limit of {MAX_PAIRS}; "
                           f"use fewer particles or a smaller h/dx")

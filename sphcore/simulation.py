@@ -100,8 +100,8 @@ class Simulation:
 
     strategy: reftable | atomic | private | gather | stencil (default: the scene's run.strategy)
     precision: float64 | float32 (default: the scene's); threads: None = all cores.
-    The stencil kernel picks the best instruction set at run time; SPHCORE_SIMD=generic|avx2|avx512
-    caps it (for comparisons and tests).
+    The cell walk (half-list build, stencil interaction) picks the best instruction set at run time;
+    SPHCORE_SIMD=generic|avx2|avx512 caps it (for comparisons and tests).
     """
 
     def __init__(self, scene: Scene, strategy: Optional[str] = None, precision: Optional[str] = None,
@@ -124,7 +124,7 @@ class Simulation:
         simd = os.environ.get("SPHCORE_SIMD") or None
         if simd is not None and simd not in _inter.STENCIL_ISAS:
             raise ValueError(f"SPHCORE_SIMD must be one of {_inter.STENCIL_ISAS}, got {simd!r}")
-        #: instruction set of the stencil kernel: the requested cap or the best the CPU has
+        #: cap on the cell walk's instruction set (None: the best the CPU has)
         self.stencil_isa = simd
         self.dim = scene.dim
         self._setup_geometry()
@@ -260,7 +260,8 @@ class Simulation:
                 "integrator": self.scene.run.integrator}
 
     def _simd_used(self):
-        if self.strategy != "stencil":
+        """Instruction set of the cell walk (list build and stencil interaction); None for gather."""
+        if self.strategy == "gather":
             return None
         best = _inter.stencil_isa()
         isas = _inter.STENCIL_ISAS
@@ -299,9 +300,8 @@ class Simulation:
             ukeys, first = np.unique(sk, return_index=True)
             ustart = np.append(first, n).astype(np.int64)
             ukeys = ukeys.astype(np.int64)
-        if self.strategy == "stencil":
-            order = np.ascontiguousarray(order, dtype=np.int64)
-            _cells.sort_cells_by_x(self.x, ustart, order, T)   # the x-windows need x order inside cells
+        order = np.ascontiguousarray(order, dtype=np.int64)
+        _cells.sort_cells_by_x(self.x, ustart, order, T)   # the cell walk's x-windows need x order inside cells
         if not np.array_equal(order, np.arange(n)):
             order = np.ascontiguousarray(order, dtype=np.int64)
             moved = _cells.reorder_rows([getattr(self, name) for name in self._SORTED], order, T)
@@ -316,8 +316,8 @@ class Simulation:
         del keys, order
         L = _Lists(ukeys=ukeys, ustart=ustart, nbr=nbr, nnb=nnb, nshift=nshift, builds=builds)
         if self.strategy not in ("gather", "stencil"):
-            L.off, L.pj = _pairs.build_half_list(self.x, self.kind, ustart, nbr, nnb, nshift, self.box,
-                                                 self.periodic, self.cutoff, T)
+            L.off, L.pj = _pairs.build_half_list(self.x, self.kind, ukeys, int(self.ncell[0]), ustart, nbr, nnb,
+                                                 nshift, self.box, self.periodic, self.cutoff, T, self.stencil_isa)
             L.n_pairs = len(L.pj)
             if self.strategy == "reftable":
                 L.roff, L.rev = _pairs.build_reftable(L.pj, n, T)

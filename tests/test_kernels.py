@@ -7,7 +7,7 @@ from scipy import integrate
 
 import bruteforce as bf
 import sphcore
-from sphcore import interaction
+from sphcore import interaction, pairs
 from sphcore.scenes import from_arrays
 
 KERNEL_NORM_TOL = 1e-6
@@ -95,10 +95,15 @@ CASES = {
 }
 
 
+SIMD = interaction.STENCIL_ISAS[: interaction.STENCIL_ISAS.index(interaction.stencil_isa()) + 1]
+
+
 @pytest.mark.parametrize("case", sorted(CASES))
 @pytest.mark.parametrize("skin", [0.0, 0.2])
-def test_pair_list_equals_brute_force(case, skin):
+@pytest.mark.parametrize("simd", SIMD)
+def test_pair_list_equals_brute_force(case, skin, simd, monkeypatch):
     x, h, box, periodic = CASES[case]()
+    monkeypatch.setenv("SPHCORE_SIMD", simd)      # every instruction-set variant of the list build
     sim = sphcore.Simulation(_scene(x, h, box, periodic, skin=skin), threads=2)
     got = _pairs_by_id(sim)
     want = bf.pair_set(x, 2 * h * (1 + skin), np.full(x.shape[1], box), periodic)
@@ -121,6 +126,20 @@ def test_pair_list_lattice_on_cell_faces_and_exactly_2h_apart():
     assert got == want and len(got) > 0
     for a, b in got:
         assert np.linalg.norm(x[a] - x[b]) < 1.0
+
+
+def test_pair_list_refuses_cells_not_sorted_by_x():
+    x, h, box, periodic = CASES["random3d"]()
+    sim = sphcore.Simulation(_scene(x, h, box, periodic), threads=2)
+    sim.pairs()
+    L = sim._lists
+    big = int(np.argmax(np.diff(L.ustart)))
+    xs = sim.x.copy()
+    lo, hi = L.ustart[big], L.ustart[big + 1]
+    xs[lo:hi] = xs[lo:hi][::-1]                    # one cell in descending x order
+    with pytest.raises(ValueError, match="sorted by x"):
+        pairs.build_half_list(xs, sim.kind, L.ukeys, int(sim.ncell[0]), L.ustart, L.nbr, L.nnb, L.nshift, sim.box,
+                              sim.periodic, sim.cutoff, 2)
 
 
 def test_reference_table_is_exact_transpose():

@@ -73,7 +73,7 @@ def test_isa_request_is_capped_and_reported():
     assert sim.info()["simd"] == interaction.stencil_isa()
     sim.stencil_isa = "generic"
     assert sim.info()["simd"] == "generic"
-    assert sphcore.Simulation(s, strategy="reftable").info()["simd"] is None
+    assert sphcore.Simulation(s, strategy="gather").info()["simd"] is None
 
 
 def test_simd_environment_switch(monkeypatch):
