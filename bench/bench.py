@@ -95,18 +95,24 @@ def _peak_bytes(scene, strategy, precision, threads, warmup):
     return peak
 
 
-def run_config(scene, strategy, precision, threads, steps, warmup=1):
+def run_config(scene, strategy, precision, threads, steps, warmup=1, repeat=1):
+    """Time `steps` steps after `warmup`; with repeat > 1, the fastest of `repeat` consecutive batches
+    (the host's speed drifts; the best batch is the closest to what the code can do)."""
     rss0 = _rss_bytes()
     sim = sphcore.Simulation(scene, strategy=strategy, precision=precision, threads=threads)
     sim.step(warmup)
-    t0 = {k: sim.timings[k] for k in sim.timings}
-    e0 = sim.evaluations
-    w0 = time.perf_counter()
-    sim.step(steps)
-    wall = time.perf_counter() - w0
+    best = None
+    for _ in range(max(1, repeat)):
+        t0 = {k: sim.timings[k] for k in sim.timings}
+        e0 = sim.evaluations
+        w0 = time.perf_counter()
+        sim.step(steps)
+        wall = time.perf_counter() - w0
+        tm = {k: sim.timings[k] - t0[k] for k in sim.timings}
+        if best is None or sum(tm.values()) < sum(best[0].values()):
+            best = (tm, sim.evaluations - e0, wall)
+    tm, evals, wall = best
     rss_peak = max(_maxrss_bytes() - rss0, 0)
-    tm = {k: sim.timings[k] - t0[k] for k in sim.timings}
-    evals = sim.evaluations - e0
     n = sim.n
     pairs = sim.n_pairs
     if strategy in ("gather", "stencil"):  # no list: count the pairs once for the statistics
@@ -131,7 +137,8 @@ def run_config(scene, strategy, precision, threads, steps, warmup=1):
         # process high-water mark over the RSS before this configuration: also counts the C-level
         # buffers of the list build; meaningful when configurations run in increasing size
         "rss_peak_bytes_per_particle": rss_peak / max(n, 1),
-        "viscous": viscous, "list_builds": sim._lists.builds,
+        "viscous": viscous, "list_builds": sim._lists.builds, "repeat": repeat,
+        "simd": sim.info()["simd"],
     }
     return rec
 
@@ -295,23 +302,23 @@ def print_yardstick(res, file=sys.stdout):
 
 
 # ----------------------------------------------------------------------------- list reuse
-def reuse_study(scene, threads, steps, skins=(0.0, 0.1, 0.2, 0.4)):
+def reuse_study(scene, threads, steps, skins=(0.0, 0.1, 0.2, 0.4), strategy="reftable", precision="float64"):
     rows = []
     ref_state = None
     for skin in skins:
         sc = scene.with_run(skin=skin)
-        sim = sphcore.Simulation(sc, threads=threads)
+        sim = sphcore.Simulation(sc, strategy=strategy, precision=precision, threads=threads)
         t0 = time.perf_counter()
         sim.step(steps)
         wall = time.perf_counter() - t0
         a_list, d_list = sim.evaluate()
         # the same state with an exact-cutoff list: forces must match to rounding
-        exact = sphcore.Simulation(sc.with_run(skin=0.0), threads=threads)
+        exact = sphcore.Simulation(sc.with_run(skin=0.0), strategy=strategy, precision=precision, threads=threads)
         exact.restore_state(*_state_without_list(sim))
         a_ex, d_ex = exact.evaluate()
         oa, ob = np.argsort(sim.state.id), np.argsort(exact.state.id)
         diff = float(np.abs(a_list[oa] - a_ex[ob]).max() / max(np.abs(a_ex).max(), 1e-300))
-        rows.append({"skin": skin, "builds": sim._lists.builds, "evaluations": sim.evaluations,
+        rows.append({"strategy": strategy, "precision": precision, "skin": skin, "builds": sim._lists.builds, "evaluations": sim.evaluations,
                      "neighbour_s": sim.timings["neighbour"], "interaction_s": sim.timings["interaction"],
                      "total_s": wall, "pairs": sim.n_pairs, "force_rel_diff_vs_exact_cutoff": diff})
         ref_state = ref_state or rows[-1]
@@ -325,14 +332,17 @@ def _state_without_list(sim):
 
 
 # ----------------------------------------------------------------------------- physics switches
-def physics_study(dim, n, threads, steps):
+def physics_study(dim, n, threads, steps, strategies=("reftable", "stencil"), repeat=1):
     rows = []
-    for label, kw in [("inviscid periodic", dict(viscosity=0.0)), ("viscous periodic", dict(viscosity=1e-3))]:
-        sc = make_scene("periodic_box", dim, n, **kw)
-        rows.append({"case": label, **run_config(sc, "reftable", "float64", threads, steps)})
-    for label, kw in [("dam break inviscid", dict(viscosity=0.0)), ("dam break viscous", dict(viscosity=1e-3))]:
-        sc = make_scene("dam_break", dim, n, **kw)
-        rows.append({"case": label, **run_config(sc, "reftable", "float64", threads, steps)})
+    cases = [("periodic_box", "inviscid periodic", dict(viscosity=0.0)),
+             ("periodic_box", "viscous periodic", dict(viscosity=1e-3)),
+             ("dam_break", "dam break inviscid", dict(viscosity=0.0)),
+             ("dam_break", "dam break viscous", dict(viscosity=1e-3))]
+    for strategy in strategies:
+        for scene, label, kw in cases:
+            sc = make_scene(scene, dim, n, **kw)
+            rows.append({"case": f"{label} ({strategy})", **run_config(sc, strategy, "float64", threads, steps,
+                                                                       repeat=repeat)})
     return rows
 
 
@@ -380,6 +390,7 @@ def main(argv=None):
     ap.add_argument("--threads", default=None, help="comma list (default 1..nproc)")
     ap.add_argument("--precision", default="float64,float32")
     ap.add_argument("--steps", type=int, default=3)
+    ap.add_argument("--repeat", type=int, default=3, help="timed batches of --steps per configuration; the fastest counts")
     ap.add_argument("--integrator", default="pec", help="pec (1 evaluation/step) or symplectic (2)")
     ap.add_argument("--json", default=None, help="write one record per configuration to this file")
     ap.add_argument("--yardstick", default=None,
@@ -413,16 +424,22 @@ def main(argv=None):
     elif args.reuse:
         sc = make_scene(args.scene.split(",")[0], int(args.dim.split(",")[0]), parse_list(args.n, int)[0],
                         integrator=args.integrator)
-        rows = reuse_study(sc, threads[-1], args.steps)
-        print("skin  builds/evals  neighbour_s  interaction_s  total_s  pairs  force diff vs exact cutoff")
+        strategies = ["reftable", "stencil"] if args.strategies == "all" else parse_list(args.strategies)
+        rows = []
+        for strategy in strategies:
+            rows += reuse_study(sc, threads[-1], args.steps, strategy=strategy,
+                                precision=parse_list(args.precision)[0])
+        print("strategy  skin  builds/evals  neighbour_s  interaction_s  total_s  pairs  force diff vs exact cutoff")
         for r in rows:
-            print(f"{r['skin']:4.2f}  {r['builds']:>3}/{r['evaluations']:<5} {r['neighbour_s']:10.3f}  "
+            print(f"{r['strategy']:<9} {r['skin']:4.2f}  {r['builds']:>3}/{r['evaluations']:<5} {r['neighbour_s']:10.3f}  "
                   f"{r['interaction_s']:12.3f}  {r['total_s']:7.3f}  {r['pairs']:>8}  {r['force_rel_diff_vs_exact_cutoff']:.1e}")
         out["reuse"] = rows
     elif args.physics:
-        rows = physics_study(int(args.dim.split(",")[0]), parse_list(args.n, int)[0], threads[-1], args.steps)
+        strategies = ["reftable", "stencil"] if args.strategies == "all" else parse_list(args.strategies)
+        rows = physics_study(int(args.dim.split(",")[0]), parse_list(args.n, int)[0], threads[-1], args.steps,
+                             strategies, args.repeat)
         for r in rows:
-            print(f"{r['case']:<22} N={r['n_particles']:>8}  interaction {r['interaction_ns_per_particle_eval']:7.0f} "
+            print(f"{r['case']:<34} N={r['n_particles']:>8}  interaction {r['interaction_ns_per_particle_eval']:7.0f} "
                   f"ns/particle/eval  ({r['ns_per_pair']:.1f} ns/pair)")
         out["physics"] = rows
     elif args.trade:
@@ -456,7 +473,7 @@ def main(argv=None):
                     for prec in parse_list(args.precision):
                         for strategy in strategies:
                             for T in threads:
-                                rec = run_config(sc, strategy, prec, T, args.steps)
+                                rec = run_config(sc, strategy, prec, T, args.steps, repeat=args.repeat)
                                 out["records"].append(rec)
                                 print(f"  {name} {dim}D N={rec['n_particles']} {strategy} {prec} T={T}: "
                                       f"{rec['ns_per_particle_step']:.0f} ns/particle-step", flush=True)
