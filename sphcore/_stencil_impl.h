@@ -85,74 +85,7 @@ SPH_ATTR static inline int SPH_FN(sph_filter)(const SPH_T *restrict xs, const SP
 #endif
 }
 
-/* The pairs (i, nb[k]) of one particle: i's sums returned in out4, the partners' halves added into
- * the private accumulator w (4 per particle: a_x, a_y, a_z, drho).  VISC / DIFF are compile-time
- * constants at every call, so each combination is its own loop. */
-SPH_ATTR static inline __attribute__((always_inline)) void SPH_FN(sph_pairs)(
-    const SPH_T *restrict x, const SPH_T *restrict v, const SPH_T *restrict rho,
-    const SPH_T *restrict mass, const SPH_T *restrict pr, const SPH_T *restrict qm,
-    const SPH_T *restrict mu, const int8_t *restrict kind, const int32_t *restrict nb, int nn,
-    int64_t i, const sph_stencil_const *c, const int VISC, const int DIFF, SPH_T *restrict w,
-    SPH_T *restrict out4) {
-  const SPH_T xi = x[3 * i], yi = x[3 * i + 1], zi = x[3 * i + 2];
-  const SPH_T vxi = v[3 * i], vyi = v[3 * i + 1], vzi = v[3 * i + 2];
-  const SPH_T pri = pr[i], qmi = qm[i], mui = mu[i], mi = mass[i], rhoi = rho[i];
-  const SPH_T fluid_i = kind[i] == 0 ? (SPH_T)1 : (SPH_T)0;
-  const SPH_T inv2h = (SPH_T)c->inv2h, gradc = (SPH_T)c->gradc, eta2 = (SPH_T)c->eta2,
-              xi4 = (SPH_T)c->xi4, d2hc0 = (SPH_T)c->delta2hc0;
-  const SPH_T Lx = (SPH_T)c->L[0], Ly = (SPH_T)c->L[1], Lz = (SPH_T)c->L[2];
-  /* half lengths; +inf on non-periodic axes, so the selects below never fire there */
-  const SPH_T hx = c->L[0] > 0 ? (SPH_T)(0.5 * c->L[0]) : (SPH_T)INFINITY;
-  const SPH_T hy = c->L[1] > 0 ? (SPH_T)(0.5 * c->L[1]) : (SPH_T)INFINITY;
-  const SPH_T hz = c->L[2] > 0 ? (SPH_T)(0.5 * c->L[2]) : (SPH_T)INFINITY;
-  const int per = c->any_periodic;
-  SPH_T ax = 0, ay = 0, az = 0, dr = 0;
-  SPH_PRAGMA(omp simd reduction(+ : ax, ay, az, dr))
-  for (int k = 0; k < nn; k++) {
-    const int32_t j = nb[k];
-    SPH_T dx = xi - x[3 * j], dy = yi - x[3 * j + 1], dz = zi - x[3 * j + 2];
-    if (per) { /* minimum image (exact here: the domain is >= 2 supports on periodic axes) */
-      dx = dx > hx ? dx - Lx : dx;
-      dx = dx < -hx ? dx + Lx : dx;
-      dy = dy > hy ? dy - Ly : dy;
-      dy = dy < -hy ? dy + Ly : dy;
-      dz = dz > hz ? dz - Lz : dz;
-      dz = dz < -hz ? dz + Lz : dz;
-    }
-    const SPH_T r2 = dx * dx + dy * dy + dz * dz;
-    const SPH_T t = SPH_SQRT(r2) * inv2h - (SPH_T)1; /* < 0: the filter kept r < 2h only */
-    const SPH_T fk = gradc * t * t * t;
-    const SPH_T vr = (vxi - v[3 * j]) * dx + (vyi - v[3 * j + 1]) * dy + (vzi - v[3 * j + 2]) * dz;
-    SPH_T s = -(pri + pr[j]);
-    if (VISC) {
-      const SPH_T musum = mui + mu[j];
-      const SPH_T visc = xi4 * qmi * qm[j] * vr / (musum * (r2 + eta2));
-      s = s + (musum > (SPH_T)0 ? visc : (SPH_T)0);
-    }
-    const SPH_T sf = fk * s, fd = fk * vr, mj = mass[j];
-    const SPH_T ci = mj * sf, cj = mi * sf;
-    ax += ci * dx;
-    ay += ci * dy;
-    az += ci * dz;
-    dr += mj * fd;
-    w[4 * (int64_t)j] -= cj * dx;
-    w[4 * (int64_t)j + 1] -= cj * dy;
-    w[4 * (int64_t)j + 2] -= cj * dz;
-    SPH_T drj = mi * fd;
-    if (DIFF) { /* delta-SPH, fluid-fluid pairs only */
-      const SPH_T ff = kind[j] == 0 ? fluid_i : (SPH_T)0;
-      const SPH_T dd = -d2hc0 * fk * r2 / (r2 + eta2) * ff;
-      const SPH_T rhoj = rho[j];
-      dr += dd * mj / rhoj * (rhoj - rhoi);
-      drj += dd * mi / rhoi * (rhoi - rhoj);
-    }
-    w[4 * (int64_t)j + 3] += drj;
-  }
-  out4[0] = ax;
-  out4[1] = ay;
-  out4[2] = az;
-  out4[3] = dr;
-}
+#include "_stencil_pairs.h"
 
 /* The half stencil of cell s as candidate ranges ("entries"): own cell (j > i), then the later
  * neighbour cells; x-neighbours of one row with the same periodic image merged into one x-sorted
@@ -270,7 +203,8 @@ SPH_ATTR static int SPH_CAT(sph_halflist_cell, SPH_SUF)(int64_t s, const SPH_T *
  *     x-fastest keys (ncx cells along x), ustart (m + 1), nbr / nnb / nshift (m, 27) from
  *     cells.cell_neighbours; x, v (n, 3); rho, mass, pr = P/rho^2,
  *     qm = mu/rho, mu, kind (n).
- * WORK work (threads, n, 4) private accumulators (only each thread's reachable span is touched).
+ * WORK work (threads, n, 4) private accumulators, used as four planes of n per thread (only each
+ *      thread's reachable span is touched).
  * OUT acc (n, 3) dv/dt incl. body force on fluid; drho (n) drho/dt.  Returns 0, or -1 when a work buffer could not
  * be allocated (the outputs are then incomplete and the caller raises MemoryError). */
 SPH_ATTR static int SPH_CAT(sph_stencil, SPH_SUF)(int64_t n, int64_t m, const SPH_T *x, const SPH_T *v,
@@ -284,7 +218,7 @@ SPH_ATTR static int SPH_CAT(sph_stencil, SPH_SUF)(int64_t n, int64_t m, const SP
   if (n == 0) return 0;
   if (threads < 1) threads = 1;
   int failed = 0;
-  SPH_T *xs = (SPH_T *)malloc(sizeof(SPH_T) * (size_t)(3 * n + 16));
+  SPH_T *xs = (SPH_T *)malloc(sizeof(SPH_T) * (size_t)(6 * n + 16));
   int64_t *cw = (int64_t *)malloc(sizeof(int64_t) * (size_t)(m + 1));
   int64_t *span = (int64_t *)malloc(sizeof(int64_t) * (size_t)(2 * threads));
   int32_t *nfl = (int32_t *)malloc(sizeof(int32_t) * (size_t)(m + 1)); /* fluid particles per cell */
@@ -295,7 +229,7 @@ SPH_ATTR static int SPH_CAT(sph_stencil, SPH_SUF)(int64_t n, int64_t m, const SP
     free(nfl);
     return -1;
   }
-  SPH_T *ys = xs + n, *zs = xs + 2 * n;
+  SPH_T *ys = xs + n, *zs = xs + 2 * n, *vxs = xs + 3 * n, *vys = xs + 4 * n, *vzs = xs + 5 * n;
   const SPH_T cut2 = (SPH_T)c->cut2, W = (SPH_T)c->window;
   const int walls = c->walls;
   int nt_used = 1;
@@ -306,12 +240,15 @@ SPH_ATTR static int SPH_CAT(sph_stencil, SPH_SUF)(int64_t n, int64_t m, const SP
 #else
     const int t = 0, nt = 1;
 #endif
-    /* positions as three contiguous arrays for the filter; work estimate per cell */
+    /* positions and velocities as separate arrays (SoA) for the filter and the pair loop */
     SPH_PRAGMA(omp for schedule(static))
     for (int64_t p = 0; p < n; p++) {
       xs[p] = x[3 * p];
       ys[p] = x[3 * p + 1];
       zs[p] = x[3 * p + 2];
+      vxs[p] = v[3 * p];
+      vys[p] = v[3 * p + 1];
+      vzs[p] = v[3 * p + 2];
     }
     /* wall-only cells: a wall particle has no partner there (wall-wall pairs are never formed), so
        wall particles skip them -- with a thick tank most candidates are such wall-wall ones */
@@ -373,8 +310,15 @@ SPH_ATTR static int SPH_CAT(sph_stencil, SPH_SUF)(int64_t n, int64_t m, const SP
     }
     span[2 * t] = plo;
     span[2 * t + 1] = phi;
-    SPH_T *restrict w = work + (int64_t)t * n * 4;
-    if (phi > plo) memset(w + 4 * plo, 0, sizeof(SPH_T) * 4 * (size_t)(phi - plo));
+    /* this thread's accumulator: four planes of n (a_x, a_y, a_z, drho) */
+    SPH_T *restrict w0 = work + (int64_t)t * n * 4, *restrict w1 = w0 + n, *restrict w2 = w0 + 2 * n,
+                    *restrict w3 = w0 + 3 * n;
+    if (phi > plo) {
+      memset(w0 + plo, 0, sizeof(SPH_T) * (size_t)(phi - plo));
+      memset(w1 + plo, 0, sizeof(SPH_T) * (size_t)(phi - plo));
+      memset(w2 + plo, 0, sizeof(SPH_T) * (size_t)(phi - plo));
+      memset(w3 + plo, 0, sizeof(SPH_T) * (size_t)(phi - plo));
+    }
     int32_t *nb = (int32_t *)malloc(sizeof(int32_t) * (size_t)(maxc + 32));
     if (!nb) {
       SPH_PRAGMA(omp atomic write)
@@ -386,21 +330,18 @@ SPH_ATTR static int SPH_CAT(sph_stencil, SPH_SUF)(int64_t n, int64_t m, const SP
       for (int64_t i = ustart[s]; i < ustart[s + 1]; i++) {
         const int nn = SPH_FN(sph_walk_particle)(&e, i, xs, ys, zs, kind, walls, W, cut2, nb);
         SPH_T o[4];
+#define SPH_PAIRS_CALL(V, D) \
+  SPH_FN(sph_pairs)(x, v, xs, ys, zs, vxs, vys, vzs, rho, mass, pr, qm, mu, kind, nb, nn, i, c, V, D, w0, w1, w2, w3, o)
         if (c->viscous) {
-          if (c->diffusion)
-            SPH_FN(sph_pairs)(x, v, rho, mass, pr, qm, mu, kind, nb, nn, i, c, 1, 1, w, o);
-          else
-            SPH_FN(sph_pairs)(x, v, rho, mass, pr, qm, mu, kind, nb, nn, i, c, 1, 0, w, o);
+          if (c->diffusion) SPH_PAIRS_CALL(1, 1); else SPH_PAIRS_CALL(1, 0);
         } else {
-          if (c->diffusion)
-            SPH_FN(sph_pairs)(x, v, rho, mass, pr, qm, mu, kind, nb, nn, i, c, 0, 1, w, o);
-          else
-            SPH_FN(sph_pairs)(x, v, rho, mass, pr, qm, mu, kind, nb, nn, i, c, 0, 0, w, o);
+          if (c->diffusion) SPH_PAIRS_CALL(0, 1); else SPH_PAIRS_CALL(0, 0);
         }
-        w[4 * i] += o[0];
-        w[4 * i + 1] += o[1];
-        w[4 * i + 2] += o[2];
-        w[4 * i + 3] += o[3];
+#undef SPH_PAIRS_CALL
+        w0[i] += o[0];
+        w1[i] += o[1];
+        w2[i] += o[2];
+        w3[i] += o[3];
       }
     }
     free(nb);
@@ -413,11 +354,11 @@ SPH_ATTR static int SPH_CAT(sph_stencil, SPH_SUF)(int64_t n, int64_t m, const SP
       SPH_T a0 = 0, a1 = 0, a2 = 0, d = 0;
       for (int u = 0; u < nu; u++) {
         if (p >= span[2 * u] && p < span[2 * u + 1]) {
-          const SPH_T *wu_ = work + ((int64_t)u * n + p) * 4;
+          const SPH_T *wu_ = work + (int64_t)u * n * 4 + p;
           a0 += wu_[0];
-          a1 += wu_[1];
-          a2 += wu_[2];
-          d += wu_[3];
+          a1 += wu_[n];
+          a2 += wu_[2 * n];
+          d += wu_[3 * n];
         }
       }
       if (grav && kind[p] == 0) {

@@ -16,7 +16,10 @@ outside the grid on a non-periodic axis are clamped into its edge cells; clampin
 two particles closer than the cutoff by more than one cell, so no pair is lost.
 
 The counting sort is stable and parallel (per-thread histograms over contiguous chunks), so the
-order -- and every result downstream -- does not depend on the number of threads.
+order -- and every result downstream -- does not depend on the number of threads.  Inside every cell
+the particles are then ordered by x (sort_cells_by_x): with x the fastest cell index, each row of
+neighbour cells becomes one x-sorted range, and the cell walk of the list build and of the stencil
+interaction (_stencil.h) only tests the window |x_j - x_i| < cutoff of it.
 """
 import numpy as np
 cimport numpy as cnp

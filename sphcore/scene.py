@@ -72,9 +72,11 @@ class Run(_Strict):
     cfl: float = Field(0.2, gt=0, le=2.0, description="Courant number of the adaptive time step")
     dt: Optional[float] = Field(None, gt=0, description="fixed time step [s]; None = adaptive (CFL, force, viscous)")
     every: Optional[float] = Field(None, gt=0, description="output interval in simulated time; None = t_end / 20")
-    strategy: Literal["reftable", "atomic", "private", "gather", "stencil"] = "reftable"
+    strategy: Literal["reftable", "atomic", "private", "gather", "stencil"] = Field(
+        "reftable", description="interaction strategy: reftable (the paper's reference table), atomic, private, "
+        "gather (no list, pairs twice), stencil (no list, half-stencil cell walk: the fastest)")
     precision: Literal["float64", "float32"] = "float64"
-    skin: float = Field(0.0, ge=0, le=1.0, description="neighbour-list skin as a fraction of 2h; 0 = rebuild every evaluation")
+    skin: float = Field(0.0, ge=0, le=1.0, description="neighbour-list (stencil: cell-list) skin as a fraction of 2h; 0 = rebuild every evaluation")
     rho_band: float = Field(0.5, gt=0, lt=1.0, description="divergence if |rho/rho0 - 1| exceeds this")
     dt_floor: float = Field(1e-12, gt=0, description="divergence if the adaptive dt falls below this")
     checkpoint_every: Optional[int] = Field(None, ge=1, description="write a restart checkpoint every this many steps")

@@ -2,7 +2,8 @@
 solution (Couette, Poiseuille: Morris et al. 1997 series) or a fine run (dam-break front), and the
 wall time of each run.  Used by ``python bench/bench.py --trade``.
 
-Knobs: precision, resolution, CFL number, h/dx, sound-speed factor, neighbour-list reuse (skin) and
+Knobs: precision, resolution, CFL number, h/dx, sound-speed factor, neighbour-list reuse (skin), the
+stencil strategy (same forces, less time) and
 integrator.  Each case is small enough that the whole sweep takes minutes on two cores.
 """
 from __future__ import annotations
@@ -44,6 +45,7 @@ def _channel_case(name, t_end):
         ("adaptive dt cfl=0.4", {}, {"dt": None, "cfl": 0.4}),
         ("skin=0.2", {}, {"skin": 0.2}),
         ("pec integrator", {}, {"integrator": "pec"}),
+        ("stencil strategy", {}, {"strategy": "stencil"}),
     ]
     for label, params, run in knobs:
         # run settings go through the builder, which picks its fixed dt for the integrator
@@ -68,6 +70,8 @@ def _dam_case(t_end):
         ("c0 x20", {"c0_factor": 20.0}, {}),
         ("skin=0.2", {}, {"skin": 0.2}),
         ("pec integrator", {}, {"integrator": "pec"}),
+        ("stencil strategy", {}, {"strategy": "stencil"}),
+        ("stencil + skin=0.2", {}, {"strategy": "stencil", "skin": 0.2}),
     ]
     ref = {}
 
