@@ -123,21 +123,22 @@ static int sphcore_stencil_isa(void) {
                                  const int8_t *kind, const int64_t *ukeys, int64_t ncx,                 \
                                  const int64_t *ustart, const int32_t *nbr,                             \
                                  const int32_t *nnb, const int8_t *nshift,                              \
-                                 const sph_stencil_const *c, T *work, T *acc, T *drho, int threads) {  \
+                                 const sph_stencil_const *c, T *work, T *scratch, T *acc, T *drho,    \
+                                 int threads) {                                                         \
     const int best = sphcore_stencil_isa();                                                             \
     if (isa < 0 || isa > best) isa = best;                                                              \
     SPH_DISPATCH_CALLS(P)                                                                               \
     return sph_stencil_##P##_generic(n, m, x, v, rho, mass, pr, qm, mu, kind, ukeys, ncx, ustart, nbr, nnb,         \
-                                     nshift, c, work, acc, drho, threads);                              \
+                                     nshift, c, work, scratch, acc, drho, threads);                              \
   }
 #if SPH_X86_DISPATCH
 #define SPH_DISPATCH_CALLS(P)                                                                           \
   if (isa == SPH_ISA_AVX512)                                                                            \
     return sph_stencil_##P##_avx512(n, m, x, v, rho, mass, pr, qm, mu, kind, ukeys, ncx, ustart, nbr, nnb, nshift,  \
-                                    c, work, acc, drho, threads);                                       \
+                                    c, work, scratch, acc, drho, threads);                                       \
   if (isa == SPH_ISA_AVX2)                                                                              \
     return sph_stencil_##P##_avx2(n, m, x, v, rho, mass, pr, qm, mu, kind, ukeys, ncx, ustart, nbr, nnb, nshift,    \
-                                  c, work, acc, drho, threads);
+                                  c, work, scratch, acc, drho, threads);
 #else
 #define SPH_DISPATCH_CALLS(P) (void)isa;
 #endif

@@ -204,7 +204,7 @@ SPH_ATTR static int SPH_CAT(sph_halflist_cell, SPH_SUF)(int64_t s, const SPH_T *
  *     cells.cell_neighbours; x, v (n, 3); rho, mass, pr = P/rho^2,
  *     qm = mu/rho, mu, kind (n).
  * WORK work (threads, n, 4) private accumulators, used as four planes of n per thread (only each
- *      thread's reachable span is touched).
+ *      thread's reachable span is touched); scratch (>= 6 n) or NULL (then allocated here).
  * OUT acc (n, 3) dv/dt incl. body force on fluid; drho (n) drho/dt.  Returns 0, or -1 when a work buffer could not
  * be allocated (the outputs are then incomplete and the caller raises MemoryError). */
 SPH_ATTR static int SPH_CAT(sph_stencil, SPH_SUF)(int64_t n, int64_t m, const SPH_T *x, const SPH_T *v,
@@ -213,17 +213,19 @@ SPH_ATTR static int SPH_CAT(sph_stencil, SPH_SUF)(int64_t n, int64_t m, const SP
                                                  const int64_t *ukeys, int64_t ncx, const int64_t *ustart,
                                                  const int32_t *nbr,
                                                  const int32_t *nnb, const int8_t *nshift,
-                                                 const sph_stencil_const *c, SPH_T *work, SPH_T *acc,
-                                                 SPH_T *drho, int threads) {
+                                                 const sph_stencil_const *c, SPH_T *work, SPH_T *scratch,
+                                                 SPH_T *acc, SPH_T *drho, int threads) {
   if (n == 0) return 0;
   if (threads < 1) threads = 1;
   int failed = 0;
-  SPH_T *xs = (SPH_T *)malloc(sizeof(SPH_T) * (size_t)(6 * n + 16));
+  /* SoA copies of x and v: in the caller's scratch (>= 6 n) when given -- a fresh 6 n block per call
+     costs its page faults every evaluation, about a third of the kernel for 1e5 particles */
+  SPH_T *xs = scratch ? scratch : (SPH_T *)malloc(sizeof(SPH_T) * (size_t)(6 * n + 16));
   int64_t *cw = (int64_t *)malloc(sizeof(int64_t) * (size_t)(m + 1));
   int64_t *span = (int64_t *)malloc(sizeof(int64_t) * (size_t)(2 * threads));
   int32_t *nfl = (int32_t *)malloc(sizeof(int32_t) * (size_t)(m + 1)); /* fluid particles per cell */
   if (!xs || !cw || !span || !nfl) {
-    free(xs);
+    if (!scratch) free(xs);
     free(cw);
     free(span);
     free(nfl);
@@ -372,7 +374,7 @@ SPH_ATTR static int SPH_CAT(sph_stencil, SPH_SUF)(int64_t n, int64_t m, const SP
       drho[p] = d;
     }
   }
-  free(xs);
+  if (!scratch) free(xs);
   free(cw);
   free(span);
   free(nfl);

@@ -87,14 +87,14 @@ cdef extern from "_stencil.h" nogil:
                           const double* mass, const double* pr, const double* qm, const double* mu,
                           const int8_t* kind, const int64_t* ukeys, int64_t ncx, const int64_t* ustart,
                           const int32_t* nbr, const int32_t* nnb,
-                          const int8_t* nshift, const sph_stencil_const* c, double* work, double* acc,
-                          double* drho, int threads) noexcept
+                          const int8_t* nshift, const sph_stencil_const* c, double* work, double* scratch,
+                          double* acc, double* drho, int threads) noexcept
     int sphcore_stencil_f(int isa, int64_t n, int64_t m, const float* x, const float* v, const float* rho,
                           const float* mass, const float* pr, const float* qm, const float* mu,
                           const int8_t* kind, const int64_t* ukeys, int64_t ncx, const int64_t* ustart,
                           const int32_t* nbr, const int32_t* nnb,
-                          const int8_t* nshift, const sph_stencil_const* c, float* work, float* acc,
-                          float* drho, int threads) noexcept
+                          const int8_t* nshift, const sph_stencil_const* c, float* work, float* scratch,
+                          float* acc, float* drho, int threads) noexcept
 
 #: instruction-set variants of the stencil kernel, in sphcore_stencil_isa()'s numbering
 STENCIL_ISAS = ("generic", "avx2", "avx512")
@@ -567,13 +567,16 @@ def stencil(const floating[:, ::1] x, const floating[:, ::1] v, const floating[:
             const floating[::1] pr, const floating[::1] qm, const floating[::1] mu, const int8_t[::1] kind,
             const int64_t[::1] ukeys, int64_t ncx, const int64_t[::1] ustart, const int32_t[:, ::1] nbr,
             const int32_t[::1] nnb, const int8_t[:, ::1] nshift, box, periodic, double support, double window,
-            dict consts, floating[:, :, ::1] work, floating[:, ::1] acc, floating[::1] drho, int threads, isa=None):
+            dict consts, floating[:, :, ::1] work, floating[:, ::1] acc, floating[::1] drho, int threads, isa=None,
+            floating[::1] scratch=None):
     """Half-stencil cell pairs, each pair once, thread-private accumulators, no pair list.
     IN  particles sorted by cell and by x inside each cell (cells.sort_cells_by_x); cells as for
         gather, plus ukeys (M,) the cells' x-fastest keys and ncx the cells along x (to merge the cells
         of a row into one x-sorted range); support = 2h (pairs beyond it are skipped); window >= support: the cell-list cutoff
         (2h + skin when the cell list is reused, see _stencil.h).
-    WORK work (>= threads, N, 4).  isa: None (best available) or one of STENCIL_ISAS (capped at the CPU's).
+    WORK work (>= threads, N, 4); scratch (>= 6 N) or None (allocated per call: pass one that is kept,
+         a fresh block costs its page faults every evaluation).
+    isa: None (best available) or one of STENCIL_ISAS (capped at the CPU's).
     OUT acc (N, 3), drho (N,)."""
     cdef Py_ssize_t n = x.shape[0], m = nnb.shape[0]
     cdef sph_stencil_const c
@@ -583,6 +586,12 @@ def stencil(const floating[:, ::1] x, const floating[:, ::1] v, const floating[:
         raise ValueError(f"stencil: inconsistent cell arrays for {m} cells")
     if work.shape[0] < threads or work.shape[1] != n or work.shape[2] != 4:
         raise ValueError(f"stencil: work must have shape (>= {threads}, {n}, 4), got {tuple(work.shape)}")
+    cdef floating* scr = NULL
+    if scratch is not None:
+        if scratch.shape[0] < 6 * n:
+            raise ValueError(f"stencil: scratch must hold >= {6 * n} values, got {scratch.shape[0]}")
+        if n > 0:
+            scr = &scratch[0]
     if window < support:
         raise ValueError(f"stencil: window {window} must be >= support {support}")
     if isa is None:
@@ -614,11 +623,11 @@ def stencil(const floating[:, ::1] x, const floating[:, ::1] v, const floating[:
         if floating is double:
             rc = sphcore_stencil_d(isa_i, n, m, &x[0, 0], &v[0, 0], &rho[0], &mass[0], &pr[0], &qm[0], &mu[0],
                                    &kind[0], &ukeys[0] if m > 0 else NULL, ncx, &ustart[0], &nbr[0, 0], &nnb[0], &nshift[0, 0], &c, &work[0, 0, 0],
-                                   &acc[0, 0], &drho[0], threads)
+                                   scr, &acc[0, 0], &drho[0], threads)
         else:
             rc = sphcore_stencil_f(isa_i, n, m, &x[0, 0], &v[0, 0], &rho[0], &mass[0], &pr[0], &qm[0], &mu[0],
                                    &kind[0], &ukeys[0] if m > 0 else NULL, ncx, &ustart[0], &nbr[0, 0], &nnb[0], &nshift[0, 0], &c, &work[0, 0, 0],
-                                   &acc[0, 0], &drho[0], threads)
+                                   scr, &acc[0, 0], &drho[0], threads)
     if rc != 0:
         raise MemoryError("stencil: cannot allocate the per-thread work buffers")
 

@@ -141,10 +141,12 @@ def candidate_bound(const int64_t[::1] ustart, const int32_t[:, ::1] nbr, const 
 
 def build_half_list(const floating[:, ::1] x, const int8_t[::1] kind, const int64_t[::1] ukeys, int64_t ncx,
                     const int64_t[::1] ustart, const int32_t[:, ::1] nbr, const int32_t[::1] nnb,
-                    const int8_t[:, ::1] nshift, box, periodic, double cutoff, int threads, isa=None):
+                    const int8_t[:, ::1] nshift, box, periodic, double cutoff, int threads, isa=None,
+                    floating[::1] scratch=None):
     """IN x (N, 3) sorted by cell and by x inside every cell (cells.sort_cells_by_x); kind (N,);
        ukeys (M,) the occupied cells' x-fastest keys, ncx cells along x; ustart (M + 1,), nbr (M, 27),
        nnb (M,), nshift (M, 27) from cells; isa: None (best) or one of ISAS, capped at the CPU's.
+    WORK scratch (>= 3 N) for the positions as three arrays, or None (allocated per call).
     OUT off (N + 1,) int64, pj (n_pairs,) int32: the half list as CSR by i.
 
     The rows come from the same half-stencil walk as the stencil interaction (_stencil.h: x-windows
@@ -187,11 +189,21 @@ def build_half_list(const floating[:, ::1] x, const int8_t[::1] kind, const int6
     cdef int a
     for a in range(3):
         L[a] = geo.pbox[a]
-    soa = np.ascontiguousarray(np.asarray(x).T)        # positions as three arrays for the filter
-    cdef const floating[:, ::1] xs = soa
-    cdef const floating* x0 = &xs[0, 0]
-    cdef const floating* y0 = &xs[1, 0]
-    cdef const floating* z0 = &xs[2, 0]
+    # positions as three arrays for the filter, in the caller's scratch when given (a fresh block per
+    # build costs its page faults every time)
+    if scratch is None:
+        scratch = np.empty(3 * n, dtype=np.asarray(x).dtype)
+    elif scratch.shape[0] < 3 * n:
+        raise ValueError(f"pair list: scratch must hold >= {3 * n} values, got {scratch.shape[0]}")
+    cdef floating* x0 = &scratch[0]
+    cdef floating* y0 = x0 + n
+    cdef floating* z0 = x0 + 2 * n
+    cdef const floating* xp = &x[0, 0]
+    with nogil:
+        for i in prange(n, schedule="static", num_threads=threads):
+            x0[i] = xp[3 * i]
+            y0[i] = xp[3 * i + 1]
+            z0[i] = xp[3 * i + 2]
     if bufs == NULL or used == NULL:
         free(bufs)
         free(used)

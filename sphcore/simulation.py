@@ -222,6 +222,7 @@ class Simulation:
         self.consts["walls"] = self.has_walls
         self._work = None
         self._cell_cache = None
+        self._scratch = None
         self._fbuf = None
         self._gbuf = None
         self._hbuf = None
@@ -317,7 +318,8 @@ class Simulation:
         L = _Lists(ukeys=ukeys, ustart=ustart, nbr=nbr, nnb=nnb, nshift=nshift, builds=builds)
         if self.strategy not in ("gather", "stencil"):
             L.off, L.pj = _pairs.build_half_list(self.x, self.kind, ukeys, int(self.ncell[0]), ustart, nbr, nnb,
-                                                 nshift, self.box, self.periodic, self.cutoff, T, self.stencil_isa)
+                                                 nshift, self.box, self.periodic, self.cutoff, T, self.stencil_isa,
+                                                 self._soa_scratch())
             L.n_pairs = len(L.pj)
             if self.strategy == "reftable":
                 L.roff, L.rev = _pairs.build_reftable(L.pj, n, T)
@@ -349,7 +351,8 @@ class Simulation:
                            self.drho, T)
         elif self.strategy == "stencil":
             _inter.stencil(*args, L.ukeys, int(self.ncell[0]), L.ustart, L.nbr, L.nnb, L.nshift, self.box, self.periodic, self.support,
-                           self.cutoff, self.consts, self._private_work(), self.acc, self.drho, T, self.stencil_isa)
+                           self.cutoff, self.consts, self._private_work(), self.acc, self.drho, T, self.stencil_isa,
+                           self._soa_scratch())
         else:
             _inter.gather(*args, L.ustart, L.nbr, L.nnb, L.nshift, self.box, self.periodic, self.support, self.consts,
                           self.acc, self.drho, T)
@@ -360,6 +363,12 @@ class Simulation:
         if self._work is None or self._work.shape[:2] != (T, self.n):
             self._work = np.empty((T, self.n, 4), dtype=self.dtype)
         return self._work
+
+    def _soa_scratch(self):
+        """Kept scratch (6 N) for the cell walk's structure-of-arrays copies of x and v."""
+        if self._scratch is None or self._scratch.shape[0] != 6 * self.n or self._scratch.dtype != self.dtype:
+            self._scratch = np.empty(6 * self.n, dtype=self.dtype)
+        return self._scratch
 
     def _eos(self):
         ph = self.scene.physics
