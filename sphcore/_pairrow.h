@@ -6,8 +6,7 @@
  * the row sums are vector reductions, so their rounding differs from the scalar strategies only in the
  * last bits (the strategies agree to 1e-12; results stay independent of the thread count).
  *
- * SPH_ROW(T, SQRT, NAME, ATTR) defines NAME for T = double / float with the function attribute ATTR
- * (an instruction set).  Delta-SPH runs through the Cython path.                                     */
+ * SPH_ROW(T, NAME) defines NAME for T = double / float.  Delta-SPH runs through the Cython path.   */
 #ifndef SPHCORE_PAIRROW_H
 #define SPHCORE_PAIRROW_H
 #include <math.h>
@@ -19,8 +18,8 @@
 #define SPH_SIMD_REDUCE
 #endif
 
-#define SPH_ROW(T, SQRT, NAME, ATTR)                                                                    \
-  ATTR static inline void NAME(const T *restrict x, const T *restrict v, const T *restrict mass,             \
+#define SPH_ROW(T, SQRT, NAME)                                                                          \
+  static inline void NAME(const T *restrict x, const T *restrict v, const T *restrict mass,             \
                           const T *restrict pr, const T *restrict qm, const T *restrict mu,             \
                           const int32_t *restrict pj, int64_t k0, int64_t k1, int64_t i, T inv2h,       \
                           T gradc, T eta2, T xi4, int viscous, int periodic, const double *box,         \
@@ -70,23 +69,7 @@
     drho1[0] = dr;                                                                                      \
   }
 
-SPH_ROW(double, sqrt, sphcore_row_d, )
-SPH_ROW(float, sqrtf, sphcore_row_f, )
-
-/* The same row compiled for AVX2 and AVX-512 (the caller picks one with sphcore_stencil_isa(), see
-   _stencil.h); off x86-64 / gcc the names fall back to the baseline version. */
-#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__) && !defined(SPHCORE_NO_DISPATCH)
-SPH_ROW(double, sqrt, sphcore_row_d_avx2, __attribute__((target("avx2,fma"))))
-SPH_ROW(float, sqrtf, sphcore_row_f_avx2, __attribute__((target("avx2,fma"))))
-SPH_ROW(double, sqrt, sphcore_row_d_avx512,
-        __attribute__((target("avx512f,avx512vl,avx512bw,avx512dq,avx2,fma,prefer-vector-width=512"))))
-SPH_ROW(float, sqrtf, sphcore_row_f_avx512,
-        __attribute__((target("avx512f,avx512vl,avx512bw,avx512dq,avx2,fma,prefer-vector-width=512"))))
-#else
-#define sphcore_row_d_avx2 sphcore_row_d
-#define sphcore_row_f_avx2 sphcore_row_f
-#define sphcore_row_d_avx512 sphcore_row_d
-#define sphcore_row_f_avx512 sphcore_row_f
-#endif
+SPH_ROW(double, sqrt, sphcore_row_d)
+SPH_ROW(float, sqrtf, sphcore_row_f)
 
 #endif

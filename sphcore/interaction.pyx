@@ -59,22 +59,6 @@ cdef extern from "_pairrow.h" nogil:
                        const float* mu, const int32_t* pj, int64_t k0, int64_t k1, int64_t i, float inv2h,
                        float gradc, float eta2, float xi4, int viscous, int periodic, const double* box,
                        float* fb, float* gb, float* acc3, float* drho1) noexcept
-    void sphcore_row_d_avx2(const double* x, const double* v, const double* mass, const double* pr, const double* qm,
-                       const double* mu, const int32_t* pj, int64_t k0, int64_t k1, int64_t i, double inv2h,
-                       double gradc, double eta2, double xi4, int viscous, int periodic, const double* box,
-                       double* fb, double* gb, double* acc3, double* drho1) noexcept
-    void sphcore_row_f_avx2(const float* x, const float* v, const float* mass, const float* pr, const float* qm,
-                       const float* mu, const int32_t* pj, int64_t k0, int64_t k1, int64_t i, float inv2h,
-                       float gradc, float eta2, float xi4, int viscous, int periodic, const double* box,
-                       float* fb, float* gb, float* acc3, float* drho1) noexcept
-    void sphcore_row_d_avx512(const double* x, const double* v, const double* mass, const double* pr, const double* qm,
-                       const double* mu, const int32_t* pj, int64_t k0, int64_t k1, int64_t i, double inv2h,
-                       double gradc, double eta2, double xi4, int viscous, int periodic, const double* box,
-                       double* fb, double* gb, double* acc3, double* drho1) noexcept
-    void sphcore_row_f_avx512(const float* x, const float* v, const float* mass, const float* pr, const float* qm,
-                       const float* mu, const int32_t* pj, int64_t k0, int64_t k1, int64_t i, float inv2h,
-                       float gradc, float eta2, float xi4, int viscous, int periodic, const double* box,
-                       float* fb, float* gb, float* acc3, float* drho1) noexcept
 
 cdef extern from "_stencil.h" nogil:
     ctypedef struct sph_stencil_const:
@@ -98,16 +82,6 @@ cdef extern from "_stencil.h" nogil:
 
 #: instruction-set variants of the stencil kernel, in sphcore_stencil_isa()'s numbering
 STENCIL_ISAS = ("generic", "avx2", "avx512")
-
-
-cdef int _isa_index(isa) except -2:
-    """None -> the CPU's best; a name of STENCIL_ISAS -> that one, capped at the CPU's best."""
-    cdef int best = sphcore_stencil_isa()
-    if isa is None:
-        return best
-    if isa not in STENCIL_ISAS:
-        raise ValueError(f"isa must be None or one of {STENCIL_ISAS}, got {isa!r}")
-    return min(best, STENCIL_ISAS.index(isa))
 
 
 def stencil_isa():
@@ -165,9 +139,8 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
              const floating[::1] pr, const floating[::1] qm, const floating[::1] mu, const int8_t[::1] kind,
              const int64_t[::1] off, const int32_t[::1] pj, const int64_t[::1] roff, const int32_t[::1] rev,
              floating[:, ::1] fbuf, floating[::1] gbuf, floating[::1] hbuf, box, periodic, dict consts,
-             floating[:, ::1] acc, floating[::1] drho, int threads, isa=None):
-    """The paper's reference-table summation.  isa: None (best) or one of STENCIL_ISAS, capped at the
-    CPU's: the instruction set of the phase-1 row kernel (_pairrow.h).
+             floating[:, ::1] acc, floating[::1] drho, int threads):
+    """The paper's reference-table summation.
     IN  x, v (N, 3); mass, pr = P/rho^2, qm = mu/rho, mu, kind (N,); off/pj half list; roff/rev table.
     WORK fbuf (>= n_pairs, 3), gbuf (>= n_pairs,) pair buffers; hbuf (>= n_pairs,) the density-diffusion
          pair term H_k = m_i m_j dd (rho_j - rho_i)/(rho_i rho_j) (only read when delta-SPH is on):
@@ -202,37 +175,17 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
     cdef floating* ap = &acc[0, 0]
     cdef floating* dp = &drho[0]
     cdef int permask = geo.periodic[0] + 2 * geo.periodic[1] + 4 * geo.periodic[2]
-    cdef int isa_i = _isa_index(isa)
     with nogil:
         if not pc.diffusion:
-            # phase 1 (common case): the C row kernel (restrict + omp simd), same arithmetic, in the
-            # best instruction set (a branch per row on a loop invariant)
+            # phase 1 (common case): the C row kernel (restrict + omp simd), same arithmetic
             for i in prange(n, schedule="guided", num_threads=threads):
                 if floating is double:
-                    if isa_i == 2:
-                        sphcore_row_d_avx512(xp, vp, mp, prp, qmp, mup, pjp, offp[i], offp[i + 1], i, pc.inv2h,
-                                             pc.gradc, pc.eta2, pc.xi4, pc.viscous, permask, geo.box, fb, gb,
-                                             ap + 3 * i, dp + i)
-                    elif isa_i == 1:
-                        sphcore_row_d_avx2(xp, vp, mp, prp, qmp, mup, pjp, offp[i], offp[i + 1], i, pc.inv2h,
-                                           pc.gradc, pc.eta2, pc.xi4, pc.viscous, permask, geo.box, fb, gb,
-                                           ap + 3 * i, dp + i)
-                    else:
-                        sphcore_row_d(xp, vp, mp, prp, qmp, mup, pjp, offp[i], offp[i + 1], i, pc.inv2h, pc.gradc,
-                                      pc.eta2, pc.xi4, pc.viscous, permask, geo.box, fb, gb, ap + 3 * i, dp + i)
+                    sphcore_row_d(xp, vp, mp, prp, qmp, mup, pjp, offp[i], offp[i + 1], i, pc.inv2h, pc.gradc,
+                                  pc.eta2, pc.xi4, pc.viscous, permask, geo.box, fb, gb, ap + 3 * i, dp + i)
                 else:
-                    if isa_i == 2:
-                        sphcore_row_f_avx512(xp, vp, mp, prp, qmp, mup, pjp, offp[i], offp[i + 1], i, <float> pc.inv2h,
-                                             <float> pc.gradc, <float> pc.eta2, <float> pc.xi4, pc.viscous, permask,
-                                             geo.box, fb, gb, ap + 3 * i, dp + i)
-                    elif isa_i == 1:
-                        sphcore_row_f_avx2(xp, vp, mp, prp, qmp, mup, pjp, offp[i], offp[i + 1], i, <float> pc.inv2h,
-                                           <float> pc.gradc, <float> pc.eta2, <float> pc.xi4, pc.viscous, permask,
-                                           geo.box, fb, gb, ap + 3 * i, dp + i)
-                    else:
-                        sphcore_row_f(xp, vp, mp, prp, qmp, mup, pjp, offp[i], offp[i + 1], i, <float> pc.inv2h,
-                                      <float> pc.gradc, <float> pc.eta2, <float> pc.xi4, pc.viscous, permask,
-                                      geo.box, fb, gb, ap + 3 * i, dp + i)
+                    sphcore_row_f(xp, vp, mp, prp, qmp, mup, pjp, offp[i], offp[i + 1], i, <float> pc.inv2h,
+                                  <float> pc.gradc, <float> pc.eta2, <float> pc.xi4, pc.viscous, permask, geo.box,
+                                  fb, gb, ap + 3 * i, dp + i)
         # phase 1: every pair once, into the pair buffers; the owner i sums its own row
         for i in prange(n if pc.diffusion else 0, schedule="guided", num_threads=threads):
             mi = mp[i]

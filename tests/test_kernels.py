@@ -191,9 +191,7 @@ def random_scene(request):
     return _scene(x, 0.07, 1.0, periodic=(0, 1), kind=kind, gravity=[0.0, 0.0, -9.81])
 
 
-@pytest.mark.parametrize("simd", SIMD)
-def test_reftable_matches_brute_force_equations(random_scene, simd, monkeypatch):
-    monkeypatch.setenv("SPHCORE_SIMD", simd)     # every instruction-set variant of the row kernel
+def test_reftable_matches_brute_force_equations(random_scene):
     s = random_scene
     arr = s.make_particles()
     box = np.asarray(s.domain_hi) - np.asarray(s.domain_lo)
