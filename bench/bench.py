@@ -189,14 +189,17 @@ def _run_yardstick(binary, lattice, threads, reps, dump=None):
         if line.startswith("RESULT,"):
             f = line.split(",")
             build = f[2]
-            ys[f[5]] = {"median_s": float(f[6]), "ns_per_particle": float(f[9]), "pairs": int(f[12])}
+            # the fastest repetition (min_s): the host's speed drifts, and slowdowns are one-sided
+            ys[f[5]] = {"median_s": float(f[6]), "min_s": float(f[7]), "ns_per_particle": 1e9 * float(f[7]) / int(f[3]),
+                        "median_ns_per_particle": float(f[9]), "pairs": int(f[12])}
     return ys, build
 
 
 def yardstick(binaries, lattice, threads, reps, precision, rounds=3):
     """Run the C yardstick(s), dump the input, time sphcore's modules on that identical input.
     The machine's speed drifts (shared host): yardstick and sphcore runs alternate for `rounds`
-    rounds and each figure is the best round's median, so the ratios compare like with like."""
+    rounds and every figure, on both sides, is the fastest repetition over all rounds, so the
+    ratios compare like with like."""
     tmp = tempfile.mkdtemp()
     prefix = os.path.join(tmp, "ys")
     _run_yardstick(binaries[0], lattice, threads, 1, dump=prefix)
@@ -253,16 +256,15 @@ def yardstick(binaries, lattice, threads, reps, precision, rounds=3):
                 nb.append(tm["neighbour"])
                 it.append(tm["interaction"])
             r = res[key]
-            tot = 1e9 * (float(np.median(nb)) + float(np.median(it))) / n
-            if tot < r["neighbour_ns_per_particle"] + r["interaction_ns_per_particle"]:
-                r["neighbour_ns_per_particle"] = 1e9 * float(np.median(nb)) / n
-                r["interaction_ns_per_particle"] = 1e9 * float(np.median(it)) / n
+            # fastest repetition of each module, over all rounds (like the yardstick's min_s)
+            r["neighbour_ns_per_particle"] = min(r["neighbour_ns_per_particle"], 1e9 * min(nb) / n)
+            r["interaction_ns_per_particle"] = min(r["interaction_ns_per_particle"], 1e9 * min(it) / n)
     return res
 
 
 def print_yardstick(res, file=sys.stdout):
-    print(f"side by side on the yardstick's own input (N = {res['n']}), ns per particle, best of "
-          f"{res['rounds']} alternating rounds:", file=file)
+    print(f"side by side on the yardstick's own input (N = {res['n']}), ns per particle, fastest repetition "
+          f"over {res['rounds']} alternating rounds:", file=file)
     keys = [k for k in res if k in STRATEGIES or "/" in k]
     for s in keys:
         r = res[s]

@@ -23,12 +23,15 @@ def load(path):
 
 
 def build_info() -> dict:
-    """How the extensions were built (flags, OpenMP) and what OpenMP reports now."""
+    """How the extensions were built (flags, OpenMP), what OpenMP reports now, and the instruction set
+    the cell walk and the reftable row kernel pick on this CPU (`simd`; SPHCORE_SIMD caps it)."""
     try:
         from ._build_info import BUILD_INFO
     except ImportError:  # pragma: no cover - source tree without a build
         BUILD_INFO = {}
-    return {**BUILD_INFO, **openmp_info()}
+    from .interaction import stencil_isa
+
+    return {**BUILD_INFO, **openmp_info(), "simd": stencil_isa()}
 
 
 __all__ = ["Cancelled", "ParticleState", "Physics", "Run", "Scene", "Simulation", "SimulationDiverged",
