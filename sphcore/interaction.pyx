@@ -80,8 +80,7 @@ cdef extern from "_stencil.h" nogil:
                           const int8_t* nshift, const sph_stencil_const* c, float* work, float* scratch,
                           float* acc, float* drho, int threads) noexcept
 
-#: instruction-set variants of the stencil kernel, in sphcore_stencil_isa()'s numbering
-STENCIL_ISAS = ("generic", "avx2", "avx512")
+from .pairs import ISAS as STENCIL_ISAS, isa_index   # one definition of the variants, shared with the list build
 
 
 def stencil_isa():
@@ -547,12 +546,7 @@ def stencil(const floating[:, ::1] x, const floating[:, ::1] v, const floating[:
             scr = &scratch[0]
     if window < support:
         raise ValueError(f"stencil: window {window} must be >= support {support}")
-    if isa is None:
-        isa_i = -1
-    elif isa in STENCIL_ISAS:
-        isa_i = STENCIL_ISAS.index(isa)
-    else:
-        raise ValueError(f"stencil: isa must be None or one of {STENCIL_ISAS}, got {isa!r}")
+    isa_i = isa_index(isa, "stencil")
     if n == 0:
         return
     c.inv2h = pc.inv2h

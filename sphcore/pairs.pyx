@@ -47,7 +47,18 @@ cdef extern from "_stencil.h" nogil:
                                 const int32_t* nfl, const double* L, double window, double cut2, int32_t** buf,
                                 int64_t* cap, int64_t* used, int64_t* rowlen) noexcept
 
+#: instruction-set variants of the cell walk (list build, stencil interaction), in sphcore_stencil_isa()'s numbering
 ISAS = ("generic", "avx2", "avx512")
+
+
+def isa_index(isa, what="cell walk"):
+    """None -> the best instruction set this CPU supports; one of ISAS -> that one, capped at the best."""
+    cdef int best = sphcore_stencil_isa()
+    if isa is None:
+        return best
+    if isa not in ISAS:
+        raise ValueError(f"{what}: isa must be None or one of {ISAS}, got {isa!r}")
+    return min(best, ISAS.index(isa))
 
 cnp.import_array()
 
@@ -162,11 +173,7 @@ def build_half_list(const floating[:, ::1] x, const int8_t[::1] kind, const int6
         return np.asarray(off), np.zeros(0, dtype=np.int32)
     if ukeys.shape[0] != m or ustart.shape[0] != m + 1 or ncx < 1:
         raise ValueError(f"pair list: inconsistent cell arrays for {m} cells")
-    cdef int isa_i = sphcore_stencil_isa()
-    if isa is not None:
-        if isa not in ISAS:
-            raise ValueError(f"pair list: isa must be None or one of {ISAS}, got {isa!r}")
-        isa_i = min(isa_i, ISAS.index(isa))
+    cdef int isa_i = isa_index(isa, "pair list")
     cdef Py_ssize_t nchunk = max(1, min(m, 32 * threads))
     cdef int32_t** bufs = <int32_t**> calloc(nchunk, sizeof(int32_t*))
     cdef int64_t* used = <int64_t*> calloc(nchunk, sizeof(int64_t))
