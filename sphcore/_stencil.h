@@ -55,7 +55,7 @@ typedef struct {
   double window;                  /* x-window half width: the cell-list cutoff 2h + skin      */
   double g[3];                    /* body force per unit mass (fluid only, when gravity)      */
   double L[3];                    /* periodic box lengths, 0 on the other axes               */
-  int viscous, gravity, diffusion, walls, any_periodic;
+  int viscous, gravity, diffusion, walls;
 } sph_stencil_const;
 
 #define SPH_ISA_GENERIC 0

@@ -210,8 +210,8 @@ def cell_neighbours(const int64_t[::1] ukeys, int64_t[::1] ncell, int[::1] perio
 
 def sort_cells_by_x(const floating[:, ::1] x, const int64_t[::1] ustart, int64_t[::1] order, int threads):
     """Order the particles of every cell by x (ties by index), in place in `order` (sorted position ->
-    original index, as counting_sort returns it; x in original order).  The stencil strategy's x-windows
-    need it.  Insertion sort per cell: cells hold ~10-30 particles and arrive mostly sorted when the
+    original index, as counting_sort returns it; x in original order).  The cell walk's x-windows (half
+    list build, stencil interaction) need it.  Insertion sort per cell: cells hold ~10-30 particles and arrive mostly sorted when the
     list is rebuilt every few steps."""
     cdef Py_ssize_t m = ustart.shape[0] - 1, s, k, r
     cdef int64_t o
@@ -231,7 +231,7 @@ def sort_cells_by_x(const floating[:, ::1] x, const int64_t[::1] ustart, int64_t
 def reorder_rows(arrays, const int64_t[::1] order, int threads):
     """[a[order] for a in arrays] in one parallel pass (the reorder step moves every particle array;
     one pass instead of one per array).  Arrays: C-contiguous, first axis N, rows of 1..64 bytes."""
-    cdef Py_ssize_t n = order.shape[0], na = len(arrays), i, a, b, rb
+    cdef Py_ssize_t n = order.shape[0], na = len(arrays), i, a, rb
     outs = [np.empty_like(arr) for arr in arrays]
     if n == 0 or na == 0:
         return outs

@@ -65,7 +65,7 @@ cdef extern from "_stencil.h" nogil:
         double inv2h, gradc, eta2, xi4, delta2hc0, cut2, window
         double g[3]
         double L[3]
-        int viscous, gravity, diffusion, walls, any_periodic
+        int viscous, gravity, diffusion, walls
     int sphcore_stencil_isa() noexcept
     int sphcore_stencil_d(int isa, int64_t n, int64_t m, const double* x, const double* v, const double* rho,
                           const double* mass, const double* pr, const double* qm, const double* mu,
@@ -561,11 +561,9 @@ def stencil(const floating[:, ::1] x, const floating[:, ::1] v, const floating[:
     c.diffusion = pc.diffusion
     walls = consts.get("walls")
     c.walls = 1 if (np.any(np.asarray(kind) != 0) if walls is None else walls) else 0
-    c.any_periodic = 0
     for a in range(3):
         c.g[a] = pc.g[a]
         c.L[a] = float(box[a]) if periodic[a] else 0.0
-        c.any_periodic = c.any_periodic or (1 if periodic[a] else 0)
     with nogil:
         if floating is double:
             rc = sphcore_stencil_d(isa_i, n, m, &x[0, 0], &v[0, 0], &rho[0], &mass[0], &pr[0], &qm[0], &mu[0],

@@ -264,9 +264,7 @@ class Simulation:
         """Instruction set of the cell walk (list build and stencil interaction); None for gather."""
         if self.strategy == "gather":
             return None
-        best = _inter.stencil_isa()
-        isas = _inter.STENCIL_ISAS
-        return best if self.stencil_isa is None else isas[min(isas.index(self.stencil_isa), isas.index(best))]
+        return _inter.STENCIL_ISAS[_pairs.isa_index(self.stencil_isa)]
 
     # ------------------------------------------------------------------ module 1
     #: arrays reordered with the particles (acc/drho are always recomputed after a reorder)
@@ -304,7 +302,6 @@ class Simulation:
         order = np.ascontiguousarray(order, dtype=np.int64)
         _cells.sort_cells_by_x(self.x, ustart, order, T)   # the cell walk's x-windows need x order inside cells
         if not np.array_equal(order, np.arange(n)):
-            order = np.ascontiguousarray(order, dtype=np.int64)
             moved = _cells.reorder_rows([getattr(self, name) for name in self._SORTED], order, T)
             for name, arr in zip(self._SORTED, moved):
                 setattr(self, name, arr)
@@ -350,8 +347,8 @@ class Simulation:
             _inter.private(*args, L.off, L.pj, self.box, self.periodic, self.consts, self._private_work(), self.acc,
                            self.drho, T)
         elif self.strategy == "stencil":
-            _inter.stencil(*args, L.ukeys, int(self.ncell[0]), L.ustart, L.nbr, L.nnb, L.nshift, self.box, self.periodic, self.support,
-                           self.cutoff, self.consts, self._private_work(), self.acc, self.drho, T, self.stencil_isa,
+            _inter.stencil(*args, L.ukeys, int(self.ncell[0]), L.ustart, L.nbr, L.nnb, L.nshift, self.box,
+                           self.periodic, self.support, self.cutoff, self.consts, self._private_work(), self.acc, self.drho, T, self.stencil_isa,
                            self._soa_scratch())
         else:
             _inter.gather(*args, L.ustart, L.nbr, L.nnb, L.nshift, self.box, self.periodic, self.support, self.consts,
