@@ -64,42 +64,54 @@ typedef struct {
 
 /* ---- the kernel, three times ------------------------------------------------------------------ */
 #define SPH_T double
+#define SPH_F64 1
 #define SPH_SQRT sqrt
 #define SPH_SUF _d_generic
 #define SPH_ATTR
 #define SPH_AVX512 0
+#define SPH_VBYTES 16
 #include "_stencil_impl.h"
 #define SPH_T float
+#define SPH_F64 0
 #define SPH_SQRT sqrtf
 #define SPH_SUF _f_generic
 #define SPH_ATTR
 #define SPH_AVX512 0
+#define SPH_VBYTES 16
 #include "_stencil_impl.h"
 
 #if SPH_X86_DISPATCH
 #define SPH_T double
+#define SPH_F64 1
 #define SPH_SQRT sqrt
 #define SPH_SUF _d_avx2
 #define SPH_ATTR __attribute__((target("avx2,fma,popcnt")))
 #define SPH_AVX512 0
+#define SPH_VBYTES 32
 #include "_stencil_impl.h"
 #define SPH_T float
+#define SPH_F64 0
 #define SPH_SQRT sqrtf
 #define SPH_SUF _f_avx2
 #define SPH_ATTR __attribute__((target("avx2,fma,popcnt")))
 #define SPH_AVX512 0
+#define SPH_VBYTES 32
 #include "_stencil_impl.h"
 #define SPH_T double
+#define SPH_F64 1
 #define SPH_SQRT sqrt
 #define SPH_SUF _d_avx512
 #define SPH_ATTR __attribute__((target("avx512f,avx512vl,avx512bw,avx512dq,avx2,fma,popcnt,prefer-vector-width=512")))
 #define SPH_AVX512 1
+#define SPH_VBYTES 64
 #include "_stencil_impl.h"
 #define SPH_T float
+#define SPH_F64 0
 #define SPH_SQRT sqrtf
 #define SPH_SUF _f_avx512
 #define SPH_ATTR __attribute__((target("avx512f,avx512vl,avx512bw,avx512dq,avx2,fma,popcnt,prefer-vector-width=512")))
 #define SPH_AVX512 1
+#define SPH_VBYTES 64
 #include "_stencil_impl.h"
 #endif
 

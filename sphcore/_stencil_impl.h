@@ -4,6 +4,7 @@
 #define SPH_CAT_(a, b) a##b
 #define SPH_CAT(a, b) SPH_CAT_(a, b)
 #define SPH_FN(name) SPH_CAT(name, SPH_SUF)
+#define SPH_VLANES (SPH_VBYTES / (int)sizeof(SPH_T))
 #if defined(_OPENMP)
 #define SPH_PRAGMA(x) _Pragma(#x)
 #else
@@ -166,6 +167,10 @@ SPH_ATTR static inline int SPH_FN(sph_walk_particle)(SPH_FN(sph_walk) *restrict 
   }
   return nn;
 }
+
+#if SPH_AVX512
+#include "_stencil_dense.h"
+#endif
 
 /* Module 1b's half list, one cell at a time: the rows of the particles of cell s (partners j of the
  * half stencil with r^2 < cut2, no wall-wall pair) appended to *buf, grown with realloc when needed;
@@ -330,8 +335,23 @@ SPH_ATTR static int SPH_CAT(sph_stencil, SPH_SUF)(int64_t n, int64_t m, const SP
     for (int64_t s = c0; s < c1 && nb; s++) {
       SPH_FN(sph_walk_cell)(&e, s, ukeys, ncx, ustart, nbr, nnb, nshift, nfl, c->L);
       for (int64_t i = ustart[s]; i < ustart[s + 1]; i++) {
-        const int nn = SPH_FN(sph_walk_particle)(&e, i, xs, ys, zs, kind, walls, W, cut2, nb);
         SPH_T o[4];
+#if SPH_AVX512
+#define SPH_DENSE_CALL(V, D)                                                                          \
+  SPH_FN(sph_dense_particle)(&e, i, xs, ys, zs, vxs, vys, vzs, rho, mass, pr, qm, mu, kind, walls, W, cut2, c, \
+                             V, D, w0, w1, w2, w3, o)
+        if (c->viscous) {
+          if (c->diffusion) SPH_DENSE_CALL(1, 1); else SPH_DENSE_CALL(1, 0);
+        } else {
+          if (c->diffusion) SPH_DENSE_CALL(0, 1); else SPH_DENSE_CALL(0, 0);
+        }
+#undef SPH_DENSE_CALL
+#else
+        int nn = SPH_FN(sph_walk_particle)(&e, i, xs, ys, zs, kind, walls, W, cut2, nb);
+        /* pad the row to whole vectors with j = i: r = 0 and v_ij = 0 make every term of that pair
+           exactly 0 (the scatters of the duplicate lanes write back unchanged values), and the pair
+           loop then runs no scalar remainder, which was up to 15 of ~37 pairs in float32 */
+        while (nn % SPH_VLANES) nb[nn++] = (int32_t)i;
 #define SPH_PAIRS_CALL(V, D) \
   SPH_FN(sph_pairs)(x, v, xs, ys, zs, vxs, vys, vzs, rho, mass, pr, qm, mu, kind, nb, nn, i, c, V, D, w0, w1, w2, w3, o)
         if (c->viscous) {
@@ -340,6 +360,7 @@ SPH_ATTR static int SPH_CAT(sph_stencil, SPH_SUF)(int64_t n, int64_t m, const SP
           if (c->diffusion) SPH_PAIRS_CALL(0, 1); else SPH_PAIRS_CALL(0, 0);
         }
 #undef SPH_PAIRS_CALL
+#endif
         w0[i] += o[0];
         w1[i] += o[1];
         w2[i] += o[2];
@@ -386,6 +407,9 @@ SPH_ATTR static int SPH_CAT(sph_stencil, SPH_SUF)(int64_t n, int64_t m, const SP
 #undef SPH_SUF
 #undef SPH_ATTR
 #undef SPH_AVX512
+#undef SPH_F64
+#undef SPH_VBYTES
+#undef SPH_VLANES
 #undef SPH_FN
 #undef SPH_CAT
 #undef SPH_CAT_
