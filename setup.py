@@ -76,7 +76,9 @@ extensions = [
         extra_compile_args=compile_args,
         extra_link_args=link_args,
         define_macros=macros,
-        depends=["sphcore/kernel.pxd", "sphcore/_pairrow.h", "sphcore/_stencil.h", "sphcore/_stencil_impl.h"],
+        depends=["sphcore/kernel.pxd", "sphcore/_pairrow.h", "sphcore/_stencil.h", "sphcore/_stencil_impl.h",
+                 "sphcore/_stencil_dense.h", "sphcore/_stencil_pairs.h", "sphcore/_pairrow_avx512.h",
+                 "sphcore/_pairrow_avx512_body.h"],
     )
     for name in MODULES
 ]

@@ -6,7 +6,9 @@
  * the row sums are vector reductions, so their rounding differs from the scalar strategies only in the
  * last bits (the strategies agree to 1e-12; results stay independent of the thread count).
  *
- * SPH_ROW(T, NAME) defines NAME for T = double / float.  Delta-SPH runs through the Cython path.   */
+ * SPH_ROW(T, NAME) defines NAME for T = double / float.  Delta-SPH runs through the Cython path.
+ * This is the portable row kernel; on AVX-512 CPUs interaction.reftable runs the intrinsics version
+ * in _pairrow_avx512.h instead (same terms, chosen at run time like the stencil's variants).       */
 #ifndef SPHCORE_PAIRROW_H
 #define SPHCORE_PAIRROW_H
 #include <math.h>
@@ -71,5 +73,7 @@
 
 SPH_ROW(double, sqrt, sphcore_row_d)
 SPH_ROW(float, sqrtf, sphcore_row_f)
+
+#include "_pairrow_avx512.h"
 
 #endif

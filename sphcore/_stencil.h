@@ -11,10 +11,14 @@
  * thread-private accumulator.  Two things make the walk cheap:
  *   - inside each cell the particles are sorted by x, so for every neighbour cell i only looks at
  *     the window |x_j - x_i| < W; the window's two ends move monotonically as i runs up its cell;
- *   - the filter is branch-free (store every candidate, advance the cursor only for a pair), and
- *     on AVX-512 machines it is a masked compare + compress of 8 (float64) / 16 (float32) lanes.
- * The pair loop over the compacted buffer is `omp simd` (gathers for j's values, scatters into the
- * private accumulator -- the j of one row are distinct, so the scatters never collide).
+ *   - below AVX-512 the filter is branch-free (store every candidate, advance the cursor only for a
+ *     pair) and the pair loop over the compacted buffer is `omp simd`, padded to whole vectors with
+ *     j = i (a zero pair); gathers for j's values, scatters into the private accumulator -- the j of
+ *     one row are distinct, so the scatters never collide;
+ *   - on AVX-512 there is no filter at all (_stencil_dense.h): the pairs are computed straight on
+ *     each window with contiguous masked loads and stores, the pair mask standing in for the filter,
+ *     because gathers and scatters cost per lane and would leave float32 (16 lanes) barely faster
+ *     than float64 (8).
  *
  * Threads own static blocks of cells balanced by an estimate of their candidate work, so each
  * thread's private accumulator only spans the particles its block can reach; a final pass sums the
@@ -29,7 +33,7 @@
  *
  * Instruction sets: portable by default.  The kernel is compiled three times from
  * _stencil_impl.h -- baseline x86-64 (or whatever the build targets), AVX2+FMA, and AVX-512 with the
- * compress filter -- and sphcore_stencil_isa() picks the best one the CPU (and OS) supports at run
+ * dense window loop -- and sphcore_stencil_isa() picks the best one the CPU (and OS) supports at run
  * time, so the same wheel runs everywhere.  Off x86-64 only the baseline exists.                */
 #ifndef SPHCORE_STENCIL_H
 #define SPHCORE_STENCIL_H

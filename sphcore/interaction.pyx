@@ -17,6 +17,8 @@ and differs only in how the two halves reach the particles, which is the paper's
             while the owner i sums its row; then each particle adds its reference-table entries
             (-F, +G) and divides by its mass.  No two threads write one address; the order of every
             sum is fixed by the list, so the result is bitwise independent of the thread count.
+            Phase 1 is a C row kernel (_pairrow.h), with an AVX-512 intrinsics version chosen at
+            run time (_pairrow_avx512.h: hardware gathers, masked row tail).
   atomic    half list, each pair once, the j-half added with `omp atomic`.
   private   half list, each pair once, the j-half added into a thread-private copy of the
             accumulators, reduced over threads afterwards (memory grows with the thread count).
@@ -59,6 +61,15 @@ cdef extern from "_pairrow.h" nogil:
                        const float* mu, const int32_t* pj, int64_t k0, int64_t k1, int64_t i, float inv2h,
                        float gradc, float eta2, float xi4, int viscous, int periodic, const double* box,
                        float* fb, float* gb, float* acc3, float* drho1) noexcept
+    void sphcore_row_d_avx512(const double* x, const double* v, const double* mass, const double* pr,
+                              const double* qm, const double* mu, const int32_t* pj, int64_t k0, int64_t k1,
+                              int64_t i, double inv2h, double gradc, double eta2, double xi4, int viscous,
+                              int periodic, const double* box, double* fb, double* gb, double* acc3,
+                              double* drho1) noexcept
+    void sphcore_row_f_avx512(const float* x, const float* v, const float* mass, const float* pr, const float* qm,
+                              const float* mu, const int32_t* pj, int64_t k0, int64_t k1, int64_t i, float inv2h,
+                              float gradc, float eta2, float xi4, int viscous, int periodic, const double* box,
+                              float* fb, float* gb, float* acc3, float* drho1) noexcept
 
 cdef extern from "_stencil.h" nogil:
     ctypedef struct sph_stencil_const:
@@ -138,13 +149,16 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
              const floating[::1] pr, const floating[::1] qm, const floating[::1] mu, const int8_t[::1] kind,
              const int64_t[::1] off, const int32_t[::1] pj, const int64_t[::1] roff, const int32_t[::1] rev,
              floating[:, ::1] fbuf, floating[::1] gbuf, floating[::1] hbuf, box, periodic, dict consts,
-             floating[:, ::1] acc, floating[::1] drho, int threads):
+             floating[:, ::1] acc, floating[::1] drho, int threads, isa=None):
     """The paper's reference-table summation.
     IN  x, v (N, 3); mass, pr = P/rho^2, qm = mu/rho, mu, kind (N,); off/pj half list; roff/rev table.
     WORK fbuf (>= n_pairs, 3), gbuf (>= n_pairs,) pair buffers; hbuf (>= n_pairs,) the density-diffusion
          pair term H_k = m_i m_j dd (rho_j - rho_i)/(rho_i rho_j) (only read when delta-SPH is on):
          rho_i H_k / m_i goes to i and -rho_j H_k / m_j to j.
-    OUT acc (N, 3) dv/dt, drho (N,) drho/dt."""
+    OUT acc (N, 3) dv/dt, drho (N,) drho/dt.
+    isa: phase 1's instruction set, None (the best available) or one of STENCIL_ISAS (capped at the CPU's);
+    only avx512 has its own row kernel (_pairrow_avx512.h), the others run the portable one."""
+    cdef int use512 = isa_index(isa, "reftable") == 2
     cdef Geometry geo = make_geometry(box, periodic, 0.0)
     cdef PairConst pc = _const(consts)
     cdef MinImage mim = min_image(&geo)
@@ -179,12 +193,22 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
             # phase 1 (common case): the C row kernel (restrict + omp simd), same arithmetic
             for i in prange(n, schedule="guided", num_threads=threads):
                 if floating is double:
-                    sphcore_row_d(xp, vp, mp, prp, qmp, mup, pjp, offp[i], offp[i + 1], i, pc.inv2h, pc.gradc,
-                                  pc.eta2, pc.xi4, pc.viscous, permask, geo.box, fb, gb, ap + 3 * i, dp + i)
+                    if use512:
+                        sphcore_row_d_avx512(xp, vp, mp, prp, qmp, mup, pjp, offp[i], offp[i + 1], i, pc.inv2h,
+                                             pc.gradc, pc.eta2, pc.xi4, pc.viscous, permask, geo.box, fb, gb,
+                                             ap + 3 * i, dp + i)
+                    else:
+                        sphcore_row_d(xp, vp, mp, prp, qmp, mup, pjp, offp[i], offp[i + 1], i, pc.inv2h, pc.gradc,
+                                      pc.eta2, pc.xi4, pc.viscous, permask, geo.box, fb, gb, ap + 3 * i, dp + i)
                 else:
-                    sphcore_row_f(xp, vp, mp, prp, qmp, mup, pjp, offp[i], offp[i + 1], i, <float> pc.inv2h,
-                                  <float> pc.gradc, <float> pc.eta2, <float> pc.xi4, pc.viscous, permask, geo.box,
-                                  fb, gb, ap + 3 * i, dp + i)
+                    if use512:
+                        sphcore_row_f_avx512(xp, vp, mp, prp, qmp, mup, pjp, offp[i], offp[i + 1], i,
+                                             <float> pc.inv2h, <float> pc.gradc, <float> pc.eta2, <float> pc.xi4,
+                                             pc.viscous, permask, geo.box, fb, gb, ap + 3 * i, dp + i)
+                    else:
+                        sphcore_row_f(xp, vp, mp, prp, qmp, mup, pjp, offp[i], offp[i + 1], i, <float> pc.inv2h,
+                                      <float> pc.gradc, <float> pc.eta2, <float> pc.xi4, pc.viscous, permask,
+                                      geo.box, fb, gb, ap + 3 * i, dp + i)
         # phase 1: every pair once, into the pair buffers; the owner i sums its own row
         for i in prange(n if pc.diffusion else 0, schedule="guided", num_threads=threads):
             mi = mp[i]

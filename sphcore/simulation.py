@@ -340,7 +340,7 @@ class Simulation:
         args = (self.x, self.v, self.rho, self.mass, self.pr, self.qm, self.mu, self.kind)
         if self.strategy == "reftable":
             _inter.reftable(*args, L.off, L.pj, L.roff, L.rev, self._fbuf, self._gbuf, self._hbuf, self.box,
-                            self.periodic, self.consts, self.acc, self.drho, T)
+                            self.periodic, self.consts, self.acc, self.drho, T, self.stencil_isa)
         elif self.strategy == "atomic":
             _inter.atomic(*args, L.off, L.pj, self.box, self.periodic, self.consts, self.acc, self.drho, T)
         elif self.strategy == "private":

@@ -1,6 +1,6 @@
-"""The `stencil` strategy (half-stencil cell pairs, no pair list): every instruction-set variant against
-the brute-force equations, the x-windows under cell-list reuse and periodic wraps, its helpers
-(x order inside cells, the fused reorder), and the kernel's own input checks."""
+"""The `stencil` strategy (half-stencil cell pairs, no pair list) and reftable's phase-1 row kernels:
+every instruction-set variant against the brute-force equations, the x-windows under cell-list reuse and
+periodic wraps, its helpers (x order inside cells, the fused reorder), and the kernel's own input checks."""
 import numpy as np
 import pytest
 
@@ -41,8 +41,8 @@ def _brute(s):
                     gravity=s.physics.gravity, box=box, periodic=s.periodic, delta=s.physics.delta)
 
 
-def _stencil_rates(s, isa, precision="float64", threads=2):
-    sim = sphcore.Simulation(s, strategy="stencil", precision=precision, threads=threads)
+def _stencil_rates(s, isa, precision="float64", threads=2, strategy="stencil"):
+    sim = sphcore.Simulation(s, strategy=strategy, precision=precision, threads=threads)
     sim.stencil_isa = isa
     a, d = sim.evaluate()
     order = np.argsort(sim.state.id)
@@ -58,12 +58,14 @@ def scene_and_reference(request):
 @pytest.mark.parametrize("isa", ISAS)
 @pytest.mark.parametrize("precision", ["float64", "float32"])
 @pytest.mark.parametrize("threads", [1, 2])
-def test_every_isa_matches_the_brute_force_equations(scene_and_reference, isa, precision, threads):
+@pytest.mark.parametrize("strategy", ["stencil", "reftable"])   # reftable: its phase-1 row kernel per ISA
+def test_every_isa_matches_the_brute_force_equations(scene_and_reference, isa, precision, threads, strategy):
     name, s, (want_a, want_d) = scene_and_reference
-    a, d, sim = _stencil_rates(s, isa, precision, threads)
+    a, d, sim = _stencil_rates(s, isa, precision, threads, strategy)
     ea = _rel(a, want_a)
     ed = _rel(d, want_d) if np.abs(want_d).max() > 0 else np.abs(d).max()
-    print(f"{name} {isa} {precision} T={threads} (runs {sim.info()['simd']}): dv/dt {ea:.2e}, drho/dt {ed:.2e}")
+    print(f"{name} {strategy} {isa} {precision} T={threads} (runs {sim.info()['simd']}): "
+          f"dv/dt {ea:.2e}, drho/dt {ed:.2e}")
     assert ea < BRUTE_TOL[precision] and ed < BRUTE_TOL[precision]
 
 
