@@ -228,11 +228,22 @@ def sort_cells_by_x(const floating[:, ::1] x, const int64_t[::1] ustart, int64_t
                 order[r + 1] = o
 
 
-def reorder_rows(arrays, const int64_t[::1] order, int threads):
+def reorder_rows(arrays, const int64_t[::1] order, int threads, outs=None):
     """[a[order] for a in arrays] in one parallel pass (the reorder step moves every particle array;
-    one pass instead of one per array).  Arrays: C-contiguous, first axis N, rows of 1..64 bytes."""
+    one pass instead of one per array).  Arrays: C-contiguous, first axis N, rows of 1..64 bytes.
+    outs: optional arrays to write into (same shapes and dtypes, none of them an input) -- the caller
+    passes the arrays the previous reorder left behind, so a rebuild touches no fresh pages (at 1e6+
+    particles, first-touch page faults of new arrays cost as much as the reorder itself)."""
     cdef Py_ssize_t n = order.shape[0], na = len(arrays), i, a, rb
-    outs = [np.empty_like(arr) for arr in arrays]
+    if outs is None:
+        outs = [np.empty_like(arr) for arr in arrays]
+    else:
+        outs = list(outs)
+        ids = {id(arr) for arr in arrays}
+        if len(outs) != na or any(o.shape != arr.shape or o.dtype != arr.dtype or not o.flags.c_contiguous
+                                  or not o.flags.writeable or id(o) in ids for o, arr in zip(outs, arrays)):
+            raise ValueError("reorder: outs must be writeable C-contiguous arrays shaped like the inputs, "
+                             "none of them an input")
     if n == 0 or na == 0:
         return outs
     cdef char** src = <char**> malloc(na * sizeof(char*))

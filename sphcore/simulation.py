@@ -224,6 +224,8 @@ class Simulation:
         self._cell_cache = None
         self._scratch = None
         self._fbuf = None
+        self._spare = None        # the particle arrays the last reorder left, reused by the next one
+        self._moved = None        # the last reorder's outputs (to tell own arrays from handed-in ones)
         self._gbuf = None
         self._hbuf = None
 
@@ -302,9 +304,18 @@ class Simulation:
         order = np.ascontiguousarray(order, dtype=np.int64)
         _cells.sort_cells_by_x(self.x, ustart, order, T)   # the cell walk's x-windows need x order inside cells
         if not np.array_equal(order, np.arange(n)):
-            moved = _cells.reorder_rows([getattr(self, name) for name in self._SORTED], order, T)
+            old = [getattr(self, name) for name in self._SORTED]
+            spare = self._spare
+            if spare is not None and any(o.shape != a.shape or o.dtype != a.dtype for o, a in zip(spare, old)):
+                spare = None
+            moved = _cells.reorder_rows(old, order, T, spare)
             for name, arr in zip(self._SORTED, moved):
                 setattr(self, name, arr)
+            # double buffer: the next reorder writes into the arrays this one left -- only when they are
+            # all this object's own (the previous reorder's outputs), never arrays it was handed
+            own = self._moved is not None and all(a is b for a, b in zip(old, self._moved))
+            self._spare = old if own else None
+            self._moved = moved
         cached = self._cell_cache
         if cached is not None and np.array_equal(cached[0], ukeys):
             nbr, nnb, nshift = cached[1:]   # same occupied cells as last time: same neighbour table

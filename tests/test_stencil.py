@@ -198,6 +198,36 @@ def test_reorder_rows_equals_fancy_indexing():
         cells.reorder_rows([rng.random((n, 3))[:, :2]], order, 2)
     with pytest.raises(ValueError, match="rows"):
         cells.reorder_rows([rng.random((n, 9))], order, 2)
+    # into given arrays (the double buffer of the rebuilds): same result, written in place
+    outs = [np.full_like(a, 7) for a in arrays]
+    got = cells.reorder_rows(arrays, order, 2, outs)
+    for g, o, arr in zip(got, outs, arrays):
+        assert g is o and np.array_equal(g, arr[order])
+    with pytest.raises(ValueError, match="outs"):
+        cells.reorder_rows(arrays, order, 2, arrays)              # an input as output
+    with pytest.raises(ValueError, match="outs"):
+        cells.reorder_rows(arrays[:1], order, 2, [np.empty((n, 3), np.float32)])
+
+
+@pytest.mark.parametrize("strategy", ["reftable", "stencil"])
+def test_rebuilds_into_the_double_buffer_change_nothing(strategy):
+    # the same run with the reorder's double buffer on (default) and off (fresh arrays at every
+    # rebuild): bitwise the same state after steps that rebuild every evaluation and reorder often
+    s = _scene(_random_set(800, 3, 71), 0.06, 1.0, periodic=(0, 1, 2))
+    a = sphcore.Simulation(s, strategy=strategy, threads=2)
+    b = sphcore.Simulation(s, strategy=strategy, threads=2)
+    held = []                                                     # references: no id reuse
+    for k in range(30):
+        a.step()
+        if len(held) < 2 and not any(a.x is o for o in held):
+            held.append(a.x)
+        else:
+            assert any(a.x is o for o in held), f"step {k}: a fresh array, not the double buffer"
+        b._moved = None                                           # never reuse: fresh arrays
+        b.step()
+    assert len(held) == 2
+    for name in ("x", "v", "rho", "id"):
+        assert np.array_equal(getattr(a.state, name), getattr(b.state, name)), name
 
 
 def test_nan_position_does_not_corrupt_the_cell_sort():
