@@ -312,9 +312,10 @@ class Simulation:
             for name, arr in zip(self._SORTED, moved):
                 setattr(self, name, arr)
             # double buffer: the next reorder writes into the arrays this one left -- only when they are
-            # all this object's own (the previous reorder's outputs), never arrays it was handed
+            # all this object's own (the previous reorder's outputs), never arrays it was handed; not for
+            # `gather`, the least-memory strategy (the spare set costs ~110 B per particle in float64)
             own = self._moved is not None and all(a is b for a, b in zip(old, self._moved))
-            self._spare = old if own else None
+            self._spare = old if own and self.strategy != "gather" else None
             self._moved = moved
         cached = self._cell_cache
         if cached is not None and np.array_equal(cached[0], ukeys):
