@@ -153,11 +153,13 @@ def candidate_bound(const int64_t[::1] ustart, const int32_t[:, ::1] nbr, const 
 def build_half_list(const floating[:, ::1] x, const int8_t[::1] kind, const int64_t[::1] ukeys, int64_t ncx,
                     const int64_t[::1] ustart, const int32_t[:, ::1] nbr, const int32_t[::1] nnb,
                     const int8_t[:, ::1] nshift, box, periodic, double cutoff, int threads, isa=None,
-                    floating[::1] scratch=None):
+                    floating[::1] scratch=None, dict pool=None):
     """IN x (N, 3) sorted by cell and by x inside every cell (cells.sort_cells_by_x); kind (N,);
        ukeys (M,) the occupied cells' x-fastest keys, ncx cells along x; ustart (M + 1,), nbr (M, 27),
        nnb (M,), nshift (M, 27) from cells; isa: None (best) or one of ISAS, capped at the CPU's.
-    WORK scratch (>= 3 N) for the positions as three arrays, or None (allocated per call).
+    WORK scratch (>= 3 N) for the positions as three arrays, or None (allocated per call);
+         pool: a dict the caller keeps between builds, holding the grow-only pj buffer ("pj"; pj is then
+         a view of it, valid until the next build with the same pool), or None (a fresh pj per build).
     OUT off (N + 1,) int64, pj (n_pairs,) int32: the half list as CSR by i.
 
     The rows come from the same half-stencil walk as the stencil interaction (_stencil.h: x-windows
@@ -269,7 +271,7 @@ def build_half_list(const floating[:, ::1] x, const int8_t[::1] kind, const int6
             raise MemoryError("pair list: out of memory while building the half list")
         raise MemoryError(f"pair list: {n_pairs} pairs exceed the int32 index limit of {MAX_PAIRS}; "
                           f"use fewer particles or a smaller h/dx")
-    pj = np.empty(max(n_pairs, 1), dtype=np.int32)
+    pj = _pool_buffer(pool, "pj", n_pairs)
     cdef int32_t* pjp = &pj[0]
     with nogil:
         for c in prange(nchunk, schedule="static", num_threads=threads):
@@ -282,15 +284,32 @@ def build_half_list(const floating[:, ::1] x, const int8_t[::1] kind, const int6
     return off_np, np.asarray(pj)[:n_pairs]
 
 
-def build_reftable(const int32_t[::1] pj, Py_ssize_t n, int threads):
+def _pool_buffer(dict pool, str name, Py_ssize_t size):
+    """An int32 array of >= max(size, 1) entries: pool[name] when it is large enough, else a new one
+    kept in pool (exact the first time, 10 % headroom once it grows).  Rebuilding into the same pages
+    spares the first-touch page faults of a fresh array, which at 1e6+ particles cost about as much as
+    writing the list."""
+    if pool is None:
+        return np.empty(max(size, 1), dtype=np.int32)
+    buf = pool.get(name)
+    if buf is None or buf.shape[0] < max(size, 1):
+        grow = 1.0 if buf is None else 1.1
+        pool[name] = buf = None                # free the old one before the new one is allocated
+        buf = np.empty(max(int(size * grow), 1), dtype=np.int32)
+        pool[name] = buf
+    return buf
+
+
+def build_reftable(const int32_t[::1] pj, Py_ssize_t n, int threads, dict pool=None):
     """IN pj (n_pairs,) second members of the pairs, n particles.
     OUT roff (n + 1,) int64, rev (n_pairs,) int32: for each j the pair indices k with pj[k] == j, ascending.
-    A stable parallel counting sort of k by pj[k] (per-thread counts over contiguous k ranges)."""
+    A stable parallel counting sort of k by pj[k] (per-thread counts over contiguous k ranges).
+    pool: as for build_half_list (the grow-only "rev" buffer)."""
     cdef Py_ssize_t np_ = pj.shape[0], k, t, j
     cdef int nt = max(1, min(threads, <int> (np_ // 65536) + 1))
     cdef int32_t[:, ::1] cnt = np.zeros((nt, n), dtype=np.int32)
     cdef int64_t[::1] roff = np.empty(n + 1, dtype=np.int64)
-    cdef int32_t[::1] rev = np.empty(max(np_, 1), dtype=np.int32)
+    cdef int32_t[::1] rev = _pool_buffer(pool, "rev", np_)
     cdef int64_t acc, c
     cdef Py_ssize_t lo, hi
     with nogil:

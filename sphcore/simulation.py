@@ -226,6 +226,7 @@ class Simulation:
         self._fbuf = None
         self._spare = None        # the particle arrays the last reorder left, reused by the next one
         self._moved = None        # the last reorder's outputs (to tell own arrays from handed-in ones)
+        self._list_pool = {}      # grow-only pj / rev buffers of the pair list (pairs.build_*), reused per build
         self._gbuf = None
         self._hbuf = None
 
@@ -328,10 +329,10 @@ class Simulation:
         if self.strategy not in ("gather", "stencil"):
             L.off, L.pj = _pairs.build_half_list(self.x, self.kind, ukeys, int(self.ncell[0]), ustart, nbr, nnb,
                                                  nshift, self.box, self.periodic, self.cutoff, T, self.stencil_isa,
-                                                 self._soa_scratch())
+                                                 self._soa_scratch(), self._list_pool)
             L.n_pairs = len(L.pj)
             if self.strategy == "reftable":
-                L.roff, L.rev = _pairs.build_reftable(L.pj, n, T)
+                L.roff, L.rev = _pairs.build_reftable(L.pj, n, T, self._list_pool)
                 npairs = max(L.n_pairs, 1)
                 if self._fbuf is None or self._fbuf.shape[0] < npairs:
                     grow = 1.0 if self._fbuf is None else 1.1   # exact first, headroom once it grows

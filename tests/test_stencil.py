@@ -211,8 +211,8 @@ def test_reorder_rows_equals_fancy_indexing():
 
 @pytest.mark.parametrize("strategy", ["reftable", "stencil"])
 def test_rebuilds_into_the_double_buffer_change_nothing(strategy):
-    # the same run with the reorder's double buffer on (default) and off (fresh arrays at every
-    # rebuild): bitwise the same state after steps that rebuild every evaluation and reorder often
+    # the same run with the reorder's double buffer and the pooled pair-list buffers on (default) and
+    # off (fresh arrays at every rebuild): bitwise the same state after steps that rebuild every evaluation and reorder often
     s = _scene(_random_set(800, 3, 71), 0.06, 1.0, periodic=(0, 1, 2))
     a = sphcore.Simulation(s, strategy=strategy, threads=2)
     b = sphcore.Simulation(s, strategy=strategy, threads=2)
@@ -224,8 +224,12 @@ def test_rebuilds_into_the_double_buffer_change_nothing(strategy):
         else:
             assert any(a.x is o for o in held), f"step {k}: a fresh array, not the double buffer"
         b._moved = None                                           # never reuse: fresh arrays
+        b._list_pool = {}                                         # and a fresh pair list
         b.step()
     assert len(held) == 2
+    if strategy == "reftable":                                    # the list lives in the pooled buffers
+        assert np.shares_memory(a._lists.pj, a._list_pool["pj"]) and np.shares_memory(a._lists.rev,
+                                                                                       a._list_pool["rev"])
     for name in ("x", "v", "rho", "id"):
         assert np.array_equal(getattr(a.state, name), getattr(b.state, name)), name
 
