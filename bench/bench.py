@@ -96,32 +96,46 @@ def _peak_bytes(scene, strategy, precision, threads, warmup):
 
 
 def run_config(scene, strategy, precision, threads, steps, warmup=1, repeat=1):
-    """Time `steps` steps after `warmup`; with repeat > 1, the fastest of `repeat` consecutive batches
-    (the host's speed drifts; the best batch is the closest to what the code can do)."""
+    """Time `steps` steps after `warmup`; with repeat > 1, the fastest of `repeat` batches (the host's
+    speed drifts; the best batch is the closest to what the code can do).  `threads` may be a list:
+    then one simulation per thread count, their batches interleaved round by round, so the parallel
+    efficiency is a ratio of batches run side by side.  Returns one record, or a list for a list."""
+    many = isinstance(threads, (list, tuple))
+    tlist = list(threads) if many else [threads]
     rss0 = _rss_bytes()
-    sim = sphcore.Simulation(scene, strategy=strategy, precision=precision, threads=threads)
-    sim.step(warmup)
-    best = None
+    sims = [sphcore.Simulation(scene, strategy=strategy, precision=precision, threads=T) for T in tlist]
+    for sim in sims:
+        sim.step(warmup)
+    best = [None] * len(sims)
     for _ in range(max(1, repeat)):
-        t0 = {k: sim.timings[k] for k in sim.timings}
-        e0 = sim.evaluations
-        w0 = time.perf_counter()
-        sim.step(steps)
-        wall = time.perf_counter() - w0
-        tm = {k: sim.timings[k] - t0[k] for k in sim.timings}
-        if best is None or sum(tm.values()) < sum(best[0].values()):
-            best = (tm, sim.evaluations - e0, wall)
-    tm, evals, wall = best
-    rss_peak = max(_maxrss_bytes() - rss0, 0)
-    n = sim.n
-    pairs = sim.n_pairs
+        for q, sim in enumerate(sims):
+            t0 = dict(sim.timings)
+            e0 = sim.evaluations
+            w0 = time.perf_counter()
+            sim.step(steps)
+            wall = time.perf_counter() - w0
+            tm = {k: sim.timings[k] - t0[k] for k in sim.timings}
+            if best[q] is None or sum(tm.values()) < sum(best[q][0].values()):
+                best[q] = (tm, sim.evaluations - e0, wall)
+    # process high-water mark over the RSS before this configuration, shared by its simulations
+    rss_peak = max(_maxrss_bytes() - rss0, 0) / len(sims)
+    pairs = sims[0].n_pairs
     if strategy in ("gather", "stencil"):  # no list: count the pairs once for the statistics
-        probe = sphcore.Simulation(scene, strategy="reftable", precision=precision, threads=threads)
+        probe = sphcore.Simulation(scene, strategy="reftable", precision=precision, threads=tlist[-1])
         probe.step(warmup)
         pairs = probe.n_pairs
+        del probe
+    peak = _peak_bytes(scene, strategy, precision, tlist[-1], warmup)
+    recs = [_record(scene, sim, strategy, precision, steps, repeat, pairs, *bq, peak, rss_peak)
+            for sim, bq in zip(sims, best)]
+    return recs if many else recs[0]
+
+
+def _record(scene, sim, strategy, precision, steps, repeat, pairs, tm, evals, wall, peak, rss_peak):
+    n = sim.n
     total = tm["neighbour"] + tm["interaction"] + tm["update"]
     viscous = sim.consts["viscous"]
-    rec = {
+    return {
         "scene": scene.name, "dim": scene.dim, "n_particles": n, "n_pairs": int(pairs),
         "neighbours_per_particle": 2.0 * pairs / max(n, 1), "strategy": strategy, "precision": precision,
         "threads": sim.threads, "steps": steps, "evaluations": evals, "integrator": scene.run.integrator,
@@ -133,14 +147,14 @@ def run_config(scene, strategy, precision, threads, steps, warmup=1, repeat=1):
         "neighbour_ns_per_particle_eval": 1e9 * tm["neighbour"] / max(n * evals, 1),
         "ns_per_pair": 1e9 * tm["interaction"] / max(pairs * evals, 1),
         "gflops": FLOP_PER_PAIR[viscous] * pairs * evals / max(tm["interaction"], 1e-12) / 1e9,
-        "peak_bytes_per_particle": _peak_bytes(scene, strategy, precision, threads, warmup) / max(n, 1),
-        # process high-water mark over the RSS before this configuration: also counts the C-level
-        # buffers of the list build; meaningful when configurations run in increasing size
+        # tracemalloc high-water mark of one simulation at the largest thread count
+        "peak_bytes_per_particle": peak / max(n, 1),
+        # also counts the C-level buffers of the list build; meaningful when configurations run in
+        # increasing size (the share of one simulation when thread counts ran side by side)
         "rss_peak_bytes_per_particle": rss_peak / max(n, 1),
         "viscous": viscous, "list_builds": sim._lists.builds, "repeat": repeat,
         "simd": sim.info()["simd"],
     }
-    return rec
 
 
 def add_efficiency(records):
@@ -392,7 +406,9 @@ def main(argv=None):
     ap.add_argument("--threads", default=None, help="comma list (default 1..nproc)")
     ap.add_argument("--precision", default="float64,float32")
     ap.add_argument("--steps", type=int, default=3)
-    ap.add_argument("--repeat", type=int, default=3, help="timed batches of --steps per configuration; the fastest counts")
+    ap.add_argument("--repeat", type=int, default=3,
+                    help="timed batches of --steps per configuration (the thread counts of one configuration "
+                         "interleaved batch by batch); the fastest batch counts")
     ap.add_argument("--integrator", default="pec", help="pec (1 evaluation/step) or symplectic (2)")
     ap.add_argument("--json", default=None, help="write one record per configuration to this file")
     ap.add_argument("--yardstick", default=None,
@@ -474,10 +490,10 @@ def main(argv=None):
                     sc = make_scene(name, dim, n, integrator=args.integrator)
                     for prec in parse_list(args.precision):
                         for strategy in strategies:
-                            for T in threads:
-                                rec = run_config(sc, strategy, prec, T, args.steps, repeat=args.repeat)
+                            # all thread counts of one configuration side by side (interleaved batches)
+                            for rec in run_config(sc, strategy, prec, threads, args.steps, repeat=args.repeat):
                                 out["records"].append(rec)
-                                print(f"  {name} {dim}D N={rec['n_particles']} {strategy} {prec} T={T}: "
+                                print(f"  {name} {dim}D N={rec['n_particles']} {strategy} {prec} T={rec['threads']}: "
                                       f"{rec['ns_per_particle_step']:.0f} ns/particle-step", flush=True)
         add_efficiency(out["records"])
         print()

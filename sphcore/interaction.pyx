@@ -247,8 +247,9 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
             ap[3 * i + 1] = ay
             ap[3 * i + 2] = az
             dp[i] = dr + rhop[i] * hs
-        # phase 2: each particle adds the pairs it is the second member of, through the table
-        for i in prange(n, schedule="static", num_threads=threads):
+        # phase 2: each particle adds the pairs it is the second member of, through the table; guided,
+        # since table lengths vary (wall particles are the second member of few pairs)
+        for i in prange(n, schedule="guided", num_threads=threads):
             ax = ap[3 * i]
             ay = ap[3 * i + 1]
             az = ap[3 * i + 2]
