@@ -228,22 +228,11 @@ def sort_cells_by_x(const floating[:, ::1] x, const int64_t[::1] ustart, int64_t
                 order[r + 1] = o
 
 
-def reorder_rows(arrays, const int64_t[::1] order, int threads, outs=None):
+def reorder_rows(arrays, const int64_t[::1] order, int threads):
     """[a[order] for a in arrays] in one parallel pass (the reorder step moves every particle array;
-    one pass instead of one per array).  Arrays: C-contiguous, first axis N, rows of 1..64 bytes.
-    outs: optional arrays to write into (same shapes and dtypes, none of them an input) -- the caller
-    passes the arrays the previous reorder left behind, so a rebuild touches no fresh pages (at 1e6+
-    particles, first-touch page faults of new arrays cost as much as the reorder itself)."""
+    one pass instead of one per array).  Arrays: C-contiguous, first axis N, rows of 1..64 bytes."""
     cdef Py_ssize_t n = order.shape[0], na = len(arrays), i, a, rb
-    if outs is None:
-        outs = [np.empty_like(arr) for arr in arrays]
-    else:
-        outs = list(outs)
-        ids = {id(arr) for arr in arrays}
-        if len(outs) != na or any(o.shape != arr.shape or o.dtype != arr.dtype or not o.flags.c_contiguous
-                                  or not o.flags.writeable or id(o) in ids for o, arr in zip(outs, arrays)):
-            raise ValueError("reorder: outs must be writeable C-contiguous arrays shaped like the inputs, "
-                             "none of them an input")
+    outs = [np.empty_like(arr) for arr in arrays]
     if n == 0 or na == 0:
         return outs
     cdef char** src = <char**> malloc(na * sizeof(char*))
@@ -282,3 +271,76 @@ def reorder_rows(arrays, const int64_t[::1] order, int threads, outs=None):
         free(src); free(dst); free(rows)
     return outs
 
+
+
+def moved_rows(const int64_t[::1] order):
+    """IN order (N,) a permutation.  OUT the indices i with order[i] != i, ascending (int64)."""
+    cdef Py_ssize_t n = order.shape[0], i, c = 0
+    with nogil:
+        for i in range(n):
+            if order[i] != i:
+                c += 1
+    cdef int64_t[::1] out = np.empty(c, dtype=np.int64)
+    c = 0
+    with nogil:
+        for i in range(n):
+            if order[i] != i:
+                out[c] = i
+                c += 1
+    return np.asarray(out)
+
+
+def reorder_rows_inplace(arrays, const int64_t[::1] order, const int64_t[::1] moved, int threads):
+    """In place, a[moved] = a[order[moved]] for every array -- the same result as reorder_rows when
+    `moved` holds every i with order[i] != i (moved_rows): the other rows stay where they are, and a
+    permutation maps the moved rows onto each other, so gathering all their sources into one scratch
+    block before writing any back is exact.
+    Why: between two rebuilds only the particles that changed cell or x rank move (0.3-30 % of them
+    per rebuild in the benchmark scenes), so this touches that fraction of the arrays instead of
+    streaming all of them into fresh ones -- at 1e6+ particles the full reorder, and the page faults
+    of its new arrays, were a third of the neighbour module.
+    Arrays: writeable, C-contiguous, first axis N, rows of 1..64 bytes."""
+    cdef Py_ssize_t n = order.shape[0], na = len(arrays), nm = moved.shape[0], k, a, rb, R = 0
+    if nm == 0 or na == 0:
+        return
+    cdef cnp.ndarray arr
+    for a in range(na):
+        arr = arrays[a]
+        if (not arr.flags.c_contiguous or not arr.flags.writeable or arr.shape[0] != n
+                or arr.nbytes // max(n, 1) > 64):
+            raise ValueError(f"reorder: array {a} must be writeable and C-contiguous with {n} rows of <= 64 bytes")
+    for a in range(na):
+        for k in range(a):
+            if np.may_share_memory(arrays[a], arrays[k]):
+                raise ValueError(f"reorder: arrays {k} and {a} share memory (each would be moved twice)")
+    mv = np.asarray(moved)
+    if mv.min() < 0 or mv.max() >= n:
+        raise ValueError(f"reorder: moved rows must lie in [0, {n})")
+    cdef char** base = <char**> malloc(na * sizeof(char*))
+    cdef Py_ssize_t* rows = <Py_ssize_t*> malloc(na * sizeof(Py_ssize_t))
+    cdef Py_ssize_t* offs = <Py_ssize_t*> malloc(na * sizeof(Py_ssize_t))
+    cdef char* tmp = NULL
+    cdef char* tp
+    try:
+        if base == NULL or rows == NULL or offs == NULL:
+            raise MemoryError("reorder: cannot allocate the array table")
+        for a in range(na):
+            arr = arrays[a]
+            base[a] = <char*> cnp.PyArray_DATA(arr)
+            rows[a] = arr.nbytes // n
+            offs[a] = R
+            R += rows[a]
+        tmp = <char*> malloc(nm * R)
+        if tmp == NULL:
+            raise MemoryError(f"reorder: cannot allocate {nm * R} bytes of scratch")
+        with nogil:
+            for k in prange(nm, schedule="static", num_threads=threads):   # gather every source first
+                tp = tmp + k * R
+                for a in range(na):
+                    memcpy(tp + offs[a], base[a] + order[moved[k]] * rows[a], rows[a])
+            for k in prange(nm, schedule="static", num_threads=threads):   # then write them back
+                tp = tmp + k * R
+                for a in range(na):
+                    memcpy(base[a] + moved[k] * rows[a], tp + offs[a], rows[a])
+    finally:
+        free(base); free(rows); free(offs); free(tmp)

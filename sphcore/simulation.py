@@ -224,8 +224,6 @@ class Simulation:
         self._cell_cache = None
         self._scratch = None
         self._fbuf = None
-        self._spare = None        # the particle arrays the last reorder left, reused by the next one
-        self._moved = None        # the last reorder's outputs (to tell own arrays from handed-in ones)
         self._list_pool = {}      # grow-only pj / rev buffers of the pair list (pairs.build_*), reused per build
         self._gbuf = None
         self._hbuf = None
@@ -272,6 +270,8 @@ class Simulation:
     # ------------------------------------------------------------------ module 1
     #: arrays reordered with the particles (acc/drho are always recomputed after a reorder)
     _SORTED = ("x", "v", "rho", "mass", "mu", "kind", "id", "v_n", "rho_n")
+    #: above this fraction of moved particles a rebuild reorders into new arrays, below it in place
+    _partial_reorder_max = 0.5
     #: arrays a checkpoint holds (pec feeds the last rates into the next predictor)
     _STATE = _SORTED + ("acc", "drho")
 
@@ -304,20 +304,15 @@ class Simulation:
             ukeys = ukeys.astype(np.int64)
         order = np.ascontiguousarray(order, dtype=np.int64)
         _cells.sort_cells_by_x(self.x, ustart, order, T)   # the cell walk's x-windows need x order inside cells
-        if not np.array_equal(order, np.arange(n)):
-            old = [getattr(self, name) for name in self._SORTED]
-            spare = self._spare
-            if spare is not None and any(o.shape != a.shape or o.dtype != a.dtype for o, a in zip(spare, old)):
-                spare = None
-            moved = _cells.reorder_rows(old, order, T, spare)
-            for name, arr in zip(self._SORTED, moved):
+        moved = _cells.moved_rows(order)
+        if len(moved) > self._partial_reorder_max * n:
+            # most particles moved (the first build, a scene given in another order): one full pass
+            new = _cells.reorder_rows([getattr(self, name) for name in self._SORTED], order, T)
+            for name, arr in zip(self._SORTED, new):
                 setattr(self, name, arr)
-            # double buffer: the next reorder writes into the arrays this one left -- only when they are
-            # all this object's own (the previous reorder's outputs), never arrays it was handed; not for
-            # `gather`, the least-memory strategy (the spare set costs ~110 B per particle in float64)
-            own = self._moved is not None and all(a is b for a, b in zip(old, self._moved))
-            self._spare = old if own and self.strategy != "gather" else None
-            self._moved = moved
+        elif len(moved):
+            # the usual rebuild: only the particles that changed cell or x rank move, in place
+            _cells.reorder_rows_inplace([getattr(self, name) for name in self._SORTED], order, moved, T)
         cached = self._cell_cache
         if cached is not None and np.array_equal(cached[0], ukeys):
             nbr, nnb, nshift = cached[1:]   # same occupied cells as last time: same neighbour table

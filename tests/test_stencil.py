@@ -198,35 +198,42 @@ def test_reorder_rows_equals_fancy_indexing():
         cells.reorder_rows([rng.random((n, 3))[:, :2]], order, 2)
     with pytest.raises(ValueError, match="rows"):
         cells.reorder_rows([rng.random((n, 9))], order, 2)
-    # into given arrays (the double buffer of the rebuilds): same result, written in place
-    outs = [np.full_like(a, 7) for a in arrays]
-    got = cells.reorder_rows(arrays, order, 2, outs)
-    for g, o, arr in zip(got, outs, arrays):
-        assert g is o and np.array_equal(g, arr[order])
-    with pytest.raises(ValueError, match="outs"):
-        cells.reorder_rows(arrays, order, 2, arrays)              # an input as output
-    with pytest.raises(ValueError, match="outs"):
-        cells.reorder_rows(arrays[:1], order, 2, [np.empty((n, 3), np.float32)])
+    # in place, only the moved rows (the usual rebuild): the same result as the full reorder
+    perm = np.arange(n)
+    sub = rng.choice(n, 120, replace=False)
+    perm[np.sort(sub)] = sub                                      # a permutation moving <= 120 rows
+    moved = cells.moved_rows(perm)
+    assert np.array_equal(moved, np.flatnonzero(perm != np.arange(n)))
+    inplace = [a.copy() for a in arrays]
+    cells.reorder_rows_inplace(inplace, perm, moved, 2)
+    for got, arr in zip(inplace, arrays):
+        assert np.array_equal(got, arr[perm])
+    with pytest.raises(ValueError, match="share memory"):
+        cells.reorder_rows_inplace([inplace[0], inplace[0][::1]], perm, moved, 2)
+    with pytest.raises(ValueError, match="moved rows"):
+        cells.reorder_rows_inplace(inplace, perm, np.array([n], dtype=np.int64), 2)
 
 
 @pytest.mark.parametrize("strategy", ["reftable", "stencil"])
-def test_rebuilds_into_the_double_buffer_change_nothing(strategy):
-    # the same run with the reorder's double buffer and the pooled pair-list buffers on (default) and
-    # off (fresh arrays at every rebuild): bitwise the same state after steps that rebuild every evaluation and reorder often
+def test_rebuilds_in_place_and_into_pooled_lists_change_nothing(strategy):
+    # the same run with the rebuilds' in-place partial reorder and the pooled pair-list buffers (the
+    # defaults) and with a full reorder into new arrays and a fresh list at every rebuild: bitwise
+    # the same state after steps that rebuild every evaluation and reorder often
     s = _scene(_random_set(800, 3, 71), 0.06, 1.0, periodic=(0, 1, 2))
     a = sphcore.Simulation(s, strategy=strategy, threads=2)
     b = sphcore.Simulation(s, strategy=strategy, threads=2)
-    held = []                                                     # references: no id reuse
-    for k in range(30):
+    b._partial_reorder_max = -1.0                                 # always the full reorder
+    a.evaluate()                                                  # the first build (a full reorder)
+    b.evaluate()
+    xa = a.x
+    partial = 0
+    for _ in range(30):
+        ida = a.id.copy()
         a.step()
-        if len(held) < 2 and not any(a.x is o for o in held):
-            held.append(a.x)
-        else:
-            assert any(a.x is o for o in held), f"step {k}: a fresh array, not the double buffer"
-        b._moved = None                                           # never reuse: fresh arrays
-        b._list_pool = {}                                         # and a fresh pair list
+        partial += a.x is xa and not np.array_equal(a.id, ida)    # reordered, same arrays: in place
+        b._list_pool = {}                                         # a fresh pair list
         b.step()
-    assert len(held) == 2
+    assert partial > 0, "no rebuild reordered in place"
     if strategy == "reftable":                                    # the list lives in the pooled buffers
         assert np.shares_memory(a._lists.pj, a._list_pool["pj"]) and np.shares_memory(a._lists.rev,
                                                                                        a._list_pool["rev"])
