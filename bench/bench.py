@@ -414,6 +414,10 @@ def main(argv=None):
     ap.add_argument("--yardstick", default=None,
                     help="built yardstick binaries, comma list (side-by-side run; e.g. the _x86-64 and _native builds)")
     ap.add_argument("--rounds", type=int, default=3, help="alternating yardstick/sphcore rounds (best round counts)")
+    ap.add_argument("--sweep-rounds", type=int, default=1,
+                    help="rounds over the whole configuration sweep, each configuration's fastest round counts "
+                         "(the host's speed drifts over minutes: a sweep in increasing N would show the drift "
+                         "as a trend in N)")
     ap.add_argument("--lattice", type=int, default=47, help="yardstick lattice side (47 -> 103,823 particles)")
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--reuse", action="store_true", help="neighbour-list reuse study")
@@ -484,17 +488,30 @@ def main(argv=None):
     else:
         strategies = STRATEGIES if args.strategies == "all" else parse_list(args.strategies)
         ns = parse_list(args.n, int) if not args.quick else [2000]
-        for name in parse_list(args.scene):
-            for dim in parse_list(args.dim, int):
-                for n in ns:
-                    sc = make_scene(name, dim, n, integrator=args.integrator)
-                    for prec in parse_list(args.precision):
-                        for strategy in strategies:
-                            # all thread counts of one configuration side by side (interleaved batches)
-                            for rec in run_config(sc, strategy, prec, threads, args.steps, repeat=args.repeat):
-                                out["records"].append(rec)
-                                print(f"  {name} {dim}D N={rec['n_particles']} {strategy} {prec} T={rec['threads']}: "
-                                      f"{rec['ns_per_particle_step']:.0f} ns/particle-step", flush=True)
+        rounds = args.sweep_rounds
+        best = {}   # configuration -> fastest record over the rounds
+        for rnd in range(rounds):
+            for name in parse_list(args.scene):
+                for dim in parse_list(args.dim, int):
+                    for n in ns:
+                        sc = make_scene(name, dim, n, integrator=args.integrator)
+                        for prec in parse_list(args.precision):
+                            for strategy in strategies:
+                                # all thread counts of one configuration side by side (interleaved batches);
+                                # the fastest round of the group counts, so its efficiency stays a same-moment ratio
+                                recs = run_config(sc, strategy, prec, threads, args.steps, repeat=args.repeat)
+                                key = (name, dim, n, prec, strategy)
+                                if key not in best or (sum(r["total_s"] for r in recs)
+                                                       < sum(r["total_s"] for r in best[key])):
+                                    best[key] = recs
+                                for rec in recs:
+                                    print(f"  [{rnd + 1}/{rounds}] {name} {dim}D N={rec['n_particles']} {strategy} "
+                                          f"{prec} T={rec['threads']}: {rec['ns_per_particle_step']:.0f} "
+                                          f"ns/particle-step", flush=True)
+        for recs in best.values():
+            for rec in recs:
+                rec["rounds"] = rounds
+                out["records"].append(rec)
         add_efficiency(out["records"])
         print()
         print_table(out["records"])
