@@ -458,8 +458,12 @@ def main(argv=None):
         out["reuse"] = rows
     elif args.physics:
         strategies = ["reftable", "stencil"] if args.strategies == "all" else parse_list(args.strategies)
-        rows = physics_study(int(args.dim.split(",")[0]), parse_list(args.n, int)[0], threads[-1], args.steps,
-                             strategies, args.repeat)
+        rows = None
+        for _ in range(args.sweep_rounds):   # each case's fastest round counts (see --sweep-rounds)
+            got = physics_study(int(args.dim.split(",")[0]), parse_list(args.n, int)[0], threads[-1], args.steps,
+                                strategies, args.repeat)
+            rows = got if rows is None else [g if g["interaction_s"] < r["interaction_s"] else r
+                                             for r, g in zip(rows, got)]
         for r in rows:
             print(f"{r['case']:<34} N={r['n_particles']:>8}  interaction {r['interaction_ns_per_particle_eval']:7.0f} "
                   f"ns/particle/eval  ({r['ns_per_pair']:.1f} ns/pair)")
