@@ -138,7 +138,7 @@ def _record(scene, sim, strategy, precision, steps, repeat, pairs, tm, evals, wa
     return {
         "scene": scene.name, "dim": scene.dim, "n_particles": n, "n_pairs": int(pairs),
         "neighbours_per_particle": 2.0 * pairs / max(n, 1), "strategy": strategy, "precision": precision,
-        "threads": sim.threads, "steps": steps, "evaluations": evals, "integrator": scene.run.integrator,
+        "threads": sim.threads, "threads_used": sim.threads_used, "steps": steps, "evaluations": evals, "integrator": scene.run.integrator,
         "neighbour_s": tm["neighbour"], "interaction_s": tm["interaction"], "update_s": tm["update"],
         "total_s": total, "wall_s": wall,
         "ns_per_particle_step": 1e9 * total / max(n * steps, 1),

@@ -175,12 +175,19 @@ class _Progress:
             self.bar = None
 
 
+def _threads_text(sim):
+    text = f"{sim.threads} thread{'s' if sim.threads != 1 else ''}"
+    if sim.threads_used != sim.threads:
+        text += f", {sim.threads_used} used (fewer than {sim.min_particles_per_thread} particles per thread)"
+    return text
+
+
 def _summary(sim, out, wall, steps0, status):
     steps = sim.steps - steps0
     t = sim.timings
     total = sum(t.values()) or 1e-30
     lines = [f"{status}: {sim.scene.name} ({sim.dim}D, {sim.n} particles, {sim.strategy}, {sim.precision}, "
-             f"{sim.threads} thread{'s' if sim.threads != 1 else ''})",
+             f"{_threads_text(sim)})",
              f"  {steps} steps to t = {sim.time:.6g} s in {wall:.2f} s wall"
              f" ({steps / wall if wall > 0 else 0.0:.1f} steps/s), {sim.n_pairs} pairs"]
     lines.append("  timings: " + ", ".join(f"{k} {v:.3f} s ({100 * v / total:.0f}%)" for k, v in t.items()))
@@ -255,8 +262,8 @@ def cmd_run(args) -> int:
     if not args.quiet:
         what = f"resuming {args.resume} at step {sim.steps}, t = {sim.time:.6g} s" if args.resume else \
             f"running {sim.scene.name}"
-        print(f"{what}: {sim.n} particles, {sim.dim}D, {sim.strategy}/{sim.precision}, {sim.threads} "
-              f"thread{'s' if sim.threads != 1 else ''}, t_end = {t_end:.6g} s -> {out}", file=sys.stderr, flush=True)
+        print(f"{what}: {sim.n} particles, {sim.dim}D, {sim.strategy}/{sim.precision}, {_threads_text(sim)}, "
+              f"t_end = {t_end:.6g} s -> {out}", file=sys.stderr, flush=True)
 
     # Ctrl-C / SIGTERM ask the run to stop at the next step boundary (a consistent state for the final
     # frame and checkpoint); a second one interrupts at once.

@@ -202,7 +202,7 @@ class Simulation:
         x -= self.origin
         self.x = np.ascontiguousarray(x, dtype=dt)
         if self.periodic.any():
-            _update.wrap(self.x, self.box, self.periodic, self.threads)
+            _update.wrap(self.x, self.box, self.periodic, self.threads_used)
         self.v = np.zeros((n, 3), dtype=dt)
         self.v[:, :d] = a["v"]
         self.rho = np.ascontiguousarray(a["rho"], dtype=dt)
@@ -253,9 +253,21 @@ class Simulation:
         i_sorted = np.repeat(np.arange(self.n), np.diff(L.off))
         return self.id[i_sorted], self.id[L.pj]
 
+    #: below this many particles per thread a parallel region costs more than it saves (the 2-core
+    #: machine: the 2D dam break's list build at 2,018 particles took 134 us per rebuild on 1 thread and
+    #: 212 us on 2, at 6,518 particles 498 vs 426 us), so a small run uses fewer threads; 0 disables it
+    min_particles_per_thread = 3000
+
+    @property
+    def threads_used(self) -> int:
+        """The threads the kernels run with: `threads`, fewer when the run is too small to share."""
+        if self.min_particles_per_thread <= 0:
+            return self.threads
+        return max(1, min(self.threads, self.n // self.min_particles_per_thread))
+
     def info(self) -> dict:
         return {"n_particles": self.n, "dim": self.dim, "strategy": self.strategy, "precision": self.precision,
-                "threads": self.threads, "n_pairs": self.n_pairs, "cells": int(self.total_cells),
+                "threads": self.threads, "threads_used": self.threads_used, "n_pairs": self.n_pairs, "cells": int(self.total_cells),
                 "viscous": self.consts["viscous"], "gravity": self.consts["gravity"], "walls": self.has_walls,
                 "delta_sph": self.consts["delta"] > 0,
                 "simd": self._simd_used(),
@@ -282,13 +294,13 @@ class Simulation:
         # stencil: no minimum image, so a particle wrapped across a periodic face (x jumped by L, which
         # breaks the x-windows of its cell) forces a rebuild
         per = self._no_periodic if self.strategy == "stencil" else self.periodic
-        d2 = _update.max_displacement2(self.x, L.x_built, self.box, per, self.threads)
+        d2 = _update.max_displacement2(self.x, L.x_built, self.box, per, self.threads_used)
         return d2 < (0.5 * self.skin) ** 2
 
     def _neighbour(self):
         if self._lists_valid():
             return
-        T = self.threads
+        T = self.threads_used
         n = self.n
         builds = (self._lists.builds if self._lists else 0) + 1
         self._lists = None            # free the old list before the new one is built (peak memory)
@@ -343,7 +355,7 @@ class Simulation:
 
     # ------------------------------------------------------------------ module 2
     def _interaction(self):
-        T = self.threads
+        T = self.threads_used
         L = self._lists
         args = (self.x, self.v, self.rho, self.mass, self.pr, self.qm, self.mu, self.kind)
         if self.strategy == "reftable":
@@ -364,7 +376,7 @@ class Simulation:
 
     def _private_work(self):
         """Thread-private accumulators (threads, N, 4) of the private and stencil strategies."""
-        T = self.threads
+        T = self.threads_used
         if self._work is None or self._work.shape[:2] != (T, self.n):
             self._work = np.empty((T, self.n, 4), dtype=self.dtype)
         return self._work
@@ -378,7 +390,7 @@ class Simulation:
     def _eos(self):
         ph = self.scene.physics
         _update.eos(self.rho, self.mu, self.p, self.pr, self.qm, ph.rho0, ph.c0, ph.gamma,
-                    self.consts["viscous"], self.threads)
+                    self.consts["viscous"], self.threads_used)
 
     def _evaluate_rates(self, tm):
         """Neighbour + EOS + interaction at the current state; tm accumulates module times."""
@@ -407,7 +419,7 @@ class Simulation:
     # ------------------------------------------------------------------ module 3
     def _stats(self):
         return _update.stats(self.v, self.acc, self.rho, self.mass, self.x, self.kind, self._lo_bound,
-                             self._hi_bound, self.periodic, self.threads)
+                             self._hi_bound, self.periodic, self.threads_used)
 
     def _time_step(self, st) -> float:
         run = self.scene.run
@@ -460,7 +472,7 @@ class Simulation:
 
     def _wrap(self):
         if self.periodic.any():
-            _update.wrap(self.x, self.box, self.periodic, self.threads)
+            _update.wrap(self.x, self.box, self.periodic, self.threads_used)
 
     # ------------------------------------------------------------------ stepping
     def _add_timings(self, tm):
@@ -472,7 +484,7 @@ class Simulation:
         tm = {k: 0.0 for k in MODULES}
         ph = self.scene.physics
         floor = bool(ph.wall_rho_floor)
-        T = self.threads
+        T = self.threads_used
         integ = self.scene.run.integrator
         if integ == "symplectic" or not self._rates_valid:
             self._evaluate_rates(tm)
@@ -609,7 +621,7 @@ class Simulation:
             self._neighbour()
         L = self._lists
         flags = _update.wall_contacts(self.x, self.kind, L.ustart, L.nbr, L.nnb, self.box, self.periodic,
-                                      0.5 * self.scene.dx, self.threads)
+                                      0.5 * self.scene.dx, self.threads_used)
         return self.id[flags.astype(bool)]
 
     def front(self) -> float:
