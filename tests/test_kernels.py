@@ -338,12 +338,13 @@ def test_small_runs_use_fewer_threads(monkeypatch):
     s = _scene(_random_set(2500, 3, 9), 0.03, 1.0, periodic=(0, 1, 2))
     two = sphcore.Simulation(s, strategy="stencil", threads=2)
     one = sphcore.Simulation(s, strategy="stencil", threads=1)
-    assert two.threads == 2 and two.threads_used == 1 and two.info()["threads_used"] == 1
+    assert two.threads == sphcore.effective_threads(2)            # 1 in a build without OpenMP
+    assert two.threads_used == 1 and two.info()["threads_used"] == 1
     a2, d2 = two.evaluate()
     a1, d1 = one.evaluate()
     # bitwise equal: stencil results differ in the last bits between 1 and 2 running threads (8.9e-16 here)
     assert np.array_equal(a2, a1) and np.array_equal(d2, d1)
     monkeypatch.setattr(sphcore.Simulation, "min_particles_per_thread", 1000)
-    assert two.threads_used == 2
+    assert two.threads_used == two.threads
     monkeypatch.setattr(sphcore.Simulation, "min_particles_per_thread", 0)
-    assert two.threads_used == 2
+    assert two.threads_used == two.threads
