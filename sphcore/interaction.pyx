@@ -52,6 +52,14 @@ from .kernel cimport Geometry, MinImage, PairConst, delta_s, grad_factor, wendla
 
 cnp.import_array()
 
+# phase 1 row kernels of reftable: the portable one or the AVX-512 one, chosen once per call
+ctypedef void (*row_d_t)(const double*, const double*, const double*, const double*, const double*,
+                         const double*, const int32_t*, int64_t, int64_t, int64_t, double, double, double,
+                         double, int, int, const double*, double*, double*, double*, double*) noexcept nogil
+ctypedef void (*row_f_t)(const float*, const float*, const float*, const float*, const float*,
+                         const float*, const int32_t*, int64_t, int64_t, int64_t, float, float, float,
+                         float, int, int, const double*, float*, float*, float*, float*) noexcept nogil
+
 cdef extern from "_pairrow.h" nogil:
     void sphcore_row_d(const double* x, const double* v, const double* mass, const double* pr, const double* qm,
                        const double* mu, const int32_t* pj, int64_t k0, int64_t k1, int64_t i, double inv2h,
@@ -159,6 +167,8 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
     isa: phase 1's instruction set, None (the best available) or one of STENCIL_ISAS (capped at the CPU's);
     only avx512 has its own row kernel (_pairrow_avx512.h), the others run the portable one."""
     cdef int use512 = isa_index(isa, "reftable") == 2
+    cdef row_d_t row_d = sphcore_row_d_avx512 if use512 else sphcore_row_d     # phase 1's row kernel
+    cdef row_f_t row_f = sphcore_row_f_avx512 if use512 else sphcore_row_f
     cdef Geometry geo = make_geometry(box, periodic, 0.0)
     cdef PairConst pc = _const(consts)
     cdef MinImage mim = min_image(&geo)
@@ -193,22 +203,12 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
             # phase 1 (common case): the C row kernel (restrict + omp simd), same arithmetic
             for i in prange(n, schedule="guided", num_threads=threads):
                 if floating is double:
-                    if use512:
-                        sphcore_row_d_avx512(xp, vp, mp, prp, qmp, mup, pjp, offp[i], offp[i + 1], i, pc.inv2h,
-                                             pc.gradc, pc.eta2, pc.xi4, pc.viscous, permask, geo.box, fb, gb,
-                                             ap + 3 * i, dp + i)
-                    else:
-                        sphcore_row_d(xp, vp, mp, prp, qmp, mup, pjp, offp[i], offp[i + 1], i, pc.inv2h, pc.gradc,
-                                      pc.eta2, pc.xi4, pc.viscous, permask, geo.box, fb, gb, ap + 3 * i, dp + i)
+                    row_d(xp, vp, mp, prp, qmp, mup, pjp, offp[i], offp[i + 1], i, pc.inv2h, pc.gradc, pc.eta2,
+                          pc.xi4, pc.viscous, permask, geo.box, fb, gb, ap + 3 * i, dp + i)
                 else:
-                    if use512:
-                        sphcore_row_f_avx512(xp, vp, mp, prp, qmp, mup, pjp, offp[i], offp[i + 1], i,
-                                             <float> pc.inv2h, <float> pc.gradc, <float> pc.eta2, <float> pc.xi4,
-                                             pc.viscous, permask, geo.box, fb, gb, ap + 3 * i, dp + i)
-                    else:
-                        sphcore_row_f(xp, vp, mp, prp, qmp, mup, pjp, offp[i], offp[i + 1], i, <float> pc.inv2h,
-                                      <float> pc.gradc, <float> pc.eta2, <float> pc.xi4, pc.viscous, permask,
-                                      geo.box, fb, gb, ap + 3 * i, dp + i)
+                    row_f(xp, vp, mp, prp, qmp, mup, pjp, offp[i], offp[i + 1], i, <float> pc.inv2h,
+                          <float> pc.gradc, <float> pc.eta2, <float> pc.xi4, pc.viscous, permask, geo.box,
+                          fb, gb, ap + 3 * i, dp + i)
         # phase 1: every pair once, into the pair buffers; the owner i sums its own row
         for i in prange(n if pc.diffusion else 0, schedule="guided", num_threads=threads):
             mi = mp[i]

@@ -271,7 +271,7 @@ def build_half_list(const floating[:, ::1] x, const int8_t[::1] kind, const int6
             raise MemoryError("pair list: out of memory while building the half list")
         raise MemoryError(f"pair list: {n_pairs} pairs exceed the int32 index limit of {MAX_PAIRS}; "
                           f"use fewer particles or a smaller h/dx")
-    pj = _pool_buffer(pool, "pj", n_pairs)
+    pj = pool_buffer(pool, "pj", n_pairs)
     cdef int32_t* pjp = &pj[0]
     with nogil:
         for c in prange(nchunk, schedule="static", num_threads=threads):
@@ -284,18 +284,27 @@ def build_half_list(const floating[:, ::1] x, const int8_t[::1] kind, const int6
     return off_np, np.asarray(pj)[:n_pairs]
 
 
-def _pool_buffer(dict pool, str name, Py_ssize_t size):
-    """An int32 array of >= max(size, 1) entries: pool[name] when it is large enough, else a new one
-    kept in pool (exact the first time, 10 % headroom once it grows).  Rebuilding into the same pages
-    spares the first-touch page faults of a fresh array, which at 1e6+ particles cost about as much as
-    writing the list."""
+cdef object _shape(Py_ssize_t rows, Py_ssize_t width):
+    if width > 0:
+        return (rows, width)
+    return rows
+
+
+def pool_buffer(dict pool, str name, Py_ssize_t size, dtype=np.int32, Py_ssize_t width=0):
+    """A (>= max(size, 1),) array -- (.., width) when width > 0 -- of dtype: pool[name] when it is large
+    enough and of that dtype, else a new one kept in pool (exact the first time, 10 % headroom once it
+    grows; the old one is freed first).  Rebuilding into the same pages spares the first-touch page
+    faults of a fresh array, which at 1e6+ particles cost about as much as writing the list.  pool None:
+    a fresh array every call.  Used for the pair list (pj, rev) and reftable's pair buffers."""
+    size = max(size, 1)
     if pool is None:
-        return np.empty(max(size, 1), dtype=np.int32)
+        return np.empty(_shape(size, width), dtype=dtype)
     buf = pool.get(name)
-    if buf is None or buf.shape[0] < max(size, 1):
+    if buf is None or buf.shape[0] < size or buf.dtype != np.dtype(dtype):
         grow = 1.0 if buf is None else 1.1
-        pool[name] = buf = None                # free the old one before the new one is allocated
-        buf = np.empty(max(int(size * grow), 1), dtype=np.int32)
+        pool[name] = buf = None
+        rows = max(int(size * grow), size)
+        buf = np.empty(_shape(rows, width), dtype=dtype)
         pool[name] = buf
     return buf
 
@@ -309,7 +318,7 @@ def build_reftable(const int32_t[::1] pj, Py_ssize_t n, int threads, dict pool=N
     cdef int nt = max(1, min(threads, <int> (np_ // 65536) + 1))
     cdef int32_t[:, ::1] cnt = np.zeros((nt, n), dtype=np.int32)
     cdef int64_t[::1] roff = np.empty(n + 1, dtype=np.int64)
-    cdef int32_t[::1] rev = _pool_buffer(pool, "rev", np_)
+    cdef int32_t[::1] rev = pool_buffer(pool, "rev", np_)
     cdef int64_t acc, c
     cdef Py_ssize_t lo, hi
     with nogil:

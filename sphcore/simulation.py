@@ -224,7 +224,7 @@ class Simulation:
         self._cell_cache = None
         self._scratch = None
         self._fbuf = None
-        self._list_pool = {}      # grow-only pj / rev buffers of the pair list (pairs.build_*), reused per build
+        self._list_pool = {}      # grow-only pair list (pj, rev) and pair buffers, reused per build (pairs.pool_buffer)
         self._gbuf = None
         self._hbuf = None
 
@@ -340,13 +340,14 @@ class Simulation:
             L.n_pairs = len(L.pj)
             if self.strategy == "reftable":
                 L.roff, L.rev = _pairs.build_reftable(L.pj, n, T, self._list_pool)
-                npairs = max(L.n_pairs, 1)
-                if self._fbuf is None or self._fbuf.shape[0] < npairs:
-                    grow = 1.0 if self._fbuf is None else 1.1   # exact first, headroom once it grows
-                    self._fbuf = np.empty((int(npairs * grow) + 16, 3), dtype=self.dtype)
-                    self._gbuf = np.empty(self._fbuf.shape[0], dtype=self.dtype)
-                    # the diffusion buffer exists only when the scene asks for delta-SPH
-                    self._hbuf = np.empty(self._fbuf.shape[0] if self.consts["delta"] > 0 else 0, dtype=self.dtype)
+                # the pair buffers, like the list, grow-only in the pool (+16 rows of slack for the
+                # vector row kernels); the diffusion buffer exists only when the scene asks for delta-SPH
+                rows = L.n_pairs + 16
+                pool = self._list_pool
+                self._fbuf = _pairs.pool_buffer(pool, "fbuf", rows, self.dtype, 3)
+                self._gbuf = _pairs.pool_buffer(pool, "gbuf", rows, self.dtype)
+                self._hbuf = (_pairs.pool_buffer(pool, "hbuf", rows, self.dtype) if self.consts["delta"] > 0
+                              else np.empty(0, dtype=self.dtype))
         else:
             L.n_pairs = 0
         if self.skin > 0.0:
