@@ -340,14 +340,15 @@ class Simulation:
             L.n_pairs = len(L.pj)
             if self.strategy == "reftable":
                 L.roff, L.rev = _pairs.build_reftable(L.pj, n, T, self._list_pool)
-                # the pair buffers, like the list, grow-only in the pool (+16 rows of slack for the
-                # vector row kernels); the diffusion buffer exists only when the scene asks for delta-SPH
-                rows = L.n_pairs + 16
-                pool = self._list_pool
-                self._fbuf = _pairs.pool_buffer(pool, "fbuf", rows, self.dtype, 3)
-                self._gbuf = _pairs.pool_buffer(pool, "gbuf", rows, self.dtype)
-                self._hbuf = (_pairs.pool_buffer(pool, "hbuf", rows, self.dtype) if self.consts["delta"] > 0
-                              else np.empty(0, dtype=self.dtype))
+                # the pair buffers, like the list, grow-only in the pool (16 rows of slack: a few more
+                # pairs at the next build need no new buffer); the diffusion buffer exists only when the
+                # scene asks for delta-SPH
+                npairs, pool = L.n_pairs, self._list_pool
+                self._fbuf = self._gbuf = self._hbuf = None   # a growing buffer frees the old one first
+                self._fbuf = _pairs.pool_buffer(pool, "fbuf", npairs, self.dtype, 3, slack=16)
+                self._gbuf = _pairs.pool_buffer(pool, "gbuf", npairs, self.dtype, slack=16)
+                self._hbuf = (_pairs.pool_buffer(pool, "hbuf", npairs, self.dtype, slack=16)
+                              if self.consts["delta"] > 0 else np.empty(0, dtype=self.dtype))
         else:
             L.n_pairs = 0
         if self.skin > 0.0:
