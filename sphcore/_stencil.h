@@ -167,8 +167,8 @@ SPH_DISPATCH(float, f)
   int64_t s, const T *xs, const T *ys, const T *zs, const int8_t *kind, int walls, const int64_t *ukeys, \
       int64_t ncx, const int64_t *ustart, const int32_t *nbr, const int32_t *nnb, const int8_t *nshift,  \
       const int32_t *nfl, const double *L, double window, double cut2, int32_t **buf, int64_t *cap,      \
-      int64_t *used, int64_t *rowlen
-#define SPH_LIST_PASS s, xs, ys, zs, kind, walls, ukeys, ncx, ustart, nbr, nnb, nshift, nfl, L, window, cut2, buf, cap, used, rowlen
+      int *owned, int64_t *used, int64_t *rowlen
+#define SPH_LIST_PASS s, xs, ys, zs, kind, walls, ukeys, ncx, ustart, nbr, nnb, nshift, nfl, L, window, cut2, buf, cap, owned, used, rowlen
 #if SPH_X86_DISPATCH
 #define SPH_LIST_DISPATCH(T, P)                                                                         \
   static int sphcore_halflist_cell_##P(int isa, SPH_LIST_ARGS(T)) {                                     \

@@ -173,10 +173,11 @@ SPH_ATTR static inline int SPH_FN(sph_walk_particle)(SPH_FN(sph_walk) *restrict 
 #endif
 
 /* Module 1b's half list, one cell at a time: the rows of the particles of cell s (partners j of the
- * half stencil with r^2 < cut2, no wall-wall pair) appended to *buf, grown with realloc when needed;
- * rowlen[k] = row length of particle ustart[s] + k.  xs/ys/zs: positions as three arrays; nfl: fluid
- * particles per cell; L: periodic lengths (0 elsewhere).  Returns 0, or -1 when out of memory (*buf
- * then still holds the rows so far and must be freed by the caller). */
+ * half stencil with r^2 < cut2, no wall-wall pair) appended to *buf, grown when needed: with realloc
+ * when *owned (malloc'd), else (a region of the caller's staging block) into a new malloc'd buffer
+ * that then is *owned; rowlen[k] = row length of particle ustart[s] + k.  xs/ys/zs: positions as
+ * three arrays; nfl: fluid particles per cell; L: periodic lengths (0 elsewhere).  Returns 0, or -1
+ * when out of memory (*buf then still holds the rows so far; the caller frees it when *owned). */
 SPH_ATTR static int SPH_CAT(sph_halflist_cell, SPH_SUF)(int64_t s, const SPH_T *xs, const SPH_T *ys,
                                                        const SPH_T *zs, const int8_t *kind, int walls,
                                                        const int64_t *ukeys, int64_t ncx,
@@ -184,15 +185,22 @@ SPH_ATTR static int SPH_CAT(sph_halflist_cell, SPH_SUF)(int64_t s, const SPH_T *
                                                        const int32_t *nnb, const int8_t *nshift,
                                                        const int32_t *nfl, const double *L, double window,
                                                        double cut2, int32_t **buf, int64_t *cap,
-                                                       int64_t *used, int64_t *rowlen) {
+                                                       int *owned, int64_t *used, int64_t *rowlen) {
   SPH_FN(sph_walk) e;
   SPH_FN(sph_walk_cell)(&e, s, ukeys, ncx, ustart, nbr, nnb, nshift, nfl, L);
   const int64_t bound = SPH_FN(sph_walk_bound)(&e) + 32; /* + the vector stores' overhang */
   for (int64_t i = ustart[s]; i < ustart[s + 1]; i++) {
     if (*used + bound > *cap) {
       int64_t nc = 2 * *cap > *used + bound ? 2 * *cap : *used + bound;
-      int32_t *g = (int32_t *)realloc(*buf, sizeof(int32_t) * (size_t)nc);
+      int32_t *g;
+      if (*owned) {
+        g = (int32_t *)realloc(*buf, sizeof(int32_t) * (size_t)nc);
+      } else {
+        g = (int32_t *)malloc(sizeof(int32_t) * (size_t)nc);
+        if (g && *used) memcpy(g, *buf, sizeof(int32_t) * (size_t)*used);
+      }
       if (!g) return -1;
+      *owned = 1;
       *buf = g;
       *cap = nc;
     }

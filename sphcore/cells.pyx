@@ -290,7 +290,25 @@ def moved_rows(const int64_t[::1] order):
     return np.asarray(out)
 
 
-def reorder_rows_inplace(arrays, const int64_t[::1] order, const int64_t[::1] moved, int threads):
+cdef inline void _copy_row(char* d, const char* s, Py_ssize_t rb) noexcept nogil:
+    # constant-size memcpy: gcc turns these into plain moves (a libc memcpy call per row per array
+    # was most of the in-place reorder's time)
+    if rb == 8:
+        memcpy(d, s, 8)
+    elif rb == 24:
+        memcpy(d, s, 24)
+    elif rb == 1:
+        memcpy(d, s, 1)
+    elif rb == 4:
+        memcpy(d, s, 4)
+    elif rb == 12:
+        memcpy(d, s, 12)
+    else:
+        memcpy(d, s, rb)
+
+
+def reorder_rows_inplace(arrays, const int64_t[::1] order, const int64_t[::1] moved, int threads,
+                         scratch=None):
     """In place, a[moved] = a[order[moved]] for every array -- the same result as reorder_rows when
     `moved` holds every i with order[i] != i (moved_rows): the other rows stay where they are, and a
     permutation maps the moved rows onto each other, so gathering all their sources into one scratch
@@ -299,7 +317,10 @@ def reorder_rows_inplace(arrays, const int64_t[::1] order, const int64_t[::1] mo
     per rebuild in the benchmark scenes), so this touches that fraction of the arrays instead of
     streaming all of them into fresh ones -- at 1e6+ particles the full reorder, and the page faults
     of its new arrays, were a third of the neighbour module.
-    Arrays: writeable, C-contiguous, first axis N, rows of 1..64 bytes."""
+    Arrays: writeable, C-contiguous, first axis N, rows of 1..64 bytes.
+    scratch: None, or a writeable C-contiguous array of >= len(moved) x (bytes of one row of every
+    array) bytes for the gathered rows, kept by the caller: a fresh block of that size (~90 MB at
+    2e6 particles in 3D) costs its first-touch page faults at every rebuild."""
     cdef Py_ssize_t n = order.shape[0], na = len(arrays), nm = moved.shape[0], k, a, rb, R = 0
     if nm == 0 or na == 0:
         return
@@ -320,7 +341,9 @@ def reorder_rows_inplace(arrays, const int64_t[::1] order, const int64_t[::1] mo
     cdef Py_ssize_t* rows = <Py_ssize_t*> malloc(na * sizeof(Py_ssize_t))
     cdef Py_ssize_t* offs = <Py_ssize_t*> malloc(na * sizeof(Py_ssize_t))
     cdef char* tmp = NULL
-    cdef char* tp
+    cdef char* ta
+    cdef bint own_tmp = True
+    cdef cnp.ndarray sc
     try:
         if base == NULL or rows == NULL or offs == NULL:
             raise MemoryError("reorder: cannot allocate the array table")
@@ -330,17 +353,27 @@ def reorder_rows_inplace(arrays, const int64_t[::1] order, const int64_t[::1] mo
             rows[a] = arr.nbytes // n
             offs[a] = R
             R += rows[a]
-        tmp = <char*> malloc(nm * R)
-        if tmp == NULL:
-            raise MemoryError(f"reorder: cannot allocate {nm * R} bytes of scratch")
+        if scratch is not None:
+            sc = np.asarray(scratch)
+            if not sc.flags.c_contiguous or not sc.flags.writeable or sc.nbytes < nm * R:
+                raise ValueError(f"reorder: scratch must be a writeable C-contiguous array of >= {nm * R} bytes")
+            tmp = <char*> cnp.PyArray_DATA(sc)
+            own_tmp = False
+        else:
+            tmp = <char*> malloc(nm * R)
+            if tmp == NULL:
+                raise MemoryError(f"reorder: cannot allocate {nm * R} bytes of scratch")
+        # the scratch as one block per array (array a's moved rows at tmp + nm * offs[a]): aligned rows
         with nogil:
             for k in prange(nm, schedule="static", num_threads=threads):   # gather every source first
-                tp = tmp + k * R
                 for a in range(na):
-                    memcpy(tp + offs[a], base[a] + order[moved[k]] * rows[a], rows[a])
+                    ta = tmp + nm * offs[a]
+                    _copy_row(ta + k * rows[a], base[a] + order[moved[k]] * rows[a], rows[a])
             for k in prange(nm, schedule="static", num_threads=threads):   # then write them back
-                tp = tmp + k * R
                 for a in range(na):
-                    memcpy(base[a] + moved[k] * rows[a], tp + offs[a], rows[a])
+                    ta = tmp + nm * offs[a]
+                    _copy_row(base[a] + moved[k] * rows[a], ta + k * rows[a], rows[a])
     finally:
-        free(base); free(rows); free(offs); free(tmp)
+        free(base); free(rows); free(offs)
+        if own_tmp:
+            free(tmp)

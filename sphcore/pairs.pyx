@@ -40,12 +40,12 @@ cdef extern from "_stencil.h" nogil:
                                 const int8_t* kind, int walls, const int64_t* ukeys, int64_t ncx,
                                 const int64_t* ustart, const int32_t* nbr, const int32_t* nnb, const int8_t* nshift,
                                 const int32_t* nfl, const double* L, double window, double cut2, int32_t** buf,
-                                int64_t* cap, int64_t* used, int64_t* rowlen) noexcept
+                                int64_t* cap, int* owned, int64_t* used, int64_t* rowlen) noexcept
     int sphcore_halflist_cell_f(int isa, int64_t s, const float* xs, const float* ys, const float* zs,
                                 const int8_t* kind, int walls, const int64_t* ukeys, int64_t ncx,
                                 const int64_t* ustart, const int32_t* nbr, const int32_t* nnb, const int8_t* nshift,
                                 const int32_t* nfl, const double* L, double window, double cut2, int32_t** buf,
-                                int64_t* cap, int64_t* used, int64_t* rowlen) noexcept
+                                int64_t* cap, int* owned, int64_t* used, int64_t* rowlen) noexcept
 
 #: instruction-set variants of the cell walk (list build, stencil interaction), in sphcore_stencil_isa()'s numbering
 ISAS = ("generic", "avx2", "avx512")
@@ -153,13 +153,19 @@ def candidate_bound(const int64_t[::1] ustart, const int32_t[:, ::1] nbr, const 
 def build_half_list(const floating[:, ::1] x, const int8_t[::1] kind, const int64_t[::1] ukeys, int64_t ncx,
                     const int64_t[::1] ustart, const int32_t[:, ::1] nbr, const int32_t[::1] nnb,
                     const int8_t[:, ::1] nshift, box, periodic, double cutoff, int threads, isa=None,
-                    floating[::1] scratch=None, dict pool=None):
+                    floating[::1] scratch=None, dict pool=None, staging=None):
     """IN x (N, 3) sorted by cell and by x inside every cell (cells.sort_cells_by_x); kind (N,);
        ukeys (M,) the occupied cells' x-fastest keys, ncx cells along x; ustart (M + 1,), nbr (M, 27),
        nnb (M,), nshift (M, 27) from cells; isa: None (best) or one of ISAS, capped at the CPU's.
     WORK scratch (>= 3 N) for the positions as three arrays, or None (allocated per call);
          pool: a dict the caller keeps between builds, holding the grow-only pj buffer ("pj"; pj is then
-         a view of it, valid until the next build with the same pool), or None (a fresh pj per build).
+         a view of it, valid until the next build with the same pool), or None (a fresh pj per build);
+         staging: None, or a writeable C-contiguous array of any dtype whose memory the chunks write
+         their rows into first (its contents are overwritten; reftable passes its pair buffer fbuf,
+         dead between one interaction and the next): each chunk gets a share proportional to its
+         particles and moves to a malloc'd buffer only if it outgrows it.  Fresh malloc'd chunk
+         buffers cost their first-touch page faults at every build (~45k per build at 2e6 particles
+         in 3D, a tenth of the neighbour module).
     OUT off (N + 1,) int64, pj (n_pairs,) int32: the half list as CSR by i.
 
     The rows come from the same half-stencil walk as the stencil interaction (_stencil.h: x-windows
@@ -179,6 +185,17 @@ def build_half_list(const floating[:, ::1] x, const int8_t[::1] kind, const int6
     cdef Py_ssize_t nchunk = max(1, min(m, 32 * threads))
     cdef int32_t** bufs = <int32_t**> calloc(nchunk, sizeof(int32_t*))
     cdef int64_t* used = <int64_t*> calloc(nchunk, sizeof(int64_t))
+    cdef int* owned = <int*> calloc(nchunk, sizeof(int))
+    cdef int32_t* stp = NULL      # staging block (int32 units) and its size
+    cdef int64_t stcap = 0, sb, se
+    cdef cnp.ndarray st
+    if staging is not None:
+        st = np.asarray(staging)
+        if not st.flags.c_contiguous or not st.flags.writeable:
+            free(bufs); free(used); free(owned)
+            raise ValueError("pair list: staging must be a writeable C-contiguous array")
+        stp = <int32_t*> cnp.PyArray_DATA(st)
+        stcap = st.nbytes // 4
     cdef int flags[2]        # [failed, unsorted]: C array, shared by the threads (a scalar would be private)
     flags[0] = 0
     flags[1] = 0
@@ -213,9 +230,10 @@ def build_half_list(const floating[:, ::1] x, const int8_t[::1] kind, const int6
             x0[i] = xp[3 * i]
             y0[i] = xp[3 * i + 1]
             z0[i] = xp[3 * i + 2]
-    if bufs == NULL or used == NULL:
+    if bufs == NULL or used == NULL or owned == NULL:
         free(bufs)
         free(used)
+        free(owned)
         raise MemoryError("pair list: cannot allocate chunk tables")
     with nogil:
         # the windows need x order inside every cell: check it (one pass), never trust it
@@ -226,6 +244,7 @@ def build_half_list(const floating[:, ::1] x, const int8_t[::1] kind, const int6
     if flags[1]:
         free(bufs)
         free(used)
+        free(owned)
         raise ValueError("pair list: particles must be sorted by x inside every cell (cells.sort_cells_by_x)")
     if candidate_bound(ustart, nbr, nnb) > MAX_PAIRS:
         # the buffers could outgrow the int32 index space: count first, refuse before allocating
@@ -233,26 +252,36 @@ def build_half_list(const floating[:, ::1] x, const int8_t[::1] kind, const int6
         if n_req > MAX_PAIRS:
             free(bufs)
             free(used)
+            free(owned)
             raise MemoryError(f"pair list: {n_req} pairs exceed the int32 index limit of {MAX_PAIRS}; "
                               f"use fewer particles or a smaller h/dx")
     with nogil:
         for c in prange(nchunk, schedule="dynamic", chunksize=1, num_threads=threads):
             s0 = m * c // nchunk
             s1 = m * (c + 1) // nchunk
-            cap = 64 * (up[s1] - up[s0]) + 1024
-            buf = <int32_t*> malloc(cap * sizeof(int32_t))
+            # this chunk's share of the staging block, 64-byte aligned (no false sharing at the seams)
+            sb = ((stcap * up[s0] // n + 15) // 16) * 16
+            se = ((stcap * up[s1] // n) // 16) * 16
+            if stp != NULL and se - sb >= 1024:
+                buf = stp + sb
+                cap = se - sb
+                owned[c] = 0
+            else:
+                cap = 64 * (up[s1] - up[s0]) + 1024
+                buf = <int32_t*> malloc(cap * sizeof(int32_t))
+                owned[c] = 1
             u = 0
             for s in range(s0, s1):
                 if buf == NULL:
                     break
                 if floating is double:
                     if sphcore_halflist_cell_d(isa_i, s, x0, y0, z0, kp, walls, kyp, ncx, up, nb, nn, ns, flp, L,
-                                               cutoff, geo.cut2, &buf, &cap, &u, offp + up[s] + 1) != 0:
+                                               cutoff, geo.cut2, &buf, &cap, &owned[c], &u, offp + up[s] + 1) != 0:
                         flags[0] = 1
                         break
                 else:
                     if sphcore_halflist_cell_f(isa_i, s, x0, y0, z0, kp, walls, kyp, ncx, up, nb, nn, ns, flp, L,
-                                               cutoff, geo.cut2, &buf, &cap, &u, offp + up[s] + 1) != 0:
+                                               cutoff, geo.cut2, &buf, &cap, &owned[c], &u, offp + up[s] + 1) != 0:
                         flags[0] = 1
                         break
             if buf == NULL:
@@ -264,9 +293,11 @@ def build_half_list(const floating[:, ::1] x, const int8_t[::1] kind, const int6
     n_pairs = int(off_np[n])
     if flags[0] or n_pairs > MAX_PAIRS:
         for c in range(nchunk):
-            free(bufs[c])
+            if owned[c]:
+                free(bufs[c])
         free(bufs)
         free(used)
+        free(owned)
         if flags[0]:
             raise MemoryError("pair list: out of memory while building the half list")
         raise MemoryError(f"pair list: {n_pairs} pairs exceed the int32 index limit of {MAX_PAIRS}; "
@@ -278,9 +309,11 @@ def build_half_list(const floating[:, ::1] x, const int8_t[::1] kind, const int6
             s0 = m * c // nchunk
             if used[c] > 0:
                 memcpy(pjp + off[up[s0]], bufs[c], used[c] * sizeof(int32_t))
-            free(bufs[c])
+            if owned[c]:
+                free(bufs[c])
     free(bufs)
     free(used)
+    free(owned)
     return off_np, np.asarray(pj)[:n_pairs]
 
 

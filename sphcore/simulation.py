@@ -227,6 +227,19 @@ class Simulation:
         self._list_pool = {}      # grow-only pair list (pj, rev) and pair buffers, reused per build (pairs.pool_buffer)
         self._gbuf = None
         self._hbuf = None
+        self._pending_stats = None   # (steps, evaluations) -> stats of that state, from the pec corrector
+        self._note_uniform()
+
+    def _note_uniform(self):
+        """The per-particle constants (mass, mu, kind) that hold one value for every particle: a
+        permutation leaves such an array unchanged, so the reorder skips it (the periodic box and
+        most tanks: all three)."""
+        self._uniform = {name for name in ("mass", "mu", "kind")
+                         if self.n == 0 or bool((getattr(self, name) == getattr(self, name)[0]).all())}
+
+    def _reordered(self):
+        """The names of the arrays a rebuild must permute."""
+        return [name for name in self._SORTED if name not in self._uniform]
 
     # ------------------------------------------------------------------ public views
     @property
@@ -284,6 +297,9 @@ class Simulation:
     _SORTED = ("x", "v", "rho", "mass", "mu", "kind", "id", "v_n", "rho_n")
     #: above this fraction of moved particles a rebuild reorders into new arrays, below it in place
     _partial_reorder_max = 0.5
+    #: pec: the corrector's pass also reduces the next step's stats (dt, health checks) of the state it
+    #: leaves -- the next step starts from the same rates -- instead of a pass of their own
+    fuse_stats = True
     #: arrays a checkpoint holds (pec feeds the last rates into the next predictor)
     _STATE = _SORTED + ("acc", "drho")
 
@@ -317,14 +333,19 @@ class Simulation:
         order = np.ascontiguousarray(order, dtype=np.int64)
         _cells.sort_cells_by_x(self.x, ustart, order, T)   # the cell walk's x-windows need x order inside cells
         moved = _cells.moved_rows(order)
+        names = self._reordered()
         if len(moved) > self._partial_reorder_max * n:
             # most particles moved (the first build, a scene given in another order): one full pass
-            new = _cells.reorder_rows([getattr(self, name) for name in self._SORTED], order, T)
-            for name, arr in zip(self._SORTED, new):
+            new = _cells.reorder_rows([getattr(self, name) for name in names], order, T)
+            for name, arr in zip(names, new):
                 setattr(self, name, arr)
         elif len(moved):
-            # the usual rebuild: only the particles that changed cell or x rank move, in place
-            _cells.reorder_rows_inplace([getattr(self, name) for name in self._SORTED], order, moved, T)
+            # the usual rebuild: only the particles that changed cell or x rank move, in place, their
+            # rows gathered through a kept scratch block (grow-only, like the pair list)
+            arrays = [getattr(self, name) for name in names]
+            row = sum(a.nbytes // max(n, 1) for a in arrays)
+            scratch = _pairs.pool_buffer(self._list_pool, "reorder", len(moved) * row, np.uint8)
+            _cells.reorder_rows_inplace(arrays, order, moved, T, scratch)
         cached = self._cell_cache
         if cached is not None and np.array_equal(cached[0], ukeys):
             nbr, nnb, nshift = cached[1:]   # same occupied cells as last time: same neighbour table
@@ -334,10 +355,17 @@ class Simulation:
         del keys, order
         L = _Lists(ukeys=ukeys, ustart=ustart, nbr=nbr, nnb=nnb, nshift=nshift, builds=builds)
         if self.strategy not in ("gather", "stencil"):
+            # the chunks write their rows first into memory that is dead during the build: reftable's
+            # pair buffer, else a kept staging block (fresh chunk buffers fault in every page every build)
+            pool = self._list_pool
+            stage = self._fbuf if self.strategy == "reftable" else pool.get("stage")
             L.off, L.pj = _pairs.build_half_list(self.x, self.kind, ukeys, int(self.ncell[0]), ustart, nbr, nnb,
                                                  nshift, self.box, self.periodic, self.cutoff, T, self.stencil_isa,
-                                                 self._soa_scratch(), self._list_pool)
+                                                 self._soa_scratch(), pool, stage)
+            del stage
             L.n_pairs = len(L.pj)
+            if self.strategy != "reftable":
+                _pairs.pool_buffer(pool, "stage", L.n_pairs + L.n_pairs // 2 + 65536)
             if self.strategy == "reftable":
                 L.roff, L.rev = _pairs.build_reftable(L.pj, n, T, self._list_pool)
                 # the pair buffers, like the list, grow-only in the pool (16 rows of slack: a few more
@@ -472,10 +500,6 @@ class Simulation:
             raise SimulationDiverged(self.steps, self.time,
                                      f"time step collapsed: dt = {dt:.3e} < dt_floor = {run.dt_floor:.3e}")
 
-    def _wrap(self):
-        if self.periodic.any():
-            _update.wrap(self.x, self.box, self.periodic, self.threads_used)
-
     # ------------------------------------------------------------------ stepping
     def _add_timings(self, tm):
         for k in MODULES:
@@ -491,7 +515,9 @@ class Simulation:
         if integ == "symplectic" or not self._rates_valid:
             self._evaluate_rates(tm)
         t0 = _time.perf_counter()
-        st = self._stats()
+        # pec: the last step's corrector pass also reduced the stats of the state it left (same rates)
+        pending, self._pending_stats = self._pending_stats, None
+        st = pending[1] if pending is not None and pending[0] == (self.steps, self.evaluations) else self._stats()
         dt = self._time_step(st)
         self._last_stats = st
         self._check_health(st, dt)
@@ -499,20 +525,28 @@ class Simulation:
                              rho_min=st["rho_min"], rho_max=st["rho_max"])
         # predict, evaluate at the midpoint, correct (DualSPHysics' symplectic scheme).  `pec` skips the
         # start-of-step evaluation above: the previous midpoint rates feed the predictor (one evaluation/step)
+        # (the periodic wrap in the same passes: one sweep over the arrays per stage)
+        per = self.periodic if self.periodic.any() else None
         _update.symplectic_predict(self.x, self.v, self.rho, self.acc, self.drho, self.v_n, self.rho_n,
-                                   self.kind, dt, ph.rho0, floor, T)
-        self._wrap()
+                                   self.kind, dt, ph.rho0, floor, T, self.box, per)
         tm["update"] += _time.perf_counter() - t0
         self._evaluate_rates(tm)
         t0 = _time.perf_counter()
-        _update.symplectic_correct(self.x, self.v, self.rho, self.acc, self.drho, self.v_n, self.rho_n,
-                                   self.kind, dt, ph.rho0, floor, T)
-        self._wrap()
+        fused = None
+        if integ == "pec" and self.fuse_stats:
+            fused = _update.correct_stats(self.x, self.v, self.rho, self.acc, self.drho, self.v_n, self.rho_n,
+                                          self.kind, self.mass, self._lo_bound, self._hi_bound, self.box,
+                                          self.periodic, dt, ph.rho0, floor, T)
+        else:
+            _update.symplectic_correct(self.x, self.v, self.rho, self.acc, self.drho, self.v_n, self.rho_n,
+                                       self.kind, dt, ph.rho0, floor, T, self.box, per)
         self._rates_valid = integ == "pec"
         tm["update"] += _time.perf_counter() - t0
         self.dt = dt
         self.time += dt
         self.steps += 1
+        if fused is not None:
+            self._pending_stats = ((self.steps, self.evaluations), fused)
         self._add_timings(tm)
 
     def step(self, n: int = 1):
@@ -562,6 +596,8 @@ class Simulation:
         self.dt = None if float(attrs["dt"]) < 0 else float(attrs["dt"])
         self.evaluations = int(attrs["evaluations"])
         self._rates_valid = bool(attrs["rates_valid"])
+        self._pending_stats = None
+        self._note_uniform()
         self._lists = None
         if "x_built" in arrays and self.skin > 0.0:
             # rebuild the reused list exactly as it was built: at x_built, in the current order

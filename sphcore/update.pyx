@@ -61,21 +61,69 @@ def eos(const floating[::1] rho, const floating[::1] mu, floating[::1] p, floati
 DEF NBLOCK = 256
 
 
-def stats(const floating[:, ::1] v, const floating[:, ::1] acc, const floating[::1] rho,
-          const floating[::1] mass, const floating[:, ::1] x, const int8_t[::1] kind,
-          double[::1] lo_bound, double[::1] hi_bound, int[::1] periodic, int threads):
-    """Per-step reductions over the particles.
-    OUT dict: vmax2, amax2 (fluid), rho_min, rho_max (fluid), ke (fluid), nonfinite (any particle, any
-    field), outside (fluid outside the domain on a non-periodic axis), n_fluid.
-    The particles are cut into a fixed number of blocks, each reduced serially, and the blocks are
-    combined in order: the result (the sum in ke included) does not depend on the thread count.
-    (A max() inside a prange is not a reduction in Cython; only in-place operators are.)"""
-    cdef Py_ssize_t n = rho.shape[0], i, blk, lo, hi
+cdef inline floating _wrap1(floating c, floating L) noexcept nogil:
+    """c mapped back into [0, L) (a periodic coordinate)."""
+    if c < 0 or c >= L:
+        c = c - L * <floating> floor(c / L)
+        if c >= L:
+            c = c - L
+        if c < 0:
+            c = 0
+    return c
+
+
+cdef inline floating _wall_rho(floating r, int8_t kind, floating rho0, bint floor_on) noexcept nogil:
+    if kind != 0 and floor_on and r < rho0:
+        return rho0
+    return r
+
+
+cdef inline void _correct_row(floating* x, floating* v, floating* rho, const floating* acc, const floating* drho,
+                              const floating* v_n, const floating* rho_n, const int8_t* kind, Py_ssize_t i,
+                              floating fdt, floating hdt, floating r0, bint wall_floor, const int* per,
+                              const floating* L) noexcept nogil:
+    """The corrector for particle i (x, v, rho at the half step -> t + dt), periodic axes wrapped."""
+    cdef int a
+    cdef floating eps
+    for a in range(3):
+        if kind[i] == 0:
+            v[3 * i + a] = v_n[3 * i + a] + fdt * acc[3 * i + a]
+        x[3 * i + a] = x[3 * i + a] + hdt * v[3 * i + a]
+        if per[a]:
+            x[3 * i + a] = _wrap1(x[3 * i + a], L[a])
+    eps = -drho[i] / rho[i] * fdt
+    rho[i] = _wall_rho(rho_n[i] * (2 - eps) / (2 + eps), kind[i], r0, wall_floor)
+
+
+cdef inline int _periodic_axes(periodic, box, int* per, floating* L) except -1:
+    cdef int a
+    for a in range(3):
+        per[a] = 0
+        L[a] = 0
+    if periodic is None:
+        return 0
+    for a in range(3):
+        per[a] = 1 if periodic[a] else 0
+        L[a] = <floating> box[a]
+    return 0
+
+
+cdef dict _blocked_stats(Py_ssize_t n, floating* xp, floating* vp, floating* rp, const floating* ap,
+                         const floating* mass, const int8_t* kp, double[::1] lo_bound, double[::1] hi_bound,
+                         int[::1] periodic, int threads, bint correct, const floating* dp, const floating* vnp,
+                         const floating* rnp, double dt, double rho0, bint wall_floor, box):
+    """stats(); with `correct`, each row first gets the corrector (and its periodic wrap), so the
+    reductions see the state at t + dt -- one pass instead of two (nothing is written otherwise)."""
+    cdef Py_ssize_t i, blk, lo, hi
     cdef double[:, ::1] part = np.zeros((NBLOCK, 5))
     cdef int64_t[:, ::1] cnt = np.zeros((NBLOCK, 3), dtype=np.int64)
     cdef double vmax2, amax2, rmin, rmax, ke, v2, a2, r
     cdef int64_t bad, outside, nfluid
     cdef int a, out
+    cdef int per[3]
+    cdef floating L[3]
+    cdef floating fdt = <floating> dt, hdt = <floating> (0.5 * dt), r0 = <floating> rho0
+    _periodic_axes(periodic if correct else None, box, per, L)
     with nogil:
         for blk in prange(NBLOCK, schedule="static", num_threads=threads):
             lo = n * blk // NBLOCK
@@ -89,14 +137,16 @@ def stats(const floating[:, ::1] v, const floating[:, ::1] acc, const floating[:
             outside = 0
             nfluid = 0
             for i in range(lo, hi):
-                v2 = v[i, 0] * v[i, 0] + v[i, 1] * v[i, 1] + v[i, 2] * v[i, 2]
-                a2 = acc[i, 0] * acc[i, 0] + acc[i, 1] * acc[i, 1] + acc[i, 2] * acc[i, 2]
-                r = rho[i]
+                if correct:
+                    _correct_row(xp, vp, rp, ap, dp, vnp, rnp, kp, i, fdt, hdt, r0, wall_floor, per, L)
+                v2 = vp[3 * i] * vp[3 * i] + vp[3 * i + 1] * vp[3 * i + 1] + vp[3 * i + 2] * vp[3 * i + 2]
+                a2 = ap[3 * i] * ap[3 * i] + ap[3 * i + 1] * ap[3 * i + 1] + ap[3 * i + 2] * ap[3 * i + 2]
+                r = rp[i]
                 if not (isfinite(v2) and isfinite(a2) and isfinite(r)
-                        and isfinite(x[i, 0]) and isfinite(x[i, 1]) and isfinite(x[i, 2])):
+                        and isfinite(xp[3 * i]) and isfinite(xp[3 * i + 1]) and isfinite(xp[3 * i + 2])):
                     bad = bad + 1
                     continue
-                if kind[i] != 0:
+                if kp[i] != 0:
                     continue
                 nfluid = nfluid + 1
                 if v2 > vmax2:
@@ -110,7 +160,7 @@ def stats(const floating[:, ::1] v, const floating[:, ::1] acc, const floating[:
                 ke = ke + 0.5 * mass[i] * v2
                 out = 0
                 for a in range(3):
-                    if not periodic[a] and (x[i, a] < lo_bound[a] or x[i, a] > hi_bound[a]):
+                    if not periodic[a] and (xp[3 * i + a] < lo_bound[a] or xp[3 * i + a] > hi_bound[a]):
                         out = 1
                 outside = outside + out
             part[blk, 0] = vmax2
@@ -143,26 +193,61 @@ def stats(const floating[:, ::1] v, const floating[:, ::1] acc, const floating[:
             "nonfinite": int(bad), "outside": int(outside), "n_fluid": int(nfluid)}
 
 
-cdef inline floating _wall_rho(floating r, int8_t kind, floating rho0, bint floor_on) noexcept nogil:
-    if kind != 0 and floor_on and r < rho0:
-        return rho0
-    return r
+def stats(const floating[:, ::1] v, const floating[:, ::1] acc, const floating[::1] rho,
+          const floating[::1] mass, const floating[:, ::1] x, const int8_t[::1] kind,
+          double[::1] lo_bound, double[::1] hi_bound, int[::1] periodic, int threads):
+    """Per-step reductions over the particles (nothing is written).
+    OUT dict: vmax2, amax2 (fluid), rho_min, rho_max (fluid), ke (fluid), nonfinite (any particle, any
+    field), outside (fluid outside the domain on a non-periodic axis), n_fluid.
+    The particles are cut into a fixed number of blocks, each reduced serially, and the blocks are
+    combined in order: the result (the sum in ke included) does not depend on the thread count.
+    (A max() inside a prange is not a reduction in Cython; only in-place operators are.)"""
+    cdef Py_ssize_t n = rho.shape[0]
+    if n == 0:
+        return _blocked_stats(<Py_ssize_t> 0, <floating*> NULL, <floating*> NULL, <floating*> NULL, NULL, NULL,
+                              NULL, lo_bound, hi_bound, periodic, threads, False, NULL, NULL, NULL, 0.0, 0.0,
+                              False, None)
+    # (cast: with correct=False nothing is written)
+    return _blocked_stats(n, <floating*> &x[0, 0], <floating*> &v[0, 0], <floating*> &rho[0], &acc[0, 0],
+                          &mass[0], &kind[0], lo_bound, hi_bound, periodic, threads, False, NULL, NULL, NULL,
+                          0.0, 0.0, False, None)
+
+
+def correct_stats(floating[:, ::1] x, floating[:, ::1] v, floating[::1] rho,
+                  const floating[:, ::1] acc, const floating[::1] drho,
+                  const floating[:, ::1] v_n, const floating[::1] rho_n, const int8_t[::1] kind,
+                  const floating[::1] mass, double[::1] lo_bound, double[::1] hi_bound, box, int[::1] periodic,
+                  double dt, double rho0, bint wall_floor, int threads):
+    """symplectic_correct + wrap + stats in one pass: the step's end for `pec`, whose next step starts
+    from these same rates (acc, drho), so its stats are those of the corrected state.
+    OUT as stats(), of the state at t + dt."""
+    cdef Py_ssize_t n = rho.shape[0]
+    if n == 0:
+        return stats(v, acc, rho, mass, x, kind, lo_bound, hi_bound, periodic, threads)
+    return _blocked_stats(n, &x[0, 0], &v[0, 0], &rho[0], &acc[0, 0], &mass[0], &kind[0], lo_bound, hi_bound,
+                          periodic, threads, True, &drho[0], &v_n[0, 0], &rho_n[0], dt, rho0, wall_floor, box)
 
 
 def symplectic_predict(floating[:, ::1] x, floating[:, ::1] v, floating[::1] rho,
                        const floating[:, ::1] acc, const floating[::1] drho,
                        floating[:, ::1] v_n, floating[::1] rho_n, const int8_t[::1] kind,
-                       double dt, double rho0, bint wall_floor, int threads):
-    """IN/OUT x, v, rho at t -> predicted half step; OUT v_n, rho_n copies at t (for the corrector)."""
+                       double dt, double rho0, bint wall_floor, int threads, box=None, periodic=None):
+    """IN/OUT x, v, rho at t -> predicted half step; OUT v_n, rho_n copies at t (for the corrector).
+    box, periodic: when given, the periodic axes are wrapped in the same pass (wrap())."""
     cdef Py_ssize_t n = rho.shape[0], i
     cdef int a
+    cdef int per[3]
+    cdef floating L[3]
     cdef floating hdt = <floating> (0.5 * dt), r0 = <floating> rho0
+    _periodic_axes(periodic, box, per, L)
     with nogil:
         for i in prange(n, schedule="static", num_threads=threads):
             rho_n[i] = rho[i]
             for a in range(3):
                 v_n[i, a] = v[i, a]
                 x[i, a] = x[i, a] + hdt * v[i, a]
+                if per[a]:
+                    x[i, a] = _wrap1(x[i, a], L[a])
                 if kind[i] == 0:
                     v[i, a] = v[i, a] + hdt * acc[i, a]
             rho[i] = _wall_rho(rho[i] + hdt * drho[i], kind[i], r0, wall_floor)
@@ -171,39 +256,34 @@ def symplectic_predict(floating[:, ::1] x, floating[:, ::1] v, floating[::1] rho
 def symplectic_correct(floating[:, ::1] x, floating[:, ::1] v, floating[::1] rho,
                        const floating[:, ::1] acc, const floating[::1] drho,
                        const floating[:, ::1] v_n, const floating[::1] rho_n, const int8_t[::1] kind,
-                       double dt, double rho0, bint wall_floor, int threads):
-    """IN/OUT x, v, rho at the half step -> t + dt, from the half-step rates acc, drho."""
+                       double dt, double rho0, bint wall_floor, int threads, box=None, periodic=None):
+    """IN/OUT x, v, rho at the half step -> t + dt, from the half-step rates acc, drho.
+    box, periodic: when given, the periodic axes are wrapped in the same pass."""
     cdef Py_ssize_t n = rho.shape[0], i
-    cdef int a
-    cdef floating fdt = <floating> dt, hdt = <floating> (0.5 * dt), r0 = <floating> rho0, eps
+    cdef int per[3]
+    cdef floating L[3]
+    cdef floating fdt = <floating> dt, hdt = <floating> (0.5 * dt), r0 = <floating> rho0
+    _periodic_axes(periodic, box, per, L)
+    if n == 0:
+        return
+    cdef floating* xp = &x[0, 0]
+    cdef floating* vp = &v[0, 0]
+    cdef floating* rp = &rho[0]
     with nogil:
         for i in prange(n, schedule="static", num_threads=threads):
-            for a in range(3):
-                if kind[i] == 0:
-                    v[i, a] = v_n[i, a] + fdt * acc[i, a]
-                x[i, a] = x[i, a] + hdt * v[i, a]
-            eps = -drho[i] / rho[i] * fdt
-            rho[i] = _wall_rho(rho_n[i] * (2 - eps) / (2 + eps), kind[i], r0, wall_floor)
+            _correct_row(xp, vp, rp, &acc[0, 0], &drho[0], &v_n[0, 0], &rho_n[0], &kind[0], i, fdt, hdt, r0,
+                         wall_floor, per, L)
 
 
 def wrap(floating[:, ::1] x, double[::1] box, int[::1] periodic, int threads):
     """IN/OUT x: coordinates on periodic axes mapped back into [0, L)."""
     cdef Py_ssize_t n = x.shape[0], i
     cdef int a
-    cdef floating L, c
     with nogil:
         for i in prange(n, schedule="static", num_threads=threads):
             for a in range(3):
                 if periodic[a]:
-                    L = <floating> box[a]
-                    c = x[i, a]
-                    if c < 0 or c >= L:
-                        c = c - L * <floating> floor(c / L)
-                        if c >= L:
-                            c = c - L
-                        if c < 0:
-                            c = 0
-                        x[i, a] = c
+                    x[i, a] = _wrap1(x[i, a], <floating> box[a])
 
 
 def wall_contacts(const floating[:, ::1] x, const int8_t[::1] kind, const int64_t[::1] ustart,

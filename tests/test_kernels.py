@@ -142,6 +142,28 @@ def test_pair_list_refuses_cells_not_sorted_by_x():
                               sim.periodic, sim.cutoff, 2)
 
 
+@pytest.mark.parametrize("threads", [1, 2])
+def test_pair_list_staging_changes_nothing(threads):
+    # the chunks' rows written first into a caller's staging block (reftable: its dead pair buffer):
+    # the same list whether the block is ample, so small that the chunks outgrow it (moved to malloc'd
+    # buffers mid-chunk) or too small to use; its old contents never leak into the list
+    sim = sphcore.Simulation(_scene(_random_set(20000, 3, 9), 0.04, 1.0, (0, 1)), threads=2)
+    sim.pairs()
+    L = sim._lists
+    args = (sim.x, sim.kind, L.ukeys, int(sim.ncell[0]), L.ustart, L.nbr, L.nnb, L.nshift, sim.box, sim.periodic,
+            sim.cutoff, threads)
+    off0, pj0 = pairs.build_half_list(*args)
+    nchunk = min(len(L.nnb), 32 * threads)
+    for size, dtype in [(4 * len(pj0), np.float64), (1100 * nchunk, np.int32), (1500 * nchunk, np.float32),
+                        (10, np.int32)]:
+        stage = np.full(size, -7, dtype=dtype)
+        off, pj = pairs.build_half_list(*args, staging=stage)
+        assert np.array_equal(off, off0) and np.array_equal(pj, pj0), (size, dtype)
+    assert len(pj0) > 1100 * nchunk // 2, "the small staging blocks were not outgrown"
+    with pytest.raises(ValueError, match="staging"):
+        pairs.build_half_list(*args, staging=np.zeros((100, 4))[:, :2])
+
+
 def test_reference_table_is_exact_transpose():
     x, h, box, periodic = CASES["random3d"]()
     sim = sphcore.Simulation(_scene(x, h, box, periodic), strategy="reftable", threads=2)

@@ -7,6 +7,7 @@ import pytest
 import bruteforce as bf
 import sphcore
 from sphcore import cells, interaction
+from sphcore.scenes import from_arrays
 from test_kernels import _random_set, _rel, _scene
 
 BRUTE_TOL = {"float64": 1e-12, "float32": 1e-4}   # float32: reftable itself is 2e-5 off here (pressure cancellation)
@@ -208,6 +209,15 @@ def test_reorder_rows_equals_fancy_indexing():
     cells.reorder_rows_inplace(inplace, perm, moved, 2)
     for got, arr in zip(inplace, arrays):
         assert np.array_equal(got, arr[perm])
+    # the gathered rows in a kept scratch block (any dtype; contents overwritten): the same result
+    row = sum(a.nbytes // n for a in arrays)
+    for scratch in (np.full(len(moved) * row, 255, np.uint8), np.zeros(len(moved) * row // 8 + 1)):
+        again = [a.copy() for a in arrays]
+        cells.reorder_rows_inplace(again, perm, moved, 2, scratch)
+        for got, arr in zip(again, arrays):
+            assert np.array_equal(got, arr[perm])
+    with pytest.raises(ValueError, match="scratch"):
+        cells.reorder_rows_inplace([a.copy() for a in arrays], perm, moved, 2, np.zeros(len(moved) * row - 1, np.uint8))
     with pytest.raises(ValueError, match="share memory"):
         cells.reorder_rows_inplace([inplace[0], inplace[0][::1]], perm, moved, 2)
     with pytest.raises(ValueError, match="moved rows"):
@@ -241,7 +251,64 @@ def test_rebuilds_in_place_and_into_pooled_lists_change_nothing(strategy):
         assert np.array_equal(getattr(a.state, name), getattr(b.state, name)), name
 
 
+@pytest.mark.parametrize("strategy", ["reftable", "stencil"])
+def test_rebuilds_skip_only_arrays_of_one_value(strategy):
+    # mass, mu and kind are permuted with the particles unless they hold one value (a permutation of a
+    # constant array is itself): each particle keeps its own mass and viscosity whichever is skipped
+    x = _random_set(800, 3, 72)
+    n = len(x)
+    rng = np.random.default_rng(3)
+    v = rng.uniform(-0.5, 0.5, (n, 3))
+    for varied in (True, False):
+        mass = 1000 * 0.046**3 * (1 + 0.05 * rng.random(n)) if varied else np.full(n, 1000 * 0.046**3)
+        mu = rng.uniform(1e-3, 5e-2, n) if varied else 1e-3
+        s = from_arrays(x, v=v, mass=mass, h=0.06, domain=([0.0] * 3, [1.0] * 3), periodic=(0, 1, 2), c0=10.0,
+                        viscosity=mu)
+        sim = sphcore.Simulation(s, strategy=strategy, threads=2)
+        assert sim._uniform == ({"kind"} if varied else {"mass", "mu", "kind"}), sim._uniform
+        ids = []
+        for _ in range(12):
+            sim.step()
+            ids.append(sim.id.copy())
+        assert any(not np.array_equal(a, b) for a, b in zip(ids, ids[1:])), "no rebuild reordered"
+        assert np.array_equal(sim.mass, np.asarray(mass * np.ones(n), dtype=sim.mass.dtype)[sim.id])
+        assert np.array_equal(sim.mu, np.asarray(mu * np.ones(n), dtype=sim.mu.dtype)[sim.id])
+
+
 def test_nan_position_does_not_corrupt_the_cell_sort():
     x = np.array([[0.5, 0.5, 0.5], [np.nan, 0.2, 0.2], [-5.0, 2.0, 0.1]])
     keys = cells.cell_keys(x, np.full(3, 4.0), np.full(3, 4, dtype=np.int64), 1)
     assert ((keys >= 0) & (keys < 64)).all()
+
+
+@pytest.mark.parametrize("scene", ["periodic", "walls_gravity"])
+def test_fused_update_passes_change_nothing(scene):
+    # pec's corrector reduces the next step's stats in its own pass, and predict/correct wrap the
+    # periodic axes in theirs: the stats equal a separate stats() pass of the state left (exactly),
+    # and a run with the fused passes equals one with separate passes (to rounding)
+    if scene == "periodic":
+        s = _scene(_random_set(800, 3, 73), 0.06, 1.0, periodic=(0, 1, 2), integrator="pec")
+    else:
+        x = _random_set(800, 2, 74) * [1.0, 0.8]                  # room above the fluid
+        s = _scene(x, 0.05, 1.0, periodic=(0,), kind=(x[:, 1] < 0.2).astype(int), gravity=[0.0, -9.81],
+                   integrator="pec")
+    a = sphcore.Simulation(s, strategy="stencil", threads=2)
+    b = sphcore.Simulation(s, strategy="stencil", threads=2)
+    b.fuse_stats = False
+    for _ in range(25):
+        a.step()
+        b.step()
+        assert a._pending_stats is not None and b._pending_stats is None
+        assert a._pending_stats[1] == a._stats()
+    for name in ("x", "v", "rho"):
+        np.testing.assert_allclose(getattr(a.state, name), getattr(b.state, name), rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(a.diagnostics.arrays()["dt"], b.diagnostics.arrays()["dt"], rtol=1e-12)
+    L = np.asarray(s.domain_hi) - np.asarray(s.domain_lo)
+    for ax in (s.periodic or []):
+        assert ((a.x[:, ax] >= 0) & (a.x[:, ax] < L[ax])).all()
+    # an evaluation between steps (new rates) makes the next step reduce afresh
+    a.evaluate()
+    a.step()
+    b.evaluate()
+    b.step()
+    np.testing.assert_allclose(a.diagnostics.arrays()["dt"], b.diagnostics.arrays()["dt"], rtol=1e-12)
