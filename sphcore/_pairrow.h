@@ -3,7 +3,9 @@
  * say: `restrict` on the buffers (so i's values stay in registers while the pair buffers are written)
  * and `#pragma omp simd` over the row (the minimum image and the viscous guard are written as selects
  * so the loop vectorises).  Same arithmetic, in the same order per pair, as interaction.pyx's _pair;
- * the row sums are vector reductions, so their rounding differs from the scalar strategies only in the
+ * The pair's record (fx, fy, fz, g) is 4 values at fb[4k]: phase 2 reads one record per table entry,
+ * and records of 32 B (float64) never straddle a cache line, where a 3-vector plus a separate g
+ * touched two or three lines per entry.  The row sums are vector reductions, so their rounding differs from the scalar strategies only in the
  * last bits (the strategies agree to 1e-12; results stay independent of the thread count).
  *
  * SPH_ROW(T, NAME) defines NAME for T = double / float.  Delta-SPH runs through the Cython path.
@@ -25,7 +27,7 @@
                           const T *restrict pr, const T *restrict qm, const T *restrict mu,             \
                           const int32_t *restrict pj, int64_t k0, int64_t k1, int64_t i, T inv2h,       \
                           T gradc, T eta2, T xi4, int viscous, int periodic, const double *box,         \
-                          T *restrict fb, T *restrict gb, T *restrict acc3, T *restrict drho1) {                            \
+                          T *restrict fb, T *restrict acc3, T *restrict drho1) {                        \
     const T xi = x[3 * i], yi = x[3 * i + 1], zi = x[3 * i + 2];                                        \
     const T vxi = v[3 * i], vyi = v[3 * i + 1], vzi = v[3 * i + 2];                                     \
     const T pri = pr[i], qmi = qm[i], mui = mu[i], mi = mass[i];                                        \
@@ -56,10 +58,10 @@
       }                                                                                                 \
       const T sf = fk * s, fd = fk * vr, mm = mi * mass[j];                                             \
       const T fx = mm * sf * dx, fy = mm * sf * dy, fz = mm * sf * dz, g = mm * fd;                     \
-      fb[3 * k] = fx;                                                                                   \
-      fb[3 * k + 1] = fy;                                                                               \
-      fb[3 * k + 2] = fz;                                                                               \
-      gb[k] = g;                                                                                        \
+      fb[4 * k] = fx;                                                                                   \
+      fb[4 * k + 1] = fy;                                                                               \
+      fb[4 * k + 2] = fz;                                                                               \
+      fb[4 * k + 3] = g;                                                                                \
       ax += fx;                                                                                         \
       ay += fy;                                                                                         \
       az += fz;                                                                                         \

@@ -15,15 +15,15 @@
 #include <immintrin.h>
 #define SPH_ROW512_ATTR __attribute__((target("avx512f,avx512vl,avx512bw,avx512dq,avx2,fma,popcnt")))
 
-/* interleave (fx, fy, fz) of 8 pairs into 3 vectors: out[o] = permute(permute(fx, P1[o], fy), P2[o], fz) */
-static const int64_t sph_ilv1_d[3][8] __attribute__((aligned(64))) = {
-      {0, 8, 0, 1, 9, 0, 2, 10},
-      {0, 3, 11, 0, 4, 12, 0, 5},
-      {13, 0, 6, 14, 0, 7, 15, 0}};
-static const int64_t sph_ilv2_d[3][8] __attribute__((aligned(64))) = {
-      {0, 1, 8, 3, 4, 9, 6, 7},
-      {10, 1, 2, 11, 4, 5, 12, 7},
-      {0, 13, 2, 3, 14, 5, 6, 15}};
+/* the pair records (fx, fy, fz, g) of 8 pairs into 4 vectors of 2 records: out[o] =
+ * permute(permute(fx, ILV1[o], fy), ILV2, permute(fz, ILV1[o], g)) -- ILV1[o] puts the x/y (z/g)
+ * values of pairs 2o, 2o+1 at positions 0,1 / 4,5, ILV2 merges the two halves of each record */
+static const int64_t sph_ilv1_d[4][8] __attribute__((aligned(64))) = {
+      {0, 8, 0, 0, 1, 9, 0, 0},
+      {2, 10, 0, 0, 3, 11, 0, 0},
+      {4, 12, 0, 0, 5, 13, 0, 0},
+      {6, 14, 0, 0, 7, 15, 0, 0}};
+static const int64_t sph_ilv2_d[8] __attribute__((aligned(64))) = {0, 1, 8, 9, 4, 5, 12, 13};
 
 #define R_ATTR SPH_ROW512_ATTR
 
@@ -58,15 +58,14 @@ static const int64_t sph_ilv2_d[3][8] __attribute__((aligned(64))) = {
 #define R_REDUCE _mm512_reduce_add_pd
 #include "_pairrow_avx512_body.h"
 
-/* interleave (fx, fy, fz) of 16 pairs into 3 vectors: out[o] = permute(permute(fx, P1[o], fy), P2[o], fz) */
-static const int32_t sph_ilv1_f[3][16] __attribute__((aligned(64))) = {
-      {0, 16, 0, 1, 17, 0, 2, 18, 0, 3, 19, 0, 4, 20, 0, 5},
-      {21, 0, 6, 22, 0, 7, 23, 0, 8, 24, 0, 9, 25, 0, 10, 26},
-      {0, 11, 27, 0, 12, 28, 0, 13, 29, 0, 14, 30, 0, 15, 31, 0}};
-static const int32_t sph_ilv2_f[3][16] __attribute__((aligned(64))) = {
-      {0, 1, 16, 3, 4, 17, 6, 7, 18, 9, 10, 19, 12, 13, 20, 15},
-      {0, 21, 2, 3, 22, 5, 6, 23, 8, 9, 24, 11, 12, 25, 14, 15},
-      {26, 1, 2, 27, 4, 5, 28, 7, 8, 29, 10, 11, 30, 13, 14, 31}};
+/* the same for float32: 4 vectors of 4 records of 16 pairs */
+static const int32_t sph_ilv1_f[4][16] __attribute__((aligned(64))) = {
+      {0, 16, 0, 0, 1, 17, 0, 0, 2, 18, 0, 0, 3, 19, 0, 0},
+      {4, 20, 0, 0, 5, 21, 0, 0, 6, 22, 0, 0, 7, 23, 0, 0},
+      {8, 24, 0, 0, 9, 25, 0, 0, 10, 26, 0, 0, 11, 27, 0, 0},
+      {12, 28, 0, 0, 13, 29, 0, 0, 14, 30, 0, 0, 15, 31, 0, 0}};
+static const int32_t sph_ilv2_f[16] __attribute__((aligned(64))) = {0, 1, 16, 17, 4, 5, 20, 21,
+                                                                    8, 9, 24, 25, 12, 13, 28, 29};
 
 /* float32: 16 lanes */
 #define R_NAME sphcore_row_f_avx512

@@ -1,13 +1,14 @@
 /* The body of one AVX-512 reference-table row kernel, included twice by _pairrow_avx512.h: once
  * with the float64 macros (8 lanes, int32 indices in a __m256i), once with the float32 ones (16
  * lanes).  R_NAME is the function, R_T the scalar type, R_V / R_I / R_M the vector, index and mask
- * types, R_L the lane count, R_ILV1 / R_ILV2 the interleave tables; the rest name the intrinsics.
+ * types, R_L the lane count, R_ILV1 / R_ILV2 the tables that interleave the pair records (fx, fy, fz,
+ * g) into fb[4k ...]; the rest name the intrinsics.
  * Not a header of its own: it undefines its macros at the end, ready for the next instantiation. */
 R_ATTR static inline void R_NAME(
     const R_T *restrict x, const R_T *restrict v, const R_T *restrict mass, const R_T *restrict pr,
     const R_T *restrict qm, const R_T *restrict mu, const int32_t *restrict pj, int64_t k0, int64_t k1,
     int64_t i, R_T inv2h_, R_T gradc_, R_T eta2_, R_T xi4_, int viscous, int periodic,
-    const double *box, R_T *restrict fb, R_T *restrict gb, R_T *restrict acc3, R_T *restrict drho1) {
+    const double *box, R_T *restrict fb, R_T *restrict acc3, R_T *restrict drho1) {
   const R_V xi = R_SET1(x[3 * i]), yi = R_SET1(x[3 * i + 1]), zi = R_SET1(x[3 * i + 2]);
   const R_V vxi = R_SET1(v[3 * i]), vyi = R_SET1(v[3 * i + 1]), vzi = R_SET1(v[3 * i + 2]);
   const R_V pri = R_SET1(pr[i]), qmi = R_SET1(qm[i]), mui = R_SET1(mu[i]), mi = R_SET1(mass[i]);
@@ -18,11 +19,9 @@ R_ATTR static inline void R_NAME(
             hy = R_SET1(periodic & 2 ? (R_T)(0.5 * box[1]) : (R_T)INFINITY),
             hz = R_SET1(periodic & 4 ? (R_T)(0.5 * box[2]) : (R_T)INFINITY);
   const R_V nhx = R_SUB(zero, hx), nhy = R_SUB(zero, hy), nhz = R_SUB(zero, hz);
-  __m512i p1[3], p2[3];
-  for (int o = 0; o < 3; o++) {
-    p1[o] = _mm512_load_si512((const void *)R_ILV1[o]);
-    p2[o] = _mm512_load_si512((const void *)R_ILV2[o]);
-  }
+  __m512i p1[4];
+  for (int o = 0; o < 4; o++) p1[o] = _mm512_load_si512((const void *)R_ILV1[o]);
+  const __m512i p2 = _mm512_load_si512((const void *)R_ILV2);
 #define R_GATHER(m, idx, base) R_MGATHER(zero, m, idx, base, (int)sizeof(R_T))
   R_V ax = zero, ay = zero, az = zero, dr = zero;
   for (int64_t k = k0; k < k1; k += R_L) {
@@ -62,12 +61,11 @@ R_ATTR static inline void R_NAME(
     ay = R_ADD(ay, fy);
     az = R_ADD(az, fz);
     dr = R_ADD(dr, g);
-    R_STORE(gb + k, m, g);
-    for (int o = 0; o < 3; o++) {                    /* (fx, fy, fz) interleaved into fb[3k ...] */
-      const int nv = 3 * cnt - R_L * o;
+    for (int o = 0; o < 4; o++) {                    /* records (fx, fy, fz, g) into fb[4k ...] */
+      const int nv = 4 * cnt - R_L * o;
       if (nv <= 0) break;
       const R_M mo = nv >= R_L ? (R_M)~(R_M)0 : (R_M)((1u << nv) - 1u);
-      R_STORE(fb + 3 * k + R_L * o, mo, R_PERM2(R_PERM2(fx, p1[o], fy), p2[o], fz));
+      R_STORE(fb + 4 * k + R_L * o, mo, R_PERM2(R_PERM2(fx, p1[o], fy), p2, R_PERM2(fz, p1[o], g)));
     }
   }
 #undef R_GATHER

@@ -55,29 +55,29 @@ cnp.import_array()
 # phase 1 row kernels of reftable: the portable one or the AVX-512 one, chosen once per call
 ctypedef void (*row_d_t)(const double*, const double*, const double*, const double*, const double*,
                          const double*, const int32_t*, int64_t, int64_t, int64_t, double, double, double,
-                         double, int, int, const double*, double*, double*, double*, double*) noexcept nogil
+                         double, int, int, const double*, double*, double*, double*) noexcept nogil
 ctypedef void (*row_f_t)(const float*, const float*, const float*, const float*, const float*,
                          const float*, const int32_t*, int64_t, int64_t, int64_t, float, float, float,
-                         float, int, int, const double*, float*, float*, float*, float*) noexcept nogil
+                         float, int, int, const double*, float*, float*, float*) noexcept nogil
 
 cdef extern from "_pairrow.h" nogil:
     void sphcore_row_d(const double* x, const double* v, const double* mass, const double* pr, const double* qm,
                        const double* mu, const int32_t* pj, int64_t k0, int64_t k1, int64_t i, double inv2h,
                        double gradc, double eta2, double xi4, int viscous, int periodic, const double* box,
-                       double* fb, double* gb, double* acc3, double* drho1) noexcept
+                       double* fb, double* acc3, double* drho1) noexcept
     void sphcore_row_f(const float* x, const float* v, const float* mass, const float* pr, const float* qm,
                        const float* mu, const int32_t* pj, int64_t k0, int64_t k1, int64_t i, float inv2h,
                        float gradc, float eta2, float xi4, int viscous, int periodic, const double* box,
-                       float* fb, float* gb, float* acc3, float* drho1) noexcept
+                       float* fb, float* acc3, float* drho1) noexcept
     void sphcore_row_d_avx512(const double* x, const double* v, const double* mass, const double* pr,
                               const double* qm, const double* mu, const int32_t* pj, int64_t k0, int64_t k1,
                               int64_t i, double inv2h, double gradc, double eta2, double xi4, int viscous,
-                              int periodic, const double* box, double* fb, double* gb, double* acc3,
+                              int periodic, const double* box, double* fb, double* acc3,
                               double* drho1) noexcept
     void sphcore_row_f_avx512(const float* x, const float* v, const float* mass, const float* pr, const float* qm,
                               const float* mu, const int32_t* pj, int64_t k0, int64_t k1, int64_t i, float inv2h,
                               float gradc, float eta2, float xi4, int viscous, int periodic, const double* box,
-                              float* fb, float* gb, float* acc3, float* drho1) noexcept
+                              float* fb, float* acc3, float* drho1) noexcept
 
 cdef extern from "_stencil.h" nogil:
     ctypedef struct sph_stencil_const:
@@ -156,11 +156,12 @@ cdef inline void _body_force(floating* acc, const int8_t* kind, Py_ssize_t i, co
 def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::1] rho, const floating[::1] mass,
              const floating[::1] pr, const floating[::1] qm, const floating[::1] mu, const int8_t[::1] kind,
              const int64_t[::1] off, const int32_t[::1] pj, const int64_t[::1] roff, const int32_t[::1] rev,
-             floating[:, ::1] fbuf, floating[::1] gbuf, floating[::1] hbuf, box, periodic, dict consts,
+             floating[:, ::1] fbuf, floating[::1] hbuf, box, periodic, dict consts,
              floating[:, ::1] acc, floating[::1] drho, int threads, isa=None):
     """The paper's reference-table summation.
     IN  x, v (N, 3); mass, pr = P/rho^2, qm = mu/rho, mu, kind (N,); off/pj half list; roff/rev table.
-    WORK fbuf (>= n_pairs, 3), gbuf (>= n_pairs,) pair buffers; hbuf (>= n_pairs,) the density-diffusion
+    WORK fbuf (>= n_pairs, 4) the pair records (F_ij, m_i m_j v_ij . grad W): one record per pair, so
+         phase 2 reads one 32-byte record (float64) per table entry; hbuf (>= n_pairs,) the density-diffusion
          pair term H_k = m_i m_j dd (rho_j - rho_i)/(rho_i rho_j) (only read when delta-SPH is on):
          rho_i H_k / m_i goes to i and -rho_j H_k / m_j to j.
     OUT acc (N, 3) dv/dt, drho (N,) drho/dt.
@@ -179,6 +180,12 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
     cdef floating ax, ay, az, dr, inv_m
     if n == 0:
         return
+    if off.shape[0] != n + 1 or roff.shape[0] != n + 1 or rev.shape[0] < off[n] or pj.shape[0] < off[n]:
+        raise ValueError(f"reftable: inconsistent list/table for {n} particles")
+    if fbuf.shape[1] != 4 or fbuf.shape[0] < off[n]:
+        raise ValueError(f"reftable: fbuf must have shape (>= {off[n]}, 4), got {tuple(fbuf.shape)}")
+    if pc.diffusion and hbuf.shape[0] < off[n]:
+        raise ValueError(f"reftable: hbuf must hold >= {off[n]} values with delta-SPH, got {hbuf.shape[0]}")
     cdef const floating* xp = &x[0, 0]
     cdef const floating* vp = &v[0, 0]
     cdef const floating* mp = &mass[0]
@@ -192,7 +199,6 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
     cdef const int64_t* roffp = &roff[0]
     cdef const int32_t* revp = &rev[0] if rev.shape[0] > 0 else NULL
     cdef floating* fb = &fbuf[0, 0] if fbuf.shape[0] > 0 else NULL
-    cdef floating* gb = &gbuf[0] if gbuf.shape[0] > 0 else NULL
     cdef floating* hb = &hbuf[0] if hbuf.shape[0] > 0 else NULL
     cdef floating hh, hs
     cdef floating* ap = &acc[0, 0]
@@ -204,11 +210,11 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
             for i in prange(n, schedule="guided", num_threads=threads):
                 if floating is double:
                     row_d(xp, vp, mp, prp, qmp, mup, pjp, offp[i], offp[i + 1], i, pc.inv2h, pc.gradc, pc.eta2,
-                          pc.xi4, pc.viscous, permask, geo.box, fb, gb, ap + 3 * i, dp + i)
+                          pc.xi4, pc.viscous, permask, geo.box, fb, ap + 3 * i, dp + i)
                 else:
                     row_f(xp, vp, mp, prp, qmp, mup, pjp, offp[i], offp[i + 1], i, <float> pc.inv2h,
                           <float> pc.gradc, <float> pc.eta2, <float> pc.xi4, pc.viscous, permask, geo.box,
-                          fb, gb, ap + 3 * i, dp + i)
+                          fb, ap + 3 * i, dp + i)
         # phase 1: every pair once, into the pair buffers; the owner i sums its own row
         for i in prange(n if pc.diffusion else 0, schedule="guided", num_threads=threads):
             mi = mp[i]
@@ -231,10 +237,10 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
                 fy = mm * sf * dy
                 fz = mm * sf * dz
                 g = mm * fd
-                fb[3 * k] = fx
-                fb[3 * k + 1] = fy
-                fb[3 * k + 2] = fz
-                gb[k] = g
+                fb[4 * k] = fx
+                fb[4 * k + 1] = fy
+                fb[4 * k + 2] = fz
+                fb[4 * k + 3] = g
                 if pc.diffusion:
                     hh = mm * dd * (rhop[j] - rhop[i]) / (rhop[i] * rhop[j])
                     hb[k] = hh
@@ -256,10 +262,10 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
             dr = dp[i]
             for q in range(roffp[i], roffp[i + 1]):
                 k = revp[q]
-                ax = ax - fb[3 * k]
-                ay = ay - fb[3 * k + 1]
-                az = az - fb[3 * k + 2]
-                dr = dr + gb[k]
+                ax = ax - fb[4 * k]
+                ay = ay - fb[4 * k + 1]
+                az = az - fb[4 * k + 2]
+                dr = dr + fb[4 * k + 3]
                 if pc.diffusion:
                     dr = dr - rhop[i] * hb[k]
             inv_m = 1 / mp[i]

@@ -225,7 +225,6 @@ class Simulation:
         self._scratch = None
         self._fbuf = None
         self._list_pool = {}      # grow-only pair list (pj, rev) and pair buffers, reused per build (pairs.pool_buffer)
-        self._gbuf = None
         self._hbuf = None
         self._pending_stats = None   # (steps, evaluations) -> stats of that state, from the pec corrector
         self._note_uniform()
@@ -372,9 +371,8 @@ class Simulation:
                 # pairs at the next build need no new buffer); the diffusion buffer exists only when the
                 # scene asks for delta-SPH
                 npairs, pool = L.n_pairs, self._list_pool
-                self._fbuf = self._gbuf = self._hbuf = None   # a growing buffer frees the old one first
-                self._fbuf = _pairs.pool_buffer(pool, "fbuf", npairs, self.dtype, 3, slack=16)
-                self._gbuf = _pairs.pool_buffer(pool, "gbuf", npairs, self.dtype, slack=16)
+                self._fbuf = self._hbuf = None   # a growing buffer frees the old one first
+                self._fbuf = _pairs.pool_buffer(pool, "fbuf", npairs, self.dtype, 4, slack=16)
                 self._hbuf = (_pairs.pool_buffer(pool, "hbuf", npairs, self.dtype, slack=16)
                               if self.consts["delta"] > 0 else np.empty(0, dtype=self.dtype))
         else:
@@ -389,7 +387,7 @@ class Simulation:
         L = self._lists
         args = (self.x, self.v, self.rho, self.mass, self.pr, self.qm, self.mu, self.kind)
         if self.strategy == "reftable":
-            _inter.reftable(*args, L.off, L.pj, L.roff, L.rev, self._fbuf, self._gbuf, self._hbuf, self.box,
+            _inter.reftable(*args, L.off, L.pj, L.roff, L.rev, self._fbuf, self._hbuf, self.box,
                             self.periodic, self.consts, self.acc, self.drho, T, self.stencil_isa)
         elif self.strategy == "atomic":
             _inter.atomic(*args, L.off, L.pj, self.box, self.periodic, self.consts, self.acc, self.drho, T)
