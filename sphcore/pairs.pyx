@@ -345,34 +345,40 @@ def pool_buffer(dict pool, str name, Py_ssize_t size, dtype=np.int32, Py_ssize_t
 def build_reftable(const int32_t[::1] pj, Py_ssize_t n, int threads, dict pool=None):
     """IN pj (n_pairs,) second members of the pairs, n particles.
     OUT roff (n + 1,) int64, rev (n_pairs,) int32: for each j the pair indices k with pj[k] == j, ascending.
-    A stable parallel counting sort of k by pj[k] (per-thread counts over contiguous k ranges).
+    A stable parallel counting sort of k by pj[k] (per-thread counts over contiguous k ranges, turned
+    into each thread's absolute write positions, so the scatter loads one cursor per pair).
     pool: as for build_half_list (the grow-only "rev" buffer)."""
     cdef Py_ssize_t np_ = pj.shape[0], k, t, j
     cdef int nt = max(1, min(threads, <int> (np_ // 65536) + 1))
-    cdef int32_t[:, ::1] cnt = np.zeros((nt, n), dtype=np.int32)
+    cdef int64_t[:, ::1] pos = np.zeros((nt, max(n, 1)), dtype=np.int64)
     cdef int64_t[::1] roff = np.empty(n + 1, dtype=np.int64)
     cdef int32_t[::1] rev = pool_buffer(pool, "rev", np_)
     cdef int64_t acc, c
     cdef Py_ssize_t lo, hi
+    cdef int64_t* pt
+    cdef const int32_t* pjp = &pj[0] if np_ > 0 else NULL
+    cdef int32_t* rp = &rev[0]
     with nogil:
         for t in prange(nt, schedule="static", num_threads=nt):
             lo = np_ * t // nt
             hi = np_ * (t + 1) // nt
+            pt = &pos[t, 0]
             for k in range(lo, hi):
-                cnt[t, pj[k]] += 1
+                pt[pjp[k]] += 1
         acc = 0
         for j in range(n):
             roff[j] = acc
             for t in range(nt):
-                c = cnt[t, j]
-                cnt[t, j] = <int32_t> (acc - roff[j])
+                c = pos[t, j]
+                pos[t, j] = acc
                 acc = acc + c
         roff[n] = acc
         for t in prange(nt, schedule="static", num_threads=nt):
             lo = np_ * t // nt
             hi = np_ * (t + 1) // nt
+            pt = &pos[t, 0]
             for k in range(lo, hi):
-                j = pj[k]
-                rev[roff[j] + cnt[t, j]] = <int32_t> k
-                cnt[t, j] += 1
+                j = pjp[k]
+                rp[pt[j]] = <int32_t> k
+                pt[j] += 1
     return np.asarray(roff), np.asarray(rev)[:np_]
