@@ -30,19 +30,9 @@ from libc.stdlib cimport malloc, free
 from libc.string cimport memcpy
 
 from ._openmp cimport omp_get_thread_num
+from .kernel cimport cell_key
 
 cnp.import_array()
-
-
-cdef inline int64_t _clamp_cell(double coord, double inv_cs, int64_t n) noexcept nogil:
-    # truncation is floor for f >= 0 (baseline x86-64 has no inline floor); `not f >= 0` also sends a
-    # NaN coordinate to cell 0 instead of an out-of-range key
-    cdef double f = coord * inv_cs
-    if not f >= 0:
-        return 0
-    if f >= n:
-        return n - 1
-    return <int64_t> f
 
 
 def cell_keys(const floating[:, ::1] x, double[::1] inv_cs, int64_t[::1] ncell, int threads):
@@ -52,8 +42,7 @@ def cell_keys(const floating[:, ::1] x, double[::1] inv_cs, int64_t[::1] ncell, 
     cdef int64_t[::1] keys = np.empty(n, dtype=np.int64)
     with nogil:
         for i in prange(n, schedule="static", num_threads=threads):
-            keys[i] = (_clamp_cell(x[i, 2], inv_cs[2], ncell[2]) * ncell[1]
-                       + _clamp_cell(x[i, 1], inv_cs[1], ncell[1])) * ncell[0] + _clamp_cell(x[i, 0], inv_cs[0], ncell[0])
+            keys[i] = cell_key(x[i, 0], x[i, 1], x[i, 2], &inv_cs[0], &ncell[0])
     return np.asarray(keys)
 
 
@@ -273,20 +262,33 @@ def reorder_rows(arrays, const int64_t[::1] order, int threads):
 
 
 
-def moved_rows(const int64_t[::1] order):
-    """IN order (N,) a permutation.  OUT the indices i with order[i] != i, ascending (int64)."""
-    cdef Py_ssize_t n = order.shape[0], i, c = 0
+def moved_rows(const int64_t[::1] order, int threads=1):
+    """IN order (N,) a permutation.  OUT the indices i with order[i] != i, ascending (int64).
+    Parallel: per-block counts, their prefix, then each block writes its own stretch."""
+    cdef Py_ssize_t n = order.shape[0], i, b, lo, hi, c
+    cdef Py_ssize_t nb = max(1, min(64, n // 16384))
+    cdef int64_t[::1] cnt = np.zeros(nb + 1, dtype=np.int64)
     with nogil:
-        for i in range(n):
-            if order[i] != i:
-                c += 1
-    cdef int64_t[::1] out = np.empty(c, dtype=np.int64)
-    c = 0
+        for b in prange(nb, schedule="static", num_threads=threads):
+            lo = n * b // nb
+            hi = n * (b + 1) // nb
+            c = 0
+            for i in range(lo, hi):
+                c = c + (order[i] != i)
+            cnt[b + 1] = c
+    for b in range(nb):
+        cnt[b + 1] += cnt[b]
+    cdef int64_t[::1] out = np.empty(cnt[nb], dtype=np.int64)
+    cdef int64_t* op = &out[0] if cnt[nb] > 0 else NULL
     with nogil:
-        for i in range(n):
-            if order[i] != i:
-                out[c] = i
-                c += 1
+        for b in prange(nb, schedule="static", num_threads=threads):
+            lo = n * b // nb
+            hi = n * (b + 1) // nb
+            c = cnt[b]
+            for i in range(lo, hi):
+                if order[i] != i:
+                    op[c] = i
+                    c = c + 1
     return np.asarray(out)
 
 

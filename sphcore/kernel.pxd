@@ -8,6 +8,7 @@
 # `pair_delta` applies the minimum image on the periodic axes (positions are wrapped into [0, L)).
 
 from libc.math cimport sqrt
+from libc.stdint cimport int64_t
 from cython cimport floating
 
 ctypedef struct Geometry:
@@ -122,3 +123,21 @@ cdef inline Geometry make_geometry(box, periodic, double cutoff):
         g.any_periodic = g.any_periodic or g.periodic[a]
     g.cut2 = cutoff * cutoff
     return g
+
+
+cdef inline int64_t clamp_cell(double coord, double inv_cs, int64_t n) noexcept nogil:
+    # the cell index along one axis, clamped into [0, n): truncation is floor for f >= 0 (baseline
+    # x86-64 has no inline floor); `not f >= 0` also sends a NaN coordinate to cell 0 instead of an
+    # out-of-range key
+    cdef double f = coord * inv_cs
+    if not f >= 0:
+        return 0
+    if f >= n:
+        return n - 1
+    return <int64_t> f
+
+
+cdef inline int64_t cell_key(double x, double y, double z, const double* inv_cs, const int64_t* ncell) noexcept nogil:
+    """x-fastest linear cell index of a position (local coordinates), clamped into the grid."""
+    return ((clamp_cell(z, inv_cs[2], ncell[2]) * ncell[1] + clamp_cell(y, inv_cs[1], ncell[1])) * ncell[0]
+            + clamp_cell(x, inv_cs[0], ncell[0]))

@@ -227,6 +227,7 @@ class Simulation:
         self._list_pool = {}      # grow-only pair list (pj, rev) and pair buffers, reused per build (pairs.pool_buffer)
         self._hbuf = None
         self._pending_stats = None   # (steps, evaluations) -> stats of that state, from the pec corrector
+        self._pending_keys = None    # the predicted positions' cell keys, for the next rebuild
         self._note_uniform()
 
     def _note_uniform(self):
@@ -299,6 +300,9 @@ class Simulation:
     #: pec: the corrector's pass also reduces the next step's stats (dt, health checks) of the state it
     #: leaves -- the next step starts from the same rates -- instead of a pass of their own
     fuse_stats = True
+    #: with no skin (a rebuild every evaluation) the predictor writes the cell keys of the positions it
+    #: predicts, for the rebuild that follows
+    fuse_keys = True
     #: arrays a checkpoint holds (pec feeds the last rates into the next predictor)
     _STATE = _SORTED + ("acc", "drho")
 
@@ -319,7 +323,9 @@ class Simulation:
         n = self.n
         builds = (self._lists.builds if self._lists else 0) + 1
         self._lists = None            # free the old list before the new one is built (peak memory)
-        keys = _cells.cell_keys(self.x, self.inv_cs, self.ncell, T)
+        keys, self._pending_keys = self._pending_keys, None     # from the predictor, when it wrote them
+        if keys is None or len(keys) != n:
+            keys = _cells.cell_keys(self.x, self.inv_cs, self.ncell, T)
         dense = self.total_cells <= DENSE_CELLS_PER_PARTICLE * n + 4096
         if dense:
             order, ukeys, ustart = _cells.counting_sort(keys, self.total_cells, T)
@@ -331,7 +337,7 @@ class Simulation:
             ukeys = ukeys.astype(np.int64)
         order = np.ascontiguousarray(order, dtype=np.int64)
         _cells.sort_cells_by_x(self.x, ustart, order, T)   # the cell walk's x-windows need x order inside cells
-        moved = _cells.moved_rows(order)
+        moved = _cells.moved_rows(order, T)
         names = self._reordered()
         if len(moved) > self._partial_reorder_max * n:
             # most particles moved (the first build, a scene given in another order): one full pass
@@ -525,8 +531,14 @@ class Simulation:
         # start-of-step evaluation above: the previous midpoint rates feed the predictor (one evaluation/step)
         # (the periodic wrap in the same passes: one sweep over the arrays per stage)
         per = self.periodic if self.periodic.any() else None
+        # with no skin the evaluation rebuilds the cell list: the predictor also writes every particle's
+        # cell key, as DualSPHysics' position update does, so the rebuild need not read x again
+        keys = (_pairs.pool_buffer(self._list_pool, "keys", self.n, np.int64)
+                if self.skin <= 0.0 and self.fuse_keys else None)
         _update.symplectic_predict(self.x, self.v, self.rho, self.acc, self.drho, self.v_n, self.rho_n,
-                                   self.kind, dt, ph.rho0, floor, T, self.box, per)
+                                   self.kind, dt, ph.rho0, floor, T, self.box, per,
+                                   None if keys is None else keys[: self.n], self.inv_cs, self.ncell)
+        self._pending_keys = None if keys is None else keys[: self.n]
         tm["update"] += _time.perf_counter() - t0
         self._evaluate_rates(tm)
         t0 = _time.perf_counter()
@@ -595,6 +607,7 @@ class Simulation:
         self.evaluations = int(attrs["evaluations"])
         self._rates_valid = bool(attrs["rates_valid"])
         self._pending_stats = None
+        self._pending_keys = None
         self._note_uniform()
         self._lists = None
         if "x_built" in arrays and self.skin > 0.0:

@@ -30,6 +30,8 @@ from cython cimport floating
 from libc.math cimport pow, sqrt, isfinite, floor
 from libc.stdint cimport int8_t, int64_t, int32_t
 
+from .kernel cimport cell_key
+
 cnp.import_array()
 
 
@@ -231,14 +233,29 @@ def correct_stats(floating[:, ::1] x, floating[:, ::1] v, floating[::1] rho,
 def symplectic_predict(floating[:, ::1] x, floating[:, ::1] v, floating[::1] rho,
                        const floating[:, ::1] acc, const floating[::1] drho,
                        floating[:, ::1] v_n, floating[::1] rho_n, const int8_t[::1] kind,
-                       double dt, double rho0, bint wall_floor, int threads, box=None, periodic=None):
+                       double dt, double rho0, bint wall_floor, int threads, box=None, periodic=None,
+                       int64_t[::1] keys=None, double[::1] inv_cs=None, int64_t[::1] ncell=None):
     """IN/OUT x, v, rho at t -> predicted half step; OUT v_n, rho_n copies at t (for the corrector).
-    box, periodic: when given, the periodic axes are wrapped in the same pass (wrap())."""
+    box, periodic: when given, the periodic axes are wrapped in the same pass (wrap()).
+    keys (N,) with inv_cs, ncell: OUT the cell key of every predicted position, as cells.cell_keys
+    (DualSPHysics' position update computes the particles' cells the same way: the neighbour module
+    then starts from them instead of reading the positions again)."""
     cdef Py_ssize_t n = rho.shape[0], i
     cdef int a
     cdef int per[3]
     cdef floating L[3]
     cdef floating hdt = <floating> (0.5 * dt), r0 = <floating> rho0
+    cdef bint want_keys = keys is not None
+    cdef int64_t* kp = NULL
+    cdef const double* icp = NULL
+    cdef const int64_t* ncp = NULL
+    if want_keys:
+        if keys.shape[0] != n or inv_cs is None or ncell is None or inv_cs.shape[0] != 3 or ncell.shape[0] != 3:
+            raise ValueError(f"predict: keys must have {n} rows, with inv_cs (3,) and ncell (3,)")
+        if n > 0:
+            kp = &keys[0]
+        icp = &inv_cs[0]
+        ncp = &ncell[0]
     _periodic_axes(periodic, box, per, L)
     with nogil:
         for i in prange(n, schedule="static", num_threads=threads):
@@ -251,6 +268,8 @@ def symplectic_predict(floating[:, ::1] x, floating[:, ::1] v, floating[::1] rho
                 if kind[i] == 0:
                     v[i, a] = v[i, a] + hdt * acc[i, a]
             rho[i] = _wall_rho(rho[i] + hdt * drho[i], kind[i], r0, wall_floor)
+            if want_keys:
+                kp[i] = cell_key(x[i, 0], x[i, 1], x[i, 2], icp, ncp)
 
 
 def symplectic_correct(floating[:, ::1] x, floating[:, ::1] v, floating[::1] rho,

@@ -205,6 +205,12 @@ def test_reorder_rows_equals_fancy_indexing():
     perm[np.sort(sub)] = sub                                      # a permutation moving <= 120 rows
     moved = cells.moved_rows(perm)
     assert np.array_equal(moved, np.flatnonzero(perm != np.arange(n)))
+    big = np.arange(200_000)                                      # several blocks, two threads
+    sub2 = rng.choice(len(big), 5000, replace=False)
+    big[np.sort(sub2)] = sub2
+    for t in (1, 2):
+        assert np.array_equal(cells.moved_rows(big, t), np.flatnonzero(big != np.arange(len(big))))
+    assert len(cells.moved_rows(np.arange(0))) == 0
     inplace = [a.copy() for a in arrays]
     cells.reorder_rows_inplace(inplace, perm, moved, 2)
     for got, arr in zip(inplace, arrays):
@@ -283,8 +289,9 @@ def test_nan_position_does_not_corrupt_the_cell_sort():
 
 @pytest.mark.parametrize("scene", ["periodic", "walls_gravity"])
 def test_fused_update_passes_change_nothing(scene):
-    # pec's corrector reduces the next step's stats in its own pass, and predict/correct wrap the
-    # periodic axes in theirs: the stats equal a separate stats() pass of the state left (exactly),
+    # pec's corrector reduces the next step's stats in its own pass, predict/correct wrap the periodic
+    # axes in theirs and the predictor writes the cell keys for the rebuild: the stats equal a separate
+    # stats() pass of the state left (exactly), the keys cells.cell_keys of the predicted positions,
     # and a run with the fused passes equals one with separate passes (to rounding)
     if scene == "periodic":
         s = _scene(_random_set(800, 3, 73), 0.06, 1.0, periodic=(0, 1, 2), integrator="pec")
@@ -295,11 +302,21 @@ def test_fused_update_passes_change_nothing(scene):
     a = sphcore.Simulation(s, strategy="stencil", threads=2)
     b = sphcore.Simulation(s, strategy="stencil", threads=2)
     b.fuse_stats = False
+    b.fuse_keys = False
     for _ in range(25):
         a.step()
         b.step()
         assert a._pending_stats is not None and b._pending_stats is None
         assert a._pending_stats[1] == a._stats()
+    # the predictor's keys, on a copy of the state
+    x, v, rho, v_n, rho_n = a.x.copy(), a.v.copy(), a.rho.copy(), a.v_n.copy(), a.rho_n.copy()
+    keys = np.full(a.n, -1, np.int64)
+    sphcore.update.symplectic_predict(x, v, rho, a.acc, a.drho, v_n, rho_n, a.kind, 1e-3, 1000.0, True, 2, a.box,
+                                      a.periodic, keys, a.inv_cs, a.ncell)
+    assert np.array_equal(keys, sphcore.cells.cell_keys(x, a.inv_cs, a.ncell, 2))
+    with pytest.raises(ValueError, match="keys"):
+        sphcore.update.symplectic_predict(x, v, rho, a.acc, a.drho, v_n, rho_n, a.kind, 1e-3, 1000.0, True, 2,
+                                          a.box, a.periodic, keys[:-1], a.inv_cs, a.ncell)
     for name in ("x", "v", "rho"):
         np.testing.assert_allclose(getattr(a.state, name), getattr(b.state, name), rtol=1e-12, atol=1e-15)
     np.testing.assert_allclose(a.diagnostics.arrays()["dt"], b.diagnostics.arrays()["dt"], rtol=1e-12)
