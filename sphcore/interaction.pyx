@@ -18,7 +18,14 @@ and differs only in how the two halves reach the particles, which is the paper's
             (-F, +G) and divides by its mass.  No two threads write one address; the order of every
             sum is fixed by the list, so the result is bitwise independent of the thread count.
             Phase 1 is a C row kernel (_pairrow.h), with an AVX-512 intrinsics version chosen at
-            run time (_pairrow_avx512.h: hardware gathers, masked row tail).
+            run time (_pairrow_avx512.h: hardware gathers, masked row tail).  F_k and G_k are one
+            record of 4 values per pair: phase 2's table entries point into rows far apart, so each
+            entry costs a cache line, and a record of 32 B (float64) is one line where a separate
+            3-vector and scalar were two or three (phase 2 at 2e6 particles in 3D: -20 %).  Once
+            the buffers outgrow the caches (past ~1e4 particles in 3D) phase 2 is bound by those
+            lines: 33 ns per particle at 1e4, 90-115 at 1e5-2e6.  Running the phases block by block
+            (phase 2 right after phase 1 of each block of rows, to re-read records from the cache)
+            was tried and measured no faster here.
   atomic    half list, each pair once, the j-half added with `omp atomic`.
   private   half list, each pair once, the j-half added into a thread-private copy of the
             accumulators, reduced over threads afterwards (memory grows with the thread count).

@@ -14,7 +14,10 @@ atomics, no locks, and a summation order fixed by the list, not by the thread sc
 The list is built lock-free with one distance test per candidate: chunks of cells (several per
 thread, taken dynamically) write their rows into private growing buffers; a prefix sum over the
 row lengths then places every chunk, and the chunks are copied into the final array in parallel.
-(Counting first and filling second doubles the distance tests; measured 2x slower.)  The rows
+(Counting first and filling second doubles the distance tests; measured 2x slower.)  The chunks'
+first buffers are shares of memory the caller keeps and that is dead during the build (reftable's
+pair buffer): fresh ones cost their first-touch page faults at every build, ~45k per build at 2e6
+particles in 3D.  The rows
 themselves come from the cell walk in _stencil.h, shared with the stencil interaction: particles
 are x-sorted inside cells, so each half-stencil row of cells is one x-sorted range of which only
 the window |x_j - x_i| < cutoff is tested, with a branch-free (AVX-512: compress) filter chosen at

@@ -6,7 +6,13 @@ Why it is built this way
 ------------------------
 Everything here is one pass over the particle arrays, so each function is a single parallel loop
 that does all the per-particle work of its stage at once (numpy would stream the arrays once per
-operation).  Wall particles (kind != 0) are dynamic boundary particles as in DualSPHysics: they
+operation).  Past a few 1e5 particles the arrays no longer fit the caches and every pass streams
+them from memory, so the stages that can share a pass do: the predictor wraps the periodic axes and,
+when every evaluation rebuilds the cell list, writes the cell keys (as DualSPHysics' position update
+computes each particle's cell); the corrector wraps too and, for `pec` (whose next step starts from
+the same rates), also reduces the next step's statistics (correct_stats).  Measured on the 3D
+reftable at 2e6 particles with the other changes of the day, the update module per step fell from
+23-27 to 14-16 ns per particle.  Wall particles (kind != 0) are dynamic boundary particles as in DualSPHysics: they
 move only with their prescribed velocity (``v`` of a wall is its motion, never integrated), their
 density follows the continuity equation and, by default, never drops below rho0, so they repel
 the fluid and cannot suck it in.
