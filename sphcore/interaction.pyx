@@ -25,7 +25,7 @@ and differs only in how the two halves reach the particles, which is the paper's
             the buffers outgrow the caches (past ~1e4 particles in 3D) phase 2 is bound by those
             lines: 33 ns per particle at 1e4, 90-115 at 1e5-2e6.  Running the phases block by block
             (phase 2 right after phase 1 of each block of rows, to re-read records from the cache)
-            was tried and measured no faster here.
+            was tried and measured no faster here (docs/BENCHMARKS.md, section 3).
   atomic    half list, each pair once, the j-half added with `omp atomic`.
   private   half list, each pair once, the j-half added into a thread-private copy of the
             accumulators, reduced over threads afterwards (memory grows with the thread count).
