@@ -60,6 +60,7 @@ typedef struct {
   double g[3];                    /* body force per unit mass (fluid only, when gravity)      */
   double L[3];                    /* periodic box lengths, 0 on the other axes               */
   int viscous, gravity, diffusion, walls;
+  int planar;                     /* 1: a 2D scene, every z and v_z is 0 (AVX-512 skips the z terms) */
 } sph_stencil_const;
 
 #define SPH_ISA_GENERIC 0

@@ -55,7 +55,9 @@
 
 /* IN  e: i's walked cell (window ends advanced here); i; xs..vzs SoA positions / velocities; rho,
  *     mass, pr = P/rho^2, qm = mu/rho, mu, kind (n); c the pair constants; W the window half width,
- *     cut2 the squared support; VISC / DIFF compile-time at every call.
+ *     cut2 the squared support; VISC / DIFF / PLANAR compile-time at every call (PLANAR: a 2D scene,
+ *     z = v_z = 0 everywhere: zs, vzs and w2 are not touched, the z terms not computed -- the same
+ *     result, since they are exact zeros there).
  * OUT w0..w3 (private planes) -= the partners' halves; out4 = i's own sums (a_x, a_y, a_z, drho). */
 SPH_ATTR static inline __attribute__((always_inline)) void SPH_FN(sph_dense_particle)(
     SPH_FN(sph_walk) *restrict e, int64_t i, const SPH_T *restrict xs, const SPH_T *restrict ys,
@@ -63,10 +65,10 @@ SPH_ATTR static inline __attribute__((always_inline)) void SPH_FN(sph_dense_part
     const SPH_T *restrict vzs, const SPH_T *restrict rho, const SPH_T *restrict mass,
     const SPH_T *restrict pr, const SPH_T *restrict qm, const SPH_T *restrict mu,
     const int8_t *restrict kind, int walls, SPH_T W, SPH_T cut2, const sph_stencil_const *c,
-    const int VISC, const int DIFF, SPH_T *restrict w0, SPH_T *restrict w1, SPH_T *restrict w2,
+    const int VISC, const int DIFF, const int PLANAR, SPH_T *restrict w0, SPH_T *restrict w1, SPH_T *restrict w2,
     SPH_T *restrict w3, SPH_T *restrict out4) {
-  const SPH_T xi0 = xs[i], yi0 = ys[i], zi0 = zs[i];
-  const SV vxi = S_SET1(vxs[i]), vyi = S_SET1(vys[i]), vzi = S_SET1(vzs[i]);
+  const SPH_T xi0 = xs[i], yi0 = ys[i], zi0 = PLANAR ? (SPH_T)0 : zs[i];
+  const SV vxi = S_SET1(vxs[i]), vyi = S_SET1(vys[i]), vzi = PLANAR ? S_ZERO() : S_SET1(vzs[i]);
   const SV pri = S_SET1(pr[i]), qmi = S_SET1(qm[i]), mui = S_SET1(mu[i]), mi = S_SET1(mass[i]);
   const SPH_T rhoi_s = rho[i];
   const SV rhoi = S_SET1(rhoi_s);
@@ -91,9 +93,9 @@ SPH_ATTR static inline __attribute__((always_inline)) void SPH_FN(sph_dense_part
     for (int64_t j = l; j < u; j += SVL) {
       const int64_t left = u - j;
       const SM lm = left >= SVL ? SFULL : (SM)((1u << left) - 1u);
-      const SV dx = S_SUB(xi, S_LOAD(lm, xs + j)), dy = S_SUB(yi, S_LOAD(lm, ys + j)),
-               dz = S_SUB(zi, S_LOAD(lm, zs + j));
-      const SV r2 = S_FMA(dz, dz, S_FMA(dy, dy, S_MUL(dx, dx)));
+      const SV dx = S_SUB(xi, S_LOAD(lm, xs + j)), dy = S_SUB(yi, S_LOAD(lm, ys + j));
+      const SV dz = PLANAR ? zero : S_SUB(zi, S_LOAD(lm, zs + j));
+      const SV r2 = PLANAR ? S_FMA(dy, dy, S_MUL(dx, dx)) : S_FMA(dz, dz, S_FMA(dy, dy, S_MUL(dx, dx)));
       SM m = S_LT(lm, r2, vcut);
       SM fj = m; /* fluid partners (delta-SPH) */
       if (walls || DIFF) fj &= (SM)_mm_mask_cmpeq_epi8_mask((__mmask16)m, _mm_maskz_loadu_epi8((__mmask16)m, kind + j), z8);
@@ -101,8 +103,8 @@ SPH_ATTR static inline __attribute__((always_inline)) void SPH_FN(sph_dense_part
       if (!m) continue;
       const SV t = S_SUB(S_MUL(S_SQRT(r2), inv2h), one);
       const SV fk = S_MUL(S_MUL(gradc, t), S_MUL(t, t));
-      const SV vr = S_FMA(S_SUB(vzi, S_LOAD(m, vzs + j)), dz,
-                          S_FMA(S_SUB(vyi, S_LOAD(m, vys + j)), dy, S_MUL(S_SUB(vxi, S_LOAD(m, vxs + j)), dx)));
+      const SV vrxy = S_FMA(S_SUB(vyi, S_LOAD(m, vys + j)), dy, S_MUL(S_SUB(vxi, S_LOAD(m, vxs + j)), dx));
+      const SV vr = PLANAR ? vrxy : S_FMA(S_SUB(vzi, S_LOAD(m, vzs + j)), dz, vrxy);
       SV s = S_SUB(zero, S_ADD(pri, S_LOAD(m, pr + j)));
       if (VISC) {
         const SV musum = S_ADD(mui, S_LOAD(m, mu + j));
@@ -116,7 +118,7 @@ SPH_ATTR static inline __attribute__((always_inline)) void SPH_FN(sph_dense_part
       const SV ci = S_ZMUL(m, mj, sf), cj = S_ZMUL(m, mi, sf);
       ax = S_FMA(ci, dx, ax);
       ay = S_FMA(ci, dy, ay);
-      az = S_FMA(ci, dz, az);
+      if (!PLANAR) az = S_FMA(ci, dz, az);
       dr = S_FMA(mj, fd, dr);
       SV drj = S_ZMUL(m, mi, fd);
       if (DIFF && fluid_i && fj) { /* delta-SPH, fluid-fluid pairs only */
@@ -127,7 +129,7 @@ SPH_ATTR static inline __attribute__((always_inline)) void SPH_FN(sph_dense_part
       }
       S_STORE(w0 + j, m, S_FNMA(cj, dx, S_LOAD(m, w0 + j)));
       S_STORE(w1 + j, m, S_FNMA(cj, dy, S_LOAD(m, w1 + j)));
-      S_STORE(w2 + j, m, S_FNMA(cj, dz, S_LOAD(m, w2 + j)));
+      if (!PLANAR) S_STORE(w2 + j, m, S_FNMA(cj, dz, S_LOAD(m, w2 + j)));
       S_STORE(w3 + j, m, S_ADD(S_LOAD(m, w3 + j), drj));
     }
   }

@@ -247,6 +247,8 @@ SPH_ATTR static int SPH_CAT(sph_stencil, SPH_SUF)(int64_t n, int64_t m, const SP
   SPH_T *ys = xs + n, *zs = xs + 2 * n, *vxs = xs + 3 * n, *vys = xs + 4 * n, *vzs = xs + 5 * n;
   const SPH_T cut2 = (SPH_T)c->cut2, W = (SPH_T)c->window;
   const int walls = c->walls;
+  /* 2D scene on AVX-512: the dense pair loop never reads z, v_z or the a_z plane (all exact zeros) */
+  const int planar = SPH_AVX512 && c->planar;
   int nt_used = 1;
   SPH_PRAGMA(omp parallel num_threads(threads))
   {
@@ -260,10 +262,12 @@ SPH_ATTR static int SPH_CAT(sph_stencil, SPH_SUF)(int64_t n, int64_t m, const SP
     for (int64_t p = 0; p < n; p++) {
       xs[p] = x[3 * p];
       ys[p] = x[3 * p + 1];
-      zs[p] = x[3 * p + 2];
       vxs[p] = v[3 * p];
       vys[p] = v[3 * p + 1];
-      vzs[p] = v[3 * p + 2];
+      if (!planar) {
+        zs[p] = x[3 * p + 2];
+        vzs[p] = v[3 * p + 2];
+      }
     }
     /* wall-only cells: a wall particle has no partner there (wall-wall pairs are never formed), so
        wall particles skip them -- with a thick tank most candidates are such wall-wall ones */
@@ -331,7 +335,7 @@ SPH_ATTR static int SPH_CAT(sph_stencil, SPH_SUF)(int64_t n, int64_t m, const SP
     if (phi > plo) {
       memset(w0 + plo, 0, sizeof(SPH_T) * (size_t)(phi - plo));
       memset(w1 + plo, 0, sizeof(SPH_T) * (size_t)(phi - plo));
-      memset(w2 + plo, 0, sizeof(SPH_T) * (size_t)(phi - plo));
+      if (!planar) memset(w2 + plo, 0, sizeof(SPH_T) * (size_t)(phi - plo));
       memset(w3 + plo, 0, sizeof(SPH_T) * (size_t)(phi - plo));
     }
     int32_t *nb = (int32_t *)malloc(sizeof(int32_t) * (size_t)(maxc + 32));
@@ -345,13 +349,21 @@ SPH_ATTR static int SPH_CAT(sph_stencil, SPH_SUF)(int64_t n, int64_t m, const SP
       for (int64_t i = ustart[s]; i < ustart[s + 1]; i++) {
         SPH_T o[4];
 #if SPH_AVX512
-#define SPH_DENSE_CALL(V, D)                                                                          \
+#define SPH_DENSE_CALL(V, D, P)                                                                       \
   SPH_FN(sph_dense_particle)(&e, i, xs, ys, zs, vxs, vys, vzs, rho, mass, pr, qm, mu, kind, walls, W, cut2, c, \
-                             V, D, w0, w1, w2, w3, o)
-        if (c->viscous) {
-          if (c->diffusion) SPH_DENSE_CALL(1, 1); else SPH_DENSE_CALL(1, 0);
+                             V, D, P, w0, w1, w2, w3, o)
+        if (planar) {
+          if (c->viscous) {
+            if (c->diffusion) SPH_DENSE_CALL(1, 1, 1); else SPH_DENSE_CALL(1, 0, 1);
+          } else {
+            if (c->diffusion) SPH_DENSE_CALL(0, 1, 1); else SPH_DENSE_CALL(0, 0, 1);
+          }
         } else {
-          if (c->diffusion) SPH_DENSE_CALL(0, 1); else SPH_DENSE_CALL(0, 0);
+          if (c->viscous) {
+            if (c->diffusion) SPH_DENSE_CALL(1, 1, 0); else SPH_DENSE_CALL(1, 0, 0);
+          } else {
+            if (c->diffusion) SPH_DENSE_CALL(0, 1, 0); else SPH_DENSE_CALL(0, 0, 0);
+          }
         }
 #undef SPH_DENSE_CALL
 #else
@@ -388,7 +400,7 @@ SPH_ATTR static int SPH_CAT(sph_stencil, SPH_SUF)(int64_t n, int64_t m, const SP
           const SPH_T *wu_ = work + (int64_t)u * n * 4 + p;
           a0 += wu_[0];
           a1 += wu_[n];
-          a2 += wu_[2 * n];
+          if (!planar) a2 += wu_[2 * n];
           d += wu_[3 * n];
         }
       }

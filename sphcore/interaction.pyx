@@ -92,6 +92,7 @@ cdef extern from "_stencil.h" nogil:
         double g[3]
         double L[3]
         int viscous, gravity, diffusion, walls
+        int planar
     int sphcore_stencil_isa() noexcept
     int sphcore_stencil_d(int isa, int64_t n, int64_t m, const double* x, const double* v, const double* rho,
                           const double* mass, const double* pr, const double* qm, const double* mu,
@@ -597,6 +598,7 @@ def stencil(const floating[:, ::1] x, const floating[:, ::1] v, const floating[:
     c.viscous = pc.viscous
     c.gravity = pc.gravity
     c.diffusion = pc.diffusion
+    c.planar = 1 if consts.get("dim", 3) == 2 else 0     # 2D: z = v_z = 0 for every particle
     walls = consts.get("walls")
     c.walls = 1 if (np.any(np.asarray(kind) != 0) if walls is None else walls) else 0
     for a in range(3):

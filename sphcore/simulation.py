@@ -190,6 +190,7 @@ class Simulation:
             "gravity": any(x != 0.0 for x in g),
             "g": g,
             "delta": float(ph.delta), "h": float(h), "c0": float(ph.c0),
+            "dim": int(d),
         }
 
     def _load_arrays(self, a: dict):

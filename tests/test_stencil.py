@@ -329,3 +329,18 @@ def test_fused_update_passes_change_nothing(scene):
     b.evaluate()
     b.step()
     np.testing.assert_allclose(a.diagnostics.arrays()["dt"], b.diagnostics.arrays()["dt"], rtol=1e-12)
+
+
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+@pytest.mark.parametrize("scene", ["2d", "2d_walls_delta_periodic"])
+def test_planar_stencil_equals_the_full_3d_arithmetic(scene, precision):
+    # 2D scenes skip the z terms in the AVX-512 pair loop (exact zeros there): the rates are exactly
+    # those of the same particles run through the full 3-component arithmetic
+    s = SCENES[scene]()
+    a = sphcore.Simulation(s, strategy="stencil", precision=precision, threads=2)
+    b = sphcore.Simulation(s, strategy="stencil", precision=precision, threads=2)
+    assert a.consts["dim"] == 2
+    b.consts["dim"] = 3                                      # not planar: every z term computed
+    (acc_a, dr_a), (acc_b, dr_b) = a.evaluate(), b.evaluate()
+    assert np.array_equal(acc_a, acc_b) and np.array_equal(dr_a, dr_b)
+    assert np.abs(acc_a).max() > 0 and (a.acc[:, 2] == 0).all()
