@@ -3,10 +3,11 @@
  * say: `restrict` on the buffers (so i's values stay in registers while the pair buffers are written)
  * and `#pragma omp simd` over the row (the minimum image and the viscous guard are written as selects
  * so the loop vectorises).  Same arithmetic, in the same order per pair, as interaction.pyx's _pair;
+ * the row sums are vector reductions, so their rounding differs from the scalar strategies only in
+ * the last bits (the strategies agree to 1e-12; results stay independent of the thread count).
  * The pair's record (fx, fy, fz, g) is 4 values at fb[4k]: phase 2 reads one record per table entry,
  * and records of 32 B (float64) never straddle a cache line, where a 3-vector plus a separate g
- * touched two or three lines per entry.  The row sums are vector reductions, so their rounding differs from the scalar strategies only in the
- * last bits (the strategies agree to 1e-12; results stay independent of the thread count).
+ * touched two or three lines per entry.
  *
  * SPH_ROW(T, NAME) defines NAME for T = double / float.  Delta-SPH runs through the Cython path.
  * This is the portable row kernel; on AVX-512 CPUs interaction.reftable runs the intrinsics version

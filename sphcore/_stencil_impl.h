@@ -352,18 +352,16 @@ SPH_ATTR static int SPH_CAT(sph_stencil, SPH_SUF)(int64_t n, int64_t m, const SP
 #define SPH_DENSE_CALL(V, D, P)                                                                       \
   SPH_FN(sph_dense_particle)(&e, i, xs, ys, zs, vxs, vys, vzs, rho, mass, pr, qm, mu, kind, walls, W, cut2, c, \
                              V, D, P, w0, w1, w2, w3, o)
-        if (planar) {
-          if (c->viscous) {
-            if (c->diffusion) SPH_DENSE_CALL(1, 1, 1); else SPH_DENSE_CALL(1, 0, 1);
-          } else {
-            if (c->diffusion) SPH_DENSE_CALL(0, 1, 1); else SPH_DENSE_CALL(0, 0, 1);
-          }
-        } else {
-          if (c->viscous) {
-            if (c->diffusion) SPH_DENSE_CALL(1, 1, 0); else SPH_DENSE_CALL(1, 0, 0);
-          } else {
-            if (c->diffusion) SPH_DENSE_CALL(0, 1, 0); else SPH_DENSE_CALL(0, 0, 0);
-          }
+        /* the physics switches as compile-time constants: one specialised loop per combination */
+        switch (4 * planar + 2 * (c->viscous != 0) + (c->diffusion != 0)) {
+          case 0: SPH_DENSE_CALL(0, 0, 0); break;
+          case 1: SPH_DENSE_CALL(0, 1, 0); break;
+          case 2: SPH_DENSE_CALL(1, 0, 0); break;
+          case 3: SPH_DENSE_CALL(1, 1, 0); break;
+          case 4: SPH_DENSE_CALL(0, 0, 1); break;
+          case 5: SPH_DENSE_CALL(0, 1, 1); break;
+          case 6: SPH_DENSE_CALL(1, 0, 1); break;
+          default: SPH_DENSE_CALL(1, 1, 1); break;
         }
 #undef SPH_DENSE_CALL
 #else

@@ -217,6 +217,23 @@ def sort_cells_by_x(const floating[:, ::1] x, const int64_t[::1] ustart, int64_t
                 order[r + 1] = o
 
 
+cdef inline void _copy_row(char* d, const char* s, Py_ssize_t rb) noexcept nogil:
+    # constant-size memcpy: gcc turns these into plain moves (a libc memcpy call per row per array
+    # was most of the in-place reorder's time)
+    if rb == 8:
+        memcpy(d, s, 8)
+    elif rb == 24:
+        memcpy(d, s, 24)
+    elif rb == 1:
+        memcpy(d, s, 1)
+    elif rb == 4:
+        memcpy(d, s, 4)
+    elif rb == 12:
+        memcpy(d, s, 12)
+    else:
+        memcpy(d, s, rb)
+
+
 def reorder_rows(arrays, const int64_t[::1] order, int threads):
     """[a[order] for a in arrays] in one parallel pass (the reorder step moves every particle array;
     one pass instead of one per array).  Arrays: C-contiguous, first axis N, rows of 1..64 bytes."""
@@ -228,8 +245,6 @@ def reorder_rows(arrays, const int64_t[::1] order, int threads):
     cdef char** dst = <char**> malloc(na * sizeof(char*))
     cdef Py_ssize_t* rows = <Py_ssize_t*> malloc(na * sizeof(Py_ssize_t))
     cdef cnp.ndarray arr, out
-    cdef const char* sp
-    cdef char* dp
     if src == NULL or dst == NULL or rows == NULL:
         free(src); free(dst); free(rows)
         raise MemoryError("reorder: cannot allocate the array table")
@@ -246,16 +261,7 @@ def reorder_rows(arrays, const int64_t[::1] order, int threads):
             for i in prange(n, schedule="static", num_threads=threads):
                 for a in range(na):
                     rb = rows[a]
-                    sp = src[a] + order[i] * rb
-                    dp = dst[a] + i * rb
-                    if rb == 8:
-                        (<int64_t*> dp)[0] = (<const int64_t*> sp)[0]
-                    elif rb == 24:
-                        (<int64_t*> dp)[0] = (<const int64_t*> sp)[0]
-                        (<int64_t*> dp)[1] = (<const int64_t*> sp)[1]
-                        (<int64_t*> dp)[2] = (<const int64_t*> sp)[2]
-                    else:
-                        memcpy(dp, sp, rb)
+                    _copy_row(dst[a] + i * rb, src[a] + order[i] * rb, rb)
     finally:
         free(src); free(dst); free(rows)
     return outs
@@ -290,23 +296,6 @@ def moved_rows(const int64_t[::1] order, int threads=1):
                     op[c] = i
                     c = c + 1
     return np.asarray(out)
-
-
-cdef inline void _copy_row(char* d, const char* s, Py_ssize_t rb) noexcept nogil:
-    # constant-size memcpy: gcc turns these into plain moves (a libc memcpy call per row per array
-    # was most of the in-place reorder's time)
-    if rb == 8:
-        memcpy(d, s, 8)
-    elif rb == 24:
-        memcpy(d, s, 24)
-    elif rb == 1:
-        memcpy(d, s, 1)
-    elif rb == 4:
-        memcpy(d, s, 4)
-    elif rb == 12:
-        memcpy(d, s, 12)
-    else:
-        memcpy(d, s, rb)
 
 
 def reorder_rows_inplace(arrays, const int64_t[::1] order, const int64_t[::1] moved, int threads,

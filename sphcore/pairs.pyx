@@ -32,7 +32,7 @@ cimport numpy as cnp
 from cython.parallel cimport prange
 from cython cimport floating
 from libc.stdint cimport int64_t, int32_t, int8_t
-from libc.stdlib cimport malloc, realloc, calloc, free
+from libc.stdlib cimport malloc, free
 from libc.string cimport memcpy
 
 from .kernel cimport Geometry, make_geometry
@@ -186,16 +186,20 @@ def build_half_list(const floating[:, ::1] x, const int8_t[::1] kind, const int6
         raise ValueError(f"pair list: inconsistent cell arrays for {m} cells")
     cdef int isa_i = isa_index(isa, "pair list")
     cdef Py_ssize_t nchunk = max(1, min(m, 32 * threads))
-    cdef int32_t** bufs = <int32_t**> calloc(nchunk, sizeof(int32_t*))
-    cdef int64_t* used = <int64_t*> calloc(nchunk, sizeof(int64_t))
-    cdef int* owned = <int*> calloc(nchunk, sizeof(int))
+    # per chunk: its row buffer, rows written, whether the buffer is malloc'd (else a share of staging);
+    # numpy-owned tables, so only the malloc'd buffers need freeing on any path
+    bufs_np = np.zeros(nchunk, dtype=np.uintp)
+    used_np = np.zeros(nchunk, dtype=np.int64)
+    owned_np = np.zeros(nchunk, dtype=np.intc)
+    cdef int32_t** bufs = <int32_t**> cnp.PyArray_DATA(bufs_np)
+    cdef int64_t* used = <int64_t*> cnp.PyArray_DATA(used_np)
+    cdef int* owned = <int*> cnp.PyArray_DATA(owned_np)
     cdef int32_t* stp = NULL      # staging block (int32 units) and its size
     cdef int64_t stcap = 0, sb, se
     cdef cnp.ndarray st
     if staging is not None:
         st = np.asarray(staging)
         if not st.flags.c_contiguous or not st.flags.writeable:
-            free(bufs); free(used); free(owned)
             raise ValueError("pair list: staging must be a writeable C-contiguous array")
         stp = <int32_t*> cnp.PyArray_DATA(st)
         stcap = st.nbytes // 4
@@ -233,11 +237,6 @@ def build_half_list(const floating[:, ::1] x, const int8_t[::1] kind, const int6
             x0[i] = xp[3 * i]
             y0[i] = xp[3 * i + 1]
             z0[i] = xp[3 * i + 2]
-    if bufs == NULL or used == NULL or owned == NULL:
-        free(bufs)
-        free(used)
-        free(owned)
-        raise MemoryError("pair list: cannot allocate chunk tables")
     with nogil:
         # the windows need x order inside every cell: check it (one pass), never trust it
         for s in prange(m, schedule="static", num_threads=threads):
@@ -245,17 +244,11 @@ def build_half_list(const floating[:, ::1] x, const int8_t[::1] kind, const int6
                 if x0[i] < x0[i - 1]:
                     flags[1] = 1
     if flags[1]:
-        free(bufs)
-        free(used)
-        free(owned)
         raise ValueError("pair list: particles must be sorted by x inside every cell (cells.sort_cells_by_x)")
     if candidate_bound(ustart, nbr, nnb) > MAX_PAIRS:
         # the buffers could outgrow the int32 index space: count first, refuse before allocating
         n_req = count_pairs(x, kind, ustart, nbr, nnb, nshift, box, periodic, cutoff, threads)
         if n_req > MAX_PAIRS:
-            free(bufs)
-            free(used)
-            free(owned)
             raise MemoryError(f"pair list: {n_req} pairs exceed the int32 index limit of {MAX_PAIRS}; "
                               f"use fewer particles or a smaller h/dx")
     with nogil:
@@ -298,9 +291,6 @@ def build_half_list(const floating[:, ::1] x, const int8_t[::1] kind, const int6
         for c in range(nchunk):
             if owned[c]:
                 free(bufs[c])
-        free(bufs)
-        free(used)
-        free(owned)
         if flags[0]:
             raise MemoryError("pair list: out of memory while building the half list")
         raise MemoryError(f"pair list: {n_pairs} pairs exceed the int32 index limit of {MAX_PAIRS}; "
@@ -314,9 +304,6 @@ def build_half_list(const floating[:, ::1] x, const int8_t[::1] kind, const int6
                 memcpy(pjp + off[up[s0]], bufs[c], used[c] * sizeof(int32_t))
             if owned[c]:
                 free(bufs[c])
-    free(bufs)
-    free(used)
-    free(owned)
     return off_np, np.asarray(pj)[:n_pairs]
 
 
@@ -331,7 +318,8 @@ def pool_buffer(dict pool, str name, Py_ssize_t size, dtype=np.int32, Py_ssize_t
     enough and of that dtype, else a new one kept in pool (exact plus `slack` rows the first time, 10 %
     headroom once it grows; the pool's old one is freed first).  Rebuilding into the same pages spares the first-touch page
     faults of a fresh array, which at 1e6+ particles cost about as much as writing the list.  pool None:
-    a fresh array every call.  Used for the pair list (pj, rev) and reftable's pair buffers."""
+    a fresh array every call.  Used for the pair list (pj, rev), reftable's pair buffers, the half-list
+    staging block, and by Simulation for the reorder's scratch block and the predictor's cell keys."""
     size = max(size, 1)
     if pool is None:
         return np.empty(_shape(size, width), dtype=dtype)

@@ -369,15 +369,14 @@ class Simulation:
                                                  nshift, self.box, self.periodic, self.cutoff, T, self.stencil_isa,
                                                  self._soa_scratch(), pool, stage)
             del stage
-            L.n_pairs = len(L.pj)
+            L.n_pairs = npairs = len(L.pj)
             if self.strategy != "reftable":
-                _pairs.pool_buffer(pool, "stage", L.n_pairs + L.n_pairs // 2 + 65536)
-            if self.strategy == "reftable":
-                L.roff, L.rev = _pairs.build_reftable(L.pj, n, T, self._list_pool)
+                _pairs.pool_buffer(pool, "stage", npairs + npairs // 2 + 65536)   # for the next build
+            else:
+                L.roff, L.rev = _pairs.build_reftable(L.pj, n, T, pool)
                 # the pair buffers, like the list, grow-only in the pool (16 rows of slack: a few more
                 # pairs at the next build need no new buffer); the diffusion buffer exists only when the
                 # scene asks for delta-SPH
-                npairs, pool = L.n_pairs, self._list_pool
                 self._fbuf = self._hbuf = None   # a growing buffer frees the old one first
                 self._fbuf = _pairs.pool_buffer(pool, "fbuf", npairs, self.dtype, 4, slack=16)
                 self._hbuf = (_pairs.pool_buffer(pool, "hbuf", npairs, self.dtype, slack=16)
@@ -534,12 +533,11 @@ class Simulation:
         per = self.periodic if self.periodic.any() else None
         # with no skin the evaluation rebuilds the cell list: the predictor also writes every particle's
         # cell key, as DualSPHysics' position update does, so the rebuild need not read x again
-        keys = (_pairs.pool_buffer(self._list_pool, "keys", self.n, np.int64)
+        keys = (_pairs.pool_buffer(self._list_pool, "keys", self.n, np.int64)[: self.n]
                 if self.skin <= 0.0 and self.fuse_keys else None)
         _update.symplectic_predict(self.x, self.v, self.rho, self.acc, self.drho, self.v_n, self.rho_n,
-                                   self.kind, dt, ph.rho0, floor, T, self.box, per,
-                                   None if keys is None else keys[: self.n], self.inv_cs, self.ncell)
-        self._pending_keys = None if keys is None else keys[: self.n]
+                                   self.kind, dt, ph.rho0, floor, T, self.box, per, keys, self.inv_cs, self.ncell)
+        self._pending_keys = keys
         tm["update"] += _time.perf_counter() - t0
         self._evaluate_rates(tm)
         t0 = _time.perf_counter()

@@ -294,10 +294,14 @@ def symplectic_correct(floating[:, ::1] x, floating[:, ::1] v, floating[::1] rho
     cdef floating* xp = &x[0, 0]
     cdef floating* vp = &v[0, 0]
     cdef floating* rp = &rho[0]
+    cdef const floating* ap = &acc[0, 0]
+    cdef const floating* dp = &drho[0]
+    cdef const floating* vnp = &v_n[0, 0]
+    cdef const floating* rnp = &rho_n[0]
+    cdef const int8_t* kp = &kind[0]
     with nogil:
         for i in prange(n, schedule="static", num_threads=threads):
-            _correct_row(xp, vp, rp, &acc[0, 0], &drho[0], &v_n[0, 0], &rho_n[0], &kind[0], i, fdt, hdt, r0,
-                         wall_floor, per, L)
+            _correct_row(xp, vp, rp, ap, dp, vnp, rnp, kp, i, fdt, hdt, r0, wall_floor, per, L)
 
 
 def wrap(floating[:, ::1] x, double[::1] box, int[::1] periodic, int threads):
