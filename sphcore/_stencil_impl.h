@@ -352,17 +352,18 @@ SPH_ATTR static int SPH_CAT(sph_stencil, SPH_SUF)(int64_t n, int64_t m, const SP
 #define SPH_DENSE_CALL(V, D, P)                                                                       \
   SPH_FN(sph_dense_particle)(&e, i, xs, ys, zs, vxs, vys, vzs, rho, mass, pr, qm, mu, kind, walls, W, cut2, c, \
                              V, D, P, w0, w1, w2, w3, o)
-        /* the physics switches as compile-time constants: one specialised loop per combination */
-        switch (4 * planar + 2 * (c->viscous != 0) + (c->diffusion != 0)) {
-          case 0: SPH_DENSE_CALL(0, 0, 0); break;
-          case 1: SPH_DENSE_CALL(0, 1, 0); break;
-          case 2: SPH_DENSE_CALL(1, 0, 0); break;
-          case 3: SPH_DENSE_CALL(1, 1, 0); break;
-          case 4: SPH_DENSE_CALL(0, 0, 1); break;
-          case 5: SPH_DENSE_CALL(0, 1, 1); break;
-          case 6: SPH_DENSE_CALL(1, 0, 1); break;
-          default: SPH_DENSE_CALL(1, 1, 1); break;
-        }
+        /* the physics switches as compile-time constants: one specialised loop per combination
+           (nested predictable branches: a jump table looked ~5 % slower in 3 alternating float64 runs) */
+#define SPH_DENSE_VD(P)                                                                               \
+  do {                                                                                                \
+    if (c->viscous) {                                                                                 \
+      if (c->diffusion) SPH_DENSE_CALL(1, 1, P); else SPH_DENSE_CALL(1, 0, P);                        \
+    } else {                                                                                          \
+      if (c->diffusion) SPH_DENSE_CALL(0, 1, P); else SPH_DENSE_CALL(0, 0, P);                        \
+    }                                                                                                 \
+  } while (0)
+        if (planar) SPH_DENSE_VD(1); else SPH_DENSE_VD(0);
+#undef SPH_DENSE_VD
 #undef SPH_DENSE_CALL
 #else
         int nn = SPH_FN(sph_walk_particle)(&e, i, xs, ys, zs, kind, walls, W, cut2, nb);
