@@ -58,11 +58,10 @@
         s = s + (musum > (T)0 ? visc : (T)0);                                                           \
       }                                                                                                 \
       const T sf = fk * s, fd = fk * vr, mm = mi * mass[j];                                             \
-      const T fx = mm * sf * dx, fy = mm * sf * dy, fz = mm * sf * dz, g = mm * fd;                     \
-      fb[4 * k] = fx;                                                                                   \
-      fb[4 * k + 1] = fy;                                                                               \
-      fb[4 * k + 2] = fz;                                                                               \
-      fb[4 * k + 3] = g;                                                                                \
+      const T c = mm * sf, g = mm * fd;                                                                 \
+      const T fx = c * dx, fy = c * dy, fz = c * dz;                                                    \
+      fb[2 * k] = c;                                                                                    \
+      fb[2 * k + 1] = g;                                                                                \
       ax += fx;                                                                                         \
       ay += fy;                                                                                         \
       az += fz;                                                                                         \
@@ -76,6 +75,59 @@
 
 SPH_ROW(double, sqrt, sphcore_row_d)
 SPH_ROW(float, sqrtf, sphcore_row_f)
+
+
+/* Phase 2 for one particle i: the pairs it is the second member of, through its table entries
+ * k = rev[q], q in q0..q1, and their owners j = own[k].  The record is the pair's two scalars
+ * (c, g); F_jk = c r_ji is rebuilt from the owner's position with the same subtraction and minimum
+ * image as phase 1 (the same value, bitwise), and a_i -= F, drho_i += g.  Why not store F: the records
+ * are the traffic of the method -- written by phase 1, read back through the table from rows far
+ * apart -- and 2 values per pair are half the bytes of (F, g); the owner's position is a
+ * neighbour's, in cache.  Each entry's record and owner are scattered loads, independent of each
+ * other, so those of the entry SPH_SUM2_DIST ahead are prefetched (the table itself is read in
+ * order; distances of 64-512 measured alike at 2e6 particles, the whole interaction 1.8x faster than
+ * with no prefetch).  hb: the delta-SPH pair
+ * terms (drho_i -= rho_i H_k), or NULL.  qend: the table's end (no prefetch past it).             */
+#define SPH_SUM2_DIST 128
+#define SPH_SUM2(T, NAME)                                                                               \
+  static inline void NAME(const T *restrict x, const int32_t *restrict rev, const int32_t *restrict own, \
+                          int64_t q0, int64_t q1, int64_t qend, int64_t i, int periodic,                \
+                          const double *box, const T *restrict fb, const T *restrict hb, T rhoi,        \
+                          T *restrict acc3, T *restrict drho1) {                                        \
+    const T xi = x[3 * i], yi = x[3 * i + 1], zi = x[3 * i + 2];                                        \
+    const T Lx = (T)box[0], Ly = (T)box[1], Lz = (T)box[2];                                             \
+    const T hx = (T)(0.5 * box[0]), hy = (T)(0.5 * box[1]), hz = (T)(0.5 * box[2]);                     \
+    const T px = periodic & 1 ? (T)1 : (T)0, py = periodic & 2 ? (T)1 : (T)0,                           \
+            pz = periodic & 4 ? (T)1 : (T)0;                                                            \
+    T ax = acc3[0], ay = acc3[1], az = acc3[2], dr = drho1[0];                                          \
+    for (int64_t q = q0; q < q1; q++) {                                                                 \
+      if (q + SPH_SUM2_DIST < qend) {                                                                   \
+        const int32_t kp = rev[q + SPH_SUM2_DIST];                                                      \
+        __builtin_prefetch(fb + 2 * (int64_t)kp, 0, 3);                                                 \
+        __builtin_prefetch(own + kp, 0, 3);                                                             \
+      }                                                                                                 \
+      const int64_t k = rev[q], j = own[k];                                                             \
+      T dx = x[3 * j] - xi, dy = x[3 * j + 1] - yi, dz = x[3 * j + 2] - zi;                             \
+      if (periodic) {                                                                                   \
+        dx -= px * ((dx > hx ? Lx : (T)0) - (dx < -hx ? Lx : (T)0));                                     \
+        dy -= py * ((dy > hy ? Ly : (T)0) - (dy < -hy ? Ly : (T)0));                                     \
+        dz -= pz * ((dz > hz ? Lz : (T)0) - (dz < -hz ? Lz : (T)0));                                     \
+      }                                                                                                 \
+      const T c = fb[2 * k];                                                                            \
+      ax -= c * dx;                                                                                     \
+      ay -= c * dy;                                                                                     \
+      az -= c * dz;                                                                                     \
+      dr += fb[2 * k + 1];                                                                              \
+      if (hb) dr -= rhoi * hb[k];                                                                       \
+    }                                                                                                   \
+    acc3[0] = ax;                                                                                       \
+    acc3[1] = ay;                                                                                       \
+    acc3[2] = az;                                                                                       \
+    drho1[0] = dr;                                                                                      \
+  }
+
+SPH_SUM2(double, sphcore_sum2_d)
+SPH_SUM2(float, sphcore_sum2_f)
 
 #include "_pairrow_avx512.h"
 

@@ -4,8 +4,8 @@
  * remainder -- it emulated the 16-lane float32 gathers with scalar loads and ran up to 15 of a
  * row's ~37 pairs in a scalar tail, so an auto-vectorised AVX-512 build was slower than the SSE2
  * one.  Here the row runs in whole masked vectors: j's values are hardware gathers (positions and
- * velocities at 3 j + c), i's values are broadcast, and the three force components are interleaved
- * into the (n_pairs, 3) pair buffer with two permutes each, then stored with a length mask.
+ * velocities at 3 j + c), i's values are broadcast, and the pair records (c, g) are interleaved into
+ * the (n_pairs, 2) pair buffer with one permute per vector, then stored with a length mask.
  * Same arithmetic per pair as SPH_ROW; the row sums are vector reductions (last-bit differences).
  * The float64 (8 lanes) and float32 (16 lanes) kernels are one body, _pairrow_avx512_body.h,
  * instantiated below with two sets of intrinsic-name macros.                                      */
@@ -15,15 +15,9 @@
 #include <immintrin.h>
 #define SPH_ROW512_ATTR __attribute__((target("avx512f,avx512vl,avx512bw,avx512dq,avx2,fma,popcnt")))
 
-/* the pair records (fx, fy, fz, g) of 8 pairs into 4 vectors of 2 records: out[o] =
- * permute(permute(fx, ILV1[o], fy), ILV2, permute(fz, ILV1[o], g)) -- ILV1[o] puts the x/y (z/g)
- * values of pairs 2o, 2o+1 at positions 0,1 / 4,5, ILV2 merges the two halves of each record */
-static const int64_t sph_ilv1_d[4][8] __attribute__((aligned(64))) = {
-      {0, 8, 0, 0, 1, 9, 0, 0},
-      {2, 10, 0, 0, 3, 11, 0, 0},
-      {4, 12, 0, 0, 5, 13, 0, 0},
-      {6, 14, 0, 0, 7, 15, 0, 0}};
-static const int64_t sph_ilv2_d[8] __attribute__((aligned(64))) = {0, 1, 8, 9, 4, 5, 12, 13};
+/* the pair records (c, g) of 8 pairs into 2 vectors of 4 records: permute(c, ILV[0 / 1], g) */
+static const int64_t sph_ilv_d[2][8] __attribute__((aligned(64))) = {{0, 8, 1, 9, 2, 10, 3, 11},
+                                                                     {4, 12, 5, 13, 6, 14, 7, 15}};
 
 #define R_ATTR SPH_ROW512_ATTR
 
@@ -34,8 +28,7 @@ static const int64_t sph_ilv2_d[8] __attribute__((aligned(64))) = {0, 1, 8, 9, 4
 #define R_I __m256i
 #define R_M __mmask8
 #define R_L 8
-#define R_ILV1 sph_ilv1_d
-#define R_ILV2 sph_ilv2_d
+#define R_ILV sph_ilv_d
 #define R_LOADIDX _mm256_maskz_loadu_epi32
 #define R_ADDI _mm256_add_epi32
 #define R_MGATHER _mm512_mask_i32gather_pd
@@ -58,14 +51,10 @@ static const int64_t sph_ilv2_d[8] __attribute__((aligned(64))) = {0, 1, 8, 9, 4
 #define R_REDUCE _mm512_reduce_add_pd
 #include "_pairrow_avx512_body.h"
 
-/* the same for float32: 4 vectors of 4 records of 16 pairs */
-static const int32_t sph_ilv1_f[4][16] __attribute__((aligned(64))) = {
-      {0, 16, 0, 0, 1, 17, 0, 0, 2, 18, 0, 0, 3, 19, 0, 0},
-      {4, 20, 0, 0, 5, 21, 0, 0, 6, 22, 0, 0, 7, 23, 0, 0},
-      {8, 24, 0, 0, 9, 25, 0, 0, 10, 26, 0, 0, 11, 27, 0, 0},
-      {12, 28, 0, 0, 13, 29, 0, 0, 14, 30, 0, 0, 15, 31, 0, 0}};
-static const int32_t sph_ilv2_f[16] __attribute__((aligned(64))) = {0, 1, 16, 17, 4, 5, 20, 21,
-                                                                    8, 9, 24, 25, 12, 13, 28, 29};
+/* the same for float32: 2 vectors of 8 records of 16 pairs */
+static const int32_t sph_ilv_f[2][16] __attribute__((aligned(64))) = {
+      {0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22, 7, 23},
+      {8, 24, 9, 25, 10, 26, 11, 27, 12, 28, 13, 29, 14, 30, 15, 31}};
 
 /* float32: 16 lanes */
 #define R_NAME sphcore_row_f_avx512
@@ -74,8 +63,7 @@ static const int32_t sph_ilv2_f[16] __attribute__((aligned(64))) = {0, 1, 16, 17
 #define R_I __m512i
 #define R_M __mmask16
 #define R_L 16
-#define R_ILV1 sph_ilv1_f
-#define R_ILV2 sph_ilv2_f
+#define R_ILV sph_ilv_f
 #define R_LOADIDX _mm512_maskz_loadu_epi32
 #define R_ADDI _mm512_add_epi32
 #define R_MGATHER _mm512_mask_i32gather_ps

@@ -1,8 +1,8 @@
 /* The body of one AVX-512 reference-table row kernel, included twice by _pairrow_avx512.h: once
  * with the float64 macros (8 lanes, int32 indices in a __m256i), once with the float32 ones (16
  * lanes).  R_NAME is the function, R_T the scalar type, R_V / R_I / R_M the vector, index and mask
- * types, R_L the lane count, R_ILV1 / R_ILV2 the tables that interleave the pair records (fx, fy, fz,
- * g) into fb[4k ...]; the rest name the intrinsics.
+ * types, R_L the lane count, R_ILV the two tables that interleave the pair records (c, g) into
+ * fb[2k ...]; the rest name the intrinsics.
  * Not a header of its own: it undefines its macros at the end, ready for the next instantiation. */
 R_ATTR static inline void R_NAME(
     const R_T *restrict x, const R_T *restrict v, const R_T *restrict mass, const R_T *restrict pr,
@@ -19,9 +19,8 @@ R_ATTR static inline void R_NAME(
             hy = R_SET1(periodic & 2 ? (R_T)(0.5 * box[1]) : (R_T)INFINITY),
             hz = R_SET1(periodic & 4 ? (R_T)(0.5 * box[2]) : (R_T)INFINITY);
   const R_V nhx = R_SUB(zero, hx), nhy = R_SUB(zero, hy), nhz = R_SUB(zero, hz);
-  __m512i p1[4];
-  for (int o = 0; o < 4; o++) p1[o] = _mm512_load_si512((const void *)R_ILV1[o]);
-  const __m512i p2 = _mm512_load_si512((const void *)R_ILV2);
+  const __m512i plo = _mm512_load_si512((const void *)R_ILV[0]);
+  const __m512i phi = _mm512_load_si512((const void *)R_ILV[1]);
 #define R_GATHER(m, idx, base) R_MGATHER(zero, m, idx, base, (int)sizeof(R_T))
   R_V ax = zero, ay = zero, az = zero, dr = zero;
   for (int64_t k = k0; k < k1; k += R_L) {
@@ -61,11 +60,11 @@ R_ATTR static inline void R_NAME(
     ay = R_ADD(ay, fy);
     az = R_ADD(az, fz);
     dr = R_ADD(dr, g);
-    for (int o = 0; o < 4; o++) {                    /* records (fx, fy, fz, g) into fb[4k ...] */
-      const int nv = 4 * cnt - R_L * o;
-      if (nv <= 0) break;
-      const R_M mo = nv >= R_L ? (R_M)~(R_M)0 : (R_M)((1u << nv) - 1u);
-      R_STORE(fb + 4 * k + R_L * o, mo, R_PERM2(R_PERM2(fx, p1[o], fy), p2, R_PERM2(fz, p1[o], g)));
+    {                                                /* records (c, g) into fb[2k ...] */
+      const int nlo = 2 * cnt >= R_L ? R_L : 2 * cnt, nhi = 2 * cnt - nlo;
+      R_STORE(fb + 2 * k, nlo >= R_L ? (R_M)~(R_M)0 : (R_M)((1u << nlo) - 1u), R_PERM2(msf, plo, g));
+      if (nhi > 0)
+        R_STORE(fb + 2 * k + R_L, nhi >= R_L ? (R_M)~(R_M)0 : (R_M)((1u << nhi) - 1u), R_PERM2(msf, phi, g));
     }
   }
 #undef R_GATHER
@@ -81,8 +80,7 @@ R_ATTR static inline void R_NAME(
 #undef R_I
 #undef R_M
 #undef R_L
-#undef R_ILV1
-#undef R_ILV2
+#undef R_ILV
 #undef R_LOADIDX
 #undef R_ADDI
 #undef R_MGATHER

@@ -13,19 +13,26 @@ Every strategy evaluates the same per-pair expression (``_pair``), for pair (i, 
 
 and differs only in how the two halves reach the particles, which is the paper's subject:
 
-  reftable  (the paper's) each pair once into pair buffers F_k = m_i m_j s grad W, G_k = m_i m_j v.gradW
-            while the owner i sums its row; then each particle adds its reference-table entries
-            (-F, +G) and divides by its mass.  No two threads write one address; the order of every
-            sum is fixed by the list, so the result is bitwise independent of the thread count.
-            Phase 1 is a C row kernel (_pairrow.h), with an AVX-512 intrinsics version chosen at
-            run time (_pairrow_avx512.h: hardware gathers, masked row tail).  F_k and G_k are one
-            record of 4 values per pair: phase 2's table entries point into rows far apart, so each
-            entry costs a cache line, and a record of 32 B (float64) is one line where a separate
-            3-vector and scalar were two or three (phase 2 at 2e6 particles in 3D: -20 %).  Once
-            the buffers outgrow the caches (past ~1e4 particles in 3D) phase 2 is bound by those
-            lines: 33 ns per particle at 1e4, 90-115 at 1e5-2e6.  Running the phases block by block
-            (phase 2 right after phase 1 of each block of rows, to re-read records from the cache)
-            was tried and measured no faster here (docs/BENCHMARKS.md, section 3).
+  reftable  (the paper's) each pair once: its record (c_k, G_k), c_k = m_i m_j s gradc (|r|/2h - 1)^3
+            so that F_k = c_k r_ij, and G_k = m_i m_j v.gradW, goes to the pair buffer while the owner i
+            sums its row;
+            then each particle adds its reference-table entries (-F, +G) and divides by its mass.
+            No two threads write one address; the order of every sum is fixed by the list, so the
+            result is bitwise independent of the thread count.  Phase 1 is a C row kernel
+            (_pairrow.h), with an AVX-512 intrinsics version chosen at run time (_pairrow_avx512.h:
+            hardware gathers, masked row tail); phase 2 is C too (_pairrow.h: SPH_SUM2).
+            The records are the method's memory traffic: phase 1 writes them, phase 2 reads them back
+            through the table from rows far apart, and past ~1e4 particles in 3D they outgrow the
+            caches (1.3 KB per particle as (F, G)).  So a record is the pair's two scalars, half the
+            bytes of (F, G): phase 2 rebuilds F_k = c_k r_ij from the owner's position (`own`, one
+            int per pair written in order by the table's build; a neighbour's position, in cache),
+            with the subtraction and minimum image of phase 1, so F_ji = -F_ij holds bitwise; and it
+            prefetches the record and owner of the entry 128 ahead, since the table is read in order
+            and its entries are independent loads (without the prefetch the two scattered lines per
+            entry cost more than the halved records save).  Interaction at 2e6 particles in 3D:
+            -20 % against the (F, G) records of 32 B; memory 1.92 -> 1.44 KB per particle.  Running
+            the phases block by block (phase 2 right after phase 1 of each block of rows, to re-read
+            records from the cache) was tried and measured no faster (docs/BENCHMARKS.md, section 3).
   atomic    half list, each pair once, the j-half added with `omp atomic`.
   private   half list, each pair once, the j-half added into a thread-private copy of the
             accumulators, reduced over threads afterwards (memory grows with the thread count).
@@ -85,6 +92,13 @@ cdef extern from "_pairrow.h" nogil:
                               const float* mu, const int32_t* pj, int64_t k0, int64_t k1, int64_t i, float inv2h,
                               float gradc, float eta2, float xi4, int viscous, int periodic, const double* box,
                               float* fb, float* acc3, float* drho1) noexcept
+
+    void sphcore_sum2_d(const double* x, const int32_t* rev, const int32_t* own, int64_t q0, int64_t q1, int64_t qend, int64_t i,
+                        int periodic, const double* box, const double* fb, const double* hb, double rhoi,
+                        double* acc3, double* drho1) noexcept
+    void sphcore_sum2_f(const float* x, const int32_t* rev, const int32_t* own, int64_t q0, int64_t q1, int64_t qend, int64_t i,
+                        int periodic, const double* box, const float* fb, const float* hb, float rhoi,
+                        float* acc3, float* drho1) noexcept
 
 cdef extern from "_stencil.h" nogil:
     ctypedef struct sph_stencil_const:
@@ -164,12 +178,13 @@ cdef inline void _body_force(floating* acc, const int8_t* kind, Py_ssize_t i, co
 def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::1] rho, const floating[::1] mass,
              const floating[::1] pr, const floating[::1] qm, const floating[::1] mu, const int8_t[::1] kind,
              const int64_t[::1] off, const int32_t[::1] pj, const int64_t[::1] roff, const int32_t[::1] rev,
-             floating[:, ::1] fbuf, floating[::1] hbuf, box, periodic, dict consts,
+             const int32_t[::1] own, floating[:, ::1] fbuf, floating[::1] hbuf, box, periodic, dict consts,
              floating[:, ::1] acc, floating[::1] drho, int threads, isa=None):
     """The paper's reference-table summation.
-    IN  x, v (N, 3); mass, pr = P/rho^2, qm = mu/rho, mu, kind (N,); off/pj half list; roff/rev table.
-    WORK fbuf (>= n_pairs, 4) the pair records (F_ij, m_i m_j v_ij . grad W): one record per pair, so
-         phase 2 reads one 32-byte record (float64) per table entry; hbuf (>= n_pairs,) the density-diffusion
+    IN  x, v (N, 3); mass, pr = P/rho^2, qm = mu/rho, mu, kind (N,); off/pj half list; roff/rev table,
+        own (n_pairs,) each pair's owner (pairs.build_reftable).
+    WORK fbuf (>= n_pairs, 2) the pair records (c, m_i m_j v_ij . grad W), F_ij = c r_ij: one record of
+         16 bytes (float64) per pair, read back by phase 2 through the table; hbuf (>= n_pairs,) the density-diffusion
          pair term H_k = m_i m_j dd (rho_j - rho_i)/(rho_i rho_j) (only read when delta-SPH is on):
          rho_i H_k / m_i goes to i and -rho_j H_k / m_j to j.
     OUT acc (N, 3) dv/dt, drho (N,) drho/dt.
@@ -184,14 +199,15 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
     cdef Py_ssize_t n = x.shape[0], i, j, k, q
     cdef floating xi, yi, zi, vxi, vyi, vzi, pri, qmi, mui
     cdef int fluid_i
-    cdef floating dd, dx, dy, dz, r2, sf, fd, mi, mm, fx, fy, fz, g
+    cdef floating dd, dx, dy, dz, r2, sf, fd, mi, mm, fx, fy, fz, g, c
     cdef floating ax, ay, az, dr, inv_m
     if n == 0:
         return
-    if off.shape[0] != n + 1 or roff.shape[0] != n + 1 or rev.shape[0] < off[n] or pj.shape[0] < off[n]:
+    if (off.shape[0] != n + 1 or roff.shape[0] != n + 1 or rev.shape[0] < off[n] or own.shape[0] < off[n]
+            or pj.shape[0] < off[n]):
         raise ValueError(f"reftable: inconsistent list/table for {n} particles")
-    if fbuf.shape[1] != 4 or fbuf.shape[0] < off[n]:
-        raise ValueError(f"reftable: fbuf must have shape (>= {off[n]}, 4), got {tuple(fbuf.shape)}")
+    if fbuf.shape[1] != 2 or fbuf.shape[0] < off[n]:
+        raise ValueError(f"reftable: fbuf must have shape (>= {off[n]}, 2), got {tuple(fbuf.shape)}")
     if pc.diffusion and hbuf.shape[0] < off[n]:
         raise ValueError(f"reftable: hbuf must hold >= {off[n]} values with delta-SPH, got {hbuf.shape[0]}")
     cdef const floating* xp = &x[0, 0]
@@ -206,6 +222,7 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
     cdef const int32_t* pjp = &pj[0] if pj.shape[0] > 0 else NULL
     cdef const int64_t* roffp = &roff[0]
     cdef const int32_t* revp = &rev[0] if rev.shape[0] > 0 else NULL
+    cdef const int32_t* ownp = &own[0] if own.shape[0] > 0 else NULL
     cdef floating* fb = &fbuf[0, 0] if fbuf.shape[0] > 0 else NULL
     cdef floating* hb = &hbuf[0] if hbuf.shape[0] > 0 else NULL
     cdef floating hh, hs
@@ -241,14 +258,13 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
                 r2 = delta_s(xi, yi, zi, xp, j, &mim, &dx, &dy, &dz)
                 _pair(vxi, vyi, vzi, pri, qmi, mui, fluid_i, vp, prp, qmp, mup, kp, j, dx, dy, dz, r2, &pc, &sf, &fd, &dd)
                 mm = mi * mp[j]
-                fx = mm * sf * dx
-                fy = mm * sf * dy
-                fz = mm * sf * dz
+                c = mm * sf
+                fx = c * dx
+                fy = c * dy
+                fz = c * dz
                 g = mm * fd
-                fb[4 * k] = fx
-                fb[4 * k + 1] = fy
-                fb[4 * k + 2] = fz
-                fb[4 * k + 3] = g
+                fb[2 * k] = c
+                fb[2 * k + 1] = g
                 if pc.diffusion:
                     hh = mm * dd * (rhop[j] - rhop[i]) / (rhop[i] * rhop[j])
                     hb[k] = hh
@@ -264,23 +280,17 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
         # phase 2: each particle adds the pairs it is the second member of, through the table; guided,
         # since table lengths vary (wall particles are the second member of few pairs)
         for i in prange(n, schedule="guided", num_threads=threads):
-            ax = ap[3 * i]
-            ay = ap[3 * i + 1]
-            az = ap[3 * i + 2]
-            dr = dp[i]
-            for q in range(roffp[i], roffp[i + 1]):
-                k = revp[q]
-                ax = ax - fb[4 * k]
-                ay = ay - fb[4 * k + 1]
-                az = az - fb[4 * k + 2]
-                dr = dr + fb[4 * k + 3]
-                if pc.diffusion:
-                    dr = dr - rhop[i] * hb[k]
+            if floating is double:
+                sphcore_sum2_d(xp, revp, ownp, roffp[i], roffp[i + 1], roffp[n], i, permask, geo.box, fb,
+                               hb if pc.diffusion else NULL, rhop[i], ap + 3 * i, dp + i)
+            else:
+                sphcore_sum2_f(xp, revp, ownp, roffp[i], roffp[i + 1], roffp[n], i, permask, geo.box, fb,
+                               hb if pc.diffusion else NULL, rhop[i], ap + 3 * i, dp + i)
             inv_m = 1 / mp[i]
-            ap[3 * i] = ax * inv_m
-            ap[3 * i + 1] = ay * inv_m
-            ap[3 * i + 2] = az * inv_m
-            dp[i] = dr * inv_m
+            ap[3 * i] = ap[3 * i] * inv_m
+            ap[3 * i + 1] = ap[3 * i + 1] * inv_m
+            ap[3 * i + 2] = ap[3 * i + 2] * inv_m
+            dp[i] = dp[i] * inv_m
             _body_force(ap, kp, i, &pc)
 
 

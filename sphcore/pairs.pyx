@@ -7,7 +7,8 @@ The paper's interaction module computes every pair once and needs, for each part
 it takes part in.  With particles sorted by cell, the pairs (i, j), i < j, |r_ij| < cutoff are
 stored as CSR *by i*: ``off[i] .. off[i+1]`` index ``pj``.  A particle's pairs as the second
 member are the transpose: the *reference table* ``roff``/``rev`` lists, for each j, the pair
-indices k with ``pj[k] == j``, in ascending k.  Summing a particle's row (+F) and its table entries
+indices k with ``pj[k] == j``, in ascending k (and ``own[k]`` is each pair's first member, which the
+interaction's phase 2 needs to rebuild the pair's force from its two-scalar record).  Summing a particle's row (+F) and its table entries
 (-F) touches only that particle's accumulator, so threads never write the same address -- no
 atomics, no locks, and a summation order fixed by the list, not by the thread schedule.
 
@@ -333,28 +334,38 @@ def pool_buffer(dict pool, str name, Py_ssize_t size, dtype=np.int32, Py_ssize_t
     return buf
 
 
-def build_reftable(const int32_t[::1] pj, Py_ssize_t n, int threads, dict pool=None):
-    """IN pj (n_pairs,) second members of the pairs, n particles.
-    OUT roff (n + 1,) int64, rev (n_pairs,) int32: for each j the pair indices k with pj[k] == j, ascending.
-    A stable parallel counting sort of k by pj[k] (per-thread counts over contiguous k ranges, turned
-    into each thread's absolute write positions, so the scatter loads one cursor per pair).
-    pool: as for build_half_list (the grow-only "rev" buffer)."""
-    cdef Py_ssize_t np_ = pj.shape[0], k, t, j
+def build_reftable(const int64_t[::1] off, const int32_t[::1] pj, int threads, dict pool=None):
+    """IN off (n + 1,), pj (n_pairs,): the half list (row i holds the pairs (i, pj[k]), k in off[i]..off[i+1]).
+    OUT roff (n + 1,) int64, rev (n_pairs,) int32: for each j the pairs k with pj[k] == j, ascending in
+    k; own (n_pairs,) int32: the owner i of each pair k (off[i] <= k < off[i + 1]), written in order --
+    interaction.reftable's phase 2 rebuilds the pair's force from the owner's position.  (Entries
+    (k, owner) in the table instead double the bytes the scatter writes: measured 40 % slower.)
+    A stable parallel counting sort of k by pj[k] over contiguous row ranges of about equal pair counts
+    (per-thread counts turned into each thread's absolute write positions, so the scatter loads one
+    cursor per pair).
+    pool: as for build_half_list (the grow-only "rev" and "own" buffers)."""
+    cdef Py_ssize_t n = off.shape[0] - 1, np_ = pj.shape[0], k, t, j, i
+    if n < 0 or off[n] != np_:
+        raise ValueError(f"reference table: off[-1] must equal the {np_} pairs of pj")
     cdef int nt = max(1, min(threads, <int> (np_ // 65536) + 1))
     cdef int64_t[:, ::1] pos = np.zeros((nt, max(n, 1)), dtype=np.int64)
     cdef int64_t[::1] roff = np.empty(n + 1, dtype=np.int64)
     cdef int32_t[::1] rev = pool_buffer(pool, "rev", np_)
+    cdef int32_t[::1] own = pool_buffer(pool, "own", np_)
+    # thread t's rows: [rows[t], rows[t + 1]), cut where the pair count passes t / nt of the pairs
+    cdef int64_t[::1] rows = np.searchsorted(np.asarray(off), np.arange(nt + 1) * np_ // nt).astype(np.int64)
+    rows[0] = 0
+    rows[nt] = n
     cdef int64_t acc, c
-    cdef Py_ssize_t lo, hi
     cdef int64_t* pt
     cdef const int32_t* pjp = &pj[0] if np_ > 0 else NULL
+    cdef const int64_t* offp = &off[0]
     cdef int32_t* rp = &rev[0]
+    cdef int32_t* op = &own[0]
     with nogil:
         for t in prange(nt, schedule="static", num_threads=nt):
-            lo = np_ * t // nt
-            hi = np_ * (t + 1) // nt
             pt = &pos[t, 0]
-            for k in range(lo, hi):
+            for k in range(offp[rows[t]], offp[rows[t + 1]]):
                 pt[pjp[k]] += 1
         acc = 0
         for j in range(n):
@@ -365,11 +376,11 @@ def build_reftable(const int32_t[::1] pj, Py_ssize_t n, int threads, dict pool=N
                 acc = acc + c
         roff[n] = acc
         for t in prange(nt, schedule="static", num_threads=nt):
-            lo = np_ * t // nt
-            hi = np_ * (t + 1) // nt
             pt = &pos[t, 0]
-            for k in range(lo, hi):
-                j = pjp[k]
-                rp[pt[j]] = <int32_t> k
-                pt[j] += 1
-    return np.asarray(roff), np.asarray(rev)[:np_]
+            for i in range(rows[t], rows[t + 1]):
+                for k in range(offp[i], offp[i + 1]):
+                    j = pjp[k]
+                    rp[pt[j]] = <int32_t> k
+                    op[k] = <int32_t> i
+                    pt[j] += 1
+    return np.asarray(roff), np.asarray(rev)[:np_], np.asarray(own)[:np_]

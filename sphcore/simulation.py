@@ -65,6 +65,7 @@ class _Lists:
     off: Optional[np.ndarray] = None
     pj: Optional[np.ndarray] = None
     roff: Optional[np.ndarray] = None
+    own: Optional[np.ndarray] = None
     rev: Optional[np.ndarray] = None
     x_built: Optional[np.ndarray] = None
     n_pairs: int = 0
@@ -373,12 +374,12 @@ class Simulation:
             if self.strategy != "reftable":
                 _pairs.pool_buffer(pool, "stage", npairs + npairs // 2 + 65536)   # for the next build
             else:
-                L.roff, L.rev = _pairs.build_reftable(L.pj, n, T, pool)
+                L.roff, L.rev, L.own = _pairs.build_reftable(L.off, L.pj, T, pool)
                 # the pair buffers, like the list, grow-only in the pool (16 rows of slack: a few more
                 # pairs at the next build need no new buffer); the diffusion buffer exists only when the
                 # scene asks for delta-SPH
                 self._fbuf = self._hbuf = None   # a growing buffer frees the old one first
-                self._fbuf = _pairs.pool_buffer(pool, "fbuf", npairs, self.dtype, 4, slack=16)
+                self._fbuf = _pairs.pool_buffer(pool, "fbuf", npairs, self.dtype, 2, slack=16)
                 self._hbuf = (_pairs.pool_buffer(pool, "hbuf", npairs, self.dtype, slack=16)
                               if self.consts["delta"] > 0 else np.empty(0, dtype=self.dtype))
         else:
@@ -393,7 +394,7 @@ class Simulation:
         L = self._lists
         args = (self.x, self.v, self.rho, self.mass, self.pr, self.qm, self.mu, self.kind)
         if self.strategy == "reftable":
-            _inter.reftable(*args, L.off, L.pj, L.roff, L.rev, self._fbuf, self._hbuf, self.box,
+            _inter.reftable(*args, L.off, L.pj, L.roff, L.rev, L.own, self._fbuf, self._hbuf, self.box,
                             self.periodic, self.consts, self.acc, self.drho, T, self.stencil_isa)
         elif self.strategy == "atomic":
             _inter.atomic(*args, L.off, L.pj, self.box, self.periodic, self.consts, self.acc, self.drho, T)

@@ -175,7 +175,26 @@ def test_reference_table_is_exact_transpose():
     counts = np.bincount(L.pj, minlength=n)
     np.testing.assert_array_equal(L.roff, np.concatenate([[0], np.cumsum(counts)]))
     np.testing.assert_array_equal(L.rev, k_sorted)
+    np.testing.assert_array_equal(L.own, np.repeat(np.arange(n), np.diff(L.off)))
     assert (L.pj[L.rev] == np.repeat(np.arange(n), counts)).all()
+
+
+@pytest.mark.parametrize("threads", [1, 2, 3])
+def test_reference_table_threads_split_rows(threads):
+    """Large enough (>= 65536 pairs a thread) that the table is built by several threads over row
+    ranges cut at equal pair counts: still the stable transpose, and every pair's owner, against numpy."""
+    rng = np.random.default_rng(7)
+    n = 20000
+    counts = rng.integers(0, 30, n)
+    counts[rng.integers(0, n, 50)] = 0                    # empty rows, also at the cuts' neighbourhood
+    off = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    pj = rng.integers(0, n, off[-1]).astype(np.int32)
+    roff, rev, own = pairs.build_reftable(off, pj, threads)
+    np.testing.assert_array_equal(roff, np.concatenate([[0], np.cumsum(np.bincount(pj, minlength=n))]))
+    np.testing.assert_array_equal(rev, np.argsort(pj, kind="stable"))
+    np.testing.assert_array_equal(own, np.repeat(np.arange(n), counts))
+    with pytest.raises(ValueError, match="off"):
+        pairs.build_reftable(off, pj[:-1], threads)
 
 
 def test_wall_wall_pairs_are_not_listed():
