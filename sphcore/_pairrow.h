@@ -80,7 +80,7 @@ SPH_ROW(float, sqrtf, sphcore_row_f)
 /* Phase 2 for one particle i: the pairs it is the second member of, through its table entries
  * k = rev[q], q in q0..q1, and their owners j = own[k].  The record is the pair's two scalars
  * (c, g); F_jk = c r_ji is rebuilt from the owner's position with the same subtraction and minimum
- * image as phase 1 (the same value, bitwise), and a_i -= F, drho_i += g.  Why not store F: the records
+ * image as phase 1 (the value of phase 1's product, bitwise), and a_i -= F, drho_i += g.  Why not store F: the records
  * are the traffic of the method -- written by phase 1, read back through the table from rows far
  * apart -- and 2 values per pair are half the bytes of (F, g); the owner's position is a
  * neighbour's, in cache.  Each entry's record and owner are scattered loads, independent of each
