@@ -198,7 +198,7 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
     cdef Geometry geo = make_geometry(box, periodic, 0.0)
     cdef PairConst pc = _const(consts)
     cdef MinImage mim = min_image(&geo)
-    cdef Py_ssize_t n = x.shape[0], i, j, k, q
+    cdef Py_ssize_t n = x.shape[0], i, j, k
     cdef floating xi, yi, zi, vxi, vyi, vzi, pri, qmi, mui
     cdef int fluid_i
     cdef floating dd, dx, dy, dz, r2, sf, fd, mi, mm, fx, fy, fz, g, c
