@@ -23,6 +23,21 @@
 #define SPH_SIMD_REDUCE
 #endif
 
+/* The minimum image as selects, shared by phase 1 (SPH_ROW) and phase 2 (SPH_SUM2): phase 2 rebuilds
+ * each pair's r_ij with it, so both must be this one expression (bitwise the same value).
+ * SPH_MINIMAGE_CONSTS(T) declares the box constants from `box` and `periodic` (bit a: axis a). */
+#define SPH_MINIMAGE_CONSTS(T)                                                                          \
+  const T Lx = (T)box[0], Ly = (T)box[1], Lz = (T)box[2];                                               \
+  const T hx = (T)(0.5 * box[0]), hy = (T)(0.5 * box[1]), hz = (T)(0.5 * box[2]);                       \
+  const T px = periodic & 1 ? (T)1 : (T)0, py = periodic & 2 ? (T)1 : (T)0,                             \
+          pz = periodic & 4 ? (T)1 : (T)0;
+#define SPH_MINIMAGE(T, dx, dy, dz)                                                                     \
+  if (periodic) {                                                                                       \
+    dx -= px * ((dx > hx ? Lx : (T)0) - (dx < -hx ? Lx : (T)0));                                         \
+    dy -= py * ((dy > hy ? Ly : (T)0) - (dy < -hy ? Ly : (T)0));                                         \
+    dz -= pz * ((dz > hz ? Lz : (T)0) - (dz < -hz ? Lz : (T)0));                                         \
+  }
+
 #define SPH_ROW(T, SQRT, NAME)                                                                          \
   static inline void NAME(const T *restrict x, const T *restrict v, const T *restrict mass,             \
                           const T *restrict pr, const T *restrict qm, const T *restrict mu,             \
@@ -32,20 +47,13 @@
     const T xi = x[3 * i], yi = x[3 * i + 1], zi = x[3 * i + 2];                                        \
     const T vxi = v[3 * i], vyi = v[3 * i + 1], vzi = v[3 * i + 2];                                     \
     const T pri = pr[i], qmi = qm[i], mui = mu[i], mi = mass[i];                                        \
-    const T Lx = (T)box[0], Ly = (T)box[1], Lz = (T)box[2];                                             \
-    const T hx = (T)(0.5 * box[0]), hy = (T)(0.5 * box[1]), hz = (T)(0.5 * box[2]);                     \
-    const T px = periodic & 1 ? (T)1 : (T)0, py = periodic & 2 ? (T)1 : (T)0,                           \
-            pz = periodic & 4 ? (T)1 : (T)0;                                                            \
+    SPH_MINIMAGE_CONSTS(T)                                                                              \
     T ax = 0, ay = 0, az = 0, dr = 0;                                                                   \
     SPH_SIMD_REDUCE                                                                                     \
     for (int64_t k = k0; k < k1; k++) {                                                                 \
       const int32_t j = pj[k];                                                                          \
       T dx = xi - x[3 * j], dy = yi - x[3 * j + 1], dz = zi - x[3 * j + 2];                             \
-      if (periodic) {                                                                                   \
-        dx -= px * ((dx > hx ? Lx : (T)0) - (dx < -hx ? Lx : (T)0));                                     \
-        dy -= py * ((dy > hy ? Ly : (T)0) - (dy < -hy ? Ly : (T)0));                                     \
-        dz -= pz * ((dz > hz ? Lz : (T)0) - (dz < -hz ? Lz : (T)0));                                     \
-      }                                                                                                 \
+      SPH_MINIMAGE(T, dx, dy, dz)                                                                       \
       const T r2 = dx * dx + dy * dy + dz * dz;                                                         \
       T t = SQRT(r2) * inv2h - (T)1;                                                                    \
       t = t > (T)0 ? (T)0 : t;                                                                          \
@@ -95,10 +103,7 @@ SPH_ROW(float, sqrtf, sphcore_row_f)
                           const double *box, const T *restrict fb, const T *restrict hb, T rhoi,        \
                           T *restrict acc3, T *restrict drho1) {                                        \
     const T xi = x[3 * i], yi = x[3 * i + 1], zi = x[3 * i + 2];                                        \
-    const T Lx = (T)box[0], Ly = (T)box[1], Lz = (T)box[2];                                             \
-    const T hx = (T)(0.5 * box[0]), hy = (T)(0.5 * box[1]), hz = (T)(0.5 * box[2]);                     \
-    const T px = periodic & 1 ? (T)1 : (T)0, py = periodic & 2 ? (T)1 : (T)0,                           \
-            pz = periodic & 4 ? (T)1 : (T)0;                                                            \
+    SPH_MINIMAGE_CONSTS(T)                                                                              \
     T ax = acc3[0], ay = acc3[1], az = acc3[2], dr = drho1[0];                                          \
     for (int64_t q = q0; q < q1; q++) {                                                                 \
       if (q + SPH_SUM2_DIST < qend) {                                                                   \
@@ -108,11 +113,7 @@ SPH_ROW(float, sqrtf, sphcore_row_f)
       }                                                                                                 \
       const int64_t k = rev[q], j = own[k];                                                             \
       T dx = x[3 * j] - xi, dy = x[3 * j + 1] - yi, dz = x[3 * j + 2] - zi;                             \
-      if (periodic) {                                                                                   \
-        dx -= px * ((dx > hx ? Lx : (T)0) - (dx < -hx ? Lx : (T)0));                                     \
-        dy -= py * ((dy > hy ? Ly : (T)0) - (dy < -hy ? Ly : (T)0));                                     \
-        dz -= pz * ((dz > hz ? Lz : (T)0) - (dz < -hz ? Lz : (T)0));                                     \
-      }                                                                                                 \
+      SPH_MINIMAGE(T, dx, dy, dz)                                                                       \
       const T c = fb[2 * k];                                                                            \
       ax -= c * dx;                                                                                     \
       ay -= c * dy;                                                                                     \
