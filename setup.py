@@ -78,7 +78,7 @@ extensions = [
         define_macros=macros,
         depends=["sphcore/kernel.pxd", "sphcore/_pairrow.h", "sphcore/_stencil.h", "sphcore/_stencil_impl.h",
                  "sphcore/_stencil_dense.h", "sphcore/_stencil_pairs.h", "sphcore/_pairrow_avx512.h",
-                 "sphcore/_pairrow_avx512_body.h"],
+                 "sphcore/_pairrow_avx512_body.h", "sphcore/_sum2_avx512_body.h"],
     )
     for name in MODULES
 ]

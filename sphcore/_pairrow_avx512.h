@@ -19,6 +19,26 @@
 static const int64_t sph_ilv_d[2][8] __attribute__((aligned(64))) = {{0, 8, 1, 9, 2, 10, 3, 11},
                                                                      {4, 12, 5, 13, 6, 14, 7, 15}};
 
+/* The minimum image of both kernels (phase 1's row, phase 2's sum), written once in the R_ macros
+ * of whichever instantiation expands it: constants from `box` and `periodic` (a non-periodic axis
+ * never wraps: its half box is infinite), then a masked -L / +L.  Phase 2 rebuilds r_ij with it, so
+ * both must be this one expression.  Needs `zero` in scope. */
+#define R_MINIMAGE_CONSTS                                                                               \
+  const R_V Lx = R_SET1((R_T)box[0]), Ly = R_SET1((R_T)box[1]), Lz = R_SET1((R_T)box[2]);              \
+  const R_V hx = R_SET1(periodic & 1 ? (R_T)(0.5 * box[0]) : (R_T)INFINITY),                            \
+            hy = R_SET1(periodic & 2 ? (R_T)(0.5 * box[1]) : (R_T)INFINITY),                            \
+            hz = R_SET1(periodic & 4 ? (R_T)(0.5 * box[2]) : (R_T)INFINITY);                            \
+  const R_V nhx = R_SUB(zero, hx), nhy = R_SUB(zero, hy), nhz = R_SUB(zero, hz);
+#define R_MINIMAGE(dx, dy, dz)                                                                          \
+  if (periodic) {                                                                                       \
+    dx = R_MSUB(dx, R_CMP(dx, hx, _CMP_GT_OQ), dx, Lx);                                                 \
+    dx = R_MADD(dx, R_CMP(dx, nhx, _CMP_LT_OQ), dx, Lx);                                                \
+    dy = R_MSUB(dy, R_CMP(dy, hy, _CMP_GT_OQ), dy, Ly);                                                 \
+    dy = R_MADD(dy, R_CMP(dy, nhy, _CMP_LT_OQ), dy, Ly);                                                \
+    dz = R_MSUB(dz, R_CMP(dz, hz, _CMP_GT_OQ), dz, Lz);                                                 \
+    dz = R_MADD(dz, R_CMP(dz, nhz, _CMP_LT_OQ), dz, Lz);                                                \
+  }
+
 #define R_ATTR SPH_ROW512_ATTR
 
 /* float64: 8 lanes, int32 indices in a __m256i */
@@ -32,6 +52,10 @@ static const int64_t sph_ilv_d[2][8] __attribute__((aligned(64))) = {{0, 8, 1, 9
 #define R_LOADIDX _mm256_maskz_loadu_epi32
 #define R_ADDI _mm256_add_epi32
 #define R_MGATHER _mm512_mask_i32gather_pd
+#define R_SUM2_NAME sphcore_sum2_d_avx512
+#define R_MGATHERI _mm256_mmask_i32gather_epi32
+#define R_IZERO _mm256_setzero_si256
+#define R_MULR(a, b) _mm512_mul_round_pd(a, b, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC)
 #define R_SET1 _mm512_set1_pd
 #define R_ZERO _mm512_setzero_pd
 #define R_ADD _mm512_add_pd
@@ -49,6 +73,7 @@ static const int64_t sph_ilv_d[2][8] __attribute__((aligned(64))) = {{0, 8, 1, 9
 #define R_STORE _mm512_mask_storeu_pd
 #define R_PERM2 _mm512_permutex2var_pd
 #define R_REDUCE _mm512_reduce_add_pd
+#include "_sum2_avx512_body.h"
 #include "_pairrow_avx512_body.h"
 
 /* the same for float32: 2 vectors of 8 records of 16 pairs */
@@ -67,6 +92,10 @@ static const int32_t sph_ilv_f[2][16] __attribute__((aligned(64))) = {
 #define R_LOADIDX _mm512_maskz_loadu_epi32
 #define R_ADDI _mm512_add_epi32
 #define R_MGATHER _mm512_mask_i32gather_ps
+#define R_SUM2_NAME sphcore_sum2_f_avx512
+#define R_MGATHERI _mm512_mask_i32gather_epi32
+#define R_IZERO _mm512_setzero_si512
+#define R_MULR(a, b) _mm512_mul_round_ps(a, b, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC)
 #define R_SET1 _mm512_set1_ps
 #define R_ZERO _mm512_setzero_ps
 #define R_ADD _mm512_add_ps
@@ -84,11 +113,14 @@ static const int32_t sph_ilv_f[2][16] __attribute__((aligned(64))) = {
 #define R_STORE _mm512_mask_storeu_ps
 #define R_PERM2 _mm512_permutex2var_ps
 #define R_REDUCE _mm512_reduce_add_ps
+#include "_sum2_avx512_body.h"
 #include "_pairrow_avx512_body.h"
 #define SPHCORE_HAVE_ROW512 1
 #else /* no x86 dispatch: the portable kernel under the same name (isa_index never asks for it) */
 #define SPHCORE_HAVE_ROW512 0
 #define sphcore_row_d_avx512 sphcore_row_d
 #define sphcore_row_f_avx512 sphcore_row_f
+#define sphcore_sum2_d_avx512 sphcore_sum2_d
+#define sphcore_sum2_f_avx512 sphcore_sum2_f
 #endif
 #endif

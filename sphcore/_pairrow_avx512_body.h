@@ -14,11 +14,7 @@ R_ATTR static inline void R_NAME(
   const R_V pri = R_SET1(pr[i]), qmi = R_SET1(qm[i]), mui = R_SET1(mu[i]), mi = R_SET1(mass[i]);
   const R_V inv2h = R_SET1(inv2h_), gradc = R_SET1(gradc_), eta2 = R_SET1(eta2_), xi4 = R_SET1(xi4_),
             one = R_SET1((R_T)1), zero = R_ZERO();
-  const R_V Lx = R_SET1((R_T)box[0]), Ly = R_SET1((R_T)box[1]), Lz = R_SET1((R_T)box[2]);
-  const R_V hx = R_SET1(periodic & 1 ? (R_T)(0.5 * box[0]) : (R_T)INFINITY),
-            hy = R_SET1(periodic & 2 ? (R_T)(0.5 * box[1]) : (R_T)INFINITY),
-            hz = R_SET1(periodic & 4 ? (R_T)(0.5 * box[2]) : (R_T)INFINITY);
-  const R_V nhx = R_SUB(zero, hx), nhy = R_SUB(zero, hy), nhz = R_SUB(zero, hz);
+  R_MINIMAGE_CONSTS
   const __m512i plo = _mm512_load_si512((const void *)R_ILV[0]);
   const __m512i phi = _mm512_load_si512((const void *)R_ILV[1]);
 #define R_GATHER(m, idx, base) R_MGATHER(zero, m, idx, base, (int)sizeof(R_T))
@@ -32,14 +28,7 @@ R_ATTR static inline void R_NAME(
     R_V dx = R_SUB(xi, R_GATHER(m, j3, x));
     R_V dy = R_SUB(yi, R_GATHER(m, j3, x + 1));
     R_V dz = R_SUB(zi, R_GATHER(m, j3, x + 2));
-    if (periodic) {                                  /* minimum image as masked +-L */
-      dx = R_MSUB(dx, R_CMP(dx, hx, _CMP_GT_OQ), dx, Lx);
-      dx = R_MADD(dx, R_CMP(dx, nhx, _CMP_LT_OQ), dx, Lx);
-      dy = R_MSUB(dy, R_CMP(dy, hy, _CMP_GT_OQ), dy, Ly);
-      dy = R_MADD(dy, R_CMP(dy, nhy, _CMP_LT_OQ), dy, Ly);
-      dz = R_MSUB(dz, R_CMP(dz, hz, _CMP_GT_OQ), dz, Lz);
-      dz = R_MADD(dz, R_CMP(dz, nhz, _CMP_LT_OQ), dz, Lz);
-    }
+    R_MINIMAGE(dx, dy, dz)
     const R_V r2 = R_FMA(dz, dz, R_FMA(dy, dy, R_MUL(dx, dx)));
     const R_V t = R_MIN(R_SUB(R_MUL(R_SQRT(r2), inv2h), one), zero);   /* r/2h - 1, 0 beyond 2h */
     const R_V fk = R_MUL(R_MUL(gradc, t), R_MUL(t, t));

@@ -76,6 +76,11 @@ ctypedef void (*row_f_t)(const float*, const float*, const float*, const float*,
                          const float*, const int32_t*, int64_t, int64_t, int64_t, float, float, float,
                          float, int, int, const double*, float*, float*, float*) noexcept nogil
 
+ctypedef void (*sum2_d_t)(const double*, const int32_t*, const int32_t*, int64_t, int64_t, int64_t, int64_t, int,
+                          const double*, const double*, const double*, double, double*, double*) noexcept nogil
+ctypedef void (*sum2_f_t)(const float*, const int32_t*, const int32_t*, int64_t, int64_t, int64_t, int64_t, int,
+                          const double*, const float*, const float*, float, float*, float*) noexcept nogil
+
 cdef extern from "_pairrow.h" nogil:
     void sphcore_row_d(const double* x, const double* v, const double* mass, const double* pr, const double* qm,
                        const double* mu, const int32_t* pj, int64_t k0, int64_t k1, int64_t i, double inv2h,
@@ -101,6 +106,12 @@ cdef extern from "_pairrow.h" nogil:
     void sphcore_sum2_f(const float* x, const int32_t* rev, const int32_t* own, int64_t q0, int64_t q1, int64_t qend, int64_t i,
                         int periodic, const double* box, const float* fb, const float* hb, float rhoi,
                         float* acc3, float* drho1) noexcept
+    void sphcore_sum2_d_avx512(const double* x, const int32_t* rev, const int32_t* own, int64_t q0, int64_t q1, int64_t qend, int64_t i,
+                               int periodic, const double* box, const double* fb, const double* hb, double rhoi,
+                               double* acc3, double* drho1) noexcept
+    void sphcore_sum2_f_avx512(const float* x, const int32_t* rev, const int32_t* own, int64_t q0, int64_t q1, int64_t qend, int64_t i,
+                               int periodic, const double* box, const float* fb, const float* hb, float rhoi,
+                               float* acc3, float* drho1) noexcept
 
 cdef extern from "_stencil.h" nogil:
     ctypedef struct sph_stencil_const:
@@ -195,6 +206,8 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
     cdef int use512 = isa_index(isa, "reftable") == 2
     cdef row_d_t row_d = sphcore_row_d_avx512 if use512 else sphcore_row_d     # phase 1's row kernel
     cdef row_f_t row_f = sphcore_row_f_avx512 if use512 else sphcore_row_f
+    cdef sum2_d_t sum2_d = sphcore_sum2_d_avx512 if use512 else sphcore_sum2_d   # phase 2's
+    cdef sum2_f_t sum2_f = sphcore_sum2_f_avx512 if use512 else sphcore_sum2_f
     cdef Geometry geo = make_geometry(box, periodic, 0.0)
     cdef PairConst pc = _const(consts)
     cdef MinImage mim = min_image(&geo)
@@ -283,11 +296,11 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
         # since table lengths vary (wall particles are the second member of few pairs)
         for i in prange(n, schedule="guided", num_threads=threads):
             if floating is double:
-                sphcore_sum2_d(xp, revp, ownp, roffp[i], roffp[i + 1], roffp[n], i, permask, geo.box, fb,
-                               hb if pc.diffusion else NULL, rhop[i], ap + 3 * i, dp + i)
+                sum2_d(xp, revp, ownp, roffp[i], roffp[i + 1], roffp[n], i, permask, geo.box, fb,
+                       hb if pc.diffusion else NULL, rhop[i], ap + 3 * i, dp + i)
             else:
-                sphcore_sum2_f(xp, revp, ownp, roffp[i], roffp[i + 1], roffp[n], i, permask, geo.box, fb,
-                               hb if pc.diffusion else NULL, rhop[i], ap + 3 * i, dp + i)
+                sum2_f(xp, revp, ownp, roffp[i], roffp[i + 1], roffp[n], i, permask, geo.box, fb,
+                       hb if pc.diffusion else NULL, rhop[i], ap + 3 * i, dp + i)
             inv_m = 1 / mp[i]
             ap[3 * i] = ap[3 * i] * inv_m
             ap[3 * i + 1] = ap[3 * i + 1] * inv_m
