@@ -8,7 +8,8 @@
  * the (n_pairs, 2) pair buffer with one permute per vector, then stored with a length mask.
  * Same arithmetic per pair as SPH_ROW; the row sums are vector reductions (last-bit differences).
  * The float64 (8 lanes) and float32 (16 lanes) kernels are one body, _pairrow_avx512_body.h,
- * instantiated below with two sets of intrinsic-name macros.                                      */
+ * instantiated below with two sets of intrinsic-name macros; so is phase 2's sum (SPH_SUM2's terms,
+ * R_L table entries a time), _sum2_avx512_body.h.                                                  */
 #ifndef SPHCORE_PAIRROW_AVX512_H
 #define SPHCORE_PAIRROW_AVX512_H
 #if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__) && !defined(SPHCORE_NO_DISPATCH)

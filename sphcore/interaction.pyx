@@ -20,7 +20,8 @@ and differs only in how the two halves reach the particles, which is the paper's
             No two threads write one address; the order of every sum is fixed by the list, so the
             result is bitwise independent of the thread count.  Phase 1 is a C row kernel
             (_pairrow.h), with an AVX-512 intrinsics version chosen at run time (_pairrow_avx512.h:
-            hardware gathers, masked row tail); phase 2 is C too (_pairrow.h: SPH_SUM2).
+            hardware gathers, masked row tail); phase 2 is C too (_pairrow.h: SPH_SUM2, and an AVX-512
+            version with gathers, _sum2_avx512_body.h, chosen with phase 1's).
             The records are the method's memory traffic: phase 1 writes them, phase 2 reads them back
             through the table from rows far apart, and past ~1e4 particles in 3D they outgrow the
             caches (1.3 KB per particle as (F, G)).  So a record is the pair's two scalars, half the
@@ -201,8 +202,8 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
          pair term H_k = m_i m_j dd (rho_j - rho_i)/(rho_i rho_j) (only read when delta-SPH is on):
          rho_i H_k / m_i goes to i and -rho_j H_k / m_j to j.
     OUT acc (N, 3) dv/dt, drho (N,) drho/dt.
-    isa: phase 1's instruction set, None (the best available) or one of STENCIL_ISAS (capped at the CPU's);
-    only avx512 has its own row kernel (_pairrow_avx512.h), the others run the portable one."""
+    isa: the instruction set of both phases, None (the best available) or one of STENCIL_ISAS (capped at
+    the CPU's); only avx512 has its own kernels (_pairrow_avx512.h), the others run the portable ones."""
     cdef int use512 = isa_index(isa, "reftable") == 2
     cdef row_d_t row_d = sphcore_row_d_avx512 if use512 else sphcore_row_d     # phase 1's row kernel
     cdef row_f_t row_f = sphcore_row_f_avx512 if use512 else sphcore_row_f
