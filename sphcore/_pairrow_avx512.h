@@ -57,6 +57,20 @@ static const int64_t sph_ilv_d[2][8] __attribute__((aligned(64))) = {{0, 8, 1, 9
 #define R_MGATHERI _mm256_mmask_i32gather_epi32
 #define R_IZERO _mm256_setzero_si256
 #define R_MULR(a, b) _mm512_mul_round_pd(a, b, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC)
+/* the three coordinates of rows j3 = 3 j of base (positions, velocities): three gathers */
+#define R_GATHER_XYZ(m, j3, base, X, Y, Z)                                                              \
+  {                                                                                                     \
+    X = R_GATHER(m, j3, base);                                                                          \
+    Y = R_GATHER(m, j3, (base) + 1);                                                                    \
+    Z = R_GATHER(m, j3, (base) + 2);                                                                    \
+  }
+/* the records (c, g) of R_L entries k: two gathers at 2 k, 2 k + 1 */
+#define R_GATHER_CG(m, k, c, g)                                                                         \
+  {                                                                                                     \
+    const R_I k2_ = R_ADDI(k, k);                                                                       \
+    c = R_GATHER(m, k2_, fb);                                                                           \
+    g = R_GATHER(m, k2_, fb + 1);                                                                       \
+  }
 #define R_SET1 _mm512_set1_pd
 #define R_ZERO _mm512_setzero_pd
 #define R_ADD _mm512_add_pd
@@ -97,6 +111,35 @@ static const int32_t sph_ilv_f[2][16] __attribute__((aligned(64))) = {
 #define R_MGATHERI _mm512_mask_i32gather_epi32
 #define R_IZERO _mm512_setzero_si512
 #define R_MULR(a, b) _mm512_mul_round_ps(a, b, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC)
+/* the records (c, g) of 16 entries k: a float32 record is 8 bytes, so 2 gathers of 8 records as
+ * 64-bit elements (half the element loads of 2 gathers of 16 floats), then even / odd floats apart */
+static const int32_t sph_deilv_f[2][16] __attribute__((aligned(64))) = {
+      {0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30},
+      {1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31}};
+/* 16 rows j3 = 3 j of base: (x, y) as 2 gathers of 8 64-bit elements (at byte 4 j3), z as one of 16 */
+#define R_GATHER_XYZ(m, j3, base, X, Y, Z)                                                              \
+  {                                                                                                     \
+    const __m512d lo_ = _mm512_mask_i32gather_pd(_mm512_setzero_pd(), (__mmask8)(m),                   \
+                                                 _mm512_castsi512_si256(j3), (const double *)(base), 4); \
+    const __m512d hi_ = _mm512_mask_i32gather_pd(_mm512_setzero_pd(), (__mmask8)((m) >> 8),            \
+                                                 _mm512_extracti64x4_epi64(j3, 1), (const double *)(base), 4); \
+    X = _mm512_permutex2var_ps(_mm512_castpd_ps(lo_), _mm512_load_si512((const void *)sph_deilv_f[0]),  \
+                               _mm512_castpd_ps(hi_));                                                  \
+    Y = _mm512_permutex2var_ps(_mm512_castpd_ps(lo_), _mm512_load_si512((const void *)sph_deilv_f[1]),  \
+                               _mm512_castpd_ps(hi_));                                                  \
+    Z = R_GATHER(m, j3, (base) + 2);                                                                    \
+  }
+#define R_GATHER_CG(m, k, c, g)                                                                         \
+  {                                                                                                     \
+    const __m512d lo_ = _mm512_mask_i32gather_pd(_mm512_setzero_pd(), (__mmask8)(m),                   \
+                                                 _mm512_castsi512_si256(k), (const double *)fb, 8);     \
+    const __m512d hi_ = _mm512_mask_i32gather_pd(_mm512_setzero_pd(), (__mmask8)((m) >> 8),            \
+                                                 _mm512_extracti64x4_epi64(k, 1), (const double *)fb, 8); \
+    c = _mm512_permutex2var_ps(_mm512_castpd_ps(lo_), _mm512_load_si512((const void *)sph_deilv_f[0]),  \
+                               _mm512_castpd_ps(hi_));                                                  \
+    g = _mm512_permutex2var_ps(_mm512_castpd_ps(lo_), _mm512_load_si512((const void *)sph_deilv_f[1]),  \
+                               _mm512_castpd_ps(hi_));                                                  \
+  }
 #define R_SET1 _mm512_set1_ps
 #define R_ZERO _mm512_setzero_ps
 #define R_ADD _mm512_add_ps

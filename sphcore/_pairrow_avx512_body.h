@@ -25,23 +25,26 @@ R_ATTR static inline void R_NAME(
     const R_M m = (R_M)((1u << cnt) - 1u);
     const R_I j = R_LOADIDX(m, pj + k);
     const R_I j3 = R_ADDI(j, R_ADDI(j, j));
-    R_V dx = R_SUB(xi, R_GATHER(m, j3, x));
-    R_V dy = R_SUB(yi, R_GATHER(m, j3, x + 1));
-    R_V dz = R_SUB(zi, R_GATHER(m, j3, x + 2));
+    R_V dx, dy, dz, vxj, vyj, vzj;
+    R_GATHER_XYZ(m, j3, x, dx, dy, dz)
+    R_GATHER_XYZ(m, j3, v, vxj, vyj, vzj)
+    const R_V prj = R_GATHER(m, j, pr), mj = R_GATHER(m, j, mass);
+    dx = R_SUB(xi, dx);
+    dy = R_SUB(yi, dy);
+    dz = R_SUB(zi, dz);
     R_MINIMAGE(dx, dy, dz)
     const R_V r2 = R_FMA(dz, dz, R_FMA(dy, dy, R_MUL(dx, dx)));
     const R_V t = R_MIN(R_SUB(R_MUL(R_SQRT(r2), inv2h), one), zero);   /* r/2h - 1, 0 beyond 2h */
     const R_V fk = R_MUL(R_MUL(gradc, t), R_MUL(t, t));
-    const R_V vr = R_FMA(R_SUB(vzi, R_GATHER(m, j3, v + 2)), dz,
-                         R_FMA(R_SUB(vyi, R_GATHER(m, j3, v + 1)), dy, R_MUL(R_SUB(vxi, R_GATHER(m, j3, v)), dx)));
-    R_V s = R_SUB(zero, R_ADD(pri, R_GATHER(m, j, pr)));
+    const R_V vr = R_FMA(R_SUB(vzi, vzj), dz, R_FMA(R_SUB(vyi, vyj), dy, R_MUL(R_SUB(vxi, vxj), dx)));
+    R_V s = R_SUB(zero, R_ADD(pri, prj));
     if (viscous) {
       const R_V musum = R_ADD(mui, R_GATHER(m, j, mu));
       const R_M mv = R_MCMP(m, musum, zero, _CMP_GT_OQ);                  /* no wall-wall term */
       const R_V num = R_MUL(R_MUL(xi4, qmi), R_MUL(R_GATHER(m, j, qm), vr));
       s = R_ADD(s, R_MZDIV(mv, num, R_MUL(musum, R_ADD(r2, eta2))));
     }
-    const R_V mm = R_MZMUL(m, mi, R_GATHER(m, j, mass));                  /* 0 on the tail lanes */
+    const R_V mm = R_MZMUL(m, mi, mj);                                    /* 0 on the tail lanes */
     const R_V msf = R_MUL(mm, R_MUL(fk, s));
     const R_V fx = R_MUL(msf, dx), fy = R_MUL(msf, dy), fz = R_MUL(msf, dz);
     const R_V g = R_MUL(mm, R_MUL(fk, vr));
@@ -90,3 +93,4 @@ R_ATTR static inline void R_NAME(
 #undef R_STORE
 #undef R_PERM2
 #undef R_REDUCE
+#undef R_GATHER_XYZ

@@ -30,16 +30,18 @@ R_ATTR static inline void R_SUM2_NAME(const R_T *restrict x, const int32_t *rest
     const R_I k = R_LOADIDX(m, rev + q);
     const R_I j = R_MGATHERI(R_IZERO(), m, k, own, 4);
     const R_I j3 = R_ADDI(j, R_ADDI(j, j));
-    R_V dx = R_SUB(R_GATHER(m, j3, x), xi);
-    R_V dy = R_SUB(R_GATHER(m, j3, x + 1), yi);
-    R_V dz = R_SUB(R_GATHER(m, j3, x + 2), zi);
+    R_V dx, dy, dz;
+    R_GATHER_XYZ(m, j3, x, dx, dy, dz)
+    dx = R_SUB(dx, xi);
+    dy = R_SUB(dy, yi);
+    dz = R_SUB(dz, zi);
     R_MINIMAGE(dx, dy, dz)
-    const R_I k2 = R_ADDI(k, k);
-    const R_V c = R_GATHER(m, k2, fb);               /* 0 on the tail lanes */
+    R_V c, g;                                        /* 0 on the tail lanes */
+    R_GATHER_CG(m, k, c, g)
     ax = R_SUB(ax, R_MULR(c, dx));
     ay = R_SUB(ay, R_MULR(c, dy));
     az = R_SUB(az, R_MULR(c, dz));
-    dr = R_ADD(dr, R_GATHER(m, k2, fb + 1));
+    dr = R_ADD(dr, g);
     if (hb) dr = R_SUB(dr, R_MUL(rv, R_GATHER(m, k, hb)));
   }
 #undef R_GATHER
@@ -52,3 +54,4 @@ R_ATTR static inline void R_SUM2_NAME(const R_T *restrict x, const int32_t *rest
 #undef R_MGATHERI
 #undef R_IZERO
 #undef R_MULR
+#undef R_GATHER_CG
