@@ -169,6 +169,26 @@ def add_efficiency(records):
             r["parallel_efficiency_total"] = b["total_s"] / (r["threads"] * r["total_s"])
 
 
+def add_precision_speedup(records):
+    """float32 records get float32_speedup_interaction: the float64 interaction time of the same
+    configuration (scene, dim, N, strategy, threads; measured in the same sweep) over theirs."""
+    f64 = {(r["scene"], r["dim"], r["n_particles"], r["strategy"], r["threads"]): r
+           for r in records if r["precision"] == "float64"}
+    for r in records:
+        b = f64.get((r["scene"], r["dim"], r["n_particles"], r["strategy"], r["threads"]))
+        if r["precision"] == "float32" and b is not None and r["interaction_s"] > 0:
+            r["float32_speedup_interaction"] = b["interaction_s"] / r["interaction_s"]
+
+
+def print_precision_speedup(records, file=sys.stdout):
+    rows = [r for r in records if "float32_speedup_interaction" in r]
+    if rows:
+        print("float32 vs float64, interaction time ratio (same sweep, the precisions run back to back):", file=file)
+        for r in rows:
+            print(f"  {r['scene']} {r['dim']}D N={r['n_particles']} {r['strategy']} T={r['threads']}: "
+                  f"{r['float32_speedup_interaction']:.2f}x", file=file)
+
+
 def print_table(records, file=sys.stdout):
     cols = [("scene", "{:<12}"), ("dim", "{:>3}"), ("n_particles", "{:>9}"), ("strategy", "{:<8}"),
             ("precision", "{:<7}"), ("threads", "{:>2}"), ("neighbour_ns_per_particle_eval", "{:>8.0f}"),
@@ -499,8 +519,8 @@ def main(argv=None):
                 for dim in parse_list(args.dim, int):
                     for n in ns:
                         sc = make_scene(name, dim, n, integrator=args.integrator)
-                        for prec in parse_list(args.precision):
-                            for strategy in strategies:
+                        for strategy in strategies:
+                            for prec in parse_list(args.precision):   # the precisions back to back
                                 # all thread counts of one configuration side by side (interleaved batches);
                                 # the fastest round of the group counts, so its efficiency stays a same-moment ratio
                                 recs = run_config(sc, strategy, prec, threads, args.steps, repeat=args.repeat)
@@ -517,8 +537,10 @@ def main(argv=None):
                 rec["rounds"] = rounds
                 out["records"].append(rec)
         add_efficiency(out["records"])
+        add_precision_speedup(out["records"])
         print()
         print_table(out["records"])
+        print_precision_speedup(out["records"])
     if args.json:
         with open(args.json, "w") as f:
             json.dump(out, f, indent=1, default=float)

@@ -300,3 +300,25 @@ def test_progress_bar_on_a_tty_and_log_lines_otherwise():
     log(info)
     log(info)                                   # the same step is not logged twice
     assert buf.getvalue() == "step 10  t = 0.25 / 1 s  (25.0%)  10.0 steps/s  ETA 3.0 s\n"
+
+
+def test_bench_float32_speedup_pairs_each_float32_record_with_its_float64_twin():
+    import importlib.util
+
+    path = os.path.join(os.path.dirname(__file__), "..", "bench", "bench.py")
+    spec = importlib.util.spec_from_file_location("sphcore_bench_script", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+
+    def rec(prec, strategy, n, threads, t):
+        return {"scene": "periodic_box", "dim": 3, "n_particles": n, "strategy": strategy, "threads": threads,
+                "precision": prec, "interaction_s": t}
+
+    recs = [rec("float64", "reftable", 1000, 2, 3.0), rec("float32", "reftable", 1000, 2, 2.0),
+            rec("float32", "stencil", 1000, 2, 1.0),                      # no float64 twin
+            rec("float64", "reftable", 1000, 1, 9.0), rec("float32", "reftable", 1000, 1, 4.5)]
+    bench.add_precision_speedup(recs)
+    assert recs[1]["float32_speedup_interaction"] == pytest.approx(1.5)
+    assert recs[4]["float32_speedup_interaction"] == pytest.approx(2.0)   # matched on the thread count
+    assert "float32_speedup_interaction" not in recs[2]
+    assert "float32_speedup_interaction" not in recs[0]
