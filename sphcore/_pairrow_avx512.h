@@ -6,6 +6,13 @@
  * one.  Here the row runs in whole masked vectors: j's values are hardware gathers (positions and
  * velocities at 3 j + c), i's values are broadcast, and the pair records (c, g) are interleaved into
  * the (n_pairs, 2) pair buffer with one permute per vector, then stored with a length mask.
+ * A gather costs about one load per element, whatever the element's width, so float32 gathers two
+ * floats as one 64-bit element where they sit side by side -- a position's or velocity's (x, y), a
+ * pair record (c, g) in phase 2 -- and takes them apart with a permute (R_GATHER_XYZ, R_GATHER_CG):
+ * 3D 1e5, phase 1 72 -> 65-71 ns, phase 2 44 -> 39-41 ns per particle.  Packing each particle's
+ * partner values into one aligned 32-byte record and loading 16 of them with an 8 x 8 transpose
+ * instead of the gathers measured no faster (62-64 ns with the packing pass): phase 1 is bound by
+ * its arithmetic and its stores as much as by its loads, and phase 2 by the scattered records.
  * Same arithmetic per pair as SPH_ROW; the row sums are vector reductions (last-bit differences).
  * The float64 (8 lanes) and float32 (16 lanes) kernels are one body, _pairrow_avx512_body.h,
  * instantiated below with two sets of intrinsic-name macros; so is phase 2's sum (SPH_SUM2's terms,
