@@ -216,9 +216,11 @@ def build_half_list(const floating[:, ::1] x, const int8_t[::1] kind, const int6
     cdef const int32_t* nn = &nnb[0]
     cdef const int8_t* ns = &nshift[0, 0]
     cdef int64_t* offp = &off[0]
-    cdef int32_t[::1] nfl = fluid_per_cell(kind, ustart, threads)
-    cdef const int32_t* flp = &nfl[0]
-    cdef int walls = 1 if np.any(np.asarray(kind) != 0) else 0
+    cdef int32_t[::1] nfl = np.empty(max(m, 1), dtype=np.int32)   # the fluid particles of every cell
+    cdef int32_t* flp = &nfl[0]
+    cdef int32_t f
+    cdef int64_t nfluid = 0
+    cdef int walls
     cdef double L[3]
     cdef int a
     for a in range(3):
@@ -234,19 +236,27 @@ def build_half_list(const floating[:, ::1] x, const int8_t[::1] kind, const int6
     cdef floating* z0 = x0 + 2 * n
     cdef const floating* xp = &x[0, 0]
     with nogil:
-        for i in prange(n, schedule="static", num_threads=threads):
-            x0[i] = xp[3 * i]
-            y0[i] = xp[3 * i + 1]
-            z0[i] = xp[3 * i + 2]
-    with nogil:
-        # the windows need x order inside every cell: check it (one pass), never trust it
+        # one pass over the cells (a parallel region costs ~10 us here, the smallest runs' fixed cost):
+        # the positions as three arrays, each cell's fluid count, and the x order inside every cell that
+        # the windows need -- checked, never trusted
         for s in prange(m, schedule="static", num_threads=threads):
-            for i in range(up[s] + 1, up[s + 1]):
-                if x0[i] < x0[i - 1]:
+            f = 0
+            for i in range(up[s], up[s + 1]):
+                x0[i] = xp[3 * i]
+                y0[i] = xp[3 * i + 1]
+                z0[i] = xp[3 * i + 2]
+                f = f + (kp[i] == 0)
+                if i > up[s] and x0[i] < x0[i - 1]:
                     flags[1] = 1
+            flp[s] = f
+            nfluid += f
     if flags[1]:
         raise ValueError("pair list: particles must be sorted by x inside every cell (cells.sort_cells_by_x)")
-    if candidate_bound(ustart, nbr, nnb) > MAX_PAIRS:
+    walls = 1 if nfluid != n else 0
+    # the exact candidate bound is a serial pass over the cells; a cheap bound first (every particle
+    # against the most crowded cell's population in each of its neighbour cells)
+    if (n * int(np.asarray(nnb).max()) * int(np.diff(np.asarray(ustart)).max()) > MAX_PAIRS
+            and candidate_bound(ustart, nbr, nnb) > MAX_PAIRS):
         # the buffers could outgrow the int32 index space: count first, refuse before allocating
         n_req = count_pairs(x, kind, ustart, nbr, nnb, nshift, box, periodic, cutoff, threads)
         if n_req > MAX_PAIRS:
