@@ -236,9 +236,10 @@ def build_half_list(const floating[:, ::1] x, const int8_t[::1] kind, const int6
     cdef floating* z0 = x0 + 2 * n
     cdef const floating* xp = &x[0, 0]
     with nogil:
-        # one pass over the cells (a parallel region costs ~10 us here, the smallest runs' fixed cost):
-        # the positions as three arrays, each cell's fluid count, and the x order inside every cell that
-        # the windows need -- checked, never trusted
+        # one pass over the cells (it was three parallel passes and an O(N) numpy temporary: fixed
+        # costs that the smallest runs feel): the positions as three arrays, each cell's fluid count
+        # (fluid_per_cell's), and the x order inside every cell that the windows need -- checked,
+        # never trusted
         for s in prange(m, schedule="static", num_threads=threads):
             f = 0
             for i in range(up[s], up[s + 1]):
