@@ -123,30 +123,26 @@ static const int32_t sph_ilv_f[2][16] __attribute__((aligned(64))) = {
 static const int32_t sph_deilv_f[2][16] __attribute__((aligned(64))) = {
       {0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30},
       {1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31}};
-/* 16 rows j3 = 3 j of base: (x, y) as 2 gathers of 8 64-bit elements (at byte 4 j3), z as one of 16 */
+/* two floats side by side at base + scale * idx, for 16 lanes: 2 gathers of 8 64-bit elements, then
+ * the even floats into A, the odd into B (masked-off lanes 0) */
+#define R_GATHER2F(m, idx, base, scale, A, B)                                                           \
+  {                                                                                                     \
+    const __m512d lo_ = _mm512_mask_i32gather_pd(_mm512_setzero_pd(), (__mmask8)(m),                   \
+                                                 _mm512_castsi512_si256(idx), (const double *)(base), scale); \
+    const __m512d hi_ = _mm512_mask_i32gather_pd(_mm512_setzero_pd(), (__mmask8)((m) >> 8),            \
+                                                 _mm512_extracti64x4_epi64(idx, 1), (const double *)(base), scale); \
+    A = _mm512_permutex2var_ps(_mm512_castpd_ps(lo_), _mm512_load_si512((const void *)sph_deilv_f[0]),  \
+                               _mm512_castpd_ps(hi_));                                                  \
+    B = _mm512_permutex2var_ps(_mm512_castpd_ps(lo_), _mm512_load_si512((const void *)sph_deilv_f[1]),  \
+                               _mm512_castpd_ps(hi_));                                                  \
+  }
+/* 16 rows j3 = 3 j of base: (x, y) at byte 4 j3 as pairs, z as one gather of 16 */
 #define R_GATHER_XYZ(m, j3, base, X, Y, Z)                                                              \
   {                                                                                                     \
-    const __m512d lo_ = _mm512_mask_i32gather_pd(_mm512_setzero_pd(), (__mmask8)(m),                   \
-                                                 _mm512_castsi512_si256(j3), (const double *)(base), 4); \
-    const __m512d hi_ = _mm512_mask_i32gather_pd(_mm512_setzero_pd(), (__mmask8)((m) >> 8),            \
-                                                 _mm512_extracti64x4_epi64(j3, 1), (const double *)(base), 4); \
-    X = _mm512_permutex2var_ps(_mm512_castpd_ps(lo_), _mm512_load_si512((const void *)sph_deilv_f[0]),  \
-                               _mm512_castpd_ps(hi_));                                                  \
-    Y = _mm512_permutex2var_ps(_mm512_castpd_ps(lo_), _mm512_load_si512((const void *)sph_deilv_f[1]),  \
-                               _mm512_castpd_ps(hi_));                                                  \
+    R_GATHER2F(m, j3, base, 4, X, Y)                                                                    \
     Z = R_GATHER(m, j3, (base) + 2);                                                                    \
   }
-#define R_GATHER_CG(m, k, c, g)                                                                         \
-  {                                                                                                     \
-    const __m512d lo_ = _mm512_mask_i32gather_pd(_mm512_setzero_pd(), (__mmask8)(m),                   \
-                                                 _mm512_castsi512_si256(k), (const double *)fb, 8);     \
-    const __m512d hi_ = _mm512_mask_i32gather_pd(_mm512_setzero_pd(), (__mmask8)((m) >> 8),            \
-                                                 _mm512_extracti64x4_epi64(k, 1), (const double *)fb, 8); \
-    c = _mm512_permutex2var_ps(_mm512_castpd_ps(lo_), _mm512_load_si512((const void *)sph_deilv_f[0]),  \
-                               _mm512_castpd_ps(hi_));                                                  \
-    g = _mm512_permutex2var_ps(_mm512_castpd_ps(lo_), _mm512_load_si512((const void *)sph_deilv_f[1]),  \
-                               _mm512_castpd_ps(hi_));                                                  \
-  }
+#define R_GATHER_CG(m, k, c, g) R_GATHER2F(m, k, fb, 8, c, g)
 #define R_SET1 _mm512_set1_ps
 #define R_ZERO _mm512_setzero_ps
 #define R_ADD _mm512_add_ps

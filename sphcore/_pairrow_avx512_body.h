@@ -94,3 +94,6 @@ R_ATTR static inline void R_NAME(
 #undef R_PERM2
 #undef R_REDUCE
 #undef R_GATHER_XYZ
+#ifdef R_GATHER2F
+#undef R_GATHER2F
+#endif
