@@ -55,7 +55,7 @@ def counting_sort(const int64_t[::1] keys, int64_t total, int threads):
     cdef int64_t[:, ::1] hist = np.zeros((nt, total), dtype=np.int64)
     cdef int64_t[::1] order = np.empty(n, dtype=np.int64)
     cdef int64_t[::1] start = np.empty(total + 1, dtype=np.int64)
-    cdef int64_t acc, cnt
+    cdef int64_t acc, cnt, before, m = 0, q
     cdef Py_ssize_t lo, hi
     with nogil:
         for t in prange(nt, schedule="static", num_threads=nt):
@@ -66,10 +66,12 @@ def counting_sort(const int64_t[::1] keys, int64_t total, int threads):
         acc = 0
         for c in range(total):
             start[c] = acc
+            before = acc
             for t in range(nt):
                 cnt = hist[t, c]
                 hist[t, c] = acc
                 acc = acc + cnt
+            m = m + (acc > before)
         start[total] = acc
         for t in prange(nt, schedule="static", num_threads=nt):
             lo = n * t // nt
@@ -77,12 +79,21 @@ def counting_sort(const int64_t[::1] keys, int64_t total, int threads):
             for i in range(lo, hi):
                 order[hist[t, keys[i]]] = i
                 hist[t, keys[i]] += 1
-    start_np = np.asarray(start)
-    counts = np.diff(start_np)
-    ukeys = np.flatnonzero(counts).astype(np.int64)
-    ustart = np.empty(len(ukeys) + 1, dtype=np.int64)
-    ustart[:-1] = start_np[ukeys]
-    ustart[-1] = n
+    # the occupied cells and their starts, in C (numpy's diff / flatnonzero / take were five calls and
+    # three O(cells) temporaries: fixed costs a small run feels at every rebuild)
+    ukeys_np = np.empty(m, dtype=np.int64)
+    ustart_np = np.empty(m + 1, dtype=np.int64)
+    cdef int64_t[::1] uk = ukeys_np
+    cdef int64_t[::1] us = ustart_np
+    with nogil:
+        q = 0
+        for c in range(total):
+            if start[c + 1] > start[c]:
+                uk[q] = c
+                us[q] = start[c]
+                q = q + 1
+        us[m] = n
+    ukeys, ustart = ukeys_np, ustart_np
     return np.asarray(order), ukeys, ustart
 
 

@@ -34,7 +34,7 @@ from cython.parallel cimport prange
 from cython cimport floating
 from libc.stdint cimport int64_t, int32_t, int8_t
 from libc.stdlib cimport malloc, free
-from libc.string cimport memcpy
+from libc.string cimport memcpy, memset
 
 from .kernel cimport Geometry, make_geometry
 
@@ -189,12 +189,10 @@ def build_half_list(const floating[:, ::1] x, const int8_t[::1] kind, const int6
     cdef Py_ssize_t nchunk = max(1, min(m, 32 * threads))
     # per chunk: its row buffer, rows written, whether the buffer is malloc'd (else a share of staging);
     # numpy-owned tables, so only the malloc'd buffers need freeing on any path
-    bufs_np = np.zeros(nchunk, dtype=np.uintp)
-    used_np = np.zeros(nchunk, dtype=np.int64)
-    owned_np = np.zeros(nchunk, dtype=np.intc)
-    cdef int32_t** bufs = <int32_t**> cnp.PyArray_DATA(bufs_np)
-    cdef int64_t* used = <int64_t*> cnp.PyArray_DATA(used_np)
-    cdef int* owned = <int*> cnp.PyArray_DATA(owned_np)
+    tab_np = np.zeros(3 * nchunk, dtype=np.int64)      # one numpy-owned block for the three tables
+    cdef int32_t** bufs = <int32_t**> cnp.PyArray_DATA(tab_np)
+    cdef int64_t* used = (<int64_t*> cnp.PyArray_DATA(tab_np)) + nchunk
+    cdef int* owned = <int*> ((<int64_t*> cnp.PyArray_DATA(tab_np)) + 2 * nchunk)
     cdef int32_t* stp = NULL      # staging block (int32 units) and its size
     cdef int64_t stcap = 0, sb, se
     cdef cnp.ndarray st
@@ -256,8 +254,13 @@ def build_half_list(const floating[:, ::1] x, const int8_t[::1] kind, const int6
     walls = 1 if nfluid != n else 0
     # the exact candidate bound is a serial pass over the cells; a cheap bound first (every particle
     # against the most crowded cell's population in each of its neighbour cells)
-    if (n * int(np.asarray(nnb).max()) * int(np.diff(np.asarray(ustart)).max()) > MAX_PAIRS
-            and candidate_bound(ustart, nbr, nnb) > MAX_PAIRS):
+    cdef int64_t maxpop = 0, maxnb = 0
+    for s in range(m):
+        if up[s + 1] - up[s] > maxpop:
+            maxpop = up[s + 1] - up[s]
+        if nn[s] > maxnb:
+            maxnb = nn[s]
+    if n * maxnb * maxpop > MAX_PAIRS and candidate_bound(ustart, nbr, nnb) > MAX_PAIRS:
         # the buffers could outgrow the int32 index space: count first, refuse before allocating
         n_req = count_pairs(x, kind, ustart, nbr, nnb, nshift, box, periodic, cutoff, threads)
         if n_req > MAX_PAIRS:
@@ -310,7 +313,7 @@ def build_half_list(const floating[:, ::1] x, const int8_t[::1] kind, const int6
     pj = pool_buffer(pool, "pj", n_pairs)
     cdef int32_t* pjp = &pj[0]
     with nogil:
-        for c in prange(nchunk, schedule="static", num_threads=threads):
+        for c in prange(nchunk, schedule="dynamic", chunksize=1, num_threads=threads):
             s0 = m * c // nchunk
             if used[c] > 0:
                 memcpy(pjp + off[up[s0]], bufs[c], used[c] * sizeof(int32_t))
@@ -371,35 +374,75 @@ def build_reftable(const int64_t[::1] off, const int32_t[::1] pj, int threads, d
     if n < 0 or off[n] != np_:
         raise ValueError(f"reference table: off[-1] must equal the {np_} pairs of pj")
     cdef int nt = max(1, min(threads, <int> (np_ // 65536) + 1))
-    cdef int64_t[:, ::1] pos = np.zeros((nt, max(n, 1)), dtype=np.int64)
+    # per-thread counts, then write cursors: pooled (a fresh (nt, n) block faulted in its pages at every
+    # build, 32 MB at 2e6 particles and 2 threads), each thread zeroing its own row
+    cdef int64_t[::1] pos = pool_buffer(pool, "rtpos", nt * max(n, 1), np.int64)
     cdef int64_t[::1] roff = np.empty(n + 1, dtype=np.int64)
     cdef int32_t[::1] rev = pool_buffer(pool, "rev", np_)
     cdef int32_t[::1] own = pool_buffer(pool, "own", np_)
-    # thread t's rows: [rows[t], rows[t + 1]), cut where the pair count passes t / nt of the pairs
-    cdef int64_t[::1] rows = np.searchsorted(np.asarray(off), np.arange(nt + 1) * np_ // nt).astype(np.int64)
+    # thread t's rows: [rows[t], rows[t + 1]), cut at the first row i with off[i] >= t np_ / nt (a binary
+    # search, as np.searchsorted's left side)
+    cdef int64_t rows[65]
+    cdef int64_t lo, hi, mid, target
+    if nt > 64:
+        nt = 64
     rows[0] = 0
     rows[nt] = n
+    for t in range(1, nt):
+        target = t * np_ // nt
+        lo = 0
+        hi = n
+        while lo < hi:
+            mid = (lo + hi) // 2
+            if off[mid] < target:
+                lo = mid + 1
+            else:
+                hi = mid
+        rows[t] = lo
+    # the prefix over (j, t) runs in nb blocks of j: block totals, a scan over the blocks, then each block's
+    # cursors from its start (it was one serial pass over nt x n: ~2 ns per particle at 2e6)
+    cdef int nb = max(1, min(threads, <int> (n // 4096) + 1))
+    cdef int64_t bstart[65]
+    if nb > 64:
+        nb = 64
+    cdef int b
+    cdef int64_t j0, j1
     cdef int64_t acc, c, kend
     cdef int64_t* pt
+    cdef int64_t* pp = &pos[0]
+    cdef int64_t* rop = &roff[0]
     cdef const int32_t* pjp = &pj[0] if np_ > 0 else NULL
     cdef const int64_t* offp = &off[0]
     cdef int32_t* rp = &rev[0]
     cdef int32_t* op = &own[0]
     with nogil:
         for t in prange(nt, schedule="static", num_threads=nt):
-            pt = &pos[t, 0]
+            pt = pp + t * n
+            memset(pt, 0, n * sizeof(int64_t))
             for k in range(offp[rows[t]], offp[rows[t + 1]]):
                 pt[pjp[k]] += 1
+        for b in prange(nb, schedule="static", num_threads=nb):
+            acc = 0
+            for j in range(n * b // nb, n * (b + 1) // nb):
+                for t in range(nt):
+                    acc = acc + pp[t * n + j]
+            bstart[b] = acc
         acc = 0
-        for j in range(n):
-            roff[j] = acc
-            for t in range(nt):
-                c = pos[t, j]
-                pos[t, j] = acc
-                acc = acc + c
-        roff[n] = acc
+        for b in range(nb):
+            c = bstart[b]
+            bstart[b] = acc
+            acc = acc + c
+        for b in prange(nb, schedule="static", num_threads=nb):
+            acc = bstart[b]
+            for j in range(n * b // nb, n * (b + 1) // nb):
+                rop[j] = acc
+                for t in range(nt):
+                    c = pp[t * n + j]
+                    pp[t * n + j] = acc
+                    acc = acc + c
+        rop[n] = np_
         for t in prange(nt, schedule="static", num_threads=nt):
-            pt = &pos[t, 0]
+            pt = pp + t * n
             kend = offp[rows[t + 1]]
             for i in range(rows[t], rows[t + 1]):
                 for k in range(offp[i], offp[i + 1]):

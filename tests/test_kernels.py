@@ -195,6 +195,16 @@ def test_reference_table_threads_split_rows(threads):
     np.testing.assert_array_equal(own, np.repeat(np.arange(n), counts))
     with pytest.raises(ValueError, match="off"):
         pairs.build_reftable(off, pj[:-1], threads)
+    # a kept pool: its counters hold the last build's cursors, and a smaller then a larger list reuse
+    # or grow them -- the same tables as numpy's each time
+    pool = {}
+    for m in (n, n // 3, n):
+        o = off[: m + 1]
+        p = pj[: o[-1]] % m
+        roff, rev, own = pairs.build_reftable(o, p, threads, pool)
+        np.testing.assert_array_equal(roff, np.concatenate([[0], np.cumsum(np.bincount(p, minlength=m))]))
+        np.testing.assert_array_equal(rev, np.argsort(p, kind="stable"))
+        np.testing.assert_array_equal(own, np.repeat(np.arange(m), counts[:m]))
 
 
 def test_wall_wall_pairs_are_not_listed():
