@@ -332,12 +332,27 @@ def reorder_rows_inplace(arrays, const int64_t[::1] order, const int64_t[::1] mo
         if (not arr.flags.c_contiguous or not arr.flags.writeable or arr.shape[0] != n
                 or arr.nbytes // max(n, 1) > 64):
             raise ValueError(f"reorder: array {a} must be writeable and C-contiguous with {n} rows of <= 64 bytes")
+    # contiguous arrays share memory exactly when their byte ranges overlap (np.may_share_memory's
+    # bounds test, without a Python call per pair: a rebuild's fixed cost)
+    cdef char* pa
+    cdef char* pk
+    cdef cnp.ndarray ak
     for a in range(na):
+        arr = arrays[a]
+        pa = <char*> cnp.PyArray_DATA(arr)
         for k in range(a):
-            if np.may_share_memory(arrays[a], arrays[k]):
+            ak = arrays[k]
+            pk = <char*> cnp.PyArray_DATA(ak)
+            if pa < pk + cnp.PyArray_NBYTES(ak) and pk < pa + cnp.PyArray_NBYTES(arr):
                 raise ValueError(f"reorder: arrays {k} and {a} share memory (each would be moved twice)")
-    mv = np.asarray(moved)
-    if mv.min() < 0 or mv.max() >= n:
+    cdef int64_t lo_m = n, hi_m = -1
+    with nogil:
+        for k in range(nm):
+            if moved[k] < lo_m:
+                lo_m = moved[k]
+            if moved[k] > hi_m:
+                hi_m = moved[k]
+    if lo_m < 0 or hi_m >= n:
         raise ValueError(f"reorder: moved rows must lie in [0, {n})")
     cdef char** base = <char**> malloc(na * sizeof(char*))
     cdef Py_ssize_t* rows = <Py_ssize_t*> malloc(na * sizeof(Py_ssize_t))

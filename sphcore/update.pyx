@@ -123,8 +123,10 @@ cdef dict _blocked_stats(Py_ssize_t n, floating* xp, floating* vp, floating* rp,
     """stats(); with `correct`, each row first gets the corrector (and its periodic wrap), so the
     reductions see the state at t + dt -- one pass instead of two (nothing is written otherwise)."""
     cdef Py_ssize_t i, blk, lo, hi
-    cdef double[:, ::1] part = np.zeros((NBLOCK, 5))
-    cdef int64_t[:, ::1] cnt = np.zeros((NBLOCK, 3), dtype=np.int64)
+    # per-block partials in C arrays (shared by the threads, one row per block; two numpy tables were
+    # a fixed cost of every step)
+    cdef double part[NBLOCK][5]
+    cdef int64_t cnt[NBLOCK][3]
     cdef double vmax2, amax2, rmin, rmax, ke, v2, a2, r
     cdef int64_t bad, outside, nfluid
     cdef int a, out
@@ -171,14 +173,14 @@ cdef dict _blocked_stats(Py_ssize_t n, floating* xp, floating* vp, floating* rp,
                     if not periodic[a] and (xp[3 * i + a] < lo_bound[a] or xp[3 * i + a] > hi_bound[a]):
                         out = 1
                 outside = outside + out
-            part[blk, 0] = vmax2
-            part[blk, 1] = amax2
-            part[blk, 2] = rmin
-            part[blk, 3] = rmax
-            part[blk, 4] = ke
-            cnt[blk, 0] = bad
-            cnt[blk, 1] = outside
-            cnt[blk, 2] = nfluid
+            part[blk][0] = vmax2
+            part[blk][1] = amax2
+            part[blk][2] = rmin
+            part[blk][3] = rmax
+            part[blk][4] = ke
+            cnt[blk][0] = bad
+            cnt[blk][1] = outside
+            cnt[blk][2] = nfluid
     # combine the blocks in order (serial, in C: deterministic and cheap)
     vmax2 = 0
     amax2 = 0
@@ -189,14 +191,14 @@ cdef dict _blocked_stats(Py_ssize_t n, floating* xp, floating* vp, floating* rp,
     outside = 0
     nfluid = 0
     for blk in range(NBLOCK):
-        vmax2 = max(vmax2, part[blk, 0])
-        amax2 = max(amax2, part[blk, 1])
-        rmin = min(rmin, part[blk, 2])
-        rmax = max(rmax, part[blk, 3])
-        ke = ke + part[blk, 4]
-        bad = bad + cnt[blk, 0]
-        outside = outside + cnt[blk, 1]
-        nfluid = nfluid + cnt[blk, 2]
+        vmax2 = max(vmax2, part[blk][0])
+        amax2 = max(amax2, part[blk][1])
+        rmin = min(rmin, part[blk][2])
+        rmax = max(rmax, part[blk][3])
+        ke = ke + part[blk][4]
+        bad = bad + cnt[blk][0]
+        outside = outside + cnt[blk][1]
+        nfluid = nfluid + cnt[blk][2]
     return {"vmax2": vmax2, "amax2": amax2, "rho_min": rmin, "rho_max": rmax, "ke": ke,
             "nonfinite": int(bad), "outside": int(outside), "n_fluid": int(nfluid)}
 
@@ -355,7 +357,7 @@ def max_displacement2(const floating[:, ::1] x, const floating[:, ::1] x_ref, do
     cdef Py_ssize_t n = x.shape[0], i, blk, lo, hi
     cdef int a
     cdef double d, d2, best
-    cdef double[::1] part = np.zeros(NBLOCK)
+    cdef double part[NBLOCK]
     with nogil:
         for blk in prange(NBLOCK, schedule="static", num_threads=threads):
             lo = n * blk // NBLOCK
@@ -374,4 +376,8 @@ def max_displacement2(const floating[:, ::1] x, const floating[:, ::1] x_ref, do
                 if d2 > best:
                     best = d2
             part[blk] = best
-    return float(np.asarray(part).max())
+    best = 0
+    for blk in range(NBLOCK):
+        if part[blk] > best:
+            best = part[blk]
+    return best

@@ -226,8 +226,17 @@ def test_reorder_rows_equals_fancy_indexing():
         cells.reorder_rows_inplace([a.copy() for a in arrays], perm, moved, 2, np.zeros(len(moved) * row - 1, np.uint8))
     with pytest.raises(ValueError, match="share memory"):
         cells.reorder_rows_inplace([inplace[0], inplace[0][::1]], perm, moved, 2)
-    with pytest.raises(ValueError, match="moved rows"):
-        cells.reorder_rows_inplace(inplace, perm, np.array([n], dtype=np.int64), 2)
+    base = np.arange(2 * n, dtype=np.float64)                      # two views of one block: overlapping
+    with pytest.raises(ValueError, match="share memory"):         # by one row is refused, adjacent is not
+        cells.reorder_rows_inplace([base[:n], base[n - 1: 2 * n - 1]], perm, moved, 2)
+    halves = [base[:n], base[n:]]
+    want = [h[perm] for h in halves]
+    cells.reorder_rows_inplace(halves, perm, moved, 2)
+    for got, w in zip(halves, want):
+        assert np.array_equal(got, w)
+    for bad in (n, -1):
+        with pytest.raises(ValueError, match="moved rows"):
+            cells.reorder_rows_inplace(inplace, perm, np.array([0, bad], dtype=np.int64), 2)
 
 
 @pytest.mark.parametrize("strategy", ["reftable", "stencil"])
