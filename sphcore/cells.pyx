@@ -30,7 +30,7 @@ from libc.stdlib cimport malloc, free
 from libc.string cimport memcpy
 
 from ._openmp cimport omp_get_thread_num
-from .kernel cimport cell_key
+from .kernel cimport cell_key, lower_bound
 
 cnp.import_array()
 
@@ -99,15 +99,12 @@ def counting_sort(const int64_t[::1] keys, int64_t total, int threads):
 
 cdef inline Py_ssize_t _find(const int64_t[::1] ukeys, const int32_t[::1] dense, int use_dense,
                              int64_t key) noexcept nogil:
-    cdef Py_ssize_t lo = 0, hi = ukeys.shape[0], mid
+    cdef Py_ssize_t lo
     if use_dense:
         return dense[key]
-    while lo < hi:
-        mid = (lo + hi) // 2
-        if ukeys[mid] < key:
-            lo = mid + 1
-        else:
-            hi = mid
+    if ukeys.shape[0] == 0:
+        return -1
+    lo = lower_bound(&ukeys[0], ukeys.shape[0], key)
     if lo < ukeys.shape[0] and ukeys[lo] == key:
         return lo
     return -1

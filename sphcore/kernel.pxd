@@ -11,6 +11,18 @@ from libc.math cimport sqrt
 from libc.stdint cimport int64_t
 from cython cimport floating
 
+
+cdef inline Py_ssize_t lower_bound(const int64_t* a, Py_ssize_t n, int64_t key) noexcept nogil:
+    """The first i in [0, n) with a[i] >= key, n if there is none (a ascending; np.searchsorted's left side)."""
+    cdef Py_ssize_t lo = 0, hi = n, mid
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if a[mid] < key:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
 ctypedef struct Geometry:
     double box[3]        # domain lengths
     double half[3]       # half lengths (minimum image threshold)

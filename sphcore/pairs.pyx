@@ -36,7 +36,7 @@ from libc.stdint cimport int64_t, int32_t, int8_t
 from libc.stdlib cimport malloc, free
 from libc.string cimport memcpy, memset
 
-from .kernel cimport Geometry, make_geometry
+from .kernel cimport Geometry, make_geometry, lower_bound
 
 cdef extern from "_stencil.h" nogil:
     int sphcore_stencil_isa() noexcept
@@ -313,7 +313,7 @@ def build_half_list(const floating[:, ::1] x, const int8_t[::1] kind, const int6
     pj = pool_buffer(pool, "pj", n_pairs)
     cdef int32_t* pjp = &pj[0]
     with nogil:
-        for c in prange(nchunk, schedule="dynamic", chunksize=1, num_threads=threads):
+        for c in prange(nchunk, schedule="static", num_threads=threads):
             s0 = m * c // nchunk
             if used[c] > 0:
                 memcpy(pjp + off[up[s0]], bufs[c], used[c] * sizeof(int32_t))
@@ -383,22 +383,12 @@ def build_reftable(const int64_t[::1] off, const int32_t[::1] pj, int threads, d
     # thread t's rows: [rows[t], rows[t + 1]), cut at the first row i with off[i] >= t np_ / nt (a binary
     # search, as np.searchsorted's left side)
     cdef int64_t rows[65]
-    cdef int64_t lo, hi, mid, target
     if nt > 64:
         nt = 64
     rows[0] = 0
     rows[nt] = n
     for t in range(1, nt):
-        target = t * np_ // nt
-        lo = 0
-        hi = n
-        while lo < hi:
-            mid = (lo + hi) // 2
-            if off[mid] < target:
-                lo = mid + 1
-            else:
-                hi = mid
-        rows[t] = lo
+        rows[t] = lower_bound(&off[0], n, t * np_ // nt)
     # the prefix over (j, t) runs in nb blocks of j: block totals, a scan over the blocks, then each block's
     # cursors from its start (it was one serial pass over nt x n: ~2 ns per particle at 2e6)
     cdef int nb = max(1, min(threads, <int> (n // 4096) + 1))
@@ -406,7 +396,6 @@ def build_reftable(const int64_t[::1] off, const int32_t[::1] pj, int threads, d
     if nb > 64:
         nb = 64
     cdef int b
-    cdef int64_t j0, j1
     cdef int64_t acc, c, kend
     cdef int64_t* pt
     cdef int64_t* pp = &pos[0]
