@@ -21,8 +21,10 @@
  *     than float64 (8).
  *
  * Threads own static blocks of cells balanced by an estimate of their candidate work, so each
- * thread's private accumulator only spans the particles its block can reach; a final pass sums the
- * (at most a few) accumulators covering each particle.  Results therefore depend on the thread
+ * thread's private accumulator only spans the particles its block can reach -- up to three intervals
+ * (the cells reached directly, across a y face, across a z face), since across the periodic face of
+ * the slowest axis the first rows reach the last ones; a final pass sums the (at most a few)
+ * accumulators covering each particle.  Results therefore depend on the thread
  * count in the last bits (like `private`), not on the schedule.
  *
  * Neighbour-list reuse: with a skin the cell list is kept while no particle has moved more than

@@ -235,7 +235,7 @@ SPH_ATTR static int SPH_CAT(sph_stencil, SPH_SUF)(int64_t n, int64_t m, const SP
      costs its page faults every evaluation, about a third of the kernel for 1e5 particles */
   SPH_T *xs = scratch ? scratch : (SPH_T *)malloc(sizeof(SPH_T) * (size_t)(6 * n + 16));
   int64_t *cw = (int64_t *)malloc(sizeof(int64_t) * (size_t)(m + 1));
-  int64_t *span = (int64_t *)malloc(sizeof(int64_t) * (size_t)(2 * threads));
+  int64_t *span = (int64_t *)malloc(sizeof(int64_t) * (size_t)(6 * threads)); /* 3 intervals a thread */
   int32_t *nfl = (int32_t *)malloc(sizeof(int32_t) * (size_t)(m + 1)); /* fluid particles per cell */
   if (!xs || !cw || !span || !nfl) {
     if (!scratch) free(xs);
@@ -315,28 +315,62 @@ SPH_ATTR static int SPH_CAT(sph_stencil, SPH_SUF)(int64_t n, int64_t m, const SP
       c1 = t == nt - 1 ? m : lo;
       if (c1 < c0) c1 = c0;
     }
-    /* the particles this block can write, and the longest candidate list of a particle */
-    int64_t plo = ustart[c0], phi = ustart[c1], maxc = 0;
+    /* the particles this block can write, and the longest candidate list of a particle.  Up to three
+       intervals, not one hull: the cells reached without a periodic shift, those reached across a y
+       face and those across a z face (the nshift digits).  Across the slowest axis's face (y in 2D, z
+       in 3D) the half stencil of the first rows reaches the last ones, so the hull of thread 0 was
+       every particle -- all of its planes zeroed and then read back by the final pass. */
+    int64_t iv[3][2] = {{ustart[c0], ustart[c1]}, {INT64_MAX, -1}, {INT64_MAX, -1}}, maxc = 0;
     for (int64_t s = c0; s < c1; s++) {
       int64_t cand = 0;
       for (int q = 0; q < nnb[s]; q++) {
         const int32_t cc = nbr[27 * s + q];
         if (cc < s) continue;
         cand += ustart[cc + 1] - ustart[cc];
-        if (ustart[cc + 1] > phi) phi = ustart[cc + 1];
+        const int code = nshift[27 * s + q];
+        const int k = code / 9 != 1 ? 2 : ((code / 3) % 3 != 1 ? 1 : 0);
+        if (ustart[cc] < iv[k][0]) iv[k][0] = ustart[cc];
+        if (ustart[cc + 1] > iv[k][1]) iv[k][1] = ustart[cc + 1];
       }
       if (cand > maxc) maxc = cand;
     }
-    span[2 * t] = plo;
-    span[2 * t + 1] = phi;
-    /* this thread's accumulator: four planes of n (a_x, a_y, a_z, drho) */
+    /* sorted, merged where they overlap or touch; unused slots empty ([0, 0)) */
+    int nv = 0;
+    int64_t lo3[3], hi3[3];
+    for (int k = 0; k < 3; k++) {
+      if (iv[k][1] <= iv[k][0]) continue;
+      int r = nv++;
+      while (r > 0 && lo3[r - 1] > iv[k][0]) {
+        lo3[r] = lo3[r - 1];
+        hi3[r] = hi3[r - 1];
+        r--;
+      }
+      lo3[r] = iv[k][0];
+      hi3[r] = iv[k][1];
+    }
+    int nm_ = 0;
+    for (int k = 0; k < nv; k++) {
+      if (nm_ > 0 && lo3[k] <= hi3[nm_ - 1]) {
+        if (hi3[k] > hi3[nm_ - 1]) hi3[nm_ - 1] = hi3[k];
+      } else {
+        lo3[nm_] = lo3[k];
+        hi3[nm_] = hi3[k];
+        nm_++;
+      }
+    }
+    /* this thread's accumulator: four planes of n (a_x, a_y, a_z, drho), zeroed on its intervals */
     SPH_T *restrict w0 = work + (int64_t)t * n * 4, *restrict w1 = w0 + n, *restrict w2 = w0 + 2 * n,
                     *restrict w3 = w0 + 3 * n;
-    if (phi > plo) {
-      memset(w0 + plo, 0, sizeof(SPH_T) * (size_t)(phi - plo));
-      memset(w1 + plo, 0, sizeof(SPH_T) * (size_t)(phi - plo));
-      if (!planar) memset(w2 + plo, 0, sizeof(SPH_T) * (size_t)(phi - plo));
-      memset(w3 + plo, 0, sizeof(SPH_T) * (size_t)(phi - plo));
+    for (int k = 0; k < 3; k++) {
+      const int64_t lo = k < nm_ ? lo3[k] : 0, hi = k < nm_ ? hi3[k] : 0;
+      span[6 * t + 2 * k] = lo;
+      span[6 * t + 2 * k + 1] = hi;
+      if (hi > lo) {
+        memset(w0 + lo, 0, sizeof(SPH_T) * (size_t)(hi - lo));
+        memset(w1 + lo, 0, sizeof(SPH_T) * (size_t)(hi - lo));
+        if (!planar) memset(w2 + lo, 0, sizeof(SPH_T) * (size_t)(hi - lo));
+        memset(w3 + lo, 0, sizeof(SPH_T) * (size_t)(hi - lo));
+      }
     }
     int32_t *nb = (int32_t *)malloc(sizeof(int32_t) * (size_t)(maxc + 32));
     if (!nb) {
@@ -395,7 +429,8 @@ SPH_ATTR static int SPH_CAT(sph_stencil, SPH_SUF)(int64_t n, int64_t m, const SP
     for (int64_t p = 0; p < n; p++) {
       SPH_T a0 = 0, a1 = 0, a2 = 0, d = 0;
       for (int u = 0; u < nu; u++) {
-        if (p >= span[2 * u] && p < span[2 * u + 1]) {
+        const int64_t *su = span + 6 * u;
+        if ((p >= su[0] && p < su[1]) || (p >= su[2] && p < su[3]) || (p >= su[4] && p < su[5])) {
           const SPH_T *wu_ = work + (int64_t)u * n * 4 + p;
           a0 += wu_[0];
           a1 += wu_[n];

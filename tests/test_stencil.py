@@ -120,6 +120,32 @@ def test_more_threads_than_cells():
         assert _rel(acc[order], want_a) < BRUTE_TOL["float64"], threads
 
 
+@pytest.mark.parametrize("isa", ISAS)
+@pytest.mark.parametrize("dim", [2, 3])
+def test_accumulators_are_zeroed_wherever_written(dim, isa):
+    """Each thread zeroes its accumulator only on the intervals its cells reach (across the periodic
+    faces too: the first rows reach the last ones): a work buffer full of NaN gives the brute-force
+    rates, fully periodic, for 1-3 threads."""
+    s = (_scene(_random_set(700, 2, 68), 0.05, 1.0, periodic=(0, 1)) if dim == 2 else
+         _scene(_random_set(700, 3, 69), 0.09, 1.0, periodic=(0, 1, 2)))
+    want_a, want_d = _brute(s)
+    sim = sphcore.Simulation(s, strategy="stencil", threads=1)
+    sim._neighbour()
+    sim._eos()
+    L = sim._lists
+    order = np.argsort(sim.id)
+    for threads in (1, 2, 3):
+        acc = np.zeros((sim.n, 3))
+        drho = np.zeros(sim.n)
+        work = np.full((threads, sim.n, 4), np.nan)
+        interaction.stencil(sim.x, sim.v, sim.rho, sim.mass, sim.pr, sim.qm, sim.mu, sim.kind, L.ukeys,
+                            int(sim.ncell[0]), L.ustart, L.nbr, L.nnb, L.nshift, sim.box, sim.periodic, sim.support,
+                            sim.cutoff, sim.consts, work, acc, drho, threads, isa)
+        assert np.isfinite(acc).all() and np.isfinite(drho).all(), threads
+        assert _rel(acc[order][:, :dim], want_a) < BRUTE_TOL["float64"], threads
+        assert _rel(drho[order], want_d) < BRUTE_TOL["float64"], threads
+
+
 def test_kernel_input_checks():
     s = SCENES["2d"]()
     sim = sphcore.Simulation(s, strategy="stencil", threads=2)
