@@ -306,6 +306,51 @@ def moved_rows(const int64_t[::1] order, int threads=1):
     return np.asarray(out)
 
 
+# a moved row whose source lies within this many rows of its destination is gathered just before it is
+# written back, in each thread's pass over its share (the live scratch stays in L1/L2).  A rebuild's
+# moved rows are nearly all such: in the 2D periodic box at 2e6 particles 21 % of the rows move, in
+# runs of ~8 with displacements of 2 (median) to 11 (99th percentile) rows; the few farther ones (a
+# particle that changed cell row or plane) are gathered first
+DEF REORDER_WINDOW = 512
+
+
+cdef inline bint _early(Py_ssize_t k, const int64_t[::1] order, const int64_t[::1] moved,
+                        const Py_ssize_t* kcut, int nt) noexcept nogil:
+    """Gathered before any write: a far source, or a destination within the window of a seam between
+    two threads' shares (its source may lie in the other share)."""
+    cdef int64_t i = moved[k], d = order[moved[k]] - moved[k]
+    cdef int t
+    if d > REORDER_WINDOW or d < -REORDER_WINDOW:
+        return True
+    for t in range(1, nt):
+        if i >= moved[kcut[t]] - REORDER_WINDOW and i < moved[kcut[t]] + REORDER_WINDOW:
+            return True
+    return False
+
+
+cdef inline void _copy_rows(Py_ssize_t k, Py_ssize_t r, bint put, const int64_t[::1] order,
+                            const int64_t[::1] moved, Py_ssize_t na, char** base, const Py_ssize_t* rows,
+                            const Py_ssize_t* offs, char* tmp, Py_ssize_t nm) noexcept nogil:
+    """Moved rows k .. k + r - 1 (consecutive destinations and, to gather, consecutive sources) between
+    the arrays and their scratch slots: gather (put False) or write back (put True)."""
+    cdef Py_ssize_t a, rb
+    cdef char* sl
+    cdef char* ar
+    for a in range(na):
+        rb = rows[a]
+        sl = tmp + nm * offs[a] + k * rb
+        ar = base[a] + (moved[k] if put else order[moved[k]]) * rb
+        if r == 1:
+            if put:
+                _copy_row(ar, sl, rb)
+            else:
+                _copy_row(sl, ar, rb)
+        elif put:
+            memcpy(ar, sl, r * rb)
+        else:
+            memcpy(sl, ar, r * rb)
+
+
 def reorder_rows_inplace(arrays, const int64_t[::1] order, const int64_t[::1] moved, int threads,
                          scratch=None):
     """In place, a[moved] = a[order[moved]] for every array -- the same result as reorder_rows when
@@ -355,8 +400,11 @@ def reorder_rows_inplace(arrays, const int64_t[::1] order, const int64_t[::1] mo
     cdef Py_ssize_t* rows = <Py_ssize_t*> malloc(na * sizeof(Py_ssize_t))
     cdef Py_ssize_t* offs = <Py_ssize_t*> malloc(na * sizeof(Py_ssize_t))
     cdef char* tmp = NULL
-    cdef char* ta
     cdef bint own_tmp = True
+    cdef int nt, t
+    cdef Py_ssize_t kw, r
+    cdef int64_t lim
+    cdef Py_ssize_t kcut[65]
     cdef cnp.ndarray sc
     try:
         if base == NULL or rows == NULL or offs == NULL:
@@ -377,16 +425,51 @@ def reorder_rows_inplace(arrays, const int64_t[::1] order, const int64_t[::1] mo
             tmp = <char*> malloc(nm * R)
             if tmp == NULL:
                 raise MemoryError(f"reorder: cannot allocate {nm * R} bytes of scratch")
-        # the scratch as one block per array (array a's moved rows at tmp + nm * offs[a]): aligned rows
+        # the scratch as one block per array (array a's moved rows at tmp + nm * offs[a]): aligned rows.
+        # Gathering every source before writing any back made the scratch a second copy of the moved
+        # rows in memory; instead each thread walks its share of the moved rows in order and writes a
+        # row back once no later row of its share can still read it (a near source lies within
+        # REORDER_WINDOW rows of its destination), so the live part of the scratch stays in cache.
+        # Rows whose source is farther (a particle that changed cell row or plane) or near the shares'
+        # seams are gathered first, by all threads, before anyone writes.
+        nt = max(1, min(threads, <int> (n // (8 * REORDER_WINDOW))))
+        if nt > 64:
+            nt = 64
+        for t in range(nt + 1):
+            kcut[t] = nm * t // nt
         with nogil:
-            for k in prange(nm, schedule="static", num_threads=threads):   # gather every source first
-                for a in range(na):
-                    ta = tmp + nm * offs[a]
-                    _copy_row(ta + k * rows[a], base[a] + order[moved[k]] * rows[a], rows[a])
-            for k in prange(nm, schedule="static", num_threads=threads):   # then write them back
-                for a in range(na):
-                    ta = tmp + nm * offs[a]
-                    _copy_row(base[a] + moved[k] * rows[a], ta + k * rows[a], rows[a])
+            for k in prange(nm, schedule="static", num_threads=threads):   # far and seam rows first
+                if _early(k, order, moved, kcut, nt):
+                    _copy_rows(k, 1, 0, order, moved, na, base, rows, offs, tmp, nm)
+            for t in prange(nt, schedule="static", num_threads=nt):        # then each share in order
+                kw = kcut[t]
+                k = kcut[t]
+                while k < kcut[t + 1]:
+                    # a run of rows whose destinations and sources are both consecutive (the shifted
+                    # runs of a rebuild) is gathered with one copy per array
+                    if _early(k, order, moved, kcut, nt):
+                        r = 1
+                    else:
+                        r = 1
+                        while (k + r < kcut[t + 1] and moved[k + r] == moved[k] + r
+                               and order[moved[k + r]] == order[moved[k]] + r
+                               and not _early(k + r, order, moved, kcut, nt)):
+                            r = r + 1
+                        _copy_rows(k, r, 0, order, moved, na, base, rows, offs, tmp, nm)
+                    k = k + r
+                    lim = moved[k - 1] - REORDER_WINDOW
+                    while kw < k and moved[kw] <= lim:
+                        r = 1
+                        while kw + r < k and moved[kw + r] == moved[kw] + r and moved[kw + r] <= lim:
+                            r = r + 1
+                        _copy_rows(kw, r, 1, order, moved, na, base, rows, offs, tmp, nm)
+                        kw = kw + r
+                while kw < kcut[t + 1]:
+                    r = 1
+                    while kw + r < kcut[t + 1] and moved[kw + r] == moved[kw] + r:
+                        r = r + 1
+                    _copy_rows(kw, r, 1, order, moved, na, base, rows, offs, tmp, nm)
+                    kw = kw + r
     finally:
         free(base); free(rows); free(offs)
         if own_tmp:

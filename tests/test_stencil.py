@@ -265,6 +265,30 @@ def test_reorder_rows_equals_fancy_indexing():
             cells.reorder_rows_inplace(inplace, perm, np.array([0, bad], dtype=np.int64), 2)
 
 
+@pytest.mark.parametrize("threads", [1, 2, 3])
+def test_inplace_reorder_of_rebuild_like_permutations(threads):
+    """The in-place reorder's pipelined pass (each thread writes a row back once no later row of its
+    share can read it; far sources and rows near the shares' seams gathered first): permutations made
+    like a rebuild's -- movers taken out and put back elsewhere, near (the shifted runs between) and far
+    (beyond the 512-row window, and at its edge) -- give fancy indexing's result for every row size."""
+    rng = np.random.default_rng(11)
+    n = 300_000
+    key = np.arange(n, dtype=np.float64)
+    movers = rng.choice(n, 3000, replace=False)
+    dist = np.concatenate([rng.integers(-500, 500, 1500), rng.integers(-60000, 60000, 1200),
+                           np.repeat([-513, -512, -511, 511, 512, 513], 50)])
+    key[movers] = np.clip(movers + dist, 0, n - 1) + 0.5
+    order = np.argsort(key, kind="stable").astype(np.int64)
+    moved = cells.moved_rows(order, threads)
+    arrays = [rng.random((n, 3)), rng.random(n), rng.integers(0, 100, n).astype(np.int8),
+              rng.random(n).astype(np.float32), rng.random((n, 3)).astype(np.float32)]
+    want = [a[order] for a in arrays]
+    got = [a.copy() for a in arrays]
+    cells.reorder_rows_inplace(got, order, moved, threads)
+    for g, w in zip(got, want):
+        assert np.array_equal(g, w)
+
+
 @pytest.mark.parametrize("strategy", ["reftable", "stencil"])
 def test_rebuilds_in_place_and_into_pooled_lists_change_nothing(strategy):
     # the same run with the rebuilds' in-place partial reorder and the pooled pair-list buffers (the
