@@ -355,8 +355,8 @@ def reorder_rows_inplace(arrays, const int64_t[::1] order, const int64_t[::1] mo
                          scratch=None):
     """In place, a[moved] = a[order[moved]] for every array -- the same result as reorder_rows when
     `moved` holds every i with order[i] != i (moved_rows): the other rows stay where they are, and a
-    permutation maps the moved rows onto each other, so gathering all their sources into one scratch
-    block before writing any back is exact.
+    permutation maps the moved rows onto each other, so a row may be overwritten once the row that
+    reads it has been gathered into the scratch (each thread's share in order, REORDER_WINDOW above).
     Why: between two rebuilds only the particles that changed cell or x rank move (0.3-30 % of them
     per rebuild in the benchmark scenes), so this touches that fraction of the arrays instead of
     streaming all of them into fresh ones -- at 1e6+ particles the full reorder, and the page faults
