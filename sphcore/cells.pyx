@@ -93,8 +93,7 @@ def counting_sort(const int64_t[::1] keys, int64_t total, int threads):
                 us[q] = start[c]
                 q = q + 1
         us[m] = n
-    ukeys, ustart = ukeys_np, ustart_np
-    return np.asarray(order), ukeys, ustart
+    return np.asarray(order), ukeys_np, ustart_np
 
 
 cdef inline Py_ssize_t _find(const int64_t[::1] ukeys, const int32_t[::1] dense, int use_dense,
