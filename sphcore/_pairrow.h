@@ -130,6 +130,33 @@ SPH_ROW(float, sqrtf, sphcore_row_f)
 SPH_SUM2(double, sphcore_sum2_d)
 SPH_SUM2(float, sphcore_sum2_f)
 
+/* Two consecutive rows / particles, i and i + 1, in one call: the interface of the AVX-512 kernels
+ * that interleave them (_pairrow_avx512_body.h); the portable ones just run one after the other.
+ * OUT acc3[0 .. 5], drho1[0 .. 1] (phase 2: added to). */
+#define SPH_ROW2(T, ROW, NAME)                                                                          \
+  static inline void NAME(const T *restrict x, const T *restrict v, const T *restrict mass,             \
+                          const T *restrict pr, const T *restrict qm, const T *restrict mu,             \
+                          const int32_t *restrict pj, int64_t k0, int64_t k1, int64_t k2, int64_t i,    \
+                          T inv2h, T gradc, T eta2, T xi4, int viscous, int periodic, const double *box, \
+                          T *restrict fb, T *restrict acc3, T *restrict drho1) {                        \
+    ROW(x, v, mass, pr, qm, mu, pj, k0, k1, i, inv2h, gradc, eta2, xi4, viscous, periodic, box, fb,     \
+        acc3, drho1);                                                                                   \
+    ROW(x, v, mass, pr, qm, mu, pj, k1, k2, i + 1, inv2h, gradc, eta2, xi4, viscous, periodic, box, fb, \
+        acc3 + 3, drho1 + 1);                                                                           \
+  }
+#define SPH_SUM22(T, SUM2, NAME)                                                                        \
+  static inline void NAME(const T *restrict x, const int32_t *restrict rev, const int32_t *restrict own, \
+                          int64_t q0, int64_t q1, int64_t q2, int64_t qend, int64_t i, int periodic,    \
+                          const double *box, const T *restrict fb, const T *restrict hb, const T *rho,  \
+                          T *restrict acc3, T *restrict drho1) {                                        \
+    SUM2(x, rev, own, q0, q1, qend, i, periodic, box, fb, hb, rho[0], acc3, drho1);                    \
+    SUM2(x, rev, own, q1, q2, qend, i + 1, periodic, box, fb, hb, rho[1], acc3 + 3, drho1 + 1);        \
+  }
+SPH_ROW2(double, sphcore_row_d, sphcore_row2_d)
+SPH_ROW2(float, sphcore_row_f, sphcore_row2_f)
+SPH_SUM22(double, sphcore_sum2_d, sphcore_sum22_d)
+SPH_SUM22(float, sphcore_sum2_f, sphcore_sum22_f)
+
 #include "_pairrow_avx512.h"
 
 #endif

@@ -16,7 +16,8 @@
  * Same arithmetic per pair as SPH_ROW; the row sums are vector reductions (last-bit differences).
  * The float64 (8 lanes) and float32 (16 lanes) kernels are one body, _pairrow_avx512_body.h,
  * instantiated below with two sets of intrinsic-name macros; so is phase 2's sum (SPH_SUM2's terms,
- * R_L table entries a time), _sum2_avx512_body.h.                                                  */
+ * R_L table entries a time), _sum2_avx512_body.h.  Each body also defines a two-row (two-particle)
+ * version, R_NAME2 / R_SUM2_NAME2, which interleaves consecutive rows for the core's sake (see there). */
 #ifndef SPHCORE_PAIRROW_AVX512_H
 #define SPHCORE_PAIRROW_AVX512_H
 #if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__) && !defined(SPHCORE_NO_DISPATCH)
@@ -51,6 +52,7 @@ static const int64_t sph_ilv_d[2][8] __attribute__((aligned(64))) = {{0, 8, 1, 9
 
 /* float64: 8 lanes, int32 indices in a __m256i */
 #define R_NAME sphcore_row_d_avx512
+#define R_NAME2 sphcore_row2_d_avx512
 #define R_T double
 #define R_V __m512d
 #define R_I __m256i
@@ -61,6 +63,7 @@ static const int64_t sph_ilv_d[2][8] __attribute__((aligned(64))) = {{0, 8, 1, 9
 #define R_ADDI _mm256_add_epi32
 #define R_MGATHER _mm512_mask_i32gather_pd
 #define R_SUM2_NAME sphcore_sum2_d_avx512
+#define R_SUM2_NAME2 sphcore_sum22_d_avx512
 #define R_MGATHERI _mm256_mmask_i32gather_epi32
 #define R_IZERO _mm256_setzero_si256
 #define R_MULR(a, b) _mm512_mul_round_pd(a, b, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC)
@@ -105,6 +108,7 @@ static const int32_t sph_ilv_f[2][16] __attribute__((aligned(64))) = {
 
 /* float32: 16 lanes */
 #define R_NAME sphcore_row_f_avx512
+#define R_NAME2 sphcore_row2_f_avx512
 #define R_T float
 #define R_V __m512
 #define R_I __m512i
@@ -115,6 +119,7 @@ static const int32_t sph_ilv_f[2][16] __attribute__((aligned(64))) = {
 #define R_ADDI _mm512_add_epi32
 #define R_MGATHER _mm512_mask_i32gather_ps
 #define R_SUM2_NAME sphcore_sum2_f_avx512
+#define R_SUM2_NAME2 sphcore_sum22_f_avx512
 #define R_MGATHERI _mm512_mask_i32gather_epi32
 #define R_IZERO _mm512_setzero_si512
 #define R_MULR(a, b) _mm512_mul_round_ps(a, b, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC)
@@ -169,5 +174,9 @@ static const int32_t sph_deilv_f[2][16] __attribute__((aligned(64))) = {
 #define sphcore_row_f_avx512 sphcore_row_f
 #define sphcore_sum2_d_avx512 sphcore_sum2_d
 #define sphcore_sum2_f_avx512 sphcore_sum2_f
+#define sphcore_row2_d_avx512 sphcore_row2_d
+#define sphcore_row2_f_avx512 sphcore_row2_f
+#define sphcore_sum22_d_avx512 sphcore_sum22_d
+#define sphcore_sum22_f_avx512 sphcore_sum22_f
 #endif
 #endif

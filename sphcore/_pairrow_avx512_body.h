@@ -3,70 +3,114 @@
  * lanes).  R_NAME is the function, R_T the scalar type, R_V / R_I / R_M the vector, index and mask
  * types, R_L the lane count, R_ILV the two tables that interleave the pair records (c, g) into
  * fb[2k ...]; the rest name the intrinsics.
- * Not a header of its own: it undefines its macros at the end, ready for the next instantiation. */
+ * Not a header of its own: it undefines its macros at the end, ready for the next instantiation.
+ * R_NAME2 runs two consecutive rows, i and i + 1, vector by vector in one loop.  Why: in float32 a
+ * row of ~40 pairs is only 3 vectors (5 in float64), and each row ends in a chain of four horizontal
+ * sums, so one row at a time leaves the core waiting on the gathers' and that chain's latency; two
+ * independent rows side by side fill it (3D 1e5, 2 threads: phase 1 in float32 69-71 -> 57-60 ns per
+ * particle, float64 unchanged; four rows measured no better than two).  Each row's vectors, lanes and
+ * sums are those of R_NAME, so the results are bitwise the same.  R_VEC is one vector of one row,
+ * R_ROWSTATE the row's broadcast values and accumulators, suffixed by the row's letter. */
+#define R_GATHER(m, idx, base) R_MGATHER(zero, m, idx, base, (int)sizeof(R_T))
+#define R_CONSTS                                                                                        \
+  const R_V inv2h = R_SET1(inv2h_), gradc = R_SET1(gradc_), eta2 = R_SET1(eta2_), xi4 = R_SET1(xi4_),    \
+            one = R_SET1((R_T)1), zero = R_ZERO();                                                      \
+  R_MINIMAGE_CONSTS                                                                                     \
+  const __m512i plo = _mm512_load_si512((const void *)R_ILV[0]);                                        \
+  const __m512i phi = _mm512_load_si512((const void *)R_ILV[1]);
+#define R_ROWSTATE(S, I)                                                                                \
+  const R_V xi##S = R_SET1(x[3 * (I)]), yi##S = R_SET1(x[3 * (I) + 1]), zi##S = R_SET1(x[3 * (I) + 2]); \
+  const R_V vxi##S = R_SET1(v[3 * (I)]), vyi##S = R_SET1(v[3 * (I) + 1]), vzi##S = R_SET1(v[3 * (I) + 2]); \
+  const R_V pri##S = R_SET1(pr[I]), qmi##S = R_SET1(qm[I]), mui##S = R_SET1(mu[I]), mi##S = R_SET1(mass[I]); \
+  R_V ax##S = zero, ay##S = zero, az##S = zero, dr##S = zero;
+/* the vector of pairs k .. k + R_L - 1 (masked at the row's end k1) of row S */
+#define R_VEC(S, k, k1)                                                                                 \
+  {                                                                                                     \
+    const int64_t left = (k1) - (k);                                                                    \
+    const int cnt = left >= R_L ? R_L : (int)left;                                                      \
+    const R_M m = (R_M)((1u << cnt) - 1u);                                                              \
+    const R_I j = R_LOADIDX(m, pj + (k));                                                               \
+    const R_I j3 = R_ADDI(j, R_ADDI(j, j));                                                             \
+    R_V dx, dy, dz, vxj, vyj, vzj;                                                                      \
+    R_GATHER_XYZ(m, j3, x, dx, dy, dz)                                                                  \
+    R_GATHER_XYZ(m, j3, v, vxj, vyj, vzj)                                                               \
+    const R_V prj = R_GATHER(m, j, pr), mj = R_GATHER(m, j, mass);                                      \
+    dx = R_SUB(xi##S, dx);                                                                              \
+    dy = R_SUB(yi##S, dy);                                                                              \
+    dz = R_SUB(zi##S, dz);                                                                              \
+    R_MINIMAGE(dx, dy, dz)                                                                              \
+    const R_V r2 = R_FMA(dz, dz, R_FMA(dy, dy, R_MUL(dx, dx)));                                         \
+    const R_V t = R_MIN(R_SUB(R_MUL(R_SQRT(r2), inv2h), one), zero);   /* r/2h - 1, 0 beyond 2h */      \
+    const R_V fk = R_MUL(R_MUL(gradc, t), R_MUL(t, t));                                                 \
+    const R_V vr = R_FMA(R_SUB(vzi##S, vzj), dz, R_FMA(R_SUB(vyi##S, vyj), dy, R_MUL(R_SUB(vxi##S, vxj), dx))); \
+    R_V s = R_SUB(zero, R_ADD(pri##S, prj));                                                            \
+    if (viscous) {                                                                                      \
+      const R_V musum = R_ADD(mui##S, R_GATHER(m, j, mu));                                              \
+      const R_M mv = R_MCMP(m, musum, zero, _CMP_GT_OQ);                  /* no wall-wall term */       \
+      const R_V num = R_MUL(R_MUL(xi4, qmi##S), R_MUL(R_GATHER(m, j, qm), vr));                         \
+      s = R_ADD(s, R_MZDIV(mv, num, R_MUL(musum, R_ADD(r2, eta2))));                                    \
+    }                                                                                                   \
+    const R_V mm = R_MZMUL(m, mi##S, mj);                                 /* 0 on the tail lanes */     \
+    const R_V msf = R_MUL(mm, R_MUL(fk, s));                                                            \
+    const R_V fx = R_MUL(msf, dx), fy = R_MUL(msf, dy), fz = R_MUL(msf, dz);                            \
+    const R_V g = R_MUL(mm, R_MUL(fk, vr));                                                             \
+    ax##S = R_ADD(ax##S, fx);                                                                           \
+    ay##S = R_ADD(ay##S, fy);                                                                           \
+    az##S = R_ADD(az##S, fz);                                                                           \
+    dr##S = R_ADD(dr##S, g);                                                                            \
+    {                                                /* records (c, g) into fb[2k ...] */               \
+      const int nlo = 2 * cnt >= R_L ? R_L : 2 * cnt, nhi = 2 * cnt - nlo;                              \
+      R_STORE(fb + 2 * (k), nlo >= R_L ? (R_M)~(R_M)0 : (R_M)((1u << nlo) - 1u), R_PERM2(msf, plo, g)); \
+      if (nhi > 0)                                                                                      \
+        R_STORE(fb + 2 * (k) + R_L, nhi >= R_L ? (R_M)~(R_M)0 : (R_M)((1u << nhi) - 1u),                 \
+                R_PERM2(msf, phi, g));                                                                  \
+    }                                                                                                   \
+  }
+#define R_ROWSUMS(S, A, D)                                                                              \
+  (A)[0] = R_REDUCE(ax##S);                                                                             \
+  (A)[1] = R_REDUCE(ay##S);                                                                             \
+  (A)[2] = R_REDUCE(az##S);                                                                             \
+  (D)[0] = R_REDUCE(dr##S);
+
+/* row i: pairs k0 .. k1 */
 R_ATTR static inline void R_NAME(
     const R_T *restrict x, const R_T *restrict v, const R_T *restrict mass, const R_T *restrict pr,
     const R_T *restrict qm, const R_T *restrict mu, const int32_t *restrict pj, int64_t k0, int64_t k1,
     int64_t i, R_T inv2h_, R_T gradc_, R_T eta2_, R_T xi4_, int viscous, int periodic,
     const double *box, R_T *restrict fb, R_T *restrict acc3, R_T *restrict drho1) {
-  const R_V xi = R_SET1(x[3 * i]), yi = R_SET1(x[3 * i + 1]), zi = R_SET1(x[3 * i + 2]);
-  const R_V vxi = R_SET1(v[3 * i]), vyi = R_SET1(v[3 * i + 1]), vzi = R_SET1(v[3 * i + 2]);
-  const R_V pri = R_SET1(pr[i]), qmi = R_SET1(qm[i]), mui = R_SET1(mu[i]), mi = R_SET1(mass[i]);
-  const R_V inv2h = R_SET1(inv2h_), gradc = R_SET1(gradc_), eta2 = R_SET1(eta2_), xi4 = R_SET1(xi4_),
-            one = R_SET1((R_T)1), zero = R_ZERO();
-  R_MINIMAGE_CONSTS
-  const __m512i plo = _mm512_load_si512((const void *)R_ILV[0]);
-  const __m512i phi = _mm512_load_si512((const void *)R_ILV[1]);
-#define R_GATHER(m, idx, base) R_MGATHER(zero, m, idx, base, (int)sizeof(R_T))
-  R_V ax = zero, ay = zero, az = zero, dr = zero;
-  for (int64_t k = k0; k < k1; k += R_L) {
-    const int64_t left = k1 - k;
-    const int cnt = left >= R_L ? R_L : (int)left;
-    const R_M m = (R_M)((1u << cnt) - 1u);
-    const R_I j = R_LOADIDX(m, pj + k);
-    const R_I j3 = R_ADDI(j, R_ADDI(j, j));
-    R_V dx, dy, dz, vxj, vyj, vzj;
-    R_GATHER_XYZ(m, j3, x, dx, dy, dz)
-    R_GATHER_XYZ(m, j3, v, vxj, vyj, vzj)
-    const R_V prj = R_GATHER(m, j, pr), mj = R_GATHER(m, j, mass);
-    dx = R_SUB(xi, dx);
-    dy = R_SUB(yi, dy);
-    dz = R_SUB(zi, dz);
-    R_MINIMAGE(dx, dy, dz)
-    const R_V r2 = R_FMA(dz, dz, R_FMA(dy, dy, R_MUL(dx, dx)));
-    const R_V t = R_MIN(R_SUB(R_MUL(R_SQRT(r2), inv2h), one), zero);   /* r/2h - 1, 0 beyond 2h */
-    const R_V fk = R_MUL(R_MUL(gradc, t), R_MUL(t, t));
-    const R_V vr = R_FMA(R_SUB(vzi, vzj), dz, R_FMA(R_SUB(vyi, vyj), dy, R_MUL(R_SUB(vxi, vxj), dx)));
-    R_V s = R_SUB(zero, R_ADD(pri, prj));
-    if (viscous) {
-      const R_V musum = R_ADD(mui, R_GATHER(m, j, mu));
-      const R_M mv = R_MCMP(m, musum, zero, _CMP_GT_OQ);                  /* no wall-wall term */
-      const R_V num = R_MUL(R_MUL(xi4, qmi), R_MUL(R_GATHER(m, j, qm), vr));
-      s = R_ADD(s, R_MZDIV(mv, num, R_MUL(musum, R_ADD(r2, eta2))));
-    }
-    const R_V mm = R_MZMUL(m, mi, mj);                                    /* 0 on the tail lanes */
-    const R_V msf = R_MUL(mm, R_MUL(fk, s));
-    const R_V fx = R_MUL(msf, dx), fy = R_MUL(msf, dy), fz = R_MUL(msf, dz);
-    const R_V g = R_MUL(mm, R_MUL(fk, vr));
-    ax = R_ADD(ax, fx);
-    ay = R_ADD(ay, fy);
-    az = R_ADD(az, fz);
-    dr = R_ADD(dr, g);
-    {                                                /* records (c, g) into fb[2k ...] */
-      const int nlo = 2 * cnt >= R_L ? R_L : 2 * cnt, nhi = 2 * cnt - nlo;
-      R_STORE(fb + 2 * k, nlo >= R_L ? (R_M)~(R_M)0 : (R_M)((1u << nlo) - 1u), R_PERM2(msf, plo, g));
-      if (nhi > 0)
-        R_STORE(fb + 2 * k + R_L, nhi >= R_L ? (R_M)~(R_M)0 : (R_M)((1u << nhi) - 1u), R_PERM2(msf, phi, g));
-    }
-  }
-#undef R_GATHER
-  acc3[0] = R_REDUCE(ax);
-  acc3[1] = R_REDUCE(ay);
-  acc3[2] = R_REDUCE(az);
-  drho1[0] = R_REDUCE(dr);
+  R_CONSTS
+  R_ROWSTATE(a, i)
+  for (int64_t k = k0; k < k1; k += R_L) R_VEC(a, k, k1)
+  R_ROWSUMS(a, acc3, drho1)
 }
 
+/* rows i (pairs k0 .. k1) and i + 1 (k1 .. k2), interleaved; OUT acc3[0 .. 5], drho1[0 .. 1] */
+R_ATTR static inline void R_NAME2(
+    const R_T *restrict x, const R_T *restrict v, const R_T *restrict mass, const R_T *restrict pr,
+    const R_T *restrict qm, const R_T *restrict mu, const int32_t *restrict pj, int64_t k0, int64_t k1,
+    int64_t k2, int64_t i, R_T inv2h_, R_T gradc_, R_T eta2_, R_T xi4_, int viscous, int periodic,
+    const double *box, R_T *restrict fb, R_T *restrict acc3, R_T *restrict drho1) {
+  R_CONSTS
+  R_ROWSTATE(a, i)
+  R_ROWSTATE(b, i + 1)
+  int64_t ka = k0, kb = k1;
+  for (; ka < k1 && kb < k2; ka += R_L, kb += R_L) {
+    R_VEC(a, ka, k1)
+    R_VEC(b, kb, k2)
+  }
+  for (; ka < k1; ka += R_L) R_VEC(a, ka, k1)
+  for (; kb < k2; kb += R_L) R_VEC(b, kb, k2)
+  R_ROWSUMS(a, acc3, drho1)
+  R_ROWSUMS(b, acc3 + 3, drho1 + 1)
+}
+#undef R_GATHER
+#undef R_CONSTS
+#undef R_ROWSTATE
+#undef R_VEC
+#undef R_ROWSUMS
+
 #undef R_NAME
+#undef R_NAME2
 #undef R_T
 #undef R_V
 #undef R_I

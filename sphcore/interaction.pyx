@@ -82,6 +82,19 @@ ctypedef void (*sum2_d_t)(const double*, const int32_t*, const int32_t*, int64_t
 ctypedef void (*sum2_f_t)(const float*, const int32_t*, const int32_t*, int64_t, int64_t, int64_t, int64_t, int,
                           const double*, const float*, const float*, float, float*, float*) noexcept nogil
 
+ctypedef void (*row2_d_t)(const double*, const double*, const double*, const double*, const double*,
+                          const double*, const int32_t*, int64_t, int64_t, int64_t, int64_t, double, double,
+                          double, double, int, int, const double*, double*, double*, double*) noexcept nogil
+ctypedef void (*row2_f_t)(const float*, const float*, const float*, const float*, const float*,
+                          const float*, const int32_t*, int64_t, int64_t, int64_t, int64_t, float, float, float,
+                          float, int, int, const double*, float*, float*, float*) noexcept nogil
+ctypedef void (*sum22_d_t)(const double*, const int32_t*, const int32_t*, int64_t, int64_t, int64_t, int64_t,
+                           int64_t, int, const double*, const double*, const double*, const double*, double*,
+                           double*) noexcept nogil
+ctypedef void (*sum22_f_t)(const float*, const int32_t*, const int32_t*, int64_t, int64_t, int64_t, int64_t,
+                           int64_t, int, const double*, const float*, const float*, const float*, float*,
+                           float*) noexcept nogil
+
 cdef extern from "_pairrow.h" nogil:
     void sphcore_row_d(const double* x, const double* v, const double* mass, const double* pr, const double* qm,
                        const double* mu, const int32_t* pj, int64_t k0, int64_t k1, int64_t i, double inv2h,
@@ -113,6 +126,38 @@ cdef extern from "_pairrow.h" nogil:
     void sphcore_sum2_f_avx512(const float* x, const int32_t* rev, const int32_t* own, int64_t q0, int64_t q1, int64_t qend, int64_t i,
                                int periodic, const double* box, const float* fb, const float* hb, float rhoi,
                                float* acc3, float* drho1) noexcept
+    void sphcore_row2_d(const double* x, const double* v, const double* mass, const double* pr, const double* qm,
+                        const double* mu, const int32_t* pj, int64_t k0, int64_t k1, int64_t k2, int64_t i,
+                        double inv2h, double gradc, double eta2, double xi4, int viscous, int periodic,
+                        const double* box, double* fb, double* acc3, double* drho1) noexcept
+    void sphcore_row2_f(const float* x, const float* v, const float* mass, const float* pr, const float* qm,
+                        const float* mu, const int32_t* pj, int64_t k0, int64_t k1, int64_t k2, int64_t i,
+                        float inv2h, float gradc, float eta2, float xi4, int viscous, int periodic,
+                        const double* box, float* fb, float* acc3, float* drho1) noexcept
+    void sphcore_row2_d_avx512(const double* x, const double* v, const double* mass, const double* pr,
+                               const double* qm, const double* mu, const int32_t* pj, int64_t k0, int64_t k1,
+                               int64_t k2, int64_t i, double inv2h, double gradc, double eta2, double xi4,
+                               int viscous, int periodic, const double* box, double* fb, double* acc3,
+                               double* drho1) noexcept
+    void sphcore_row2_f_avx512(const float* x, const float* v, const float* mass, const float* pr,
+                               const float* qm, const float* mu, const int32_t* pj, int64_t k0, int64_t k1,
+                               int64_t k2, int64_t i, float inv2h, float gradc, float eta2, float xi4,
+                               int viscous, int periodic, const double* box, float* fb, float* acc3,
+                               float* drho1) noexcept
+    void sphcore_sum22_d(const double* x, const int32_t* rev, const int32_t* own, int64_t q0, int64_t q1,
+                         int64_t q2, int64_t qend, int64_t i, int periodic, const double* box, const double* fb,
+                         const double* hb, const double* rho, double* acc3, double* drho1) noexcept
+    void sphcore_sum22_f(const float* x, const int32_t* rev, const int32_t* own, int64_t q0, int64_t q1,
+                         int64_t q2, int64_t qend, int64_t i, int periodic, const double* box, const float* fb,
+                         const float* hb, const float* rho, float* acc3, float* drho1) noexcept
+    void sphcore_sum22_d_avx512(const double* x, const int32_t* rev, const int32_t* own, int64_t q0, int64_t q1,
+                                int64_t q2, int64_t qend, int64_t i, int periodic, const double* box,
+                                const double* fb, const double* hb, const double* rho, double* acc3,
+                                double* drho1) noexcept
+    void sphcore_sum22_f_avx512(const float* x, const int32_t* rev, const int32_t* own, int64_t q0, int64_t q1,
+                                int64_t q2, int64_t qend, int64_t i, int periodic, const double* box,
+                                const float* fb, const float* hb, const float* rho, float* acc3,
+                                float* drho1) noexcept
 
 cdef extern from "_stencil.h" nogil:
     ctypedef struct sph_stencil_const:
@@ -209,10 +254,15 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
     cdef row_f_t row_f = sphcore_row_f_avx512 if use512 else sphcore_row_f
     cdef sum2_d_t sum2_d = sphcore_sum2_d_avx512 if use512 else sphcore_sum2_d   # phase 2's
     cdef sum2_f_t sum2_f = sphcore_sum2_f_avx512 if use512 else sphcore_sum2_f
+    cdef row2_d_t row2_d = sphcore_row2_d_avx512 if use512 else sphcore_row2_d   # two rows a call
+    cdef row2_f_t row2_f = sphcore_row2_f_avx512 if use512 else sphcore_row2_f
+    cdef sum22_d_t sum22_d = sphcore_sum22_d_avx512 if use512 else sphcore_sum22_d
+    cdef sum22_f_t sum22_f = sphcore_sum22_f_avx512 if use512 else sphcore_sum22_f
     cdef Geometry geo = make_geometry(box, periodic, 0.0)
     cdef PairConst pc = _const(consts)
     cdef MinImage mim = min_image(&geo)
-    cdef Py_ssize_t n = x.shape[0], i, j, k
+    cdef Py_ssize_t n = x.shape[0], i, j, k, h
+    cdef Py_ssize_t nh = (n + 1) // 2
     cdef floating xi, yi, zi, vxi, vyi, vzi, pri, qmi, mui
     cdef int fluid_i
     cdef floating dd, dx, dy, dz, r2, sf, fd, mi, mm, fx, fy, fz, g, c
@@ -247,9 +297,19 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
     cdef int permask = geo.periodic[0] + 2 * geo.periodic[1] + 4 * geo.periodic[2]
     with nogil:
         if not pc.diffusion:
-            # phase 1 (common case): the C row kernel (restrict + omp simd), same arithmetic
-            for i in prange(n, schedule="guided", num_threads=threads):
-                if floating is double:
+            # phase 1 (common case): the C row kernels, rows two at a time (i, i + 1: one call
+            # interleaves them, _pairrow_avx512_body.h), same arithmetic per row
+            for h in prange(nh, schedule="guided", num_threads=threads):
+                i = 2 * h
+                if i + 1 < n:
+                    if floating is double:
+                        row2_d(xp, vp, mp, prp, qmp, mup, pjp, offp[i], offp[i + 1], offp[i + 2], i, pc.inv2h,
+                               pc.gradc, pc.eta2, pc.xi4, pc.viscous, permask, geo.box, fb, ap + 3 * i, dp + i)
+                    else:
+                        row2_f(xp, vp, mp, prp, qmp, mup, pjp, offp[i], offp[i + 1], offp[i + 2], i,
+                               <float> pc.inv2h, <float> pc.gradc, <float> pc.eta2, <float> pc.xi4, pc.viscous,
+                               permask, geo.box, fb, ap + 3 * i, dp + i)
+                elif floating is double:
                     row_d(xp, vp, mp, prp, qmp, mup, pjp, offp[i], offp[i + 1], i, pc.inv2h, pc.gradc, pc.eta2,
                           pc.xi4, pc.viscous, permask, geo.box, fb, ap + 3 * i, dp + i)
                 else:
@@ -295,19 +355,29 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
             dp[i] = dr + rhop[i] * hs
         # phase 2: each particle adds the pairs it is the second member of, through the table; guided,
         # since table lengths vary (wall particles are the second member of few pairs)
-        for i in prange(n, schedule="guided", num_threads=threads):
-            if floating is double:
+        # (two particles a call, as phase 1's rows)
+        for h in prange(nh, schedule="guided", num_threads=threads):
+            i = 2 * h
+            if i + 1 < n:
+                if floating is double:
+                    sum22_d(xp, revp, ownp, roffp[i], roffp[i + 1], roffp[i + 2], roffp[n], i, permask, geo.box,
+                            fb, hb if pc.diffusion else NULL, rhop + i, ap + 3 * i, dp + i)
+                else:
+                    sum22_f(xp, revp, ownp, roffp[i], roffp[i + 1], roffp[i + 2], roffp[n], i, permask, geo.box,
+                            fb, hb if pc.diffusion else NULL, rhop + i, ap + 3 * i, dp + i)
+            elif floating is double:
                 sum2_d(xp, revp, ownp, roffp[i], roffp[i + 1], roffp[n], i, permask, geo.box, fb,
                        hb if pc.diffusion else NULL, rhop[i], ap + 3 * i, dp + i)
             else:
                 sum2_f(xp, revp, ownp, roffp[i], roffp[i + 1], roffp[n], i, permask, geo.box, fb,
                        hb if pc.diffusion else NULL, rhop[i], ap + 3 * i, dp + i)
-            inv_m = 1 / mp[i]
-            ap[3 * i] = ap[3 * i] * inv_m
-            ap[3 * i + 1] = ap[3 * i + 1] * inv_m
-            ap[3 * i + 2] = ap[3 * i + 2] * inv_m
-            dp[i] = dp[i] * inv_m
-            _body_force(ap, kp, i, &pc)
+            for j in range(i, i + 2 if i + 1 < n else n):
+                inv_m = 1 / mp[j]
+                ap[3 * j] = ap[3 * j] * inv_m
+                ap[3 * j + 1] = ap[3 * j + 1] * inv_m
+                ap[3 * j + 2] = ap[3 * j + 2] * inv_m
+                dp[j] = dp[j] * inv_m
+                _body_force(ap, kp, j, &pc)
 
 
 cdef inline void _atomic_add(floating* p, floating val) noexcept nogil:

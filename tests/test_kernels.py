@@ -228,10 +228,12 @@ def _rel(a, b):
     return np.abs(a - b).max() / np.abs(b).max()
 
 
-@pytest.fixture(scope="module", params=["3d", "2d", "3d_walls_gravity_periodic", "2d_walls_delta_sph"])
+@pytest.fixture(scope="module", params=["3d", "3d_odd_n", "2d", "3d_walls_gravity_periodic", "2d_walls_delta_sph"])
 def random_scene(request):
     if request.param == "3d":
         return _scene(_random_set(600, 3, 11), 0.07, 1.0)
+    if request.param == "3d_odd_n":          # reftable runs rows in pairs (i, i + 1): the last one alone
+        return _scene(_random_set(601, 3, 15), 0.07, 1.0)
     if request.param == "2d":
         return _scene(_random_set(600, 2, 12), 0.05, 1.0)
     if request.param == "2d_walls_delta_sph":
@@ -242,7 +244,9 @@ def random_scene(request):
     return _scene(x, 0.07, 1.0, periodic=(0, 1), kind=kind, gravity=[0.0, 0.0, -9.81])
 
 
-def test_reftable_matches_brute_force_equations(random_scene):
+@pytest.mark.parametrize("simd", SIMD)
+def test_reftable_matches_brute_force_equations(random_scene, simd, monkeypatch):
+    monkeypatch.setenv("SPHCORE_SIMD", simd)      # the portable row kernels and the AVX-512 ones
     s = random_scene
     arr = s.make_particles()
     box = np.asarray(s.domain_hi) - np.asarray(s.domain_lo)
@@ -250,7 +254,7 @@ def test_reftable_matches_brute_force_equations(random_scene):
                               rho0=s.physics.rho0, c0=s.physics.c0, gamma=s.physics.gamma, xi=s.xi,
                               gravity=s.physics.gravity, box=box, periodic=s.periodic, delta=s.physics.delta)
     a, d = _rates_by_id(s, "reftable")
-    print(f"vs brute force: dv/dt {_rel(a, want_a):.2e}, drho/dt {_rel(d, want_d):.2e}")
+    print(f"{simd} vs brute force: dv/dt {_rel(a, want_a):.2e}, drho/dt {_rel(d, want_d):.2e}")
     assert _rel(a, want_a) < BRUTE_TOL and _rel(d, want_d) < BRUTE_TOL
 
 
