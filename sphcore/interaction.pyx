@@ -36,6 +36,10 @@ and differs only in how the two halves reach the particles, which is the paper's
             -20 % against the (F, G) records of 32 B; memory 1.92 -> 1.44 KB per particle.  Running
             the phases block by block (phase 2 right after phase 1 of each block of rows, to re-read
             records from the cache) was tried and measured no faster (docs/BENCHMARKS.md, section 3).
+            Both phases take two rows (particles) a call, i and i + 1 side by side in one loop: a
+            float32 row of ~40 pairs is 3 vectors, too short a loop to hide the gathers' latency and
+            the four horizontal sums that end it; two independent rows fill the core (float32
+            interaction -5 to -13 %, float64 unchanged; bitwise the same rates).
   atomic    half list, each pair once, the j-half added with `omp atomic`.
   private   half list, each pair once, the j-half added into a thread-private copy of the
             accumulators, reduced over threads afterwards (memory grows with the thread count).
