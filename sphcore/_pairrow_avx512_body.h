@@ -94,12 +94,7 @@ R_ATTR static inline void R_NAME2(
   R_ROWSTATE(a, i)
   R_ROWSTATE(b, i + 1)
   int64_t ka = k0, kb = k1;
-  for (; ka < k1 && kb < k2; ka += R_L, kb += R_L) {
-    R_VEC(a, ka, k1)
-    R_VEC(b, kb, k2)
-  }
-  for (; ka < k1; ka += R_L) R_VEC(a, ka, k1)
-  for (; kb < k2; kb += R_L) R_VEC(b, kb, k2)
+  R_TWO(R_VEC, ka, k1, kb, k2)
   R_ROWSUMS(a, acc3, drho1)
   R_ROWSUMS(b, acc3 + 3, drho1 + 1)
 }

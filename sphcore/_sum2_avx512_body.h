@@ -73,12 +73,7 @@ R_ATTR static inline void R_SUM2_NAME2(const R_T *restrict x, const int32_t *res
   S2_STATE(a, i, rho[0])
   S2_STATE(b, i + 1, rho[1])
   int64_t qa = q0, qb = q1;
-  for (; qa < q1 && qb < q2; qa += R_L, qb += R_L) {
-    S2_VEC(a, qa, q1)
-    S2_VEC(b, qb, q2)
-  }
-  for (; qa < q1; qa += R_L) S2_VEC(a, qa, q1)
-  for (; qb < q2; qb += R_L) S2_VEC(b, qb, q2)
+  R_TWO(S2_VEC, qa, q1, qb, q2)
   S2_SUMS(a, acc3, drho1)
   S2_SUMS(b, acc3 + 3, drho1 + 1)
 }
