@@ -9,7 +9,8 @@
  * sums, so one row at a time leaves the core waiting on the gathers' and that chain's latency; two
  * independent rows side by side fill it (3D 1e5, 2 threads: phase 1 in float32 69-71 -> 57-60 ns per
  * particle, float64 unchanged; four rows measured no better than two).  Each row's vectors, lanes and
- * sums are those of R_NAME, so the results are bitwise the same.  R_VEC is one vector of one row,
+ * sums are those of R_NAME, so the results are bitwise the same.  An empty row (most wall particles of a tank:
+ * 73 % of the 3D dam break's rows) returns zeros from R_NAME before any set-up.  R_VEC is one vector of one row,
  * R_ROWSTATE the row's broadcast values and accumulators, suffixed by the row's letter. */
 #define R_GATHER(m, idx, base) R_MGATHER(zero, m, idx, base, (int)sizeof(R_T))
 #define R_CONSTS                                                                                        \
@@ -78,13 +79,18 @@ R_ATTR static inline void R_NAME(
     const R_T *restrict qm, const R_T *restrict mu, const int32_t *restrict pj, int64_t k0, int64_t k1,
     int64_t i, R_T inv2h_, R_T gradc_, R_T eta2_, R_T xi4_, int viscous, int periodic,
     const double *box, R_T *restrict fb, R_T *restrict acc3, R_T *restrict drho1) {
+  if (k0 == k1) {                   /* no pairs (most wall particles): no set-up, no horizontal sums */
+    acc3[0] = acc3[1] = acc3[2] = drho1[0] = (R_T)0;
+    return;
+  }
   R_CONSTS
   R_ROWSTATE(a, i)
   for (int64_t k = k0; k < k1; k += R_L) R_VEC(a, k, k1)
   R_ROWSUMS(a, acc3, drho1)
 }
 
-/* rows i (pairs k0 .. k1) and i + 1 (k1 .. k2), interleaved; OUT acc3[0 .. 5], drho1[0 .. 1] */
+/* rows i (pairs k0 .. k1) and i + 1 (k1 .. k2), interleaved, both non-empty (the caller runs a pair with an
+ * empty row through R_NAME: a test here slowed the float64 loop by 2-3 %); OUT acc3[0 .. 5], drho1[0 .. 1] */
 R_ATTR static inline void R_NAME2(
     const R_T *restrict x, const R_T *restrict v, const R_T *restrict mass, const R_T *restrict pr,
     const R_T *restrict qm, const R_T *restrict mu, const int32_t *restrict pj, int64_t k0, int64_t k1,

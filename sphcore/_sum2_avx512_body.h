@@ -54,6 +54,7 @@ R_ATTR static inline void R_SUM2_NAME(const R_T *restrict x, const int32_t *rest
                                       int64_t i, int periodic, const double *box, const R_T *restrict fb,
                                       const R_T *restrict hb, R_T rhoi, R_T *restrict acc3,
                                       R_T *restrict drho1) {
+  if (q0 == q1) return;             /* no table entries: nothing to add */
   const R_V zero = R_ZERO();
   R_MINIMAGE_CONSTS
   S2_STATE(a, i, rhoi)
@@ -61,8 +62,8 @@ R_ATTR static inline void R_SUM2_NAME(const R_T *restrict x, const int32_t *rest
   S2_SUMS(a, acc3, drho1)
 }
 
-/* particles i (entries q0 .. q1, density rho[0]) and i + 1 (q1 .. q2, rho[1]); IN/OUT acc3[0 .. 5],
- * drho1[0 .. 1] (added to) */
+/* particles i (entries q0 .. q1, density rho[0]) and i + 1 (q1 .. q2, rho[1]), both non-empty (as R_NAME2);
+ * IN/OUT acc3[0 .. 5], drho1[0 .. 1] (added to) */
 R_ATTR static inline void R_SUM2_NAME2(const R_T *restrict x, const int32_t *restrict rev,
                                        const int32_t *restrict own, int64_t q0, int64_t q1, int64_t q2,
                                        int64_t qend, int64_t i, int periodic, const double *box,

@@ -305,7 +305,7 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
             # interleaves them, _pairrow_avx512_body.h), same arithmetic per row
             for h in prange(nh, schedule="guided", num_threads=threads):
                 i = 2 * h
-                if i + 1 < n:
+                if i + 1 < n and offp[i] < offp[i + 1] < offp[i + 2]:   # (an empty row goes alone)
                     if floating is double:
                         row2_d(xp, vp, mp, prp, qmp, mup, pjp, offp[i], offp[i + 1], offp[i + 2], i, pc.inv2h,
                                pc.gradc, pc.eta2, pc.xi4, pc.viscous, permask, geo.box, fb, ap + 3 * i, dp + i)
@@ -313,13 +313,15 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
                         row2_f(xp, vp, mp, prp, qmp, mup, pjp, offp[i], offp[i + 1], offp[i + 2], i,
                                <float> pc.inv2h, <float> pc.gradc, <float> pc.eta2, <float> pc.xi4, pc.viscous,
                                permask, geo.box, fb, ap + 3 * i, dp + i)
-                elif floating is double:
-                    row_d(xp, vp, mp, prp, qmp, mup, pjp, offp[i], offp[i + 1], i, pc.inv2h, pc.gradc, pc.eta2,
-                          pc.xi4, pc.viscous, permask, geo.box, fb, ap + 3 * i, dp + i)
                 else:
-                    row_f(xp, vp, mp, prp, qmp, mup, pjp, offp[i], offp[i + 1], i, <float> pc.inv2h,
-                          <float> pc.gradc, <float> pc.eta2, <float> pc.xi4, pc.viscous, permask, geo.box,
-                          fb, ap + 3 * i, dp + i)
+                    for j in range(i, i + 2 if i + 1 < n else n):
+                        if floating is double:
+                            row_d(xp, vp, mp, prp, qmp, mup, pjp, offp[j], offp[j + 1], j, pc.inv2h, pc.gradc,
+                                  pc.eta2, pc.xi4, pc.viscous, permask, geo.box, fb, ap + 3 * j, dp + j)
+                        else:
+                            row_f(xp, vp, mp, prp, qmp, mup, pjp, offp[j], offp[j + 1], j, <float> pc.inv2h,
+                                  <float> pc.gradc, <float> pc.eta2, <float> pc.xi4, pc.viscous, permask,
+                                  geo.box, fb, ap + 3 * j, dp + j)
         # phase 1: every pair once, into the pair buffers; the owner i sums its own row
         for i in prange(n if pc.diffusion else 0, schedule="guided", num_threads=threads):
             mi = mp[i]
@@ -362,19 +364,21 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
         # (two particles a call, as phase 1's rows)
         for h in prange(nh, schedule="guided", num_threads=threads):
             i = 2 * h
-            if i + 1 < n:
+            if i + 1 < n and roffp[i] < roffp[i + 1] < roffp[i + 2]:
                 if floating is double:
                     sum22_d(xp, revp, ownp, roffp[i], roffp[i + 1], roffp[i + 2], roffp[n], i, permask, geo.box,
                             fb, hb if pc.diffusion else NULL, rhop + i, ap + 3 * i, dp + i)
                 else:
                     sum22_f(xp, revp, ownp, roffp[i], roffp[i + 1], roffp[i + 2], roffp[n], i, permask, geo.box,
                             fb, hb if pc.diffusion else NULL, rhop + i, ap + 3 * i, dp + i)
-            elif floating is double:
-                sum2_d(xp, revp, ownp, roffp[i], roffp[i + 1], roffp[n], i, permask, geo.box, fb,
-                       hb if pc.diffusion else NULL, rhop[i], ap + 3 * i, dp + i)
             else:
-                sum2_f(xp, revp, ownp, roffp[i], roffp[i + 1], roffp[n], i, permask, geo.box, fb,
-                       hb if pc.diffusion else NULL, rhop[i], ap + 3 * i, dp + i)
+                for j in range(i, i + 2 if i + 1 < n else n):
+                    if floating is double:
+                        sum2_d(xp, revp, ownp, roffp[j], roffp[j + 1], roffp[n], j, permask, geo.box, fb,
+                               hb if pc.diffusion else NULL, rhop[j], ap + 3 * j, dp + j)
+                    else:
+                        sum2_f(xp, revp, ownp, roffp[j], roffp[j + 1], roffp[n], j, permask, geo.box, fb,
+                               hb if pc.diffusion else NULL, rhop[j], ap + 3 * j, dp + j)
             for j in range(i, i + 2 if i + 1 < n else n):
                 inv_m = 1 / mp[j]
                 ap[3 * j] = ap[3 * j] * inv_m
