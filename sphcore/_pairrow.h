@@ -5,11 +5,12 @@
  * so the loop vectorises).  Same arithmetic, in the same order per pair, as interaction.pyx's _pair;
  * the row sums are vector reductions, so their rounding differs from the scalar strategies only in
  * the last bits (the strategies agree to 1e-12; results stay independent of the thread count).
- * The pair's record (fx, fy, fz, g) is 4 values at fb[4k]: phase 2 reads one record per table entry,
- * and records of 32 B (float64) never straddle a cache line, where a 3-vector plus a separate g
- * touched two or three lines per entry.
+ * The pair's record is its two scalars (c, g) at fb[2k], F_ij = c r_ij: phase 2 (SPH_SUM2) reads one
+ * record per table entry and rebuilds F from the owner's position (the 4-value records (F, g) were
+ * twice the bytes; interaction.pyx's essay has the measurements).
  *
- * SPH_ROW(T, NAME) defines NAME for T = double / float.  Delta-SPH runs through the Cython path.
+ * SPH_ROW(T, NAME) defines NAME for T = double / float; SPH_ROW2 / SPH_SUM22 two rows a call, the
+ * interface of the AVX-512 kernels that interleave them.  Delta-SPH runs through the Cython path.
  * This is the portable row kernel; on AVX-512 CPUs interaction.reftable runs the intrinsics version
  * in _pairrow_avx512.h instead (same terms, chosen at run time like the stencil's variants).       */
 #ifndef SPHCORE_PAIRROW_H

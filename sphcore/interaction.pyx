@@ -39,7 +39,9 @@ and differs only in how the two halves reach the particles, which is the paper's
             Both phases take two rows (particles) a call, i and i + 1 side by side in one loop: a
             float32 row of ~40 pairs is 3 vectors, too short a loop to hide the gathers' latency and
             the four horizontal sums that end it; two independent rows fill the core (float32
-            interaction -5 to -13 %, float64 unchanged; bitwise the same rates).
+            interaction -5 to -13 %, float64 unchanged; bitwise the same rates).  An empty row
+            (most wall particles of a tank) is not paired: the single-row kernel returns zeros for it
+            before any set-up.
   atomic    half list, each pair once, the j-half added with `omp atomic`.
   private   half list, each pair once, the j-half added into a thread-private copy of the
             accumulators, reduced over threads afterwards (memory grows with the thread count).
