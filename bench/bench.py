@@ -97,13 +97,16 @@ def _peak_bytes(scene, strategy, precision, threads, warmup):
 
 def run_config(scene, strategy, precision, threads, steps, warmup=1, repeat=1):
     """Time `steps` steps after `warmup`; with repeat > 1, the fastest of `repeat` batches (the host's
-    speed drifts; the best batch is the closest to what the code can do).  `threads` may be a list:
-    then one simulation per thread count, their batches interleaved round by round, so the parallel
-    efficiency is a ratio of batches run side by side.  Returns one record, or a list for a list."""
-    many = isinstance(threads, (list, tuple))
-    tlist = list(threads) if many else [threads]
+    speed drifts; the best batch is the closest to what the code can do).  `threads` and `precision`
+    may be lists: then one simulation per (precision, thread count), their batches interleaved round by
+    round, so the parallel efficiency and the float32 / float64 ratio are ratios of batches run side by
+    side.  Returns one record, or a list (precision-major, then threads) when either is a list."""
+    many = isinstance(threads, (list, tuple)) or isinstance(precision, (list, tuple))
+    tlist = list(threads) if isinstance(threads, (list, tuple)) else [threads]
+    plist = list(precision) if isinstance(precision, (list, tuple)) else [precision]
+    combos = [(p, T) for p in plist for T in tlist]
     rss0 = _rss_bytes()
-    sims = [sphcore.Simulation(scene, strategy=strategy, precision=precision, threads=T) for T in tlist]
+    sims = [sphcore.Simulation(scene, strategy=strategy, precision=p, threads=T) for p, T in combos]
     for sim in sims:
         sim.step(warmup)
     best = [None] * len(sims)
@@ -117,17 +120,22 @@ def run_config(scene, strategy, precision, threads, steps, warmup=1, repeat=1):
             tm = {k: sim.timings[k] - t0[k] for k in sim.timings}
             if best[q] is None or sum(tm.values()) < sum(best[q][0].values()):
                 best[q] = (tm, sim.evaluations - e0, wall)
-    # process high-water mark over the RSS before this configuration, shared by its simulations
-    rss_peak = max(_maxrss_bytes() - rss0, 0) / len(sims)
-    pairs = sims[0].n_pairs
-    if strategy in ("gather", "stencil"):  # no list: count the pairs once for the statistics
-        probe = sphcore.Simulation(scene, strategy="reftable", precision=precision, threads=tlist[-1])
-        probe.step(warmup)
-        pairs = probe.n_pairs
-        del probe
-    peak = _peak_bytes(scene, strategy, precision, tlist[-1], warmup)
-    recs = [_record(scene, sim, strategy, precision, steps, repeat, pairs, *bq, peak, rss_peak)
-            for sim, bq in zip(sims, best)]
+    # process high-water mark over the RSS before this configuration, shared by its simulations in
+    # proportion to their tracemalloc peaks (equal shares for the thread counts of one precision)
+    rss_total = max(_maxrss_bytes() - rss0, 0)
+    pairs, peak = {}, {}
+    for p in plist:
+        pairs[p] = sims[combos.index((p, tlist[0]))].n_pairs
+        if strategy in ("gather", "stencil"):  # no list: count the pairs once for the statistics
+            probe = sphcore.Simulation(scene, strategy="reftable", precision=p, threads=tlist[-1])
+            probe.step(warmup)
+            pairs[p] = probe.n_pairs
+            del probe
+        peak[p] = _peak_bytes(scene, strategy, p, tlist[-1], warmup)
+    weight = sum(peak[p] for p, _ in combos)
+    recs = [_record(scene, sim, strategy, p, steps, repeat, pairs[p], *bq, peak[p],
+                    rss_total * (peak[p] / weight if weight > 0 else 1.0 / len(sims)))
+            for sim, bq, (p, _) in zip(sims, best, combos)]
     return recs if many else recs[0]
 
 
@@ -183,7 +191,7 @@ def add_precision_speedup(records):
 def print_precision_speedup(records, file=sys.stdout):
     rows = [r for r in records if "float32_speedup_interaction" in r]
     if rows:
-        print("float32 vs float64, interaction time ratio (same sweep, the precisions run back to back):", file=file)
+        print("float32 vs float64, interaction time ratio (same round, the precisions' batches interleaved):", file=file)
         for r in rows:
             print(f"  {r['scene']} {r['dim']}D N={r['n_particles']} {r['strategy']} T={r['threads']}: "
                   f"{r['float32_speedup_interaction']:.2f}x", file=file)
@@ -427,8 +435,8 @@ def main(argv=None):
     ap.add_argument("--precision", default="float64,float32")
     ap.add_argument("--steps", type=int, default=3)
     ap.add_argument("--repeat", type=int, default=3,
-                    help="timed batches of --steps per configuration (the thread counts of one configuration "
-                         "interleaved batch by batch); the fastest batch counts")
+                    help="timed batches of --steps per configuration (the precisions and thread counts of one "
+                         "configuration interleaved batch by batch); the fastest batch counts")
     ap.add_argument("--integrator", default="pec", help="pec (1 evaluation/step) or symplectic (2)")
     ap.add_argument("--json", default=None, help="write one record per configuration to this file")
     ap.add_argument("--yardstick", default=None,
@@ -520,18 +528,19 @@ def main(argv=None):
                     for n in ns:
                         sc = make_scene(name, dim, n, integrator=args.integrator)
                         for strategy in strategies:
-                            for prec in parse_list(args.precision):   # the precisions back to back
-                                # all thread counts of one configuration side by side (interleaved batches);
-                                # the fastest round of the group counts, so its efficiency stays a same-moment ratio
-                                recs = run_config(sc, strategy, prec, threads, args.steps, repeat=args.repeat)
-                                key = (name, dim, n, prec, strategy)
-                                if key not in best or (sum(r["total_s"] for r in recs)
-                                                       < sum(r["total_s"] for r in best[key])):
-                                    best[key] = recs
-                                for rec in recs:
-                                    print(f"  [{rnd + 1}/{rounds}] {name} {dim}D N={rec['n_particles']} {strategy} "
-                                          f"{prec} T={rec['threads']}: {rec['ns_per_particle_step']:.0f} "
-                                          f"ns/particle-step", flush=True)
+                            # all precisions and thread counts of one configuration side by side (their
+                            # batches interleaved); the fastest round of the group counts, so its parallel
+                            # efficiency and its float32 / float64 ratio stay same-moment ratios
+                            recs = run_config(sc, strategy, parse_list(args.precision), threads, args.steps,
+                                              repeat=args.repeat)
+                            key = (name, dim, n, strategy)
+                            if key not in best or (sum(r["total_s"] for r in recs)
+                                                   < sum(r["total_s"] for r in best[key])):
+                                best[key] = recs
+                            for rec in recs:
+                                print(f"  [{rnd + 1}/{rounds}] {name} {dim}D N={rec['n_particles']} {strategy} "
+                                      f"{rec['precision']} T={rec['threads']}: {rec['ns_per_particle_step']:.0f} "
+                                      f"ns/particle-step", flush=True)
         for recs in best.values():
             for rec in recs:
                 rec["rounds"] = rounds

@@ -322,3 +322,24 @@ def test_bench_float32_speedup_pairs_each_float32_record_with_its_float64_twin()
     assert recs[4]["float32_speedup_interaction"] == pytest.approx(2.0)   # matched on the thread count
     assert "float32_speedup_interaction" not in recs[2]
     assert "float32_speedup_interaction" not in recs[0]
+
+
+def test_bench_runs_precisions_and_thread_counts_of_a_configuration_side_by_side():
+    import importlib.util
+
+    path = os.path.join(os.path.dirname(__file__), "..", "bench", "bench.py")
+    spec = importlib.util.spec_from_file_location("sphcore_bench_script2", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+
+    sc = bench.make_scene("periodic_box", 3, 1000, integrator="pec")
+    recs = bench.run_config(sc, "reftable", ["float64", "float32"], [1, 2], steps=1, warmup=1, repeat=2)
+    assert [(r["precision"], r["threads"]) for r in recs] == [("float64", 1), ("float64", 2),
+                                                              ("float32", 1), ("float32", 2)]
+    for r in recs:
+        assert r["n_particles"] == 1000 and r["steps"] == 1 and r["interaction_s"] > 0
+        assert r["n_pairs"] == recs[0]["n_pairs"]            # the same lattice in both precisions
+    # the RSS high-water mark is shared out in proportion to the tracemalloc peaks: equal within a precision
+    assert recs[0]["rss_peak_bytes_per_particle"] == pytest.approx(recs[1]["rss_peak_bytes_per_particle"])
+    single = bench.run_config(sc, "reftable", "float32", 1, steps=1)
+    assert isinstance(single, dict) and single["precision"] == "float32"
