@@ -158,7 +158,7 @@ def _record(scene, sim, strategy, precision, steps, repeat, pairs, tm, evals, wa
         # tracemalloc high-water mark of one simulation at the largest thread count
         "peak_bytes_per_particle": peak / max(n, 1),
         # also counts the C-level buffers of the list build; meaningful when configurations run in
-        # increasing size (the share of one simulation when thread counts ran side by side)
+        # increasing size (one simulation's share when several ran side by side, see run_config)
         "rss_peak_bytes_per_particle": rss_peak / max(n, 1),
         "viscous": viscous, "list_builds": sim._lists.builds, "repeat": repeat,
         "simd": sim.info()["simd"],
