@@ -338,7 +338,8 @@ def test_bench_runs_precisions_and_thread_counts_of_a_configuration_side_by_side
                                                               ("float32", 1), ("float32", 2)]
     for r in recs:
         assert r["n_particles"] == 1000 and r["steps"] == 1 and r["interaction_s"] > 0
-        assert r["n_pairs"] == recs[0]["n_pairs"]            # the same lattice in both precisions
+        # the same lattice in both precisions (float32 may round a pair at the cutoff either way)
+        assert abs(r["n_pairs"] - recs[0]["n_pairs"]) <= 1e-3 * recs[0]["n_pairs"]
     # the RSS high-water mark is shared out in proportion to the tracemalloc peaks: equal within a precision
     assert recs[0]["rss_peak_bytes_per_particle"] == pytest.approx(recs[1]["rss_peak_bytes_per_particle"])
     single = bench.run_config(sc, "reftable", "float32", 1, steps=1)
