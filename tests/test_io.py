@@ -275,7 +275,23 @@ def test_xdmf_loads_in_meshio(tmp_path, scene):
         assert np.array_equal(points, res.frame(0).x)
 
 
-def test_ctrl_c_inside_write_frame_is_deferred_until_the_frame_is_complete(tmp_path, monkeypatch):
+@pytest.fixture
+def sigint_handler():
+    """Run the test under the given SIGINT handler, whatever the process started with (a shell's
+    background job, e.g. `.ci/run &` without job control, inherits SIGINT ignored, and Python then
+    installs no KeyboardInterrupt handler); restored afterwards."""
+    saved = []
+
+    def use(handler):
+        saved.append(signal.signal(signal.SIGINT, handler))
+
+    yield use
+    if saved:
+        signal.signal(signal.SIGINT, saved[0])
+
+
+def test_ctrl_c_inside_write_frame_is_deferred_until_the_frame_is_complete(tmp_path, monkeypatch, sigint_handler):
+    sigint_handler(signal.default_int_handler)
     sim = sphcore.Simulation(dam2(), threads=1)
     path = tmp_path / "int.h5"
     w = sio.ResultWriter.for_simulation(sim, str(path))
@@ -295,3 +311,22 @@ def test_ctrl_c_inside_write_frame_is_deferred_until_the_frame_is_complete(tmp_p
     w.close(sim, status="cancelled")
     res = sphcore.load(path)
     assert list(res.steps) == [0, 1] and res.verify() == [] and res.status == "cancelled"
+
+
+def test_an_ignored_sigint_stays_ignored_by_write_frame(tmp_path, monkeypatch, sigint_handler):
+    sigint_handler(signal.SIG_IGN)
+    sim = sphcore.Simulation(dam2(), threads=1)
+    w = sio.ResultWriter.for_simulation(sim, str(tmp_path / "ign.h5"))
+    real = sio.frame_hash
+
+    def interrupted_hash(*a):
+        os.kill(os.getpid(), signal.SIGINT)
+        return real(*a)
+
+    monkeypatch.setattr(sio, "frame_hash", interrupted_hash)
+    w.write_frame(sim)                           # no KeyboardInterrupt: the process ignores SIGINT
+    monkeypatch.setattr(sio, "frame_hash", real)
+    assert signal.getsignal(signal.SIGINT) == signal.SIG_IGN
+    w.close(sim, status="completed")
+    res = sphcore.load(str(tmp_path / "ign.h5"))
+    assert list(res.steps) == [0] and res.verify() == []
