@@ -9,6 +9,10 @@
  * record per table entry and rebuilds F from the owner's position (the 4-value records (F, g) were
  * twice the bytes; interaction.pyx's essay has the measurements).
  *
+ * `flags` (SPH_ROW_*) says which terms the scene has: the viscous one, and whether every particle has
+ * one mass / one viscosity (the periodic box, most tanks) -- then j's value is i's and is not loaded,
+ * which matters to the AVX-512 kernel, where each partner value is a gather (_pairrow_avx512.h).
+ *
  * SPH_ROW(T, NAME) defines NAME for T = double / float; SPH_ROW2 / SPH_SUM22 two rows a call, the
  * interface of the AVX-512 kernels that interleave them.  Delta-SPH runs through the Cython path.
  * This is the portable row kernel; on AVX-512 CPUs interaction.reftable runs the intrinsics version
@@ -39,11 +43,16 @@
     dz -= pz * ((dz > hz ? Lz : (T)0) - (dz < -hz ? Lz : (T)0));                                         \
   }
 
+/* the row kernels' flags */
+#define SPH_ROW_VISCOUS 1   /* the viscous term */
+#define SPH_ROW_SAME_MASS 2 /* mass[j] == mass[i] for every pair: not loaded */
+#define SPH_ROW_SAME_MU 4   /* mu[j] == mu[i] for every pair: not loaded */
+
 #define SPH_ROW(T, SQRT, NAME)                                                                          \
   static inline void NAME(const T *restrict x, const T *restrict v, const T *restrict mass,             \
                           const T *restrict pr, const T *restrict qm, const T *restrict mu,             \
                           const int32_t *restrict pj, int64_t k0, int64_t k1, int64_t i, T inv2h,       \
-                          T gradc, T eta2, T xi4, int viscous, int periodic, const double *box,         \
+                          T gradc, T eta2, T xi4, int flags, int periodic, const double *box,           \
                           T *restrict fb, T *restrict acc3, T *restrict drho1) {                        \
     const T xi = x[3 * i], yi = x[3 * i + 1], zi = x[3 * i + 2];                                        \
     const T vxi = v[3 * i], vyi = v[3 * i + 1], vzi = v[3 * i + 2];                                     \
@@ -61,12 +70,12 @@
       const T fk = gradc * t * t * t;                                                                   \
       const T vr = (vxi - v[3 * j]) * dx + (vyi - v[3 * j + 1]) * dy + (vzi - v[3 * j + 2]) * dz;       \
       T s = -(pri + pr[j]);                                                                             \
-      if (viscous) {                                                                                    \
-        const T musum = mui + mu[j];                                                                    \
+      if (flags & SPH_ROW_VISCOUS) {                                                                    \
+        const T musum = mui + ((flags & SPH_ROW_SAME_MU) ? mui : mu[j]);                                \
         const T visc = xi4 * qmi * qm[j] * vr / (musum * (r2 + eta2));                                  \
         s = s + (musum > (T)0 ? visc : (T)0);                                                           \
       }                                                                                                 \
-      const T sf = fk * s, fd = fk * vr, mm = mi * mass[j];                                             \
+      const T sf = fk * s, fd = fk * vr, mm = mi * ((flags & SPH_ROW_SAME_MASS) ? mi : mass[j]);        \
       const T c = mm * sf, g = mm * fd;                                                                 \
       const T fx = c * dx, fy = c * dy, fz = c * dz;                                                    \
       fb[2 * k] = c;                                                                                    \
@@ -138,11 +147,11 @@ SPH_SUM2(float, sphcore_sum2_f)
   static inline void NAME(const T *restrict x, const T *restrict v, const T *restrict mass,             \
                           const T *restrict pr, const T *restrict qm, const T *restrict mu,             \
                           const int32_t *restrict pj, int64_t k0, int64_t k1, int64_t k2, int64_t i,    \
-                          T inv2h, T gradc, T eta2, T xi4, int viscous, int periodic, const double *box, \
+                          T inv2h, T gradc, T eta2, T xi4, int flags, int periodic, const double *box,   \
                           T *restrict fb, T *restrict acc3, T *restrict drho1) {                        \
-    ROW(x, v, mass, pr, qm, mu, pj, k0, k1, i, inv2h, gradc, eta2, xi4, viscous, periodic, box, fb,     \
+    ROW(x, v, mass, pr, qm, mu, pj, k0, k1, i, inv2h, gradc, eta2, xi4, flags, periodic, box, fb,       \
         acc3, drho1);                                                                                   \
-    ROW(x, v, mass, pr, qm, mu, pj, k1, k2, i + 1, inv2h, gradc, eta2, xi4, viscous, periodic, box, fb, \
+    ROW(x, v, mass, pr, qm, mu, pj, k1, k2, i + 1, inv2h, gradc, eta2, xi4, flags, periodic, box, fb,   \
         acc3 + 3, drho1 + 1);                                                                           \
   }
 #define SPH_SUM22(T, SUM2, NAME)                                                                        \

@@ -13,6 +13,11 @@
  * partner values into one aligned 32-byte record and loading 16 of them with an 8 x 8 transpose
  * instead of the gathers measured no faster (62-64 ns with the packing pass): phase 1 is bound by
  * its arithmetic and its stores as much as by its loads, and phase 2 by the scattered records.
+ * One mass or one viscosity for every particle (SPH_ROW_SAME_MASS / _MU: the periodic box, most tanks)
+ * skips that gather and uses i's value, which is j's -- bitwise the same records and sums.  Phase 1
+ * gathers 10 partner values a pair in float64 (8 loads in float32); 2 fewer cut it at 3D 1e5, 2
+ * threads, best of 12 alternating rounds: float64 86.6 -> 74.7 ns per particle, float32 57.5 -> 52.4
+ * (the flag tested in the loop measured the same as compiled-in constants).
  * Same arithmetic per pair as SPH_ROW; the row sums are vector reductions (last-bit differences).
  * The float64 (8 lanes) and float32 (16 lanes) kernels are one body, _pairrow_avx512_body.h,
  * instantiated below with two sets of intrinsic-name macros; so is phase 2's sum (SPH_SUM2's terms,

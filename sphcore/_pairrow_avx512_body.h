@@ -35,7 +35,7 @@
     R_V dx, dy, dz, vxj, vyj, vzj;                                                                      \
     R_GATHER_XYZ(m, j3, x, dx, dy, dz)                                                                  \
     R_GATHER_XYZ(m, j3, v, vxj, vyj, vzj)                                                               \
-    const R_V prj = R_GATHER(m, j, pr), mj = R_GATHER(m, j, mass);                                      \
+    const R_V prj = R_GATHER(m, j, pr), mj = (flags & SPH_ROW_SAME_MASS) ? mi##S : R_GATHER(m, j, mass); \
     dx = R_SUB(xi##S, dx);                                                                              \
     dy = R_SUB(yi##S, dy);                                                                              \
     dz = R_SUB(zi##S, dz);                                                                              \
@@ -45,8 +45,8 @@
     const R_V fk = R_MUL(R_MUL(gradc, t), R_MUL(t, t));                                                 \
     const R_V vr = R_FMA(R_SUB(vzi##S, vzj), dz, R_FMA(R_SUB(vyi##S, vyj), dy, R_MUL(R_SUB(vxi##S, vxj), dx))); \
     R_V s = R_SUB(zero, R_ADD(pri##S, prj));                                                            \
-    if (viscous) {                                                                                      \
-      const R_V musum = R_ADD(mui##S, R_GATHER(m, j, mu));                                              \
+    if (flags & SPH_ROW_VISCOUS) {                                                                      \
+      const R_V musum = R_ADD(mui##S, (flags & SPH_ROW_SAME_MU) ? mui##S : R_GATHER(m, j, mu));         \
       const R_M mv = R_MCMP(m, musum, zero, _CMP_GT_OQ);                  /* no wall-wall term */       \
       const R_V num = R_MUL(R_MUL(xi4, qmi##S), R_MUL(R_GATHER(m, j, qm), vr));                         \
       s = R_ADD(s, R_MZDIV(mv, num, R_MUL(musum, R_ADD(r2, eta2))));                                    \
@@ -77,7 +77,7 @@
 R_ATTR static inline void R_NAME(
     const R_T *restrict x, const R_T *restrict v, const R_T *restrict mass, const R_T *restrict pr,
     const R_T *restrict qm, const R_T *restrict mu, const int32_t *restrict pj, int64_t k0, int64_t k1,
-    int64_t i, R_T inv2h_, R_T gradc_, R_T eta2_, R_T xi4_, int viscous, int periodic,
+    int64_t i, R_T inv2h_, R_T gradc_, R_T eta2_, R_T xi4_, int flags, int periodic,
     const double *box, R_T *restrict fb, R_T *restrict acc3, R_T *restrict drho1) {
   if (k0 == k1) {                   /* no pairs (most wall particles): no set-up, no horizontal sums */
     acc3[0] = acc3[1] = acc3[2] = drho1[0] = (R_T)0;
@@ -94,7 +94,7 @@ R_ATTR static inline void R_NAME(
 R_ATTR static inline void R_NAME2(
     const R_T *restrict x, const R_T *restrict v, const R_T *restrict mass, const R_T *restrict pr,
     const R_T *restrict qm, const R_T *restrict mu, const int32_t *restrict pj, int64_t k0, int64_t k1,
-    int64_t k2, int64_t i, R_T inv2h_, R_T gradc_, R_T eta2_, R_T xi4_, int viscous, int periodic,
+    int64_t k2, int64_t i, R_T inv2h_, R_T gradc_, R_T eta2_, R_T xi4_, int flags, int periodic,
     const double *box, R_T *restrict fb, R_T *restrict acc3, R_T *restrict drho1) {
   R_CONSTS
   R_ROWSTATE(a, i)

@@ -102,22 +102,26 @@ ctypedef void (*sum22_f_t)(const float*, const int32_t*, const int32_t*, int64_t
                            float*) noexcept nogil
 
 cdef extern from "_pairrow.h" nogil:
+    enum:
+        SPH_ROW_VISCOUS
+        SPH_ROW_SAME_MASS
+        SPH_ROW_SAME_MU
     void sphcore_row_d(const double* x, const double* v, const double* mass, const double* pr, const double* qm,
                        const double* mu, const int32_t* pj, int64_t k0, int64_t k1, int64_t i, double inv2h,
-                       double gradc, double eta2, double xi4, int viscous, int periodic, const double* box,
+                       double gradc, double eta2, double xi4, int flags, int periodic, const double* box,
                        double* fb, double* acc3, double* drho1) noexcept
     void sphcore_row_f(const float* x, const float* v, const float* mass, const float* pr, const float* qm,
                        const float* mu, const int32_t* pj, int64_t k0, int64_t k1, int64_t i, float inv2h,
-                       float gradc, float eta2, float xi4, int viscous, int periodic, const double* box,
+                       float gradc, float eta2, float xi4, int flags, int periodic, const double* box,
                        float* fb, float* acc3, float* drho1) noexcept
     void sphcore_row_d_avx512(const double* x, const double* v, const double* mass, const double* pr,
                               const double* qm, const double* mu, const int32_t* pj, int64_t k0, int64_t k1,
-                              int64_t i, double inv2h, double gradc, double eta2, double xi4, int viscous,
+                              int64_t i, double inv2h, double gradc, double eta2, double xi4, int flags,
                               int periodic, const double* box, double* fb, double* acc3,
                               double* drho1) noexcept
     void sphcore_row_f_avx512(const float* x, const float* v, const float* mass, const float* pr, const float* qm,
                               const float* mu, const int32_t* pj, int64_t k0, int64_t k1, int64_t i, float inv2h,
-                              float gradc, float eta2, float xi4, int viscous, int periodic, const double* box,
+                              float gradc, float eta2, float xi4, int flags, int periodic, const double* box,
                               float* fb, float* acc3, float* drho1) noexcept
 
     void sphcore_sum2_d(const double* x, const int32_t* rev, const int32_t* own, int64_t q0, int64_t q1, int64_t qend, int64_t i,
@@ -134,21 +138,21 @@ cdef extern from "_pairrow.h" nogil:
                                float* acc3, float* drho1) noexcept
     void sphcore_row2_d(const double* x, const double* v, const double* mass, const double* pr, const double* qm,
                         const double* mu, const int32_t* pj, int64_t k0, int64_t k1, int64_t k2, int64_t i,
-                        double inv2h, double gradc, double eta2, double xi4, int viscous, int periodic,
+                        double inv2h, double gradc, double eta2, double xi4, int flags, int periodic,
                         const double* box, double* fb, double* acc3, double* drho1) noexcept
     void sphcore_row2_f(const float* x, const float* v, const float* mass, const float* pr, const float* qm,
                         const float* mu, const int32_t* pj, int64_t k0, int64_t k1, int64_t k2, int64_t i,
-                        float inv2h, float gradc, float eta2, float xi4, int viscous, int periodic,
+                        float inv2h, float gradc, float eta2, float xi4, int flags, int periodic,
                         const double* box, float* fb, float* acc3, float* drho1) noexcept
     void sphcore_row2_d_avx512(const double* x, const double* v, const double* mass, const double* pr,
                                const double* qm, const double* mu, const int32_t* pj, int64_t k0, int64_t k1,
                                int64_t k2, int64_t i, double inv2h, double gradc, double eta2, double xi4,
-                               int viscous, int periodic, const double* box, double* fb, double* acc3,
+                               int flags, int periodic, const double* box, double* fb, double* acc3,
                                double* drho1) noexcept
     void sphcore_row2_f_avx512(const float* x, const float* v, const float* mass, const float* pr,
                                const float* qm, const float* mu, const int32_t* pj, int64_t k0, int64_t k1,
                                int64_t k2, int64_t i, float inv2h, float gradc, float eta2, float xi4,
-                               int viscous, int periodic, const double* box, float* fb, float* acc3,
+                               int flags, int periodic, const double* box, float* fb, float* acc3,
                                float* drho1) noexcept
     void sphcore_sum22_d(const double* x, const int32_t* rev, const int32_t* own, int64_t q0, int64_t q1,
                          int64_t q2, int64_t qend, int64_t i, int periodic, const double* box, const double* fb,
@@ -244,7 +248,7 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
              const floating[::1] pr, const floating[::1] qm, const floating[::1] mu, const int8_t[::1] kind,
              const int64_t[::1] off, const int32_t[::1] pj, const int64_t[::1] roff, const int32_t[::1] rev,
              const int32_t[::1] own, floating[:, ::1] fbuf, floating[::1] hbuf, box, periodic, dict consts,
-             floating[:, ::1] acc, floating[::1] drho, int threads, isa=None):
+             floating[:, ::1] acc, floating[::1] drho, int threads, isa=None, same_mass=None, same_mu=None):
     """The paper's reference-table summation.
     IN  x, v (N, 3); mass, pr = P/rho^2, qm = mu/rho, mu, kind (N,); off/pj half list; roff/rev table,
         own (n_pairs,) each pair's owner (pairs.build_reftable).
@@ -254,7 +258,10 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
          rho_i H_k / m_i goes to i and -rho_j H_k / m_j to j.
     OUT acc (N, 3) dv/dt, drho (N,) drho/dt.
     isa: the instruction set of both phases, None (the best available) or one of STENCIL_ISAS (capped at
-    the CPU's); only avx512 has its own kernels (_pairrow_avx512.h), the others run the portable ones."""
+    the CPU's); only avx512 has its own kernels (_pairrow_avx512.h), the others run the portable ones.
+    same_mass / same_mu: whether every particle has mass[0] / mu[0] (phase 1 then loads no partner's
+    value: SPH_ROW_SAME_MASS / _MU in _pairrow.h). None: checked here; a caller that knows (Simulation
+    keeps the answer, masses and viscosities do not change) passes it -- True must be true."""
     cdef int use512 = isa_index(isa, "reftable") == 2
     cdef row_d_t row_d = sphcore_row_d_avx512 if use512 else sphcore_row_d     # phase 1's row kernel
     cdef row_f_t row_f = sphcore_row_f_avx512 if use512 else sphcore_row_f
@@ -301,6 +308,12 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
     cdef floating* ap = &acc[0, 0]
     cdef floating* dp = &drho[0]
     cdef int permask = geo.periodic[0] + 2 * geo.periodic[1] + 4 * geo.periodic[2]
+    if same_mass is None:
+        same_mass = bool((np.asarray(mass) == mass[0]).all())
+    if same_mu is None:
+        same_mu = bool((np.asarray(mu) == mu[0]).all())
+    cdef int flags = ((SPH_ROW_VISCOUS if pc.viscous else 0) | (SPH_ROW_SAME_MASS if same_mass else 0)
+                      | (SPH_ROW_SAME_MU if same_mu else 0))
     with nogil:
         if not pc.diffusion:
             # phase 1 (common case): the C row kernels, rows two at a time (i, i + 1: one call
@@ -310,19 +323,19 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
                 if i + 1 < n and offp[i] < offp[i + 1] < offp[i + 2]:   # (an empty row goes alone)
                     if floating is double:
                         row2_d(xp, vp, mp, prp, qmp, mup, pjp, offp[i], offp[i + 1], offp[i + 2], i, pc.inv2h,
-                               pc.gradc, pc.eta2, pc.xi4, pc.viscous, permask, geo.box, fb, ap + 3 * i, dp + i)
+                               pc.gradc, pc.eta2, pc.xi4, flags, permask, geo.box, fb, ap + 3 * i, dp + i)
                     else:
                         row2_f(xp, vp, mp, prp, qmp, mup, pjp, offp[i], offp[i + 1], offp[i + 2], i,
-                               <float> pc.inv2h, <float> pc.gradc, <float> pc.eta2, <float> pc.xi4, pc.viscous,
+                               <float> pc.inv2h, <float> pc.gradc, <float> pc.eta2, <float> pc.xi4, flags,
                                permask, geo.box, fb, ap + 3 * i, dp + i)
                 else:
                     for j in range(i, i + 2 if i + 1 < n else n):
                         if floating is double:
                             row_d(xp, vp, mp, prp, qmp, mup, pjp, offp[j], offp[j + 1], j, pc.inv2h, pc.gradc,
-                                  pc.eta2, pc.xi4, pc.viscous, permask, geo.box, fb, ap + 3 * j, dp + j)
+                                  pc.eta2, pc.xi4, flags, permask, geo.box, fb, ap + 3 * j, dp + j)
                         else:
                             row_f(xp, vp, mp, prp, qmp, mup, pjp, offp[j], offp[j + 1], j, <float> pc.inv2h,
-                                  <float> pc.gradc, <float> pc.eta2, <float> pc.xi4, pc.viscous, permask,
+                                  <float> pc.gradc, <float> pc.eta2, <float> pc.xi4, flags, permask,
                                   geo.box, fb, ap + 3 * j, dp + j)
         # phase 1: every pair once, into the pair buffers; the owner i sums its own row
         for i in prange(n if pc.diffusion else 0, schedule="guided", num_threads=threads):

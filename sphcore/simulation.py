@@ -395,7 +395,8 @@ class Simulation:
         args = (self.x, self.v, self.rho, self.mass, self.pr, self.qm, self.mu, self.kind)
         if self.strategy == "reftable":
             _inter.reftable(*args, L.off, L.pj, L.roff, L.rev, L.own, self._fbuf, self._hbuf, self.box,
-                            self.periodic, self.consts, self.acc, self.drho, T, self.stencil_isa)
+                            self.periodic, self.consts, self.acc, self.drho, T, self.stencil_isa,
+                            same_mass="mass" in self._uniform, same_mu="mu" in self._uniform)
         elif self.strategy == "atomic":
             _inter.atomic(*args, L.off, L.pj, self.box, self.periodic, self.consts, self.acc, self.drho, T)
         elif self.strategy == "private":

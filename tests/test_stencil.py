@@ -21,7 +21,16 @@ SCENES = {
     "3d_clustered": lambda: _scene(_random_set(700, 3, 63, clustered=True), 0.03, 1.0),
     "3d_inviscid_periodic_small_box": lambda: _scene(_random_set(300, 3, 64), 0.12, 0.5, periodic=(0, 1, 2),
                                                      viscous=False),
+    "3d_one_mass_one_mu_periodic": lambda: _uniform3d(),    # reftable's SPH_ROW_SAME_MASS / _MU paths
 }
+
+
+def _uniform3d():
+    x = _random_set(700, 3, 67)
+    rng = np.random.default_rng(167)
+    return from_arrays(x, v=rng.uniform(-0.5, 0.5, (700, 3)), rho=1000 * (1 + 0.01 * rng.uniform(-1, 1, 700)),
+                       mass=np.full(700, 1000 * (0.07 / 1.3) ** 3), h=0.07, domain=([0.0] * 3, [1.0] * 3),
+                       periodic=(0, 1, 2), c0=10.0, viscosity=2e-2)
 
 
 def _walls3d():
@@ -403,3 +412,42 @@ def test_planar_stencil_equals_the_full_3d_arithmetic(scene, precision):
     (acc_a, dr_a), (acc_b, dr_b) = a.evaluate(), b.evaluate()
     assert np.array_equal(acc_a, acc_b) and np.array_equal(dr_a, dr_b)
     assert np.abs(acc_a).max() > 0 and (a.acc[:, 2] == 0).all()
+
+
+def _captured_reftable_call(monkeypatch, scene, precision, isa):
+    """The arguments Simulation passes to interaction.reftable for one evaluation."""
+    sim = sphcore.Simulation(scene, strategy="reftable", precision=precision, threads=2)
+    sim.stencil_isa = isa
+    real, calls = interaction.reftable, []
+    monkeypatch.setattr(sphcore.simulation._inter, "reftable", lambda *a, **k: calls.append((a, k)) or real(*a, **k))
+    sim.evaluate()
+    monkeypatch.setattr(sphcore.simulation._inter, "reftable", real)
+    return calls[0]
+
+
+@pytest.mark.parametrize("isa", ISAS)
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+def test_reftable_one_mass_one_mu_flags_change_no_bit(monkeypatch, isa, precision):
+    # with one mass and one viscosity phase 1 uses i's values for j's instead of loading them: the same
+    # records and sums, bitwise; where the values differ, the check (None) must see it, and claiming
+    # them equal would change the rates (so the flags are live)
+    (a, k) = _captured_reftable_call(monkeypatch, _uniform3d(), precision, isa)
+    assert k == {"same_mass": True, "same_mu": True}          # what Simulation knows from _uniform
+
+    def rates(args, **flags):
+        args = list(args)
+        args[18], args[19] = np.zeros_like(args[18]), np.zeros_like(args[19])
+        interaction.reftable(*args, **flags)
+        return args[18], args[19]
+
+    base = rates(a, same_mass=False, same_mu=False)
+    for flags in ({"same_mass": True, "same_mu": True}, {}, {"same_mass": True, "same_mu": False}):
+        got = rates(a, **flags)
+        assert np.array_equal(got[0], base[0]) and np.array_equal(got[1], base[1]), flags
+    (a, k) = _captured_reftable_call(monkeypatch, SCENES["3d"](), precision, isa)    # masses and mu vary
+    assert k == {"same_mass": False, "same_mu": False}
+    base = rates(a, same_mass=False, same_mu=False)
+    got = rates(a)                                                                   # checked in the call
+    assert np.array_equal(got[0], base[0]) and np.array_equal(got[1], base[1])
+    for flags in ({"same_mass": True}, {"same_mu": True}):
+        assert not np.array_equal(rates(a, **flags)[0], base[0]), flags
