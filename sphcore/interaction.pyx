@@ -58,7 +58,8 @@ pair buffer H_k, summed with the sign of the pair side and weighted by rho/m.
 
 Physics switches are decided once per call, outside the loops: with zero viscosity the viscous
 term is never evaluated, with no gravity no body force is added, with delta = 0 no diffusion; wall-wall pairs are not in the
-half list and are skipped by gather.  P/rho^2 and mu/rho come precomputed per particle (update
+half list and are skipped by gather; with one mass (one viscosity) for every particle `reftable`'s phase 1 takes i's
+for j's instead of gathering it (same_mass / same_mu: the same bits, 2 of float64's 10 partner gathers fewer).  P/rho^2 and mu/rho come precomputed per particle (update
 module's EOS pass).  Every kernel is fused over float32/float64 and releases the GIL for one
 parallel region per pass; inputs are validated by the Python caller (sphcore.simulation), and
 nothing inside a prange can raise.
