@@ -14,6 +14,11 @@ time, with FLOP_PER_PAIR counted on the reference-table pair kernel (fma = 2, sq
 geometry 8, kernel gradient 6, v_ij . r_ij 8, pressure 1, viscous 8, scaling 2, pair mass 1, pair
 force 7, the two summations 8 -> 49 with viscosity, 41 without.  Every strategy is credited with
 the same useful work, so `gather`'s doubled arithmetic shows as a lower effective rate.
+
+Bad options are one line naming the option and its limit, exit code 2, before anything runs (every
+scene of the sweep is built and validated first).  A configuration that cannot run (too many pairs
+for the int32 index, say) is reported and skipped, the others go on, and the exit code is 1; Ctrl-C
+keeps the configurations measured so far (table and --json, "interrupted": true; exit code 130).
 """
 from __future__ import annotations
 
@@ -34,6 +39,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(HERE))
 
 import sphcore  # noqa: E402
+from sphcore.scene import DEFAULT_MAX_PARTICLES  # noqa: E402
 from sphcore.scenes import from_arrays  # noqa: E402
 
 FLOP_PER_PAIR = {True: 49, False: 41}
@@ -425,8 +431,97 @@ def parse_list(s, typ=str):
     return [typ(float(x)) if typ is int else typ(x) for x in s.split(",") if x]
 
 
+SCENES = ("periodic_box", "dam_break")
+INTEGRATORS = ("pec", "symplectic")
+MAX_PARTICLES = DEFAULT_MAX_PARTICLES   # a scene's particle limit (sphcore.scene)
+
+
+class _Parser(argparse.ArgumentParser):
+    """Bad input: one line naming the option and its limit, exit code 2, before anything runs."""
+
+    def error(self, message):
+        self.exit(2, f"bench: error: {message} (see bench.py --help)\n")
+
+
+def _options(ap, args, nproc):
+    """Every list option parsed and checked up front, so a long sweep never stops on a typo."""
+
+    def names(opt, text, allowed):
+        got = [x.strip() for x in text.split(",") if x.strip()]
+        if not got:
+            ap.error(f"{opt}: empty list")
+        for x in got:
+            if x not in allowed:
+                ap.error(f"{opt} {x!r}: must be one of {', '.join(allowed)}")
+        return got
+
+    def ints(opt, text, lo, hi, what=""):
+        got = []
+        for x in (t.strip() for t in text.split(",")):
+            if not x:
+                continue
+            try:
+                v = float(x)
+            except ValueError:
+                ap.error(f"{opt} {x!r}: not a number")
+            if not math.isfinite(v) or v != int(v):
+                ap.error(f"{opt} {x}: must be a whole number")
+            if not lo <= v <= hi:
+                ap.error(f"{opt} {x}: must be in {lo}..{hi}{what}")
+            got.append(int(v))
+        if not got:
+            ap.error(f"{opt}: empty list")
+        return got
+
+    for opt in ("steps", "repeat", "rounds", "sweep_rounds", "reps", "lattice"):
+        if getattr(args, opt) < 1:
+            ap.error(f"--{opt.replace('_', '-')} {getattr(args, opt)}: must be >= 1")
+    if args.integrator not in INTEGRATORS:
+        ap.error(f"--integrator {args.integrator!r}: must be one of {', '.join(INTEGRATORS)}")
+    o = argparse.Namespace(
+        scenes=names("--scene", args.scene, SCENES),
+        dims=ints("--dim", args.dim, 2, 3),
+        ns=ints("--n", args.n, 1, MAX_PARTICLES),
+        strategies=(list(STRATEGIES) if args.strategies == "all"
+                    else names("--strategies", args.strategies, STRATEGIES)),
+        precisions=names("--precision", args.precision, ("float64", "float32")),
+        threads=(ints("--threads", args.threads, 1, nproc,
+                      " (the threads available" + (f"; OMP_NUM_THREADS={os.environ['OMP_NUM_THREADS']})"
+                                                   if os.environ.get("OMP_NUM_THREADS") else ")"))
+                 if args.threads else list(range(1, nproc + 1))),
+        yardstick=[],
+    )
+    if args.yardstick:
+        for b in (x.strip() for x in args.yardstick.split(",")):
+            if b and not (os.path.isfile(b) and os.access(b, os.X_OK)):
+                ap.error(f"--yardstick {b}: not an executable file (build ../shared/yardstick first)")
+            if b:
+                o.yardstick.append(b)
+    for opt in ("json", "plot"):
+        path = getattr(args, opt)
+        if path:
+            d = os.path.dirname(os.path.abspath(path))
+            if not os.path.isdir(d) or not os.access(d, os.W_OK):
+                ap.error(f"--{opt} {path}: directory {d} does not exist or is not writeable")
+    return o
+
+
+def _scene_or_error(ap, name, dim, n, **kw):
+    """make_scene, with a scene's validation error as one line naming the configuration."""
+    from pydantic import ValidationError
+
+    from sphcore.cli import _validation_message
+
+    try:
+        return make_scene(name, dim, n, **kw)
+    except ValidationError as exc:
+        ap.error(f"--scene {name} --dim {dim} --n {n}: {_validation_message(exc)}")
+    except ValueError as exc:
+        ap.error(f"--scene {name} --dim {dim} --n {n}: {exc}")
+
+
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = _Parser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scene", default="periodic_box", help="periodic_box | dam_break (comma list)")
     ap.add_argument("--dim", default="3", help="dimensions, comma list")
     ap.add_argument("--n", default="1e4,1e5", help="particle counts, comma list (e.g. 1e4,1e5,2e6)")
@@ -456,7 +551,8 @@ def main(argv=None):
     args = ap.parse_args(argv)
 
     nproc = sphcore.effective_threads(None)
-    threads = parse_list(args.threads, int) if args.threads else list(range(1, nproc + 1))
+    o = _options(ap, args, nproc)
+    threads = o.threads
     out = {"machine": {"cpu": cpu_model(), "nproc": os.cpu_count(), "python": platform.python_version(),
                        "sphcore": sphcore.__version__, "build": sphcore.build_info()},
            "command": " ".join(sys.argv), "records": []}
@@ -464,32 +560,35 @@ def main(argv=None):
           f"OpenMP {'on' if sphcore.build_info()['openmp'] else 'off'}")
 
     if args.yardstick:
-        for prec in parse_list(args.precision):
+        for prec in o.precisions:
             for T in threads:
-                res = yardstick(parse_list(args.yardstick), args.lattice, T, args.reps, prec, args.rounds)
+                try:
+                    res = yardstick(o.yardstick, args.lattice, T, args.reps, prec, args.rounds)
+                except subprocess.CalledProcessError as exc:
+                    last = (exc.stderr or "").strip().splitlines()[-1:] or [""]
+                    print(f"bench: error: --yardstick {exc.cmd[0]}: exited with code {exc.returncode}"
+                          + (f": {last[0]}" if last[0] else ""), file=sys.stderr)
+                    return 1
                 res.update(precision=prec, threads=T)
                 print(f"\n[{prec}, {T} thread(s)]")
                 print_yardstick(res)
                 out.setdefault("yardstick", []).append(res)
     elif args.reuse:
-        sc = make_scene(args.scene.split(",")[0], int(args.dim.split(",")[0]), parse_list(args.n, int)[0],
-                        integrator=args.integrator)
-        strategies = ["reftable", "stencil"] if args.strategies == "all" else parse_list(args.strategies)
+        sc = _scene_or_error(ap, o.scenes[0], o.dims[0], o.ns[0], integrator=args.integrator)
+        strategies = ["reftable", "stencil"] if args.strategies == "all" else o.strategies
         rows = []
         for strategy in strategies:
-            rows += reuse_study(sc, threads[-1], args.steps, strategy=strategy,
-                                precision=parse_list(args.precision)[0])
+            rows += reuse_study(sc, threads[-1], args.steps, strategy=strategy, precision=o.precisions[0])
         print("strategy  skin  builds/evals  neighbour_s  interaction_s  total_s  pairs  force diff vs exact cutoff")
         for r in rows:
             print(f"{r['strategy']:<9} {r['skin']:4.2f}  {r['builds']:>3}/{r['evaluations']:<5} {r['neighbour_s']:10.3f}  "
                   f"{r['interaction_s']:12.3f}  {r['total_s']:7.3f}  {r['pairs']:>8}  {r['force_rel_diff_vs_exact_cutoff']:.1e}")
         out["reuse"] = rows
     elif args.physics:
-        strategies = ["reftable", "stencil"] if args.strategies == "all" else parse_list(args.strategies)
+        strategies = ["reftable", "stencil"] if args.strategies == "all" else o.strategies
         rows = None
         for _ in range(args.sweep_rounds):   # each case's fastest round counts (see --sweep-rounds)
-            got = physics_study(int(args.dim.split(",")[0]), parse_list(args.n, int)[0], threads[-1], args.steps,
-                                strategies, args.repeat)
+            got = physics_study(o.dims[0], o.ns[0], threads[-1], args.steps, strategies, args.repeat)
             rows = got if rows is None else [g if g["interaction_s"] < r["interaction_s"] else r
                                              for r, g in zip(rows, got)]
         for r in rows:
@@ -518,33 +617,51 @@ def main(argv=None):
             _plot_trade(rows, args.plot)
             print(f"wrote {args.plot}")
     else:
-        strategies = STRATEGIES if args.strategies == "all" else parse_list(args.strategies)
-        ns = parse_list(args.n, int) if not args.quick else [2000]
+        strategies = o.strategies
+        ns = o.ns if not args.quick else [2000]
         rounds = args.sweep_rounds
-        best = {}   # configuration -> fastest record over the rounds
-        for rnd in range(rounds):
-            for name in parse_list(args.scene):
-                for dim in parse_list(args.dim, int):
-                    for n in ns:
-                        sc = make_scene(name, dim, n, integrator=args.integrator)
-                        for strategy in strategies:
-                            # all precisions and thread counts of one configuration side by side (their
-                            # batches interleaved); the fastest round of the group counts, so its parallel
-                            # efficiency and its float32 / float64 ratio stay same-moment ratios
-                            recs = run_config(sc, strategy, parse_list(args.precision), threads, args.steps,
-                                              repeat=args.repeat)
-                            key = (name, dim, n, strategy)
-                            if key not in best or (sum(r["total_s"] for r in recs)
-                                                   < sum(r["total_s"] for r in best[key])):
-                                best[key] = recs
-                            for rec in recs:
-                                print(f"  [{rnd + 1}/{rounds}] {name} {dim}D N={rec['n_particles']} {strategy} "
-                                      f"{rec['precision']} T={rec['threads']}: {rec['ns_per_particle_step']:.0f} "
-                                      f"ns/particle-step", flush=True)
-        for recs in best.values():
+        # every scene built (and so validated) before the first timed step
+        scenes = {(name, dim, n): _scene_or_error(ap, name, dim, n, integrator=args.integrator)
+                  for name in o.scenes for dim in o.dims for n in ns}
+        best = {}     # configuration -> fastest record over the rounds
+        ran = {}      # configuration -> rounds it completed
+        failed = {}   # configuration -> why it could not run (reported, the others go on)
+        try:
+            for rnd in range(rounds):
+                for (name, dim, n), sc in scenes.items():
+                    for strategy in strategies:
+                        key = (name, dim, n, strategy)
+                        if key in failed:
+                            continue
+                        # all precisions and thread counts of one configuration side by side (their
+                        # batches interleaved); the fastest round of the group counts, so its parallel
+                        # efficiency and its float32 / float64 ratio stay same-moment ratios
+                        try:
+                            recs = run_config(sc, strategy, o.precisions, threads, args.steps, repeat=args.repeat)
+                        except (ValueError, MemoryError, sphcore.SimulationDiverged) as exc:
+                            failed[key] = f"{type(exc).__name__}: {exc}"
+                            print(f"bench: error: {name} {dim}D N={n} {strategy}: {failed[key]} "
+                                  f"(skipped; the other configurations go on)", file=sys.stderr, flush=True)
+                            continue
+                        ran[key] = ran.get(key, 0) + 1
+                        if key not in best or (sum(r["total_s"] for r in recs)
+                                               < sum(r["total_s"] for r in best[key])):
+                            best[key] = recs
+                        for rec in recs:
+                            print(f"  [{rnd + 1}/{rounds}] {name} {dim}D N={rec['n_particles']} {strategy} "
+                                  f"{rec['precision']} T={rec['threads']}: {rec['ns_per_particle_step']:.0f} "
+                                  f"ns/particle-step", flush=True)
+        except KeyboardInterrupt:
+            # Ctrl-C: the configurations measured so far are kept, tabled and written
+            out["interrupted"] = True
+            print("\nbench: interrupted; the configurations measured so far follow", file=sys.stderr)
+        for key, recs in best.items():
             for rec in recs:
-                rec["rounds"] = rounds
+                rec["rounds"] = ran[key]
                 out["records"].append(rec)
+        if failed:
+            out["failed"] = [{"scene": k[0], "dim": k[1], "n": k[2], "strategy": k[3], "error": v}
+                             for k, v in failed.items()]
         add_efficiency(out["records"])
         add_precision_speedup(out["records"])
         print()
@@ -554,7 +671,9 @@ def main(argv=None):
         with open(args.json, "w") as f:
             json.dump(out, f, indent=1, default=float)
         print(f"wrote {args.json}")
-    return 0
+    if out.get("interrupted"):
+        return 130
+    return 1 if out.get("failed") else 0
 
 
 def _plot_trade(rows, path):

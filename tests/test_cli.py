@@ -344,3 +344,93 @@ def test_bench_runs_precisions_and_thread_counts_of_a_configuration_side_by_side
     assert recs[0]["rss_peak_bytes_per_particle"] == pytest.approx(recs[1]["rss_peak_bytes_per_particle"])
     single = bench.run_config(sc, "reftable", "float32", 1, steps=1)
     assert isinstance(single, dict) and single["precision"] == "float32"
+
+
+def _bench_module(name):
+    import importlib.util
+
+    path = os.path.join(os.path.dirname(__file__), "..", "bench", "bench.py")
+    spec = importlib.util.spec_from_file_location(name, path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    return bench
+
+
+@pytest.mark.parametrize("args, words", [
+    (["--n", "0"], ["--n 0", "1..20000000"]),
+    (["--n", "2e7,3e7"], ["--n 3e7", "1..20000000"]),
+    (["--n", "abc"], ["--n 'abc'", "not a number"]),
+    (["--n", "1.5"], ["--n 1.5", "whole number"]),
+    (["--n", "10"], ["--n 10", "kernel support"]),            # the scene's own check, named with the option
+    (["--threads", "0"], ["--threads 0", "threads available"]),
+    (["--threads", "1,999"], ["--threads 999", "threads available"]),
+    (["--strategies", "reftable,foo"], ["--strategies 'foo'", "stencil"]),
+    (["--precision", "float16"], ["--precision 'float16'", "float32"]),
+    (["--dim", "4"], ["--dim 4", "2..3"]),
+    (["--scene", "box"], ["--scene 'box'", "dam_break"]),
+    (["--steps", "0"], ["--steps 0", ">= 1"]),
+    (["--sweep-rounds", "0"], ["--sweep-rounds 0", ">= 1"]),
+    (["--integrator", "rk4"], ["--integrator 'rk4'", "symplectic"]),
+    (["--json", "/nonexistent-dir/x.json"], ["--json /nonexistent-dir/x.json", "does not exist"]),
+    (["--yardstick", "/nonexistent/ys"], ["--yardstick /nonexistent/ys", "not an executable"]),
+])
+def test_bench_bad_option_is_one_line_naming_it_before_anything_runs(args, words, capsys, monkeypatch):
+    bench = _bench_module("sphcore_bench_script3")
+    ran = []
+    monkeypatch.setattr(bench, "run_config", lambda *a, **k: ran.append(a))
+    with pytest.raises(SystemExit) as exc:
+        bench.main(args)
+    assert exc.value.code == 2 and ran == []
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("bench: error:"), err
+    for w in words:
+        assert w in err, (w, err)
+
+
+def test_bench_keeps_the_other_configurations_when_one_fails_and_on_ctrl_c(capsys, monkeypatch, tmp_path):
+    bench = _bench_module("sphcore_bench_script4")
+    real = bench.run_config
+    base = ["--quick", "--threads", "1", "--precision", "float64", "--steps", "1", "--repeat", "1"]
+
+    def failing(scene, strategy, *a, **k):
+        if strategy == "atomic":
+            raise MemoryError("pair list: 3000000000 pairs exceed the int32 index limit")
+        return real(scene, strategy, *a, **k)
+
+    monkeypatch.setattr(bench, "run_config", failing)
+    out = tmp_path / "failed.json"
+    code = bench.main(base + ["--strategies", "reftable,atomic,stencil", "--sweep-rounds", "2", "--json", str(out)])
+    err = capsys.readouterr().err
+    assert code == 1
+    assert "periodic_box 3D N=2000 atomic: MemoryError: pair list" in err and err.count("bench: error:") == 1
+    d = json.loads(out.read_text())
+    assert sorted(r["strategy"] for r in d["records"]) == ["reftable", "stencil"]
+    assert all(r["rounds"] == 2 for r in d["records"])
+    assert d["failed"] == [{"scene": "periodic_box", "dim": 3, "n": 2000, "strategy": "atomic",
+                            "error": "MemoryError: pair list: 3000000000 pairs exceed the int32 index limit"}]
+
+    calls = []
+
+    def interrupted(scene, strategy, *a, **k):
+        calls.append(strategy)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(scene, strategy, *a, **k)
+
+    monkeypatch.setattr(bench, "run_config", interrupted)
+    out = tmp_path / "interrupted.json"
+    code = bench.main(base + ["--strategies", "reftable,stencil", "--json", str(out)])
+    assert code == 130 and "interrupted" in capsys.readouterr().err
+    d = json.loads(out.read_text())
+    assert d["interrupted"] is True
+    assert [(r["strategy"], r["rounds"]) for r in d["records"]] == [("reftable", 1)]
+
+
+def test_bench_a_failing_yardstick_is_one_line_with_its_exit_code(capsys, tmp_path):
+    bench = _bench_module("sphcore_bench_script5")
+    ys = tmp_path / "ys"
+    ys.write_text("#!/bin/sh\necho 'lattice too small' >&2\nexit 3\n")
+    ys.chmod(0o755)
+    assert bench.main(["--yardstick", str(ys), "--threads", "1", "--precision", "float64"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err == f"bench: error: --yardstick {ys}: exited with code 3: lattice too small"
