@@ -45,6 +45,16 @@ def _validation_message(exc) -> str:
     return "; ".join(parts)
 
 
+def _check_writable(opt: str, path) -> None:
+    """A file the command will write: refused before any work when it cannot be created."""
+    p = Path(path)
+    if p.is_dir():
+        raise UsageError(f"{opt} {path}: is a directory")
+    d = p.resolve().parent
+    if not d.is_dir() or not os.access(d, os.W_OK):
+        raise UsageError(f"{opt} {path}: directory {d} does not exist or is not writeable")
+
+
 # ---------------------------------------------------------------------------------------------- scenes
 def _parse_value(text: str):
     try:
@@ -254,6 +264,7 @@ def cmd_run(args) -> int:
         except ValueError as exc:
             raise UsageError(str(exc)) from None
         out = args.output or f"{Path(args.scene).stem if scene.name == 'custom' else scene.name}.h5"
+    _check_writable("-o", out)
     t_end = sim.scene.run.t_end if args.t_end is None else args.t_end
     if sim.time >= t_end and args.max_steps is None:
         raise UsageError(f"--t-end: the run is already at t = {sim.time:.6g} >= t_end = {t_end:.6g}")
@@ -383,6 +394,8 @@ def cmd_plot(args) -> int:
     from .plot import parse_size, plot_frame, plot_series
 
     res = _open_result(args.file)
+    if args.output:
+        _check_writable("-o", args.output)
     try:
         size = parse_size(args.size) if args.size else None
         if args.series:

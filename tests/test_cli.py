@@ -111,6 +111,9 @@ def inputs_dir(tmp_path_factory):
     (["plot", "ok.h5", "--size", "big"], "size"),
     (["plot", "ok.h5", "--frame", "99"], "--frame"),
     (["info", "notresults.h5"], "not a sphcore results file"),
+    (["run", *TINY, "-o", "nodir/out.h5"], "-o nodir/out.h5: directory"),   # refused before the run
+    (["run", *TINY, "-o", "."], "-o .: is a directory"),
+    (["plot", "ok.h5", "-o", "nodir/ok.png"], "-o nodir/ok.png: directory"),
 ])
 def test_bad_input_exits_2_naming_the_field(inputs_dir, args, field):
     r = sphcore_cmd(*args, cwd=inputs_dir)
