@@ -233,7 +233,8 @@ class Scene(_Strict):
             arrays["mass"] = (
                 np.full(n, self.physics.rho0 * vol) if p.mass is None else np.asarray(p.mass, dtype=np.float64)
             )
-            arrays["kind"] = np.zeros(n, np.int8) if p.kind is None else np.asarray(p.kind, dtype=np.int8)
+            # wide here: an out-of-range kind is refused by name in validate_particles, not by an int8 overflow
+            arrays["kind"] = np.zeros(n, np.int8) if p.kind is None else np.asarray(p.kind, dtype=np.int64)
             if p.mu is not None:
                 arrays["mu"] = np.asarray(p.mu, dtype=np.float64)
         if "mu" not in arrays:

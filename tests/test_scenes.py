@@ -201,3 +201,23 @@ def test_fluid_outside_the_domain_is_rejected_by_the_simulation():
 def test_fluid_outside_the_domain_is_rejected_by_scene_validation():
     with pytest.raises((pydantic.ValidationError, ValueError), match="outside the domain"):
         _outside_scene()
+
+
+@pytest.mark.parametrize("field, value, words", [
+    ("mass", -0.1, ["particles.mass", "> 0", "-0.1"]),
+    ("mass", 0.0, ["particles.mass", "> 0"]),
+    ("rho", 0.0, ["particles.rho", "> 0"]),
+    ("mass", np.nan, ["particles.mass", "finite"]),
+    ("v", np.nan, ["particles.v", "finite"]),
+    ("kind", 5, ["particles.kind", "0 (fluid) or 1 (wall)"]),
+    ("kind", 300, ["particles.kind", "0 (fluid) or 1 (wall)"]),    # not an int8 overflow
+    ("kind", -1, ["particles.kind", "0 (fluid) or 1 (wall)"]),
+])
+def test_bad_particle_values_are_refused_naming_the_field(field, value, words):
+    x = np.array([[0.25, 0.25], [0.35, 0.25], [0.25, 0.35], [0.35, 0.35]])
+    arrays = {"v": np.zeros((4, 2)), "rho": np.full(4, 1000.0), "mass": np.full(4, 0.01), "kind": np.zeros(4, int)}
+    arrays[field] = np.full(arrays[field].shape, value)
+    with pytest.raises(ValueError) as exc:   # from_arrays (v: the default c0 comes from |v|) or Simulation
+        sphcore.Simulation(sphcore.scenes.from_arrays(x, h=0.13, dx=0.1, domain=([0.0, 0.0], [1.0, 1.0]), **arrays))
+    for w in words:
+        assert w in str(exc.value), (w, str(exc.value))

@@ -87,7 +87,11 @@ def from_arrays(x, v=None, rho=None, mass=None, kind=None, *, h, domain, periodi
     else:
         mu_list, mu_scalar = _opt(mu, (n,), "viscosity"), float(mu.max(initial=0.0))
     if c0 is None:
-        vmax = float(np.abs(np.asarray(v)).max(initial=0.0)) if v is not None else 0.0
+        va = np.asarray(v, dtype=np.float64) if v is not None else np.zeros((0, dim))
+        if not np.isfinite(va).all():   # (the default c0 is taken from |v|)
+            i = int(np.argmax(~np.isfinite(va).all(axis=-1)))
+            raise ValueError(f"particles.v must be finite (particle {i} is {va[i]})")
+        vmax = float(np.abs(va).max(initial=0.0))
         c0 = 10.0 * max(vmax, 1.0)
     particles = Particles(
         x=x.tolist(), v=_opt(v, (n, dim), "v"), rho=_opt(rho, (n,), "rho"), mass=_opt(mass, (n,), "mass"),
