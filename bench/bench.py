@@ -39,11 +39,10 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(HERE))
 
 import sphcore  # noqa: E402
-from sphcore.scene import DEFAULT_MAX_PARTICLES  # noqa: E402
+from sphcore.scene import DEFAULT_MAX_PARTICLES, PRECISIONS, STRATEGIES  # noqa: E402
 from sphcore.scenes import from_arrays  # noqa: E402
 
 FLOP_PER_PAIR = {True: 49, False: 41}
-STRATEGIES = ["reftable", "atomic", "private", "gather", "stencil"]
 
 
 # ----------------------------------------------------------------------------- scenes of a given size
@@ -433,7 +432,6 @@ def parse_list(s, typ=str):
 
 SCENES = ("periodic_box", "dam_break")
 INTEGRATORS = ("pec", "symplectic")
-MAX_PARTICLES = DEFAULT_MAX_PARTICLES   # a scene's particle limit (sphcore.scene)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -481,10 +479,10 @@ def _options(ap, args, nproc):
     o = argparse.Namespace(
         scenes=names("--scene", args.scene, SCENES),
         dims=ints("--dim", args.dim, 2, 3),
-        ns=ints("--n", args.n, 1, MAX_PARTICLES),
+        ns=ints("--n", args.n, 1, DEFAULT_MAX_PARTICLES),
         strategies=(list(STRATEGIES) if args.strategies == "all"
                     else names("--strategies", args.strategies, STRATEGIES)),
-        precisions=names("--precision", args.precision, ("float64", "float32")),
+        precisions=names("--precision", args.precision, PRECISIONS),
         threads=(ints("--threads", args.threads, 1, nproc,
                       " (the threads available" + (f"; OMP_NUM_THREADS={os.environ['OMP_NUM_THREADS']})"
                                                    if os.environ.get("OMP_NUM_THREADS") else ")"))
@@ -497,12 +495,14 @@ def _options(ap, args, nproc):
                 ap.error(f"--yardstick {b}: not an executable file (build ../shared/yardstick first)")
             if b:
                 o.yardstick.append(b)
+    from sphcore.cli import UsageError, _check_writable
+
     for opt in ("json", "plot"):
-        path = getattr(args, opt)
-        if path:
-            d = os.path.dirname(os.path.abspath(path))
-            if not os.path.isdir(d) or not os.access(d, os.W_OK):
-                ap.error(f"--{opt} {path}: directory {d} does not exist or is not writeable")
+        if getattr(args, opt):
+            try:
+                _check_writable(f"--{opt}", getattr(args, opt))
+            except UsageError as exc:
+                ap.error(str(exc))
     return o
 
 
