@@ -39,10 +39,11 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(HERE))
 
 import sphcore  # noqa: E402
-from sphcore.scene import DEFAULT_MAX_PARTICLES, PRECISIONS, STRATEGIES  # noqa: E402
+from sphcore.scene import DEFAULT_MAX_PARTICLES, INTEGRATORS, PRECISIONS, STRATEGIES  # noqa: E402
 from sphcore.scenes import from_arrays  # noqa: E402
 
 FLOP_PER_PAIR = {True: 49, False: 41}
+SCENES = ("periodic_box", "dam_break")   # make_scene's
 
 
 # ----------------------------------------------------------------------------- scenes of a given size
@@ -57,7 +58,7 @@ def make_scene(name: str, dim: int, n: float, **kw):
         vol = a * 2 * a * (a if dim == 3 else 1.0)
         dx = (vol / n) ** (1.0 / dim)
         return sphcore.scenes.dam_break(dim=dim, dx=dx, a=a, **kw)
-    raise SystemExit(f"unknown bench scene {name!r} (periodic_box, dam_break)")
+    raise SystemExit(f"unknown bench scene {name!r} ({', '.join(SCENES)})")
 
 
 def cpu_model() -> str:
@@ -426,12 +427,6 @@ def knee(points, front):
 
 
 # ----------------------------------------------------------------------------- main
-def parse_list(s, typ=str):
-    return [typ(float(x)) if typ is int else typ(x) for x in s.split(",") if x]
-
-
-SCENES = ("periodic_box", "dam_break")
-INTEGRATORS = ("pec", "symplectic")
 
 
 class _Parser(argparse.ArgumentParser):

@@ -245,6 +245,8 @@ def cmd_run(args) -> int:
             raise UsageError("--precision: cannot change on resume")
         if not Path(args.resume).exists():
             raise UsageError(f"--resume: file {args.resume!r} not found")
+        out = args.output or args.resume
+        _check_writable("-o", out)   # (before the particles are loaded)
         from .io import CheckpointError, ResultsFileError
 
         try:
@@ -254,17 +256,16 @@ def cmd_run(args) -> int:
             raise UsageError(f"--resume: {exc}") from None
         except ValueError as exc:
             raise UsageError(str(exc)) from None
-        out = args.output or args.resume
     else:
         if args.scene is None:
             raise UsageError("scene: give a scene name or a Scene JSON file (see `sphcore scenes`), or --resume")
         scene = load_scene(args.scene, parse_sets(args.set))
+        out = args.output or f"{Path(args.scene).stem if scene.name == 'custom' else scene.name}.h5"
+        _check_writable("-o", out)   # (before the particles are built)
         try:
             sim = sphcore.Simulation(scene, strategy=args.strategy, precision=args.precision, threads=args.threads)
         except ValueError as exc:
             raise UsageError(str(exc)) from None
-        out = args.output or f"{Path(args.scene).stem if scene.name == 'custom' else scene.name}.h5"
-    _check_writable("-o", out)
     t_end = sim.scene.run.t_end if args.t_end is None else args.t_end
     if sim.time >= t_end and args.max_steps is None:
         raise UsageError(f"--t-end: the run is already at t = {sim.time:.6g} >= t_end = {t_end:.6g}")
