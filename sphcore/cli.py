@@ -47,12 +47,12 @@ def _validation_message(exc) -> str:
 
 def _check_writable(opt: str, path) -> None:
     """A file the command will write: refused before any work when it cannot be created."""
-    p = Path(path)
-    if p.is_dir():
-        raise UsageError(f"{opt} {path}: is a directory")
-    d = p.resolve().parent
-    if not d.is_dir() or not os.access(d, os.W_OK):
-        raise UsageError(f"{opt} {path}: directory {d} does not exist or is not writeable")
+    from .io import check_writable
+
+    try:
+        check_writable(path, opt)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
 
 
 # ---------------------------------------------------------------------------------------------- scenes

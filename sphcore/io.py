@@ -60,6 +60,20 @@ class ResultsFileError(ValueError):
     """A file that is not (or no longer) a readable sphcore results file."""
 
 
+def check_writable(path, name: str = "output") -> str:
+    """A file about to be written: refused by name (ValueError) when it cannot be created -- a directory,
+    or a parent directory that is missing or not writeable -- before any work is done.  Returns str(path)."""
+    if not isinstance(path, (str, os.PathLike)):
+        raise ValueError(f"{name} must be a file path, got {type(path).__name__}")
+    p = Path(path)
+    if p.is_dir():
+        raise ValueError(f"{name} {path}: is a directory")
+    d = p.resolve().parent
+    if not d.is_dir() or not os.access(d, os.W_OK):
+        raise ValueError(f"{name} {path}: directory {d} does not exist or is not writeable")
+    return str(path)
+
+
 # ---------------------------------------------------------------------------------------------- helpers
 def _hash_update(hsh, name: str, a) -> None:
     a = np.ascontiguousarray(a)
@@ -191,6 +205,8 @@ def _deferred_signals():
 def _open_read(path):
     """h5py.File(path, "r"); a file another process is still writing (and so holds locked) is opened
     without file locking -- its flushed frames are readable, the newest may be missing."""
+    if os.path.isdir(path):
+        raise IsADirectoryError(f"{path} is a directory, not a results file")
     try:
         return h5py.File(path, "r")
     except OSError as exc:
@@ -364,7 +380,7 @@ class ResultWriter:
     """Incremental writer of one run's results file (see the module docstring for the layout)."""
 
     def __init__(self, path, sim, *, append: bool = False, compression=None, final_checkpoint=None):
-        self.path = str(path)
+        self.path = check_writable(path)
         self.comp = _compression_opts(compression)
         if final_checkpoint is None:
             final_checkpoint = os.environ.get(FINAL_CHECKPOINT_ENV, "1") not in ("0", "false", "no", "")

@@ -40,6 +40,34 @@ MAX_TOTAL_CELLS = 2**62
 VISCOUS_DT_FACTOR = 0.04
 
 
+def _whole(name: str, value, minimum: int) -> int:
+    """An integer argument (an int, a numpy integer or an integral float), refused by name otherwise."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer, float, np.floating)):
+        raise ValueError(f"{name} must be a whole number >= {minimum}, got {value!r}")
+    if isinstance(value, (float, np.floating)) and not (math.isfinite(value) and float(value).is_integer()):
+        raise ValueError(f"{name} must be a whole number >= {minimum}, got {value!r}")
+    if value < minimum:
+        raise ValueError(f"{name} must be a whole number >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def _positive(name: str, value) -> float:
+    """A finite number > 0, refused by name otherwise."""
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a finite number > 0, got {value!r}") from None
+    if isinstance(value, bool) or not (x > 0 and math.isfinite(x)):
+        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+    return x
+
+
+def _callable_or_none(name: str, value):
+    if value is not None and not callable(value):
+        raise ValueError(f"{name} must be callable or None, got {type(value).__name__}")
+    return value
+
+
 class SimulationDiverged(RuntimeError):
     """The run became unphysical; carries where and why."""
 
@@ -121,7 +149,7 @@ class Simulation:
         self.strategy = strategy
         self.precision = precision
         self.dtype = np.dtype(precision)
-        self.threads = effective_threads(threads)
+        self.threads = effective_threads(None if threads is None else _whole("threads", threads, 1))
         simd = os.environ.get("SPHCORE_SIMD") or None
         if simd is not None and simd not in _inter.STENCIL_ISAS:
             raise ValueError(f"SPHCORE_SIMD must be one of {_inter.STENCIL_ISAS}, got {simd!r}")
@@ -562,9 +590,7 @@ class Simulation:
 
     def step(self, n: int = 1):
         """Advance n time steps."""
-        n = int(n)
-        if n < 0:
-            raise ValueError(f"n must be >= 0, got {n}")
+        n = _whole("n", n, 0)
         for _ in range(n):
             self._one_step()
         return self
@@ -690,19 +716,22 @@ class Simulation:
         returning True, stops the run cleanly (Cancelled is raised after the file is finalised).
         A diverging run raises SimulationDiverged after the frames so far and a last diagnostic frame
         are written.  Returns self."""
+        # every argument is checked before anything runs or any file is touched
         run = self.scene.run
-        t_end = run.t_end if t_end is None else float(t_end)
-        if not t_end > 0 or not math.isfinite(t_end):
-            raise ValueError(f"t_end must be a finite number > 0, got {t_end}")
-        every = (run.every if run.every is not None else t_end / 20.0) if every is None else float(every)
-        if not every > 0:
-            raise ValueError(f"every must be > 0, got {every}")
-        max_steps = run.max_steps if max_steps is None else max_steps
-        checkpoint_every = run.checkpoint_every if checkpoint_every is None else checkpoint_every
+        t_end = _positive("t_end", run.t_end if t_end is None else t_end)
+        every = (run.every if run.every is not None else t_end / 20.0) if every is None else every
+        every = _positive("every", every)
+        # 0 = no step (max_steps: what a resumed service job has left) / no checkpoints
+        max_steps = run.max_steps if max_steps is None else _whole("max_steps", max_steps, 0)
+        checkpoint_every = (run.checkpoint_every if checkpoint_every is None
+                            else _whole("checkpoint_every", checkpoint_every, 0))
+        _callable_or_none("progress", progress)
+        _callable_or_none("cancel", cancel)
         writer = None
         if output is not None:
             from . import io as _io
 
+            _io.check_writable(output, "output")
             writer = _io.ResultWriter.for_simulation(self, output)
         wall0 = _time.perf_counter()
         step0 = self.steps

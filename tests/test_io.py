@@ -330,3 +330,60 @@ def test_an_ignored_sigint_stays_ignored_by_write_frame(tmp_path, monkeypatch, s
     w.close(sim, status="completed")
     res = sphcore.load(str(tmp_path / "ign.h5"))
     assert list(res.steps) == [0] and res.verify() == []
+
+
+def _tiny_sim(**kw):
+    return sphcore.Simulation(sphcore.scenes.build("periodic_box", dim=2, n_side=12, t_end=0.01), **kw)
+
+
+@pytest.mark.parametrize("kwargs, words", [
+    ({"t_end": "x"}, ["t_end", "finite number > 0"]),
+    ({"t_end": float("inf")}, ["t_end", "finite number > 0"]),
+    ({"every": float("nan")}, ["every", "finite number > 0"]),
+    ({"every": float("inf")}, ["every", "finite number > 0"]),
+    ({"max_steps": -1}, ["max_steps", "whole number >= 0"]),
+    ({"max_steps": 1.5}, ["max_steps", "whole number >= 0"]),
+    ({"max_steps": "3"}, ["max_steps", "whole number >= 0"]),
+    ({"checkpoint_every": -2}, ["checkpoint_every", "whole number >= 0"]),
+    ({"progress": 3}, ["progress", "callable"]),
+    ({"cancel": "yes"}, ["cancel", "callable"]),
+])
+def test_bad_run_arguments_are_refused_by_name_before_the_output_is_touched(tmp_path, kwargs, words):
+    out = tmp_path / "keep.h5"
+    out.write_bytes(b"an earlier run's results")
+    sim = _tiny_sim()
+    with pytest.raises(ValueError) as exc:
+        sim.run(output=str(out), **kwargs)
+    for w in words:
+        assert w in str(exc.value), (w, str(exc.value))
+    assert sim.steps == 0 and sim.time == 0.0
+    assert out.read_bytes() == b"an earlier run's results"      # not truncated
+
+
+def test_an_output_that_cannot_be_created_is_refused_by_name_before_any_step(tmp_path):
+    sim = _tiny_sim()
+    for output, words in [(tmp_path / "missing" / "x.h5", ["output", "does not exist"]),
+                          (tmp_path, ["output", "is a directory"]),
+                          (3, ["output", "file path"])]:
+        with pytest.raises(ValueError) as exc:
+            sim.run(output=output)
+        for w in words:
+            assert w in str(exc.value), (w, str(exc.value))
+    assert sim.steps == 0
+    assert not (tmp_path / "missing").exists()
+    with pytest.raises(sio.ResultsFileError, match="is a directory"):
+        sphcore.load(tmp_path)
+    # 0 means none: no step / no checkpoint (what a resumed service job passes)
+    sim.run(output=tmp_path / "ok.h5", max_steps=0, checkpoint_every=0)
+    assert sim.steps == 0 and len(sphcore.load(tmp_path / "ok.h5")) >= 1
+
+
+@pytest.mark.parametrize("threads", [0, -1, 1.5, "2", True])
+def test_bad_thread_counts_and_step_counts_are_refused_by_name(threads):
+    with pytest.raises(ValueError, match="threads must be a whole number >= 1"):
+        _tiny_sim(threads=threads)
+    sim = _tiny_sim(threads=np.int64(1))
+    for n in (-1, 1.5, "x"):
+        with pytest.raises(ValueError, match="n must be a whole number >= 0"):
+            sim.step(n)
+    assert sim.step(np.int32(2)).steps == 2
