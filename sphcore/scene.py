@@ -150,6 +150,7 @@ class Scene(_Strict):
 
             if self.builder.name not in _scenes.BUILDERS:
                 raise ValueError(f"builder.name: unknown scene {self.builder.name!r}; known: {sorted(_scenes.BUILDERS)}")
+            _scenes.BUILDERS[self.builder.name].check_params(self.builder.params)
         else:
             self._check_particles()
         limit = DEFAULT_MAX_PARTICLES
@@ -211,8 +212,7 @@ class Scene(_Strict):
 
     def with_run(self, **changes) -> "Scene":
         """A copy with run settings changed (validated)."""
-        run = self.run.model_copy(update=changes)
-        Run.model_validate(run.model_dump())
+        run = Run.model_validate({**self.run.model_dump(), **changes})   # unknown names refused too
         return self.model_copy(update={"run": run})
 
     def make_particles(self) -> dict[str, np.ndarray]:

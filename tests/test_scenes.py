@@ -1,5 +1,6 @@
 """Scene builders: JSON round trip, documented parameters, geometry, and validation errors that name the
 field and the bound."""
+import json
 import math
 
 import numpy as np
@@ -179,13 +180,52 @@ def test_too_many_particles_for_the_context_limit():
     Scene.model_validate_json(s.model_dump_json(), context={"max_particles": s.estimated_particles()})
 
 
-def test_builder_parameter_errors():
+@pytest.mark.parametrize("name, param, value, limit", [
+    ("periodic_box", "n_side", 0, "greater than or equal to 1"),
+    ("periodic_box", "n_side", 1.5, "valid integer"),
+    ("periodic_box", "dx", float("nan"), "finite number"),
+    ("periodic_box", "jitter", 5, "less than 1"),
+    ("periodic_box", "seed", -1, "greater than or equal to 0"),
+    ("periodic_box", "dim", 4, "2 or 3"),
+    ("periodic_box", "c0", "fast", "valid number"),
+    ("dam_break", "dx", -1, "greater than 0"),
+    ("dam_break", "a", float("inf"), "finite number"),
+    ("dam_break", "viscosity", -1e-3, "greater than or equal to 0"),
+    ("poiseuille", "n", 1, "greater than or equal to 2"),
+    ("poiseuille", "nu", 0, "greater than 0"),
+    ("couette", "xi", "calibrated", "'lattice'"),
+    ("couette", "wall_gap", "far", "'auto'"),
+    ("hydrostatic_tank", "g", 0, "greater than 0"),
+    ("taylor_green", "dim", 3, "2"),
+    ("taylor_green", "Re", 0, "greater than 0"),
+])
+def test_builder_parameters_are_checked_by_name_against_their_limits(name, param, value, limit):
+    # the builder call (Python, the CLI's --set, the trade sweep) ...
+    with pytest.raises(ValueError) as exc:
+        sphcore.scenes.build(name, **{param: value})
+    msg = str(exc.value)
+    assert "\n" not in msg and f"scene {name!r}" in msg and f"{param}:" in msg and limit in msg, msg
+    # ... and a built Scene's stored parameters, as a Scene JSON sent to the service carries them
+    data = json.loads(sphcore.scenes.build(name).model_dump_json())
+    data["builder"]["params"][param] = value
+    with pytest.raises(pydantic.ValidationError) as exc:
+        Scene.model_validate(data)
+    assert f"builder.params: {param}:" in str(exc.value) and limit in str(exc.value), str(exc.value)
+
+
+def test_unknown_builder_and_run_parameters_are_refused_by_name():
     with pytest.raises(ValueError, match="unknown parameter"):
         sphcore.scenes.build("couette", nonsense=1)
-    with pytest.raises(ValueError, match="xi"):
-        sphcore.scenes.couette(xi="calibrated")
-    with pytest.raises(ValueError, match="n must be"):
-        sphcore.scenes.poiseuille(n=1)
+    with pytest.raises(ValueError, match="nonsense"):
+        sphcore.scenes.couette(nonsense=1)        # the builder's **run goes to Run, which knows no such field
+    data = json.loads(sphcore.scenes.build("couette").model_dump_json())
+    data["builder"]["params"]["nonsense"] = 1
+    with pytest.raises(pydantic.ValidationError, match="builder.params: nonsense: Extra inputs"):
+        Scene.model_validate(data)
+    s = sphcore.scenes.build("couette")
+    with pytest.raises(pydantic.ValidationError, match="nonsense"):
+        s.with_run(nonsense=1)
+    assert s.with_run(cfl=0.1).run.cfl == 0.1
 
 
 def _outside_scene():

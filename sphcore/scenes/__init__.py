@@ -6,11 +6,14 @@ calls the builder's ``particles`` to regenerate the arrays deterministically.
 """
 from __future__ import annotations
 
+import functools
 import inspect
+import typing
 from dataclasses import dataclass
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
+import pydantic
 
 BUILDERS: dict[str, "Entry"] = {}
 
@@ -22,6 +25,8 @@ class Entry:
     particles: Callable
     estimate: Callable
     doc: str
+    #: the builder's parameters (names, types, limits and defaults from its signature) as a pydantic model
+    params_model: Any = None
 
     @property
     def params(self) -> dict:
@@ -29,11 +34,60 @@ class Entry:
         sig = inspect.signature(self.make)
         return {k: p.default for k, p in sig.parameters.items() if p.default is not inspect.Parameter.empty}
 
+    def check_params(self, params: dict) -> dict:
+        """The stored ``builder.params`` of a Scene checked against the builder's signature: a ValueError
+        naming the parameter and its limit (a Scene JSON sent to the service is checked as a build is)."""
+        try:
+            self.params_model.model_validate(params)
+        except pydantic.ValidationError as exc:
+            raise ValueError(f"builder.params: {params_message(exc)}") from None
+        return params
+
+
+def params_message(exc: pydantic.ValidationError) -> str:
+    """``name: limit (got value)`` for each failing parameter (a union's alternatives joined by 'or')."""
+    by_param: dict[str, list] = {}
+    for e in exc.errors():
+        by_param.setdefault(str(e["loc"][0]) if e.get("loc") else "", []).append(e)
+    parts = []
+    for name, errs in by_param.items():
+        msgs = list(dict.fromkeys(e.get("msg", "") for e in errs))
+        got = "" if errs[0].get("type") == "extra_forbidden" else f" (got {errs[0].get('input')!r})"
+        parts.append(f"{name}: {' or '.join(msgs)}{got}")
+    return "; ".join(parts)
+
+
+def _params_model(make):
+    """A pydantic model of the builder's keyword parameters: the annotations (Annotated limits included)
+    and the defaults of its signature, finite numbers only, unknown names refused."""
+    hints = typing.get_type_hints(make, include_extras=True)
+    fields = {k: (hints.get(k, Any), p.default) for k, p in inspect.signature(make).parameters.items()
+              if p.kind is inspect.Parameter.POSITIONAL_OR_KEYWORD}
+    config = pydantic.ConfigDict(extra="forbid", allow_inf_nan=False)
+    return pydantic.create_model(f"{make.__name__}_params", __config__=config, **fields)
+
 
 def register(make, particles, estimate):
-    entry = Entry(make.__name__, make, particles, estimate, inspect.getdoc(make) or "")
+    """Register a builder; returns it wrapped so that every call (``build``, the module attribute, the
+    CLI's --set, the trade sweep) checks its parameters first: a one-line ValueError naming the
+    parameter and its limit instead of a geometry error further on."""
+    model = _params_model(make)
+    sig = inspect.signature(make)
+
+    @functools.wraps(make)
+    def checked(*args, **kwargs):
+        bound = sig.bind(*args, **kwargs)
+        named = {k: v for k, v in bound.arguments.items() if k in model.model_fields}
+        rest = {k: v for k, v in bound.arguments.items() if k not in model.model_fields}
+        try:
+            values = model.model_validate(named)
+        except pydantic.ValidationError as exc:
+            raise ValueError(f"scene {make.__name__!r}: {params_message(exc)}") from None
+        return make(**{k: getattr(values, k) for k in named}, **{k2: v2 for v in rest.values() for k2, v2 in v.items()})
+
+    entry = Entry(make.__name__, checked, particles, estimate, inspect.getdoc(make) or "", model)
     BUILDERS[entry.name] = entry
-    return make
+    return checked
 
 
 def get(name: str) -> Entry:
@@ -110,11 +164,12 @@ from . import poiseuille as _poiseuille  # noqa: E402,F401
 from . import hydrostatic_tank as _hydrostatic_tank  # noqa: E402,F401
 from . import taylor_green as _taylor_green  # noqa: E402,F401
 
-dam_break = _dam_break.dam_break
-periodic_box = _periodic_box.periodic_box
-couette = _couette.couette
-poiseuille = _poiseuille.poiseuille
-hydrostatic_tank = _hydrostatic_tank.hydrostatic_tank
-taylor_green = _taylor_green.taylor_green
+# the registered (parameter-checking) builders
+dam_break = BUILDERS["dam_break"].make
+periodic_box = BUILDERS["periodic_box"].make
+couette = BUILDERS["couette"].make
+poiseuille = BUILDERS["poiseuille"].make
+hydrostatic_tank = BUILDERS["hydrostatic_tank"].make
+taylor_green = BUILDERS["taylor_green"].make
 
 __all__ = ["BUILDERS", "build", "from_arrays", "get", "register"] + sorted(BUILDERS)

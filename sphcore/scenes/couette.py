@@ -10,6 +10,12 @@ import math
 import numpy as np
 
 from . import register
+from ._params import Count, Dim, Intervals, Literal, Optional, Positive
+
+#: the viscous constant: a number, 'lattice' or None (see couette)
+Xi = Positive | Literal["lattice"] | None
+#: the first wall row's offset in dx, or 'auto'
+WallGap = float | Literal["auto"]
 from ._geometry import channel, count_channel, lattice_wall_offset, lattice_xi
 
 #: fixed-step coefficient of the viscous limit dt = VISCOUS_DT (4 / xi) h^2 / nu (symplectic integrator;
@@ -58,10 +64,6 @@ def channel_scene(name, *, dim, n, L, nu, rho0, h_over_dx, periodic_cells, c0, x
     """Scene of a periodic channel between plates at y = 0 and y = L (couette, poiseuille)."""
     from ..scene import Builder, Physics, Run, Scene
 
-    if dim not in (2, 3):
-        raise ValueError(f"dim must be 2 or 3, got {dim}")
-    if int(n) < 2:
-        raise ValueError(f"n must be >= 2 (lattice intervals across the gap), got {n}")
     nl = int(math.ceil(2.0 * h_over_dx - 1e-9)) if layers is None else int(layers)
     gap = resolve_wall_gap(wall_gap, dim, h_over_dx, nl)
     dx = L / (int(n) - 2.0 * gap)
@@ -106,10 +108,10 @@ def channel_estimate(scene):
     return count_channel(length, length, p["L"], scene.dx, p["layers"], p["dim"], p["wall_gap"])
 
 
-def couette(dim: int = 2, n: int = 20, L: float = 1e-3, V0: float = 1.25e-5, nu: float = 1e-6,
-            rho0: float = 1000.0, h_over_dx: float = 1.3, periodic_cells: int | None = None,
-            c0: float | None = None, c0_factor: float = 10.0, xi: float | str | None = "lattice",
-            layers: int | None = None, wall_gap: float | str = "auto", t_end: float = 0.5, **run):
+def couette(dim: Dim = 2, n: Intervals = 20, L: Positive = 1e-3, V0: float = 1.25e-5, nu: Positive = 1e-6,
+            rho0: Positive = 1000.0, h_over_dx: Positive = 1.3, periodic_cells: Optional[Count] = None,
+            c0: Optional[Positive] = None, c0_factor: Positive = 10.0, xi: Xi = "lattice",
+            layers: Optional[Count] = None, wall_gap: WallGap = "auto", t_end: Positive = 0.5, **run):
     """Plate-driven start-up Couette flow.
 
     Parameters (defaults: Morris et al. 1997, Re = V0 L / nu = 0.0125):

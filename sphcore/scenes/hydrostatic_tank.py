@@ -7,15 +7,16 @@ import math
 import numpy as np
 
 from . import register
+from ._params import Count, Dim, NonNegative, Optional, Positive
 from ._geometry import count_lattice, count_tank_walls, hydrostatic_density, lattice, tank_walls, wall_layers
 
 G = 9.81
 
 
-def hydrostatic_tank(dim: int = 2, n: int = 20, H: float = 1.0, width: float | None = None,
-                     depth: float | None = None, tank_height: float | None = None, rho0: float = 1000.0,
-                     g: float = G, h_over_dx: float = 1.5, c0_factor: float = 10.0, nu: float | None = None,
-                     t_end: float = 2.0, **run):
+def hydrostatic_tank(dim: Dim = 2, n: Count = 20, H: Positive = 1.0, width: Optional[Positive] = None,
+                     depth: Optional[Positive] = None, tank_height: Optional[Positive] = None,
+                     rho0: Positive = 1000.0, g: Positive = G, h_over_dx: Positive = 1.5, c0_factor: Positive = 10.0,
+                     nu: Optional[NonNegative] = None, t_end: Positive = 2.0, **run):
     """Fluid block [0, width] x [0, H] (x [0, depth] in 3D) at rest in an open tank with dynamic boundary
     walls (floor and side walls, ceil(2h/dx) particle rows), gravity -g along the last axis.
 
@@ -46,8 +47,6 @@ def hydrostatic_tank(dim: int = 2, n: int = 20, H: float = 1.0, width: float | N
     """
     from ..scene import Builder, Physics, Run, Scene
 
-    if dim not in (2, 3):
-        raise ValueError(f"dim must be 2 or 3, got {dim}")
     W = H if width is None else float(width)
     D = W if depth is None else float(depth)
     top = 1.25 * H if tank_height is None else float(tank_height)

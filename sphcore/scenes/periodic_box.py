@@ -5,12 +5,13 @@ from __future__ import annotations
 import numpy as np
 
 from . import register
+from ._params import Count, Dim, Fraction, NonNegative, Positive, Seed
 from ._geometry import count_lattice, lattice
 
 
-def periodic_box(dim: int = 3, n_side: int = 20, dx: float = 0.01, h_over_dx: float = 1.3, jitter: float = 0.1,
-                 v_scale: float = 0.1, rho_jitter: float = 0.01, viscosity: float = 1e-3, c0: float = 10.0,
-                 seed: int = 1, t_end: float = 0.01, **run):
+def periodic_box(dim: Dim = 3, n_side: Count = 20, dx: Positive = 0.01, h_over_dx: Positive = 1.3,
+                 jitter: Fraction = 0.1, v_scale: NonNegative = 0.1, rho_jitter: Fraction = 0.01,
+                 viscosity: NonNegative = 1e-3, c0: Positive = 10.0, seed: Seed = 1, t_end: Positive = 0.01, **run):
     """n_side^dim particles on a lattice of spacing dx, jittered by +-jitter/2 dx, velocities uniform in
     +-v_scale, densities rho0 (1 +- rho_jitter), viscosity mu (0 turns the viscous term off)."""
     from ..scene import Builder, Physics, Run, Scene

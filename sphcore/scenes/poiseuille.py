@@ -4,13 +4,14 @@ at t = 0, a body force F along x (the physics' gravity vector), periodic along t
 from __future__ import annotations
 
 from . import register
-from .couette import channel_estimate, channel_scene, plate_particles, sound_speed
+from ._params import Count, Dim, Intervals, Optional, Positive
+from .couette import WallGap, Xi, channel_estimate, channel_scene, plate_particles, sound_speed
 
 
-def poiseuille(dim: int = 2, n: int = 20, L: float = 1e-3, F: float = 2e-4, nu: float = 1e-6,
-               rho0: float = 1000.0, h_over_dx: float = 1.3, periodic_cells: int | None = None,
-               c0: float | None = None, c0_factor: float = 10.0, xi: float | str | None = "lattice",
-               layers: int | None = None, wall_gap: float | str = "auto", t_end: float = 0.5, **run):
+def poiseuille(dim: Dim = 2, n: Intervals = 20, L: Positive = 1e-3, F: float = 2e-4, nu: Positive = 1e-6,
+               rho0: Positive = 1000.0, h_over_dx: Positive = 1.3, periodic_cells: Optional[Count] = None,
+               c0: Optional[Positive] = None, c0_factor: Positive = 10.0, xi: Xi = "lattice",
+               layers: Optional[Count] = None, wall_gap: WallGap = "auto", t_end: Positive = 0.5, **run):
     """Body-force-driven start-up flow between fixed plates.
 
     Parameters (defaults: Morris et al. 1997; peak velocity F L^2 / (8 nu) = 2.5e-5 m/s, Re = 0.025):

@@ -5,13 +5,13 @@ from __future__ import annotations
 import numpy as np
 
 from . import register
+from ._params import Count, Literal, NonNegative, Positive
 from ._geometry import count_lattice, lattice
 
 
-def taylor_green(dim: int = 2, Re: float = 100.0, n: int = 40, L: float = 1.0, U: float = 1.0,
-                 rho0: float = 1000.0, h_over_dx: float = 3.0, c0_factor: float = 10.0, background: float = 0.0,
-                 t_end: float = 0.25,
-                 **run):
+def taylor_green(dim: Literal[2] = 2, Re: Positive = 100.0, n: Count = 40, L: Positive = 1.0, U: Positive = 1.0,
+                 rho0: Positive = 1000.0, h_over_dx: Positive = 3.0, c0_factor: Positive = 10.0,
+                 background: NonNegative = 0.0, t_end: Positive = 0.25, **run):
     """Periodic box [0, L)^2 with u = -U cos(kx) sin(ky), v = U sin(kx) cos(ky), k = 2 pi / L, and the
     matching pressure -rho0 U^2/4 (cos 2kx + cos 2ky) as Tait density; viscosity nu = U L / Re.
 
@@ -41,10 +41,6 @@ def taylor_green(dim: int = 2, Re: float = 100.0, n: int = 40, L: float = 1.0, U
     """
     from ..scene import Builder, Physics, Run, Scene
 
-    if dim != 2:
-        raise ValueError(f"taylor_green: dim must be 2, got {dim}")
-    if not Re > 0:
-        raise ValueError(f"taylor_green: Re must be > 0, got {Re}")
     dx = L / int(n)
     nu = U * L / Re
     c0 = c0_factor * U
