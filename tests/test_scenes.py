@@ -261,3 +261,26 @@ def test_bad_particle_values_are_refused_naming_the_field(field, value, words):
         sphcore.Simulation(sphcore.scenes.from_arrays(x, h=0.13, dx=0.1, domain=([0.0, 0.0], [1.0, 1.0]), **arrays))
     for w in words:
         assert w in str(exc.value), (w, str(exc.value))
+
+
+@pytest.mark.parametrize("name, params, words", [
+    ("dam_break", {"a": 0.5, "tank_length": 0.3}, ["a = 0.5 must be <= tank_length = 0.3"]),
+    ("dam_break", {"column_height": 1.0, "tank_height": 0.5}, ["column_height = 1 must be <= tank_height = 0.5"]),
+    ("dam_break", {"dx": 0.3}, ["a = 0.25 must be >= dx = 0.3"]),
+    ("dam_break", {"dim": 3, "dx": 0.05, "a": 0.1, "tank_width": 0.01}, ["tank_width = 0.01 must be >= dx = 0.05"]),
+    ("hydrostatic_tank", {"tank_height": 0.5}, ["tank_height = 0.5 must be >= H = 1"]),
+])
+def test_a_fluid_that_does_not_fit_its_tank_is_refused_by_name(name, params, words):
+    with pytest.raises(ValueError) as exc:      # was: fluid overlapping the walls, or "outside the domain"
+        sphcore.scenes.build(name, **params)
+    for w in ["builder.params", *words]:
+        assert w in str(exc.value), str(exc.value)
+    # the same check on a Scene JSON's stored parameters (the service's input)
+    data = json.loads(sphcore.scenes.build(name, dim=params.get("dim", 2)).model_dump_json())
+    data["builder"]["params"].update(params)
+    with pytest.raises(pydantic.ValidationError, match=words[0].split(" must")[0]):
+        Scene.model_validate(data)
+    data = json.loads(sphcore.scenes.build(name).model_dump_json())
+    del data["builder"]["params"]["dx" if name == "dam_break" else "H"]
+    with pytest.raises(pydantic.ValidationError, match="needs the parameter"):
+        Scene.model_validate(data)

@@ -10,7 +10,7 @@ import functools
 import inspect
 import typing
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any, Callable, Optional
 
 import numpy as np
 import pydantic
@@ -27,6 +27,9 @@ class Entry:
     doc: str
     #: the builder's parameters (names, types, limits and defaults from its signature) as a pydantic model
     params_model: Any = None
+    #: check(params) -> None: the limits between parameters (a column that must fit in its tank), on the
+    #: stored params, raising ValueError
+    check: Optional[Callable] = None
 
     @property
     def params(self) -> dict:
@@ -41,6 +44,11 @@ class Entry:
             self.params_model.model_validate(params)
         except pydantic.ValidationError as exc:
             raise ValueError(f"builder.params: {params_message(exc)}") from None
+        if self.check is not None:
+            try:
+                self.check(params)
+            except KeyError as exc:
+                raise ValueError(f"builder.params: scene {self.name!r} needs the parameter {exc}") from None
         return params
 
 
@@ -67,10 +75,11 @@ def _params_model(make):
     return pydantic.create_model(f"{make.__name__}_params", __config__=config, **fields)
 
 
-def register(make, particles, estimate):
+def register(make, particles, estimate, check=None):
     """Register a builder; returns it wrapped so that every call (``build``, the module attribute, the
     CLI's --set, the trade sweep) checks its parameters first: a one-line ValueError naming the
-    parameter and its limit instead of a geometry error further on."""
+    parameter and its limit instead of a geometry error further on.  ``check`` (see Entry) runs on the
+    params the builder stores, when its Scene is validated."""
     model = _params_model(make)
     sig = inspect.signature(make)
 
@@ -85,7 +94,7 @@ def register(make, particles, estimate):
             raise ValueError(f"scene {make.__name__!r}: {params_message(exc)}") from None
         return make(**{k: getattr(values, k) for k in named}, **{k2: v2 for v in rest.values() for k2, v2 in v.items()})
 
-    entry = Entry(make.__name__, checked, particles, estimate, inspect.getdoc(make) or "", model)
+    entry = Entry(make.__name__, checked, particles, estimate, inspect.getdoc(make) or "", model, check)
     BUILDERS[entry.name] = entry
     return checked
 

@@ -79,4 +79,15 @@ def estimate(scene):
     return count_lattice(clo, chi, p["dx"]) + count_tank_walls(tlo, thi, p["dx"], wall_layers(scene.h, p["dx"]))
 
 
-register(dam_break, particles, estimate)
+def check(p):
+    """The column fits in the tank and holds at least one particle row along each side."""
+    for name, limit in (("a", "tank_length"), ("column_height", "tank_height")):
+        if p[name] > p[limit]:
+            raise ValueError(f"builder.params: {name} = {p[name]:g} must be <= {limit} = {p[limit]:g} "
+                             f"(the column must fit in the tank)")
+    for name in ("a", "column_height") + (("tank_width",) if p["dim"] == 3 else ()):
+        if p[name] < p["dx"]:
+            raise ValueError(f"builder.params: {name} = {p[name]:g} must be >= dx = {p['dx']:g} (one particle row)")
+
+
+register(dam_break, particles, estimate, check)

@@ -100,4 +100,11 @@ def estimate(scene):
     return count_lattice(flo, fhi, dx) + count_tank_walls(tlo, thi, dx, wall_layers(scene.h, dx))
 
 
-register(hydrostatic_tank, particles, estimate)
+def check(p):
+    """The fluid fits in the tank."""
+    if p["tank_height"] < p["H"]:
+        raise ValueError(f"builder.params: tank_height = {p['tank_height']:g} must be >= H = {p['H']:g} "
+                         f"(the fluid must fit in the tank)")
+
+
+register(hydrostatic_tank, particles, estimate, check)
