@@ -77,6 +77,13 @@ def test_bad_input_is_4xx(make_server):
     bad["builder"]["params"] = {}
     r = c.post("/jobs", json={"scene": bad})
     assert r.status_code == 422 and "params" in _detail(r)
+    for key, value, words in (("dx", float("inf"), ["builder.params: dx", "finite"]),
+                              ("a", 5.0, ["builder.params: a = 5 must be <= tank_length"])):
+        bad = dam()
+        bad["builder"]["params"][key] = value
+        r = c.post("/jobs", content=json.dumps({"scene": bad}).replace("Infinity", "1e999"),
+                   headers={"content-type": "application/json"})
+        assert r.status_code == 422 and all(w in _detail(r) for w in words), _detail(r)
     # limits -> 422 naming the limit
     r = c.post("/jobs", json={"scene": dam(dx=0.01)})
     assert r.status_code == 422 and "limit" in _detail(r) and "1000" in _detail(r)
