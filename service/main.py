@@ -94,13 +94,45 @@ def create_app(settings: Optional[Settings] = None) -> FastAPI:
     return app
 
 
+class ServiceConfigError(ValueError):
+    """A setting the service cannot start with (named, with its limit): reported in one line, before uvicorn."""
+
+
+def check_settings(settings: dict) -> Settings:
+    """Settings from keyword values and SPHCORE_* variables, and a data directory the server can create and
+    lock -- or a ServiceConfigError naming the variable (not a traceback from uvicorn's startup)."""
+    from pydantic import ValidationError
+
+    try:
+        s = Settings(**settings)
+    except ValidationError as exc:
+        parts = []
+        for e in exc.errors():
+            name = ".".join(str(p) for p in e.get("loc", ()))
+            parts.append(f"SPHCORE_{name.upper()}: {e.get('msg', '')} (got {e.get('input')!r})")
+        raise ServiceConfigError("; ".join(parts)) from None
+    d = Path(s.data_dir).expanduser().resolve()
+    try:
+        Path(d, "jobs").mkdir(parents=True, exist_ok=True)
+        if not os.access(d, os.W_OK):
+            raise PermissionError(f"{d} is not writeable")
+        _lock_data_dir(d).close()         # in use by another server? (the lifespan takes the lock for good)
+    except RuntimeError as exc:
+        raise ServiceConfigError(str(exc)) from None
+    except OSError as exc:
+        raise ServiceConfigError(f"data directory (--data-dir / SPHCORE_DATA_DIR) {d}: cannot be used "
+                                 f"({exc.strerror or exc})") from None
+    return s
+
+
 def serve(host: str = "127.0.0.1", port: int = 8000, data_dir=None, **settings) -> None:
-    """Run the service with uvicorn until SIGINT / SIGTERM (other settings from SPHCORE_* variables)."""
+    """Run the service with uvicorn until SIGINT / SIGTERM (other settings from SPHCORE_* variables).
+    A bad setting raises ServiceConfigError before the server starts."""
     import uvicorn
 
     if data_dir is not None:
         settings["data_dir"] = Path(data_dir)
-    app = create_app(Settings(**settings))
+    app = create_app(check_settings(settings))
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     uvicorn.run(app, host=host, port=int(port), log_level="info")
 
@@ -114,4 +146,7 @@ def main(argv=None) -> None:
     p.add_argument("--data-dir", default=None,
                    help="job database and results (default: $SPHCORE_DATA_DIR or ./sphcore-data)")
     a = p.parse_args(argv)
-    serve(host=a.host, port=a.port, data_dir=a.data_dir)
+    try:
+        serve(host=a.host, port=a.port, data_dir=a.data_dir)
+    except ServiceConfigError as exc:
+        p.exit(2, f"{p.prog}: error: {exc}\n")

@@ -417,11 +417,15 @@ def cmd_plot(args) -> int:
 
 def cmd_serve(args) -> int:
     try:
-        from service.main import serve
+        from service.main import ServiceConfigError, serve
     except ImportError as exc:
         _err(f"the job service is not available ({exc})")
         return EXIT_ERROR
-    serve(host=args.host, port=args.port, data_dir=args.data_dir)
+    try:
+        serve(host=args.host, port=args.port, data_dir=args.data_dir)
+    except ServiceConfigError as exc:
+        _err(f"serve: {exc}")
+        return EXIT_USAGE
     return EXIT_OK
 
 

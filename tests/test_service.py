@@ -154,5 +154,28 @@ def test_one_server_per_data_dir(server):
     other = Server(server.data_dir)
     with pytest.raises(RuntimeError, match="in use by another"):
         other.start(timeout=30)
-    other.stop()
+    log = other.log()
+    assert other.stop() == 2 and "Traceback" not in log, log    # one line, before uvicorn starts
     assert server.client.get("/health").status_code == 200
+
+
+@pytest.mark.parametrize("env, args, words", [
+    ({"SPHCORE_MAX_PARTICLES": "abc"}, [], ["SPHCORE_MAX_PARTICLES", "valid integer", "'abc'"]),
+    ({"SPHCORE_MAX_CONCURRENT": "0"}, [], ["SPHCORE_MAX_CONCURRENT", "greater than or equal to 1"]),
+    ({}, ["--data-dir", "{tmp}/a_file"], ["data directory", "a_file", "Not a directory"]),
+])
+def test_a_bad_setting_stops_the_server_in_one_line_naming_it(tmp_path, env, args, words):
+    import os
+    import subprocess
+    import sys
+
+    from service_fixtures import ROOT
+
+    (tmp_path / "a_file").write_text("")
+    args = [a.replace("{tmp}", str(tmp_path)) for a in args] or ["--data-dir", str(tmp_path / "data")]
+    for cmd in ([sys.executable, "-m", "service"], [sys.executable, "-m", "sphcore", "serve"]):
+        r = subprocess.run(cmd + ["--port", "1"] + args, cwd=str(ROOT), capture_output=True, text=True,
+                           timeout=60, env={**os.environ, **env})
+        assert r.returncode == 2, (r.returncode, r.stderr)
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1 and all(w in lines[0] for w in words), r.stderr
