@@ -258,6 +258,7 @@ def test_serve_calls_the_service(monkeypatch, tmp_path):
     calls = []
     fake = types.ModuleType("service.main")
     fake.serve = lambda **kw: calls.append(kw)
+    fake.ServiceConfigError = type("ServiceConfigError", (ValueError,), {})
     pkg = types.ModuleType("service")
     pkg.main = fake
     monkeypatch.setitem(sys.modules, "service", pkg)
