@@ -779,13 +779,20 @@ class Result:
 
     def frame(self, k: int) -> Frame:
         n = len(self._frames)
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)):
+            raise TypeError(f"frame index must be an int (or, with [], a slice), got {type(k).__name__}")
+        k = int(k)
         if not -n <= k < n:
             raise IndexError(f"frame {k} out of range: the file has {n} frames")
         k %= n
         group, t, s, h, diag = self._frames[k]
         return Frame(self.path, group, k, t, s, h, diag)
 
-    __getitem__ = frame
+    def __getitem__(self, k):
+        """``result[k]`` one frame (negative counts from the end); ``result[a:b:c]`` a list of frames."""
+        if isinstance(k, slice):
+            return [self.frame(i) for i in range(*k.indices(len(self)))]
+        return self.frame(k)
 
     def __iter__(self):
         return (self.frame(k) for k in range(len(self)))

@@ -387,3 +387,22 @@ def test_bad_thread_counts_and_step_counts_are_refused_by_name(threads):
         with pytest.raises(ValueError, match="n must be a whole number >= 0"):
             sim.step(n)
     assert sim.step(np.int32(2)).steps == 2
+
+
+def test_frames_are_indexed_like_a_sequence(tmp_path):
+    out = tmp_path / "r.h5"
+    _tiny_sim().run(output=out, every=0.002)
+    res = sphcore.load(out)
+    n = len(res)
+    assert n >= 5
+    steps = [fr.step for fr in res]
+    assert steps == sorted(steps) and len(set(steps)) == n
+    assert res[-1].step == steps[-1] and res[np.int64(1)].step == steps[1]
+    assert [fr.step for fr in res[1:4]] == steps[1:4]
+    assert [fr.step for fr in res[::-2]] == steps[::-2]
+    assert res[n:] == []
+    with pytest.raises(IndexError, match=f"frame {n} out of range: the file has {n} frames"):
+        res[n]
+    for bad in ("x", 1.0, None):
+        with pytest.raises(TypeError, match="frame index must be an int"):
+            res[bad]
