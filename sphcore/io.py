@@ -354,7 +354,7 @@ def _init_file_attrs(f, sim, status):
 
 def write_checkpoint_file(sim, path, compression=None):
     """Write a checkpoint of ``sim`` into the results file ``path`` (created if missing; frames kept)."""
-    path = str(path)
+    path = check_writable(path, "checkpoint path")
     comp = _compression_opts(compression)
     if os.path.exists(path):
         try:

@@ -373,6 +373,8 @@ def test_an_output_that_cannot_be_created_is_refused_by_name_before_any_step(tmp
     assert not (tmp_path / "missing").exists()
     with pytest.raises(sio.ResultsFileError, match="is a directory"):
         sphcore.load(tmp_path)
+    with pytest.raises(ValueError, match="checkpoint path .*missing.*does not exist"):
+        sim.checkpoint(tmp_path / "missing" / "c.h5")
     # 0 means none: no step / no checkpoint (what a resumed service job passes)
     sim.run(output=tmp_path / "ok.h5", max_steps=0, checkpoint_every=0)
     assert sim.steps == 0 and len(sphcore.load(tmp_path / "ok.h5")) >= 1
