@@ -82,17 +82,17 @@ def register(make, particles, estimate, check=None):
     params the builder stores, when its Scene is validated."""
     model = _params_model(make)
     sig = inspect.signature(make)
+    var_kw = next((k for k, p in sig.parameters.items() if p.kind is inspect.Parameter.VAR_KEYWORD), None)
 
     @functools.wraps(make)
     def checked(*args, **kwargs):
-        bound = sig.bind(*args, **kwargs)
-        named = {k: v for k, v in bound.arguments.items() if k in model.model_fields}
-        rest = {k: v for k, v in bound.arguments.items() if k not in model.model_fields}
+        named = sig.bind(*args, **kwargs).arguments
+        run = named.pop(var_kw, {}) if var_kw else {}    # the Run fields: checked by Run itself
         try:
             values = model.model_validate(named)
         except pydantic.ValidationError as exc:
             raise ValueError(f"scene {make.__name__!r}: {params_message(exc)}") from None
-        return make(**{k: getattr(values, k) for k in named}, **{k2: v2 for v in rest.values() for k2, v2 in v.items()})
+        return make(**{k: getattr(values, k) for k in named}, **run)
 
     entry = Entry(make.__name__, checked, particles, estimate, inspect.getdoc(make) or "", model, check)
     BUILDERS[entry.name] = entry

@@ -2,7 +2,7 @@
 computed (``register`` turns a builder's signature into a pydantic model; NaN and infinity are refused)."""
 from __future__ import annotations
 
-from typing import Annotated, Literal, Optional
+from typing import Annotated, Literal
 
 from pydantic import Field
 
@@ -20,6 +20,3 @@ Count = Annotated[int, Field(ge=1)]
 Intervals = Annotated[int, Field(ge=2)]
 #: a random seed (numpy's default_rng takes >= 0)
 Seed = Annotated[int, Field(ge=0)]
-
-__all__ = ["Annotated", "Count", "Dim", "Field", "Fraction", "Intervals", "Literal", "NonNegative", "Optional",
-           "Positive", "Seed"]

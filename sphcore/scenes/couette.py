@@ -6,17 +6,18 @@ The plate scenes (this one and :mod:`sphcore.scenes.poiseuille`) share the geome
 from __future__ import annotations
 
 import math
+from typing import Literal, Optional
 
 import numpy as np
 
 from . import register
-from ._params import Count, Dim, Intervals, Literal, Optional, Positive
+from ._geometry import channel, count_channel, lattice_wall_offset, lattice_xi
+from ._params import Count, Dim, Intervals, Positive
 
 #: the viscous constant: a number, 'lattice' or None (see couette)
 Xi = Positive | Literal["lattice"] | None
 #: the first wall row's offset in dx, or 'auto'
 WallGap = float | Literal["auto"]
-from ._geometry import channel, count_channel, lattice_wall_offset, lattice_xi
 
 #: fixed-step coefficient of the viscous limit dt = VISCOUS_DT (4 / xi) h^2 / nu (symplectic integrator;
 #: half of it for pec).  For dv/dt = -lambda v the symplectic scheme is stable for lambda dt <= 2, pec (the

@@ -3,12 +3,13 @@ stillness (reference :func:`sphcore.reference.hydrostatic_pressure`).  2D or 3D.
 from __future__ import annotations
 
 import math
+from typing import Optional
 
 import numpy as np
 
 from . import register
-from ._params import Count, Dim, NonNegative, Optional, Positive
 from ._geometry import count_lattice, count_tank_walls, hydrostatic_density, lattice, tank_walls, wall_layers
+from ._params import Count, Dim, NonNegative, Positive
 
 G = 9.81
 

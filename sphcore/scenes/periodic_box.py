@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from . import register
-from ._params import Count, Dim, Fraction, NonNegative, Positive, Seed
 from ._geometry import count_lattice, lattice
+from ._params import Count, Dim, Fraction, NonNegative, Positive, Seed
 
 
 def periodic_box(dim: Dim = 3, n_side: Count = 20, dx: Positive = 0.01, h_over_dx: Positive = 1.3,

@@ -3,8 +3,10 @@ at t = 0, a body force F along x (the physics' gravity vector), periodic along t
 3D).  Reference: :func:`sphcore.reference.poiseuille_velocity`."""
 from __future__ import annotations
 
+from typing import Optional
+
 from . import register
-from ._params import Count, Dim, Intervals, Optional, Positive
+from ._params import Count, Dim, Intervals, Positive
 from .couette import WallGap, Xi, channel_estimate, channel_scene, plate_particles, sound_speed
 
 

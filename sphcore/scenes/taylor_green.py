@@ -2,11 +2,13 @@
 (reference :func:`sphcore.reference.taylor_green_kinetic_energy`)."""
 from __future__ import annotations
 
+from typing import Literal
+
 import numpy as np
 
 from . import register
-from ._params import Count, Literal, NonNegative, Positive
 from ._geometry import count_lattice, lattice
+from ._params import Count, NonNegative, Positive
 
 
 def taylor_green(dim: Literal[2] = 2, Re: Positive = 100.0, n: Count = 40, L: Positive = 1.0, U: Positive = 1.0,
