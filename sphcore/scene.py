@@ -18,6 +18,8 @@ from typing import Any, Literal, Optional
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
+from .state import validate_particles
+
 #: default ceiling on the particle count of one scene (a setting of the service lowers it)
 DEFAULT_MAX_PARTICLES = 20_000_000
 #: the paper's calibrated viscous constant in 3D (Cleary 1998).  2D has no value in the paper: its
@@ -166,31 +168,21 @@ class Scene(_Strict):
         return self
 
     def _check_particles(self):
+        """Explicit particles: the lists' shapes, then every value as the Simulation will check it (finite,
+        rho and mass > 0, mu >= 0, kind 0/1, x inside the domain), so a bad Scene JSON is refused when it
+        is submitted, not when its job starts."""
         p = self.particles
         n = len(p.x)
         d = self.dim
         if any(len(row) != d for row in p.x):
             raise ValueError(f"particles.x must be a list of {d}-vectors")
-        if n:
-            x = np.asarray(p.x, dtype=np.float64)
-            if not np.isfinite(x).all():
-                raise ValueError("particles.x must be finite")
-            for a in range(d):
-                if a in self.periodic:
-                    continue
-                out = (x[:, a] < self.domain_lo[a]) | (x[:, a] > self.domain_hi[a])
-                if out.any():
-                    i = int(np.argmax(out))
-                    raise ValueError(f"particles.x: particle {i} lies outside the domain on axis {a} "
-                                     f"({x[i, a]} not in [{self.domain_lo[a]}, {self.domain_hi[a]}])")
-        for field in ("v",):
-            arr = getattr(p, field)
-            if arr is not None and (len(arr) != n or any(len(row) != d for row in arr)):
-                raise ValueError(f"particles.{field} must be {n} x {d}")
+        if p.v is not None and (len(p.v) != n or any(len(row) != d for row in p.v)):
+            raise ValueError(f"particles.v must be {n} x {d}")
         for field in ("rho", "mass", "kind", "mu"):
             arr = getattr(p, field)
             if arr is not None and len(arr) != n:
                 raise ValueError(f"particles.{field} must have {n} entries")
+        validate_particles(self.make_particles(), d, self.domain_lo, self.domain_hi, self.periodic)
 
     def estimated_particles(self) -> int:
         if self.particles is not None:

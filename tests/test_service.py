@@ -84,6 +84,20 @@ def test_bad_input_is_4xx(make_server):
         r = c.post("/jobs", content=json.dumps({"scene": bad}).replace("Infinity", "1e999"),
                    headers={"content-type": "application/json"})
         assert r.status_code == 422 and all(w in _detail(r) for w in words), _detail(r)
+    # explicit particles: every value checked at submission (was: accepted, then the job failed)
+    import numpy as np
+    import sphcore
+
+    x = np.array([[0.25, 0.25], [0.35, 0.25], [0.25, 0.35], [0.35, 0.35]])
+    good = json.loads(sphcore.scenes.from_arrays(x, h=0.13, dx=0.1, domain=([0, 0], [1, 1])).model_dump_json())
+    for key, value, words in (("mass", [-1.0] * 4, ["particles.mass must be > 0"]),
+                              ("v", [[1e999, 0.0]] * 4, ["particles.v must be finite"]),
+                              ("kind", [7] * 4, ["particles.kind must be 0 (fluid) or 1 (wall)"])):
+        bad = json.loads(json.dumps(good))
+        bad["particles"][key] = value
+        r = c.post("/jobs", content=json.dumps({"scene": bad}).replace("Infinity", "1e999"),
+                   headers={"content-type": "application/json"})
+        assert r.status_code == 422 and all(w in _detail(r) for w in words), _detail(r)
     # limits -> 422 naming the limit
     r = c.post("/jobs", json={"scene": dam(dx=0.01)})
     assert r.status_code == 422 and "limit" in _detail(r) and "1000" in _detail(r)
