@@ -103,7 +103,9 @@ class JobList(BaseModel):
 
 class SceneInfo(BaseModel):
     name: str
-    params: dict[str, Any]
+    params: dict[str, Any] = Field(description="the builder's parameters and their defaults")
+    limits: dict[str, str] = Field(description="each parameter's type and limits in words, e.g. 'int >= 1'")
+    params_schema: dict[str, Any] = Field(description="JSON schema of the parameters (types, limits, defaults)")
     doc: str
 
 

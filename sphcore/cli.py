@@ -324,16 +324,17 @@ def cmd_scenes(args) -> int:
     import sphcore
 
     if args.json:
-        print(json.dumps({name: {"params": e.params, "doc": e.doc} for name, e in sphcore.scenes.BUILDERS.items()},
-                         indent=2, default=str))
+        print(json.dumps({name: {"params": e.params, "limits": e.limits, "doc": e.doc}
+                          for name, e in sphcore.scenes.BUILDERS.items()}, indent=2, default=str))
         return EXIT_OK
     for name in sorted(sphcore.scenes.BUILDERS):
         e = sphcore.scenes.BUILDERS[name]
         print(name)
         for line in (e.doc or "").splitlines():
             print(f"    {line}")
+        limits = e.limits
         for k, v in e.params.items():
-            print(f"    --set {k}={json.dumps(v)}")
+            print(f"    --set {f'{k}={json.dumps(v)}':28s} {limits.get(k, '')}".rstrip())
         print()
     from sphcore.scene import Run
 

@@ -284,3 +284,26 @@ def test_a_fluid_that_does_not_fit_its_tank_is_refused_by_name(name, params, wor
     del data["builder"]["params"]["dx" if name == "dam_break" else "H"]
     with pytest.raises(pydantic.ValidationError, match="needs the parameter"):
         Scene.model_validate(data)
+
+
+def test_every_advertised_lower_limit_is_enforced():
+    """The limits `sphcore scenes` and GET /scenes advertise (the JSON schema of each builder's parameters)
+    are the ones a build enforces: for every bounded parameter, a value just past its bound is refused by
+    name, and the default is accepted."""
+    checked = 0
+    for name, entry in sphcore.scenes.BUILDERS.items():
+        for param, prop in entry.params_schema["properties"].items():
+            for alt in prop.get("anyOf", [prop]):
+                for key, past in (("minimum", -1e-9), ("exclusiveMinimum", 0.0), ("maximum", 1e-9),
+                                  ("exclusiveMaximum", 0.0)):
+                    if key not in alt:
+                        continue
+                    bound = alt[key]
+                    value = bound + past if alt.get("type") == "number" else bound + (-1 if past <= 0 else 1)
+                    if key.startswith("exclusive"):
+                        value = bound
+                    with pytest.raises(ValueError, match=f"scene {name!r}: {param}:"):
+                        sphcore.scenes.build(name, **{param: value})
+                    checked += 1
+        sphcore.scenes.build(name)
+    assert checked >= 40

@@ -49,6 +49,10 @@ def test_info_endpoints(server):
     scenes = server.client.get("/scenes").json()
     names = {s["name"]: s for s in scenes}
     assert "dam_break" in names and "dx" in names["dam_break"]["params"] and names["dam_break"]["doc"]
+    for info in scenes:     # every parameter with its default, its limits in words and its schema
+        assert set(info["limits"]) == set(info["params"]) == set(info["params_schema"]["properties"]), info["name"]
+    assert names["periodic_box"]["limits"]["n_side"] == "int >= 1"
+    assert names["periodic_box"]["params_schema"]["properties"]["jitter"]["exclusiveMaximum"] == 1
     assert server.client.get("/docs").status_code == 200
     assert "/jobs" in server.client.get("/openapi.json").json()["paths"]
 

@@ -13,5 +13,6 @@ router = APIRouter(tags=["scenes"])
 def list_scenes():
     import sphcore
 
-    return [SceneInfo(name=name, params=clean(entry.params), doc=entry.doc)
+    return [SceneInfo(name=name, params=clean(entry.params), limits=entry.limits,
+                      params_schema=clean(entry.params_schema), doc=entry.doc)
             for name, entry in sorted(sphcore.scenes.BUILDERS.items())]

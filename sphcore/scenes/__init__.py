@@ -37,6 +37,16 @@ class Entry:
         sig = inspect.signature(self.make)
         return {k: p.default for k, p in sig.parameters.items() if p.default is not inspect.Parameter.empty}
 
+    @property
+    def params_schema(self) -> dict:
+        """JSON schema of the parameters (types, limits, defaults): what ``GET /scenes`` serves."""
+        return self.params_model.model_json_schema()
+
+    @property
+    def limits(self) -> dict:
+        """Each parameter's type and limits in words (``int >= 1``, ``number in [0, 1)``, ``2 | 3``)."""
+        return {k: _describe(v) for k, v in self.params_schema["properties"].items()}
+
     def check_params(self, params: dict) -> dict:
         """The stored ``builder.params`` of a Scene checked against the builder's signature: a ValueError
         naming the parameter and its limit (a Scene JSON sent to the service is checked as a build is)."""
@@ -63,6 +73,27 @@ def params_message(exc: pydantic.ValidationError) -> str:
         got = "" if errs[0].get("type") == "extra_forbidden" else f" (got {errs[0].get('input')!r})"
         parts.append(f"{name}: {' or '.join(msgs)}{got}")
     return "; ".join(parts)
+
+
+def _describe(prop: dict) -> str:
+    """A JSON-schema property in words."""
+    if "anyOf" in prop:
+        return " | ".join(_describe(p) for p in prop["anyOf"])
+    if "enum" in prop:
+        return " | ".join(repr(v) for v in prop["enum"])
+    if "const" in prop:
+        return repr(prop["const"])
+    kind = {"integer": "int", "number": "number", "string": "str", "null": "None", "boolean": "bool"}.get(
+        prop.get("type"), "any")
+    lo = next(((b, prop[k]) for k, b in (("minimum", "["), ("exclusiveMinimum", "(")) if k in prop), None)
+    hi = next(((b, prop[k]) for k, b in (("maximum", "]"), ("exclusiveMaximum", ")")) if k in prop), None)
+    if lo and hi:
+        return f"{kind} in {lo[0]}{lo[1]}, {hi[1]}{hi[0]}"
+    if lo:
+        return f"{kind} {'>=' if lo[0] == '[' else '>'} {lo[1]}"
+    if hi:
+        return f"{kind} {'<=' if hi[0] == ']' else '<'} {hi[1]}"
+    return kind
 
 
 def _params_model(make):

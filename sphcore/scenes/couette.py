@@ -12,7 +12,7 @@ import numpy as np
 
 from . import register
 from ._geometry import channel, count_channel, lattice_wall_offset, lattice_xi
-from ._params import Count, Dim, Intervals, Positive
+from ._params import Count, Dim, HOverDx, Intervals, Positive
 
 #: the viscous constant: a number, 'lattice' or None (see couette)
 Xi = Positive | Literal["lattice"] | None
@@ -110,7 +110,7 @@ def channel_estimate(scene):
 
 
 def couette(dim: Dim = 2, n: Intervals = 20, L: Positive = 1e-3, V0: float = 1.25e-5, nu: Positive = 1e-6,
-            rho0: Positive = 1000.0, h_over_dx: Positive = 1.3, periodic_cells: Optional[Count] = None,
+            rho0: Positive = 1000.0, h_over_dx: HOverDx = 1.3, periodic_cells: Optional[Count] = None,
             c0: Optional[Positive] = None, c0_factor: Positive = 10.0, xi: Xi = "lattice",
             layers: Optional[Count] = None, wall_gap: WallGap = "auto", t_end: Positive = 0.5, **run):
     """Plate-driven start-up Couette flow.

@@ -9,14 +9,14 @@ import numpy as np
 
 from . import register
 from ._geometry import count_lattice, count_tank_walls, hydrostatic_density, lattice, tank_walls, wall_layers
-from ._params import Dim, NonNegative, Positive
+from ._params import Dim, HOverDx, NonNegative, Positive
 
 G = 9.81
 
 
 def dam_break(dim: Dim = 2, dx: Positive = 0.0125, a: Positive = 0.25, column_height: Optional[Positive] = None,
               tank_length: Optional[Positive] = None, tank_height: Optional[Positive] = None,
-              tank_width: Optional[Positive] = None, h_over_dx: Positive = 1.3, c0_factor: Positive = 10.0,
+              tank_width: Optional[Positive] = None, h_over_dx: HOverDx = 1.3, c0_factor: Positive = 10.0,
               viscosity: NonNegative = 0.0, t_end: Positive = 1.0, **run):
     """Water column [0, a] x [0, 2a] (x [0, tank_width] in 3D) at rest, released at t = 0 in an open tank
     [0, tank_length] x [0, tank_height] with dynamic boundary walls.  c0 = c0_factor sqrt(2 g H).

@@ -9,14 +9,14 @@ import numpy as np
 
 from . import register
 from ._geometry import count_lattice, count_tank_walls, hydrostatic_density, lattice, tank_walls, wall_layers
-from ._params import Count, Dim, NonNegative, Positive
+from ._params import Count, Dim, HOverDx, NonNegative, Positive
 
 G = 9.81
 
 
 def hydrostatic_tank(dim: Dim = 2, n: Count = 20, H: Positive = 1.0, width: Optional[Positive] = None,
                      depth: Optional[Positive] = None, tank_height: Optional[Positive] = None,
-                     rho0: Positive = 1000.0, g: Positive = G, h_over_dx: Positive = 1.5, c0_factor: Positive = 10.0,
+                     rho0: Positive = 1000.0, g: Positive = G, h_over_dx: HOverDx = 1.5, c0_factor: Positive = 10.0,
                      nu: Optional[NonNegative] = None, t_end: Positive = 2.0, **run):
     """Fluid block [0, width] x [0, H] (x [0, depth] in 3D) at rest in an open tank with dynamic boundary
     walls (floor and side walls, ceil(2h/dx) particle rows), gravity -g along the last axis.

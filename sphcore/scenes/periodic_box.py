@@ -6,10 +6,10 @@ import numpy as np
 
 from . import register
 from ._geometry import count_lattice, lattice
-from ._params import Count, Dim, Fraction, NonNegative, Positive, Seed
+from ._params import Count, Dim, Fraction, HOverDx, NonNegative, Positive, Seed
 
 
-def periodic_box(dim: Dim = 3, n_side: Count = 20, dx: Positive = 0.01, h_over_dx: Positive = 1.3,
+def periodic_box(dim: Dim = 3, n_side: Count = 20, dx: Positive = 0.01, h_over_dx: HOverDx = 1.3,
                  jitter: Fraction = 0.1, v_scale: NonNegative = 0.1, rho_jitter: Fraction = 0.01,
                  viscosity: NonNegative = 1e-3, c0: Positive = 10.0, seed: Seed = 1, t_end: Positive = 0.01, **run):
     """n_side^dim particles on a lattice of spacing dx, jittered by +-jitter/2 dx, velocities uniform in

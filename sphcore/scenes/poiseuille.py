@@ -6,12 +6,12 @@ from __future__ import annotations
 from typing import Optional
 
 from . import register
-from ._params import Count, Dim, Intervals, Positive
+from ._params import Count, Dim, HOverDx, Intervals, Positive
 from .couette import WallGap, Xi, channel_estimate, channel_scene, plate_particles, sound_speed
 
 
 def poiseuille(dim: Dim = 2, n: Intervals = 20, L: Positive = 1e-3, F: float = 2e-4, nu: Positive = 1e-6,
-               rho0: Positive = 1000.0, h_over_dx: Positive = 1.3, periodic_cells: Optional[Count] = None,
+               rho0: Positive = 1000.0, h_over_dx: HOverDx = 1.3, periodic_cells: Optional[Count] = None,
                c0: Optional[Positive] = None, c0_factor: Positive = 10.0, xi: Xi = "lattice",
                layers: Optional[Count] = None, wall_gap: WallGap = "auto", t_end: Positive = 0.5, **run):
     """Body-force-driven start-up flow between fixed plates.

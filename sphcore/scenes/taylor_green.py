@@ -8,11 +8,11 @@ import numpy as np
 
 from . import register
 from ._geometry import count_lattice, lattice
-from ._params import Count, NonNegative, Positive
+from ._params import Count, HOverDx, NonNegative, Positive
 
 
 def taylor_green(dim: Literal[2] = 2, Re: Positive = 100.0, n: Count = 40, L: Positive = 1.0, U: Positive = 1.0,
-                 rho0: Positive = 1000.0, h_over_dx: Positive = 3.0, c0_factor: Positive = 10.0,
+                 rho0: Positive = 1000.0, h_over_dx: HOverDx = 3.0, c0_factor: Positive = 10.0,
                  background: NonNegative = 0.0, t_end: Positive = 0.25, **run):
     """Periodic box [0, L)^2 with u = -U cos(kx) sin(ky), v = U sin(kx) cos(ky), k = 2 pi / L, and the
     matching pressure -rho0 U^2/4 (cos 2kx + cos 2ky) as Tait density; viscosity nu = U L / Re.
