@@ -10,6 +10,9 @@
     hydrostatic_pressure(z, H, rho0, g)     p = rho0 g (H - z) below a free surface at z = H
     ritter_front(t, a, H, g)                Ritter's (1892) dam-break front a + 2 sqrt(g H) t: the frictionless
                                              shallow-water front, an upper bound for the real surge
+    dam_break_front_experiment(source)      measured surge fronts of a column of height 2a (n^2 = 2) on a dry
+                                             bed, (T, Z) with T = t sqrt(2 g / a), Z = x_front / a: Martin &
+                                             Moyce (1952) for two column sizes, Koshizuka & Oka (1996)
     relative_l2(numeric, exact)             the error measure of the tests
 
 All functions are vectorised over y (or z, t) with numpy broadcasting.  The series are summed until the
@@ -25,7 +28,7 @@ import numpy as np
 __all__ = [
     "couette_velocity", "couette_steady", "poiseuille_velocity", "poiseuille_steady", "taylor_green_velocity",
     "taylor_green_pressure", "taylor_green_kinetic_energy", "taylor_green_decay_rate", "hydrostatic_pressure",
-    "ritter_front", "relative_l2",
+    "ritter_front", "dam_break_front_experiment", "DAM_BREAK_EXPERIMENTS", "relative_l2",
 ]
 
 
@@ -119,6 +122,40 @@ def hydrostatic_pressure(z, H, rho0=1000.0, g=9.81):
 def ritter_front(t, a, H, g=9.81):
     """Ritter's dam-break front x_front(t) = a + 2 sqrt(g H) t (column [0, a] of height H on a dry bed)."""
     return a + 2.0 * math.sqrt(g * H) * np.asarray(t, dtype=float)
+
+
+#: Measured surge-front positions of a collapsing water column of width a and height 2a (n^2 = 2) on a dry
+#: horizontal bed, as (T, Z) pairs with T = t sqrt(2 g / a) and Z = x_front / a (x from the column's back
+#: wall).  Martin & Moyce, "An experimental study of the collapse of liquid columns on a rigid horizontal
+#: plane", Phil. Trans. R. Soc. Lond. A 244 (1952) 312-324, Fig. 3, for a = 2.25 in and a = 1.125 in; and
+#: the experiment of Koshizuka & Oka, "Moving-particle semi-implicit method for fragmentation of
+#: incompressible fluid", Nucl. Sci. Eng. 123 (1996) 421-434 (a = 0.146 m).  The values are read off the
+#: published plots (the digitisation PySPH's examples ship, pysph/examples/db_exp_data.py), so each
+#: carries a few per cent of reading error.  In all three the gate takes a finite time to open and the
+#: bed has friction, so the measured surge lags a frictionless, instantly released model, more so early
+#: on; the two Martin & Moyce columns differ from each other by up to 13 % (a scale effect).
+DAM_BREAK_EXPERIMENTS = {
+    "martin_moyce_2.25in": (
+        (0.832, 1.219, 1.997, 2.547, 3.345, 4.034, 4.418, 5.091, 5.685, 6.306, 6.822, 7.439, 8.031, 8.633, 9.237),
+        (1.217, 1.474, 2.292, 2.995, 4.134, 4.944, 5.881, 6.980, 7.945, 8.966, 9.986, 10.963, 11.977, 13.005,
+         13.970)),
+    "martin_moyce_1.125in": (
+        (0.849, 1.212, 1.602, 2.283, 2.950, 3.598, 3.905, 4.592, 4.961, 5.316),
+        (1.245, 1.443, 1.884, 2.689, 3.728, 4.528, 4.999, 5.841, 6.271, 6.717)),
+    "koshizuka_oka": (
+        (0.0, 0.381, 0.769, 1.153, 1.537, 1.935, 2.323, 2.719, 3.096),
+        (1.000, 1.111, 1.252, 1.505, 1.892, 2.241, 2.615, 3.003, 3.624)),
+}
+
+
+def dam_break_front_experiment(source: str = "martin_moyce_2.25in"):
+    """(T, Z) arrays of a measured dam-break surge front (see DAM_BREAK_EXPERIMENTS): T = t sqrt(2 g / a),
+    Z = x_front / a, for a column of width a and height 2a."""
+    try:
+        t, z = DAM_BREAK_EXPERIMENTS[source]
+    except KeyError:
+        raise ValueError(f"source must be one of {sorted(DAM_BREAK_EXPERIMENTS)}, got {source!r}") from None
+    return np.array(t), np.array(z)
 
 
 def relative_l2(numeric, exact):

@@ -1,4 +1,5 @@
-"""Validation of the built-in scenes against exact solutions (issue 3 acceptance).
+"""Validation of the built-in scenes against exact solutions (issue 3 acceptance) and, for the dam break,
+against measured surge fronts.
 
 Every tolerance is a named constant; every test prints what it measured (pytest -s, or -rA).
 Runs longer than ~20 s are marked slow.  Resolutions and the reasons for them are stated per test;
@@ -29,6 +30,17 @@ TGV_RATE_TOL = 0.10
 MIN_ORDER = 1.0
 #: dam break: the front may not recede by more than this (front = max x of the fluid) [m]
 FRONT_RECEDE_TOL = 0.0
+#: dam break against the experiments (Martin & Moyce 1952, Koshizuka & Oka 1996), T = t sqrt(2g/a) in
+#: [0.8, 3.4]: the model's front may lead a measured one by up to 25 % and trail it by up to 5 %.  It leads
+#: because the experiments' gate opened in a finite time and their bed had friction (neither is modelled),
+#: so the lead is largest early and grows towards the inviscid limit with resolution (measured at
+#: a / dx = 12.5 / 25 / 50: at most +13 / +19 / +22 %, least -0.6 / +5 / +7 %); the two Martin & Moyce
+#: column sizes differ by up to 13 % themselves
+FRONT_EXP_LEAD_TOL = 0.25
+FRONT_EXP_LAG_TOL = 0.05
+#: the surge's speed dZ/dT over T in [2, 3.35] against Martin & Moyce's larger column (the one least
+#: affected by scale effects), relative; measured -3.7 / -2.5 / +2.4 % at the three resolutions
+FRONT_EXP_SPEED_TOL = 0.10
 
 
 def _profile_error(sim, exact):
@@ -242,3 +254,33 @@ def test_dam_break_2d(tmp_path):
     assert int(f.sum()) == n_fluid and st.mass.sum() == m0
     res = sphcore.load(str(out))
     assert np.array_equal(res.diagnostics["front"], front)   # the front history is in the results
+
+
+def test_dam_break_2d_against_the_measured_surge_front():
+    """The experimental reference: a column of width a and height 2a (the scene's default, n^2 = 2), a = 0.25
+    m, a / dx = 25, in a tank long enough (6a) that the surge does not reach the far wall by T = 3.4.  Front
+    = the largest x of the fluid plus half a spacing (the particle's extent), as Z = x / a against
+    T = t sqrt(2 g / a)."""
+    a, dx = 0.25, 0.01
+    sim = sphcore.Simulation(sphcore.scenes.dam_break(dim=2, dx=dx, a=a, tank_length=6 * a), threads=THREADS)
+    scale = math.sqrt(2 * 9.81 / a)
+    sim.run(t_end=3.45 / scale)
+    dg = sim.diagnostics.arrays()
+    T, Z = (dg["t"] + dg["dt"]) * scale, (dg["front"] + dx / 2) / a
+    for source in sorted(ref.DAM_BREAK_EXPERIMENTS):
+        t_exp, z_exp = ref.dam_break_front_experiment(source)
+        m = (t_exp >= 0.8) & (t_exp <= 3.4)
+        rel = np.interp(t_exp[m], T, Z) / z_exp[m] - 1
+        print(f"dam break vs {source}: model / measured front - 1 at T = "
+              + ", ".join(f"{t:.2f}: {r:+.1%}" for t, r in zip(t_exp[m], rel))
+              + f" (tol -{FRONT_EXP_LAG_TOL:.0%} / +{FRONT_EXP_LEAD_TOL:.0%})")
+        assert m.sum() >= 4
+        assert rel.min() >= -FRONT_EXP_LAG_TOL and rel.max() <= FRONT_EXP_LEAD_TOL
+    t_exp, z_exp = ref.dam_break_front_experiment("martin_moyce_2.25in")
+    m = (t_exp >= 2.0) & (t_exp <= 3.35)
+    speed_exp = np.polyfit(t_exp[m], z_exp[m], 1)[0]
+    w = (T >= 2.0) & (T <= 3.35)
+    speed = np.polyfit(T[w], Z[w], 1)[0]
+    print(f"surge speed dZ/dT over T in [2, 3.35]: model {speed:.3f}, Martin & Moyce {speed_exp:.3f} "
+          f"({speed / speed_exp - 1:+.1%}, tol {FRONT_EXP_SPEED_TOL:.0%}); Ritter's bound 2")
+    assert abs(speed / speed_exp - 1) <= FRONT_EXP_SPEED_TOL
