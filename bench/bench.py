@@ -602,7 +602,9 @@ def main(argv=None):
             for i, r in enumerate(sub):
                 mark = "*" if i in front else " "
                 mark += "K" if i == k else " "
-                print(f" {mark} {r['label']:<40} wall {r['wall_s']:8.2f} s  error {r['error']:.3e}")
+                vs = r.get("front_vs_experiment")
+                print(f" {mark} {r['label']:<40} wall {r['wall_s']:8.2f} s  error {r['error']:.3e}"
+                      + ("" if vs is None else f"  front vs Martin & Moyce {vs:+.1%}"))
             if k is not None:
                 print(f"  knee: {sub[k]['label']}")
                 for r in sub:

@@ -1,6 +1,8 @@
 """The speed-vs-accuracy trade, measured: one knob at a time around a baseline, error against an exact
 solution (Couette, Poiseuille: Morris et al. 1997 series) or a fine run (dam-break front), and the
-wall time of each run.  Used by ``python bench/bench.py --trade``.
+wall time of each run.  Used by ``python bench/bench.py --trade``.  A dam-break row also gives its front
+against the measured one (Martin & Moyce 1952), so the discretisation error can be read against the
+model's own distance from the experiment.
 
 Knobs: precision, resolution, CFL number, h/dx, sound-speed factor, neighbour-list reuse (skin), the
 stencil strategy (same forces, less time) and
@@ -90,6 +92,21 @@ def _dam_case(t_end):
         yield label, scene, error
 
 
+def front_vs_experiment(sim, source="martin_moyce_2.25in"):
+    """model front / measured front - 1 at the run's time, for a dam break of column height 2a (None for
+    other scenes, or before the first measurement); front = the largest x of the fluid plus dx / 2."""
+    b = sim.scene.builder
+    if b is None or b.name != "dam_break" or not np.isclose(b.params["column_height"], 2 * b.params["a"]):
+        return None
+    a = b.params["a"]
+    g = -sim.scene.physics.gravity[-1]
+    t_exp, z_exp = reference.dam_break_front_experiment(source)
+    T = sim.time * np.sqrt(2 * g / a)
+    if not t_exp[0] <= T <= t_exp[-1]:
+        return None
+    return float((sim.front() + sim.scene.dx / 2) / a / np.interp(T, t_exp, z_exp) - 1)
+
+
 def cases(quick=False):
     scale = 0.25 if quick else 1.0
     out = []
@@ -102,7 +119,8 @@ def cases(quick=False):
 
 
 def sweep(threads=None, quick=False):
-    """Run every case; one record per run: case, label, wall_s, error, steps, n_particles."""
+    """Run every case; one record per run: case, label, wall_s, error, steps, n_particles (and for the dam
+    break front_vs_experiment)."""
     rows = []
     for case, runs in cases(quick):
         for label, scene, error in runs:
@@ -115,7 +133,12 @@ def sweep(threads=None, quick=False):
             except SimulationDiverged as exc:
                 wall, err = time.perf_counter() - t0, float("inf")
                 label = f"{label} (diverged: {exc.reason[:40]})"
-            rows.append({"case": case, "label": label, "wall_s": wall, "error": err, "steps": sim.steps,
-                         "n_particles": sim.n, "precision": sim.precision})
-            print(f"  {case}: {label:<24} {wall:7.2f} s  error {err:.3e}", flush=True)
+            rec = {"case": case, "label": label, "wall_s": wall, "error": err, "steps": sim.steps,
+                   "n_particles": sim.n, "precision": sim.precision}
+            vs_exp = front_vs_experiment(sim) if np.isfinite(err) else None
+            if vs_exp is not None:
+                rec["front_vs_experiment"] = vs_exp
+            rows.append(rec)
+            print(f"  {case}: {label:<24} {wall:7.2f} s  error {err:.3e}"
+                  + ("" if vs_exp is None else f"  front vs Martin & Moyce {vs_exp:+.1%}"), flush=True)
     return rows
