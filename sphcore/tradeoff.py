@@ -5,8 +5,8 @@ against the measured one (Martin & Moyce 1952), so the discretisation error can 
 model's own distance from the experiment.
 
 Knobs: precision, resolution, CFL number, h/dx, sound-speed factor, neighbour-list reuse (skin), the
-stencil strategy (same forces, less time) and
-integrator.  Each case is small enough that the whole sweep takes minutes on two cores.
+stencil strategy (same forces, less time), integrator and, for the dam break, delta-SPH's density
+diffusion.  Each case is small enough that the whole sweep takes minutes on two cores.
 """
 from __future__ import annotations
 
@@ -74,6 +74,7 @@ def _dam_case(t_end):
         ("pec integrator", {}, {"integrator": "pec"}),
         ("stencil strategy", {}, {"strategy": "stencil"}),
         ("stencil + skin=0.2", {}, {"strategy": "stencil", "skin": 0.2}),
+        ("delta-SPH 0.1", {}, {}, {"delta": 0.1}),
     ]
     ref = {}
 
@@ -85,10 +86,12 @@ def _dam_case(t_end):
             ref["time"] = s.time
         return abs(sim.front() - ref["front"]) / a
 
-    for label, params, run in knobs:
+    for label, params, run, *physics in knobs:
         scene = scenes.dam_break(**{**base, **params}, t_end=t_end)
         if run:
             scene = scene.with_run(**run)
+        if physics:     # a Physics field (delta-SPH's density diffusion: the usual DualSPHysics setting)
+            scene = scene.model_copy(update={"physics": scene.physics.model_copy(update=physics[0])})
         yield label, scene, error
 
 

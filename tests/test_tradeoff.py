@@ -61,6 +61,8 @@ def test_quick_trade_sweep_through_the_bench(tmp_path):
             assert runs[label]["error"] == pytest.approx(base, rel=1e-6), (case, label)
         # float32 moves the error by a fraction of it at most
         assert runs["float32"]["error"] == pytest.approx(base, rel=0.05), case
+    dam = by["dam break 2D (front vs fine run)"]    # delta-SPH is a different model: it must move the front
+    assert dam["delta-SPH 0.1"]["error"] != pytest.approx(dam["baseline"]["error"], rel=1e-3)
     for case in ("couette 2D (L2 vs exact)", "poiseuille 2D (L2 vs exact)"):
         runs = by[case]     # resolution (n = 8, 16, 32): about second order against the exact series
         e8, e16, e32 = (runs[k]["error"] for k in ("n=8", "baseline", "n=32"))
