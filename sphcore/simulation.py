@@ -731,8 +731,7 @@ class Simulation:
         if output is not None:
             from . import io as _io
 
-            _io.check_writable(output, "output")
-            writer = _io.ResultWriter.for_simulation(self, output)
+            writer = _io.ResultWriter.for_simulation(self, output)   # refuses an uncreatable path by name
         wall0 = _time.perf_counter()
         step0 = self.steps
         status, reason = "done", None
