@@ -41,6 +41,9 @@ def _validation_message(exc) -> str:
         msg = e.get("msg", "")
         if msg.startswith("Value error, "):
             msg = msg[len("Value error, "):]
+        inp = e.get("input")
+        if e.get("type") != "extra_forbidden" and isinstance(inp, (int, float, str)) and len(repr(inp)) <= 40:
+            msg += f" (got {inp!r})"  # the value given, as the builders' messages say it (not whole objects)
         parts.append(f"{loc}: {msg}" if loc else msg)
     return "; ".join(parts)
 

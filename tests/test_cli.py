@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 import sphcore
+import sphcore.io  # (sphcore imports it lazily; the fixtures use it directly)
 from sphcore import cli
 
 ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
@@ -97,7 +98,9 @@ def inputs_dir(tmp_path_factory):
     (["run", "dam_break", "--set", "bogus=1"], "bogus"),
     (["run", "dam_break", "--set", "dx=-1"], "dx"),
     (["run", "dam_break", "--set", "dim=4"], "dim"),
-    (["run", "dam_break", "--set", "physics.c0=-3"], "physics.c0"),
+    (["run", "dam_break", "--set", "physics.c0=-3"], "physics.c0: Input should be greater than 0 (got -3)"),
+    (["run", "dam_break", "--set", "run.cfl=5"], "run.cfl: Input should be less than or equal to 2 (got 5)"),
+    (["run", "dam_break", "--set", "physics.gamma=x"], "(got 'x')"),
     (["run", "dam_break", "--set", "novalue"], "novalue"),
     (["run", "bad.json"], "bad.json"),
     (["run", "incomplete.json"], "domain_hi"),
