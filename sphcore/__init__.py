@@ -8,7 +8,7 @@
 """
 __version__ = "0.1.0"
 
-from . import scenes  # noqa: E402
+from . import probe, scenes  # noqa: E402
 from ._openmp import effective_threads, openmp_info  # noqa: E402
 from .scene import Physics, Run, Scene  # noqa: E402
 from .simulation import Cancelled, Simulation, SimulationDiverged  # noqa: E402
@@ -35,4 +35,4 @@ def build_info() -> dict:
 
 
 __all__ = ["Cancelled", "ParticleState", "Physics", "Run", "Scene", "Simulation", "SimulationDiverged",
-           "build_info", "effective_threads", "load", "openmp_info", "scenes", "__version__"]
+           "build_info", "effective_threads", "load", "openmp_info", "probe", "scenes", "__version__"]

@@ -419,6 +419,55 @@ def cmd_plot(args) -> int:
     return EXIT_OK
 
 
+def _coords(opt: str, text: str) -> list:
+    try:
+        return [float(c) for c in text.split(",")]
+    except ValueError:
+        raise UsageError(f"{opt} {text}: expected comma-separated numbers, e.g. {opt} 0.5,0.1") from None
+
+
+def cmd_probe(args) -> int:
+    from .probe import column_names, table
+
+    res = _open_result(args.file)
+    if not args.at and not args.height:
+        raise UsageError("probe: give at least one gauge: --at X,Y[,Z] (a point) or --height X[,Y] (a surface height)")
+    if args.output:
+        _check_writable("-o", args.output)
+    if len(res) == 0:
+        raise UsageError(f"{args.file}: the file holds no frames")
+    dim = res.dim
+    points = [_coords("--at", a) for a in args.at] or None
+    heights = [_coords("--height", a) for a in args.height] or None
+    for opt, given, need in (("--at", points, dim), ("--height", heights, dim - 1)):
+        for text, q in zip(args.at if opt == "--at" else args.height, given or []):
+            if len(q) != need:
+                raise UsageError(f"{opt} {text}: a {dim}D scene needs {need} coordinate{'s' if need > 1 else ''} "
+                                 f"({','.join('XYZ'[:need]) if opt == '--at' else ('X' if dim == 2 else 'X,Y')})")
+    fields = tuple(args.field or ["p"])
+    try:
+        s = res.probe(points, fields, kinds=args.kinds, heights=heights)
+    except ValueError as exc:
+        msg = str(exc)
+        for arr, opt in (("points", "--at"), ("at", "--height")):
+            if msg.startswith(arr):
+                msg = opt + msg[len(arr):]
+        raise UsageError(msg) from None
+    cols = ["t"] + column_names(dim, points, fields, heights)
+    data = table(s, dim, fields, has_points=points is not None, has_heights=heights is not None)
+    out = open(args.output, "w") if args.output else sys.stdout
+    try:
+        out.write(",".join(f'"{c}"' if "," in c else c for c in cols) + "\n")
+        for row in data:
+            out.write(",".join(f"{v:.9g}" for v in row) + "\n")
+    finally:
+        if args.output:
+            out.close()
+    if args.output:
+        print(args.output)
+    return EXIT_OK
+
+
 def cmd_serve(args) -> int:
     try:
         from service.main import ServiceConfigError, serve
@@ -503,6 +552,19 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("-o", "--output", help="PNG file (default <file>.png / <file>_series.png)")
     pl.add_argument("--size", help="WIDTHxHEIGHT in pixels (default 1200x800; series 1200x900)")
     pl.set_defaults(func=cmd_plot)
+
+    pr = sub.add_parser("probe", help="gauges: fields at points and free-surface heights over time, as CSV")
+    pr.add_argument("file")
+    pr.add_argument("--at", action="append", default=[], metavar="X,Y[,Z]",
+                    help="a point gauge (repeat for more); reads --field by SPH interpolation of the fluid")
+    pr.add_argument("--field", action="append", choices=("p", "rho", "v"),
+                    help="field read at the --at points (repeat for more; default p)")
+    pr.add_argument("--height", action="append", default=[], metavar="X[,Y]",
+                    help="a free-surface height gauge at this horizontal location (repeat for more)")
+    pr.add_argument("--kinds", choices=("fluid", "all"), default="fluid",
+                    help="particles the point gauges read (default fluid; all: walls too)")
+    pr.add_argument("-o", "--output", help="CSV file (default: standard output)")
+    pr.set_defaults(func=cmd_probe)
 
     sv = sub.add_parser("serve", help="start the HTTP job service")
     sv.add_argument("--host", default="127.0.0.1")

@@ -738,6 +738,7 @@ class Result:
         self.hashes = [h for _, _, _, h, _ in self._frames]
         self._diagnostics = None
         self._scene = None
+        self._mass = None
 
     # metadata
     status = property(lambda self: self.attrs.get("status"))
@@ -772,6 +773,20 @@ class Result:
                 dg = f.get("diagnostics")
                 self._diagnostics = {k: dg[k][()] for k in dg.keys()} if dg is not None else {}
         return self._diagnostics
+
+    def initial_mass(self) -> np.ndarray:
+        """Particle masses by id, from the stored scene (they do not change during a run)."""
+        if getattr(self, "_mass", None) is None:
+            self._mass = np.asarray(self.scene.make_particles()["mass"], dtype=np.float64)
+        return self._mass
+
+    def probe(self, points=None, fields=("p",), *, kinds="fluid", heights=None, axis=None, frames=None) -> dict:
+        """Gauge time series (see sphcore.probe): ``points`` (P, dim) read ``fields`` (p, rho, v) by SPH
+        interpolation; ``heights`` (G, dim - 1) locations read the free surface's height.  Returns {"t":
+        (F,), field: (F, P[, dim]), "support": (F, P), "height": (F, G)} over ``frames`` (default: all)."""
+        from .probe import series
+
+        return series(self, points, fields, kinds=kinds, heights=heights, axis=axis, frames=frames)
 
     # frames
     def __len__(self):

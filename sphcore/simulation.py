@@ -700,6 +700,24 @@ class Simulation:
                                       0.5 * self.scene.dx, self.threads_used)
         return self.id[flags.astype(bool)]
 
+    def probe(self, points, fields=("p",), *, kinds: str = "fluid") -> dict:
+        """Gauge readings now (see sphcore.probe): ``fields`` (p, rho, v) at ``points`` (P, dim) by the
+        Shepard-normalised SPH interpolant of the fluid particles (``kinds="all"``: walls too); with
+        ``support``, the kernel sum (~1 in the fluid, ~1/2 on a free surface, 0 in air: values NaN)."""
+        from .probe import Gauges
+
+        st = self.state
+        return Gauges(self.scene).read(st.x, st.rho, st.p, st.v, st.mass, st.kind, points, fields, kinds)
+
+    def surface_height(self, at, *, axis: Optional[int] = None) -> np.ndarray:
+        """Free-surface height above each location ``at`` ((G, dim - 1): x in 2D, (x, y) in 3D): the highest
+        point of the vertical line (against gravity; ``axis`` to choose) where the fluid's kernel sum is
+        >= 1/2.  NaN where the line meets no fluid."""
+        from .probe import Gauges
+
+        st = self.state
+        return Gauges(self.scene).heights(st.x, st.rho, st.mass, st.kind, at, axis)
+
     def front(self) -> float:
         """Largest x of the fluid (the dam-break surge front)."""
         fl = self.kind == 0

@@ -117,6 +117,14 @@ def inputs_dir(tmp_path_factory):
     (["run", *TINY, "-o", "nodir/out.h5"], "-o nodir/out.h5: directory"),   # refused before the run
     (["run", *TINY, "-o", "."], "-o .: is a directory"),
     (["plot", "ok.h5", "-o", "nodir/ok.png"], "-o nodir/ok.png: directory"),
+    (["probe", "ok.h5"], "give at least one gauge"),
+    (["probe", "ok.h5", "--at", "0.1"], "--at 0.1: a 2D scene needs 2 coordinates"),
+    (["probe", "ok.h5", "--at", "0.1,x"], "--at 0.1,x: expected comma-separated numbers"),
+    (["probe", "ok.h5", "--at", "0.1,9"], "--at[0] = [0.1, 9.0] is outside the domain on axis 1"),
+    (["probe", "ok.h5", "--height", "9"], "--height[0] = [9.0] is outside the domain on axis 0"),
+    (["probe", "ok.h5", "--at", "0.1,0.1", "--field", "T"], "--field"),
+    (["probe", "missing.h5", "--at", "0.1,0.1"], "missing.h5"),
+    (["probe", "ok.h5", "--at", "0.1,0.1", "-o", "nodir/g.csv"], "-o nodir/g.csv: directory"),
 ])
 def test_bad_input_exits_2_naming_the_field(inputs_dir, args, field):
     r = sphcore_cmd(*args, cwd=inputs_dir)
@@ -126,6 +134,25 @@ def test_bad_input_exits_2_naming_the_field(inputs_dir, args, field):
     assert len(err.splitlines()) == 1, err
     assert err.startswith("sphcore: error:")
     assert field in err
+
+
+def test_probe_writes_the_gauge_series_as_csv(inputs_dir, tmp_path):
+    """`sphcore probe` gives, frame by frame, what Result.probe gives (9 significant digits)."""
+    r = sphcore_cmd("probe", str(inputs_dir / "ok.h5"), "--at", "0.1,0.05", "--at", "0.2,0.1", "--field", "p",
+                    "--field", "v", "--height", "0.1", "-o", "g.csv", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    import csv
+
+    with open(tmp_path / "g.csv") as fh:
+        rows = list(csv.reader(fh))
+    assert rows[0] == ["t", "p@(0.1,0.05)", "p@(0.2,0.1)", "v_x@(0.1,0.05)", "v_y@(0.1,0.05)", "v_x@(0.2,0.1)",
+                       "v_y@(0.2,0.1)", "support@(0.1,0.05)", "support@(0.2,0.1)", "height@(0.1)"]
+    got = np.array(rows[1:], dtype=float)
+    res = sphcore.load(inputs_dir / "ok.h5")
+    s = res.probe([[0.1, 0.05], [0.2, 0.1]], ("p", "v"), heights=[0.1])
+    assert got.shape == (len(res), 10)
+    want = np.column_stack([s["t"], s["p"], s["v"].reshape(len(res), -1), s["support"], s["height"]])
+    assert np.allclose(got, want, rtol=1e-8, atol=1e-12, equal_nan=True)
 
 
 def test_divergence_exits_3_with_the_reason(tmp_path):

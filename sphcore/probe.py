@@ -1,0 +1,321 @@
+"""Gauges: field values at chosen points, and free-surface heights, read from the particles.
+
+Why it is built this way
+------------------------
+A gauge reads the SPH interpolant the solver itself is built on, with the paper's Wendland kernel (Eq. 1-2)
+and the run's h, normalised by the kernel sum (Shepard):
+
+    f(r) = sum_j V_j f_j W(r - r_j, h) / S(r),      S(r) = sum_j V_j W(r - r_j, h),      V_j = m_j / rho_j
+
+as DualSPHysics' MeasureTool and PySPH's Interpolator do.  The normalisation reads a constant field back
+exactly and keeps a gauge near a free surface or a wall from being biased low by its missing neighbours.
+The kernel sum S itself is ~1 inside the fluid, ~1/2 on a free surface and 0 in air.  It is returned with
+every reading (``support``), so a gauge that is in air can be recognised: its values are NaN where S = 0,
+and a caller may mask them below any threshold.  The same sum defines a free surface's height: the
+highest point on a vertical line where S >= 1/2 (the half-kernel level, where a flat lattice's surface
+sits half a spacing above its top particle row), interpolated linearly between samples dx/4 apart.
+
+Only fluid particles are read by default.  Dynamic-boundary wall particles carry a pressure and a density
+of their own (DualSPHysics' walls, and ours, keep rho >= rho0), which a pressure sensor on the wall is not
+meant to average in; ``kinds="all"`` reads them too.
+
+The neighbour search is scipy's cKDTree: one sparse distance matrix between the gauges and the particles,
+with the periodic axes as its toroidal box (a non-periodic axis gets a box wider than its domain by twice
+the kernel support, so nothing wraps).  It is post-processing, off the step's path, where a well-kept
+library serves better than the kernels' cell lists, which are built for the particles' own pairs.
+"""
+from __future__ import annotations
+
+import math
+from typing import Iterable, Optional, Sequence
+
+import numpy as np
+
+#: fields a gauge can read (v is a vector: one column per axis)
+PROBE_FIELDS = ("p", "rho", "v")
+#: the kernel-sum level that marks a free surface
+SURFACE_SUPPORT = 0.5
+
+
+def _kernel_norm(dim: int, h: float) -> float:
+    return 21.0 / (16.0 * math.pi * h**3) if dim == 3 else 7.0 / (4.0 * math.pi * h**2)
+
+
+def wendland(r, h: float, dim: int):
+    """The paper's Wendland C2 kernel W(r, h) (Eq. 1-2): norm (1 - q)^4 (4q + 1), q = r / 2h < 1."""
+    q = np.asarray(r, dtype=np.float64) / (2.0 * h)
+    t = np.clip(1.0 - q, 0.0, None)
+    return _kernel_norm(dim, h) * t**4 * (4.0 * q + 1.0)
+
+
+def check_points(points, dim: int, domain_lo, domain_hi, periodic=(), name: str = "points") -> np.ndarray:
+    """Gauge positions as a (P, dim) float64 array inside the domain (periodic axes wrapped into it), or a
+    ValueError naming the entry, its value and the limit."""
+    try:
+        pts = np.array(points, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be numbers, a ({dim},) point or a (P, {dim}) array") from None
+    if pts.ndim == 1 and pts.shape[0] == dim:
+        pts = pts[None, :]
+    if pts.ndim != 2 or pts.shape[1] != dim:
+        raise ValueError(f"{name} must be a ({dim},) point or a (P, {dim}) array for a {dim}D scene, "
+                         f"got shape {tuple(np.shape(pts))}")
+    if pts.shape[0] == 0:
+        raise ValueError(f"{name}: at least one point is needed")
+    bad = ~np.isfinite(pts).all(axis=1)
+    if bad.any():
+        k = int(np.flatnonzero(bad)[0])
+        raise ValueError(f"{name}[{k}] must be finite, got {pts[k].tolist()}")
+    lo = np.asarray(domain_lo, dtype=np.float64)
+    hi = np.asarray(domain_hi, dtype=np.float64)
+    for a in range(dim):
+        if a in periodic:
+            pts[:, a] = lo[a] + np.mod(pts[:, a] - lo[a], hi[a] - lo[a])
+            continue
+        out = (pts[:, a] < lo[a]) | (pts[:, a] > hi[a])
+        if out.any():
+            k = int(np.flatnonzero(out)[0])
+            raise ValueError(f"{name}[{k}] = {pts[k].tolist()} is outside the domain on axis {a}: "
+                             f"[{lo[a]:g}, {hi[a]:g}]")
+    return pts
+
+
+def _check_fields(fields) -> tuple:
+    if isinstance(fields, str):
+        fields = (fields,)
+    fields = tuple(fields)
+    unknown = [f for f in fields if f not in PROBE_FIELDS]
+    if unknown or not fields:
+        raise ValueError(f"fields: {unknown[0] if unknown else 'none'!r} is not a gauge field; choose from "
+                         f"{list(PROBE_FIELDS)}")
+    return fields
+
+
+def _check_kinds(kinds) -> str:
+    if kinds not in ("fluid", "all"):
+        raise ValueError(f"kinds must be 'fluid' or 'all', got {kinds!r}")
+    return kinds
+
+
+def _pairs(x, pts, h, domain_lo, domain_hi, periodic):
+    """(gauge index, particle index, distance) of every particle within 2h of a gauge."""
+    from scipy.spatial import cKDTree
+
+    dim = pts.shape[1]
+    lo = np.asarray(domain_lo, dtype=np.float64)
+    hi = np.asarray(domain_hi, dtype=np.float64)
+    support = 2.0 * h
+    shift = np.empty(dim)
+    box = np.empty(dim)
+    for a in range(dim):
+        if a in periodic:
+            shift[a], box[a] = lo[a], hi[a] - lo[a]
+        else:   # room on both sides, and a wrap-around gap wider than the kernel support
+            span = max(hi[a], float(x[:, a].max(initial=hi[a]))) - min(lo[a], float(x[:, a].min(initial=lo[a])))
+            shift[a] = min(lo[a], float(x[:, a].min(initial=lo[a]))) - 2.0 * support
+            box[a] = span + 6.0 * support
+
+    def local(y):
+        u = y - shift
+        for a in periodic:
+            u[:, a] = np.mod(u[:, a], box[a])
+            u[:, a] = np.where(u[:, a] >= box[a], 0.0, u[:, a])   # mod can round up to the box length
+        return u
+
+    tp = cKDTree(local(pts), boxsize=box)
+    tx = cKDTree(local(np.asarray(x, dtype=np.float64)), boxsize=box)
+    m = tp.sparse_distance_matrix(tx, support, output_type="ndarray")
+    keep = m["v"] < support
+    return m["i"][keep].astype(np.int64), m["j"][keep].astype(np.int64), m["v"][keep]
+
+
+def interpolate(x, volume, values: dict, points, *, h: float, domain_lo, domain_hi, periodic=()) -> dict:
+    """The Shepard-normalised SPH interpolant of each array in ``values`` at ``points``.
+
+    x (N, dim) particle positions; volume (N,) m / rho; values {name: (N,) or (N, k)}; points (P, dim),
+    already checked (see check_points).  Returns {name: (P,) or (P, k)} and ``support`` (P,), the kernel
+    sum S; values are NaN where S = 0 (no particle within 2h)."""
+    x = np.asarray(x, dtype=np.float64)
+    pts = np.asarray(points, dtype=np.float64)
+    dim = pts.shape[1]
+    n_p = pts.shape[0]
+    periodic = tuple(periodic)
+    if len(x) == 0:
+        gi = gj = np.zeros(0, np.int64)
+        r = np.zeros(0)
+    else:
+        gi, gj, r = _pairs(x, pts, h, domain_lo, domain_hi, periodic)
+    w = np.asarray(volume, dtype=np.float64)[gj] * wendland(r, h, dim)
+    support = np.bincount(gi, weights=w, minlength=n_p)
+    out = {}
+    with np.errstate(invalid="ignore", divide="ignore"):
+        for name, arr in values.items():
+            arr = np.asarray(arr, dtype=np.float64)
+            if arr.ndim == 1:
+                s = np.bincount(gi, weights=w * arr[gj], minlength=n_p)
+                out[name] = np.where(support > 0, s / support, np.nan)
+            else:
+                cols = [np.bincount(gi, weights=w * arr[gj, c], minlength=n_p) for c in range(arr.shape[1])]
+                s = np.stack(cols, axis=1)
+                out[name] = np.where(support[:, None] > 0, s / support[:, None], np.nan)
+    out["support"] = support
+    return out
+
+
+def vertical_axis(scene) -> int:
+    """The axis a height is measured along: against gravity's largest component, else the last axis."""
+    g = scene.physics.gravity
+    if g is not None and any(c != 0 for c in g):
+        return int(np.argmax(np.abs(g)))
+    return scene.dim - 1
+
+
+def _column_points(scene, at, axis: int, name: str):
+    """Sample points dx/4 apart along the vertical line through each gauge location ``at``."""
+    d = scene.dim
+    others = [a for a in range(d) if a != axis]
+    try:
+        loc = np.array(at, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be numbers") from None
+    if d == 2 and loc.ndim == 0:
+        loc = loc.reshape(1, 1)
+    elif loc.ndim == 1 and (d == 2 or loc.shape[0] == d - 1):
+        loc = loc.reshape(-1, 1) if d == 2 else loc[None, :]
+    if loc.ndim != 2 or loc.shape[1] != d - 1:
+        raise ValueError(f"{name} must give {d - 1} coordinate{'s' if d > 2 else ''} (axes {others}) per gauge, "
+                         f"got shape {tuple(np.shape(at))}")
+    lo, hi = scene.domain_lo[axis], scene.domain_hi[axis]
+    for k in range(loc.shape[0]):
+        if not np.isfinite(loc[k]).all():
+            raise ValueError(f"{name}[{k}] must be finite, got {loc[k].tolist()}")
+    for c, a in enumerate(others):
+        a_lo, a_hi = scene.domain_lo[a], scene.domain_hi[a]
+        if a in scene.periodic:
+            loc[:, c] = a_lo + np.mod(loc[:, c] - a_lo, a_hi - a_lo)
+            continue
+        out = np.flatnonzero((loc[:, c] < a_lo) | (loc[:, c] > a_hi))
+        if len(out):
+            k = int(out[0])
+            raise ValueError(f"{name}[{k}] = {loc[k].tolist()} is outside the domain on axis {a}: [{a_lo:g}, {a_hi:g}]")
+    dz = scene.dx / 4.0
+    z = lo + dz * (0.5 + np.arange(max(2, int(math.ceil((hi - lo) / dz)))))
+    z = z[z <= hi]
+    pts = np.empty((loc.shape[0] * len(z), d))
+    for k, a in enumerate(others):
+        pts[:, a] = np.repeat(loc[:, k], len(z))
+    pts[:, axis] = np.tile(z, loc.shape[0])
+    return pts, z, loc
+
+
+def _surface(support: np.ndarray, z: np.ndarray) -> float:
+    """Highest crossing of S = 1/2 from below along one column (NaN if the column holds no fluid)."""
+    wet = np.flatnonzero(support >= SURFACE_SUPPORT)
+    if len(wet) == 0:
+        return float("nan")
+    k = int(wet[-1])
+    if k + 1 >= len(z):
+        return float(z[k])
+    s0, s1 = support[k], support[k + 1]
+    return float(z[k] + (s0 - SURFACE_SUPPORT) / (s0 - s1) * (z[k + 1] - z[k]))
+
+
+class Gauges:
+    """Gauge readings from particle arrays of one scene (the shared engine of Simulation.probe, Result.probe
+    and ``sphcore probe``)."""
+
+    def __init__(self, scene):
+        self.scene = scene
+
+    def read(self, x, rho, p, v, mass, kind, points, fields=("p",), kinds="fluid") -> dict:
+        sc = self.scene
+        fields = _check_fields(fields)
+        kinds = _check_kinds(kinds)
+        pts = check_points(points, sc.dim, sc.domain_lo, sc.domain_hi, sc.periodic)
+        sel = slice(None) if kinds == "all" else (np.asarray(kind) == 0)
+        arrays = {"p": p, "rho": rho, "v": v}
+        vals = {f: np.asarray(arrays[f])[sel] for f in fields}
+        return interpolate(np.asarray(x)[sel], (np.asarray(mass) / np.asarray(rho))[sel], vals, pts,
+                           h=sc.h, domain_lo=sc.domain_lo, domain_hi=sc.domain_hi, periodic=sc.periodic)
+
+    def heights(self, x, rho, mass, kind, at, axis: Optional[int] = None) -> np.ndarray:
+        sc = self.scene
+        axis = vertical_axis(sc) if axis is None else axis
+        if isinstance(axis, bool) or not isinstance(axis, (int, np.integer)) or not 0 <= axis < sc.dim:
+            raise ValueError(f"axis must be an axis index in [0, {sc.dim - 1}], got {axis!r}")
+        pts, z, loc = _column_points(sc, at, int(axis), "at")
+        fl = np.asarray(kind) == 0
+        s = interpolate(np.asarray(x)[fl], (np.asarray(mass) / np.asarray(rho))[fl], {}, pts, h=sc.h,
+                        domain_lo=sc.domain_lo, domain_hi=sc.domain_hi, periodic=sc.periodic)["support"]
+        s = s.reshape(loc.shape[0], len(z))
+        return np.array([_surface(s[k], z) for k in range(loc.shape[0])])
+
+
+def series(result, points=None, fields=("p",), *, kinds="fluid", heights=None, axis=None,
+           frames: Optional[Iterable[int]] = None) -> dict:
+    """Gauge time series from a results file: {"t": (F,), field: (F, P[, dim]), "support": (F, P),
+    "height": (F, G)} over the frames (all by default; diagnostic frames of a diverged run included)."""
+    g = Gauges(result.scene)
+    idx = range(len(result)) if frames is None else list(frames)
+    if points is None and heights is None:
+        raise ValueError("points or heights: give at least one gauge")
+    if points is not None:   # checked once, before any frame is read
+        _check_fields(fields)
+        _check_kinds(kinds)
+        check_points(points, result.scene.dim, result.scene.domain_lo, result.scene.domain_hi, result.scene.periodic)
+    mass = result.initial_mass()
+    out: dict = {"t": []}
+    for k in idx:
+        fr = result.frame(k)
+        f = fr.fields()
+        m = mass[f["id"]]
+        out["t"].append(fr.time)
+        if points is not None:
+            r = g.read(f["x"], f["rho"], f["p"], f["v"], m, f["kind"], points, fields, kinds)
+            for name, val in r.items():
+                out.setdefault(name, []).append(val)
+        if heights is not None:
+            out.setdefault("height", []).append(g.heights(f["x"], f["rho"], m, f["kind"], heights, axis))
+    return {k: np.asarray(v) for k, v in out.items()}
+
+
+def column_names(dim: int, points=None, fields: Sequence[str] = ("p",), heights=None) -> list:
+    """Column headings of a gauge table (``p@(0.5,0.1)``, ``v_x@(...)``, ``height@(0.2)``)."""
+    def at(q):
+        return "(" + ",".join(f"{c:g}" for c in np.atleast_1d(q)) + ")"
+
+    names = []
+    if points is not None:
+        pts = np.atleast_2d(np.asarray(points, dtype=np.float64))
+        for f in fields:
+            for q in pts:
+                if f == "v":
+                    names += [f"v_{'xyz'[c]}@{at(q)}" for c in range(dim)]
+                else:
+                    names.append(f"{f}@{at(q)}")
+        names += [f"support@{at(q)}" for q in pts]
+    if heights is not None:
+        hs = np.asarray(heights, dtype=np.float64)
+        hs = hs.reshape(-1, 1) if dim == 2 else np.atleast_2d(hs)
+        names += [f"height@{at(q)}" for q in hs]
+    return names
+
+
+def table(s: dict, dim: int, fields: Sequence[str] = ("p",), has_points=True, has_heights=False) -> np.ndarray:
+    """The series as one (F, columns) array in column_names' order, t first."""
+    cols = [s["t"][:, None]]
+    if has_points:
+        for f in fields:
+            a = s[f]
+            if f == "v":   # (F, P, dim) -> for each point its dim columns
+                cols.append(a.reshape(a.shape[0], -1))
+            else:
+                cols.append(a)
+        cols.append(s["support"])
+    if has_heights:
+        cols.append(s["height"])
+    return np.concatenate(cols, axis=1)
+
+
+__all__ = ["Gauges", "PROBE_FIELDS", "SURFACE_SUPPORT", "check_points", "column_names", "interpolate", "series",
+           "table", "vertical_axis", "wendland"]
