@@ -13,6 +13,10 @@
     dam_break_front_experiment(source)      measured surge fronts of a column of height 2a (n^2 = 2) on a dry
                                              bed, (T, Z) with T = t sqrt(2 g / a), Z = x_front / a: Martin &
                                              Moyce (1952) for two column sizes, Koshizuka & Oka (1996)
+    dam_break_wall_pressure_experiment(source)
+                                            measured pressure on the far wall of a tank 5.366 H long, column
+                                             2 H x H: Buchner (2002) at y = 0.2 H, Lobovsky et al. (2014) at
+                                             0.1 H and 0.267 H; T = t sqrt(g / H), P = p / (rho g H)
     relative_l2(numeric, exact)             the error measure of the tests
 
 All functions are vectorised over y (or z, t) with numpy broadcasting.  The series are summed until the
@@ -28,7 +32,8 @@ import numpy as np
 __all__ = [
     "couette_velocity", "couette_steady", "poiseuille_velocity", "poiseuille_steady", "taylor_green_velocity",
     "taylor_green_pressure", "taylor_green_kinetic_energy", "taylor_green_decay_rate", "hydrostatic_pressure",
-    "ritter_front", "dam_break_front_experiment", "DAM_BREAK_EXPERIMENTS", "relative_l2",
+    "ritter_front", "dam_break_front_experiment", "DAM_BREAK_EXPERIMENTS", "dam_break_wall_pressure_experiment",
+    "DAM_BREAK_WALL_PRESSURE_EXPERIMENTS", "DAM_BREAK_WALL_GEOMETRY", "relative_l2",
 ]
 
 
@@ -156,6 +161,75 @@ def dam_break_front_experiment(source: str = "martin_moyce_2.25in"):
     except KeyError:
         raise ValueError(f"source must be one of {sorted(DAM_BREAK_EXPERIMENTS)}, got {source!r}") from None
     return np.array(t), np.array(z)
+
+
+#: Measured wall pressure of a dam break in a tank of length 5.366 H with a column of width 2 H and height H
+#: against the far wall (the SPHERIC / Colagrossi & Landrini geometry), as (T, P) pairs with T = t sqrt(g / H)
+#: and P = p / (rho g H), at the sensor height y / H given with each series, on the far wall (x = 5.366 H).
+#: Buchner, "Green water on ship-type offshore structures", PhD thesis, TU Delft (2002), H = 0.6 m, sensor at
+#: y = 0.2 H; and Lobovsky, Botia-Vera, Castellana, Mas-Soler & Souto-Iglesias, "Experimental investigation of
+#: dynamic pressure loads during dam break", J. Fluids Struct. 48 (2014) 407-434, H = 0.3 m, sensors 3 and 4
+#: at y = 30 and 80 mm (0.1 H and 0.267 H; the tank is 0.15 m wide, a quasi-2D flow).  Values read off the
+#: published plots (the digitisation PySPH's examples ship, pysph/examples/db_exp_data.py, where the time
+#: axis is labelled t sqrt(2 g / H): the first arrival at T = 2.5 shows it is t sqrt(g / H) -- in
+#: t sqrt(2 g / H) the surge would cover the 3.366 H to the wall at 95 % of Ritter's frictionless speed from
+#: rest).  Buchner's series is a digitised noisy record, so its points are not strictly ordered in time.
+DAM_BREAK_WALL_PRESSURE_EXPERIMENTS = {
+    "buchner_2002": (0.2, (
+        (0.055, 0.394, 0.466, 0.506, 0.553, 0.675, 0.674, 0.765, 0.844, 0.994, 1.055, 1.113, 1.156, 1.295, 1.323,
+         1.525, 1.594, 1.835, 1.864, 2.084, 2.095, 2.285, 2.244, 2.455, 2.494, 2.514, 2.493, 2.512, 2.611, 2.590,
+         2.599, 2.628, 2.678, 2.728, 2.738, 2.828, 2.868, 2.968, 2.988, 3.109, 3.249, 3.519, 3.649, 3.909, 4.009,
+         4.189, 4.339, 4.509, 4.669, 4.869, 5.149, 5.319, 5.399, 5.499, 5.648, 5.708, 5.697, 5.767, 5.777, 5.806,
+         5.836, 5.917, 5.918, 5.928, 5.989, 6.089, 6.199, 6.219, 6.308, 6.339, 6.349, 6.370, 6.460, 6.550, 6.699,
+         6.749, 6.769, 6.800, 6.860, 6.970, 7.020, 7.059, 7.100, 7.160, 7.210, 7.360),
+        (0.000, 0.0280, -0.134, -0.162, 0.1629, -0.078, 0.0505, -0.050, 0.0505, 0.0786, -0.067, 0.1292, -0.134,
+         -0.078, 0.1011, -0.056, 0.0280, -0.044, 0.0168, 0.0112, -0.033, -0.028, 0.0112, -0.028, 0.0168, 0.0786,
+         0.1516, 0.258, 0.359, 0.455, 0.550, 0.601, 0.662, 0.617, 0.691, 0.662, 0.601, 0.651, 0.606, 0.573, 0.544,
+         0.539, 0.539, 0.550, 0.556, 0.550, 0.556, 0.550, 0.528, 0.522, 0.511, 0.539, 0.561, 0.589, 0.617, 0.662,
+         0.724, 0.747, 0.780, 0.853, 0.887, 0.735, 0.685, 0.646, 0.589, 0.556, 0.561, 0.595, 0.640, 0.589, 0.533,
+         0.488, 0.477, 0.488, 0.522, 0.561, 0.511, 0.460, 0.415, 0.432, 0.477, 0.505, 0.466, 0.455, 0.415,
+         0.449))),
+    "lobovsky_2014_sensor3": (0.1, (
+        (0.098, 0.200, 0.303, 0.405, 0.508, 0.610, 0.713, 0.816, 0.918, 1.021, 1.123, 1.226, 1.328, 1.431, 1.534,
+         1.636, 1.739, 1.841, 1.944, 2.046, 2.149, 2.251, 2.354, 2.461, 2.516, 2.524, 2.531, 2.538, 2.545, 2.547,
+         2.559, 2.564, 2.573, 2.583, 2.592, 2.599, 2.610, 2.624, 2.671, 2.774, 2.848, 2.890, 2.937, 2.988, 3.039,
+         3.086, 3.119, 3.151, 3.193, 3.254, 3.342, 3.445, 3.548, 3.650, 3.753, 3.858, 3.900, 3.933, 3.954, 4.008,
+         4.060, 4.133, 4.162, 4.200, 4.250, 4.275, 4.296, 4.358, 4.405, 4.450, 4.491, 4.509, 4.533, 4.566, 4.611,
+         4.650, 4.666, 4.713, 4.775, 4.816, 4.866, 4.918, 5.021, 5.123, 5.226, 5.329, 5.431, 5.534, 5.636, 5.739,
+         5.824, 5.884, 5.900, 5.932, 5.953, 5.975, 6.025, 6.083, 6.134, 6.158, 6.229, 6.258, 6.275, 6.300, 6.336,
+         6.391, 6.440, 6.508, 6.538, 6.558, 6.608, 6.650, 6.684, 6.747, 6.774, 6.814, 6.844, 6.916, 6.966),
+        (0.006, 0.007, 0.007, 0.007, 0.006, 0.007, 0.007, 0.007, 0.007, 0.007, 0.007, 0.007, 0.007, 0.007, 0.007,
+         0.007, 0.007, 0.007, 0.007, 0.007, 0.007, 0.007, 0.007, 0.006, 0.083, 0.201, 0.286, 0.395, 0.495, 0.568,
+         0.668, 0.778, 0.891, 0.995, 1.092, 1.193, 1.291, 1.372, 1.495, 1.518, 1.480, 1.395, 1.306, 1.219, 1.131,
+         1.051, 0.962, 0.872, 0.779, 0.693, 0.625, 0.616, 0.572, 0.572, 0.592, 0.577, 0.538, 0.642, 0.599, 0.564,
+         0.540, 0.507, 0.606, 0.512, 0.564, 0.681, 0.618, 0.597, 0.581, 0.603, 0.551, 0.605, 0.655, 0.649, 0.642,
+         0.623, 0.597, 0.568, 0.558, 0.571, 0.590, 0.611, 0.591, 0.597, 0.571, 0.576, 0.592, 0.600, 0.623, 0.644,
+         0.687, 0.776, 0.824, 0.874, 0.927, 0.863, 0.796, 0.831, 0.853, 0.896, 0.869, 0.902, 0.850, 0.805, 0.837,
+         0.811, 0.803, 0.798, 0.762, 0.727, 0.696, 0.759, 0.710, 0.647, 0.806, 0.710, 0.626, 0.636, 0.649))),
+    "lobovsky_2014_sensor4": (80.0 / 300.0, (
+        (0.086, 0.252, 0.418, 0.584, 0.749, 0.915, 1.081, 1.247, 1.413, 1.579, 1.745, 1.911, 2.077, 2.243, 2.408,
+         2.574, 2.666, 2.726, 2.774, 2.845, 2.919, 2.949, 3.049, 3.216, 3.383, 3.549, 3.715, 3.805, 3.880, 4.047,
+         4.213, 4.379, 4.464, 4.543, 4.609, 4.709, 4.875, 5.041, 5.206, 5.372, 5.538, 5.704, 5.848, 5.911, 5.921,
+         5.973, 5.989, 6.050, 6.162, 6.231, 6.326, 6.393, 6.491, 6.563, 6.656, 6.732, 6.823, 6.941),
+        (0.003, 0.002, 0.002, 0.002, 0.002, 0.003, 0.003, 0.002, 0.002, 0.002, 0.002, 0.002, 0.002, 0.002, 0.002,
+         0.013, 0.000, 0.042, 0.117, 0.192, 0.312, 0.382, 0.447, 0.519, 0.544, 0.577, 0.577, 0.537, 0.534, 0.562,
+         0.567, 0.576, 0.555, 0.509, 0.481, 0.482, 0.485, 0.481, 0.464, 0.465, 0.461, 0.476, 0.521, 0.574, 0.660,
+         0.723, 0.827, 0.704, 0.709, 0.716, 0.693, 0.697, 0.639, 0.635, 0.556, 0.530, 0.519, 0.475))),
+}
+#: the geometry of those experiments, in units of the column height H
+DAM_BREAK_WALL_GEOMETRY = {"tank_length": 5.366, "column_width": 2.0}
+
+
+def dam_break_wall_pressure_experiment(source: str = "buchner_2002"):
+    """(y / H, T, P) of a measured far-wall pressure (see DAM_BREAK_WALL_PRESSURE_EXPERIMENTS): the sensor's
+    height and the series, sorted by T = t sqrt(g / H), with P = p / (rho g H)."""
+    try:
+        y, (t, p) = DAM_BREAK_WALL_PRESSURE_EXPERIMENTS[source]
+    except KeyError:
+        raise ValueError(f"source must be one of {sorted(DAM_BREAK_WALL_PRESSURE_EXPERIMENTS)}, got {source!r}") from None
+    t, p = np.array(t), np.array(p)
+    order = np.argsort(t, kind="stable")
+    return y, t[order], p[order]
 
 
 def relative_l2(numeric, exact):

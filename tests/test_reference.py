@@ -126,3 +126,20 @@ def test_relative_l2():
     assert ref.relative_l2([0.0, 0.0], [3.0, 4.0]) == pytest.approx(1.0)
     with pytest.raises(ValueError):
         ref.relative_l2([1.0], [0.0])
+
+
+def test_wall_pressure_experiments_are_ordered_and_named():
+    """Each series: its sensor height inside the column, T sorted, the surge's first arrival (P > 0.2) after
+    Ritter's frictionless front could reach the wall (T = 3.366 / 2 from rest) and before T = 3.5, and a
+    quasi-steady run-up level of the order of the hydrostatic head."""
+    t_ritter = (ref.DAM_BREAK_WALL_GEOMETRY["tank_length"] - ref.DAM_BREAK_WALL_GEOMETRY["column_width"]) / 2
+    for src in ref.DAM_BREAK_WALL_PRESSURE_EXPERIMENTS:
+        y, t, p = ref.dam_break_wall_pressure_experiment(src)
+        assert 0 < y < 1 and len(t) == len(p) > 20
+        assert np.all(np.diff(t) >= 0)
+        arrival = t[np.argmax(p > 0.2)]
+        assert t_ritter < arrival < 3.5, (src, arrival)
+        late = (t > 3.3) & (t < 5.3)
+        assert 0.3 < p[late].mean() < 1.0
+    with pytest.raises(ValueError, match="source must be one of"):
+        ref.dam_break_wall_pressure_experiment("nope")

@@ -41,6 +41,22 @@ FRONT_EXP_LAG_TOL = 0.05
 #: the surge's speed dZ/dT over T in [2, 3.35] against Martin & Moyce's larger column (the one least
 #: affected by scale effects), relative; measured -3.7 / -2.5 / +2.4 % at the three resolutions
 FRONT_EXP_SPEED_TOL = 0.10
+#: dam break against measured far-wall pressure (Buchner 2002 at y = 0.2 H; Lobovsky et al. 2014 at 0.1 H and
+#: 0.267 H), H / dx = 40, delta-SPH 0.1, the gauge 1.5 h in front of the wall (the dynamic boundary keeps the
+#: fluid about h off the wall particles, so a gauge on the wall surface reads the gap).  First arrival (the
+#: smoothed pressure first above 0.2 rho g H) within 10 % of the measured one at each sensor (measured at
+#: H / dx = 20 / 40 / 80: -0.4 / -1.2 / +9.2 % at 0.2 H, -0.8 / -4.0 / +1.6 % at 0.1 H, -11 / +3.4 / +11 % at
+#: 0.267 H -- arrival at a sensor above the bed is the run-up's, the least resolved part of the flow).
+WALL_ARRIVAL_TOL = 0.10
+#: the mean pressure of the quasi-steady run-up, T = t sqrt(g / H) in [3.3, 5.3], within 15 % at Buchner's
+#: sensor and in the mean of Lobovsky's two (the load on the band 0.1 H - 0.267 H): measured +0.8 % and
+#: +2.7 % (-24 / -23 % at H / dx = 20, -6.9 / -4.1 % at 80).  The model's profile is steeper than
+#: Lobovsky's: +25 % at 0.1 H and -23 % at 0.267 H at H / dx = 40 (+23 / -35 % at 80), so each of Lobovsky's
+#: sensors alone is not held to it.
+WALL_PLATEAU_TOL = 0.15
+#: pressure noise, the rms of the raw reading about its 0.2-wide running mean over the plateau, in rho g H:
+#: measured 0.08-0.11 with delta-SPH 0.1 (1.8-1.9 without it, the reason the run uses it)
+WALL_NOISE_TOL = 0.25
 
 
 def _profile_error(sim, exact):
@@ -284,3 +300,46 @@ def test_dam_break_2d_against_the_measured_surge_front():
     print(f"surge speed dZ/dT over T in [2, 3.35]: model {speed:.3f}, Martin & Moyce {speed_exp:.3f} "
           f"({speed / speed_exp - 1:+.1%}, tol {FRONT_EXP_SPEED_TOL:.0%}); Ritter's bound 2")
     assert abs(speed / speed_exp - 1) <= FRONT_EXP_SPEED_TOL
+
+
+@pytest.mark.slow
+def test_dam_break_2d_wall_pressure_against_buchner_and_lobovsky(tmp_path):
+    """The experimental reference for pressure: a column 2H wide and H high against the far wall of a tank
+    5.366 H long (Buchner 2002, Lobovsky et al. 2014), H = 0.3 m, read by point gauges (sphcore.probe) from
+    the results file.  T = t sqrt(g / H), P = p / (rho g H), the gauge series smoothed by a running mean over
+    0.2 in T (about the experiments' own scatter)."""
+    H, n = 0.3, 40
+    geo = ref.DAM_BREAK_WALL_GEOMETRY
+    L = geo["tank_length"] * H
+    scene = sphcore.scenes.dam_break(dim=2, dx=H / n, a=geo["column_width"] * H, column_height=H, tank_length=L,
+                                     tank_height=4 * H)
+    scene = scene.model_copy(update={"physics": scene.physics.model_copy(update={"delta": 0.1})})
+    scale = math.sqrt(9.81 / H)
+    sim = sphcore.Simulation(scene, strategy="stencil", threads=THREADS)
+    sim.run(t_end=5.5 / scale, output=str(tmp_path / "wall.h5"), every=0.02 / scale)
+    res = sphcore.load(tmp_path / "wall.h5")
+    sources = sorted(ref.DAM_BREAK_WALL_PRESSURE_EXPERIMENTS)
+    heights = [ref.dam_break_wall_pressure_experiment(s)[0] for s in sources]
+    g = res.probe([[L - 1.5 * scene.h, y * H] for y in heights], ("p",))
+    T = g["t"] * scale
+    P = np.nan_to_num(g["p"] / (scene.physics.rho0 * 9.81 * H))     # NaN = dry gauge: no pressure
+    w = int(round(0.2 / (T[1] - T[0])))
+    plateau = (T > 3.3) & (T < 5.3)
+    Ti = np.linspace(3.3, 5.3, 201)
+    model, measured = {}, {}
+    for k, src in enumerate(sources):
+        y, te, pe = ref.dam_break_wall_pressure_experiment(src)
+        Ps = np.convolve(P[:, k], np.ones(w) / w, mode="same")
+        arrival, arrival_exp = T[np.argmax(Ps > 0.2)], te[np.argmax(pe > 0.2)]
+        model[src], measured[src] = Ps[plateau].mean(), np.interp(Ti, te, pe).mean()
+        noise = np.sqrt(np.mean((P[plateau, k] - Ps[plateau]) ** 2))
+        print(f"wall pressure vs {src} (y = {y:.3f} H): arrival T = {arrival:.2f} (measured {arrival_exp:.2f}, "
+              f"{arrival / arrival_exp - 1:+.1%}), plateau P = {model[src]:.3f} (measured {measured[src]:.3f}, "
+              f"{model[src] / measured[src] - 1:+.1%}), noise {noise:.3f}")
+        assert abs(arrival / arrival_exp - 1) <= WALL_ARRIVAL_TOL
+        assert noise <= WALL_NOISE_TOL
+    assert abs(model["buchner_2002"] / measured["buchner_2002"] - 1) <= WALL_PLATEAU_TOL
+    lob = [s for s in sources if s.startswith("lobovsky")]
+    band, band_exp = np.mean([model[s] for s in lob]), np.mean([measured[s] for s in lob])
+    print(f"Lobovsky band 0.1-0.267 H: plateau P = {band:.3f} (measured {band_exp:.3f}, {band / band_exp - 1:+.1%})")
+    assert abs(band / band_exp - 1) <= WALL_PLATEAU_TOL
