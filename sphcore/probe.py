@@ -7,7 +7,8 @@ and the run's h, normalised by the kernel sum (Shepard):
 
     f(r) = sum_j V_j f_j W(r - r_j, h) / S(r),      S(r) = sum_j V_j W(r - r_j, h),      V_j = m_j / rho_j
 
-as DualSPHysics' MeasureTool and PySPH's Interpolator do.  The normalisation reads a constant field back
+as PySPH's Interpolator (method='shepard') and ParaView's SPH interpolators (with their Shepard sum) offer it;
+DualSPHysics' MeasureTool is the same kind of tool.  The normalisation reads a constant field back
 exactly and keeps a gauge near a free surface or a wall from being biased low by its missing neighbours.
 The kernel sum S itself is ~1 inside the fluid, ~1/2 on a free surface and 0 in air.  It is returned with
 every reading (``support``), so a gauge that is in air can be recognised: its values are NaN where S = 0,
@@ -17,11 +18,13 @@ sits half a spacing above its top particle row), interpolated linearly between s
 
 Only fluid particles are read by default.  Dynamic-boundary wall particles carry a pressure and a density
 of their own (DualSPHysics' walls, and ours, keep rho >= rho0), which a pressure sensor on the wall is not
-meant to average in; ``kinds="all"`` reads them too.
+meant to average in; ``kinds="all"`` reads them too.  The dynamic boundary also keeps the fluid about h off
+the wall particles, so a gauge on the wall surface reads that gap (S ~ 0.3): read a wall sensor 1.5 h in
+front of the wall, where S ~ 1, as the far-wall pressure validation does.
 
 The neighbour search is scipy's cKDTree: one sparse distance matrix between the gauges and the particles,
-with the periodic axes as its toroidal box (a non-periodic axis gets a box wider than its domain by twice
-the kernel support, so nothing wraps).  It is post-processing, off the step's path, where a well-kept
+with the periodic axes as its toroidal box (a non-periodic axis gets a box wide enough, three kernel
+supports beyond the particles on each side, that nothing wraps).  It is post-processing, off the step's path, where a well-kept
 library serves better than the kernels' cell lists, which are built for the particles' own pairs.
 """
 from __future__ import annotations
