@@ -23,8 +23,8 @@ the wall particles, so a gauge on the wall surface reads that gap (S ~ 0.3): rea
 front of the wall, where S ~ 1, as the far-wall pressure validation does.
 
 The neighbour search is scipy's cKDTree: one sparse distance matrix between the gauges and the particles,
-with the periodic axes as its toroidal box (a non-periodic axis gets a box wide enough, three kernel
-supports beyond the particles on each side, that nothing wraps).  It is post-processing, off the step's path, where a well-kept
+with the periodic axes as its toroidal box (a non-periodic axis gets a box six kernel supports wider than
+the span of the particles and gauges, so nothing wraps).  It is post-processing, off the step's path, where a well-kept
 library serves better than the kernels' cell lists, which are built for the particles' own pairs.
 """
 from __future__ import annotations
