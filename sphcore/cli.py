@@ -437,13 +437,19 @@ def cmd_probe(args) -> int:
     if len(res) == 0:
         raise UsageError(f"{args.file}: the file holds no frames")
     dim = res.dim
-    points = [_coords("--at", a) for a in args.at] or None
-    heights = [_coords("--height", a) for a in args.height] or None
-    for opt, given, need in (("--at", points, dim), ("--height", heights, dim - 1)):
-        for text, q in zip(args.at if opt == "--at" else args.height, given or []):
-            if len(q) != need:
-                raise UsageError(f"{opt} {text}: a {dim}D scene needs {need} coordinate{'s' if need > 1 else ''} "
-                                 f"({','.join('XYZ'[:need]) if opt == '--at' else ('X' if dim == 2 else 'X,Y')})")
+
+    def gauges(opt, texts, names):   # each gauge's coordinates, as many as the scene needs
+        out = []
+        for text in texts:
+            q = _coords(opt, text)
+            if len(q) != len(names):
+                raise UsageError(f"{opt} {text}: a {dim}D scene needs {len(names)} coordinate"
+                                 f"{'s' if len(names) > 1 else ''} ({','.join(names)})")
+            out.append(q)
+        return out or None
+
+    points = gauges("--at", args.at, "XYZ"[:dim])
+    heights = gauges("--height", args.height, "XY"[:dim - 1])
     fields = tuple(args.field or ["p"])
     try:
         s = res.probe(points, fields, kinds=args.kinds, heights=heights)

@@ -776,7 +776,7 @@ class Result:
 
     def initial_mass(self) -> np.ndarray:
         """Particle masses by id, from the stored scene (they do not change during a run)."""
-        if getattr(self, "_mass", None) is None:
+        if self._mass is None:
             self._mass = np.asarray(self.scene.make_particles()["mass"], dtype=np.float64)
         return self._mass
 
