@@ -94,6 +94,14 @@ class Job(BaseModel):
     result: ResultLinks = Field(default_factory=ResultLinks)
 
 
+class Gauges(BaseModel):
+    """Gauge readings over a job's frames (sphcore.probe), as a table: one row per frame, ``t`` first; a value
+    is null where the gauge is dry (no fluid within 2h, or no free surface above a height gauge)."""
+    columns: list[str] = Field(description="'t', then e.g. 'p@(0.1,0.05)', 'v_x@(...)', 'support@(...)', "
+                                           "'height@(0.1)'")
+    rows: list[list[Optional[float]]]
+
+
 class JobList(BaseModel):
     jobs: list[Job]
     total: int

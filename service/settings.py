@@ -29,6 +29,10 @@ class Settings(BaseSettings):
                                                                    "stop); a re-queued job resumes from it.  0 / "
                                                                    "None: no checkpoints, re-queued jobs start "
                                                                    "again from t = 0")
+    max_gauges: int = Field(100, ge=1, description="most gauges (points plus heights) per /jobs/{id}/gauges request")
+    max_gauge_work: int = Field(20_000_000, ge=1, description="largest particles x frames a /jobs/{id}/gauges "
+                                                              "request reads (beyond: 422, pick frames or download "
+                                                              "the file)")
     poll_interval: float = Field(0.2, gt=0, le=10, description="supervisor poll period [s]")
     progress_interval: float = Field(0.25, gt=0, le=60, description="worker progress / cancel-flag poll period [s]")
     cancel_grace: float = Field(30.0, gt=0, description="seconds a running job gets to stop after a cancel "

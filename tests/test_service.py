@@ -197,3 +197,50 @@ def test_a_bad_setting_stops_the_server_in_one_line_naming_it(tmp_path, env, arg
         assert r.returncode == 2, (r.returncode, r.stderr)
         lines = r.stderr.strip().splitlines()
         assert len(lines) == 1 and all(w in lines[0] for w in words), r.stderr
+
+
+def test_gauges_are_served_as_the_file_reads_them(server, tmp_path):
+    """GET /jobs/{id}/gauges returns, frame by frame, what Result.probe gives on the downloaded file (JSON
+    null where a gauge is dry); bad gauges are 422 naming the query parameter."""
+    import numpy as np
+
+    import sphcore
+
+    job = server.submit(dam(t_end=0.03), every=0.01, threads=1)
+    assert server.wait(job["id"], timeout=60)["status"] == "done"
+    url = f"/jobs/{job['id']}/gauges"
+    r = server.client.get(url, params=[("at", "0.05,0.05"), ("at", "0.9,0.6"), ("field", "p"), ("field", "v"),
+                                       ("height", "0.1"), ("frames", "1:")])
+    assert r.status_code == 200, r.text
+    g = r.json()
+    assert g["columns"][:3] == ["t", "p@(0.05,0.05)", "p@(0.9,0.6)"] and g["columns"][-1] == "height@(0.1)"
+    path = tmp_path / "dl.h5"
+    path.write_bytes(server.client.get(f"/jobs/{job['id']}/result").content)
+    res = sphcore.load(path)
+    s = res.probe([[0.05, 0.05], [0.9, 0.6]], ("p", "v"), heights=[0.1], frames=range(1, len(res)))
+    want = np.column_stack([s["t"], s["p"], s["v"].reshape(len(s["t"]), -1), s["support"], s["height"]])
+    got = np.array([[np.nan if v is None else v for v in row] for row in g["rows"]])
+    assert got.shape == want.shape == (len(res) - 1, 10)
+    assert np.allclose(got, want, rtol=1e-12, equal_nan=True)
+    assert np.isnan(got[:, 2]).all()                    # (0.9, 0.6) is above the water: null
+    bad = [([("at", "0.1")], "at"), ([("at", "x,1")], "at"), ([("at", "0.1,9")], "at"), ([("height", "9")], "height"),
+           ([], "at"), ([("at", "0.1,0.1"), ("field", "T")], "field"), ([("at", "0.1,0.1"), ("frames", "99")], "frames"),
+           ([("at", "0.1,0.1"), ("frames", "a:b")], "frames"), ([("at", "0.1,0.1"), ("kinds", "walls")], "kinds")]
+    for params, name in bad:
+        r = server.client.get(url, params=params)
+        assert r.status_code == 422, (params, r.text)
+        assert r.json()["detail"][0]["loc"] == ["query", name], (params, r.text)
+    assert server.client.get("/jobs/nope/gauges", params={"at": "0.1,0.1"}).status_code == 404
+
+
+def test_gauge_requests_are_bounded_by_the_settings(make_server):
+    s = make_server(max_gauges=2, max_gauge_work=500)
+    job = s.submit(dam(t_end=0.02), every=0.01, threads=1)
+    assert s.wait(job["id"], timeout=60)["status"] == "done"
+    url = f"/jobs/{job['id']}/gauges"
+    r = s.client.get(url, params=[("at", "0.1,0.1")] * 3)
+    assert r.status_code == 422 and "max_gauges=2" in r.text
+    r = s.client.get(url, params={"at": "0.1,0.1"})             # every frame: over max_gauge_work
+    assert r.status_code == 422 and "max_gauge_work=500" in r.text and r.json()["detail"][0]["loc"] == ["query", "frames"]
+    r = s.client.get(url, params={"at": "0.1,0.1", "frames": "-1"})   # one frame is within it
+    assert r.status_code == 200 and len(r.json()["rows"]) == 1

@@ -10,7 +10,7 @@ from fastapi.responses import FileResponse, JSONResponse, Response
 from pydantic import ValidationError
 
 from ..dependencies import get_settings, get_store, get_supervisor, job_row
-from ..models import Job, JobList, JobRequest, Message, Status, ValidationMessage
+from ..models import Gauges, Job, JobList, JobRequest, Message, Status, ValidationMessage
 from ..settings import Settings
 from ..store import JobStore
 
@@ -28,7 +28,7 @@ REQUEST_BODY = {
 LINKS = {
     name: {"operationId": op, "parameters": {"job_id": "$response.body#/id"}}
     for name, op in (("GetJob", "get_job"), ("CancelJob", "cancel_job"), ("GetResult", "get_result"),
-                     ("GetResultXmf", "get_result_xmf"))
+                     ("GetResultXmf", "get_result_xmf"), ("GetGauges", "get_gauges"))
 }
 
 
@@ -196,6 +196,109 @@ def get_result(job_id: str, settings: Settings = Depends(get_settings), store: J
     written so far (the writer flushes after each frame and finalises on stop)."""
     path = _result_path(job_id, "out.h5", settings, store)
     return FileResponse(path, media_type="application/x-hdf5", filename=f"{job_id}.h5")
+
+
+def _query_invalid(name: str, msg: str) -> Invalid:
+    return Invalid([{"loc": ["query", name], "msg": msg, "type": "value_error"}])
+
+
+def _frame_range(text: Optional[str], n: int, name: str = "frames") -> range:
+    """'a:b:c' (Python slice syntax, any part optional) or a single index, over n frames."""
+    if text is None or text.strip() in ("", ":"):
+        return range(n)
+    try:
+        parts = [int(p) if p.strip() else None for p in text.split(":")]
+    except ValueError:
+        raise _query_invalid(name, f"{name}={text[:60]!r}: expected an index or start:stop:step of integers") from None
+    if len(parts) == 1:
+        k = parts[0]
+        if not -n <= k < n:
+            raise _query_invalid(name, f"frame {k} out of range: the job has {n} frames")
+        return range(k % n, k % n + 1)
+    if len(parts) > 3 or (len(parts) == 3 and parts[2] == 0):
+        raise _query_invalid(name, f"{name}={text!r}: expected start:stop:step with a non-zero step")
+    return range(*slice(*parts).indices(n))
+
+
+def _coords(name: str, texts: list[str]) -> list[list[float]]:
+    out = []
+    for k, text in enumerate(texts):
+        try:
+            q = [float(c) for c in text.split(",")]
+        except ValueError:
+            raise _query_invalid(name, f"{name}[{k}] = {text[:60]!r}: expected comma-separated numbers") from None
+        if not all(math.isfinite(c) for c in q):
+            raise _query_invalid(name, f"{name}[{k}] = {text[:60]!r}: coordinates must be finite")
+        out.append(q)
+    return out
+
+
+@router.get("/{job_id}/gauges", response_model=Gauges, operation_id="get_gauges",
+            summary="Gauge time series read from the results (point fields, free-surface heights)",
+            responses={**RESULT_RESPONSES, 422: {"model": ValidationMessage, "description": "bad gauges"}})
+def get_gauges(job_id: str,
+               at: list[str] = Query([], description="point gauge 'x,y[,z]' (repeat for more)"),
+               field: list[str] = Query([], description="field read at the points: p, rho or v (repeat; "
+                                                        "default p)"),
+               height: list[str] = Query([], description="free-surface height gauge at 'x' (2D) or 'x,y' (3D)"),
+               kinds: str = Query("fluid", description="particles the point gauges read: fluid or all"),
+               frames: Optional[str] = Query(None, description="frames to read: an index or start:stop:step "
+                                                               "(default all)"),
+               settings: Settings = Depends(get_settings), store: JobStore = Depends(get_store)):
+    """What `sphcore probe` writes, as JSON: each frame's gauge readings (see sphcore.probe: the Shepard-
+    normalised SPH interpolant of the fluid, and the height where the fluid's kernel sum falls below 1/2).
+    Served once the job has stopped, as its result is; the work is bounded by `max_gauges` and
+    `max_gauge_work` (particles x frames)."""
+    try:
+        return _gauges(job_id, at, field, height, kinds, frames, settings, store)
+    except Invalid as exc:
+        return JSONResponse(status_code=422, content={"detail": exc.items})
+
+
+def _gauges(job_id, at, field, height, kinds, frames, settings: Settings, store: JobStore) -> Gauges:
+    import numpy as np
+
+    import sphcore
+    from sphcore.probe import PROBE_FIELDS, column_names, table
+
+    path = _result_path(job_id, "out.h5", settings, store)
+    if not at and not height:
+        raise _query_invalid("at", "give at least one gauge: at=x,y[,z] (a point) or height=x[,y]")
+    if len(at) + len(height) > settings.max_gauges:
+        raise _query_invalid("at", f"{len(at) + len(height)} gauges exceed the limit max_gauges={settings.max_gauges}")
+    fields = tuple(dict.fromkeys(field)) or ("p",)
+    bad = [f for f in fields if f not in PROBE_FIELDS]
+    if bad:
+        raise _query_invalid("field", f"field {bad[0]!r} is not a gauge field; choose from {list(PROBE_FIELDS)}")
+    if kinds not in ("fluid", "all"):
+        raise _query_invalid("kinds", f"kinds must be 'fluid' or 'all', got {kinds!r}")
+    points, heights = _coords("at", at) or None, _coords("height", height) or None
+    try:
+        res = sphcore.load(path)
+    except (OSError, ValueError) as exc:   # a file cut short before its first flush
+        raise HTTPException(status_code=404, detail=f"job {job_id} has no readable results ({exc})") from None
+    for name, given, need in (("at", points, res.dim), ("height", heights, res.dim - 1)):
+        for k, q in enumerate(given or []):
+            if len(q) != need:
+                raise _query_invalid(name, f"{name}[{k}]: a {res.dim}D scene needs {need} coordinate"
+                                           f"{'s' if need > 1 else ''} per gauge, got {len(q)}")
+    idx = _frame_range(frames, len(res))
+    if len(idx) * (res.n_particles or 0) > settings.max_gauge_work:
+        raise _query_invalid("frames", f"{len(idx)} frames x {res.n_particles} particles exceed the limit "
+                                       f"max_gauge_work={settings.max_gauge_work}: read fewer frames "
+                                       f"(frames=start:stop:step) or download the result")
+    if len(idx) == 0:
+        return Gauges(columns=["t"] + column_names(res.dim, points, fields, heights), rows=[])
+    try:
+        s = res.probe(points, fields, kinds=kinds, heights=heights, frames=idx)
+    except ValueError as exc:   # a gauge outside the domain: sphcore.probe names it points[k] / at[k]
+        msg = str(exc)
+        if msg.startswith("at"):
+            raise _query_invalid("height", "height" + msg[2:]) from None
+        raise _query_invalid("at", "at" + msg[6:] if msg.startswith("points") else msg) from None
+    data = table(s, res.dim, fields, has_points=points is not None, has_heights=heights is not None)
+    rows = [[float(v) if np.isfinite(v) else None for v in row] for row in data]
+    return Gauges(columns=["t"] + column_names(res.dim, points, fields, heights), rows=rows)
 
 
 @router.get("/{job_id}/result.xmf", operation_id="get_result_xmf", summary="The XDMF sidecar (ParaView)",
