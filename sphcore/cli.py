@@ -434,6 +434,8 @@ def cmd_probe(args) -> int:
         raise UsageError("probe: give at least one gauge: --at X,Y[,Z] (a point) or --height X[,Y] (a surface height)")
     if args.output:
         _check_writable("-o", args.output)
+    if args.plot:
+        _check_writable("--plot", args.plot)
     if len(res) == 0:
         raise UsageError(f"{args.file}: the file holds no frames")
     dim = res.dim
@@ -471,6 +473,11 @@ def cmd_probe(args) -> int:
             out.close()
     if args.output:
         print(args.output)
+    if args.plot:
+        from .plot import plot_gauges
+
+        print(plot_gauges(cols, data, args.plot, title=f"{res.attrs.get('scene', '')}: gauges, {args.file}"),
+              file=sys.stderr if not args.output else sys.stdout)
     return EXIT_OK
 
 
@@ -570,6 +577,7 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--kinds", choices=("fluid", "all"), default="fluid",
                     help="particles the point gauges read (default fluid; all: walls too)")
     pr.add_argument("-o", "--output", help="CSV file (default: standard output)")
+    pr.add_argument("--plot", metavar="PNG", help="also draw the series: one panel per quantity, a line per gauge")
     pr.set_defaults(func=cmd_probe)
 
     sv = sub.add_parser("serve", help="start the HTTP job service")

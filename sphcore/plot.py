@@ -171,4 +171,31 @@ def plot_series(result, out: Union[str, Path, None] = None, size=(1200, 900), dp
     return out
 
 
-__all__ = ["FIELDS", "parse_size", "plot_frame", "plot_series"]
+def plot_gauges(columns: list, data: np.ndarray, out: Union[str, Path], title: str = "", size=(1200, 800),
+                dpi: int = 100) -> Path:
+    """Gauge series over time (``sphcore probe --plot``): one panel per quantity (p, rho, v_x, ..., support,
+    height), one line per gauge; ``columns`` and ``data`` as sphcore.probe.column_names / table give them."""
+    data = np.asarray(data, dtype=np.float64)
+    t = data[:, 0]
+    groups: dict = {}
+    for k, name in enumerate(columns[1:], start=1):
+        qty, _, where = name.partition("@")
+        groups.setdefault(qty, []).append((where, k))
+    fig = _figure(size, dpi)
+    axes = fig.subplots(len(groups), 1, sharex=True, squeeze=False)[:, 0]
+    for ax, (qty, cols) in zip(axes, groups.items()):
+        for where, k in cols:
+            ax.plot(t, data[:, k], label=where)   # NaN (a dry gauge) leaves a gap
+        ax.set_ylabel(qty, fontsize="small")
+        ax.grid(True, alpha=0.3)
+        if len(cols) > 1:
+            ax.legend(loc="best", fontsize="x-small")
+    axes[-1].set_xlabel("t [s]")
+    if title:
+        fig.suptitle(title)
+    out = Path(out)
+    fig.savefig(out, dpi=dpi)
+    return out
+
+
+__all__ = ["FIELDS", "parse_size", "plot_frame", "plot_gauges", "plot_series"]

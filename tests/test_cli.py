@@ -125,6 +125,7 @@ def inputs_dir(tmp_path_factory):
     (["probe", "ok.h5", "--at", "0.1,0.1", "--field", "T"], "--field"),
     (["probe", "missing.h5", "--at", "0.1,0.1"], "missing.h5"),
     (["probe", "ok.h5", "--at", "0.1,0.1", "-o", "nodir/g.csv"], "-o nodir/g.csv: directory"),
+    (["probe", "ok.h5", "--at", "0.1,0.1", "--plot", "nodir/g.png"], "--plot nodir/g.png: directory"),
 ])
 def test_bad_input_exits_2_naming_the_field(inputs_dir, args, field):
     r = sphcore_cmd(*args, cwd=inputs_dir)
@@ -139,8 +140,9 @@ def test_bad_input_exits_2_naming_the_field(inputs_dir, args, field):
 def test_probe_writes_the_gauge_series_as_csv(inputs_dir, tmp_path):
     """`sphcore probe` gives, frame by frame, what Result.probe gives (9 significant digits)."""
     r = sphcore_cmd("probe", str(inputs_dir / "ok.h5"), "--at", "0.1,0.05", "--at", "0.2,0.1", "--field", "p",
-                    "--field", "v", "--height", "0.1", "-o", "g.csv", cwd=tmp_path)
+                    "--field", "v", "--height", "0.1", "-o", "g.csv", "--plot", "g.png", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
+    assert (tmp_path / "g.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     import csv
 
     with open(tmp_path / "g.csv") as fh:
