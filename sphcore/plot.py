@@ -136,24 +136,31 @@ def plot_frame(result, frame: int = -1, field: str = "p", out: Union[str, Path, 
     return out
 
 
-SERIES = (("ke", "kinetic energy [J]"), ("vmax", "max |v| [m/s]"), ("rho", "density [kg/m^3]"),
-          ("dt", "dt [s]"), ("front", "front x [m]"))
+SERIES = (("ke", "kinetic energy [J]"), ("energy", "energy [J]"), ("vmax", "max |v| [m/s]"),
+          ("rho", "density [kg/m^3]"), ("dt", "dt [s]"), ("front", "front x [m]"))
 
 
 def plot_series(result, out: Union[str, Path, None] = None, size=(1200, 900), dpi: int = 100) -> Path:
-    """Diagnostics over simulated time: kinetic energy, max |v|, density range, dt, front (if any)."""
+    """Diagnostics over simulated time: kinetic energy, the energy budget (if recorded), max |v|, density
+    range, dt, front (if any)."""
     res = _open(result)
     d = res.diagnostics
     if "t" not in d or len(d["t"]) == 0:
         raise ValueError(f"{res.path}: the file holds no diagnostics")
     t = np.asarray(d["t"])
-    panels = [(k, lab) for k, lab in SERIES if k in d or (k == "rho" and "rho_min" in d)]
+    panels = [(k, lab) for k, lab in SERIES
+              if k in d or (k == "rho" and "rho_min" in d) or (k == "energy" and "e_total" in d)]
     fig = _figure(size, dpi)
     axes = fig.subplots(len(panels), 1, sharex=True, squeeze=False)[:, 0]
     for ax, (k, lab) in zip(axes, panels):
         if k == "rho":
             ax.plot(t, d["rho_min"], label="min")
             ax.plot(t, d["rho_max"], label="max")
+            ax.legend(loc="best", fontsize="small")
+        elif k == "energy":   # Scene.diagnostics 'energy': the budget's terms and their total
+            for col, name in (("e_total", "total"), ("ke", "kinetic"), ("e_internal", "internal"),
+                              ("e_potential", "potential")):
+                ax.plot(t, d[col], label=name)
             ax.legend(loc="best", fontsize="small")
         elif k == "front":
             y = np.asarray(d["front"])   # recorded after each step: at t + dt

@@ -115,7 +115,10 @@ class Scene(_Strict):
     run: Run = Field(default_factory=Run)
     builder: Optional[Builder] = None
     particles: Optional[Particles] = None
-    diagnostics: list[str] = Field(default_factory=list, description="extra diagnostics, e.g. 'front' (dam break)")
+    diagnostics: list[Literal["front", "energy"]] = Field(
+        default_factory=list, description="extra per-step diagnostics: 'front' (largest x of the fluid, the dam "
+        "break's), 'energy' (the fluid's internal, potential and total energy beside the kinetic: "
+        "Simulation.energy)")
 
     # ---- validation -------------------------------------------------------------------------
     @model_validator(mode="after")

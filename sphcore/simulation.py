@@ -557,6 +557,9 @@ class Simulation:
         self._check_health(st, dt)
         self.diagnostics.add(t=self.time, dt=dt, step=self.steps, ke=st["ke"], vmax=math.sqrt(st["vmax2"]),
                              rho_min=st["rho_min"], rho_max=st["rho_max"])
+        if "energy" in self.scene.diagnostics:   # opt-in: O(N) numpy per step
+            e = self.energy()
+            self.diagnostics.add(e_internal=e["internal"], e_potential=e["potential"], e_total=e["total"])
         # predict, evaluate at the midpoint, correct (DualSPHysics' symplectic scheme).  `pec` skips the
         # start-of-step evaluation above: the previous midpoint rates feed the predictor (one evaluation/step)
         # (the periodic wrap in the same passes: one sweep over the arrays per stage)
@@ -699,6 +702,32 @@ class Simulation:
         flags = _update.wall_contacts(self.x, self.kind, L.ustart, L.nbr, L.nnb, self.box, self.periodic,
                                       0.5 * self.scene.dx, self.threads_used)
         return self.id[flags.astype(bool)]
+
+    def energy(self) -> dict:
+        """The fluid's energy budget [J]: kinetic sum m v^2 / 2; internal sum m e(rho), the Tait equation's
+        elastic energy e(rho) = integral of p / rho^2 d rho from rho0 (>= 0); potential -sum m g . (x - domain_lo)
+        (0 without gravity); and their total.  Without viscosity, walls or delta-SPH the paper's equations
+        (Eq. 3-5) conserve the total exactly in time-continuous form, so its drift measures the time
+        integration (tests/test_stability.py); viscosity can only lower it.  Wall particles are left out
+        (they do not move; the dynamic boundary exchanges energy with the fluid)."""
+        ph = self.scene.physics
+        fl = self.kind == 0
+        m = self.mass[fl].astype(np.float64)
+        v = self.v[fl, :self.dim].astype(np.float64)
+        rho = self.rho[fl].astype(np.float64)
+        B, g, r0 = ph.c0 ** 2 * ph.rho0 / ph.gamma, ph.gamma, ph.rho0
+        # e(rho) = B [ (rho/rho0)^(g-1) / ((g-1) rho0) + 1/rho ] - B g / ((g-1) rho0), written so that it
+        # does not cancel near rho0: B/rho0 [ (s^(g-1) - 1)/(g-1) + (1/s - 1) ], s = rho/rho0
+        sr = rho / r0
+        e = B / r0 * (np.expm1((g - 1) * np.log(sr)) / (g - 1) - (sr - 1) / sr)
+        kinetic = 0.5 * float(np.sum(m[:, None] * v * v))
+        internal = float(np.sum(m * e))
+        potential = 0.0
+        if ph.gravity is not None:
+            x = self.x[fl, :self.dim].astype(np.float64)      # (stored relative to domain_lo)
+            potential = -float(np.sum(m * (x @ np.asarray(ph.gravity, dtype=np.float64))))
+        return {"kinetic": kinetic, "internal": internal, "potential": potential,
+                "total": kinetic + internal + potential}
 
     def probe(self, points, fields=("p",), *, kinds: str = "fluid") -> dict:
         """Gauge readings now (see sphcore.probe): ``fields`` (p, rho, v) at ``points`` (P, dim) by the

@@ -16,6 +16,12 @@ UNSTABLE_CFL = 2.0
 DT_CONDITION_TOL = 1e-9          # the adaptive dt equals its governing condition to rounding
 FLOAT32_SHIFT_TOL = 1e-4         # positions equal within this fraction of dx after the run
 HYDROSTATIC_KE_BOUND = 1e-4      # kinetic energy / (m g H) of the tank at rest after 1e5 steps
+#: energy: the inviscid periodic box conserves kinetic + internal energy up to the time integration's
+#: error, which falls by more than this factor per halving of dt (order > 1.8; measured 6.6-7.2x, order
+#: ~2.8, both integrators), and is below ENERGY_DRIFT_TOL of the total at dt = 1e-5 (measured 6.4e-7
+#: symplectic, 1.2e-6 pec) while 29 % of the kinetic energy turns into internal energy
+ENERGY_HALVING_FACTOR = 3.5
+ENERGY_DRIFT_TOL = 5e-6
 LARGE_N = 2_000_000
 LARGE_N_BYTES_PER_PARTICLE = 2048
 
@@ -182,3 +188,63 @@ def test_two_million_particles_run_within_the_benchmarked_memory():
           f"peak {rec['peak_bytes_per_particle']:.0f} B/particle")
     assert rec["n_particles"] >= LARGE_N
     assert rec["peak_bytes_per_particle"] <= LARGE_N_BYTES_PER_PARTICLE
+
+
+# ----------------------------------------------------------------------------- energy
+def _box(viscosity=0.0, dt=2e-5, integrator="symplectic", **kw):
+    return sphcore.scenes.periodic_box(dim=2, n_side=20, viscosity=viscosity, v_scale=0.5, t_end=0.02, dt=dt,
+                                       integrator=integrator, **kw)
+
+
+@pytest.mark.parametrize("integrator", ["symplectic", "pec"])
+def test_energy_is_conserved_to_the_integrators_order(integrator):
+    """Without viscosity, walls or delta-SPH the paper's pressure and continuity terms conserve kinetic plus
+    the Tait equation's internal energy exactly in time-continuous form: what the run loses or gains is the
+    time integration's error, which must fall at more than first order in dt."""
+    drift, exchange = [], 0.0
+    for dt in (4e-5, 2e-5, 1e-5):
+        sim = sphcore.Simulation(_box(dt=dt, integrator=integrator), threads=1)
+        e0 = sim.energy()
+        sim.run(t_end=0.02)
+        e1 = sim.energy()
+        drift.append(abs(e1["total"] / e0["total"] - 1))
+        exchange = 1 - e1["kinetic"] / e0["kinetic"]
+        assert e0["potential"] == e1["potential"] == 0.0
+    print(f"{integrator}: |dE/E| at dt = 4e-5 / 2e-5 / 1e-5: " + " / ".join(f"{d:.2e}" for d in drift)
+          + f"; kinetic energy turned internal: {exchange:.1%}")
+    assert exchange > 0.1                       # the budget is not trivially conserved term by term
+    assert drift[0] / drift[1] > ENERGY_HALVING_FACTOR and drift[1] / drift[2] > ENERGY_HALVING_FACTOR
+    assert drift[2] < ENERGY_DRIFT_TOL
+
+
+def test_viscosity_only_dissipates_and_the_series_is_recorded(tmp_path):
+    """With the viscous term (Eq. 3) the total falls at every step; Scene.diagnostics 'energy' records the
+    budget per step beside the kinetic energy, in memory and in the results file."""
+    sc = _box(viscosity=1e-2).model_copy(update={"diagnostics": ["energy"]})
+    sim = sphcore.Simulation(sc, threads=1)
+    e0 = sim.energy()
+    sim.run(t_end=0.01, output=str(tmp_path / "e.h5"), every=0.005)
+    d = sim.diagnostics.arrays()
+    assert len(d["e_total"]) == len(d["ke"]) == sim.steps
+    assert d["e_total"][0] == pytest.approx(e0["total"], rel=1e-14)
+    assert np.allclose(d["e_total"], d["ke"] + d["e_internal"] + d["e_potential"], rtol=1e-12)
+    assert np.all(np.diff(d["e_total"]) < 0)
+    assert d["e_total"][-1] < (1 - 1e-3) * e0["total"]
+    assert np.array_equal(sphcore.load(tmp_path / "e.h5").diagnostics["e_total"], d["e_total"])
+
+
+def test_potential_energy_is_measured_from_the_domain_floor():
+    """m g (z - z_lo) summed over the fluid, against the state in absolute coordinates; walls left out."""
+    sim = sphcore.Simulation(dam(dx=0.05), threads=1)
+    st, sc = sim.state, sim.scene
+    fl = st.kind == 0
+    g = np.asarray(sc.physics.gravity)
+    want = -np.sum(st.mass[fl] * ((st.x[fl] - np.asarray(sc.domain_lo)) @ g))
+    e = sim.energy()
+    assert e["potential"] == pytest.approx(want, rel=1e-12) and e["potential"] > 0
+    assert e["kinetic"] == 0.0 and e["internal"] > 0           # hydrostatic start: compressed under its head
+
+
+def test_unknown_diagnostics_are_refused_by_name():
+    with pytest.raises(ValueError, match="diagnostics"):
+        sphcore.Scene.model_validate({**_box().model_dump(), "diagnostics": ["enrgy"]})
