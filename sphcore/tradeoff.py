@@ -1,6 +1,6 @@
 """The speed-vs-accuracy trade, measured: one knob at a time around a baseline, error against an exact
-solution (Couette, Poiseuille: Morris et al. 1997 series) or a fine run (dam-break front), and the
-wall time of each run.  Used by ``python bench/bench.py --trade``.  A dam-break row also gives its front
+solution (Couette, Poiseuille: Morris et al. 1997 series), a fine run (dam-break front) or a conservation
+law (the inviscid periodic box's energy), and the wall time of each run.  Used by ``python bench/bench.py --trade``.  A dam-break row also gives its front
 against the measured one (Martin & Moyce 1952), so the discretisation error can be read against the
 model's own distance from the experiment.
 
@@ -95,6 +95,35 @@ def _dam_case(t_end):
         yield label, scene, error
 
 
+def _energy_case(t_end):
+    """The inviscid periodic box (random velocities, no walls): the paper's equations conserve kinetic plus
+    internal energy, so the relative drift of the total measures the time integration -- the knob the
+    channel flows hardly feel (CFL, integrator)."""
+    base = dict(dim=2, n_side=20, viscosity=0.0, v_scale=0.5)
+    knobs = [
+        ("baseline", {}, {}),
+        ("float32", {}, {"precision": "float32"}),
+        ("n=10", {"n_side": 10, "dx": 0.02}, {}),
+        ("n=40", {"n_side": 40, "dx": 0.005}, {}),
+        ("h/dx=1.1", {"h_over_dx": 1.1}, {}),
+        ("h/dx=1.7", {"h_over_dx": 1.7}, {}),
+        ("c0 x0.5", {"c0": 5.0}, {}),
+        ("c0 x2", {"c0": 20.0}, {}),
+        ("cfl=0.1", {}, {"cfl": 0.1}),
+        ("cfl=0.4", {}, {"cfl": 0.4}),
+        ("skin=0.2", {}, {"skin": 0.2}),
+        ("pec integrator", {}, {"integrator": "pec"}),
+        ("stencil strategy", {}, {"strategy": "stencil"}),
+    ]
+
+    def error(sim):
+        e0 = Simulation(sim.scene, threads=1).energy()["total"]      # the scene's start, rebuilt
+        return abs(sim.energy()["total"] / e0 - 1)
+
+    for label, params, run in knobs:
+        yield label, scenes.periodic_box(**{**base, **params}, t_end=t_end, **run), error
+
+
 def front_vs_experiment(sim, source="martin_moyce_2.25in"):
     """model front / measured front - 1 at the run's time, for a dam break of column height 2a (None for
     other scenes, or before the first measurement); front = the largest x of the fluid plus dx / 2."""
@@ -118,6 +147,7 @@ def cases(quick=False):
     if "poiseuille" in scenes.BUILDERS:
         out.append(("poiseuille 2D (L2 vs exact)", _channel_case("poiseuille", 0.1 * scale)))
     out.append(("dam break 2D (front vs fine run)", _dam_case(0.2 * scale)))
+    out.append(("periodic box 2D (energy drift)", _energy_case(0.02 * scale)))
     return out
 
 

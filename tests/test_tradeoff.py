@@ -51,7 +51,7 @@ def test_quick_trade_sweep_through_the_bench(tmp_path):
     by = {}
     for r in rows:
         by.setdefault(r["case"], {})[r["label"]] = r
-    assert len(by) == 3 and all(len(c) >= 12 for c in by.values())
+    assert len(by) == 4 and all(len(c) >= 12 for c in by.values())
     for case, runs in by.items():
         assert sum(r["knee"] for r in runs.values()) == 1 and any(r["pareto"] for r in runs.values())
         base = runs["baseline"]["error"]
@@ -63,6 +63,10 @@ def test_quick_trade_sweep_through_the_bench(tmp_path):
         assert runs["float32"]["error"] == pytest.approx(base, rel=0.05), case
     dam = by["dam break 2D (front vs fine run)"]    # delta-SPH is a different model: it must move the front
     assert dam["delta-SPH 0.1"]["error"] != pytest.approx(dam["baseline"]["error"], rel=1e-3)
+    energy = by["periodic box 2D (energy drift)"]   # the time step: third order in CFL (measured 7.5-8.3x
+    e1, e2, e4 = (energy[k]["error"] for k in ("cfl=0.1", "baseline", "cfl=0.4"))   # per doubling)
+    assert e2 / e1 > 3 and e4 / e2 > 3, (e1, e2, e4)
+    assert energy["pec integrator"]["error"] > energy["baseline"]["error"]      # measured 2.1x
     for case in ("couette 2D (L2 vs exact)", "poiseuille 2D (L2 vs exact)"):
         runs = by[case]     # resolution (n = 8, 16, 32): about second order against the exact series
         e8, e16, e32 = (runs[k]["error"] for k in ("n=8", "baseline", "n=32"))
