@@ -93,9 +93,10 @@ def _apply_dotted(data: dict, dotted: dict) -> dict:
 
 
 def load_scene(spec: str, sets: dict):
-    """A Scene from a builder name or a Scene JSON file, with --set overrides.  Builder parameters and
-    Run fields are plain keys (dim=2, t_end=0.5); any scene field can be set by its dotted path
-    (physics.c0=20, run.cfl=0.1).  For a JSON file a plain Run field goes to run.<key>."""
+    """A Scene from a builder name or a Scene JSON file, with --set overrides.  Builder parameters, Run
+    fields and ``diagnostics`` are plain keys (dim=2, t_end=0.5, diagnostics='["front","energy"]'); any
+    scene field can be set by its dotted path (physics.c0=20, run.cfl=0.1).  For a JSON file a plain Run
+    field goes to run.<key>."""
     from pydantic import ValidationError
 
     import sphcore
@@ -106,11 +107,13 @@ def load_scene(spec: str, sets: dict):
     try:
         if spec in sphcore.scenes.BUILDERS:
             entry = sphcore.scenes.BUILDERS[spec]
-            allowed = set(entry.params) | set(Run.model_fields)
+            scene_level = {"diagnostics"} - set(entry.params)   # a Scene field a builder does not take
+            allowed = set(entry.params) | set(Run.model_fields) | scene_level
             unknown = sorted(set(plain) - allowed)
             if unknown:
                 raise UsageError(f"--set {unknown[0]}: unknown parameter of scene {spec!r}; known: "
                                  f"{', '.join(sorted(allowed))}")
+            dotted = {**{k: plain.pop(k) for k in scene_level & set(plain)}, **dotted}
             scene = sphcore.scenes.build(spec, **plain)
         else:
             p = Path(spec)

@@ -101,6 +101,7 @@ def inputs_dir(tmp_path_factory):
     (["run", "dam_break", "--set", "physics.c0=-3"], "physics.c0: Input should be greater than 0 (got -3)"),
     (["run", "dam_break", "--set", "run.cfl=5"], "run.cfl: Input should be less than or equal to 2 (got 5)"),
     (["run", "dam_break", "--set", "physics.gamma=x"], "(got 'x')"),
+    (["run", "dam_break", "--set", 'diagnostics=["enrgy"]'], "diagnostics.0: Input should be 'front' or 'energy'"),
     (["run", "dam_break", "--set", "novalue"], "novalue"),
     (["run", "bad.json"], "bad.json"),
     (["run", "incomplete.json"], "domain_hi"),
@@ -155,6 +156,17 @@ def test_probe_writes_the_gauge_series_as_csv(inputs_dir, tmp_path):
     assert got.shape == (len(res), 10)
     want = np.column_stack([s["t"], s["p"], s["v"].reshape(len(res), -1), s["support"], s["height"]])
     assert np.allclose(got, want, rtol=1e-8, atol=1e-12, equal_nan=True)
+
+
+def test_set_diagnostics_records_the_energy_budget(tmp_path):
+    r = sphcore_cmd("run", *TINY, "--set", 'diagnostics=["front", "energy"]', "--t-end", "0.02", "-o", "e.h5",
+                    "--no-plot", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    res = sphcore.load(tmp_path / "e.h5")
+    d = res.diagnostics
+    assert res.scene.diagnostics == ["front", "energy"]
+    assert len(d["e_total"]) == len(d["ke"]) == len(d["front"]) > 0
+    assert np.allclose(d["e_total"], d["ke"] + d["e_internal"] + d["e_potential"], rtol=1e-12)
 
 
 def test_divergence_exits_3_with_the_reason(tmp_path):
