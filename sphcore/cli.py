@@ -520,6 +520,8 @@ def cmd_bench(rest) -> int:
 # ---------------------------------------------------------------------------------------------- parser
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # one line, exit 2 (argparse's own format prints usage first)
+        if message.endswith("expected one argument") and any(a in message for a in ("--at", "--height")):
+            message += " (a negative coordinate needs the = form, e.g. --at=-0.01,0.1)"
         self.exit(EXIT_USAGE, f"sphcore: error: {message} (see {self.prog} --help)\n")
 
 
@@ -572,7 +574,8 @@ def build_parser() -> argparse.ArgumentParser:
     pr = sub.add_parser("probe", help="gauges: fields at points and free-surface heights over time, as CSV")
     pr.add_argument("file")
     pr.add_argument("--at", action="append", default=[], metavar="X,Y[,Z]",
-                    help="a point gauge (repeat for more); reads --field by SPH interpolation of the fluid")
+                    help="a point gauge (repeat for more); reads --field by SPH interpolation of the fluid "
+                         "(a negative first coordinate needs the = form: --at=-0.01,0.1)")
     pr.add_argument("--field", action="append", choices=("p", "rho", "v"),
                     help="field read at the --at points (repeat for more; default p)")
     pr.add_argument("--height", action="append", default=[], metavar="X[,Y]",

@@ -121,6 +121,7 @@ def inputs_dir(tmp_path_factory):
     (["probe", "ok.h5"], "give at least one gauge"),
     (["probe", "ok.h5", "--at", "0.1"], "--at 0.1: a 2D scene needs 2 coordinates"),
     (["probe", "ok.h5", "--at", "0.1,x"], "--at 0.1,x: expected comma-separated numbers"),
+    (["probe", "ok.h5", "--at", "-0.01,0.1"], "needs the = form, e.g. --at=-0.01,0.1"),
     (["probe", "ok.h5", "--at", "0.1,9"], "--at[0] = [0.1, 9.0] is outside the domain on axis 1"),
     (["probe", "ok.h5", "--height", "9"], "--height[0] = [9.0] is outside the domain on axis 0"),
     (["probe", "ok.h5", "--at", "0.1,0.1", "--field", "T"], "--field"),
