@@ -83,7 +83,7 @@ def check_points(points, dim: int, domain_lo, domain_hi, periodic=(), name: str 
     return pts
 
 
-def _check_fields(fields) -> tuple:
+def check_fields(fields) -> tuple:
     if isinstance(fields, str):
         fields = (fields,)
     fields = tuple(fields)
@@ -94,7 +94,7 @@ def _check_fields(fields) -> tuple:
     return fields
 
 
-def _check_kinds(kinds) -> str:
+def check_kinds(kinds) -> str:
     if kinds not in ("fluid", "all"):
         raise ValueError(f"kinds must be 'fluid' or 'all', got {kinds!r}")
     return kinds
@@ -232,8 +232,8 @@ class Gauges:
 
     def read(self, x, rho, p, v, mass, kind, points, fields=("p",), kinds="fluid") -> dict:
         sc = self.scene
-        fields = _check_fields(fields)
-        kinds = _check_kinds(kinds)
+        fields = check_fields(fields)
+        kinds = check_kinds(kinds)
         pts = check_points(points, sc.dim, sc.domain_lo, sc.domain_hi, sc.periodic)
         sel = slice(None) if kinds == "all" else (np.asarray(kind) == 0)
         arrays = {"p": p, "rho": rho, "v": v}
@@ -263,8 +263,8 @@ def series(result, points=None, fields=("p",), *, kinds="fluid", heights=None, a
     if points is None and heights is None:
         raise ValueError("points or heights: give at least one gauge")
     if points is not None:   # checked once, before any frame is read
-        _check_fields(fields)
-        _check_kinds(kinds)
+        check_fields(fields)
+        check_kinds(kinds)
         check_points(points, result.scene.dim, result.scene.domain_lo, result.scene.domain_hi, result.scene.periodic)
     mass = result.initial_mass()
     out: dict = {"t": []}
@@ -320,5 +320,5 @@ def table(s: dict, dim: int, fields: Sequence[str] = ("p",), has_points=True, ha
     return np.concatenate(cols, axis=1)
 
 
-__all__ = ["Gauges", "PROBE_FIELDS", "SURFACE_SUPPORT", "check_points", "column_names", "interpolate", "series",
-           "table", "vertical_axis", "wendland"]
+__all__ = ["Gauges", "PROBE_FIELDS", "SURFACE_SUPPORT", "check_fields", "check_kinds", "check_points", "column_names",
+           "interpolate", "series", "table", "vertical_axis", "wendland"]

@@ -216,7 +216,7 @@ def _frame_range(text: Optional[str], n: int, name: str = "frames") -> range:
             raise _query_invalid(name, f"frame {k} out of range: the job has {n} frames")
         return range(k % n, k % n + 1)
     if len(parts) > 3 or (len(parts) == 3 and parts[2] == 0):
-        raise _query_invalid(name, f"{name}={text!r}: expected start:stop:step with a non-zero step")
+        raise _query_invalid(name, f"{name}={text[:60]!r}: expected start:stop:step with a non-zero step")
     return range(*slice(*parts).indices(n))
 
 
@@ -259,7 +259,7 @@ def _gauges(job_id, at, field, height, kinds, frames, settings: Settings, store:
     import numpy as np
 
     import sphcore
-    from sphcore.probe import PROBE_FIELDS, column_names, table
+    from sphcore.probe import check_fields, check_kinds, column_names, table
 
     path = _result_path(job_id, "out.h5", settings, store)
     if not at and not height:
@@ -267,11 +267,11 @@ def _gauges(job_id, at, field, height, kinds, frames, settings: Settings, store:
     if len(at) + len(height) > settings.max_gauges:
         raise _query_invalid("at", f"{len(at) + len(height)} gauges exceed the limit max_gauges={settings.max_gauges}")
     fields = tuple(dict.fromkeys(field)) or ("p",)
-    bad = [f for f in fields if f not in PROBE_FIELDS]
-    if bad:
-        raise _query_invalid("field", f"field {bad[0]!r} is not a gauge field; choose from {list(PROBE_FIELDS)}")
-    if kinds not in ("fluid", "all"):
-        raise _query_invalid("kinds", f"kinds must be 'fluid' or 'all', got {kinds!r}")
+    for name, check, value in (("field", check_fields, fields), ("kinds", check_kinds, kinds)):
+        try:    # sphcore.probe's own checks, reported under the query parameter's name
+            check(value)
+        except ValueError as exc:
+            raise _query_invalid(name, str(exc)) from None
     points, heights = _coords("at", at) or None, _coords("height", height) or None
     try:
         res = sphcore.load(path)
@@ -287,8 +287,9 @@ def _gauges(job_id, at, field, height, kinds, frames, settings: Settings, store:
         raise _query_invalid("frames", f"{len(idx)} frames x {res.n_particles} particles exceed the limit "
                                        f"max_gauge_work={settings.max_gauge_work}: read fewer frames "
                                        f"(frames=start:stop:step) or download the result")
+    columns = ["t"] + column_names(res.dim, points, fields, heights)
     if len(idx) == 0:
-        return Gauges(columns=["t"] + column_names(res.dim, points, fields, heights), rows=[])
+        return Gauges(columns=columns, rows=[])
     try:
         s = res.probe(points, fields, kinds=kinds, heights=heights, frames=idx)
     except ValueError as exc:   # a gauge outside the domain: sphcore.probe names it points[k] / at[k]
@@ -298,7 +299,7 @@ def _gauges(job_id, at, field, height, kinds, frames, settings: Settings, store:
         raise _query_invalid("at", "at" + msg[6:] if msg.startswith("points") else msg) from None
     data = table(s, res.dim, fields, has_points=points is not None, has_heights=heights is not None)
     rows = [[float(v) if np.isfinite(v) else None for v in row] for row in data]
-    return Gauges(columns=["t"] + column_names(res.dim, points, fields, heights), rows=rows)
+    return Gauges(columns=columns, rows=rows)
 
 
 @router.get("/{job_id}/result.xmf", operation_id="get_result_xmf", summary="The XDMF sidecar (ParaView)",
