@@ -340,9 +340,10 @@ class Simulation:
         L = self._lists
         if L is None or self.skin <= 0.0 or L.x_built is None:
             return False
-        # stencil: no minimum image, so a particle wrapped across a periodic face (x jumped by L, which
-        # breaks the x-windows of its cell) forces a rebuild
-        per = self._no_periodic if self.strategy == "stencil" else self.periodic
+        # the cell walks (stencil, gather) apply each neighbour cell's periodic image shift to the
+        # particles listed in it, so a particle wrapped across a periodic face (x jumped by L: listed in
+        # its old cell, it would get the wrong image) forces a rebuild; the pair lists use the minimum image
+        per = self._no_periodic if self.strategy in ("stencil", "gather") else self.periodic
         d2 = _update.max_displacement2(self.x, L.x_built, self.box, per, self.threads_used)
         return d2 < (0.5 * self.skin) ** 2
 

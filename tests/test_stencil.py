@@ -207,6 +207,26 @@ def test_reused_cell_list_with_skin_stays_exact_through_periodic_wraps(dim):
     assert _rel(a[order], want_a) < BRUTE_TOL["float64"] and _rel(d[order], want_d) < BRUTE_TOL["float64"]
 
 
+@pytest.mark.parametrize("dim", [2, 3])
+def test_every_strategy_with_a_skin_follows_reftable_through_periodic_wraps(dim):
+    # the same run with a reused list (skin 0.3) and fast particles wrapping across the faces: the cell
+    # walks (gather, stencil) must rebuild on a wrap, the pair lists need not (minimum image); 60 steps
+    # later every strategy's velocities equal reftable's to rounding (1e-10 of the velocity scale 1; a
+    # gather that reused its cell list across a wrap was off by 0.5)
+    s = sphcore.scenes.periodic_box(dim=dim, n_side=12 if dim == 3 else 20, v_scale=1.0, skin=0.3)
+    x0 = sphcore.Simulation(s).state.by_id().x
+    box = np.asarray(s.domain_hi) - np.asarray(s.domain_lo)
+    runs = {}
+    for strategy in ("reftable", "gather", "stencil", "private", "atomic"):
+        sim = sphcore.Simulation(s, strategy=strategy, threads=2)
+        sim.step(60)
+        runs[strategy] = sim.state.by_id()
+    ref = runs.pop("reftable")
+    assert ((np.abs(ref.x - x0) > 0.5 * box).any(axis=1)).sum() > 0     # some particles wrapped
+    for strategy, st in runs.items():
+        assert np.abs(st.v - ref.v).max() < 1e-10, strategy
+
+
 def test_particles_are_x_sorted_inside_cells():
     s = sphcore.scenes.periodic_box(dim=3, n_side=12, jitter=0.5)
     sim = sphcore.Simulation(s, strategy="stencil", threads=2)
