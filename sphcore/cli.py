@@ -198,6 +198,11 @@ def _threads_text(sim):
     return text
 
 
+def _excluded_text(k, n_fluid, t_first):
+    return (f"excluded: {k} fluid particle{'s' if k != 1 else ''} ({100 * k / max(n_fluid, 1):.2g} % of the fluid) "
+            f"left the domain and were removed, the first at t = {t_first:.6g} s (run.max_out_fraction)")
+
+
 def _summary(sim, out, wall, steps0, status):
     steps = sim.steps - steps0
     t = sim.timings
@@ -207,6 +212,8 @@ def _summary(sim, out, wall, steps0, status):
              f"  {steps} steps to t = {sim.time:.6g} s in {wall:.2f} s wall"
              f" ({steps / wall if wall > 0 else 0.0:.1f} steps/s), {sim.n_pairs} pairs"]
     lines.append("  timings: " + ", ".join(f"{k} {v:.3f} s ({100 * v / total:.0f}%)" for k, v in t.items()))
+    if sim.n_excluded:
+        lines.append(f"  {_excluded_text(sim.n_excluded, sim.n_fluid_initial, sim.excluded['t'][0])}")
     if out:
         xmf = Path(out).with_suffix(".xmf")
         lines.append(f"  results: {out}" + (f" (ParaView: {xmf})" if xmf.exists() else ""))
@@ -389,6 +396,8 @@ def cmd_info(args) -> int:
         print("  checkpoints: " + ", ".join(f"step {c['step']} (t = {c['time']:.6g})" for c in s["checkpoints"]))
     if s["resumes"]:
         print("  resumed at steps: " + ", ".join(str(r["step"]) for r in s["resumes"]))
+    if s["excluded"]:
+        print(f"  {_excluded_text(s['excluded'], int(res.attrs.get('n_fluid', 0)), float(res.excluded['t'][0]))}")
     from .io import MODULES
 
     t = {k: s["timings"][k] for k in MODULES if k in s["timings"]}

@@ -3,15 +3,20 @@
 Layout of ``out.h5``::
 
     /                      attrs: format, format_version, sphcore_version, scene_json, scene, dim,
-                           n_particles, strategy, precision, threads, provenance (JSON), status, reason,
-                           created, finished, steps, time, frames, resumes (JSON list)
+                           n_particles and n_fluid (at the start), strategy, precision, threads,
+                           provenance (JSON), status, reason, created, finished, steps, time, frames,
+                           resumes (JSON list)
     /frames/000000/        one group per output frame; attrs time, step, hash (sha256), diagnostic
         x (N, dim) float64 absolute positions; v (N, dim), rho (N,), p (N,) in the run precision;
-        kind (N,) int8; id (N,) int64 -- all in input (id) order
+        kind (N,) int8; id (N,) int64 -- all in input (id) order (fewer rows than n_particles, and
+        gaps in id, after particles were excluded)
     /diagnostics/<col>     1-D time series (t, dt, step, ke, vmax, rho_min, rho_max[, front]), resizable
     /timings               attrs: seconds per module (neighbour, interaction, update, output)
     /checkpoints/000000/   the arrays of Simulation.checkpoint_state(), its attrs, and a sha256 checksum
-    /xdmf/connectivity     (N, 1) int64 0..N-1, the Polyvertex topology the sidecar points at
+    /excluded/             fluid particles removed after leaving the domain (run.max_out_fraction), one row
+                           each: id, step, t, x (k, dim), v (k, dim) at removal; absent when none left
+    /xdmf/connectivity     (N, 1) int64 0..N-1, the Polyvertex topology the sidecar points at (and
+                           connectivity_<n> for frames of n < N particles, after exclusions)
 
 Crash safety: the file uses the HDF5 default (earliest) format -- with ``libver="latest"`` a file whose
 writer was killed refuses to open ("file is already open for write ... h5clear") -- and it is flushed
@@ -337,7 +342,8 @@ def _init_file_attrs(f, sim, status):
     a["scene_json"] = sim.scene.model_dump_json()
     a["scene"] = sim.scene.name
     a["dim"] = int(sim.dim)
-    a["n_particles"] = int(sim.n)
+    a["n_particles"] = int(sim.n_initial)
+    a["n_fluid"] = int(sim.n_fluid_initial)
     a["strategy"] = sim.strategy
     a["precision"] = sim.precision
     a["threads"] = int(sim.threads)
@@ -363,7 +369,8 @@ def write_checkpoint_file(sim, path, compression=None):
             raise ResultsFileError(f"{path}: cannot open for writing ({exc})") from None
         with f:
             _check_format(f, path)
-            if int(f.attrs.get("n_particles", sim.n)) != sim.n or f.attrs.get("precision") != sim.precision:
+            if (int(f.attrs.get("n_particles", sim.n_initial)) != sim.n_initial
+                    or f.attrs.get("precision") != sim.precision):
                 raise ResultsFileError(f"{path}: holds a different run (particles/precision differ)")
             n = len(f["frames"]) if "frames" in f else 0
             _write_checkpoint_group(f, sim, comp, frames_written=n)
@@ -392,6 +399,8 @@ class ResultWriter:
         self._diag_base = {}      # rows kept from before a resume, per column
         self._diag_sim = {}       # rows of sim.diagnostics already written, per column
         self._timings_base = {k: 0.0 for k in MODULES}
+        self._excl_base = 0       # excluded-particle rows kept from before a resume
+        self._excl_sim = 0        # rows of sim.excluded already written
         if append:
             self.f = h5py.File(self.path, "a")
             try:
@@ -420,7 +429,7 @@ class ResultWriter:
     def _open_append(self, sim):
         f = self.f
         _check_format(f, self.path)
-        if int(f.attrs["n_particles"]) != sim.n or f.attrs["precision"] != sim.precision:
+        if int(f.attrs["n_particles"]) != sim.n_initial or f.attrs["precision"] != sim.precision:
             raise ResultsFileError(f"{self.path}: holds a different run (particles/precision differ)")
         step = int(sim.steps)
         frames = f.require_group("frames")
@@ -467,6 +476,14 @@ class ResultWriter:
                 ds.attrs["per"] = per
             self._diag_base[col] = m
         f.flush()
+        # particles excluded in steps the resumed run redoes are dropped (it excludes them again)
+        eg = f.get("excluded")
+        if eg is not None and "step" in eg:
+            m = int(np.count_nonzero(eg["step"][()] < step))
+            for col in eg:
+                eg[col].resize((m,) + eg[col].shape[1:])
+            self._excl_base = m
+        f.flush()
         tg = f.require_group("timings")
         for k in MODULES:
             self._timings_base[k] = float(tg.attrs.get(k, 0.0))
@@ -503,9 +520,10 @@ class ResultWriter:
         g.attrs["diagnostic"] = bool(diagnostic)
         g.attrs["stop"] = bool(stop)
         g.attrs["hash"] = frame_hash(fields, sim.time, sim.steps)
-        if "connectivity" not in self.f.get("xdmf", {}):
+        conn = _connectivity_name(sim.n, int(self.f.attrs["n_particles"]))
+        if conn not in self.f.get("xdmf", {}):
             self.f.require_group("xdmf").create_dataset(
-                "connectivity", data=np.arange(sim.n, dtype=np.int64).reshape(-1, 1))
+                conn, data=np.arange(sim.n, dtype=np.int64).reshape(-1, 1))
         self.frames_written += 1
         self.last_frame_step = int(sim.steps)
         self.f.flush()
@@ -521,6 +539,7 @@ class ResultWriter:
         tg = f["timings"]
         for k in MODULES:
             tg.attrs[k] = self._timings_base[k] + float(sim.timings.get(k, 0.0))
+        self._write_excluded(sim)
         dg = f["diagnostics"]
         # which series are per frame rather than per step (Diagnostics.frames in the core)
         per_frame = set(getattr(sim.diagnostics, "frames", None) or ())
@@ -543,6 +562,29 @@ class ResultWriter:
             ds.resize((base + len(arr),))
             ds[base + done:] = new
             self._diag_sim[col] = len(arr)
+
+    def _write_excluded(self, sim):
+        ex = getattr(sim, "excluded", None)
+        if not ex or len(ex["id"]) <= self._excl_sim:
+            return
+        d = int(sim.dim)
+        eg = self.f.require_group("excluded")
+        eg.attrs["about"] = ("fluid particles removed from the run after leaving the domain through a non-periodic "
+                             "face (run.max_out_fraction): id, step, t, and x, v at removal")
+        new = {"id": np.asarray(ex["id"][self._excl_sim:], np.int64),
+               "step": np.asarray(ex["step"][self._excl_sim:], np.int64),
+               "t": np.asarray(ex["t"][self._excl_sim:], np.float64),
+               "x": np.asarray(ex["x"][self._excl_sim:], np.float64).reshape(-1, d),
+               "v": np.asarray(ex["v"][self._excl_sim:], np.float64).reshape(-1, d)}
+        for col, data in new.items():
+            if col not in eg:
+                eg.create_dataset(col, shape=(self._excl_base,) + data.shape[1:], maxshape=(None,) + data.shape[1:],
+                                  chunks=(256,) + data.shape[1:], dtype=data.dtype)
+            ds = eg[col]
+            m = ds.shape[0]
+            ds.resize((m + len(data),) + data.shape[1:])
+            ds[m:] = data
+        self._excl_sim = len(ex["id"])
 
     # ------------------------------------------------------------------ checkpoints
     def write_checkpoint(self, sim):
@@ -616,6 +658,12 @@ _XDMF_TYPES = {"f8": ("Float", "8"), "f4": ("Float", "4"), "i8": ("Int", "8"), "
                "i1": ("Int", "1"), "u1": ("UInt", "1")}
 
 
+def _connectivity_name(n: int, n_initial: int) -> str:
+    """The Polyvertex topology 0..n-1 of a frame of n particles: 'connectivity', or with particles
+    removed from the run (excluded: they left the domain) one dataset per smaller count."""
+    return "connectivity" if n == n_initial else f"connectivity_{n}"
+
+
 def _data_item(parent, h5name, path, ds):
     kind, prec = _XDMF_TYPES[ds.dtype.str[1:]]
     item = ET.SubElement(parent, "DataItem", Dimensions=" ".join(str(s) for s in ds.shape), DataType=kind,
@@ -636,7 +684,7 @@ def write_xdmf(path, xmf_path=None) -> Path:
     with h5py.File(path, "r") as f:
         dim = int(f.attrs["dim"])
         frames = f.get("frames")
-        conn = f.get("xdmf/connectivity")
+        n0 = int(f.attrs.get("n_particles", 0))
         for name in _sorted_groups(frames):
             g = frames[name]
             if "x" not in g:
@@ -646,8 +694,9 @@ def write_xdmf(path, xmf_path=None) -> Path:
             ET.SubElement(grid, "Time", Value=repr(float(g.attrs["time"])))
             topo = ET.SubElement(grid, "Topology", TopologyType="Polyvertex", NumberOfElements=str(n),
                                  NodesPerElement="1")
+            conn = f.get(f"xdmf/{_connectivity_name(n, n0)}")
             if conn is not None and conn.shape[0] == n:
-                _data_item(topo, rel, "/xdmf/connectivity", conn)
+                _data_item(topo, rel, conn.name, conn)
             geo = ET.SubElement(grid, "Geometry", GeometryType="XYZ" if dim == 3 else "XY")
             _data_item(geo, rel, f"/frames/{name}/x", g["x"])
             for fld in FIELDS[1:]:
@@ -774,6 +823,18 @@ class Result:
                 self._diagnostics = {k: dg[k][()] for k in dg.keys()} if dg is not None else {}
         return self._diagnostics
 
+    @property
+    def excluded(self) -> dict:
+        """The fluid particles removed from the run after leaving the domain (run.max_out_fraction):
+        id (k,), step (k,), t (k,), x (k, dim), v (k, dim) at removal; k = 0 when none left."""
+        d = int(self.dim)
+        with _open_read(self.path) as f:
+            eg = f.get("excluded")
+            if eg is not None and "id" in eg:
+                return {k: eg[k][()] for k in ("id", "step", "t", "x", "v")}
+        return {"id": np.zeros(0, np.int64), "step": np.zeros(0, np.int64), "t": np.zeros(0),
+                "x": np.zeros((0, d)), "v": np.zeros((0, d))}
+
     def initial_mass(self) -> np.ndarray:
         """Particle masses by id, from the stored scene (they do not change during a run)."""
         if self._mass is None:
@@ -828,6 +889,7 @@ class Result:
             "timings": self.timings, "version": self.version, "created": self.attrs.get("created"),
             "finished": self.attrs.get("finished"), "resumes": self.resumes,
             "cpu": self.provenance.get("cpu"),
+            "excluded": int(len(self.excluded["id"])),
         }
 
     def __repr__(self):

@@ -81,6 +81,11 @@ class Run(_Strict):
     skin: float = Field(0.0, ge=0, le=1.0, description="neighbour-list (stencil: cell-list) skin as a fraction of 2h; 0 = rebuild every evaluation")
     rho_band: float = Field(0.5, gt=0, lt=1.0, description="divergence if |rho/rho0 - 1| exceeds this")
     dt_floor: float = Field(1e-12, gt=0, description="divergence if the adaptive dt falls below this")
+    max_out_fraction: float = Field(
+        0.05, ge=0, le=1.0,
+        description="fluid particles that leave the domain through a non-periodic face (a splash over an open "
+        "tank's wall) are removed from the run, as DualSPHysics excludes them, up to this fraction of the "
+        "initial fluid; one more stops the run as diverged (0 = stop at the first)")
     checkpoint_every: Optional[int] = Field(None, ge=1, description="write a restart checkpoint every this many steps")
     max_steps: Optional[int] = Field(None, ge=1, description="stop after this many steps")
 

@@ -167,6 +167,13 @@ class Simulation:
         self.timings = {k: 0.0 for k in MODULES}
         self.last_timings = {k: 0.0 for k in MODULES}
         self.diagnostics = Diagnostics()
+        #: particles at the start, and its fluid ones (the base of run.max_out_fraction)
+        self.n_initial = self.n
+        self.n_fluid_initial = int(np.count_nonzero(self.kind == 0))
+        #: fluid particles removed after leaving the domain (DualSPHysics' excluded particles):
+        #: column -> list, one entry per particle (id, step, t, x, v at removal)
+        self.excluded = {"id": [], "step": [], "t": [], "x": [], "v": []}
+        self.n_excluded = 0
         self._lists: Optional[_Lists] = None
         self._rates_valid = False   # acc/drho belong to the current state (kdk reuses them)
         self._last_stats = None
@@ -250,12 +257,18 @@ class Simulation:
         self.consts["viscous"] = bool(n and float(self.mu.max()) > 0.0)
         self.has_walls = bool(n and (self.kind != 0).any())
         self.consts["walls"] = self.has_walls
+        self._reset_buffers()
+
+    def _reset_buffers(self):
+        """Drop every work array sized by the particle count (after loading or removing particles)."""
         self._work = None
         self._cell_cache = None
         self._scratch = None
         self._fbuf = None
         self._list_pool = {}      # grow-only pair list (pj, rev) and pair buffers, reused per build (pairs.pool_buffer)
         self._hbuf = None
+        self._lists = None
+        self._rates_valid = False
         self._pending_stats = None   # (steps, evaluations) -> stats of that state, from the pec corrector
         self._pending_keys = None    # the predicted positions' cell keys, for the next rebuild
         self._note_uniform()
@@ -523,17 +536,59 @@ class Simulation:
                     f"density left the band rho0 (1 +- {band}) = [{lo:.6g}, {hi:.6g}]: "
                     f"min {st['rho_min']:.6g}, max {st['rho_max']:.6g}", self.id[badm][:10], self.rho[badm][:10])
         if st["outside"]:
-            d = self.dim
-            out = np.zeros(self.n, bool)
-            for a in range(d):
-                if not self.periodic[a]:
-                    out |= (self.x[:, a] < 0) | (self.x[:, a] > self.box[a])
-            out &= self.kind == 0
-            raise SimulationDiverged(self.steps, self.time, f"{st['outside']} fluid particles left the domain",
-                                     self.id[out][:10], self.x[out, 0][:10] + self.origin[0])
+            self._out_limit(self._outside())
         if run.dt is None and dt < run.dt_floor:
             raise SimulationDiverged(self.steps, self.time,
                                      f"time step collapsed: dt = {dt:.3e} < dt_floor = {run.dt_floor:.3e}")
+
+    # ------------------------------------------------------------------ particles that leave the domain
+    def _outside(self) -> np.ndarray:
+        """Mask of the fluid particles beyond a non-periodic face of the domain (the stats' 'outside')."""
+        out = np.zeros(self.n, bool)
+        for a in range(self.dim):
+            if not self.periodic[a]:
+                out |= (self.x[:, a] < self._lo_bound[a]) | (self.x[:, a] > self._hi_bound[a])
+        return out & (self.kind == 0)
+
+    def _out_limit(self, out: np.ndarray):
+        """Raise SimulationDiverged when removing the particles of `out` would exceed run.max_out_fraction."""
+        k = int(np.count_nonzero(out))
+        frac = self.scene.run.max_out_fraction
+        if self.n_excluded + k <= frac * self.n_fluid_initial:
+            return
+        idx = np.flatnonzero(out)[:10]
+        faces, values = [], []
+        for i in idx:       # the first face each particle crossed, and its coordinate there
+            for a in range(self.dim):
+                if not self.periodic[a] and not self._lo_bound[a] <= self.x[i, a] <= self._hi_bound[a]:
+                    side = "min" if self.x[i, a] < self._lo_bound[a] else "max"
+                    faces.append(f"{'xyz'[a]} {side}")
+                    values.append(float(self.x[i, a]) + self.origin[a])
+                    break
+        raise SimulationDiverged(
+            self.steps, self.time,
+            f"{k} fluid particles left the domain (through {', '.join(sorted(set(faces)))}); with the "
+            f"{self.n_excluded} removed before, more than run.max_out_fraction = {frac:g} of the "
+            f"{self.n_fluid_initial} fluid particles", self.id[idx], values)
+
+    def _exclude(self, out: np.ndarray):
+        """Remove the fluid particles of `out` (they left the domain): DualSPHysics' excluded particles.
+        Their id, step, time, position and velocity go to `excluded` (and the results file)."""
+        self._out_limit(out)
+        d = self.dim
+        ex = self.excluded
+        ex["id"].extend(self.id[out].tolist())
+        k = int(np.count_nonzero(out))
+        ex["step"].extend([self.steps] * k)
+        ex["t"].extend([self.time] * k)
+        ex["x"].extend((self.x[out, :d].astype(np.float64) + self.origin[:d]).tolist())
+        ex["v"].extend(self.v[out, :d].astype(np.float64).tolist())
+        self.n_excluded += k
+        keep = ~out
+        for name in self._STATE + ("p", "pr", "qm"):
+            setattr(self, name, np.ascontiguousarray(getattr(self, name)[keep]))
+        self.n = int(self.x.shape[0])
+        self._reset_buffers()
 
     # ------------------------------------------------------------------ stepping
     def _add_timings(self, tm):
@@ -553,6 +608,14 @@ class Simulation:
         # pec: the last step's corrector pass also reduced the stats of the state it left (same rates)
         pending, self._pending_stats = self._pending_stats, None
         st = pending[1] if pending is not None and pending[0] == (self.steps, self.evaluations) else self._stats()
+        if st["outside"]:
+            # fluid that left the domain is removed (up to run.max_out_fraction), and the rates of the
+            # particles that remain are evaluated again without it
+            tm["update"] += _time.perf_counter() - t0
+            self._exclude(self._outside())
+            self._evaluate_rates(tm)
+            t0 = _time.perf_counter()
+            st = self._stats()
         dt = self._time_step(st)
         self._last_stats = st
         self._check_health(st, dt)
@@ -618,6 +681,7 @@ class Simulation:
             arrays["x_built"] = L.x_built.copy()
         attrs = {"time": self.time, "steps": self.steps, "dt": -1.0 if self.dt is None else self.dt,
                  "evaluations": self.evaluations, "rates_valid": bool(self._rates_valid),
+                 "n_excluded": int(self.n_excluded),
                  "strategy": self.strategy, "precision": self.precision,
                  "scene_json": self.scene.model_dump_json()}
         return arrays, attrs
@@ -626,12 +690,21 @@ class Simulation:
         """Inverse of checkpoint_state (the scene, strategy and precision must already match)."""
         if attrs.get("precision", self.precision) != self.precision:
             raise ValueError(f"checkpoint precision {attrs['precision']} != {self.precision}")
+        n = np.asarray(arrays["x"]).shape[0]     # fewer than at the start when particles were excluded
+        if n > self.n_initial:
+            raise ValueError(f"checkpoint holds {n} particles, more than the scene's {self.n_initial}")
         for name in self._STATE:
             a = np.asarray(arrays[name])
             cur = getattr(self, name)
-            if a.shape != cur.shape:
-                raise ValueError(f"checkpoint field {name}: shape {a.shape} != {cur.shape}")
+            if a.shape != (n,) + cur.shape[1:]:
+                raise ValueError(f"checkpoint field {name}: shape {a.shape} != {(n,) + cur.shape[1:]}")
             setattr(self, name, np.ascontiguousarray(a, dtype=cur.dtype))
+        if n != self.n:
+            for name in ("p", "pr", "qm"):
+                setattr(self, name, np.zeros(n, dtype=self.dtype))
+            self.n = n
+            self._reset_buffers()
+        self.n_excluded = int(attrs.get("n_excluded", 0))
         self.time = float(attrs["time"])
         self.steps = int(attrs["steps"])
         self.dt = None if float(attrs["dt"]) < 0 else float(attrs["dt"])
@@ -684,8 +757,11 @@ class Simulation:
     def frame_fields(self) -> dict:
         """Current fields in input (id) order, as written to the results file."""
         d = self.dim
-        inv = np.empty(self.n, dtype=np.int64)
-        inv[self.id] = np.arange(self.n)
+        if self.n == self.n_initial:
+            inv = np.empty(self.n, dtype=np.int64)
+            inv[self.id] = np.arange(self.n)
+        else:                                      # some particles were removed (excluded): ids have gaps
+            inv = np.argsort(self.id, kind="stable")
         self._eos()
         return {
             "x": (self.x[inv, :d].astype(np.float64) + self.origin[:d]),

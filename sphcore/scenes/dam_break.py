@@ -19,7 +19,8 @@ def dam_break(dim: Dim = 2, dx: Positive = 0.0125, a: Positive = 0.25, column_he
               tank_width: Optional[Positive] = None, h_over_dx: HOverDx = 1.3, c0_factor: Positive = 10.0,
               viscosity: NonNegative = 0.0, t_end: Positive = 1.0, **run):
     """Water column [0, a] x [0, 2a] (x [0, tank_width] in 3D) at rest, released at t = 0 in an open tank
-    [0, tank_length] x [0, tank_height] with dynamic boundary walls.  c0 = c0_factor sqrt(2 g H).
+    [0, tank_length] x [0, tank_height] with dynamic boundary walls; the domain reaches 1.5 tank_height
+    (DualSPHysics' margin above an open tank).  c0 = c0_factor sqrt(2 g H).
     Defaults: column_height = 2a, tank_length = 4a, tank_height = 3a, tank_width = a (3D).
     The 'front' diagnostic is the largest x of the fluid."""
     from ..scene import Builder, Physics, Run, Scene
@@ -32,7 +33,11 @@ def dam_break(dim: Dim = 2, dx: Positive = 0.0125, a: Positive = 0.25, column_he
     layers = wall_layers(h, dx)
     t = layers * dx
     lo = [-t - 2 * dx] * dim
-    hi = [L + t + 2 * dx, top] if dim == 2 else [L + t + 2 * dx, W + t + 2 * dx, top]
+    # the domain reaches half the tank's height above its open top, as DualSPHysics' dam-break cases set
+    # theirs (posmax z = "default + 50%"): the run-up on the far wall and the splash fall back in; fluid
+    # beyond the domain is removed (run.max_out_fraction)
+    sky = 1.5 * top
+    hi = [L + t + 2 * dx, sky] if dim == 2 else [L + t + 2 * dx, W + t + 2 * dx, sky]
     if dim == 3:
         lo = [-t - 2 * dx, -t - 2 * dx, -t - 2 * dx]
     c0 = c0_factor * math.sqrt(2 * G * H)
