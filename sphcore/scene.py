@@ -18,7 +18,12 @@ from typing import Any, Literal, Optional
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
+import contextvars
+
 from .state import validate_particles
+
+#: set while a Scene's validator rebuilds its builder's scene (which validates a Scene of its own)
+_REBUILDING = contextvars.ContextVar("sphcore_scene_rebuilding", default=False)
 
 #: default ceiling on the particle count of one scene (a setting of the service lowers it)
 DEFAULT_MAX_PARTICLES = 20_000_000
@@ -36,7 +41,7 @@ H_OVER_DX_RANGE = (0.5, 4.0)
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)
 
 
 class Physics(_Strict):
@@ -92,6 +97,10 @@ class Run(_Strict):
 
 class Particles(_Strict):
     """Explicit particle arrays (lists in JSON).  v, rho, mass, kind default sensibly."""
+
+    # NaN/inf pass here so the Scene's particle check refuses them naming the array ("particles.mass ...
+    # must be finite") instead of one pydantic error per element
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=True)
 
     x: list[list[float]]
     v: Optional[list[list[float]]] = None
@@ -161,6 +170,8 @@ class Scene(_Strict):
             if self.builder.name not in _scenes.BUILDERS:
                 raise ValueError(f"builder.name: unknown scene {self.builder.name!r}; known: {sorted(_scenes.BUILDERS)}")
             _scenes.BUILDERS[self.builder.name].check_params(self.builder.params)
+            if not _REBUILDING.get():
+                self._check_builder_geometry()
         else:
             self._check_particles()
         limit = DEFAULT_MAX_PARTICLES
@@ -174,6 +185,39 @@ class Scene(_Strict):
         if n > limit:
             raise ValueError(f"particles: {n} particles exceed the limit of {limit}")
         return self
+
+    def _check_builder_geometry(self):
+        """A built scene's geometry is what its builder makes of builder.params (the particles come from
+        the params, the cell grid and the kernel from dim, dx, h, periodic and the domain): an edited
+        Scene JSON whose fields and params disagree (dx changed, not the params, or the reverse) would run
+        particles laid out for one spacing with the kernel of another.  The domain may differ (results
+        files from an older builder) as long as the particles lie inside it."""
+        from . import scenes as _scenes
+
+        token = _REBUILDING.set(True)
+        try:
+            ref = _scenes.BUILDERS[self.builder.name].make(**self.builder.params)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"builder.params: invalid parameters for scene {self.builder.name!r}: {exc}") from None
+        finally:
+            _REBUILDING.reset(token)
+        how = (f"change builder.params instead (CLI: sphcore run {self.builder.name} --set <param>=...; "
+               f"Python: sphcore.scenes.build({self.builder.name!r}, ...))")
+        for field in ("dim", "dx", "h", "periodic"):
+            mine, theirs = getattr(self, field), getattr(ref, field)
+            same = (math.isclose(mine, theirs, rel_tol=1e-12, abs_tol=0.0) if isinstance(mine, float)
+                    else mine == theirs)
+            if not same:
+                raise ValueError(f"{field} = {mine} differs from what builder {self.builder.name!r} makes of its "
+                                 f"params ({theirs}); {how}")
+        inside = all(lo <= rlo and hi >= rhi for lo, hi, rlo, rhi in
+                     zip(self.domain_lo, self.domain_hi, ref.domain_lo, ref.domain_hi))
+        if not inside:       # a smaller domain: the particles themselves must fit
+            try:
+                validate_particles(self.make_particles(), self.dim, self.domain_lo, self.domain_hi, self.periodic)
+            except ValueError as exc:
+                raise ValueError(f"{exc}: the domain [{self.domain_lo}, {self.domain_hi}] does not hold the "
+                                 f"particles builder {self.builder.name!r} makes of its params") from None
 
     def _check_particles(self):
         """Explicit particles: the lists' shapes, then every value as the Simulation will check it (finite,

@@ -307,3 +307,43 @@ def test_every_advertised_lower_limit_is_enforced():
                     checked += 1
         sphcore.scenes.build(name)
     assert checked >= 40
+
+
+@pytest.mark.parametrize("path", ["physics.viscosity", "physics.xi", "physics.rho0", "run.dt", "run.dt_floor",
+                                  "run.t_end"])
+def test_infinite_scene_values_are_refused(path):
+    # JSON cannot hold inf: a Scene that accepted it was stored with null there, then failed at its
+    # job's start or ran with the default instead (xi, dt)
+    d = _dump(sphcore.scenes.dam_break(dim=2))
+    section, key = path.split(".")
+    d[section][key] = float("inf")
+    _expect(d, section, key, "finite")
+
+
+@pytest.mark.parametrize("change, words", [
+    ({"dx": 0.02}, ["dx = 0.02 differs from what builder 'dam_break' makes of its params (0.0125)",
+                    "sphcore run dam_break --set"]),
+    ({"h": 0.02}, ["h = 0.02 differs"]),
+    ({"params": {"dx": 0.02}}, ["dx = 0.0125 differs", "(0.02)"]),
+    ({"params": {"dim": 3}}, ["dim = 2 differs", "(3)"]),
+    ({"params": {"h_over_dx": 2.0}}, ["h = 0.01625 differs", "(0.025)"]),
+    ({"domain_lo": [0.0, 0.0]}, ["particles.x", "outside the domain on axis 0", "does not hold the particles"]),
+    ({"params": {"tank_height": 3.0}}, ["outside the domain on axis 1"]),
+])
+def test_a_built_scene_whose_fields_and_params_disagree_is_refused(change, words):
+    d = _dump(sphcore.scenes.dam_break(dim=2))
+    d["builder"]["params"].update(change.pop("params", {}))
+    d.update(change)
+    _expect(d, *words)
+
+
+def test_a_built_scene_may_have_a_larger_or_a_smaller_domain_that_holds_its_particles():
+    # results files of an older builder version (the dam break's domain used to end at the tank's top)
+    s = sphcore.scenes.dam_break(dim=2)
+    for top in (0.76, 3.0):
+        d = _dump(s)
+        d["domain_hi"][1] = top
+        assert Scene.model_validate(d).domain_hi[1] == top
+    d = _dump(s)
+    d["domain_hi"][1] = 0.4                    # below the column's top (0.5)
+    _expect(d, "outside the domain on axis 1")
