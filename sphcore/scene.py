@@ -37,7 +37,10 @@ XI_2D_CONTINUUM = 4.0
 STRATEGIES = ("reftable", "atomic", "private", "gather", "stencil")
 PRECISIONS = ("float64", "float32")
 INTEGRATORS = ("symplectic", "pec")
-H_OVER_DX_RANGE = (0.5, 4.0)
+#: supported h/dx.  Below 1 the Wendland support (2h) holds only the 4 (6) axis and 4 (12) diagonal lattice
+#: neighbours in 2D (3D) or fewer, and the 2D viscous term's lattice calibration (Physics.xi) runs away:
+#: xi = 7.1 at 1.0, 47 at 0.8, 304 at 0.75, infinite below 1/sqrt(2), where the support misses the diagonals
+H_OVER_DX_RANGE = (1.0, 4.0)
 
 
 class _Strict(BaseModel):

@@ -149,12 +149,12 @@ def test_dx_must_be_positive(dx):
     _expect(d, "dx", "greater than 0")
 
 
-@pytest.mark.parametrize("ratio", [0.3, 5.0])
+@pytest.mark.parametrize("ratio", [0.3, 0.6, 5.0])
 def test_h_over_dx_range(ratio):
     s = sphcore.scenes.couette()
     d = _dump(s)
     d["h"] = ratio * s.dx
-    _expect(d, "h/dx", "[0.5, 4.0]")
+    _expect(d, "h/dx", "[1.0, 4.0]")
 
 
 @pytest.mark.parametrize("t_end", [0.0, -1.0])
@@ -321,7 +321,7 @@ def test_infinite_scene_values_are_refused(path):
 
 
 @pytest.mark.parametrize("change, words", [
-    ({"dx": 0.02}, ["dx = 0.02 differs from what builder 'dam_break' makes of its params (0.0125)",
+    ({"dx": 0.01}, ["dx = 0.01 differs from what builder 'dam_break' makes of its params (0.0125)",
                     "sphcore run dam_break --set"]),
     ({"h": 0.02}, ["h = 0.02 differs"]),
     ({"params": {"dx": 0.02}}, ["dx = 0.0125 differs", "(0.02)"]),
@@ -347,3 +347,19 @@ def test_a_built_scene_may_have_a_larger_or_a_smaller_domain_that_holds_its_part
     d = _dump(s)
     d["domain_hi"][1] = 0.4                    # below the column's top (0.5)
     _expect(d, "outside the domain on axis 1")
+
+
+@pytest.mark.parametrize("name, params, words", [
+    ("poiseuille", {"F": 0.0}, ["c0: the flow has no velocity scale (F = 0)", "give c0"]),
+    ("couette", {"V0": 0.0}, ["c0: the flow has no velocity scale (V0 = 0)", "give c0"]),
+    ("couette", {"wall_gap": 100.0}, ["wall_gap", "less than or equal to 1"]),
+    ("periodic_box", {"dim": 2, "h_over_dx": 0.6}, ["h_over_dx", "greater than or equal to 1"]),
+])
+def test_builder_inputs_that_left_no_scale_or_no_geometry_are_refused_by_name(name, params, words):
+    # they raised ZeroDivisionError (c0 = 0 in the viscous dt; 2D xi = 1 / 0 below h/dx = 1/sqrt(2)) or
+    # built a negative spacing (wall_gap > n / 2)
+    with pytest.raises(ValueError) as exc:
+        sphcore.scenes.build(name, **params)
+    for w in words:
+        assert w in str(exc.value), str(exc.value)
+    assert sphcore.scenes.build("poiseuille", F=0.0, c0=0.01).physics.c0 == 0.01     # at rest, c0 given

@@ -6,9 +6,10 @@ The plate scenes (this one and :mod:`sphcore.scenes.poiseuille`) share the geome
 from __future__ import annotations
 
 import math
-from typing import Literal, Optional
+from typing import Annotated, Literal, Optional
 
 import numpy as np
+from pydantic import Field
 
 from . import register
 from ._geometry import channel, count_channel, lattice_wall_offset, lattice_xi
@@ -16,8 +17,9 @@ from ._params import Count, Dim, HOverDx, Intervals, Positive
 
 #: the viscous constant: a number, 'lattice' or None (see couette)
 Xi = Positive | Literal["lattice"] | None
-#: the first wall row's offset in dx, or 'auto'
-WallGap = float | Literal["auto"]
+#: the first wall row's offset in dx, in [-0.5, 1] (beyond: a fluid row inside the wall, or a gap wider
+#: than a lattice spacing between the fluid and the walls), or 'auto'
+WallGap = Annotated[float, Field(ge=-0.5, le=1.0)] | Literal["auto"]
 
 #: fixed-step coefficient of the viscous limit dt = VISCOUS_DT (4 / xi) h^2 / nu (symplectic integrator;
 #: half of it for pec).  For dv/dt = -lambda v the symplectic scheme is stable for lambda dt <= 2, pec (the
@@ -29,10 +31,14 @@ WallGap = float | Literal["auto"]
 VISCOUS_DT = 0.1
 
 
-def sound_speed(V, L, nu, F=0.0, c0_factor=10.0):
+def sound_speed(V, L, nu, F=0.0, c0_factor=10.0, scale="V0"):
     """Morris' rule (1997, Eq. 23) c0^2 >= max(V^2, nu V / L, F L) / delta with delta = 1 / c0_factor^2
     (the relative density variation allowed)."""
-    return c0_factor * math.sqrt(max(V * V, nu * V / L, abs(F) * L))
+    c = c0_factor * math.sqrt(max(V * V, nu * abs(V) / L, abs(F) * L))
+    if not c > 0:
+        raise ValueError(f"c0: the flow has no velocity scale ({scale} = 0) to derive the sound speed from "
+                         f"(Morris' rule); give c0")
+    return c
 
 
 def viscous_dt(h, nu, c0, xi, cfl=0.2, integrator="symplectic"):
@@ -137,9 +143,9 @@ def couette(dim: Dim = 2, n: Intervals = 20, L: Positive = 1e-3, V0: float = 1.2
                       which on the h/dx = 1.3 lattice gives nu_eff = 0.81 nu (2D) / 0.86 nu (3D)
                       and transient errors of 9 % / 6 %; or a number                          ['lattice']
       layers          wall particle rows per plate; None = ceil(2h/dx) (full kernel support)  [None]
-      wall_gap        distance of the first wall row beyond the plate surface, in dx (negative =
-                      inside the gap; 0 = on the surface; 0.5 = surface midway between fluid and
-                      wall rows); 'auto' = -lattice_wall_offset(dim, h_over_dx, layers)        ['auto']
+      wall_gap        distance of the first wall row beyond the plate surface, in dx, in [-0.5, 1]
+                      (negative = inside the gap; 0 = on the surface; 0.5 = surface midway between
+                      fluid and wall rows); 'auto' = -lattice_wall_offset(dim, h_over_dx, layers) ['auto']
       t_end           end time [s]                                                             [0.5]
       **run           any sphcore.Run field (integrator, strategy, ...); dt defaults to the fixed
                       step viscous_dt = min(0.1 (4/xi) h^2 / nu, 0.2 h / c0) (0.05 for pec)

@@ -42,7 +42,7 @@ def poiseuille(dim: Dim = 2, n: Intervals = 20, L: Positive = 1e-3, F: float = 2
     directly: with xi = 4 (2D) at h/dx = 1.3 the SPH viscosity is 0.81 nu -> 24 % too fast.
     """
     V = F * L * L / (8.0 * nu)
-    c0 = sound_speed(V, L, nu, F=F, c0_factor=c0_factor) if c0 is None else float(c0)
+    c0 = sound_speed(V, L, nu, F=F, c0_factor=c0_factor, scale="F") if c0 is None else float(c0)
     grav = [float(F), 0.0] + ([0.0] if dim == 3 else [])
     return channel_scene("poiseuille", dim=dim, n=n, L=L, nu=nu, rho0=rho0, h_over_dx=h_over_dx,
                          periodic_cells=periodic_cells, c0=c0, xi=xi, layers=layers, wall_gap=wall_gap,
