@@ -226,14 +226,24 @@ class JobStore:
         return self.conn().execute("SELECT * FROM jobs WHERE status = 'running' ORDER BY seq").fetchall()
 
     def interrupt(self, job_id: str, attempt: Optional[int], reason: str, requeue: bool) -> bool:
-        """A running job whose worker is gone because the server stopped: interrupted, or queued again."""
+        """A running job whose worker is gone because the server stopped: interrupted, or queued again.
+        A job whose user's cancel was still pending (the server stopped, or killed the worker, before the
+        worker acted on the flag) becomes cancelled instead, its frames kept: never re-queued."""
         with self.tx() as c:
             row = c.execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone()
             if row is None or row["status"] != "running" or (attempt is not None and row["attempt"] != attempt):
                 return False
             prog = json.loads(row["progress_json"]) if row["progress_json"] else {}
             err = {"reason": reason, "step": prog.get("step"), "time": prog.get("time")}
-            if requeue:
+            if row["cancel"] == "user":
+                t = finite(prog.get("time"))
+                where = (f"at step {prog.get('step')}, t = {t:.6g}" if t is not None and prog.get("step") is not None
+                         else "before its first progress report")
+                c.execute("UPDATE jobs SET status = 'cancelled', finished = ?, updated = ?, worker_pid = NULL,"
+                          " note = ? WHERE id = ?",
+                          (now(), now(), f"cancelled {where}: {reason}, before the worker acted on the cancel; "
+                                         f"frames so far kept", job_id))
+            elif requeue:
                 c.execute("UPDATE jobs SET status = 'queued', updated = ?, worker_pid = NULL, cancel = NULL,"
                           " note = ? WHERE id = ?",
                           (now(), f"re-queued after: {reason} (attempt {row['attempt']})", job_id))

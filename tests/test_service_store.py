@@ -1,0 +1,70 @@
+"""Job service, store and supervisor without a server: the restart and shutdown paths, simulated (a row
+left 'running' as a dead server leaves it, a stand-in worker process that ignores SIGTERM)."""
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+
+import pytest
+
+from service.settings import Settings
+from service.store import JobStore
+from service.supervisor import Supervisor, _Running
+
+
+def _running_job(store: JobStore, step=7, time=0.01):
+    store.submit(scene_name="dam_break", n_particles=1, scene_json="{}", options={}, max_queued=10)
+    job_id, attempt = store.claim_next()
+    store.progress(job_id, attempt, {"step": step, "time": time}, {"neighbour": 1.0})
+    return job_id, attempt
+
+
+@pytest.fixture
+def setup(tmp_path):
+    def make(**settings):
+        s = Settings(data_dir=tmp_path / "data", **settings)
+        store = JobStore(s.db_path)
+        return s, store, Supervisor(s, store)
+    return make
+
+
+@pytest.mark.parametrize("requeue", [False, True], ids=["interrupt", "requeue"])
+def test_a_pending_user_cancel_survives_a_server_restart(setup, requeue):
+    """DELETE on a running job, then the server dies before the worker polls the flag: on restart the job is
+    cancelled (was: interrupted, or re-queued and run to the end)."""
+    s, store, sup = setup(requeue_interrupted=requeue)
+    job_id, _ = _running_job(store)
+    other, _ = _running_job(store)
+    assert store.cancel(job_id)["cancel_requested"] is True
+    sup.recover()
+    job = store.get(job_id)
+    assert job["status"] == "cancelled" and job["finished"] and job["error"] is None, job
+    assert "cancelled at step 7" in job["note"] and "frames so far kept" in job["note"], job["note"]
+    assert job["progress"]["step"] == 7 and job["timings"] == {"neighbour": 1.0}
+    # a job nobody cancelled is still interrupted / re-queued; the cancelled one never runs again
+    assert store.get(other)["status"] == ("queued" if requeue else "interrupted")
+    assert store.claim_next() == ((other, 2) if requeue else None)
+    assert store.claim_next() is None
+
+
+def test_a_pending_user_cancel_wins_when_shutdown_kills_the_worker(setup):
+    """Server SIGTERM with a worker that does not stop within shutdown_grace: killed, and the job whose
+    user's cancel was pending is cancelled, not interrupted / re-queued."""
+    s, store, sup = setup(requeue_interrupted=True, shutdown_grace=0.2)
+    job_id, attempt = _running_job(store)
+    store.cancel(job_id)
+    proc = subprocess.Popen([sys.executable, "-c", "import signal, time; signal.signal(signal.SIGTERM, "
+                             "signal.SIG_IGN); print('ready', flush=True); time.sleep(60)"],
+                            stdout=subprocess.PIPE)
+    try:
+        assert proc.stdout.readline().strip() == b"ready"
+        sup._running[job_id] = _Running(job_id, attempt, proc, s.data_dir / "worker.log")
+        sup._shutdown_workers()
+        assert proc.poll() == -signal.SIGKILL
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    job = store.get(job_id)
+    assert job["status"] == "cancelled" and job["attempt"] == 1, job
