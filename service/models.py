@@ -85,7 +85,8 @@ class Job(BaseModel):
         default_factory=dict, description="cumulative seconds per module: neighbour, interaction, update, output")
     error: Optional[JobError] = None
     note: Optional[str] = None
-    cancel_requested: bool = False
+    cancel_requested: bool = Field(False, description="a user's DELETE asked this job to stop (a server stop does "
+                                                      "not count)")
     attempt: int = 0
     worker_pid: Optional[int] = Field(None, description="pid of the worker process while running")
     resumed_from_step: Optional[int] = Field(

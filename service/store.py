@@ -304,6 +304,7 @@ class JobStore:
             "n_particles": r["n_particles"], "options": j("options_json"), "progress": j("progress_json"),
             "timings": {k: v for k, v in (j("timings_json") or {}).items()
                         if isinstance(v, (int, float)) and not isinstance(v, bool)}, "error": j("error_json"), "note": r["note"],
-            "cancel_requested": r["cancel"] is not None, "attempt": r["attempt"], "worker_pid": r["worker_pid"],
+            "cancel_requested": r["cancel"] == "user",   # a user's cancel, not a server stop's 'shutdown'
+            "attempt": r["attempt"], "worker_pid": r["worker_pid"],
             "resumed_from_step": r["resumed_from_step"] if "resumed_from_step" in r.keys() else None,
         }

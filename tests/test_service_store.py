@@ -68,3 +68,16 @@ def test_a_pending_user_cancel_wins_when_shutdown_kills_the_worker(setup):
             proc.wait()
     job = store.get(job_id)
     assert job["status"] == "cancelled" and job["attempt"] == 1, job
+
+
+def test_cancel_requested_means_a_users_cancel(setup):
+    """A server stop's 'shutdown' flag is not a cancel request (was: interrupted jobs read cancel_requested)."""
+    s, store, sup = setup()
+    job_id, attempt = _running_job(store)
+    store.request_stop(job_id, attempt)
+    assert store.get(job_id)["cancel_requested"] is False
+    assert store.interrupt(job_id, attempt, "server shutdown while the job was running", False)
+    job = store.get(job_id)
+    assert job["status"] == "interrupted" and job["cancel_requested"] is False, job
+    user, _ = _running_job(store)
+    assert store.cancel(user)["cancel_requested"] is True
