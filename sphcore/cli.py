@@ -318,8 +318,15 @@ def cmd_run(args) -> int:
         code, status = EXIT_DIVERGED, "diverged"
     except (KeyboardInterrupt, sphcore.Cancelled):
         bar.close()
-        print(f"\nsphcore: interrupted at step {sim.steps}, t = {sim.time:.6g} s; {out} finalised "
-              f"(continue with: sphcore run --resume {out})", file=sys.stderr)
+        from .io import CheckpointError, read_checkpoint
+
+        try:
+            read_checkpoint(out)
+            how = f"continue with: sphcore run --resume {out}"
+        except (CheckpointError, OSError, ValueError):
+            how = "no checkpoint was written, so it cannot be resumed; its frames are kept"
+        print(f"\nsphcore: interrupted at step {sim.steps}, t = {sim.time:.6g} s; {out} finalised ({how})",
+              file=sys.stderr)
         code, status = EXIT_INTERRUPTED, "interrupted"
     finally:
         bar.close()

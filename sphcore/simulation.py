@@ -851,6 +851,11 @@ class Simulation:
                             else _whole("checkpoint_every", checkpoint_every, 0))
         _callable_or_none("progress", progress)
         _callable_or_none("cancel", cancel)
+        # the run's settings go into the scene that the results file and its checkpoints store, so that
+        # Simulation.resume continues to the same t_end, on the same frame grid, with the same checkpoints
+        ck_store = checkpoint_every if checkpoint_every else None
+        if (t_end, every, ck_store) != (run.t_end, run.every, run.checkpoint_every):
+            self.scene = self.scene.with_run(t_end=t_end, every=every, checkpoint_every=ck_store)
         writer = None
         if output is not None:
             from . import io as _io
@@ -859,7 +864,8 @@ class Simulation:
         wall0 = _time.perf_counter()
         step0 = self.steps
         status, reason = "done", None
-        ck_next = None if not checkpoint_every else self.steps + checkpoint_every
+        # checkpoints at the multiples of checkpoint_every (a resumed run keeps the continuous run's)
+        ck_next = None if not checkpoint_every else (self.steps // checkpoint_every + 1) * checkpoint_every
 
         def emit(stop=False):
             if writer is not None:
@@ -891,7 +897,10 @@ class Simulation:
         # half-way through a step is never written as a frame or a checkpoint
         interrupted = []
         old_handler = None
-        if threading.current_thread() is threading.main_thread():
+        # (only where SIGINT has Python's default handler: a caller's own handler -- the CLI's, which says
+        # so and stops through `cancel` -- is left in charge)
+        if (threading.current_thread() is threading.main_thread()
+                and signal.getsignal(signal.SIGINT) is signal.default_int_handler):
             def _on_sigint(signum, frame):
                 if interrupted:
                     raise KeyboardInterrupt
@@ -923,10 +932,12 @@ class Simulation:
                         raise Cancelled("stopped by the progress callback")
                 if ck_next is not None and self.steps >= ck_next and writer is not None:
                     writer.write_checkpoint(self)
-                    ck_next = self.steps + checkpoint_every
+                    ck_next = (self.steps // checkpoint_every + 1) * checkpoint_every
             self.check()
             if writer is not None and writer.last_frame_step != self.steps:
-                emit()
+                # a run cut short by max_steps ends off the frame grid, like a cancel: a resume drops that
+                # frame, so the resumed file holds the frames of the continuous run
+                emit(stop=self.time < t_end)
             report()
         except SimulationDiverged as exc:
             status, reason = "diverged", str(exc)

@@ -194,6 +194,7 @@ def test_ctrl_c_stops_cleanly_and_finalises(tmp_path):
     out, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
     assert "interrupted" in err and "--resume int.h5" in err
+    assert "stopping after this step (again to abort)" in err          # the CLI's handler, not the library's
     assert "Traceback" not in err
     res = sphcore.load(tmp_path / "int.h5")
     assert res.status == "cancelled"
@@ -209,6 +210,24 @@ def test_ctrl_c_stops_cleanly_and_finalises(tmp_path):
     a, b = sphcore.load(tmp_path / "int.h5"), sphcore.load(tmp_path / "ref.h5")
     assert a.steps[-1] == b.steps[-1] == stopped + 5
     assert a.hashes[-1] == b.hashes[-1]
+
+
+def test_resume_keeps_the_runs_t_end_every_and_checkpoints(tmp_path):
+    # a run cut short (max_steps) and resumed with no options ends where the run was going, with the
+    # frames and checkpoints of the uninterrupted run (they used to fall back to the scene's t_end = 1
+    # and every = t_end / 20)
+    opts = ["--t-end", "0.03", "--every", "0.003", "--checkpoint-every", "7", "--no-plot", "--threads", "1"]
+    r = sphcore_cmd("run", *TINY, *opts, "--max-steps", "10", "-o", "cut.h5", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    r = sphcore_cmd("run", "--resume", "cut.h5", "--no-plot", "--threads", "1", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    r = sphcore_cmd("run", *TINY, *opts, "-o", "ref.h5", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    cut, ref = sphcore.load(tmp_path / "cut.h5"), sphcore.load(tmp_path / "ref.h5")
+    assert cut.times[-1] == ref.times[-1] and 0.03 <= ref.times[-1] < 0.031
+    assert [h for h in cut.hashes] == [h for h in ref.hashes]      # the same frames (no extra stop frame)
+    assert [c[1] for c in cut.checkpoints] == [c[1] for c in ref.checkpoints]
+    assert cut.scene.run.t_end == 0.03 and cut.scene.run.every == 0.003
 
 
 def test_resume_continues_appending_to_the_same_file(tmp_path):
