@@ -117,6 +117,8 @@ def load_scene(spec: str, sets: dict):
             scene = sphcore.scenes.build(spec, **plain)
         else:
             p = Path(spec)
+            if p.is_dir():
+                raise UsageError(f"scene: {spec!r} is a directory; give a scene name or a Scene JSON file")
             if not p.exists():
                 if p.suffix.lower() == ".json":
                     raise UsageError(f"scene: file {spec!r} not found")
@@ -274,6 +276,8 @@ def cmd_run(args) -> int:
             raise UsageError("scene: give a scene name or a Scene JSON file (see `sphcore scenes`), or --resume")
         scene = load_scene(args.scene, parse_sets(args.set))
         out = args.output or f"{Path(args.scene).stem if scene.name == 'custom' else scene.name}.h5"
+        if Path(args.scene).is_file() and Path(out).exists() and Path(out).samefile(args.scene):
+            raise UsageError(f"-o {out}: is the scene file itself; the results go to an HDF5 file of their own")
         _check_writable("-o", out)   # (before the particles are built)
         try:
             sim = sphcore.Simulation(scene, strategy=args.strategy, precision=args.precision, threads=args.threads)
@@ -455,6 +459,12 @@ def cmd_probe(args) -> int:
         _check_writable("-o", args.output)
     if args.plot:
         _check_writable("--plot", args.plot)
+        from .plot import check_image_path
+
+        try:
+            check_image_path(args.plot, "--plot")
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
     if len(res) == 0:
         raise UsageError(f"{args.file}: the file holds no frames")
     dim = res.dim

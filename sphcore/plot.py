@@ -17,6 +17,19 @@ import numpy as np
 FIELD_ALIASES = {"pressure": "p", "density": "rho", "velocity": "v", "speed": "v", "|v|": "v"}
 
 
+def check_image_path(path, name: str = "out") -> Path:
+    """A picture's path whose suffix matplotlib can write (png, pdf, svg, ...), checked before any work."""
+    from matplotlib.backend_bases import FigureCanvasBase
+
+    path = Path(path)
+    kinds = FigureCanvasBase.get_supported_filetypes()
+    ext = path.suffix.lower().lstrip(".")
+    if ext not in kinds:
+        raise ValueError(f"{name} {path}: the picture's format comes from its suffix, one of "
+                         f"{', '.join('.' + k for k in sorted(kinds))} (got {path.suffix or 'none'!r})")
+    return path
+
+
 def _field_values(frame, field: str):
     f = FIELD_ALIASES.get(field, field)
     if f in ("p", "rho", "kind", "id"):

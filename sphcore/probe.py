@@ -257,9 +257,22 @@ class Gauges:
 def series(result, points=None, fields=("p",), *, kinds="fluid", heights=None, axis=None,
            frames: Optional[Iterable[int]] = None) -> dict:
     """Gauge time series from a results file: {"t": (F,), field: (F, P[, dim]), "support": (F, P),
-    "height": (F, G)} over the frames (all by default; diagnostic frames of a diverged run included)."""
+    "height": (F, G)} over the frames: all by default (diagnostic frames of a diverged run included), or
+    an index, a slice or a sequence of indices (negative ones count from the end)."""
     g = Gauges(result.scene)
-    idx = range(len(result)) if frames is None else list(frames)
+    n = len(result)
+    if frames is None:
+        idx = range(n)
+    elif isinstance(frames, slice):
+        idx = range(*frames.indices(n))
+    else:
+        try:
+            idx = [int(k) for k in (frames if np.iterable(frames) else [frames])]
+        except (TypeError, ValueError):
+            raise ValueError(f"frames: expected an index, a slice or a sequence of indices, got {frames!r}") from None
+        bad = [k for k in idx if not -n <= k < n]
+        if bad:
+            raise ValueError(f"frames: index {bad[0]} out of range, the file has {n} frames")
     if points is None and heights is None:
         raise ValueError("points or heights: give at least one gauge")
     if points is not None:   # checked once, before any frame is read

@@ -80,6 +80,7 @@ def inputs_dir(tmp_path_factory):
 
     d = tmp_path_factory.mktemp("inputs")
     (d / "bad.json").write_text("{not json")
+    (d / "box.json").write_text(sphcore.scenes.periodic_box(dim=2, n_side=10).model_dump_json())
     (d / "incomplete.json").write_text(json.dumps(
         {"dim": 2, "domain_lo": [0, 0], "h": 0.013, "dx": 0.01, "physics": {"c0": 10},
          "builder": {"name": "dam_break"}}))
@@ -128,10 +129,18 @@ def inputs_dir(tmp_path_factory):
     (["probe", "missing.h5", "--at", "0.1,0.1"], "missing.h5"),
     (["probe", "ok.h5", "--at", "0.1,0.1", "-o", "nodir/g.csv"], "-o nodir/g.csv: directory"),
     (["probe", "ok.h5", "--at", "0.1,0.1", "--plot", "nodir/g.png"], "--plot nodir/g.png: directory"),
+    # checked before the CSV is written (it was written, then matplotlib raised)
+    (["probe", "ok.h5", "--at", "0.1,0.1", "-o", "g.csv", "--plot", "g.txt"], "--plot g.txt: the picture's format"),
+    (["run", "."], "scene: '.' is a directory"),
+    (["run", "box.json", "-o", "box.json"], "-o box.json: is the scene file itself"),
+    (["run", "dam_break", "--set", "builder.params.dx=0.02"], "dx = 0.0125 differs from what builder 'dam_break'"),
+    (["run", "poiseuille", "--set", "F=0"], "c0: the flow has no velocity scale (F = 0)"),
 ])
 def test_bad_input_exits_2_naming_the_field(inputs_dir, args, field):
+    before = sorted(p.name for p in inputs_dir.iterdir())
     r = sphcore_cmd(*args, cwd=inputs_dir)
     assert r.returncode == 2, (r.stdout, r.stderr)
+    assert sorted(p.name for p in inputs_dir.iterdir()) == before      # nothing written, nothing replaced
     err = r.stderr.strip()
     assert "Traceback" not in err
     assert len(err.splitlines()) == 1, err

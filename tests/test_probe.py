@@ -137,6 +137,15 @@ def test_gauges_from_a_results_file_equal_the_live_simulation(tmp_path):
     m = res.initial_mass()
     st = sim.state
     assert np.array_equal(m[st.id], st.mass)
+    # frames: an index, a slice, a sequence (negative from the end); a bad one refused by name
+    n = len(res)
+    for frames, want in ((1, [1]), (slice(0, None, 2), list(range(0, n, 2))), ([-1, 0], [n - 1, 0])):
+        got = res.probe(pts[:1], ("p",), frames=frames)
+        assert np.array_equal(got["t"], res.times[want]), frames
+        assert np.allclose(got["p"], s["p"][want, :1], equal_nan=True)
+    for bad, msg in ((n, f"frames: index {n} out of range, the file has {n} frames"), ("a", "frames: expected")):
+        with pytest.raises(ValueError, match=msg):
+            res.probe(pts[:1], frames=bad)
 
 
 @pytest.mark.parametrize("call,msg", [
