@@ -5,7 +5,7 @@ Layout of ``out.h5``::
     /                      attrs: format, format_version, sphcore_version, scene_json, scene, dim,
                            n_particles and n_fluid (at the start), strategy, precision, threads,
                            provenance (JSON), status, reason, created, finished, steps, time, frames,
-                           resumes (JSON list)
+                           resumes (JSON list), compression (of the datasets: kept by a resume)
     /frames/000000/        one group per output frame; attrs time, step, hash (sha256), diagnostic
         x (N, dim) float64 absolute positions; v (N, dim), rho (N,), p (N,) in the run precision;
         kind (N,) int8; id (N,) int64 -- all in input (id) order (fewer rows than n_particles, and
@@ -169,6 +169,13 @@ def _compression_opts(compression) -> dict:
     if c == "lzf":
         return {"compression": "lzf", "shuffle": True}
     raise ValueError(f"compression: expected 'gzip', 'gzip:N', 'lzf' or 'none', got {compression!r}")
+
+
+def _compression_name(comp: dict) -> str:
+    """The text _compression_opts reads back: 'none', 'lzf' or 'gzip:N'."""
+    if not comp:
+        return "none"
+    return "lzf" if comp["compression"] == "lzf" else f"gzip:{comp['compression_opts']}"
 
 
 def _create(group, name, data, comp: dict):
@@ -404,6 +411,9 @@ class ResultWriter:
         if append:
             self.f = h5py.File(self.path, "a")
             try:
+                if compression is None and not os.environ.get(COMPRESSION_ENV):
+                    # a resumed run keeps the file's compression unless told otherwise
+                    self.comp = _compression_opts(_plain(self.f.attrs.get("compression", "none")))
                 self._open_append(sim)
             except Exception:
                 self.f.close()
@@ -411,6 +421,7 @@ class ResultWriter:
         else:
             self.f = h5py.File(self.path, "w")
             _init_file_attrs(self.f, sim, "running")
+            self.f.attrs["compression"] = _compression_name(self.comp)
             self.f.create_group("frames")
             self.f.create_group("diagnostics")
             tg = self.f.create_group("timings")

@@ -184,6 +184,14 @@ def test_compression(tmp_path, monkeypatch, how):
         assert np.array_equal(getattr(fr, k), ref[k])
     with pytest.raises(ValueError, match="compression"):
         sio.ResultWriter(str(tmp_path / "bad.h5"), sim, compression="zstd")
+    # a resume appends with the file's compression (its frames were stored uncompressed)
+    monkeypatch.delenv(sio.COMPRESSION_ENV, raising=False)
+    sim = sphcore.Simulation.resume(path, threads=1)
+    sim.run(max_steps=1, output=str(path), every=1e-9)
+    with h5py.File(path, "r") as f:
+        names = sorted(f["frames"])
+        assert len(names) == 2 and f["frames"][names[-1]]["x"].compression == "gzip"
+        assert f["frames"][names[-1]]["x"].compression_opts == 6
 
 
 CHILD = textwrap.dedent("""
