@@ -283,6 +283,9 @@ def cmd_run(args) -> int:
             sim = sphcore.Simulation(scene, strategy=args.strategy, precision=args.precision, threads=args.threads)
         except ValueError as exc:
             raise UsageError(str(exc)) from None
+    if args.threads is not None and sim.threads < args.threads and not args.quiet:
+        print(f"sphcore: --threads {args.threads}: OpenMP offers {sim.threads} here; running {sim.threads}",
+              file=sys.stderr)
     t_end = sim.scene.run.t_end if args.t_end is None else args.t_end
     if sim.time >= t_end and args.max_steps is None:
         raise UsageError(f"--t-end: the run is already at t = {sim.time:.6g} >= t_end = {t_end:.6g}")
@@ -427,6 +430,8 @@ def cmd_plot(args) -> int:
     try:
         size = parse_size(args.size) if args.size else None
         if args.series:
+            if args.field is not None:
+                raise UsageError("--field: --series draws the diagnostics over time, not a field; drop one")
             png = plot_series(res, out=args.output, **({"size": size} if size else {}))
         else:
             n = len(res)
@@ -434,7 +439,7 @@ def cmd_plot(args) -> int:
                 raise UsageError(f"{args.file}: the file holds no frames")
             if not -n <= args.frame < n:
                 raise UsageError(f"--frame: {args.frame} out of range, the file has {n} frames (0..{n - 1})")
-            png = plot_frame(res, frame=args.frame, field=args.field, out=args.output,
+            png = plot_frame(res, frame=args.frame, field=args.field or "p", out=args.output,
                              **({"size": size} if size else {}))
     except ValueError as exc:
         raise UsageError(str(exc)) from None
@@ -481,7 +486,7 @@ def cmd_probe(args) -> int:
 
     points = gauges("--at", args.at, "XYZ"[:dim])
     heights = gauges("--height", args.height, "XY"[:dim - 1])
-    fields = tuple(args.field or ["p"])
+    fields = tuple(dict.fromkeys(args.field or ["p"]))      # each field once (a repeated one, one column)
     try:
         s = res.probe(points, fields, kinds=args.kinds, heights=heights)
     except ValueError as exc:
@@ -591,7 +596,8 @@ def build_parser() -> argparse.ArgumentParser:
     pl = sub.add_parser("plot", help="picture of a frame (or of the diagnostics with --series)")
     pl.add_argument("file")
     pl.add_argument("--frame", type=int, default=-1, help="frame index (default: the last; negative from the end)")
-    pl.add_argument("--field", default="p", help="p | rho | v (|v|) | vx | vy | vz | kind | id (default p)")
+    pl.add_argument("--field", default=None,
+                    help="p | rho | v (|v|) | vx | vy | vz | x | y | z | kind | id (default p; not with --series)")
     pl.add_argument("--series", action="store_true", help="diagnostics over time instead of a frame")
     pl.add_argument("-o", "--output", help="PNG file (default <file>.png / <file>_series.png)")
     pl.add_argument("--size", help="WIDTHxHEIGHT in pixels (default 1200x800; series 1200x900)")

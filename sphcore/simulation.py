@@ -847,6 +847,8 @@ class Simulation:
         every = _positive("every", every)
         # 0 = no step (max_steps: what a resumed service job has left) / no checkpoints
         max_steps = run.max_steps if max_steps is None else _whole("max_steps", max_steps, 0)
+        if checkpoint_every and output is None:
+            raise ValueError("checkpoint_every: the checkpoints go into the results file; give output too")
         checkpoint_every = (run.checkpoint_every if checkpoint_every is None
                             else _whole("checkpoint_every", checkpoint_every, 0))
         _callable_or_none("progress", progress)

@@ -115,6 +115,7 @@ def inputs_dir(tmp_path_factory):
     (["plot", "ok.h5", "--field", "temperature"], "field"),
     (["plot", "ok.h5", "--size", "big"], "size"),
     (["plot", "ok.h5", "--frame", "99"], "--frame"),
+    (["plot", "ok.h5", "--series", "--field", "rho"], "--field: --series draws the diagnostics"),
     (["info", "notresults.h5"], "not a sphcore results file"),
     (["run", *TINY, "-o", "nodir/out.h5"], "-o nodir/out.h5: directory"),   # refused before the run
     (["run", *TINY, "-o", "."], "-o .: is a directory"),
@@ -511,3 +512,10 @@ def test_bench_a_failing_yardstick_is_one_line_with_its_exit_code(capsys, tmp_pa
     assert bench.main(["--yardstick", str(ys), "--threads", "1", "--precision", "float64"]) == 1
     err = capsys.readouterr().err.strip()
     assert err == f"bench: error: --yardstick {ys}: exited with code 3: lattice too small"
+
+
+def test_probe_repeated_field_is_one_column(inputs_dir, tmp_path):
+    r = sphcore_cmd("probe", str(inputs_dir / "ok.h5"), "--at", "0.1,0.05", "--field", "p", "--field", "p",
+                    "-o", "g.csv", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "g.csv").read_text().splitlines()[0] == "t,p@(0.1,0.05),support@(0.1,0.05)"

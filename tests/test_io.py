@@ -368,6 +368,12 @@ def test_bad_run_arguments_are_refused_by_name_before_the_output_is_touched(tmp_
     assert out.read_bytes() == b"an earlier run's results"      # not truncated
 
 
+def test_checkpoints_without_a_results_file_are_refused():
+    # they go into the results file: without one they were silently not written
+    with pytest.raises(ValueError, match="checkpoint_every: the checkpoints go into the results file"):
+        _tiny_sim().run(checkpoint_every=5)
+
+
 def test_an_output_that_cannot_be_created_is_refused_by_name_before_any_step(tmp_path):
     sim = _tiny_sim()
     for output, words in [(tmp_path / "missing" / "x.h5", ["output", "does not exist"]),
