@@ -518,4 +518,4 @@ def test_probe_repeated_field_is_one_column(inputs_dir, tmp_path):
     r = sphcore_cmd("probe", str(inputs_dir / "ok.h5"), "--at", "0.1,0.05", "--field", "p", "--field", "p",
                     "-o", "g.csv", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
-    assert (tmp_path / "g.csv").read_text().splitlines()[0] == "t,p@(0.1,0.05),support@(0.1,0.05)"
+    assert (tmp_path / "g.csv").read_text().splitlines()[0] == 't,"p@(0.1,0.05)","support@(0.1,0.05)"'
