@@ -8,6 +8,8 @@ from typing import Optional
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+MAX_GRACE = 86_400.0   # s: the longest cancel_grace / shutdown_grace (a day)
+
 
 class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="SPHCORE_", extra="ignore")
@@ -33,11 +35,16 @@ class Settings(BaseSettings):
     max_gauge_work: int = Field(20_000_000, ge=1, description="largest particles x frames a /jobs/{id}/gauges "
                                                               "request reads (beyond: 422, pick frames or download "
                                                               "the file)")
-    poll_interval: float = Field(0.2, gt=0, le=10, description="supervisor poll period [s]")
-    progress_interval: float = Field(0.25, gt=0, le=60, description="worker progress / cancel-flag poll period [s]")
-    cancel_grace: float = Field(30.0, gt=0, description="seconds a running job gets to stop after a cancel "
-                                                          "before its worker is killed")
-    shutdown_grace: float = Field(10.0, ge=0, description="seconds a worker gets to finalise its file on shutdown")
+    # every float setting is finite and bounded: inf / nan / 1e300 would be accepted here and then break the
+    # server later (thread.join(timeout=inf) raises OverflowError at shutdown)
+    poll_interval: float = Field(0.2, gt=0, le=10, allow_inf_nan=False, description="supervisor poll period [s]")
+    progress_interval: float = Field(0.25, gt=0, le=60, allow_inf_nan=False,
+                                     description="worker progress / cancel-flag poll period [s]")
+    cancel_grace: float = Field(30.0, gt=0, le=MAX_GRACE, allow_inf_nan=False,
+                                description="seconds a running job gets to stop after a cancel before its worker "
+                                            "is killed (at most a day)")
+    shutdown_grace: float = Field(10.0, ge=0, le=MAX_GRACE, allow_inf_nan=False,
+                                  description="seconds a worker gets to finalise its file on shutdown (at most a day)")
 
     @property
     def db_path(self) -> Path:

@@ -180,6 +180,7 @@ def test_one_server_per_data_dir(server):
 @pytest.mark.parametrize("env, args, words", [
     ({"SPHCORE_MAX_PARTICLES": "abc"}, [], ["SPHCORE_MAX_PARTICLES", "valid integer", "'abc'"]),
     ({"SPHCORE_MAX_CONCURRENT": "0"}, [], ["SPHCORE_MAX_CONCURRENT", "greater than or equal to 1"]),
+    ({"SPHCORE_SHUTDOWN_GRACE": "inf"}, [], ["SPHCORE_SHUTDOWN_GRACE", "finite number", "'inf'"]),
     ({}, ["--data-dir", "{tmp}/a_file"], ["data directory", "a_file", "Not a directory"]),
 ])
 def test_a_bad_setting_stops_the_server_in_one_line_naming_it(tmp_path, env, args, words):

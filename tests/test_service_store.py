@@ -81,3 +81,23 @@ def test_cancel_requested_means_a_users_cancel(setup):
     assert job["status"] == "interrupted" and job["cancel_requested"] is False, job
     user, _ = _running_job(store)
     assert store.cancel(user)["cancel_requested"] is True
+
+
+FLOATS = [name for name, f in Settings.model_fields.items() if f.annotation is float]
+
+
+@pytest.mark.parametrize("value, words", [("inf", "finite number"), ("-inf", "finite number"),
+                                          ("nan", "finite number"), ("1e300", "less than or equal to")])
+@pytest.mark.parametrize("name", FLOATS)
+def test_float_settings_are_finite_and_bounded(tmp_path, monkeypatch, name, value, words):
+    """SPHCORE_SHUTDOWN_GRACE=inf was accepted and crashed the shutdown (OverflowError in thread.join)."""
+    from service.main import ServiceConfigError, check_settings
+
+    assert {"poll_interval", "progress_interval", "cancel_grace", "shutdown_grace"} <= set(FLOATS)
+    monkeypatch.setenv(f"SPHCORE_{name.upper()}", value)
+    with pytest.raises(ServiceConfigError) as exc:
+        check_settings({"data_dir": tmp_path / "data"})
+    msg = str(exc.value)
+    assert msg.startswith(f"SPHCORE_{name.upper()}: ") and words in msg and "\n" not in msg, msg
+    monkeypatch.setenv(f"SPHCORE_{name.upper()}", "0.5")
+    assert getattr(check_settings({"data_dir": tmp_path / "data"}), name) == 0.5
