@@ -232,6 +232,11 @@ def test_gauges_are_served_as_the_file_reads_them(server, tmp_path):
         assert r.status_code == 422, (params, r.text)
         assert r.json()["detail"][0]["loc"] == ["query", name], (params, r.text)
     assert server.client.get("/jobs/nope/gauges", params={"at": "0.1,0.1"}).status_code == 404
+    # a damaged file (a frame's dataset deleted) is a 404 like a truncated one (was: 500 KeyError)
+    with h5py.File(server.data_dir / "jobs" / job["id"] / "out.h5", "a") as f:
+        del f["frames/000001/p"]
+    r = server.client.get(url, params={"at": "0.05,0.05"})
+    assert r.status_code == 404 and "no readable results" in r.text, r.text
 
 
 def test_gauge_requests_are_bounded_by_the_settings(make_server):

@@ -255,6 +255,12 @@ def get_gauges(job_id: str,
         return JSONResponse(status_code=422, content={"detail": exc.items})
 
 
+def _unreadable(job_id: str, exc: Exception) -> HTTPException:
+    """404 for a results file that exists but cannot be read (truncated, garbage, a dataset missing)."""
+    why = f"{type(exc).__name__}: {exc}" if isinstance(exc, KeyError) else str(exc)
+    return HTTPException(status_code=404, detail=f"job {job_id} has no readable results ({why[:300]})")
+
+
 def _gauges(job_id, at, field, height, kinds, frames, settings: Settings, store: JobStore) -> Gauges:
     import numpy as np
 
@@ -275,8 +281,8 @@ def _gauges(job_id, at, field, height, kinds, frames, settings: Settings, store:
     points, heights = _coords("at", at) or None, _coords("height", height) or None
     try:
         res = sphcore.load(path)
-    except (OSError, ValueError) as exc:   # a file cut short before its first flush
-        raise HTTPException(status_code=404, detail=f"job {job_id} has no readable results ({exc})") from None
+    except (OSError, ValueError, KeyError) as exc:   # a file cut short before its first flush, or damaged
+        raise _unreadable(job_id, exc) from None
     for name, given, need in (("at", points, res.dim), ("height", heights, res.dim - 1)):
         for k, q in enumerate(given or []):
             if len(q) != need:
@@ -292,6 +298,8 @@ def _gauges(job_id, at, field, height, kinds, frames, settings: Settings, store:
         return Gauges(columns=columns, rows=[])
     try:
         s = res.probe(points, fields, kinds=kinds, heights=heights, frames=idx)
+    except (KeyError, OSError, ValidationError) as exc:  # a frame's dataset (or the stored scene) damaged
+        raise _unreadable(job_id, exc) from None
     except ValueError as exc:   # a gauge outside the domain: sphcore.probe names it points[k] / at[k]
         msg = str(exc)
         if msg.startswith("at"):
