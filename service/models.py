@@ -66,8 +66,11 @@ class JobError(BaseModel):
 
 
 class ResultLinks(BaseModel):
-    h5: Optional[str] = Field(None, description="URL of the HDF5 results (when the file exists)")
-    xmf: Optional[str] = Field(None, description="URL of the XDMF sidecar (when it exists)")
+    h5: Optional[str] = Field(None, description="URL of the HDF5 results: set once the job has stopped (done, "
+                                                "failed, cancelled, interrupted) and wrote a file; null while "
+                                                "queued or running (the download is 409 then)")
+    xmf: Optional[str] = Field(None, description="URL of the XDMF sidecar: set with h5 (written on demand when "
+                                                 "the worker was killed before writing it)")
 
 
 class Job(BaseModel):

@@ -36,8 +36,15 @@ def test_submit_run_download(server, tmp_path):
         last = f["frames"][sorted(f["frames"])[-1]]
         assert last["x"].shape == (job["n_particles"], 2)
 
-    r = server.client.get(f"/jobs/{job['id']}/result.xmf")
+    r = server.client.get(done["result"]["xmf"])
     assert r.status_code == 200 and "<Xdmf" in r.text and f"{job['id']}.h5:" in r.text
+    # a sidecar the worker never wrote (it was SIGKILLed before closing its file) is written on demand
+    xmf = server.data_dir / "jobs" / job["id"] / "out.xmf"
+    xmf.unlink()
+    assert server.job(job["id"])["result"]["xmf"] == f"/jobs/{job['id']}/result.xmf"
+    again = server.client.get(f"/jobs/{job['id']}/result.xmf")
+    assert again.status_code == 200 and again.text == r.text and xmf.is_file()
+    assert sorted(p.name for p in xmf.parent.iterdir()) == ["out.h5", "out.xmf", "worker.log"]
 
     listed = server.client.get("/jobs", params={"status": "done"}).json()
     assert job["id"] in [j["id"] for j in listed["jobs"]] and listed["total"] >= 1
@@ -145,6 +152,8 @@ def test_cancel_queued_and_running(server, tmp_path):
     assert MODULES <= set(running["timings"])
     assert running["progress"]["fraction"] < 1 and running["progress"]["eta"] is not None
     assert server.client.get(f"/jobs/{a['id']}/result").status_code == 409
+    assert running["result"] == {"h5": None, "xmf": None}      # no links to downloads that are 409
+    assert (server.data_dir / "jobs" / a["id"] / "out.h5").is_file()
 
     cb = server.client.delete(f"/jobs/{b['id']}")
     assert cb.status_code == 200 and cb.json()["status"] == "cancelled"
@@ -152,6 +161,7 @@ def test_cancel_queued_and_running(server, tmp_path):
     assert ca.status_code == 200 and ca.json()["cancel_requested"] is True
     a_end = server.wait(a["id"], timeout=30)
     assert a_end["status"] == "cancelled", a_end
+    assert a_end["result"] == {"h5": f"/jobs/{a['id']}/result", "xmf": f"/jobs/{a['id']}/result.xmf"}
     assert 0 < a_end["progress"]["time"] < 20.0 and MODULES <= set(a_end["timings"])
     r = server.client.get(f"/jobs/{a['id']}/result")
     assert r.status_code == 200

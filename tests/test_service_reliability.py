@@ -76,6 +76,10 @@ def test_worker_sigkill_fails_job_and_next_runs(make_server, tmp_path):
     assert s.wait(b["id"], timeout=60)["status"] == "done"
     assert s.client.get("/health").json()["ok"] is True
     assert _frames(s, a["id"], tmp_path) >= 1  # frames up to the crash stay downloadable
+    # the worker died before writing the XDMF sidecar: served all the same (written on demand)
+    assert a_end["result"]["xmf"] == f"/jobs/{a['id']}/result.xmf"
+    r = s.client.get(a_end["result"]["xmf"])
+    assert r.status_code == 200 and f"{a['id']}.h5:/frames/000000/x" in r.text, r.text
 
 
 def test_divergence_fails_with_step_time_reason(make_server, tmp_path):

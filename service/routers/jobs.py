@@ -2,6 +2,9 @@
 from __future__ import annotations
 
 import math
+import os
+import uuid
+from pathlib import Path
 from typing import Optional
 
 from fastapi import APIRouter, Depends, HTTPException, Query, Request
@@ -25,6 +28,8 @@ REQUEST_BODY = {
 }
 
 
+ACTIVE = ("queued", "running")   # the worker may be writing the results: downloads are 409
+
 LINKS = {
     name: {"operationId": op, "parameters": {"job_id": "$response.body#/id"}}
     for name, op in (("GetJob", "get_job"), ("CancelJob", "cancel_job"), ("GetResult", "get_result"),
@@ -45,12 +50,11 @@ def _invalid(loc, msg, type_="value_error") -> Invalid:
 
 
 def job_out(row: dict, settings: Settings) -> Job:
-    d = settings.job_dir(row["id"])
+    """The job as the API shows it; result links only where the download is served (a stopped job whose
+    out.h5 exists: the XDMF sidecar is written on demand when the worker never wrote it)."""
     links = {}
-    if (d / "out.h5").exists():
-        links["h5"] = f"/jobs/{row['id']}/result"
-    if (d / "out.xmf").exists():
-        links["xmf"] = f"/jobs/{row['id']}/result.xmf"
+    if row["status"] not in ACTIVE and (settings.job_dir(row["id"]) / "out.h5").is_file():
+        links = {"h5": f"/jobs/{row['id']}/result", "xmf": f"/jobs/{row['id']}/result.xmf"}
     return Job.model_validate({**row, "result": links})
 
 
@@ -172,7 +176,7 @@ def cancel_job(job_id: str, settings: Settings = Depends(get_settings), store: J
 
 def _result_path(job_id: str, name: str, settings: Settings, store: JobStore):
     row = job_row(job_id, store)
-    if row["status"] in ("queued", "running"):
+    if row["status"] in ACTIVE:
         raise HTTPException(status_code=409, detail=f"job {job_id} is {row['status']}: its results are served "
                                                     "once it has stopped (done, failed, cancelled or interrupted)")
     path = settings.job_dir(job_id) / name
@@ -310,12 +314,35 @@ def _gauges(job_id, at, field, height, kinds, frames, settings: Settings, store:
     return Gauges(columns=columns, rows=rows)
 
 
+def _xmf(job_id: str, h5: Path) -> Path:
+    """The stopped job's XDMF sidecar, written now (sphcore.io.write_xdmf) when the worker left none -- it
+    was killed before closing its file -- or an older one than the .h5 (a resumed attempt killed later)."""
+    xmf = h5.with_suffix(".xmf")
+    try:
+        if xmf.stat().st_mtime_ns >= h5.stat().st_mtime_ns:
+            return xmf
+    except FileNotFoundError:
+        pass
+    from sphcore.io import write_xdmf
+
+    part = xmf.with_name(f"{xmf.name}.{uuid.uuid4().hex}.part")   # concurrent requests: one file each
+    try:
+        write_xdmf(h5, part)
+        os.replace(part, xmf)
+    except (OSError, ValueError, KeyError) as exc:
+        raise _unreadable(job_id, exc) from None
+    finally:
+        for leftover in (part, part.with_name(part.name + ".tmp")):
+            leftover.unlink(missing_ok=True)
+    return xmf
+
+
 @router.get("/{job_id}/result.xmf", operation_id="get_result_xmf", summary="The XDMF sidecar (ParaView)",
             responses={200: {"content": {"application/xml": {}}, "description": "XDMF file"}, **RESULT_RESPONSES})
 def get_result_xmf(job_id: str, settings: Settings = Depends(get_settings), store: JobStore = Depends(get_store)):
     """The XDMF sidecar, with its references to `out.h5` renamed to `<id>.h5` (the download name of
     `/jobs/{id}/result`), so both files saved side by side open in ParaView."""
-    path = _result_path(job_id, "out.xmf", settings, store)
+    path = _xmf(job_id, _result_path(job_id, "out.h5", settings, store))
     text = path.read_text(encoding="utf-8", errors="replace").replace("out.h5:", f"{job_id}.h5:")
     return Response(text, media_type="application/xml",
                     headers={"content-disposition": f'attachment; filename="{job_id}.xmf"'})
