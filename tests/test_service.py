@@ -111,7 +111,8 @@ def test_bad_input_is_4xx(make_server):
         assert r.status_code == 422 and all(w in _detail(r) for w in words), _detail(r)
     # limits -> 422 naming the limit
     r = c.post("/jobs", json={"scene": dam(dx=0.01)})
-    assert r.status_code == 422 and "limit" in _detail(r) and "1000" in _detail(r)
+    assert r.status_code == 422 and "max_particles=1000" in _detail(r), _detail(r)
+    assert r.json()["detail"][0]["loc"] == ["body", "scene", "particles"]
     r = c.post("/jobs", json={"scene": dam(t_end=100.0)})
     assert r.status_code == 422 and "max_steps=5000" in _detail(r)
     r = c.post("/jobs", json={"scene": dam(), "max_steps": 10**6})

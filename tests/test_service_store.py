@@ -1,5 +1,6 @@
-"""Job service, store and supervisor without a server: the restart and shutdown paths, simulated (a row
-left 'running' as a dead server leaves it, a stand-in worker process that ignores SIGTERM)."""
+"""Job service without a server: the store and supervisor's restart and shutdown paths, simulated (a row
+left 'running' as a dead server leaves it, a stand-in worker process that ignores SIGTERM); settings;
+request validation."""
 from __future__ import annotations
 
 import signal
@@ -101,3 +102,32 @@ def test_float_settings_are_finite_and_bounded(tmp_path, monkeypatch, name, valu
     assert msg.startswith(f"SPHCORE_{name.upper()}: ") and words in msg and "\n" not in msg, msg
     monkeypatch.setenv(f"SPHCORE_{name.upper()}", "0.5")
     assert getattr(check_settings({"data_dir": tmp_path / "data"}), name) == 0.5
+
+
+@pytest.mark.parametrize("t_end, every, frames", [(0.05, 0.01, 6), (0.04, 0.01, 5), (0.05, 0.0125, 5),
+                                                   (0.05, 0.03, 3), (0.05, 0.1, 2)])
+def test_max_frames_counts_the_frames_a_run_writes(t_end, every, frames):
+    """t = 0 is a frame too: SPHCORE_MAX_FRAMES=5 let t_end / every = 5 through, and the run wrote 6."""
+    import json
+
+    from service.routers.jobs import Invalid, validate_request
+    from service_fixtures import dam
+
+    body = json.dumps({"scene": dam(t_end=t_end), "every": every}).encode()
+    assert validate_request(body, Settings(max_frames=frames))[1]["options"]["every"] == every
+    with pytest.raises(Invalid) as exc:
+        validate_request(body, Settings(max_frames=frames - 1))
+    (item,) = exc.value.items
+    assert item["loc"] == ["body", "every"] and f"makes {frames} output frames" in item["msg"], item
+    assert f"max_frames={frames - 1}" in item["msg"], item
+
+
+def test_frame_count_matches_a_run(tmp_path):
+    import sphcore
+    from service.routers.jobs import _frames_written
+    from service_fixtures import dam
+
+    for t_end, every in ((0.05, 0.01), (0.05, 0.0125), (0.03, 0.02)):
+        sim = sphcore.Simulation(sphcore.Scene.model_validate(dam(t_end=t_end)), threads=1)
+        sim.run(t_end=t_end, every=every, output=str(tmp_path / "out.h5"), checkpoint_every=0)
+        assert len(sphcore.load(tmp_path / "out.h5")) == _frames_written(t_end, every), (t_end, every)

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import uuid
 from pathlib import Path
 from typing import Optional
@@ -67,11 +68,32 @@ def _estimated_steps(scene, t_end: float) -> Optional[float]:
     return n if math.isfinite(n) else math.inf
 
 
+def _frames_written(t_end: float, every: float) -> float:
+    """Frames a run writes (Simulation.run): t = 0, one at each k * every up to t_end, and one at t_end when
+    it is off that grid -- 1 + ceil(t_end / every), up to rounding of the ratio (0.05 / 0.01 is 5.000000000000001)."""
+    ratio = t_end / every
+    return 1 + math.ceil(ratio * (1 - 1e-9)) if math.isfinite(ratio) else math.inf
+
+
+_SCENE_LIMIT = re.compile(r"(?:Value error, )?particles: (\d+) particles exceed the limit of (\d+)")
+
+
+def _named_limit(e: dict, settings: Settings) -> dict:
+    """A validation error as the API reports it; the Scene's own particle-limit message (the limit comes from
+    the validation context) names the setting, as the service's other limits do."""
+    item = {"loc": ["body", *e["loc"]], "msg": e["msg"], "type": e["type"]}
+    m = _SCENE_LIMIT.fullmatch(e["msg"])
+    if m and int(m.group(2)) == settings.max_particles:
+        item.update(loc=["body", "scene", "particles"],
+                    msg=f"{m.group(1)} particles exceed the limit max_particles={settings.max_particles}")
+    return item
+
+
 def validate_request(body: bytes, settings: Settings) -> tuple[JobRequest, dict]:
     try:
         req = JobRequest.model_validate_json(body, context={"max_particles": settings.max_particles})
     except ValidationError as exc:
-        raise Invalid([{"loc": ["body", *e["loc"]], "msg": e["msg"], "type": e["type"]}
+        raise Invalid([_named_limit(e, settings)
                        for e in exc.errors(include_url=False, include_context=False, include_input=False)])
     except Exception as exc:  # e.g. a builder's estimate choking on parameters it does not know
         raise _invalid(["scene", "builder", "params"], f"invalid scene: {type(exc).__name__}: {exc}"[:500])
@@ -82,10 +104,10 @@ def validate_request(body: bytes, settings: Settings) -> tuple[JobRequest, dict]
     if not (every > 0 and math.isfinite(every)):
         raise _invalid(["every"], f"output interval every = {every!r} must be a positive number "
                                   f"(t_end = {t_end!r} is too small for the default t_end / 20)")
-    frames = t_end / every
+    frames = _frames_written(t_end, every)
     if not frames <= settings.max_frames:
-        raise _invalid(["every"], f"t_end / every = {frames:.4g} output frames exceed the limit "
-                                  f"max_frames={settings.max_frames}")
+        raise _invalid(["every"], f"t_end / every = {t_end / every:.4g} makes {frames:.4g} output frames (t = 0 "
+                                  f"and one every `every` up to t_end), over the limit max_frames={settings.max_frames}")
     try:
         scene.with_run(t_end=t_end, every=every)
     except (ValidationError, ValueError) as exc:
