@@ -27,10 +27,11 @@ class Settings(BaseSettings):
                                                          "next start (else they stay 'interrupted'); they resume "
                                                          "from their last checkpoint (see checkpoint_every)")
     checkpoint_every: Optional[int] = Field(200, ge=0, description="a running job writes a checkpoint into its "
-                                                                   "out.h5 every this many steps (and at a clean "
-                                                                   "stop); a re-queued job resumes from it.  0 / "
-                                                                   "None: no checkpoints, re-queued jobs start "
-                                                                   "again from t = 0")
+                                                                   "out.h5 every this many steps (and at the end, "
+                                                                   "and at a clean stop); a re-queued job resumes "
+                                                                   "from it.  0 / None: no checkpoints (not even "
+                                                                   "the final one; a clean stop still writes its "
+                                                                   "own), re-queued jobs start again from t = 0")
     max_gauges: int = Field(100, ge=1, description="most gauges (points plus heights) per /jobs/{id}/gauges request")
     max_gauge_work: int = Field(20_000_000, ge=1, description="largest particles x frames a /jobs/{id}/gauges "
                                                               "request reads (beyond: 422, pick frames or download "

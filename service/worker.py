@@ -14,6 +14,7 @@ checkpoint every K steps, and a re-queued job (attempt > 1) resumes from its old
 from __future__ import annotations
 
 import argparse
+import contextlib
 import ctypes
 import json
 import os
@@ -44,6 +45,24 @@ def _remove_results(out: str):
             os.unlink(f)
         except FileNotFoundError:
             pass
+
+
+@contextlib.contextmanager
+def _final_checkpoint(on: bool):
+    """checkpoint_every = 0 means no checkpoints: not even the one a finished run's ResultWriter adds at the
+    end (it reads SPHCORE_FINAL_CHECKPOINT).  A clean stop's checkpoint is Simulation.run's own."""
+    from sphcore.io import FINAL_CHECKPOINT_ENV as name
+
+    old = os.environ.get(name)
+    if not on:
+        os.environ[name] = "0"
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop(name, None)
+        else:
+            os.environ[name] = old
 
 
 def resume_or_start(sphcore, out: str, scene, opts: dict):
@@ -163,8 +182,9 @@ def run_job(db: str, job_id: str, attempt: int, parent: int, out: str, progress_
         state["sim"], state["step0"], state["f0"] = sim, sim.steps, fraction(sim.steps, sim.time)
         store.progress(job_id, attempt, live_progress(sim), dict(sim.timings))
         # max_steps bounds the whole job: a resumed attempt gets what the earlier ones left
-        sim.run(t_end=t_end, output=out, every=every, progress=progress, cancel=cancel,
-                max_steps=max(0, max_steps - sim.steps), checkpoint_every=int(checkpoint_every or 0))
+        with _final_checkpoint(bool(checkpoint_every)):
+            sim.run(t_end=t_end, output=out, every=every, progress=progress, cancel=cancel,
+                    max_steps=max(0, max_steps - sim.steps), checkpoint_every=int(checkpoint_every or 0))
     except sphcore.Cancelled:
         sim = state["sim"]
         if stop["why"] is not None:  # the server is stopping: it (or the next start) marks the job

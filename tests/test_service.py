@@ -261,3 +261,21 @@ def test_gauge_requests_are_bounded_by_the_settings(make_server):
     assert r.status_code == 422 and "max_gauge_work=500" in r.text and r.json()["detail"][0]["loc"] == ["query", "frames"]
     r = s.client.get(url, params={"at": "0.1,0.1", "frames": "-1"})   # one frame is within it
     assert r.status_code == 200 and len(r.json()["rows"]) == 1
+
+
+def test_checkpoint_every_zero_writes_no_checkpoints(make_server, tmp_path):
+    """SPHCORE_CHECKPOINT_EVERY=0: none, the final one of a finished run included (was: one at the end);
+    the default writes them (periodic and final)."""
+    import sphcore
+
+    for every, n_checkpoints in ((0, 0), (200, 1)):   # (the run is ~75 steps: only the final one)
+        s = make_server(name=f"ck{every}", checkpoint_every=every)
+        job = s.submit(dam(t_end=0.03), every=0.01, threads=1)
+        assert s.wait(job["id"], timeout=60)["status"] == "done"
+        path = tmp_path / f"ck{every}.h5"
+        path.write_bytes(s.client.get(f"/jobs/{job['id']}/result").content)
+        res = sphcore.load(path)
+        assert len(res.checkpoints) == n_checkpoints, res.checkpoints
+        if n_checkpoints:
+            assert res.checkpoints[-1][1] == res.steps[-1]
+        s.stop()
