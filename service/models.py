@@ -54,7 +54,8 @@ class Progress(BaseModel):
     t_end: Optional[float] = None
     fraction: Optional[float] = None
     eta: Optional[float] = Field(None, description="estimated seconds of wall time left")
-    elapsed: Optional[float] = Field(None, description="wall seconds since the run started")
+    elapsed: Optional[float] = Field(None, description="wall seconds the run has taken (a resumed job: its earlier "
+                                                       "attempts included, as in timings)")
     steps_per_s: Optional[float] = None
     dt: Optional[float] = None
 
@@ -85,7 +86,8 @@ class Job(BaseModel):
     options: JobOptions
     progress: Optional[Progress] = None
     timings: dict[str, float] = Field(
-        default_factory=dict, description="cumulative seconds per module: neighbour, interaction, update, output")
+        default_factory=dict, description="cumulative seconds per module: neighbour, interaction, update, output "
+                                          "(a resumed job: over all attempts its results file continues)")
     error: Optional[JobError] = None
     note: Optional[str] = None
     cancel_requested: bool = Field(False, description="a user's DELETE asked this job to stop (a server stop does "

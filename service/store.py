@@ -42,12 +42,13 @@ CREATE TABLE IF NOT EXISTS jobs (
     cancel       TEXT,          -- NULL | 'user' | 'shutdown'
     attempt      INTEGER NOT NULL DEFAULT 0,
     worker_pid   INTEGER,
-    resumed_from_step INTEGER   -- this attempt continued from the checkpoint at this step (NULL: from t = 0)
+    resumed_from_step INTEGER,  -- this attempt continued from the checkpoint at this step (NULL: from t = 0)
+    elapsed_before REAL         -- wall seconds of the earlier attempts, recorded when the job is re-queued
 );
 CREATE INDEX IF NOT EXISTS jobs_status_seq ON jobs (status, seq);
 """
 #: columns added after the first release: (name, declaration), added to an older database on open
-MIGRATIONS = (("resumed_from_step", "INTEGER"),)
+MIGRATIONS = (("resumed_from_step", "INTEGER"), ("elapsed_before", "REAL"))
 
 
 class QueueFull(Exception):
@@ -243,10 +244,11 @@ class JobStore:
                           " note = ? WHERE id = ?",
                           (now(), now(), f"cancelled {where}: {reason}, before the worker acted on the cancel; "
                                          f"frames so far kept", job_id))
-            elif requeue:
+            elif requeue:   # (the attempts' elapsed wall time so far: a resumed attempt reports the sum)
                 c.execute("UPDATE jobs SET status = 'queued', updated = ?, worker_pid = NULL, cancel = NULL,"
-                          " note = ? WHERE id = ?",
-                          (now(), f"re-queued after: {reason} (attempt {row['attempt']})", job_id))
+                          " note = ?, elapsed_before = COALESCE(?, elapsed_before) WHERE id = ?",
+                          (now(), f"re-queued after: {reason} (attempt {row['attempt']})",
+                           finite(prog.get("elapsed")), job_id))
             else:
                 c.execute("UPDATE jobs SET status = 'interrupted', finished = ?, updated = ?, worker_pid = NULL,"
                           " error_json = ? WHERE id = ?", (now(), now(), _dumps(err), job_id))

@@ -65,6 +65,28 @@ def _final_checkpoint(on: bool):
             os.environ[name] = old
 
 
+def file_timings(out: str) -> dict:
+    """The per-module timings a results file holds (its /timings attrs: the earlier attempts' sum), which
+    the ResultWriter of a resumed run adds to the new attempt's."""
+    import h5py
+
+    with h5py.File(out, "r") as f:
+        tg = f.get("timings")
+        return {} if tg is None else {str(k): float(v) for k, v in tg.attrs.items()}
+
+
+#: run settings a resume may change (Simulation.resume); Simulation.run records t_end, every and
+#: checkpoint_every in the file's scene, so they are no sign of another run
+RESUMABLE = ("t_end", "every", "checkpoint_every", "max_steps")
+
+
+def _same_run(scene) -> dict:
+    """What a checkpoint's scene must share with the job's for the job to continue from it."""
+    d = scene.model_dump()
+    d["run"] = {k: v for k, v in d["run"].items() if k not in RESUMABLE}
+    return d
+
+
 def resume_or_start(sphcore, out: str, scene, opts: dict):
     """(sim, resumed_from_step, how) for a re-queued job: the run continued from the last usable checkpoint
     in its old ``out``, or (resumed_from_step None) a fresh Simulation when there is none.  A clean stop's
@@ -87,8 +109,7 @@ def resume_or_start(sphcore, out: str, scene, opts: dict):
             print(f"resume: {w.message}", file=sys.stderr, flush=True)
     except Exception as exc:
         return fresh(f"no usable checkpoint: {type(exc).__name__}: {exc}"[:500])
-    want = scene.with_run(t_end=t_end, every=every)
-    if (sim.scene.model_dump() != want.model_dump() or sim.strategy != opts["strategy"]
+    if (_same_run(sim.scene) != _same_run(scene) or sim.strategy != opts["strategy"]
             or sim.precision != opts["precision"]):
         return fresh("the checkpoint belongs to a different run")
     how = f"resumed from the checkpoint at step {sim.steps} (t = {sim.time:.6g})"
@@ -116,7 +137,10 @@ def run_job(db: str, job_id: str, attempt: int, parent: int, out: str, progress_
 
     opts = json.loads(row["options_json"])
     t_end, every, max_steps = float(opts["t_end"]), float(opts["every"]), int(opts["max_steps"])
-    state = {"sim": None, "last": 0.0, "wall0": time.perf_counter(), "cancel": None, "step0": 0, "f0": 0.0}
+    # el0, timings0: wall time and per-module timings of the earlier attempts a resumed attempt continues, so
+    # that the job reports cumulative values (as the results file's /timings do: ResultWriter adds them)
+    state = {"sim": None, "last": 0.0, "wall0": time.perf_counter(), "cancel": None, "step0": 0, "f0": 0.0,
+             "el0": 0.0, "timings0": {}}
 
     def fraction(steps, t):
         frac = min(1.0, t / t_end) if t_end > 0 else 0.0
@@ -127,8 +151,12 @@ def run_job(db: str, job_id: str, attempt: int, parent: int, out: str, progress_
         frac = fraction(sim.steps, sim.time)
         f0 = state["f0"]  # a resumed attempt starts part-way: rates and ETA count this attempt's work
         return {"step": sim.steps, "time": sim.time, "t_end": t_end, "fraction": frac, "dt": sim.dt,
-                "elapsed": el, "eta": (el * (1.0 - frac) / (frac - f0)) if frac > f0 else None,
+                "elapsed": state["el0"] + el, "eta": (el * (1.0 - frac) / (frac - f0)) if frac > f0 else None,
                 "steps_per_s": (sim.steps - state["step0"]) / el if el > 0 else None}
+
+    def timings(sim):
+        base = state["timings0"]
+        return {k: base.get(k, 0.0) + float(v) for k, v in sim.timings.items()}
 
     def write_progress(force=False):
         sim = state["sim"]
@@ -136,7 +164,7 @@ def run_job(db: str, job_id: str, attempt: int, parent: int, out: str, progress_
         if sim is None or (not force and t - state["last"] < progress_interval):
             return False
         state["last"] = t
-        store.progress(job_id, attempt, live_progress(sim), dict(sim.timings))
+        store.progress(job_id, attempt, live_progress(sim), timings(sim))
         return True
 
     def progress(info):
@@ -171,6 +199,9 @@ def run_job(db: str, job_id: str, attempt: int, parent: int, out: str, progress_
         if attempt > 1 and checkpoint_every:  # re-queued: continue from the checkpoint in the old file
             sim, resumed, how = resume_or_start(sphcore, out, scene, opts)
             print(f"job {job_id} attempt {attempt}: {how}", flush=True)
+            if resumed is not None:
+                state["timings0"] = file_timings(out)
+                state["el0"] = float(row["elapsed_before"] or 0.0)
             store.set_start(job_id, attempt, resumed, f"attempt {attempt} {how}")
         else:
             if attempt > 1:
@@ -180,7 +211,7 @@ def run_job(db: str, job_id: str, attempt: int, parent: int, out: str, progress_
             sim = sphcore.Simulation(scene, strategy=opts["strategy"], precision=opts["precision"],
                                      threads=int(opts["threads"]))
         state["sim"], state["step0"], state["f0"] = sim, sim.steps, fraction(sim.steps, sim.time)
-        store.progress(job_id, attempt, live_progress(sim), dict(sim.timings))
+        store.progress(job_id, attempt, live_progress(sim), timings(sim))
         # max_steps bounds the whole job: a resumed attempt gets what the earlier ones left
         with _final_checkpoint(bool(checkpoint_every)):
             sim.run(t_end=t_end, output=out, every=every, progress=progress, cancel=cancel,
@@ -188,15 +219,15 @@ def run_job(db: str, job_id: str, attempt: int, parent: int, out: str, progress_
     except sphcore.Cancelled:
         sim = state["sim"]
         if stop["why"] is not None:  # the server is stopping: it (or the next start) marks the job
-            store.progress(job_id, attempt, live_progress(sim), dict(sim.timings))
+            store.progress(job_id, attempt, live_progress(sim), timings(sim))
             return EXIT_INTERRUPTED
-        store.finish(job_id, attempt, "cancelled", progress=live_progress(sim), timings=dict(sim.timings),
+        store.finish(job_id, attempt, "cancelled", progress=live_progress(sim), timings=timings(sim),
                      note=f"cancelled at step {sim.steps}, t = {sim.time:.6g}; frames so far kept")
         return 0
     except sphcore.SimulationDiverged as exc:
         sim = state["sim"]
         err = {"reason": f"simulation diverged: {exc.reason}", "step": int(exc.step), "time": float(exc.time)}
-        store.finish(job_id, attempt, "failed", progress=live_progress(sim), timings=dict(sim.timings), error=err)
+        store.finish(job_id, attempt, "failed", progress=live_progress(sim), timings=timings(sim), error=err)
         return 0
     except Exception as exc:  # any other failure is the job's, reported with its reason
         traceback.print_exc()
@@ -205,12 +236,12 @@ def run_job(db: str, job_id: str, attempt: int, parent: int, out: str, progress_
                "step": None if sim is None else sim.steps, "time": None if sim is None else sim.time}
         store.finish(job_id, attempt, "failed", error=clean(err),
                      progress=None if sim is None else live_progress(sim),
-                     timings=None if sim is None else dict(sim.timings))
+                     timings=None if sim is None else timings(sim))
         return 0
     note = None
     if sim.time < t_end:
         note = f"stopped at max_steps = {max_steps} before t_end (t = {sim.time:.6g} of {t_end:.6g})"
-    store.finish(job_id, attempt, "done", progress=live_progress(sim), timings=dict(sim.timings), note=note)
+    store.finish(job_id, attempt, "done", progress=live_progress(sim), timings=timings(sim), note=note)
     return 0
 
 

@@ -77,6 +77,11 @@ def test_requeued_job_resumes_from_its_checkpoint(make_server, tmp_path, how):
     assert list(got.steps) == list(ref.steps)
     assert got.hashes == ref.hashes
     assert got.verify() == []
+    # the job's timings are cumulative over both attempts, as the file's are; so is elapsed
+    assert set(end["timings"]) == set(got.timings)
+    for k, v in got.timings.items():
+        assert end["timings"][k] == pytest.approx(v, rel=1e-12, abs=1e-12), (k, end["timings"], got.timings)
+    assert end["progress"]["elapsed"] > run["progress"]["elapsed"]
 
 
 def _stopped_at(path, stop_step, opts, checkpoint_every=20):
@@ -150,4 +155,44 @@ def test_store_adds_resumed_from_step_to_an_old_database(tmp_path):
     store.set_start(job_id, attempt, 40, "attempt 1 resumed from the checkpoint at step 40")
     assert store.get(job_id)["resumed_from_step"] == 40
     JobStore(db)   # opening it again is a no-op
+    store.close()
+
+
+def test_a_resumed_attempt_reports_cumulative_timings_and_elapsed(tmp_path):
+    """Attempt 2 of a re-queued job continues attempt 1's file: the job's timings are the file's cumulative
+    /timings (was: attempt 2's alone), and progress.elapsed adds attempt 1's wall time."""
+    import subprocess
+    import sys
+
+    from service_fixtures import ROOT
+
+    opts = {"t_end": 0.05, "every": EVERY, "threads": 1, "strategy": "reftable", "precision": "float64",
+            "max_steps": 10**6}
+    out = tmp_path / "out.h5"
+    first = _stopped_at(out, 40, opts).timings       # attempt 1: a clean stop at step 40
+    assert first["neighbour"] > 0
+    store = JobStore(tmp_path / "jobs.sqlite")
+    scene = _scene(opts["t_end"], opts["every"])
+    store.submit(scene_name=scene.name, n_particles=1, scene_json=scene.model_dump_json(), options=opts,
+                 max_queued=10)
+    job_id, attempt = store.claim_next()
+    store.progress(job_id, attempt, {"step": 40, "time": 0.01, "elapsed": 1000.0}, first)
+    assert store.interrupt(job_id, attempt, "server stopped while the job was running", requeue=True)
+    job_id, attempt = store.claim_next()
+    assert attempt == 2
+    r = subprocess.run([sys.executable, "-m", "service.worker", "--db", str(tmp_path / "jobs.sqlite"), "--job",
+                        job_id, "--attempt", "2", "--out", str(out), "--checkpoint-every", "20"],
+                       cwd=str(ROOT), capture_output=True, text=True, timeout=120,
+                       env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert r.returncode == 0, r.stdout + r.stderr
+    job = store.get(job_id)
+    assert job["status"] == "done" and job["resumed_from_step"] == 40, job["note"]
+    res = sphcore.load(out)
+    assert set(job["timings"]) == set(res.timings)
+    for k, v in res.timings.items():
+        assert job["timings"][k] == pytest.approx(v, rel=1e-12, abs=1e-12), (k, job["timings"], res.timings)
+        assert v >= first[k]
+    assert job["timings"]["neighbour"] > first["neighbour"]
+    assert 1000.0 < job["progress"]["elapsed"] < 1000.0 + 120
+    assert job["progress"]["steps_per_s"] > 1e-3 * (job["progress"]["step"] - 40)  # this attempt's rate
     store.close()
