@@ -173,8 +173,6 @@ class Scene(_Strict):
             if self.builder.name not in _scenes.BUILDERS:
                 raise ValueError(f"builder.name: unknown scene {self.builder.name!r}; known: {sorted(_scenes.BUILDERS)}")
             _scenes.BUILDERS[self.builder.name].check_params(self.builder.params)
-            if not _REBUILDING.get():
-                self._check_builder_geometry()
         else:
             self._check_particles()
         limit = DEFAULT_MAX_PARTICLES
@@ -187,6 +185,8 @@ class Scene(_Strict):
                              f"{type(exc).__name__}: {exc}") from None
         if n > limit:
             raise ValueError(f"particles: {n} particles exceed the limit of {limit}")
+        if self.builder is not None and not _REBUILDING.get():
+            self._check_builder_geometry()       # after the limit: it may build the particles
         return self
 
     def _check_builder_geometry(self):
