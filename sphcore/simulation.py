@@ -847,10 +847,12 @@ class Simulation:
         every = _positive("every", every)
         # 0 = no step (max_steps: what a resumed service job has left) / no checkpoints
         max_steps = run.max_steps if max_steps is None else _whole("max_steps", max_steps, 0)
-        if checkpoint_every and output is None:
-            raise ValueError("checkpoint_every: the checkpoints go into the results file; give output too")
-        checkpoint_every = (run.checkpoint_every if checkpoint_every is None
-                            else _whole("checkpoint_every", checkpoint_every, 0))
+        if checkpoint_every is not None:
+            checkpoint_every = _whole("checkpoint_every", checkpoint_every, 0)
+            if checkpoint_every and output is None:
+                raise ValueError("checkpoint_every: the checkpoints go into the results file; give output too")
+        else:
+            checkpoint_every = run.checkpoint_every
         _callable_or_none("progress", progress)
         _callable_or_none("cancel", cancel)
         # the run's settings go into the scene that the results file and its checkpoints store, so that
