@@ -82,9 +82,37 @@ def _rss_bytes():
 
 
 def _maxrss_bytes():
+    """The process's peak RSS since the last _reset_peak_rss (Linux VmHWM), else since its start."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
     import resource
 
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+
+def _reset_peak_rss():
+    """Reset the peak RSS to the current RSS (Linux: '5' to /proc/self/clear_refs), so each configuration's
+    peak is its own -- a high-water mark that only rises undercounts every configuration after a bigger one.
+    The earlier configurations' freed memory goes back to the system first (glibc's malloc_trim), or the next
+    one would reuse it without raising the RSS."""
+    import ctypes
+    import gc
+
+    gc.collect()
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+    except OSError:
+        pass
 
 
 def _peak_bytes(scene, strategy, precision, threads, warmup):
@@ -111,6 +139,7 @@ def run_config(scene, strategy, precision, threads, steps, warmup=1, repeat=1):
     tlist = list(threads) if isinstance(threads, (list, tuple)) else [threads]
     plist = list(precision) if isinstance(precision, (list, tuple)) else [precision]
     combos = [(p, T) for p in plist for T in tlist]
+    _reset_peak_rss()
     rss0 = _rss_bytes()
     sims = [sphcore.Simulation(scene, strategy=strategy, precision=p, threads=T) for p, T in combos]
     for sim in sims:
@@ -163,8 +192,9 @@ def _record(scene, sim, strategy, precision, steps, repeat, pairs, tm, evals, wa
         "gflops": FLOP_PER_PAIR[viscous] * pairs * evals / max(tm["interaction"], 1e-12) / 1e9,
         # tracemalloc high-water mark of one simulation at the largest thread count
         "peak_bytes_per_particle": peak / max(n, 1),
-        # also counts the C-level buffers of the list build; meaningful when configurations run in
-        # increasing size (one simulation's share when several ran side by side, see run_config)
+        # the process's peak RSS over this configuration (reset before it) above its start: counts the
+        # C-level buffers too (one simulation's share when several ran side by side, see run_config); at
+        # small N, where arrays come from malloc's heap rather than their own pages, it can read low
         "rss_peak_bytes_per_particle": rss_peak / max(n, 1),
         "viscous": viscous, "list_builds": sim._lists.builds, "repeat": repeat,
         "simd": sim.info()["simd"],
@@ -237,10 +267,21 @@ def _run_yardstick(binary, lattice, threads, reps, dump=None):
         if line.startswith("RESULT,"):
             f = line.split(",")
             build = f[2]
+            if YS_PRECISION.get(f[1], f[1]) != YS_WANT[0]:
+                raise YardstickError(f"--yardstick {binary}: a {f[1]} build, but the run is {YS_WANT[0]}: pick "
+                                     f"the {'_d_' if YS_WANT[0] == 'float64' else '_f_'} build (or --precision)")
             # the fastest repetition (min_s): the host's speed drifts, and slowdowns are one-sided
             ys[f[5]] = {"median_s": float(f[6]), "min_s": float(f[7]), "ns_per_particle": 1e9 * float(f[7]) / int(f[3]),
                         "median_ns_per_particle": float(f[9]), "pairs": int(f[12])}
     return ys, build
+
+
+class YardstickError(ValueError):
+    """A yardstick binary that does not fit the run (another precision, no input dump)."""
+
+
+YS_PRECISION = {"double": "float64", "float": "float32"}
+YS_WANT = ["float64"]    # the precision the current yardstick comparison runs in
 
 
 def yardstick(binaries, lattice, threads, reps, precision, rounds=3):
@@ -248,18 +289,28 @@ def yardstick(binaries, lattice, threads, reps, precision, rounds=3):
     The machine's speed drifts (shared host): yardstick and sphcore runs alternate for `rounds`
     rounds and every figure, on both sides, is the fastest repetition over all rounds, so the
     ratios compare like with like."""
+    import shutil
+
+    YS_WANT[0] = precision
     tmp = tempfile.mkdtemp()
     prefix = os.path.join(tmp, "ys")
-    _run_yardstick(binaries[0], lattice, threads, 1, dump=prefix)
-    meta = {}
-    with open(prefix + ".txt") as fh:
-        for line in fh:
-            if "=" in line:
-                k, v = line.split("=", 1)
-                meta[k.strip()] = v.strip()
-    n = int(meta["n"])
-    # the dump is float64 whatever the run's precision ("bin_float64 = x y z ...")
-    raw = np.fromfile(prefix + ".bin", dtype=np.float64, count=13 * n).reshape(13, n)
+    try:
+        _run_yardstick(binaries[0], lattice, threads, 1, dump=prefix)
+        meta = {}
+        try:
+            with open(prefix + ".txt") as fh:
+                for line in fh:
+                    if "=" in line:
+                        k, v = line.split("=", 1)
+                        meta[k.strip()] = v.strip()
+            n = int(meta["n"])
+            # the dump is float64 whatever the run's precision ("bin_float64 = x y z ...")
+            raw = np.fromfile(prefix + ".bin", dtype=np.float64, count=13 * n).reshape(13, n)
+        except (OSError, KeyError, ValueError):
+            raise YardstickError(f"--yardstick {binaries[0]}: wrote no input dump ({prefix}.txt/.bin): not the "
+                                 f"yardstick of ../shared/yardstick?") from None
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     x = raw[0:3].T.astype(np.float64)
     v = raw[3:6].T.astype(np.float64)
     rho, m, mu = raw[6].astype(np.float64), raw[7].astype(np.float64), raw[8].astype(np.float64)
@@ -352,15 +403,25 @@ def print_yardstick(res, file=sys.stdout):
 
 
 # ----------------------------------------------------------------------------- list reuse
-def reuse_study(scene, threads, steps, skins=(0.0, 0.1, 0.2, 0.4), strategy="reftable", precision="float64"):
-    rows = []
-    ref_state = None
+def reuse_study(scene, threads, steps, skins=(0.0, 0.1, 0.2, 0.4), strategy="reftable", precision="float64",
+                rows=None):
+    """One row per skin: the timed steps' list builds, evaluations and module times (the set-up evaluation
+    and the force check after them excluded), the saving of the step time against skin 0, and the largest
+    force difference against an exact-cutoff list on the final state.  Rows are appended to `rows`."""
+    rows = [] if rows is None else rows
+    base = None
     for skin in skins:
         sc = scene.with_run(skin=skin)
         sim = sphcore.Simulation(sc, strategy=strategy, precision=precision, threads=threads)
+        sim.step(1)                      # set-up: the first build and evaluation are not timed
+        b0 = sim._lists.builds if sim._lists is not None else 0
+        e0, t_0 = sim.evaluations, dict(sim.timings)
         t0 = time.perf_counter()
         sim.step(steps)
         wall = time.perf_counter() - t0
+        builds, evals = (sim._lists.builds if sim._lists is not None else 0) - b0, sim.evaluations - e0
+        tm = {k: sim.timings[k] - t_0[k] for k in ("neighbour", "interaction", "update")}
+        pairs = None if strategy in ("gather", "stencil") else sim.n_pairs
         a_list, d_list = sim.evaluate()
         # the same state with an exact-cutoff list: forces must match to rounding
         exact = sphcore.Simulation(sc.with_run(skin=0.0), strategy=strategy, precision=precision, threads=threads)
@@ -368,10 +429,15 @@ def reuse_study(scene, threads, steps, skins=(0.0, 0.1, 0.2, 0.4), strategy="ref
         a_ex, d_ex = exact.evaluate()
         oa, ob = np.argsort(sim.state.id), np.argsort(exact.state.id)
         diff = float(np.abs(a_list[oa] - a_ex[ob]).max() / max(np.abs(a_ex).max(), 1e-300))
-        rows.append({"strategy": strategy, "precision": precision, "skin": skin, "builds": sim._lists.builds, "evaluations": sim.evaluations,
-                     "neighbour_s": sim.timings["neighbour"], "interaction_s": sim.timings["interaction"],
-                     "total_s": wall, "pairs": sim.n_pairs, "force_rel_diff_vs_exact_cutoff": diff})
-        ref_state = ref_state or rows[-1]
+        total = sum(tm.values())
+        base = total if base is None else base
+        rows.append({"scene": scene.name, "dim": scene.dim, "n_particles": sim.n, "strategy": strategy,
+                     "precision": precision, "threads": sim.threads, "steps": steps, "skin": skin,
+                     "builds": builds, "evaluations": evals, "neighbour_s": tm["neighbour"],
+                     "interaction_s": tm["interaction"], "update_s": tm["update"], "total_s": total,
+                     "wall_s": wall, "ns_per_particle_step": 1e9 * total / max(sim.n * steps, 1),
+                     "saving_vs_skin0": 1.0 - total / base if base > 0 else 0.0,
+                     "n_pairs": pairs, "force_rel_diff_vs_exact_cutoff": diff})
     return rows
 
 
@@ -382,17 +448,19 @@ def _state_without_list(sim):
 
 
 # ----------------------------------------------------------------------------- physics switches
-def physics_study(dim, n, threads, steps, strategies=("reftable", "stencil"), repeat=1):
+PHYSICS_CASES = [("periodic_box", "inviscid periodic", dict(viscosity=0.0)),
+                 ("periodic_box", "viscous periodic", dict(viscosity=1e-3)),
+                 ("dam_break", "dam break inviscid", dict(viscosity=0.0)),
+                 ("dam_break", "dam break viscous", dict(viscosity=1e-3))]
+
+
+def physics_study(scenes, threads, steps, strategies=("reftable", "stencil"), repeat=1, precision="float64"):
+    """scenes: {label: Scene} of PHYSICS_CASES (built and validated by the caller)."""
     rows = []
-    cases = [("periodic_box", "inviscid periodic", dict(viscosity=0.0)),
-             ("periodic_box", "viscous periodic", dict(viscosity=1e-3)),
-             ("dam_break", "dam break inviscid", dict(viscosity=0.0)),
-             ("dam_break", "dam break viscous", dict(viscosity=1e-3))]
     for strategy in strategies:
-        for scene, label, kw in cases:
-            sc = make_scene(scene, dim, n, **kw)
-            rows.append({"case": f"{label} ({strategy})", **run_config(sc, strategy, "float64", threads, steps,
-                                                                       repeat=repeat)})
+        for _, label, _ in PHYSICS_CASES:
+            rows.append({"case": f"{label} ({strategy})", **run_config(scenes[label], strategy, precision, threads,
+                                                                       steps, repeat=repeat)})
     return rows
 
 
@@ -404,12 +472,13 @@ def trade_study(threads, quick=False):
     return tradeoff.sweep(threads=threads, quick=quick)
 
 
-def pareto(points):
-    """Indices of the non-dominated (time, error) points, by increasing time."""
+def pareto(points, rtol=1e-6):
+    """Indices of the non-dominated (time, error) points, by increasing time.  Errors within rtol of each
+    other count as equal (runs whose answers differ in the last digits: the faster one dominates)."""
     order = sorted(range(len(points)), key=lambda i: (points[i][0], points[i][1]))
     front, best = [], math.inf
     for i in order:
-        if points[i][1] < best:
+        if points[i][1] < best * (1 - rtol):
             front.append(i)
             best = points[i][1]
     return front
@@ -446,7 +515,7 @@ def _options(ap, args, nproc):
         for x in got:
             if x not in allowed:
                 ap.error(f"{opt} {x!r}: must be one of {', '.join(allowed)}")
-        return got
+        return list(dict.fromkeys(got))      # each once (a repeat would be run and tabled twice)
 
     def ints(opt, text, lo, hi, what=""):
         got = []
@@ -464,24 +533,36 @@ def _options(ap, args, nproc):
             got.append(int(v))
         if not got:
             ap.error(f"{opt}: empty list")
-        return got
+        return list(dict.fromkeys(got))
 
     for opt in ("steps", "repeat", "rounds", "sweep_rounds", "reps", "lattice"):
         if getattr(args, opt) < 1:
             ap.error(f"--{opt.replace('_', '-')} {getattr(args, opt)}: must be >= 1")
+    modes = [m for m in ("yardstick", "reuse", "physics", "trade") if getattr(args, m) not in (None, False)]
+    if len(modes) > 1:
+        ap.error(f"--{modes[0]} and --{modes[1]}: one study per run")
+    for opt in ("yardstick", "json", "plot", "threads"):
+        if getattr(args, opt) is not None and not getattr(args, opt).strip():
+            ap.error(f"--{opt}: empty value")
+    if args.plot and not args.trade:
+        ap.error("--plot: draws the --trade study's Pareto front; add --trade")
+    if args.quick and args.n is not None and not args.trade:
+        ap.error("--quick: runs N = 2000; drop --n (or --quick)")
+    if args.physics and args.scene is not None:
+        ap.error("--scene: --physics runs its own four cases (periodic box and dam break, with and without viscosity)")
     if args.integrator not in INTEGRATORS:
         ap.error(f"--integrator {args.integrator!r}: must be one of {', '.join(INTEGRATORS)}")
     o = argparse.Namespace(
-        scenes=names("--scene", args.scene, SCENES),
+        scenes=names("--scene", args.scene or "periodic_box", SCENES),
         dims=ints("--dim", args.dim, 2, 3),
-        ns=ints("--n", args.n, 1, DEFAULT_MAX_PARTICLES),
+        ns=ints("--n", args.n or "1e4,1e5", 1, DEFAULT_MAX_PARTICLES),
         strategies=(list(STRATEGIES) if args.strategies == "all"
                     else names("--strategies", args.strategies, STRATEGIES)),
         precisions=names("--precision", args.precision, PRECISIONS),
         threads=(ints("--threads", args.threads, 1, nproc,
                       " (the threads available" + (f"; OMP_NUM_THREADS={os.environ['OMP_NUM_THREADS']})"
                                                    if os.environ.get("OMP_NUM_THREADS") else ")"))
-                 if args.threads else list(range(1, nproc + 1))),
+                 if args.threads is not None else list(range(1, nproc + 1))),
         yardstick=[],
     )
     if args.yardstick:
@@ -490,6 +571,8 @@ def _options(ap, args, nproc):
                 ap.error(f"--yardstick {b}: not an executable file (build ../shared/yardstick first)")
             if b:
                 o.yardstick.append(b)
+        if not o.yardstick:
+            ap.error("--yardstick: empty list")
     from sphcore.cli import UsageError, _check_writable
 
     for opt in ("json", "plot"):
@@ -517,13 +600,15 @@ def _scene_or_error(ap, name, dim, n, **kw):
 
 def main(argv=None):
     ap = _Parser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--scene", default="periodic_box", help="periodic_box | dam_break (comma list)")
+    ap.add_argument("--scene", default=None, help="periodic_box | dam_break (comma list; default periodic_box)")
     ap.add_argument("--dim", default="3", help="dimensions, comma list")
-    ap.add_argument("--n", default="1e4,1e5", help="particle counts, comma list (e.g. 1e4,1e5,2e6)")
+    ap.add_argument("--n", default=None, help="particle counts, comma list (default 1e4,1e5; e.g. 1e4,1e5,2e6): "
+                                              "the periodic box's particles (rounded to a lattice side, at least "
+                                              "6 per side), the dam break's fluid particles (walls come on top)")
     ap.add_argument("--strategies", default="all", help="comma list or 'all'")
     ap.add_argument("--threads", default=None, help="comma list (default 1..nproc)")
-    ap.add_argument("--precision", default="float64,float32")
-    ap.add_argument("--steps", type=int, default=3)
+    ap.add_argument("--precision", default="float64,float32", help="comma list (--reuse, --physics: the first)")
+    ap.add_argument("--steps", type=int, default=3, help="timed steps per batch")
     ap.add_argument("--repeat", type=int, default=3,
                     help="timed batches of --steps per configuration (the precisions and thread counts of one "
                          "configuration interleaved batch by batch); the fastest batch counts")
@@ -537,16 +622,28 @@ def main(argv=None):
                          "(the host's speed drifts over minutes: a sweep in increasing N would show the drift "
                          "as a trend in N)")
     ap.add_argument("--lattice", type=int, default=47, help="yardstick lattice side (47 -> 103,823 particles)")
-    ap.add_argument("--reps", type=int, default=5)
+    ap.add_argument("--reps", type=int, default=5, help="yardstick repetitions per round")
     ap.add_argument("--reuse", action="store_true", help="neighbour-list reuse study")
     ap.add_argument("--physics", action="store_true", help="inviscid vs viscous, walls vs periodic")
     ap.add_argument("--trade", action="store_true", help="accuracy vs speed sweep")
-    ap.add_argument("--quick", action="store_true", help="smallest sizes, for smoke tests")
+    ap.add_argument("--quick", action="store_true",
+                    help="smoke test: the sweep at N = 2000; --trade with a quarter of each case's simulated time")
     ap.add_argument("--plot", default=None, help="PNG for the --trade Pareto plot")
     args = ap.parse_args(argv)
 
     nproc = sphcore.effective_threads(None)
     o = _options(ap, args, nproc)
+    # the thread counts asked for are the ones measured: the library's small-run rule (fewer threads below
+    # min_particles_per_thread particles each) would time N = 2,000 on one thread and table it as T = 2
+    rule = sphcore.Simulation.min_particles_per_thread
+    sphcore.Simulation.min_particles_per_thread = 0
+    try:
+        return _main(ap, args, o, nproc)
+    finally:
+        sphcore.Simulation.min_particles_per_thread = rule
+
+
+def _main(ap, args, o, nproc) -> int:
     threads = o.threads
     out = {"machine": {"cpu": cpu_model(), "nproc": os.cpu_count(), "python": platform.python_version(),
                        "sphcore": sphcore.__version__, "build": sphcore.build_info()},
@@ -554,6 +651,21 @@ def main(argv=None):
     print(f"sphcore {sphcore.__version__} on {out['machine']['cpu']} ({nproc} threads available), "
           f"OpenMP {'on' if sphcore.build_info()['openmp'] else 'off'}")
 
+    try:
+        code = _study(ap, args, o, threads, out)
+    except KeyboardInterrupt:
+        # Ctrl-C in a study: what it measured so far is kept in `out` (and written with --json)
+        out["interrupted"] = True
+        print("\nbench: interrupted; what was measured so far is kept", file=sys.stderr)
+        code = 130
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=1, default=float)
+        print(f"wrote {args.json}")
+    return code
+
+
+def _study(ap, args, o, threads, out) -> int:
     if args.yardstick:
         for prec in o.precisions:
             for T in threads:
@@ -564,32 +676,43 @@ def main(argv=None):
                     print(f"bench: error: --yardstick {exc.cmd[0]}: exited with code {exc.returncode}"
                           + (f": {last[0]}" if last[0] else ""), file=sys.stderr)
                     return 1
+                except YardstickError as exc:
+                    ap.error(str(exc))
                 res.update(precision=prec, threads=T)
                 print(f"\n[{prec}, {T} thread(s)]")
                 print_yardstick(res)
                 out.setdefault("yardstick", []).append(res)
     elif args.reuse:
         sc = _scene_or_error(ap, o.scenes[0], o.dims[0], o.ns[0], integrator=args.integrator)
+        for skin in (0.1, 0.2, 0.4):       # the skins the study runs, checked before the first one
+            try:
+                sc.with_run(skin=skin)
+            except ValueError as exc:
+                ap.error(f"--reuse --scene {o.scenes[0]} --dim {o.dims[0]} --n {o.ns[0]}: skin {skin}: {exc}")
         strategies = ["reftable", "stencil"] if args.strategies == "all" else o.strategies
-        rows = []
+        out["reuse"] = rows = []
         for strategy in strategies:
-            rows += reuse_study(sc, threads[-1], args.steps, strategy=strategy, precision=o.precisions[0])
-        print("strategy  skin  builds/evals  neighbour_s  interaction_s  total_s  pairs  force diff vs exact cutoff")
+            reuse_study(sc, threads[-1], args.steps, strategy=strategy, precision=o.precisions[0], rows=rows)
+        print("strategy  skin  builds/evals  neighbour_s  interaction_s  total_s  saving   pairs  force diff vs exact cutoff")
         for r in rows:
+            pairs = "(no list)" if r["n_pairs"] is None else r["n_pairs"]
             print(f"{r['strategy']:<9} {r['skin']:4.2f}  {r['builds']:>3}/{r['evaluations']:<5} {r['neighbour_s']:10.3f}  "
-                  f"{r['interaction_s']:12.3f}  {r['total_s']:7.3f}  {r['pairs']:>8}  {r['force_rel_diff_vs_exact_cutoff']:.1e}")
-        out["reuse"] = rows
+                  f"{r['interaction_s']:12.3f}  {r['total_s']:7.3f}  {r['saving_vs_skin0']:+6.0%}  {pairs:>9}  "
+                  f"{r['force_rel_diff_vs_exact_cutoff']:.1e}")
+        print("(timed steps only; saving: the step time against skin 0)")
     elif args.physics:
         strategies = ["reftable", "stencil"] if args.strategies == "all" else o.strategies
+        scenes = {label: _scene_or_error(ap, name, o.dims[0], o.ns[0], integrator=args.integrator, **kw)
+                  for name, label, kw in PHYSICS_CASES}
         rows = None
         for _ in range(args.sweep_rounds):   # each case's fastest round counts (see --sweep-rounds)
-            got = physics_study(o.dims[0], o.ns[0], threads[-1], args.steps, strategies, args.repeat)
+            got = physics_study(scenes, threads[-1], args.steps, strategies, args.repeat, precision=o.precisions[0])
             rows = got if rows is None else [g if g["interaction_s"] < r["interaction_s"] else r
                                              for r, g in zip(rows, got)]
+            out["physics"] = rows
         for r in rows:
             print(f"{r['case']:<34} N={r['n_particles']:>8}  interaction {r['interaction_ns_per_particle_eval']:7.0f} "
                   f"ns/particle/eval  ({r['ns_per_pair']:.1f} ns/pair)")
-        out["physics"] = rows
     elif args.trade:
         rows = trade_study(threads[-1], quick=args.quick)
         out["trade"] = rows
@@ -664,10 +787,6 @@ def main(argv=None):
         print()
         print_table(out["records"])
         print_precision_speedup(out["records"])
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(out, f, indent=1, default=float)
-        print(f"wrote {args.json}")
     if out.get("interrupted"):
         return 130
     return 1 if out.get("failed") else 0

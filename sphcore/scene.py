@@ -156,13 +156,7 @@ class Scene(_Strict):
         lo, hi = H_OVER_DX_RANGE
         if not lo <= ratio <= hi:
             raise ValueError(f"h/dx = {ratio:.4g} is outside the supported range [{lo}, {hi}]")
-        for a in self.periodic:
-            length = self.domain_hi[a] - self.domain_lo[a]
-            if length < 2.0 * 2.0 * self.h * (1.0 + self.run.skin):
-                raise ValueError(
-                    f"periodic axis {a}: domain length {length:.6g} must be >= 2 x kernel support "
-                    f"(4h(1+skin) = {4 * self.h * (1 + self.run.skin):.6g})"
-                )
+        self._check_periodic_lengths(self.run)
         if self.physics.gravity is not None and len(self.physics.gravity) != d:
             raise ValueError(f"physics.gravity must have {d} entries (dim={d})")
         if (self.builder is None) == (self.particles is None):
@@ -257,9 +251,20 @@ class Scene(_Strict):
 
         return float(lattice_xi(2, self.h / self.dx))
 
+    def _check_periodic_lengths(self, run: "Run"):
+        for a in self.periodic:
+            length = self.domain_hi[a] - self.domain_lo[a]
+            if length < 2.0 * 2.0 * self.h * (1.0 + run.skin):
+                raise ValueError(
+                    f"periodic axis {a}: domain length {length:.6g} must be >= 2 x kernel support "
+                    f"(4h(1+skin) = {4 * self.h * (1 + run.skin):.6g})"
+                )
+
     def with_run(self, **changes) -> "Scene":
-        """A copy with run settings changed (validated)."""
+        """A copy with run settings changed, validated: the Run fields, and the one scene rule a run
+        setting enters (a periodic length of at least 4h(1 + skin))."""
         run = Run.model_validate({**self.run.model_dump(), **changes})   # unknown names refused too
+        self._check_periodic_lengths(run)
         return self.model_copy(update={"run": run})
 
     def make_particles(self) -> dict[str, np.ndarray]:

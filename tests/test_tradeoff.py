@@ -1,7 +1,6 @@
 """The accuracy trade (`bench.py --trade`, sphcore.tradeoff): its Pareto front and knee against brute force,
 one quick sweep through the bench (each knob's effect checked against what it must do), and the dam break's
 comparison with the measured front."""
-import importlib.util
 import json
 import math
 import os
@@ -12,13 +11,11 @@ import pytest
 import sphcore
 from sphcore import reference, tradeoff
 
+from benchload import load_bench
+
 
 def _bench():
-    path = os.path.join(os.path.dirname(__file__), "..", "bench", "bench.py")
-    spec = importlib.util.spec_from_file_location("sphcore_bench_trade", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_bench("sphcore_bench_trade")
 
 
 @pytest.mark.parametrize("seed", range(5))

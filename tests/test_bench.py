@@ -1,0 +1,95 @@
+"""bench/bench.py: its options, and the figures it derives (threads measured, list-reuse rows, memory, the
+precision and integrator of --physics).  It reports; nothing here times anything against a limit."""
+import json
+
+import pytest
+
+import sphcore
+from benchload import load_bench
+
+
+def _bench():
+    return load_bench("sphcore_bench_opts")
+
+
+@pytest.mark.parametrize("args, words", [
+    (["--threads", ""], "--threads: empty value"),
+    (["--yardstick", ","], "--yardstick: empty list"),
+    (["--json", ""], "--json: empty value"),
+    (["--reuse", "--physics"], "--reuse and --physics: one study per run"),
+    (["--plot", "p.png"], "--plot: draws the --trade study's Pareto front"),
+    (["--quick", "--n", "5e4"], "--quick: runs N = 2000"),
+    (["--physics", "--scene", "dam_break"], "--scene: --physics runs its own four cases"),
+    (["--physics", "--dim", "2", "--n", "30", "--threads", "1"], "--scene periodic_box --dim 2 --n 30: periodic axis 0"),
+    (["--reuse", "--dim", "2", "--n", "36", "--threads", "1"], "skin 0.2: periodic axis 0: domain length 0.06"),
+])
+def test_bad_options_are_one_line_naming_the_option(capsys, args, words):
+    with pytest.raises(SystemExit) as e:
+        _bench().main(args)
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and words in err, err
+
+
+def test_repeated_list_entries_run_once(tmp_path):
+    out = tmp_path / "b.json"
+    assert _bench().main(["--quick", "--dim", "2", "--strategies", "stencil,stencil", "--threads", "1,1",
+                          "--precision", "float64,float64", "--steps", "1", "--repeat", "1", "--json", str(out)]) == 0
+    assert len(json.loads(out.read_text())["records"]) == 1
+
+
+def test_the_thread_counts_asked_for_are_the_ones_measured(tmp_path, monkeypatch):
+    # the library runs 2,000 particles on one thread (min_particles_per_thread); the bench must not, or its
+    # T = 2 rows are 1-thread times and their parallel efficiency ~0.5
+    if sphcore.effective_threads(2) < 2:
+        pytest.skip("one thread here")
+    out = tmp_path / "b.json"
+    monkeypatch.setattr(sphcore.Simulation, "min_particles_per_thread", 3000)   # the library's rule (tests: 0)
+    rule = sphcore.Simulation.min_particles_per_thread
+    assert _bench().main(["--quick", "--dim", "2", "--strategies", "reftable", "--threads", "1,2",
+                          "--precision", "float64", "--steps", "1", "--repeat", "1", "--json", str(out)]) == 0
+    recs = json.loads(out.read_text())["records"]
+    assert [(r["threads"], r["threads_used"]) for r in recs] == [(1, 1), (2, 2)]
+    assert sphcore.Simulation.min_particles_per_thread == rule          # restored
+
+
+def test_reuse_rows_count_the_timed_steps_and_the_saving():
+    bench = _bench()
+    sc = bench.make_scene("dam_break", 2, 800, integrator="pec")       # one evaluation per step
+    rows = bench.reuse_study(sc, 1, 6, skins=(0.0, 0.4), strategy="reftable")
+    r0, r4 = rows      # the set-up step and the force check after the timed steps are not counted
+    assert r0["builds"] == r0["evaluations"] == 6 and r4["evaluations"] == 6 and r4["builds"] < 6
+    assert r0["saving_vs_skin0"] == 0.0
+    assert r4["saving_vs_skin0"] == pytest.approx(1 - r4["total_s"] / r0["total_s"])
+    for r in rows:
+        assert r["total_s"] == pytest.approx(r["neighbour_s"] + r["interaction_s"] + r["update_s"])
+        assert r["force_rel_diff_vs_exact_cutoff"] < 1e-12
+    assert bench.reuse_study(sc, 1, 2, skins=(0.0,), strategy="stencil")[0]["n_pairs"] is None
+
+
+def test_physics_study_runs_the_precision_and_integrator_asked_for(tmp_path):
+    out = tmp_path / "p.json"
+    assert _bench().main(["--physics", "--dim", "2", "--n", "2000", "--steps", "2", "--repeat", "1", "--threads", "1",
+                          "--strategies", "stencil", "--precision", "float32", "--integrator", "symplectic",
+                          "--json", str(out)]) == 0
+    rows = json.loads(out.read_text())["physics"]
+    assert len(rows) == 4
+    assert {(r["precision"], r["integrator"], r["evaluations"]) for r in rows} == {("float32", "symplectic", 4)}
+
+
+def test_pareto_counts_errors_equal_to_rounding_as_ties():
+    bench = _bench()
+    pts = [(0.0098, 2.05771e-3), (0.0082, 2.05771e-3 * (1 + 3e-15)), (0.02, 1e-3)]
+    assert bench.pareto(pts) == [1, 2]           # the slower run with the same error is dominated
+
+
+def test_peak_rss_is_each_configurations_own():
+    # the process's lifetime high-water mark credited a smaller configuration run after a bigger one with the
+    # bigger one's peak (or, from a heap it reused, with nearly nothing): its RSS peak must be its own, near
+    # the Python-level peak (tracemalloc) it includes
+    bench = _bench()
+    big = bench.make_scene("periodic_box", 3, 1e5)
+    small = bench.make_scene("periodic_box", 3, 3e4)
+    bench.run_config(big, "reftable", "float64", 1, steps=1)
+    rec = bench.run_config(small, "reftable", "float64", 1, steps=1)
+    assert 0.5 < rec["rss_peak_bytes_per_particle"] / rec["peak_bytes_per_particle"] < 2.0
