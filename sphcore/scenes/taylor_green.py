@@ -39,7 +39,8 @@ def taylor_green(dim: Literal[2] = 2, Re: Positive = 100.0, n: Count = 40, L: Po
     stretch the initial lattice (strain rate k U), and once it is too anisotropic for the kernel sums
     the density near the stagnation points drifts and the kinetic energy collapses.  With
     h/dx = 1.3 that happens at t U / L ~ 0.1, with h/dx = 2 at ~ 0.15, with h/dx = 3 at ~ 0.25
-    (inviscid and Re = 100 alike); before it the decay rate is within 1 % of exact at h/dx = 3.
+    (inviscid and Re = 100 alike); before it the decay rate is within 2 % of exact at h/dx = 3
+    (+1.8 % fitted over t in [0.02, 0.25], within 0.1 % before t = 0.1).
     """
     from ..scene import Builder, Physics, Run, Scene
 
