@@ -200,6 +200,11 @@ def _threads_text(sim):
     return text
 
 
+def _used(s) -> str:
+    u = s.get("threads_used")
+    return "" if u is None or u == s["threads"] else f" ({u} used: a small run)"
+
+
 def _excluded_text(k, n_fluid, t_first):
     return (f"excluded: {k} fluid particle{'s' if k != 1 else ''} ({100 * k / max(n_fluid, 1):.2g} % of the fluid) "
             f"left the domain and were removed, the first at t = {t_first:.6g} s (run.max_out_fraction)")
@@ -396,7 +401,7 @@ def cmd_info(args) -> int:
         print(json.dumps(s, indent=2, default=str))
         return EXIT_OK
     print(f"{s['path']}: {s['scene']} ({s['dim']}D, {s['n_particles']} particles), {s['strategy']}/{s['precision']}, "
-          f"{s['threads']} threads, sphcore {s['version']}")
+          f"{s['threads']} threads{_used(s)}, sphcore {s['version']}")
     status = s["status"]
     if status == "running":
         status += " (not finalised: the writer was killed or is still running)"

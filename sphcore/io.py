@@ -3,7 +3,8 @@
 Layout of ``out.h5``::
 
     /                      attrs: format, format_version, sphcore_version, scene_json, scene, dim,
-                           n_particles and n_fluid (at the start), strategy, precision, threads,
+                           n_particles and n_fluid (at the start), strategy, precision, threads (and
+                           threads_used: fewer for a small run),
                            provenance (JSON), status, reason, created, finished, steps, time, frames,
                            resumes (JSON list), compression (of the datasets: kept by a resume)
     /frames/000000/        one group per output frame; attrs time, step, hash (sha256), diagnostic
@@ -354,6 +355,7 @@ def _init_file_attrs(f, sim, status):
     a["strategy"] = sim.strategy
     a["precision"] = sim.precision
     a["threads"] = int(sim.threads)
+    a["threads_used"] = int(sim.threads_used)
     a["integrator"] = sim.scene.run.integrator
     a["provenance"] = json.dumps(provenance(), sort_keys=True, default=str)
     a["created"] = _now()
@@ -503,6 +505,7 @@ class ResultWriter:
         f.attrs["resumes"] = json.dumps(resumes)
         f.attrs["scene_json"] = sim.scene.model_dump_json()
         f.attrs["threads"] = int(sim.threads)
+        f.attrs["threads_used"] = int(sim.threads_used)
         f.attrs["status"] = "running"
         f.attrs["reason"] = ""
         f.attrs["frames"] = self.frames_written
@@ -892,6 +895,7 @@ class Result:
         return {
             "path": self.path, "scene": self.attrs.get("scene"), "dim": self.dim, "n_particles": self.n_particles,
             "strategy": self.strategy, "precision": self.precision, "threads": self.threads,
+            "threads_used": self.attrs.get("threads_used", self.threads),
             "status": self.status, "reason": self.reason, "frames": len(self),
             "t_first": float(self.times[0]) if len(self) else None,
             "t_last": float(self.times[-1]) if len(self) else None,
