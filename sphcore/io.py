@@ -582,9 +582,11 @@ class ResultWriter:
         if not ex or len(ex["id"]) <= self._excl_sim:
             return
         d = int(sim.dim)
-        eg = self.f.require_group("excluded")
-        eg.attrs["about"] = ("fluid particles removed from the run after leaving the domain through a non-periodic "
-                             "face (run.max_out_fraction): id, step, t, and x, v at removal")
+        eg = self.f.get("excluded")
+        if eg is None:
+            eg = self.f.create_group("excluded")
+            eg.attrs["about"] = ("fluid particles removed from the run after leaving the domain through a "
+                                 "non-periodic face (run.max_out_fraction): id, step, t, and x, v at removal")
         new = {"id": np.asarray(ex["id"][self._excl_sim:], np.int64),
                "step": np.asarray(ex["step"][self._excl_sim:], np.int64),
                "t": np.asarray(ex["t"][self._excl_sim:], np.float64),
