@@ -581,6 +581,13 @@ def _options(ap, args, nproc):
                 _check_writable(f"--{opt}", getattr(args, opt))
             except UsageError as exc:
                 ap.error(str(exc))
+    if args.plot:
+        from sphcore.plot import check_image_path
+
+        try:
+            check_image_path(args.plot, "--plot")     # before the study runs (matplotlib takes the suffix)
+        except ValueError as exc:
+            ap.error(str(exc))
     return o
 
 

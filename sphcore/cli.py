@@ -206,7 +206,7 @@ def _used(s) -> str:
 
 
 def _excluded_text(k, n_fluid, t_first):
-    return (f"excluded: {k} fluid particle{'s' if k != 1 else ''} ({100 * k / max(n_fluid, 1):.2g} % of the fluid) "
+    return (f"excluded: {k} fluid particle{'s' if k != 1 else ''} ({100 * k / max(n_fluid, 1):.3g} % of the fluid) "
             f"left the domain and were removed, the first at t = {t_first:.6g} s (run.max_out_fraction)")
 
 

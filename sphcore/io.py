@@ -408,8 +408,7 @@ class ResultWriter:
         self._diag_base = {}      # rows kept from before a resume, per column
         self._diag_sim = {}       # rows of sim.diagnostics already written, per column
         self._timings_base = {k: 0.0 for k in MODULES}
-        self._excl_base = 0       # excluded-particle rows kept from before a resume
-        self._excl_sim = 0        # rows of sim.excluded already written
+        self._excl_sim = 0        # rows of sim.excluded already in the file
         if append:
             self.f = h5py.File(self.path, "a")
             try:
@@ -495,7 +494,11 @@ class ResultWriter:
             m = int(np.count_nonzero(eg["step"][()] < step))
             for col in eg:
                 eg[col].resize((m,) + eg[col].shape[1:])
-            self._excl_base = m
+        else:
+            m = 0
+        # a resumed Simulation holds the rows kept (Simulation.resume reads them back): only newer ones are
+        # written (one restored otherwise holds none: all of its rows are new)
+        self._excl_sim = min(m, len(getattr(sim, "excluded", {"id": []})["id"]))
         f.flush()
         tg = f.require_group("timings")
         for k in MODULES:
@@ -594,7 +597,7 @@ class ResultWriter:
                "v": np.asarray(ex["v"][self._excl_sim:], np.float64).reshape(-1, d)}
         for col, data in new.items():
             if col not in eg:
-                eg.create_dataset(col, shape=(self._excl_base,) + data.shape[1:], maxshape=(None,) + data.shape[1:],
+                eg.create_dataset(col, shape=(0,) + data.shape[1:], maxshape=(None,) + data.shape[1:],
                                   chunks=(256,) + data.shape[1:], dtype=data.dtype)
             ds = eg[col]
             m = ds.shape[0]

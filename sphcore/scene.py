@@ -207,6 +207,11 @@ class Scene(_Strict):
             if not same:
                 raise ValueError(f"{field} = {mine} differs from what builder {self.builder.name!r} makes of its "
                                  f"params ({theirs}); {how}")
+        for a in self.periodic:      # a periodic length is the lattice's period: another one leaves a gap
+            mine, theirs = self.domain_hi[a] - self.domain_lo[a], ref.domain_hi[a] - ref.domain_lo[a]
+            if not math.isclose(mine, theirs, rel_tol=1e-12, abs_tol=0.0):
+                raise ValueError(f"periodic axis {a}: length {mine:.6g} differs from the period {theirs:.6g} builder "
+                                 f"{self.builder.name!r} lays its particles out with; {how}")
         inside = all(lo <= rlo and hi >= rhi for lo, hi, rlo, rhi in
                      zip(self.domain_lo, self.domain_hi, ref.domain_lo, ref.domain_hi))
         if not inside:       # a smaller domain: the particles themselves must fit

@@ -205,8 +205,11 @@ class Simulation:
         self.inv_cs = ncell / box
         self.inv_cs[d:] = 0.0
         # local-origin domain bounds for the outside-the-domain check
-        self._lo_bound = np.zeros(3)
-        self._hi_bound = box.copy()
+        # (widened by a few units in the last place of the run precision: a particle the scene check accepts
+        # on a face, x = domain_hi, must not read as outside once shifted and rounded to float32)
+        tol = 4.0 * float(np.finfo(self.dtype).eps) * box
+        self._lo_bound = -tol
+        self._hi_bound = box + tol
         if d == 2:
             self._lo_bound[2], self._hi_bound[2] = -1.0, 1.0
         ph = sc.physics
@@ -567,7 +570,7 @@ class Simulation:
                     break
         raise SimulationDiverged(
             self.steps, self.time,
-            f"{k} fluid particles left the domain (through {', '.join(sorted(set(faces)))}); with the "
+            f"{k} fluid particle{'s' if k != 1 else ''} left the domain (through {', '.join(sorted(set(faces)))}); with the "
             f"{self.n_excluded} removed before, more than run.max_out_fraction = {frac:g} of the "
             f"{self.n_fluid_initial} fluid particles", self.id[idx], values)
 
@@ -745,6 +748,13 @@ class Simulation:
         sim = cls(scene, strategy=attrs["strategy"], precision=attrs["precision"], threads=threads)
         sim.restore_state(arrays, attrs)
         sim.resumed_from = str(path)
+        # the particles excluded before the checkpoint (the file's /excluded rows of earlier steps)
+        ex = _io.Result(path).excluded
+        keep = ex["step"] < sim.steps
+        sim.excluded = {k: ex[k][keep].tolist() for k in ("id", "step", "t", "x", "v")}
+        if len(sim.excluded["id"]) != sim.n_excluded:
+            raise _io.CheckpointError(f"{path}: the checkpoint counts {sim.n_excluded} excluded particles, the "
+                                      f"file's /excluded holds {len(sim.excluded['id'])} before step {sim.steps}")
         return sim
 
     def checkpoint(self, path):

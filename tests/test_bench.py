@@ -18,6 +18,7 @@ def _bench():
     (["--json", ""], "--json: empty value"),
     (["--reuse", "--physics"], "--reuse and --physics: one study per run"),
     (["--plot", "p.png"], "--plot: draws the --trade study's Pareto front"),
+    (["--trade", "--quick", "--plot", "x.txt"], "--plot x.txt: the picture's format comes from its suffix"),
     (["--quick", "--n", "5e4"], "--quick: runs N = 2000"),
     (["--physics", "--scene", "dam_break"], "--scene: --physics runs its own four cases"),
     (["--physics", "--dim", "2", "--n", "30", "--threads", "1"], "--scene periodic_box --dim 2 --n 30: periodic axis 0"),

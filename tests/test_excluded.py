@@ -71,7 +71,7 @@ def test_the_block_is_unaffected_by_the_removed_particles():
 def test_more_than_max_out_fraction_stops_the_run_with_the_face_and_the_limit(tmp_path):
     out = tmp_path / "stop.h5"
     sim = sphcore.Simulation(_scene(max_out_fraction=0.0), threads=2)
-    with pytest.raises(sphcore.SimulationDiverged, match=r"1 fluid particles left the domain \(through y max\)"
+    with pytest.raises(sphcore.SimulationDiverged, match=r"1 fluid particle left the domain \(through y max\)"
                                                          r".*run.max_out_fraction = 0 of the 102 fluid") as e:
         sim.run(t_end=0.01, output=str(out), every=0.001)
     assert list(e.value.ids) == [101] and e.value.values[0] > 0.3
@@ -103,6 +103,7 @@ def test_resume_across_an_exclusion_is_bitwise_the_continuous_run(tmp_path, stra
     # reftable is bitwise at any thread count, stencil at the same one (README)
     sim = sphcore.Simulation.resume(b, threads=1 if strategy == "reftable" else 2)
     assert sim.n == 102 - first.n_excluded
+    assert sim.excluded["id"] == ([101] if cut > 31 else []) == first.excluded["id"]   # read back from the file
     sim.run(t_end=1.0, max_steps=70 - cut, output=str(b), every=1e-6)
     ra, rb = sphcore.load(a), sphcore.load(b)
     assert rb.hashes == ra.hashes and rb.verify() == []
@@ -113,3 +114,14 @@ def test_resume_across_an_exclusion_is_bitwise_the_continuous_run(tmp_path, stra
     for name in sa:
         assert np.array_equal(sa[name], sb[name]), name
     assert ta["n_excluded"] == tb["n_excluded"] == 2
+
+
+def test_a_particle_on_a_face_is_inside_in_float32_too():
+    # the scene check accepts x = domain_hi; shifted to the local origin and rounded to float32 it read
+    # 0.3000000029802322 > 0.3: removed (or, with max_out_fraction 0, a divergence) at step 0
+    x = np.array([[0.3, 0.12], [0.2, 0.12], [0.25, 0.12]])
+    s = sphcore.scenes.from_arrays(x, h=H, dx=DX, domain=([0.1, 0.1], [0.3, 0.15]), c0=20.0, max_out_fraction=0.0)
+    for precision in ("float64", "float32"):
+        sim = sphcore.Simulation(s, precision=precision, threads=1)
+        sim.step(1)
+        assert sim.n_excluded == 0 and sim.n == 3, precision

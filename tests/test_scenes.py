@@ -337,6 +337,13 @@ def test_a_built_scene_whose_fields_and_params_disagree_is_refused(change, words
     _expect(d, *words)
 
 
+def test_a_built_scenes_periodic_length_is_its_lattices_period():
+    # a longer period holds the particles but leaves a gap in the periodic lattice
+    d = _dump(sphcore.scenes.periodic_box(dim=2, n_side=10))
+    d["domain_hi"][0] *= 1.5
+    _expect(d, "periodic axis 0: length 0.15 differs from the period 0.1")
+
+
 def test_a_built_scene_may_have_a_larger_or_a_smaller_domain_that_holds_its_particles():
     # results files of an older builder version (the dam break's domain used to end at the tank's top)
     s = sphcore.scenes.dam_break(dim=2)
