@@ -416,7 +416,7 @@ def cmd_info(args) -> int:
     if s["resumes"]:
         print("  resumed at steps: " + ", ".join(str(r["step"]) for r in s["resumes"]))
     if s["excluded"]:
-        print(f"  {_excluded_text(s['excluded'], int(res.attrs.get('n_fluid', 0)), float(res.excluded['t'][0]))}")
+        print(f"  {_excluded_text(s['excluded'], int(res.attrs.get('n_fluid', 0)), s['excluded_first_t'])}")
     from .io import MODULES
 
     t = {k: s["timings"][k] for k in MODULES if k in s["timings"]}

@@ -909,8 +909,12 @@ class Result:
             "timings": self.timings, "version": self.version, "created": self.attrs.get("created"),
             "finished": self.attrs.get("finished"), "resumes": self.resumes,
             "cpu": self.provenance.get("cpu"),
-            "excluded": int(len(self.excluded["id"])),
+            **self._excluded_summary(),
         }
+
+    def _excluded_summary(self) -> dict:
+        ex = self.excluded
+        return {"excluded": int(len(ex["id"])), "excluded_first_t": float(ex["t"][0]) if len(ex["t"]) else None}
 
     def __repr__(self):
         return f"<sphcore.Result {self.path!r}: {len(self)} frames, status {self.status}>"
