@@ -241,18 +241,28 @@ def print_table(records, file=sys.stdout):
             ("parallel_efficiency_interaction", "{:>5}"), ("peak_bytes_per_particle", "{:>7.0f}")]
     heads = ["scene", "dim", "N", "strategy", "prec", "T", "nb ns/pe", "int ns/pe", "ns/p-step", "ns/pr",
              "nbrs", "GF/s", "eff", "B/part"]
-    print("  ".join(h for h in heads), file=file)
+    rows = []
     for r in records:
         out = []
         for (k, fmt) in cols:
             v = r.get(k)
             if k == "parallel_efficiency_interaction":
-                out.append(f"{v:5.2f}" if v is not None else "    -")
+                out.append(f"{v:.2f}" if v is not None else "-")
             elif k == "precision":
-                out.append(fmt.format(v.replace("float", "f")))
+                out.append(fmt.format(v.replace("float", "f")).strip())
+            elif v is None:
+                out.append("-")
             else:
-                out.append(fmt.format(v))
-        print("  ".join(out), file=file)
+                out.append(fmt.format(v).strip())
+        rows.append(out)
+    # each column as wide as its widest cell or heading; text left-aligned, numbers right-aligned
+    widths = [max([len(h)] + [len(row[c]) for row in rows]) for c, h in enumerate(heads)]
+    left = [fmt.startswith("{:<") for (_, fmt) in cols]
+    line = lambda cells: "  ".join(x.ljust(w) if lft else x.rjust(w)
+                                   for x, w, lft in zip(cells, widths, left)).rstrip()
+    print(line(heads), file=file)
+    for row in rows:
+        print(line(row), file=file)
     print("(nb / int ns/pe: neighbour / interaction ns per particle per force evaluation; eff: parallel "
           "efficiency of the interaction vs 1 thread)", file=file)
 
@@ -502,7 +512,7 @@ class _Parser(argparse.ArgumentParser):
     """Bad input: one line naming the option and its limit, exit code 2, before anything runs."""
 
     def error(self, message):
-        self.exit(2, f"bench: error: {message} (see bench.py --help)\n")
+        self.exit(2, f"bench: error: {message} (see {self.prog} --help)\n")
 
 
 def _options(ap, args, nproc):
@@ -606,7 +616,9 @@ def _scene_or_error(ap, name, dim, n, **kw):
 
 
 def main(argv=None):
-    ap = _Parser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    # `sphcore bench` runs this script with SPHCORE_BENCH_PROG set: its messages name that command
+    ap = _Parser(prog=os.environ.get("SPHCORE_BENCH_PROG") or None, description=__doc__,
+                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scene", default=None, help="periodic_box | dam_break (comma list; default periodic_box)")
     ap.add_argument("--dim", default="3", help="dimensions, comma list")
     ap.add_argument("--n", default=None, help="particle counts, comma list (default 1e4,1e5; e.g. 1e4,1e5,2e6): "

@@ -214,7 +214,8 @@ def _summary(sim, out, wall, steps0, status):
     steps = sim.steps - steps0
     t = sim.timings
     total = sum(t.values()) or 1e-30
-    lines = [f"{status}: {sim.scene.name} ({sim.dim}D, {sim.n} particles, {sim.strategy}, {sim.precision}, "
+    count = f"{sim.n_initial} particles, {sim.n} at the end" if sim.n_excluded else f"{sim.n} particles"
+    lines = [f"{status}: {sim.scene.name} ({sim.dim}D, {count}, {sim.strategy}, {sim.precision}, "
              f"{_threads_text(sim)})",
              f"  {steps} steps to t = {sim.time:.6g} s in {wall:.2f} s wall"
              f" ({steps / wall if wall > 0 else 0.0:.1f} steps/s), {sim.n_pairs} pairs"]
@@ -400,7 +401,10 @@ def cmd_info(args) -> int:
     if args.json:
         print(json.dumps(s, indent=2, default=str))
         return EXIT_OK
-    print(f"{s['path']}: {s['scene']} ({s['dim']}D, {s['n_particles']} particles), {s['strategy']}/{s['precision']}, "
+    count = f"{s['n_particles']} particles"
+    if s["excluded"] and len(res):
+        count += f", {len(res[-1].id)} in the last frame"
+    print(f"{s['path']}: {s['scene']} ({s['dim']}D, {count}), {s['strategy']}/{s['precision']}, "
           f"{s['threads']} threads{_used(s)}, sphcore {s['version']}")
     status = s["status"]
     if status == "running":
@@ -542,14 +546,19 @@ def cmd_bench(rest) -> int:
     if not script.exists():
         _err(f"bench: {script} not found (the benchmark ships with the source tree)")
         return EXIT_USAGE
-    argv = sys.argv
+    argv, prog = sys.argv, os.environ.get("SPHCORE_BENCH_PROG")
     sys.argv = [str(script)] + list(rest)
+    os.environ["SPHCORE_BENCH_PROG"] = "sphcore bench"    # (its usage and error lines name this command)
     try:
         runpy.run_path(str(script), run_name="__main__")
     except SystemExit as exc:
         return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
     finally:
         sys.argv = argv
+        if prog is None:
+            os.environ.pop("SPHCORE_BENCH_PROG", None)
+        else:
+            os.environ["SPHCORE_BENCH_PROG"] = prog
     return EXIT_OK
 
 

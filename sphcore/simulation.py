@@ -622,8 +622,10 @@ class Simulation:
         dt = self._time_step(st)
         self._last_stats = st
         self._check_health(st, dt)
+        nan = float("nan")   # no fluid left (run.max_out_fraction = 1): no density range
         self.diagnostics.add(t=self.time, dt=dt, step=self.steps, ke=st["ke"], vmax=math.sqrt(st["vmax2"]),
-                             rho_min=st["rho_min"], rho_max=st["rho_max"])
+                             rho_min=st["rho_min"] if st["n_fluid"] else nan,
+                             rho_max=st["rho_max"] if st["n_fluid"] else nan)
         if "energy" in self.scene.diagnostics:   # opt-in: O(N) numpy per step
             e = self.energy()
             self.diagnostics.add(e_internal=e["internal"], e_potential=e["potential"], e_total=e["total"])
@@ -835,8 +837,9 @@ class Simulation:
         return Gauges(self.scene).heights(st.x, st.rho, st.mass, st.kind, at, axis)
 
     def front(self) -> float:
-        """Largest x of the fluid (the dam-break surge front)."""
-        fl = self.kind == 0
+        """Largest x of the fluid inside the domain (the dam-break surge front); fluid beyond a
+        non-periodic face is left out, as the next step excludes it.  NaN with no fluid."""
+        fl = (self.kind == 0) & ~self._outside()
         if not fl.any():
             return float("nan")
         return float(self.x[fl, 0].max()) + self.origin[0]

@@ -94,3 +94,24 @@ def test_peak_rss_is_each_configurations_own():
     bench.run_config(big, "reftable", "float64", 1, steps=1)
     rec = bench.run_config(small, "reftable", "float64", 1, steps=1)
     assert 0.5 < rec["rss_peak_bytes_per_particle"] / rec["peak_bytes_per_particle"] < 2.0
+
+
+def test_the_table_columns_line_up_under_their_headings():
+    import io
+
+    rec = dict(scene="periodic_box", dim=3, n_particles=2_000_000, strategy="reftable", precision="float64",
+               threads=2, neighbour_ns_per_particle_eval=123.4, interaction_ns_per_particle_eval=12345.6,
+               ns_per_particle_step=400.0, ns_per_pair=6.5, neighbours_per_particle=80.0, gflops=7.5,
+               parallel_efficiency_interaction=None, peak_bytes_per_particle=1400.0)
+    buf = io.StringIO()
+    _bench().print_table([rec, dict(rec, scene="dam_break", n_particles=10_000, precision="float32",
+                                    parallel_efficiency_interaction=0.93)], file=buf)
+    head, *rows = buf.getvalue().splitlines()[:3]
+    # every heading's right end (numbers) or left end (text) is where its column's cells end or start
+    for word, cell_right in (("N", "2000000"), ("int ns/pe", "12346"), ("B/part", "1400"), ("eff", "-")):
+        end = head.index(word) + len(word)
+        assert rows[0][:end].endswith(cell_right), (word, head, rows[0])
+    for word, cell in (("strategy", "reftable"), ("prec", "f64"), ("scene", "periodic_box")):
+        assert rows[0][head.index(word):].startswith(cell), (word, head, rows[0])
+    assert rows[1][head.index("prec"):].startswith("f32") and rows[1].rstrip().endswith("1400")
+    assert "0.93" in rows[1]

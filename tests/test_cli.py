@@ -354,6 +354,15 @@ def test_bench_forwards_the_remaining_arguments(monkeypatch, tmp_path):
     assert cli.main(["bench"]) == 2
 
 
+def test_bench_messages_name_the_command_it_was_called_by():
+    r = sphcore_cmd("bench", "--steps", "0")
+    assert r.returncode == 2 and "--steps 0: must be >= 1 (see sphcore bench --help)" in r.stderr
+    assert r.stdout == ""
+    r = subprocess.run([sys.executable, "bench/bench.py", "--steps", "0"], capture_output=True, text=True,
+                       cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))), env=ENV)
+    assert r.returncode == 2 and "(see bench.py --help)" in r.stderr
+
+
 def test_set_values_are_json_literals():
     assert cli.parse_sets(["dim=2", "dx=0.01", "name=abc", "gravity=[0, -9.81]", "skin=null"]) == \
         {"dim": 2, "dx": 0.01, "name": "abc", "gravity": [0, -9.81], "skin": None}

@@ -125,3 +125,36 @@ def test_a_particle_on_a_face_is_inside_in_float32_too():
         sim = sphcore.Simulation(s, precision=precision, threads=1)
         sim.step(1)
         assert sim.n_excluded == 0 and sim.n == 3, precision
+
+
+def test_front_and_density_diagnostics_ignore_fluid_that_has_left():
+    # the front reads only fluid inside the domain (what has crossed a face is excluded at the next
+    # step), and with every fluid particle gone (max_out_fraction = 1) the density range is NaN, not
+    # the reduction's +-1e300 start values
+    g = np.array([[0.05, 0.15], [0.06, 0.16]])
+    s = sphcore.scenes.from_arrays(g, v=[[5.0, 0.0], [5.0, 0.0]], h=H, dx=DX, domain=([0.0, 0.0], [0.1, 0.3]),
+                                   c0=20.0, t_end=1.0, dt=1e-3, max_out_fraction=1.0)
+    s = s.model_copy(update={"diagnostics": ["front"]})
+    sim = sphcore.Simulation(s, threads=1)
+    sim.run(t_end=0.02)
+    assert sim.n == 0 and sim.n_excluded == 2
+    d = sim.diagnostics.arrays()
+    front = d["front"]
+    assert np.isnan(front[-1]) and np.nanmax(front) <= 0.1 + 1e-12
+    assert np.isnan(d["rho_min"][-1]) and np.isnan(d["rho_max"][-1])
+    assert np.isfinite(d["rho_min"][0]) and d["rho_min"][0] == pytest.approx(1000.0)
+
+
+def test_cli_run_and_info_show_the_initial_and_the_remaining_particle_counts(tmp_path):
+    import subprocess
+    import sys
+
+    (tmp_path / "fly.json").write_text(_scene().model_dump_json())
+    r = subprocess.run([sys.executable, "-m", "sphcore.cli", "run", "fly.json", "--t-end", "0.01", "-o", "f.h5"],
+                       capture_output=True, text=True, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "102 particles, 100 at the end" in r.stdout and "excluded: 2 fluid particles" in r.stdout
+    r = subprocess.run([sys.executable, "-m", "sphcore.cli", "info", "f.h5"], capture_output=True, text=True,
+                       cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "102 particles, 100 in the last frame" in r.stdout
