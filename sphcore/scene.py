@@ -8,7 +8,9 @@ file stores, and what a resumed run checks its physics against.
 
 Validation names the field and the bound.  Limits that depend on who is asking (the job
 service allows fewer particles than a workstation) come through the validation context:
-``Scene.model_validate_json(text, context={"max_particles": 100_000})``.
+``Scene.model_validate_json(text, context={"max_particles": 100_000})``; with
+``"max_particles_name": "max_particles"`` the message names the caller's setting
+(``particles: 250000 particles exceed the limit max_particles=100000``).
 """
 from __future__ import annotations
 
@@ -169,16 +171,18 @@ class Scene(_Strict):
             _scenes.BUILDERS[self.builder.name].check_params(self.builder.params)
         else:
             self._check_particles()
-        limit = DEFAULT_MAX_PARTICLES
+        limit, limit_name = DEFAULT_MAX_PARTICLES, None
         if info.context and info.context.get("max_particles") is not None:
             limit = int(info.context["max_particles"])
+            limit_name = info.context.get("max_particles_name")   # the caller's setting, named in the message
         try:
             n = self.estimated_particles()
         except (KeyError, TypeError, ValueError, ZeroDivisionError, OverflowError) as exc:
             raise ValueError(f"builder.params: invalid parameters for scene {self.builder.name!r}: "
                              f"{type(exc).__name__}: {exc}") from None
         if n > limit:
-            raise ValueError(f"particles: {n} particles exceed the limit of {limit}")
+            raise ValueError(f"particles: {n} particles exceed the limit "
+                             + (f"{limit_name}={limit}" if limit_name else f"of {limit}"))
         if self.builder is not None and not _REBUILDING.get():
             self._check_builder_geometry()       # after the limit: it may build the particles
         return self

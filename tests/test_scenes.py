@@ -178,6 +178,10 @@ def test_too_many_particles_for_the_context_limit():
     with pytest.raises(pydantic.ValidationError, match="limit of 10"):
         Scene.model_validate_json(s.model_dump_json(), context={"max_particles": 10})
     Scene.model_validate_json(s.model_dump_json(), context={"max_particles": s.estimated_particles()})
+    # a caller's setting named in the message (the job service's max_particles)
+    with pytest.raises(pydantic.ValidationError,
+                       match=rf"particles: {s.estimated_particles()} particles exceed the limit max_particles=10 "):
+        Scene.model_validate_json(s.model_dump_json(), context={"max_particles": 10, "max_particles_name": "max_particles"})
 
 
 @pytest.mark.parametrize("name, param, value, limit", [
