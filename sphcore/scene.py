@@ -97,7 +97,8 @@ class Run(_Strict):
         "tank's wall) are removed from the run, as DualSPHysics excludes them, up to this fraction of the "
         "initial fluid; one more stops the run as diverged (0 = stop at the first)")
     checkpoint_every: Optional[int] = Field(None, ge=1, description="write a restart checkpoint every this many steps")
-    max_steps: Optional[int] = Field(None, ge=1, description="stop after this many steps")
+    max_steps: Optional[int] = Field(None, ge=1, description="stop after this many steps of one run (a resumed "
+                                                            "run counts its own steps afresh)")
 
 
 class Particles(_Strict):
