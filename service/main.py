@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import logging
 import os
+import sqlite3
 from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import Optional
@@ -122,6 +123,12 @@ def check_settings(settings: dict) -> Settings:
     except OSError as exc:
         raise ServiceConfigError(f"data directory (--data-dir / SPHCORE_DATA_DIR) {d}: cannot be used "
                                  f"({exc.strerror or exc})") from None
+    db = s.model_copy(update={"data_dir": d}).db_path
+    try:   # the job store opens (not a damaged or read-only file, nor a full disk): else one line, not a traceback
+        JobStore(db).close()
+    except sqlite3.Error as exc:
+        raise ServiceConfigError(f"job store {db} (in --data-dir / SPHCORE_DATA_DIR) cannot be opened: {exc}; "
+                                 f"move it away to start with an empty store") from None
     return s
 
 

@@ -25,17 +25,19 @@ def _example() -> dict:
 class JobRequest(BaseModel):
     """A run: a Scene (the same JSON `sphcore run scene.json` takes) and optional run overrides."""
 
+    # (the run overrides are strict: `true` or "5" for a number is a 422, not 1 / 5)
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [_example()]})
 
     scene: Scene
-    t_end: Optional[float] = Field(None, gt=0, allow_inf_nan=False, description="end time [s]; default scene.run.t_end")
+    t_end: Optional[float] = Field(None, gt=0, allow_inf_nan=False, strict=True,
+                                   description="end time [s]; default scene.run.t_end")
     strategy: Optional[Strategy] = Field(None, description="interaction strategy; default scene.run.strategy")
     precision: Optional[Precision] = Field(None, description="default scene.run.precision")
-    threads: Optional[int] = Field(None, ge=1, le=4096,
+    threads: Optional[int] = Field(None, ge=1, le=4096, strict=True,
                                    description="OpenMP threads; capped by the server's threads_per_job and the cores")
-    every: Optional[float] = Field(None, gt=0, allow_inf_nan=False,
+    every: Optional[float] = Field(None, gt=0, allow_inf_nan=False, strict=True,
                                    description="output interval [s]; default scene.run.every or t_end / 20")
-    max_steps: Optional[int] = Field(None, ge=1, le=2**62, description="stop after this many steps")
+    max_steps: Optional[int] = Field(None, ge=1, le=2**62, strict=True, description="stop after this many steps")
 
 
 class JobOptions(BaseModel):
@@ -58,6 +60,8 @@ class Progress(BaseModel):
                                                        "attempts included, as in timings)")
     steps_per_s: Optional[float] = None
     dt: Optional[float] = None
+    n_excluded: Optional[int] = Field(None, description="fluid particles removed from the run so far because they "
+                                                        "left the domain (the results file's /excluded group)")
 
 
 class JobError(BaseModel):
@@ -83,6 +87,10 @@ class Job(BaseModel):
     updated: Optional[datetime] = None
     scene_name: str
     n_particles: int
+    n_excluded: Optional[int] = Field(
+        None, description="fluid particles removed from the run because they left the domain (recorded in the "
+                          "results file's /excluded group; bounded by the scene's run.max_out_fraction): live while "
+                          "running, final once stopped; null before the job's first progress report")
     options: JobOptions
     progress: Optional[Progress] = None
     timings: dict[str, float] = Field(
@@ -102,7 +110,8 @@ class Job(BaseModel):
 
 class Gauges(BaseModel):
     """Gauge readings over a job's frames (sphcore.probe), as a table: one row per frame, ``t`` first; a value
-    is null where the gauge is dry (no fluid within 2h, or no free surface above a height gauge)."""
+    is null where the gauge is dry (no fluid within 2h, or no free surface above a height gauge); particles
+    without a finite position (a diverged run's last frame) are left out."""
     columns: list[str] = Field(description="'t', then e.g. 'p@(0.1,0.05)', 'v_x@(...)', 'support@(...)', "
                                            "'height@(0.1)'")
     rows: list[list[Optional[float]]]

@@ -191,12 +191,17 @@ class JobStore:
     def cancel(self, job_id: str) -> Optional[dict]:
         """Queued -> cancelled (never starts); running -> cancel flag for the worker; else unchanged."""
         with self.tx() as c:
-            row = c.execute("SELECT status FROM jobs WHERE id = ?", (job_id,)).fetchone()
+            row = c.execute("SELECT status, attempt FROM jobs WHERE id = ?", (job_id,)).fetchone()
             if row is None:
                 return None
-            if row["status"] == "queued":
+            if row["status"] == "queued" and not row["attempt"]:
                 c.execute("UPDATE jobs SET status = 'cancelled', finished = ?, updated = ?, note = ?"
                           " WHERE id = ?", (now(), now(), "cancelled before it started", job_id))
+            elif row["status"] == "queued":   # re-queued after a server stop: it ran before (was: "before it started")
+                c.execute("UPDATE jobs SET status = 'cancelled', finished = ?, updated = ?,"
+                          " note = CASE WHEN note IS NULL OR note = '' THEN ? ELSE note || '; ' || ? END WHERE id = ?",
+                          (now(), now(), *[f"cancelled while queued again after attempt {row['attempt']}; frames so "
+                                           f"far kept"] * 2, job_id))
             elif row["status"] == "running":
                 c.execute("UPDATE jobs SET cancel = 'user', updated = ? WHERE id = ? AND cancel IS NULL",
                           (now(), job_id))
@@ -236,6 +241,9 @@ class JobStore:
                 return False
             prog = json.loads(row["progress_json"]) if row["progress_json"] else {}
             err = {"reason": reason, "step": prog.get("step"), "time": prog.get("time")}
+            # did this attempt compute anything?  (no progress report yet, or still at its start: step 0, or the
+            # checkpoint's step a resumed attempt started from)
+            stepped = prog.get("step") not in (None, 0, row["resumed_from_step"])
             if row["cancel"] == "user":
                 t = finite(prog.get("time"))
                 where = (f"at step {prog.get('step')}, t = {t:.6g}" if t is not None and prog.get("step") is not None
@@ -244,10 +252,13 @@ class JobStore:
                           " note = ? WHERE id = ?",
                           (now(), now(), f"cancelled {where}: {reason}, before the worker acted on the cancel; "
                                          f"frames so far kept", job_id))
-            elif requeue:   # (the attempts' elapsed wall time so far: a resumed attempt reports the sum)
+            elif requeue or not stepped:   # (the attempts' elapsed wall time so far: a resumed attempt reports
+                # the sum).  A job stopped before this attempt's first step lost nothing: it is queued again
+                # whatever requeue says (was: interrupted -- a job submitted just before a server stop never ran)
+                why = "" if stepped else ", before its first step"
                 c.execute("UPDATE jobs SET status = 'queued', updated = ?, worker_pid = NULL, cancel = NULL,"
                           " note = ?, elapsed_before = COALESCE(?, elapsed_before) WHERE id = ?",
-                          (now(), f"re-queued after: {reason} (attempt {row['attempt']})",
+                          (now(), f"re-queued after: {reason} (attempt {row['attempt']}{why})",
                            finite(prog.get("elapsed")), job_id))
             else:
                 c.execute("UPDATE jobs SET status = 'interrupted', finished = ?, updated = ?, worker_pid = NULL,"

@@ -191,22 +191,28 @@ class Supervisor:
             if rc is None:
                 self._escalate_cancel(r)
                 continue
+            # the worker is forgotten only once its job's final state is recorded: a store write that fails
+            # (disk full, database locked) is retried on the next tick (was: the job stayed 'running' for good)
+            self._settle(job_id, r, rc)
             del self._running[job_id]
-            if rc == EXIT_INTERRUPTED:  # SIGTERM from outside, or the row was taken away from it
-                self.store.interrupt(job_id, r.attempt, "worker stopped before the end (SIGTERM)",
-                                     self.settings.requeue_interrupted)
-                continue
-            if rc < 0:
-                reason = f"worker process killed by signal {_signal_name(rc)}"
-            else:
-                reason = f"worker process exited with code {rc} without reporting a result"
-                tail = _tail(r.log_path)
-                if tail:
-                    reason += f"; log tail: {tail}"
-            row = self.store.get(job_id)
-            prog = (row or {}).get("progress") or {}
-            self.store.finish(job_id, r.attempt, "failed",
-                              error={"reason": reason, "step": prog.get("step"), "time": prog.get("time")})
+
+    def _settle(self, job_id: str, r: _Running, rc: int):
+        """Record the end of a worker that exited without recording a final state (a no-op when it did)."""
+        if rc == EXIT_INTERRUPTED:  # SIGTERM from outside, or the row was taken away from it
+            self.store.interrupt(job_id, r.attempt, "worker stopped before the end (SIGTERM)",
+                                 self.settings.requeue_interrupted)
+            return
+        if rc < 0:
+            reason = f"worker process killed by signal {_signal_name(rc)}"
+        else:
+            reason = f"worker process exited with code {rc} without reporting a result"
+            tail = _tail(r.log_path)
+            if tail:
+                reason += f"; log tail: {tail}"
+        row = self.store.get(job_id)
+        prog = (row or {}).get("progress") or {}
+        self.store.finish(job_id, r.attempt, "failed",
+                          error={"reason": reason, "step": prog.get("step"), "time": prog.get("time")})
 
     def _escalate_cancel(self, r: _Running):
         """A worker that ignores a user's cancel for cancel_grace seconds (hung in a kernel) is killed."""

@@ -19,6 +19,7 @@ import ctypes
 import json
 import os
 import signal
+import sqlite3
 import sys
 import time
 import traceback
@@ -152,7 +153,8 @@ def run_job(db: str, job_id: str, attempt: int, parent: int, out: str, progress_
         f0 = state["f0"]  # a resumed attempt starts part-way: rates and ETA count this attempt's work
         return {"step": sim.steps, "time": sim.time, "t_end": t_end, "fraction": frac, "dt": sim.dt,
                 "elapsed": state["el0"] + el, "eta": (el * (1.0 - frac) / (frac - f0)) if frac > f0 else None,
-                "steps_per_s": (sim.steps - state["step0"]) / el if el > 0 else None}
+                "steps_per_s": (sim.steps - state["step0"]) / el if el > 0 else None,
+                "n_excluded": int(getattr(sim, "n_excluded", 0))}   # fluid that left the domain, removed
 
     def timings(sim):
         base = state["timings0"]
@@ -164,7 +166,11 @@ def run_job(db: str, job_id: str, attempt: int, parent: int, out: str, progress_
         if sim is None or (not force and t - state["last"] < progress_interval):
             return False
         state["last"] = t
-        store.progress(job_id, attempt, live_progress(sim), timings(sim))
+        try:
+            store.progress(job_id, attempt, live_progress(sim), timings(sim))
+        except sqlite3.OperationalError as exc:  # busy or full: the run goes on, the next report retries (was:
+            print(f"progress not recorded: {exc}", file=sys.stderr, flush=True)  # the job failed on it)
+            return False
         return True
 
     def progress(info):
@@ -178,7 +184,11 @@ def run_job(db: str, job_id: str, attempt: int, parent: int, out: str, progress_
         if parent and os.getppid() != parent:
             stop["why"] = "server process gone"
             return False
-        flag, mine = store.poll(job_id, attempt)
+        try:
+            flag, mine = store.poll(job_id, attempt)
+        except sqlite3.OperationalError as exc:   # as for the progress report: polled again next interval
+            print(f"cancel flag not read: {exc}", file=sys.stderr, flush=True)
+            return False
         if not mine:
             stop["why"] = "job no longer assigned to this worker"
         elif flag == "shutdown":

@@ -61,7 +61,18 @@ def test_info_endpoints(server):
     assert names["periodic_box"]["limits"]["n_side"] == "int >= 1"
     assert names["periodic_box"]["params_schema"]["properties"]["jitter"]["exclusiveMaximum"] == 1
     assert server.client.get("/docs").status_code == 200
-    assert "/jobs" in server.client.get("/openapi.json").json()["paths"]
+    paths = server.client.get("/openapi.json").json()["paths"]
+    assert "/jobs" in paths
+    # the documented response types are what is served (the XDMF was also documented as JSON)
+    for path, media in (("/jobs/{job_id}/result", "application/x-hdf5"),
+                        ("/jobs/{job_id}/result.xmf", "application/xml"),
+                        ("/jobs/{job_id}", "application/json"), ("/jobs/{job_id}/gauges", "application/json")):
+        assert list(paths[path]["get"]["responses"]["200"]["content"]) == [media], (path, paths[path]["get"])
+    job = paths["/jobs/{job_id}"]["get"]["responses"]["200"]["content"]["application/json"]["schema"]
+    assert job == {"$ref": "#/components/schemas/Job"}
+    comps = server.client.get("/openapi.json").json()["components"]["schemas"]
+    assert {"n_excluded", "n_particles"} <= set(comps["Job"]["properties"])
+    assert "n_excluded" in comps["Progress"]["properties"]
 
 
 def _detail(r):
@@ -84,6 +95,10 @@ def test_bad_input_is_4xx(make_server):
     assert r.status_code == 422 and "strategy" in _detail(r)
     r = c.post("/jobs", json={"scene": dam(), "t_end": -1})
     assert r.status_code == 422 and "t_end" in _detail(r)
+    # a boolean or a string is not a number (was: true accepted as 1, "5" as 5)
+    for key, value in (("max_steps", True), ("threads", True), ("max_steps", "5"), ("t_end", True), ("every", "0.01")):
+        r = c.post("/jobs", json={"scene": dam(), key: value})
+        assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", key], (key, value, r.text)
     bad = dam()
     bad["builder"]["params"] = {}
     r = c.post("/jobs", json={"scene": bad})
@@ -193,6 +208,8 @@ def test_one_server_per_data_dir(server):
     ({"SPHCORE_MAX_CONCURRENT": "0"}, [], ["SPHCORE_MAX_CONCURRENT", "greater than or equal to 1"]),
     ({"SPHCORE_SHUTDOWN_GRACE": "inf"}, [], ["SPHCORE_SHUTDOWN_GRACE", "finite number", "'inf'"]),
     ({}, ["--data-dir", "{tmp}/a_file"], ["data directory", "a_file", "Not a directory"]),
+    # a damaged job store (was: a traceback from uvicorn's startup, exit code 3)
+    ({}, ["--data-dir", "{tmp}/bad_db"], ["job store", "bad_db/jobs.sqlite", "file is not a database"]),
 ])
 def test_a_bad_setting_stops_the_server_in_one_line_naming_it(tmp_path, env, args, words):
     import os
@@ -202,6 +219,8 @@ def test_a_bad_setting_stops_the_server_in_one_line_naming_it(tmp_path, env, arg
     from service_fixtures import ROOT
 
     (tmp_path / "a_file").write_text("")
+    (tmp_path / "bad_db").mkdir()
+    (tmp_path / "bad_db" / "jobs.sqlite").write_bytes(b"not a database, " * 512)
     args = [a.replace("{tmp}", str(tmp_path)) for a in args] or ["--data-dir", str(tmp_path / "data")]
     for cmd in ([sys.executable, "-m", "service"], [sys.executable, "-m", "sphcore", "serve"]):
         r = subprocess.run(cmd + ["--port", "1"] + args, cwd=str(ROOT), capture_output=True, text=True,
@@ -243,6 +262,21 @@ def test_gauges_are_served_as_the_file_reads_them(server, tmp_path):
         assert r.status_code == 422, (params, r.text)
         assert r.json()["detail"][0]["loc"] == ["query", name], (params, r.text)
     assert server.client.get("/jobs/nope/gauges", params={"at": "0.1,0.1"}).status_code == 404
+    # a frame with non-finite positions (as a diverged run's last frame has): the gauges read its other
+    # particles (sphcore.probe leaves those out), the other frames as before (was: 422 blaming the `at`
+    # gauge with scipy's "data must be finite")
+    params = [("at", "0.05,0.05"), ("height", "0.1")]
+    before = server.client.get(url, params=params).json()["rows"]
+    with h5py.File(server.data_dir / "jobs" / job["id"] / "out.h5", "a") as f:
+        f["frames"][sorted(f["frames"])[-1]]["x"][0, 0] = np.nan
+    r = server.client.get(url, params=params)
+    assert r.status_code == 200, r.text
+    after = r.json()["rows"]
+    assert after[:-1] == before[:-1] and after[-1][0] == before[-1][0], (before, after)
+    assert all(v is not None for v in after[-1]), after[-1]
+    for params, name in (([("at", "0.1,9")], "at"), ([("height", "9")], "height")):   # still the gauges' 422
+        r = server.client.get(url, params=params)
+        assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["query", name], r.text
     # a damaged file (a frame's dataset deleted) is a 404 like a truncated one (was: 500 KeyError)
     with h5py.File(server.data_dir / "jobs" / job["id"] / "out.h5", "a") as f:
         del f["frames/000001/p"]
@@ -279,3 +313,43 @@ def test_checkpoint_every_zero_writes_no_checkpoints(make_server, tmp_path):
         if n_checkpoints:
             assert res.checkpoints[-1][1] == res.steps[-1]
         s.stop()
+
+
+def _flyers_scene(t_end):
+    """A 2D fluid block (100 particles) in a box periodic along x, and two particles shooting up and out
+    through the top face within a few dozen steps: removed from the run (excluded), the block runs on."""
+    import numpy as np
+
+    import sphcore
+
+    dx = 0.01
+    g = (np.arange(10) + 0.5) * dx
+    X, Y = np.meshgrid(g, g, indexing="ij")
+    x = np.r_[np.c_[X.ravel(), Y.ravel()], [[0.03, 0.285], [0.07, 0.29]]]
+    v = np.r_[np.zeros((100, 2)), [[0.0, 4.0], [0.0, 3.0]]]
+    scene = sphcore.scenes.from_arrays(x, v=v, h=1.3 * dx, dx=dx, domain=([0.0, 0.0], [0.1, 0.3]), periodic=(0,),
+                                       c0=20.0, t_end=t_end)
+    return json.loads(scene.model_dump_json())
+
+
+def test_the_job_counts_the_particles_excluded_from_the_run(server, tmp_path):
+    """n_excluded (job and progress): the fluid particles that left the domain and were removed, live while
+    running and final when done, as the results file's /excluded records them (was: not reported at all)."""
+    import sphcore
+
+    job = server.submit(_flyers_scene(0.01), every=0.002, threads=1)
+    assert job["n_excluded"] is None                    # queued: no progress report yet
+    done = server.wait(job["id"], timeout=60)
+    assert done["status"] == "done", done
+    assert done["n_excluded"] == done["progress"]["n_excluded"] == 2, done
+    path = tmp_path / "ex.h5"
+    path.write_bytes(server.client.get(done["result"]["h5"]).content)
+    assert sphcore.load(path).summary()["excluded"] == 2
+    # while running: the live count, from the worker's progress reports
+    job = server.submit(_flyers_scene(50.0), every=0.5, threads=1)
+    running = server.wait(job["id"], timeout=60, check=lambda j: j["status"] == "running" and j["progress"]
+                          and j["progress"]["time"] > 0.005)
+    assert running["n_excluded"] == running["progress"]["n_excluded"] == 2, running
+    server.client.delete(f"/jobs/{job['id']}")
+    end = server.wait(job["id"], timeout=30)
+    assert end["status"] == "cancelled" and end["n_excluded"] == 2, end

@@ -131,3 +131,103 @@ def test_frame_count_matches_a_run(tmp_path):
         sim = sphcore.Simulation(sphcore.Scene.model_validate(dam(t_end=t_end)), threads=1)
         sim.run(t_end=t_end, every=every, output=str(tmp_path / "out.h5"), checkpoint_every=0)
         assert len(sphcore.load(tmp_path / "out.h5")) == _frames_written(t_end, every), (t_end, every)
+
+
+@pytest.mark.parametrize("progress", [None, {"step": 0, "time": 0.0}], ids=["no-report", "step-0"])
+def test_a_job_stopped_before_its_first_step_is_queued_again(setup, progress):
+    """A server stop between the claim of a job and its first step (a job submitted just before the stop):
+    queued again and run, not interrupted (was: 'interrupted', never run, with requeue_interrupted off)."""
+    s, store, sup = setup(requeue_interrupted=False)
+    store.submit(scene_name="dam_break", n_particles=1, scene_json="{}", options={}, max_queued=10)
+    job_id, attempt = store.claim_next()
+    if progress is not None:
+        store.progress(job_id, attempt, progress, {})
+    ran, _ = _running_job(store)          # this one made progress: interrupted, as before
+    sup.recover()
+    job = store.get(job_id)
+    assert job["status"] == "queued" and job["error"] is None, job
+    assert "before its first step" in job["note"], job["note"]
+    assert store.get(ran)["status"] == "interrupted"
+    assert store.claim_next() == (job_id, 2)       # (a new attempt number: a stale worker cannot write into it)
+
+
+def test_cancel_of_a_requeued_job_says_it_ran(setup):
+    """DELETE of a job queued again after a server stop: cancelled, its note naming the earlier attempt
+    (was: 'cancelled before it started', though its first attempt's frames are served)."""
+    s, store, sup = setup(requeue_interrupted=True)
+    job_id, attempt = _running_job(store)
+    sup.recover()
+    assert store.get(job_id)["status"] == "queued"
+    job = store.cancel(job_id)
+    assert job["status"] == "cancelled" and job["attempt"] == 1, job
+    assert "before it started" not in job["note"] and "after attempt 1" in job["note"], job["note"]
+    assert job["note"].startswith("re-queued after: server stopped"), job["note"]
+    fresh = store.submit(scene_name="dam_break", n_particles=1, scene_json="{}", options={}, max_queued=10)
+    assert store.cancel(fresh["id"])["note"] == "cancelled before it started"
+
+
+def test_a_failed_store_write_on_worker_death_is_retried(setup, monkeypatch):
+    """The supervisor forgets a dead worker only once its job's state is recorded: a store write failing
+    (disk full, database locked) is retried on the next tick (was: the job stayed 'running' for good)."""
+    import sqlite3
+
+    s, store, sup = setup()
+    job_id, attempt = _running_job(store)
+    proc = subprocess.Popen([sys.executable, "-c", "import os, signal; os.kill(os.getpid(), signal.SIGKILL)"])
+    proc.wait(timeout=30)
+    sup._running[job_id] = _Running(job_id, attempt, proc, s.data_dir / "worker.log")
+    real, calls = store.finish, []
+
+    def finish(*args, **kw):
+        calls.append(args)
+        if len(calls) == 1:
+            raise sqlite3.OperationalError("database or disk is full")
+        return real(*args, **kw)
+
+    monkeypatch.setattr(store, "finish", finish)
+    with pytest.raises(sqlite3.OperationalError):
+        sup._reap()                                    # (the loop logs it and ticks again)
+    assert store.get(job_id)["status"] == "running" and job_id in sup._running
+    sup._reap()
+    job = store.get(job_id)
+    assert job["status"] == "failed" and "SIGKILL" in job["error"]["reason"], job
+    assert job_id not in sup._running and len(calls) == 2
+
+
+def test_a_failed_progress_write_does_not_fail_the_run(tmp_path):
+    """The worker's periodic progress report or cancel-flag poll hitting a busy or full database skips that
+    report; the run goes on (was: the job failed with 'OperationalError: database is locked')."""
+    import json
+
+    from service.routers.jobs import validate_request
+    from service_fixtures import ROOT, dam
+
+    s = Settings(data_dir=tmp_path / "data", threads_per_job=1)
+    store = JobStore(s.db_path)
+    _, fields = validate_request(json.dumps({"scene": dam(t_end=0.02), "every": 0.01}).encode(), s)
+    job_id = store.submit(**fields, max_queued=10)["id"]
+    _, attempt = store.claim_next()
+    out = tmp_path / "out.h5"
+    code = f"""
+import sqlite3, sys
+from service.store import JobStore
+n = {{"progress": 0, "poll": 0}}
+def flaky(name):
+    real = getattr(JobStore, name)
+    def f(self, *a, **kw):
+        n[name] += 1
+        if n[name] in (2, 3):     # (the first report is the one before the run starts)
+            raise sqlite3.OperationalError("database is locked")
+        return real(self, *a, **kw)
+    return f
+JobStore.progress, JobStore.poll = flaky("progress"), flaky("poll")
+from service.worker import main
+sys.exit(main({["--db", str(s.db_path), "--job", job_id, "--attempt", str(attempt), "--out", str(out),
+                 "--progress-interval", "0.0001"]!r}))
+"""
+    r = subprocess.run([sys.executable, "-c", code], cwd=str(ROOT), capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    job = store.get(job_id)
+    assert job["status"] == "done", (job, r.stderr)
+    assert "progress not recorded: database is locked" in r.stderr
+    assert "cancel flag not read: database is locked" in r.stderr

@@ -56,7 +56,8 @@ def job_out(row: dict, settings: Settings) -> Job:
     links = {}
     if row["status"] not in ACTIVE and (settings.job_dir(row["id"]) / "out.h5").is_file():
         links = {"h5": f"/jobs/{row['id']}/result", "xmf": f"/jobs/{row['id']}/result.xmf"}
-    return Job.model_validate({**row, "result": links})
+    n_excluded = (row.get("progress") or {}).get("n_excluded")
+    return Job.model_validate({**row, "n_excluded": n_excluded, "result": links})
 
 
 def _estimated_steps(scene, t_end: float) -> Optional[float]:
@@ -75,23 +76,23 @@ def _frames_written(t_end: float, every: float) -> float:
     return 1 + math.ceil(ratio * (1 - 1e-9)) if math.isfinite(ratio) else math.inf
 
 
-_SCENE_LIMIT = re.compile(r"(?:Value error, )?particles: (\d+) particles exceed the limit of (\d+)")
+_SCENE_LIMIT = "particles exceed the limit max_particles="
 
 
 def _named_limit(e: dict, settings: Settings) -> dict:
-    """A validation error as the API reports it; the Scene's own particle-limit message (the limit comes from
-    the validation context) names the setting, as the service's other limits do."""
+    """A validation error as the API reports it; the Scene's particle-limit message (it names the setting:
+    the validation context gives max_particles_name) is placed at scene.particles."""
     item = {"loc": ["body", *e["loc"]], "msg": e["msg"], "type": e["type"]}
-    m = _SCENE_LIMIT.fullmatch(e["msg"])
-    if m and int(m.group(2)) == settings.max_particles:
-        item.update(loc=["body", "scene", "particles"],
-                    msg=f"{m.group(1)} particles exceed the limit max_particles={settings.max_particles}")
+    msg = e["msg"].removeprefix("Value error, ")
+    if msg.startswith("particles: ") and _SCENE_LIMIT in msg:
+        item.update(loc=["body", "scene", "particles"], msg=msg.removeprefix("particles: "))
     return item
 
 
 def validate_request(body: bytes, settings: Settings) -> tuple[JobRequest, dict]:
     try:
-        req = JobRequest.model_validate_json(body, context={"max_particles": settings.max_particles})
+        req = JobRequest.model_validate_json(body, context={"max_particles": settings.max_particles,
+                                                            "max_particles_name": "max_particles"})
     except ValidationError as exc:
         raise Invalid([_named_limit(e, settings)
                        for e in exc.errors(include_url=False, include_context=False, include_input=False)])
@@ -326,14 +327,25 @@ def _gauges(job_id, at, field, height, kinds, frames, settings: Settings, store:
         s = res.probe(points, fields, kinds=kinds, heights=heights, frames=idx)
     except (KeyError, OSError, ValidationError) as exc:  # a frame's dataset (or the stored scene) damaged
         raise _unreadable(job_id, exc) from None
-    except ValueError as exc:   # a gauge outside the domain: sphcore.probe names it points[k] / at[k]
-        msg = str(exc)
-        if msg.startswith("at"):
-            raise _query_invalid("height", "height" + msg[2:]) from None
-        raise _query_invalid("at", "at" + msg[6:] if msg.startswith("points") else msg) from None
+    except ValueError as exc:
+        # sphcore.probe's complaint about a gauge names it points[k] / at[k]: a 422 on the query parameter;
+        # any other is the file's (was: every ValueError a 422 blaming the `at` gauges)
+        gauge = _gauge_invalid(exc)
+        raise (gauge if gauge is not None else _unreadable(job_id, exc)) from None
     data = table(s, res.dim, fields, has_points=points is not None, has_heights=heights is not None)
     rows = [[float(v) if np.isfinite(v) else None for v in row] for row in data]
     return Gauges(columns=columns, rows=rows)
+
+
+def _gauge_invalid(exc: ValueError) -> Optional[Invalid]:
+    """sphcore.probe's complaint about a gauge (it names it points[k] / at[k]) as a 422 naming the query
+    parameter (at / height), or None for another error (the frame's data)."""
+    msg = str(exc)
+    if re.match(r"at\b", msg):
+        return _query_invalid("height", "height" + msg[2:])
+    if re.match(r"points\b", msg):
+        return _query_invalid("at", "at" + msg[6:])
+    return None
 
 
 def _xmf(job_id: str, h5: Path) -> Path:
@@ -360,6 +372,7 @@ def _xmf(job_id: str, h5: Path) -> Path:
 
 
 @router.get("/{job_id}/result.xmf", operation_id="get_result_xmf", summary="The XDMF sidecar (ParaView)",
+            response_class=Response,   # XML only (was also documented as application/json)
             responses={200: {"content": {"application/xml": {}}, "description": "XDMF file"}, **RESULT_RESPONSES})
 def get_result_xmf(job_id: str, settings: Settings = Depends(get_settings), store: JobStore = Depends(get_store)):
     """The XDMF sidecar, with its references to `out.h5` renamed to `<id>.h5` (the download name of
