@@ -35,17 +35,9 @@ def _err(msg: str):
 
 def _validation_message(exc) -> str:
     """One line naming the field(s) of a pydantic ValidationError."""
-    parts = []
-    for e in exc.errors():
-        loc = ".".join(str(p) for p in e.get("loc", ()) if p != "__root__")
-        msg = e.get("msg", "")
-        if msg.startswith("Value error, "):
-            msg = msg[len("Value error, "):]
-        inp = e.get("input")
-        if e.get("type") != "extra_forbidden" and isinstance(inp, (int, float, str)) and len(repr(inp)) <= 40:
-            msg += f" (got {inp!r})"  # the value given, as the builders' messages say it (not whole objects)
-        parts.append(f"{loc}: {msg}" if loc else msg)
-    return "; ".join(parts)
+    from .scene import validation_message
+
+    return validation_message(exc)
 
 
 def _check_writable(opt: str, path) -> None:

@@ -143,6 +143,11 @@ def interpolate(x, volume, values: dict, points, *, h: float, domain_lo, domain_
     dim = pts.shape[1]
     n_p = pts.shape[0]
     periodic = tuple(periodic)
+    ok = np.isfinite(x).all(axis=1) if x.ndim == 2 else np.ones(len(x), bool)
+    if not ok.all():   # a diverged run's last frame: particles without a position are nowhere near a gauge
+        x = x[ok]
+        volume = np.asarray(volume)[ok]
+        values = {k: np.asarray(a)[ok] for k, a in values.items()}
     if len(x) == 0:
         gi = gj = np.zeros(0, np.int64)
         r = np.zeros(0)

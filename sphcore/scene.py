@@ -18,7 +18,7 @@ import math
 from typing import Any, Literal, Optional
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictInt, ValidationInfo, field_validator, model_validator
 
 import contextvars
 
@@ -45,8 +45,33 @@ INTEGRATORS = ("symplectic", "pec")
 H_OVER_DX_RANGE = (1.0, 4.0)
 
 
+def validation_message(exc) -> str:
+    """One line naming the field(s) of a pydantic ValidationError (``run.cfl: Input should be greater than 0
+    (got -1)``): what the builders, from_arrays and the CLI report."""
+    parts = []
+    for e in exc.errors():
+        loc = ".".join(str(p) for p in e.get("loc", ()) if p != "__root__")
+        msg = e.get("msg", "")
+        if msg.startswith("Value error, "):
+            msg = msg[len("Value error, "):]
+        inp = e.get("input")
+        if e.get("type") != "extra_forbidden" and isinstance(inp, (int, float, str)) and len(repr(inp)) <= 40:
+            msg += f" (got {inp!r})"  # the value given, as the builders' messages say it (not whole objects)
+        parts.append(f"{loc}: {msg}" if loc else msg)
+    return "; ".join(parts)
+
+
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _no_bool_for_numbers(cls, value, info: ValidationInfo):
+        # pydantic's lax mode reads true as 1 (physics.rho0: true -> 1.0 kg/m^3): a boolean is taken only
+        # by a boolean field
+        if isinstance(value, bool) and cls.model_fields[info.field_name].annotation is not bool:
+            raise ValueError("expected a number, not a boolean")
+        return value
 
 
 class Physics(_Strict):
@@ -128,7 +153,8 @@ class Scene(_Strict):
     dim: Literal[2, 3] = 3
     domain_lo: list[float]
     domain_hi: list[float]
-    periodic: list[int] = Field(default_factory=list, description="periodic axes (0 = x, 1 = y, 2 = z)")
+    # (strict: JSON true / false are not axis numbers, so a boolean mask cannot pass for the axes 1, 0)
+    periodic: list[StrictInt] = Field(default_factory=list, description="periodic axes (0 = x, 1 = y, 2 = z)")
     h: float = Field(..., gt=0, description="smoothing length [m] (kernel support 2h)")
     dx: float = Field(..., gt=0, description="initial particle spacing [m]")
     physics: Physics

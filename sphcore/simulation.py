@@ -159,6 +159,7 @@ class Simulation:
         self._setup_geometry()
         arrays = validate_particles(scene.make_particles(), scene.dim, scene.domain_lo, scene.domain_hi,
                                     scene.periodic)
+        self._check_range(arrays)
         self._load_arrays(arrays)
         self.time = 0.0
         self.steps = 0
@@ -197,7 +198,7 @@ class Simulation:
         counts = [max(1, int(math.floor(box[a] / self.cutoff))) if a < d else 1 for a in range(3)]
         total = counts[0] * counts[1] * counts[2]
         if total >= MAX_TOTAL_CELLS:
-            raise ValueError(f"domain: {total:.3e} potential cells exceed the limit of {MAX_TOTAL_CELLS:.3e}; "
+            raise ValueError(f"domain: {total:,} potential cells reach the limit of 2^62 = {MAX_TOTAL_CELLS:,}; "
                              f"the domain is too large for h = {sc.h}")
         ncell = np.asarray(counts, dtype=np.int64)
         self.ncell = ncell
@@ -214,7 +215,10 @@ class Simulation:
             self._lo_bound[2], self._hi_bound[2] = -1.0, 1.0
         ph = sc.physics
         h = sc.h
-        norm = 21.0 / (16.0 * math.pi * h**3) if d == 3 else 7.0 / (4.0 * math.pi * h**2)
+        with np.errstate(all="ignore"):   # (inf in extreme units: _check_range then names it)
+            hh = np.float64(h)
+            norm = float(21.0 / (16.0 * math.pi * hh**3) if d == 3 else 7.0 / (4.0 * math.pi * hh**2))
+            gradc = float(5.0 * norm / hh**2)
         self.kernel_norm = norm
         mu_on = False  # decided from the particle arrays in _load_arrays
         g = [0.0, 0.0, 0.0]
@@ -222,7 +226,7 @@ class Simulation:
             g[:d] = ph.gravity
         self.consts = {
             "inv2h": 1.0 / (2.0 * h),
-            "gradc": 5.0 * norm / h**2,
+            "gradc": gradc,
             "eta2": (ph.eta_over_h * h) ** 2,
             "xi4": 4.0 * sc.xi,
             "viscous": mu_on,
@@ -231,6 +235,43 @@ class Simulation:
             "delta": float(ph.delta), "h": float(h), "c0": float(ph.c0),
             "dim": int(d),
         }
+
+    def _check_range(self, a: dict):
+        """Every particle value and kernel constant must be representable in the run precision: float32
+        holds magnitudes up to 3.4e38 and down to 1.2e-38, so a scene in extreme units (dx = 1e20 m gives a
+        mass of 1e43 kg; h = 1e-9 m a kernel gradient constant of 1e46) would otherwise run on inf and
+        zeros and finish "done".  A float64 scene can overflow its constants too (h ~ 1e-70)."""
+        fi = np.finfo(self.dtype)
+        big, tiny = float(fi.max), float(fi.tiny)
+        name = self.precision
+        fix = "use float64 or units that bring it in range" if name == "float32" else "use units that bring it in range"
+
+        def check(what, vals, underflow=True):
+            vals = np.abs(np.asarray(vals, dtype=np.float64)).ravel()
+            if not len(vals):
+                return
+            bad = ~np.isfinite(vals) | (vals > big)
+            if bad.any():
+                k = int(np.argmax(bad))
+                raise ValueError(f"{what} = {vals[k]:.4g} exceeds {name}'s range (magnitudes up to {big:.3g}): {fix}")
+            under = (vals > 0) & (vals < tiny) if underflow else np.zeros(0, bool)
+            if under.any():
+                k = int(np.argmax(under))
+                raise ValueError(f"{what} = {vals[k]:.4g} is below {name}'s smallest normal number ({tiny:.3g}): {fix}")
+
+        # (a position or a velocity that rounds to 0 is harmless; a mass or a density that does is not)
+        check("particles.x - domain_lo", a["x"] - np.asarray(self.scene.domain_lo), underflow=False)
+        check("particles.v", a["v"], underflow=False)
+        check("particles.mu", a["mu"], underflow=False)
+        for key in ("rho", "mass"):
+            check(f"particles.{key}", a[key])
+        c = self.consts
+        check("kernel constant 1 / 2h", c["inv2h"])
+        check("kernel gradient constant 5 norm / h^2", c["gradc"])
+        check("viscous eta^2 = (physics.eta_over_h h)^2", c["eta2"])
+        ph = self.scene.physics
+        with np.errstate(all="ignore"):
+            check("Tait stiffness B = rho0 c0^2 / gamma", np.float64(ph.rho0) * ph.c0 * ph.c0 / ph.gamma)
 
     def _load_arrays(self, a: dict):
         n = a["x"].shape[0]
@@ -509,7 +550,8 @@ class Simulation:
         ph = self.scene.physics
         h = self.scene.h
         rho_max = st["rho_max"] if st["n_fluid"] else ph.rho0
-        c_max = ph.c0 * (max(rho_max, 1e-30) / ph.rho0) ** (0.5 * (ph.gamma - 1.0))
+        with np.errstate(over="ignore"):   # (inf for a density far off rho0: the health check names it)
+            c_max = float(ph.c0 * np.float64(max(rho_max, 1e-30) / ph.rho0) ** (0.5 * (ph.gamma - 1.0)))
         dt = run.cfl * h / (c_max + math.sqrt(st["vmax2"]))
         amax = math.sqrt(st["amax2"])
         if amax > 0:
@@ -868,6 +910,13 @@ class Simulation:
             checkpoint_every = run.checkpoint_every
         _callable_or_none("progress", progress)
         _callable_or_none("cancel", cancel)
+        if output is not None and getattr(self, "_wrote", None) and os.path.exists(str(output)):
+            from .io import _same_path
+
+            if _same_path(self._wrote, output):   # the writer would start the file anew: those frames would go
+                raise ValueError(f"output {output}: holds this simulation's earlier frames, which a new run() "
+                                 f"would overwrite; write to another file (or run once to the final t_end, with "
+                                 f"checkpoint_every to continue later by Simulation.resume)")
         # the run's settings go into the scene that the results file and its checkpoints store, so that
         # Simulation.resume continues to the same t_end, on the same frame grid, with the same checkpoints
         ck_store = checkpoint_every if checkpoint_every else None
@@ -878,6 +927,7 @@ class Simulation:
             from . import io as _io
 
             writer = _io.ResultWriter.for_simulation(self, output)   # refuses an uncreatable path by name
+            self._wrote = str(output)
         wall0 = _time.perf_counter()
         step0 = self.steps
         status, reason = "done", None
@@ -908,7 +958,10 @@ class Simulation:
 
         def next_output_time(t):
             # a fixed grid k * every: a resumed run writes its frames at the same steps as the continuous run
-            return (math.floor(t / every * (1 + 1e-12)) + 1) * every
+            q = t / every * (1 + 1e-12)
+            if not math.isfinite(q):   # (a fixed dt of 1e308, or a subnormal every: past any grid point)
+                return math.inf
+            return (math.floor(q) + 1) * every
 
         # Ctrl-C stops at the next step boundary (a second Ctrl-C interrupts at once): a state caught
         # half-way through a step is never written as a frame or a checkpoint

@@ -21,7 +21,7 @@ def _bench():
     (["--trade", "--quick", "--plot", "x.txt"], "--plot x.txt: the picture's format comes from its suffix"),
     (["--quick", "--n", "5e4"], "--quick: runs N = 2000"),
     (["--physics", "--scene", "dam_break"], "--scene: --physics runs its own four cases"),
-    (["--physics", "--dim", "2", "--n", "30", "--threads", "1"], "--scene periodic_box --dim 2 --n 30: periodic axis 0"),
+    (["--physics", "--dim", "2", "--n", "30", "--threads", "1"], "--n 30: scene 'periodic_box': periodic axis 0"),
     (["--reuse", "--dim", "2", "--n", "36", "--threads", "1"], "skin 0.2: periodic axis 0: domain length 0.06"),
 ])
 def test_bad_options_are_one_line_naming_the_option(capsys, args, words):

@@ -180,3 +180,21 @@ def test_wall_particles_are_read_only_when_asked():
         ref, _ = _brute(st.x[sel], (st.mass / st.rho)[sel], st.p[sel], np.array(q), sim.scene.h, 2, box, ())
         assert np.allclose(got, ref, rtol=1e-12)
     assert sim.probe(q, kinds="all")["support"][0] > 1.5 * sim.probe(q)["support"][0]
+
+
+def test_particles_without_a_finite_position_are_left_out():
+    # a diverged run's last frame holds NaN / inf positions (scipy's KD-tree refused the whole frame): the
+    # gauges read the other particles, exactly as if those were absent
+    rng = np.random.default_rng(3)
+    x = rng.random((300, 2)) * 0.5
+    vol = np.full(300, 1e-3)
+    f = rng.normal(size=300)
+    pts = rng.random((10, 2)) * 0.5
+    bad = x.copy()
+    bad[[4, 50, 77]] = [[np.nan, 0.1], [np.inf, np.inf], [0.2, -np.inf]]
+    kw = dict(h=0.05, domain_lo=[0, 0], domain_hi=[0.5, 0.5])
+    got = probe.interpolate(bad, vol, {"f": f}, pts, **kw)
+    keep = np.ones(300, bool)
+    keep[[4, 50, 77]] = False
+    ref = probe.interpolate(x[keep], vol[keep], {"f": f[keep]}, pts, **kw)
+    assert np.array_equal(got["f"], ref["f"]) and np.array_equal(got["support"], ref["support"])

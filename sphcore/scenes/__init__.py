@@ -123,7 +123,12 @@ def register(make, particles, estimate, check=None):
             values = model.model_validate(named)
         except pydantic.ValidationError as exc:
             raise ValueError(f"scene {make.__name__!r}: {params_message(exc)}") from None
-        return make(**{k: getattr(values, k) for k in named}, **run)
+        try:
+            return make(**{k: getattr(values, k) for k in named}, **run)
+        except pydantic.ValidationError as exc:   # a Run field, or the Scene's own checks: one line, by name
+            from ..scene import validation_message
+
+            raise ValueError(f"scene {make.__name__!r}: {validation_message(exc)}") from None
 
     entry = Entry(make.__name__, checked, particles, estimate, inspect.getdoc(make) or "", model, check)
     BUILDERS[entry.name] = entry
@@ -158,43 +163,116 @@ def from_arrays(x, v=None, rho=None, mass=None, kind=None, *, h, domain, periodi
     scalar or (N,); domain: (lo, hi) sequences of dim floats; periodic: axes; dx: spacing
     (default h / 1.3); c0 default 10 x a velocity scale (max |v|, or 1 m/s); run: Run fields.
     """
-    from ..scene import Particles, Physics, Run, Scene
+    from ..scene import Particles, Physics, Run, Scene, validation_message
 
-    x = np.asarray(x, dtype=np.float64)
+    x = _numbers(x, "x")
     if x.ndim != 2 or x.shape[1] not in (2, 3):
         raise ValueError(f"x must have shape (N, 2) or (N, 3), got {x.shape}")
     n, dim = x.shape
-    lo, hi = domain
-    dx = float(h) / 1.3 if dx is None else float(dx)
+    lo, hi = _domain(domain, dim)
+    h = _scalar(h, "h")
+    dx = h / 1.3 if dx is None else _scalar(dx, "dx")
+    periodic = _axes(periodic, dim)
 
     def _opt(a, shape, field):
         if a is None:
             return None
-        a = np.asarray(a, dtype=np.float64)
+        a = _numbers(a, field)
         if a.shape != shape:
             raise ValueError(f"{field} must have shape {shape}, got {a.shape}")
         return a.tolist()
 
-    mu = np.asarray(viscosity, dtype=np.float64)
+    mu = _numbers(viscosity, "viscosity")
     if mu.ndim == 0:
         mu_list, mu_scalar = None, float(mu)
     else:
-        mu_list, mu_scalar = _opt(mu, (n,), "viscosity"), float(mu.max(initial=0.0))
+        mu_list = _opt(mu, (n,), "viscosity")
+        bad = np.flatnonzero(~np.isfinite(mu))
+        if len(bad):
+            raise ValueError(f"viscosity must be finite (particle {bad[0]} has {mu[bad[0]]})")
+        mu_scalar = float(mu.max(initial=0.0))
     if c0 is None:
-        va = np.asarray(v, dtype=np.float64) if v is not None else np.zeros((0, dim))
+        va = _numbers(v, "v") if v is not None else np.zeros((0, dim))
         if not np.isfinite(va).all():   # (the default c0 is taken from |v|)
             i = int(np.argmax(~np.isfinite(va).all(axis=-1)))
             raise ValueError(f"particles.v must be finite (particle {i} is {va[i]})")
         vmax = float(np.abs(va).max(initial=0.0))
         c0 = 10.0 * max(vmax, 1.0)
-    particles = Particles(
-        x=x.tolist(), v=_opt(v, (n, dim), "v"), rho=_opt(rho, (n,), "rho"), mass=_opt(mass, (n,), "mass"),
-        kind=None if kind is None else np.asarray(kind, dtype=int).tolist(), mu=mu_list,
-    )
-    physics = Physics(rho0=rho0, c0=c0, gamma=gamma, viscosity=mu_scalar, delta=delta,
-                      gravity=None if gravity is None else [float(g) for g in gravity])
-    return Scene(name=name, dim=dim, domain_lo=[float(a) for a in lo], domain_hi=[float(a) for a in hi],
-                 periodic=list(periodic), h=float(h), dx=dx, physics=physics, run=Run(**run), particles=particles)
+    if gravity is not None:
+        g = _numbers(gravity, "gravity")
+        if g.shape != (dim,):
+            raise ValueError(f"gravity must be a sequence of {dim} numbers (dim = {dim}), got shape {g.shape}")
+        gravity = g.tolist()
+    try:
+        particles = Particles(x=x.tolist(), v=_opt(v, (n, dim), "v"), rho=_opt(rho, (n,), "rho"),
+                              mass=_opt(mass, (n,), "mass"), kind=_kinds(kind, n), mu=mu_list)
+        physics = Physics(rho0=rho0, c0=c0, gamma=gamma, viscosity=mu_scalar, delta=delta, gravity=gravity)
+        return Scene(name=name, dim=dim, domain_lo=lo, domain_hi=hi, periodic=periodic, h=h, dx=dx,
+                     physics=physics, run=Run(**run), particles=particles)
+    except pydantic.ValidationError as exc:   # one line naming the field, as the builders' messages
+        raise ValueError(f"from_arrays: {validation_message(exc)}") from None
+
+
+def _numbers(value, name: str) -> np.ndarray:
+    """A real-valued float64 array, or a ValueError naming the argument (ragged, complex, text, None)."""
+    try:
+        a = np.asarray(value)
+    except ValueError:      # ragged nesting
+        raise ValueError(f"{name}: expected a regular array of numbers (rows of equal length)") from None
+    if a.dtype.kind == "c":
+        raise ValueError(f"{name}: complex values are not accepted")
+    if a.dtype.kind not in "iuf":
+        raise ValueError(f"{name}: expected numbers, got {a.dtype.name} values ({np.ravel(a)[:3].tolist()!r}...)"
+                         if a.size else f"{name}: expected numbers")
+    return a.astype(np.float64)
+
+
+def _scalar(value, name: str) -> float:
+    a = _numbers(value, name)
+    if a.ndim != 0:
+        raise ValueError(f"{name} must be one number, got shape {a.shape}")
+    return float(a)
+
+
+def _domain(domain, dim: int):
+    """(lo, hi), each a sequence of dim numbers."""
+    try:
+        lo, hi = domain
+    except (TypeError, ValueError):
+        raise ValueError(f"domain must be (lo, hi), two sequences of {dim} numbers, got {domain!r}") from None
+    out = []
+    for side, vals in (("lo", lo), ("hi", hi)):
+        a = _numbers(vals, f"domain {side}")
+        if a.shape != (dim,):
+            raise ValueError(f"domain {side} must have {dim} numbers (dim = {dim}), got shape {a.shape}")
+        out.append(a.tolist())
+    return out
+
+
+def _axes(periodic, dim: int) -> list:
+    """Periodic axis indices (0 = x, 1 = y, 2 = z); a boolean mask is not taken for indices."""
+    try:
+        axes = list(periodic)
+    except TypeError:
+        raise ValueError(f"periodic must be a sequence of axis indices, e.g. (0,) or (0, 1), got {periodic!r}") from None
+    for a in axes:
+        if isinstance(a, (bool, np.bool_)) or not isinstance(a, (int, np.integer)):
+            raise ValueError(f"periodic must list axis indices in [0, {dim - 1}] (0 = x, 1 = y, 2 = z), "
+                             f"got {periodic!r}")
+    return [int(a) for a in axes]
+
+
+def _kinds(kind, n: int):
+    """Particle kinds as whole numbers (0 fluid, 1 wall): 0.9 is refused, not truncated."""
+    if kind is None:
+        return None
+    k = _numbers(kind, "kind")
+    if k.shape != (n,):
+        raise ValueError(f"kind must have shape ({n},), got {k.shape}")
+    bad = np.flatnonzero(~np.isin(k, (0.0, 1.0)))
+    if len(bad):
+        raise ValueError(f"particles.kind must be 0 (fluid) or 1 (wall) (particle {bad[0]} has {k[bad[0]]:g})")
+    return k.astype(int).tolist()
 
 
 from . import dam_break as _dam_break  # noqa: E402,F401  (registers)

@@ -1,0 +1,125 @@
+"""from_arrays' inputs and the run precision's range: every bad argument a one-line ValueError naming it
+(never a bare TypeError from numpy, a truncated value, or a run on inf and zeros that ends "done")."""
+import json
+
+import numpy as np
+import pydantic
+import pytest
+
+import sphcore
+from sphcore.scenes import from_arrays
+
+X = np.random.default_rng(0).random((4, 2)) * 0.5
+D = ([0.0, 0.0], [1.0, 1.0])
+
+
+@pytest.mark.parametrize("kwargs, words", [
+    ({"domain": (0, 1)}, "domain lo must have 2 numbers"),
+    ({"domain": 5}, "domain must be (lo, hi)"),
+    ({"gravity": -9.81}, "gravity must be a sequence of 2 numbers"),
+    ({"periodic": 0}, "periodic must be a sequence of axis indices"),
+    ({"periodic": (True, False)}, "periodic must list axis indices in [0, 1]"),
+    ({"periodic": (0.0,)}, "periodic must list axis indices"),
+    ({"h": np.array([0.05])}, "h must be one number, got shape (1,)"),
+    ({"h": "big"}, "h: expected numbers"),
+    ({"x": [[0.1, 0.2], [0.3]]}, "x: expected a regular array of numbers"),
+    ({"x": X + 0.3j}, "x: complex values are not accepted"),
+    ({"kind": [0, None, 0, 0]}, "kind: expected numbers"),
+    ({"kind": [0.9, 0, 0, 0]}, "particles.kind must be 0 (fluid) or 1 (wall) (particle 0 has 0.9)"),
+    ({"kind": [0, 0, 1.5, 0]}, "(particle 2 has 1.5)"),
+    ({"viscosity": "a"}, "viscosity: expected numbers"),
+    ({"viscosity": [1e-3, np.nan, 1e-3, 1e-3]}, "viscosity must be finite (particle 1 has nan)"),
+    ({"v": [[0, 0], [0, 0], [0, 0]]}, "v must have shape (4, 2)"),
+    ({"rho": [1000.0, -1.0, 1000.0, 1000.0]}, "from_arrays: particles.rho must be > 0 (particle 1"),
+    ({"cfl": -1}, "from_arrays: cfl: Input should be greater than 0 (got -1)"),
+])
+def test_bad_arguments_are_one_line_naming_the_argument(kwargs, words):
+    args = {"x": X, "h": 0.05, "domain": D, **kwargs}
+    x = args.pop("x")
+    with pytest.raises(ValueError) as e:
+        from_arrays(x, **args)
+    msg = str(e.value)
+    assert words in msg and "\n" not in msg and "errors.pydantic.dev" not in msg, msg
+
+
+def test_whole_number_kinds_of_any_dtype_are_taken():
+    for kind in ([0, 1, 0, 1], np.array([0.0, 1.0, 0.0, 1.0]), np.array([0, 1, 0, 1], np.int8)):
+        assert from_arrays(X, kind=kind, h=0.05, domain=D).particles.kind == [0, 1, 0, 1]
+
+
+def test_a_scene_json_with_boolean_periodic_axes_is_refused():
+    d = json.loads(sphcore.scenes.periodic_box(dim=2, n_side=8).model_dump_json())
+    assert d["periodic"] == [0, 1]
+    sphcore.Scene.model_validate_json(json.dumps(d))
+    d["periodic"] = [True]
+    with pytest.raises(pydantic.ValidationError) as e:
+        sphcore.Scene.model_validate_json(json.dumps(d))
+    assert sphcore.scene.validation_message(e.value) == "periodic.0: Input should be a valid integer (got True)"
+
+
+def test_builder_errors_from_run_fields_are_one_line():
+    with pytest.raises(ValueError) as e:
+        sphcore.scenes.periodic_box(dim=2, n_side=8, cfl=0)
+    assert str(e.value).startswith("scene 'periodic_box': cfl: Input should be greater than 0 (got 0)")
+    assert "\n" not in str(e.value)
+
+
+@pytest.mark.parametrize("make, precision, words", [
+    # dx = 1e20 m: mass rho0 dx^2 = 1e43 (float32 ran on inf masses and zero forces, status done)
+    (lambda: sphcore.scenes.periodic_box(dim=2, n_side=8, dx=1e20), "float32",
+     "particles.mass = 1e+43 exceeds float32's range (magnitudes up to 3.4e+38): use float64"),
+    (lambda: from_arrays(X, mass=np.full(4, 1e39), h=0.05, domain=D), "float32", "particles.mass = 1e+39"),
+    (lambda: from_arrays(X, mass=np.full(4, 1e-40), h=0.05, domain=D), "float32",
+     "particles.mass = 1e-40 is below float32's smallest normal number"),
+    # 3D h = 1e-9 m: the kernel gradient constant ~1e45
+    (lambda: from_arrays(np.random.default_rng(1).random((8, 3)) * 3e-9, h=1e-9, domain=([0] * 3, [4e-9] * 3)),
+     "float32", "kernel gradient constant 5 norm / h^2"),
+    (lambda: from_arrays(X * 1e-100, h=1e-100, domain=([0, 0], [1e-100, 1e-100])), "float64",
+     "kernel gradient constant 5 norm / h^2 = inf exceeds float64's range (magnitudes up to 1.8e+308): use units"),
+    (lambda: from_arrays(X, h=0.05, domain=D, c0=1e200), "float64", "Tait stiffness B = rho0 c0^2 / gamma = inf"),
+])
+def test_values_beyond_the_run_precision_are_refused_by_name(make, precision, words):
+    scene = make()
+    with pytest.raises(ValueError) as e:
+        sphcore.Simulation(scene, precision=precision)
+    assert words in str(e.value), str(e.value)
+    if precision == "float32" and "1e-9" not in words:
+        sphcore.Simulation(scene, precision="float64").evaluate()     # float64 holds them
+
+
+def test_a_second_run_to_the_same_file_is_refused_and_the_file_kept(tmp_path):
+    out = tmp_path / "tw.h5"
+    sim = sphcore.Simulation(sphcore.scenes.periodic_box(dim=2, n_side=8), threads=1)
+    sim.run(t_end=1e-3, output=str(out), every=5e-4)
+    steps = list(sphcore.load(out).steps)
+    assert steps[0] == 0
+    with pytest.raises(ValueError, match="holds this simulation's earlier frames, which a new run"):
+        sim.run(t_end=2e-3, output=str(out), every=5e-4)
+    assert list(sphcore.load(out).steps) == steps and sphcore.load(out).status == "done"
+    sim.run(t_end=2e-3, output=str(tmp_path / "next.h5"), every=5e-4)     # another file: fine
+    assert sphcore.load(tmp_path / "next.h5").steps[0] == steps[-1]
+
+
+@pytest.mark.parametrize("path", [("physics", "rho0"), ("physics", "c0"), ("run", "cfl"), ("run", "dt"), ("h",)])
+def test_a_scene_json_boolean_is_not_a_number(path):
+    d = json.loads(sphcore.scenes.periodic_box(dim=2, n_side=8).model_dump_json())
+    t = d
+    for p in path[:-1]:
+        t = t[p]
+    t[path[-1]] = True          # pydantic's lax mode read it as 1
+    with pytest.raises(pydantic.ValidationError) as e:
+        sphcore.Scene.model_validate_json(json.dumps(d))
+    assert sphcore.scene.validation_message(e.value) == f"{'.'.join(path)}: expected a number, not a boolean (got True)"
+    d["physics"]["wall_rho_floor"] = False          # a boolean field still takes one
+    t[path[-1]] = 0.2 if path[-1] in ("cfl", "dt") else 1000.0 if path[-1] == "rho0" else 0.013 if path == ("h",) else 20.0
+    sphcore.Scene.model_validate_json(json.dumps(d))
+
+
+def test_a_huge_fixed_time_step_or_a_subnormal_t_end_stops_by_name():
+    # (next_output_time raised OverflowError: t / every was inf)
+    s = sphcore.scenes.periodic_box(dim=2, n_side=8)
+    with pytest.raises(sphcore.SimulationDiverged, match="at step 1"):
+        sphcore.Simulation(s.with_run(dt=1e308), threads=1).run(t_end=0.02)
+    sim = sphcore.Simulation(s, threads=1)
+    sim.run(t_end=1e-320)
+    assert sim.steps == 1
