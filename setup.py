@@ -16,6 +16,7 @@ import numpy as np
 from Cython.Build import cythonize
 from setuptools import Extension, setup
 from setuptools.command.build_ext import build_ext
+from setuptools.command.build_py import build_py
 
 MODULES = ["_openmp", "cells", "pairs", "interaction", "update"]
 DEBUG = os.environ.get("SPHCORE_DEBUG", "0") not in ("", "0")
@@ -114,11 +115,22 @@ class BuildExtWithInfo(build_ext):
         super().run()
 
 
+class BuildPyWithBench(build_py):
+    """Ship the benchmark (bench/bench.py, outside the package) in the wheel as sphcore/_bench/bench.py, so that
+    `sphcore bench` works from any install, not only from a checkout."""
+
+    def run(self):
+        super().run()
+        dest = os.path.join(self.build_lib, "sphcore", "_bench")
+        os.makedirs(dest, exist_ok=True)
+        self.copy_file(os.path.join("bench", "bench.py"), os.path.join(dest, "bench.py"))
+
+
 setup(
     ext_modules=cythonize(
         extensions,
         compiler_directives=directives,
         compile_time_env={"SPHCORE_HAVE_OPENMP": HAVE_OPENMP},
     ),
-    cmdclass={"build_ext": BuildExtWithInfo},
+    cmdclass={"build_ext": BuildExtWithInfo, "build_py": BuildPyWithBench},
 )

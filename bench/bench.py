@@ -23,6 +23,7 @@ keeps the configurations measured so far (table and --json, "interrupted": true;
 from __future__ import annotations
 
 import argparse
+import glob
 import json
 import math
 import os
@@ -36,7 +37,11 @@ import tracemalloc
 import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, os.path.dirname(HERE))
+# run from a checkout: its sphcore when built in place (python setup.py build_ext --inplace); otherwise the
+# installed one (an unbuilt checkout's sphcore/ would hide it: No module named 'sphcore._openmp')
+_ROOT = os.path.dirname(HERE)
+if glob.glob(os.path.join(_ROOT, "sphcore", "_openmp.*.so")) or glob.glob(os.path.join(_ROOT, "sphcore", "_openmp.*.pyd")):
+    sys.path.insert(0, _ROOT)
 
 import sphcore  # noqa: E402
 from sphcore.scene import DEFAULT_MAX_PARTICLES, INTEGRATORS, PRECISIONS, STRATEGIES  # noqa: E402

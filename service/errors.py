@@ -1,4 +1,4 @@
-"""Exception handlers: known failures become 4xx (or 503 for a busy database), never a bare 500."""
+"""Exception handlers: known failures become 4xx (503 for a busy database, 507 for a full disk), never a bare 500."""
 from __future__ import annotations
 
 import logging
@@ -20,6 +20,9 @@ def install(app: FastAPI):
     @app.exception_handler(sqlite3.OperationalError)
     async def db_busy(request: Request, exc: sqlite3.OperationalError):
         log.warning("database error on %s %s: %s", request.method, request.url.path, exc)
+        if "full" in str(exc).lower():   # "database or disk is full": a retry in a second will not help
+            return JSONResponse(status_code=507, content={"detail": f"job store cannot write, the data directory's "
+                                                                    f"disk is full: {exc}"})
         return JSONResponse(status_code=503, content={"detail": f"job store busy, retry: {exc}"},
                             headers={"Retry-After": "1"})
 

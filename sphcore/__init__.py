@@ -24,14 +24,19 @@ def load(path):
 
 def build_info() -> dict:
     """How the extensions were built (flags, OpenMP), what OpenMP reports now, and the instruction set
-    the cell walk and the reftable row kernel pick on this CPU (`simd`; SPHCORE_SIMD caps it)."""
+    the cell walk and the reftable row kernel use (`simd`: the best this CPU has, `simd_cpu`, capped by
+    SPHCORE_SIMD when it is set)."""
+    import os
+
     try:
         from ._build_info import BUILD_INFO
     except ImportError:  # pragma: no cover - source tree without a build
         BUILD_INFO = {}
-    from .interaction import stencil_isa
+    from .interaction import STENCIL_ISAS, isa_index, stencil_isa
 
-    return {**BUILD_INFO, **openmp_info(), "simd": stencil_isa()}
+    cap = os.environ.get("SPHCORE_SIMD") or None
+    used = STENCIL_ISAS[isa_index(cap)] if cap in STENCIL_ISAS else stencil_isa()
+    return {**BUILD_INFO, **openmp_info(), "simd": used, "simd_cpu": stencil_isa()}
 
 
 __all__ = ["Cancelled", "ParticleState", "Physics", "Run", "Scene", "Simulation", "SimulationDiverged",

@@ -29,6 +29,7 @@ def openmp_info():
     return {
         "openmp": bool(SPHCORE_OPENMP_ENABLED),
         "max_threads": int(effective_threads(None)),
-        "num_procs": int(omp_get_num_procs()),
+        # (the processors OpenMP sees; os.cpu_count() in a build without OpenMP, whose stub says 1)
+        "num_procs": int(omp_get_num_procs()) if SPHCORE_OPENMP_ENABLED else int(os.cpu_count() or 1),
         "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS"),
     }

@@ -533,10 +533,12 @@ def cmd_serve(args) -> int:
 def cmd_bench(rest) -> int:
     import runpy
 
-    script = Path(os.environ.get("SPHCORE_BENCH_SCRIPT")
-                  or Path(__file__).resolve().parent.parent / "bench" / "bench.py")
+    # the checkout's bench/bench.py (source tree, editable install), else the copy a wheel carries
+    here = Path(__file__).resolve().parent
+    tree, wheel = here.parent / "bench" / "bench.py", here / "_bench" / "bench.py"
+    script = Path(os.environ.get("SPHCORE_BENCH_SCRIPT") or (tree if tree.exists() else wheel))
     if not script.exists():
-        _err(f"bench: {script} not found (the benchmark ships with the source tree)")
+        _err(f"bench: {script} not found (neither the source tree's bench/bench.py nor the installed copy)")
         return EXIT_USAGE
     argv, prog = sys.argv, os.environ.get("SPHCORE_BENCH_PROG")
     sys.argv = [str(script)] + list(rest)

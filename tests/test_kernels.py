@@ -403,3 +403,15 @@ def test_small_runs_use_fewer_threads(monkeypatch):
     assert two.threads_used == two.threads
     monkeypatch.setattr(sphcore.Simulation, "min_particles_per_thread", 0)
     assert two.threads_used == two.threads
+
+
+def test_build_info_reports_the_simd_cap_and_the_processors(monkeypatch):
+    import os
+
+    best = sphcore.build_info()["simd_cpu"]
+    assert sphcore.build_info()["simd"] == best
+    monkeypatch.setenv("SPHCORE_SIMD", "generic")
+    info = sphcore.build_info()
+    assert info["simd"] == "generic" and info["simd_cpu"] == best     # (was: the CPU's best, cap ignored)
+    assert sphcore.Simulation(sphcore.scenes.periodic_box(dim=2, n_side=8)).info()["simd"] == "generic"
+    assert info["num_procs"] == (os.cpu_count() if not info["openmp"] else info["num_procs"]) >= 1

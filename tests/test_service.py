@@ -70,6 +70,10 @@ def test_info_endpoints(server):
         assert list(paths[path]["get"]["responses"]["200"]["content"]) == [media], (path, paths[path]["get"])
     job = paths["/jobs/{job_id}"]["get"]["responses"]["200"]["content"]["application/json"]["schema"]
     assert job == {"$ref": "#/components/schemas/Job"}
+    for path, ops in paths.items():     # the store's errors (service/errors.py) on every job route
+        if path.startswith("/jobs"):
+            for op in ops.values():
+                assert {"503", "507"} <= set(op["responses"]), (path, op["responses"].keys())
     comps = server.client.get("/openapi.json").json()["components"]["schemas"]
     assert {"n_excluded", "n_particles"} <= set(comps["Job"]["properties"])
     assert "n_excluded" in comps["Progress"]["properties"]

@@ -231,3 +231,29 @@ sys.exit(main({["--db", str(s.db_path), "--job", job_id, "--attempt", str(attemp
     assert job["status"] == "done", (job, r.stderr)
     assert "progress not recorded: database is locked" in r.stderr
     assert "cancel flag not read: database is locked" in r.stderr
+
+
+def test_a_full_disk_is_507_and_a_locked_store_503():
+    import sqlite3
+
+    from fastapi import FastAPI
+    from fastapi.testclient import TestClient
+
+    from service import errors
+
+    app = FastAPI()
+    errors.install(app)
+
+    @app.get("/full")
+    def full():
+        raise sqlite3.OperationalError("database or disk is full")
+
+    @app.get("/locked")
+    def locked():
+        raise sqlite3.OperationalError("database is locked")
+
+    c = TestClient(app, raise_server_exceptions=False)
+    r = c.get("/full")
+    assert r.status_code == 507 and "disk is full" in r.json()["detail"] and "retry-after" not in r.headers
+    r = c.get("/locked")
+    assert r.status_code == 503 and "busy, retry" in r.json()["detail"] and r.headers["retry-after"] == "1"

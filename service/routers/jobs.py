@@ -18,7 +18,10 @@ from ..models import Gauges, Job, JobList, JobRequest, Message, Status, Validati
 from ..settings import Settings
 from ..store import JobStore
 
-router = APIRouter(prefix="/jobs", tags=["jobs"])
+#: every job route reads or writes the job store (service/errors.py)
+STORE_ERRORS = {503: {"model": Message, "description": "job store busy (locked): retry after Retry-After s"},
+                507: {"model": Message, "description": "job store cannot write: the data directory's disk is full"}}
+router = APIRouter(prefix="/jobs", tags=["jobs"], responses=STORE_ERRORS)
 
 NOT_FOUND = {404: {"model": Message, "description": "unknown job id"}}
 REQUEST_BODY = {
