@@ -651,7 +651,8 @@ def main(argv=None):
     ap.add_argument("--physics", action="store_true", help="inviscid vs viscous, walls vs periodic")
     ap.add_argument("--trade", action="store_true", help="accuracy vs speed sweep")
     ap.add_argument("--quick", action="store_true",
-                    help="smoke test: the sweep at N = 2000; --trade with a quarter of each case's simulated time")
+                    help="smoke test: the sweep at N = 2000 (seconds); --trade with a quarter of each case's simulated "
+                         "time (a few minutes on 2 cores)")
     ap.add_argument("--plot", default=None, help="PNG for the --trade Pareto plot")
     args = ap.parse_args(argv)
 

@@ -401,7 +401,7 @@ def cmd_info(args) -> int:
     status = s["status"]
     if status == "running":
         status += " (not finalised: the writer was killed or is still running)"
-    print(f"  status: {status}" + (f" -- {s['reason']}" if s["reason"] else ""))
+    print(f"  status: {status}" + (f" -- {s['reason']}" if s["reason"] and s["reason"] != s["status"] else ""))
     if len(res):
         print(f"  frames: {len(res)}, t = {s['t_first']:.6g} .. {s['t_last']:.6g} s, steps {int(res.steps[0])} .. "
               f"{int(res.steps[-1])}")

@@ -211,6 +211,8 @@ def test_ctrl_c_stops_cleanly_and_finalises(tmp_path):
     assert res.checkpoints and res.checkpoints[-1][1] == res.steps[-1]      # a checkpoint at the stop
     assert (tmp_path / "int.xmf").exists()
     assert res.verify() == []
+    info = sphcore_cmd("info", "int.h5", cwd=tmp_path).stdout
+    assert "status: cancelled\n" in info, info          # (was "cancelled -- cancelled")
     # the stop happened at a step boundary: resuming continues the uninterrupted run bit for bit
     stopped = int(res.steps[-1])
     r = sphcore_cmd("run", "--resume", "int.h5", "--max-steps", "5", "--threads", "1", "--no-plot", cwd=tmp_path)
