@@ -312,6 +312,8 @@ def cmd_run(args) -> int:
                 old[sig] = signal.signal(sig, _on_signal)
             except ValueError:  # pragma: no cover - not the main thread
                 pass
+    from .io import ResultsFileError
+
     wall0 = _time.perf_counter()
     code, status = EXIT_OK, "done"
     try:
@@ -321,6 +323,9 @@ def cmd_run(args) -> int:
         bar.close()
         print(f"sphcore: diverged: {exc}", file=sys.stderr)
         code, status = EXIT_DIVERGED, "diverged"
+    except ResultsFileError as exc:       # the output cannot be opened or appended to: nothing was run
+        bar.close()
+        raise UsageError(f"{'--resume' if args.resume else '-o'}: {exc}") from None
     except (KeyboardInterrupt, sphcore.Cancelled):
         bar.close()
         from .io import CheckpointError, read_checkpoint
@@ -428,6 +433,12 @@ def cmd_plot(args) -> int:
     res = _open_result(args.file)
     if args.output:
         _check_writable("-o", args.output)
+        from .plot import check_image_path
+
+        try:
+            check_image_path(args.output, "-o")
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
     try:
         size = parse_size(args.size) if args.size else None
         if args.series:
@@ -440,8 +451,14 @@ def cmd_plot(args) -> int:
                 raise UsageError(f"{args.file}: the file holds no frames")
             if not -n <= args.frame < n:
                 raise UsageError(f"--frame: {args.frame} out of range, the file has {n} frames (0..{n - 1})")
-            png = plot_frame(res, frame=args.frame, field=args.field or "p", out=args.output,
-                             **({"size": size} if size else {}))
+            import warnings
+
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always", RuntimeWarning)
+                png = plot_frame(res, frame=args.frame, field=args.field or "p", out=args.output,
+                                 **({"size": size} if size else {}))
+            for w in caught:     # (non-finite values not drawn): one line, not Python's warning format
+                print(f"sphcore: warning: {w.message}", file=sys.stderr)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     print(png)
@@ -652,6 +669,28 @@ def main(argv=None) -> int:
         return EXIT_USAGE
     except BrokenPipeError:  # `sphcore scenes | head`
         return EXIT_OK
+    except (KeyError, OSError, RuntimeError) as exc:
+        # h5py on a results file that is damaged (a dataset or attribute missing) or that a run is writing
+        # at this moment (HDF5 has no safe concurrent reader without SWMR): one line naming the file
+        f = getattr(args, "file", None) or getattr(args, "resume", None)
+        if isinstance(exc, OSError) and exc.filename and not _from_h5py(exc):   # an output (-o, --plot, .xmf)
+            _err(f"{exc.filename}: cannot be written ({exc.strerror or exc})")
+            return EXIT_ERROR
+        if f is None or not _from_h5py(exc):
+            raise
+        _err(f"{f}: cannot be read ({type(exc).__name__}: {str(exc).strip(chr(34) + chr(39))[:200]}): the file "
+             f"is damaged, or a run is writing it now (read it once the run has ended, or read a copy)")
+        return EXIT_ERROR
+
+
+def _from_h5py(exc) -> bool:
+    """Whether an exception was raised inside h5py (its traceback passes through the h5py package)."""
+    tb = exc.__traceback__
+    while tb is not None:
+        if "h5py" in tb.tb_frame.f_code.co_filename.replace("\\", "/").split("/"):
+            return True
+        tb = tb.tb_next
+    return False
 
 
 if __name__ == "__main__":  # pragma: no cover

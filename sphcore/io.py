@@ -3,15 +3,20 @@
 Layout of ``out.h5``::
 
     /                      attrs: format, format_version, sphcore_version, scene_json, scene, dim,
-                           n_particles and n_fluid (at the start), strategy, precision, threads (and
-                           threads_used: fewer for a small run),
+                           n_particles and n_fluid (at the start), strategy, precision, integrator,
+                           threads (and threads_used: fewer for a small run),
                            provenance (JSON), status, reason, created, finished, steps, time, frames,
                            resumes (JSON list), compression (of the datasets: kept by a resume)
-    /frames/000000/        one group per output frame; attrs time, step, hash (sha256), diagnostic
-        x (N, dim) float64 absolute positions; v (N, dim), rho (N,), p (N,) in the run precision;
-        kind (N,) int8; id (N,) int64 -- all in input (id) order (fewer rows than n_particles, and
-        gaps in id, after particles were excluded)
-    /diagnostics/<col>     1-D time series (t, dt, step, ke, vmax, rho_min, rho_max[, front]), resizable
+    /frames/000000/        one group per output frame ("%06d", numeric order); attrs time [s], step, hash
+                           (sha256), diagnostic (the last state of a diverged run), stop (a cancel's state,
+                           off the output grid: a resume drops it)
+        x (N, dim) float64 absolute positions [m]; v (N, dim) [m/s], rho (N,) [kg/m^3], p (N,) [Pa] in the
+        run precision; kind (N,) int8 (0 fluid, 1 wall); id (N,) int64 -- all in input (id) order (fewer
+        rows than n_particles, and gaps in id, after particles were excluded)
+    /diagnostics/<col>     1-D series, resizable, attr per = "step" or "frame": per step t [s], dt [s], step,
+                           ke [J], vmax [m/s], rho_min, rho_max [kg/m^3] (NaN with no fluid left)[, front [m]]
+                           [, e_internal, e_potential, e_total [J]]; per frame frame_t, frame_step,
+                           wall_penetrations (fluid particles closer than dx/2 to a wall particle)
     /timings               attrs: seconds per module (neighbour, interaction, update, output)
     /checkpoints/000000/   the arrays of Simulation.checkpoint_state(), its attrs, and a sha256 checksum
     /excluded/             fluid particles removed after leaving the domain (run.max_out_fraction), one row
@@ -21,7 +26,10 @@ Layout of ``out.h5``::
 
 Crash safety: the file uses the HDF5 default (earliest) format -- with ``libver="latest"`` a file whose
 writer was killed refuses to open ("file is already open for write ... h5clear") -- and it is flushed
-after every frame and every checkpoint, so a SIGKILL leaves a file holding every completed frame.
+after every frame and every checkpoint (the series and /excluded rows up to a checkpoint are written
+before it), so a SIGKILL leaves a file holding every completed frame, resumable from its last checkpoint
+without a gap in the series.  Reading a file while a run writes it is not safe (no SWMR): the reader
+may fail, with ResultsFileError; the writer is not harmed.
 Space freed by deleting an old checkpoint is flushed out of the metadata at once, before anything
 new can reuse it.
 
@@ -217,7 +225,9 @@ def _deferred_signals():
 
 def _open_read(path):
     """h5py.File(path, "r"); a file another process is still writing (and so holds locked) is opened
-    without file locking -- its flushed frames are readable, the newest may be missing."""
+    without file locking.  HDF5 has no safe concurrent reader outside SWMR mode (which cannot add a group per
+    frame), so such a read may see half-written metadata and fail: Result then raises ResultsFileError
+    ("damaged, or a run is writing it"); read the file once the run has ended."""
     if os.path.isdir(path):
         raise IsADirectoryError(f"{path} is a directory, not a results file")
     try:
@@ -240,7 +250,8 @@ def _same_path(a, b) -> bool:
 
 
 def _sorted_groups(g) -> list:
-    return sorted(g.keys()) if g is not None else []
+    """Frame / checkpoint group names in numeric order ("%06d": "1000000" comes after "999999")."""
+    return sorted(g.keys(), key=lambda k: (len(k), k)) if g is not None else []
 
 
 def _xmf_path(path) -> Path:
@@ -410,7 +421,7 @@ class ResultWriter:
         self._timings_base = {k: 0.0 for k in MODULES}
         self._excl_sim = 0        # rows of sim.excluded already in the file
         if append:
-            self.f = h5py.File(self.path, "a")
+            self.f = self._open(self.path, "a")
             try:
                 if compression is None and not os.environ.get(COMPRESSION_ENV):
                     # a resumed run keeps the file's compression unless told otherwise
@@ -420,7 +431,7 @@ class ResultWriter:
                 self.f.close()
                 raise
         else:
-            self.f = h5py.File(self.path, "w")
+            self.f = self._open(self.path, "w")
             _init_file_attrs(self.f, sim, "running")
             self.f.attrs["compression"] = _compression_name(self.comp)
             self.f.create_group("frames")
@@ -429,6 +440,16 @@ class ResultWriter:
             for k in MODULES:
                 tg.attrs[k] = 0.0
             self.f.flush()
+
+    @staticmethod
+    def _open(path, mode):
+        try:
+            return h5py.File(path, mode)
+        except OSError as exc:   # HDF5's file lock: another process (a run, a resume) has it open for writing
+            if "lock" in str(exc).lower():
+                raise ResultsFileError(f"{path}: open in another process that writes it (a run or a resume "
+                                       f"still going?); wait for it to end, or write to another file") from None
+            raise
 
     @classmethod
     def for_simulation(cls, sim, path, compression=None, **kw):
@@ -447,22 +468,27 @@ class ResultWriter:
         frames = f.require_group("frames")
         # frames written after the checkpoint we resume from (a killed run) are recomputed: drop them
         names = _sorted_groups(frames)
-        kept = []
+        kept, drop = [], []
         for n in names:
             g = frames[n]
             fstep = int(g.attrs["step"])
             if (fstep > step or bool(g.attrs.get("diagnostic", False))
                     or (fstep == step and bool(g.attrs.get("stop", False)))):
-                del frames[n]
+                drop.append(n)
             else:
                 kept.append(n)
+        # renumber nothing: kept frames are a prefix of the numbering (steps grow with the index) -- checked
+        # before anything is deleted (was: the newer frames deleted, then the refusal)
+        if kept != [f"{i:06d}" for i in range(len(kept))]:
+            missing = sorted(set(f"{i:06d}" for i in range(len(kept))) - set(kept))
+            raise ResultsFileError(f"{self.path}: frame numbering has gaps (frames/{missing[0] if missing else '?'} "
+                                   f"missing); cannot append -- resume into a new file (-o)")
+        for n in drop:
+            del frames[n]
         f.flush()   # freed space must leave the on-disk metadata before anything can reuse it
-        # renumber nothing: kept frames are a prefix of the numbering (steps grow with the index)
         self.frames_written = len(kept)
         if kept:
             self.last_frame_step = int(frames[kept[-1]].attrs["step"])
-            if kept != [f"{i:06d}" for i in range(len(kept))]:
-                raise ResultsFileError(f"{self.path}: frame numbering has gaps; cannot append")
         cps = f.get("checkpoints")
         for n in _sorted_groups(cps):
             if int(cps[n].attrs.get("steps", -1)) > step or "sha256" not in cps[n].attrs:
@@ -608,6 +634,11 @@ class ResultWriter:
     # ------------------------------------------------------------------ checkpoints
     def write_checkpoint(self, sim):
         with _deferred_signals():
+            # the per-step series and the excluded particles up to this step go out first: a resume from this
+            # checkpoint keeps the rows before its step (and checks the excluded count against it), so a
+            # SIGKILL before the next frame would otherwise lose the rows since the last frame for good
+            self._write_series(sim)
+            self.f.flush()
             name = _write_checkpoint_group(self.f, sim, self.comp, frames_written=self.frames_written)
         self.last_checkpoint_step = int(sim.steps)
         return name
@@ -785,6 +816,19 @@ class Result:
             raise
         except OSError as exc:
             raise ResultsFileError(f"{self.path}: cannot open as HDF5 ({exc})") from None
+        try:
+            self._read_metadata(f)
+        except (KeyError, RuntimeError, OSError) as exc:   # h5py on metadata that is mid-write or damaged
+            raise ResultsFileError(f"{self.path}: cannot be read ({type(exc).__name__}: {exc}): the file is "
+                                   f"damaged, or a run is writing it now") from None
+        self.times = np.array([t for _, t, _, _, _ in self._frames], dtype=np.float64)
+        self.steps = np.array([s for _, _, s, _, _ in self._frames], dtype=np.int64)
+        self.hashes = [h for _, _, _, h, _ in self._frames]
+        self._diagnostics = None
+        self._scene = None
+        self._mass = None
+
+    def _read_metadata(self, f):
         with f:
             _check_format(f, self.path)
             self.attrs = {k: _plain(v) for k, v in f.attrs.items()}
@@ -801,12 +845,6 @@ class Result:
             cps = f.get("checkpoints")
             self.checkpoints = [(n, int(cps[n].attrs.get("steps", -1)), float(cps[n].attrs.get("time", np.nan)))
                                 for n in _sorted_groups(cps)]
-        self.times = np.array([t for _, t, _, _, _ in self._frames], dtype=np.float64)
-        self.steps = np.array([s for _, _, s, _, _ in self._frames], dtype=np.int64)
-        self.hashes = [h for _, _, _, h, _ in self._frames]
-        self._diagnostics = None
-        self._scene = None
-        self._mass = None
 
     # metadata
     status = property(lambda self: self.attrs.get("status"))
@@ -831,6 +869,8 @@ class Result:
         if self._scene is None:
             from .scene import Scene
 
+            if "scene_json" not in self.attrs:
+                raise ResultsFileError(f"{self.path}: attribute 'scene_json' missing (a damaged file)")
             self._scene = Scene.model_validate_json(self.attrs["scene_json"])
         return self._scene
 

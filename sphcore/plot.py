@@ -8,6 +8,7 @@ shown as they are, 3D runs projected onto the x-z plane (gravity points along th
 """
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 from typing import Union
 
@@ -90,6 +91,8 @@ def plot_frame(result, frame: int = -1, field: str = "p", out: Union[str, Path, 
                size=(1200, 800), dpi: int = 100, cmap: str = "viridis") -> Path:
     """Particles of one frame coloured by ``field`` (p, rho, v = |v|, vx, vy, vz, kind, id); walls grey.
     Writes a PNG of exactly ``size`` pixels and returns its path."""
+    if out is not None:
+        out = check_image_path(out, "out")      # before any drawing (was: matplotlib's error after it)
     res = _open(result)
     if len(res) == 0:
         raise ValueError(f"{res.path}: the file holds no frames")
@@ -133,6 +136,11 @@ def plot_frame(result, frame: int = -1, field: str = "p", out: Union[str, Path, 
         vf = vals[fl]
         finite = np.isfinite(vf)
         vmin, vmax = (float(vf[finite].min()), float(vf[finite].max())) if finite.any() else (0.0, 1.0)
+        bad = int(np.count_nonzero(~finite))
+        if bad:   # (a diverged run's last frame): not drawn, and said so on the colour bar and as a warning
+            label += f" ({bad} of {len(vf)} non-finite, not drawn)"
+            warnings.warn(f"{res.path} frame {fr.index}: {bad} of {len(vf)} fluid particles have a non-finite "
+                          f"{field}; they are not drawn", RuntimeWarning, stacklevel=2)
         if vmin == vmax:
             vmin, vmax = vmin - 0.5, vmax + 0.5
         sc = ax.scatter(xs[fl, 0], xs[fl, ax_h], s=s, c=vf, cmap=cmap, vmin=vmin, vmax=vmax, linewidths=0)
@@ -156,6 +164,8 @@ SERIES = (("ke", "kinetic energy [J]"), ("energy", "energy [J]"), ("vmax", "max 
 def plot_series(result, out: Union[str, Path, None] = None, size=(1200, 900), dpi: int = 100) -> Path:
     """Diagnostics over simulated time: kinetic energy, the energy budget (if recorded), max |v|, density
     range, dt, front (if any)."""
+    if out is not None:
+        out = check_image_path(out, "out")
     res = _open(result)
     d = res.diagnostics
     if "t" not in d or len(d["t"]) == 0:

@@ -305,3 +305,54 @@ def test_resume_keeps_the_output_cadence(tmp_path):
     sphcore.Simulation(scene, threads=1).run(t_end=0.05, output=str(b), every=0.005)
     sphcore.Simulation.resume(b, threads=1, t_end=0.1).run(output=str(b))
     assert list(sphcore.load(b).steps) == list(sphcore.load(a).steps)
+
+
+KILL_AFTER_CHECKPOINT = textwrap.dedent("""
+    import os, sys
+    import sphcore
+    from sphcore import io as sio
+
+    orig = sio.ResultWriter.write_checkpoint
+
+    def write_then_die(self, sim):     # SIGKILL's effect right after the checkpoint at step 30: no close
+        name = orig(self, sim)
+        if sim.steps == 30:
+            os._exit(9)
+        return name
+
+    sio.ResultWriter.write_checkpoint = write_then_die
+    s = sphcore.scenes.from_arrays(**eval(open(sys.argv[2]).read()))
+    sim = sphcore.Simulation(s, threads=1)
+    sim.run(t_end=float(sys.argv[3]), output=sys.argv[1], every=float(sys.argv[4]), checkpoint_every=10)
+""")
+
+
+def test_a_sigkill_after_a_checkpoint_keeps_the_series_and_the_excluded_rows(tmp_path):
+    # frames every 40 steps, checkpoints every 10: a kill just after the checkpoint at step 30 left the
+    # diagnostics rows of steps 1..29 and the particles excluded since the last frame unwritten; the resume
+    # then lost those rows for good, or refused ("the checkpoint counts 2 excluded particles, the file's
+    # /excluded holds 0")
+    g = (np.arange(10) + 0.5) * 0.01
+    X, Y = np.meshgrid(g, g, indexing="ij")
+    x = np.r_[np.c_[X.ravel(), Y.ravel()], [[0.03, 0.285], [0.07, 0.29]]]
+    v = np.r_[np.zeros((100, 2)), [[0.0, 4.0], [0.0, 3.0]]]
+    args = dict(x=x.tolist(), v=v.tolist(), h=0.013, dx=0.01, domain=([0.0, 0.0], [0.1, 0.3]), periodic=(0,),
+                c0=20.0, dt=2e-4)
+    (tmp_path / "scene.txt").write_text(repr(args))
+    (tmp_path / "child.py").write_text(KILL_AFTER_CHECKPOINT)
+    t_end, every = 60 * 2e-4 * (1 - 1e-9), 40 * 2e-4
+    out = tmp_path / "k.h5"
+    r = subprocess.run([sys.executable, str(tmp_path / "child.py"), str(out), str(tmp_path / "scene.txt"),
+                        repr(t_end), repr(every)], env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert r.returncode == 9
+    ref = sphcore.Simulation(sphcore.scenes.from_arrays(**args), threads=1)
+    ref.run(t_end=t_end, output=str(tmp_path / "ref.h5"), every=every)
+    assert ref.n_excluded == 2 and max(ref.excluded["step"]) < 30      # both gone before the checkpoint
+    sim = sphcore.Simulation.resume(out, threads=1)
+    assert sim.steps == 30 and sim.n_excluded == 2
+    sim.run(output=str(out))
+    a, b = sphcore.load(out), sphcore.load(tmp_path / "ref.h5")
+    assert a.hashes == b.hashes and a.status == "done"
+    for col in ("step", "t", "ke", "rho_max"):
+        assert np.array_equal(a.diagnostics[col], b.diagnostics[col]), col
+    assert sorted(a.excluded["id"]) == sorted(b.excluded["id"]) == [100, 101]

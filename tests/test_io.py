@@ -422,3 +422,72 @@ def test_frames_are_indexed_like_a_sequence(tmp_path):
     for bad in ("x", 1.0, None):
         with pytest.raises(TypeError, match="frame index must be an int"):
             res[bad]
+
+
+def _cli(*args, cwd):
+    return subprocess.run([sys.executable, "-m", "sphcore.cli", *map(str, args)], capture_output=True, text=True,
+                          cwd=cwd, env={**os.environ, "OMP_NUM_THREADS": "1"}, timeout=120)
+
+
+@pytest.fixture
+def small_file(tmp_path):
+    sim = sphcore.Simulation(sphcore.scenes.dam_break(dim=2, dx=0.05), threads=1)
+    sim.run(t_end=0.05, output=str(tmp_path / "s.h5"), every=0.005, checkpoint_every=20)
+    return tmp_path / "s.h5"
+
+
+def test_group_names_sort_as_numbers():
+    class G(dict):
+        pass
+    g = G({k: None for k in ("999999", "1000000", "000002", "000010")})
+    assert sio._sorted_groups(g) == ["000002", "000010", "999999", "1000000"]   # (was text order)
+
+
+def test_a_resume_into_a_file_with_a_frame_gap_refuses_before_deleting_anything(small_file):
+    with h5py.File(small_file, "a") as f:
+        del f["frames/000002"]
+        n_before = len(f["frames"])
+    r = _cli("run", "--resume", small_file.name, "--t-end", "0.1", "--no-plot", cwd=small_file.parent)
+    assert r.returncode == 2 and "frame numbering has gaps (frames/000002 missing)" in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr
+    with h5py.File(small_file, "r") as f:
+        assert len(f["frames"]) == n_before          # (was: the newer frames deleted, then the traceback)
+
+
+def test_damaged_files_and_unwritable_outputs_are_one_line_in_the_cli(small_file):
+    d = small_file.parent
+    import shutil
+
+    shutil.copy(small_file, d / "nox.h5")
+    with h5py.File(d / "nox.h5", "a") as f:
+        del f[f"frames/{sorted(f['frames'])[-1]}/x"]
+    shutil.copy(small_file, d / "noscene.h5")
+    with h5py.File(d / "noscene.h5", "a") as f:
+        del f.attrs["scene_json"]
+    for args, code, words in ((("plot", "nox.h5", "-o", "p.png"), 1, "nox.h5: cannot be read (KeyError"),
+                              (("probe", "nox.h5", "--at", "0.1,0.05"), 1, "nox.h5: cannot be read"),
+                              (("probe", "noscene.h5", "--at", "0.1,0.05"), 2, "attribute 'scene_json' missing"),
+                              (("plot", "s.h5", "-o", "/proc/p.png"), 1, "/proc/p.png: cannot be written"),
+                              (("plot", "s.h5", "-o", "p.txt"), 2, "-o p.txt: the picture's format comes from its suffix"),
+                              (("plot", "s.h5", "-o", "noext"), 2, "-o noext: the picture's format")):
+        r = _cli(*args, cwd=d)
+        assert r.returncode == code and words in r.stderr, (args, r.returncode, r.stderr)
+        assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert not (d / "p.txt").exists() and not (d / "noext").exists() and not (d / "noext.png").exists()
+
+
+def test_an_output_another_process_writes_is_refused_by_name(small_file):
+    d = small_file.parent
+    with h5py.File(d / "held.h5", "w"):       # held open for writing (a run still going): HDF5's file lock
+        r = _cli("run", "dam_break", "--set", "dim=2", "--set", "dx=0.05", "--t-end", "0.01", "-o", "held.h5",
+                 "--no-plot", cwd=d)
+    assert r.returncode == 2 and "-o: held.h5: open in another process that writes it" in r.stderr, r.stderr
+
+
+def test_a_plot_of_non_finite_values_warns(small_file, capsys):
+    with h5py.File(small_file, "a") as f:
+        f[f"frames/{sorted(f['frames'])[-1]}/p"][...] = np.nan
+    from sphcore.plot import plot_frame
+
+    with pytest.warns(RuntimeWarning, match="fluid particles have a non-finite p; they are not drawn"):
+        plot_frame(str(small_file), out=str(small_file.with_suffix(".png")))

@@ -234,26 +234,20 @@ sys.exit(main({["--db", str(s.db_path), "--job", job_id, "--attempt", str(attemp
 
 
 def test_a_full_disk_is_507_and_a_locked_store_503():
+    import asyncio
     import sqlite3
 
     from fastapi import FastAPI
-    from fastapi.testclient import TestClient
+    from starlette.requests import Request
 
     from service import errors
 
     app = FastAPI()
     errors.install(app)
-
-    @app.get("/full")
-    def full():
-        raise sqlite3.OperationalError("database or disk is full")
-
-    @app.get("/locked")
-    def locked():
-        raise sqlite3.OperationalError("database is locked")
-
-    c = TestClient(app, raise_server_exceptions=False)
-    r = c.get("/full")
-    assert r.status_code == 507 and "disk is full" in r.json()["detail"] and "retry-after" not in r.headers
-    r = c.get("/locked")
-    assert r.status_code == 503 and "busy, retry" in r.json()["detail"] and r.headers["retry-after"] == "1"
+    handler = app.exception_handlers[sqlite3.OperationalError]
+    req = Request({"type": "http", "method": "GET", "path": "/jobs", "query_string": b"", "headers": [],
+                   "scheme": "http", "server": ("test", 80)})
+    r = asyncio.run(handler(req, sqlite3.OperationalError("database or disk is full")))
+    assert r.status_code == 507 and b"disk is full" in r.body and "retry-after" not in r.headers
+    r = asyncio.run(handler(req, sqlite3.OperationalError("database is locked")))
+    assert r.status_code == 503 and b"busy, retry" in r.body and r.headers["retry-after"] == "1"
