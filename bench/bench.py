@@ -44,6 +44,11 @@ if glob.glob(os.path.join(_ROOT, "sphcore", "_openmp.*.so")) or glob.glob(os.pat
     sys.path.insert(0, _ROOT)
 
 import sphcore  # noqa: E402
+
+import warnings  # noqa: E402
+
+# the trade study sweeps c0 below 10 x the flow's speed on purpose: its errors are what it measures
+warnings.filterwarnings("ignore", category=sphcore.CompressibilityWarning)
 from sphcore.scene import DEFAULT_MAX_PARTICLES, INTEGRATORS, PRECISIONS, STRATEGIES  # noqa: E402
 from sphcore.scenes import from_arrays  # noqa: E402
 

@@ -11,7 +11,7 @@ __version__ = "0.1.0"
 from . import probe, scenes  # noqa: E402
 from ._openmp import effective_threads, openmp_info  # noqa: E402
 from .scene import Physics, Run, Scene  # noqa: E402
-from .simulation import Cancelled, Simulation, SimulationDiverged  # noqa: E402
+from .simulation import Cancelled, CompressibilityWarning, Simulation, SimulationDiverged  # noqa: E402
 from .state import ParticleState  # noqa: E402
 
 
@@ -39,5 +39,5 @@ def build_info() -> dict:
     return {**BUILD_INFO, **openmp_info(), "simd": used, "simd_cpu": stencil_isa()}
 
 
-__all__ = ["Cancelled", "ParticleState", "Physics", "Run", "Scene", "Simulation", "SimulationDiverged",
+__all__ = ["Cancelled", "CompressibilityWarning", "ParticleState", "Physics", "Run", "Scene", "Simulation", "SimulationDiverged",
            "build_info", "effective_threads", "load", "openmp_info", "probe", "scenes", "__version__"]

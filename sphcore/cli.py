@@ -653,7 +653,14 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _cli_warning(message, category, filename, lineno, file=None, line=None):
+    print(f"sphcore: warning: {message}", file=sys.stderr)
+
+
 def main(argv=None) -> int:
+    import warnings
+
+    warnings.showwarning = _cli_warning     # one line, not Python's "path:line: Category: ..." and source
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv and argv[0] == "bench":
         return cmd_bench(argv[1:])

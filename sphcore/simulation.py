@@ -15,6 +15,7 @@ import math
 import os
 import signal
 import threading
+import warnings
 import time as _time
 from dataclasses import dataclass, field
 from typing import Callable, Optional
@@ -77,6 +78,10 @@ class SimulationDiverged(RuntimeError):
         self.values = [] if values is None else [float(v) for v in values]
         extra = f"; particles {self.ids[:5]} values {self.values[:5]}" if self.ids else ""
         super().__init__(f"simulation diverged at step {self.step}, t = {self.time:.6g}: {reason}{extra}")
+
+
+class CompressibilityWarning(UserWarning):
+    """physics.c0 is low for the flow: density will vary by more than ~1 % (see Simulation)."""
 
 
 class Cancelled(RuntimeError):
@@ -160,6 +165,7 @@ class Simulation:
         arrays = validate_particles(scene.make_particles(), scene.dim, scene.domain_lo, scene.domain_hi,
                                     scene.periodic)
         self._check_range(arrays)
+        self._warn_compressibility(arrays)
         self._load_arrays(arrays)
         self.time = 0.0
         self.steps = 0
@@ -235,6 +241,30 @@ class Simulation:
             "delta": float(ph.delta), "h": float(h), "c0": float(ph.c0),
             "dim": int(d),
         }
+
+    def _warn_compressibility(self, a: dict):
+        """WCSPH keeps density within ~1 % when c0 >= 10 x the flow's velocity scale: the fluid's largest speed,
+        or sqrt(g H) for a column H high under gravity (its hydrostatic compression is g H / c0^2).  Below that
+        the run goes on (it may be meant: a c0 sweep) with a CompressibilityWarning saying so."""
+        fl = a["kind"] == 0
+        if not fl.any():
+            return
+        ph = self.scene.physics
+        v = a["v"][fl]
+        vmax = float(np.sqrt((v * v).sum(axis=1)).max())
+        gH = 0.0
+        if ph.gravity is not None:
+            g = np.asarray(ph.gravity, dtype=np.float64)
+            gn = float(np.sqrt(g @ g))
+            if gn > 0:
+                z = a["x"][fl] @ (g / gn)
+                gH = gn * float(z.max() - z.min())
+        scale = max(vmax, math.sqrt(gH))
+        if scale > 0 and ph.c0 < 10.0 * scale * (1 - 1e-9):
+            what = f"max |v| = {vmax:.3g} m/s" if vmax >= math.sqrt(gH) else f"sqrt(g H) = {math.sqrt(gH):.3g} m/s"
+            warnings.warn(f"physics.c0 = {ph.c0:.4g} m/s is below 10 x the flow's velocity scale ({what}): density "
+                          f"will vary by about {100 * (scale / ph.c0) ** 2:.2g} % (WCSPH keeps it near 1 % with "
+                          f"c0 >= {10 * scale:.3g} m/s)", CompressibilityWarning, stacklevel=3)
 
     def _check_range(self, a: dict):
         """Every particle value and kernel constant must be representable in the run precision: float32
@@ -579,7 +609,9 @@ class Simulation:
                 raise SimulationDiverged(
                     self.steps, self.time,
                     f"density left the band rho0 (1 +- {band}) = [{lo:.6g}, {hi:.6g}]: "
-                    f"min {st['rho_min']:.6g}, max {st['rho_max']:.6g}", self.id[badm][:10], self.rho[badm][:10])
+                    f"min {st['rho_min']:.6g}, max {st['rho_max']:.6g} (the usual causes: c0 too low for the "
+                    f"flow -- WCSPH wants c0 >= 10 x its largest speed -- or too large a time step: run.cfl)",
+                    self.id[badm][:10], self.rho[badm][:10])
         if st["outside"]:
             self._out_limit(self._outside())
         if run.dt is None and dt < run.dt_floor:

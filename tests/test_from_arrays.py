@@ -34,7 +34,7 @@ D = ([0.0, 0.0], [1.0, 1.0])
     ({"cfl": -1}, "from_arrays: cfl: Input should be greater than 0 (got -1)"),
 ])
 def test_bad_arguments_are_one_line_naming_the_argument(kwargs, words):
-    args = {"x": X, "h": 0.05, "domain": D, **kwargs}
+    args = {"x": X, "h": 0.05, "dx": 0.04, "domain": D, **kwargs}
     x = args.pop("x")
     with pytest.raises(ValueError) as e:
         from_arrays(x, **args)
@@ -44,7 +44,7 @@ def test_bad_arguments_are_one_line_naming_the_argument(kwargs, words):
 
 def test_whole_number_kinds_of_any_dtype_are_taken():
     for kind in ([0, 1, 0, 1], np.array([0.0, 1.0, 0.0, 1.0]), np.array([0, 1, 0, 1], np.int8)):
-        assert from_arrays(X, kind=kind, h=0.05, domain=D).particles.kind == [0, 1, 0, 1]
+        assert from_arrays(X, kind=kind, h=0.05, dx=0.04, domain=D).particles.kind == [0, 1, 0, 1]
 
 
 def test_a_scene_json_with_boolean_periodic_axes_is_refused():
@@ -72,11 +72,12 @@ def test_builder_errors_from_run_fields_are_one_line():
     (lambda: from_arrays(X, mass=np.full(4, 1e-40), h=0.05, domain=D), "float32",
      "particles.mass = 1e-40 is below float32's smallest normal number"),
     # 3D h = 1e-9 m: the kernel gradient constant ~1e45
-    (lambda: from_arrays(np.random.default_rng(1).random((8, 3)) * 3e-9, h=1e-9, domain=([0] * 3, [4e-9] * 3)),
+    (lambda: from_arrays(np.random.default_rng(1).random((8, 3)) * 3e-9, h=1e-9, dx=1e-9 / 1.3,
+                         domain=([0] * 3, [4e-9] * 3)),
      "float32", "kernel gradient constant 5 norm / h^2"),
-    (lambda: from_arrays(X * 1e-100, h=1e-100, domain=([0, 0], [1e-100, 1e-100])), "float64",
+    (lambda: from_arrays(X * 1e-100, h=1e-100, dx=1e-100 / 1.3, domain=([0, 0], [1e-100, 1e-100])), "float64",
      "kernel gradient constant 5 norm / h^2 = inf exceeds float64's range (magnitudes up to 1.8e+308): use units"),
-    (lambda: from_arrays(X, h=0.05, domain=D, c0=1e200), "float64", "Tait stiffness B = rho0 c0^2 / gamma = inf"),
+    (lambda: from_arrays(X, h=0.05, dx=0.04, domain=D, c0=1e200), "float64", "Tait stiffness B = rho0 c0^2 / gamma = inf"),
 ])
 def test_values_beyond_the_run_precision_are_refused_by_name(make, precision, words):
     scene = make()
@@ -123,3 +124,66 @@ def test_a_huge_fixed_time_step_or_a_subnormal_t_end_stops_by_name():
     sim = sphcore.Simulation(s, threads=1)
     sim.run(t_end=1e-320)
     assert sim.steps == 1
+
+
+def test_the_default_mass_needs_the_spacing():
+    # (was: dx = h / 1.3 silently, so a lattice laid out at h = 1.5 dx got masses (1.5 / 1.3)^2 = 1.33 x too large)
+    g = (np.arange(10) + 0.5) * 0.02
+    x = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
+    with pytest.raises(ValueError, match=r"dx or mass: the default mass rho0 dx\^dim needs the spacing"):
+        from_arrays(x, h=0.03, domain=D)
+    m = from_arrays(x, h=0.03, dx=0.02, domain=D).make_particles()["mass"]
+    assert np.allclose(m, 1000.0 * 0.02 ** 2, rtol=1e-15)
+    from_arrays(x, h=0.03, mass=np.full(100, 0.4), domain=D)      # (mass given: dx not needed)
+
+
+def test_coincident_particles_are_refused_by_index():
+    x = X.copy()
+    x[3] = x[1]
+    with pytest.raises(ValueError, match=r"x: particles 1 and 3 lie at the same position .* \(1 coincident pair\)"):
+        from_arrays(x, h=0.05, dx=0.04, domain=D)
+
+
+def test_the_default_sound_speed_covers_the_fall_height():
+    # still water 0.5 m deep under gravity: c0 = 10 sqrt(2 g H) (was: 10 m/s, 8.6 % compression at rest)
+    g = (np.arange(25) + 0.5) * 0.02
+    x = np.stack(np.meshgrid(g[:10], g, indexing="ij"), -1).reshape(-1, 2)
+    H = x[:, 1].max() - x[:, 1].min()
+    s = from_arrays(x, h=0.026, dx=0.02, domain=([0, 0], [0.2, 1.0]), gravity=[0, -9.81])
+    assert s.physics.c0 == pytest.approx(10 * np.sqrt(2 * 9.81 * H), rel=1e-12)
+    kind = np.zeros(len(x), int)
+    kind[x[:, 1] < 0.06] = 1                     # walls do not count in the height
+    s = from_arrays(x, kind=kind, h=0.026, dx=0.02, domain=([0, 0], [0.2, 1.0]), gravity=[0, -9.81])
+    Hf = x[kind == 0, 1].max() - x[kind == 0, 1].min()
+    assert s.physics.c0 == pytest.approx(10 * np.sqrt(2 * 9.81 * Hf), rel=1e-12)
+    v = np.zeros_like(x)
+    v[0] = [30.0, 40.0]                          # a faster particle: 10 |v|max = 500
+    assert from_arrays(x, v=v, h=0.026, dx=0.02, domain=([0, 0], [0.2, 1.0]),
+                       gravity=[0, -9.81]).physics.c0 == pytest.approx(500.0)
+    assert from_arrays(x, h=0.026, dx=0.02, domain=([0, 0], [0.2, 1.0])).physics.c0 == 10.0   # no gravity, at rest
+
+
+def test_hydrostatic_helpers_are_public():
+    assert sphcore.scenes.wall_layers(0.026, 0.02) == 3
+    rho = sphcore.scenes.hydrostatic_density(np.array([0.0, 1.0]), 1000.0, 50.0, 7.0, 9.81)
+    b = 1000.0 * 50.0 ** 2 / 7.0
+    assert rho[0] == 1000.0 and b * ((rho[1] / 1000.0) ** 7 - 1) == pytest.approx(1000.0 * 9.81, rel=1e-12)
+
+
+def test_a_low_sound_speed_is_warned_of_with_the_expected_density_variation():
+    g = (np.arange(25) + 0.5) * 0.02
+    x = np.stack(np.meshgrid(g[:10], g, indexing="ij"), -1).reshape(-1, 2)
+    s = from_arrays(x, h=0.026, dx=0.02, domain=([0, 0], [0.2, 1.0]), gravity=[0, -9.81], c0=3.0)
+    gH = 9.81 * (x[:, 1].max() - x[:, 1].min())
+    with pytest.warns(sphcore.CompressibilityWarning, match=r"physics.c0 = 3 m/s is below 10 x the flow's velocity "
+                                                            r"scale \(sqrt\(g H\) = 2.17 m/s\): density will vary by "
+                                                            r"about 52 %"):
+        sphcore.Simulation(s)
+    assert 100 * gH / 9 == pytest.approx(52.3, abs=0.5)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", sphcore.CompressibilityWarning)
+        sphcore.Simulation(from_arrays(x, h=0.026, dx=0.02, domain=([0, 0], [0.2, 1.0]), gravity=[0, -9.81]))
+        sphcore.Simulation(sphcore.scenes.dam_break(dim=2, dx=0.05))      # the builders' defaults: no warning
+        sphcore.Simulation(sphcore.scenes.hydrostatic_tank(n=10))

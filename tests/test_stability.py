@@ -104,8 +104,14 @@ def test_coincident_particles_give_finite_forces(strategy, gap):
     x[1] = x[0] + gap
     x[2] = x[0]
     v = rng.uniform(-1, 1, x.shape)
-    s = from_arrays(x, v=v, h=0.02, domain=([0.0] * 3, [1.0] * 3), c0=10.0, viscosity=1e-3)
+    # (from_arrays refuses coincident input: the kernels' r = 0 guard is for pairs that meet during a run, so the
+    # particles go in unchecked, as a state reached by integration would)
+    far = x.copy()
+    far[1:3] += [[0.3, 0, 0], [0.4, 0, 0]]
+    s = from_arrays(far, v=v, h=0.02, dx=0.02 / 1.3, domain=([0.0] * 3, [1.0] * 3), c0=10.0, viscosity=1e-3)
+    s = s.model_copy(update={"particles": s.particles.model_copy(update={"x": x.tolist()})})
     sim = sphcore.Simulation(s, strategy=strategy)
+    assert np.array_equal(sim.state.by_id().x, x)
     a, d = sim.evaluate()
     assert np.isfinite(a).all() and np.isfinite(d).all()
     sim.step(3)
@@ -145,7 +151,7 @@ def test_more_than_2_31_pairs_is_a_clear_error_not_an_overflow():
     n = 66_000                                    # all in one cell: n (n - 1) / 2 = 2.18e9 pairs
     rng = np.random.default_rng(0)
     x = 0.5 + 1e-3 * rng.random((n, 3))
-    s = from_arrays(x, h=0.1, domain=([0.0] * 3, [1.0] * 3), c0=10.0)
+    s = from_arrays(x, h=0.1, dx=0.1 / 1.3, domain=([0.0] * 3, [1.0] * 3), c0=10.0)
     sim = sphcore.Simulation(s)
     with pytest.raises(MemoryError, match="int32 index limit"):
         sim.evaluate()

@@ -160,8 +160,18 @@ def from_arrays(x, v=None, rho=None, mass=None, kind=None, *, h, domain, periodi
 
     x: (N, dim) positions; v: (N, dim); rho, mass: (N,) (defaults rho0 and rho0 dx^dim);
     kind: (N,) 0 = fluid, 1 = wall (walls keep their velocity); delta: delta-SPH coefficient; viscosity: dynamic mu [Pa s],
-    scalar or (N,); domain: (lo, hi) sequences of dim floats; periodic: axes; dx: spacing
-    (default h / 1.3); c0 default 10 x a velocity scale (max |v|, or 1 m/s); run: Run fields.
+    scalar or (N,); domain: (lo, hi) sequences of dim floats; periodic: axes; dx: the spacing the particles
+    were laid out at -- needed unless mass is given (the default mass is rho0 dx^dim; with mass given, dx
+    defaults to h / 1.3); c0 default 10 x the flow's velocity scale: the largest of max |v|, sqrt(2 |g| H)
+    (H the fluid's height along gravity) and 1 m/s, so that density varies by ~1 %; run: Run fields.
+
+    Walls are dynamic boundary particles (DualSPHysics' DBC): give them kind 1 and lay out
+    ceil(2h / dx) rows (``sphcore.scenes.wall_layers(h, dx)``) on the fluid's lattice continued past the
+    wall, with mass rho0 dx^dim, so that a fluid particle at the wall sees a full kernel support.  For
+    still water under gravity start from the hydrostatic density, fluid and walls alike,
+    ``rho = sphcore.scenes.hydrostatic_density(depth, rho0, c0, gamma, g)``, with mass = rho dx^dim,
+    and some viscosity (the hydrostatic_tank builder uses nu = 0.05 h c0, i.e. mu = rho0 nu): with
+    rho = rho0 and no viscosity the column rings for seconds.  Particles may not coincide.
     """
     from ..scene import Particles, Physics, Run, Scene, validation_message
 
@@ -171,8 +181,20 @@ def from_arrays(x, v=None, rho=None, mass=None, kind=None, *, h, domain, periodi
     n, dim = x.shape
     lo, hi = _domain(domain, dim)
     h = _scalar(h, "h")
+    if dx is None and mass is None and n:
+        # (was: dx = h / 1.3 silently, so a lattice laid out at h = 1.5 dx got masses 33 % too large)
+        raise ValueError("dx or mass: the default mass rho0 dx^dim needs the spacing the particles were laid "
+                         "out at; give dx= (or mass=)")
     dx = h / 1.3 if dx is None else _scalar(dx, "dx")
     periodic = _axes(periodic, dim)
+    if n >= 2 and np.isfinite(x).all():
+        from scipy.spatial import cKDTree
+
+        pairs = cKDTree(x).query_pairs(r=0.0, output_type="ndarray")
+        if len(pairs):
+            i, j = sorted(int(k) for k in pairs[0])
+            raise ValueError(f"x: particles {i} and {j} lie at the same position {x[i].tolist()} "
+                             f"({len(pairs)} coincident pair{'s' if len(pairs) > 1 else ''})")
 
     def _opt(a, shape, field):
         if a is None:
@@ -191,26 +213,43 @@ def from_arrays(x, v=None, rho=None, mass=None, kind=None, *, h, domain, periodi
         if len(bad):
             raise ValueError(f"viscosity must be finite (particle {bad[0]} has {mu[bad[0]]})")
         mu_scalar = float(mu.max(initial=0.0))
-    if c0 is None:
-        va = _numbers(v, "v") if v is not None else np.zeros((0, dim))
-        if not np.isfinite(va).all():   # (the default c0 is taken from |v|)
-            i = int(np.argmax(~np.isfinite(va).all(axis=-1)))
-            raise ValueError(f"particles.v must be finite (particle {i} is {va[i]})")
-        vmax = float(np.abs(va).max(initial=0.0))
-        c0 = 10.0 * max(vmax, 1.0)
     if gravity is not None:
         g = _numbers(gravity, "gravity")
         if g.shape != (dim,):
             raise ValueError(f"gravity must be a sequence of {dim} numbers (dim = {dim}), got shape {g.shape}")
         gravity = g.tolist()
+    kinds = _kinds(kind, n)
+    if c0 is None:
+        va = _numbers(v, "v") if v is not None else np.zeros((0, dim))
+        if not np.isfinite(va).all():   # (the default c0 is taken from |v|)
+            i = int(np.argmax(~np.isfinite(va).all(axis=-1)))
+            raise ValueError(f"particles.v must be finite (particle {i} is {va[i]})")
+        vmax = float(np.sqrt((va * va).sum(axis=-1)).max(initial=0.0)) if va.size else 0.0
+        c0 = 10.0 * max(vmax, _gravity_speed(x, kinds, gravity), 1.0)
     try:
         particles = Particles(x=x.tolist(), v=_opt(v, (n, dim), "v"), rho=_opt(rho, (n,), "rho"),
-                              mass=_opt(mass, (n,), "mass"), kind=_kinds(kind, n), mu=mu_list)
+                              mass=_opt(mass, (n,), "mass"), kind=kinds, mu=mu_list)
         physics = Physics(rho0=rho0, c0=c0, gamma=gamma, viscosity=mu_scalar, delta=delta, gravity=gravity)
         return Scene(name=name, dim=dim, domain_lo=lo, domain_hi=hi, periodic=periodic, h=h, dx=dx,
                      physics=physics, run=Run(**run), particles=particles)
     except pydantic.ValidationError as exc:   # one line naming the field, as the builders' messages
         raise ValueError(f"from_arrays: {validation_message(exc)}") from None
+
+
+def _gravity_speed(x, kind, gravity) -> float:
+    """sqrt(2 |g| H): the speed of fluid falling its own height H along gravity (the dam break's front),
+    the velocity scale a still or sloshing fluid column sets for c0."""
+    if gravity is None or not len(x):
+        return 0.0
+    g = np.asarray(gravity, dtype=np.float64)
+    gn = float(np.sqrt(g @ g))
+    if gn == 0.0 or not np.isfinite(gn):
+        return 0.0
+    fl = np.ones(len(x), bool) if kind is None else (np.asarray(kind) == 0)
+    if not fl.any():
+        return 0.0
+    z = x[fl] @ (g / gn)
+    return float(np.sqrt(2.0 * gn * (z.max() - z.min())))
 
 
 def _numbers(value, name: str) -> np.ndarray:
@@ -290,4 +329,6 @@ poiseuille = BUILDERS["poiseuille"].make
 hydrostatic_tank = BUILDERS["hydrostatic_tank"].make
 taylor_green = BUILDERS["taylor_green"].make
 
-__all__ = ["BUILDERS", "build", "from_arrays", "get", "register"] + sorted(BUILDERS)
+from ._geometry import hydrostatic_density, wall_layers  # noqa: E402  (public: for scenes made by from_arrays)
+
+__all__ = ["BUILDERS", "build", "from_arrays", "get", "hydrostatic_density", "register", "wall_layers"] + sorted(BUILDERS)
