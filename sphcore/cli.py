@@ -286,7 +286,12 @@ def cmd_run(args) -> int:
               file=sys.stderr)
     t_end = sim.scene.run.t_end if args.t_end is None else args.t_end
     if sim.time >= t_end and args.max_steps is None:
-        raise UsageError(f"--t-end: the run is already at t = {sim.time:.6g} >= t_end = {t_end:.6g}")
+        if not (args.resume and args.t_end is None and out == args.resume and _status(args.resume) == "running"):
+            raise UsageError(f"--t-end: the run is already at t = {sim.time:.6g} >= t_end = {t_end:.6g}")
+        # its last checkpoint is at the end, but the file was never finalised (the writer was killed while
+        # closing it): the run below has no step to make and only finalises the file
+        print(f"sphcore: {out} reached t_end = {t_end:.6g} s but was not finalised (its writer was stopped while "
+              f"closing it); finalising it", file=sys.stderr)
     steps0 = sim.steps
     bar = _Progress(t_end, t0=sim.time, quiet=args.quiet)
     if not args.quiet:
@@ -370,6 +375,15 @@ def cmd_scenes(args) -> int:
 
     print("run settings (any scene): " + ", ".join(f"{k}={json.dumps(f.default)}" for k, f in Run.model_fields.items()))
     return EXIT_OK
+
+
+def _status(path):
+    from .io import ResultsFileError, load
+
+    try:
+        return load(path).status
+    except (ResultsFileError, OSError):
+        return None
 
 
 def _open_result(path):

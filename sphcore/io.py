@@ -433,6 +433,10 @@ class ResultWriter:
         else:
             self.f = self._open(self.path, "w")
             _init_file_attrs(self.f, sim, "running")
+            src = getattr(sim, "resumed_from", None)
+            if src is not None:   # a resume into a new file: its frames start at the checkpoint; say from where
+                self.f.attrs["resumes"] = json.dumps([{"step": int(sim.steps), "time": float(sim.time),
+                                                       "threads": int(sim.threads), "at": _now(), "from": str(src)}])
             self.f.attrs["compression"] = _compression_name(self.comp)
             self.f.create_group("frames")
             self.f.create_group("diagnostics")
@@ -493,6 +497,8 @@ class ResultWriter:
         for n in _sorted_groups(cps):
             if int(cps[n].attrs.get("steps", -1)) > step or "sha256" not in cps[n].attrs:
                 del cps[n]
+        if cps is not None and len(cps):   # (a run with nothing left to do writes no second final checkpoint)
+            self.last_checkpoint_step = max(int(cps[n].attrs["steps"]) for n in cps)
         f.flush()
         # diagnostics rows from steps the resumed run will redo are dropped too: per-step series keep
         # the rows of steps < step (the resumed run records step `step` again), per-frame series the

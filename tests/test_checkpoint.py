@@ -150,6 +150,7 @@ def test_resume_to_a_new_file_and_final_checkpoint(tmp_path):
     assert list(rc.steps) == list(range(K, 2 * K + 1))
     assert rc.hashes[0] == rb.hashes[-1]                      # the resumed state is the checkpointed one
     assert len(rb) == K + 1                                   # the source file is untouched
+    assert [(r["step"], r["from"]) for r in rc.resumes] == [(K, str(b))]   # the new file says where it came from
 
 
 def test_checkpoint_cadence_keeps_the_previous_one(tmp_path):

@@ -491,3 +491,18 @@ def test_a_plot_of_non_finite_values_warns(small_file, capsys):
 
     with pytest.warns(RuntimeWarning, match="fluid particles have a non-finite p; they are not drawn"):
         plot_frame(str(small_file), out=str(small_file.with_suffix(".png")))
+
+
+def test_a_file_killed_while_closing_is_finalised_by_a_resume(small_file):
+    # the final checkpoint at the last step is written, then the writer dies before status 'done': the
+    # resume has no step to make (was: "--t-end: the run is already at t ... >= t_end", for good)
+    steps, diag = list(sphcore.load(small_file).steps), len(sphcore.load(small_file).diagnostics["t"])
+    with h5py.File(small_file, "a") as f:
+        f.attrs["status"] = "running"
+    r = _cli("run", "--resume", small_file.name, "--no-plot", cwd=small_file.parent)
+    assert r.returncode == 0 and "was not finalised" in r.stderr, r.stderr
+    res = sphcore.load(small_file)
+    assert res.status == "done" and list(res.steps) == steps and len(res.diagnostics["t"]) == diag
+    assert len({c[1] for c in res.checkpoints}) == len(res.checkpoints)      # no second final checkpoint
+    r = _cli("run", "--resume", small_file.name, "--no-plot", cwd=small_file.parent)   # a finalised one: refused
+    assert r.returncode == 2 and "already at t" in r.stderr
