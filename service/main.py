@@ -127,8 +127,12 @@ def check_settings(settings: dict) -> Settings:
     try:   # the job store opens (not a damaged or read-only file, nor a full disk): else one line, not a traceback
         JobStore(db).close()
     except sqlite3.Error as exc:
-        raise ServiceConfigError(f"job store {db} (in --data-dir / SPHCORE_DATA_DIR) cannot be opened: {exc}; "
-                                 f"move it away to start with an empty store") from None
+        damaged = isinstance(exc, sqlite3.DatabaseError) and any(
+            w in str(exc).lower() for w in ("not a database", "malformed"))
+        # (only a damaged store is worth moving away: a full disk, a permission or a lock is not the store's fault)
+        advice = "; move it away to start with an empty store" if damaged else ""
+        raise ServiceConfigError(f"job store {db} (in --data-dir / SPHCORE_DATA_DIR) cannot be opened: "
+                                 f"{exc}{advice}") from None
     return s
 
 

@@ -96,6 +96,10 @@ def _dumps(obj) -> Optional[str]:
     return None if obj is None else json.dumps(clean(obj), allow_nan=False)
 
 
+#: attempts a job stopped before its first step is queued again for, with requeue_interrupted off
+MAX_UNSTARTED_ATTEMPTS = 3
+
+
 class JobStore:
     def __init__(self, path: Path | str):
         self.path = str(path)
@@ -252,9 +256,11 @@ class JobStore:
                           " note = ? WHERE id = ?",
                           (now(), now(), f"cancelled {where}: {reason}, before the worker acted on the cancel; "
                                          f"frames so far kept", job_id))
-            elif requeue or not stepped:   # (the attempts' elapsed wall time so far: a resumed attempt reports
-                # the sum).  A job stopped before this attempt's first step lost nothing: it is queued again
-                # whatever requeue says (was: interrupted -- a job submitted just before a server stop never ran)
+            elif requeue or (not stepped and row["attempt"] < MAX_UNSTARTED_ATTEMPTS):
+                # (the attempts' elapsed wall time so far: a resumed attempt reports the sum).  A job stopped
+                # before this attempt's first step lost nothing: it is queued again whatever requeue says (was:
+                # interrupted -- a job submitted just before a server stop never ran), up to a few attempts (a
+                # worker that always stops at start-up must not respawn for ever)
                 why = "" if stepped else ", before its first step"
                 c.execute("UPDATE jobs SET status = 'queued', updated = ?, worker_pid = NULL, cancel = NULL,"
                           " note = ?, elapsed_before = COALESCE(?, elapsed_before) WHERE id = ?",

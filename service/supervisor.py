@@ -37,6 +37,7 @@ class _Running:
     proc: subprocess.Popen
     log_path: Path
     cancel_seen: Optional[float] = None
+    settle_failed: bool = False     # its end could not be recorded yet (logged once; retried every tick)
 
 
 def _signal_name(rc: int) -> str:
@@ -192,8 +193,16 @@ class Supervisor:
                 self._escalate_cancel(r)
                 continue
             # the worker is forgotten only once its job's final state is recorded: a store write that fails
-            # (disk full, database locked) is retried on the next tick (was: the job stayed 'running' for good)
-            self._settle(job_id, r, rc)
+            # (disk full, database locked) is retried on the next tick (was: the job stayed 'running' for good);
+            # the other workers are reaped meanwhile, and the failure is logged once per job
+            try:
+                self._settle(job_id, r, rc)
+            except Exception as exc:   # noqa: BLE001 - kept for the next tick, whatever the store raised
+                if not r.settle_failed:
+                    log.warning("job %s: its end (worker exit %s) could not be recorded yet: %s; retrying",
+                                job_id, rc, exc)
+                    r.settle_failed = True
+                continue
             del self._running[job_id]
 
     def _settle(self, job_id: str, r: _Running, rc: int):

@@ -161,6 +161,7 @@ def run_job(db: str, job_id: str, attempt: int, parent: int, out: str, progress_
         return {k: base.get(k, 0.0) + float(v) for k, v in sim.timings.items()}
 
     def write_progress(force=False):
+        """True when a report was due (written or not: a failed write must not skip the cancel poll)."""
         sim = state["sim"]
         t = time.monotonic()
         if sim is None or (not force and t - state["last"] < progress_interval):
@@ -170,7 +171,6 @@ def run_job(db: str, job_id: str, attempt: int, parent: int, out: str, progress_
             store.progress(job_id, attempt, live_progress(sim), timings(sim))
         except sqlite3.OperationalError as exc:  # busy or full: the run goes on, the next report retries (was:
             print(f"progress not recorded: {exc}", file=sys.stderr, flush=True)  # the job failed on it)
-            return False
         return True
 
     def progress(info):

@@ -330,7 +330,8 @@ def cmd_run(args) -> int:
         code, status = EXIT_DIVERGED, "diverged"
     except ResultsFileError as exc:       # the output cannot be opened or appended to: nothing was run
         bar.close()
-        raise UsageError(f"{'--resume' if args.resume else '-o'}: {exc}") from None
+        opt = "-o" if args.output and str(exc).startswith(str(args.output)) else "--resume" if args.resume else "-o"
+        raise UsageError(f"{opt}: {exc}") from None
     except (KeyboardInterrupt, sphcore.Cancelled):
         bar.close()
         from .io import CheckpointError, read_checkpoint
@@ -671,10 +672,13 @@ def _cli_warning(message, category, filename, lineno, file=None, line=None):
     print(f"sphcore: warning: {message}", file=sys.stderr)
 
 
+#: commands that only read a results file (a damaged or mid-write file is their input's fault)
+_READERS = ("cmd_info", "cmd_plot", "cmd_probe")
+
+
 def main(argv=None) -> int:
     import warnings
 
-    warnings.showwarning = _cli_warning     # one line, not Python's "path:line: Category: ..." and source
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv and argv[0] == "bench":
         return cmd_bench(argv[1:])
@@ -683,25 +687,37 @@ def main(argv=None) -> int:
     if getattr(args, "func", None) is None:
         parser.print_help()
         return EXIT_USAGE
-    try:
-        return args.func(args)
-    except UsageError as exc:
-        _err(str(exc))
-        return EXIT_USAGE
-    except BrokenPipeError:  # `sphcore scenes | head`
-        return EXIT_OK
-    except (KeyError, OSError, RuntimeError) as exc:
-        # h5py on a results file that is damaged (a dataset or attribute missing) or that a run is writing
-        # at this moment (HDF5 has no safe concurrent reader without SWMR): one line naming the file
-        f = getattr(args, "file", None) or getattr(args, "resume", None)
-        if isinstance(exc, OSError) and exc.filename and not _from_h5py(exc):   # an output (-o, --plot, .xmf)
-            _err(f"{exc.filename}: cannot be written ({exc.strerror or exc})")
-            return EXIT_ERROR
-        if f is None or not _from_h5py(exc):
-            raise
-        _err(f"{f}: cannot be read ({type(exc).__name__}: {str(exc).strip(chr(34) + chr(39))[:200]}): the file "
-             f"is damaged, or a run is writing it now (read it once the run has ended, or read a copy)")
+    with warnings.catch_warnings():      # (restored on return: main may be called from Python)
+        warnings.showwarning = _cli_warning    # one line, not Python's "path:line: Category: ..." and source
+        try:
+            return args.func(args)
+        except UsageError as exc:
+            _err(str(exc))
+            return EXIT_USAGE
+        except BrokenPipeError:  # `sphcore scenes | head`
+            return EXIT_OK
+        except (KeyError, OSError, RuntimeError) as exc:
+            return _file_error(args, exc)
+
+
+def _file_error(args, exc) -> int:
+    """A file the command cannot read or write, as one line: an output it writes (-o, --plot, the .xmf), or
+    the results file a reading command was given, which h5py finds damaged or mid-write (HDF5 has no safe
+    concurrent reader without SWMR).  Anything else is raised: a bug is not a damaged file."""
+    outputs = {str(p) for p in (getattr(args, "output", None), getattr(args, "plot", None)) if p}
+    name = getattr(exc, "filename", None)
+    if isinstance(exc, OSError) and name and not _from_h5py(exc):
+        if str(name) in outputs or str(name).endswith((".xmf", ".xmf.tmp")):
+            _err(f"{name}: cannot be written ({exc.strerror or exc})")
+        else:
+            _err(f"{name}: {exc.strerror or exc}")
         return EXIT_ERROR
+    f = getattr(args, "file", None)
+    if f is None or getattr(args.func, "__name__", "") not in _READERS or not _from_h5py(exc):
+        raise exc
+    _err(f"{f}: cannot be read ({type(exc).__name__}: {str(exc).strip(chr(34) + chr(39))[:200]}): the file "
+         f"is damaged, or a run is writing it now (read it once the run has ended, or read a copy)")
+    return EXIT_ERROR
 
 
 def _from_h5py(exc) -> bool:

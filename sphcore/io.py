@@ -233,7 +233,7 @@ def _open_read(path):
     try:
         return h5py.File(path, "r")
     except OSError as exc:
-        if "lock" not in str(exc).lower():
+        if "unable to lock file" not in str(exc).lower():
             raise
         return h5py.File(path, "r", locking=False)
 
@@ -450,7 +450,7 @@ class ResultWriter:
         try:
             return h5py.File(path, mode)
         except OSError as exc:   # HDF5's file lock: another process (a run, a resume) has it open for writing
-            if "lock" in str(exc).lower():
+            if "unable to lock file" in str(exc).lower():   # (not "bad superblock ... sblock", a damaged file)
                 raise ResultsFileError(f"{path}: open in another process that writes it (a run or a resume "
                                        f"still going?); wait for it to end, or write to another file") from None
             raise
@@ -507,6 +507,11 @@ class ResultWriter:
         keep_step = int(np.count_nonzero(dg["step"][()] < step)) if "step" in dg else 0
         # one per-frame row per regular frame (emit() writes both); diagnostic and stop frames were dropped
         keep_frame = self.frames_written
+        mem_d = getattr(sim, "diagnostics", None)
+        mem = {**getattr(mem_d, "cols", {}), **getattr(mem_d, "frames", {})}
+        mem_step = int(np.count_nonzero(np.asarray(mem.get("step", []), dtype=np.int64) < step))
+        fsteps = np.asarray(mem.get("frame_step", []), dtype=np.int64)
+        mem_frame = int(np.count_nonzero(fsteps < step)) + int(self.last_frame_step == step and (fsteps == step).any())
         for col in list(dg.keys()):
             ds = dg[col]
             per = _plain(ds.attrs.get("per", "frame" if col.startswith("frame_") else "step"))
@@ -518,7 +523,11 @@ class ResultWriter:
                 del dg[col]
                 ds = dg.create_dataset(col, data=data, maxshape=(None,), chunks=(1024,))
                 ds.attrs["per"] = per
-            self._diag_base[col] = m
+            # rows this Simulation recorded before (a resumed one running again into its file) are in the
+            # file already: they count in the base, not again (was: written twice)
+            n_in = min(m, mem_step if per == "step" else mem_frame, len(mem.get(col, ())))
+            self._diag_base[col] = m - n_in
+            self._diag_sim[col] = n_in
         f.flush()
         # particles excluded in steps the resumed run redoes are dropped (it excludes them again)
         eg = f.get("excluded")
@@ -534,7 +543,8 @@ class ResultWriter:
         f.flush()
         tg = f.require_group("timings")
         for k in MODULES:
-            self._timings_base[k] = float(tg.attrs.get(k, 0.0))
+            # (less what this Simulation already spent, which its timings carry and the file holds)
+            self._timings_base[k] = max(0.0, float(tg.attrs.get(k, 0.0)) - float(getattr(sim, "timings", {}).get(k, 0.0)))
         resumes = json.loads(_plain(f.attrs.get("resumes", "[]")) or "[]")
         resumes.append({"step": step, "time": float(sim.time), "threads": int(sim.threads), "at": _now()})
         f.attrs["resumes"] = json.dumps(resumes)
@@ -592,25 +602,28 @@ class ResultWriter:
         dg = f["diagnostics"]
         # which series are per frame rather than per step (Diagnostics.frames in the core)
         per_frame = set(getattr(sim.diagnostics, "frames", None) or ())
-        for col, arr in sim.diagnostics.arrays().items():
-            arr = np.asarray(arr)
-            if arr.ndim != 1:
-                continue
-            if arr.dtype == object:
-                arr = arr.astype(np.float64)
+        d = sim.diagnostics
+        series = {**getattr(d, "cols", {}), **getattr(d, "frames", {})} if hasattr(d, "cols") else d.arrays()
+        for col, rows in series.items():
+            # only the rows not yet written are converted (the whole list at every checkpoint and frame made
+            # a long run's output cost grow with the square of its steps)
             done = self._diag_sim.get(col, 0)
             base = self._diag_base.get(col, 0)
-            if len(arr) <= done:
+            if len(rows) <= done:
                 continue
+            new = np.asarray(rows[done:])
+            if new.ndim != 1:
+                continue
+            if new.dtype == object:
+                new = new.astype(np.float64)
             if col not in dg:
                 ds = dg.create_dataset(col, shape=(base,), maxshape=(None,), chunks=(1024,),
-                                       dtype=np.int64 if arr.dtype.kind in "iub" else np.float64)
+                                       dtype=np.int64 if new.dtype.kind in "iub" else np.float64)
                 ds.attrs["per"] = "frame" if col in per_frame else "step"
             ds = dg[col]
-            new = arr[done:]
-            ds.resize((base + len(arr),))
+            ds.resize((base + len(rows),))
             ds[base + done:] = new
-            self._diag_sim[col] = len(arr)
+            self._diag_sim[col] = len(rows)
 
     def _write_excluded(self, sim):
         ex = getattr(sim, "excluded", None)

@@ -18,7 +18,7 @@ import math
 from typing import Any, Literal, Optional
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, StrictInt, ValidationInfo, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
 import contextvars
 
@@ -153,8 +153,15 @@ class Scene(_Strict):
     dim: Literal[2, 3] = 3
     domain_lo: list[float]
     domain_hi: list[float]
-    # (strict: JSON true / false are not axis numbers, so a boolean mask cannot pass for the axes 1, 0)
-    periodic: list[StrictInt] = Field(default_factory=list, description="periodic axes (0 = x, 1 = y, 2 = z)")
+    periodic: list[int] = Field(default_factory=list, description="periodic axes (0 = x, 1 = y, 2 = z)")
+
+    @field_validator("periodic", mode="before")
+    @classmethod
+    def _axes_not_booleans(cls, value):
+        # JSON true / false are not axis numbers: a boolean mask must not pass for the axes 1, 0
+        if isinstance(value, (list, tuple)) and any(isinstance(a, (bool, np.bool_)) for a in value):
+            raise ValueError("axis indices (0 = x, 1 = y, 2 = z) expected, not booleans")
+        return value
     h: float = Field(..., gt=0, description="smoothing length [m] (kernel support 2h)")
     dx: float = Field(..., gt=0, description="initial particle spacing [m]")
     physics: Physics

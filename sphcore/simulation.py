@@ -254,7 +254,8 @@ class Simulation:
         vmax = float(np.sqrt((v * v).sum(axis=1)).max())
         gH = 0.0
         if ph.gravity is not None:
-            g = np.asarray(ph.gravity, dtype=np.float64)
+            g = np.array(ph.gravity, dtype=np.float64)
+            g[list(self.scene.periodic)] = 0.0      # (a body force along a periodic axis makes no column)
             gn = float(np.sqrt(g @ g))
             if gn > 0:
                 z = a["x"][fl] @ (g / gn)
@@ -945,7 +946,9 @@ class Simulation:
         if output is not None and getattr(self, "_wrote", None) and os.path.exists(str(output)):
             from .io import _same_path
 
-            if _same_path(self._wrote, output):   # the writer would start the file anew: those frames would go
+            src = getattr(self, "resumed_from", None)
+            appends = src is not None and _same_path(src, output)     # (a resumed run appends to its file)
+            if _same_path(self._wrote, output) and not appends:   # the writer would start the file anew
                 raise ValueError(f"output {output}: holds this simulation's earlier frames, which a new run() "
                                  f"would overwrite; write to another file (or run once to the final t_end, with "
                                  f"checkpoint_every to continue later by Simulation.resume)")

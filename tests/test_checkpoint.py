@@ -14,6 +14,8 @@ import pytest
 import sphcore
 from sphcore import io as sio
 
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
 EVERY_STEP = 1e-6   # one frame per step (smaller than any dt here)
 K = 6
 
@@ -344,7 +346,9 @@ def test_a_sigkill_after_a_checkpoint_keeps_the_series_and_the_excluded_rows(tmp
     t_end, every = 60 * 2e-4 * (1 - 1e-9), 40 * 2e-4
     out = tmp_path / "k.h5"
     r = subprocess.run([sys.executable, str(tmp_path / "child.py"), str(out), str(tmp_path / "scene.txt"),
-                        repr(t_end), repr(every)], env={**os.environ, "OMP_NUM_THREADS": "1"})
+                        repr(t_end), repr(every)],
+                       env={**os.environ, "OMP_NUM_THREADS": "1",     # (the tree under test, not an installed one)
+                            "PYTHONPATH": os.pathsep.join([ROOT, os.environ.get("PYTHONPATH", "")])})
     assert r.returncode == 9
     ref = sphcore.Simulation(sphcore.scenes.from_arrays(**args), threads=1)
     ref.run(t_end=t_end, output=str(tmp_path / "ref.h5"), every=every)
@@ -357,3 +361,20 @@ def test_a_sigkill_after_a_checkpoint_keeps_the_series_and_the_excluded_rows(tmp
     for col in ("step", "t", "ke", "rho_max"):
         assert np.array_equal(a.diagnostics[col], b.diagnostics[col]), col
     assert sorted(a.excluded["id"]) == sorted(b.excluded["id"]) == [100, 101]
+
+
+def test_a_resumed_run_runs_again_into_its_file_as_the_continuous_run(tmp_path):
+    # a resumed Simulation appends to its file on every run() (the refusal of a second run into a file a
+    # Simulation wrote is for files it would truncate); its diagnostics rows went in twice before
+    s = sphcore.scenes.periodic_box(dim=2, n_side=8).model_copy(update={"diagnostics": ["front"]})
+    f, g = tmp_path / "r.h5", tmp_path / "ref.h5"
+    sphcore.Simulation(s, threads=1).run(t_end=1e-3, output=str(f), every=2e-4, checkpoint_every=5)
+    r = sphcore.Simulation.resume(f, t_end=2e-3)
+    r.run(output=str(f))
+    r.run(t_end=3e-3, output=str(f))
+    sphcore.Simulation(s, threads=1).run(t_end=3e-3, output=str(g), every=2e-4)
+    a, b = sphcore.load(f), sphcore.load(g)
+    assert list(a.steps) == list(b.steps) and a.hashes == b.hashes and a.status == "done"
+    assert set(a.diagnostics) == set(b.diagnostics)
+    for col in b.diagnostics:
+        assert np.array_equal(a.diagnostics[col], b.diagnostics[col]), col

@@ -149,12 +149,16 @@ def test_cli_run_and_info_show_the_initial_and_the_remaining_particle_counts(tmp
     import subprocess
     import sys
 
+    import os
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))     # (the tree under test)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([root, os.environ.get("PYTHONPATH", "")])}
     (tmp_path / "fly.json").write_text(_scene().model_dump_json())
     r = subprocess.run([sys.executable, "-m", "sphcore.cli", "run", "fly.json", "--t-end", "0.01", "-o", "f.h5"],
-                       capture_output=True, text=True, cwd=tmp_path)
+                       capture_output=True, text=True, cwd=tmp_path, env=env)
     assert r.returncode == 0, r.stderr
     assert "102 particles, 100 at the end" in r.stdout and "excluded: 2 fluid particles" in r.stdout
     r = subprocess.run([sys.executable, "-m", "sphcore.cli", "info", "f.h5"], capture_output=True, text=True,
-                       cwd=tmp_path)
+                       cwd=tmp_path, env=env)
     assert r.returncode == 0, r.stderr
     assert "102 particles, 100 in the last frame" in r.stdout

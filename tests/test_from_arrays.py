@@ -43,7 +43,8 @@ def test_bad_arguments_are_one_line_naming_the_argument(kwargs, words):
 
 
 def test_whole_number_kinds_of_any_dtype_are_taken():
-    for kind in ([0, 1, 0, 1], np.array([0.0, 1.0, 0.0, 1.0]), np.array([0, 1, 0, 1], np.int8)):
+    for kind in ([0, 1, 0, 1], np.array([0.0, 1.0, 0.0, 1.0]), np.array([0, 1, 0, 1], np.int8),
+                 np.array([False, True, False, True])):          # (a wall mask)
         assert from_arrays(X, kind=kind, h=0.05, dx=0.04, domain=D).particles.kind == [0, 1, 0, 1]
 
 
@@ -54,7 +55,9 @@ def test_a_scene_json_with_boolean_periodic_axes_is_refused():
     d["periodic"] = [True]
     with pytest.raises(pydantic.ValidationError) as e:
         sphcore.Scene.model_validate_json(json.dumps(d))
-    assert sphcore.scene.validation_message(e.value) == "periodic.0: Input should be a valid integer (got True)"
+    assert sphcore.scene.validation_message(e.value) == "periodic: axis indices (0 = x, 1 = y, 2 = z) expected, not booleans"
+    d["periodic"] = [np.int64(0), np.int64(1)]        # numpy ints are axis numbers (Python input)
+    assert sphcore.Scene.model_validate(d).periodic == [0, 1]
 
 
 def test_builder_errors_from_run_fields_are_one_line():
@@ -140,8 +143,15 @@ def test_the_default_mass_needs_the_spacing():
 def test_coincident_particles_are_refused_by_index():
     x = X.copy()
     x[3] = x[1]
-    with pytest.raises(ValueError, match=r"x: particles 1 and 3 lie at the same position .* \(1 coincident pair\)"):
+    with pytest.raises(ValueError, match=r"x: particles 1 and 3 lie at the same position .* \(1 coincident pair"):
         from_arrays(x, h=0.05, dx=0.04, domain=D)
+    # a periodic image is the same position (was: accepted); and many at one point cost no O(N^2) memory
+    y = np.array([[0.05, 0.5], [1.05, 0.5], [0.3, 0.3]])
+    with pytest.raises(ValueError, match=r"particles 0 and 1 lie at the same position .* \(as periodic images\)"):
+        from_arrays(y, h=0.05, dx=0.04, domain=D, periodic=(0,))
+    from_arrays(y, h=0.05, dx=0.04, domain=([0, 0], [1.1, 1.0]), periodic=(0,))    # 1.05 is inside: distinct
+    with pytest.raises(ValueError, match=r"\(99999 coincident pairs"):
+        from_arrays(np.full((100_000, 2), 0.5), h=0.05, dx=0.04, domain=D)
 
 
 def test_the_default_sound_speed_covers_the_fall_height():
@@ -187,3 +197,16 @@ def test_a_low_sound_speed_is_warned_of_with_the_expected_density_variation():
         sphcore.Simulation(from_arrays(x, h=0.026, dx=0.02, domain=([0, 0], [0.2, 1.0]), gravity=[0, -9.81]))
         sphcore.Simulation(sphcore.scenes.dam_break(dim=2, dx=0.05))      # the builders' defaults: no warning
         sphcore.Simulation(sphcore.scenes.hydrostatic_tank(n=10))
+
+
+def test_a_body_force_along_a_periodic_axis_is_no_fall_height():
+    # a channel driven along its periodic axis: no column, no warning, no inflated c0
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", sphcore.CompressibilityWarning)
+        sphcore.Simulation(sphcore.scenes.poiseuille(dim=2, periodic_cells=200))     # (warned "9.9 %")
+    g = (np.arange(10) + 0.5) * 0.02
+    x = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
+    s = from_arrays(x, h=0.026, dx=0.02, domain=([0, 0], [0.2, 0.2]), periodic=(0,), gravity=[9.81, 0.0])
+    assert s.physics.c0 == 10.0

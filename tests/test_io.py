@@ -425,8 +425,11 @@ def test_frames_are_indexed_like_a_sequence(tmp_path):
 
 
 def _cli(*args, cwd):
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))    # (the tree under test)
     return subprocess.run([sys.executable, "-m", "sphcore.cli", *map(str, args)], capture_output=True, text=True,
-                          cwd=cwd, env={**os.environ, "OMP_NUM_THREADS": "1"}, timeout=120)
+                          cwd=cwd, env={**os.environ, "OMP_NUM_THREADS": "1",
+                                        "PYTHONPATH": os.pathsep.join([root, os.environ.get("PYTHONPATH", "")])},
+                          timeout=120)
 
 
 @pytest.fixture

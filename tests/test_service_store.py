@@ -149,6 +149,14 @@ def test_a_job_stopped_before_its_first_step_is_queued_again(setup, progress):
     assert "before its first step" in job["note"], job["note"]
     assert store.get(ran)["status"] == "interrupted"
     assert store.claim_next() == (job_id, 2)       # (a new attempt number: a stale worker cannot write into it)
+    # a worker that always stops before its first step is not queued again for ever
+    from service.store import MAX_UNSTARTED_ATTEMPTS
+
+    for attempt in range(2, MAX_UNSTARTED_ATTEMPTS + 1):
+        assert store.interrupt(job_id, attempt, "worker stopped before the end (SIGTERM)", False)
+        if attempt < MAX_UNSTARTED_ATTEMPTS:
+            assert store.get(job_id)["status"] == "queued" and store.claim_next() == (job_id, attempt + 1)
+    assert store.get(job_id)["status"] == "interrupted"
 
 
 def test_cancel_of_a_requeued_job_says_it_ran(setup):
@@ -185,13 +193,18 @@ def test_a_failed_store_write_on_worker_death_is_retried(setup, monkeypatch):
         return real(*args, **kw)
 
     monkeypatch.setattr(store, "finish", finish)
-    with pytest.raises(sqlite3.OperationalError):
-        sup._reap()                                    # (the loop logs it and ticks again)
-    assert store.get(job_id)["status"] == "running" and job_id in sup._running
+    # a second dead worker: reaped although the first one's write fails (was: the tick stopped at the first)
+    other, attempt2 = _running_job(store)
+    proc2 = subprocess.Popen([sys.executable, "-c", "import os, signal; os.kill(os.getpid(), signal.SIGKILL)"])
+    proc2.wait(timeout=30)
+    sup._running = {job_id: sup._running[job_id], other: _Running(other, attempt2, proc2, s.data_dir / "w2.log")}
+    sup._reap()                                        # the failure is logged, the other worker reaped
+    assert store.get(job_id)["status"] == "running" and job_id in sup._running and sup._running[job_id].settle_failed
+    assert store.get(other)["status"] == "failed" and other not in sup._running
     sup._reap()
     job = store.get(job_id)
     assert job["status"] == "failed" and "SIGKILL" in job["error"]["reason"], job
-    assert job_id not in sup._running and len(calls) == 2
+    assert job_id not in sup._running and len(calls) == 3
 
 
 def test_a_failed_progress_write_does_not_fail_the_run(tmp_path):

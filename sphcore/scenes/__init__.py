@@ -188,13 +188,7 @@ def from_arrays(x, v=None, rho=None, mass=None, kind=None, *, h, domain, periodi
     dx = h / 1.3 if dx is None else _scalar(dx, "dx")
     periodic = _axes(periodic, dim)
     if n >= 2 and np.isfinite(x).all():
-        from scipy.spatial import cKDTree
-
-        pairs = cKDTree(x).query_pairs(r=0.0, output_type="ndarray")
-        if len(pairs):
-            i, j = sorted(int(k) for k in pairs[0])
-            raise ValueError(f"x: particles {i} and {j} lie at the same position {x[i].tolist()} "
-                             f"({len(pairs)} coincident pair{'s' if len(pairs) > 1 else ''})")
+        _check_distinct(x, lo, hi, periodic, h)
 
     def _opt(a, shape, field):
         if a is None:
@@ -225,7 +219,7 @@ def from_arrays(x, v=None, rho=None, mass=None, kind=None, *, h, domain, periodi
             i = int(np.argmax(~np.isfinite(va).all(axis=-1)))
             raise ValueError(f"particles.v must be finite (particle {i} is {va[i]})")
         vmax = float(np.sqrt((va * va).sum(axis=-1)).max(initial=0.0)) if va.size else 0.0
-        c0 = 10.0 * max(vmax, _gravity_speed(x, kinds, gravity), 1.0)
+        c0 = 10.0 * max(vmax, _gravity_speed(x, kinds, gravity, periodic), 1.0)
     try:
         particles = Particles(x=x.tolist(), v=_opt(v, (n, dim), "v"), rho=_opt(rho, (n,), "rho"),
                               mass=_opt(mass, (n,), "mass"), kind=kinds, mu=mu_list)
@@ -236,12 +230,35 @@ def from_arrays(x, v=None, rho=None, mass=None, kind=None, *, h, domain, periodi
         raise ValueError(f"from_arrays: {validation_message(exc)}") from None
 
 
-def _gravity_speed(x, kind, gravity) -> float:
+def _check_distinct(x, lo, hi, periodic, h):
+    """No two particles at one position (to 1e-9 h: a periodic image's wrap rounds), periodic images
+    included: positions quantised, rows sorted, neighbours compared (O(N log N), bounded memory however
+    many coincide)."""
+    y = x - np.asarray(lo, dtype=np.float64)
+    for a in periodic:
+        length = hi[a] - lo[a]
+        y[:, a] = np.mod(y[:, a], length)
+        y[:, a] = np.where(y[:, a] >= length, 0.0, y[:, a])      # (mod can round up to the length)
+    y = np.round(y / (1e-9 * h))
+    order = np.lexsort(y.T[::-1])
+    same = (y[order[1:]] == y[order[:-1]]).all(axis=1)
+    k = int(np.count_nonzero(same))
+    if k:
+        first = int(np.argmax(same))
+        i, j = sorted((int(order[first]), int(order[first + 1])))
+        raise ValueError(f"x: particles {i} and {j} lie at the same position {x[i].tolist()}"
+                         f"{' (as periodic images)' if not np.allclose(x[i], x[j], rtol=0, atol=1e-9 * h) else ''} "
+                         f"({k} coincident pair{'s' if k > 1 else ''} of neighbours in sorted order)")
+
+
+def _gravity_speed(x, kind, gravity, periodic=()) -> float:
     """sqrt(2 |g| H): the speed of fluid falling its own height H along gravity (the dam break's front),
-    the velocity scale a still or sloshing fluid column sets for c0."""
+    the velocity scale a still or sloshing fluid column sets for c0.  A body force along a periodic axis
+    (a channel's driving force) makes no column: it is left out."""
     if gravity is None or not len(x):
         return 0.0
-    g = np.asarray(gravity, dtype=np.float64)
+    g = np.array(gravity, dtype=np.float64)
+    g[list(periodic)] = 0.0
     gn = float(np.sqrt(g @ g))
     if gn == 0.0 or not np.isfinite(gn):
         return 0.0
@@ -305,7 +322,8 @@ def _kinds(kind, n: int):
     """Particle kinds as whole numbers (0 fluid, 1 wall): 0.9 is refused, not truncated."""
     if kind is None:
         return None
-    k = _numbers(kind, "kind")
+    k = np.asarray(kind)
+    k = k.astype(np.int64) if k.dtype.kind == "b" else _numbers(kind, "kind")    # (a wall mask: True = wall)
     if k.shape != (n,):
         raise ValueError(f"kind must have shape ({n},), got {k.shape}")
     bad = np.flatnonzero(~np.isin(k, (0.0, 1.0)))
