@@ -141,7 +141,7 @@ def run_job(db: str, job_id: str, attempt: int, parent: int, out: str, progress_
     # el0, timings0: wall time and per-module timings of the earlier attempts a resumed attempt continues, so
     # that the job reports cumulative values (as the results file's /timings do: ResultWriter adds them)
     state = {"sim": None, "last": 0.0, "wall0": time.perf_counter(), "cancel": None, "step0": 0, "f0": 0.0,
-             "el0": 0.0, "timings0": {}}
+             "el0": 0.0, "timings0": {}, "warnings": []}
 
     def fraction(steps, t):
         frac = min(1.0, t / t_end) if t_end > 0 else 0.0
@@ -154,7 +154,8 @@ def run_job(db: str, job_id: str, attempt: int, parent: int, out: str, progress_
         return {"step": sim.steps, "time": sim.time, "t_end": t_end, "fraction": frac, "dt": sim.dt,
                 "elapsed": state["el0"] + el, "eta": (el * (1.0 - frac) / (frac - f0)) if frac > f0 else None,
                 "steps_per_s": (sim.steps - state["step0"]) / el if el > 0 else None,
-                "n_excluded": int(getattr(sim, "n_excluded", 0))}   # fluid that left the domain, removed
+                "n_excluded": int(getattr(sim, "n_excluded", 0)),   # fluid that left the domain, removed
+                "warnings": list(state["warnings"])}
 
     def timings(sim):
         base = state["timings0"]
@@ -206,20 +207,28 @@ def run_job(db: str, job_id: str, attempt: int, parent: int, out: str, progress_
     try:
         scene = sphcore.Scene.model_validate_json(row["scene_json"])
         scene = scene.with_run(t_end=t_end, every=every)
-        if attempt > 1 and checkpoint_every:  # re-queued: continue from the checkpoint in the old file
-            sim, resumed, how = resume_or_start(sphcore, out, scene, opts)
-            print(f"job {job_id} attempt {attempt}: {how}", flush=True)
-            if resumed is not None:
-                state["timings0"] = file_timings(out)
-                state["el0"] = float(row["elapsed_before"] or 0.0)
-            store.set_start(job_id, attempt, resumed, f"attempt {attempt} {how}")
-        else:
-            if attempt > 1:
-                _remove_results(out)
-                store.set_start(job_id, attempt, None, f"attempt {attempt} started again from t = 0 "
-                                                        f"(checkpoints disabled)")
-            sim = sphcore.Simulation(scene, strategy=opts["strategy"], precision=opts["precision"],
-                                     threads=int(opts["threads"]))
+        # what the library warns of as it sets the run up (a c0 low for the flow: CompressibilityWarning) goes
+        # into the job's progress, where a client sees it, as well as into worker.log
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", sphcore.CompressibilityWarning)
+            if attempt > 1 and checkpoint_every:  # re-queued: continue from the checkpoint in the old file
+                sim, resumed, how = resume_or_start(sphcore, out, scene, opts)
+                print(f"job {job_id} attempt {attempt}: {how}", flush=True)
+                if resumed is not None:
+                    state["timings0"] = file_timings(out)
+                    state["el0"] = float(row["elapsed_before"] or 0.0)
+                store.set_start(job_id, attempt, resumed, f"attempt {attempt} {how}")
+            else:
+                if attempt > 1:
+                    _remove_results(out)
+                    store.set_start(job_id, attempt, None, f"attempt {attempt} started again from t = 0 "
+                                                            f"(checkpoints disabled)")
+                sim = sphcore.Simulation(scene, strategy=opts["strategy"], precision=opts["precision"],
+                                         threads=int(opts["threads"]))
+        for w in caught:
+            print(f"warning: {w.message}", file=sys.stderr, flush=True)
+            if issubclass(w.category, sphcore.CompressibilityWarning):
+                state["warnings"].append(str(w.message))
         state["sim"], state["step0"], state["f0"] = sim, sim.steps, fraction(sim.steps, sim.time)
         store.progress(job_id, attempt, live_progress(sim), timings(sim))
         # max_steps bounds the whole job: a resumed attempt gets what the earlier ones left

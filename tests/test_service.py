@@ -357,3 +357,17 @@ def test_the_job_counts_the_particles_excluded_from_the_run(server, tmp_path):
     server.client.delete(f"/jobs/{job['id']}")
     end = server.wait(job["id"], timeout=30)
     assert end["status"] == "cancelled" and end["n_excluded"] == 2, end
+
+
+def test_a_low_sound_speed_warning_reaches_the_job(server):
+    """sphcore's CompressibilityWarning at set-up (c0 below 10 x the flow's speed) is in the job's progress,
+    where an HTTP client sees it (was: only in worker.log); a scene without one has none."""
+    low = dam(t_end=0.01)
+    low["physics"]["c0"] = 3.0
+    job = server.submit(low, every=0.005, threads=1)
+    done = server.wait(job["id"], timeout=60)
+    assert done["status"] in ("done", "failed"), done
+    w = done["progress"]["warnings"]
+    assert len(w) == 1 and w[0].startswith("physics.c0 = 3 m/s is below 10 x the flow's velocity scale"), w
+    ok = server.wait(server.submit(dam(t_end=0.01), every=0.005, threads=1)["id"], timeout=60)
+    assert ok["status"] == "done" and ok["progress"]["warnings"] == [], ok
