@@ -611,11 +611,12 @@ class Simulation:
                     self.steps, self.time,
                     f"density left the band rho0 (1 +- {band}) = [{lo:.6g}, {hi:.6g}]: "
                     f"min {st['rho_min']:.6g}, max {st['rho_max']:.6g} (the usual causes: c0 too low for the "
-                    f"flow -- WCSPH wants c0 >= 10 x its largest speed -- or too large a time step: run.cfl)",
+                    f"flow -- WCSPH wants c0 >= 10 x its largest speed -- or too large a time step: "
+                    f"{'the fixed run.dt' if run.dt is not None else 'run.cfl'})",
                     self.id[badm][:10], self.rho[badm][:10])
         if st["outside"]:
             self._out_limit(self._outside())
-        if run.dt is None and dt < run.dt_floor:
+        if dt is not None and run.dt is None and dt < run.dt_floor:
             raise SimulationDiverged(self.steps, self.time,
                                      f"time step collapsed: dt = {dt:.3e} < dt_floor = {run.dt_floor:.3e}")
 
@@ -1030,12 +1031,18 @@ class Simulation:
                 clean_stop = True
                 if "front" in self.scene.diagnostics:
                     self.diagnostics.add(front=self.front())
-                if self.time >= next_out - 1e-12 * every:
+                on_grid = self.time >= next_out - 1e-12 * every
+                ck_due = ck_next is not None and self.steps >= ck_next and writer is not None
+                if on_grid or ck_due:
+                    # the health check is at the start of a step: a state the last step left broken must not
+                    # go out as a regular frame or a checkpoint first (it did: a resume then loaded it)
+                    self._check_health(self._stats(), None)
+                if on_grid:
                     emit()
                     next_out = next_output_time(self.time)
                     if not report():
                         raise Cancelled("stopped by the progress callback")
-                if ck_next is not None and self.steps >= ck_next and writer is not None:
+                if ck_due:
                     writer.write_checkpoint(self)
                     ck_next = (self.steps // checkpoint_every + 1) * checkpoint_every
             self.check()

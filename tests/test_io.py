@@ -509,3 +509,17 @@ def test_a_file_killed_while_closing_is_finalised_by_a_resume(small_file):
     assert len({c[1] for c in res.checkpoints}) == len(res.checkpoints)      # no second final checkpoint
     r = _cli("run", "--resume", small_file.name, "--no-plot", cwd=small_file.parent)   # a finalised one: refused
     assert r.returncode == 2 and "already at t" in r.stderr
+
+
+def test_a_broken_state_is_written_only_as_the_diagnostic_frame(tmp_path):
+    # a fixed dt far too large: step 2 lands on the output grid and on a checkpoint step with densities of
+    # -6.6e4 .. 1.9e5 (was: written as a regular frame and as a checkpoint, which a resume then loaded)
+    s = sphcore.scenes.dam_break(dim=2, dx=0.025).with_run(dt=1e-2)
+    sim = sphcore.Simulation(s, threads=1)
+    with pytest.raises(sphcore.SimulationDiverged, match="at step 2.*the fixed run.dt"):
+        sim.run(t_end=0.4, output=str(tmp_path / "dv.h5"), every=0.02, checkpoint_every=2)
+    res = sphcore.load(tmp_path / "dv.h5")
+    assert res.status == "diverged" and res.checkpoints == []
+    regular = [res[k] for k in range(len(res)) if not res[k].diagnostic]
+    assert [f.step for f in regular] == [0] and res[-1].diagnostic and res[-1].step == 2
+    assert all(500 <= f.rho.min() and f.rho.max() <= 1500 for f in regular)
