@@ -264,8 +264,8 @@ class Simulation:
         if scale > 0 and ph.c0 < 10.0 * scale * (1 - 1e-9):
             what = f"max |v| = {vmax:.3g} m/s" if vmax >= math.sqrt(gH) else f"sqrt(g H) = {math.sqrt(gH):.3g} m/s"
             warnings.warn(f"physics.c0 = {ph.c0:.4g} m/s is below 10 x the flow's velocity scale ({what}): density "
-                          f"will vary by about {100 * (scale / ph.c0) ** 2:.2g} % (WCSPH keeps it near 1 % with "
-                          f"c0 >= {10 * scale:.3g} m/s)", CompressibilityWarning, stacklevel=3)
+                          f"will vary by about {100 * (scale / ph.c0) ** 2:.2g} % or more (WCSPH keeps it near 1 % "
+                          f"with c0 >= {10 * scale:.3g} m/s)", CompressibilityWarning, stacklevel=3)
 
     def _check_range(self, a: dict):
         """Every particle value and kernel constant must be representable in the run precision: float32

@@ -59,7 +59,8 @@ def _channel_case(name, t_end):
 
 def _dam_case(t_end):
     a = 0.25
-    fine = scenes.dam_break(dim=2, dx=0.00625, a=a, integrator="pec")
+    # the reference: the baseline at half the spacing, same integrator (was pec, against symplectic rows)
+    fine = scenes.dam_break(dim=2, dx=0.00625, a=a)
     base = dict(dim=2, dx=0.0125, a=a)
     knobs = [
         ("baseline", {}, {}),
@@ -79,12 +80,13 @@ def _dam_case(t_end):
     ref = {}
 
     def error(sim):
+        # the fluid's edge, half a spacing beyond the outermost particle centre (as front_vs_experiment
+        # reads it): the centres of runs at different dx sit dx/2 apart for the same edge
         if "front" not in ref:
             s = Simulation(fine, threads=sim.threads)
             s.run(t_end=t_end)
-            ref["front"] = s.front()
-            ref["time"] = s.time
-        return abs(sim.front() - ref["front"]) / a
+            ref["front"] = s.front() + 0.5 * fine.dx
+        return abs(sim.front() + 0.5 * sim.scene.dx - ref["front"]) / a
 
     for label, params, run, *physics in knobs:
         scene = scenes.dam_break(**{**base, **params}, t_end=t_end)

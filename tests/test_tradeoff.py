@@ -88,3 +88,19 @@ def test_the_dam_break_front_against_the_measured_one():
     assert tradeoff.front_vs_experiment(tall.run(t_end=0.2)) is None      # n^2 = 1: no measurement
     with pytest.raises(ValueError, match="source must be one of"):
         reference.dam_break_front_experiment("nope")
+
+
+def test_the_dam_break_error_compares_edges_with_a_fine_run_of_the_same_integrator():
+    # (was: the fine reference ran pec against symplectic rows, and particle centres were compared, which
+    # sit dx/2 from the edge: a dx-dependent offset in every row)
+    label, scene, error = next(iter(tradeoff._dam_case(0.01)))
+    assert label == "baseline"
+    sim = sphcore.Simulation(scene, threads=1)
+    sim.run()
+    got = error(sim)
+    fine = sphcore.scenes.dam_break(dim=2, dx=0.00625, a=0.25, t_end=0.01)
+    assert fine.run.integrator == scene.run.integrator == "symplectic"
+    ref = sphcore.Simulation(fine, threads=1)
+    ref.run()
+    want = abs((sim.front() + scene.dx / 2) - (ref.front() + fine.dx / 2)) / 0.25
+    assert got == pytest.approx(want, rel=1e-12, abs=1e-15)
