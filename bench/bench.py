@@ -505,10 +505,13 @@ def pareto(points, rtol=1e-6):
 
 
 def knee(points, front):
-    """The Pareto point farthest from the chord joining the front's ends in log-log space."""
+    """The Pareto point farthest from the chord joining the front's ends in log-log space (front: indices from
+    the fastest to the most accurate).  A front of one or two points has no bend: its most accurate point; if
+    every interior point lies on the chord, the first of the farthest (the fastest).  A time or an error of 0
+    counts as the smallest positive float (its log is finite)."""
     if len(front) < 3:
         return front[-1] if front else None
-    p = np.log10(np.array([points[i] for i in front], dtype=float))
+    p = np.log10(np.maximum(np.array([points[i] for i in front], dtype=float), np.finfo(float).tiny))
     a, b = p[0], p[-1]
     u, w = b - a, p - a
     d = np.abs(u[0] * w[:, 1] - u[1] * w[:, 0]) / max(np.linalg.norm(u), 1e-300)

@@ -104,3 +104,11 @@ def test_the_dam_break_error_compares_edges_with_a_fine_run_of_the_same_integrat
     ref.run()
     want = abs((sim.front() + scene.dx / 2) - (ref.front() + fine.dx / 2)) / 0.25
     assert got == pytest.approx(want, rel=1e-12, abs=1e-15)
+
+
+def test_the_knee_of_a_front_with_a_zero_error_is_finite():
+    bench = _bench()
+    pts = [(0.1, 1e-2), (0.2, 1e-3), (1.0, 0.0)]          # an exact result (error 0): log10 was -inf, all NaN
+    front = bench.pareto(pts)
+    assert bench.knee(pts, front) == 1
+    assert bench.knee(pts, [0, 2]) == 2 and bench.knee(pts, []) is None
