@@ -618,12 +618,12 @@ def _scene_or_error(ap, name, dim, n, **kw):
     """make_scene, with a scene's validation error as one line naming the configuration."""
     from pydantic import ValidationError
 
-    from sphcore.cli import _validation_message
+    from sphcore.scene import validation_message
 
     try:
         return make_scene(name, dim, n, **kw)
     except ValidationError as exc:
-        ap.error(f"--scene {name} --dim {dim} --n {n}: {_validation_message(exc)}")
+        ap.error(f"--scene {name} --dim {dim} --n {n}: {validation_message(exc)}")
     except ValueError as exc:
         ap.error(f"--scene {name} --dim {dim} --n {n}: {exc}")
 

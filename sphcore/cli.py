@@ -20,6 +20,7 @@ import os
 import signal
 import sys
 import time as _time
+import warnings
 from pathlib import Path
 
 EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_DIVERGED, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
@@ -31,13 +32,6 @@ class UsageError(Exception):
 
 def _err(msg: str):
     print(f"sphcore: error: {msg}", file=sys.stderr)
-
-
-def _validation_message(exc) -> str:
-    """One line naming the field(s) of a pydantic ValidationError."""
-    from .scene import validation_message
-
-    return validation_message(exc)
 
 
 def _check_writable(opt: str, path) -> None:
@@ -132,7 +126,9 @@ def load_scene(spec: str, sets: dict):
             scene = Scene.model_validate(_apply_dotted(json.loads(scene.model_dump_json()), dotted))
         return scene
     except ValidationError as exc:
-        raise UsageError(f"scene: {_validation_message(exc)}") from None
+        from .scene import validation_message
+
+        raise UsageError(f"scene: {validation_message(exc)}") from None
     except TypeError as exc:
         raise UsageError(f"scene {spec!r}: {exc}") from None
     except (ValueError, KeyError) as exc:
@@ -466,8 +462,6 @@ def cmd_plot(args) -> int:
                 raise UsageError(f"{args.file}: the file holds no frames")
             if not -n <= args.frame < n:
                 raise UsageError(f"--frame: {args.frame} out of range, the file has {n} frames (0..{n - 1})")
-            import warnings
-
             with warnings.catch_warnings(record=True) as caught:
                 warnings.simplefilter("always", RuntimeWarning)
                 png = plot_frame(res, frame=args.frame, field=args.field or "p", out=args.output,
@@ -677,8 +671,6 @@ _READERS = ("cmd_info", "cmd_plot", "cmd_probe")
 
 
 def main(argv=None) -> int:
-    import warnings
-
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv and argv[0] == "bench":
         return cmd_bench(argv[1:])

@@ -15,8 +15,8 @@ import math
 import os
 import signal
 import threading
-import warnings
 import time as _time
+import warnings
 from dataclasses import dataclass, field
 from typing import Callable, Optional
 
@@ -181,6 +181,8 @@ class Simulation:
         #: column -> list, one entry per particle (id, step, t, x, v at removal)
         self.excluded = {"id": [], "step": [], "t": [], "x": [], "v": []}
         self.n_excluded = 0
+        #: the results file this Simulation's last run() wrote (a new run() may not truncate it)
+        self._wrote: Optional[str] = None
         self._lists: Optional[_Lists] = None
         self._rates_valid = False   # acc/drho belong to the current state (kdk reuses them)
         self._last_stats = None
@@ -944,7 +946,7 @@ class Simulation:
             checkpoint_every = run.checkpoint_every
         _callable_or_none("progress", progress)
         _callable_or_none("cancel", cancel)
-        if output is not None and getattr(self, "_wrote", None) and os.path.exists(str(output)):
+        if output is not None and self._wrote and os.path.exists(str(output)):
             from .io import _same_path
 
             src = getattr(self, "resumed_from", None)
