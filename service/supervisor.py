@@ -14,6 +14,7 @@ from __future__ import annotations
 import logging
 import os
 import signal
+import sqlite3
 import subprocess
 import sys
 import threading
@@ -197,7 +198,7 @@ class Supervisor:
             # the other workers are reaped meanwhile, and the failure is logged once per job
             try:
                 self._settle(job_id, r, rc)
-            except Exception as exc:   # noqa: BLE001 - kept for the next tick, whatever the store raised
+            except (sqlite3.Error, OSError) as exc:   # the store's: kept for the next tick (a bug propagates)
                 if not r.settle_failed:
                     log.warning("job %s: its end (worker exit %s) could not be recorded yet: %s; retrying",
                                 job_id, rc, exc)

@@ -107,7 +107,10 @@ def resume_or_start(sphcore, out: str, scene, opts: dict):
             warnings.simplefilter("always")
             sim = sphcore.Simulation.resume(out, threads=threads, t_end=t_end, every=every)
         for w in caught:
-            print(f"resume: {w.message}", file=sys.stderr, flush=True)
+            if issubclass(w.category, sphcore.CompressibilityWarning):   # (the caller records these)
+                warnings.warn(w.message)
+            else:
+                print(f"resume: {w.message}", file=sys.stderr, flush=True)
     except Exception as exc:
         return fresh(f"no usable checkpoint: {type(exc).__name__}: {exc}"[:500])
     if (_same_run(sim.scene) != _same_run(scene) or sim.strategy != opts["strategy"]

@@ -507,11 +507,21 @@ class ResultWriter:
         keep_step = int(np.count_nonzero(dg["step"][()] < step)) if "step" in dg else 0
         # one per-frame row per regular frame (emit() writes both); diagnostic and stop frames were dropped
         keep_frame = self.frames_written
+        # a resumed Simulation running again into the file its last run() wrote holds rows that are in the file
+        # already: they count in the base, not again; its rows of what the file dropped (a stop frame at this
+        # step) go from memory too.  Rows it recorded for another file are all new here.
         mem_d = getattr(sim, "diagnostics", None)
         mem = {**getattr(mem_d, "cols", {}), **getattr(mem_d, "frames", {})}
-        mem_step = int(np.count_nonzero(np.asarray(mem.get("step", []), dtype=np.int64) < step))
-        fsteps = np.asarray(mem.get("frame_step", []), dtype=np.int64)
-        mem_frame = int(np.count_nonzero(fsteps < step)) + int(self.last_frame_step == step and (fsteps == step).any())
+        wrote = getattr(sim, "_wrote", None)
+        again = wrote is not None and _same_path(wrote, self.path)
+        mem_step = mem_frame = 0
+        if again:
+            mem_step = int(np.count_nonzero(np.asarray(mem.get("step", []), dtype=np.int64) < step))
+            fsteps = np.asarray(mem.get("frame_step", []), dtype=np.int64)
+            mem_frame = int(np.count_nonzero(fsteps < step)) + int(self.last_frame_step == step and (fsteps == step).any())
+            for part, n in ((getattr(mem_d, "cols", {}), mem_step), (getattr(mem_d, "frames", {}), mem_frame)):
+                for rows in part.values():
+                    del rows[n:]
         for col in list(dg.keys()):
             ds = dg[col]
             per = _plain(ds.attrs.get("per", "frame" if col.startswith("frame_") else "step"))
@@ -525,7 +535,12 @@ class ResultWriter:
                 ds.attrs["per"] = per
             # rows this Simulation recorded before (a resumed one running again into its file) are in the
             # file already: they count in the base, not again (was: written twice)
-            n_in = min(m, mem_step if per == "step" else mem_frame, len(mem.get(col, ())))
+            if again:
+                n_in = min(m, mem_step if per == "step" else mem_frame, len(mem.get(col, ())))
+            elif per == "frame":   # rows of another file's frames: none of them is this file's
+                n_in = len(mem.get(col, ()))
+            else:                  # steps the file does not hold yet
+                n_in = 0
             self._diag_base[col] = m - n_in
             self._diag_sim[col] = n_in
         f.flush()
@@ -543,8 +558,9 @@ class ResultWriter:
         f.flush()
         tg = f.require_group("timings")
         for k in MODULES:
-            # (less what this Simulation already spent, which its timings carry and the file holds)
-            self._timings_base[k] = max(0.0, float(tg.attrs.get(k, 0.0)) - float(getattr(sim, "timings", {}).get(k, 0.0)))
+            # (less what this Simulation already spent into this file, which its timings carry and the file holds)
+            own = float(getattr(sim, "timings", {}).get(k, 0.0)) if again else 0.0
+            self._timings_base[k] = max(0.0, float(tg.attrs.get(k, 0.0)) - own)
         resumes = json.loads(_plain(f.attrs.get("resumes", "[]")) or "[]")
         resumes.append({"step": step, "time": float(sim.time), "threads": int(sim.threads), "at": _now()})
         f.attrs["resumes"] = json.dumps(resumes)
@@ -617,7 +633,7 @@ class ResultWriter:
             if new.dtype == object:
                 new = new.astype(np.float64)
             if col not in dg:
-                ds = dg.create_dataset(col, shape=(base,), maxshape=(None,), chunks=(1024,),
+                ds = dg.create_dataset(col, shape=(max(base, 0),), maxshape=(None,), chunks=(1024,),
                                        dtype=np.int64 if new.dtype.kind in "iub" else np.float64)
                 ds.attrs["per"] = "frame" if col in per_frame else "step"
             ds = dg[col]

@@ -159,8 +159,11 @@ class Scene(_Strict):
     @classmethod
     def _axes_not_booleans(cls, value):
         # JSON true / false are not axis numbers: a boolean mask must not pass for the axes 1, 0
-        if isinstance(value, (list, tuple)) and any(isinstance(a, (bool, np.bool_)) for a in value):
-            raise ValueError("axis indices (0 = x, 1 = y, 2 = z) expected, not booleans")
+        if isinstance(value, (list, tuple)):
+            for a in value:
+                if isinstance(a, (bool, np.bool_)) or not isinstance(a, (int, np.integer)):
+                    raise ValueError(f"axis indices (0 = x, 1 = y, 2 = z) expected, got {a!r}"
+                                     + (" (a boolean)" if isinstance(a, (bool, np.bool_)) else ""))
         return value
     h: float = Field(..., gt=0, description="smoothing length [m] (kernel support 2h)")
     dx: float = Field(..., gt=0, description="initial particle spacing [m]")

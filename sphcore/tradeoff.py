@@ -57,6 +57,18 @@ def _channel_case(name, t_end):
         yield label, scene, (lambda sim, _n=name: _channel_error(sim, _n))
 
 
+def front_at(sim, t: float) -> float:
+    """The dam-break front (largest x of the fluid) at time t, linear between the steps around it, from the
+    run's per-step 'front' diagnostic (recorded after each step, at t + dt of its row)."""
+    d = sim.diagnostics.cols
+    after = np.asarray(d["t"], dtype=np.float64) + np.asarray(d["dt"], dtype=np.float64)
+    front = np.asarray(d["front"], dtype=np.float64)
+    m = min(len(after), len(front))
+    if m == 0 or not after[0] <= t <= after[m - 1]:
+        return sim.front()
+    return float(np.interp(t, after[:m], front[:m]))
+
+
 def _dam_case(t_end):
     a = 0.25
     # the reference: the baseline at half the spacing, same integrator (was pec, against symplectic rows)
@@ -81,15 +93,18 @@ def _dam_case(t_end):
 
     def error(sim):
         # the fluid's edge, half a spacing beyond the outermost particle centre (as front_vs_experiment
-        # reads it): the centres of runs at different dx sit dx/2 apart for the same edge
+        # reads it: the centres of runs at different dx sit dx/2 apart for the same edge), at t_end exactly
+        # (each run stops on its own last step past t_end: read between the steps' fronts)
         if "front" not in ref:
             s = Simulation(fine, threads=sim.threads)
             s.run(t_end=t_end)
-            ref["front"] = s.front() + 0.5 * fine.dx
-        return abs(sim.front() + 0.5 * sim.scene.dx - ref["front"]) / a
+            ref["front"] = front_at(s, t_end) + 0.5 * fine.dx
+        return abs(front_at(sim, t_end) + 0.5 * sim.scene.dx - ref["front"]) / a
 
+    fine = fine.model_copy(update={"diagnostics": ["front"]})
     for label, params, run, *physics in knobs:
         scene = scenes.dam_break(**{**base, **params}, t_end=t_end)
+        scene = scene.model_copy(update={"diagnostics": ["front"]})     # (per step: front_at reads it)
         if run:
             scene = scene.with_run(**run)
         if physics:     # a Physics field (delta-SPH's density diffusion: the usual DualSPHysics setting)

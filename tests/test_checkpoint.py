@@ -378,3 +378,36 @@ def test_a_resumed_run_runs_again_into_its_file_as_the_continuous_run(tmp_path):
     assert set(a.diagnostics) == set(b.diagnostics)
     for col in b.diagnostics:
         assert np.array_equal(a.diagnostics[col], b.diagnostics[col]), col
+
+
+def _series(path):
+    with h5py.File(path, "r") as f:
+        return {k: f["diagnostics"][k][()] for k in f["diagnostics"]}
+
+
+def test_a_resumed_run_stopped_and_run_again_keeps_the_continuous_series(tmp_path):
+    # a stop frame (max_steps off the grid) is dropped by the next append: its in-memory row went back into
+    # the file (frame_step ... 13 ...); rows this Simulation wrote into another file are new to this one
+    sc = sphcore.scenes.dam_break(dim=2, dx=0.05, a=0.25, t_end=0.02).with_run(every=0.002, checkpoint_every=5)
+    ref = tmp_path / "ref.h5"
+    sphcore.Simulation(sc, threads=1).run(output=str(ref))
+    a = tmp_path / "a.h5"
+    sphcore.Simulation(sc, threads=1).run(output=str(a), max_steps=7)
+    r = sphcore.Simulation.resume(a, threads=1)
+    r.run(output=str(a), max_steps=6)
+    r.run(output=str(a))
+    b, g = tmp_path / "b.h5", tmp_path / "g.h5"
+    sphcore.Simulation(sc, threads=1).run(output=str(b), max_steps=10)
+    q = sphcore.Simulation.resume(b, threads=1)
+    q.run(output=str(g), max_steps=5)
+    q.run(output=str(b))
+    want = _series(ref)
+    for path in (a, b):
+        got = _series(path)
+        assert set(got) == set(want), path
+        for col in want:
+            if path == b and col.startswith("frame_") or (path == b and col == "wall_penetrations"):
+                continue      # b.h5 lacks the frames that went to g.h5: its per-frame rows are its own frames'
+            assert np.array_equal(got[col], want[col], equal_nan=True), (path.name, col)
+        assert sphcore.load(path).hashes[-1] == sphcore.load(ref).hashes[-1]
+    assert list(_series(b)["frame_step"]) == list(sphcore.load(b).steps)     # one row per frame of b.h5

@@ -18,8 +18,10 @@ D = ([0.0, 0.0], [1.0, 1.0])
     ({"domain": 5}, "domain must be (lo, hi)"),
     ({"gravity": -9.81}, "gravity must be a sequence of 2 numbers"),
     ({"periodic": 0}, "periodic must be a sequence of axis indices"),
-    ({"periodic": (True, False)}, "periodic must list axis indices in [0, 1]"),
-    ({"periodic": (0.0,)}, "periodic must list axis indices"),
+    ({"periodic": (True, False)}, "periodic must list distinct axis indices in [0, 1]"),
+    ({"periodic": (0.0,)}, "periodic must list distinct axis indices"),
+    ({"periodic": (2,)}, "periodic must list distinct axis indices in [0, 1]"),      # (was IndexError)
+    ({"periodic": (0, 0)}, "periodic must list distinct axis indices"),
     ({"h": np.array([0.05])}, "h must be one number, got shape (1,)"),
     ({"h": "big"}, "h: expected numbers"),
     ({"x": [[0.1, 0.2], [0.3]]}, "x: expected a regular array of numbers"),
@@ -55,7 +57,11 @@ def test_a_scene_json_with_boolean_periodic_axes_is_refused():
     d["periodic"] = [True]
     with pytest.raises(pydantic.ValidationError) as e:
         sphcore.Scene.model_validate_json(json.dumps(d))
-    assert sphcore.scene.validation_message(e.value) == "periodic: axis indices (0 = x, 1 = y, 2 = z) expected, not booleans"
+    assert sphcore.scene.validation_message(e.value) == "periodic: axis indices (0 = x, 1 = y, 2 = z) expected, got True (a boolean)"
+    for bad in (["0"], [0.0]):          # (lax int parsing read them as axis 0)
+        d["periodic"] = bad
+        with pytest.raises(pydantic.ValidationError, match="axis indices"):
+            sphcore.Scene.model_validate_json(json.dumps(d))
     d["periodic"] = [np.int64(0), np.int64(1)]        # numpy ints are axis numbers (Python input)
     assert sphcore.Scene.model_validate(d).periodic == [0, 1]
 
@@ -150,6 +156,9 @@ def test_coincident_particles_are_refused_by_index():
     with pytest.raises(ValueError, match=r"particles 0 and 1 lie at the same position .* \(as periodic images\)"):
         from_arrays(y, h=0.05, dx=0.04, domain=D, periodic=(0,))
     from_arrays(y, h=0.05, dx=0.04, domain=([0, 0], [1.1, 1.0]), periodic=(0,))    # 1.05 is inside: distinct
+    z = np.array([[0.0, 0.5], [np.nextafter(1.0, 0.0), 0.5]])     # 1e-16 apart through the periodic face
+    with pytest.raises(ValueError, match="as periodic images"):
+        from_arrays(z, h=0.05, dx=0.04, domain=D, periodic=(0,))
     with pytest.raises(ValueError, match=r"\(99999 coincident pairs"):
         from_arrays(np.full((100_000, 2), 0.5), h=0.05, dx=0.04, domain=D)
 

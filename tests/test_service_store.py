@@ -264,3 +264,25 @@ def test_a_full_disk_is_507_and_a_locked_store_503():
     assert r.status_code == 507 and b"disk is full" in r.body and "retry-after" not in r.headers
     r = asyncio.run(handler(req, sqlite3.OperationalError("database is locked")))
     assert r.status_code == 503 and b"busy, retry" in r.body and r.headers["retry-after"] == "1"
+
+
+def test_a_resumed_attempt_passes_the_set_up_warnings_on(tmp_path):
+    # resume_or_start caught every warning of Simulation.resume to print it (a skipped corrupt checkpoint):
+    # the CompressibilityWarning never reached the job's progress on a re-queued attempt
+    import warnings
+
+    import sphcore
+    from service import worker
+
+    scene = sphcore.scenes.dam_break(dim=2, dx=0.05, t_end=0.01)
+    scene = scene.model_copy(update={"physics": scene.physics.model_copy(update={"c0": 3.0})})
+    out = tmp_path / "out.h5"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        sphcore.Simulation(scene, threads=1).run(t_end=0.01, output=str(out), every=0.005, checkpoint_every=5)
+    opts = {"t_end": 0.01, "every": 0.005, "threads": 1, "strategy": "reftable", "precision": "float64"}
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", sphcore.CompressibilityWarning)
+        sim, resumed, how = worker.resume_or_start(sphcore, str(out), scene.with_run(t_end=0.01, every=0.005), opts)
+    assert resumed is not None, how
+    assert [w.category for w in caught] == [sphcore.CompressibilityWarning], [str(w.message) for w in caught]

@@ -98,11 +98,16 @@ def test_the_dam_break_error_compares_edges_with_a_fine_run_of_the_same_integrat
     sim = sphcore.Simulation(scene, threads=1)
     sim.run()
     got = error(sim)
-    fine = sphcore.scenes.dam_break(dim=2, dx=0.00625, a=0.25, t_end=0.01)
-    assert fine.run.integrator == scene.run.integrator == "symplectic"
+    fine = sphcore.scenes.dam_break(dim=2, dx=0.00625, a=0.25, t_end=0.01).model_copy(update={"diagnostics": ["front"]})
+    assert fine.run.integrator == scene.run.integrator == "symplectic" and scene.diagnostics == ["front"]
     ref = sphcore.Simulation(fine, threads=1)
     ref.run()
-    want = abs((sim.front() + scene.dx / 2) - (ref.front() + fine.dx / 2)) / 0.25
+    def at(run, t):     # the front between the two steps around t (each run ends past t on its own step)
+        d = run.diagnostics.arrays()
+        return float(np.interp(t, d["t"] + d["dt"], d["front"]))
+
+    assert sim.time > 0.01 and ref.time > 0.01 and sim.time != ref.time
+    want = abs((at(sim, 0.01) + scene.dx / 2) - (at(ref, 0.01) + fine.dx / 2)) / 0.25
     assert got == pytest.approx(want, rel=1e-12, abs=1e-15)
 
 

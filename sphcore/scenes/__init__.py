@@ -239,7 +239,11 @@ def _check_distinct(x, lo, hi, periodic, h):
         length = hi[a] - lo[a]
         y[:, a] = np.mod(y[:, a], length)
         y[:, a] = np.where(y[:, a] >= length, 0.0, y[:, a])      # (mod can round up to the length)
-    y = np.round(y / (1e-9 * h))
+    q = 1e-9 * h
+    y = np.round(y / q)
+    for a in periodic:     # (a point just below the length rounds into the bin of 0 through the wrap)
+        top = np.round((hi[a] - lo[a]) / q)
+        y[:, a] = np.where(y[:, a] >= top, 0.0, y[:, a])
     order = np.lexsort(y.T[::-1])
     same = (y[order[1:]] == y[order[:-1]]).all(axis=1)
     k = int(np.count_nonzero(same))
@@ -312,8 +316,9 @@ def _axes(periodic, dim: int) -> list:
     except TypeError:
         raise ValueError(f"periodic must be a sequence of axis indices, e.g. (0,) or (0, 1), got {periodic!r}") from None
     for a in axes:
-        if isinstance(a, (bool, np.bool_)) or not isinstance(a, (int, np.integer)):
-            raise ValueError(f"periodic must list axis indices in [0, {dim - 1}] (0 = x, 1 = y, 2 = z), "
+        if (isinstance(a, (bool, np.bool_)) or not isinstance(a, (int, np.integer)) or not 0 <= a < dim
+                or axes.count(a) > 1):
+            raise ValueError(f"periodic must list distinct axis indices in [0, {dim - 1}] (0 = x, 1 = y, 2 = z), "
                              f"got {periodic!r}")
     return [int(a) for a in axes]
 
