@@ -507,21 +507,14 @@ class ResultWriter:
         keep_step = int(np.count_nonzero(dg["step"][()] < step)) if "step" in dg else 0
         # one per-frame row per regular frame (emit() writes both); diagnostic and stop frames were dropped
         keep_frame = self.frames_written
-        # a resumed Simulation running again into the file its last run() wrote holds rows that are in the file
-        # already: they count in the base, not again; its rows of what the file dropped (a stop frame at this
-        # step) go from memory too.  Rows it recorded for another file are all new here.
+        # rows the Simulation holds in memory that the file has already (a resumed one running again into a file
+        # it wrote, or back into its source after another file) count in the base, not again: per step the rows
+        # whose step the file's kept rows hold; per frame all of them -- this writer adds only new frames, and
+        # a frame row in memory is this file's kept frame, another file's, or one this append dropped
         mem_d = getattr(sim, "diagnostics", None)
-        mem = {**getattr(mem_d, "cols", {}), **getattr(mem_d, "frames", {})}
-        wrote = getattr(sim, "_wrote", None)
-        again = wrote is not None and _same_path(wrote, self.path)
-        mem_step = mem_frame = 0
-        if again:
-            mem_step = int(np.count_nonzero(np.asarray(mem.get("step", []), dtype=np.int64) < step))
-            fsteps = np.asarray(mem.get("frame_step", []), dtype=np.int64)
-            mem_frame = int(np.count_nonzero(fsteps < step)) + int(self.last_frame_step == step and (fsteps == step).any())
-            for part, n in ((getattr(mem_d, "cols", {}), mem_step), (getattr(mem_d, "frames", {}), mem_frame)):
-                for rows in part.values():
-                    del rows[n:]
+        cols_mem, frames_mem = getattr(mem_d, "cols", {}), getattr(mem_d, "frames", {})
+        kept_steps = dg["step"][:keep_step] if "step" in dg else np.zeros(0, np.int64)
+        step_in = int(np.count_nonzero(np.isin(np.asarray(cols_mem.get("step", []), dtype=np.int64), kept_steps)))
         for col in list(dg.keys()):
             ds = dg[col]
             per = _plain(ds.attrs.get("per", "frame" if col.startswith("frame_") else "step"))
@@ -533,15 +526,8 @@ class ResultWriter:
                 del dg[col]
                 ds = dg.create_dataset(col, data=data, maxshape=(None,), chunks=(1024,))
                 ds.attrs["per"] = per
-            # rows this Simulation recorded before (a resumed one running again into its file) are in the
-            # file already: they count in the base, not again (was: written twice)
-            if again:
-                n_in = min(m, mem_step if per == "step" else mem_frame, len(mem.get(col, ())))
-            elif per == "frame":   # rows of another file's frames: none of them is this file's
-                n_in = len(mem.get(col, ()))
-            else:                  # steps the file does not hold yet
-                n_in = 0
-            self._diag_base[col] = m - n_in
+            n_in = len(frames_mem.get(col, ())) if per == "frame" else min(step_in, len(cols_mem.get(col, ())))
+            self._diag_base[col] = m - n_in      # (negative when some of them are not this file's: skipped)
             self._diag_sim[col] = n_in
         f.flush()
         # particles excluded in steps the resumed run redoes are dropped (it excludes them again)
@@ -558,9 +544,9 @@ class ResultWriter:
         f.flush()
         tg = f.require_group("timings")
         for k in MODULES:
-            # (less what this Simulation already spent into this file, which its timings carry and the file holds)
-            own = float(getattr(sim, "timings", {}).get(k, 0.0)) if again else 0.0
-            self._timings_base[k] = max(0.0, float(tg.attrs.get(k, 0.0)) - own)
+            # the file's, plus what the Simulation spends from now on (its timings so far are the file's already,
+            # or another file's)
+            self._timings_base[k] = float(tg.attrs.get(k, 0.0)) - float(getattr(sim, "timings", {}).get(k, 0.0))
         resumes = json.loads(_plain(f.attrs.get("resumes", "[]")) or "[]")
         resumes.append({"step": step, "time": float(sim.time), "threads": int(sim.threads), "at": _now()})
         f.attrs["resumes"] = json.dumps(resumes)

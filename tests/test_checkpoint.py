@@ -411,3 +411,15 @@ def test_a_resumed_run_stopped_and_run_again_keeps_the_continuous_series(tmp_pat
             assert np.array_equal(got[col], want[col], equal_nan=True), (path.name, col)
         assert sphcore.load(path).hashes[-1] == sphcore.load(ref).hashes[-1]
     assert list(_series(b)["frame_step"]) == list(sphcore.load(b).steps)     # one row per frame of b.h5
+    # into its source, then another file, then its source again (the first part's rows were written twice)
+    c, e = tmp_path / "c.h5", tmp_path / "e.h5"
+    sphcore.Simulation(sc, threads=1).run(output=str(c), max_steps=10)
+    w = sphcore.Simulation.resume(c, threads=1)
+    w.run(output=str(c), max_steps=3)
+    w.run(output=str(e), max_steps=3)
+    w.run(output=str(c))
+    got = _series(c)
+    for col in want:
+        if not (col.startswith("frame_") or col == "wall_penetrations"):
+            assert np.array_equal(got[col], want[col], equal_nan=True), ("c.h5", col)
+    assert list(got["frame_step"]) == list(sphcore.load(c).steps)
