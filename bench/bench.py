@@ -33,6 +33,7 @@ import sys
 import tempfile
 import time
 import tracemalloc
+import warnings
 
 import numpy as np
 
@@ -44,8 +45,6 @@ if glob.glob(os.path.join(_ROOT, "sphcore", "_openmp.*.so")) or glob.glob(os.pat
     sys.path.insert(0, _ROOT)
 
 import sphcore  # noqa: E402
-
-import warnings  # noqa: E402
 
 # the trade study sweeps c0 below 10 x the flow's speed on purpose: its errors are what it measures
 warnings.filterwarnings("ignore", category=sphcore.CompressibilityWarning)

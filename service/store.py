@@ -195,17 +195,16 @@ class JobStore:
     def cancel(self, job_id: str) -> Optional[dict]:
         """Queued -> cancelled (never starts); running -> cancel flag for the worker; else unchanged."""
         with self.tx() as c:
-            row = c.execute("SELECT status, attempt FROM jobs WHERE id = ?", (job_id,)).fetchone()
+            row = c.execute("SELECT status, attempt, note FROM jobs WHERE id = ?", (job_id,)).fetchone()
             if row is None:
                 return None
             if row["status"] == "queued" and not row["attempt"]:
                 c.execute("UPDATE jobs SET status = 'cancelled', finished = ?, updated = ?, note = ?"
                           " WHERE id = ?", (now(), now(), "cancelled before it started", job_id))
             elif row["status"] == "queued":   # re-queued after a server stop: it ran before (was: "before it started")
-                c.execute("UPDATE jobs SET status = 'cancelled', finished = ?, updated = ?,"
-                          " note = CASE WHEN note IS NULL OR note = '' THEN ? ELSE note || '; ' || ? END WHERE id = ?",
-                          (now(), now(), *[f"cancelled while queued again after attempt {row['attempt']}; frames so "
-                                           f"far kept"] * 2, job_id))
+                said = f"cancelled while queued again after attempt {row['attempt']}; frames so far kept"
+                c.execute("UPDATE jobs SET status = 'cancelled', finished = ?, updated = ?, note = ? WHERE id = ?",
+                          (now(), now(), f"{row['note']}; {said}" if row["note"] else said, job_id))
             elif row["status"] == "running":
                 c.execute("UPDATE jobs SET cancel = 'user', updated = ? WHERE id = ? AND cancel IS NULL",
                           (now(), job_id))

@@ -223,6 +223,12 @@ def _deferred_signals():
                 os.kill(os.getpid(), n)
 
 
+def _is_lock_error(exc) -> bool:
+    """HDF5's file lock: another process has the file open for writing (not "bad superblock ... sblock",
+    a damaged file, which also says "lock")."""
+    return "unable to lock file" in str(exc).lower()
+
+
 def _open_read(path):
     """h5py.File(path, "r"); a file another process is still writing (and so holds locked) is opened
     without file locking.  HDF5 has no safe concurrent reader outside SWMR mode (which cannot add a group per
@@ -233,7 +239,7 @@ def _open_read(path):
     try:
         return h5py.File(path, "r")
     except OSError as exc:
-        if "unable to lock file" not in str(exc).lower():
+        if not _is_lock_error(exc):
             raise
         return h5py.File(path, "r", locking=False)
 
@@ -450,7 +456,7 @@ class ResultWriter:
         try:
             return h5py.File(path, mode)
         except OSError as exc:   # HDF5's file lock: another process (a run, a resume) has it open for writing
-            if "unable to lock file" in str(exc).lower():   # (not "bad superblock ... sblock", a damaged file)
+            if _is_lock_error(exc):
                 raise ResultsFileError(f"{path}: open in another process that writes it (a run or a resume "
                                        f"still going?); wait for it to end, or write to another file") from None
             raise
@@ -604,8 +610,7 @@ class ResultWriter:
         dg = f["diagnostics"]
         # which series are per frame rather than per step (Diagnostics.frames in the core)
         per_frame = set(getattr(sim.diagnostics, "frames", None) or ())
-        d = sim.diagnostics
-        series = {**getattr(d, "cols", {}), **getattr(d, "frames", {})} if hasattr(d, "cols") else d.arrays()
+        series = {**sim.diagnostics.cols, **sim.diagnostics.frames}
         for col, rows in series.items():
             # only the rows not yet written are converted (the whole list at every checkpoint and frame made
             # a long run's output cost grow with the square of its steps)

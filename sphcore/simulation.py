@@ -254,14 +254,10 @@ class Simulation:
         ph = self.scene.physics
         v = a["v"][fl]
         vmax = float(np.sqrt((v * v).sum(axis=1)).max())
-        gH = 0.0
-        if ph.gravity is not None:
-            g = np.array(ph.gravity, dtype=np.float64)
-            g[list(self.scene.periodic)] = 0.0      # (a body force along a periodic axis makes no column)
-            gn = float(np.sqrt(g @ g))
-            if gn > 0:
-                z = a["x"][fl] @ (g / gn)
-                gH = gn * float(z.max() - z.min())
+        from .scenes._geometry import gravity_column
+
+        gn, H = gravity_column(a["x"], fl, ph.gravity, self.scene.periodic)
+        gH = gn * H
         scale = max(vmax, math.sqrt(gH))
         if scale > 0 and ph.c0 < 10.0 * scale * (1 - 1e-9):
             what = f"max |v| = {vmax:.3g} m/s" if vmax >= math.sqrt(gH) else f"sqrt(g H) = {math.sqrt(gH):.3g} m/s"

@@ -236,12 +236,10 @@ def _check_distinct(x, lo, hi, periodic, h):
     many coincide)."""
     y = x - np.asarray(lo, dtype=np.float64)
     for a in periodic:
-        length = hi[a] - lo[a]
-        y[:, a] = np.mod(y[:, a], length)
-        y[:, a] = np.where(y[:, a] >= length, 0.0, y[:, a])      # (mod can round up to the length)
+        y[:, a] = np.mod(y[:, a], hi[a] - lo[a])
     q = 1e-9 * h
     y = np.round(y / q)
-    for a in periodic:     # (a point just below the length rounds into the bin of 0 through the wrap)
+    for a in periodic:     # (a point at or just below the length -- mod can round up to it -- is in the bin of 0)
         top = np.round((hi[a] - lo[a]) / q)
         y[:, a] = np.where(y[:, a] >= top, 0.0, y[:, a])
     order = np.lexsort(y.T[::-1])
@@ -257,20 +255,12 @@ def _check_distinct(x, lo, hi, periodic, h):
 
 def _gravity_speed(x, kind, gravity, periodic=()) -> float:
     """sqrt(2 |g| H): the speed of fluid falling its own height H along gravity (the dam break's front),
-    the velocity scale a still or sloshing fluid column sets for c0.  A body force along a periodic axis
-    (a channel's driving force) makes no column: it is left out."""
-    if gravity is None or not len(x):
-        return 0.0
-    g = np.array(gravity, dtype=np.float64)
-    g[list(periodic)] = 0.0
-    gn = float(np.sqrt(g @ g))
-    if gn == 0.0 or not np.isfinite(gn):
-        return 0.0
-    fl = np.ones(len(x), bool) if kind is None else (np.asarray(kind) == 0)
-    if not fl.any():
-        return 0.0
-    z = x[fl] @ (g / gn)
-    return float(np.sqrt(2.0 * gn * (z.max() - z.min())))
+    the velocity scale a still or sloshing fluid column sets for c0."""
+    from ._geometry import gravity_column
+
+    fluid = np.ones(len(x), bool) if kind is None else (np.asarray(kind) == 0)
+    gn, H = gravity_column(x, fluid, gravity, periodic)
+    return float(np.sqrt(2.0 * gn * H))
 
 
 def _numbers(value, name: str) -> np.ndarray:

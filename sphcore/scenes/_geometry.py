@@ -51,6 +51,21 @@ def hydrostatic_density(depth, rho0, c0, gamma, g):
     return rho0 * (1.0 + rho0 * g * np.maximum(depth, 0.0) / b) ** (1.0 / gamma)
 
 
+def gravity_column(x, fluid, gravity, periodic=()):
+    """(|g|, H): gravity's magnitude and the fluid's height H along it (the extent of the fluid particles
+    ``x[fluid]`` projected on g), with g's components along periodic axes left out (a channel's driving
+    force makes no column).  (0, 0) without gravity or fluid."""
+    if gravity is None or not np.any(fluid):
+        return 0.0, 0.0
+    g = np.array(gravity, dtype=np.float64)
+    g[list(periodic)] = 0.0
+    gn = float(np.sqrt(g @ g))
+    if gn == 0.0 or not np.isfinite(gn):
+        return 0.0, 0.0
+    z = np.asarray(x, dtype=np.float64)[np.asarray(fluid)] @ (g / gn)
+    return gn, float(z.max() - z.min())
+
+
 def wall_layers(h, dx):
     """Layers of boundary particles so a fluid particle at the wall sees a full support (2h)."""
     return int(np.ceil(2.0 * h / dx))
