@@ -688,6 +688,12 @@ def main(argv=None) -> int:
             return EXIT_USAGE
         except BrokenPipeError:  # `sphcore scenes | head`
             return EXIT_OK
+        except ValueError as exc:    # a results file read after it changed, or while a run writes it
+            io = sys.modules.get("sphcore.io")           # (not imported: no ResultsFileError was raised)
+            if io is None or not isinstance(exc, io.ResultsFileError):
+                raise
+            _err(str(exc))
+            return EXIT_USAGE
         except (KeyError, OSError, RuntimeError) as exc:
             return _file_error(args, exc)
 
@@ -709,7 +715,7 @@ def _file_error(args, exc) -> int:
         raise exc
     _err(f"{f}: cannot be read ({type(exc).__name__}: {str(exc).strip(chr(34) + chr(39))[:200]}): the file "
          f"is damaged, or a run is writing it now (read it once the run has ended, or read a copy)")
-    return EXIT_ERROR
+    return EXIT_USAGE      # (an input that cannot be read, like one that is missing or not a results file)
 
 
 def _from_h5py(exc) -> bool:

@@ -244,6 +244,24 @@ def _open_read(path):
         return h5py.File(path, "r", locking=False)
 
 
+def _unreadable(path, exc) -> ResultsFileError:
+    return ResultsFileError(f"{path}: cannot be read ({type(exc).__name__}: {exc}): the file is damaged, or a "
+                            f"run is writing it now")
+
+
+@contextlib.contextmanager
+def _reading(path):
+    """_open_read for the lazy reads after load() (frame fields, diagnostics, excluded rows): h5py's errors on
+    a file that is mid-write, damaged or rewritten since (a frame group gone) become ResultsFileError."""
+    try:
+        with _open_read(path) as f:
+            yield f
+    except (FileNotFoundError, IsADirectoryError):
+        raise
+    except (KeyError, RuntimeError, OSError) as exc:
+        raise _unreadable(path, exc) from None
+
+
 def _now() -> str:
     return _time.strftime("%Y-%m-%dT%H:%M:%SZ", _time.gmtime())
 
@@ -807,7 +825,7 @@ class Frame:
         if name in FIELDS:
             cache = object.__getattribute__(self, "_cache")
             if name not in cache:
-                with _open_read(object.__getattribute__(self, "_path")) as f:
+                with _reading(object.__getattribute__(self, "_path")) as f:
                     cache[name] = f[object.__getattribute__(self, "_group")][name][()]
             return cache[name]
         raise AttributeError(name)
@@ -816,7 +834,7 @@ class Frame:
         """All fields at once (one file open)."""
         missing = [k for k in FIELDS if k not in self._cache]
         if missing:
-            with _open_read(self._path) as f:
+            with _reading(self._path) as f:
                 g = f[self._group]
                 for k in missing:
                     self._cache[k] = g[k][()]
@@ -845,8 +863,7 @@ class Result:
         try:
             self._read_metadata(f)
         except (KeyError, RuntimeError, OSError) as exc:   # h5py on metadata that is mid-write or damaged
-            raise ResultsFileError(f"{self.path}: cannot be read ({type(exc).__name__}: {exc}): the file is "
-                                   f"damaged, or a run is writing it now") from None
+            raise _unreadable(self.path, exc) from None
         self.times = np.array([t for _, t, _, _, _ in self._frames], dtype=np.float64)
         self.steps = np.array([s for _, _, s, _, _ in self._frames], dtype=np.int64)
         self.hashes = [h for _, _, _, h, _ in self._frames]
@@ -903,7 +920,7 @@ class Result:
     @property
     def diagnostics(self) -> dict:
         if self._diagnostics is None:
-            with _open_read(self.path) as f:
+            with _reading(self.path) as f:
                 dg = f.get("diagnostics")
                 self._diagnostics = {k: dg[k][()] for k in dg.keys()} if dg is not None else {}
         return self._diagnostics
@@ -913,7 +930,7 @@ class Result:
         """The fluid particles removed from the run after leaving the domain (run.max_out_fraction):
         id (k,), step (k,), t (k,), x (k, dim), v (k, dim) at removal; k = 0 when none left."""
         d = int(self.dim)
-        with _open_read(self.path) as f:
+        with _reading(self.path) as f:
             eg = f.get("excluded")
             if eg is not None and "id" in eg:
                 return {k: eg[k][()] for k in ("id", "step", "t", "x", "v")}

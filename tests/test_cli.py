@@ -292,6 +292,23 @@ def test_info(tmp_path):
     assert json.loads(r.stdout)["openmp"] == sphcore.build_info()["openmp"]
 
 
+def test_a_lazy_read_that_fails_is_one_line_exit_2(tmp_path, capsys, monkeypatch):
+    """A frame or the excluded rows read after load() from a file that changed (or that a run is writing)
+    raise ResultsFileError: the CLI prints it in one line, exit 2 (an input it cannot read), no traceback."""
+    sim = sphcore.Simulation(sphcore.scenes.dam_break(dim=2, dx=0.05), threads=1)
+    sim.run(t_end=0.005, output=str(tmp_path / "o.h5"), every=0.005)
+
+    def gone(path):
+        raise sphcore.io._unreadable(path, KeyError("frames"))
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(sphcore.io, "_reading", gone)     # every read after load()
+    for cmd in (["plot", "o.h5", "-o", "x.png"], ["info", "o.h5"], ["probe", "o.h5", "--at", "0.1,0.05"]):
+        assert cli.main(cmd) == cli.EXIT_USAGE, cmd
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "o.h5: cannot be read" in err and "Traceback" not in err, err
+
+
 @pytest.mark.parametrize("dim", [2, 3])
 def test_plot_writes_png_of_the_requested_size(tmp_path, dim, capsys, monkeypatch):
     scene = (sphcore.scenes.dam_break(dim=2, dx=0.05) if dim == 2 else

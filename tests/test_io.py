@@ -163,6 +163,32 @@ def test_reader_is_lazy_and_does_not_hold_the_file(tmp_path):
         sphcore.load(tmp_path / "other.h5")
 
 
+def test_lazy_reads_of_a_changed_or_damaged_file_raise_results_file_error(tmp_path):
+    """A read after load() (frame fields, diagnostics, excluded rows) of a file that changed under the Result
+    -- a frame group gone, the file cut short -- is a ResultsFileError that says so, not h5py's KeyError or
+    OSError."""
+    path = tmp_path / "out.h5"
+    run_capture(dam2(), path, steps=3)
+    res = sphcore.load(path)
+    fr, fr_all = res.frame(1), res.frame(2)
+    with h5py.File(path, "a") as f:
+        del f[fr._group]
+    with pytest.raises(sio.ResultsFileError, match="cannot be read .*damaged, or a run is writing it"):
+        fr.rho
+    with pytest.raises(sio.ResultsFileError, match="cannot be read"):
+        res.frame(1).fields()
+    assert np.isfinite(fr_all.x).all()           # the other frames still read
+    size = os.path.getsize(path)
+    with open(path, "r+b") as fh:                # cut the file to its first quarter
+        fh.truncate(size // 4)
+    for read in (lambda: fr_all.fields(), lambda: res.diagnostics, lambda: res.excluded):
+        with pytest.raises(sio.ResultsFileError, match="cannot be read"):
+            read()
+    os.remove(path)
+    with pytest.raises(FileNotFoundError):
+        res.frame(0).rho
+
+
 @pytest.mark.parametrize("how", ["keyword", "env"])
 def test_compression(tmp_path, monkeypatch, how):
     sim = sphcore.Simulation(box3(), threads=1)
@@ -467,8 +493,8 @@ def test_damaged_files_and_unwritable_outputs_are_one_line_in_the_cli(small_file
     shutil.copy(small_file, d / "noscene.h5")
     with h5py.File(d / "noscene.h5", "a") as f:
         del f.attrs["scene_json"]
-    for args, code, words in ((("plot", "nox.h5", "-o", "p.png"), 1, "nox.h5: cannot be read (KeyError"),
-                              (("probe", "nox.h5", "--at", "0.1,0.05"), 1, "nox.h5: cannot be read"),
+    for args, code, words in ((("plot", "nox.h5", "-o", "p.png"), 2, "nox.h5: cannot be read (KeyError"),
+                              (("probe", "nox.h5", "--at", "0.1,0.05"), 2, "nox.h5: cannot be read"),
                               (("probe", "noscene.h5", "--at", "0.1,0.05"), 2, "attribute 'scene_json' missing"),
                               (("plot", "s.h5", "-o", "/proc/p.png"), 1, "/proc/p.png: cannot be written"),
                               (("plot", "s.h5", "-o", "p.txt"), 2, "-o p.txt: the picture's format comes from its suffix"),
