@@ -404,7 +404,10 @@ def cmd_info(args) -> int:
     if args.xdmf:
         from .io import write_xdmf
 
-        print(f"wrote {write_xdmf(args.file)}")
+        try:
+            print(f"wrote {write_xdmf(args.file)}")
+        except ValueError as exc:       # (a name XDMF cannot refer to)
+            raise UsageError(str(exc)) from None
     s = res.summary()
     if args.json:
         print(json.dumps(s, indent=2, default=str))

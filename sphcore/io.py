@@ -772,6 +772,9 @@ def write_xdmf(path, xmf_path=None) -> Path:
     path = Path(path)
     xmf = _xmf_path(path) if xmf_path is None else Path(xmf_path)
     rel = os.path.relpath(path.resolve(), xmf.resolve().parent)
+    if ":" in rel:
+        raise ValueError(f"{path}: XDMF names a dataset 'file:path', and its readers (ParaView, meshio) split "
+                         f"at the first ':', so they cannot open {rel!r}: rename the file without ':'")
     root = ET.Element("Xdmf", Version="3.0")
     dom = ET.SubElement(root, "Domain")
     coll = ET.SubElement(dom, "Grid", Name="particles", GridType="Collection", CollectionType="Temporal")

@@ -278,6 +278,20 @@ def test_sigkill_mid_run_leaves_a_readable_file(tmp_path):
         assert r.num_steps == len(res)
 
 
+def test_a_file_name_with_a_colon_gets_no_sidecar_readers_cannot_open(tmp_path):
+    """XDMF refers to a dataset as 'file:path' and its readers split at the first ':' (meshio raises, ParaView
+    opens a file named by the part before it): a run into 'a:b.h5' keeps its results, warns, and writes no
+    broken .xmf; `sphcore info --xdmf` says why in one line."""
+    path = tmp_path / "run:1.h5"
+    with pytest.warns(RuntimeWarning, match="XDMF sidecar not written: .*rename the file without ':'"):
+        run_capture(dam2(), path, steps=2)
+    assert sphcore.load(path).status == "done" and len(sphcore.load(path)) == 3
+    assert not (tmp_path / "run:1.xmf").exists()
+    r = subprocess.run([sys.executable, "-m", "sphcore.cli", "info", path.name, "--xdmf"], cwd=tmp_path,
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and "rename the file without ':'" in r.stderr and "Traceback" not in r.stderr
+
+
 def _geometry(reader, k):
     grid = reader.collection[k]
     geo = [c for c in grid if c.tag == "Geometry"][0]
