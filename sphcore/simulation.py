@@ -27,7 +27,7 @@ from . import interaction as _inter
 from . import pairs as _pairs
 from . import update as _update
 from ._openmp import effective_threads
-from .scene import INTEGRATORS, PRECISIONS, STRATEGIES, Scene
+from .scene import INTEGRATORS, PRECISIONS, STRATEGIES, XI_3D, Scene
 from .state import ParticleState, validate_particles
 
 MODULES = ("neighbour", "interaction", "update", "output")
@@ -37,7 +37,10 @@ DENSE_CELLS_PER_PARTICLE = 4
 MAX_TOTAL_CELLS = 2**62
 #: viscous time-step condition dt <= VISCOUS_DT_FACTOR h^2 / nu_max.  Morris et al. (1997) give 0.125 for
 #: their form; with the paper's Cleary form (xi, harmonic mean) the creeping-flow dam break (Re ~ 0.08)
-#: diverged at 0.125 and was stable at 0.08 (symplectic) / 0.05 (pec), so 0.04 keeps a margin
+#: diverged at 0.125 and was stable at 0.08 (symplectic) / 0.05 (pec), so 0.04 keeps a margin.  That is at
+#: the paper's xi = 4.96333; the viscous term grows in proportion to xi, and so does its stability limit
+#: (couette.py: dt <= 0.115 (4 / xi) h^2 / nu, symplectic), so a larger xi scales the factor by XI_3D / xi
+#: (the 2D lattice value at h/dx >= 1.3 and the paper's 3D one leave it as it is)
 VISCOUS_DT_FACTOR = 0.04
 
 
@@ -587,7 +590,7 @@ class Simulation:
             dt = min(dt, run.cfl * math.sqrt(h / amax))
         if self.consts["viscous"]:
             nu_max = float(self.mu.max()) / ph.rho0
-            dt = min(dt, VISCOUS_DT_FACTOR * h * h / nu_max)
+            dt = min(dt, VISCOUS_DT_FACTOR * min(1.0, 4.0 * XI_3D / self.consts["xi4"]) * h * h / nu_max)
         return dt
 
     def _check_health(self, st, dt):
@@ -612,6 +615,14 @@ class Simulation:
                     f"flow -- WCSPH wants c0 >= 10 x its largest speed -- or too large a time step: "
                     f"{'the fixed run.dt' if run.dt is not None else 'run.cfl'})",
                     self.id[badm][:10], self.rho[badm][:10])
+            if st["vmax2"] > ph.c0 * ph.c0:     # (a velocity blow-up the density band need not see)
+                fast = (self.kind == 0) & ((self.v.astype(np.float64) ** 2).sum(axis=1) > ph.c0 * ph.c0)
+                raise SimulationDiverged(
+                    self.steps, self.time,
+                    f"fluid speed {math.sqrt(st['vmax2']):.6g} m/s exceeds the sound speed c0 = {ph.c0:.6g} m/s: "
+                    f"the weakly-compressible model no longer holds (the usual causes: too large a time step -- "
+                    f"{'the fixed run.dt' if run.dt is not None else 'run.cfl'} -- or c0 too low for the flow)",
+                    self.id[fast][:10], np.sqrt((self.v[fast][:10].astype(np.float64) ** 2).sum(axis=1)))
         if st["outside"]:
             self._out_limit(self._outside())
         if dt is not None and run.dt is None and dt < run.dt_floor:

@@ -77,8 +77,8 @@ def test_builder_errors_from_run_fields_are_one_line():
     # dx = 1e20 m: mass rho0 dx^2 = 1e43 (float32 ran on inf masses and zero forces, status done)
     (lambda: sphcore.scenes.periodic_box(dim=2, n_side=8, dx=1e20), "float32",
      "particles.mass = 1e+43 exceeds float32's range (magnitudes up to 3.4e+38): use float64"),
-    (lambda: from_arrays(X, mass=np.full(4, 1e39), h=0.05, domain=D), "float32", "particles.mass = 1e+39"),
-    (lambda: from_arrays(X, mass=np.full(4, 1e-40), h=0.05, domain=D), "float32",
+    (lambda: from_arrays(X, mass=np.full(4, 1e39), h=0.05, dx=0.04, domain=D), "float32", "particles.mass = 1e+39"),
+    (lambda: from_arrays(X, mass=np.full(4, 1e-40), h=0.05, dx=0.04, domain=D), "float32",
      "particles.mass = 1e-40 is below float32's smallest normal number"),
     # 3D h = 1e-9 m: the kernel gradient constant ~1e45
     (lambda: from_arrays(np.random.default_rng(1).random((8, 3)) * 3e-9, h=1e-9, dx=1e-9 / 1.3,
@@ -144,6 +144,33 @@ def test_the_default_mass_needs_the_spacing():
     m = from_arrays(x, h=0.03, dx=0.02, domain=D).make_particles()["mass"]
     assert np.allclose(m, 1000.0 * 0.02 ** 2, rtol=1e-15)
     from_arrays(x, h=0.03, mass=np.full(100, 0.4), domain=D)      # (mass given: dx not needed)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_with_mass_given_the_spacing_is_the_one_the_masses_imply(dim):
+    """dx (which sets the 2D viscous constant xi and the h/dx check) defaults to the spacing the masses imply,
+    dx^dim = m / rho, over the fluid.  (Was h / 1.3 whatever the masses: a 2D lattice at h = 2 dx ran with xi
+    = 4.947 for 4.170, 19 % too much viscosity.)"""
+    dx, h, k = 0.02, 0.04, 9
+    g = (np.arange(k) + 0.5) * dx
+    x = np.stack(np.meshgrid(*[g] * dim, indexing="ij"), -1).reshape(-1, dim)
+    dom = ([0.0] * dim, [k * dx] * dim)
+    given = from_arrays(x, h=h, dx=dx, domain=dom, periodic=tuple(range(dim)))
+    implied = from_arrays(x, mass=np.full(len(x), 1000.0 * dx**dim), h=h, domain=dom, periodic=tuple(range(dim)))
+    assert implied.dx == pytest.approx(dx, rel=1e-12) and implied.xi == pytest.approx(given.xi, rel=1e-12)
+    if dim == 2:
+        assert abs(implied.xi - from_arrays(x, h=h, dx=h / 1.3, domain=dom, periodic=(0, 1)).xi) > 0.5
+    # the hydrostatic start's m = rho dx^dim, with walls of other masses left out of the median
+    rho = 1000.0 * (1 + 0.01 * np.random.default_rng(1).random(len(x)))
+    kind = np.zeros(len(x), int)
+    kind[:k] = 1
+    mass = rho * dx**dim
+    mass[:k] *= 3.0
+    s = from_arrays(x, rho=rho, mass=mass, kind=kind, h=h, domain=dom, periodic=tuple(range(dim)))
+    assert s.dx == pytest.approx(dx, rel=1e-12)
+    with pytest.raises(ValueError, match=r"mass: the masses imply a spacing dx = .* so h/dx = 0\.0\d+, outside the "
+                                         r"supported range \[1\.0, 4\.0\]: give dx="):
+        from_arrays(x, mass=np.full(len(x), 1.0e6), h=h, domain=dom, periodic=tuple(range(dim)))
 
 
 def test_coincident_particles_are_refused_by_index():

@@ -95,6 +95,39 @@ def test_viscosity_from_zero_to_creeping_flow(mu):
         assert math.sqrt(st["vmax2"]) < math.sqrt(2 * 9.81 * 0.5)   # creeping: slower than free fall
 
 
+@pytest.mark.parametrize("integrator", ["symplectic", "pec"])
+def test_the_adaptive_viscous_step_scales_with_a_large_xi(integrator):
+    """The viscous term, and its stability limit, grow with xi: the adaptive step's h^2 / nu factor is scaled
+    by 4.96333 / xi above the paper's value.  (Was a fixed 0.04: xi = 15 with pec diverged at step 453, xi = 30
+    with symplectic blew the velocity up 4350-fold and ended "done".)  Checked against Couette's exact start-up
+    solution: the plate speed bounds the fluid's."""
+    xi = 30.0
+    s = sphcore.scenes.couette(dim=2, n=20, xi=xi).with_run(dt=None, integrator=integrator)
+    sim = sphcore.Simulation(s, threads=1)
+    sim.run(t_end=0.02, max_steps=20000)
+    nu, v0 = s.builder.params["nu"], s.builder.params["V0"]
+    limit = sphcore.simulation.VISCOUS_DT_FACTOR * (4.96333 / xi) * s.h ** 2 / nu
+    assert sim.dt <= limit * (1 + 1e-12)
+    assert np.abs(sim.state.v[:, 0]).max() <= v0 * (1 + 1e-6)
+
+
+def test_a_velocity_blow_up_inside_the_density_band_stops_as_diverged():
+    """Fluid faster than c0 breaks the weakly-compressible model even when the density stays in its band (the
+    viscous instability of a too-large fixed step grows the velocity, not the density): the run stops, naming
+    the speed, c0 and the fixed step.  (Was: "done" with |v| = 4350 V0.)"""
+    xi = 30.0
+    s = sphcore.scenes.couette(dim=2, n=20, xi=xi)
+    nu = s.builder.params["nu"]
+    s = s.with_run(dt=0.04 * s.h ** 2 / nu)          # the old adaptive factor: over the limit at this xi
+    sim = sphcore.Simulation(s, threads=1)
+    with pytest.raises(sphcore.SimulationDiverged, match=r"fluid speed .* m/s exceeds the sound speed c0 = "
+                                                         r".*the fixed run.dt") as e:
+        sim.run(t_end=0.05, max_steps=4000)
+    c0 = s.physics.c0
+    assert e.value.values and min(e.value.values) > c0
+    assert (np.abs(sim.state.v[:, 0]) <= c0 * 1e3).all()    # stopped early, before any overflow
+
+
 # ----------------------------------------------------------------------------- close particles
 @pytest.mark.parametrize("strategy", ["reftable", "atomic", "private", "gather", "stencil"])
 @pytest.mark.parametrize("gap", [0.0, 1e-12, 1e-6])

@@ -162,7 +162,8 @@ def from_arrays(x, v=None, rho=None, mass=None, kind=None, *, h, domain, periodi
     kind: (N,) 0 = fluid, 1 = wall (walls keep their velocity); delta: delta-SPH coefficient; viscosity: dynamic mu [Pa s],
     scalar or (N,); domain: (lo, hi) sequences of dim floats; periodic: axes; dx: the spacing the particles
     were laid out at -- needed unless mass is given (the default mass is rho0 dx^dim; with mass given, dx
-    defaults to h / 1.3); c0 default 10 x the flow's velocity scale: the largest of max |v|, sqrt(2 |g| H)
+    defaults to the spacing the masses imply, dx^dim = m / rho, the median over the fluid: it sets the
+    2D viscous constant xi and the h/dx range check, so give dx when the masses are not rho dx^dim); c0 default 10 x the flow's velocity scale: the largest of max |v|, sqrt(2 |g| H)
     (H the fluid's height along gravity) and 1 m/s, so that density varies by ~1 %; run: Run fields.
 
     Walls are dynamic boundary particles (DualSPHysics' DBC): give them kind 1 and lay out
@@ -185,7 +186,17 @@ def from_arrays(x, v=None, rho=None, mass=None, kind=None, *, h, domain, periodi
         # (was: dx = h / 1.3 silently, so a lattice laid out at h = 1.5 dx got masses 33 % too large)
         raise ValueError("dx or mass: the default mass rho0 dx^dim needs the spacing the particles were laid "
                          "out at; give dx= (or mass=)")
-    dx = h / 1.3 if dx is None else _scalar(dx, "dx")
+    kinds = _kinds(kind, n)
+    if dx is None:
+        from ..scene import H_OVER_DX_RANGE
+
+        dx = _implied_dx(mass, rho, rho0, kinds, n, dim, h)
+        if h > 0 and not H_OVER_DX_RANGE[0] <= h / dx <= H_OVER_DX_RANGE[1]:
+            raise ValueError(f"mass: the masses imply a spacing dx = (m / rho)^(1/{dim}) = {dx:.4g} (the fluid's "
+                             f"median), so h/dx = {h / dx:.4g}, outside the supported range {list(H_OVER_DX_RANGE)}: "
+                             f"give dx= (the spacing the particles were laid out at)")
+    else:
+        dx = _scalar(dx, "dx")
     periodic = _axes(periodic, dim)
     if n >= 2 and np.isfinite(x).all():
         _check_distinct(x, lo, hi, periodic, h)
@@ -212,7 +223,6 @@ def from_arrays(x, v=None, rho=None, mass=None, kind=None, *, h, domain, periodi
         if g.shape != (dim,):
             raise ValueError(f"gravity must be a sequence of {dim} numbers (dim = {dim}), got shape {g.shape}")
         gravity = g.tolist()
-    kinds = _kinds(kind, n)
     if c0 is None:
         va = _numbers(v, "v") if v is not None else np.zeros((0, dim))
         if not np.isfinite(va).all():   # (the default c0 is taken from |v|)
@@ -228,6 +238,26 @@ def from_arrays(x, v=None, rho=None, mass=None, kind=None, *, h, domain, periodi
                      physics=physics, run=Run(**run), particles=particles)
     except pydantic.ValidationError as exc:   # one line naming the field, as the builders' messages
         raise ValueError(f"from_arrays: {validation_message(exc)}") from None
+
+
+def _implied_dx(mass, rho, rho0, kinds, n, dim, h) -> float:
+    """The spacing the masses imply, dx^dim = m / rho (rho0 dx^dim, PySPH's and DualSPHysics' convention, or
+    the hydrostatic start's rho dx^dim), the median over the fluid particles (all of them without fluid).
+    (Was h / 1.3, whatever the masses: a 2D lattice at h = 2 dx ran with the viscous constant of h = 1.3 dx,
+    19 % too much viscosity.)  Masses or densities that are not valid give h / 1.3 here: the particles'
+    own checks then refuse them by name."""
+    try:
+        m = np.asarray(mass, dtype=np.float64).reshape(n)
+        r = np.full(n, float(rho0)) if rho is None else np.asarray(rho, dtype=np.float64).reshape(n)
+    except (TypeError, ValueError):
+        return h / 1.3
+    fluid = np.asarray(kinds) == 0 if kinds is not None else np.ones(n, bool)
+    sel = fluid if fluid.any() else np.ones(n, bool)
+    with np.errstate(all="ignore"):
+        vol = m[sel] / r[sel]
+    if not (len(vol) and np.isfinite(vol).all() and (vol > 0).all()):
+        return h / 1.3
+    return float(np.median(vol) ** (1.0 / dim))
 
 
 def _check_distinct(x, lo, hi, periodic, h):

@@ -139,9 +139,10 @@ def couette(dim: Dim = 2, n: Intervals = 20, L: Positive = 1e-3, V0: float = 1.2
       xi              viscous constant of Eq. 3; 'lattice' = lattice_xi(dim, h_over_dx), the value
                       that makes the viscous term exact for shear on the initial lattice (the
                       paper's calibration against Couette flow, done analytically: 4.947 2D /
-                      5.756 3D at h/dx = 1.3); None = the Scene default (4.96333 3D, 4 2D),
-                      which on the h/dx = 1.3 lattice gives nu_eff = 0.81 nu (2D) / 0.86 nu (3D)
-                      and transient errors of 9 % / 6 %; or a number                          ['lattice']
+                      5.756 3D at h/dx = 1.3); None = the Scene default: in 3D the paper's
+                      4.96333, which on the h/dx = 1.3 lattice gives nu_eff = 0.86 nu and
+                      transient errors of 6 % (the continuum 4 would give 0.81 nu and 9 % in 2D),
+                      in 2D the lattice value, as 'lattice'; or a number                      ['lattice']
       layers          wall particle rows per plate; None = ceil(2h/dx) (full kernel support)  [None]
       wall_gap        distance of the first wall row beyond the plate surface, in dx, in [-0.5, 1]
                       (negative = inside the gap; 0 = on the surface; 0.5 = surface midway between
