@@ -10,10 +10,13 @@ speed-vs-accuracy trade.  It reports; it never fails on a slow machine.
     python bench/bench.py --trade --plot trade.png          # accuracy vs wall time, Pareto front
 
 Effective GFLOP/s (as the paper reports it) = FLOP_PER_PAIR x unique pairs x evaluations / interaction
-time, with FLOP_PER_PAIR counted on the reference-table pair kernel (fma = 2, sqrt = div = 1):
-geometry 8, kernel gradient 6, v_ij . r_ij 8, pressure 1, viscous 8, scaling 2, pair mass 1, pair
-force 7, the two summations 8 -> 49 with viscosity, 41 without.  Every strategy is credited with
-the same useful work, so `gather`'s doubled arithmetic shows as a lower effective rate.
+time, with FLOP_PER_PAIR counted on the reference-table pair kernel, _pairrow.h (fma = 2, sqrt = div
+= 1, min-image and clamps not counted).  Phase 1 (the pair, once): r_ij 3, r^2 5, kernel gradient 6
+(sqrt, scale, shift, cube), v_ij . r_ij 8, pressure 1, viscous 8 (mu sum, 3 products, r^2 + eta^2, a
+product, the division, the add), the pair's scalars 5 (F/r, the continuity term, the pair mass and
+their two products), its force 3, the i-side sums 4 -> 43; phase 2 (the j-side, through the table): r_ji
+rebuilt 3, its force 3, the sums 4 -> 10.  53 with viscosity, 45 without.  Every strategy is credited
+with the same useful work, so `gather`'s doubled arithmetic shows as a lower effective rate.
 
 Bad options are one line naming the option and its limit, exit code 2, before anything runs (every
 scene of the sweep is built and validated first).  A configuration that cannot run (too many pairs
@@ -51,7 +54,7 @@ warnings.filterwarnings("ignore", category=sphcore.CompressibilityWarning)
 from sphcore.scene import DEFAULT_MAX_PARTICLES, INTEGRATORS, PRECISIONS, STRATEGIES  # noqa: E402
 from sphcore.scenes import from_arrays  # noqa: E402
 
-FLOP_PER_PAIR = {True: 49, False: 41}
+FLOP_PER_PAIR = {True: 53, False: 45}   # (module docstring: the count)
 SCENES = ("periodic_box", "dam_break")   # make_scene's
 
 
@@ -59,7 +62,7 @@ SCENES = ("periodic_box", "dam_break")   # make_scene's
 def make_scene(name: str, dim: int, n: float, **kw):
     n = int(n)
     if name == "periodic_box":
-        side = max(4, int(round(n ** (1.0 / dim))))
+        side = max(6, int(round(n ** (1.0 / dim))))    # (the periodic length must hold 2 kernel supports)
         return sphcore.scenes.periodic_box(dim=dim, n_side=side, **kw)
     if name == "dam_break":
         # fluid a x 2a (x a in 3D); pick dx for ~n fluid particles, walls come on top
@@ -165,7 +168,7 @@ def run_config(scene, strategy, precision, threads, steps, warmup=1, repeat=1):
             if best[q] is None or sum(tm.values()) < sum(best[q][0].values()):
                 best[q] = (tm, sim.evaluations - e0, wall)
     # process high-water mark over the RSS before this configuration, shared by its simulations in
-    # proportion to their tracemalloc peaks (equal shares for the thread counts of one precision)
+    # proportion to their tracemalloc peaks (each thread count its own: per-thread buffers)
     rss_total = max(_maxrss_bytes() - rss0, 0)
     pairs, peak = {}, {}
     for p in plist:
@@ -175,11 +178,12 @@ def run_config(scene, strategy, precision, threads, steps, warmup=1, repeat=1):
             probe.step(warmup)
             pairs[p] = probe.n_pairs
             del probe
-        peak[p] = _peak_bytes(scene, strategy, p, tlist[-1], warmup)
-    weight = sum(peak[p] for p, _ in combos)
-    recs = [_record(scene, sim, strategy, p, steps, repeat, pairs[p], *bq, peak[p],
-                    rss_total * (peak[p] / weight if weight > 0 else 1.0 / len(sims)))
-            for sim, bq, (p, _) in zip(sims, best, combos)]
+    for p, T in combos:
+        peak[p, T] = _peak_bytes(scene, strategy, p, T, warmup)
+    weight = sum(peak.values())
+    recs = [_record(scene, sim, strategy, p, steps, repeat, pairs[p], *bq, peak[p, T],
+                    rss_total * (peak[p, T] / weight if weight > 0 else 1.0 / len(sims)))
+            for sim, bq, (p, T) in zip(sims, best, combos)]
     return recs if many else recs[0]
 
 
@@ -197,9 +201,10 @@ def _record(scene, sim, strategy, precision, steps, repeat, pairs, tm, evals, wa
         "ns_per_particle_eval": 1e9 * total / max(n * evals, 1),
         "interaction_ns_per_particle_eval": 1e9 * tm["interaction"] / max(n * evals, 1),
         "neighbour_ns_per_particle_eval": 1e9 * tm["neighbour"] / max(n * evals, 1),
+        "update_ns_per_particle_eval": 1e9 * tm["update"] / max(n * evals, 1),
         "ns_per_pair": 1e9 * tm["interaction"] / max(pairs * evals, 1),
         "gflops": FLOP_PER_PAIR[viscous] * pairs * evals / max(tm["interaction"], 1e-12) / 1e9,
-        # tracemalloc high-water mark of one simulation at the largest thread count
+        # tracemalloc high-water mark of one simulation at this precision and thread count
         "peak_bytes_per_particle": peak / max(n, 1),
         # the process's peak RSS over this configuration (reset before it) above its start: counts the
         # C-level buffers too (one simulation's share when several ran side by side, see run_config); at
@@ -245,18 +250,19 @@ def print_precision_speedup(records, file=sys.stdout):
 def print_table(records, file=sys.stdout):
     cols = [("scene", "{:<12}"), ("dim", "{:>3}"), ("n_particles", "{:>9}"), ("strategy", "{:<8}"),
             ("precision", "{:<7}"), ("threads", "{:>2}"), ("neighbour_ns_per_particle_eval", "{:>8.0f}"),
-            ("interaction_ns_per_particle_eval", "{:>8.0f}"), ("ns_per_particle_step", "{:>9.0f}"),
+            ("interaction_ns_per_particle_eval", "{:>8.0f}"), ("update_ns_per_particle_eval", "{:>8.0f}"),
+            ("ns_per_particle_step", "{:>9.0f}"),
             ("ns_per_pair", "{:>6.1f}"), ("neighbours_per_particle", "{:>5.1f}"), ("gflops", "{:>6.2f}"),
             ("parallel_efficiency_interaction", "{:>5}"), ("peak_bytes_per_particle", "{:>7.0f}")]
-    heads = ["scene", "dim", "N", "strategy", "prec", "T", "nb ns/pe", "int ns/pe", "ns/p-step", "ns/pr",
+    heads = ["scene", "dim", "N", "strategy", "prec", "T", "nb ns/pe", "int ns/pe", "upd ns/pe", "ns/p-step", "ns/pr",
              "nbrs", "GF/s", "eff", "B/part"]
     rows = []
     for r in records:
         out = []
         for (k, fmt) in cols:
             v = r.get(k)
-            if k == "parallel_efficiency_interaction":
-                out.append(f"{v:.2f}" if v is not None else "-")
+            if k == "parallel_efficiency_interaction":   # (! above 1.05: the host's speed changed between
+                out.append("-" if v is None else f"{v:.2f}" + ("!" if v > 1.05 else ""))   # the batches)
             elif k == "precision":
                 out.append(fmt.format(v.replace("float", "f")).strip())
             elif v is None:
@@ -272,8 +278,11 @@ def print_table(records, file=sys.stdout):
     print(line(heads), file=file)
     for row in rows:
         print(line(row), file=file)
-    print("(nb / int ns/pe: neighbour / interaction ns per particle per force evaluation; eff: parallel "
-          "efficiency of the interaction vs 1 thread)", file=file)
+    print("(nb / int / upd ns/pe: neighbour / interaction / update ns per particle per force evaluation; eff: "
+          "parallel efficiency of the interaction vs 1 thread)", file=file)
+    if any((r.get("parallel_efficiency_interaction") or 0) > 1.05 for r in records):
+        print("(eff!: above 1, so the machine's speed changed between the batches -- another process, a clock "
+              "change: rerun with more --repeat or --sweep-rounds)", file=file)
 
 
 # ----------------------------------------------------------------------------- yardstick side by side
@@ -447,7 +456,8 @@ def reuse_study(scene, threads, steps, skins=(0.0, 0.1, 0.2, 0.4), strategy="ref
         exact.restore_state(*_state_without_list(sim))
         a_ex, d_ex = exact.evaluate()
         oa, ob = np.argsort(sim.state.id), np.argsort(exact.state.id)
-        diff = float(np.abs(a_list[oa] - a_ex[ob]).max() / max(np.abs(a_ex).max(), 1e-300))
+        diff = max(float(np.abs(a_list[oa] - a_ex[ob]).max() / max(np.abs(a_ex).max(), 1e-300)),
+                   float(np.abs(d_list[oa] - d_ex[ob]).max() / max(np.abs(d_ex).max(), 1e-300)))
         total = sum(tm.values())
         base = total if base is None else base
         rows.append({"scene": scene.name, "dim": scene.dim, "n_particles": sim.n, "strategy": strategy,
@@ -456,8 +466,14 @@ def reuse_study(scene, threads, steps, skins=(0.0, 0.1, 0.2, 0.4), strategy="ref
                      "interaction_s": tm["interaction"], "update_s": tm["update"], "total_s": total,
                      "wall_s": wall, "ns_per_particle_step": 1e9 * total / max(sim.n * steps, 1),
                      "saving_vs_skin0": 1.0 - total / base if base > 0 else 0.0,
-                     "n_pairs": pairs, "force_rel_diff_vs_exact_cutoff": diff})
+                     "n_pairs": pairs, "force_rel_diff_vs_exact_cutoff": diff,
+                     "forces_match": diff <= REUSE_TOLERANCE[precision]})
     return rows
+
+
+#: the list-reuse check: dv/dt and drho/dt on the reused list against an exact-cutoff list, the largest
+#: difference relative to the largest value (the pairs are the same; only their summation order differs)
+REUSE_TOLERANCE = {"float64": 1e-10, "float32": 1e-4}
 
 
 def _state_without_list(sim):
@@ -691,10 +707,26 @@ def _main(ap, args, o, nproc) -> int:
         print("\nbench: interrupted; what was measured so far is kept", file=sys.stderr)
         code = 130
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(out, f, indent=1, default=float)
-        print(f"wrote {args.json}")
+        code = _write_json(out, args.json) or code
     return code
+
+
+def _write_json(out, path) -> int:
+    """--json, written at the end; when that fails (a full disk: /dev/full passes the check made before
+    the sweep) the records go to a file in the temporary directory instead, named on stderr, exit code 1."""
+    text = json.dumps(out, indent=1, default=float)
+    try:
+        with open(path, "w") as f:
+            f.write(text)
+    except OSError as exc:
+        fd, keep = tempfile.mkstemp(prefix="sphcore-bench-", suffix=".json")
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        print(f"bench: error: --json {path}: cannot be written ({exc.strerror or exc}); the records are "
+              f"kept in {keep}", file=sys.stderr)
+        return 1
+    print(f"wrote {path}")
+    return 0
 
 
 def _study(ap, args, o, threads, out) -> int:
@@ -732,6 +764,13 @@ def _study(ap, args, o, threads, out) -> int:
                   f"{r['interaction_s']:12.3f}  {r['total_s']:7.3f}  {r['saving_vs_skin0']:+6.0%}  {pairs:>9}  "
                   f"{r['force_rel_diff_vs_exact_cutoff']:.1e}")
         print("(timed steps only; saving: the step time against skin 0)")
+        bad = [r for r in rows if not r["forces_match"]]
+        for r in bad:
+            print(f"bench: error: --reuse {r['strategy']} skin {r['skin']:g}: the forces on the reused list differ "
+                  f"from the exact-cutoff list's by {r['force_rel_diff_vs_exact_cutoff']:.2e} of the largest "
+                  f"(tolerance {REUSE_TOLERANCE[r['precision']]:g}): the list missed pairs", file=sys.stderr)
+        if bad:
+            return 1
     elif args.physics:
         strategies = ["reftable", "stencil"] if args.strategies == "all" else o.strategies
         scenes = {label: _scene_or_error(ap, name, o.dims[0], o.ns[0], integrator=args.integrator, **kw)

@@ -75,8 +75,9 @@ class ResultsFileError(ValueError):
 
 
 def check_writable(path, name: str = "output") -> str:
-    """A file about to be written: refused by name (ValueError) when it cannot be created -- a directory,
-    or a parent directory that is missing or not writeable -- before any work is done.  Returns str(path)."""
+    """A file about to be written: refused by name (ValueError) when it cannot be created or opened for
+    writing -- a directory, a parent directory that is missing or not writeable, a file system that takes no
+    new files (/proc), a read-only file -- before any work is done.  Returns str(path)."""
     if not isinstance(path, (str, os.PathLike)):
         raise ValueError(f"{name} must be a file path, got {type(path).__name__}")
     p = Path(path)
@@ -85,6 +86,15 @@ def check_writable(path, name: str = "output") -> str:
     d = p.resolve().parent
     if not d.is_dir() or not os.access(d, os.W_OK):
         raise ValueError(f"{name} {path}: directory {d} does not exist or is not writeable")
+    existed = p.exists()
+    try:         # (the directory's permission bits are not the whole story: /proc, a read-only file, root)
+        with open(p, "ab"):
+            pass
+    except OSError as exc:
+        raise ValueError(f"{name} {path}: cannot be written ({exc.strerror or exc})") from None
+    if not existed:
+        with contextlib.suppress(OSError):
+            os.remove(p)
     return str(path)
 
 

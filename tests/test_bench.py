@@ -21,7 +21,8 @@ def _bench():
     (["--trade", "--quick", "--plot", "x.txt"], "--plot x.txt: the picture's format comes from its suffix"),
     (["--quick", "--n", "5e4"], "--quick: runs N = 2000"),
     (["--physics", "--scene", "dam_break"], "--scene: --physics runs its own four cases"),
-    (["--physics", "--dim", "2", "--n", "30", "--threads", "1"], "--n 30: scene 'periodic_box': periodic axis 0"),
+    (["--physics", "--dim", "2", "--n", "1", "--threads", "1"], "--n 1: scene 'dam_break': builder.params: a = 0.25 "
+                                                                 "must be >= dx"),
     (["--reuse", "--dim", "2", "--n", "36", "--threads", "1"], "skin 0.2: periodic axis 0: domain length 0.06"),
 ])
 def test_bad_options_are_one_line_naming_the_option(capsys, args, words):
@@ -68,6 +69,43 @@ def test_reuse_rows_count_the_timed_steps_and_the_saving():
     assert bench.reuse_study(sc, 1, 2, skins=(0.0,), strategy="stencil")[0]["n_pairs"] is None
 
 
+def test_the_reuse_check_fails_when_the_reused_list_misses_pairs(tmp_path, monkeypatch, capsys):
+    """The forces on the reused list are checked against an exact-cutoff list with a tolerance: a list that
+    is never rebuilt (particles moved past half the skin) fails the study, exit code 1, naming the skin."""
+    bench = _bench()
+    sc = bench.make_scene("dam_break", 2, 2000, integrator="pec")
+    ok = bench.reuse_study(sc, 1, 300, skins=(0.0, 0.1), strategy="reftable")
+    assert all(r["forces_match"] for r in ok) and ok[1]["builds"] >= 1    # (300 steps: the list is rebuilt)
+
+    def stale(self):       # never rebuild once built
+        return self._lists is not None and self.skin > 0 and self._lists.x_built is not None
+
+    monkeypatch.setattr(sphcore.Simulation, "_lists_valid", stale)
+    out = tmp_path / "r.json"
+    assert bench.main(["--reuse", "--scene", "dam_break", "--dim", "2", "--n", "2000", "--steps", "300",
+                       "--threads", "1", "--precision", "float64", "--strategies", "reftable",
+                       "--json", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert "--reuse reftable skin 0.1: the forces on the reused list differ" in err, err
+    rows = json.loads(out.read_text())["reuse"]
+    assert rows[0]["forces_match"] and not rows[1]["forces_match"]     # (skin 0 builds every step)
+
+
+def test_a_json_file_that_cannot_be_written_is_refused_first_or_kept_elsewhere(tmp_path, monkeypatch, capsys):
+    bench = _bench()
+    with pytest.raises(SystemExit) as e:      # the directory's bits say writeable; the file system takes no file
+        bench.main(["--quick", "--json", "/proc/x.json"])
+    assert e.value.code == 2 and "--json /proc/x.json: cannot be written" in capsys.readouterr().err
+    monkeypatch.setattr(bench.tempfile, "tempdir", str(tmp_path))
+    args = ["--quick", "--dim", "2", "--strategies", "stencil", "--threads", "1", "--precision", "float64",
+            "--steps", "1", "--repeat", "1", "--json", "/dev/full"]       # (passes the check; the write fails)
+    assert bench.main(args) == 1
+    err = capsys.readouterr().err
+    assert "--json /dev/full: cannot be written (No space left on device); the records are kept in" in err
+    kept = list(tmp_path.glob("sphcore-bench-*.json"))
+    assert len(kept) == 1 and len(json.loads(kept[0].read_text())["records"]) == 1
+
+
 def test_physics_study_runs_the_precision_and_integrator_asked_for(tmp_path):
     out = tmp_path / "p.json"
     assert _bench().main(["--physics", "--dim", "2", "--n", "2000", "--steps", "2", "--repeat", "1", "--threads", "1",
@@ -94,6 +132,17 @@ def test_peak_rss_is_each_configurations_own():
     bench.run_config(big, "reftable", "float64", 1, steps=1)
     rec = bench.run_config(small, "reftable", "float64", 1, steps=1)
     assert 0.5 < rec["rss_peak_bytes_per_particle"] / rec["peak_bytes_per_particle"] < 2.0
+
+
+def test_each_thread_count_gets_its_own_memory_figure():
+    # `private` keeps one accumulator set per thread: its 2-thread record must not carry the 1-thread
+    # figure (both used to be the last thread count's)
+    if sphcore.effective_threads(2) < 2:
+        pytest.skip("one thread here")
+    bench = _bench()
+    r1, r2 = bench.run_config(bench.make_scene("periodic_box", 3, 3e4), "private", "float64", [1, 2], steps=1)
+    assert (r1["threads"], r2["threads"]) == (1, 2)
+    assert r2["peak_bytes_per_particle"] > r1["peak_bytes_per_particle"] * 1.01
 
 
 def test_the_table_columns_line_up_under_their_headings():
