@@ -3,19 +3,24 @@
 Kernels never touch global OpenMP state (no omp_set_num_threads): the thread count is
 resolved here once per call and handed to each ``prange`` as ``num_threads``.
 """
+import math
+import numbers
 import os
 
 cpdef int effective_threads(object n_threads=None):
     """Number of threads a kernel call will use.
 
     ``None`` means every core OpenMP offers (``OMP_NUM_THREADS`` is honoured because
-    omp_get_max_threads reads it); a positive int is capped at that; without OpenMP it is 1.
+    omp_get_max_threads reads it); a whole number >= 1 is capped at that, as scikit-learn's
+    OpenMP helpers do (so OMP_NUM_THREADS=1 makes every run serial); without OpenMP it is 1.
     """
     cdef int avail
     if n_threads is not None:
+        integral = isinstance(n_threads, numbers.Integral) or (
+            isinstance(n_threads, (float, numbers.Real)) and math.isfinite(n_threads) and float(n_threads).is_integer())
+        if isinstance(n_threads, bool) or not integral or n_threads < 1:
+            raise ValueError(f"threads must be a whole number >= 1 or None, got {n_threads!r}")
         n = int(n_threads)
-        if n < 1:
-            raise ValueError(f"threads must be >= 1 (got {n_threads})")
     if not SPHCORE_OPENMP_ENABLED:
         return 1
     avail = omp_get_max_threads()

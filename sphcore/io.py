@@ -303,6 +303,9 @@ def _write_checkpoint_group(f, sim, comp: dict, frames_written: Optional[int] = 
     attrs = dict(attrs)
     attrs["threads"] = int(sim.threads)
     attrs["written"] = _now()
+    simd = sim._simd_used()
+    if simd is not None:         # (a resume on another instruction set is warned of: not bit for bit)
+        attrs["simd"] = simd
     if frames_written is not None:
         attrs["frames_written"] = int(frames_written)
     cps = f.require_group("checkpoints")

@@ -11,6 +11,8 @@ ranges, domain, periodic box), so the kernels themselves never raise.
 """
 from __future__ import annotations
 
+import array
+import contextlib
 import math
 import os
 import signal
@@ -83,12 +85,39 @@ class SimulationDiverged(RuntimeError):
         super().__init__(f"simulation diverged at step {self.step}, t = {self.time:.6g}: {reason}{extra}")
 
 
+@contextlib.contextmanager
+def _deferred_sigint():
+    """Ctrl-C inside the block is noted -- the list it yields gets an entry -- rather than raised, so the step
+    under way completes; a second Ctrl-C raises KeyboardInterrupt at once.  Only in the main thread and
+    where SIGINT has Python's default handler: a caller's own handler (the CLI's, which says so and stops
+    through `cancel`) is left in charge."""
+    interrupted = []
+    old = None
+    if (threading.current_thread() is threading.main_thread()
+            and signal.getsignal(signal.SIGINT) is signal.default_int_handler):
+        def _on_sigint(signum, frame):
+            if interrupted:
+                raise KeyboardInterrupt
+            interrupted.append(signum)
+
+        try:
+            old = signal.signal(signal.SIGINT, _on_sigint)
+        except ValueError:  # pragma: no cover - not the main interpreter
+            old = None
+    try:
+        yield interrupted
+    finally:
+        if old is not None:
+            signal.signal(signal.SIGINT, old)
+
+
 class CompressibilityWarning(UserWarning):
     """physics.c0 is low for the flow: density will vary by more than ~1 % (see Simulation)."""
 
 
 class Cancelled(RuntimeError):
-    pass
+    """run() stopped on request: the progress callback returned False, cancel() returned True, or Ctrl-C
+    (after the step under way; the results file is finalised with a checkpoint to resume from)."""
 
 
 @dataclass
@@ -108,21 +137,38 @@ class _Lists:
     builds: int = 0
 
 
+def _column(name: str):
+    """One series' storage: a typed array (8 bytes a value; a list of Python floats took 32)."""
+    return array.array("q" if name in _INT_COLUMNS else "d")
+
+
+_INT_COLUMNS = ("step", "frame_step", "wall_penetrations")
+
+
 @dataclass
 class Diagnostics:
-    """Per-step time series (kept in memory, written with the results)."""
+    """Per-step time series (kept in memory, written with the results), as typed arrays: about 64 bytes a
+    step for the default columns."""
 
-    cols: dict = field(default_factory=lambda: {k: [] for k in ("t", "dt", "step", "ke", "vmax", "rho_min", "rho_max")})
+    cols: dict = field(default_factory=lambda: {k: _column(k) for k in ("t", "dt", "step", "ke", "vmax", "rho_min",
+                                                                       "rho_max")})
 
-    frames: dict = field(default_factory=lambda: {k: [] for k in ("frame_t", "frame_step", "wall_penetrations")})
+    frames: dict = field(default_factory=lambda: {k: _column(k) for k in ("frame_t", "frame_step",
+                                                                         "wall_penetrations")})
 
     def add(self, **row):
         for k, v in row.items():
-            self.cols.setdefault(k, []).append(v)
+            c = self.cols.get(k)
+            if c is None:
+                c = self.cols[k] = _column(k)
+            c.append(v)
 
     def add_frame(self, **row):
         for k, v in row.items():
-            self.frames.setdefault(k, []).append(v)
+            c = self.frames.get(k)
+            if c is None:
+                c = self.frames[k] = _column(k)
+            c.append(v)
 
     def arrays(self):
         """Per-step series (t, dt, step, ke, vmax, rho_min, rho_max[, front]) and per-frame series
@@ -135,10 +181,19 @@ class Diagnostics:
 class Simulation:
     """A WCSPH run of one Scene.
 
-    strategy: reftable | atomic | private | gather | stencil (default: the scene's run.strategy)
-    precision: float64 | float32 (default: the scene's); threads: None = all cores.
-    The cell walk (half-list build, stencil interaction) picks the best instruction set at run time;
-    SPHCORE_SIMD=generic|avx2|avx512 caps it (for comparisons and tests).
+    strategy: reftable | atomic | private | gather | stencil (default: the scene's run.strategy).
+    ``reftable`` and ``gather`` sum in a fixed order, so their results are bitwise the same for any thread
+    count; ``stencil`` is reproducible at a given thread count; ``atomic`` and ``private`` only at 1 thread.
+    All agree to rounding (1e-12 in float64).
+    precision: float64 | float32 (default: the scene's).
+    threads: None = every thread OpenMP offers; a whole number is capped at that, and OMP_NUM_THREADS
+    caps both (``sim.threads``; ``sim.threads_used`` is fewer still below min_particles_per_thread
+    particles per thread).
+    The cell walk (half-list build, stencil interaction) and the reftable row kernel pick the best
+    instruction set at run time; SPHCORE_SIMD=generic|avx2|avx512 caps it.  Results are bitwise
+    reproducible on one instruction set (a resume on another is warned of).
+    One Simulation takes one thread at a time (another thread's step, run, evaluate or check is refused);
+    Ctrl-C in step() or run() stops at the end of the step under way.
     """
 
     def __init__(self, scene: Scene, strategy: Optional[str] = None, precision: Optional[str] = None,
@@ -189,6 +244,10 @@ class Simulation:
         self._lists: Optional[_Lists] = None
         self._rates_valid = False   # acc/drho belong to the current state (kdk reuses them)
         self._last_stats = None
+        #: between a step's predictor and its end: a step cut off there (a second Ctrl-C, an error inside
+        #: it) leaves no consistent state, and step/run/evaluate/check/checkpoint refuse to go on from it
+        self._mid_step = False
+        self._lock = threading.RLock()   # one thread at a time in step/run/evaluate/check (a crash otherwise)
 
     # ------------------------------------------------------------------ set-up
     def _setup_geometry(self):
@@ -563,12 +622,26 @@ class Simulation:
         self._rates_valid = True
 
     def evaluate(self):
-        """(dv/dt (N, dim), drho/dt (N,)) for the current state, in ``sim.state`` order; no time advance.
-        Wall rows hold the fluid's force on the wall per unit mass (no body force)."""
-        tm = {k: 0.0 for k in MODULES}
-        self._evaluate_rates(tm)
-        self._add_timings(tm)
-        return self.acc[:, : self.dim].astype(np.float64), self.drho.astype(np.float64)
+        """(dv/dt (N, dim), drho/dt (N,)) for the current state, in ``sim.state`` order; no time advance,
+        and the run goes on as if it had not been called (with ``pec``, whose predictor reuses the last
+        midpoint's rates, those are kept).  Wall rows hold the fluid's force on the wall per unit mass (no
+        body force)."""
+        with self._exclusive("evaluate"):
+            keep = self.checkpoint_state() if self.scene.run.integrator == "pec" and self._rates_valid else None
+            tm = {k: 0.0 for k in MODULES}
+            self._evaluate_rates(tm)
+            self._add_timings(tm)
+            a, d = self.acc[:, : self.dim].astype(np.float64), self.drho.astype(np.float64)
+            if keep is None:
+                return a, d
+            # (was: the current state's rates replaced the midpoint's, and the run went another way)
+            evaluations, ids = self.evaluations, self.id.copy()
+            self.restore_state(*keep)             # the arrays' order too: the evaluation may have sorted them
+            self.evaluations = evaluations
+            where = np.empty(self.n_initial, dtype=np.int64)
+            where[ids] = np.arange(len(ids))
+            at = where[self.id]
+            return a[at], d[at]
 
     # ------------------------------------------------------------------ module 3
     def _stats(self):
@@ -722,6 +795,7 @@ class Simulation:
         # cell key, as DualSPHysics' position update does, so the rebuild need not read x again
         keys = (_pairs.pool_buffer(self._list_pool, "keys", self.n, np.int64)[: self.n]
                 if self.skin <= 0.0 and self.fuse_keys else None)
+        self._mid_step = True
         _update.symplectic_predict(self.x, self.v, self.rho, self.acc, self.drho, self.v_n, self.rho_n,
                                    self.kind, dt, ph.rho0, floor, T, self.box, per, keys, self.inv_cs, self.ncell)
         self._pending_keys = keys
@@ -741,25 +815,66 @@ class Simulation:
         self.dt = dt
         self.time += dt
         self.steps += 1
+        self._mid_step = False
         if fused is not None:
             self._pending_stats = ((self.steps, self.evaluations), fused)
         self._add_timings(tm)
 
     def step(self, n: int = 1):
-        """Advance n time steps."""
+        """Advance n time steps.  Ctrl-C stops at the end of the step under way and raises KeyboardInterrupt,
+        so the state is always a whole number of steps on (the usual interrupt, look, continue); a second
+        Ctrl-C interrupts at once, and the Simulation then refuses to go on (continue from a checkpoint)."""
         n = _whole("n", n, 0)
-        for _ in range(n):
-            self._one_step()
+        with self._exclusive("step"), _deferred_sigint() as interrupted:
+            for _ in range(n):
+                self._one_step()
+                if interrupted:
+                    raise KeyboardInterrupt(f"interrupted (SIGINT) after step {self.steps}, t = {self.time:.6g}")
         return self
+
+    @contextlib.contextmanager
+    def _exclusive(self, what: str):
+        """step/run/evaluate/check/checkpoint: one thread at a time (the kernels share this Simulation's
+        buffers: two threads in them crashed the process), and never from a state a step was cut off in."""
+        if not self._lock.acquire(blocking=False):
+            raise RuntimeError(f"Simulation.{what}: another thread is stepping or evaluating this Simulation; "
+                               f"one Simulation takes one thread at a time (give each thread its own)")
+        try:
+            if self._mid_step:
+                raise RuntimeError(f"Simulation.{what}: step {self.steps + 1} was cut off half-way (a second "
+                                   f"Ctrl-C, or an error inside the step), so the state is not a consistent one; "
+                                   f"continue from a checkpoint (Simulation.resume)")
+            yield
+        finally:
+            self._lock.release()
 
     def check(self):
         """Health check of the current state (raises SimulationDiverged)."""
-        if not self._rates_valid:
-            tm = {k: 0.0 for k in MODULES}
-            self._evaluate_rates(tm)
-        st = self._stats()
-        self._check_health(st, self._time_step(st))
-        return st
+        with self._exclusive("check"):
+            if not self._rates_valid:
+                tm = {k: 0.0 for k in MODULES}
+                self._evaluate_rates(tm)
+            st = self._stats()
+            self._check_health(st, self._time_step(st))
+            return st
+
+    def __copy__(self):
+        raise TypeError("copy.copy(Simulation) would share its particle arrays, so stepping one would corrupt "
+                        "the other: use copy.deepcopy(sim)")
+
+    def __getstate__(self):      # (pickle, deepcopy: a lock is not copied, each copy gets its own)
+        state = self.__dict__.copy()
+        state.pop("_lock", None)
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._lock = threading.RLock()
+
+    def __repr__(self):
+        return (f"<sphcore.Simulation {self.scene.name!r} {self.dim}D, {self.n} particles, "
+                f"{self.strategy}/{self.precision}, {self.threads_used} thread{'s' if self.threads_used != 1 else ''}, "
+                f"{self.scene.run.integrator}, step {self.steps}, t = {self.time:.6g} s>")
 
     # ------------------------------------------------------------------ checkpoint / restart
     def checkpoint_state(self):
@@ -802,6 +917,7 @@ class Simulation:
         self._rates_valid = bool(attrs["rates_valid"])
         self._pending_stats = None
         self._pending_keys = None
+        self._mid_step = False
         self._note_uniform()
         self._lists = None
         if "x_built" in arrays and self.skin > 0.0:
@@ -834,6 +950,12 @@ class Simulation:
             raise ValueError(f"resume: strategy {strategy!r} differs from the checkpoint's {attrs['strategy']!r}")
         sim = cls(scene, strategy=attrs["strategy"], precision=attrs["precision"], threads=threads)
         sim.restore_state(arrays, attrs)
+        was, now = attrs.get("simd"), sim._simd_used()
+        if was is not None and was != now and sim.strategy != "gather":
+            warnings.warn(f"resume: the checkpoint was written with the {was} kernels and this run uses {now} "
+                          f"(this CPU, or SPHCORE_SIMD): it continues, but not bit for bit -- the vector kernels' "
+                          f"sums round differently per instruction set (SPHCORE_SIMD={was} on a CPU that has it "
+                          f"restores the match)", RuntimeWarning, stacklevel=2)
         sim.resumed_from = str(path)
         # the particles excluded before the checkpoint (the file's /excluded rows of earlier steps)
         ex = _io.Result(path).excluded
@@ -848,7 +970,8 @@ class Simulation:
         """Write the full state into the run's HDF5 file (created if missing)."""
         from . import io as _io
 
-        _io.write_checkpoint_file(self, path)
+        with self._exclusive("checkpoint"):
+            _io.write_checkpoint_file(self, path)
 
     # ------------------------------------------------------------------ output helpers
     def frame_fields(self) -> dict:
@@ -938,6 +1061,10 @@ class Simulation:
         returning True, stops the run cleanly (Cancelled is raised after the file is finalised).
         A diverging run raises SimulationDiverged after the frames so far and a last diagnostic frame
         are written.  Returns self."""
+        with self._exclusive("run"):
+            return self._run(t_end, output, every, progress, max_steps, cancel, checkpoint_every)
+
+    def _run(self, t_end, output, every, progress, max_steps, cancel, checkpoint_every):
         # every argument is checked before anything runs or any file is touched
         run = self.scene.run
         t_end = _positive("t_end", run.t_end if t_end is None else t_end)
@@ -1010,21 +1137,8 @@ class Simulation:
 
         # Ctrl-C stops at the next step boundary (a second Ctrl-C interrupts at once): a state caught
         # half-way through a step is never written as a frame or a checkpoint
-        interrupted = []
-        old_handler = None
-        # (only where SIGINT has Python's default handler: a caller's own handler -- the CLI's, which says
-        # so and stops through `cancel` -- is left in charge)
-        if (threading.current_thread() is threading.main_thread()
-                and signal.getsignal(signal.SIGINT) is signal.default_int_handler):
-            def _on_sigint(signum, frame):
-                if interrupted:
-                    raise KeyboardInterrupt
-                interrupted.append(signum)
-
-            try:
-                old_handler = signal.signal(signal.SIGINT, _on_sigint)
-            except ValueError:  # pragma: no cover - not the main interpreter
-                old_handler = None
+        sigint = _deferred_sigint()
+        interrupted = sigint.__enter__()
         clean_stop = True
         try:
             if writer is not None and writer.frames_written == 0:
@@ -1076,8 +1190,7 @@ class Simulation:
             status, reason = "failed", f"{type(exc).__name__}: {exc}"
             raise
         finally:
-            if old_handler is not None:
-                signal.signal(signal.SIGINT, old_handler)
+            sigint.__exit__(None, None, None)
             if writer is not None:
                 writer.close(self, status=status, reason=reason)
         return self

@@ -510,7 +510,7 @@ def test_damaged_files_and_unwritable_outputs_are_one_line_in_the_cli(small_file
     for args, code, words in ((("plot", "nox.h5", "-o", "p.png"), 2, "nox.h5: cannot be read (KeyError"),
                               (("probe", "nox.h5", "--at", "0.1,0.05"), 2, "nox.h5: cannot be read"),
                               (("probe", "noscene.h5", "--at", "0.1,0.05"), 2, "attribute 'scene_json' missing"),
-                              (("plot", "s.h5", "-o", "/proc/p.png"), 1, "/proc/p.png: cannot be written"),
+                              (("plot", "s.h5", "-o", "/proc/p.png"), 2, "-o /proc/p.png: cannot be written"),
                               (("plot", "s.h5", "-o", "p.txt"), 2, "-o p.txt: the picture's format comes from its suffix"),
                               (("plot", "s.h5", "-o", "noext"), 2, "-o noext: the picture's format")):
         r = _cli(*args, cwd=d)

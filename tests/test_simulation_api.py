@@ -1,0 +1,184 @@
+"""The Simulation object as a user drives it by hand: interrupting step(), evaluate() between pec steps,
+one Simulation seen from two threads, copies, a step cut off half-way, a resume on another instruction set.
+Each compares against an uninterrupted run, bit for bit."""
+import copy
+import os
+import pickle
+import signal
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+
+import numpy as np
+import pytest
+
+import sphcore
+
+
+def dam(**run):
+    return sphcore.scenes.dam_break(dim=2, dx=0.05, **run)
+
+
+def by_id(sim, name):
+    st = sim.state
+    return getattr(st, name)[np.argsort(st.id)]
+
+
+def same_state(a, b):
+    return all(np.array_equal(by_id(a, k), by_id(b, k)) for k in ("x", "v", "rho")) and a.steps == b.steps
+
+
+CHILD = textwrap.dedent("""
+    import sys, numpy as np, sphcore
+    sc = sphcore.scenes.dam_break(dim=2, dx=0.02)
+    sim = sphcore.Simulation(sc, threads=1)
+    sim.step(2)
+    print("ready", flush=True)
+    try:
+        sim.step(10**7)
+    except KeyboardInterrupt as e:
+        n = sim.steps
+        ref = sphcore.Simulation(sc, threads=1).step(n)
+        st, rs = sim.state, ref.state
+        same = all(np.array_equal(getattr(st, k)[np.argsort(st.id)], getattr(rs, k)[np.argsort(rs.id)])
+                   for k in ("x", "v", "rho"))
+        sim.step(3)
+        ref.step(3)
+        st, rs = sim.state, ref.state
+        after = all(np.array_equal(getattr(st, k)[np.argsort(st.id)], getattr(rs, k)[np.argsort(rs.id)])
+                    for k in ("x", "v", "rho"))
+        print("interrupted", n, same, after, "|", e, flush=True)
+""")
+
+
+@pytest.mark.parametrize("delay", [0.3, 0.7, 1.1])
+def test_ctrl_c_in_step_stops_at_a_step_boundary_and_the_run_goes_on_exactly(tmp_path, delay):
+    """(Was: a Ctrl-C between the predictor and the corrector left positions moved and the step count not,
+    and the run went on from that state: 7 of 10 trials differed from a clean run.)"""
+    proc = subprocess.Popen([sys.executable, "-c", CHILD], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, cwd=tmp_path)
+    assert proc.stdout.readline().strip() == "ready"
+    time.sleep(delay)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=120)
+    words = out.split()
+    assert words[:1] == ["interrupted"], (out, err)
+    assert words[2:4] == ["True", "True"], out            # the state of a whole number of steps, then on
+    assert "interrupted (SIGINT) after step" in out
+
+
+@pytest.mark.parametrize("skin", [0.0, 0.2])
+def test_evaluate_between_pec_steps_leaves_the_run_unchanged(skin):
+    """pec's predictor reuses the last midpoint's rates: evaluate() keeps them (was: it put the current
+    state's in their place, and after 2000 steps the positions were 0.11 dx off)."""
+    a = sphcore.Simulation(dam(integrator="pec", skin=skin), threads=1).step(20)
+    b = sphcore.Simulation(dam(integrator="pec", skin=skin), threads=1).step(20)
+    # the rates evaluate() returns: the current state's, computed independently on a copy, by id
+    c = copy.deepcopy(a)
+    c._evaluate_rates({k: 0.0 for k in sphcore.simulation.MODULES})
+    acc_c, drho_c = c.acc[:, :2].astype(np.float64), c.drho.astype(np.float64)
+    dv, drho = a.evaluate()
+    where = np.argsort(c.id)
+    np.testing.assert_array_equal(dv[np.argsort(a.state.id)], acc_c[where])
+    np.testing.assert_array_equal(drho[np.argsort(a.state.id)], drho_c[where])
+    a.step(30)
+    b.step(30)
+    assert same_state(a, b)
+
+
+def test_one_simulation_from_two_threads_is_refused_not_a_crash():
+    """The kernels share the Simulation's buffers: two threads in them crashed the process (exit 139)."""
+    sim = sphcore.Simulation(dam(), threads=1)
+    stop = threading.Event()
+    errors = []
+
+    def runner():
+        try:
+            sim.run(t_end=1e9, cancel=stop.is_set)
+        except sphcore.Cancelled:
+            pass
+        except Exception as exc:       # pragma: no cover - reported below
+            errors.append(exc)
+
+    t = threading.Thread(target=runner)
+    t.start()
+    try:
+        deadline = time.time() + 60
+        while sim.steps < 2 and time.time() < deadline:
+            time.sleep(0.01)
+        for call in (lambda: sim.step(1), sim.evaluate, sim.check):
+            with pytest.raises(RuntimeError, match="another thread is stepping or evaluating this Simulation"):
+                call()
+    finally:
+        stop.set()
+        t.join(60)
+    assert not errors, errors
+    n = sim.steps
+    sim.step(2)                          # free again once the other thread is done
+    assert sim.steps == n + 2
+
+
+def test_copies_deep_copies_and_pickles():
+    sim = sphcore.Simulation(dam(), threads=1).step(5)
+    with pytest.raises(TypeError, match=r"copy.copy\(Simulation\) would share its particle arrays"):
+        copy.copy(sim)
+    for twin in (copy.deepcopy(sim), pickle.loads(pickle.dumps(sim))):
+        twin.step(5)
+        assert sim.steps == 5 and same_state(twin, sphcore.Simulation(dam(), threads=1).step(10))
+    assert repr(sim) == ("<sphcore.Simulation 'dam_break' 2D, %d particles, reftable/float64, 1 thread, "
+                         "symplectic, step 5, t = %.6g s>" % (sim.n, sim.time))
+
+
+def test_a_step_cut_off_half_way_is_refused_until_a_checkpoint_is_restored(tmp_path):
+    sim = sphcore.Simulation(dam(), threads=1).step(3)
+    saved = sim.checkpoint_state()
+    real = sim._interaction
+    calls = []
+
+    def fails_at_the_midpoint():
+        calls.append(1)
+        if len(calls) == 2:              # the step's second evaluation: after the predictor moved x
+            raise MemoryError("boom")
+        real()
+
+    sim._interaction = fails_at_the_midpoint
+    with pytest.raises(MemoryError):
+        sim.step(1)
+    sim._interaction = real
+    for call in (lambda: sim.step(1), sim.evaluate, sim.check, lambda: sim.run(t_end=1.0),
+                 lambda: sim.checkpoint(str(tmp_path / "c.h5"))):
+        with pytest.raises(RuntimeError, match="step 4 was cut off half-way .* continue from a checkpoint"):
+            call()
+    assert sim.state.x.shape[0] == sim.n       # the state can still be looked at
+    sim.restore_state(*saved)
+    sim.step(2)
+    assert same_state(sim, sphcore.Simulation(dam(), threads=1).step(5))
+
+
+def test_a_resume_on_another_instruction_set_is_warned_of(tmp_path, monkeypatch):
+    path = str(tmp_path / "r.h5")
+    sim = sphcore.Simulation(dam(), threads=1)
+    sim.run(t_end=0.01, output=path, checkpoint_every=5)
+    isa = sim._simd_used()
+    with __import__("warnings").catch_warnings():
+        __import__("warnings").simplefilter("error")
+        sphcore.Simulation.resume(path)                      # same kernels: no word
+    other = "generic" if isa != "generic" else "avx2"
+    monkeypatch.setattr(sphcore.Simulation, "_simd_used", lambda self: other)
+    with pytest.warns(RuntimeWarning, match=f"written with the {isa} kernels and this run uses {other}.*not bit "
+                                            f"for bit"):
+        sphcore.Simulation.resume(path)
+
+
+def test_the_diagnostics_take_8_bytes_a_value():
+    """(Were Python lists of floats, 32 bytes a value: ~250 bytes a step, 0.25 GB per million steps.)"""
+    sim = sphcore.Simulation(dam(), threads=1).step(40)
+    cols = sim.diagnostics.cols
+    assert set(cols) >= {"t", "dt", "step", "ke", "vmax", "rho_min", "rho_max"}
+    for k, c in cols.items():
+        assert c.itemsize == 8 and len(c) == 40, k
+    d = sim.diagnostics.arrays()
+    assert d["step"].dtype == np.int64 and list(d["step"]) == list(range(40))
+    assert np.all(np.diff(d["t"]) > 0)
