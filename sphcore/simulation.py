@@ -854,6 +854,8 @@ class Simulation:
             if not self._rates_valid:
                 tm = {k: 0.0 for k in MODULES}
                 self._evaluate_rates(tm)
+                for k in MODULES:        # (counted in sim.evaluations, so its time is in sim.timings)
+                    self.timings[k] += tm[k]
             st = self._stats()
             self._check_health(st, self._time_step(st))
             return st
@@ -1188,6 +1190,13 @@ class Simulation:
             raise
         except BaseException as exc:
             status, reason = "failed", f"{type(exc).__name__}: {exc}"
+            if clean_stop and not self._mid_step and writer is not None:
+                # an error between steps (the progress callback's, say) leaves a whole state: a checkpoint
+                # of it makes the run resumable (was: "failed" and nothing to resume from)
+                try:
+                    writer.write_checkpoint(self)
+                except Exception:   # (the file itself may be what failed)
+                    pass
             raise
         finally:
             sigint.__exit__(None, None, None)

@@ -182,3 +182,34 @@ def test_the_diagnostics_take_8_bytes_a_value():
     d = sim.diagnostics.arrays()
     assert d["step"].dtype == np.int64 and list(d["step"]) == list(range(40))
     assert np.all(np.diff(d["t"]) > 0)
+
+
+def test_a_progress_callback_that_raises_leaves_a_resumable_file(tmp_path):
+    """An error between steps leaves a whole state: the file is "failed" but holds a checkpoint of it, and the
+    resumed run ends as the uninterrupted one (was: no checkpoint, nothing to resume from)."""
+    path = str(tmp_path / "p.h5")
+    calls = []
+
+    def progress(info):
+        calls.append(1)
+        if len(calls) == 3:
+            raise ZeroDivisionError("a bug in the callback")
+
+    sim = sphcore.Simulation(dam(), threads=1)
+    with pytest.raises(ZeroDivisionError):
+        sim.run(t_end=0.02, output=path, every=0.002, progress=progress)
+    res = sphcore.load(path)
+    assert res.status == "failed" and "ZeroDivisionError" in res.reason and res.checkpoints
+    again = sphcore.Simulation.resume(path)
+    assert again.steps == sim.steps
+    again.run()
+    whole = sphcore.Simulation(dam(), threads=1)
+    whole.run(t_end=0.02)
+    assert same_state(again, whole)
+
+
+def test_the_final_check_is_counted_in_evaluations_and_timings():
+    sim = sphcore.Simulation(dam(), threads=1).step(4)
+    e, t = sim.evaluations, dict(sim.timings)
+    sim.check()                                  # symplectic: the rates of the state it left are evaluated
+    assert sim.evaluations == e + 1 and sim.timings["interaction"] > t["interaction"]
