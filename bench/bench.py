@@ -507,6 +507,41 @@ def trade_study(threads, quick=False):
     return tradeoff.sweep(threads=threads, quick=quick)
 
 
+#: the rows docs/BENCHMARKS.md section 6 shows of a --trade run, per case: groups of knobs, one table row each
+TRADE_DOC_ROWS = (
+    ("couette 2D (L2 vs exact)", "Couette", (("baseline",), ("n=8", "n=32"), ("h/dx=1.1", "h/dx=1.7"),
+                                             ("float32", "skin=0.2", "stencil strategy"))),
+    ("poiseuille 2D (L2 vs exact)", "Poiseuille", (("baseline", "n=32", "h/dx=1.1", "skin=0.2"),)),
+    ("dam break 2D (front vs fine run)", "dam break", (("baseline", "dx=0.025", "h/dx=1.7"),
+                                                       ("cfl=0.1", "cfl=0.4", "pec integrator"),
+                                                       ("c0 x5", "c0 x20", "skin=0.2", "float32"),
+                                                       ("stencil strategy", "stencil + skin=0.2"),
+                                                       ("delta-SPH 0.1",))),
+    ("periodic box 2D (energy drift)", "energy drift", (("baseline", "cfl=0.1", "cfl=0.4"),
+                                                        ("pec integrator", "float32", "skin=0.2", "stencil strategy"),
+                                                        ("n=10", "n=40", "h/dx=1.1", "h/dx=1.7", "c0 x0.5", "c0 x2"))),
+)
+
+
+def trade_doc_table(rows) -> str:
+    """docs/BENCHMARKS.md section 6's table, from a --trade run's rows (its JSON): the doc is written from the
+    record, never copied by hand (a test holds the two equal)."""
+    by = {(r["case"], r["label"]): r for r in rows}
+    out = ["| case | knob | wall s | error | dam break: front vs Martin & Moyce |", "|---|---|---:|---:|---:|"]
+    for case, name, groups in TRADE_DOC_ROWS:
+        for labels in groups:
+            rs = [by[case, lab] for lab in labels if (case, lab) in by]
+            if not rs:
+                continue
+            knobs = " / ".join(r["label"] + (" (knee)" if r.get("knee") else "") for r in rs)
+            vs = [r.get("front_vs_experiment") for r in rs]
+            walls = " / ".join(f"{r['wall_s']:.2f}" for r in rs)
+            errors = " / ".join(f"{r['error']:.1e}" for r in rs)
+            fronts = " / ".join(f"{v:+.1%}" for v in vs if v is not None)
+            out.append(f"| {name} | {knobs} | {walls} | {errors} | {fronts} |")
+    return "\n".join(out)
+
+
 def pareto(points, rtol=1e-6):
     """Indices of the non-dominated (time, error) points, by increasing time.  Errors within rtol of each
     other count as equal (runs whose answers differ in the last digits: the faster one dominates)."""

@@ -164,3 +164,14 @@ def test_the_table_columns_line_up_under_their_headings():
         assert rows[0][head.index(word):].startswith(cell), (word, head, rows[0])
     assert rows[1][head.index("prec"):].startswith("f32") and rows[1].rstrip().endswith("1400")
     assert "0.93" in rows[1]
+
+
+def test_the_recorded_trade_table_is_the_one_the_record_gives():
+    """docs/BENCHMARKS.md section 6's table is written from docs/bench/trade.json, never by hand (a hand-copied
+    table once named other knees and older wall times than the record beside it)."""
+    import os
+
+    root = os.path.join(os.path.dirname(__file__), "..")
+    rows = json.load(open(os.path.join(root, "docs", "bench", "trade.json")))["trade"]
+    doc = open(os.path.join(root, "docs", "BENCHMARKS.md")).read()
+    assert _bench().trade_doc_table(rows) in doc
