@@ -86,29 +86,34 @@ class SimulationDiverged(RuntimeError):
 
 
 @contextlib.contextmanager
-def _deferred_sigint():
-    """Ctrl-C inside the block is noted -- the list it yields gets an entry -- rather than raised, so the step
-    under way completes; a second Ctrl-C raises KeyboardInterrupt at once.  Only in the main thread and
-    where SIGINT has Python's default handler: a caller's own handler (the CLI's, which says so and stops
-    through `cancel`) is left in charge."""
+def _deferred_sigint(term: bool = False):
+    """Ctrl-C inside the block is noted -- the list it yields gets the signal's name -- rather than raised, so
+    the step under way completes; a second signal raises KeyboardInterrupt at once.  With ``term``, SIGTERM
+    too (run(): a batch scheduler's time limit then finalises the results file instead of killing the
+    writer).  Only in the main thread and for signals that have Python's default handling: a caller's own
+    handler (the CLI's and the job service's, which stop through `cancel`) is left in charge."""
     interrupted = []
-    old = None
-    if (threading.current_thread() is threading.main_thread()
-            and signal.getsignal(signal.SIGINT) is signal.default_int_handler):
-        def _on_sigint(signum, frame):
+    old = {}
+    if threading.current_thread() is threading.main_thread():
+        def _on_signal(signum, frame):
             if interrupted:
                 raise KeyboardInterrupt
-            interrupted.append(signum)
+            interrupted.append(signal.Signals(signum).name)
 
-        try:
-            old = signal.signal(signal.SIGINT, _on_sigint)
-        except ValueError:  # pragma: no cover - not the main interpreter
-            old = None
+        default = {signal.SIGINT: signal.default_int_handler}
+        if term and hasattr(signal, "SIGTERM"):
+            default[signal.SIGTERM] = signal.SIG_DFL
+        for sig, handler in default.items():
+            if signal.getsignal(sig) is handler:
+                try:
+                    old[sig] = signal.signal(sig, _on_signal)
+                except ValueError:  # pragma: no cover - not the main interpreter
+                    pass
     try:
         yield interrupted
     finally:
-        if old is not None:
-            signal.signal(signal.SIGINT, old)
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
 
 
 class CompressibilityWarning(UserWarning):
@@ -193,7 +198,7 @@ class Simulation:
     instruction set at run time; SPHCORE_SIMD=generic|avx2|avx512 caps it.  Results are bitwise
     reproducible on one instruction set (a resume on another is warned of).
     One Simulation takes one thread at a time (another thread's step, run, evaluate or check is refused);
-    Ctrl-C in step() or run() stops at the end of the step under way.
+    Ctrl-C in step() or run(), and SIGTERM in run(), stop at the end of the step under way.
     """
 
     def __init__(self, scene: Scene, strategy: Optional[str] = None, precision: Optional[str] = None,
@@ -1139,7 +1144,7 @@ class Simulation:
 
         # Ctrl-C stops at the next step boundary (a second Ctrl-C interrupts at once): a state caught
         # half-way through a step is never written as a frame or a checkpoint
-        sigint = _deferred_sigint()
+        sigint = _deferred_sigint(term=True)
         interrupted = sigint.__enter__()
         clean_stop = True
         try:
@@ -1148,7 +1153,7 @@ class Simulation:
             next_out = next_output_time(self.time)
             while self.time < t_end and (max_steps is None or self.steps - step0 < max_steps):
                 if interrupted:
-                    raise Cancelled("interrupted (SIGINT)")
+                    raise Cancelled(f"interrupted ({interrupted[0]})")
                 if cancel is not None and cancel():
                     raise Cancelled("cancelled")
                 clean_stop = False

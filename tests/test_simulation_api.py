@@ -213,3 +213,26 @@ def test_the_final_check_is_counted_in_evaluations_and_timings():
     e, t = sim.evaluations, dict(sim.timings)
     sim.check()                                  # symplectic: the rates of the state it left are evaluated
     assert sim.evaluations == e + 1 and sim.timings["interaction"] > t["interaction"]
+
+
+def test_sigterm_finalises_a_run_s_file_with_a_checkpoint(tmp_path):
+    """A batch scheduler's SIGTERM (the default handling: the process dies) stops run() at the step boundary:
+    the file is finalised "cancelled", with a checkpoint and its .xmf, and resumes (was: "running", no
+    sidecar, frames only)."""
+    out = tmp_path / "t.h5"
+    code = textwrap.dedent(f"""
+        import sphcore
+        sim = sphcore.Simulation(sphcore.scenes.dam_break(dim=2, dx=0.02), threads=1)
+        sim.run(t_end=100.0, output={str(out)!r}, every=0.001, progress=lambda info: print("frame", flush=True))
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    for _ in range(5):
+        assert proc.stdout.readline().strip() == "frame"
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode != 0 and "Cancelled: interrupted (SIGTERM)" in err, err
+    res = sphcore.load(out)
+    assert res.status == "cancelled" and res.checkpoints and res.verify() == []
+    assert (tmp_path / "t.xmf").exists()
+    sim = sphcore.Simulation.resume(out)
+    assert sim.steps == res.checkpoints[-1][1]
