@@ -16,7 +16,9 @@ time, with FLOP_PER_PAIR counted on the reference-table pair kernel, _pairrow.h 
 product, the division, the add), the pair's scalars 5 (F/r, the continuity term, the pair mass and
 their two products), its force 3, the i-side sums 4 -> 43; phase 2 (the j-side, through the table): r_ji
 rebuilt 3, its force 3, the sums 4 -> 10.  53 with viscosity, 45 without.  Every strategy is credited
-with the same useful work, so `gather`'s doubled arithmetic shows as a lower effective rate.
+with this count, the reference-table method's own (6 of it, phase 2's r_ji and force, are that method's
+choice of records: the others do not redo them), so `gather`'s doubled arithmetic shows as a lower
+effective rate and `stencil`'s saving as a higher one.
 
 Bad options are one line naming the option and its limit, exit code 2, before anything runs (every
 scene of the sweep is built and validated first).  A configuration that cannot run (too many pairs
@@ -742,23 +744,41 @@ def _main(ap, args, o, nproc) -> int:
         print("\nbench: interrupted; what was measured so far is kept", file=sys.stderr)
         code = 130
     if args.json:
-        code = _write_json(out, args.json) or code
+        wrote = _write_json(out, args.json)
+        code = code or wrote          # (an interrupted sweep keeps its 130, a failed check its 1)
     return code
 
 
 def _write_json(out, path) -> int:
-    """--json, written at the end; when that fails (a full disk: /dev/full passes the check made before
-    the sweep) the records go to a file in the temporary directory instead, named on stderr, exit code 1."""
+    """--json, written at the end: a regular file (or a new one) atomically, through a temporary file beside
+    it, so a failure leaves the old file whole; anything else (a device, a FIFO) directly.  When that fails (a
+    full disk: /dev/full passes the check made before the sweep) the records go to a file in the temporary
+    directory instead, named on stderr; exit code 1 either way."""
     text = json.dumps(out, indent=1, default=float)
     try:
-        with open(path, "w") as f:
-            f.write(text)
+        if not os.path.lexists(path) or os.path.isfile(path):
+            tmp = f"{path}.{os.getpid()}.tmp"
+            try:
+                with open(tmp, "w") as f:
+                    f.write(text)
+                os.replace(tmp, path)
+            finally:
+                if os.path.exists(tmp):
+                    os.remove(tmp)
+        else:
+            with open(path, "w") as f:
+                f.write(text)
     except OSError as exc:
-        fd, keep = tempfile.mkstemp(prefix="sphcore-bench-", suffix=".json")
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        print(f"bench: error: --json {path}: cannot be written ({exc.strerror or exc}); the records are "
-              f"kept in {keep}", file=sys.stderr)
+        why = f"--json {path}: cannot be written ({exc.strerror or exc})"
+        try:
+            fd, keep = tempfile.mkstemp(prefix="sphcore-bench-", suffix=".json")
+            with os.fdopen(fd, "w") as f:
+                f.write(text)
+        except OSError as exc2:
+            print(f"bench: error: {why}, nor a temporary file ({exc2.strerror or exc2}): the records are lost",
+                  file=sys.stderr)
+            return 1
+        print(f"bench: error: {why}; the records are kept in {keep}", file=sys.stderr)
         return 1
     print(f"wrote {path}")
     return 0

@@ -86,15 +86,22 @@ def check_writable(path, name: str = "output") -> str:
     d = p.resolve().parent
     if not d.is_dir() or not os.access(d, os.W_OK):
         raise ValueError(f"{name} {path}: directory {d} does not exist or is not writeable")
-    existed = p.exists()
-    try:         # (the directory's permission bits are not the whole story: /proc, a read-only file, root)
-        with open(p, "ab"):
-            pass
+    # the directory's permission bits are not the whole story (/proc takes no new file, root passes any
+    # access test): a new file is created and removed -- only the one this call made (O_EXCL) --, an
+    # existing regular file opened for appending; a FIFO, a device or a dangling link is not touched (opening
+    # a FIFO blocks, or ends its reader's input; creating through a link would leave its target behind)
+    try:
+        if not os.path.lexists(p):
+            fd = os.open(p, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+            os.close(fd)
+            os.remove(p)
+        elif os.path.isfile(p):
+            with open(p, "ab"):
+                pass
+    except FileExistsError:      # (made by someone else just now: theirs, left alone)
+        pass
     except OSError as exc:
         raise ValueError(f"{name} {path}: cannot be written ({exc.strerror or exc})") from None
-    if not existed:
-        with contextlib.suppress(OSError):
-            os.remove(p)
     return str(path)
 
 

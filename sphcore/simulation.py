@@ -41,8 +41,10 @@ MAX_TOTAL_CELLS = 2**62
 #: their form; with the paper's Cleary form (xi, harmonic mean) the creeping-flow dam break (Re ~ 0.08)
 #: diverged at 0.125 and was stable at 0.08 (symplectic) / 0.05 (pec), so 0.04 keeps a margin.  That is at
 #: the paper's xi = 4.96333; the viscous term grows in proportion to xi, and so does its stability limit
-#: (couette.py: dt <= 0.115 (4 / xi) h^2 / nu, symplectic), so a larger xi scales the factor by XI_3D / xi
-#: (the 2D lattice value at h/dx >= 1.3 and the paper's 3D one leave it as it is)
+#: (couette.py: dt <= 0.115 (4 / xi) h^2 / nu, symplectic), so a larger xi scales the factor by XI_3D / xi.
+#: The paper's 3D value and the 2D lattice value at h/dx >= 1.3 leave it as it is; the 2D lattice value at
+#: h/dx 1.0-1.3 (7.14-4.95) and the 3D lattice value of the channel builders (5.76 at 1.3) shorten it to
+#: 0.69-1 and 0.86 of what it was (those builders run on their own fixed step unless run.dt = None)
 VISCOUS_DT_FACTOR = 0.04
 
 
@@ -85,35 +87,51 @@ class SimulationDiverged(RuntimeError):
         super().__init__(f"simulation diverged at step {self.step}, t = {self.time:.6g}: {reason}{extra}")
 
 
-@contextlib.contextmanager
-def _deferred_sigint(term: bool = False):
-    """Ctrl-C inside the block is noted -- the list it yields gets the signal's name -- rather than raised, so
-    the step under way completes; a second signal raises KeyboardInterrupt at once.  With ``term``, SIGTERM
-    too (run(): a batch scheduler's time limit then finalises the results file instead of killing the
-    writer).  Only in the main thread and for signals that have Python's default handling: a caller's own
-    handler (the CLI's and the job service's, which stop through `cancel`) is left in charge."""
-    interrupted = []
-    old = {}
-    if threading.current_thread() is threading.main_thread():
-        def _on_signal(signum, frame):
-            if interrupted:
-                raise KeyboardInterrupt
-            interrupted.append(signal.Signals(signum).name)
+class _DeferredSignals:
+    """Ctrl-C (and, with ``term``, SIGTERM) is noted -- ``interrupted`` gets the signal's name -- rather than
+    raised, so the step under way completes; a second signal raises KeyboardInterrupt at once.  Only in the
+    main thread and for signals that have Python's default handling: a caller's own handler (the CLI's and
+    the job service's, which stop through `cancel`) is left in charge.  ``restore()`` puts the handlers back;
+    ``redeliver()`` then raises a signal that was noted but never acted on (one that came after the caller's
+    last look), so a request to stop is never lost.  As a context manager: restore on exit, and redeliver
+    when the block ended normally."""
 
+    def __init__(self, term: bool = False):
+        self.interrupted = []
+        self._old = {}
+        if threading.current_thread() is not threading.main_thread():
+            return
         default = {signal.SIGINT: signal.default_int_handler}
         if term and hasattr(signal, "SIGTERM"):
             default[signal.SIGTERM] = signal.SIG_DFL
         for sig, handler in default.items():
             if signal.getsignal(sig) is handler:
                 try:
-                    old[sig] = signal.signal(sig, _on_signal)
+                    self._old[sig] = signal.signal(sig, self._on_signal)
                 except ValueError:  # pragma: no cover - not the main interpreter
                     pass
-    try:
-        yield interrupted
-    finally:
+
+    def _on_signal(self, signum, frame):
+        if self.interrupted:
+            raise KeyboardInterrupt
+        self.interrupted.append(signal.Signals(signum).name)
+
+    def restore(self):
+        old, self._old = self._old, {}
         for sig, handler in old.items():
             signal.signal(sig, handler)
+
+    def redeliver(self):
+        if self.interrupted:
+            signal.raise_signal(getattr(signal, self.interrupted[0]))
+
+    def __enter__(self):
+        return self.interrupted
+
+    def __exit__(self, et, ev, tb):
+        self.restore()
+        if et is None:
+            self.redeliver()
 
 
 class CompressibilityWarning(UserWarning):
@@ -178,8 +196,9 @@ class Diagnostics:
     def arrays(self):
         """Per-step series (t, dt, step, ke, vmax, rho_min, rho_max[, front]) and per-frame series
         (frame_t, frame_step, wall_penetrations), as 1-D arrays."""
-        out = {k: np.asarray(v) for k, v in self.cols.items()}
-        out.update({k: np.asarray(v) for k, v in self.frames.items()})
+        # copies: a view would pin the array (it cannot grow while exported), and the next step would fail
+        out = {k: np.array(v) for k, v in self.cols.items()}
+        out.update({k: np.array(v) for k, v in self.frames.items()})
         return out
 
 
@@ -252,7 +271,10 @@ class Simulation:
         #: between a step's predictor and its end: a step cut off there (a second Ctrl-C, an error inside
         #: it) leaves no consistent state, and step/run/evaluate/check/checkpoint refuse to go on from it
         self._mid_step = False
-        self._lock = threading.RLock()   # one thread at a time in step/run/evaluate/check (a crash otherwise)
+        self._diverged_before_change = True
+        #: one thread at a time in the methods and views (the kernels share this Simulation's buffers: two
+        #: threads in them crashed the process); re-entrant, so a progress callback may use them
+        self._lock = threading.RLock()
 
     # ------------------------------------------------------------------ set-up
     def _setup_geometry(self):
@@ -427,13 +449,15 @@ class Simulation:
     # ------------------------------------------------------------------ public views
     @property
     def state(self) -> ParticleState:
-        d = self.dim
-        self._eos()   # p follows rho (no stale pressure before the first evaluation)
-        return ParticleState(
-            x=self.x[:, :d].astype(np.float64) + self.origin[:d],
-            v=self.v[:, :d].copy(), rho=self.rho.copy(), p=self.p.copy(), mass=self.mass.copy(),
-            mu=self.mu.copy(), kind=self.kind.copy(), id=self.id.copy(),
-        )
+        """A copy of the particles (x, v, rho, p, mass, mu, kind, id) in the current (cell-sorted) order."""
+        with self._exclusive("state", whole=False):
+            d = self.dim
+            self._eos()   # p follows rho (no stale pressure before the first evaluation)
+            return ParticleState(
+                x=self.x[:, :d].astype(np.float64) + self.origin[:d],
+                v=self.v[:, :d].copy(), rho=self.rho.copy(), p=self.p.copy(), mass=self.mass.copy(),
+                mu=self.mu.copy(), kind=self.kind.copy(), id=self.id.copy(),
+            )
 
     @property
     def n_pairs(self) -> int:
@@ -443,11 +467,12 @@ class Simulation:
         """The current half pair list as input indices (i_id, j_id), built if needed (not for gather)."""
         if self.strategy in ("gather", "stencil"):
             raise ValueError(f"the {self.strategy} strategy keeps no pair list")
-        if self._lists is None:
-            self._neighbour()
-        L = self._lists
-        i_sorted = np.repeat(np.arange(self.n), np.diff(L.off))
-        return self.id[i_sorted], self.id[L.pj]
+        with self._exclusive("pairs"):
+            if self._lists is None:
+                self._neighbour()
+            L = self._lists
+            i_sorted = np.repeat(np.arange(self.n), np.diff(L.off))
+            return self.id[i_sorted], self.id[L.pj]
 
     #: below this many particles per thread a parallel region costs more than it saves (the 2-core
     #: machine: the 2D dam break's list build at 2,018 particles took 134 us per rebuild on 1 thread and
@@ -763,6 +788,19 @@ class Simulation:
         self.last_timings = dict(tm)
 
     def _one_step(self):
+        # a step cut off anywhere (an interrupt in a reorder, an exclusion, the predictor...) leaves no state to
+        # go on from; only the health checks' SimulationDiverged, raised before anything changed, clears it
+        self._mid_step = True
+        try:
+            self._step_body()
+        except SimulationDiverged:
+            if self._diverged_before_change:
+                self._mid_step = False
+            raise
+        self._mid_step = False
+
+    def _step_body(self):
+        self._diverged_before_change = True
         tm = {k: 0.0 for k in MODULES}
         ph = self.scene.physics
         floor = bool(ph.wall_rho_floor)
@@ -800,7 +838,7 @@ class Simulation:
         # cell key, as DualSPHysics' position update does, so the rebuild need not read x again
         keys = (_pairs.pool_buffer(self._list_pool, "keys", self.n, np.int64)[: self.n]
                 if self.skin <= 0.0 and self.fuse_keys else None)
-        self._mid_step = True
+        self._diverged_before_change = False
         _update.symplectic_predict(self.x, self.v, self.rho, self.acc, self.drho, self.v_n, self.rho_n,
                                    self.kind, dt, ph.rho0, floor, T, self.box, per, keys, self.inv_cs, self.ncell)
         self._pending_keys = keys
@@ -820,7 +858,6 @@ class Simulation:
         self.dt = dt
         self.time += dt
         self.steps += 1
-        self._mid_step = False
         if fused is not None:
             self._pending_stats = ((self.steps, self.evaluations), fused)
         self._add_timings(tm)
@@ -830,7 +867,7 @@ class Simulation:
         so the state is always a whole number of steps on (the usual interrupt, look, continue); a second
         Ctrl-C interrupts at once, and the Simulation then refuses to go on (continue from a checkpoint)."""
         n = _whole("n", n, 0)
-        with self._exclusive("step"), _deferred_sigint() as interrupted:
+        with self._exclusive("step"), _DeferredSignals() as interrupted:
             for _ in range(n):
                 self._one_step()
                 if interrupted:
@@ -838,14 +875,16 @@ class Simulation:
         return self
 
     @contextlib.contextmanager
-    def _exclusive(self, what: str):
-        """step/run/evaluate/check/checkpoint: one thread at a time (the kernels share this Simulation's
-        buffers: two threads in them crashed the process), and never from a state a step was cut off in."""
+    def _exclusive(self, what: str, whole: bool = True):
+        """One thread at a time in a Simulation's methods and views (the kernels share its buffers: two threads
+        in them crashed the process; a view taken while another thread reorders could read arrays of two
+        lengths); with ``whole``, never from a state a step was cut off in (the views may look at it)."""
         if not self._lock.acquire(blocking=False):
             raise RuntimeError(f"Simulation.{what}: another thread is stepping or evaluating this Simulation; "
-                               f"one Simulation takes one thread at a time (give each thread its own)")
+                               f"one Simulation takes one thread at a time (give each thread its own, or read "
+                               f"it in run()'s progress callback)")
         try:
-            if self._mid_step:
+            if whole and self._mid_step:
                 raise RuntimeError(f"Simulation.{what}: step {self.steps + 1} was cut off half-way (a second "
                                    f"Ctrl-C, or an error inside the step), so the state is not a consistent one; "
                                    f"continue from a checkpoint (Simulation.resume)")
@@ -887,6 +926,10 @@ class Simulation:
     def checkpoint_state(self):
         """(arrays, attrs): everything needed to continue bit for bit -- all particle arrays in their
         current order, integrator stage data, time, step, dt and the list-reuse state."""
+        with self._exclusive("checkpoint_state"):
+            return self._checkpoint_state()
+
+    def _checkpoint_state(self):
         arrays = {name: getattr(self, name).copy() for name in self._STATE}
         L = self._lists
         if self.skin > 0.0 and L is not None and L.x_built is not None:
@@ -900,6 +943,10 @@ class Simulation:
 
     def restore_state(self, arrays: dict, attrs: dict):
         """Inverse of checkpoint_state (the scene, strategy and precision must already match)."""
+        with self._exclusive("restore_state", whole=False):
+            self._restore_state(arrays, attrs)
+
+    def _restore_state(self, arrays: dict, attrs: dict):
         if attrs.get("precision", self.precision) != self.precision:
             raise ValueError(f"checkpoint precision {attrs['precision']} != {self.precision}")
         n = np.asarray(arrays["x"]).shape[0]     # fewer than at the start when particles were excluded
@@ -983,6 +1030,10 @@ class Simulation:
     # ------------------------------------------------------------------ output helpers
     def frame_fields(self) -> dict:
         """Current fields in input (id) order, as written to the results file."""
+        with self._exclusive("frame_fields", whole=False):
+            return self._frame_fields()
+
+    def _frame_fields(self) -> dict:
         d = self.dim
         if self.n == self.n_initial:
             inv = np.empty(self.n, dtype=np.int64)
@@ -1000,12 +1051,13 @@ class Simulation:
         """Ids of fluid particles closer than dx/2 to a wall particle (they went through the wall layer)."""
         if not self.has_walls or self.n == 0:
             return np.zeros(0, dtype=np.int64)
-        if self._lists is None:
-            self._neighbour()
-        L = self._lists
-        flags = _update.wall_contacts(self.x, self.kind, L.ustart, L.nbr, L.nnb, self.box, self.periodic,
-                                      0.5 * self.scene.dx, self.threads_used)
-        return self.id[flags.astype(bool)]
+        with self._exclusive("wall_penetrations"):
+            if self._lists is None:
+                self._neighbour()
+            L = self._lists
+            flags = _update.wall_contacts(self.x, self.kind, L.ustart, L.nbr, L.nnb, self.box, self.periodic,
+                                          0.5 * self.scene.dx, self.threads_used)
+            return self.id[flags.astype(bool)]
 
     def energy(self) -> dict:
         """The fluid's energy budget [J]: kinetic sum m v^2 / 2; internal sum m e(rho), the Tait equation's
@@ -1014,6 +1066,10 @@ class Simulation:
         (Eq. 3-5) conserve the total exactly in time-continuous form, so its drift measures the time
         integration (tests/test_stability.py); viscosity can only lower it.  Wall particles are left out
         (they do not move; the dynamic boundary exchanges energy with the fluid)."""
+        with self._exclusive("energy", whole=False):
+            return self._energy()
+
+    def _energy(self) -> dict:
         ph = self.scene.physics
         fl = self.kind == 0
         m = self.mass[fl].astype(np.float64)
@@ -1054,10 +1110,11 @@ class Simulation:
     def front(self) -> float:
         """Largest x of the fluid inside the domain (the dam-break surge front); fluid beyond a
         non-periodic face is left out, as the next step excludes it.  NaN with no fluid."""
-        fl = (self.kind == 0) & ~self._outside()
-        if not fl.any():
-            return float("nan")
-        return float(self.x[fl, 0].max()) + self.origin[0]
+        with self._exclusive("front", whole=False):
+            fl = (self.kind == 0) & ~self._outside()
+            if not fl.any():
+                return float("nan")
+            return float(self.x[fl, 0].max()) + self.origin[0]
 
     def run(self, t_end: Optional[float] = None, output: Optional[str] = None, every: Optional[float] = None,
             progress: Optional[Callable[[dict], Optional[bool]]] = None, max_steps: Optional[int] = None,
@@ -1144,9 +1201,8 @@ class Simulation:
 
         # Ctrl-C stops at the next step boundary (a second Ctrl-C interrupts at once): a state caught
         # half-way through a step is never written as a frame or a checkpoint
-        sigint = _deferred_sigint(term=True)
-        interrupted = sigint.__enter__()
-        clean_stop = True
+        signals = _DeferredSignals(term=True)
+        interrupted = signals.interrupted
         try:
             if writer is not None and writer.frames_written == 0:
                 emit()
@@ -1156,9 +1212,7 @@ class Simulation:
                     raise Cancelled(f"interrupted ({interrupted[0]})")
                 if cancel is not None and cancel():
                     raise Cancelled("cancelled")
-                clean_stop = False
                 self._one_step()
-                clean_stop = True
                 if "front" in self.scene.diagnostics:
                     self.diagnostics.add(front=self.front())
                 on_grid = self.time >= next_out - 1e-12 * every
@@ -1188,14 +1242,14 @@ class Simulation:
             raise
         except (Cancelled, KeyboardInterrupt) as exc:
             status, reason = "cancelled", str(exc) or "interrupted"
-            if clean_stop and writer is not None:
+            if not self._mid_step and writer is not None:   # (a step cut off half-way: no checkpoint of it)
                 if writer.last_frame_step != self.steps:
                     emit(stop=True)      # off the output grid: dropped again by a resume from here
                 writer.write_checkpoint(self)
             raise
         except BaseException as exc:
             status, reason = "failed", f"{type(exc).__name__}: {exc}"
-            if clean_stop and not self._mid_step and writer is not None:
+            if not self._mid_step and writer is not None:
                 # an error between steps (the progress callback's, say) leaves a whole state: a checkpoint
                 # of it makes the run resumable (was: "failed" and nothing to resume from)
                 try:
@@ -1204,7 +1258,8 @@ class Simulation:
                     pass
             raise
         finally:
-            sigint.__exit__(None, None, None)
+            signals.restore()
             if writer is not None:
                 writer.close(self, status=status, reason=reason)
+        signals.redeliver()      # (a signal after the loop's last look: the run ended, the file is finalised)
         return self

@@ -292,6 +292,28 @@ def test_a_file_name_with_a_colon_gets_no_sidecar_readers_cannot_open(tmp_path):
     assert r.returncode == 2 and "rename the file without ':'" in r.stderr and "Traceback" not in r.stderr
 
 
+def test_check_writable_leaves_fifos_links_and_other_files_alone(tmp_path):
+    """The trial open is only of a new file (created with O_EXCL, then removed) or an existing regular one: a
+    FIFO is not opened (that blocked, or ended its reader's input), a dangling link is not followed (that
+    created its target and removed the link)."""
+    fifo = tmp_path / "f.json"
+    os.mkfifo(fifo)
+    assert sio.check_writable(fifo, "--json") == str(fifo)          # returns at once
+    link = tmp_path / "l.json"
+    os.symlink(tmp_path / "target.json", link)
+    sio.check_writable(link, "--json")
+    assert os.path.islink(link) and not (tmp_path / "target.json").exists()
+    new = tmp_path / "new.h5"
+    sio.check_writable(new)
+    assert not new.exists()
+    old = tmp_path / "old.h5"
+    old.write_bytes(b"data")
+    sio.check_writable(old)
+    assert old.read_bytes() == b"data"
+    with pytest.raises(ValueError, match="cannot be written"):
+        sio.check_writable("/proc/x.h5", "-o")
+
+
 def _geometry(reader, k):
     grid = reader.collection[k]
     geo = [c for c in grid if c.tag == "Geometry"][0]

@@ -182,6 +182,11 @@ def test_the_diagnostics_take_8_bytes_a_value():
     d = sim.diagnostics.arrays()
     assert d["step"].dtype == np.int64 and list(d["step"]) == list(range(40))
     assert np.all(np.diff(d["t"]) > 0)
+    sim.step(1)               # while `d` is held: copies, not views (a view pinned the array: BufferError)
+    assert len(sim.diagnostics.cols["t"]) == 41 and len(d["t"]) == 40
+    kept = []
+    sim.run(t_end=sim.time + 0.005, every=0.001, progress=lambda info: kept.append(sim.diagnostics.arrays()))
+    assert len(kept) >= 5
 
 
 def test_a_progress_callback_that_raises_leaves_a_resumable_file(tmp_path):
@@ -236,3 +241,78 @@ def test_sigterm_finalises_a_run_s_file_with_a_checkpoint(tmp_path):
     assert (tmp_path / "t.xmf").exists()
     sim = sphcore.Simulation.resume(out)
     assert sim.steps == res.checkpoints[-1][1]
+
+
+def test_a_step_cut_off_inside_a_progress_callback_is_not_checkpointed(tmp_path):
+    """run()'s Cancelled / KeyboardInterrupt path checkpoints only a whole state: a step the callback made that
+    was cut off half-way (a second Ctrl-C) must not go into the file (was: checkpointed, and the resume went on
+    from it, 5.5e-4 dx off)."""
+    path = str(tmp_path / "n.h5")
+    sim = sphcore.Simulation(dam(), threads=1)
+    real = sim._interaction
+    calls = []
+
+    def cut():
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        real()
+
+    def progress(info):
+        if sim.steps >= 4 and not calls:
+            sim._interaction = cut
+            sim.step(1)
+
+    with pytest.raises(KeyboardInterrupt):
+        sim.run(t_end=0.02, output=path, every=0.0005, progress=progress)
+    res = sphcore.load(path)
+    assert res.status == "cancelled" and res.checkpoints == []
+
+
+def test_every_method_and_view_is_refused_from_another_thread_while_one_runs():
+    sim = sphcore.Simulation(dam(), threads=1)
+    stop, started = threading.Event(), threading.Event()
+
+    def runner():
+        try:
+            sim.run(t_end=1e9, cancel=lambda: started.set() or stop.is_set())
+        except sphcore.Cancelled:
+            pass
+
+    t = threading.Thread(target=runner)
+    t.start()
+    try:
+        assert started.wait(60)
+        calls = {"pairs": sim.pairs, "state": lambda: sim.state, "probe": lambda: sim.probe([[0.1, 0.05]]),
+                 "energy": sim.energy, "front": sim.front, "wall_penetrations": sim.wall_penetrations,
+                 "frame_fields": sim.frame_fields, "checkpoint_state": sim.checkpoint_state}
+        for name, call in calls.items():
+            with pytest.raises(RuntimeError, match=r"Simulation\.\w+: another thread is stepping"):
+                call()
+    finally:
+        stop.set()
+        t.join(60)
+    assert sim.state.x.shape == (sim.n, 2)          # and free again afterwards
+
+
+def test_a_stop_request_after_the_last_look_is_raised_once_the_file_is_final(tmp_path):
+    """Ctrl-C during the run's last report (after its loop last looked) is not lost: run() finalises the file
+    and then raises it (was: dropped with the handler, the run returned "done" and a scheduler's stop was
+    ignored)."""
+    path = str(tmp_path / "s.h5")
+    sim = sphcore.Simulation(dam(), threads=1)
+    t_end = 0.004
+
+    sent = []
+
+    def progress(info):        # (called at the last frame, inside the loop, and by the final report after it)
+        if sim.time >= t_end:
+            sent.append(1)
+            if len(sent) == 2:
+                os.kill(os.getpid(), signal.SIGINT)
+
+    with pytest.raises(KeyboardInterrupt):
+        sim.run(t_end=t_end, output=path, every=0.001, progress=progress)
+        time.sleep(1)            # (not reached: the redelivered signal raises first)
+    assert sphcore.load(path).status == "done"
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
