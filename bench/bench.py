@@ -33,6 +33,7 @@ import json
 import math
 import os
 import platform
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -653,7 +654,7 @@ def _options(ap, args, nproc):
     for opt in ("json", "plot"):
         if getattr(args, opt):
             try:
-                _check_writable(f"--{opt}", getattr(args, opt))
+                _check_writable(f"--{opt}", getattr(args, opt), special=opt == "json")   # (JSON to a pipe)
             except UsageError as exc:
                 ap.error(str(exc))
     if args.plot:
@@ -756,16 +757,18 @@ def _write_json(out, path) -> int:
     directory instead, named on stderr; exit code 1 either way."""
     text = json.dumps(out, indent=1, default=float)
     try:
-        if not os.path.lexists(path) or os.path.isfile(path):
+        if not os.path.lexists(path) or (os.path.isfile(path) and not os.path.islink(path)):
             tmp = f"{path}.{os.getpid()}.tmp"
             try:
                 with open(tmp, "w") as f:
                     f.write(text)
+                if os.path.exists(path):
+                    shutil.copymode(path, tmp)        # (the file keeps its permissions)
                 os.replace(tmp, path)
             finally:
                 if os.path.exists(tmp):
                     os.remove(tmp)
-        else:
+        else:                 # a link (written through, kept), a FIFO, a device
             with open(path, "w") as f:
                 f.write(text)
     except OSError as exc:

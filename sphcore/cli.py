@@ -34,12 +34,13 @@ def _err(msg: str):
     print(f"sphcore: error: {msg}", file=sys.stderr)
 
 
-def _check_writable(opt: str, path) -> None:
-    """A file the command will write: refused before any work when it cannot be created."""
+def _check_writable(opt: str, path, special: bool = False) -> None:
+    """A file the command will write: refused before any work when it cannot be created (see
+    sphcore.io.check_writable; ``special``: a FIFO or a device will do)."""
     from .io import check_writable
 
     try:
-        check_writable(path, opt)
+        check_writable(path, opt, special)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
 

@@ -74,10 +74,11 @@ class ResultsFileError(ValueError):
     """A file that is not (or no longer) a readable sphcore results file."""
 
 
-def check_writable(path, name: str = "output") -> str:
+def check_writable(path, name: str = "output", special: bool = False) -> str:
     """A file about to be written: refused by name (ValueError) when it cannot be created or opened for
     writing -- a directory, a parent directory that is missing or not writeable, a file system that takes no
-    new files (/proc), a read-only file -- before any work is done.  Returns str(path)."""
+    new files (/proc), a read-only file, a FIFO or a device (unless ``special``: a stream such as the
+    benchmark's --json may go to one) -- before any work is done.  Returns str(path)."""
     if not isinstance(path, (str, os.PathLike)):
         raise ValueError(f"{name} must be a file path, got {type(path).__name__}")
     p = Path(path)
@@ -90,6 +91,8 @@ def check_writable(path, name: str = "output") -> str:
     # access test): a new file is created and removed -- only the one this call made (O_EXCL) --, an
     # existing regular file opened for appending; a FIFO, a device or a dangling link is not touched (opening
     # a FIFO blocks, or ends its reader's input; creating through a link would leave its target behind)
+    if os.path.exists(p) and not os.path.isfile(p) and not special:
+        raise ValueError(f"{name} {path}: not a regular file (a FIFO or a device): give a file's path")
     try:
         if not os.path.lexists(p):
             fd = os.open(p, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)

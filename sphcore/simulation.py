@@ -874,15 +874,19 @@ class Simulation:
                     raise KeyboardInterrupt(f"interrupted (SIGINT) after step {self.steps}, t = {self.time:.6g}")
         return self
 
+    #: how long a call waits for another thread's call on this Simulation to end before it is refused: two
+    #: threads reading an idle Simulation take turns; one that steps or runs it holds it for its whole call
+    lock_wait = 2.0
+
     @contextlib.contextmanager
     def _exclusive(self, what: str, whole: bool = True):
         """One thread at a time in a Simulation's methods and views (the kernels share its buffers: two threads
         in them crashed the process; a view taken while another thread reorders could read arrays of two
         lengths); with ``whole``, never from a state a step was cut off in (the views may look at it)."""
-        if not self._lock.acquire(blocking=False):
-            raise RuntimeError(f"Simulation.{what}: another thread is stepping or evaluating this Simulation; "
-                               f"one Simulation takes one thread at a time (give each thread its own, or read "
-                               f"it in run()'s progress callback)")
+        if not self._lock.acquire(timeout=self.lock_wait):
+            raise RuntimeError(f"Simulation.{what}: another thread is stepping or evaluating this Simulation "
+                               f"(waited {self.lock_wait:g} s); one Simulation takes one thread at a time (give "
+                               f"each thread its own, or read it in run()'s progress callback)")
         try:
             if whole and self._mid_step:
                 raise RuntimeError(f"Simulation.{what}: step {self.steps + 1} was cut off half-way (a second "
@@ -909,7 +913,8 @@ class Simulation:
                         "the other: use copy.deepcopy(sim)")
 
     def __getstate__(self):      # (pickle, deepcopy: a lock is not copied, each copy gets its own)
-        state = self.__dict__.copy()
+        with self._exclusive("copy", whole=False):     # (deepcopy, pickle: not of arrays mid-change)
+            state = self.__dict__.copy()
         state.pop("_lock", None)
         return state
 
@@ -1203,6 +1208,7 @@ class Simulation:
         # half-way through a step is never written as a frame or a checkpoint
         signals = _DeferredSignals(term=True)
         interrupted = signals.interrupted
+        honoured = False
         try:
             if writer is not None and writer.frames_written == 0:
                 emit()
@@ -1241,6 +1247,7 @@ class Simulation:
                 writer.write_frame(self, diagnostic=True)
             raise
         except (Cancelled, KeyboardInterrupt) as exc:
+            honoured = True          # (the stop was acted on: nothing to redeliver)
             status, reason = "cancelled", str(exc) or "interrupted"
             if not self._mid_step and writer is not None:   # (a step cut off half-way: no checkpoint of it)
                 if writer.last_frame_step != self.steps:
@@ -1261,5 +1268,6 @@ class Simulation:
             signals.restore()
             if writer is not None:
                 writer.close(self, status=status, reason=reason)
-        signals.redeliver()      # (a signal after the loop's last look: the run ended, the file is finalised)
+            if not honoured:     # a signal after the loop's last look, or before a divergence or an error: the
+                signals.redeliver()      # file is final now, and a request to stop is never lost
         return self

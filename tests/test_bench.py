@@ -104,6 +104,18 @@ def test_a_json_file_that_cannot_be_written_is_refused_first_or_kept_elsewhere(t
     assert "--json /dev/full: cannot be written (No space left on device); the records are kept in" in err
     kept = list(tmp_path.glob("sphcore-bench-*.json"))
     assert len(kept) == 1 and len(json.loads(kept[0].read_text())["records"]) == 1
+    # a regular file is replaced atomically and keeps its mode; a link is written through and kept
+    import os
+
+    out = tmp_path / "o.json"
+    out.write_text("old")
+    os.chmod(out, 0o600)
+    link = tmp_path / "l.json"
+    os.symlink(out, link)
+    assert bench._write_json({"records": [1]}, str(out)) == 0
+    assert json.loads(out.read_text()) == {"records": [1]} and (os.stat(out).st_mode & 0o777) == 0o600
+    assert bench._write_json({"records": [2]}, str(link)) == 0
+    assert os.path.islink(link) and json.loads(out.read_text()) == {"records": [2]}
 
 
 def test_physics_study_runs_the_precision_and_integrator_asked_for(tmp_path):

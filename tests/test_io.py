@@ -298,7 +298,9 @@ def test_check_writable_leaves_fifos_links_and_other_files_alone(tmp_path):
     created its target and removed the link)."""
     fifo = tmp_path / "f.json"
     os.mkfifo(fifo)
-    assert sio.check_writable(fifo, "--json") == str(fifo)          # returns at once
+    with pytest.raises(ValueError, match="--o f.h5|not a regular file"):     # HDF5 needs a file it can seek
+        sio.check_writable(fifo, "-o")
+    assert sio.check_writable(fifo, "--json", special=True) == str(fifo)     # a stream: returns at once
     link = tmp_path / "l.json"
     os.symlink(tmp_path / "target.json", link)
     sio.check_writable(link, "--json")

@@ -88,8 +88,9 @@ def test_evaluate_between_pec_steps_leaves_the_run_unchanged(skin):
     assert same_state(a, b)
 
 
-def test_one_simulation_from_two_threads_is_refused_not_a_crash():
+def test_one_simulation_from_two_threads_is_refused_not_a_crash(monkeypatch):
     """The kernels share the Simulation's buffers: two threads in them crashed the process (exit 139)."""
+    monkeypatch.setattr(sphcore.Simulation, "lock_wait", 0.05)
     sim = sphcore.Simulation(dam(), threads=1)
     stop = threading.Event()
     errors = []
@@ -269,7 +270,8 @@ def test_a_step_cut_off_inside_a_progress_callback_is_not_checkpointed(tmp_path)
     assert res.status == "cancelled" and res.checkpoints == []
 
 
-def test_every_method_and_view_is_refused_from_another_thread_while_one_runs():
+def test_every_method_and_view_is_refused_from_another_thread_while_one_runs(monkeypatch):
+    monkeypatch.setattr(sphcore.Simulation, "lock_wait", 0.05)
     sim = sphcore.Simulation(dam(), threads=1)
     stop, started = threading.Event(), threading.Event()
 
@@ -285,7 +287,8 @@ def test_every_method_and_view_is_refused_from_another_thread_while_one_runs():
         assert started.wait(60)
         calls = {"pairs": sim.pairs, "state": lambda: sim.state, "probe": lambda: sim.probe([[0.1, 0.05]]),
                  "energy": sim.energy, "front": sim.front, "wall_penetrations": sim.wall_penetrations,
-                 "frame_fields": sim.frame_fields, "checkpoint_state": sim.checkpoint_state}
+                 "frame_fields": sim.frame_fields, "checkpoint_state": sim.checkpoint_state,
+                 "copy": lambda: copy.deepcopy(sim)}
         for name, call in calls.items():
             with pytest.raises(RuntimeError, match=r"Simulation\.\w+: another thread is stepping"):
                 call()
@@ -316,3 +319,44 @@ def test_a_stop_request_after_the_last_look_is_raised_once_the_file_is_final(tmp
         time.sleep(1)            # (not reached: the redelivered signal raises first)
     assert sphcore.load(path).status == "done"
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_two_threads_reading_an_idle_simulation_take_turns():
+    """The views wait for each other (a reader holds the Simulation for a moment); only a thread that steps or
+    runs it holds it long enough to be refused (was: two readers collided within 3000 calls)."""
+    sim = sphcore.Simulation(dam(), threads=1).step(2)
+    errors = []
+
+    def read(view):
+        try:
+            for _ in range(1500):
+                view()
+        except Exception as exc:
+            errors.append(exc)
+
+    ts = [threading.Thread(target=read, args=(v,)) for v in (lambda: sim.state, sim.energy, sim.front)]
+    for t in ts:
+        t.start()
+    for t in ts:
+        t.join(120)
+    assert not errors, errors[:1]
+
+
+def test_a_stop_request_before_a_divergence_is_not_lost(tmp_path):
+    """A Ctrl-C noted during the step that then diverges: run() writes the diverged file, then raises the
+    signal (was: dropped, and a sweep that catches SimulationDiverged went on)."""
+    path = str(tmp_path / "d.h5")
+    sim = sphcore.Simulation(dam(), threads=1)
+    real = sim._check_health
+
+    def health(st, dt):
+        real(st, dt)
+        if sim.steps == 6:
+            os.kill(os.getpid(), signal.SIGINT)          # noted by run()'s handler, not raised
+            raise sphcore.SimulationDiverged(sim.steps, sim.time, "a test divergence")
+
+    sim._check_health = health
+    with pytest.raises(KeyboardInterrupt):
+        sim.run(t_end=0.05, output=path, every=0.001)
+    res = sphcore.load(path)
+    assert res.status == "diverged" and "a test divergence" in res.reason
