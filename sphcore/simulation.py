@@ -216,7 +216,8 @@ class Simulation:
     The cell walk (half-list build, stencil interaction) and the reftable row kernel pick the best
     instruction set at run time; SPHCORE_SIMD=generic|avx2|avx512 caps it.  Results are bitwise
     reproducible on one instruction set (a resume on another is warned of).
-    One Simulation takes one thread at a time (another thread's step, run, evaluate or check is refused);
+    One Simulation takes one thread at a time: a call from another thread waits ``lock_wait`` seconds for the
+    running one to end, then is refused (a run holds it throughout; read it in the progress callback).
     Ctrl-C in step() or run(), and SIGTERM in run(), stop at the end of the step under way.
     """
 
@@ -913,10 +914,12 @@ class Simulation:
                         "the other: use copy.deepcopy(sim)")
 
     def __getstate__(self):      # (pickle, deepcopy: a lock is not copied, each copy gets its own)
-        with self._exclusive("copy", whole=False):     # (deepcopy, pickle: not of arrays mid-change)
-            state = self.__dict__.copy()
-        state.pop("_lock", None)
-        return state
+        import copy
+
+        with self._exclusive("copy", whole=False):
+            # copied whole while no other thread's call changes it (pickle and deepcopy read the arrays after
+            # this returns; the list buffers change in place)
+            return copy.deepcopy({k: v for k, v in self.__dict__.items() if k != "_lock"})
 
     def __setstate__(self, state):
         self.__dict__.update(state)
