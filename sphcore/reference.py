@@ -138,7 +138,10 @@ def ritter_front(t, a, H, g=9.81):
 #: published plots (the digitisation PySPH's examples ship, pysph/examples/db_exp_data.py), so each
 #: carries a few per cent of reading error.  In all three the gate takes a finite time to open and the
 #: bed has friction, so the measured surge lags a frictionless, instantly released model, more so early
-#: on; the two Martin & Moyce columns differ from each other by up to 13 % (a scale effect).
+#: on; the two Martin & Moyce columns differ from each other by up to 4.4 % in Z over T = 0.8-3.4 and 8.6 %
+#: over their whole overlap (a scale effect).  The larger column's point at T = 4.034 is likely misread (Z
+#: about 5 % low: it implies a surge faster than Ritter's bound between its neighbours); it is kept as
+#: published, outside every window the tests and the trade study read.
 DAM_BREAK_EXPERIMENTS = {
     "martin_moyce_2.25in": (
         (0.832, 1.219, 1.997, 2.547, 3.345, 4.034, 4.418, 5.091, 5.685, 6.306, 6.822, 7.439, 8.031, 8.633, 9.237),

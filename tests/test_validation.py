@@ -35,7 +35,7 @@ FRONT_RECEDE_TOL = 0.0
 #: because the experiments' gate opened in a finite time and their bed had friction (neither is modelled),
 #: so the lead is largest early and grows towards the inviscid limit with resolution (measured at
 #: a / dx = 12.5 / 25 / 50: at most +13 / +19 / +22 %, least -0.6 / +5 / +7 %); the two Martin & Moyce
-#: column sizes differ by up to 13 % themselves
+#: column sizes differ by up to 4.4 % themselves in this window (8.6 % over their whole overlap)
 FRONT_EXP_LEAD_TOL = 0.25
 FRONT_EXP_LAG_TOL = 0.05
 #: the surge's speed dZ/dT over T in [2, 3.35] against Martin & Moyce's larger column (the one least
