@@ -88,7 +88,9 @@ class Job(BaseModel):
     finished: Optional[datetime] = None
     updated: Optional[datetime] = None
     scene_name: str
-    n_particles: int
+    n_particles: int = Field(..., description="the scene's particles: estimated from the builder's parameters at "
+                                              "submission, the exact count once the job has started (a builder's "
+                                              "walls and rounding make them differ by a few per cent)")
     n_excluded: Optional[int] = Field(
         None, description="fluid particles removed from the run because they left the domain (recorded in the "
                           "results file's /excluded group; bounded by the scene's run.max_out_fraction): live while "

@@ -288,10 +288,14 @@ class JobStore:
             " WHERE id = ? AND attempt = ? AND status = 'running'",
             (resumed_from_step, now(), note, note, job_id, attempt))
 
-    def progress(self, job_id: str, attempt: int, progress: dict, timings: dict):
+    def progress(self, job_id: str, attempt: int, progress: dict, timings: dict, n_particles: Optional[int] = None):
+        """The running attempt's live progress; with n_particles, the built scene's exact particle count in
+        place of the estimate made at submission."""
         self.conn().execute(
-            "UPDATE jobs SET progress_json = ?, timings_json = ?, updated = ? WHERE id = ? AND attempt = ?"
-            " AND status = 'running'", (_dumps(progress), _dumps(timings), now(), job_id, attempt))
+            "UPDATE jobs SET progress_json = ?, timings_json = ?, updated = ?,"
+            " n_particles = COALESCE(?, n_particles) WHERE id = ? AND attempt = ? AND status = 'running'",
+            (_dumps(progress), _dumps(timings), now(), None if n_particles is None else int(n_particles),
+             job_id, attempt))
 
     def finish(self, job_id: str, attempt: int, status: str, *, progress=None, timings=None, error=None,
                note=None) -> bool:

@@ -233,7 +233,7 @@ def run_job(db: str, job_id: str, attempt: int, parent: int, out: str, progress_
             if issubclass(w.category, sphcore.CompressibilityWarning):
                 state["warnings"].append(str(w.message))
         state["sim"], state["step0"], state["f0"] = sim, sim.steps, fraction(sim.steps, sim.time)
-        store.progress(job_id, attempt, live_progress(sim), timings(sim))
+        store.progress(job_id, attempt, live_progress(sim), timings(sim), n_particles=sim.n_initial)
         # max_steps bounds the whole job: a resumed attempt gets what the earlier ones left
         with _final_checkpoint(bool(checkpoint_every)):
             sim.run(t_end=t_end, output=out, every=every, progress=progress, cancel=cancel,

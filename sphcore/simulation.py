@@ -1129,7 +1129,8 @@ class Simulation:
             cancel: Optional[Callable[[], bool]] = None, checkpoint_every: Optional[int] = None):
         """Integrate until ``time >= t_end`` (no step is shortened, so runs split anywhere match bitwise)
         or ``max_steps`` more steps.  With ``output`` frames go to an HDF5 file every ``every`` seconds of
-        simulated time.  ``progress(info)`` is called after each frame; returning False, or ``cancel()``
+        simulated time; a Simulation made by ``resume`` writes into the file it was resumed from unless given
+        another ``output``.  ``progress(info)`` is called after each frame; returning False, or ``cancel()``
         returning True, stops the run cleanly (Cancelled is raised after the file is finalised).
         A diverging run raises SimulationDiverged after the frames so far and a last diagnostic frame
         are written.  Returns self."""
@@ -1152,6 +1153,8 @@ class Simulation:
             checkpoint_every = run.checkpoint_every
         _callable_or_none("progress", progress)
         _callable_or_none("cancel", cancel)
+        if output is None and getattr(self, "resumed_from", None) is not None:
+            output = self.resumed_from     # a resumed run goes on in its file (was: in memory only, nothing kept)
         if output is not None and self._wrote and os.path.exists(str(output)):
             from .io import _same_path
 

@@ -371,3 +371,19 @@ def test_a_low_sound_speed_warning_reaches_the_job(server):
     assert len(w) == 1 and w[0].startswith("physics.c0 = 3 m/s is below 10 x the flow's velocity scale"), w
     ok = server.wait(server.submit(dam(t_end=0.01), every=0.005, threads=1)["id"], timeout=60)
     assert ok["status"] == "done" and ok["progress"]["warnings"] == [], ok
+
+
+def test_the_particle_count_is_the_runs_once_it_started(server, tmp_path):
+    """n_particles is estimated from the builder's parameters at submission (640 for this scene) and is the
+    built scene's exact count (690) once the job has started (was: the estimate for good)."""
+    import sphcore
+
+    job = server.submit(dam(t_end=0.002, dx=0.02), every=0.001, threads=1)
+    done = server.wait(job["id"], timeout=60)
+    assert done["status"] == "done", done
+    exact = sphcore.Simulation(sphcore.scenes.dam_break(dim=2, dx=0.02), threads=1).n_initial
+    assert done["n_particles"] == exact
+    path = tmp_path / "r.h5"
+    path.write_bytes(server.client.get(done["result"]["h5"]).content)
+    with h5py.File(path, "r") as f:
+        assert f["frames"][sorted(f["frames"])[-1]]["x"].shape[0] == exact

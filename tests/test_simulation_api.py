@@ -360,3 +360,19 @@ def test_a_stop_request_before_a_divergence_is_not_lost(tmp_path):
         sim.run(t_end=0.05, output=path, every=0.001)
     res = sphcore.load(path)
     assert res.status == "diverged" and "a test divergence" in res.reason
+
+
+def test_a_resumed_simulation_writes_into_its_file_by_default(tmp_path):
+    """Simulation.resume(path).run() goes on in path (was: it computed to t_end and kept nothing, the file
+    still "cancelled")."""
+    path = str(tmp_path / "r.h5")
+    sim = sphcore.Simulation(dam(), threads=1)
+    sim.run(t_end=0.01, output=path, every=0.002, checkpoint_every=5, max_steps=12)
+    n = len(sphcore.load(path))
+    again = sphcore.Simulation.resume(path)
+    again.run()
+    res = sphcore.load(path)
+    assert res.status == "done" and len(res) > n and res.times[-1] >= 0.01 - 1e-12
+    whole = sphcore.Simulation(dam(), threads=1)
+    whole.run(t_end=0.01, output=str(tmp_path / "w.h5"), every=0.002)
+    assert list(res.steps) == list(sphcore.load(tmp_path / "w.h5").steps)
