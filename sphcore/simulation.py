@@ -168,6 +168,14 @@ def _column(name: str):
 _INT_COLUMNS = ("step", "frame_step", "wall_penetrations")
 
 
+def _append(columns: dict, row: dict):
+    for k, v in row.items():
+        c = columns.get(k)
+        if c is None:
+            c = columns[k] = _column(k)
+        c.append(v)
+
+
 @dataclass
 class Diagnostics:
     """Per-step time series (kept in memory, written with the results), as typed arrays: about 64 bytes a
@@ -180,18 +188,10 @@ class Diagnostics:
                                                                          "wall_penetrations")})
 
     def add(self, **row):
-        for k, v in row.items():
-            c = self.cols.get(k)
-            if c is None:
-                c = self.cols[k] = _column(k)
-            c.append(v)
+        _append(self.cols, row)
 
     def add_frame(self, **row):
-        for k, v in row.items():
-            c = self.frames.get(k)
-            if c is None:
-                c = self.frames[k] = _column(k)
-            c.append(v)
+        _append(self.frames, row)
 
     def arrays(self):
         """Per-step series (t, dt, step, ke, vmax, rho_min, rho_max[, front]) and per-frame series

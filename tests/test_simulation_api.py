@@ -10,6 +10,7 @@ import sys
 import textwrap
 import threading
 import time
+import warnings
 
 import numpy as np
 import pytest
@@ -163,8 +164,8 @@ def test_a_resume_on_another_instruction_set_is_warned_of(tmp_path, monkeypatch)
     sim = sphcore.Simulation(dam(), threads=1)
     sim.run(t_end=0.01, output=path, checkpoint_every=5)
     isa = sim._simd_used()
-    with __import__("warnings").catch_warnings():
-        __import__("warnings").simplefilter("error")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
         sphcore.Simulation.resume(path)                      # same kernels: no word
     other = "generic" if isa != "generic" else "avx2"
     monkeypatch.setattr(sphcore.Simulation, "_simd_used", lambda self: other)
