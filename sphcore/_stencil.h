@@ -11,14 +11,15 @@
  * thread-private accumulator.  Two things make the walk cheap:
  *   - inside each cell the particles are sorted by x, so for every neighbour cell i only looks at
  *     the window |x_j - x_i| < W; the window's two ends move monotonically as i runs up its cell;
- *   - below AVX-512 the filter is branch-free (store every candidate, advance the cursor only for a
- *     pair) and the pair loop over the compacted buffer is `omp simd`, padded to whole vectors with
- *     j = i (a zero pair); gathers for j's values, scatters into the private accumulator -- the j of
- *     one row are distinct, so the scatters never collide;
- *   - on AVX-512 there is no filter at all (_stencil_dense.h): the pairs are computed straight on
- *     each window with contiguous masked loads and stores, the pair mask standing in for the filter,
- *     because gathers and scatters cost per lane and would leave float32 (16 lanes) barely faster
- *     than float64 (8).
+ *   - in the interaction on AVX2 and AVX-512 there is no filter at all (_stencil_dense.h): the pairs
+ *     are computed straight on each window with contiguous masked loads and stores, the pair mask
+ *     standing in for the filter, because gathers and scatters cost per lane and leave float32
+ *     barely faster than float64 (on an AMD Zen 3, AVX2: 1.02x with the filtered loop below, 1.64x
+ *     dense; the dense loop also cut float64 by a third there);
+ *   - the baseline build and the half-list build filter branch-free (store every candidate, advance
+ *     the cursor only for a pair); the baseline pair loop over the compacted buffer is `omp simd`,
+ *     padded to whole vectors with j = i (a zero pair); gathers for j's values, scatters into the
+ *     private accumulator -- the j of one row are distinct, so the scatters never collide.
  *
  * Threads own static blocks of cells balanced by an estimate of their candidate work, so each
  * thread's private accumulator only spans the particles its block can reach -- up to three intervals
@@ -34,8 +35,8 @@
  * face (its x jumps by L, which no window survives).
  *
  * Instruction sets: portable by default.  The kernel is compiled three times from
- * _stencil_impl.h -- baseline x86-64 (or whatever the build targets), AVX2+FMA, and AVX-512 with the
- * dense window loop -- and sphcore_stencil_isa() picks the best one the CPU (and OS) supports at run
+ * _stencil_impl.h -- baseline x86-64 (or whatever the build targets), AVX2+FMA and AVX-512, the
+ * last two with the dense window loop -- and sphcore_stencil_isa() picks the best one the CPU (and OS) supports at run
  * time, so the same wheel runs everywhere.  Off x86-64 only the baseline exists.                */
 #ifndef SPHCORE_STENCIL_H
 #define SPHCORE_STENCIL_H
@@ -76,6 +77,7 @@ typedef struct {
 #define SPH_SUF _d_generic
 #define SPH_ATTR
 #define SPH_AVX512 0
+#define SPH_DENSE 0
 #define SPH_VBYTES 16
 #include "_stencil_impl.h"
 #define SPH_T float
@@ -84,6 +86,7 @@ typedef struct {
 #define SPH_SUF _f_generic
 #define SPH_ATTR
 #define SPH_AVX512 0
+#define SPH_DENSE 0
 #define SPH_VBYTES 16
 #include "_stencil_impl.h"
 
@@ -94,6 +97,7 @@ typedef struct {
 #define SPH_SUF _d_avx2
 #define SPH_ATTR __attribute__((target("avx2,fma,popcnt")))
 #define SPH_AVX512 0
+#define SPH_DENSE 1
 #define SPH_VBYTES 32
 #include "_stencil_impl.h"
 #define SPH_T float
@@ -102,6 +106,7 @@ typedef struct {
 #define SPH_SUF _f_avx2
 #define SPH_ATTR __attribute__((target("avx2,fma,popcnt")))
 #define SPH_AVX512 0
+#define SPH_DENSE 1
 #define SPH_VBYTES 32
 #include "_stencil_impl.h"
 #define SPH_T double
@@ -110,6 +115,7 @@ typedef struct {
 #define SPH_SUF _d_avx512
 #define SPH_ATTR __attribute__((target("avx512f,avx512vl,avx512bw,avx512dq,avx2,fma,popcnt,prefer-vector-width=512")))
 #define SPH_AVX512 1
+#define SPH_DENSE 1
 #define SPH_VBYTES 64
 #include "_stencil_impl.h"
 #define SPH_T float
@@ -118,6 +124,7 @@ typedef struct {
 #define SPH_SUF _f_avx512
 #define SPH_ATTR __attribute__((target("avx512f,avx512vl,avx512bw,avx512dq,avx2,fma,popcnt,prefer-vector-width=512")))
 #define SPH_AVX512 1
+#define SPH_DENSE 1
 #define SPH_VBYTES 64
 #include "_stencil_impl.h"
 #endif

@@ -1,6 +1,7 @@
 /* One instantiation of the `stencil` kernel (see _stencil.h for why it is built this way).
  * Included with SPH_T (double / float), SPH_SQRT, SPH_SUF (name suffix), SPH_ATTR (the function
- * attribute naming the instruction set) and SPH_AVX512 (1: the compress filter); undefines them.  */
+ * attribute naming the instruction set), SPH_AVX512 (1: the compress filter) and SPH_DENSE (1: the dense
+ * window loop of _stencil_dense.h, AVX2 and AVX-512); undefines them.  */
 #define SPH_CAT_(a, b) a##b
 #define SPH_CAT(a, b) SPH_CAT_(a, b)
 #define SPH_FN(name) SPH_CAT(name, SPH_SUF)
@@ -168,7 +169,7 @@ SPH_ATTR static inline int SPH_FN(sph_walk_particle)(SPH_FN(sph_walk) *restrict 
   return nn;
 }
 
-#if SPH_AVX512
+#if SPH_DENSE
 #include "_stencil_dense.h"
 #endif
 
@@ -247,8 +248,8 @@ SPH_ATTR static int SPH_CAT(sph_stencil, SPH_SUF)(int64_t n, int64_t m, const SP
   SPH_T *ys = xs + n, *zs = xs + 2 * n, *vxs = xs + 3 * n, *vys = xs + 4 * n, *vzs = xs + 5 * n;
   const SPH_T cut2 = (SPH_T)c->cut2, W = (SPH_T)c->window;
   const int walls = c->walls;
-  /* 2D scene on AVX-512: the dense pair loop never reads z, v_z or the a_z plane (all exact zeros) */
-  const int planar = SPH_AVX512 && c->planar;
+  /* 2D scene on AVX2 / AVX-512: the dense pair loop never reads z, v_z or the a_z plane (all exact zeros) */
+  const int planar = SPH_DENSE && c->planar;
   int nt_used = 1;
   SPH_PRAGMA(omp parallel num_threads(threads))
   {
@@ -382,9 +383,9 @@ SPH_ATTR static int SPH_CAT(sph_stencil, SPH_SUF)(int64_t n, int64_t m, const SP
       SPH_FN(sph_walk_cell)(&e, s, ukeys, ncx, ustart, nbr, nnb, nshift, nfl, c->L);
       for (int64_t i = ustart[s]; i < ustart[s + 1]; i++) {
         SPH_T o[4];
-#if SPH_AVX512
+#if SPH_DENSE
 #define SPH_DENSE_CALL(V, D, P)                                                                       \
-  SPH_FN(sph_dense_particle)(&e, i, xs, ys, zs, vxs, vys, vzs, rho, mass, pr, qm, mu, kind, walls, W, cut2, c, \
+  SPH_FN(sph_dense_particle)(&e, i, n, xs, ys, zs, vxs, vys, vzs, rho, mass, pr, qm, mu, kind, walls, W, cut2, c, \
                              V, D, P, w0, w1, w2, w3, o)
         /* the physics switches as compile-time constants: one specialised loop per combination
            (nested predictable branches: a jump table looked ~5 % slower in 3 alternating float64 runs) */
@@ -461,6 +462,7 @@ SPH_ATTR static int SPH_CAT(sph_stencil, SPH_SUF)(int64_t n, int64_t m, const SP
 #undef SPH_SUF
 #undef SPH_ATTR
 #undef SPH_AVX512
+#undef SPH_DENSE
 #undef SPH_F64
 #undef SPH_VBYTES
 #undef SPH_VLANES
