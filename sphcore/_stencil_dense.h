@@ -66,86 +66,71 @@
 /* p[lanes of m] -= a * b, += a (a is 0 outside m) */
 #define S_ACC_SUB(p, m, a, b, whole) S_STORE(p, m, S_FNMA(a, b, S_LOAD(m, p)))
 #define S_ACC_ADD(p, m, a, whole) S_STORE(p, m, S_ADD(S_LOAD(m, p), a))
-#else /* AVX2: masks are vectors of all-ones lanes */
+#else /* AVX2: masks are vectors of all-ones lanes; the intrinsics' names end in S_SFX (pd / ps) */
+#define S_OP(op) SPH_CAT(SPH_CAT(_mm256_, op), SPH_CAT(_, S_SFX))
 #if SPH_F64
+#define S_SFX pd
 #define SV __m256d
-#define SM __m256d
 #define SVL 4
-#define SFULL _mm256_castsi256_pd(_mm256_set1_epi64x(-1))
-#define S_HEAD(left)                                                                                  \
-  ((left) >= SVL ? SFULL                                                                              \
-                 : _mm256_castsi256_pd(_mm256_cmpgt_epi64(_mm256_set1_epi64x(left), _mm256_setr_epi64x(0, 1, 2, 3))))
-#define S_LOAD(m, p) _mm256_maskload_pd(p, _mm256_castpd_si256(m))
-#define S_STORE(p, m, a) _mm256_maskstore_pd(p, _mm256_castpd_si256(m), a)
-#define S_LOADU _mm256_loadu_pd
-#define S_STOREU _mm256_storeu_pd
-#define S_SET1(a) _mm256_set1_pd(a)
-#define S_ZERO() _mm256_setzero_pd()
-#define S_ADD _mm256_add_pd
-#define S_SUB _mm256_sub_pd
-#define S_MUL _mm256_mul_pd
-#define S_DIV _mm256_div_pd
-#define S_AND _mm256_and_pd
-#define S_FMA _mm256_fmadd_pd
-#define S_FNMA _mm256_fnmadd_pd
-#define S_SQRT _mm256_sqrt_pd
-#define S_CMP _mm256_cmp_pd
-#define S_ANY(m) _mm256_movemask_pd(m)
+#define S_IOTA_LT(left) _mm256_cmpgt_epi64(_mm256_set1_epi64x(left), _mm256_setr_epi64x(0, 1, 2, 3))
+#define S_ALLONES _mm256_set1_epi64x(-1)
 /* kind[j..j+3] == 0 as lanes (a short tail read byte by byte: kind has n bytes) */
-SPH_ATTR static inline SM sph_avx2_fluid_d(const int8_t *k, int64_t left) {
+SPH_ATTR static inline __m256d sph_avx2_fluid_d(const int8_t *k, int64_t left) {
   int32_t w = 0;
   if (left >= 4) memcpy(&w, k, 4);
   else for (int64_t q = 0; q < left; q++) w |= (int32_t)(uint8_t)k[q] << (8 * q);
   const __m256i kv = _mm256_cvtepi8_epi64(_mm_cvtsi32_si128(w));
   return _mm256_castsi256_pd(_mm256_cmpeq_epi64(kv, _mm256_setzero_si256()));
 }
-#define S_FLUID(m, k, left) S_AND(m, sph_avx2_fluid_d(k, left))
 SPH_ATTR static inline double sph_avx2_sum_d(__m256d a) {
   const __m128d s = _mm_add_pd(_mm256_castpd256_pd128(a), _mm256_extractf128_pd(a, 1));
   return _mm_cvtsd_f64(_mm_add_sd(s, _mm_unpackhi_pd(s, s)));
 }
+#define S_FLUID(m, k, left) S_AND(m, sph_avx2_fluid_d(k, left))
 #define S_SUM sph_avx2_sum_d
 #else
+#define S_SFX ps
 #define SV __m256
-#define SM __m256
 #define SVL 8
-#define SFULL _mm256_castsi256_ps(_mm256_set1_epi32(-1))
-#define S_HEAD(left)                                                                                  \
-  ((left) >= SVL ? SFULL                                                                              \
-                 : _mm256_castsi256_ps(_mm256_cmpgt_epi32(_mm256_set1_epi32((int)(left)),               \
-                                                          _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7))))
-#define S_LOAD(m, p) _mm256_maskload_ps(p, _mm256_castps_si256(m))
-#define S_STORE(p, m, a) _mm256_maskstore_ps(p, _mm256_castps_si256(m), a)
-#define S_LOADU _mm256_loadu_ps
-#define S_STOREU _mm256_storeu_ps
-#define S_SET1(a) _mm256_set1_ps(a)
-#define S_ZERO() _mm256_setzero_ps()
-#define S_ADD _mm256_add_ps
-#define S_SUB _mm256_sub_ps
-#define S_MUL _mm256_mul_ps
-#define S_DIV _mm256_div_ps
-#define S_AND _mm256_and_ps
-#define S_FMA _mm256_fmadd_ps
-#define S_FNMA _mm256_fnmadd_ps
-#define S_SQRT _mm256_sqrt_ps
-#define S_CMP _mm256_cmp_ps
-#define S_ANY(m) _mm256_movemask_ps(m)
+#define S_IOTA_LT(left) _mm256_cmpgt_epi32(_mm256_set1_epi32((int)(left)), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7))
+#define S_ALLONES _mm256_set1_epi32(-1)
 /* kind[j..j+7] == 0 as lanes (a short tail read byte by byte: kind has n bytes) */
-SPH_ATTR static inline SM sph_avx2_fluid_f(const int8_t *k, int64_t left) {
+SPH_ATTR static inline __m256 sph_avx2_fluid_f(const int8_t *k, int64_t left) {
   int64_t w = 0;
   if (left >= 8) memcpy(&w, k, 8);
   else for (int64_t q = 0; q < left; q++) w |= (int64_t)(uint8_t)k[q] << (8 * q);
   const __m256i kv = _mm256_cvtepi8_epi32(_mm_cvtsi64_si128(w));
   return _mm256_castsi256_ps(_mm256_cmpeq_epi32(kv, _mm256_setzero_si256()));
 }
-#define S_FLUID(m, k, left) S_AND(m, sph_avx2_fluid_f(k, left))
 SPH_ATTR static inline float sph_avx2_sum_f(__m256 a) {
   __m128 s = _mm_add_ps(_mm256_castps256_ps128(a), _mm256_extractf128_ps(a, 1));
   s = _mm_add_ps(s, _mm_movehl_ps(s, s));
   return _mm_cvtss_f32(_mm_add_ss(s, _mm_movehdup_ps(s)));
 }
+#define S_FLUID(m, k, left) S_AND(m, sph_avx2_fluid_f(k, left))
 #define S_SUM sph_avx2_sum_f
 #endif
+#define SM SV
+#define S_ITOV(a) SPH_CAT(_mm256_castsi256_, S_SFX)(a)
+#define S_VTOI(a) SPH_CAT(SPH_CAT(_mm256_cast, S_SFX), _si256)(a)
+#define SFULL S_ITOV(S_ALLONES)
+#define S_HEAD(left) ((left) >= SVL ? SFULL : S_ITOV(S_IOTA_LT(left)))
+#define S_LOAD(m, p) S_OP(maskload)(p, S_VTOI(m))
+#define S_STORE(p, m, a) S_OP(maskstore)(p, S_VTOI(m), a)
+#define S_LOADU S_OP(loadu)
+#define S_STOREU S_OP(storeu)
+#define S_SET1(a) S_OP(set1)(a)
+#define S_ZERO() S_OP(setzero)()
+#define S_ADD S_OP(add)
+#define S_SUB S_OP(sub)
+#define S_MUL S_OP(mul)
+#define S_DIV S_OP(div)
+#define S_AND S_OP(and)
+#define S_FMA S_OP(fmadd)
+#define S_FNMA S_OP(fnmadd)
+#define S_SQRT S_OP(sqrt)
+#define S_CMP S_OP(cmp)
+#define S_ANY(m) S_OP(movemask)(m)
 #define S_ZMUL(m, a, b) S_AND(m, S_MUL(a, b))
 #define S_ZDIV(m, a, b) S_AND(m, S_DIV(a, b))
 #define S_LT(m, a, b) S_AND(m, S_CMP(a, b, _CMP_LT_OQ))
@@ -274,3 +259,9 @@ SPH_ATTR static inline __attribute__((always_inline)) void SPH_FN(sph_dense_part
 #undef S_DIV
 #undef S_AND
 #undef S_CMP
+#undef S_OP
+#undef S_SFX
+#undef S_IOTA_LT
+#undef S_ALLONES
+#undef S_ITOV
+#undef S_VTOI
