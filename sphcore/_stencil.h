@@ -16,10 +16,14 @@
  *     standing in for the filter, because gathers and scatters cost per lane and leave float32
  *     barely faster than float64 (on an AMD Zen 3, AVX2: 1.02x with the filtered loop below, 1.64x
  *     dense; the dense loop also cut float64 by a third there);
- *   - the baseline build and the half-list build filter branch-free (store every candidate, advance
- *     the cursor only for a pair); the baseline pair loop over the compacted buffer is `omp simd`,
- *     padded to whole vectors with j = i (a zero pair); gathers for j's values, scatters into the
- *     private accumulator -- the j of one row are distinct, so the scatters never collide.
+ *   - the half-list build (and the baseline interaction) filters the candidates into a buffer: the
+ *     baseline branch-free (store every candidate, advance the cursor only for a pair), AVX2 eight
+ *     candidates a pass left-packed through a table (sph_pack8; the scalar filter compiled for AVX2
+ *     was 15 % slower than the baseline's on a Zen 3, the vector one 1.2x / 1.4x faster in float64 /
+ *     float32), AVX-512 with its compress instruction; the baseline pair loop over the compacted
+ *     buffer is `omp simd`, padded to whole vectors with j = i (a zero pair); gathers for j's values,
+ *     scatters into the private accumulator -- the j of one row are distinct, so the scatters never
+ *     collide.
  *
  * Threads own static blocks of cells balanced by an estimate of their candidate work, so each
  * thread's private accumulator only spans the particles its block can reach -- up to three intervals
@@ -69,6 +73,56 @@ typedef struct {
 #define SPH_ISA_GENERIC 0
 #define SPH_ISA_AVX2 1
 #define SPH_ISA_AVX512 2
+
+#if SPH_X86_DISPATCH
+/* The AVX2 filter's left-packing (AVX2 has no compress): entry k holds, one byte each from the lowest,
+ * the positions of the set bits of the 8-bit mask k (a 4-bit mask uses the first 16 entries). */
+static const uint64_t sph_pack8[256] = {
+    0x0u, 0x0u, 0x1u, 0x100u, 0x2u, 0x200u,
+    0x201u, 0x20100u, 0x3u, 0x300u, 0x301u, 0x30100u,
+    0x302u, 0x30200u, 0x30201u, 0x3020100u, 0x4u, 0x400u,
+    0x401u, 0x40100u, 0x402u, 0x40200u, 0x40201u, 0x4020100u,
+    0x403u, 0x40300u, 0x40301u, 0x4030100u, 0x40302u, 0x4030200u,
+    0x4030201u, 0x403020100u, 0x5u, 0x500u, 0x501u, 0x50100u,
+    0x502u, 0x50200u, 0x50201u, 0x5020100u, 0x503u, 0x50300u,
+    0x50301u, 0x5030100u, 0x50302u, 0x5030200u, 0x5030201u, 0x503020100u,
+    0x504u, 0x50400u, 0x50401u, 0x5040100u, 0x50402u, 0x5040200u,
+    0x5040201u, 0x504020100u, 0x50403u, 0x5040300u, 0x5040301u, 0x504030100u,
+    0x5040302u, 0x504030200u, 0x504030201u, 0x50403020100u, 0x6u, 0x600u,
+    0x601u, 0x60100u, 0x602u, 0x60200u, 0x60201u, 0x6020100u,
+    0x603u, 0x60300u, 0x60301u, 0x6030100u, 0x60302u, 0x6030200u,
+    0x6030201u, 0x603020100u, 0x604u, 0x60400u, 0x60401u, 0x6040100u,
+    0x60402u, 0x6040200u, 0x6040201u, 0x604020100u, 0x60403u, 0x6040300u,
+    0x6040301u, 0x604030100u, 0x6040302u, 0x604030200u, 0x604030201u, 0x60403020100u,
+    0x605u, 0x60500u, 0x60501u, 0x6050100u, 0x60502u, 0x6050200u,
+    0x6050201u, 0x605020100u, 0x60503u, 0x6050300u, 0x6050301u, 0x605030100u,
+    0x6050302u, 0x605030200u, 0x605030201u, 0x60503020100u, 0x60504u, 0x6050400u,
+    0x6050401u, 0x605040100u, 0x6050402u, 0x605040200u, 0x605040201u, 0x60504020100u,
+    0x6050403u, 0x605040300u, 0x605040301u, 0x60504030100u, 0x605040302u, 0x60504030200u,
+    0x60504030201u, 0x6050403020100u, 0x7u, 0x700u, 0x701u, 0x70100u,
+    0x702u, 0x70200u, 0x70201u, 0x7020100u, 0x703u, 0x70300u,
+    0x70301u, 0x7030100u, 0x70302u, 0x7030200u, 0x7030201u, 0x703020100u,
+    0x704u, 0x70400u, 0x70401u, 0x7040100u, 0x70402u, 0x7040200u,
+    0x7040201u, 0x704020100u, 0x70403u, 0x7040300u, 0x7040301u, 0x704030100u,
+    0x7040302u, 0x704030200u, 0x704030201u, 0x70403020100u, 0x705u, 0x70500u,
+    0x70501u, 0x7050100u, 0x70502u, 0x7050200u, 0x7050201u, 0x705020100u,
+    0x70503u, 0x7050300u, 0x7050301u, 0x705030100u, 0x7050302u, 0x705030200u,
+    0x705030201u, 0x70503020100u, 0x70504u, 0x7050400u, 0x7050401u, 0x705040100u,
+    0x7050402u, 0x705040200u, 0x705040201u, 0x70504020100u, 0x7050403u, 0x705040300u,
+    0x705040301u, 0x70504030100u, 0x705040302u, 0x70504030200u, 0x70504030201u, 0x7050403020100u,
+    0x706u, 0x70600u, 0x70601u, 0x7060100u, 0x70602u, 0x7060200u,
+    0x7060201u, 0x706020100u, 0x70603u, 0x7060300u, 0x7060301u, 0x706030100u,
+    0x7060302u, 0x706030200u, 0x706030201u, 0x70603020100u, 0x70604u, 0x7060400u,
+    0x7060401u, 0x706040100u, 0x7060402u, 0x706040200u, 0x706040201u, 0x70604020100u,
+    0x7060403u, 0x706040300u, 0x706040301u, 0x70604030100u, 0x706040302u, 0x70604030200u,
+    0x70604030201u, 0x7060403020100u, 0x70605u, 0x7060500u, 0x7060501u, 0x706050100u,
+    0x7060502u, 0x706050200u, 0x706050201u, 0x70605020100u, 0x7060503u, 0x706050300u,
+    0x706050301u, 0x70605030100u, 0x706050302u, 0x70605030200u, 0x70605030201u, 0x7060503020100u,
+    0x7060504u, 0x706050400u, 0x706050401u, 0x70605040100u, 0x706050402u, 0x70605040200u,
+    0x70605040201u, 0x7060504020100u, 0x706050403u, 0x70605040300u, 0x70605040301u, 0x7060504030100u,
+    0x70605040302u, 0x7060504030200u, 0x7060504030201u, 0x706050403020100u,
+};
+#endif
 
 /* ---- the kernel, three times ------------------------------------------------------------------ */
 #define SPH_T double

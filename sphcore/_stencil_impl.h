@@ -69,6 +69,52 @@ SPH_ATTR static inline int SPH_FN(sph_filter)(const SPH_T *restrict xs, const SP
     }
   }
   return nn;
+#elif SPH_DENSE
+  /* AVX2: eight candidates at a time (two vectors of four in float64, so that a typical window of
+     5-8 candidates is one pass either way), the kept ones left-packed through sph_pack8 */
+  const int vl = 8;
+  for (int64_t j = l; j < u; j += vl) {
+    const int64_t left = u - j;
+    unsigned k;
+    if (SPH_F64) {
+      const double *X = (const double *)xs, *Y = (const double *)ys, *Z = (const double *)zs;
+      const __m256d vx = _mm256_set1_pd((double)xi), vy = _mm256_set1_pd((double)yi),
+                    vz = _mm256_set1_pd((double)zi), vc = _mm256_set1_pd((double)cut2);
+      k = 0;
+      for (int h = 0; h < 2; h++) {
+        const int64_t jh = j + 4 * h, lh = left - 4 * h;
+        if (lh <= 0) break;
+        const __m256i lm = _mm256_cmpgt_epi64(_mm256_set1_epi64x(lh), _mm256_setr_epi64x(0, 1, 2, 3));
+        const __m256d dx = _mm256_sub_pd(vx, lh >= 4 ? _mm256_loadu_pd(X + jh) : _mm256_maskload_pd(X + jh, lm));
+        const __m256d dy = _mm256_sub_pd(vy, lh >= 4 ? _mm256_loadu_pd(Y + jh) : _mm256_maskload_pd(Y + jh, lm));
+        const __m256d dz = _mm256_sub_pd(vz, lh >= 4 ? _mm256_loadu_pd(Z + jh) : _mm256_maskload_pd(Z + jh, lm));
+        const __m256d r2 = _mm256_fmadd_pd(dz, dz, _mm256_fmadd_pd(dy, dy, _mm256_mul_pd(dx, dx)));
+        k |= (unsigned)_mm256_movemask_pd(_mm256_and_pd(_mm256_castsi256_pd(lm), _mm256_cmp_pd(r2, vc, _CMP_LT_OQ)))
+             << (4 * h);
+      }
+    } else {
+      const __m256i lm = _mm256_cmpgt_epi32(_mm256_set1_epi32((int)(left < 8 ? left : 8)),
+                                            _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7));
+      const float *X = (const float *)xs, *Y = (const float *)ys, *Z = (const float *)zs;
+      const __m256 dx = _mm256_sub_ps(_mm256_set1_ps((float)xi), left >= 8 ? _mm256_loadu_ps(X + j) : _mm256_maskload_ps(X + j, lm));
+      const __m256 dy = _mm256_sub_ps(_mm256_set1_ps((float)yi), left >= 8 ? _mm256_loadu_ps(Y + j) : _mm256_maskload_ps(Y + j, lm));
+      const __m256 dz = _mm256_sub_ps(_mm256_set1_ps((float)zi), left >= 8 ? _mm256_loadu_ps(Z + j) : _mm256_maskload_ps(Z + j, lm));
+      const __m256 r2 = _mm256_fmadd_ps(dz, dz, _mm256_fmadd_ps(dy, dy, _mm256_mul_ps(dx, dx)));
+      k = (unsigned)_mm256_movemask_ps(_mm256_and_ps(_mm256_castsi256_ps(lm),
+                                                     _mm256_cmp_ps(r2, _mm256_set1_ps((float)cut2), _CMP_LT_OQ)));
+    }
+    if (wall_i && k) { /* fluid partners only: kind[j..] == 0, a byte a lane (the tail byte by byte) */
+      uint64_t w = 0;
+      if (left >= vl) memcpy(&w, kind + j, (size_t)vl);
+      else for (int64_t q = 0; q < left; q++) w |= (uint64_t)(uint8_t)kind[j + q] << (8 * q);
+      k &= (unsigned)_mm_movemask_epi8(_mm_cmpeq_epi8(_mm_cvtsi64_si128((long long)w), _mm_setzero_si128()));
+    }
+    const __m256i idx = _mm256_add_epi32(_mm256_set1_epi32((int)j),
+                                         _mm256_cvtepu8_epi32(_mm_cvtsi64_si128((long long)sph_pack8[k])));
+    _mm256_storeu_si256((__m256i *)(nb + nn), idx);
+    nn += __builtin_popcount(k);
+  }
+  return nn;
 #else
   if (wall_i) {
     for (int64_t j = l; j < u; j++) {

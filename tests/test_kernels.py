@@ -142,6 +142,25 @@ def test_pair_list_refuses_cells_not_sorted_by_x():
                               sim.periodic, sim.cutoff, 2)
 
 
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+@pytest.mark.parametrize("walls", [False, True])
+def test_pair_list_is_the_same_on_every_instruction_set(precision, walls):
+    # the vector filters (AVX2: eight candidates a pass, left-packed through a table; AVX-512: compress)
+    # keep exactly the generic filter's pairs, in its order, windows of every length and tails included
+    x = _random_set(3000, 3, 11, clustered=True)
+    kind = (x[:, 2] < 0.3).astype(int) if walls else None
+    sim = sphcore.Simulation(_scene(x, 0.02, 1.0, (0, 1), kind=kind), precision=precision, threads=2)
+    sim.pairs()
+    L = sim._lists
+    lists = {isa: pairs.build_half_list(sim.x, sim.kind, L.ukeys, int(sim.ncell[0]), L.ustart, L.nbr, L.nnb,
+                                        L.nshift, sim.box, sim.periodic, sim.cutoff, 2, isa)
+             for isa in SIMD}
+    off0, pj0 = lists["generic"]
+    assert len(pj0) > 10 * len(x)
+    for isa, (off, pj) in lists.items():
+        assert np.array_equal(off, off0) and np.array_equal(pj, pj0), isa
+
+
 @pytest.mark.parametrize("threads", [1, 2])
 def test_pair_list_staging_changes_nothing(threads):
     # the chunks' rows written first into a caller's staging block (reftable: its dead pair buffer):
