@@ -43,13 +43,17 @@
     dz -= pz * ((dz > hz ? Lz : (T)0) - (dz < -hz ? Lz : (T)0));                                         \
   }
 
+/* the instruction set the SPH_ROW* / SPH_SUM2* kernels are compiled for: empty, the build's own;
+ * set for the AVX2 instantiation at the end of this file */
+#define SPH_ROW_ATTR
+
 /* the row kernels' flags */
 #define SPH_ROW_VISCOUS 1   /* the viscous term */
 #define SPH_ROW_SAME_MASS 2 /* mass[j] == mass[i] for every pair: not loaded */
 #define SPH_ROW_SAME_MU 4   /* mu[j] == mu[i] for every pair: not loaded */
 
 #define SPH_ROW(T, SQRT, NAME)                                                                          \
-  static inline void NAME(const T *restrict x, const T *restrict v, const T *restrict mass,             \
+  SPH_ROW_ATTR static inline void NAME(const T *restrict x, const T *restrict v, const T *restrict mass,             \
                           const T *restrict pr, const T *restrict qm, const T *restrict mu,             \
                           const int32_t *restrict pj, int64_t k0, int64_t k1, int64_t i, T inv2h,       \
                           T gradc, T eta2, T xi4, int flags, int periodic, const double *box,           \
@@ -108,7 +112,7 @@ SPH_ROW(float, sqrtf, sphcore_row_f)
  * terms (drho_i -= rho_i H_k), or NULL.  qend: the table's end (no prefetch past it).             */
 #define SPH_SUM2_DIST 128
 #define SPH_SUM2(T, NAME)                                                                               \
-  static inline void NAME(const T *restrict x, const int32_t *restrict rev, const int32_t *restrict own, \
+  SPH_ROW_ATTR static inline void NAME(const T *restrict x, const int32_t *restrict rev, const int32_t *restrict own, \
                           int64_t q0, int64_t q1, int64_t qend, int64_t i, int periodic,                \
                           const double *box, const T *restrict fb, const T *restrict hb, T rhoi,        \
                           T *restrict acc3, T *restrict drho1) {                                        \
@@ -144,7 +148,7 @@ SPH_SUM2(float, sphcore_sum2_f)
  * that interleave them (_pairrow_avx512_body.h); the portable ones just run one after the other.
  * OUT acc3[0 .. 5], drho1[0 .. 1] (phase 2: added to). */
 #define SPH_ROW2(T, ROW, NAME)                                                                          \
-  static inline void NAME(const T *restrict x, const T *restrict v, const T *restrict mass,             \
+  SPH_ROW_ATTR static inline void NAME(const T *restrict x, const T *restrict v, const T *restrict mass,             \
                           const T *restrict pr, const T *restrict qm, const T *restrict mu,             \
                           const int32_t *restrict pj, int64_t k0, int64_t k1, int64_t k2, int64_t i,    \
                           T inv2h, T gradc, T eta2, T xi4, int flags, int periodic, const double *box,   \
@@ -155,7 +159,7 @@ SPH_SUM2(float, sphcore_sum2_f)
         acc3 + 3, drho1 + 1);                                                                           \
   }
 #define SPH_SUM22(T, SUM2, NAME)                                                                        \
-  static inline void NAME(const T *restrict x, const int32_t *restrict rev, const int32_t *restrict own, \
+  SPH_ROW_ATTR static inline void NAME(const T *restrict x, const int32_t *restrict rev, const int32_t *restrict own, \
                           int64_t q0, int64_t q1, int64_t q2, int64_t qend, int64_t i, int periodic,    \
                           const double *box, const T *restrict fb, const T *restrict hb, const T *rho,  \
                           T *restrict acc3, T *restrict drho1) {                                        \
@@ -167,6 +171,53 @@ SPH_ROW2(float, sphcore_row_f, sphcore_row2_f)
 SPH_SUM22(double, sphcore_sum2_d, sphcore_sum22_d)
 SPH_SUM22(float, sphcore_sum2_f, sphcore_sum22_f)
 
+/* The same portable kernels compiled for AVX2 + FMA (gcc then vectorises the rows 4 / 8 wide, with
+ * AVX2 gathers, where the baseline build has SSE2): on an AMD Zen 3 without AVX-512 the whole
+ * interaction went from 448 to 353 ns per particle (float64) and 381 to 320 (float32). */
+#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__) && !defined(SPHCORE_NO_DISPATCH)
+#undef SPH_ROW_ATTR
+#define SPH_ROW_ATTR __attribute__((target("avx2,fma")))
+SPH_ROW(double, sqrt, sphcore_row_d_avx2)
+SPH_ROW(float, sqrtf, sphcore_row_f_avx2)
+SPH_SUM2(double, sphcore_sum2_d_avx2)
+SPH_SUM2(float, sphcore_sum2_f_avx2)
+SPH_ROW2(double, sphcore_row_d_avx2, sphcore_row2_d_avx2)
+SPH_ROW2(float, sphcore_row_f_avx2, sphcore_row2_f_avx2)
+SPH_SUM22(double, sphcore_sum2_d_avx2, sphcore_sum22_d_avx2)
+SPH_SUM22(float, sphcore_sum2_f_avx2, sphcore_sum22_f_avx2)
+#undef SPH_ROW_ATTR
+#define SPH_ROW_ATTR
+#define SPHCORE_ROW_AVX2(name) name##_avx2
+#else
+#define SPHCORE_ROW_AVX2(name) name
+#endif
+
 #include "_pairrow_avx512.h"
+
+/* The kernels of one instruction set, as the Cython caller takes them: isa 0 the portable ones, 1
+ * AVX2 (the portable ones compiled for it), 2 AVX-512 (_pairrow_avx512.h; where that cannot be built
+ * its names stand for the portable kernels, and isa_index never asks for it). */
+typedef struct {
+  __typeof__(&sphcore_row_d) row_d;
+  __typeof__(&sphcore_row_f) row_f;
+  __typeof__(&sphcore_sum2_d) sum2_d;
+  __typeof__(&sphcore_sum2_f) sum2_f;
+  __typeof__(&sphcore_row2_d) row2_d;
+  __typeof__(&sphcore_row2_f) row2_f;
+  __typeof__(&sphcore_sum22_d) sum22_d;
+  __typeof__(&sphcore_sum22_f) sum22_f;
+} sphcore_row_kernels;
+#define SPHCORE_ROW_SET(SUF)                                                                            \
+  (sphcore_row_kernels) {                                                                               \
+    SUF(sphcore_row_d), SUF(sphcore_row_f), SUF(sphcore_sum2_d), SUF(sphcore_sum2_f), SUF(sphcore_row2_d), \
+        SUF(sphcore_row2_f), SUF(sphcore_sum22_d), SUF(sphcore_sum22_f)                                 \
+  }
+#define SPHCORE_ROW_GENERIC(name) name
+#define SPHCORE_ROW_AVX512(name) name##_avx512
+static inline sphcore_row_kernels sphcore_row_kernels_for(int isa) {
+  if (isa == 2) return SPHCORE_ROW_SET(SPHCORE_ROW_AVX512);
+  if (isa == 1) return SPHCORE_ROW_SET(SPHCORE_ROW_AVX2);
+  return SPHCORE_ROW_SET(SPHCORE_ROW_GENERIC);
+}
 
 #endif

@@ -21,14 +21,15 @@ and differs only in how the two halves reach the particles, which is the paper's
             result is bitwise independent of the thread count.  Phase 1 is a C row kernel
             (_pairrow.h), with an AVX-512 intrinsics version chosen at run time (_pairrow_avx512.h:
             hardware gathers, masked row tail); phase 2 is C too (_pairrow.h: SPH_SUM2, and an AVX-512
-            version with gathers, _sum2_avx512_body.h, chosen with phase 1's).
+            version with gathers, _sum2_avx512_body.h, chosen with phase 1's).  Below AVX-512 the
+            portable kernels run compiled for AVX2 + FMA where the CPU has it (-20 % on a Zen 3).
             The records are the method's memory traffic: phase 1 writes them, phase 2 reads them back
             through the table from rows far apart, and past ~1e4 particles in 3D they outgrow the
             caches (1.3 KB per particle as (F, G)).  So a record is the pair's two scalars, half the
             bytes of (F, G): phase 2 rebuilds F_k = c_k r_ij from the owner's position (`own`, one
             int per pair written in order by the table's build; a neighbour's position, in cache),
             with the subtraction and minimum image of phase 1, so the pair's value is phase 1's product
-            bitwise (gcc may fuse the AVX-512 row sum's multiply-adds, so the owner's sum may differ
+            bitwise (gcc may fuse the AVX2 / AVX-512 row sum's multiply-adds, so the owner's sum may differ
             from the partner's in the last bit: momentum to rounding, as before); and it
             prefetches the record and owner of the entry 128 ahead, since the table is read in order
             and its entries are independent loads (without the prefetch the two scattered lines per
@@ -76,7 +77,7 @@ from .kernel cimport Geometry, MinImage, PairConst, delta_s, grad_factor, wendla
 
 cnp.import_array()
 
-# phase 1 row kernels of reftable: the portable one or the AVX-512 one, chosen once per call
+# reftable's row kernels: the portable ones, compiled for AVX2, or the AVX-512 ones, chosen once per call
 ctypedef void (*row_d_t)(const double*, const double*, const double*, const double*, const double*,
                          const double*, const int32_t*, int64_t, int64_t, int64_t, double, double, double,
                          double, int, int, const double*, double*, double*, double*) noexcept nogil
@@ -107,68 +108,16 @@ cdef extern from "_pairrow.h" nogil:
         SPH_ROW_VISCOUS
         SPH_ROW_SAME_MASS
         SPH_ROW_SAME_MU
-    void sphcore_row_d(const double* x, const double* v, const double* mass, const double* pr, const double* qm,
-                       const double* mu, const int32_t* pj, int64_t k0, int64_t k1, int64_t i, double inv2h,
-                       double gradc, double eta2, double xi4, int flags, int periodic, const double* box,
-                       double* fb, double* acc3, double* drho1) noexcept
-    void sphcore_row_f(const float* x, const float* v, const float* mass, const float* pr, const float* qm,
-                       const float* mu, const int32_t* pj, int64_t k0, int64_t k1, int64_t i, float inv2h,
-                       float gradc, float eta2, float xi4, int flags, int periodic, const double* box,
-                       float* fb, float* acc3, float* drho1) noexcept
-    void sphcore_row_d_avx512(const double* x, const double* v, const double* mass, const double* pr,
-                              const double* qm, const double* mu, const int32_t* pj, int64_t k0, int64_t k1,
-                              int64_t i, double inv2h, double gradc, double eta2, double xi4, int flags,
-                              int periodic, const double* box, double* fb, double* acc3,
-                              double* drho1) noexcept
-    void sphcore_row_f_avx512(const float* x, const float* v, const float* mass, const float* pr, const float* qm,
-                              const float* mu, const int32_t* pj, int64_t k0, int64_t k1, int64_t i, float inv2h,
-                              float gradc, float eta2, float xi4, int flags, int periodic, const double* box,
-                              float* fb, float* acc3, float* drho1) noexcept
-
-    void sphcore_sum2_d(const double* x, const int32_t* rev, const int32_t* own, int64_t q0, int64_t q1, int64_t qend, int64_t i,
-                        int periodic, const double* box, const double* fb, const double* hb, double rhoi,
-                        double* acc3, double* drho1) noexcept
-    void sphcore_sum2_f(const float* x, const int32_t* rev, const int32_t* own, int64_t q0, int64_t q1, int64_t qend, int64_t i,
-                        int periodic, const double* box, const float* fb, const float* hb, float rhoi,
-                        float* acc3, float* drho1) noexcept
-    void sphcore_sum2_d_avx512(const double* x, const int32_t* rev, const int32_t* own, int64_t q0, int64_t q1, int64_t qend, int64_t i,
-                               int periodic, const double* box, const double* fb, const double* hb, double rhoi,
-                               double* acc3, double* drho1) noexcept
-    void sphcore_sum2_f_avx512(const float* x, const int32_t* rev, const int32_t* own, int64_t q0, int64_t q1, int64_t qend, int64_t i,
-                               int periodic, const double* box, const float* fb, const float* hb, float rhoi,
-                               float* acc3, float* drho1) noexcept
-    void sphcore_row2_d(const double* x, const double* v, const double* mass, const double* pr, const double* qm,
-                        const double* mu, const int32_t* pj, int64_t k0, int64_t k1, int64_t k2, int64_t i,
-                        double inv2h, double gradc, double eta2, double xi4, int flags, int periodic,
-                        const double* box, double* fb, double* acc3, double* drho1) noexcept
-    void sphcore_row2_f(const float* x, const float* v, const float* mass, const float* pr, const float* qm,
-                        const float* mu, const int32_t* pj, int64_t k0, int64_t k1, int64_t k2, int64_t i,
-                        float inv2h, float gradc, float eta2, float xi4, int flags, int periodic,
-                        const double* box, float* fb, float* acc3, float* drho1) noexcept
-    void sphcore_row2_d_avx512(const double* x, const double* v, const double* mass, const double* pr,
-                               const double* qm, const double* mu, const int32_t* pj, int64_t k0, int64_t k1,
-                               int64_t k2, int64_t i, double inv2h, double gradc, double eta2, double xi4,
-                               int flags, int periodic, const double* box, double* fb, double* acc3,
-                               double* drho1) noexcept
-    void sphcore_row2_f_avx512(const float* x, const float* v, const float* mass, const float* pr,
-                               const float* qm, const float* mu, const int32_t* pj, int64_t k0, int64_t k1,
-                               int64_t k2, int64_t i, float inv2h, float gradc, float eta2, float xi4,
-                               int flags, int periodic, const double* box, float* fb, float* acc3,
-                               float* drho1) noexcept
-    void sphcore_sum22_d(const double* x, const int32_t* rev, const int32_t* own, int64_t q0, int64_t q1,
-                         int64_t q2, int64_t qend, int64_t i, int periodic, const double* box, const double* fb,
-                         const double* hb, const double* rho, double* acc3, double* drho1) noexcept
-    void sphcore_sum22_f(const float* x, const int32_t* rev, const int32_t* own, int64_t q0, int64_t q1,
-                         int64_t q2, int64_t qend, int64_t i, int periodic, const double* box, const float* fb,
-                         const float* hb, const float* rho, float* acc3, float* drho1) noexcept
-    void sphcore_sum22_d_avx512(const double* x, const int32_t* rev, const int32_t* own, int64_t q0, int64_t q1,
-                                int64_t q2, int64_t qend, int64_t i, int periodic, const double* box,
-                                const double* fb, const double* hb, const double* rho, double* acc3,
-                                double* drho1) noexcept
-    void sphcore_sum22_f_avx512(const float* x, const int32_t* rev, const int32_t* own, int64_t q0, int64_t q1,
-                                int64_t q2, int64_t qend, int64_t i, int periodic, const double* box,
-                                const float* fb, const float* hb, const float* rho, float* acc3,
-                                float* drho1) noexcept
+    ctypedef struct sphcore_row_kernels:
+        row_d_t row_d
+        row_f_t row_f
+        sum2_d_t sum2_d
+        sum2_f_t sum2_f
+        row2_d_t row2_d
+        row2_f_t row2_f
+        sum22_d_t sum22_d
+        sum22_f_t sum22_f
+    sphcore_row_kernels sphcore_row_kernels_for(int isa) noexcept
 
 cdef extern from "_stencil.h" nogil:
     ctypedef struct sph_stencil_const:
@@ -259,19 +208,20 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
          rho_i H_k / m_i goes to i and -rho_j H_k / m_j to j.
     OUT acc (N, 3) dv/dt, drho (N,) drho/dt.
     isa: the instruction set of both phases, None (the best available) or one of STENCIL_ISAS (capped at
-    the CPU's); only avx512 has its own kernels (_pairrow_avx512.h), the others run the portable ones.
+    the CPU's); avx512 has its own kernels (_pairrow_avx512.h), avx2 runs the portable ones compiled
+    for AVX2 + FMA, generic the portable ones as built.
     same_mass / same_mu: whether every particle has mass[0] / mu[0] (phase 1 then loads no partner's
     value: SPH_ROW_SAME_MASS / _MU in _pairrow.h). None: checked here; a caller that knows (Simulation
     keeps the answer, masses and viscosities do not change) passes it -- True must be true."""
-    cdef int use512 = isa_index(isa, "reftable") == 2
-    cdef row_d_t row_d = sphcore_row_d_avx512 if use512 else sphcore_row_d     # phase 1's row kernel
-    cdef row_f_t row_f = sphcore_row_f_avx512 if use512 else sphcore_row_f
-    cdef sum2_d_t sum2_d = sphcore_sum2_d_avx512 if use512 else sphcore_sum2_d   # phase 2's
-    cdef sum2_f_t sum2_f = sphcore_sum2_f_avx512 if use512 else sphcore_sum2_f
-    cdef row2_d_t row2_d = sphcore_row2_d_avx512 if use512 else sphcore_row2_d   # two rows a call
-    cdef row2_f_t row2_f = sphcore_row2_f_avx512 if use512 else sphcore_row2_f
-    cdef sum22_d_t sum22_d = sphcore_sum22_d_avx512 if use512 else sphcore_sum22_d
-    cdef sum22_f_t sum22_f = sphcore_sum22_f_avx512 if use512 else sphcore_sum22_f
+    cdef sphcore_row_kernels kern = sphcore_row_kernels_for(isa_index(isa, "reftable"))
+    cdef row_d_t row_d = kern.row_d          # phase 1's row kernel
+    cdef row_f_t row_f = kern.row_f
+    cdef sum2_d_t sum2_d = kern.sum2_d       # phase 2's
+    cdef sum2_f_t sum2_f = kern.sum2_f
+    cdef row2_d_t row2_d = kern.row2_d       # two rows a call
+    cdef row2_f_t row2_f = kern.row2_f
+    cdef sum22_d_t sum22_d = kern.sum22_d
+    cdef sum22_f_t sum22_f = kern.sum22_f
     cdef Geometry geo = make_geometry(box, periodic, 0.0)
     cdef PairConst pc = _const(consts)
     cdef MinImage mim = min_image(&geo)
