@@ -207,7 +207,9 @@ def _summary(sim, out, wall, steps0, status):
     lines = [f"{status}: {sim.scene.name} ({sim.dim}D, {count}, {sim.strategy}, {sim.precision}, "
              f"{_threads_text(sim)})",
              f"  {steps} steps to t = {sim.time:.6g} s in {wall:.2f} s wall"
-             f" ({steps / wall if wall > 0 else 0.0:.1f} steps/s), {sim.n_pairs} pairs"]
+             f" ({steps / wall if wall > 0 else 0.0:.1f} steps/s), "
+             + (f"no pair list ({sim.strategy} finds the pairs in its cell walk)"
+                if sim.strategy in ("gather", "stencil") else f"{sim.n_pairs} pairs")]
     lines.append("  timings: " + ", ".join(f"{k} {v:.3f} s ({100 * v / total:.0f}%)" for k, v in t.items()))
     if sim.n_excluded:
         lines.append(f"  {_excluded_text(sim.n_excluded, sim.n_fluid_initial, sim.excluded['t'][0])}")

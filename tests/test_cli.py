@@ -61,6 +61,17 @@ def test_run_tiny_dam_break_end_to_end(tmp_path):
     assert "step" in r.stderr and "\r" not in r.stderr
 
 
+@pytest.mark.parametrize("strategy", ["reftable", "stencil", "gather"])
+def test_summary_counts_pairs_only_where_there_is_a_list(strategy):
+    sim = sphcore.Simulation(sphcore.scenes.periodic_box(dim=2, n_side=12), strategy=strategy, threads=1)
+    sim.step(2)
+    text = cli._summary(sim, None, 0.1, 0, "done")
+    if strategy == "reftable":
+        assert sim.n_pairs > 0 and f"{sim.n_pairs} pairs" in text
+    else:                                   # (it said "0 pairs")
+        assert "pairs" not in text.replace("no pair list", "").replace("finds the pairs", "") and "no pair list" in text
+
+
 def test_run_scene_json_with_overrides(tmp_path):
     scene = sphcore.scenes.periodic_box(dim=2, n_side=8)
     (tmp_path / "box.json").write_text(scene.model_dump_json())
