@@ -71,6 +71,7 @@ from cython.parallel cimport prange, threadid, parallel
 from cython cimport floating
 from libc.stdint cimport int64_t, int32_t, int8_t
 from libc.stdlib cimport malloc, free
+from libc.math cimport INFINITY
 
 from ._openmp cimport sphcore_atomic_add_d, sphcore_atomic_add_f
 from .kernel cimport Geometry, MinImage, PairConst, delta_s, grad_factor, wendland_w, make_geometry, min_image
@@ -198,7 +199,8 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
              const floating[::1] pr, const floating[::1] qm, const floating[::1] mu, const int8_t[::1] kind,
              const int64_t[::1] off, const int32_t[::1] pj, const int64_t[::1] roff, const int32_t[::1] rev,
              const int32_t[::1] own, floating[:, ::1] fbuf, floating[::1] hbuf, box, periodic, dict consts,
-             floating[:, ::1] acc, floating[::1] drho, int threads, isa=None, same_mass=None, same_mu=None):
+             floating[:, ::1] acc, floating[::1] drho, int threads, isa=None, same_mass=None, same_mu=None,
+             double reach=-1.0):
     """The paper's reference-table summation.
     IN  x, v (N, 3); mass, pr = P/rho^2, qm = mu/rho, mu, kind (N,); off/pj half list; roff/rev table,
         own (n_pairs,) each pair's owner (pairs.build_reftable).
@@ -212,7 +214,13 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
     for AVX2 + FMA, generic the portable ones as built.
     same_mass / same_mu: whether every particle has mass[0] / mu[0] (phase 1 then loads no partner's
     value: SPH_ROW_SAME_MASS / _MU in _pairrow.h). None: checked here; a caller that knows (Simulation
-    keeps the answer, masses and viscosities do not change) passes it -- True must be true."""
+    keeps the answer, masses and viscosities do not change) passes it -- True must be true.
+    reach: an upper bound of the distance of every listed pair now (Simulation: list cutoff + skin, each
+    particle having moved less than half the skin), positions wrapped into the box on periodic axes; a
+    row whose particle is farther than reach from every periodic face then skips the minimum image (none
+    of its pairs crosses a face, so the plain difference is the minimum image, bitwise) -- a periodic box
+    spent ~40 % of its interaction in those selects.  Negative (the default): the minimum image on every
+    row."""
     cdef sphcore_row_kernels kern = sphcore_row_kernels_for(isa_index(isa, "reftable"))
     cdef row_d_t row_d = kern.row_d          # phase 1's row kernel
     cdef row_f_t row_f = kern.row_f
@@ -259,6 +267,21 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
     cdef floating* ap = &acc[0, 0]
     cdef floating* dp = &drho[0]
     cdef int permask = geo.periodic[0] + 2 * geo.periodic[1] + 4 * geo.periodic[2]
+    # rows farther than reach from every periodic face: no minimum image (a margin of 1e-5 of the box
+    # over reach covers roundings, float32 included); the interior, per axis, is (lo, hi)
+    cdef floating lo[3]
+    cdef floating hi[3]
+    cdef int a, pm0, pm1
+    for a in range(3):
+        if not geo.periodic[a]:
+            lo[a] = -INFINITY
+            hi[a] = INFINITY
+        elif reach >= 0:
+            lo[a] = <floating> (reach + 1e-5 * geo.box[a])
+            hi[a] = <floating> (geo.box[a] - reach - 1e-5 * geo.box[a])
+        else:                   # no interior: the minimum image on every row
+            lo[a] = INFINITY
+            hi[a] = -INFINITY
     if same_mass is None:
         same_mass = bool((np.asarray(mass) == mass[0]).all())
     if same_mu is None:
@@ -272,21 +295,23 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
             for h in prange(nh, schedule="guided", num_threads=threads):
                 i = 2 * h
                 if i + 1 < n and offp[i] < offp[i + 1] < offp[i + 2]:   # (an empty row goes alone)
+                    pm0 = _row_periodic(xp, i, permask, lo, hi) | _row_periodic(xp, i + 1, permask, lo, hi)
                     if floating is double:
                         row2_d(xp, vp, mp, prp, qmp, mup, pjp, offp[i], offp[i + 1], offp[i + 2], i, pc.inv2h,
-                               pc.gradc, pc.eta2, pc.xi4, flags, permask, geo.box, fb, ap + 3 * i, dp + i)
+                               pc.gradc, pc.eta2, pc.xi4, flags, pm0, geo.box, fb, ap + 3 * i, dp + i)
                     else:
                         row2_f(xp, vp, mp, prp, qmp, mup, pjp, offp[i], offp[i + 1], offp[i + 2], i,
                                <float> pc.inv2h, <float> pc.gradc, <float> pc.eta2, <float> pc.xi4, flags,
-                               permask, geo.box, fb, ap + 3 * i, dp + i)
+                               pm0, geo.box, fb, ap + 3 * i, dp + i)
                 else:
                     for j in range(i, i + 2 if i + 1 < n else n):
+                        pm1 = _row_periodic(xp, j, permask, lo, hi)
                         if floating is double:
                             row_d(xp, vp, mp, prp, qmp, mup, pjp, offp[j], offp[j + 1], j, pc.inv2h, pc.gradc,
-                                  pc.eta2, pc.xi4, flags, permask, geo.box, fb, ap + 3 * j, dp + j)
+                                  pc.eta2, pc.xi4, flags, pm1, geo.box, fb, ap + 3 * j, dp + j)
                         else:
                             row_f(xp, vp, mp, prp, qmp, mup, pjp, offp[j], offp[j + 1], j, <float> pc.inv2h,
-                                  <float> pc.gradc, <float> pc.eta2, <float> pc.xi4, flags, permask,
+                                  <float> pc.gradc, <float> pc.eta2, <float> pc.xi4, flags, pm1,
                                   geo.box, fb, ap + 3 * j, dp + j)
         # phase 1: every pair once, into the pair buffers; the owner i sums its own row
         for i in prange(n if pc.diffusion else 0, schedule="guided", num_threads=threads):
@@ -331,19 +356,21 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
         for h in prange(nh, schedule="guided", num_threads=threads):
             i = 2 * h
             if i + 1 < n and roffp[i] < roffp[i + 1] < roffp[i + 2]:
+                pm0 = _row_periodic(xp, i, permask, lo, hi) | _row_periodic(xp, i + 1, permask, lo, hi)
                 if floating is double:
-                    sum22_d(xp, revp, ownp, roffp[i], roffp[i + 1], roffp[i + 2], roffp[n], i, permask, geo.box,
+                    sum22_d(xp, revp, ownp, roffp[i], roffp[i + 1], roffp[i + 2], roffp[n], i, pm0, geo.box,
                             fb, hb if pc.diffusion else NULL, rhop + i, ap + 3 * i, dp + i)
                 else:
-                    sum22_f(xp, revp, ownp, roffp[i], roffp[i + 1], roffp[i + 2], roffp[n], i, permask, geo.box,
+                    sum22_f(xp, revp, ownp, roffp[i], roffp[i + 1], roffp[i + 2], roffp[n], i, pm0, geo.box,
                             fb, hb if pc.diffusion else NULL, rhop + i, ap + 3 * i, dp + i)
             else:
                 for j in range(i, i + 2 if i + 1 < n else n):
+                    pm1 = _row_periodic(xp, j, permask, lo, hi)
                     if floating is double:
-                        sum2_d(xp, revp, ownp, roffp[j], roffp[j + 1], roffp[n], j, permask, geo.box, fb,
+                        sum2_d(xp, revp, ownp, roffp[j], roffp[j + 1], roffp[n], j, pm1, geo.box, fb,
                                hb if pc.diffusion else NULL, rhop[j], ap + 3 * j, dp + j)
                     else:
-                        sum2_f(xp, revp, ownp, roffp[j], roffp[j + 1], roffp[n], j, permask, geo.box, fb,
+                        sum2_f(xp, revp, ownp, roffp[j], roffp[j + 1], roffp[n], j, pm1, geo.box, fb,
                                hb if pc.diffusion else NULL, rhop[j], ap + 3 * j, dp + j)
             for j in range(i, i + 2 if i + 1 < n else n):
                 inv_m = 1 / mp[j]
@@ -352,6 +379,14 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
                 ap[3 * j + 2] = ap[3 * j + 2] * inv_m
                 dp[j] = dp[j] * inv_m
                 _body_force(ap, kp, j, &pc)
+
+
+cdef inline int _row_periodic(const floating* x, Py_ssize_t i, int permask, const floating* lo,
+                              const floating* hi) noexcept nogil:
+    """permask, or 0 when particle i lies strictly inside (lo, hi) on every axis (reftable's `reach`)."""
+    if (lo[0] < x[3 * i] < hi[0]) and (lo[1] < x[3 * i + 1] < hi[1]) and (lo[2] < x[3 * i + 2] < hi[2]):
+        return 0
+    return permask
 
 
 cdef inline void _atomic_add(floating* p, floating val) noexcept nogil:

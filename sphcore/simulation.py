@@ -604,7 +604,8 @@ class Simulation:
         if self.strategy == "reftable":
             _inter.reftable(*args, L.off, L.pj, L.roff, L.rev, L.own, self._fbuf, self._hbuf, self.box,
                             self.periodic, self.consts, self.acc, self.drho, T, self.stencil_isa,
-                            same_mass="mass" in self._uniform, same_mu="mu" in self._uniform)
+                            same_mass="mass" in self._uniform, same_mu="mu" in self._uniform,
+                            reach=self.cutoff + self.skin)   # (a rebuild once any particle moved skin / 2)
         elif self.strategy == "atomic":
             _inter.atomic(*args, L.off, L.pj, self.box, self.periodic, self.consts, self.acc, self.drho, T)
         elif self.strategy == "private":

@@ -183,6 +183,34 @@ def test_pair_list_staging_changes_nothing(threads):
         pairs.build_half_list(*args, staging=np.zeros((100, 4))[:, :2])
 
 
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+@pytest.mark.parametrize("simd", SIMD)
+def test_reftable_rows_away_from_periodic_faces_skip_the_minimum_image_bitwise(precision, simd):
+    # Simulation passes reach = list cutoff + skin: a row farther than that from every periodic face runs
+    # without the minimum image, which must change no bit -- after steps with a reused list (positions off
+    # the built ones by up to skin / 2, some wrapped across a face)
+    x, h, box, periodic = CASES["periodic3d"]()
+    sim = sphcore.Simulation(_scene(x, h, box, periodic, skin=0.3), strategy="reftable", precision=precision,
+                             threads=2)
+    sim.stencil_isa = simd
+    sim.step(40)
+    sim.evaluate()
+    L = sim._lists
+
+    def rates(reach):
+        interaction.reftable(sim.x, sim.v, sim.rho, sim.mass, sim.pr, sim.qm, sim.mu, sim.kind, L.off, L.pj, L.roff,
+                             L.rev, L.own, sim._fbuf, sim._hbuf, sim.box, sim.periodic, sim.consts, sim.acc, sim.drho,
+                             2, simd, reach=reach)
+        return sim.acc.copy(), sim.drho.copy()
+
+    a0, d0 = rates(-1.0)                                   # the minimum image on every row
+    a1, d1 = rates(sim.cutoff + sim.skin)
+    assert np.array_equal(a0, a1) and np.array_equal(d0, d1)
+    a2, _ = rates(0.0)                                     # too small a reach: rows at the faces go wrong
+    assert not np.array_equal(a0, a2)
+    assert L.builds < sim.evaluations, "the list was never reused"
+
+
 def test_reference_table_is_exact_transpose():
     x, h, box, periodic = CASES["random3d"]()
     sim = sphcore.Simulation(_scene(x, h, box, periodic), strategy="reftable", threads=2)
