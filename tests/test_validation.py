@@ -24,8 +24,14 @@ POISEUILLE_TRANSIENT_TOL = 0.05
 HYDROSTATIC_P_TOL = 0.03
 #: max |v| over the whole run, as a fraction of sqrt(g H) (issue: 1 %)
 HYDROSTATIC_V_TOL = 0.01
-#: Taylor-Green kinetic-energy decay rate, relative (issue: 10 %)
-TGV_RATE_TOL = 0.10
+#: Taylor-Green kinetic-energy decay rate, relative (issue: 10 %; held to 5 %: measured 1.8 % at n = 40, and
+#: at 10 % a viscosity 10 % too high passed -- the rate is proportional to it)
+TGV_RATE_TOL = 0.05
+#: every viscous check must be able to fail on a viscosity this far off: the error measured against the
+#: exact solution for nu (1 -/+ this) -- which is what a run whose viscosity is off by about as much
+#: shows against the true one -- must exceed the check's tolerance (at one of its times, at least: the
+#: steady Couette profile does not depend on nu at all)
+VISCOSITY_ERROR = 0.10
 #: convergence: the error must fall at every refinement, with an observed order above this
 MIN_ORDER = 1.0
 #: dam break: the front may not recede by more than this (front = max x of the fluid) [m]
@@ -66,27 +72,40 @@ def _profile_error(sim, exact):
     return ref.relative_l2(u, exact(y, sim.time))
 
 
-def _channel_errors(scene, times):
+def _channel_errors(scene, times, nu_scales=(1.0,)):
+    """[(t, relative L2 error against the exact profile for nu * scale, for each scale)] (a bare error
+    for the default single scale)."""
     p = scene.builder.params
     if scene.builder.name == "couette":
-        def exact(y, t):
-            return ref.couette_velocity(y, t, p["L"], p["V0"], p["nu"])
+        def exact(y, t, nu):
+            return ref.couette_velocity(y, t, p["L"], p["V0"], nu)
     else:
-        def exact(y, t):
-            return ref.poiseuille_velocity(y, t, p["L"], p["F"], p["nu"])
+        def exact(y, t, nu):
+            return ref.poiseuille_velocity(y, t, p["L"], p["F"], nu)
     sim = sphcore.Simulation(scene, threads=THREADS)
     out = []
     for t in times:
         sim.run(t_end=t)
-        out.append((sim.time, _profile_error(sim, exact)))
+        e = [_profile_error(sim, lambda y, t, k=k: exact(y, t, k * p["nu"])) for k in nu_scales]
+        out.append((sim.time, e[0] if len(e) == 1 else e))
     st = sim.state
     assert np.abs(st.v[st.kind == 0, 1]).max() < 1e-3 * np.abs(st.v[:, 0]).max()  # stays a plane flow
     return out
 
 
-def _report(label, errs, tol):
-    for t, e in errs:
-        print(f"{label}: t = {t:.4f} s  relative L2 error = {e:.4%}  (tol {tol:.0%})")
+#: the exact solutions a channel check compares with: the true viscosity, and one VISCOSITY_ERROR off each way
+NU_SCALES = (1.0, 1 - VISCOSITY_ERROR, 1 + VISCOSITY_ERROR)
+
+
+def _check_channel(label, scene, times, tol):
+    """Every time's error within tol; and a viscosity VISCOSITY_ERROR off either way would have failed."""
+    errs = _channel_errors(scene, times, NU_SCALES)
+    for t, (e, lo, hi) in errs:
+        print(f"{label}: t = {t:.4f} s  relative L2 error = {e:.4%}  (tol {tol:.0%}); against the exact "
+              f"profile for nu x {NU_SCALES[1]:g} / x {NU_SCALES[2]:g}: {lo:.3%} / {hi:.3%}")
+    assert all(e <= tol for _, (e, _, _) in errs)
+    assert max(lo for _, (_, lo, _) in errs) > tol and max(hi for _, (_, _, hi) in errs) > tol, \
+        "this check would pass a viscosity 10 % off"
 
 
 # --- 1. Couette ------------------------------------------------------------------------------
@@ -100,18 +119,14 @@ def test_couette_3d_paper_xi():
     default 1.3 gives nu_eff = 0.86 nu with this xi (transient error ~ 6 %); at 2.0 it is 0.974.
     n = 16 (15 fluid rows), 17 x 17 periodic columns."""
     s = sphcore.scenes.couette(dim=3, n=16, h_over_dx=2.0, xi=4.96333)
-    errs = _channel_errors(s, COUETTE_TIMES)
-    _report("Couette 3D xi=4.96333 h/dx=2 n=16", errs, COUETTE_TOL)
-    assert all(e <= COUETTE_TOL for _, e in errs)
+    _check_channel("Couette 3D xi=4.96333 h/dx=2 n=16", s, COUETTE_TIMES, COUETTE_TOL)
 
 
 @pytest.mark.slow
 def test_couette_3d_lattice_xi():
     """3D at the default h/dx = 1.3 with the lattice-calibrated xi (5.756), n = 16."""
     s = sphcore.scenes.couette(dim=3, n=16)  # xi = 'lattice' is the builder default
-    errs = _channel_errors(s, COUETTE_TIMES)
-    _report(f"Couette 3D xi={s.xi:.4f} h/dx=1.3 n=16", errs, COUETTE_TOL)
-    assert all(e <= COUETTE_TOL for _, e in errs)
+    _check_channel(f"Couette 3D xi={s.xi:.4f} h/dx=1.3 n=16", s, COUETTE_TIMES, COUETTE_TOL)
 
 
 @pytest.mark.parametrize("xi", ["lattice", 4.96333])
@@ -119,9 +134,7 @@ def test_couette_2d(xi):
     """2D, h/dx = 1.3, n = 20.  Its calibrated xi is 4.947 (lattice), within 0.3 % of the paper's value;
     the continuum xi = 4 gives nu_eff = 0.81 nu here (8-9 % transient error)."""
     s = sphcore.scenes.couette(dim=2, n=20, xi=xi)
-    errs = _channel_errors(s, (0.02, 0.1, 0.5))
-    _report(f"Couette 2D xi={s.xi:.5f} n=20", errs, COUETTE_TOL)
-    assert all(e <= COUETTE_TOL for _, e in errs)
+    _check_channel(f"Couette 2D xi={s.xi:.5f} n=20", s, (0.02, 0.1, 0.5), COUETTE_TOL)
 
 
 def test_error_measures_detect_known_defects():
@@ -140,11 +153,16 @@ def test_error_measures_detect_known_defects():
 def test_poiseuille_2d():
     """2D, h/dx = 1.3, n = 20, lattice xi; transient at t = 0.1 s, steady at t = 1 s."""
     s = sphcore.scenes.poiseuille(dim=2, n=20, xi="lattice")
-    (t1, e1), (t2, e2) = _channel_errors(s, (0.1, 1.0))
+    (t1, (e1, *off1)), (t2, (e2, *off2)) = _channel_errors(s, (0.1, 1.0), NU_SCALES)
     print(f"Poiseuille 2D: transient t = {t1:.4f} s error {e1:.4%} (tol {POISEUILLE_TRANSIENT_TOL:.0%}); "
-          f"steady t = {t2:.4f} s error {e2:.4%} (tol {POISEUILLE_STEADY_TOL:.0%})")
+          f"steady t = {t2:.4f} s error {e2:.4%} (tol {POISEUILLE_STEADY_TOL:.0%}); against the exact profiles "
+          f"for nu x {NU_SCALES[1]:g} / x {NU_SCALES[2]:g}: transient {off1[0]:.3%} / {off1[1]:.3%}, steady "
+          f"{off2[0]:.3%} / {off2[1]:.3%}")
     assert e1 <= POISEUILLE_TRANSIENT_TOL
     assert e2 <= POISEUILLE_STEADY_TOL
+    # a viscosity 10 % off fails the steady check (the transient one alone, at 5 %, would pass it: ~4 %)
+    assert all(a > POISEUILLE_TRANSIENT_TOL or b > POISEUILLE_STEADY_TOL for a, b in zip(off1, off2)), \
+        "this check would pass a viscosity 10 % off"
 
 
 # --- 6. convergence --------------------------------------------------------------------------
@@ -234,11 +252,15 @@ def test_taylor_green_decay_rate():
     t, ke = dg["t"], dg["ke"]
     keep = t > 0.02
     rate = -np.polyfit(t[keep], np.log(ke[keep]), 1)[0]
-    exact = ref.taylor_green_decay_rate(p["L"], p["U"] * p["L"] / p["Re"])
+    nu = p["U"] * p["L"] / p["Re"]
+    exact, *off = (ref.taylor_green_decay_rate(p["L"], k * nu) for k in NU_SCALES)
     err = abs(rate - exact) / exact
+    err_off = [abs(rate - e) / e for e in off]
     print(f"Taylor-Green Re=100 n=40: KE decay rate {rate:.4f} vs exact {exact:.4f}: relative error {err:.3%} "
-          f"(tol {TGV_RATE_TOL:.0%}); KE(t={t[-1]:.3f})/KE0 = {ke[-1] / ke[0]:.4f} vs {math.exp(-exact * t[-1]):.4f}")
+          f"(tol {TGV_RATE_TOL:.0%}); KE(t={t[-1]:.3f})/KE0 = {ke[-1] / ke[0]:.4f} vs {math.exp(-exact * t[-1]):.4f}; "
+          f"against the rate for nu x {NU_SCALES[1]:g} / x {NU_SCALES[2]:g}: {err_off[0]:.3%} / {err_off[1]:.3%}")
     assert err <= TGV_RATE_TOL
+    assert min(err_off) > TGV_RATE_TOL, "this check would pass a viscosity 10 % off"
 
 
 # --- 5. dam break ----------------------------------------------------------------------------
