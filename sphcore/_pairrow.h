@@ -53,7 +53,8 @@
 #define SPH_ROW_SAME_MU 4   /* mu[j] == mu[i] for every pair: not loaded */
 
 #define SPH_ROW(T, SQRT, NAME)                                                                          \
-  SPH_ROW_ATTR static inline void NAME(const T *restrict x, const T *restrict v, const T *restrict mass,             \
+  SPH_ROW_ATTR                                                                                          \
+  static inline void NAME(const T *restrict x, const T *restrict v, const T *restrict mass,             \
                           const T *restrict pr, const T *restrict qm, const T *restrict mu,             \
                           const int32_t *restrict pj, int64_t k0, int64_t k1, int64_t i, T inv2h,       \
                           T gradc, T eta2, T xi4, int flags, int periodic, const double *box,           \
@@ -112,7 +113,8 @@ SPH_ROW(float, sqrtf, sphcore_row_f)
  * terms (drho_i -= rho_i H_k), or NULL.  qend: the table's end (no prefetch past it).             */
 #define SPH_SUM2_DIST 128
 #define SPH_SUM2(T, NAME)                                                                               \
-  SPH_ROW_ATTR static inline void NAME(const T *restrict x, const int32_t *restrict rev, const int32_t *restrict own, \
+  SPH_ROW_ATTR                                                                                           \
+  static inline void NAME(const T *restrict x, const int32_t *restrict rev, const int32_t *restrict own, \
                           int64_t q0, int64_t q1, int64_t qend, int64_t i, int periodic,                \
                           const double *box, const T *restrict fb, const T *restrict hb, T rhoi,        \
                           T *restrict acc3, T *restrict drho1) {                                        \
@@ -148,7 +150,8 @@ SPH_SUM2(float, sphcore_sum2_f)
  * that interleave them (_pairrow_avx512_body.h); the portable ones just run one after the other.
  * OUT acc3[0 .. 5], drho1[0 .. 1] (phase 2: added to). */
 #define SPH_ROW2(T, ROW, NAME)                                                                          \
-  SPH_ROW_ATTR static inline void NAME(const T *restrict x, const T *restrict v, const T *restrict mass,             \
+  SPH_ROW_ATTR                                                                                          \
+  static inline void NAME(const T *restrict x, const T *restrict v, const T *restrict mass,             \
                           const T *restrict pr, const T *restrict qm, const T *restrict mu,             \
                           const int32_t *restrict pj, int64_t k0, int64_t k1, int64_t k2, int64_t i,    \
                           T inv2h, T gradc, T eta2, T xi4, int flags, int periodic, const double *box,   \
@@ -159,7 +162,8 @@ SPH_SUM2(float, sphcore_sum2_f)
         acc3 + 3, drho1 + 1);                                                                           \
   }
 #define SPH_SUM22(T, SUM2, NAME)                                                                        \
-  SPH_ROW_ATTR static inline void NAME(const T *restrict x, const int32_t *restrict rev, const int32_t *restrict own, \
+  SPH_ROW_ATTR                                                                                           \
+  static inline void NAME(const T *restrict x, const int32_t *restrict rev, const int32_t *restrict own, \
                           int64_t q0, int64_t q1, int64_t q2, int64_t qend, int64_t i, int periodic,    \
                           const double *box, const T *restrict fb, const T *restrict hb, const T *rho,  \
                           T *restrict acc3, T *restrict drho1) {                                        \
@@ -173,7 +177,7 @@ SPH_SUM22(float, sphcore_sum2_f, sphcore_sum22_f)
 
 /* The same portable kernels compiled for AVX2 + FMA (gcc then vectorises the rows 4 / 8 wide, with
  * AVX2 gathers, where the baseline build has SSE2): on an AMD Zen 3 without AVX-512 the whole
- * interaction went from 448 to 353 ns per particle (float64) and 381 to 320 (float32). */
+ * interaction went from 440 to 355 ns per particle (float64) and 395 to 329 (float32). */
 #if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__) && !defined(SPHCORE_NO_DISPATCH)
 #undef SPH_ROW_ATTR
 #define SPH_ROW_ATTR __attribute__((target("avx2,fma")))
