@@ -201,7 +201,7 @@ def test_hydrostatic_tank_stays_at_rest_for_1e5_steps():
     sc = sc.with_run(integrator="pec")
     sim = sphcore.Simulation(sc, threads=1)
     n_f = int((sim.kind == 0).sum())
-    m0 = float(sim.mass.sum())
+    m0 = sim.state.by_id().mass
     depth = float(sim.state.x[sim.kind == 0, -1].max() - sim.state.x[sim.kind == 0, -1].min())
     steps = 100_000
     sim.run(t_end=1e9, max_steps=steps)
@@ -213,7 +213,9 @@ def test_hydrostatic_tank_stays_at_rest_for_1e5_steps():
           f"{ke.max():.2e}, second half max {late.max():.2e}, final {ke[-1]:.2e}")
     assert sim.steps == steps
     assert late.max() < HYDROSTATIC_KE_BOUND
-    assert float(sim.mass.sum()) == m0
+    # every particle keeps its mass (the total as a float sum depends on the cell order the particles
+    # are in, which the run changes: it failed by one ulp once the trajectory did)
+    assert np.array_equal(sim.state.by_id().mass, m0)
 
 
 @pytest.mark.slow

@@ -211,7 +211,7 @@ def test_hydrostatic_tank_2d():
     assert vmax < HYDROSTATIC_V_TOL
     assert int((st.kind == 0).sum()) == n_fluid
     assert np.array_equal(st.by_id().mass, m0)  # masses never change: total mass exactly conserved
-    assert st.mass.sum() == m0.sum()
+    # (not st.mass.sum() == m0.sum(): a float sum depends on the order, and the particles are in cell order)
     assert sim.check()["outside"] == 0
 
 
@@ -222,7 +222,7 @@ def test_hydrostatic_tank_3d():
     p = s.builder.params
     H, W, D, g, rho0 = p["H"], p["width"], p["depth"], p["g"], s.physics.rho0
     sim = sphcore.Simulation(s, threads=THREADS)
-    m0 = sim.state.mass.sum()
+    m0 = sim.state.by_id().mass
     sim.run(t_end=1.0)
     st = sim.state
     f = st.kind == 0
@@ -237,7 +237,7 @@ def test_hydrostatic_tank_3d():
           f"max |v| / sqrt(gH) = {vmax:.4%} (tol {HYDROSTATIC_V_TOL:.0%})")
     assert away.sum() >= 64
     assert rel.max() <= HYDROSTATIC_P_TOL and vmax < HYDROSTATIC_V_TOL
-    assert st.mass.sum() == m0
+    assert np.array_equal(st.by_id().mass, m0)        # every particle keeps its mass
 
 
 # --- 4. Taylor-Green -------------------------------------------------------------------------
@@ -269,7 +269,7 @@ def test_dam_break_2d(tmp_path):
     s = sphcore.scenes.dam_break(dim=2, dx=0.02)
     p = s.builder.params
     sim = sphcore.Simulation(s, threads=THREADS)
-    m0 = sim.state.mass.sum()
+    m0 = sim.state.by_id().mass
     n_fluid = int((sim.state.kind == 0).sum())
     out = tmp_path / "dam.h5"
     sim.run(t_end=0.3, output=str(out), every=0.05)
@@ -289,7 +289,7 @@ def test_dam_break_2d(tmp_path):
     assert front[-1] > front[0] + 0.2                        # it did advance
     assert margin > 0                                        # behind Ritter's bound throughout
     assert x.min() >= 0 and x.max() <= p["tank_length"] and z.min() >= 0 and z.max() <= p["tank_height"]
-    assert int(f.sum()) == n_fluid and st.mass.sum() == m0
+    assert int(f.sum()) == n_fluid and np.array_equal(st.by_id().mass, m0)
     res = sphcore.load(str(out))
     assert np.array_equal(res.diagnostics["front"], front)   # the front history is in the results
 
