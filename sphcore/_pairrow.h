@@ -175,9 +175,11 @@ SPH_ROW2(float, sphcore_row_f, sphcore_row2_f)
 SPH_SUM22(double, sphcore_sum2_d, sphcore_sum22_d)
 SPH_SUM22(float, sphcore_sum2_f, sphcore_sum22_f)
 
-/* The same portable kernels compiled for AVX2 + FMA (gcc then vectorises the rows 4 / 8 wide, with
- * AVX2 gathers, where the baseline build has SSE2): on an AMD Zen 3 without AVX-512 the whole
- * interaction went from 440 to 355 ns per particle (float64) and 395 to 329 (float32). */
+/* The same portable kernels compiled for AVX2 + FMA: on an AMD Zen 3 without AVX-512 the whole
+ * interaction went from 440 to 355 ns per particle (float64) and 395 to 329 (float32).  gcc 12 does
+ * not vectorise these rows in either build ("control flow in loop"): the gain is scalar AVX code with
+ * fused multiply-adds and the VEX encoding, not vector width -- an AVX2 intrinsics row kernel like
+ * the AVX-512 one is what is left to try below AVX-512. */
 #if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__) && !defined(SPHCORE_NO_DISPATCH)
 #undef SPH_ROW_ATTR
 #define SPH_ROW_ATTR __attribute__((target("avx2,fma")))

@@ -22,7 +22,8 @@ and differs only in how the two halves reach the particles, which is the paper's
             (_pairrow.h), with an AVX-512 intrinsics version chosen at run time (_pairrow_avx512.h:
             hardware gathers, masked row tail); phase 2 is C too (_pairrow.h: SPH_SUM2, and an AVX-512
             version with gathers, _sum2_avx512_body.h, chosen with phase 1's).  Below AVX-512 the
-            portable kernels run compiled for AVX2 + FMA where the CPU has it (-20 % on a Zen 3).
+            portable kernels run compiled for AVX2 + FMA where the CPU has it (-20 % on a Zen 3, from
+            scalar FMA code: gcc does not vectorise these rows).
             The records are the method's memory traffic: phase 1 writes them, phase 2 reads them back
             through the table from rows far apart, and past ~1e4 particles in 3D they outgrow the
             caches (1.3 KB per particle as (F, G)).  So a record is the pair's two scalars, half the

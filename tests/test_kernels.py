@@ -142,23 +142,40 @@ def test_pair_list_refuses_cells_not_sorted_by_x():
                               sim.periodic, sim.cutoff, 2)
 
 
+#: a pair this close to the cutoff (|r^2 / cut^2 - 1|) may be in one instruction set's list and not in
+#: another's: the vector filters compute r^2 with fused multiply-adds, the baseline build without
+NEAR_CUTOFF = {"float64": 1e-13, "float32": 1e-5}
+
+
 @pytest.mark.parametrize("precision", ["float64", "float32"])
 @pytest.mark.parametrize("walls", [False, True])
 def test_pair_list_is_the_same_on_every_instruction_set(precision, walls):
     # the vector filters (AVX2: eight candidates a pass, left-packed through a table; AVX-512: compress)
-    # keep exactly the generic filter's pairs, in its order, windows of every length and tails included
+    # keep the generic filter's pairs in its order, windows of every length and tails included -- all
+    # but pairs within a rounding of the cutoff (FMA), which are dropped from both sides before comparing
     x = _random_set(3000, 3, 11, clustered=True)
     kind = (x[:, 2] < 0.3).astype(int) if walls else None
     sim = sphcore.Simulation(_scene(x, 0.02, 1.0, (0, 1), kind=kind), precision=precision, threads=2)
     sim.pairs()
     L = sim._lists
-    lists = {isa: pairs.build_half_list(sim.x, sim.kind, L.ukeys, int(sim.ncell[0]), L.ustart, L.nbr, L.nnb,
+    xs = sim.x.astype(np.float64)
+    cut2 = sim.cutoff ** 2
+
+    def rows(isa):
+        off, pj = pairs.build_half_list(sim.x, sim.kind, L.ukeys, int(sim.ncell[0]), L.ustart, L.nbr, L.nnb,
                                         L.nshift, sim.box, sim.periodic, sim.cutoff, 2, isa)
-             for isa in SIMD}
-    off0, pj0 = lists["generic"]
-    assert len(pj0) > 10 * len(x)
-    for isa, (off, pj) in lists.items():
-        assert np.array_equal(off, off0) and np.array_equal(pj, pj0), isa
+        i = np.repeat(np.arange(sim.n), np.diff(off))
+        d = xs[i] - xs[pj]
+        d -= np.where(sim.periodic, sim.box, 0) * np.round(d / sim.box)     # the minimum image
+        keep = np.abs((d ** 2).sum(1) / cut2 - 1) >= NEAR_CUTOFF[precision]
+        return i[keep], pj[keep], len(pj)
+
+    i0, j0, n0 = rows("generic")
+    assert n0 > 10 * len(x)
+    for isa in SIMD:
+        i, j, n = rows(isa)
+        assert np.array_equal(i, i0) and np.array_equal(j, j0), isa
+        assert abs(n - n0) <= 1e-4 * n0, isa
 
 
 @pytest.mark.parametrize("threads", [1, 2])
@@ -203,12 +220,24 @@ def test_reftable_rows_away_from_periodic_faces_skip_the_minimum_image_bitwise(p
                              2, simd, reach=reach)
         return sim.acc.copy(), sim.drho.copy()
 
+    reach = sim.cutoff + sim.skin
     a0, d0 = rates(-1.0)                                   # the minimum image on every row
-    a1, d1 = rates(sim.cutoff + sim.skin)
+    a1, d1 = rates(reach)
     assert np.array_equal(a0, a1) and np.array_equal(d0, d1)
     a2, _ = rates(0.0)                                     # too small a reach: rows at the faces go wrong
     assert not np.array_equal(a0, a2)
     assert L.builds < sim.evaluations, "the list was never reused"
+    # the premise itself (the rates alone cannot show it: a pair beyond the support adds exact zeros
+    # whichever image is used): no listed pair of a particle farther than reach from the periodic faces
+    # crosses a face, so its plain difference is the minimum image
+    xs = sim.x.astype(np.float64)
+    per = np.asarray(sim.periodic, dtype=bool)
+    inner = ((xs[:, per] > reach) & (xs[:, per] < sim.box[per] - reach)).all(1)
+    i = np.repeat(np.arange(sim.n), np.diff(L.off))
+    j = L.pj
+    sel = inner[i] | inner[j]
+    assert sel.sum() > 0.1 * len(j)                       # (about a fifth here)
+    assert (np.abs(xs[i[sel]][:, per] - xs[j[sel]][:, per]) < 0.5 * sim.box[per]).all()
 
 
 def test_reference_table_is_exact_transpose():

@@ -452,7 +452,8 @@ def test_reftable_one_mass_one_mu_flags_change_no_bit(monkeypatch, isa, precisio
     # records and sums, bitwise; where the values differ, the check (None) must see it, and claiming
     # them equal would change the rates (so the flags are live)
     (a, k) = _captured_reftable_call(monkeypatch, _uniform3d(), precision, isa)
-    k.pop("reach")                                            # (test_kernels checks that one)
+    sim_ = sphcore.Simulation(_uniform3d(), strategy="reftable", threads=2)
+    assert k.pop("reach") == sim_.cutoff + sim_.skin          # list cutoff + skin (test_kernels: why)
     assert k == {"same_mass": True, "same_mu": True}          # what Simulation knows from _uniform
 
     def rates(args, **flags):
@@ -466,7 +467,7 @@ def test_reftable_one_mass_one_mu_flags_change_no_bit(monkeypatch, isa, precisio
         got = rates(a, **flags)
         assert np.array_equal(got[0], base[0]) and np.array_equal(got[1], base[1]), flags
     (a, k) = _captured_reftable_call(monkeypatch, SCENES["3d"](), precision, isa)    # masses and mu vary
-    k.pop("reach")
+    assert k.pop("reach") > 0
     assert k == {"same_mass": False, "same_mu": False}
     base = rates(a, same_mass=False, same_mu=False)
     got = rates(a)                                                                   # checked in the call
