@@ -75,6 +75,15 @@ typedef struct {
 #define SPH_ISA_AVX512 2
 
 #if SPH_X86_DISPATCH
+/* The kinds of `lanes` (<= 8) particles from k as the bytes of one word, the lowest first: only the
+ * first min(left, lanes) are read (kind has n bytes; a short tail is read byte by byte), the rest 0. */
+static inline uint64_t sph_kind_bytes(const int8_t *k, int64_t left, int lanes) {
+  uint64_t w = 0;
+  if (left >= lanes) memcpy(&w, k, (size_t)lanes);
+  else for (int64_t q = 0; q < left; q++) w |= (uint64_t)(uint8_t)k[q] << (8 * q);
+  return w;
+}
+
 /* The AVX2 filter's left-packing (AVX2 has no compress): entry k holds, one byte each from the lowest,
  * the positions of the set bits of the 8-bit mask k (a 4-bit mask uses the first 16 entries). */
 static const uint64_t sph_pack8[256] = {

@@ -74,12 +74,9 @@
 #define SVL 4
 #define S_IOTA_LT(left) _mm256_cmpgt_epi64(_mm256_set1_epi64x(left), _mm256_setr_epi64x(0, 1, 2, 3))
 #define S_ALLONES _mm256_set1_epi64x(-1)
-/* kind[j..j+3] == 0 as lanes (a short tail read byte by byte: kind has n bytes) */
+/* kind[j..j+3] == 0 as lanes */
 SPH_ATTR static inline __m256d sph_avx2_fluid_d(const int8_t *k, int64_t left) {
-  int32_t w = 0;
-  if (left >= 4) memcpy(&w, k, 4);
-  else for (int64_t q = 0; q < left; q++) w |= (int32_t)(uint8_t)k[q] << (8 * q);
-  const __m256i kv = _mm256_cvtepi8_epi64(_mm_cvtsi32_si128(w));
+  const __m256i kv = _mm256_cvtepi8_epi64(_mm_cvtsi32_si128((int)sph_kind_bytes(k, left, 4)));
   return _mm256_castsi256_pd(_mm256_cmpeq_epi64(kv, _mm256_setzero_si256()));
 }
 SPH_ATTR static inline double sph_avx2_sum_d(__m256d a) {
@@ -94,12 +91,9 @@ SPH_ATTR static inline double sph_avx2_sum_d(__m256d a) {
 #define SVL 8
 #define S_IOTA_LT(left) _mm256_cmpgt_epi32(_mm256_set1_epi32((int)(left)), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7))
 #define S_ALLONES _mm256_set1_epi32(-1)
-/* kind[j..j+7] == 0 as lanes (a short tail read byte by byte: kind has n bytes) */
+/* kind[j..j+7] == 0 as lanes */
 SPH_ATTR static inline __m256 sph_avx2_fluid_f(const int8_t *k, int64_t left) {
-  int64_t w = 0;
-  if (left >= 8) memcpy(&w, k, 8);
-  else for (int64_t q = 0; q < left; q++) w |= (int64_t)(uint8_t)k[q] << (8 * q);
-  const __m256i kv = _mm256_cvtepi8_epi32(_mm_cvtsi64_si128(w));
+  const __m256i kv = _mm256_cvtepi8_epi32(_mm_cvtsi64_si128((long long)sph_kind_bytes(k, left, 8)));
   return _mm256_castsi256_ps(_mm256_cmpeq_epi32(kv, _mm256_setzero_si256()));
 }
 SPH_ATTR static inline float sph_avx2_sum_f(__m256 a) {

@@ -104,9 +104,7 @@ SPH_ATTR static inline int SPH_FN(sph_filter)(const SPH_T *restrict xs, const SP
                                                      _mm256_cmp_ps(r2, _mm256_set1_ps((float)cut2), _CMP_LT_OQ)));
     }
     if (wall_i && k) { /* fluid partners only: kind[j..] == 0, a byte a lane (the tail byte by byte) */
-      uint64_t w = 0;
-      if (left >= vl) memcpy(&w, kind + j, (size_t)vl);
-      else for (int64_t q = 0; q < left; q++) w |= (uint64_t)(uint8_t)kind[j + q] << (8 * q);
+      const uint64_t w = sph_kind_bytes(kind + j, left, vl);
       k &= (unsigned)_mm_movemask_epi8(_mm_cmpeq_epi8(_mm_cvtsi64_si128((long long)w), _mm_setzero_si128()));
     }
     const __m256i idx = _mm256_add_epi32(_mm256_set1_epi32((int)j),
