@@ -6,6 +6,7 @@ Environment switches:
   SPHCORE_NO_OPENMP=1  build without OpenMP (one thread); also chosen automatically when the
                      compiler cannot compile an OpenMP test program
 """
+import glob
 import os
 import sys
 import tempfile
@@ -77,9 +78,7 @@ extensions = [
         extra_compile_args=compile_args,
         extra_link_args=link_args,
         define_macros=macros,
-        depends=["sphcore/kernel.pxd", "sphcore/_pairrow.h", "sphcore/_stencil.h", "sphcore/_stencil_impl.h",
-                 "sphcore/_stencil_dense.h", "sphcore/_stencil_pairs.h", "sphcore/_pairrow_avx512.h",
-                 "sphcore/_pairrow_avx512_body.h", "sphcore/_sum2_avx512_body.h"],
+        depends=["sphcore/kernel.pxd", *sorted(glob.glob("sphcore/_*.h"))],   # every C header: an edit rebuilds
     )
     for name in MODULES
 ]

@@ -175,24 +175,9 @@ SPH_ROW2(float, sphcore_row_f, sphcore_row2_f)
 SPH_SUM22(double, sphcore_sum2_d, sphcore_sum22_d)
 SPH_SUM22(float, sphcore_sum2_f, sphcore_sum22_f)
 
-/* The same portable kernels compiled for AVX2 + FMA: on an AMD Zen 3 without AVX-512 the whole
- * interaction went from 440 to 355 ns per particle (float64) and 395 to 329 (float32).  gcc 12 does
- * not vectorise these rows in either build ("control flow in loop"): the gain is scalar AVX code with
- * fused multiply-adds and the VEX encoding, not vector width -- an AVX2 intrinsics row kernel like
- * the AVX-512 one is what is left to try below AVX-512. */
+/* AVX2 + FMA: intrinsics kernels of the same terms (_pairrow_avx2.h), where x86 dispatch is built */
 #if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__) && !defined(SPHCORE_NO_DISPATCH)
-#undef SPH_ROW_ATTR
-#define SPH_ROW_ATTR __attribute__((target("avx2,fma")))
-SPH_ROW(double, sqrt, sphcore_row_d_avx2)
-SPH_ROW(float, sqrtf, sphcore_row_f_avx2)
-SPH_SUM2(double, sphcore_sum2_d_avx2)
-SPH_SUM2(float, sphcore_sum2_f_avx2)
-SPH_ROW2(double, sphcore_row_d_avx2, sphcore_row2_d_avx2)
-SPH_ROW2(float, sphcore_row_f_avx2, sphcore_row2_f_avx2)
-SPH_SUM22(double, sphcore_sum2_d_avx2, sphcore_sum22_d_avx2)
-SPH_SUM22(float, sphcore_sum2_f_avx2, sphcore_sum22_f_avx2)
-#undef SPH_ROW_ATTR
-#define SPH_ROW_ATTR
+#include "_pairrow_avx2.h"
 #define SPHCORE_ROW_AVX2(name) name##_avx2
 #else
 #define SPHCORE_ROW_AVX2(name) name

@@ -1,0 +1,273 @@
+/* The body of the AVX2 reference-table kernels (phase 1's row, phase 2's sum), included twice by
+ * _pairrow_avx2.h: once with the float64 macros (4 lanes, int32 indices in a __m128i), once with the
+ * float32 ones (8 lanes).  A_NAME / A_NAME2 are phase 1's one- and two-row functions, A_SUM2_NAME /
+ * A_SUM2_NAME2 phase 2's; A_T the scalar type, A_V / A_I the vector and index types, A_L the lanes.
+ * The same terms, in the same order per pair, as the AVX-512 body (_pairrow_avx512_body.h) -- see
+ * there for the two-row interleave -- with what AVX2 lacks done otherwise:
+ *   - no mask registers: a full vector runs unmasked (indices, gathers and record stores whole); the
+ *     row's last, partial vector copies its indices into a small array padded with the row's first
+ *     partner (a valid particle), so the loads stay whole too, zeroes its tail lanes through the
+ *     pair's mass product (an and with a lane mask), and stores its records through a buffer: a
+ *     whole-vector store would run into the next row's records, which another thread may own (and
+ *     AVX2's masked store is microcoded on AMD);
+ *   - no embedded rounding: phase 2's product c r_ij goes through an empty asm (A_MULR), so gcc
+ *     cannot fuse it with the subtraction that follows and the partner subtracts phase 1's product
+ *     itself, bitwise.
+ * The minimum image is a compare-and, then sub / add: the value of the AVX-512 and portable ones.
+ * Not a header of its own: it undefines its macros at the end, ready for the next instantiation. */
+#define A_CONSTS_COMMON                                                                                 \
+  const A_V zero = A_ZERO();                                                                            \
+  const A_V Lx = A_SET1((A_T)box[0]), Ly = A_SET1((A_T)box[1]), Lz = A_SET1((A_T)box[2]);              \
+  const A_V hx = A_SET1(periodic & 1 ? (A_T)(0.5 * box[0]) : (A_T)INFINITY),                            \
+            hy = A_SET1(periodic & 2 ? (A_T)(0.5 * box[1]) : (A_T)INFINITY),                            \
+            hz = A_SET1(periodic & 4 ? (A_T)(0.5 * box[2]) : (A_T)INFINITY);                            \
+  const A_V nhx = A_SUB(zero, hx), nhy = A_SUB(zero, hy), nhz = A_SUB(zero, hz);
+#define A_MINIMAGE1(d, h, nh, L)                                                                        \
+  d = A_SUB(d, A_AND(A_CMP(d, h, _CMP_GT_OQ), L));                                                      \
+  d = A_ADD(d, A_AND(A_CMP(d, nh, _CMP_LT_OQ), L));
+#define A_MINIMAGE(dx, dy, dz)                                                                          \
+  if (periodic) {                                                                                       \
+    A_MINIMAGE1(dx, hx, nhx, Lx)                                                                        \
+    A_MINIMAGE1(dy, hy, nhy, Ly)                                                                        \
+    A_MINIMAGE1(dz, hz, nhz, Lz)                                                                        \
+  }
+/* A_L indices from p: whole if cnt == A_L, else the cnt there and the first one repeated; and the
+ * lane mask of the cnt valid lanes (all ones for a whole vector) */
+#define A_INDICES(p, cnt, lanes, ip)                                                               \
+  int32_t t_[A_L];                                                                                      \
+  const int32_t *ip = (p);                                                                              \
+  if ((cnt) == A_L) {                                                                                   \
+    lanes = A_ALLONES;                                                                                  \
+  } else {                                                                                              \
+    for (int o_ = 0; o_ < A_L; o_++) t_[o_] = (p)[o_ < (cnt) ? o_ : 0];                                 \
+    ip = t_;                                                                                            \
+    lanes = A_TAILMASK(cnt);                                                                            \
+  }
+/* base[ip[o]] in lane o */
+#define A_LOAD1(ip, base)                                                                               \
+  ({                                                                                                    \
+    const A_T *q_[A_L];                                                                                 \
+    for (int o_ = 0; o_ < A_L; o_++) q_[o_] = (base) + (ip)[o_];                                        \
+    A_LD1(q_);                                                                                          \
+  })
+
+/* ---- phase 1: the row's pairs, records into fb[2k ...] ------------------------------------------- */
+#define A_CONSTS                                                                                        \
+  A_CONSTS_COMMON                                                                                       \
+  const A_V inv2h = A_SET1(inv2h_), gradc = A_SET1(gradc_), eta2 = A_SET1(eta2_), xi4 = A_SET1(xi4_),    \
+            one = A_SET1((A_T)1);
+#define A_ROWSTATE(S, I)                                                                                \
+  const A_V xi##S = A_SET1(x[3 * (I)]), yi##S = A_SET1(x[3 * (I) + 1]), zi##S = A_SET1(x[3 * (I) + 2]); \
+  const A_V vxi##S = A_SET1(v[3 * (I)]), vyi##S = A_SET1(v[3 * (I) + 1]), vzi##S = A_SET1(v[3 * (I) + 2]); \
+  const A_V pri##S = A_SET1(pr[I]), qmi##S = A_SET1(qm[I]), mui##S = A_SET1(mu[I]), mi##S = A_SET1(mass[I]); \
+  A_V ax##S = zero, ay##S = zero, az##S = zero, dr##S = zero;
+/* the vector of pairs k .. k + A_L - 1 (the last one partial, up to the row's end k1) of row S */
+#define A_VEC(S, k, k1)                                                                                 \
+  {                                                                                                     \
+    const int64_t left = (k1) - (k);                                                                    \
+    const int cnt = left >= A_L ? A_L : (int)left;                                                      \
+    A_V lanes;                                                                                          \
+    A_INDICES(pj + (k), cnt, lanes, jp)                                                                 \
+    A_V dx, dy, dz, vxj, vyj, vzj;                                                                      \
+    const A_T *px_[A_L], *pv_[A_L];                                                                     \
+    for (int o_ = 0; o_ < A_L; o_++) {                                                                  \
+      px_[o_] = x + 3 * (int64_t)jp[o_];                                                                \
+      pv_[o_] = v + 3 * (int64_t)jp[o_];                                                                \
+    }                                                                                                   \
+    A_LD2(px_, dx, dy)                                                                                  \
+    A_LD2(pv_, vxj, vyj)                                                                                \
+    for (int o_ = 0; o_ < A_L; o_++) {                                                                  \
+      px_[o_] += 2;                                                                                     \
+      pv_[o_] += 2;                                                                                     \
+    }                                                                                                   \
+    dz = A_LD1(px_);                                                                                    \
+    vzj = A_LD1(pv_);                                                                                   \
+    const A_V prj = A_LOAD1(jp, pr), mj = (flags & SPH_ROW_SAME_MASS) ? mi##S : A_LOAD1(jp, mass);     \
+    dx = A_SUB(xi##S, dx);                                                                              \
+    dy = A_SUB(yi##S, dy);                                                                              \
+    dz = A_SUB(zi##S, dz);                                                                              \
+    A_MINIMAGE(dx, dy, dz)                                                                              \
+    const A_V r2 = A_FMA(dz, dz, A_FMA(dy, dy, A_MUL(dx, dx)));                                         \
+    const A_V t = A_MIN(A_SUB(A_MUL(A_SQRT(r2), inv2h), one), zero);   /* r/2h - 1, 0 beyond 2h */      \
+    const A_V fk = A_MUL(A_MUL(gradc, t), A_MUL(t, t));                                                 \
+    const A_V vr = A_FMA(A_SUB(vzi##S, vzj), dz, A_FMA(A_SUB(vyi##S, vyj), dy, A_MUL(A_SUB(vxi##S, vxj), dx))); \
+    A_V s = A_SUB(zero, A_ADD(pri##S, prj));                                                            \
+    if (flags & SPH_ROW_VISCOUS) {                                                                      \
+      const A_V musum = A_ADD(mui##S, (flags & SPH_ROW_SAME_MU) ? mui##S : A_LOAD1(jp, mu));            \
+      const A_V mv = A_CMP(musum, zero, _CMP_GT_OQ);                      /* no wall-wall term */       \
+      const A_V num = A_MUL(A_MUL(xi4, qmi##S), A_MUL(A_LOAD1(jp, qm), vr));                            \
+      s = A_ADD(s, A_AND(mv, A_DIV(num, A_MUL(musum, A_ADD(r2, eta2)))));                               \
+    }                                                                                                   \
+    const A_V mm = A_AND(lanes, A_MUL(mi##S, mj));                        /* 0 on the tail lanes */     \
+    const A_V msf = A_MUL(mm, A_MUL(fk, s));                                                            \
+    const A_V fx = A_MUL(msf, dx), fy = A_MUL(msf, dy), fz = A_MUL(msf, dz);                            \
+    const A_V g = A_MUL(mm, A_MUL(fk, vr));                                                             \
+    ax##S = A_ADD(ax##S, fx);                                                                           \
+    ay##S = A_ADD(ay##S, fy);                                                                           \
+    az##S = A_ADD(az##S, fz);                                                                           \
+    dr##S = A_ADD(dr##S, g);                                                                            \
+    {                                                /* records (c, g) into fb[2k ...] */               \
+      const A_V lo_ = A_UNPACKLO(msf, g), hi_ = A_UNPACKHI(msf, g);                                     \
+      const A_V r0_ = A_PERM128(lo_, hi_, 0x20), r1_ = A_PERM128(lo_, hi_, 0x31);                       \
+      if (cnt == A_L) {                                                                                 \
+        A_STOREU(fb + 2 * (k), r0_);                                                                    \
+        A_STOREU(fb + 2 * (k) + A_L, r1_);                                                              \
+      } else {                                                                                          \
+        A_T b_[2 * A_L];                                                                                \
+        A_STOREU(b_, r0_);                                                                              \
+        A_STOREU(b_ + A_L, r1_);                                                                        \
+        memcpy(fb + 2 * (k), b_, sizeof(A_T) * 2 * (size_t)cnt);                                        \
+      }                                                                                                 \
+    }                                                                                                   \
+  }
+#define A_ROWSUMS(S, A, D)                                                                              \
+  (A)[0] = A_HSUM(ax##S);                                                                               \
+  (A)[1] = A_HSUM(ay##S);                                                                               \
+  (A)[2] = A_HSUM(az##S);                                                                               \
+  (D)[0] = A_HSUM(dr##S);
+
+/* row i: pairs k0 .. k1 */
+A_ATTR static inline void A_NAME(
+    const A_T *restrict x, const A_T *restrict v, const A_T *restrict mass, const A_T *restrict pr,
+    const A_T *restrict qm, const A_T *restrict mu, const int32_t *restrict pj, int64_t k0, int64_t k1,
+    int64_t i, A_T inv2h_, A_T gradc_, A_T eta2_, A_T xi4_, int flags, int periodic,
+    const double *box, A_T *restrict fb, A_T *restrict acc3, A_T *restrict drho1) {
+  if (k0 == k1) {                   /* no pairs (most wall particles): no set-up, no horizontal sums */
+    acc3[0] = acc3[1] = acc3[2] = drho1[0] = (A_T)0;
+    return;
+  }
+  A_CONSTS
+  A_ROWSTATE(a, i)
+  for (int64_t k = k0; k < k1; k += A_L) A_VEC(a, k, k1)
+  A_ROWSUMS(a, acc3, drho1)
+}
+
+/* rows i (pairs k0 .. k1) and i + 1 (k1 .. k2), interleaved, both non-empty; OUT acc3[0 .. 5], drho1[0 .. 1] */
+A_ATTR static inline void A_NAME2(
+    const A_T *restrict x, const A_T *restrict v, const A_T *restrict mass, const A_T *restrict pr,
+    const A_T *restrict qm, const A_T *restrict mu, const int32_t *restrict pj, int64_t k0, int64_t k1,
+    int64_t k2, int64_t i, A_T inv2h_, A_T gradc_, A_T eta2_, A_T xi4_, int flags, int periodic,
+    const double *box, A_T *restrict fb, A_T *restrict acc3, A_T *restrict drho1) {
+  A_CONSTS
+  A_ROWSTATE(a, i)
+  A_ROWSTATE(b, i + 1)
+  int64_t ka = k0, kb = k1;
+  A_TWO(A_VEC, ka, k1, kb, k2)
+  A_ROWSUMS(a, acc3, drho1)
+  A_ROWSUMS(b, acc3 + 3, drho1 + 1)
+}
+
+/* ---- phase 2: the particle's table entries, -c r_ji and +g from each record --------------------- */
+#define S2_STATE(S, I, RHO)                                                                             \
+  const A_V xi##S = A_SET1(x[3 * (I)]), yi##S = A_SET1(x[3 * (I) + 1]), zi##S = A_SET1(x[3 * (I) + 2]); \
+  const A_V rv##S = A_SET1(RHO);                                                                        \
+  A_V ax##S = zero, ay##S = zero, az##S = zero, dr##S = zero;
+/* table entries q .. q + A_L - 1 (the last one partial, up to the particle's end q1) of particle S */
+#define S2_VEC(S, q, q1)                                                                                \
+  {                                                                                                     \
+    const int64_t left = (q1) - (q);                                                                    \
+    const int cnt = left >= A_L ? A_L : (int)left;                                                      \
+    if ((q) + A_L + SPH_SUM2_DIST <= qend)                                                              \
+      for (int o = 0; o < A_L; o++) {                                                                   \
+        const int32_t kp = rev[(q) + SPH_SUM2_DIST + o];                                                \
+        __builtin_prefetch(fb + 2 * (int64_t)kp, 0, 3);                                                 \
+        __builtin_prefetch(own + kp, 0, 3);                                                             \
+      }                                                                                                 \
+    A_V lanes;                                                                                          \
+    A_INDICES(rev + (q), cnt, lanes, kp_)                                                               \
+    const A_T *px_[A_L], *pc_[A_L];                                                                     \
+    for (int o_ = 0; o_ < A_L; o_++) {                                                                  \
+      px_[o_] = x + 3 * (int64_t)own[kp_[o_]];                                                          \
+      pc_[o_] = fb + 2 * (int64_t)kp_[o_];                                                              \
+    }                                                                                                   \
+    A_V dx, dy, dz, c, g;                                                                               \
+    A_LD2(px_, dx, dy)                                                                                  \
+    for (int o_ = 0; o_ < A_L; o_++) px_[o_] += 2;                                                      \
+    dz = A_LD1(px_);                                                                                    \
+    dx = A_SUB(dx, xi##S);                                                                              \
+    dy = A_SUB(dy, yi##S);                                                                              \
+    dz = A_SUB(dz, zi##S);                                                                              \
+    A_MINIMAGE(dx, dy, dz)                                                                              \
+    A_LD2(pc_, c, g)                                                                                    \
+    c = A_AND(lanes, c);                             /* 0 on the tail lanes */                          \
+    g = A_AND(lanes, g);                                                                                \
+    ax##S = A_SUB(ax##S, A_MULR(c, dx));                                                                \
+    ay##S = A_SUB(ay##S, A_MULR(c, dy));                                                                \
+    az##S = A_SUB(az##S, A_MULR(c, dz));                                                                \
+    dr##S = A_ADD(dr##S, g);                                                                            \
+    if (hb) dr##S = A_SUB(dr##S, A_MUL(rv##S, A_AND(lanes, A_LOAD1(kp_, hb))));                          \
+  }
+#define S2_SUMS(S, A, D)                                                                                \
+  (A)[0] += A_HSUM(ax##S);                                                                              \
+  (A)[1] += A_HSUM(ay##S);                                                                              \
+  (A)[2] += A_HSUM(az##S);                                                                              \
+  (D)[0] += A_HSUM(dr##S);
+
+A_ATTR static inline void A_SUM2_NAME(const A_T *restrict x, const int32_t *restrict rev,
+                                      const int32_t *restrict own, int64_t q0, int64_t q1, int64_t qend,
+                                      int64_t i, int periodic, const double *box, const A_T *restrict fb,
+                                      const A_T *restrict hb, A_T rhoi, A_T *restrict acc3,
+                                      A_T *restrict drho1) {
+  if (q0 == q1) return;             /* no table entries: nothing to add */
+  A_CONSTS_COMMON
+  S2_STATE(a, i, rhoi)
+  for (int64_t q = q0; q < q1; q += A_L) S2_VEC(a, q, q1)
+  S2_SUMS(a, acc3, drho1)
+}
+
+/* particles i (entries q0 .. q1, density rho[0]) and i + 1 (q1 .. q2, rho[1]), both non-empty;
+ * IN/OUT acc3[0 .. 5], drho1[0 .. 1] (added to) */
+A_ATTR static inline void A_SUM2_NAME2(const A_T *restrict x, const int32_t *restrict rev,
+                                       const int32_t *restrict own, int64_t q0, int64_t q1, int64_t q2,
+                                       int64_t qend, int64_t i, int periodic, const double *box,
+                                       const A_T *restrict fb, const A_T *restrict hb, const A_T *rho,
+                                       A_T *restrict acc3, A_T *restrict drho1) {
+  A_CONSTS_COMMON
+  S2_STATE(a, i, rho[0])
+  S2_STATE(b, i + 1, rho[1])
+  int64_t qa = q0, qb = q1;
+  A_TWO(S2_VEC, qa, q1, qb, q2)
+  S2_SUMS(a, acc3, drho1)
+  S2_SUMS(b, acc3 + 3, drho1 + 1)
+}
+
+#undef A_CONSTS_COMMON
+#undef A_MINIMAGE1
+#undef A_MINIMAGE
+#undef A_INDICES
+#undef A_CONSTS
+#undef A_ROWSTATE
+#undef A_VEC
+#undef A_ROWSUMS
+#undef S2_STATE
+#undef S2_VEC
+#undef S2_SUMS
+#undef A_NAME
+#undef A_NAME2
+#undef A_SUM2_NAME
+#undef A_SUM2_NAME2
+#undef A_T
+#undef A_V
+#undef A_L
+#undef A_ALLONES
+#undef A_TAILMASK
+#undef A_SET1
+#undef A_ZERO
+#undef A_ADD
+#undef A_SUB
+#undef A_MUL
+#undef A_MULR
+#undef A_DIV
+#undef A_FMA
+#undef A_SQRT
+#undef A_MIN
+#undef A_AND
+#undef A_CMP
+#undef A_UNPACKLO
+#undef A_UNPACKHI
+#undef A_PERM128
+#undef A_STOREU
+#undef A_HSUM
+#undef A_LD1
+#undef A_LD2
+#undef A_LOAD1
