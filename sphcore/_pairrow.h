@@ -15,8 +15,9 @@
  *
  * SPH_ROW(T, NAME) defines NAME for T = double / float; SPH_ROW2 / SPH_SUM22 two rows a call, the
  * interface of the AVX-512 kernels that interleave them.  Delta-SPH runs through the Cython path.
- * This is the portable row kernel; on AVX-512 CPUs interaction.reftable runs the intrinsics version
- * in _pairrow_avx512.h instead (same terms, chosen at run time like the stencil's variants).       */
+ * This is the portable row kernel; on AVX2 and AVX-512 CPUs interaction.reftable runs the intrinsics
+ * versions in _pairrow_avx2.h / _pairrow_avx512.h instead (same terms, chosen at run time like the
+ * stencil's variants).                                                                             */
 #ifndef SPHCORE_PAIRROW_H
 #define SPHCORE_PAIRROW_H
 #include <math.h>
@@ -175,9 +176,22 @@ SPH_ROW2(float, sphcore_row_f, sphcore_row2_f)
 SPH_SUM22(double, sphcore_sum2_d, sphcore_sum22_d)
 SPH_SUM22(float, sphcore_sum2_f, sphcore_sum22_f)
 
-/* AVX2 + FMA: intrinsics kernels of the same terms (_pairrow_avx2.h), where x86 dispatch is built */
+/* AVX2 + FMA, where x86 dispatch is built: phase 1 the intrinsics rows of _pairrow_avx2.h, phase 2
+ * the portable sums above compiled for AVX2 (scalar code: gcc does not vectorise them, and neither
+ * hardware gathers nor vectors built from scalar loads beat it there -- phase 2 waits on its
+ * scattered records, see _pairrow_avx2.h).  gcc may fuse a sum's multiply with its subtraction here,
+ * so the partner's -c r_ij can differ from the owner's product in the last bit (momentum to
+ * rounding, as on AVX-512 the row sums). */
 #if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__) && !defined(SPHCORE_NO_DISPATCH)
 #include "_pairrow_avx2.h"
+#undef SPH_ROW_ATTR
+#define SPH_ROW_ATTR __attribute__((target("avx2,fma")))
+SPH_SUM2(double, sphcore_sum2_d_avx2)
+SPH_SUM2(float, sphcore_sum2_f_avx2)
+SPH_SUM22(double, sphcore_sum2_d_avx2, sphcore_sum22_d_avx2)
+SPH_SUM22(float, sphcore_sum2_f_avx2, sphcore_sum22_f_avx2)
+#undef SPH_ROW_ATTR
+#define SPH_ROW_ATTR
 #define SPHCORE_ROW_AVX2(name) name##_avx2
 #else
 #define SPHCORE_ROW_AVX2(name) name
@@ -186,7 +200,7 @@ SPH_SUM22(float, sphcore_sum2_f, sphcore_sum22_f)
 #include "_pairrow_avx512.h"
 
 /* The kernels of one instruction set, as the Cython caller takes them: isa 0 the portable ones, 1
- * AVX2 (the portable ones compiled for it), 2 AVX-512 (_pairrow_avx512.h; where that cannot be built
+ * AVX2 (_pairrow_avx2.h's rows, the portable sums compiled for it), 2 AVX-512 (_pairrow_avx512.h; where that cannot be built
  * its names stand for the portable kernels, and isa_index never asks for it). */
 typedef struct {
   __typeof__(&sphcore_row_d) row_d;

@@ -1,10 +1,18 @@
-/* The reference-table kernels (phase 1's rows, phase 2's sums) for AVX2 + FMA, run-time selected
- * (isa `avx2`, see _stencil.h for the dispatch).  Below AVX-512 gcc 12 does not vectorise the
- * portable rows of _pairrow.h ("control flow in loop"): compiled for AVX2 they ran as scalar FMA
- * code.  These are the AVX-512 kernels' design (_pairrow_avx512.h) in 4 float64 / 8 float32 lanes:
- * j's values are hardware gathers, i's broadcast, two rows interleaved a call; the differences that
- * AVX2's lack of mask registers forces are described in the body, _pairrow_avx2_body.h, which is
- * instantiated twice below with two sets of intrinsic-name macros. */
+/* Phase 1 of the reference-table interaction (the row kernels) for AVX2 + FMA, run-time selected
+ * (isa `avx2`, see _stencil.h for the dispatch).  gcc 12 does not vectorise the portable rows of
+ * _pairrow.h ("control flow in loop"); compiled for AVX2 they ran as scalar FMA code.  These are
+ * the AVX-512 kernels' design (_pairrow_avx512.h) in 4 float64 / 8 float32 lanes -- i's values
+ * broadcast, j's loaded a vector at a time, two rows interleaved a call -- but j's values are NOT
+ * hardware gathers: AVX2's gathers on a Zen 3 were slower than scalar code in phase 2 and left
+ * phase 1 at 168 (float64) / 123 (float32) ns per particle.  A particle's (x, y) are adjacent, so
+ * each lane's pair is one 128-bit (float64) or 64-bit (float32) load and the lanes are taken apart
+ * with unpacks / shuffles (A_LD2); single values are scalar loads inserted into the vector (A_LD1):
+ * phase 1 112-120 / 84-95 ns, against 228-247 / 209-250 for the portable rows (3D periodic box of
+ * 97,336 particles, 80 neighbours, viscous, 2 threads, side by side in one process).  Phase 2 stays
+ * the portable sum compiled for AVX2 (_pairrow.h): a vector version of it, gathers or these loads,
+ * measured no faster -- it waits on its scattered records, not on arithmetic.  No load here reads
+ * past a particle's own values (z by itself: reading x..z as one vector would run past the array's
+ * end at the last particle).  The body, _pairrow_avx2_body.h, is instantiated twice below. */
 #ifndef SPHCORE_PAIRROW_AVX2_H
 #define SPHCORE_PAIRROW_AVX2_H
 #include <immintrin.h>
@@ -20,14 +28,6 @@ SPH_ROW256_ATTR static inline float sph_hsum_ps256(__m256 v) {
   s = _mm_add_ps(s, _mm_movehl_ps(s, s));
   return _mm_cvtss_f32(_mm_add_ss(s, _mm_movehdup_ps(s)));
 }
-/* a product gcc may not fuse with the add or subtract that follows (the empty asm hides its origin) */
-#define SPH_NOFUSE(T, p)                                                                                \
-  ({                                                                                                    \
-    T p_ = (p);                                                                                         \
-    __asm__("" : "+x"(p_));                                                                             \
-    p_;                                                                                                 \
-  })
-
 /* two rows side by side: as R_TWO in _pairrow_avx512.h */
 #define A_TWO(VEC, ka, ea, kb, eb)                                                                      \
   for (; (ka) < (ea) && (kb) < (eb); (ka) += A_L, (kb) += A_L) {                                        \
@@ -41,8 +41,6 @@ SPH_ROW256_ATTR static inline float sph_hsum_ps256(__m256 v) {
 /* float64: 4 lanes, int32 indices in a __m128i */
 #define A_NAME sphcore_row_d_avx2
 #define A_NAME2 sphcore_row2_d_avx2
-#define A_SUM2_NAME sphcore_sum2_d_avx2
-#define A_SUM2_NAME2 sphcore_sum22_d_avx2
 #define A_T double
 #define A_V __m256d
 #define A_L 4
@@ -53,7 +51,6 @@ SPH_ROW256_ATTR static inline float sph_hsum_ps256(__m256 v) {
 #define A_ADD _mm256_add_pd
 #define A_SUB _mm256_sub_pd
 #define A_MUL _mm256_mul_pd
-#define A_MULR(a, b) SPH_NOFUSE(__m256d, _mm256_mul_pd(a, b))
 #define A_DIV _mm256_div_pd
 #define A_FMA _mm256_fmadd_pd
 #define A_SQRT _mm256_sqrt_pd
@@ -81,8 +78,6 @@ SPH_ROW256_ATTR static inline float sph_hsum_ps256(__m256 v) {
 /* float32: 8 lanes */
 #define A_NAME sphcore_row_f_avx2
 #define A_NAME2 sphcore_row2_f_avx2
-#define A_SUM2_NAME sphcore_sum2_f_avx2
-#define A_SUM2_NAME2 sphcore_sum22_f_avx2
 #define A_T float
 #define A_V __m256
 #define A_L 8
@@ -93,7 +88,6 @@ SPH_ROW256_ATTR static inline float sph_hsum_ps256(__m256 v) {
 #define A_ADD _mm256_add_ps
 #define A_SUB _mm256_sub_ps
 #define A_MUL _mm256_mul_ps
-#define A_MULR(a, b) SPH_NOFUSE(__m256, _mm256_mul_ps(a, b))
 #define A_DIV _mm256_div_ps
 #define A_FMA _mm256_fmadd_ps
 #define A_SQRT _mm256_sqrt_ps

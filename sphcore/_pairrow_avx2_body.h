@@ -1,20 +1,17 @@
-/* The body of the AVX2 reference-table kernels (phase 1's row, phase 2's sum), included twice by
- * _pairrow_avx2.h: once with the float64 macros (4 lanes, int32 indices in a __m128i), once with the
- * float32 ones (8 lanes).  A_NAME / A_NAME2 are phase 1's one- and two-row functions, A_SUM2_NAME /
- * A_SUM2_NAME2 phase 2's; A_T the scalar type, A_V / A_I the vector and index types, A_L the lanes.
- * The same terms, in the same order per pair, as the AVX-512 body (_pairrow_avx512_body.h) -- see
- * there for the two-row interleave -- with what AVX2 lacks done otherwise:
- *   - no mask registers: a full vector runs unmasked (indices, gathers and record stores whole); the
- *     row's last, partial vector copies its indices into a small array padded with the row's first
- *     partner (a valid particle), so the loads stay whole too, zeroes its tail lanes through the
- *     pair's mass product (an and with a lane mask), and stores its records through a buffer: a
- *     whole-vector store would run into the next row's records, which another thread may own (and
- *     AVX2's masked store is microcoded on AMD);
- *   - no embedded rounding: phase 2's product c r_ij goes through an empty asm (A_MULR), so gcc
- *     cannot fuse it with the subtraction that follows and the partner subtracts phase 1's product
- *     itself, bitwise.
- * The minimum image is a compare-and, then sub / add: the value of the AVX-512 and portable ones.
- * Not a header of its own: it undefines its macros at the end, ready for the next instantiation. */
+/* The body of the AVX2 row kernel of the reference table (phase 1), included twice by
+ * _pairrow_avx2.h: once with the float64 macros (4 lanes), once with the float32 ones (8 lanes).
+ * A_NAME / A_NAME2 are the one- and two-row functions, A_T the scalar type, A_V the vector type, A_L
+ * the lanes; A_LD1 / A_LD2 load one / two adjacent values of A_L particles (see _pairrow_avx2.h for
+ * why loads, not gathers).  The same terms, in the same order per pair, as the AVX-512 body
+ * (_pairrow_avx512_body.h; see there for the two-row interleave), with what AVX2 lacks done
+ * otherwise: there are no mask registers, so a whole vector runs unmasked, and the row's last,
+ * partial vector takes its indices from a small array padded with the vector's first index (a valid
+ * particle), zeroes its tail lanes through the pair's mass product (an and with a lane mask), and
+ * stores its records through a buffer -- a whole-vector store would run into the next row's
+ * records, which another thread may own (and AVX2's masked store is microcoded on AMD).  The
+ * minimum image is a compare-and, then a subtract and an add: the value of the AVX-512 and portable
+ * ones.  Not a header of its own: it undefines its macros at the end, ready for the next
+ * instantiation. */
 #define A_CONSTS_COMMON                                                                                 \
   const A_V zero = A_ZERO();                                                                            \
   const A_V Lx = A_SET1((A_T)box[0]), Ly = A_SET1((A_T)box[1]), Lz = A_SET1((A_T)box[2]);              \
@@ -157,80 +154,6 @@ A_ATTR static inline void A_NAME2(
   A_ROWSUMS(b, acc3 + 3, drho1 + 1)
 }
 
-/* ---- phase 2: the particle's table entries, -c r_ji and +g from each record --------------------- */
-#define S2_STATE(S, I, RHO)                                                                             \
-  const A_V xi##S = A_SET1(x[3 * (I)]), yi##S = A_SET1(x[3 * (I) + 1]), zi##S = A_SET1(x[3 * (I) + 2]); \
-  const A_V rv##S = A_SET1(RHO);                                                                        \
-  A_V ax##S = zero, ay##S = zero, az##S = zero, dr##S = zero;
-/* table entries q .. q + A_L - 1 (the last one partial, up to the particle's end q1) of particle S */
-#define S2_VEC(S, q, q1)                                                                                \
-  {                                                                                                     \
-    const int64_t left = (q1) - (q);                                                                    \
-    const int cnt = left >= A_L ? A_L : (int)left;                                                      \
-    if ((q) + A_L + SPH_SUM2_DIST <= qend)                                                              \
-      for (int o = 0; o < A_L; o++) {                                                                   \
-        const int32_t kp = rev[(q) + SPH_SUM2_DIST + o];                                                \
-        __builtin_prefetch(fb + 2 * (int64_t)kp, 0, 3);                                                 \
-        __builtin_prefetch(own + kp, 0, 3);                                                             \
-      }                                                                                                 \
-    A_V lanes;                                                                                          \
-    A_INDICES(rev + (q), cnt, lanes, kp_)                                                               \
-    const A_T *px_[A_L], *pc_[A_L];                                                                     \
-    for (int o_ = 0; o_ < A_L; o_++) {                                                                  \
-      px_[o_] = x + 3 * (int64_t)own[kp_[o_]];                                                          \
-      pc_[o_] = fb + 2 * (int64_t)kp_[o_];                                                              \
-    }                                                                                                   \
-    A_V dx, dy, dz, c, g;                                                                               \
-    A_LD2(px_, dx, dy)                                                                                  \
-    for (int o_ = 0; o_ < A_L; o_++) px_[o_] += 2;                                                      \
-    dz = A_LD1(px_);                                                                                    \
-    dx = A_SUB(dx, xi##S);                                                                              \
-    dy = A_SUB(dy, yi##S);                                                                              \
-    dz = A_SUB(dz, zi##S);                                                                              \
-    A_MINIMAGE(dx, dy, dz)                                                                              \
-    A_LD2(pc_, c, g)                                                                                    \
-    c = A_AND(lanes, c);                             /* 0 on the tail lanes */                          \
-    g = A_AND(lanes, g);                                                                                \
-    ax##S = A_SUB(ax##S, A_MULR(c, dx));                                                                \
-    ay##S = A_SUB(ay##S, A_MULR(c, dy));                                                                \
-    az##S = A_SUB(az##S, A_MULR(c, dz));                                                                \
-    dr##S = A_ADD(dr##S, g);                                                                            \
-    if (hb) dr##S = A_SUB(dr##S, A_MUL(rv##S, A_AND(lanes, A_LOAD1(kp_, hb))));                          \
-  }
-#define S2_SUMS(S, A, D)                                                                                \
-  (A)[0] += A_HSUM(ax##S);                                                                              \
-  (A)[1] += A_HSUM(ay##S);                                                                              \
-  (A)[2] += A_HSUM(az##S);                                                                              \
-  (D)[0] += A_HSUM(dr##S);
-
-A_ATTR static inline void A_SUM2_NAME(const A_T *restrict x, const int32_t *restrict rev,
-                                      const int32_t *restrict own, int64_t q0, int64_t q1, int64_t qend,
-                                      int64_t i, int periodic, const double *box, const A_T *restrict fb,
-                                      const A_T *restrict hb, A_T rhoi, A_T *restrict acc3,
-                                      A_T *restrict drho1) {
-  if (q0 == q1) return;             /* no table entries: nothing to add */
-  A_CONSTS_COMMON
-  S2_STATE(a, i, rhoi)
-  for (int64_t q = q0; q < q1; q += A_L) S2_VEC(a, q, q1)
-  S2_SUMS(a, acc3, drho1)
-}
-
-/* particles i (entries q0 .. q1, density rho[0]) and i + 1 (q1 .. q2, rho[1]), both non-empty;
- * IN/OUT acc3[0 .. 5], drho1[0 .. 1] (added to) */
-A_ATTR static inline void A_SUM2_NAME2(const A_T *restrict x, const int32_t *restrict rev,
-                                       const int32_t *restrict own, int64_t q0, int64_t q1, int64_t q2,
-                                       int64_t qend, int64_t i, int periodic, const double *box,
-                                       const A_T *restrict fb, const A_T *restrict hb, const A_T *rho,
-                                       A_T *restrict acc3, A_T *restrict drho1) {
-  A_CONSTS_COMMON
-  S2_STATE(a, i, rho[0])
-  S2_STATE(b, i + 1, rho[1])
-  int64_t qa = q0, qb = q1;
-  A_TWO(S2_VEC, qa, q1, qb, q2)
-  S2_SUMS(a, acc3, drho1)
-  S2_SUMS(b, acc3 + 3, drho1 + 1)
-}
-
 #undef A_CONSTS_COMMON
 #undef A_MINIMAGE1
 #undef A_MINIMAGE
@@ -239,13 +162,8 @@ A_ATTR static inline void A_SUM2_NAME2(const A_T *restrict x, const int32_t *res
 #undef A_ROWSTATE
 #undef A_VEC
 #undef A_ROWSUMS
-#undef S2_STATE
-#undef S2_VEC
-#undef S2_SUMS
 #undef A_NAME
 #undef A_NAME2
-#undef A_SUM2_NAME
-#undef A_SUM2_NAME2
 #undef A_T
 #undef A_V
 #undef A_L
@@ -256,7 +174,6 @@ A_ATTR static inline void A_SUM2_NAME2(const A_T *restrict x, const int32_t *res
 #undef A_ADD
 #undef A_SUB
 #undef A_MUL
-#undef A_MULR
 #undef A_DIV
 #undef A_FMA
 #undef A_SQRT

@@ -21,9 +21,11 @@ and differs only in how the two halves reach the particles, which is the paper's
             result is bitwise independent of the thread count.  Phase 1 is a C row kernel
             (_pairrow.h), with an AVX-512 intrinsics version chosen at run time (_pairrow_avx512.h:
             hardware gathers, masked row tail); phase 2 is C too (_pairrow.h: SPH_SUM2, and an AVX-512
-            version with gathers, _sum2_avx512_body.h, chosen with phase 1's).  Below AVX-512 the
-            portable kernels run compiled for AVX2 + FMA where the CPU has it (-20 % on a Zen 3, from
-            scalar FMA code: gcc does not vectorise these rows).
+            version with gathers, _sum2_avx512_body.h, chosen with phase 1's).  On AVX2 phase 1 has
+            an intrinsics version too (_pairrow_avx2.h: partner values by scalar and 128-bit loads
+            taken apart in registers, since AVX2's gathers were slower than scalar code on a Zen 3;
+            phase 1 about half the portable rows' time there), and phase 2 runs the portable sum
+            compiled for AVX2 + FMA (a vector one measured no faster: it waits on its records).
             The records are the method's memory traffic: phase 1 writes them, phase 2 reads them back
             through the table from rows far apart, and past ~1e4 particles in 3D they outgrow the
             caches (1.3 KB per particle as (F, G)).  So a record is the pair's two scalars, half the
@@ -79,7 +81,7 @@ from .kernel cimport Geometry, MinImage, PairConst, delta_s, grad_factor, wendla
 
 cnp.import_array()
 
-# reftable's row kernels: the portable ones, compiled for AVX2, or the AVX-512 ones, chosen once per call
+# reftable's kernels: the portable ones, the AVX2 ones or the AVX-512 ones, chosen once per call
 ctypedef void (*row_d_t)(const double*, const double*, const double*, const double*, const double*,
                          const double*, const int32_t*, int64_t, int64_t, int64_t, double, double, double,
                          double, int, int, const double*, double*, double*, double*) noexcept nogil
@@ -211,8 +213,8 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
          rho_i H_k / m_i goes to i and -rho_j H_k / m_j to j.
     OUT acc (N, 3) dv/dt, drho (N,) drho/dt.
     isa: the instruction set of both phases, None (the best available) or one of STENCIL_ISAS (capped at
-    the CPU's); avx512 has its own kernels (_pairrow_avx512.h), avx2 runs the portable ones compiled
-    for AVX2 + FMA, generic the portable ones as built.
+    the CPU's); avx512 has its own kernels (_pairrow_avx512.h), avx2 its row kernel (_pairrow_avx2.h)
+    and the portable sum compiled for AVX2 + FMA, generic the portable ones as built.
     same_mass / same_mu: whether every particle has mass[0] / mu[0] (phase 1 then loads no partner's
     value: SPH_ROW_SAME_MASS / _MU in _pairrow.h). None: checked here; a caller that knows (Simulation
     keeps the answer, masses and viscosities do not change) passes it -- True must be true.
