@@ -16,7 +16,6 @@
 #ifndef SPHCORE_PAIRROW_AVX2_H
 #define SPHCORE_PAIRROW_AVX2_H
 #include <immintrin.h>
-#include <string.h>
 #define SPH_ROW256_ATTR __attribute__((target("avx2,fma")))
 
 SPH_ROW256_ATTR static inline double sph_hsum_pd256(__m256d v) {
@@ -28,6 +27,28 @@ SPH_ROW256_ATTR static inline float sph_hsum_ps256(__m256 v) {
   s = _mm_add_ps(s, _mm_movehl_ps(s, s));
   return _mm_cvtss_f32(_mm_add_ss(s, _mm_movehdup_ps(s)));
 }
+/* the first m records (c, g) of a vector of A_L / 2 of them to dst (a row's last, partial vector: no
+ * store past its records, which end where the next row's, perhaps another thread's, begin) */
+SPH_ROW256_ATTR static inline void sph_store_rec_pd(double *dst, __m256d r, int m) {
+  if (m >= 2)
+    _mm256_storeu_pd(dst, r);
+  else if (m == 1)
+    _mm_storeu_pd(dst, _mm256_castpd256_pd128(r));
+}
+SPH_ROW256_ATTR static inline void sph_store_rec_ps(float *dst, __m256 r, int m) {
+  if (m >= 4) {
+    _mm256_storeu_ps(dst, r);
+    return;
+  }
+  const __m128 lo = _mm256_castps256_ps128(r);
+  if (m >= 2) {
+    _mm_storeu_ps(dst, lo);
+    if (m == 3) _mm_storel_pi((__m64 *)(dst + 4), _mm256_extractf128_ps(r, 1));
+  } else if (m == 1) {
+    _mm_storel_pi((__m64 *)dst, lo);
+  }
+}
+
 /* two rows side by side: as R_TWO in _pairrow_avx512.h */
 #define A_TWO(VEC, ka, ea, kb, eb)                                                                      \
   for (; (ka) < (ea) && (kb) < (eb); (ka) += A_L, (kb) += A_L) {                                        \
@@ -61,6 +82,7 @@ SPH_ROW256_ATTR static inline float sph_hsum_ps256(__m256 v) {
 #define A_UNPACKHI _mm256_unpackhi_pd
 #define A_PERM128 _mm256_permute2f128_pd
 #define A_STOREU _mm256_storeu_pd
+#define A_STOREREC sph_store_rec_pd
 #define A_HSUM sph_hsum_pd256
 /* lane o's two adjacent values P[o][0], P[o][1] into A, B; lane o's P[o][0] (P: one pointer a lane) */
 #define A_LD2(P, A, B)                                                                                  \
@@ -98,6 +120,7 @@ SPH_ROW256_ATTR static inline float sph_hsum_ps256(__m256 v) {
 #define A_UNPACKHI _mm256_unpackhi_ps
 #define A_PERM128 _mm256_permute2f128_ps
 #define A_STOREU _mm256_storeu_ps
+#define A_STOREREC sph_store_rec_ps
 #define A_HSUM sph_hsum_ps256
 /* as the float64 ones: two floats side by side as one 64-bit load, then even / odd apart */
 #define A_PAIRF(P, a, b) _mm_loadh_pi(_mm_loadl_pi(_mm_setzero_ps(), (const __m64 *)(P)[a]), (const __m64 *)(P)[b])

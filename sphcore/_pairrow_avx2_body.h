@@ -7,7 +7,7 @@
  * otherwise: there are no mask registers, so a whole vector runs unmasked, and the row's last,
  * partial vector takes its indices from a small array padded with the vector's first index (a valid
  * particle), zeroes its tail lanes through the pair's mass product (an and with a lane mask), and
- * stores its records through a buffer -- a whole-vector store would run into the next row's
+ * stores only its records (A_STOREREC) -- a whole-vector store would run into the next row's
  * records, which another thread may own (and AVX2's masked store is microcoded on AMD).  The
  * minimum image is a compare-and, then a subtract and an add: the value of the AVX-512 and portable
  * ones.  Not a header of its own: it undefines its macros at the end, ready for the next
@@ -109,11 +109,10 @@
       if (cnt == A_L) {                                                                                 \
         A_STOREU(fb + 2 * (k), r0_);                                                                    \
         A_STOREU(fb + 2 * (k) + A_L, r1_);                                                              \
-      } else {                                                                                          \
-        A_T b_[2 * A_L];                                                                                \
-        A_STOREU(b_, r0_);                                                                              \
-        A_STOREU(b_ + A_L, r1_);                                                                        \
-        memcpy(fb + 2 * (k), b_, sizeof(A_T) * 2 * (size_t)cnt);                                        \
+      } else {                                       /* the row's tail: its cnt records only */        \
+        const int n0_ = cnt < A_L / 2 ? cnt : A_L / 2;                                                  \
+        A_STOREREC(fb + 2 * (k), r0_, n0_);                                                             \
+        A_STOREREC(fb + 2 * (k) + A_L, r1_, cnt - n0_);                                                 \
       }                                                                                                 \
     }                                                                                                   \
   }
@@ -184,6 +183,7 @@ A_ATTR static inline void A_NAME2(
 #undef A_UNPACKHI
 #undef A_PERM128
 #undef A_STOREU
+#undef A_STOREREC
 #undef A_HSUM
 #undef A_LD1
 #undef A_LD2
