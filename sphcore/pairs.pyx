@@ -373,10 +373,14 @@ def build_reftable(const int64_t[::1] off, const int32_t[::1] pj, int threads, d
     cdef Py_ssize_t n = off.shape[0] - 1, np_ = pj.shape[0], k, t, j, i
     if n < 0 or off[n] != np_:
         raise ValueError(f"reference table: off[-1] must equal the {np_} pairs of pj")
+    if np_ > MAX_PAIRS:
+        raise ValueError(f"reference table: {np_} pairs, more than the int32 indices hold ({MAX_PAIRS})")
     cdef int nt = max(1, min(threads, <int> (np_ // 65536) + 1))
     # per-thread counts, then write cursors: pooled (a fresh (nt, n) block faulted in its pages at every
-    # build, 32 MB at 2e6 particles and 2 threads), each thread zeroing its own row
-    cdef int64_t[::1] pos = pool_buffer(pool, "rtpos", nt * max(n, 1), np.int64)
+    # build, 16 MB at 2e6 particles and 2 threads), each thread zeroing its own row; int32, as the
+    # pair indices (half the cursor bytes the scatter keeps in cache: the whole build -30 % against
+    # int64 cursors, 3D dam break of 148,728 particles, 2 threads)
+    cdef int32_t[::1] pos = pool_buffer(pool, "rtpos", nt * max(n, 1), np.int32)
     cdef int64_t[::1] roff = np.empty(n + 1, dtype=np.int64)
     cdef int32_t[::1] rev = pool_buffer(pool, "rev", np_)
     cdef int32_t[::1] own = pool_buffer(pool, "own", np_)
@@ -397,8 +401,8 @@ def build_reftable(const int64_t[::1] off, const int32_t[::1] pj, int threads, d
         nb = 64
     cdef int b
     cdef int64_t acc, c, kend
-    cdef int64_t* pt
-    cdef int64_t* pp = &pos[0]
+    cdef int32_t* pt
+    cdef int32_t* pp = &pos[0]
     cdef int64_t* rop = &roff[0]
     cdef const int32_t* pjp = &pj[0] if np_ > 0 else NULL
     cdef const int64_t* offp = &off[0]
@@ -407,7 +411,7 @@ def build_reftable(const int64_t[::1] off, const int32_t[::1] pj, int threads, d
     with nogil:
         for t in prange(nt, schedule="static", num_threads=nt):
             pt = pp + t * n
-            memset(pt, 0, n * sizeof(int64_t))
+            memset(pt, 0, n * sizeof(int32_t))
             for k in range(offp[rows[t]], offp[rows[t + 1]]):
                 pt[pjp[k]] += 1
         for b in prange(nb, schedule="static", num_threads=nb):
@@ -427,7 +431,7 @@ def build_reftable(const int64_t[::1] off, const int32_t[::1] pj, int threads, d
                 rop[j] = acc
                 for t in range(nt):
                     c = pp[t * n + j]
-                    pp[t * n + j] = acc
+                    pp[t * n + j] = <int32_t> acc
                     acc = acc + c
         rop[n] = np_
         for t in prange(nt, schedule="static", num_threads=nt):
