@@ -294,8 +294,12 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
     with nogil:
         if not pc.diffusion:
             # phase 1 (common case): the C row kernels, rows two at a time (i, i + 1: one call
-            # interleaves them, _pairrow_avx512_body.h), same arithmetic per row
-            for h in prange(nh, schedule="guided", num_threads=threads):
+            # interleaves them, _pairrow_avx512_body.h), same arithmetic per row.  Dynamic chunks of
+            # 512 row pairs, not guided: guided hands each thread half of what is left, so the two
+            # threads work far apart; neighbouring chunks share partners' lines in the caches (Zen 3,
+            # 2 threads, both phases, side by side: 3D dam break -6 to -11 %, periodic box -2 to -5 %;
+            # the rates do not depend on the schedule)
+            for h in prange(nh, schedule="dynamic", chunksize=512, num_threads=threads):
                 i = 2 * h
                 if i + 1 < n and offp[i] < offp[i + 1] < offp[i + 2]:   # (an empty row goes alone)
                     pm0 = _row_periodic(xp, i, permask, lo, hi) | _row_periodic(xp, i + 1, permask, lo, hi)
@@ -353,10 +357,10 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
             ap[3 * i + 1] = ay
             ap[3 * i + 2] = az
             dp[i] = dr + rhop[i] * hs
-        # phase 2: each particle adds the pairs it is the second member of, through the table; guided,
-        # since table lengths vary (wall particles are the second member of few pairs)
-        # (two particles a call, as phase 1's rows)
-        for h in prange(nh, schedule="guided", num_threads=threads):
+        # phase 2: each particle adds the pairs it is the second member of, through the table; dynamic
+        # chunks, since table lengths vary (wall particles are the second member of few pairs), of
+        # 512 particle pairs as phase 1's (two particles a call, as phase 1's rows)
+        for h in prange(nh, schedule="dynamic", chunksize=512, num_threads=threads):
             i = 2 * h
             if i + 1 < n and roffp[i] < roffp[i + 1] < roffp[i + 2]:
                 pm0 = _row_periodic(xp, i, permask, lo, hi) | _row_periodic(xp, i + 1, permask, lo, hi)
