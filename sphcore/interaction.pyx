@@ -291,15 +291,18 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
         same_mu = bool((np.asarray(mu) == mu[0]).all())
     cdef int flags = ((SPH_ROW_VISCOUS if pc.viscous else 0) | (SPH_ROW_SAME_MASS if same_mass else 0)
                       | (SPH_ROW_SAME_MU if same_mu else 0))
+    # both phases' dynamic chunks: 512 row pairs, fewer in a small run so that each thread takes at
+    # least 8 (a chunk of 512 is a tenth of a 1e4-particle run's rows at 2 threads: the last one decides)
+    cdef Py_ssize_t chunk = max(16, min(512, nh // (8 * max(threads, 1))))
     with nogil:
         if not pc.diffusion:
             # phase 1 (common case): the C row kernels, rows two at a time (i, i + 1: one call
-            # interleaves them, _pairrow_avx512_body.h), same arithmetic per row.  Dynamic chunks of
-            # 512 row pairs, not guided: guided hands each thread half of what is left, so the two
-            # threads work far apart; neighbouring chunks share partners' lines in the caches (Zen 3,
-            # 2 threads, both phases, side by side: 3D dam break -6 to -11 %, periodic box -2 to -5 %;
-            # the rates do not depend on the schedule)
-            for h in prange(nh, schedule="dynamic", chunksize=512, num_threads=threads):
+            # interleaves them, _pairrow_avx512_body.h), same arithmetic per row.  Dynamic chunks
+            # (`chunk` row pairs), not guided: guided hands each thread half of what is left, so the
+            # two threads work far apart; neighbouring chunks share partners' lines in the caches
+            # (Zen 3, 2 threads, both phases, chunks of 512 side by side with guided: 3D dam break -6
+            # to -11 %, periodic box of 1e5 -2 to -5 %; the rates do not depend on the schedule)
+            for h in prange(nh, schedule="dynamic", chunksize=chunk, num_threads=threads):
                 i = 2 * h
                 if i + 1 < n and offp[i] < offp[i + 1] < offp[i + 2]:   # (an empty row goes alone)
                     pm0 = _row_periodic(xp, i, permask, lo, hi) | _row_periodic(xp, i + 1, permask, lo, hi)
@@ -359,8 +362,8 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
             dp[i] = dr + rhop[i] * hs
         # phase 2: each particle adds the pairs it is the second member of, through the table; dynamic
         # chunks, since table lengths vary (wall particles are the second member of few pairs), of
-        # 512 particle pairs as phase 1's (two particles a call, as phase 1's rows)
-        for h in prange(nh, schedule="dynamic", chunksize=512, num_threads=threads):
+        # `chunk` particle pairs as phase 1's (two particles a call, as phase 1's rows)
+        for h in prange(nh, schedule="dynamic", chunksize=chunk, num_threads=threads):
             i = 2 * h
             if i + 1 < n and roffp[i] < roffp[i + 1] < roffp[i + 2]:
                 pm0 = _row_periodic(xp, i, permask, lo, hi) | _row_periodic(xp, i + 1, permask, lo, hi)
