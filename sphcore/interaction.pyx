@@ -32,8 +32,10 @@ and differs only in how the two halves reach the particles, which is the paper's
             bytes of (F, G): phase 2 rebuilds F_k = c_k r_ij from the owner's position (`own`, one
             int per pair written in order by the table's build; a neighbour's position, in cache),
             with the subtraction and minimum image of phase 1, so the pair's value is phase 1's product
-            bitwise (gcc may fuse the AVX2 / AVX-512 row sum's multiply-adds, so the owner's sum may differ
-            from the partner's in the last bit: momentum to rounding, as before); and it
+            bitwise (gcc may fuse the AVX2 / AVX-512 row sum's multiply-adds, and the AVX2 build of
+            phase 2's sum its multiply-subtracts -- an empty asm that stops it cost float32's phase 2
+            6-9 % -- so the owner's and the partner's terms may differ in the last bit: momentum to
+            rounding, as before); and it
             prefetches the record and owner of the entry 128 ahead, since the table is read in order
             and its entries are independent loads (without the prefetch the two scattered lines per
             entry cost more than the halved records save).  Interaction at 2e6 particles in 3D:
