@@ -14,7 +14,7 @@
  * which matters to the AVX-512 kernel, where each partner value is a gather (_pairrow_avx512.h).
  *
  * SPH_ROW(T, NAME) defines NAME for T = double / float; SPH_ROW2 / SPH_SUM22 two rows a call, the
- * interface of the AVX-512 kernels that interleave them.  Delta-SPH runs through the Cython path.
+ * interface of the AVX2 and AVX-512 row kernels that interleave them.  Delta-SPH runs through the Cython path.
  * This is the portable row kernel; on AVX2 and AVX-512 CPUs interaction.reftable runs the intrinsics
  * versions in _pairrow_avx2.h / _pairrow_avx512.h instead (same terms, chosen at run time like the
  * stencil's variants).                                                                             */
@@ -147,8 +147,9 @@ SPH_ROW(float, sqrtf, sphcore_row_f)
 SPH_SUM2(double, sphcore_sum2_d)
 SPH_SUM2(float, sphcore_sum2_f)
 
-/* Two consecutive rows / particles, i and i + 1, in one call: the interface of the AVX-512 kernels
- * that interleave them (_pairrow_avx512_body.h); the portable ones just run one after the other.
+/* Two consecutive rows / particles, i and i + 1, in one call: the interface of the AVX2 and AVX-512
+ * kernels that interleave them (_pairrow_avx2_body.h, _pairrow_avx512_body.h, _sum2_avx512_body.h);
+ * the portable ones just run one after the other.
  * OUT acc3[0 .. 5], drho1[0 .. 1] (phase 2: added to). */
 #define SPH_ROW2(T, ROW, NAME)                                                                          \
   SPH_ROW_ATTR                                                                                          \
@@ -177,11 +178,11 @@ SPH_SUM22(double, sphcore_sum2_d, sphcore_sum22_d)
 SPH_SUM22(float, sphcore_sum2_f, sphcore_sum22_f)
 
 /* AVX2 + FMA, where x86 dispatch is built: phase 1 the intrinsics rows of _pairrow_avx2.h, phase 2
- * the portable sums above compiled for AVX2 (scalar code: gcc does not vectorise them, and neither
- * hardware gathers nor vectors built from scalar loads beat it there -- phase 2 waits on its
- * scattered records, see _pairrow_avx2.h).  gcc may fuse a sum's multiply with its subtraction here,
- * so the partner's -c r_ij can differ from the owner's product in the last bit (momentum to
- * rounding, as on AVX-512 the row sums). */
+ * the portable sums above compiled for AVX2 (gcc does not vectorise their loop, it only pairs a few
+ * operations two-wide; neither hardware gathers nor vectors built from scalar loads beat that code
+ * -- phase 2 waits on its scattered records, see _pairrow_avx2.h).  gcc may fuse a sum's multiply
+ * with its subtraction here, so the partner's -c r_ij can differ from the owner's product in the
+ * last bit (momentum to rounding, as on AVX-512 the row sums). */
 #if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__) && !defined(SPHCORE_NO_DISPATCH)
 #include "_pairrow_avx2.h"
 #undef SPH_ROW_ATTR

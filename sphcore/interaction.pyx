@@ -294,7 +294,9 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
     cdef int flags = ((SPH_ROW_VISCOUS if pc.viscous else 0) | (SPH_ROW_SAME_MASS if same_mass else 0)
                       | (SPH_ROW_SAME_MU if same_mu else 0))
     # both phases' dynamic chunks: 512 row pairs, fewer in a small run so that each thread takes at
-    # least 8 (a chunk of 512 is a tenth of a 1e4-particle run's rows at 2 threads: the last one decides)
+    # least 8 (a chunk of 512 is a tenth of a 1e4-particle run's rows at 2 threads: the last one decides),
+    # but no fewer than 16 (below 128 row pairs a thread, fewer chunks: Simulation runs its smallest
+    # scenes on fewer threads anyway)
     cdef Py_ssize_t chunk = max(16, min(512, nh // (8 * max(threads, 1))))
     with nogil:
         if not pc.diffusion:

@@ -82,16 +82,20 @@ def test_every_isa_matches_the_brute_force_equations(scene_and_reference, isa, p
 def test_isa_scenes_cover_every_row_tail():
     # the premise of the ISA test above for reftable's vector kernels: a row of k pairs ends in a partial
     # vector of k mod lanes (AVX2: 4 / 8 lanes, AVX-512: 8 / 16) with its own index padding, lane mask and
-    # buffered record store, and two rows of unequal length run side by side; the scenes must hold every
-    # remainder up to 16, empty rows and rows of more than two 8-lane vectors
-    lengths = []
+    # record stores, and the kernels run rows 2h and 2h + 1 side by side; the scenes must hold every
+    # remainder up to 16, empty rows, rows of more than two 8-lane vectors, and non-empty row pairs
+    # (2h, 2h + 1) of unequal lengths
+    lengths, unequal = [], 0
     for f in SCENES.values():
         sim = sphcore.Simulation(f(), strategy="reftable")
         sim.evaluate()
-        lengths.append(np.diff(sim._lists.off))
+        rows = np.diff(sim._lists.off)
+        lengths.append(rows)
+        a, b = rows[0:len(rows) - 1:2], rows[1::2]
+        unequal += int(((a > 0) & (b > 0) & (a != b)).sum())
     lengths = np.concatenate(lengths)
     assert set(range(16)) <= set(lengths % 16)
-    assert (lengths == 0).any() and (lengths > 16).any()
+    assert (lengths == 0).any() and (lengths > 16).any() and unequal > 0
 
 
 def test_isa_request_is_capped_and_reported():
