@@ -177,6 +177,17 @@ SPH_ROW2(float, sphcore_row_f, sphcore_row2_f)
 SPH_SUM22(double, sphcore_sum2_d, sphcore_sum22_d)
 SPH_SUM22(float, sphcore_sum2_f, sphcore_sum22_f)
 
+/* The intrinsics kernels' two-row loop: VEC(S, k, end) is one vector (L lanes) of row S, ka .. ea and
+ * kb .. eb the ranges of rows a and b (advanced here); side by side while both have pairs, then the
+ * longer one's rest alone. */
+#define SPH_TWO_ROWS(VEC, L, ka, ea, kb, eb)                                                            \
+  for (; (ka) < (ea) && (kb) < (eb); (ka) += L, (kb) += L) {                                            \
+    VEC(a, ka, ea)                                                                                      \
+    VEC(b, kb, eb)                                                                                      \
+  }                                                                                                     \
+  for (; (ka) < (ea); (ka) += L) VEC(a, ka, ea)                                                         \
+  for (; (kb) < (eb); (kb) += L) VEC(b, kb, eb)
+
 /* AVX2 + FMA, where x86 dispatch is built: phase 1 the intrinsics rows of _pairrow_avx2.h, phase 2
  * the portable sums above compiled for AVX2 (gcc does not vectorise their loop, it only pairs a few
  * operations two-wide; neither hardware gathers nor vectors built from scalar loads beat that code

@@ -49,17 +49,11 @@ SPH_ROW256_ATTR static inline void sph_store_rec_ps(float *dst, __m256 r, int m)
   }
 }
 
-/* two rows side by side: as R_TWO in _pairrow_avx512.h */
-#define A_TWO(VEC, ka, ea, kb, eb)                                                                      \
-  for (; (ka) < (ea) && (kb) < (eb); (ka) += A_L, (kb) += A_L) {                                        \
-    VEC(a, ka, ea)                                                                                      \
-    VEC(b, kb, eb)                                                                                      \
-  }                                                                                                     \
-  for (; (ka) < (ea); (ka) += A_L) VEC(a, ka, ea)                                                       \
-  for (; (kb) < (eb); (kb) += A_L) VEC(b, kb, eb)
+/* two rows side by side (_pairrow.h) */
+#define A_TWO(VEC, ka, ea, kb, eb) SPH_TWO_ROWS(VEC, A_L, ka, ea, kb, eb)
 #define A_ATTR SPH_ROW256_ATTR
 
-/* float64: 4 lanes, int32 indices in a __m128i */
+/* float64: 4 lanes */
 #define A_NAME sphcore_row_d_avx2
 #define A_NAME2 sphcore_row2_d_avx2
 #define A_T double

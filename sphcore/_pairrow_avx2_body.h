@@ -12,13 +12,6 @@
  * minimum image is a compare-and, then a subtract and an add: the value of the AVX-512 and portable
  * ones.  Not a header of its own: it undefines its macros at the end, ready for the next
  * instantiation. */
-#define A_CONSTS_COMMON                                                                                 \
-  const A_V zero = A_ZERO();                                                                            \
-  const A_V Lx = A_SET1((A_T)box[0]), Ly = A_SET1((A_T)box[1]), Lz = A_SET1((A_T)box[2]);              \
-  const A_V hx = A_SET1(periodic & 1 ? (A_T)(0.5 * box[0]) : (A_T)INFINITY),                            \
-            hy = A_SET1(periodic & 2 ? (A_T)(0.5 * box[1]) : (A_T)INFINITY),                            \
-            hz = A_SET1(periodic & 4 ? (A_T)(0.5 * box[2]) : (A_T)INFINITY);                            \
-  const A_V nhx = A_SUB(zero, hx), nhy = A_SUB(zero, hy), nhz = A_SUB(zero, hz);
 #define A_MINIMAGE1(d, h, nh, L)                                                                        \
   d = A_SUB(d, A_AND(A_CMP(d, h, _CMP_GT_OQ), L));                                                      \
   d = A_ADD(d, A_AND(A_CMP(d, nh, _CMP_LT_OQ), L));
@@ -28,9 +21,9 @@
     A_MINIMAGE1(dy, hy, nhy, Ly)                                                                        \
     A_MINIMAGE1(dz, hz, nhz, Lz)                                                                        \
   }
-/* A_L indices from p: whole if cnt == A_L, else the cnt there and the first one repeated; and the
- * lane mask of the cnt valid lanes (all ones for a whole vector) */
-#define A_INDICES(p, cnt, lanes, ip)                                                               \
+/* the vector's A_L indices as ip: p itself for a whole vector (cnt == A_L), else a copy of the cnt
+ * at p padded with the first; and the lane mask of the cnt valid lanes (all ones for a whole vector) */
+#define A_INDICES(p, cnt, lanes, ip)                                                                    \
   int32_t t_[A_L];                                                                                      \
   const int32_t *ip = (p);                                                                              \
   if ((cnt) == A_L) {                                                                                   \
@@ -48,9 +41,13 @@
     A_LD1(q_);                                                                                          \
   })
 
-/* ---- phase 1: the row's pairs, records into fb[2k ...] ------------------------------------------- */
 #define A_CONSTS                                                                                        \
-  A_CONSTS_COMMON                                                                                       \
+  const A_V zero = A_ZERO();                                                                            \
+  const A_V Lx = A_SET1((A_T)box[0]), Ly = A_SET1((A_T)box[1]), Lz = A_SET1((A_T)box[2]);              \
+  const A_V hx = A_SET1(periodic & 1 ? (A_T)(0.5 * box[0]) : (A_T)INFINITY),                            \
+            hy = A_SET1(periodic & 2 ? (A_T)(0.5 * box[1]) : (A_T)INFINITY),                            \
+            hz = A_SET1(periodic & 4 ? (A_T)(0.5 * box[2]) : (A_T)INFINITY);                            \
+  const A_V nhx = A_SUB(zero, hx), nhy = A_SUB(zero, hy), nhz = A_SUB(zero, hz);                      \
   const A_V inv2h = A_SET1(inv2h_), gradc = A_SET1(gradc_), eta2 = A_SET1(eta2_), xi4 = A_SET1(xi4_),    \
             one = A_SET1((A_T)1);
 #define A_ROWSTATE(S, I)                                                                                \
@@ -64,7 +61,7 @@
     const int64_t left = (k1) - (k);                                                                    \
     const int cnt = left >= A_L ? A_L : (int)left;                                                      \
     A_V lanes;                                                                                          \
-    A_INDICES(pj + (k), cnt, lanes, jp)                                                                 \
+    A_INDICES(pj + (k), cnt, lanes, jp)                                                                \
     A_V dx, dy, dz, vxj, vyj, vzj;                                                                      \
     const A_T *px_[A_L], *pv_[A_L];                                                                     \
     for (int o_ = 0; o_ < A_L; o_++) {                                                                  \
@@ -153,7 +150,6 @@ A_ATTR static inline void A_NAME2(
   A_ROWSUMS(b, acc3 + 3, drho1 + 1)
 }
 
-#undef A_CONSTS_COMMON
 #undef A_MINIMAGE1
 #undef A_MINIMAGE
 #undef A_INDICES

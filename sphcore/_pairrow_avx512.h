@@ -57,13 +57,7 @@ static const int64_t sph_ilv_d[2][8] __attribute__((aligned(64))) = {{0, 8, 1, 9
 
 /* Two rows (particles) a and b side by side, vector by vector (R_NAME2, R_SUM2_NAME2): VEC(S, k, end) is one
  * vector of row S; ka .. ea and kb .. eb the two ranges (advanced here), the longer one's rest alone. */
-#define R_TWO(VEC, ka, ea, kb, eb)                                                                      \
-  for (; (ka) < (ea) && (kb) < (eb); (ka) += R_L, (kb) += R_L) {                                        \
-    VEC(a, ka, ea)                                                                                      \
-    VEC(b, kb, eb)                                                                                      \
-  }                                                                                                     \
-  for (; (ka) < (ea); (ka) += R_L) VEC(a, ka, ea)                                                       \
-  for (; (kb) < (eb); (kb) += R_L) VEC(b, kb, eb)
+#define R_TWO(VEC, ka, ea, kb, eb) SPH_TWO_ROWS(VEC, R_L, ka, ea, kb, eb)
 
 /* float64: 8 lanes, int32 indices in a __m256i */
 #define R_NAME sphcore_row_d_avx512
