@@ -49,8 +49,6 @@ SPH_ROW256_ATTR static inline void sph_store_rec_ps(float *dst, __m256 r, int m)
   }
 }
 
-/* two rows side by side (_pairrow.h) */
-#define A_TWO(VEC, ka, ea, kb, eb) SPH_TWO_ROWS(VEC, A_L, ka, ea, kb, eb)
 #define A_ATTR SPH_ROW256_ATTR
 
 /* float64: 4 lanes */
@@ -131,7 +129,6 @@ SPH_ROW256_ATTR static inline void sph_store_rec_ps(float *dst, __m256 r, int m)
                 _mm_load_ss((P)[a + 3]), 0x30)
 #define A_LD1(P) _mm256_insertf128_ps(_mm256_castps128_ps256(A_QUADF(P, 0)), A_QUADF(P, 4), 1)
 #include "_pairrow_avx2_body.h"
-#undef A_TWO
 #undef A_PAIRF
 #undef A_QUADF
 #undef A_ATTR

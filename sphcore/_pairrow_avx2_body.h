@@ -119,36 +119,17 @@
   (A)[2] = A_HSUM(az##S);                                                                               \
   (D)[0] = A_HSUM(dr##S);
 
-/* row i: pairs k0 .. k1 */
-A_ATTR static inline void A_NAME(
-    const A_T *restrict x, const A_T *restrict v, const A_T *restrict mass, const A_T *restrict pr,
-    const A_T *restrict qm, const A_T *restrict mu, const int32_t *restrict pj, int64_t k0, int64_t k1,
-    int64_t i, A_T inv2h_, A_T gradc_, A_T eta2_, A_T xi4_, int flags, int periodic,
-    const double *box, A_T *restrict fb, A_T *restrict acc3, A_T *restrict drho1) {
-  if (k0 == k1) {                   /* no pairs (most wall particles): no set-up, no horizontal sums */
-    acc3[0] = acc3[1] = acc3[2] = drho1[0] = (A_T)0;
-    return;
-  }
-  A_CONSTS
-  A_ROWSTATE(a, i)
-  for (int64_t k = k0; k < k1; k += A_L) A_VEC(a, k, k1)
-  A_ROWSUMS(a, acc3, drho1)
-}
-
-/* rows i (pairs k0 .. k1) and i + 1 (k1 .. k2), interleaved, both non-empty; OUT acc3[0 .. 5], drho1[0 .. 1] */
-A_ATTR static inline void A_NAME2(
-    const A_T *restrict x, const A_T *restrict v, const A_T *restrict mass, const A_T *restrict pr,
-    const A_T *restrict qm, const A_T *restrict mu, const int32_t *restrict pj, int64_t k0, int64_t k1,
-    int64_t k2, int64_t i, A_T inv2h_, A_T gradc_, A_T eta2_, A_T xi4_, int flags, int periodic,
-    const double *box, A_T *restrict fb, A_T *restrict acc3, A_T *restrict drho1) {
-  A_CONSTS
-  A_ROWSTATE(a, i)
-  A_ROWSTATE(b, i + 1)
-  int64_t ka = k0, kb = k1;
-  A_TWO(A_VEC, ka, k1, kb, k2)
-  A_ROWSUMS(a, acc3, drho1)
-  A_ROWSUMS(b, acc3 + 3, drho1 + 1)
-}
+/* the two row functions (_pairrow_rowfns.h) */
+#define RF_NAME A_NAME
+#define RF_NAME2 A_NAME2
+#define RF_T A_T
+#define RF_L A_L
+#define RF_ATTR A_ATTR
+#define RF_CONSTS A_CONSTS
+#define RF_ROWSTATE A_ROWSTATE
+#define RF_VEC A_VEC
+#define RF_ROWSUMS A_ROWSUMS
+#include "_pairrow_rowfns.h"
 
 #undef A_MINIMAGE1
 #undef A_MINIMAGE

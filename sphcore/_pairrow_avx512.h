@@ -55,8 +55,9 @@ static const int64_t sph_ilv_d[2][8] __attribute__((aligned(64))) = {{0, 8, 1, 9
 
 #define R_ATTR SPH_ROW512_ATTR
 
-/* Two rows (particles) a and b side by side, vector by vector (R_NAME2, R_SUM2_NAME2): VEC(S, k, end) is one
- * vector of row S; ka .. ea and kb .. eb the two ranges (advanced here), the longer one's rest alone. */
+/* Two particles a and b side by side, vector by vector (R_SUM2_NAME2; the row kernels call SPH_TWO_ROWS
+ * through _pairrow_rowfns.h): VEC(S, k, end) is one vector of S; ka .. ea and kb .. eb the two ranges
+ * (advanced here), the longer one's rest alone. */
 #define R_TWO(VEC, ka, ea, kb, eb) SPH_TWO_ROWS(VEC, R_L, ka, ea, kb, eb)
 
 /* float64: 8 lanes, int32 indices in a __m256i */

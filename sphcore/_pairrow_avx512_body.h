@@ -73,37 +73,17 @@
   (A)[2] = R_REDUCE(az##S);                                                                             \
   (D)[0] = R_REDUCE(dr##S);
 
-/* row i: pairs k0 .. k1 */
-R_ATTR static inline void R_NAME(
-    const R_T *restrict x, const R_T *restrict v, const R_T *restrict mass, const R_T *restrict pr,
-    const R_T *restrict qm, const R_T *restrict mu, const int32_t *restrict pj, int64_t k0, int64_t k1,
-    int64_t i, R_T inv2h_, R_T gradc_, R_T eta2_, R_T xi4_, int flags, int periodic,
-    const double *box, R_T *restrict fb, R_T *restrict acc3, R_T *restrict drho1) {
-  if (k0 == k1) {                   /* no pairs (most wall particles): no set-up, no horizontal sums */
-    acc3[0] = acc3[1] = acc3[2] = drho1[0] = (R_T)0;
-    return;
-  }
-  R_CONSTS
-  R_ROWSTATE(a, i)
-  for (int64_t k = k0; k < k1; k += R_L) R_VEC(a, k, k1)
-  R_ROWSUMS(a, acc3, drho1)
-}
-
-/* rows i (pairs k0 .. k1) and i + 1 (k1 .. k2), interleaved, both non-empty (the caller runs a pair with an
- * empty row through R_NAME: a test here slowed the float64 loop by 2-3 %); OUT acc3[0 .. 5], drho1[0 .. 1] */
-R_ATTR static inline void R_NAME2(
-    const R_T *restrict x, const R_T *restrict v, const R_T *restrict mass, const R_T *restrict pr,
-    const R_T *restrict qm, const R_T *restrict mu, const int32_t *restrict pj, int64_t k0, int64_t k1,
-    int64_t k2, int64_t i, R_T inv2h_, R_T gradc_, R_T eta2_, R_T xi4_, int flags, int periodic,
-    const double *box, R_T *restrict fb, R_T *restrict acc3, R_T *restrict drho1) {
-  R_CONSTS
-  R_ROWSTATE(a, i)
-  R_ROWSTATE(b, i + 1)
-  int64_t ka = k0, kb = k1;
-  R_TWO(R_VEC, ka, k1, kb, k2)
-  R_ROWSUMS(a, acc3, drho1)
-  R_ROWSUMS(b, acc3 + 3, drho1 + 1)
-}
+/* the two row functions (_pairrow_rowfns.h) */
+#define RF_NAME R_NAME
+#define RF_NAME2 R_NAME2
+#define RF_T R_T
+#define RF_L R_L
+#define RF_ATTR R_ATTR
+#define RF_CONSTS R_CONSTS
+#define RF_ROWSTATE R_ROWSTATE
+#define RF_VEC R_VEC
+#define RF_ROWSUMS R_ROWSUMS
+#include "_pairrow_rowfns.h"
 #undef R_GATHER
 #undef R_CONSTS
 #undef R_ROWSTATE
