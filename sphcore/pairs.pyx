@@ -330,7 +330,7 @@ cdef object _shape(Py_ssize_t rows, Py_ssize_t width):
 
 def pool_buffer(dict pool, str name, Py_ssize_t size, dtype=np.int32, Py_ssize_t width=0, Py_ssize_t slack=0):
     """A (>= max(size, 1),) array -- (.., width) when width > 0 -- of dtype: pool[name] when it is large
-    enough and of that dtype, else a new one kept in pool (exact plus `slack` rows the first time, 10 %
+    enough and of that dtype and width, else a new one kept in pool (exact plus `slack` rows the first time, 10 %
     headroom once it grows; the pool's old one is freed first).  Rebuilding into the same pages spares the first-touch page
     faults of a fresh array, which at 1e6+ particles cost about as much as writing the list.  pool None:
     a fresh array every call.  Used for the pair list (pj, rev), reftable's pair buffers, the half-list
@@ -339,7 +339,7 @@ def pool_buffer(dict pool, str name, Py_ssize_t size, dtype=np.int32, Py_ssize_t
     if pool is None:
         return np.empty(_shape(size, width), dtype=dtype)
     buf = pool.get(name)
-    if buf is None or buf.shape[0] < size or buf.dtype != np.dtype(dtype):
+    if buf is None or buf.shape[0] < size or buf.dtype != np.dtype(dtype) or buf.shape[1:] != ((width,) if width > 0 else ()):
         grow = 1.0 if buf is None else 1.1
         pool[name] = buf = None
         rows = max(int(size * grow), size) + slack

@@ -347,21 +347,6 @@ def test_xdmf_loads_in_meshio(tmp_path, scene):
         assert np.array_equal(points, res.frame(0).x)
 
 
-@pytest.fixture
-def sigint_handler():
-    """Run the test under the given SIGINT handler, whatever the process started with (a shell's
-    background job, e.g. `.ci/run &` without job control, inherits SIGINT ignored, and Python then
-    installs no KeyboardInterrupt handler); restored afterwards."""
-    saved = []
-
-    def use(handler):
-        saved.append(signal.signal(signal.SIGINT, handler))
-
-    yield use
-    if saved:
-        signal.signal(signal.SIGINT, saved[0])
-
-
 def test_ctrl_c_inside_write_frame_is_deferred_until_the_frame_is_complete(tmp_path, monkeypatch, sigint_handler):
     sigint_handler(signal.default_int_handler)
     sim = sphcore.Simulation(dam2(), threads=1)

@@ -283,6 +283,25 @@ def test_reference_table_threads_split_rows(threads):
         np.testing.assert_array_equal(own, np.repeat(np.arange(m), counts[:m]))
 
 
+def test_pool_buffer_reuses_only_a_buffer_of_the_asked_shape_and_dtype():
+    # a kept buffer is handed out again while it is large enough and of the dtype and width asked for;
+    # otherwise a new one takes its place (was: the width was not compared, so a (.., 2) buffer could
+    # come back for a request of (.., 4))
+    pool = {}
+    a = pairs.pool_buffer(pool, "b", 100, np.float32, 2, slack=16)
+    assert a.shape == (116, 2) and a.dtype == np.float32
+    assert pairs.pool_buffer(pool, "b", 110, np.float32, 2) is a                     # fits: the same one
+    b = pairs.pool_buffer(pool, "b", 100, np.float32, 4)
+    assert b.shape[1:] == (4,) and b.shape[0] >= 100 and pool["b"] is b            # another width
+    c = pairs.pool_buffer(pool, "b", 100, np.float64, 4)
+    assert c.dtype == np.float64 and c.shape[1:] == (4,)                           # another dtype
+    d = pairs.pool_buffer(pool, "b", 1000, np.float64, 4)
+    assert d.shape[0] >= 1000 and d is not c                                       # larger
+    e = pairs.pool_buffer(pool, "b", 50, np.float64)
+    assert e.ndim == 1 and e.shape[0] >= 50                                        # no width: flat
+    assert pairs.pool_buffer(None, "b", 0, np.int32).shape == (1,)                 # no pool: a fresh one
+
+
 def test_wall_wall_pairs_are_not_listed():
     x = _random_set(300, 2, 7)
     kind = (x[:, 1] < 0.3).astype(int)

@@ -32,7 +32,9 @@ def same_state(a, b):
 
 
 CHILD = textwrap.dedent("""
-    import sys, numpy as np, sphcore
+    import signal, sys, numpy as np, sphcore
+    signal.signal(signal.SIGINT, signal.default_int_handler)   # as a terminal's Ctrl-C: a shell's background
+                                                               # job would start with SIGINT ignored
     sc = sphcore.scenes.dam_break(dim=2, dx=0.02)
     sim = sphcore.Simulation(sc, threads=1)
     sim.step(2)
@@ -299,10 +301,11 @@ def test_every_method_and_view_is_refused_from_another_thread_while_one_runs(mon
     assert sim.state.x.shape == (sim.n, 2)          # and free again afterwards
 
 
-def test_a_stop_request_after_the_last_look_is_raised_once_the_file_is_final(tmp_path):
+def test_a_stop_request_after_the_last_look_is_raised_once_the_file_is_final(tmp_path, sigint_handler):
     """Ctrl-C during the run's last report (after its loop last looked) is not lost: run() finalises the file
     and then raises it (was: dropped with the handler, the run returned "done" and a scheduler's stop was
     ignored)."""
+    sigint_handler(signal.default_int_handler)
     path = str(tmp_path / "s.h5")
     sim = sphcore.Simulation(dam(), threads=1)
     t_end = 0.004
@@ -343,9 +346,10 @@ def test_two_threads_reading_an_idle_simulation_take_turns():
     assert not errors, errors[:1]
 
 
-def test_a_stop_request_before_a_divergence_is_not_lost(tmp_path):
+def test_a_stop_request_before_a_divergence_is_not_lost(tmp_path, sigint_handler):
     """A Ctrl-C noted during the step that then diverges: run() writes the diverged file, then raises the
     signal (was: dropped, and a sweep that catches SimulationDiverged went on)."""
+    sigint_handler(signal.default_int_handler)
     path = str(tmp_path / "d.h5")
     sim = sphcore.Simulation(dam(), threads=1)
     real = sim._check_health
