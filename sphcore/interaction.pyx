@@ -39,7 +39,9 @@ and differs only in how the two halves reach the particles, which is the paper's
             prefetches the record and owner of the entry 128 ahead, since the table is read in order
             and its entries are independent loads (without the prefetch the two scattered lines per
             entry cost more than the halved records save).  Interaction at 2e6 particles in 3D:
-            -20 % against the (F, G) records of 32 B; memory 1.92 -> 1.44 KB per particle.  Running
+            -20 % against the (F, G) records of 32 B; memory 1.92 -> 1.44 KB per particle (float32's
+            (F, G), 16 B, was tried below AVX-512: phase 2 -20 %, phase 1 +30 %, no faster overall --
+            docs/BENCHMARKS.md, section 0.3).  Running
             the phases block by block (phase 2 right after phase 1 of each block of rows, to re-read
             records from the cache) was tried and measured no faster (docs/BENCHMARKS.md, section 3).
             Both phases take two rows (particles) a call, i and i + 1 side by side in one loop: a
