@@ -339,7 +339,8 @@ def pool_buffer(dict pool, str name, Py_ssize_t size, dtype=np.int32, Py_ssize_t
     if pool is None:
         return np.empty(_shape(size, width), dtype=dtype)
     buf = pool.get(name)
-    if buf is None or buf.shape[0] < size or buf.dtype != np.dtype(dtype) or buf.shape[1:] != ((width,) if width > 0 else ()):
+    if (buf is None or buf.shape[0] < size or buf.dtype != np.dtype(dtype)
+            or buf.shape[1:] != ((width,) if width > 0 else ())):
         grow = 1.0 if buf is None else 1.1
         pool[name] = buf = None
         rows = max(int(size * grow), size) + slack
