@@ -110,12 +110,9 @@ def _build_jobs():
     (interaction.c, the largest, bounds it) and a whole `pip wheel` 117 s against 225 s."""
     text = os.environ.get("SPHCORE_BUILD_JOBS", "").strip()
     if text:
-        try:
-            jobs = int(text)
-        except ValueError:
-            sys.exit(f"SPHCORE_BUILD_JOBS must be a whole number >= 1, got {text!r}")
+        jobs = int(text) if text.isdecimal() else 0
         if jobs < 1:
-            sys.exit(f"SPHCORE_BUILD_JOBS must be a whole number >= 1, got {jobs}")
+            sys.exit(f"SPHCORE_BUILD_JOBS must be a whole number >= 1, got {text!r}")
         return jobs
     try:
         return max(1, len(os.sched_getaffinity(0)))
