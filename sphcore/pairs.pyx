@@ -322,10 +322,10 @@ def build_half_list(const floating[:, ::1] x, const int8_t[::1] kind, const int6
     return off_np, np.asarray(pj)[:n_pairs]
 
 
-cdef object _shape(Py_ssize_t rows, Py_ssize_t width):
+cdef tuple _shape(Py_ssize_t rows, Py_ssize_t width):
     if width > 0:
         return (rows, width)
-    return rows
+    return (rows,)
 
 
 def pool_buffer(dict pool, str name, Py_ssize_t size, dtype=np.int32, Py_ssize_t width=0, Py_ssize_t slack=0):
@@ -340,7 +340,7 @@ def pool_buffer(dict pool, str name, Py_ssize_t size, dtype=np.int32, Py_ssize_t
         return np.empty(_shape(size, width), dtype=dtype)
     buf = pool.get(name)
     if (buf is None or buf.shape[0] < size or buf.dtype != np.dtype(dtype)
-            or buf.shape[1:] != ((width,) if width > 0 else ())):
+            or buf.shape[1:] != _shape(size, width)[1:]):
         grow = 1.0 if buf is None else 1.1
         pool[name] = buf = None
         rows = max(int(size * grow), size) + slack
