@@ -5,6 +5,7 @@ speed-vs-accuracy trade.  It reports; it never fails on a slow machine.
     python bench/bench.py                                  # quick table (3D periodic box, 1e4 and 1e5)
     python bench/bench.py --scene dam_break --n 1e4,1e5,1e6 --strategies all --threads 1,2 --json out.json
     python bench/bench.py --yardstick /tmp/ys/build/sph_limit_d_x86-64 --lattice 47   # side by side, same input
+    python bench/bench.py --pysph /path/to/venv/bin/pysph   # PySPH's 3D dam break beside sphcore's
     python bench/bench.py --reuse                           # neighbour-list reuse with a skin
     python bench/bench.py --physics                         # "model only what the scene needs"
     python bench/bench.py --trade --plot trade.png          # accuracy vs wall time, Pareto front
@@ -33,6 +34,7 @@ import json
 import math
 import os
 import platform
+import re
 import shutil
 import subprocess
 import sys
@@ -433,6 +435,82 @@ def print_yardstick(res, file=sys.stdout):
         res["ratios"][binary] = rat
 
 
+# ----------------------------------------------------------------------------- PySPH side by side
+# PySPH's own 3D dam break example (SPHERIC test 2: dx 0.02, h = 1.3 dx, 143,051 particles), run twice with
+# --max-steps; the difference of the two run times over the difference of the steps is the time a step
+# takes, with the set-up, the code generation and the first steps' warm-up cancelled.  The example
+# integrates with EPEC (PySPH's EPECIntegrator: evaluate, predict, evaluate, correct), so a step is two
+# acceleration evaluations, each with its neighbour update.
+PYSPH_STEPS = (10, 50)
+PYSPH_EVALUATIONS_PER_STEP = 2
+PYSPH_HDX = 1.3
+
+
+class PySPHError(ValueError):
+    """A --pysph command that is not PySPH's `pysph` (no run time or particle count in its output)."""
+
+
+def _run_pysph(exe, dx, threads, steps, workdir):
+    """One run of PySPH's dam_break_3d at `dx` on `threads` OpenMP threads: (run seconds, particles)."""
+    env = dict(os.environ, OMP_NUM_THREADS=str(threads))
+    cmd = [exe, "run", "dam_break_3d", "--openmp", "--dx", repr(float(dx)), "--max-steps", str(steps),
+           "--disable-output", "-d", workdir]
+    out = subprocess.run(cmd, capture_output=True, text=True, env=env, check=True).stdout
+    took = re.search(r"Run took:\s*([0-9.eE+-]+)\s*secs", out)
+    total = re.search(r"Total:\s*([0-9]+)", out)
+    if not took or not total:
+        raise PySPHError(f"--pysph {exe}: printed no 'Run took: ... secs' and 'Total: N' lines: not PySPH's "
+                         f"pysph command?")
+    return float(took.group(1)), int(total.group(1))
+
+
+def pysph_study(exe, scene, strategies, threads, steps, repeat, rounds, dx=0.02):
+    """PySPH's 3D dam break beside sphcore's (float64, `threads` threads each), alternating for `rounds`
+    rounds; every figure is the fastest round's.  ns per particle per acceleration evaluation: PySPH's from
+    the two runs' difference (PYSPH_STEPS), sphcore's the whole step (neighbour + interaction + update; the
+    bench integrates with one evaluation a step)."""
+    res = {"pysph": {"command": exe, "example": "dam_break_3d", "dx": dx, "hdx": PYSPH_HDX, "steps": list(PYSPH_STEPS),
+                     "evaluations_per_step": PYSPH_EVALUATIONS_PER_STEP, "ns_per_particle_eval": math.inf,
+                     "rounds": []},
+           "sphcore": {}, "threads": threads, "rounds": rounds}
+    short, long_ = PYSPH_STEPS
+    tmp = tempfile.mkdtemp()
+    try:
+        for _ in range(rounds):
+            runs = [_run_pysph(exe, dx, threads, s, os.path.join(tmp, str(s))) for s in PYSPH_STEPS]
+            n_py = runs[1][1]
+            ns = 1e9 * (runs[1][0] - runs[0][0]) / ((long_ - short) * PYSPH_EVALUATIONS_PER_STEP * n_py)
+            res["pysph"]["rounds"].append({"run_s": [r[0] for r in runs], "ns_per_particle_eval": ns})
+            res["pysph"]["n_particles"] = n_py
+            if ns > 0:                      # (a run slowed by the host more than the step difference: no figure)
+                res["pysph"]["ns_per_particle_eval"] = min(res["pysph"]["ns_per_particle_eval"], ns)
+            for strategy in strategies:
+                rec = run_config(scene, strategy, "float64", threads, steps, repeat=repeat)
+                cur = res["sphcore"].get(strategy)
+                if cur is None or rec["ns_per_particle_eval"] < cur["ns_per_particle_eval"]:
+                    res["sphcore"][strategy] = rec
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    py = res["pysph"]["ns_per_particle_eval"]
+    for rec in res["sphcore"].values():
+        rec["speedup_vs_pysph"] = py / rec["ns_per_particle_eval"] if math.isfinite(py) else None
+    return res
+
+
+def print_pysph(res, file=sys.stdout):
+    p = res["pysph"]
+    print(f"side by side with PySPH's {p['example']} (dx {p['dx']:g}, h = {p['hdx']:g} dx, {p['evaluations_per_step']} "
+          f"evaluations a step), float64, {res['threads']} thread(s), ns per particle per evaluation, fastest of "
+          f"{res['rounds']} alternating round(s):", file=file)
+    shown = f"{p['ns_per_particle_eval']:8.1f}" if math.isfinite(p["ns_per_particle_eval"]) else "     n/a"
+    print(f"  PySPH            N = {p.get('n_particles', 0):>8}  {shown}  (steps {p['steps'][0]} and "
+          f"{p['steps'][1]}, the difference timed)", file=file)
+    for strategy, rec in res["sphcore"].items():
+        sp = rec["speedup_vs_pysph"]
+        print(f"  sphcore {strategy:<8} N = {rec['n_particles']:>8}  {rec['ns_per_particle_eval']:8.1f}  "
+              + (f"{sp:.1f}x PySPH" if sp is not None else "(no PySPH figure)"), file=file)
+
+
 # ----------------------------------------------------------------------------- list reuse
 def reuse_study(scene, threads, steps, skins=(0.0, 0.1, 0.2, 0.4), strategy="reftable", precision="float64",
                 rows=None):
@@ -614,10 +692,10 @@ def _options(ap, args, nproc):
     for opt in ("steps", "repeat", "rounds", "sweep_rounds", "reps", "lattice"):
         if getattr(args, opt) < 1:
             ap.error(f"--{opt.replace('_', '-')} {getattr(args, opt)}: must be >= 1")
-    modes = [m for m in ("yardstick", "reuse", "physics", "trade") if getattr(args, m) not in (None, False)]
+    modes = [m for m in ("yardstick", "pysph", "reuse", "physics", "trade") if getattr(args, m) not in (None, False)]
     if len(modes) > 1:
         ap.error(f"--{modes[0]} and --{modes[1]}: one study per run")
-    for opt in ("yardstick", "json", "plot", "threads"):
+    for opt in ("yardstick", "pysph", "json", "plot", "threads"):
         if getattr(args, opt) is not None and not getattr(args, opt).strip():
             ap.error(f"--{opt}: empty value")
     if args.plot and not args.trade:
@@ -629,9 +707,10 @@ def _options(ap, args, nproc):
     if args.integrator not in INTEGRATORS:
         ap.error(f"--integrator {args.integrator!r}: must be one of {', '.join(INTEGRATORS)}")
     o = argparse.Namespace(
-        scenes=names("--scene", args.scene or "periodic_box", SCENES),
+        scenes=names("--scene", args.scene or ("dam_break" if args.pysph else "periodic_box"), SCENES),
         dims=ints("--dim", args.dim, 2, 3),
-        ns=ints("--n", args.n or "1e4,1e5", 1, DEFAULT_MAX_PARTICLES),
+        # (--pysph: 52,000 fluid particles make 148,728 with the walls, against PySPH's 143,051)
+        ns=ints("--n", args.n or ("5.2e4" if args.pysph else "1e4,1e5"), 1, DEFAULT_MAX_PARTICLES),
         strategies=(list(STRATEGIES) if args.strategies == "all"
                     else names("--strategies", args.strategies, STRATEGIES)),
         precisions=names("--precision", args.precision, PRECISIONS),
@@ -649,6 +728,17 @@ def _options(ap, args, nproc):
                 o.yardstick.append(b)
         if not o.yardstick:
             ap.error("--yardstick: empty list")
+    if not (math.isfinite(args.pysph_dx) and args.pysph_dx > 0):
+        ap.error(f"--pysph-dx {args.pysph_dx}: must be a finite spacing > 0")
+    if args.pysph:
+        if not (os.path.isfile(args.pysph) and os.access(args.pysph, os.X_OK)):
+            ap.error(f"--pysph {args.pysph}: not an executable file (PySPH's `pysph` command, e.g. "
+                     f"a venv's bin/pysph)")
+        if "float64" not in o.precisions:
+            ap.error(f"--pysph: PySPH runs in float64, so the comparison does; --precision {args.precision} "
+                     f"has no float64")
+        if o.scenes != ["dam_break"] or o.dims != [3]:
+            ap.error("--pysph: compares the 3D dam break; drop --scene / --dim (or give dam_break and 3)")
     from sphcore.cli import UsageError, _check_writable
 
     for opt in ("json", "plot"):
@@ -701,7 +791,12 @@ def main(argv=None):
     ap.add_argument("--json", default=None, help="write one record per configuration to this file")
     ap.add_argument("--yardstick", default=None,
                     help="built yardstick binaries, comma list (side-by-side run; e.g. the _x86-64 and _native builds)")
-    ap.add_argument("--rounds", type=int, default=3, help="alternating yardstick/sphcore rounds (best round counts)")
+    ap.add_argument("--pysph", default=None,
+                    help="PySPH's `pysph` command (e.g. a venv's bin/pysph): its dam_break_3d beside sphcore's 3D "
+                         "dam break, float64, the last --threads, --rounds alternating rounds")
+    ap.add_argument("--pysph-dx", type=float, default=0.02, help="PySPH's dam_break_3d particle spacing (--pysph)")
+    ap.add_argument("--rounds", type=int, default=3,
+                    help="alternating yardstick/sphcore (or PySPH/sphcore) rounds (best round counts)")
     ap.add_argument("--sweep-rounds", type=int, default=1,
                     help="rounds over the whole configuration sweep, each configuration's fastest round counts "
                          "(the host's speed drifts over minutes: a sweep in increasing N would show the drift "
@@ -804,6 +899,22 @@ def _study(ap, args, o, threads, out) -> int:
                 print(f"\n[{prec}, {T} thread(s)]")
                 print_yardstick(res)
                 out.setdefault("yardstick", []).append(res)
+    elif args.pysph:
+        sc = _scene_or_error(ap, "dam_break", 3, o.ns[0], integrator=args.integrator)
+        strategies = ["reftable", "stencil"] if args.strategies == "all" else o.strategies
+        try:
+            res = pysph_study(args.pysph, sc, strategies, threads[-1], args.steps, args.repeat, args.rounds,
+                              dx=args.pysph_dx)
+        except subprocess.CalledProcessError as exc:
+            last = ((exc.stderr or "").strip() or (exc.stdout or "").strip()).splitlines()[-1:] or [""]
+            print(f"bench: error: --pysph {exc.cmd[0]}: exited with code {exc.returncode}"
+                  + (f": {last[0]}" if last[0] else ""), file=sys.stderr)
+            return 1
+        except PySPHError as exc:
+            print(f"bench: error: {exc}", file=sys.stderr)
+            return 1
+        print_pysph(res)
+        out["pysph"] = res
     elif args.reuse:
         sc = _scene_or_error(ap, o.scenes[0], o.dims[0], o.ns[0], integrator=args.integrator)
         for skin in (0.1, 0.2, 0.4):       # the skins the study runs, checked before the first one

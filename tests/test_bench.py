@@ -24,6 +24,12 @@ def _bench():
     (["--physics", "--dim", "2", "--n", "1", "--threads", "1"], "--n 1: scene 'dam_break': builder.params: a = 0.25 "
                                                                  "must be >= dx"),
     (["--reuse", "--dim", "2", "--n", "36", "--threads", "1"], "skin 0.2: periodic axis 0: domain length 0.06"),
+    (["--pysph", "/nonexistent/pysph"], "--pysph /nonexistent/pysph: not an executable file"),
+    (["--pysph", "/bin/sh", "--precision", "float32"], "--pysph: PySPH runs in float64"),
+    (["--pysph", "/bin/sh", "--scene", "periodic_box"], "--pysph: compares the 3D dam break"),
+    (["--pysph", "/bin/sh", "--dim", "2"], "--pysph: compares the 3D dam break"),
+    (["--pysph", "/bin/sh", "--pysph-dx", "0"], "--pysph-dx 0.0: must be a finite spacing > 0"),
+    (["--pysph", "/bin/sh", "--reuse"], "--pysph and --reuse: one study per run"),
 ])
 def test_bad_options_are_one_line_naming_the_option(capsys, args, words):
     with pytest.raises(SystemExit) as e:
@@ -187,3 +193,50 @@ def test_the_recorded_trade_table_is_the_one_the_record_gives():
     rows = json.load(open(os.path.join(root, "docs", "bench", "trade.json")))["trade"]
     doc = open(os.path.join(root, "docs", "BENCHMARKS.md")).read()
     assert _bench().trade_doc_table(rows) in doc
+
+
+def _fake_pysph(tmp_path, body):
+    """A stand-in for PySPH's `pysph` command: a Python script; `body` sees argv, steps and the log file."""
+    import sys
+
+    exe = tmp_path / "pysph"
+    exe.write_text(f"#!{sys.executable}\nimport os, sys, json\nargv = sys.argv[1:]\n"
+                   f"steps = int(argv[argv.index('--max-steps') + 1])\n"
+                   f"with open({str(tmp_path / 'calls.jsonl')!r}, 'a') as f:\n"
+                   f"    f.write(json.dumps([argv, os.environ.get('OMP_NUM_THREADS')]) + '\\n')\n" + body)
+    exe.chmod(0o755)
+    return exe
+
+
+def test_pysph_side_by_side_times_the_difference_of_two_runs(tmp_path):
+    """PySPH's figure is (run time at 50 steps - at 10) / (40 steps x 2 evaluations x particles): a fake
+    `pysph` whose run time is 0.7 s + 0.012 s a step, with 1,000 particles, gives exactly 6,000 ns; its
+    set-up part (0.7 s) must cancel.  sphcore's side is a real run, and the ratio is PySPH's over it."""
+    exe = _fake_pysph(tmp_path, "print('Total: 1000')\nprint(f'Run took: {0.7 + 0.012 * steps:.6f} secs')\n")
+    out = tmp_path / "p.json"
+    bench = _bench()
+    assert bench.main(["--pysph", str(exe), "--n", "2000", "--threads", "1", "--rounds", "2", "--steps", "1",
+                       "--repeat", "1", "--strategies", "stencil", "--pysph-dx", "0.05", "--json", str(out)]) == 0
+    res = json.loads(out.read_text())["pysph"]
+    assert res["pysph"]["ns_per_particle_eval"] == pytest.approx(6000.0, rel=1e-9)
+    assert res["pysph"]["n_particles"] == 1000 and len(res["pysph"]["rounds"]) == 2
+    rec = res["sphcore"]["stencil"]
+    assert rec["precision"] == "float64" and rec["threads"] == 1 and rec["scene"] == "dam_break" and rec["dim"] == 3
+    assert rec["speedup_vs_pysph"] == pytest.approx(6000.0 / rec["ns_per_particle_eval"], rel=1e-12)
+    calls = [json.loads(line) for line in (tmp_path / "calls.jsonl").read_text().splitlines()]
+    assert [c[0][c[0].index("--max-steps") + 1] for c in calls] == ["10", "50", "10", "50"]
+    for argv, omp in calls:       # the example, its spacing, OpenMP on the thread count asked for, no output
+        assert argv[:2] == ["run", "dam_break_3d"] and "--openmp" in argv and "--disable-output" in argv
+        assert argv[argv.index("--dx") + 1] == "0.05" and omp == "1"
+
+
+def test_a_failing_or_foreign_pysph_command_is_one_line_and_exit_code_1(tmp_path, capsys):
+    bench = _bench()
+    args = ["--n", "2000", "--threads", "1", "--rounds", "1", "--steps", "1", "--repeat", "1", "--strategies", "stencil"]
+    bad = _fake_pysph(tmp_path, "sys.stderr.write('no module named compyle\\n')\nsys.exit(3)\n")
+    assert bench.main(["--pysph", str(bad)] + args) == 1
+    assert capsys.readouterr().err.strip() == f"bench: error: --pysph {bad}: exited with code 3: no module named compyle"
+    foreign = _fake_pysph(tmp_path, "print('hello')\n")
+    assert bench.main(["--pysph", str(foreign)] + args) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"bench: error: --pysph {foreign}: printed no 'Run took: ... secs'") and len(err.splitlines()) == 1
