@@ -464,15 +464,17 @@ def _run_pysph(exe, dx, threads, steps, workdir):
     return float(took.group(1)), int(total.group(1))
 
 
-def pysph_study(exe, scene, strategies, threads, steps, repeat, rounds, dx=0.02):
+def pysph_study(exe, scene, strategies, threads, steps, repeat, rounds, dx=0.02, res=None):
     """PySPH's 3D dam break beside sphcore's (float64, `threads` threads each), alternating for `rounds`
     rounds; every figure is the fastest round's.  ns per particle per acceleration evaluation: PySPH's from
     the two runs' difference (PYSPH_STEPS), sphcore's the whole step (neighbour + interaction + update; the
-    bench integrates with one evaluation a step)."""
-    res = {"pysph": {"command": exe, "example": "dam_break_3d", "dx": dx, "hdx": PYSPH_HDX, "steps": list(PYSPH_STEPS),
-                     "evaluations_per_step": PYSPH_EVALUATIONS_PER_STEP, "ns_per_particle_eval": math.inf,
-                     "rounds": []},
-           "sphcore": {}, "threads": threads, "rounds": rounds}
+    bench integrates with one evaluation a step).  `res` (a dict, filled in place) holds what the rounds
+    so far measured, so an interrupted study keeps them."""
+    res = {} if res is None else res
+    res.update(pysph={"command": exe, "example": "dam_break_3d", "dx": dx, "hdx": PYSPH_HDX, "steps": list(PYSPH_STEPS),
+                      "evaluations_per_step": PYSPH_EVALUATIONS_PER_STEP, "ns_per_particle_eval": math.inf,
+                      "rounds": []},
+               sphcore={}, threads=threads, rounds=0)
     short, long_ = PYSPH_STEPS
     tmp = tempfile.mkdtemp()
     try:
@@ -484,16 +486,16 @@ def pysph_study(exe, scene, strategies, threads, steps, repeat, rounds, dx=0.02)
             res["pysph"]["n_particles"] = n_py
             if ns > 0:                      # (a run slowed by the host more than the step difference: no figure)
                 res["pysph"]["ns_per_particle_eval"] = min(res["pysph"]["ns_per_particle_eval"], ns)
+            py = res["pysph"]["ns_per_particle_eval"]
             for strategy in strategies:
                 rec = run_config(scene, strategy, "float64", threads, steps, repeat=repeat)
                 cur = res["sphcore"].get(strategy)
                 if cur is None or rec["ns_per_particle_eval"] < cur["ns_per_particle_eval"]:
-                    res["sphcore"][strategy] = rec
+                    res["sphcore"][strategy] = cur = rec
+                cur["speedup_vs_pysph"] = py / cur["ns_per_particle_eval"] if math.isfinite(py) else None
+            res["rounds"] += 1
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    py = res["pysph"]["ns_per_particle_eval"]
-    for rec in res["sphcore"].values():
-        rec["speedup_vs_pysph"] = py / rec["ns_per_particle_eval"] if math.isfinite(py) else None
     return res
 
 
@@ -728,9 +730,14 @@ def _options(ap, args, nproc):
                 o.yardstick.append(b)
         if not o.yardstick:
             ap.error("--yardstick: empty list")
-    if not (math.isfinite(args.pysph_dx) and args.pysph_dx > 0):
-        ap.error(f"--pysph-dx {args.pysph_dx}: must be a finite spacing > 0")
+    if args.pysph_dx is not None:
+        if not args.pysph:
+            ap.error("--pysph-dx: sets the spacing of PySPH's dam break; add --pysph")
+        if not (math.isfinite(args.pysph_dx) and args.pysph_dx > 0):
+            ap.error(f"--pysph-dx {args.pysph_dx}: must be a finite spacing > 0")
     if args.pysph:
+        if len(o.ns) > 1:
+            ap.error(f"--pysph: one sphcore dam break at a time; --n {args.n} gives {len(o.ns)}")
         if not (os.path.isfile(args.pysph) and os.access(args.pysph, os.X_OK)):
             ap.error(f"--pysph {args.pysph}: not an executable file (PySPH's `pysph` command, e.g. "
                      f"a venv's bin/pysph)")
@@ -794,7 +801,9 @@ def main(argv=None):
     ap.add_argument("--pysph", default=None,
                     help="PySPH's `pysph` command (e.g. a venv's bin/pysph): its dam_break_3d beside sphcore's 3D "
                          "dam break, float64, the last --threads, --rounds alternating rounds")
-    ap.add_argument("--pysph-dx", type=float, default=0.02, help="PySPH's dam_break_3d particle spacing (--pysph)")
+    ap.add_argument("--pysph-dx", type=float, default=None,
+                    help="PySPH's dam_break_3d particle spacing (--pysph; default 0.02: 143,051 particles; sphcore's "
+                         "side is --n, default 5.2e4 fluid particles, 148,728 with its walls)")
     ap.add_argument("--rounds", type=int, default=3,
                     help="alternating yardstick/sphcore (or PySPH/sphcore) rounds (best round counts)")
     ap.add_argument("--sweep-rounds", type=int, default=1,
@@ -902,9 +911,10 @@ def _study(ap, args, o, threads, out) -> int:
     elif args.pysph:
         sc = _scene_or_error(ap, "dam_break", 3, o.ns[0], integrator=args.integrator)
         strategies = ["reftable", "stencil"] if args.strategies == "all" else o.strategies
+        out["pysph"] = res = {}      # (filled round by round: Ctrl-C keeps the rounds measured)
         try:
-            res = pysph_study(args.pysph, sc, strategies, threads[-1], args.steps, args.repeat, args.rounds,
-                              dx=args.pysph_dx)
+            pysph_study(args.pysph, sc, strategies, threads[-1], args.steps, args.repeat, args.rounds,
+                        dx=args.pysph_dx if args.pysph_dx is not None else 0.02, res=res)
         except subprocess.CalledProcessError as exc:
             last = ((exc.stderr or "").strip() or (exc.stdout or "").strip()).splitlines()[-1:] or [""]
             print(f"bench: error: --pysph {exc.cmd[0]}: exited with code {exc.returncode}"

@@ -30,6 +30,8 @@ def _bench():
     (["--pysph", "/bin/sh", "--dim", "2"], "--pysph: compares the 3D dam break"),
     (["--pysph", "/bin/sh", "--pysph-dx", "0"], "--pysph-dx 0.0: must be a finite spacing > 0"),
     (["--pysph", "/bin/sh", "--reuse"], "--pysph and --reuse: one study per run"),
+    (["--pysph", "/bin/sh", "--n", "1e4,2e4"], "--pysph: one sphcore dam break at a time; --n 1e4,2e4 gives 2"),
+    (["--pysph-dx", "0.03"], "--pysph-dx: sets the spacing of PySPH's dam break; add --pysph"),
 ])
 def test_bad_options_are_one_line_naming_the_option(capsys, args, words):
     with pytest.raises(SystemExit) as e:
@@ -240,3 +242,25 @@ def test_a_failing_or_foreign_pysph_command_is_one_line_and_exit_code_1(tmp_path
     assert bench.main(["--pysph", str(foreign)] + args) == 1
     err = capsys.readouterr().err.strip()
     assert err.startswith(f"bench: error: --pysph {foreign}: printed no 'Run took: ... secs'") and len(err.splitlines()) == 1
+
+
+def test_an_interrupted_pysph_study_keeps_its_rounds(tmp_path, monkeypatch, capsys):
+    """Ctrl-C in the second round: the first round's PySPH and sphcore figures are in --json."""
+    exe = _fake_pysph(tmp_path, "print('Total: 1000')\nprint(f'Run took: {0.7 + 0.012 * steps:.6f} secs')\n")
+    bench = _bench()
+    real, calls = bench.run_config, []
+
+    def run_config(*a, **kw):
+        calls.append(1)
+        if len(calls) > 1:
+            raise KeyboardInterrupt
+        return real(*a, **kw)
+
+    monkeypatch.setattr(bench, "run_config", run_config)
+    out = tmp_path / "p.json"
+    assert bench.main(["--pysph", str(exe), "--n", "2000", "--threads", "1", "--rounds", "3", "--steps", "1",
+                       "--repeat", "1", "--strategies", "stencil", "--json", str(out)]) == 130
+    d = json.loads(out.read_text())
+    assert d["interrupted"] is True and d["pysph"]["rounds"] == 1
+    assert len(d["pysph"]["pysph"]["rounds"]) == 2          # (the second round's PySPH runs came before Ctrl-C)
+    assert d["pysph"]["sphcore"]["stencil"]["speedup_vs_pysph"] > 0
