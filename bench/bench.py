@@ -891,6 +891,13 @@ def _write_json(out, path) -> int:
     return 0
 
 
+def _exited(opt, exc) -> str:
+    """The one line for a measuring stick's command that failed: its exit code and its last word (stderr's
+    last line, else stdout's)."""
+    last = ((exc.stderr or "").strip() or (exc.stdout or "").strip()).splitlines()[-1:] or [""]
+    return f"bench: error: {opt} {exc.cmd[0]}: exited with code {exc.returncode}" + (f": {last[0]}" if last[0] else "")
+
+
 def _study(ap, args, o, threads, out) -> int:
     if args.yardstick:
         for prec in o.precisions:
@@ -898,9 +905,7 @@ def _study(ap, args, o, threads, out) -> int:
                 try:
                     res = yardstick(o.yardstick, args.lattice, T, args.reps, prec, args.rounds)
                 except subprocess.CalledProcessError as exc:
-                    last = (exc.stderr or "").strip().splitlines()[-1:] or [""]
-                    print(f"bench: error: --yardstick {exc.cmd[0]}: exited with code {exc.returncode}"
-                          + (f": {last[0]}" if last[0] else ""), file=sys.stderr)
+                    print(_exited("--yardstick", exc), file=sys.stderr)
                     return 1
                 except YardstickError as exc:
                     ap.error(str(exc))
@@ -916,9 +921,7 @@ def _study(ap, args, o, threads, out) -> int:
             pysph_study(args.pysph, sc, strategies, threads[-1], args.steps, args.repeat, args.rounds,
                         dx=args.pysph_dx if args.pysph_dx is not None else 0.02, res=res)
         except subprocess.CalledProcessError as exc:
-            last = ((exc.stderr or "").strip() or (exc.stdout or "").strip()).splitlines()[-1:] or [""]
-            print(f"bench: error: --pysph {exc.cmd[0]}: exited with code {exc.returncode}"
-                  + (f": {last[0]}" if last[0] else ""), file=sys.stderr)
+            print(_exited("--pysph", exc), file=sys.stderr)
             return 1
         except PySPHError as exc:
             print(f"bench: error: {exc}", file=sys.stderr)
