@@ -443,6 +443,7 @@ def print_yardstick(res, file=sys.stdout):
 # acceleration evaluations, each with its neighbour update.
 PYSPH_STEPS = (10, 50)
 PYSPH_EVALUATIONS_PER_STEP = 2
+PYSPH_DX = 0.02      # the example's own spacing and smoothing length, passed to it explicitly
 PYSPH_HDX = 1.3
 
 
@@ -453,8 +454,8 @@ class PySPHError(ValueError):
 def _run_pysph(exe, dx, threads, steps, workdir):
     """One run of PySPH's dam_break_3d at `dx` on `threads` OpenMP threads: (run seconds, particles)."""
     env = dict(os.environ, OMP_NUM_THREADS=str(threads))
-    cmd = [exe, "run", "dam_break_3d", "--openmp", "--dx", repr(float(dx)), "--max-steps", str(steps),
-           "--disable-output", "-d", workdir]
+    cmd = [exe, "run", "dam_break_3d", "--openmp", "--dx", repr(float(dx)), "--hdx", repr(PYSPH_HDX),
+           "--max-steps", str(steps), "--disable-output", "-d", workdir]
     out = subprocess.run(cmd, capture_output=True, text=True, env=env, check=True).stdout
     took = re.search(r"Run took:\s*([0-9.eE+-]+)\s*secs", out)
     total = re.search(r"Total:\s*([0-9]+)", out)
@@ -464,7 +465,7 @@ def _run_pysph(exe, dx, threads, steps, workdir):
     return float(took.group(1)), int(total.group(1))
 
 
-def pysph_study(exe, scene, strategies, threads, steps, repeat, rounds, dx=0.02, res=None):
+def pysph_study(exe, scene, strategies, threads, steps, repeat, rounds, dx=PYSPH_DX, res=None):
     """PySPH's 3D dam break beside sphcore's (float64, `threads` threads each), alternating for `rounds`
     rounds; every figure is the fastest round's.  ns per particle per acceleration evaluation: PySPH's from
     the two runs' difference (PYSPH_STEPS), sphcore's the whole step (neighbour + interaction + update; the
@@ -919,7 +920,7 @@ def _study(ap, args, o, threads, out) -> int:
         out["pysph"] = res = {}      # (filled round by round: Ctrl-C keeps the rounds measured)
         try:
             pysph_study(args.pysph, sc, strategies, threads[-1], args.steps, args.repeat, args.rounds,
-                        dx=args.pysph_dx if args.pysph_dx is not None else 0.02, res=res)
+                        dx=args.pysph_dx if args.pysph_dx is not None else PYSPH_DX, res=res)
         except subprocess.CalledProcessError as exc:
             print(_exited("--pysph", exc), file=sys.stderr)
             return 1
@@ -927,7 +928,6 @@ def _study(ap, args, o, threads, out) -> int:
             print(f"bench: error: {exc}", file=sys.stderr)
             return 1
         print_pysph(res)
-        out["pysph"] = res
     elif args.reuse:
         sc = _scene_or_error(ap, o.scenes[0], o.dims[0], o.ns[0], integrator=args.integrator)
         for skin in (0.1, 0.2, 0.4):       # the skins the study runs, checked before the first one

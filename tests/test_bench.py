@@ -229,7 +229,7 @@ def test_pysph_side_by_side_times_the_difference_of_two_runs(tmp_path):
     assert [c[0][c[0].index("--max-steps") + 1] for c in calls] == ["10", "50", "10", "50"]
     for argv, omp in calls:       # the example, its spacing, OpenMP on the thread count asked for, no output
         assert argv[:2] == ["run", "dam_break_3d"] and "--openmp" in argv and "--disable-output" in argv
-        assert argv[argv.index("--dx") + 1] == "0.05" and omp == "1"
+        assert argv[argv.index("--dx") + 1] == "0.05" and argv[argv.index("--hdx") + 1] == "1.3" and omp == "1"
 
 
 def test_a_failing_or_foreign_pysph_command_is_one_line_and_exit_code_1(tmp_path, capsys):
