@@ -61,6 +61,7 @@ from sphcore.scenes import from_arrays  # noqa: E402
 
 FLOP_PER_PAIR = {True: 53, False: 45}   # (module docstring: the count)
 SCENES = ("periodic_box", "dam_break")   # make_scene's
+STUDY_STRATEGIES = ("reftable", "stencil")   # the studies' default (_study_strategies)
 
 
 # ----------------------------------------------------------------------------- scenes of a given size
@@ -788,7 +789,8 @@ def main(argv=None):
     ap.add_argument("--n", default=None, help="particle counts, comma list (default 1e4,1e5; e.g. 1e4,1e5,2e6): "
                                               "the periodic box's particles (rounded to a lattice side, at least "
                                               "6 per side), the dam break's fluid particles (walls come on top)")
-    ap.add_argument("--strategies", default="all", help="comma list or 'all'")
+    ap.add_argument("--strategies", default="all",
+                    help="comma list or 'all' (--pysph, --reuse, --physics: 'all' is reftable and stencil)")
     ap.add_argument("--threads", default=None, help="comma list (default 1..nproc)")
     ap.add_argument("--precision", default="float64,float32", help="comma list (--reuse, --physics: the first)")
     ap.add_argument("--steps", type=int, default=3, help="timed steps per batch")
@@ -899,6 +901,12 @@ def _exited(opt, exc) -> str:
     return f"bench: error: {opt} {exc.cmd[0]}: exited with code {exc.returncode}" + (f": {last[0]}" if last[0] else "")
 
 
+def _study_strategies(args, o):
+    """The strategies a --pysph / --reuse / --physics study runs: those --strategies names, or, left at 'all',
+    `reftable` (the paper's method) and `stencil` (the fastest), not the whole set."""
+    return list(STUDY_STRATEGIES) if args.strategies == "all" else o.strategies
+
+
 def _study(ap, args, o, threads, out) -> int:
     if args.yardstick:
         for prec in o.precisions:
@@ -916,7 +924,7 @@ def _study(ap, args, o, threads, out) -> int:
                 out.setdefault("yardstick", []).append(res)
     elif args.pysph:
         sc = _scene_or_error(ap, "dam_break", 3, o.ns[0], integrator=args.integrator)
-        strategies = ["reftable", "stencil"] if args.strategies == "all" else o.strategies
+        strategies = _study_strategies(args, o)
         out["pysph"] = res = {}      # (filled round by round: Ctrl-C keeps the rounds measured)
         try:
             pysph_study(args.pysph, sc, strategies, threads[-1], args.steps, args.repeat, args.rounds,
@@ -935,7 +943,7 @@ def _study(ap, args, o, threads, out) -> int:
                 sc.with_run(skin=skin)
             except ValueError as exc:
                 ap.error(f"--reuse --scene {o.scenes[0]} --dim {o.dims[0]} --n {o.ns[0]}: skin {skin}: {exc}")
-        strategies = ["reftable", "stencil"] if args.strategies == "all" else o.strategies
+        strategies = _study_strategies(args, o)
         out["reuse"] = rows = []
         for strategy in strategies:
             reuse_study(sc, threads[-1], args.steps, strategy=strategy, precision=o.precisions[0], rows=rows)
@@ -954,7 +962,7 @@ def _study(ap, args, o, threads, out) -> int:
         if bad:
             return 1
     elif args.physics:
-        strategies = ["reftable", "stencil"] if args.strategies == "all" else o.strategies
+        strategies = _study_strategies(args, o)
         scenes = {label: _scene_or_error(ap, name, o.dims[0], o.ns[0], integrator=args.integrator, **kw)
                   for name, label, kw in PHYSICS_CASES}
         rows = None
