@@ -27,7 +27,7 @@ from cython.parallel cimport prange, parallel
 from cython cimport floating
 from libc.stdint cimport int64_t, int32_t, int8_t
 from libc.stdlib cimport malloc, free
-from libc.string cimport memcpy
+from libc.string cimport memcmp, memcpy
 
 from ._openmp cimport omp_get_thread_num
 from .kernel cimport cell_key, lower_bound
@@ -273,6 +273,17 @@ def reorder_rows(arrays, const int64_t[::1] order, int threads):
         free(src); free(dst); free(rows)
     return outs
 
+
+
+def same_keys(const int64_t[::1] a, const int64_t[::1] b):
+    """IN a, b (M,) occupied-cell keys.  OUT whether they are equal (same length, same keys): the
+    rebuild's test for reusing the last neighbour-cell table, one memcmp where np.array_equal's
+    Python layers cost a few microseconds every step."""
+    if a.shape[0] != b.shape[0]:
+        return False
+    if a.shape[0] == 0:
+        return True
+    return memcmp(&a[0], &b[0], a.shape[0] * sizeof(int64_t)) == 0
 
 
 def moved_rows(const int64_t[::1] order, int threads=1):

@@ -179,10 +179,11 @@ def build_half_list(const floating[:, ::1] x, const int8_t[::1] kind, const int6
     parallel."""
     cdef Geometry geo = make_geometry(box, periodic, cutoff)
     cdef Py_ssize_t n = x.shape[0], m = nnb.shape[0], s, i, c, s0, s1
-    cdef int64_t[::1] off = np.zeros(n + 1, dtype=np.int64)
+    off_np = np.zeros(n + 1, dtype=np.int64)     # (the arrays kept as objects too: np.asarray of a
+    cdef int64_t[::1] off = off_np               # memoryview costs microseconds that small runs feel)
     cdef int32_t[::1] pj
     if n == 0:
-        return np.asarray(off), np.zeros(0, dtype=np.int32)
+        return off_np, np.zeros(0, dtype=np.int32)
     if ukeys.shape[0] != m or ustart.shape[0] != m + 1 or ncx < 1:
         raise ValueError(f"pair list: inconsistent cell arrays for {m} cells")
     cdef int isa_i = isa_index(isa, "pair list")
@@ -299,9 +300,9 @@ def build_half_list(const floating[:, ::1] x, const int8_t[::1] kind, const int6
                 flags[0] = 1
             bufs[c] = buf
             used[c] = u
-    off_np = np.asarray(off)
-    np.cumsum(off_np, out=off_np)
-    n_pairs = int(off_np[n])
+    for i in range(n):           # the rows' prefix (np.cumsum's Python layers: a few us a build)
+        offp[i + 1] += offp[i]
+    n_pairs = offp[n]
     if flags[0] or n_pairs > MAX_PAIRS:
         for c in range(nchunk):
             if owned[c]:
@@ -310,7 +311,8 @@ def build_half_list(const floating[:, ::1] x, const int8_t[::1] kind, const int6
             raise MemoryError("pair list: out of memory while building the half list")
         raise MemoryError(f"pair list: {n_pairs} pairs exceed the int32 index limit of {MAX_PAIRS}; "
                           f"use fewer particles or a smaller h/dx")
-    pj = pool_buffer(pool, "pj", n_pairs)
+    pj_np = pool_buffer(pool, "pj", n_pairs)
+    pj = pj_np
     cdef int32_t* pjp = &pj[0]
     with nogil:
         for c in prange(nchunk, schedule="static", num_threads=threads):
@@ -319,7 +321,7 @@ def build_half_list(const floating[:, ::1] x, const int8_t[::1] kind, const int6
                 memcpy(pjp + off[up[s0]], bufs[c], used[c] * sizeof(int32_t))
             if owned[c]:
                 free(bufs[c])
-    return off_np, np.asarray(pj)[:n_pairs]
+    return off_np, pj_np[:n_pairs]
 
 
 cdef tuple _shape(Py_ssize_t rows, Py_ssize_t width):
@@ -382,9 +384,12 @@ def build_reftable(const int64_t[::1] off, const int32_t[::1] pj, int threads, d
     # pair indices (half the cursor bytes the scatter keeps in cache: the whole build 41 -> 19 ns per
     # particle against int64 cursors, 3D dam break of 148,728 particles, 2 threads)
     cdef int32_t[::1] pos = pool_buffer(pool, "rtpos", nt * max(n, 1), np.int32)
-    cdef int64_t[::1] roff = np.empty(n + 1, dtype=np.int64)
-    cdef int32_t[::1] rev = pool_buffer(pool, "rev", np_)
-    cdef int32_t[::1] own = pool_buffer(pool, "own", np_)
+    roff_np = np.empty(n + 1, dtype=np.int64)
+    rev_np = pool_buffer(pool, "rev", np_)
+    own_np = pool_buffer(pool, "own", np_)
+    cdef int64_t[::1] roff = roff_np
+    cdef int32_t[::1] rev = rev_np
+    cdef int32_t[::1] own = own_np
     # thread t's rows: [rows[t], rows[t + 1]), cut at the first row i with off[i] >= t np_ / nt (a binary
     # search, as np.searchsorted's left side)
     cdef int64_t rows[65]
@@ -446,4 +451,4 @@ def build_reftable(const int64_t[::1] off, const int32_t[::1] pj, int threads, d
                     rp[pt[j]] = <int32_t> k
                     op[k] = <int32_t> i
                     pt[j] += 1
-    return np.asarray(roff), np.asarray(rev)[:np_], np.asarray(own)[:np_]
+    return roff_np, rev_np[:np_], own_np[:np_]

@@ -290,6 +290,7 @@ class Simulation:
         self.periodic = np.zeros(3, dtype=np.int32)
         for a in sc.periodic:
             self.periodic[a] = 1
+        self._any_periodic = bool(self.periodic.any())   # (fixed for the run: read every step)
         self.support = 2.0 * sc.h
         self.skin = sc.run.skin * self.support
         self.cutoff = self.support + self.skin
@@ -401,7 +402,7 @@ class Simulation:
         x[:, :d] = a["x"]
         x -= self.origin
         self.x = np.ascontiguousarray(x, dtype=dt)
-        if self.periodic.any():
+        if self._any_periodic:
             _update.wrap(self.x, self.box, self.periodic, self.threads_used)
         self.v = np.zeros((n, 3), dtype=dt)
         self.v[:, :d] = a["v"]
@@ -439,9 +440,11 @@ class Simulation:
     def _note_uniform(self):
         """The per-particle constants (mass, mu, kind) that hold one value for every particle: a
         permutation leaves such an array unchanged, so the reorder skips it (the periodic box and
-        most tanks: all three)."""
+        most tanks: all three).  Also the largest mu, which the viscous time-step limit reads every
+        step (a reorder keeps it; loading, removing or restoring particles comes back here)."""
         self._uniform = {name for name in ("mass", "mu", "kind")
                          if self.n == 0 or bool((getattr(self, name) == getattr(self, name)[0]).all())}
+        self._mu_max = float(self.mu.max()) if self.n else 0.0
 
     def _reordered(self):
         """The names of the arrays a rebuild must permute."""
@@ -562,7 +565,7 @@ class Simulation:
             scratch = _pairs.pool_buffer(self._list_pool, "reorder", len(moved) * row, np.uint8)
             _cells.reorder_rows_inplace(arrays, order, moved, T, scratch)
         cached = self._cell_cache
-        if cached is not None and np.array_equal(cached[0], ukeys):
+        if cached is not None and _cells.same_keys(cached[0], ukeys):
             nbr, nnb, nshift = cached[1:]   # same occupied cells as last time: same neighbour table
         else:
             nbr, nnb, nshift = _cells.cell_neighbours(ukeys, self.ncell, self.periodic, dense, T)
@@ -687,14 +690,16 @@ class Simulation:
         ph = self.scene.physics
         h = self.scene.h
         rho_max = st["rho_max"] if st["n_fluid"] else ph.rho0
-        with np.errstate(over="ignore"):   # (inf for a density far off rho0: the health check names it)
-            c_max = float(ph.c0 * np.float64(max(rho_max, 1e-30) / ph.rho0) ** (0.5 * (ph.gamma - 1.0)))
+        try:     # (Python floats: numpy scalars and errstate cost a few us a step)
+            c_max = ph.c0 * (max(rho_max, 1e-30) / ph.rho0) ** (0.5 * (ph.gamma - 1.0))
+        except OverflowError:   # (inf for a density far off rho0: the health check names it)
+            c_max = math.inf
         dt = run.cfl * h / (c_max + math.sqrt(st["vmax2"]))
         amax = math.sqrt(st["amax2"])
         if amax > 0:
             dt = min(dt, run.cfl * math.sqrt(h / amax))
         if self.consts["viscous"]:
-            nu_max = float(self.mu.max()) / ph.rho0
+            nu_max = self._mu_max / ph.rho0
             dt = min(dt, VISCOUS_DT_FACTOR * min(1.0, 4.0 * XI_3D / self.consts["xi4"]) * h * h / nu_max)
         return dt
 
@@ -835,7 +840,7 @@ class Simulation:
         # predict, evaluate at the midpoint, correct (DualSPHysics' symplectic scheme).  `pec` skips the
         # start-of-step evaluation above: the previous midpoint rates feed the predictor (one evaluation/step)
         # (the periodic wrap in the same passes: one sweep over the arrays per stage)
-        per = self.periodic if self.periodic.any() else None
+        per = self.periodic if self._any_periodic else None
         # with no skin the evaluation rebuilds the cell list: the predictor also writes every particle's
         # cell key, as DualSPHysics' position update does, so the rebuild need not read x again
         keys = (_pairs.pool_buffer(self._list_pool, "keys", self.n, np.int64)[: self.n]

@@ -285,6 +285,12 @@ def test_reorder_rows_equals_fancy_indexing():
     for t in (1, 2):
         assert np.array_equal(cells.moved_rows(big, t), np.flatnonzero(big != np.arange(len(big))))
     assert len(cells.moved_rows(np.arange(0))) == 0
+    # the rebuild's test for reusing the neighbour-cell table: np.array_equal's answer
+    keys = np.sort(rng.choice(10**6, 500, replace=False)).astype(np.int64)
+    other = keys.copy()
+    other[rng.integers(500)] += 1
+    for a, b in ((keys, keys.copy()), (keys, other), (keys, keys[:-1]), (keys[:0], keys[:0]), (keys[:0], keys)):
+        assert cells.same_keys(a, b) == np.array_equal(a, b)
     inplace = [a.copy() for a in arrays]
     cells.reorder_rows_inplace(inplace, perm, moved, 2)
     for got, arr in zip(inplace, arrays):
