@@ -300,8 +300,9 @@ def build_half_list(const floating[:, ::1] x, const int8_t[::1] kind, const int6
                 flags[0] = 1
             bufs[c] = buf
             used[c] = u
-    for i in range(n):           # the rows' prefix (np.cumsum's Python layers: a few us a build)
-        offp[i + 1] += offp[i]
+    with nogil:                  # the rows' prefix (np.cumsum's Python layers: a few us a build)
+        for i in range(n):
+            offp[i + 1] += offp[i]
     n_pairs = offp[n]
     if flags[0] or n_pairs > MAX_PAIRS:
         for c in range(nchunk):

@@ -418,10 +418,10 @@ class Simulation:
         self.drho = np.zeros(n, dtype=dt)
         self.v_n = np.zeros((n, 3), dtype=dt)
         self.rho_n = np.zeros(n, dtype=dt)
-        self.consts["viscous"] = bool(n and float(self.mu.max()) > 0.0)
+        self._reset_buffers()                          # (and _note_uniform: the largest mu)
+        self.consts["viscous"] = self._mu_max > 0.0
         self.has_walls = bool(n and (self.kind != 0).any())
         self.consts["walls"] = self.has_walls
-        self._reset_buffers()
 
     def _reset_buffers(self):
         """Drop every work array sized by the particle count (after loading or removing particles)."""
