@@ -185,7 +185,7 @@ class _Progress:
 def _threads_text(sim):
     text = f"{sim.threads} thread{'s' if sim.threads != 1 else ''}"
     if sim.threads_used != sim.threads:
-        text += f", {sim.threads_used} used (fewer than {sim.min_particles_per_thread} particles per thread)"
+        text += f", {sim.threads_used} used (fewer than {sim.particles_per_thread} particles per thread)"
     return text
 
 

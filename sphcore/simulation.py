@@ -48,6 +48,13 @@ MAX_TOTAL_CELLS = 2**62
 VISCOUS_DT_FACTOR = 0.04
 
 
+def expected_neighbours(dim: int, h_over_dx: float) -> float:
+    """Particles inside a kernel support (radius 2h) on a lattice of spacing dx, its own excluded: the
+    continuum count, pi (2h/dx)^2 in 2D and 4/3 pi (2h/dx)^3 in 3D (21.2 and 73.6 at h = 1.3 dx)."""
+    r = 2.0 * h_over_dx
+    return math.pi * r * r if dim == 2 else 4.0 / 3.0 * math.pi * r ** 3
+
+
 def _whole(name: str, value, minimum: int) -> int:
     """An integer argument (an int, a numpy integer or an integral float), refused by name otherwise."""
     if isinstance(value, bool) or not isinstance(value, (int, np.integer, float, np.floating)):
@@ -211,8 +218,8 @@ class Simulation:
     All agree to rounding (1e-12 in float64).
     precision: float64 | float32 (default: the scene's).
     threads: None = every thread OpenMP offers; a whole number is capped at that, and OMP_NUM_THREADS
-    caps both (``sim.threads``; ``sim.threads_used`` is fewer still below min_particles_per_thread
-    particles per thread).
+    caps both (``sim.threads``; ``sim.threads_used`` is fewer still below ``sim.particles_per_thread``
+    particles per thread: min_particles_per_thread, 3,000 in 2D at h = 1.3 dx, scaled by the work per particle).
     The cell walk (half-list build, stencil interaction) and the reftable row kernel pick the best
     instruction set at run time; SPHCORE_SIMD=generic|avx2|avx512 caps it.  Results are bitwise
     reproducible on one instruction set (a resume on another is warned of).
@@ -292,6 +299,9 @@ class Simulation:
             self.periodic[a] = 1
         self._any_periodic = bool(self.periodic.any())   # (fixed for the run: read every step)
         self.support = 2.0 * sc.h
+        # neighbours a particle has on the scene's lattice, against a 2D run's at h = 1.3 dx: the work per
+        # particle that min_particles_per_thread is counted in
+        self._work_scale = expected_neighbours(d, sc.h / sc.dx) / expected_neighbours(2, 1.3)
         self.skin = sc.run.skin * self.support
         self.cutoff = self.support + self.skin
         counts = [max(1, int(math.floor(box[a] / self.cutoff))) if a < d else 1 for a in range(3)]
@@ -478,9 +488,13 @@ class Simulation:
             i_sorted = np.repeat(np.arange(self.n), np.diff(L.off))
             return self.id[i_sorted], self.id[L.pj]
 
-    #: below this many particles per thread a parallel region costs more than it saves (the 2-core
-    #: machine: the 2D dam break's list build at 2,018 particles took 134 us per rebuild on 1 thread and
-    #: 212 us on 2, at 6,518 particles 498 vs 426 us), so a small run uses fewer threads; 0 disables it
+    #: below this many particles per thread a parallel region costs more than it saves, counted for a 2D
+    #: run at h = 1.3 dx (21.2 neighbours); a run whose particles have more neighbours (3D, a larger h/dx)
+    #: does more work per particle, and the count scales down with it: 866 per thread in 3D at 1.3 dx.
+    #: Measured: on the first (Sapphire Rapids) host the 2D dam break's list build at 2,018 particles took
+    #: 134 us per rebuild on 1 thread and 212 us on 2, at 6,518 particles 498 vs 426 us; on the Zen 3 host
+    #: (BENCHMARKS 0.10) 2 threads won from a few hundred particles in the 3D box and from about 1,700 in
+    #: the 3D dam break (two thirds of it walls).  0 disables the rule.
     min_particles_per_thread = 3000
 
     @property
@@ -488,7 +502,15 @@ class Simulation:
         """The threads the kernels run with: `threads`, fewer when the run is too small to share."""
         if self.min_particles_per_thread <= 0:
             return self.threads
-        return max(1, min(self.threads, self.n // self.min_particles_per_thread))
+        return max(1, min(self.threads, int(self.n * self._work_scale) // self.min_particles_per_thread))
+
+    @property
+    def particles_per_thread(self) -> int:
+        """The particles a thread needs in this run before a second one is used: min_particles_per_thread
+        scaled by the neighbours a particle has at the scene's dim and h/dx (0: the rule is off)."""
+        if self.min_particles_per_thread <= 0:
+            return 0
+        return math.ceil(self.min_particles_per_thread / self._work_scale)
 
     def info(self) -> dict:
         return {"n_particles": self.n, "dim": self.dim, "strategy": self.strategy, "precision": self.precision,

@@ -485,7 +485,8 @@ def test_small_runs_use_fewer_threads(monkeypatch):
     # the default rule (the conftest turns it off for the other tests): fewer than
     # min_particles_per_thread particles per thread -> fewer threads, and the same result as asking for them
     monkeypatch.setattr(sphcore.Simulation, "min_particles_per_thread", 3000)
-    s = _scene(_random_set(2500, 3, 9), 0.03, 1.0, periodic=(0, 1, 2))
+    # 3D at h = 1.3 dx: 73.6 / 21.2 times the neighbours of the 2D run the rule counts in, so 866 a thread
+    s = _scene(_random_set(1500, 3, 9), 0.03, 1.0, periodic=(0, 1, 2))
     two = sphcore.Simulation(s, strategy="stencil", threads=2)
     one = sphcore.Simulation(s, strategy="stencil", threads=1)
     assert two.threads == sphcore.effective_threads(2)            # 1 in a build without OpenMP
@@ -498,6 +499,34 @@ def test_small_runs_use_fewer_threads(monkeypatch):
     assert two.threads_used == two.threads
     monkeypatch.setattr(sphcore.Simulation, "min_particles_per_thread", 0)
     assert two.threads_used == two.threads
+
+
+def test_the_small_run_rule_counts_work_not_particles(monkeypatch):
+    # the same 2,600 particles: one thread in 2D at h = 1.3 dx (under 3,000 a thread), both in 3D (over
+    # 866 a thread) and in 2D at h = 2 dx (50.3 neighbours: 1,268 a thread)
+    from sphcore.simulation import expected_neighbours
+    monkeypatch.setattr(sphcore.Simulation, "min_particles_per_thread", 3000)
+    if sphcore.effective_threads(2) < 2:
+        pytest.skip("one thread here")
+    def scene(dim, h_over_dx):
+        return from_arrays(_random_set(2600, dim, 9), h=0.03, dx=0.03 / h_over_dx, domain=([0.0] * dim, [1.0] * dim),
+                           periodic=tuple(range(dim)), c0=10.0)
+
+    flat, deep, wide = scene(2, 1.3), scene(3, 1.3), scene(2, 2.0)
+    assert sphcore.Simulation(flat, threads=2).threads_used == 1
+    assert sphcore.Simulation(deep, threads=2).threads_used == 2
+    assert sphcore.Simulation(wide, threads=2).threads_used == 2
+    assert [sphcore.Simulation(sc, threads=2).particles_per_thread for sc in (flat, deep, wide)] == [3000, 866, 1268]
+    monkeypatch.setattr(sphcore.Simulation, "min_particles_per_thread", 0)
+    assert sphcore.Simulation(flat, threads=2).particles_per_thread == 0
+    # the continuum count is an estimate: the lattice's own count is within 20 % of it from h = 1.3 dx
+    for dim in (2, 3):
+        for hd in (1.3, 1.5, 2.0):
+            r = 2.0 * hd
+            k = int(np.ceil(r))
+            g = np.mgrid[tuple(slice(-k, k + 1) for _ in range(dim))].reshape(dim, -1).T
+            lattice = int(np.count_nonzero(np.sum(g * g, axis=1) < r * r)) - 1
+            assert abs(lattice / expected_neighbours(dim, hd) - 1.0) < 0.2, (dim, hd)
 
 
 def test_build_info_reports_the_simd_cap_and_the_processors(monkeypatch):
