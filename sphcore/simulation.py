@@ -490,7 +490,7 @@ class Simulation:
 
     #: below this many particles per thread a parallel region costs more than it saves, counted for a 2D
     #: run at h = 1.3 dx (21.2 neighbours); a run whose particles have more neighbours (3D, a larger h/dx)
-    #: does more work per particle, and the count scales down with it: 866 per thread in 3D at 1.3 dx.
+    #: does more work per particle, and the count scales down with it: 865 per thread in 3D at 1.3 dx.
     #: Measured: on the first (Sapphire Rapids) host the 2D dam break's list build at 2,018 particles took
     #: 134 us per rebuild on 1 thread and 212 us on 2, at 6,518 particles 498 vs 426 us; on the Zen 3 host
     #: (BENCHMARKS 0.10) 2 threads won from a few hundred particles in the 3D box and from about 1,700 in
@@ -500,17 +500,19 @@ class Simulation:
     @property
     def threads_used(self) -> int:
         """The threads the kernels run with: `threads`, fewer when the run is too small to share."""
-        if self.min_particles_per_thread <= 0:
+        per = self.particles_per_thread
+        if per <= 0:
             return self.threads
-        return max(1, min(self.threads, int(self.n * self._work_scale) // self.min_particles_per_thread))
+        return max(1, min(self.threads, self.n // per))
 
     @property
     def particles_per_thread(self) -> int:
-        """The particles a thread needs in this run before a second one is used: min_particles_per_thread
-        scaled by the neighbours a particle has at the scene's dim and h/dx (0: the rule is off)."""
+        """The particles each thread needs in this run: min_particles_per_thread scaled by the neighbours a
+        particle has at the scene's dim and h/dx (rounded: h/dx = 1.3 in 2D gives 3,000 exactly), 0 when
+        the rule is off."""
         if self.min_particles_per_thread <= 0:
             return 0
-        return math.ceil(self.min_particles_per_thread / self._work_scale)
+        return max(1, round(self.min_particles_per_thread / self._work_scale))
 
     def info(self) -> dict:
         return {"n_particles": self.n, "dim": self.dim, "strategy": self.strategy, "precision": self.precision,
