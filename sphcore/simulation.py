@@ -302,6 +302,7 @@ class Simulation:
         # neighbours a particle has on the scene's lattice, against a 2D run's at h = 1.3 dx: the work per
         # particle that min_particles_per_thread is counted in
         self._work_scale = expected_neighbours(d, sc.h / sc.dx) / expected_neighbours(2, 1.3)
+        self._per_thread = (None, 0)     # (min_particles_per_thread, the count it gives here)
         self.skin = sc.run.skin * self.support
         self.cutoff = self.support + self.skin
         counts = [max(1, int(math.floor(box[a] / self.cutoff))) if a < d else 1 for a in range(3)]
@@ -501,18 +502,17 @@ class Simulation:
     def threads_used(self) -> int:
         """The threads the kernels run with: `threads`, fewer when the run is too small to share."""
         per = self.particles_per_thread
-        if per <= 0:
-            return self.threads
-        return max(1, min(self.threads, self.n // per))
+        return self.threads if per <= 0 else max(1, min(self.threads, self.n // per))
 
     @property
     def particles_per_thread(self) -> int:
         """The particles each thread needs in this run: min_particles_per_thread scaled by the neighbours a
         particle has at the scene's dim and h/dx (rounded: h/dx = 1.3 in 2D gives 3,000 exactly), 0 when
         the rule is off."""
-        if self.min_particles_per_thread <= 0:
-            return 0
-        return max(1, round(self.min_particles_per_thread / self._work_scale))
+        m = self.min_particles_per_thread
+        if m != self._per_thread[0]:      # (kept: the kernels ask for threads_used several times a step)
+            self._per_thread = (m, max(1, round(m / self._work_scale)) if m > 0 else 0)
+        return self._per_thread[1]
 
     def info(self) -> dict:
         return {"n_particles": self.n, "dim": self.dim, "strategy": self.strategy, "precision": self.precision,

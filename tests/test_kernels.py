@@ -502,24 +502,27 @@ def test_small_runs_use_fewer_threads(monkeypatch):
 
 
 def test_the_small_run_rule_counts_work_not_particles(monkeypatch):
-    # the same 2,600 particles: one thread in 2D at h = 1.3 dx (under 3,000 a thread), both in 3D (over
-    # 865 a thread) and in 2D at h = 2 dx (50.3 neighbours: 1,267.5 a thread)
+    # the same 3,000 particles: one thread in 2D at h = 1.3 dx (under 3,000 a thread), both in 3D (over
+    # 865 a thread) and in 2D at h = 1.9 dx (45.4 neighbours: 1,404 a thread)
     from sphcore.simulation import expected_neighbours
     monkeypatch.setattr(sphcore.Simulation, "min_particles_per_thread", 3000)
     if sphcore.effective_threads(2) < 2:
         pytest.skip("one thread here")
     def scene(dim, h_over_dx):
-        return from_arrays(_random_set(2600, dim, 9), h=0.03, dx=0.03 / h_over_dx, domain=([0.0] * dim, [1.0] * dim),
+        return from_arrays(_random_set(3000, dim, 9), h=0.03, dx=0.03 / h_over_dx, domain=([0.0] * dim, [1.0] * dim),
                            periodic=tuple(range(dim)), c0=10.0)
 
-    flat, deep, wide = scene(2, 1.3), scene(3, 1.3), scene(2, 2.0)
+    flat, deep, wide = scene(2, 1.3), scene(3, 1.3), scene(2, 1.9)
     assert sphcore.Simulation(flat, threads=2).threads_used == 1
     assert sphcore.Simulation(deep, threads=2).threads_used == 2
     assert sphcore.Simulation(wide, threads=2).threads_used == 2
-    assert [sphcore.Simulation(sc, threads=2).particles_per_thread for sc in (flat, deep)] == [3000, 865]
-    assert 1267 <= sphcore.Simulation(wide, threads=2).particles_per_thread <= 1268
+    sims = [sphcore.Simulation(sc, threads=2) for sc in (flat, deep, wide)]
+    assert [sim.particles_per_thread for sim in sims] == [3000, 865, 1404]
+    # the count follows a change of the rule on a live Simulation (it is kept between calls)
+    monkeypatch.setattr(sphcore.Simulation, "min_particles_per_thread", 1000)
+    assert [sim.particles_per_thread for sim in sims] == [1000, 288, 468] and sims[0].threads_used == 2
     monkeypatch.setattr(sphcore.Simulation, "min_particles_per_thread", 0)
-    assert sphcore.Simulation(flat, threads=2).particles_per_thread == 0
+    assert sims[0].particles_per_thread == 0
     # the continuum count is an estimate: the lattice's own count is within 20 % of it from h = 1.3 dx
     for dim in (2, 3):
         for hd in (1.3, 1.5, 2.0):
