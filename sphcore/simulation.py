@@ -1056,19 +1056,23 @@ class Simulation:
             raise ValueError(f"resume: strategy {strategy!r} differs from the checkpoint's {attrs['strategy']!r}")
         sim = cls(scene, strategy=attrs["strategy"], precision=attrs["precision"], threads=threads)
         sim.restore_state(arrays, attrs)
+        # one warning for whatever differs: the vector kernels' sums round differently per instruction set
+        differ, fix = [], []
         was, now = attrs.get("simd"), sim._simd_used()
         if was is not None and was != now and sim.strategy != "gather":
-            warnings.warn(f"resume: the checkpoint was written with the {was} kernels and this run uses {now} "
-                          f"(this CPU, or SPHCORE_SIMD): it continues, but not bit for bit -- the vector kernels' "
-                          f"sums round differently per instruction set (SPHCORE_SIMD={was} on a CPU that has it "
-                          f"restores the match)", RuntimeWarning, stacklevel=2)
+            differ.append(f"the checkpoint was written with the {was} kernels and this run uses {now}")
+            fix.append(f"SPHCORE_SIMD={was}")
         # (a checkpoint from before the rows had their own choice ran them on its "simd")
         was, now = attrs.get("simd_rows", was), sim._row_simd_used()
         if was is not None and now is not None and was != now:
-            warnings.warn(f"resume: the checkpoint's reftable rows ran the {was} kernels and this run's rows run {now} "
-                          f"(this CPU, SPHCORE_SIMD or SPHCORE_SIMD_ROWS): it continues, but not bit for bit "
-                          f"(SPHCORE_SIMD_ROWS={was} on a CPU that has it restores the match)", RuntimeWarning,
-                          stacklevel=2)
+            differ.append(f"the checkpoint's reftable rows ran the {was} kernels and this run's rows run {now}")
+            fix.append(f"SPHCORE_SIMD_ROWS={was}")
+        if differ:
+            warnings.warn(f"resume: {', and '.join(differ)} (this CPU, SPHCORE_SIMD or SPHCORE_SIMD_ROWS): it "
+                          f"continues, but not bit for bit -- the vector kernels' sums round differently per "
+                          f"instruction set ({' '.join(fix)} on a CPU that has "
+                          f"{'them' if len(fix) > 1 else 'it'} restores the match)",
+                          RuntimeWarning, stacklevel=2)
         sim.resumed_from = str(path)
         # the particles excluded before the checkpoint (the file's /excluded rows of earlier steps)
         ex = _io.Result(path).excluded

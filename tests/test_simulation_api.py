@@ -191,6 +191,15 @@ def test_a_resume_whose_reftable_rows_differ_is_warned_of(tmp_path, monkeypatch)
     with pytest.warns(RuntimeWarning, match=f"reftable rows ran the {rows} kernels and this run's rows run "
                                             f"{other}.*SPHCORE_SIMD_ROWS={rows}"):
         sphcore.Simulation.resume(path)
+    # both differ (a resume onto another CPU): one warning that names both variables
+    isa = sim._simd_used()
+    monkeypatch.setattr(sphcore.Simulation, "_simd_used", lambda self: "generic" if isa != "generic" else "avx2")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        sphcore.Simulation.resume(path)
+    said = [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)]
+    assert len(said) == 1, said
+    assert f"SPHCORE_SIMD={isa} SPHCORE_SIMD_ROWS={rows}" in said[0] and "written with the" in said[0], said[0]
 
 
 def test_the_diagnostics_take_8_bytes_a_value():
