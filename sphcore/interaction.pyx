@@ -165,10 +165,11 @@ def row_isa(cap=None, rows=None):
     return STENCIL_ISAS[_row_isa_index(cap, rows)]
 
 
-cdef int _row_isa_index(cap, rows) except -1:
-    """row_isa()'s answer as sphcore_stencil_isa()'s number (the row kernels' table takes it)."""
+cdef int _row_isa_index(cap, rows, what="row_isa") except -1:
+    """row_isa()'s answer as sphcore_stencil_isa()'s number (the row kernels' table takes it); a bad `rows`
+    is a ValueError that names `what`, the caller's name."""
     if rows is not None:
-        return isa_index(rows, "row_isa")
+        return isa_index(rows, what)
     return min(sphcore_row_isa(), isa_index(cap))
 
 
@@ -244,7 +245,7 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
     of its pairs crosses a face, so the plain difference is the minimum image, bitwise) -- a periodic box
     spent ~40 % of its interaction in those selects.  Negative (the default): the minimum image on every
     row."""
-    cdef sphcore_row_kernels kern = sphcore_row_kernels_for(_row_isa_index(None, isa))
+    cdef sphcore_row_kernels kern = sphcore_row_kernels_for(_row_isa_index(None, isa, "reftable"))
     cdef row_d_t row_d = kern.row_d          # phase 1's row kernel
     cdef row_f_t row_f = kern.row_f
     cdef sum2_d_t sum2_d = kern.sum2_d       # phase 2's

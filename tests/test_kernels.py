@@ -594,6 +594,8 @@ def test_reftable_runs_the_rows_it_reports():
     a_none, d_none = _reftable_rates(sim, None)
     a_pref, d_pref = _reftable_rates(sim, interaction.row_isa())
     assert np.array_equal(a_none, a_pref) and np.array_equal(d_none, d_pref)
+    with pytest.raises(ValueError, match="reftable: isa must be None or one of"):   # names the call
+        _reftable_rates(sim, "avx1024")
 
 
 def test_build_info_reports_the_simd_cap_and_the_processors(monkeypatch):
