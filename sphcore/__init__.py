@@ -26,20 +26,28 @@ def build_info() -> dict:
     """How the extensions were built (flags, OpenMP), what OpenMP reports now, and the instruction sets
     the kernels use: `simd` the cell walk's (the best this CPU has, `simd_cpu`, capped by SPHCORE_SIMD
     when it is set), `simd_rows` the reftable row kernels' (row_isa(): AVX2 on AMD's AVX-512 cores; capped
-    the same way, or SPHCORE_SIMD_ROWS's)."""
-    import os
-
+    the same way, or SPHCORE_SIMD_ROWS's). `simd_env_error` is None, or the message a Simulation would
+    refuse to start with because SPHCORE_SIMD or SPHCORE_SIMD_ROWS holds an unknown name (the figures
+    above then ignore that variable)."""
     try:
         from ._build_info import BUILD_INFO
     except ImportError:  # pragma: no cover - source tree without a build
         BUILD_INFO = {}
     from .interaction import STENCIL_ISAS, isa_index, row_isa, stencil_isa
+    from .simulation import simd_env
 
-    cap = os.environ.get("SPHCORE_SIMD") or None
-    used = STENCIL_ISAS[isa_index(cap)] if cap in STENCIL_ISAS else stencil_isa()
-    rows = os.environ.get("SPHCORE_SIMD_ROWS") or None
-    rows = row_isa(used, rows if rows in STENCIL_ISAS else None)
-    return {**BUILD_INFO, **openmp_info(), "simd": used, "simd_cpu": stencil_isa(), "simd_rows": rows}
+    chosen, errors = {}, []
+    for name in ("SPHCORE_SIMD", "SPHCORE_SIMD_ROWS"):
+        try:
+            chosen[name] = simd_env(name)
+        except ValueError as exc:
+            chosen[name] = None
+            errors.append(str(exc))
+    cap = chosen["SPHCORE_SIMD"]
+    used = STENCIL_ISAS[isa_index(cap)] if cap is not None else stencil_isa()
+    rows = row_isa(used, chosen["SPHCORE_SIMD_ROWS"])
+    return {**BUILD_INFO, **openmp_info(), "simd": used, "simd_cpu": stencil_isa(), "simd_rows": rows,
+            "simd_env_error": "; ".join(errors) or None}
 
 
 __all__ = ["Cancelled", "CompressibilityWarning", "ParticleState", "Physics", "Run", "Scene", "Simulation", "SimulationDiverged",

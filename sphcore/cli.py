@@ -401,7 +401,11 @@ def cmd_info(args) -> int:
     import sphcore
 
     if args.file is None:
-        print(json.dumps({"sphcore": sphcore.__version__, **sphcore.build_info()}, indent=2, default=str))
+        info = sphcore.build_info()
+        print(json.dumps({"sphcore": sphcore.__version__, **info}, indent=2, default=str))
+        if info["simd_env_error"]:      # shown in full, then refused as a run would refuse it
+            print(f"sphcore info: {info['simd_env_error']} (a run refuses to start)", file=sys.stderr)
+            return EXIT_USAGE
         return EXIT_OK
     res = _open_result(args.file)
     if args.xdmf:

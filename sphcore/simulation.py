@@ -55,6 +55,16 @@ def expected_neighbours(dim: int, h_over_dx: float) -> float:
     return math.pi * r * r if dim == 2 else 4.0 / 3.0 * math.pi * r ** 3
 
 
+def simd_env(name: str):
+    """The instruction set the environment variable `name` (SPHCORE_SIMD or SPHCORE_SIMD_ROWS) names, or
+    None when it is unset or empty; ValueError naming the variable and its allowed values otherwise.
+    Simulation refuses a bad value; build_info() reports it (its `simd_env_error`)."""
+    value = os.environ.get(name) or None
+    if value is not None and value not in _inter.STENCIL_ISAS:
+        raise ValueError(f"{name} must be one of {_inter.STENCIL_ISAS}, got {value!r}")
+    return value
+
+
 def _whole(name: str, value, minimum: int) -> int:
     """An integer argument (an int, a numpy integer or an integral float), refused by name otherwise."""
     if isinstance(value, bool) or not isinstance(value, (int, np.integer, float, np.floating)):
@@ -247,12 +257,7 @@ class Simulation:
         self.precision = precision
         self.dtype = np.dtype(precision)
         self.threads = effective_threads(None if threads is None else _whole("threads", threads, 1))
-        simd = os.environ.get("SPHCORE_SIMD") or None
-        if simd is not None and simd not in _inter.STENCIL_ISAS:
-            raise ValueError(f"SPHCORE_SIMD must be one of {_inter.STENCIL_ISAS}, got {simd!r}")
-        rows = os.environ.get("SPHCORE_SIMD_ROWS") or None
-        if rows is not None and rows not in _inter.STENCIL_ISAS:
-            raise ValueError(f"SPHCORE_SIMD_ROWS must be one of {_inter.STENCIL_ISAS}, got {rows!r}")
+        simd, rows = simd_env("SPHCORE_SIMD"), simd_env("SPHCORE_SIMD_ROWS")
         #: cap on the instruction set of the cell walk and the reftable rows (None: the best the CPU has)
         self.stencil_isa = simd
         #: the reftable row kernels' own instruction set, capped at the CPU's (None: row_isa(), capped

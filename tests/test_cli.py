@@ -301,6 +301,18 @@ def test_info(tmp_path):
     r = sphcore_cmd("info")
     assert r.returncode == 0
     assert json.loads(r.stdout)["openmp"] == sphcore.build_info()["openmp"]
+    assert json.loads(r.stdout)["simd_env_error"] is None
+
+
+def test_info_with_a_bad_simd_variable_prints_the_build_and_exits_2():
+    """`sphcore info` under SPHCORE_SIMD_ROWS=<unknown>: the build info still on stdout, the variable and
+    its allowed values on stderr, exit 2, as a run would refuse it."""
+    r = subprocess.run([sys.executable, "-m", "sphcore.cli", "info"], capture_output=True, text=True,
+                       env={**ENV, "SPHCORE_SIMD_ROWS": "sse9"}, timeout=120)
+    assert r.returncode == 2, r.stderr
+    assert "SPHCORE_SIMD_ROWS must be one of" in json.loads(r.stdout)["simd_env_error"]
+    assert "SPHCORE_SIMD_ROWS must be one of" in r.stderr and "'sse9'" in r.stderr
+    assert "Traceback" not in r.stderr
 
 
 def test_a_lazy_read_that_fails_is_one_line_exit_2(tmp_path, capsys, monkeypatch):

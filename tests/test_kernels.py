@@ -606,3 +606,24 @@ def test_build_info_reports_the_simd_cap_and_the_processors(monkeypatch):
     assert info["simd"] == "generic" and info["simd_cpu"] == best     # (was: the CPU's best, cap ignored)
     assert sphcore.Simulation(sphcore.scenes.periodic_box(dim=2, n_side=8)).info()["simd"] == "generic"
     assert info["num_procs"] == (os.cpu_count() if not info["openmp"] else info["num_procs"]) >= 1
+    assert info["simd_env_error"] is None
+
+
+@pytest.mark.parametrize("bad", ["SPHCORE_SIMD", "SPHCORE_SIMD_ROWS", "both"])
+def test_build_info_reports_a_bad_simd_variable_a_simulation_refuses(monkeypatch, bad):
+    """An unknown name in SPHCORE_SIMD / SPHCORE_SIMD_ROWS: build_info() says so in `simd_env_error`, with
+    the message Simulation refuses to start with, and reports the instruction sets without that variable."""
+    monkeypatch.delenv("SPHCORE_SIMD", raising=False)
+    monkeypatch.delenv("SPHCORE_SIMD_ROWS", raising=False)
+    clean = sphcore.build_info()
+    names = ["SPHCORE_SIMD", "SPHCORE_SIMD_ROWS"] if bad == "both" else [bad]
+    for name in names:
+        monkeypatch.setenv(name, "avx1024")
+    info = sphcore.build_info()
+    assert (info["simd"], info["simd_rows"]) == (clean["simd"], clean["simd_rows"])
+    for name in names:
+        assert f"{name} must be one of" in info["simd_env_error"] and "'avx1024'" in info["simd_env_error"]
+    assert info["simd_env_error"].count("must be one of") == len(names)
+    with pytest.raises(ValueError) as refused:
+        sphcore.Simulation(sphcore.scenes.periodic_box(dim=2, n_side=8))
+    assert str(refused.value) in info["simd_env_error"]
