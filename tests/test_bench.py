@@ -41,6 +41,17 @@ def test_bad_options_are_one_line_naming_the_option(capsys, args, words):
     assert len(err.splitlines()) == 1 and words in err, err
 
 
+def test_a_bad_simd_variable_is_one_error_before_any_configuration(capsys, monkeypatch):
+    """SPHCORE_SIMD_ROWS=<unknown>: every Simulation would refuse it, so bench says so once, exit 2,
+    rather than once per configuration."""
+    monkeypatch.setenv("SPHCORE_SIMD_ROWS", "sse9")
+    with pytest.raises(SystemExit) as e:
+        _bench().main(["--dim", "2", "--n", "1e3,2e3", "--threads", "1", "--steps", "1"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "SPHCORE_SIMD_ROWS must be one of" in err, err
+
+
 def test_repeated_list_entries_run_once(tmp_path):
     out = tmp_path / "b.json"
     assert _bench().main(["--quick", "--dim", "2", "--strategies", "stencil,stencil", "--threads", "1,1",
