@@ -133,6 +133,11 @@ def check_settings(settings: dict) -> Settings:
         advice = "; move it away to start with an empty store" if damaged else ""
         raise ServiceConfigError(f"job store {db} (in --data-dir / SPHCORE_DATA_DIR) cannot be opened: "
                                  f"{exc}{advice}") from None
+    import sphcore
+
+    bad_simd = sphcore.build_info()["simd_env_error"]   # the workers inherit it: every run would refuse it
+    if bad_simd:
+        raise ServiceConfigError(f"{bad_simd} (every job's run would refuse to start)")
     return s
 
 

@@ -104,6 +104,20 @@ def test_float_settings_are_finite_and_bounded(tmp_path, monkeypatch, name, valu
     assert getattr(check_settings({"data_dir": tmp_path / "data"}), name) == 0.5
 
 
+def test_a_bad_simd_variable_stops_the_service_before_it_starts(tmp_path, monkeypatch):
+    """SPHCORE_SIMD=<unknown> reaches every worker, and each run would refuse it: the service says so at
+    start, in one line naming the variable, instead of failing every job."""
+    from service.main import ServiceConfigError, check_settings
+
+    monkeypatch.setenv("SPHCORE_SIMD", "sse9")
+    with pytest.raises(ServiceConfigError) as exc:
+        check_settings({"data_dir": tmp_path / "data"})
+    msg = str(exc.value)
+    assert msg.startswith("SPHCORE_SIMD must be one of") and "'sse9'" in msg and "\n" not in msg, msg
+    monkeypatch.setenv("SPHCORE_SIMD", "generic")
+    check_settings({"data_dir": tmp_path / "data"})
+
+
 @pytest.mark.parametrize("t_end, every, frames", [(0.05, 0.01, 6), (0.04, 0.01, 5), (0.05, 0.0125, 5),
                                                    (0.05, 0.03, 3), (0.05, 0.1, 2)])
 def test_max_frames_counts_the_frames_a_run_writes(t_end, every, frames):
