@@ -851,8 +851,9 @@ def main(argv=None):
 
     nproc = sphcore.effective_threads(None)
     o = _options(ap, args, nproc)
-    if sphcore.build_info()["simd_env_error"]:     # every configuration would refuse it: say so once
-        ap.error(sphcore.build_info()["simd_env_error"])
+    bad_simd = sphcore.build_info()["simd_env_error"]
+    if bad_simd:                     # every configuration would refuse it: say so once
+        ap.error(bad_simd)
     # the thread counts asked for are the ones measured: the library's small-run rule (fewer threads below
     # min_particles_per_thread particles each) would time N = 2,000 on one thread and table it as T = 2
     rule = sphcore.Simulation.min_particles_per_thread
