@@ -404,8 +404,7 @@ def cmd_info(args) -> int:
         info = sphcore.build_info()
         print(json.dumps({"sphcore": sphcore.__version__, **info}, indent=2, default=str))
         if info["simd_env_error"]:      # shown in full, then refused as a run would refuse it
-            print(f"sphcore info: {info['simd_env_error']} (a run refuses to start)", file=sys.stderr)
-            return EXIT_USAGE
+            raise UsageError(f"info: {info['simd_env_error']} (a run refuses to start)")
         return EXIT_OK
     res = _open_result(args.file)
     if args.xdmf:
