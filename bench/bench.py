@@ -171,6 +171,7 @@ def run_config(scene, strategy, precision, threads, steps, warmup=1, repeat=1):
     for sim in sims:
         sim.step(warmup)
     best = [None] * len(sims)
+    pairs = [0] * len(sims)
     timed = [0.0] * len(sims)
     batches = 0
     while batches < max(1, repeat) or (min(timed) < MIN_TIMED_S and batches < MAX_BATCHES):
@@ -184,25 +185,34 @@ def run_config(scene, strategy, precision, threads, steps, warmup=1, repeat=1):
             tm = {k: sim.timings[k] - t0[k] for k in sim.timings}
             if best[q] is None or sum(tm.values()) < sum(best[q][0].values()):
                 best[q] = (tm, sim.evaluations - e0, wall)
+                pairs[q] = pairs_in_range(sim)   # (untimed) the pairs of the state this batch reached
         batches += 1
     # process high-water mark over the RSS before this configuration, shared by its simulations in
     # proportion to their tracemalloc peaks (each thread count its own: per-thread buffers)
     rss_total = max(_maxrss_bytes() - rss0, 0)
-    pairs, peak = {}, {}
-    for p in plist:
-        pairs[p] = sims[combos.index((p, tlist[0]))].n_pairs
-        if strategy in ("gather", "stencil"):  # no list: count the pairs once for the statistics
-            probe = sphcore.Simulation(scene, strategy="reftable", precision=p, threads=tlist[-1])
-            probe.step(warmup)
-            pairs[p] = probe.n_pairs
-            del probe
+    peak = {}
     for p, T in combos:
         peak[p, T] = _peak_bytes(scene, strategy, p, T, warmup)
     weight = sum(peak.values())
-    recs = [_record(scene, sim, strategy, p, steps, batches, pairs[p], *bq, peak[p, T],
+    recs = [_record(scene, sim, strategy, p, steps, batches, npairs, *bq, peak[p, T],
                     rss_total * (peak[p, T] / weight if weight > 0 else 1.0 / len(sims)))
-            for sim, bq, (p, T) in zip(sims, best, combos)]
+            for sim, npairs, bq, (p, T) in zip(sims, pairs, best, combos)]
     return recs if many else recs[0]
+
+
+def pairs_in_range(sim):
+    """The pairs (i < j, r < 2h, no wall-wall pair) of the simulation's state now, counted the same way for
+    every strategy, from the cells of its last neighbour build (cells of >= 2h + skin; the particles have moved
+    at most one update since, or less than skin / 2 with a skin).  gather and stencil keep no pair list, and a
+    list strategy's own count is of its last build, with a skin of every pair within reach.  The per-pair
+    figures of a record (ns per pair, neighbours, GFLOP/s) use the count after its best batch: a fixed count
+    after the warm-up, as before, read 2 % from the list strategies' own after the 50 batches of a 1e4 box
+    (78.4 against 80.0 neighbours)."""
+    L = sim._lists
+    if L is None or sim.n == 0:
+        return 0
+    return sphcore.pairs.count_pairs(sim.x, sim.kind, L.ustart, L.nbr, L.nnb, L.nshift, sim.box, sim.periodic,
+                                     sim.support, sim.threads_used)
 
 
 def _record(scene, sim, strategy, precision, steps, repeat, pairs, tm, evals, wall, peak, rss_peak):

@@ -2,6 +2,8 @@
 precision and integrator of --physics).  It reports; nothing here times anything against a limit."""
 import json
 
+import numpy as np
+
 import pytest
 
 import sphcore
@@ -86,6 +88,51 @@ def test_small_configurations_take_batches_until_timed_long_enough(monkeypatch):
     monkeypatch.setattr(bench, "MIN_TIMED_S", 0.0)                 # long enough at once: --repeat decides
     assert bench.run_config(sc, "stencil", "float64", 1, 1, repeat=3)["repeat"] == 3
     assert bench.run_config(sc, "stencil", "float64", 1, 1, repeat=0)["repeat"] == 1
+
+
+def _brute_pairs(sim):
+    """Pairs i < j with r < 2h and not both walls, by a k-d tree over the state (minimum image on the
+    periodic axes): the reference for the bench's count."""
+    from scipy.spatial import cKDTree
+    x = np.asarray(sim.x, dtype=np.float64)[:, :sim.scene.dim]
+    lo = np.asarray(sim.scene.domain_lo, dtype=np.float64)
+    if sim.scene.periodic:
+        assert sorted(sim.scene.periodic) == list(range(sim.scene.dim))      # these scenes: all or none
+        L = np.asarray(sim.scene.domain_hi, dtype=np.float64) - lo
+        tree = cKDTree(np.mod(x - lo, L), boxsize=L)
+    else:
+        tree = cKDTree(x)
+    ij = tree.query_pairs(np.nextafter(sim.support, 0.0), output_type="ndarray")
+    wall = np.asarray(sim.kind) != 0
+    return int(np.count_nonzero(~(wall[ij[:, 0]] & wall[ij[:, 1]])))
+
+
+@pytest.mark.parametrize("name, dim, n, strategy", [
+    ("periodic_box", 3, 1728, "stencil"), ("periodic_box", 3, 1728, "reftable"), ("periodic_box", 2, 900, "gather"),
+    ("dam_break", 3, 1500, "gather"), ("dam_break", 2, 800, "private"), ("dam_break", 2, 800, "stencil"),
+])
+def test_pairs_are_counted_at_the_state_reached_the_same_way_for_every_strategy(name, dim, n, strategy):
+    # every strategy's pairs come from one count of the state it reached (gather and stencil keep no list;
+    # a fixed count after the warm-up read 2 % from the list strategies' own after 50 batches)
+    bench = _bench()
+    sim = sphcore.Simulation(bench.make_scene(name, dim, n, integrator="pec"), strategy=strategy, threads=1)
+    sim.step(6)
+    assert bench.pairs_in_range(sim) == _brute_pairs(sim) > 0
+
+
+def test_a_records_pairs_are_those_of_its_own_timed_state(monkeypatch):
+    bench = _bench()
+    monkeypatch.setattr(bench, "MIN_TIMED_S", 0.0)
+    sc = bench.make_scene("periodic_box", 3, 1728, integrator="pec")
+    one = {s: bench.run_config(sc, s, "float64", 1, 4, repeat=1)["n_pairs"] for s in ("reftable", "stencil", "gather")}
+    assert len(set(one.values())) == 1          # the same 1 + 4 steps: the same state up to rounding
+    sim = sphcore.Simulation(sc, strategy="stencil", threads=1)
+    sim.step(5)
+    assert one["stencil"] == _brute_pairs(sim)
+    sim.step(40)
+    assert _brute_pairs(sim) != one["stencil"]  # the count drifts as the box relaxes: a later batch counts anew
+    rec = bench.run_config(sc, "stencil", "float64", 1, 44, repeat=1)   # 1 + 44 steps
+    assert rec["n_pairs"] == _brute_pairs(sim)
 
 
 def test_reuse_rows_count_the_timed_steps_and_the_saving():
