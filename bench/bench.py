@@ -403,7 +403,7 @@ def yardstick(binaries, lattice, threads, reps, precision, rounds=3):
         key = strategy if isa is None else f"{strategy}/{isa}"
         sims[key] = sim
         res[key] = {"max_rel_diff_vs_yardstick": float(np.abs(a[order] - ref_a).max() / np.abs(ref_a).max()),
-                    "pairs": sim.n_pairs, "neighbour_ns_per_particle": np.inf, "interaction_ns_per_particle": np.inf}
+                    "pairs": pairs_in_range(sim), "neighbour_ns_per_particle": np.inf, "interaction_ns_per_particle": np.inf}
     for _ in range(rounds):
         for binary in binaries:
             ys, build = _run_yardstick(binary, lattice, threads, reps)
