@@ -462,6 +462,9 @@ def test_bench_runs_precisions_and_thread_counts_of_a_configuration_side_by_side
     spec.loader.exec_module(bench)
 
     sc = bench.make_scene("periodic_box", 3, 1000, integrator="pec")
+    # --repeat's two batches only, so every record's pairs (counted at its best batch) are of step 2 or 3; a
+    # small box otherwise runs up to MAX_BATCHES, and the box relaxes (2 % fewer pairs over 150 steps)
+    bench.MIN_TIMED_S = 0.0
     recs = bench.run_config(sc, "reftable", ["float64", "float32"], [1, 2], steps=1, warmup=1, repeat=2)
     assert [(r["precision"], r["threads"]) for r in recs] == [("float64", 1), ("float64", 2),
                                                               ("float32", 1), ("float32", 2)]
