@@ -308,7 +308,8 @@ def print_table(records, file=sys.stdout):
     for row in rows:
         print(line(row), file=file)
     print("(nb / int / upd ns/pe: neighbour / interaction / update ns per particle per force evaluation; eff: "
-          "parallel efficiency of the interaction vs 1 thread)", file=file)
+          "parallel efficiency of the interaction vs 1 thread;\n ns/pr, nbrs, GF/s: from the pairs of the state "
+          "the fastest batch reached)", file=file)
     if any((r.get("parallel_efficiency_interaction") or 0) > 1.05 for r in records):
         print("(eff!: above 1, so the machine's speed changed between the batches -- another process, a clock "
               "change: rerun with more --repeat or --sweep-rounds)", file=file)
