@@ -80,6 +80,18 @@ cdef inline floating _wrap1(floating c, floating L) noexcept nogil:
     return c
 
 
+cdef inline double _min_image1(double d, double L, int periodic) noexcept nogil:
+    """d, one component of a separation, folded to its nearest periodic image when the axis is
+    periodic (branchy: used only by the wall-contact and list-reuse checks, not the hot pair loops,
+    which take kernel.pxd's branch-free delta_s)."""
+    if periodic:
+        if d > 0.5 * L:
+            return d - L
+        if d < -0.5 * L:
+            return d + L
+    return d
+
+
 cdef inline floating _wall_rho(floating r, int8_t kind, floating rho0, bint floor_on) noexcept nogil:
     if kind != 0 and floor_on and r < rho0:
         return rho0
@@ -338,12 +350,7 @@ def wall_contacts(const floating[:, ::1] x, const int8_t[::1] kind, const int64_
                             continue
                         r2 = 0
                         for a in range(3):
-                            d = x[i, a] - x[j, a]
-                            if periodic[a]:
-                                if d > 0.5 * box[a]:
-                                    d = d - box[a]
-                                elif d < -0.5 * box[a]:
-                                    d = d + box[a]
+                            d = _min_image1(x[i, a] - x[j, a], box[a], periodic[a])
                             r2 = r2 + d * d
                         if r2 < lim2:
                             flag[i] = 1
@@ -366,12 +373,7 @@ def max_displacement2(const floating[:, ::1] x, const floating[:, ::1] x_ref, do
             for i in range(lo, hi):
                 d2 = 0
                 for a in range(3):
-                    d = x[i, a] - x_ref[i, a]
-                    if periodic[a]:
-                        if d > 0.5 * box[a]:
-                            d = d - box[a]
-                        elif d < -0.5 * box[a]:
-                            d = d + box[a]
+                    d = _min_image1(x[i, a] - x_ref[i, a], box[a], periodic[a])
                     d2 = d2 + d * d
                 if d2 > best:
                     best = d2

@@ -414,6 +414,73 @@ def test_inviscid_scene_skips_viscous_work_and_matches_zero_viscosity():
     assert _rel(a[order], want) < BRUTE_TOL
 
 
+# ----------------------------------------------------------------------------- update-module checks
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+@pytest.mark.parametrize("threads", [1, 2])
+def test_max_displacement2_is_the_minimum_image_maximum(precision, threads):
+    """The list-reuse test (update.max_displacement2) against numpy: largest squared minimum-image
+    displacement, periodic on x and z only, with particles that crossed a periodic face (their raw
+    difference is ~L) and the largest displacement put first, last, and inside one block."""
+    from sphcore import update
+
+    dt = np.dtype(precision)
+    rng = np.random.default_rng(17)
+    n = 5000
+    box = np.array([1.0, 2.0, 0.5])
+    per = np.array([1, 0, 1], dtype=np.int32)
+    x_ref = rng.random((n, 3)) * box
+    disp = rng.uniform(-0.01, 0.01, (n, 3))
+    for where in (0, n - 1, n // 3):
+        d = disp.copy()
+        d[where] = [0.03, -0.02, 0.04]
+        x = x_ref + d
+        x[:, [0, 2]] %= box[[0, 2]]           # crossing particles now differ by ~L from x_ref
+        xs, rs = np.ascontiguousarray(x, dt), np.ascontiguousarray(x_ref, dt)
+        ref = (bf.min_image(xs.astype(np.float64) - rs.astype(np.float64), box, (0, 2)) ** 2).sum(1).max()
+        got = update.max_displacement2(xs, rs, box, per, threads)
+        tol = 1e-12 if precision == "float64" else 1e-5
+        assert abs(got - ref) <= tol * ref, (where, got, ref)
+        assert np.isclose(got, 0.03**2 + 0.02**2 + 0.04**2, rtol=1e-3 if precision == "float32" else 1e-9)
+    # without the periodic axes the crossing particles' raw jumps (~L) dominate
+    got = update.max_displacement2(xs, rs, box, np.zeros(3, np.int32), threads)
+    assert got > 0.2
+
+
+def test_wall_penetrations_match_brute_force():
+    """Simulation.wall_penetrations (update.wall_contacts through the cell list) against the O(N^2)
+    set of fluid particles within dx/2 of a wall particle, minimum image on the periodic x axis:
+    walls cover x < 0.5 only, so fluid particles just below x = 1 touch a wall only across the face."""
+    rng = np.random.default_rng(5)
+    dx, h = 0.02, 0.026
+    gx, gy = np.meshgrid(np.arange(0.25 * dx, 0.5, dx), [0.5 * dx, 1.5 * dx, 2.5 * dx], indexing="ij")
+    walls = np.column_stack([gx.ravel(), gy.ravel()])
+    fluid = rng.random((400, 2)) * [1.0, 0.3] + [0.0, 0.07]
+    # 40 fluid particles near randomly chosen wall particles; 10 of them at x in (0.996, 1), whose nearest
+    # wall particles (x = 0.005) are 0.005-0.009 away across the periodic face
+    near = walls[rng.integers(0, len(walls), 40)] + rng.uniform(-0.6 * dx, 0.6 * dx, (40, 2))
+    near[:10, 0] = 1.0 - rng.uniform(0.0, 0.004, 10)
+    near[:10, 1] = 2.5 * dx + rng.uniform(-0.003, 0.003, 10)
+    near[:, 0] %= 1.0
+    near[:, 1] = np.clip(near[:, 1], 0.001, None)
+    x = np.vstack([walls, fluid, near])
+    kind = np.r_[np.ones(len(walls), np.int8), np.zeros(len(fluid) + len(near), np.int8)]
+    # drop fluid particles that coincide with a wall particle (from_arrays refuses coincident ones)
+    keep = np.ones(len(x), bool)
+    for i in np.flatnonzero(kind == 0):
+        if (((x[:len(walls)] - x[i]) ** 2).sum(1) < 1e-12).any():
+            keep[i] = False
+    x, kind = x[keep], kind[keep]
+    s = from_arrays(x, kind=kind, h=h, dx=dx, domain=([0.0, 0.0], [1.0, 1.0]), periodic=(0,), c0=10.0)
+    d = bf.min_image(x[kind == 0][:, None, :] - x[kind == 1][None, :, :], np.array([1.0, 1.0]), (0,))
+    close = ((d**2).sum(-1) < (0.5 * dx) ** 2).any(1)
+    expected = set(np.flatnonzero(kind == 0)[close].tolist())
+    across = set(np.flatnonzero(kind == 0)[close & (x[kind == 0, 0] > 0.99)].tolist())
+    assert len(expected) >= 20 and len(across) >= 8     # the test exercises the flag and the periodic image
+    for threads in (1, 2):
+        sim = sphcore.Simulation(s, threads=threads)
+        assert set(sim.wall_penetrations().tolist()) == expected
+
+
 # ----------------------------------------------------------------------------- degenerate inputs
 @pytest.mark.parametrize("strategy", STRATEGIES)
 def test_empty_and_single_particle(strategy):
