@@ -464,18 +464,12 @@ def test_wall_penetrations_match_brute_force():
     near[:, 1] = np.clip(near[:, 1], 0.001, None)
     x = np.vstack([walls, fluid, near])
     kind = np.r_[np.ones(len(walls), np.int8), np.zeros(len(fluid) + len(near), np.int8)]
-    # drop fluid particles that coincide with a wall particle (from_arrays refuses coincident ones)
-    keep = np.ones(len(x), bool)
-    for i in np.flatnonzero(kind == 0):
-        if (((x[:len(walls)] - x[i]) ** 2).sum(1) < 1e-12).any():
-            keep[i] = False
-    x, kind = x[keep], kind[keep]
     s = from_arrays(x, kind=kind, h=h, dx=dx, domain=([0.0, 0.0], [1.0, 1.0]), periodic=(0,), c0=10.0)
     d = bf.min_image(x[kind == 0][:, None, :] - x[kind == 1][None, :, :], np.array([1.0, 1.0]), (0,))
     close = ((d**2).sum(-1) < (0.5 * dx) ** 2).any(1)
     expected = set(np.flatnonzero(kind == 0)[close].tolist())
-    across = set(np.flatnonzero(kind == 0)[close & (x[kind == 0, 0] > 0.99)].tolist())
-    assert len(expected) >= 20 and len(across) >= 8     # the test exercises the flag and the periodic image
+    across = np.count_nonzero(close & (x[kind == 0, 0] > 0.99))
+    assert len(expected) >= 20 and across >= 8     # the test exercises the flag and the periodic image
     for threads in (1, 2):
         sim = sphcore.Simulation(s, threads=threads)
         assert set(sim.wall_penetrations().tolist()) == expected
