@@ -1,6 +1,7 @@
 """from_arrays' inputs and the run precision's range: every bad argument a one-line ValueError naming it
 (never a bare TypeError from numpy, a truncated value, or a run on inf and zeros that ends "done")."""
 import json
+import warnings
 
 import numpy as np
 import pydantic
@@ -34,11 +35,18 @@ D = ([0.0, 0.0], [1.0, 1.0])
     ({"v": [[0, 0], [0, 0], [0, 0]]}, "v must have shape (4, 2)"),
     ({"rho": [1000.0, -1.0, 1000.0, 1000.0]}, "from_arrays: particles.rho must be > 0 (particle 1"),
     ({"cfl": -1}, "from_arrays: cfl: Input should be greater than 0 (got -1)"),
+    # (h = 0 was "particles 0 and 1 lie at the same position"; a periodic axis of length <= 0 warned first)
+    ({"h": 0.0}, "from_arrays: h: Input should be greater than 0 (got 0.0)"),
+    ({"h": -0.05}, "from_arrays: h: Input should be greater than 0 (got -0.05)"),
+    ({"h": np.inf}, "from_arrays: h: Input should be a finite number"),
+    ({"domain": ([0.0, 0.0], [0.0, 1.0]), "periodic": (0,)}, "from_arrays: domain_hi[0] must be > domain_lo[0]"),
+    ({"domain": ([0.0, 0.0], [1.0, -1.0]), "periodic": (0, 1)}, "from_arrays: domain_hi[1] must be > domain_lo[1]"),
 ])
 def test_bad_arguments_are_one_line_naming_the_argument(kwargs, words):
     args = {"x": X, "h": 0.05, "dx": 0.04, "domain": D, **kwargs}
     x = args.pop("x")
-    with pytest.raises(ValueError) as e:
+    with pytest.raises(ValueError) as e, warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)    # (the field's error, not numpy's warning on the way)
         from_arrays(x, **args)
     msg = str(e.value)
     assert words in msg and "\n" not in msg and "errors.pydantic.dev" not in msg, msg

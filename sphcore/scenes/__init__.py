@@ -198,7 +198,10 @@ def from_arrays(x, v=None, rho=None, mass=None, kind=None, *, h, domain, periodi
     else:
         dx = _scalar(dx, "dx")
     periodic = _axes(periodic, dim)
-    if n >= 2 and np.isfinite(x).all():
+    # (only on a valid h and domain: h = 0 made every particle "coincide", and a periodic axis of length <= 0
+    # a numpy warning, before the Scene's own checks name the field)
+    if (n >= 2 and np.isfinite(x).all() and np.isfinite(h) and h > 0
+            and all(np.isfinite(l) and np.isfinite(u) and u > l for l, u in zip(lo, hi))):
         _check_distinct(x, lo, hi, periodic, h)
 
     def _opt(a, shape, field):
