@@ -34,15 +34,19 @@ def _err(msg: str):
     print(f"sphcore: error: {msg}", file=sys.stderr)
 
 
-def _check_writable(opt: str, path, special: bool = False) -> None:
+def _check_writable(opt: str, path, special: bool = False, results: bool = False, reads=None) -> None:
     """A file the command will write: refused before any work when it cannot be created (see
-    sphcore.io.check_writable; ``special``: a FIFO or a device will do)."""
+    sphcore.io.check_writable; ``special``: a FIFO or a device will do; ``results``: a results file, not
+    named .xmf) or when it is the file the command reads (``reads``: `probe x.h5 -o x.h5` replaced the
+    results with the CSV)."""
     from .io import check_writable
 
     try:
-        check_writable(path, opt, special)
+        check_writable(path, opt, special, results)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
+    if reads is not None and Path(path).exists() and Path(reads).exists() and Path(path).samefile(reads):
+        raise UsageError(f"{opt} {path}: is the file this command reads; write to another file")
 
 
 # ---------------------------------------------------------------------------------------------- scenes
@@ -257,8 +261,10 @@ def cmd_run(args) -> int:
             raise UsageError("--precision: cannot change on resume")
         if not Path(args.resume).exists():
             raise UsageError(f"--resume: file {args.resume!r} not found")
+        if args.output == "":
+            raise UsageError("-o: empty path: give a file's path (or leave -o out)")
         out = args.output or args.resume
-        _check_writable("-o", out)   # (before the particles are loaded)
+        _check_writable("-o", out, results=True)   # (before the particles are loaded)
         from .io import CheckpointError, ResultsFileError
 
         try:
@@ -272,10 +278,12 @@ def cmd_run(args) -> int:
         if args.scene is None:
             raise UsageError("scene: give a scene name or a Scene JSON file (see `sphcore scenes`), or --resume")
         scene = load_scene(args.scene, parse_sets(args.set))
+        if args.output == "":   # (was: the default name, silently)
+            raise UsageError("-o: empty path: give a file's path (or leave -o out)")
         out = args.output or f"{Path(args.scene).stem if scene.name == 'custom' else scene.name}.h5"
         if Path(args.scene).is_file() and Path(out).exists() and Path(out).samefile(args.scene):
             raise UsageError(f"-o {out}: is the scene file itself; the results go to an HDF5 file of their own")
-        _check_writable("-o", out)   # (before the particles are built)
+        _check_writable("-o", out, results=True)   # (before the particles are built)
         try:
             sim = sphcore.Simulation(scene, strategy=args.strategy, precision=args.precision, threads=args.threads)
         except ValueError as exc:
@@ -452,7 +460,7 @@ def cmd_plot(args) -> int:
 
     res = _open_result(args.file)
     if args.output:
-        _check_writable("-o", args.output)
+        _check_writable("-o", args.output, reads=args.file)
         from .plot import check_image_path
 
         try:
@@ -497,9 +505,9 @@ def cmd_probe(args) -> int:
     if not args.at and not args.height:
         raise UsageError("probe: give at least one gauge: --at X,Y[,Z] (a point) or --height X[,Y] (a surface height)")
     if args.output:
-        _check_writable("-o", args.output)
+        _check_writable("-o", args.output, reads=args.file)
     if args.plot:
-        _check_writable("--plot", args.plot)
+        _check_writable("--plot", args.plot, reads=args.file)
         from .plot import check_image_path
 
         try:

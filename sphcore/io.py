@@ -74,16 +74,23 @@ class ResultsFileError(ValueError):
     """A file that is not (or no longer) a readable sphcore results file."""
 
 
-def check_writable(path, name: str = "output", special: bool = False) -> str:
+def check_writable(path, name: str = "output", special: bool = False, results: bool = False) -> str:
     """A file about to be written: refused by name (ValueError) when it cannot be created or opened for
     writing -- a directory, a parent directory that is missing or not writeable, a file system that takes no
     new files (/proc), a read-only file, a FIFO or a device (unless ``special``: a stream such as the
-    benchmark's --json may go to one) -- before any work is done.  Returns str(path)."""
+    benchmark's --json may go to one) -- before any work is done; a results file (``results``) may not be named
+    .xmf, its sidecar's suffix.  Returns str(path)."""
     if not isinstance(path, (str, os.PathLike)):
         raise ValueError(f"{name} must be a file path, got {type(path).__name__}")
     p = Path(path)
     if p.is_dir():
         raise ValueError(f"{name} {path}: is a directory")
+    if str(path).endswith(("/", os.sep)):   # (Path drops the slash; HDF5 then failed on the string, a traceback)
+        raise ValueError(f"{name} {path}: names a directory (trailing '/'): give a file's path")
+    if results and p.suffix.lower() == ".xmf":
+        # (the XDMF sidecar of out.h5 is out.xmf: written next to a results file named .xmf it replaced it)
+        raise ValueError(f"{name} {path}: the suffix .xmf is the XDMF sidecar's, which would be written over "
+                         f"the results: give an .h5 name")
     d = p.resolve().parent
     if not d.is_dir() or not os.access(d, os.W_OK):
         raise ValueError(f"{name} {path}: directory {d} does not exist or is not writeable")
@@ -430,7 +437,7 @@ def _init_file_attrs(f, sim, status):
 
 def write_checkpoint_file(sim, path, compression=None):
     """Write a checkpoint of ``sim`` into the results file ``path`` (created if missing; frames kept)."""
-    path = check_writable(path, "checkpoint path")
+    path = check_writable(path, "checkpoint path", results=True)
     comp = _compression_opts(compression)
     if os.path.exists(path):
         try:
@@ -442,6 +449,9 @@ def write_checkpoint_file(sim, path, compression=None):
             if (int(f.attrs.get("n_particles", sim.n_initial)) != sim.n_initial
                     or f.attrs.get("precision") != sim.precision):
                 raise ResultsFileError(f"{path}: holds a different run (particles/precision differ)")
+            why = _other_run(f.attrs, sim)
+            if why:   # (was accepted: a resume then mixed two runs' frames in one file, status "done")
+                raise ResultsFileError(f"{path}: holds a different run ({why}); checkpoint into a new file")
             n = len(f["frames"]) if "frames" in f else 0
             _write_checkpoint_group(f, sim, comp, frames_written=n)
         return path
@@ -452,12 +462,42 @@ def write_checkpoint_file(sim, path, compression=None):
     return path
 
 
+#: run settings that may change between a run and its resumes (Simulation.resume); Simulation.run records
+#: t_end, every and checkpoint_every in the file's scene, so they are no sign of another run
+RESUMABLE = ("t_end", "every", "checkpoint_every", "max_steps")
+
+
+def same_run_key(scene) -> dict:
+    """What two scenes must share to be one run continued: everything but the resumable run settings."""
+    d = scene.model_dump()
+    d["run"] = {k: v for k, v in d["run"].items() if k not in RESUMABLE}
+    return d
+
+
+def _other_run(attrs, sim) -> str:
+    """'' when a file's run (its scene and strategy) is the one ``sim`` continues, else what differs."""
+    from .scene import Scene
+
+    if _plain(attrs.get("strategy", sim.strategy)) != sim.strategy:
+        return f"strategy {_plain(attrs.get('strategy'))}, this simulation's {sim.strategy}"
+    text = attrs.get("scene_json")
+    if text is None:
+        return ""
+    try:
+        theirs = same_run_key(Scene.model_validate_json(_plain(text)))
+    except Exception as exc:    # (a scene this version cannot read: not this run's)
+        return f"its scene cannot be read: {type(exc).__name__}"
+    ours = same_run_key(sim.scene)
+    diff = sorted(k for k in set(theirs) | set(ours) if theirs.get(k) != ours.get(k))
+    return f"the scenes differ in {', '.join(diff)}" if diff else ""
+
+
 # ---------------------------------------------------------------------------------------------- writer
 class ResultWriter:
     """Incremental writer of one run's results file (see the module docstring for the layout)."""
 
     def __init__(self, path, sim, *, append: bool = False, compression=None, final_checkpoint=None):
-        self.path = check_writable(path)
+        self.path = check_writable(path, results=True)
         self.comp = _compression_opts(compression)
         if final_checkpoint is None:
             final_checkpoint = os.environ.get(FINAL_CHECKPOINT_ENV, "1") not in ("0", "false", "no", "")
@@ -481,6 +521,7 @@ class ResultWriter:
                 self.f.close()
                 raise
         else:
+            self._check_not_locked(self.path)
             self.f = self._open(self.path, "w")
             _init_file_attrs(self.f, sim, "running")
             src = getattr(sim, "resumed_from", None)
@@ -494,6 +535,20 @@ class ResultWriter:
             for k in MODULES:
                 tg.attrs[k] = 0.0
             self.f.flush()
+
+    @staticmethod
+    def _check_not_locked(path):
+        """A file another process writes is refused before mode "w" opens it: HDF5 truncates the file
+        before it finds the lock taken (a second run to a running run's output emptied it)."""
+        if not os.path.isfile(path):
+            return
+        try:
+            h5py.File(path, "r+").close()
+        except OSError as exc:
+            if _is_lock_error(exc):
+                raise ResultsFileError(f"{path}: open in another process that writes it (a run or a resume "
+                                       f"still going?); wait for it to end, or write to another file") from None
+            # not HDF5, or damaged: mode "w" replaces it, as it replaces any earlier results
 
     @staticmethod
     def _open(path, mode):
@@ -1034,10 +1089,12 @@ class Result:
 
 def load(path) -> Result:
     """Open a results file lazily (see Result)."""
-    if not os.path.exists(str(path)):
+    if isinstance(path, bytes):
+        path = os.fsdecode(path)
+    if not os.path.exists(path):
         raise FileNotFoundError(f"{path}: no such file")
     return Result(path)
 
 
 __all__ = ["CheckpointError", "FIELDS", "Frame", "Result", "ResultWriter", "ResultsFileError", "frame_hash",
-           "load", "provenance", "read_checkpoint", "write_checkpoint_file", "write_xdmf"]
+           "load", "provenance", "read_checkpoint", "same_run_key", "write_checkpoint_file", "write_xdmf"]

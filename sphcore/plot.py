@@ -31,6 +31,15 @@ def check_image_path(path, name: str = "out") -> Path:
     return path
 
 
+def _not_the_results(out: Path, res) -> Path:
+    """A picture is never written over the results file it is drawn from (`sphcore run -o pic.png` made the
+    picture pic.png too, replacing the results)."""
+    src = Path(res.path)
+    if out.exists() and src.exists() and out.samefile(src):
+        raise ValueError(f"out {out}: is the results file the picture is drawn from; give the picture another name")
+    return out
+
+
 def _field_values(frame, field: str):
     f = FIELD_ALIASES.get(field, field)
     if f in ("p", "rho", "kind", "id"):
@@ -152,7 +161,7 @@ def plot_frame(result, frame: int = -1, field: str = "p", out: Union[str, Path, 
     name = res.attrs.get("scene", "")
     tag = " (diagnostic: last state of a diverged run)" if fr.diagnostic else ""
     ax.set_title(f"{name}  t = {fr.time:.4g} s  step {fr.step}  frame {fr.index}/{len(res) - 1}{tag}")
-    out = Path(out) if out is not None else Path(res.path).with_suffix(".png")
+    out = _not_the_results(Path(out) if out is not None else Path(res.path).with_suffix(".png"), res)
     fig.savefig(out, dpi=dpi)
     return out
 
@@ -196,7 +205,8 @@ def plot_series(result, out: Union[str, Path, None] = None, size=(1200, 900), dp
         ax.grid(True, alpha=0.3)
     axes[-1].set_xlabel("t [s]")
     fig.suptitle(f"{res.attrs.get('scene', '')}: {len(t)} steps, status {res.status}")
-    out = Path(out) if out is not None else Path(res.path).with_name(Path(res.path).stem + "_series.png")
+    out = _not_the_results(Path(out) if out is not None
+                           else Path(res.path).with_name(Path(res.path).stem + "_series.png"), res)
     fig.savefig(out, dpi=dpi)
     return out
 

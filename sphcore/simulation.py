@@ -911,6 +911,10 @@ class Simulation:
         if fused is not None:
             self._pending_stats = ((self.steps, self.evaluations), fused)
         self._add_timings(tm)
+        if "front" in self.scene.diagnostics:
+            # after the step: at t + dt of the step's row (was added by run() only, so step() left the series
+            # short of the others, and its rows paired with the wrong times)
+            self.diagnostics.add(front=self.front())
 
     def step(self, n: int = 1):
         """Advance n time steps.  Ctrl-C stops at the end of the step under way and raises KeyboardInterrupt,
@@ -1285,8 +1289,6 @@ class Simulation:
                 if cancel is not None and cancel():
                     raise Cancelled("cancelled")
                 self._one_step()
-                if "front" in self.scene.diagnostics:
-                    self.diagnostics.add(front=self.front())
                 on_grid = self.time >= next_out - 1e-12 * every
                 ck_due = ck_next is not None and self.steps >= ck_next and writer is not None
                 if on_grid or ck_due:

@@ -145,6 +145,14 @@ def inputs_dir(tmp_path_factory):
     (["probe", "ok.h5", "--at", "0.1,0.1", "-o", "g.csv", "--plot", "g.txt"], "--plot g.txt: the picture's format"),
     (["run", "."], "scene: '.' is a directory"),
     (["run", "box.json", "-o", "box.json"], "-o box.json: is the scene file itself"),
+    # each of these replaced a file (the results by their sidecar, or the input by the CSV / picture) or
+    # ended in a traceback (the trailing '/')
+    (["run", *TINY, "-o", "res.xmf"], "-o res.xmf: the suffix .xmf is the XDMF sidecar's"),
+    (["run", *TINY, "-o", "new/"], "-o new/: names a directory (trailing '/')"),
+    (["run", *TINY, "-o", ""], "-o: empty path"),
+    (["probe", "ok.h5", "--at", "0.1,0.1", "-o", "ok.h5"], "-o ok.h5: is the file this command reads"),
+    (["probe", "ok.h5", "--at", "0.1,0.1", "--plot", "ok.h5"], "--plot ok.h5: is the file this command reads"),
+    (["plot", "ok.h5", "-o", "ok.h5"], "-o ok.h5: is the file this command reads"),
     (["run", "dam_break", "--set", "builder.params.dx=0.02"], "dx = 0.0125 differs from what builder 'dam_break'"),
     (["run", "poiseuille", "--set", "F=0"], "c0: the flow has no velocity scale (F = 0)"),
 ])
@@ -158,6 +166,22 @@ def test_bad_input_exits_2_naming_the_field(inputs_dir, args, field):
     assert len(err.splitlines()) == 1, err
     assert err.startswith("sphcore: error:")
     assert field in err
+
+
+def test_results_named_like_the_picture_keep_the_results(tmp_path):
+    """`-o pic.png`: the run's picture, <out>.png, is the results file itself; it is skipped with a message
+    (it was drawn over the results, which could not be read again)."""
+    r = sphcore_cmd("run", *TINY, "--t-end", "0.01", "-o", "pic.png", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "no picture: out pic.png: is the results file the picture is drawn from" in r.stderr, r.stderr
+    res = sphcore.load(tmp_path / "pic.png")
+    assert res.status == "done" and len(res) >= 2 and res.verify() == []
+    from sphcore.plot import plot_frame, plot_series
+
+    for draw in (plot_frame, lambda f: plot_series(f, out=f)):
+        with pytest.raises(ValueError, match="is the results file the picture is drawn from"):
+            draw(str(tmp_path / "pic.png"))
+    assert sphcore.load(tmp_path / "pic.png").verify() == []
 
 
 def test_probe_writes_the_gauge_series_as_csv(inputs_dir, tmp_path):

@@ -536,6 +536,66 @@ def test_an_output_another_process_writes_is_refused_by_name(small_file):
     assert r.returncode == 2 and "-o: held.h5: open in another process that writes it" in r.stderr, r.stderr
 
 
+def test_a_run_refused_over_a_file_another_process_writes_leaves_it_intact(small_file):
+    """HDF5's mode "w" truncates before it finds the lock taken: the refused run emptied the file that the
+    running run then could not finish (0 bytes, 'bad global heap collection signature' ever after)."""
+    d = small_file.parent
+    with h5py.File(d / "held.h5", "w") as f:
+        f["data"] = np.arange(1000.0)
+        f.flush()
+        size = os.path.getsize(d / "held.h5")
+        r = _cli("run", "dam_break", "--set", "dim=2", "--set", "dx=0.05", "--t-end", "0.01", "-o", "held.h5",
+                 "--no-plot", cwd=d)
+        assert r.returncode == 2 and "open in another process that writes it" in r.stderr, r.stderr
+        assert os.path.getsize(d / "held.h5") == size
+    with h5py.File(d / "held.h5", "r") as f:
+        assert np.array_equal(f["data"][()], np.arange(1000.0))
+    # a file nobody holds is replaced, as before: HDF5 or not
+    (d / "junk.h5").write_bytes(b"not hdf5")
+    for name in ("held.h5", "junk.h5"):
+        r = _cli("run", "dam_break", "--set", "dim=2", "--set", "dx=0.05", "--t-end", "0.01", "-o", name,
+                 "--no-plot", cwd=d)
+        assert r.returncode == 0, r.stderr
+        assert sphcore.load(d / name).status == "done"
+
+
+def test_a_checkpoint_into_another_runs_file_is_refused(small_file):
+    """The file's scene (less the run settings a resume may change) and strategy must be the checkpointing
+    run's: another run's checkpoint was taken, and a resume then mixed the two runs' frames, status "done"."""
+    before = sio.load(small_file)
+    n_frames, steps = len(before), list(before.steps)
+    for sim, words in ((sphcore.Simulation(sphcore.scenes.dam_break(dim=2, dx=0.05, c0_factor=20), threads=1),
+                        "the scenes differ in builder, physics"),
+                       (sphcore.Simulation(sphcore.scenes.dam_break(dim=2, dx=0.05), strategy="stencil", threads=1),
+                        "strategy reftable, this simulation's stencil")):
+        sim.step(2)
+        with pytest.raises(sio.ResultsFileError, match=f"holds a different run \\({words}\\)"):
+            sim.checkpoint(small_file)
+    after = sio.load(small_file)
+    assert len(after) == n_frames and list(after.steps) == steps
+    # the same run, its run settings changed (a resume's t_end), is taken
+    sim = sphcore.Simulation.resume(small_file, t_end=0.08)
+    sim.step(3)
+    sim.checkpoint(small_file)
+    assert sphcore.Simulation.resume(small_file).steps == sim.steps
+
+
+def test_results_named_xmf_or_a_directory_are_refused_and_load_takes_bytes(tmp_path):
+    sim = _tiny_sim()
+    with pytest.raises(ValueError, match=r"output .*r\.xmf: the suffix \.xmf is the XDMF sidecar's"):
+        sim.run(t_end=0.002, output=str(tmp_path / "r.xmf"))
+    with pytest.raises(ValueError, match=r"checkpoint path .*c\.XMF: the suffix \.xmf"):
+        sim.checkpoint(tmp_path / "c.XMF")
+    for p in (f"{tmp_path}/new/", f"{tmp_path}/k.h5/"):   # (was IsADirectoryError from HDF5, a traceback)
+        with pytest.raises(ValueError, match="names a directory \\(trailing '/'\\)"):
+            sim.run(t_end=0.002, output=p)
+        with pytest.raises(ValueError, match="names a directory"):
+            sim.checkpoint(p)
+    assert sorted(os.listdir(tmp_path)) == []
+    sim.run(t_end=0.002, output=str(tmp_path / "r.h5"))
+    assert len(sphcore.load(os.fsencode(tmp_path / "r.h5"))) >= 2     # (bytes: was "no such file")
+
+
 def test_a_plot_of_non_finite_values_warns(small_file, capsys):
     with h5py.File(small_file, "a") as f:
         f[f"frames/{sorted(f['frames'])[-1]}/p"][...] = np.nan

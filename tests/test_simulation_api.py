@@ -407,3 +407,21 @@ def test_a_resumed_simulation_writes_into_its_file_by_default(tmp_path):
     whole = sphcore.Simulation(dam(), threads=1)
     whole.run(t_end=0.01, output=str(tmp_path / "w.h5"), every=0.002)
     assert list(res.steps) == list(sphcore.load(tmp_path / "w.h5").steps)
+
+
+def test_the_front_series_is_recorded_by_step_too():
+    """'front' is recorded after each step (at t + dt of its row) by step() as well as run(): step() left it
+    out, so after sim.step(5); sim.run(...) the series was 5 rows short and paired with the wrong times."""
+    s = sphcore.scenes.dam_break(dim=2, dx=0.05).model_copy(update={"diagnostics": ["front"]})
+    a = sphcore.Simulation(s, threads=1)
+    a.step(5)
+    a.run(t_end=0.01)
+    b = sphcore.Simulation(s, threads=1)
+    b.run(t_end=0.01)
+    da, db = a.diagnostics.arrays(), b.diagnostics.arrays()
+    assert len(da["front"]) == len(da["t"]) == len(db["t"]) == a.steps > 5
+    assert np.array_equal(da["front"], db["front"])
+    c = sphcore.Simulation(s, threads=1)
+    for k in range(3):
+        c.step(1)
+        assert c.diagnostics.arrays()["front"][-1] == c.front()     # the state the step left, at t + dt
