@@ -205,7 +205,7 @@ class Scene(_Strict):
 
             if self.builder.name not in _scenes.BUILDERS:
                 raise ValueError(f"builder.name: unknown scene {self.builder.name!r}; known: {sorted(_scenes.BUILDERS)}")
-            _scenes.BUILDERS[self.builder.name].check_params(self.builder.params)
+            self.builder.params = _scenes.BUILDERS[self.builder.name].check_params(self.builder.params)
         else:
             self._check_particles()
         limit, limit_name = DEFAULT_MAX_PARTICLES, None

@@ -217,6 +217,23 @@ def test_builder_parameters_are_checked_by_name_against_their_limits(name, param
     assert f"builder.params: {param}:" in str(exc.value) and limit in str(exc.value), str(exc.value)
 
 
+def test_stored_builder_parameters_are_read_as_their_types():
+    """A Scene JSON's builder params are read as the builder's signature types them, as the Scene's own
+    fields are: "0.0125" for dx was checked against the other params as a string (a 422 reading "TypeError:
+    '<' not supported between instances of 'float' and 'str'", naming no field)."""
+    for name, param in (("dam_break", "dx"), ("dam_break", "a"), ("periodic_box", "n_side"), ("couette", "n")):
+        base = sphcore.scenes.build(name)
+        data = json.loads(base.model_dump_json())
+        data["builder"]["params"][param] = str(data["builder"]["params"][param])
+        s = Scene.model_validate(data)
+        assert s.builder.params == base.builder.params and s == base, (name, param)
+        assert type(s.builder.params[param]) is type(base.builder.params[param])
+    data = json.loads(sphcore.scenes.build("dam_break").model_dump_json())
+    data["builder"]["params"]["a"] = "0.001"      # a number, and below the one-row limit: that limit names it
+    with pytest.raises(pydantic.ValidationError, match=r"builder.params: a = 0.001 must be >= dx = 0.0125"):
+        Scene.model_validate(data)
+
+
 def test_unknown_builder_and_run_parameters_are_refused_by_name():
     with pytest.raises(ValueError, match="unknown parameter"):
         sphcore.scenes.build("couette", nonsense=1)

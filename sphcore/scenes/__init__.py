@@ -49,11 +49,15 @@ class Entry:
 
     def check_params(self, params: dict) -> dict:
         """The stored ``builder.params`` of a Scene checked against the builder's signature: a ValueError
-        naming the parameter and its limit (a Scene JSON sent to the service is checked as a build is)."""
+        naming the parameter and its limit (a Scene JSON sent to the service is checked as a build is).
+        Returns them as the signature's types read them."""
         try:
-            self.params_model.model_validate(params)
+            model = self.params_model.model_validate(params)
         except pydantic.ValidationError as exc:
             raise ValueError(f"builder.params: {params_message(exc)}") from None
+        # the values as the model reads them ("0.02" -> 0.02, as a Scene's own fields are read): the checks,
+        # the particle estimate and the build compared a string with a float (a TypeError naming no field)
+        params = {k: getattr(model, k) for k in params}
         if self.check is not None:
             try:
                 self.check(params)
