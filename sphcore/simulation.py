@@ -1060,7 +1060,16 @@ class Simulation:
         if every is not None:
             changes["every"] = every
         if changes:
-            scene = scene.with_run(**changes)
+            import pydantic
+
+            from .scene import validation_message
+
+            try:
+                scene = scene.with_run(**changes)
+            except pydantic.ValidationError as exc:   # (was pydantic's multi-line text with its URL)
+                raise ValueError(f"resume: {validation_message(exc)}") from None
+        if strategy is not None and strategy not in STRATEGIES:
+            raise ValueError(f"resume: strategy must be one of {STRATEGIES}, got {strategy!r}")
         if strategy is not None and strategy != attrs["strategy"]:
             raise ValueError(f"resume: strategy {strategy!r} differs from the checkpoint's {attrs['strategy']!r}")
         sim = cls(scene, strategy=attrs["strategy"], precision=attrs["precision"], threads=threads)

@@ -9,6 +9,7 @@ import warnings
 
 import h5py
 import numpy as np
+import pydantic
 import pytest
 
 import sphcore
@@ -242,6 +243,17 @@ def test_resume_refuses_physics_and_strategy_changes(tmp_path):
         sphcore.Simulation.resume(path, strategy="gather")
     sim = sphcore.Simulation.resume(path, t_end=0.5, every=0.01)      # run settings may change
     assert sim.scene.run.t_end == 0.5 and sim.scene.run.every == 0.01
+    # bad run settings and an unknown strategy, one line each naming the field (was pydantic's multi-line
+    # text, and "differs from the checkpoint's" for a strategy that does not exist)
+    for kw, words in ((dict(t_end=-1), "resume: t_end: Input should be greater than 0 (got -1)"),
+                      (dict(t_end=float("nan")), "resume: t_end: Input should be a finite number"),
+                      (dict(every=0), "resume: every: Input should be greater than 0 (got 0)"),
+                      (dict(max_steps=-1), "resume: max_steps: Input should be greater than or equal to 1"),
+                      (dict(strategy="bogus"), "resume: strategy must be one of ('reftable', 'atomic'")):
+        with pytest.raises(ValueError) as e:
+            sphcore.Simulation.resume(path, **kw)
+        assert str(e.value).startswith(words) and "\n" not in str(e.value), str(e.value)
+        assert not isinstance(e.value, pydantic.ValidationError)
 
 
 def test_write_checkpoint_file_keeps_frames_and_rejects_foreign_files(tmp_path):
