@@ -705,6 +705,9 @@ def main(argv=None) -> int:
             return EXIT_USAGE
         except BrokenPipeError:  # `sphcore scenes | head`
             return EXIT_OK
+        except KeyboardInterrupt:   # Ctrl-C before a run's own handler is in place (it was a traceback)
+            print("\nsphcore: interrupted (SIGINT)", file=sys.stderr)
+            return EXIT_INTERRUPTED
         except ValueError as exc:    # a results file read after it changed, or while a run writes it
             io = sys.modules.get("sphcore.io")           # (not imported: no ResultsFileError was raised)
             if io is None or not isinstance(exc, io.ResultsFileError):

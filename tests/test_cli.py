@@ -598,3 +598,14 @@ def test_probe_repeated_field_is_one_column(inputs_dir, tmp_path):
                     "-o", "g.csv", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "g.csv").read_text().splitlines()[0] == 't,"p@(0.1,0.05)","support@(0.1,0.05)"'
+
+
+def test_ctrl_c_outside_a_runs_own_handler_is_one_line_and_exit_130(monkeypatch, capsys):
+    """A Ctrl-C before `run` installs its handler (scene building, the first evaluation) was a traceback."""
+    def interrupted(args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "cmd_scenes", interrupted)
+    assert cli.main(["scenes"]) == cli.EXIT_INTERRUPTED == 130
+    err = capsys.readouterr().err
+    assert err.strip() == "sphcore: interrupted (SIGINT)" and "Traceback" not in err
