@@ -55,7 +55,8 @@ class Progress(BaseModel):
     time: Optional[float] = None
     t_end: Optional[float] = None
     fraction: Optional[float] = None
-    eta: Optional[float] = Field(None, description="estimated seconds of wall time left")
+    eta: Optional[float] = Field(None, description="estimated seconds of wall time left, while running; 0 once "
+                                                   "done, null once stopped otherwise (and while queued again)")
     elapsed: Optional[float] = Field(None, description="wall seconds the run has taken (a resumed job: its earlier "
                                                        "attempts included, as in timings)")
     steps_per_s: Optional[float] = None
@@ -75,7 +76,9 @@ class JobError(BaseModel):
 class ResultLinks(BaseModel):
     h5: Optional[str] = Field(None, description="URL of the HDF5 results: set once the job has stopped (done, "
                                                 "failed, cancelled, interrupted) and wrote a file; null while "
-                                                "queued or running (the download is 409 then)")
+                                                "queued or running (the download is 409 then), and when the "
+                                                "file could not be read as the job stopped (set aside as "
+                                                "out.h5.unreadable, the note says so)")
     xmf: Optional[str] = Field(None, description="URL of the XDMF sidecar: set with h5 (written on demand when "
                                                  "the worker was killed before writing it)")
 

@@ -19,7 +19,8 @@ class Settings(BaseSettings):
     max_steps: int = Field(1_000_000, ge=1, description="longest run accepted (estimated or requested steps); "
                                                         "also a hard stop in the worker")
     max_frames: int = Field(10_000, ge=1, description="most output frames per run (t_end / every)")
-    max_queued: int = Field(100, ge=0, description="queued jobs beyond this are refused with 429")
+    # (0 passed and made every POST /jobs a 429: at least one job must be able to queue)
+    max_queued: int = Field(100, ge=1, description="queued jobs beyond this are refused with 429 (at least 1)")
     max_body_bytes: int = Field(1 << 20, ge=1024, description="request bodies over this get 413")
     max_concurrent: int = Field(1, ge=1, description="jobs running at the same time (one worker process each)")
     threads_per_job: Optional[int] = Field(None, ge=1, description="thread cap per job; None = all cores")

@@ -99,6 +99,19 @@ def _dumps(obj) -> Optional[str]:
 #: attempts a job stopped before its first step is queued again for, with requeue_interrupted off
 MAX_UNSTARTED_ATTEMPTS = 3
 
+#: a stopped (or re-queued) job's progress keeps no ETA: "seconds of wall time left" is meaningless once the
+#: worker is gone (was: the last live report's, e.g. 4.996 s on a failed job).  Applied to the row's stored
+#: progress where a final state is written without a new one (SQLite's JSON1 json_set)
+NO_ETA = ("progress_json = CASE WHEN progress_json IS NULL THEN NULL"
+          " ELSE json_set(progress_json, '$.eta', json('null')) END")
+
+
+def final_progress(progress: Optional[dict], status: str) -> Optional[dict]:
+    """A stopped job's progress: ETA 0 when done, null otherwise."""
+    if progress is None:
+        return None
+    return {**progress, "eta": 0.0 if status == "done" else None}
+
 
 class JobStore:
     def __init__(self, path: Path | str):
@@ -200,11 +213,11 @@ class JobStore:
                 return None
             if row["status"] == "queued" and not row["attempt"]:
                 c.execute("UPDATE jobs SET status = 'cancelled', finished = ?, updated = ?, note = ?"
-                          " WHERE id = ?", (now(), now(), "cancelled before it started", job_id))
+                          f", {NO_ETA} WHERE id = ?", (now(), now(), "cancelled before it started", job_id))
             elif row["status"] == "queued":   # re-queued after a server stop: it ran before (was: "before it started")
                 said = f"cancelled while queued again after attempt {row['attempt']}; frames so far kept"
-                c.execute("UPDATE jobs SET status = 'cancelled', finished = ?, updated = ?, note = ? WHERE id = ?",
-                          (now(), now(), f"{row['note']}; {said}" if row["note"] else said, job_id))
+                c.execute(f"UPDATE jobs SET status = 'cancelled', finished = ?, updated = ?, note = ?, {NO_ETA}"
+                          " WHERE id = ?", (now(), now(), f"{row['note']}; {said}" if row["note"] else said, job_id))
             elif row["status"] == "running":
                 c.execute("UPDATE jobs SET cancel = 'user', updated = ? WHERE id = ? AND cancel IS NULL",
                           (now(), job_id))
@@ -252,7 +265,7 @@ class JobStore:
                 where = (f"at step {prog.get('step')}, t = {t:.6g}" if t is not None and prog.get("step") is not None
                          else "before its first progress report")
                 c.execute("UPDATE jobs SET status = 'cancelled', finished = ?, updated = ?, worker_pid = NULL,"
-                          " note = ? WHERE id = ?",
+                          f" note = ?, {NO_ETA} WHERE id = ?",
                           (now(), now(), f"cancelled {where}: {reason}, before the worker acted on the cancel; "
                                          f"frames so far kept", job_id))
             elif requeue or (not stepped and row["attempt"] < MAX_UNSTARTED_ATTEMPTS):
@@ -262,12 +275,12 @@ class JobStore:
                 # worker that always stops at start-up must not respawn for ever)
                 why = "" if stepped else ", before its first step"
                 c.execute("UPDATE jobs SET status = 'queued', updated = ?, worker_pid = NULL, cancel = NULL,"
-                          " note = ?, elapsed_before = COALESCE(?, elapsed_before) WHERE id = ?",
+                          f" note = ?, elapsed_before = COALESCE(?, elapsed_before), {NO_ETA} WHERE id = ?",
                           (now(), f"re-queued after: {reason} (attempt {row['attempt']}{why})",
                            finite(prog.get("elapsed")), job_id))
             else:
                 c.execute("UPDATE jobs SET status = 'interrupted', finished = ?, updated = ?, worker_pid = NULL,"
-                          " error_json = ? WHERE id = ?", (now(), now(), _dumps(err), job_id))
+                          f" error_json = ?, {NO_ETA} WHERE id = ?", (now(), now(), _dumps(err), job_id))
         return True
 
     # ---------------------------------------------------------------- worker side
@@ -302,6 +315,11 @@ class JobStore:
         assert status in TERMINAL
         sets = ["status = ?", "finished = ?", "updated = ?", "worker_pid = NULL"]
         args: list[Any] = [status, now(), now()]
+        progress = final_progress(progress, status)      # (no ETA once stopped: 0 when done)
+        if progress is None:
+            sets.append(NO_ETA if status != "done" else
+                        "progress_json = CASE WHEN progress_json IS NULL THEN NULL"
+                        " ELSE json_set(progress_json, '$.eta', 0.0) END")
         for col, val in (("progress_json", progress), ("timings_json", timings), ("error_json", error)):
             if val is not None:
                 sets.append(f"{col} = ?")
@@ -313,6 +331,13 @@ class JobStore:
             f"UPDATE jobs SET {', '.join(sets)} WHERE id = ? AND attempt = ? AND status = 'running'",
             (*args, job_id, attempt))
         return cur.rowcount == 1
+
+    def add_note(self, job_id: str, line: str):
+        """Append a line to a stopped job's note (the supervisor's check of its results file)."""
+        self.conn().execute(
+            "UPDATE jobs SET updated = ?,"
+            " note = CASE WHEN note IS NULL OR note = '' THEN ? ELSE note || '; ' || ? END"
+            " WHERE id = ? AND status NOT IN ('queued', 'running')", (now(), line, line, job_id))
 
     # ---------------------------------------------------------------- rows
     @staticmethod

@@ -8,6 +8,9 @@ starts one worker process per job and watches it.
   again with ``requeue_interrupted``).
 * Startup recovery: rows left ``running`` by a server that died are handled the same way, after making
   sure no orphaned worker of that job is still writing.
+* A job that stops for good after such an abnormal end has its ``out.h5`` checked once (service.results):
+  a file that cannot be read (a worker killed just after creating it) is moved aside, bytes kept, and the
+  job's note says so, so that its result links are null and its downloads 404.
 """
 from __future__ import annotations
 
@@ -23,6 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
+from .results import set_aside_unreadable
 from .settings import Settings
 from .store import JobStore
 from .worker import EXIT_INTERRUPTED
@@ -117,8 +121,9 @@ class Supervisor:
                     except ProcessLookupError:
                         pass
                     _wait_gone(pid, 5.0)
-            self.store.interrupt(row["id"], None, "server stopped while the job was running",
-                                 self.settings.requeue_interrupted)
+            if self.store.interrupt(row["id"], None, "server stopped while the job was running",
+                                    self.settings.requeue_interrupted):
+                self._check_results(row["id"])
 
     def start(self):
         self._thread = threading.Thread(target=self._loop, name="sphcore-supervisor", daemon=True)
@@ -211,6 +216,7 @@ class Supervisor:
         if rc == EXIT_INTERRUPTED:  # SIGTERM from outside, or the row was taken away from it
             self.store.interrupt(job_id, r.attempt, "worker stopped before the end (SIGTERM)",
                                  self.settings.requeue_interrupted)
+            self._check_results(job_id, retry=True)
             return
         if rc < 0:
             reason = f"worker process killed by signal {_signal_name(rc)}"
@@ -221,8 +227,24 @@ class Supervisor:
                 reason += f"; log tail: {tail}"
         row = self.store.get(job_id)
         prog = (row or {}).get("progress") or {}
-        self.store.finish(job_id, r.attempt, "failed",
-                          error={"reason": reason, "step": prog.get("step"), "time": prog.get("time")})
+        wrote = self.store.finish(job_id, r.attempt, "failed",
+                                  error={"reason": reason, "step": prog.get("step"), "time": prog.get("time")})
+        if wrote or rc != 0:    # (an exit 0 whose worker recorded its own final state is a normal end)
+            self._check_results(job_id, retry=True)
+
+    def _check_results(self, job_id: str, retry: bool = False):
+        """After an abnormal worker end: a job now stopped for good (not re-queued) whose out.h5 cannot be
+        read has the file moved aside and a line in its note (service.results).  Idempotent: with ``retry``
+        a store error propagates, and the settle that failed is repeated on the next tick; otherwise any
+        failure is logged (the job's state is recorded already)."""
+        try:
+            set_aside_unreadable(self.settings, self.store, job_id)
+        except (sqlite3.Error, OSError):
+            if retry:
+                raise
+            log.exception("job %s: results check failed", job_id)
+        except Exception:
+            log.exception("job %s: results check failed", job_id)
 
     def _escalate_cancel(self, r: _Running):
         """A worker that ignores a user's cancel for cancel_grace seconds (hung in a kernel) is killed."""
@@ -240,6 +262,7 @@ class Supervisor:
             del self._running[r.job_id]
             self.store.finish(r.job_id, r.attempt, "cancelled",
                               note=f"worker killed: it did not stop within cancel_grace={self.settings.cancel_grace} s")
+            self._check_results(r.job_id)
 
     def _shutdown_workers(self):
         if not self._running:
@@ -264,5 +287,6 @@ class Supervisor:
         for r in list(self._running.values()):
             rc = r.proc.poll()
             del self._running[r.job_id]
-            self.store.interrupt(r.job_id, r.attempt, "server shutdown while the job was running",
-                                 self.settings.requeue_interrupted)
+            if self.store.interrupt(r.job_id, r.attempt, "server shutdown while the job was running",
+                                    self.settings.requeue_interrupted) or rc != 0:
+                self._check_results(r.job_id)

@@ -76,18 +76,6 @@ def file_timings(out: str) -> dict:
         return {} if tg is None else {str(k): float(v) for k, v in tg.attrs.items()}
 
 
-#: run settings a resume may change (Simulation.resume); Simulation.run records t_end, every and
-#: checkpoint_every in the file's scene, so they are no sign of another run
-RESUMABLE = ("t_end", "every", "checkpoint_every", "max_steps")
-
-
-def _same_run(scene) -> dict:
-    """What a checkpoint's scene must share with the job's for the job to continue from it."""
-    d = scene.model_dump()
-    d["run"] = {k: v for k, v in d["run"].items() if k not in RESUMABLE}
-    return d
-
-
 def resume_or_start(sphcore, out: str, scene, opts: dict):
     """(sim, resumed_from_step, how) for a re-queued job: the run continued from the last usable checkpoint
     in its old ``out``, or (resumed_from_step None) a fresh Simulation when there is none.  A clean stop's
@@ -113,7 +101,9 @@ def resume_or_start(sphcore, out: str, scene, opts: dict):
                 print(f"resume: {w.message}", file=sys.stderr, flush=True)
     except Exception as exc:
         return fresh(f"no usable checkpoint: {type(exc).__name__}: {exc}"[:500])
-    if (_same_run(sim.scene) != _same_run(scene) or sim.strategy != opts["strategy"]
+    from sphcore.io import same_run_key   # (what a checkpoint's scene must share with the job's)
+
+    if (same_run_key(sim.scene) != same_run_key(scene) or sim.strategy != opts["strategy"]
             or sim.precision != opts["precision"]):
         return fresh("the checkpoint belongs to a different run")
     how = f"resumed from the checkpoint at step {sim.steps} (t = {sim.time:.6g})"
@@ -150,12 +140,15 @@ def run_job(db: str, job_id: str, attempt: int, parent: int, out: str, progress_
         frac = min(1.0, t / t_end) if t_end > 0 else 0.0
         return max(frac, min(1.0, steps / max_steps))
 
-    def live_progress(sim):
+    def live_progress(sim, stopped=False):
+        """The progress report; ``stopped``: the run has ended (done, failed, cancelled or stopped by the
+        server), so there is no ETA (was: the last live estimate, kept by every stopped job)."""
         el = time.perf_counter() - state["wall0"]
         frac = fraction(sim.steps, sim.time)
         f0 = state["f0"]  # a resumed attempt starts part-way: rates and ETA count this attempt's work
+        eta = None if stopped else (el * (1.0 - frac) / (frac - f0)) if frac > f0 else None
         return {"step": sim.steps, "time": sim.time, "t_end": t_end, "fraction": frac, "dt": sim.dt,
-                "elapsed": state["el0"] + el, "eta": (el * (1.0 - frac) / (frac - f0)) if frac > f0 else None,
+                "elapsed": state["el0"] + el, "eta": eta,
                 "steps_per_s": (sim.steps - state["step0"]) / el if el > 0 else None,
                 "n_excluded": int(getattr(sim, "n_excluded", 0)),   # fluid that left the domain, removed
                 "warnings": list(state["warnings"])}
@@ -241,15 +234,17 @@ def run_job(db: str, job_id: str, attempt: int, parent: int, out: str, progress_
     except sphcore.Cancelled:
         sim = state["sim"]
         if stop["why"] is not None:  # the server is stopping: it (or the next start) marks the job
-            store.progress(job_id, attempt, live_progress(sim), timings(sim))
+            store.progress(job_id, attempt, live_progress(sim, stopped=True), timings(sim))
             return EXIT_INTERRUPTED
-        store.finish(job_id, attempt, "cancelled", progress=live_progress(sim), timings=timings(sim),
+        store.finish(job_id, attempt, "cancelled", progress=live_progress(sim, stopped=True),
+                     timings=timings(sim),
                      note=f"cancelled at step {sim.steps}, t = {sim.time:.6g}; frames so far kept")
         return 0
     except sphcore.SimulationDiverged as exc:
         sim = state["sim"]
         err = {"reason": f"simulation diverged: {exc.reason}", "step": int(exc.step), "time": float(exc.time)}
-        store.finish(job_id, attempt, "failed", progress=live_progress(sim), timings=timings(sim), error=err)
+        store.finish(job_id, attempt, "failed", progress=live_progress(sim, stopped=True), timings=timings(sim),
+                     error=err)
         return 0
     except Exception as exc:  # any other failure is the job's, reported with its reason
         traceback.print_exc()
@@ -257,13 +252,15 @@ def run_job(db: str, job_id: str, attempt: int, parent: int, out: str, progress_
         err = {"reason": f"{type(exc).__name__}: {exc}"[:2000],
                "step": None if sim is None else sim.steps, "time": None if sim is None else sim.time}
         store.finish(job_id, attempt, "failed", error=clean(err),
-                     progress=None if sim is None else live_progress(sim),
+                     progress=None if sim is None else live_progress(sim, stopped=True),
                      timings=None if sim is None else timings(sim))
         return 0
     note = None
     if sim.time < t_end:
         note = f"stopped at max_steps = {max_steps} before t_end (t = {sim.time:.6g} of {t_end:.6g})"
-    store.finish(job_id, attempt, "done", progress=live_progress(sim), timings=timings(sim), note=note)
+    # (done: ETA 0 -- store.finish sets it for every final state: 0 when done, else null)
+    store.finish(job_id, attempt, "done", progress=live_progress(sim, stopped=True), timings=timings(sim),
+                 note=note)
     return 0
 
 

@@ -183,6 +183,7 @@ def test_cancel_queued_and_running(server, tmp_path):
     assert a_end["status"] == "cancelled", a_end
     assert a_end["result"] == {"h5": f"/jobs/{a['id']}/result", "xmf": f"/jobs/{a['id']}/result.xmf"}
     assert 0 < a_end["progress"]["time"] < 20.0 and MODULES <= set(a_end["timings"])
+    assert a_end["progress"]["eta"] is None     # stopped: no time left to estimate (was: the last live ETA)
     r = server.client.get(f"/jobs/{a['id']}/result")
     assert r.status_code == 200
     (tmp_path / "a.h5").write_bytes(r.content)
@@ -210,6 +211,8 @@ def test_one_server_per_data_dir(server):
 @pytest.mark.parametrize("env, args, words", [
     ({"SPHCORE_MAX_PARTICLES": "abc"}, [], ["SPHCORE_MAX_PARTICLES", "valid integer", "'abc'"]),
     ({"SPHCORE_MAX_CONCURRENT": "0"}, [], ["SPHCORE_MAX_CONCURRENT", "greater than or equal to 1"]),
+    # (was accepted, and every POST /jobs was a 429 "queue full")
+    ({"SPHCORE_MAX_QUEUED": "0"}, [], ["SPHCORE_MAX_QUEUED", "greater than or equal to 1", "'0'"]),
     ({"SPHCORE_SHUTDOWN_GRACE": "inf"}, [], ["SPHCORE_SHUTDOWN_GRACE", "finite number", "'inf'"]),
     ({}, ["--data-dir", "{tmp}/a_file"], ["data directory", "a_file", "Not a directory"]),
     # a damaged job store (was: a traceback from uvicorn's startup, exit code 3)

@@ -14,8 +14,8 @@ from service.store import JobStore
 from service.supervisor import Supervisor, _Running
 
 
-def _running_job(store: JobStore, step=7, time=0.01):
-    store.submit(scene_name="dam_break", n_particles=1, scene_json="{}", options={}, max_queued=10)
+def _running_job(store: JobStore, step=7, time=0.01, options=None):
+    store.submit(scene_name="dam_break", n_particles=1, scene_json="{}", options=options or {}, max_queued=10)
     job_id, attempt = store.claim_next()
     store.progress(job_id, attempt, {"step": step, "time": time}, {"neighbour": 1.0})
     return job_id, attempt
@@ -104,17 +104,22 @@ def test_float_settings_are_finite_and_bounded(tmp_path, monkeypatch, name, valu
     assert getattr(check_settings({"data_dir": tmp_path / "data"}), name) == 0.5
 
 
-def test_a_bad_simd_variable_stops_the_service_before_it_starts(tmp_path, monkeypatch):
-    """SPHCORE_SIMD=<unknown> reaches every worker, and each run would refuse it: the service says so at
-    start, in one line naming the variable, instead of failing every job."""
+@pytest.mark.parametrize("var, bad, words, good", [
+    # SPHCORE_SIMD=<unknown> reaches every worker, and each run would refuse it: the service says so at start,
+    # in one line naming the variable, instead of failing every job
+    ("SPHCORE_SIMD", "sse9", ["SPHCORE_SIMD must be one of", "'sse9'"], "generic"),
+    # SPHCORE_MAX_QUEUED=0 passed the check and made every POST /jobs a 429
+    ("SPHCORE_MAX_QUEUED", "0", ["SPHCORE_MAX_QUEUED: ", "greater than or equal to 1"], "1"),
+])
+def test_a_setting_no_job_could_use_stops_the_service_before_it_starts(tmp_path, monkeypatch, var, bad, words, good):
     from service.main import ServiceConfigError, check_settings
 
-    monkeypatch.setenv("SPHCORE_SIMD", "sse9")
+    monkeypatch.setenv(var, bad)
     with pytest.raises(ServiceConfigError) as exc:
         check_settings({"data_dir": tmp_path / "data"})
     msg = str(exc.value)
-    assert msg.startswith("SPHCORE_SIMD must be one of") and "'sse9'" in msg and "\n" not in msg, msg
-    monkeypatch.setenv("SPHCORE_SIMD", "generic")
+    assert msg.startswith(words[0]) and all(w in msg for w in words) and "\n" not in msg, msg
+    monkeypatch.setenv(var, good)
     check_settings({"data_dir": tmp_path / "data"})
 
 
@@ -300,3 +305,170 @@ def test_a_resumed_attempt_passes_the_set_up_warnings_on(tmp_path):
         sim, resumed, how = worker.resume_or_start(sphcore, str(out), scene.with_run(t_end=0.01, every=0.005), opts)
     assert resumed is not None, how
     assert [w.category for w in caught] == [sphcore.CompressibilityWarning], [str(w.message) for w in caught]
+
+
+# ---------------------------------------------------------------- results file unreadable after a worker's death
+_KILLED_JUST_AFTER_CREATE = ("import h5py, os, signal, sys; f = h5py.File(sys.argv[1], 'w'); "
+                             "os.kill(os.getpid(), signal.SIGKILL)")
+
+
+#: a job row's options as the API shows them (service.models.JobOptions)
+_OPTIONS = {"t_end": 0.01, "every": 0.005, "strategy": "reftable", "precision": "float64", "threads": 1,
+            "max_steps": 100}
+
+
+def _worker_killed_after_creating(out):
+    """A stand-in worker SIGKILLed just after it created its out.h5: HDF5 leaves ~96 unreadable bytes."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    proc = subprocess.Popen([sys.executable, "-c", _KILLED_JUST_AFTER_CREATE, str(out)])
+    assert proc.wait(timeout=60) == -signal.SIGKILL
+    return proc
+
+
+def _http_error(fn, *args):
+    from fastapi import HTTPException
+
+    with pytest.raises(HTTPException) as exc:
+        fn(*args)
+    return exc.value
+
+
+def test_an_unreadable_results_file_is_set_aside_when_the_worker_is_killed(setup):
+    """Worker SIGKILLed just after creating out.h5: the job failed with its result links set and /result
+    serving the unreadable bytes, while /result.xmf and /gauges were 404 'no readable results'.  Now the file
+    is moved aside (bytes kept, the note says so): links null, and every download a 404 naming why."""
+    import h5py
+
+    from service.routers import jobs
+
+    s, store, sup = setup()
+    job_id, attempt = _running_job(store, options=_OPTIONS)
+    out = s.job_dir(job_id) / "out.h5"
+    proc = _worker_killed_after_creating(out)
+    data = out.read_bytes()
+    assert 0 < len(data) < 1024 and h5py.is_hdf5(out)   # (HDF5's signature is there: is_hdf5 alone says yes)
+    sup._running[job_id] = _Running(job_id, attempt, proc, s.job_dir(job_id) / "worker.log")
+    sup._reap()
+    row = store.get(job_id)
+    assert row["status"] == "failed" and "SIGKILL" in row["error"]["reason"], row
+    assert not out.exists() and (out.parent / "out.h5.unreadable").read_bytes() == data   # nothing lost
+    assert "out.h5 unreadable" in row["note"] and "kept as out.h5.unreadable" in row["note"], row["note"]
+    job = jobs.job_out(row, s)
+    assert job.result.h5 is None and job.result.xmf is None
+    for fn, args in ((jobs.get_result, (job_id, s, store)), (jobs.get_result_xmf, (job_id, s, store)),
+                     (jobs._gauges, (job_id, ["0.1,0.1"], [], [], "fluid", None, s, store))):
+        err = _http_error(fn, *args)
+        assert err.status_code == 404 and "no readable results" in err.detail, (fn, err.detail)
+        assert "out.h5.unreadable" in err.detail, err.detail
+    # a settle retried (its first store write failed) does not move or note anything twice
+    sup._check_results(job_id)
+    assert store.get(job_id)["note"] == row["note"]
+
+
+@pytest.mark.parametrize("requeue", [False, True], ids=["interrupt", "requeue"])
+def test_recovery_sets_an_unreadable_file_aside_unless_the_job_is_queued_again(setup, requeue):
+    """A server killed while its worker had only just created out.h5: on restart the interrupted job's file is
+    set aside; a re-queued job's stays where it is (its worker starts again from t = 0 and replaces it)."""
+    import sphcore
+    from service_fixtures import dam
+
+    s, store, sup = setup(requeue_interrupted=requeue)
+    job_id, _ = _running_job(store, options=_OPTIONS)
+    out = s.job_dir(job_id) / "out.h5"
+    _worker_killed_after_creating(out)
+    good, _ = _running_job(store)        # a readable file (a run's) is left alone
+    good_out = s.job_dir(good) / "out.h5"
+    good_out.parent.mkdir(parents=True)
+    sim = sphcore.Simulation(sphcore.Scene.model_validate(dam(t_end=0.01)), threads=1)
+    sim.run(t_end=0.01, every=0.005, output=str(good_out), checkpoint_every=0)
+    sup.recover()
+    row = store.get(job_id)
+    assert row["status"] == ("queued" if requeue else "interrupted"), row
+    assert out.is_file() is requeue and (out.parent / "out.h5.unreadable").is_file() is not requeue
+    assert ("unreadable" in (row["note"] or "")) is not requeue, row["note"]
+    assert good_out.is_file() and "unreadable" not in (store.get(good)["note"] or "")
+    if requeue:    # a cancel while queued again stops it for good: checked then
+        from service.routers import jobs
+
+        class _Sup:
+            def wake(self):
+                pass
+
+        job = jobs.cancel_job(job_id, s, store, _Sup())
+        assert job.status == "cancelled" and job.result.h5 is None, job
+        assert not out.exists() and (out.parent / "out.h5.unreadable").is_file()
+        assert "kept as out.h5.unreadable" in job.note, job.note
+
+
+def test_result_of_a_file_damaged_after_the_job_stopped_is_404(setup):
+    """/result served bytes HDF5 cannot open (a file damaged on disk after the job stopped) with a 200,
+    where /result.xmf answered 404 'no readable results'; now both are 404."""
+    from service.routers import jobs
+
+    s, store, sup = setup()
+    job_id, attempt = _running_job(store)
+    out = s.job_dir(job_id) / "out.h5"
+    _worker_killed_after_creating(out)
+    assert store.finish(job_id, attempt, "done")
+    for fn in (jobs.get_result, jobs.get_result_xmf):
+        err = _http_error(fn, job_id, s, store)
+        assert err.status_code == 404 and "no readable results" in err.detail, err.detail
+    assert out.is_file()          # (a request moves nothing)
+
+
+# ---------------------------------------------------------------- no ETA once stopped
+def test_a_stopped_job_has_no_eta(setup):
+    """A failed job kept its last live ETA (e.g. fraction 0.02, eta 4.996 s); every stopped state (and a
+    re-queued job) has eta null now, a done one 0."""
+    s, store, sup = setup()
+    live = {"step": 7, "time": 0.01, "fraction": 0.02, "eta": 4.996}
+
+    def running():
+        job_id, attempt = _running_job(store)
+        store.progress(job_id, attempt, live, {})
+        return job_id, attempt
+
+    ends = {}
+    j, a = running()
+    store.finish(j, a, "failed", error={"reason": "worker process killed by signal SIGKILL"})   # (the supervisor's)
+    ends["failed, no progress given"] = j
+    j, a = running()
+    store.finish(j, a, "failed", progress=live, error={"reason": "simulation diverged"})        # (the worker's)
+    ends["failed"] = j
+    j, a = running()
+    store.finish(j, a, "cancelled", progress=live)
+    ends["cancelled"] = j
+    j, a = running()
+    store.interrupt(j, a, "server shutdown while the job was running", False)
+    ends["interrupted"] = j
+    j, a = running()
+    store.interrupt(j, a, "server shutdown while the job was running", True)
+    assert store.get(j)["status"] == "queued"
+    ends["re-queued"] = j
+    j, a = running()
+    store.cancel(j)
+    store.interrupt(j, a, "server stopped while the job was running", False)
+    ends["cancel pending at a server stop"] = j
+    for what, j in ends.items():
+        prog = store.get(j)["progress"]
+        assert prog["eta"] is None and prog["step"] == 7 and prog["fraction"] == 0.02, (what, prog)
+    store.cancel(ends["re-queued"])                 # cancelled while queued again
+    assert store.get(ends["re-queued"])["progress"]["eta"] is None
+    j, a = running()
+    store.finish(j, a, "done", progress={**live, "fraction": 1.0, "eta": 1e-9})
+    assert store.get(j)["progress"]["eta"] == 0.0
+
+
+# ---------------------------------------------------------------- settings, queries
+@pytest.mark.parametrize("text, words", [("1:2:3:4", "at most 3 parts"), ("::::", "at most 3 parts"),
+                                         ("0:5:0", "non-zero step"), ("::0", "non-zero step")])
+def test_a_bad_frames_query_says_what_is_wrong(text, words):
+    """frames=1:2:3:4 was told 'expected start:stop:step with a non-zero step'."""
+    from service.routers.jobs import Invalid, _frame_range
+
+    with pytest.raises(Invalid) as exc:
+        _frame_range(text, 10)
+    (item,) = exc.value.items
+    assert item["loc"] == ["query", "frames"] and words in item["msg"], item
+    assert ("non-zero" in item["msg"]) is (words == "non-zero step"), item
+    assert _frame_range("1:8:3", 10) == range(1, 8, 3) and _frame_range("-1", 10) == range(9, 10)

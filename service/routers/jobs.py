@@ -15,6 +15,7 @@ from pydantic import ValidationError
 
 from ..dependencies import get_settings, get_store, get_supervisor, job_row
 from ..models import Gauges, Job, JobList, JobRequest, Message, Status, ValidationMessage
+from ..results import open_error, set_aside, set_aside_unreadable
 from ..settings import Settings
 from ..store import JobStore
 
@@ -55,7 +56,8 @@ def _invalid(loc, msg, type_="value_error") -> Invalid:
 
 def job_out(row: dict, settings: Settings) -> Job:
     """The job as the API shows it; result links only where the download is served (a stopped job whose
-    out.h5 exists: the XDMF sidecar is written on demand when the worker never wrote it)."""
+    out.h5 exists: the XDMF sidecar is written on demand when the worker never wrote it).  No HDF5 file is
+    opened here: an unreadable out.h5 was moved aside when the job stopped (service.results)."""
     links = {}
     if row["status"] not in ACTIVE and (settings.job_dir(row["id"]) / "out.h5").is_file():
         links = {"h5": f"/jobs/{row['id']}/result", "xmf": f"/jobs/{row['id']}/result.xmf"}
@@ -192,10 +194,15 @@ def cancel_job(job_id: str, settings: Settings = Depends(get_settings), store: J
     """A queued job becomes `cancelled` and never starts.  A running job gets `cancel_requested`; its worker
     stops at the next step, keeps the frames written so far and the job becomes `cancelled`.  Finished
     jobs are left as they are (the call is idempotent)."""
-    job_row(job_id, store)
+    before = job_row(job_id, store)
     row = store.cancel(job_id)
     if row is None:
         raise HTTPException(status_code=404, detail=f"no job with id {job_id!r}")
+    if before["status"] == "queued" and before["attempt"] and row["status"] == "cancelled":
+        # a job queued again after a server stop and now cancelled stops for good with its earlier attempts'
+        # file: checked once, as the supervisor checks one whose worker ended abnormally
+        set_aside_unreadable(settings, store, job_id)
+        row = store.get(job_id) or row
     supervisor.wake()
     return job_out(row, settings)
 
@@ -207,6 +214,11 @@ def _result_path(job_id: str, name: str, settings: Settings, store: JobStore):
                                                     "once it has stopped (done, failed, cancelled or interrupted)")
     path = settings.job_dir(job_id) / name
     if not path.is_file():
+        aside = set_aside(settings.job_dir(job_id)) if name == "out.h5" else None
+        if aside is not None:   # moved aside when the job stopped (service.results): the note says why
+            raise HTTPException(status_code=404, detail=f"job {job_id} ({row['status']}) has no readable results: "
+                                                        f"its out.h5 could not be read when the job stopped (kept "
+                                                        f"on the server as {aside.name}; see the job's note)")
         raise HTTPException(status_code=404, detail=f"job {job_id} ({row['status']}) has no {name}")
     return path
 
@@ -223,8 +235,12 @@ RESULT_RESPONSES = {
                        **RESULT_RESPONSES})
 def get_result(job_id: str, settings: Settings = Depends(get_settings), store: JobStore = Depends(get_store)):
     """Streams `out.h5` once the job has stopped.  Failed, cancelled and interrupted jobs serve the frames
-    written so far (the writer flushes after each frame and finalises on stop)."""
+    written so far (the writer flushes after each frame and finalises on stop).  A file HDF5 cannot open
+    (damaged on disk after the job stopped) is a 404, as for `/result.xmf` and `/gauges`."""
     path = _result_path(job_id, "out.h5", settings, store)
+    exc = open_error(path)    # (a quick open: superblock and root group)
+    if exc is not None:
+        raise _unreadable(job_id, exc)
     return FileResponse(path, media_type="application/x-hdf5", filename=f"{job_id}.h5")
 
 
@@ -245,7 +261,10 @@ def _frame_range(text: Optional[str], n: int, name: str = "frames") -> range:
         if not -n <= k < n:
             raise _query_invalid(name, f"frame {k} out of range: the job has {n} frames")
         return range(k % n, k % n + 1)
-    if len(parts) > 3 or (len(parts) == 3 and parts[2] == 0):
+    if len(parts) > 3:
+        raise _query_invalid(name, f"{name}={text[:60]!r}: expected an index or start:stop:step (at most 3 parts, "
+                                   f"got {len(parts)})")
+    if len(parts) == 3 and parts[2] == 0:
         raise _query_invalid(name, f"{name}={text[:60]!r}: expected start:stop:step with a non-zero step")
     return range(*slice(*parts).indices(n))
 
