@@ -356,7 +356,13 @@ def cmd_run(args) -> int:
         for sig, h in old.items():
             signal.signal(sig, h)
     wall = _time.perf_counter() - wall0
+    if code == EXIT_OK and sim.time < t_end:
+        # (was "done", with the progress bar at 100 %: the step limit, not t_end, ended the run)
+        limit = args.max_steps if args.max_steps is not None else sim.scene.run.max_steps
+        status = f"stopped at max_steps = {limit}"
     print(_summary(sim, out, wall, steps0, status))
+    if status.startswith("stopped at max_steps"):
+        print(f"  short of t_end = {t_end:.6g} s; continue with: sphcore run --resume {out}")
     if not args.no_plot and Path(out).exists():
         _picture(out)
     return code

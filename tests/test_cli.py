@@ -266,10 +266,14 @@ def test_resume_keeps_the_runs_t_end_every_and_checkpoints(tmp_path):
     opts = ["--t-end", "0.03", "--every", "0.003", "--checkpoint-every", "7", "--no-plot", "--threads", "1"]
     r = sphcore_cmd("run", *TINY, *opts, "--max-steps", "10", "-o", "cut.h5", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
+    # (the summary said "done", the progress bar at 100 %)
+    assert r.stdout.startswith("stopped at max_steps = 10: dam_break"), r.stdout
+    assert "  short of t_end = 0.03 s; continue with: sphcore run --resume cut.h5" in r.stdout, r.stdout
     r = sphcore_cmd("run", "--resume", "cut.h5", "--no-plot", "--threads", "1", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     r = sphcore_cmd("run", *TINY, *opts, "-o", "ref.h5", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
+    assert r.stdout.startswith("done: dam_break") and "short of t_end" not in r.stdout, r.stdout
     cut, ref = sphcore.load(tmp_path / "cut.h5"), sphcore.load(tmp_path / "ref.h5")
     assert cut.times[-1] == ref.times[-1] and 0.03 <= ref.times[-1] < 0.031
     assert [h for h in cut.hashes] == [h for h in ref.hashes]      # the same frames (no extra stop frame)
