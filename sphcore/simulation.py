@@ -492,12 +492,24 @@ class Simulation:
         return 0 if self._lists is None else self._lists.n_pairs
 
     def pairs(self):
-        """The current half pair list as input indices (i_id, j_id), built if needed (not for gather)."""
+        """The half pair list as input indices (i_id, j_id): the last neighbour search's, made at the
+        positions of the last force evaluation (with the symplectic scheme that is the step's midpoint, and
+        with a skin the list covers cutoff + skin), or one built now at the current positions when there is
+        none (a new or restored Simulation).  Not for gather or stencil, which keep no list."""
         if self.strategy in ("gather", "stencil"):
             raise ValueError(f"the {self.strategy} strategy keeps no pair list")
         with self._exclusive("pairs"):
             if self._lists is None:
+                ids = self.id.copy() if self._rates_valid else None
                 self._neighbour()
+                if ids is not None and not np.array_equal(ids, self.id):
+                    # the build sorted the particles: the rates pec's next predictor reads (the last
+                    # evaluation's) follow them (were left in the old order, and the run went another way)
+                    where = np.empty(self.n_initial, dtype=np.int64)
+                    where[ids] = np.arange(len(ids))
+                    at = where[self.id]
+                    self.acc[:] = self.acc[at]
+                    self.drho[:] = self.drho[at]
             L = self._lists
             i_sorted = np.repeat(np.arange(self.n), np.diff(L.off))
             return self.id[i_sorted], self.id[L.pj]
@@ -700,10 +712,12 @@ class Simulation:
         self._rates_valid = True
 
     def evaluate(self):
-        """(dv/dt (N, dim), drho/dt (N,)) for the current state, in ``sim.state`` order; no time advance,
-        and the run goes on as if it had not been called (with ``pec``, whose predictor reuses the last
-        midpoint's rates, those are kept).  Wall rows hold the fluid's force on the wall per unit mass (no
-        body force)."""
+        """(dv/dt (N, dim), drho/dt (N,)) for the current state, in the order of ``sim.state`` read after
+        the call: the evaluation's neighbour search may re-sort the particles, so a state read before it
+        can list them in another order (``state.id`` maps either to input order).  No time advance, and the
+        run goes on as if it had not been called (with ``pec``, whose predictor reuses the last midpoint's
+        rates, those are kept).  Wall rows hold the fluid's force on the wall per unit mass (no body
+        force)."""
         with self._exclusive("evaluate"):
             keep = self.checkpoint_state() if self.scene.run.integrator == "pec" and self._rates_valid else None
             tm = {k: 0.0 for k in MODULES}
@@ -1003,7 +1017,9 @@ class Simulation:
         return arrays, attrs
 
     def restore_state(self, arrays: dict, attrs: dict):
-        """Inverse of checkpoint_state (the scene, strategy and precision must already match)."""
+        """Inverse of checkpoint_state: the arrays are copied (the same checkpoint may seed several
+        Simulations).  The scene and precision must match; the strategy may differ (the state is the same
+        arrays, so two strategies can be compared on one state)."""
         with self._exclusive("restore_state", whole=False):
             self._restore_state(arrays, attrs)
 
@@ -1018,7 +1034,10 @@ class Simulation:
             cur = getattr(self, name)
             if a.shape != (n,) + cur.shape[1:]:
                 raise ValueError(f"checkpoint field {name}: shape {a.shape} != {(n,) + cur.shape[1:]}")
-            setattr(self, name, np.ascontiguousarray(a, dtype=cur.dtype))
+            # a copy, always (was ascontiguousarray: the caller's arrays became the run's, so stepping one
+            # restored Simulation moved every other one seeded from the same checkpoint, and a read-only
+            # array failed in the next step's reorder)
+            setattr(self, name, np.array(a, dtype=cur.dtype, order="C", copy=True))
         if n != self.n:
             for name in ("p", "pr", "qm"):
                 setattr(self, name, np.zeros(n, dtype=self.dtype))
@@ -1288,6 +1307,7 @@ class Simulation:
         signals = _DeferredSignals(term=True)
         interrupted = signals.interrupted
         honoured = False
+        reported = None      # the step of the last progress report
         try:
             if writer is not None and writer.frames_written == 0:
                 emit()
@@ -1307,6 +1327,7 @@ class Simulation:
                 if on_grid:
                     emit()
                     next_out = next_output_time(self.time)
+                    reported = self.steps
                     if not report():
                         raise Cancelled("stopped by the progress callback")
                 if ck_due:
@@ -1317,7 +1338,8 @@ class Simulation:
                 # a run cut short by max_steps ends off the frame grid, like a cancel: a resume drops that
                 # frame, so the resumed file holds the frames of the continuous run
                 emit(stop=self.time < t_end)
-            report()
+            if reported != self.steps:   # (the last frame's report was made twice, the second one's False ignored)
+                report()
         except SimulationDiverged as exc:
             status, reason = "diverged", str(exc)
             if writer is not None:

@@ -425,3 +425,49 @@ def test_the_front_series_is_recorded_by_step_too():
     for k in range(3):
         c.step(1)
         assert c.diagnostics.arrays()["front"][-1] == c.front()     # the state the step left, at t + dt
+
+
+def test_one_checkpoint_seeds_several_simulations_and_stays_as_it_was():
+    """restore_state copies: it kept the caller's arrays, so stepping one restored Simulation moved the
+    checkpoint (2e-2 m here) and every other Simulation seeded from it; a read-only array failed later."""
+    src = sphcore.Simulation(dam(), threads=1).step(5)
+    arrays, attrs = src.checkpoint_state()
+    frozen = {k: v.copy() for k, v in arrays.items()}
+    for a in arrays.values():
+        a.setflags(write=False)
+    ref = copy.deepcopy(src).step(4)
+    sims = [sphcore.Simulation(dam(), threads=1) for _ in range(3)]
+    for s in sims:
+        s.restore_state(arrays, attrs)
+        s.step(4)
+        assert same_state(s, ref)
+    assert all(np.array_equal(arrays[k], frozen[k]) for k in arrays)
+
+
+@pytest.mark.parametrize("before", ["evaluate", "restore"])
+def test_pairs_between_pec_steps_leaves_the_run_as_it_was(before):
+    """pec's predictor reads the last evaluation's rates; pairs() on a Simulation with no list (after
+    evaluate() or restore_state()) sorted the particles and left those rates in the old order: the run
+    went 4e-6 m another way."""
+    sc = sphcore.scenes.periodic_box(dim=2, n_side=30, v_scale=1.0, integrator="pec")
+    ref = sphcore.Simulation(sc, threads=1).step(17)
+    sim = sphcore.Simulation(sc, threads=1).step(7)
+    if before == "evaluate":
+        sim.evaluate()
+    else:
+        saved = sim.checkpoint_state()
+        sim = sphcore.Simulation(sc, threads=1)
+        sim.restore_state(*saved)
+    i, j = sim.pairs()
+    assert len(i) == len(j) > 0
+    sim.step(10)
+    assert same_state(sim, ref)
+
+
+def test_progress_is_called_once_per_frame():
+    """The last frame's report was made twice (and a False from the second call was ignored)."""
+    sim = sphcore.Simulation(dam(), threads=1)
+    steps = []
+    sim.run(t_end=0.01, every=0.002, progress=lambda info: steps.append(info["step"]))
+    assert steps == sorted(set(steps)) and len(steps) == 5, steps
+    assert steps[-1] == sim.steps
