@@ -338,16 +338,15 @@ def test_a_stop_request_after_the_last_look_is_raised_once_the_file_is_final(tmp
 
     sent = []
 
-    def progress(info):        # (called at the last frame, inside the loop, and by the final report after it)
+    def progress(info):        # (the last frame's report: the loop does not look again after it)
         if sim.time >= t_end:
             sent.append(1)
-            if len(sent) == 2:
-                os.kill(os.getpid(), signal.SIGINT)
+            os.kill(os.getpid(), signal.SIGINT)
 
     with pytest.raises(KeyboardInterrupt):
         sim.run(t_end=t_end, output=path, every=0.001, progress=progress)
         time.sleep(1)            # (not reached: the redelivered signal raises first)
-    assert sphcore.load(path).status == "done"
+    assert sphcore.load(path).status == "done" and sent == [1]
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
 
 
