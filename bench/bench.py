@@ -608,9 +608,11 @@ PHYSICS_CASES = [("periodic_box", "inviscid periodic", dict(viscosity=0.0)),
                  ("dam_break", "dam break viscous", dict(viscosity=1e-3))]
 
 
-def physics_study(scenes, threads, steps, strategies=("reftable", "stencil"), repeat=1, precision="float64"):
-    """scenes: {label: Scene} of PHYSICS_CASES (built and validated by the caller)."""
-    rows = []
+def physics_study(scenes, threads, steps, strategies=("reftable", "stencil"), repeat=1, precision="float64",
+                  into=None):
+    """scenes: {label: Scene} of PHYSICS_CASES (built and validated by the caller).  The rows go into
+    ``into`` (a list) as they are measured, so an interrupted study keeps them."""
+    rows = [] if into is None else into
     for strategy in strategies:
         for _, label, _ in PHYSICS_CASES:
             rows.append({"case": f"{label} ({strategy})", **run_config(scenes[label], strategy, precision, threads,
@@ -619,11 +621,12 @@ def physics_study(scenes, threads, steps, strategies=("reftable", "stencil"), re
 
 
 # ----------------------------------------------------------------------------- accuracy trade
-def trade_study(threads, quick=False):
-    """Error against exact or fine references vs wall time; see sphcore.tradeoff for the cases."""
+def trade_study(threads, quick=False, into=None):
+    """Error against exact or fine references vs wall time; see sphcore.tradeoff for the cases (the rows go
+    into ``into`` as they are measured)."""
     from sphcore import tradeoff
 
-    return tradeoff.sweep(threads=threads, quick=quick)
+    return tradeoff.sweep(threads=threads, quick=quick, into=into)
 
 
 #: the rows docs/BENCHMARKS.md section 6 shows of a --trade run, per case: groups of knobs, one table row each
@@ -856,7 +859,7 @@ def main(argv=None):
     ap.add_argument("--trade", action="store_true", help="accuracy vs speed sweep")
     ap.add_argument("--quick", action="store_true",
                     help="smoke test: the sweep at N = 2000 (seconds); --trade with a quarter of each case's simulated "
-                         "time (a few minutes on 2 cores)")
+                         "time (about 10 s here; the full study takes minutes)")
     ap.add_argument("--plot", default=None, help="PNG for the --trade Pareto plot")
     args = ap.parse_args(argv)
 
@@ -885,7 +888,7 @@ def _main(ap, args, o, nproc) -> int:
 
     try:
         code = _study(ap, args, o, threads, out)
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, sphcore.Cancelled):   # (a study's Simulation.run turns SIGINT / SIGTERM into Cancelled)
         # Ctrl-C in a study: what it measured so far is kept in `out` (and written with --json)
         out["interrupted"] = True
         print("\nbench: interrupted; what was measured so far is kept", file=sys.stderr)
@@ -901,7 +904,7 @@ def _write_json(out, path) -> int:
     it, so a failure leaves the old file whole; anything else (a device, a FIFO) directly.  When that fails (a
     full disk: /dev/full passes the check made before the sweep) the records go to a file in the temporary
     directory instead, named on stderr; exit code 1 either way."""
-    text = json.dumps(out, indent=1, default=float)
+    text = json.dumps(out, indent=1, default=float) + "\n"     # (to a terminal: no '}wrote' on one line)
     try:
         if not os.path.lexists(path) or (os.path.isfile(path) and not os.path.islink(path)):
             tmp = f"{path}.{os.getpid()}.tmp"
@@ -1006,16 +1009,20 @@ def _study(ap, args, o, threads, out) -> int:
                   for name, label, kw in PHYSICS_CASES}
         rows = None
         for _ in range(args.sweep_rounds):   # each case's fastest round counts (see --sweep-rounds)
-            got = physics_study(scenes, threads[-1], args.steps, strategies, args.repeat, precision=o.precisions[0])
-            rows = got if rows is None else [g if g["interaction_s"] < r["interaction_s"] else r
-                                             for r, g in zip(rows, got)]
-            out["physics"] = rows
+            got = []
+            try:
+                physics_study(scenes, threads[-1], args.steps, strategies, args.repeat, precision=o.precisions[0],
+                              into=got)
+            finally:    # (an interrupted round keeps its cases: they were lost with the round)
+                rows = got if rows is None else ([g if g["interaction_s"] < r["interaction_s"] else r
+                                                  for r, g in zip(rows, got)] + rows[len(got):])
+                out["physics"] = rows
         for r in rows:
             print(f"{r['case']:<34} N={r['n_particles']:>8}  interaction {r['interaction_ns_per_particle_eval']:7.0f} "
                   f"ns/particle/eval  ({r['ns_per_pair']:.1f} ns/pair)")
     elif args.trade:
-        rows = trade_study(threads[-1], quick=args.quick)
-        out["trade"] = rows
+        rows = out["trade"] = []     # (filled as the runs end: an interrupted study keeps them)
+        trade_study(threads[-1], quick=args.quick, into=rows)
         for case in sorted({r["case"] for r in rows}):
             sub = [r for r in rows if r["case"] == case]
             pts = [(r["wall_s"], r["error"]) for r in sub]
@@ -1041,8 +1048,19 @@ def _study(ap, args, o, threads, out) -> int:
         ns = o.ns if not args.quick else [2000]
         rounds = args.sweep_rounds
         # every scene built (and so validated) before the first timed step
-        scenes = {(name, dim, n): _scene_or_error(ap, name, dim, n, integrator=args.integrator)
-                  for name in o.scenes for dim in o.dims for n in ns}
+        scenes = {}
+        for name in o.scenes:
+            for dim in o.dims:
+                for n in ns:
+                    sc = _scene_or_error(ap, name, dim, n, integrator=args.integrator)
+                    # two --n values may round to one scene (one lattice side): it is measured once (it was
+                    # run and tabled twice, and its second 1-thread record was the first's efficiency base)
+                    twin = next((k for k, other in scenes.items() if other == sc), None)
+                    if twin is not None:
+                        print(f"bench: --n {n:g}: the same {name} {dim}D scene as --n {twin[2]:g}; measured once",
+                              file=sys.stderr)
+                        continue
+                    scenes[(name, dim, n)] = sc
         best = {}     # configuration -> fastest record over the rounds
         ran = {}      # configuration -> rounds it completed
         failed = {}   # configuration -> why it could not run (reported, the others go on)

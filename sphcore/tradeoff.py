@@ -168,10 +168,10 @@ def cases(quick=False):
     return out
 
 
-def sweep(threads=None, quick=False):
+def sweep(threads=None, quick=False, into=None):
     """Run every case; one record per run: case, label, wall_s, error, steps, n_particles (and for the dam
-    break front_vs_experiment)."""
-    rows = []
+    break front_vs_experiment), appended to ``into`` (a list, returned) as each run ends."""
+    rows = [] if into is None else into
     for case, runs in cases(quick):
         for label, scene, error in runs:
             sim = Simulation(scene, threads=threads)

@@ -336,3 +336,60 @@ def test_an_interrupted_pysph_study_keeps_its_rounds(tmp_path, monkeypatch, caps
     assert d["interrupted"] is True and d["pysph"]["rounds"] == 1
     assert len(d["pysph"]["pysph"]["rounds"]) == 2          # (the second round's PySPH runs came before Ctrl-C)
     assert d["pysph"]["sphcore"]["stencil"]["speedup_vs_pysph"] > 0
+
+
+def test_an_interrupted_physics_or_trade_study_keeps_what_it_measured(tmp_path, monkeypatch, capsys):
+    """Ctrl-C in --physics lost the round's cases (0 rows, though it said they were kept); in --trade the
+    Simulation's Cancelled (its run() turns SIGINT and SIGTERM into it) was a traceback, exit code 1, no JSON."""
+    bench = _bench()
+    real, calls = bench.run_config, []
+
+    def run_config(*a, **kw):
+        calls.append(1)
+        if len(calls) > 2:
+            raise KeyboardInterrupt
+        return real(*a, **kw)
+
+    monkeypatch.setattr(bench, "run_config", run_config)
+    out = tmp_path / "ph.json"
+    assert bench.main(["--physics", "--n", "1e4", "--threads", "1", "--precision", "float64", "--steps", "1",
+                       "--repeat", "1", "--json", str(out)]) == 130
+    d = json.loads(out.read_text())
+    assert d["interrupted"] is True and len(d["physics"]) == 2, d.get("physics")
+    assert [r["case"] for r in d["physics"]] == [f"{label} (reftable)" for _, label, _ in bench.PHYSICS_CASES[:2]]
+
+    from sphcore import tradeoff
+
+    def sweep(threads=None, quick=False, into=None):
+        into.append({"case": "couette 2D (L2 vs exact)", "label": "baseline", "wall_s": 0.1, "error": 1e-3,
+                     "steps": 10, "n_particles": 100, "precision": "float64"})
+        raise sphcore.Cancelled("interrupted (SIGINT)")
+
+    monkeypatch.setattr(tradeoff, "sweep", sweep)
+    out = tmp_path / "t.json"
+    assert bench.main(["--trade", "--quick", "--threads", "1", "--json", str(out)]) == 130
+    d = json.loads(out.read_text())
+    assert d["interrupted"] is True and [r["label"] for r in d["trade"]] == ["baseline"]
+    assert "Traceback" not in capsys.readouterr().err
+
+
+def test_two_n_values_of_one_scene_are_measured_once(capsys):
+    """--n 1000,1100 both give the 10^3 box: it ran twice, and the second 1-thread record became the first's
+    efficiency base (1.02 for a record against itself)."""
+    bench = _bench()
+    recs = []
+    real = bench.run_config
+
+    def run_config(*a, **kw):
+        got = real(*a, **kw)
+        recs.extend(got)
+        return got
+
+    bench.run_config = run_config
+    try:
+        assert bench.main(["--n", "1000,1100,3000", "--strategies", "stencil", "--threads", "1", "--precision",
+                           "float64", "--steps", "1", "--repeat", "1", "--sweep-rounds", "1"]) == 0
+    finally:
+        bench.run_config = real
+    assert sorted(r["n_particles"] for r in recs) == [1000, 2744]
+    assert "bench: --n 1100: the same periodic_box 3D scene as --n 1000; measured once" in capsys.readouterr().err
