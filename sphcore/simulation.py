@@ -728,7 +728,7 @@ class Simulation:
                 return a, d
             # (was: the current state's rates replaced the midpoint's, and the run went another way)
             evaluations, ids = self.evaluations, self.id.copy()
-            self.restore_state(*keep)             # the arrays' order too: the evaluation may have sorted them
+            self._restore_state(*keep)            # the arrays' order too: the evaluation may have sorted them
             self.evaluations = evaluations
             where = np.empty(self.n_initial, dtype=np.int64)
             where[ids] = np.arange(len(ids))
@@ -936,6 +936,7 @@ class Simulation:
         Ctrl-C interrupts at once, and the Simulation then refuses to go on (continue from a checkpoint)."""
         n = _whole("n", n, 0)
         with self._exclusive("step"), _DeferredSignals() as interrupted:
+            self._not_inside_run("step")
             for _ in range(n):
                 self._one_step()
                 if interrupted:
@@ -986,7 +987,7 @@ class Simulation:
         with self._exclusive("copy", whole=False):
             # copied whole while no other thread's call changes it (pickle and deepcopy read the arrays after
             # this returns; the list buffers change in place)
-            return copy.deepcopy({k: v for k, v in self.__dict__.items() if k != "_lock"})
+            return copy.deepcopy({k: v for k, v in self.__dict__.items() if k not in ("_lock", "_in_run")})
 
     def __setstate__(self, state):
         self.__dict__.update(state)
@@ -1021,6 +1022,7 @@ class Simulation:
         Simulations).  The scene and precision must match; the strategy may differ (the state is the same
         arrays, so two strategies can be compared on one state)."""
         with self._exclusive("restore_state", whole=False):
+            self._not_inside_run("restore_state")
             self._restore_state(arrays, attrs)
 
     def _restore_state(self, arrays: dict, attrs: dict):
@@ -1227,7 +1229,19 @@ class Simulation:
         A diverging run raises SimulationDiverged after the frames so far and a last diagnostic frame
         are written.  Returns self."""
         with self._exclusive("run"):
-            return self._run(t_end, output, every, progress, max_steps, cancel, checkpoint_every)
+            self._not_inside_run("run")
+            self._in_run = True
+            try:
+                return self._run(t_end, output, every, progress, max_steps, cancel, checkpoint_every)
+            finally:
+                self._in_run = False
+
+    def _not_inside_run(self, what: str):
+        """step / run / restore_state from run()'s own progress or cancel callback (the same thread, so the
+        lock lets it in) moved the state under the run: its file then skipped grid frames and said "done"."""
+        if getattr(self, "_in_run", False):
+            raise RuntimeError(f"Simulation.{what}: called from inside run() (its progress or cancel callback); "
+                               f"return False from progress to stop the run, then call {what}")
 
     def _run(self, t_end, output, every, progress, max_steps, cancel, checkpoint_every):
         # every argument is checked before anything runs or any file is touched

@@ -32,7 +32,8 @@ class ParticleState:
         return len(self.rho)
 
     def by_id(self) -> "ParticleState":
-        """The same state reordered so that row k is input particle k."""
+        """The same state with its rows sorted by id: row k is input particle k while every particle is in
+        the run; once some have been excluded (left the domain) the rows skip their ids (``id`` says which)."""
         order = np.argsort(self.id, kind="stable")
         return ParticleState(**{k: getattr(self, k)[order] for k in self.__dataclass_fields__})
 

@@ -274,9 +274,9 @@ def test_sigterm_finalises_a_run_s_file_with_a_checkpoint(tmp_path):
 
 
 def test_a_step_cut_off_inside_a_progress_callback_is_not_checkpointed(tmp_path):
-    """run()'s Cancelled / KeyboardInterrupt path checkpoints only a whole state: a step the callback made that
-    was cut off half-way (a second Ctrl-C) must not go into the file (was: checkpointed, and the resume went on
-    from it, 5.5e-4 dx off)."""
+    """run()'s Cancelled / KeyboardInterrupt path checkpoints only a whole state: a step cut off half-way (a
+    second Ctrl-C) must not go into the file (was: checkpointed, and the resume went on from it, 5.5e-4 dx
+    off).  The callback arms the cut for the run's next step (a step of its own is refused now)."""
     path = str(tmp_path / "n.h5")
     sim = sphcore.Simulation(dam(), threads=1)
     real = sim._interaction
@@ -291,7 +291,6 @@ def test_a_step_cut_off_inside_a_progress_callback_is_not_checkpointed(tmp_path)
     def progress(info):
         if sim.steps >= 4 and not calls:
             sim._interaction = cut
-            sim.step(1)
 
     with pytest.raises(KeyboardInterrupt):
         sim.run(t_end=0.02, output=path, every=0.0005, progress=progress)
@@ -470,3 +469,24 @@ def test_progress_is_called_once_per_frame():
     sim.run(t_end=0.01, every=0.002, progress=lambda info: steps.append(info["step"]))
     assert steps == sorted(set(steps)) and len(steps) == 5, steps
     assert steps[-1] == sim.steps
+
+
+def test_run_refuses_a_step_from_its_own_callback_and_still_lets_it_look():
+    """The lock lets run()'s own thread back in: a step() from the progress callback moved the state under
+    the run (its file skipped grid frames and said "done").  Looking (state, evaluate, a copy) stays allowed."""
+    for integrator in ("symplectic", "pec"):
+        sim = sphcore.Simulation(dam(integrator=integrator), threads=1)
+        looked = []
+
+        def progress(info):
+            looked.append((sim.state.x.shape, sim.evaluate()[0].shape, copy.deepcopy(sim).step(1).steps))
+            for call in (lambda: sim.step(1), lambda: sim.run(t_end=1.0),
+                         lambda: sim.restore_state(*sim.checkpoint_state())):
+                with pytest.raises(RuntimeError, match=r"called from inside run\(\)"):
+                    call()
+
+        sim.run(t_end=0.004, every=0.001, progress=progress)
+        assert len(looked) == 4
+        ref = sphcore.Simulation(dam(integrator=integrator), threads=1).run(t_end=0.004, every=0.001)
+        assert same_state(sim, ref)
+        sim.step(1)                       # after the run, as before
