@@ -20,6 +20,17 @@ order -- and every result downstream -- does not depend on the number of threads
 the particles are then ordered by x (sort_cells_by_x): with x the fastest cell index, each row of
 neighbour cells becomes one x-sorted range, and the cell walk of the list build and of the stencil
 interaction (_stencil.h) only tests the window |x_j - x_i| < cutoff of it.
+
+Input checks (_checks.pxd, after scipy's cKDTree): before its parallel loop every function checks
+its thread count (1..1024, or OpenMP's maximum if larger), that no array is None, the shapes -- x
+(N, 3), per-axis vectors of 3 values, ncell >= 1 on every axis, counting_sort's total >= 1, ustart
+(M + 1,) from 0 to N, order (N,) -- and the first and last of the sorted occupied keys against the
+grid; the ValueError or TypeError names the function and the argument.  These are a few
+comparisons a call.  Not re-checked, because these functions run at every rebuild and a scan would
+cost a pass over the particles: that counting_sort's keys lie in [0, total) (cell_keys and the
+predictor clamp them into the grid), the interior of ustart, and that `order` is a permutation of
+[0, N) (counting_sort builds it; reorder_rows_inplace checks its moved rows, not their sources).
+Those arrays must come from this module's own functions.
 """
 import numpy as np
 cimport numpy as cnp
@@ -31,14 +42,35 @@ from libc.string cimport memcmp, memcpy
 
 from ._openmp cimport omp_get_thread_num
 from .kernel cimport cell_key, lower_bound
+from ._checks cimport check_threads, check_rows, check_shape2, check_len3, check_offsets, none_arg
 
 cnp.import_array()
 
 
-def cell_keys(const floating[:, ::1] x, double[::1] inv_cs, int64_t[::1] ncell, int threads):
-    """IN x (N, 3) local coordinates; inv_cs (3) 1/cell size; ncell (3) cells per axis.
+cdef inline int _check_ncell(str fn, const int64_t[::1] ncell) except -1:
+    check_len3(fn, "ncell", ncell.shape[0])
+    if ncell[0] < 1 or ncell[1] < 1 or ncell[2] < 1:
+        raise ValueError(f"{fn}: ncell must be >= 1 on every axis, got ({ncell[0]}, {ncell[1]}, {ncell[2]})")
+    return 0
+
+
+def cell_keys(x, inv_cs, ncell, threads):
+    """IN x (N, 3) local coordinates; inv_cs (3) 1/cell size; ncell (3) cells per axis (>= 1).
     OUT keys (N,) int64, x-fastest linear cell index (clamped into the grid)."""
+    if x is None:
+        none_arg("cell_keys", "x")
+    return _cell_keys(x, inv_cs, ncell, threads)
+
+
+def _cell_keys(const floating[:, ::1] x not None, double[::1] inv_cs not None, int64_t[::1] ncell not None,
+               int threads):
+    """cell_keys()' fused kernel (cell_keys() turns None for x, which picks the specialization, into a named
+    error)."""
     cdef Py_ssize_t n = x.shape[0], i
+    check_threads("cell_keys", threads)
+    check_shape2("cell_keys", "x", n, x.shape[1], n, 3)
+    check_len3("cell_keys", "inv_cs", inv_cs.shape[0])
+    _check_ncell("cell_keys", ncell)
     cdef int64_t[::1] keys = np.empty(n, dtype=np.int64)
     with nogil:
         for i in prange(n, schedule="static", num_threads=threads):
@@ -46,11 +78,16 @@ def cell_keys(const floating[:, ::1] x, double[::1] inv_cs, int64_t[::1] ncell, 
     return np.asarray(keys)
 
 
-def counting_sort(const int64_t[::1] keys, int64_t total, int threads):
-    """Stable parallel counting sort of dense keys in [0, total).
+def counting_sort(const int64_t[::1] keys not None, int64_t total, int threads):
+    """Stable parallel counting sort of dense keys in [0, total), total >= 1.
     OUT order (N,) int64 (sorted position -> original index), ukeys (M,) occupied keys,
-    ustart (M + 1,) int64 start of each occupied cell in sorted order."""
+    ustart (M + 1,) int64 start of each occupied cell in sorted order.
+    The keys' range is not checked (a pass over the particles at every rebuild): they must come from
+    cell_keys or the predictor (update.symplectic_predict), which clamp them into the grid."""
     cdef Py_ssize_t n = keys.shape[0], i, t, c
+    check_threads("counting_sort", threads)
+    if total < 1:
+        raise ValueError(f"counting_sort: total must be >= 1 (the cells of the grid), got {total}")
     cdef int nt = max(1, min(threads, <int> (n // 4096) + 1))
     cdef int64_t[:, ::1] hist = np.zeros((nt, total), dtype=np.int64)
     cdef int64_t[::1] order = np.empty(n, dtype=np.int64)
@@ -109,8 +146,10 @@ cdef inline Py_ssize_t _find(const int64_t[::1] ukeys, const int32_t[::1] dense,
     return -1
 
 
-def cell_neighbours(const int64_t[::1] ukeys, int64_t[::1] ncell, int[::1] periodic, bint use_dense, int threads):
-    """IN ukeys (M,) sorted occupied keys; ncell (3); periodic (3).
+def cell_neighbours(const int64_t[::1] ukeys not None, int64_t[::1] ncell not None, int[::1] periodic not None,
+                    bint use_dense, int threads):
+    """IN ukeys (M,) sorted occupied keys (counting_sort's: ascending, in [0, prod(ncell)); the first and
+    the last are checked); ncell (3) >= 1; periodic (3).
     OUT nbr (M, 27) int32 slots of the occupied neighbour cells (self included), padded with -1;
     nnb (M,) int32 how many; nshift (M, 27) int8 the periodic image of each: code (sx+1) + 3(sy+1) + 9(sz+1),
     where s = +1 / -1 means the neighbour was reached across the low / high face, so the pair distance
@@ -118,6 +157,12 @@ def cell_neighbours(const int64_t[::1] ukeys, int64_t[::1] ncell, int[::1] perio
     unique as pairs: with 2 cells on a periodic axis the other cell is a neighbour twice, once directly
     and once across the face, and both images are needed."""
     cdef Py_ssize_t m = ukeys.shape[0], s, q, r
+    check_threads("cell_neighbours", threads)
+    _check_ncell("cell_neighbours", ncell)
+    check_len3("cell_neighbours", "periodic", periodic.shape[0])
+    if m > 0 and (ukeys[0] < 0 or ukeys[m - 1] >= ncell[0] * ncell[1] * ncell[2] or ukeys[m - 1] < ukeys[0]):
+        raise ValueError(f"cell_neighbours: ukeys must be ascending in [0, {ncell[0] * ncell[1] * ncell[2]}), "
+                         f"got first {ukeys[0]}, last {ukeys[m - 1]}")
     cdef int32_t[::1] dense
     cdef int32_t[:, ::1] nbr = np.full((m, 27), -1, dtype=np.int32)
     cdef int8_t[:, ::1] nsh = np.full((m, 27), 13, dtype=np.int8)
@@ -204,12 +249,27 @@ def cell_neighbours(const int64_t[::1] ukeys, int64_t[::1] ncell, int[::1] perio
     return np.asarray(nbr), np.asarray(nnb), np.asarray(nsh)
 
 
-def sort_cells_by_x(const floating[:, ::1] x, const int64_t[::1] ustart, int64_t[::1] order, int threads):
+def sort_cells_by_x(x, ustart, order, threads):
     """Order the particles of every cell by x (ties by index), in place in `order` (sorted position ->
-    original index, as counting_sort returns it; x in original order).  The cell walk's x-windows (half
-    list build, stencil interaction) need it.  Insertion sort per cell: cells hold ~10-30 particles and arrive mostly sorted when the
-    list is rebuilt every few steps."""
-    cdef Py_ssize_t m = ustart.shape[0] - 1, s, k, r
+    original index, as counting_sort returns it; x (N, 3) in original order; ustart (M + 1,) from 0 to N).
+    The cell walk's x-windows (half list build, stencil interaction) need it.  Insertion sort per cell:
+    cells hold ~10-30 particles and arrive mostly sorted when the list is rebuilt every few steps.
+    `order` must be counting_sort's (a permutation of [0, N): not re-checked, a pass per rebuild)."""
+    if x is None:
+        none_arg("sort_cells_by_x", "x")
+    return _sort_cells_by_x(x, ustart, order, threads)
+
+
+def _sort_cells_by_x(const floating[:, ::1] x not None, const int64_t[::1] ustart not None,
+                     int64_t[::1] order not None, int threads):
+    """sort_cells_by_x()'s fused kernel (sort_cells_by_x() turns None for x into a named error)."""
+    cdef Py_ssize_t n = x.shape[0], m = ustart.shape[0] - 1, s, k, r
+    check_threads("sort_cells_by_x", threads)
+    check_shape2("sort_cells_by_x", "x", n, x.shape[1], n, 3)
+    check_rows("sort_cells_by_x", "order", order.shape[0], n)
+    if m < 0:
+        raise ValueError("sort_cells_by_x: ustart must have >= 1 entries (M + 1 for M cells), got 0")
+    check_offsets("sort_cells_by_x", "ustart", ustart, m, n, "the particle count", True)
     cdef int64_t o
     cdef double key
     with nogil:
@@ -241,17 +301,34 @@ cdef inline void _copy_row(char* d, const char* s, Py_ssize_t rb) noexcept nogil
         memcpy(d, s, rb)
 
 
-def reorder_rows(arrays, const int64_t[::1] order, int threads):
+cdef inline Py_ssize_t _array_count(str fn, arrays) except -1:
+    """len(arrays), every item a numpy array of >= 1 dimension (the row checks read its first axis)."""
+    if not isinstance(arrays, (list, tuple)):
+        raise TypeError(f"{fn}: arrays must be a list or tuple of numpy arrays, got {type(arrays).__name__}")
+    for a, arr in enumerate(arrays):
+        if not isinstance(arr, np.ndarray) or (<cnp.ndarray> arr).ndim < 1:
+            raise TypeError(f"{fn}: arrays[{a}] must be a numpy array of >= 1 dimension, got "
+                            f"{type(arr).__name__}{'' if not isinstance(arr, np.ndarray) else ' of 0 dimensions'}")
+    return len(arrays)
+
+
+def reorder_rows(arrays, const int64_t[::1] order not None, int threads):
     """[a[order] for a in arrays] in one parallel pass (the reorder step moves every particle array;
-    one pass instead of one per array).  Arrays: C-contiguous, first axis N, rows of 1..64 bytes."""
-    cdef Py_ssize_t n = order.shape[0], na = len(arrays), i, a, rb
+    one pass instead of one per array).  Arrays: C-contiguous, first axis N, rows of 1..64 bytes.
+    order (N,): a permutation of [0, N) (counting_sort's; not re-checked, a pass per rebuild)."""
+    cdef Py_ssize_t n = order.shape[0], na = _array_count("reorder_rows", arrays), i, a, rb
+    check_threads("reorder_rows", threads)
+    cdef cnp.ndarray arr, out
+    for a in range(na):
+        arr = arrays[a]
+        if not arr.flags.c_contiguous or arr.shape[0] != n or (n > 0 and arr.nbytes // n > 64):
+            raise ValueError(f"reorder: array {a} must be C-contiguous with {n} rows of <= 64 bytes")
     outs = [np.empty_like(arr) for arr in arrays]
     if n == 0 or na == 0:
         return outs
     cdef char** src = <char**> malloc(na * sizeof(char*))
     cdef char** dst = <char**> malloc(na * sizeof(char*))
     cdef Py_ssize_t* rows = <Py_ssize_t*> malloc(na * sizeof(Py_ssize_t))
-    cdef cnp.ndarray arr, out
     if src == NULL or dst == NULL or rows == NULL:
         free(src); free(dst); free(rows)
         raise MemoryError("reorder: cannot allocate the array table")
@@ -275,7 +352,7 @@ def reorder_rows(arrays, const int64_t[::1] order, int threads):
 
 
 
-def same_keys(const int64_t[::1] a, const int64_t[::1] b):
+def same_keys(const int64_t[::1] a not None, const int64_t[::1] b not None):
     """IN a, b (M,) occupied-cell keys.  OUT whether they are equal (same length, same keys): the
     rebuild's test for reusing the last neighbour-cell table, one memcmp where np.array_equal's
     Python layers cost a few microseconds every step."""
@@ -286,10 +363,11 @@ def same_keys(const int64_t[::1] a, const int64_t[::1] b):
     return memcmp(&a[0], &b[0], a.shape[0] * sizeof(int64_t)) == 0
 
 
-def moved_rows(const int64_t[::1] order, int threads=1):
+def moved_rows(const int64_t[::1] order not None, int threads=1):
     """IN order (N,) a permutation.  OUT the indices i with order[i] != i, ascending (int64).
     Parallel: per-block counts, their prefix, then each block writes its own stretch."""
     cdef Py_ssize_t n = order.shape[0], i, b, lo, hi, c
+    check_threads("moved_rows", threads)
     cdef Py_ssize_t nb = max(1, min(64, n // 16384))
     cdef int64_t[::1] cnt = np.zeros(nb + 1, dtype=np.int64)
     with nogil:
@@ -361,7 +439,7 @@ cdef inline void _copy_rows(Py_ssize_t k, Py_ssize_t r, bint put, const int64_t[
             memcpy(sl, ar, r * rb)
 
 
-def reorder_rows_inplace(arrays, const int64_t[::1] order, const int64_t[::1] moved, int threads,
+def reorder_rows_inplace(arrays, const int64_t[::1] order not None, const int64_t[::1] moved not None, int threads,
                          scratch=None):
     """In place, a[moved] = a[order[moved]] for every array -- the same result as reorder_rows when
     `moved` holds every i with order[i] != i (moved_rows): the other rows stay where they are, and a
@@ -375,7 +453,11 @@ def reorder_rows_inplace(arrays, const int64_t[::1] order, const int64_t[::1] mo
     scratch: None, or a writeable C-contiguous array of >= len(moved) x (bytes of one row of every
     array) bytes for the gathered rows, kept by the caller: a fresh block of that size (~90 MB at
     2e6 particles in 3D) costs its first-touch page faults at every rebuild."""
-    cdef Py_ssize_t n = order.shape[0], na = len(arrays), nm = moved.shape[0], k, a, rb, R = 0
+    cdef Py_ssize_t n = order.shape[0], na = _array_count("reorder_rows_inplace", arrays), nm = moved.shape[0]
+    cdef Py_ssize_t k, a, rb, R = 0
+    check_threads("reorder_rows_inplace", threads)
+    if nm > n:
+        raise ValueError(f"reorder_rows_inplace: moved must have <= {n} rows (distinct rows of order), got {nm}")
     if nm == 0 or na == 0:
         return
     cdef cnp.ndarray arr

@@ -69,8 +69,20 @@ term is never evaluated, with no gravity no body force is added, with delta = 0 
 half list and are skipped by gather; with one mass (one viscosity) for every particle `reftable`'s phase 1 takes i's
 for j's instead of gathering it (same_mass / same_mu: the same bits, 2 of float64's 10 partner gathers fewer).  P/rho^2 and mu/rho come precomputed per particle (update
 module's EOS pass).  Every kernel is fused over float32/float64 and releases the GIL for one
-parallel region per pass; inputs are validated by the Python caller (sphcore.simulation), and
-nothing inside a prange can raise.
+parallel region per pass, and nothing inside a prange can raise.
+
+Input checks (_checks.pxd, after scipy's cKDTree): before its parallel region every kernel checks
+its thread count (1..1024, or OpenMP's maximum if larger), that no array is None, that x, v, acc
+are (N, 3) and rho, mass, pr, qm, mu, kind, drho (N,), box and periodic 3 values, consts a dict
+with the kernel constants, and the structure of its lists: off and roff (N + 1,) from 0 to at most
+the pairs of pj / rev (own and the pair buffers at least as long), the cell list's ustart (M + 1,)
+from 0 to N, nbr and nshift (M, 27), and the thread-private work (>= threads, N, 4).  The
+ValueError or TypeError names the function and the argument.  These are a few comparisons a call.
+These kernels run every step, so the contents of the index arrays are not re-checked (a pass over
+the pairs or the cells would be a measurable part of the interaction): the interior of off / roff
+/ ustart, the partners in pj, the table's rev and own, the slots in nbr and the counts in nnb must
+come from sphcore's builders (pairs.build_half_list, pairs.build_reftable, cells.counting_sort,
+cells.cell_neighbours), as Simulation passes them.
 """
 import numpy as np
 cimport numpy as cnp
@@ -82,6 +94,8 @@ from libc.math cimport INFINITY
 
 from ._openmp cimport sphcore_atomic_add_d, sphcore_atomic_add_f
 from .kernel cimport Geometry, MinImage, PairConst, delta_s, grad_factor, wendland_w, make_geometry, min_image
+from ._checks cimport (check_threads, check_rows, check_shape2, check_axes, check_offsets,
+                       check_cells, none_arg, SPHCORE_NBR_WIDTH)
 
 cnp.import_array()
 
@@ -173,7 +187,16 @@ cdef int _row_isa_index(cap, rows, what="row_isa") except -1:
     return min(sphcore_row_isa(), isa_index(cap))
 
 
-cdef PairConst _const(dict c):
+cdef PairConst _const(dict c, str fn="interaction") except *:
+    try:
+        return _const_of(c)
+    except KeyError as e:
+        raise ValueError(f"{fn}: consts lacks the kernel constant {e.args[0]!r}") from None
+    except (TypeError, IndexError) as e:
+        raise TypeError(f"{fn}: consts holds a wrong kind of value ({e}); g must be 3 numbers") from None
+
+
+cdef PairConst _const_of(dict c) except *:
     cdef PairConst pc
     cdef int a
     pc.inv2h = c["inv2h"]
@@ -212,6 +235,27 @@ cdef inline void _pair(floating vxi, floating vyi, floating vzi, floating pri, f
         dd[0] = -(<floating> pc.delta2hc0) * fk * r2 / (r2 + <floating> pc.eta2)
 
 
+cdef int _check_particles(str fn, const floating[:, ::1] x, const floating[:, ::1] v, const floating[::1] rho,
+                          const floating[::1] mass, const floating[::1] pr, const floating[::1] qm,
+                          const floating[::1] mu, const int8_t[::1] kind, floating[:, ::1] acc, floating[::1] drho,
+                          box, periodic, int threads) except -1:
+    """Every kernel's particle arrays against n = len(x) rows, (n, 3) for the vectors; box, periodic; threads."""
+    cdef Py_ssize_t n = x.shape[0]
+    check_threads(fn, threads)
+    check_shape2(fn, "x", n, x.shape[1], n, 3)
+    check_shape2(fn, "v", v.shape[0], v.shape[1], n, 3)
+    check_rows(fn, "rho", rho.shape[0], n)
+    check_rows(fn, "mass", mass.shape[0], n)
+    check_rows(fn, "pr", pr.shape[0], n)
+    check_rows(fn, "qm", qm.shape[0], n)
+    check_rows(fn, "mu", mu.shape[0], n)
+    check_rows(fn, "kind", kind.shape[0], n)
+    check_shape2(fn, "acc", acc.shape[0], acc.shape[1], n, 3)
+    check_rows(fn, "drho", drho.shape[0], n)
+    check_axes(fn, "box", box)
+    return check_axes(fn, "periodic", periodic)
+
+
 cdef inline void _body_force(floating* acc, const int8_t* kind, Py_ssize_t i, const PairConst* pc) noexcept nogil:
     if pc.gravity and kind[i] == 0:
         acc[3 * i] += <floating> pc.g[0]
@@ -219,12 +263,8 @@ cdef inline void _body_force(floating* acc, const int8_t* kind, Py_ssize_t i, co
         acc[3 * i + 2] += <floating> pc.g[2]
 
 
-def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::1] rho, const floating[::1] mass,
-             const floating[::1] pr, const floating[::1] qm, const floating[::1] mu, const int8_t[::1] kind,
-             const int64_t[::1] off, const int32_t[::1] pj, const int64_t[::1] roff, const int32_t[::1] rev,
-             const int32_t[::1] own, floating[:, ::1] fbuf, floating[::1] hbuf, box, periodic, dict consts,
-             floating[:, ::1] acc, floating[::1] drho, int threads, isa=None, same_mass=None, same_mu=None,
-             double reach=-1.0):
+def reftable(x, v, rho, mass, pr, qm, mu, kind, off, pj, roff, rev, own, fbuf, hbuf, box, periodic, consts, acc,
+             drho, threads, isa=None, same_mass=None, same_mu=None, reach=-1.0):
     """The paper's reference-table summation.
     IN  x, v (N, 3); mass, pr = P/rho^2, qm = mu/rho, mu, kind (N,); off/pj half list; roff/rev table,
         own (n_pairs,) each pair's owner (pairs.build_reftable).
@@ -244,7 +284,26 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
     row whose particle is farther than reach from every periodic face then skips the minimum image (none
     of its pairs crosses a face, so the plain difference is the minimum image, bitwise) -- a periodic box
     spent ~40 % of its interaction in those selects.  Negative (the default): the minimum image on every
-    row."""
+    row.
+    Checked: shapes, and off / roff from 0 to the same pair count; not the partners in pj nor the
+    table's entries (see the module's docstring)."""
+    if x is None:
+        none_arg("reftable", "x")
+    return _reftable(x, v, rho, mass, pr, qm, mu, kind, off, pj, roff, rev, own, fbuf, hbuf, box, periodic, consts,
+                     acc, drho, threads, isa, same_mass, same_mu, reach)
+
+
+def _reftable(const floating[:, ::1] x not None, const floating[:, ::1] v not None,
+              const floating[::1] rho not None, const floating[::1] mass not None,
+              const floating[::1] pr not None, const floating[::1] qm not None, const floating[::1] mu not None,
+              const int8_t[::1] kind not None, const int64_t[::1] off not None, const int32_t[::1] pj not None,
+              const int64_t[::1] roff not None, const int32_t[::1] rev not None, const int32_t[::1] own not None,
+              floating[:, ::1] fbuf not None, floating[::1] hbuf not None, box, periodic, dict consts not None,
+              floating[:, ::1] acc not None, floating[::1] drho not None, int threads, isa=None, same_mass=None,
+              same_mu=None, double reach=-1.0):
+    """reftable()'s fused kernel (reftable() turns None for x, which picks the specialization, into a named
+    error)."""
+    _check_particles("reftable", x, v, rho, mass, pr, qm, mu, kind, acc, drho, box, periodic, threads)
     cdef sphcore_row_kernels kern = sphcore_row_kernels_for(_row_isa_index(None, isa, "reftable"))
     cdef row_d_t row_d = kern.row_d          # phase 1's row kernel
     cdef row_f_t row_f = kern.row_f
@@ -255,7 +314,7 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
     cdef sum22_d_t sum22_d = kern.sum22_d
     cdef sum22_f_t sum22_f = kern.sum22_f
     cdef Geometry geo = make_geometry(box, periodic, 0.0)
-    cdef PairConst pc = _const(consts)
+    cdef PairConst pc = _const(consts, "reftable")
     cdef MinImage mim = min_image(&geo)
     cdef Py_ssize_t n = x.shape[0], i, j, k, h
     cdef Py_ssize_t nh = (n + 1) // 2
@@ -263,13 +322,15 @@ def reftable(const floating[:, ::1] x, const floating[:, ::1] v, const floating[
     cdef int fluid_i
     cdef floating dd, dx, dy, dz, r2, sf, fd, mi, mm, fx, fy, fz, g, c
     cdef floating ax, ay, az, dr, inv_m
+    check_offsets("reftable", "off", off, n, pj.shape[0], "len(pj)", False)
+    check_offsets("reftable", "roff", roff, n, off[n], "off[-1]", True)
+    if rev.shape[0] < off[n] or own.shape[0] < off[n]:
+        raise ValueError(f"reftable: inconsistent list/table for {n} particles: rev and own must hold the "
+                         f"off[-1] = {off[n]} pairs, got {rev.shape[0]} and {own.shape[0]}")
     if n == 0:
         return
-    if (off.shape[0] != n + 1 or roff.shape[0] != n + 1 or rev.shape[0] < off[n] or own.shape[0] < off[n]
-            or pj.shape[0] < off[n]):
-        raise ValueError(f"reftable: inconsistent list/table for {n} particles")
     if fbuf.shape[1] != 2 or fbuf.shape[0] < off[n]:
-        raise ValueError(f"reftable: fbuf must have shape (>= {off[n]}, 2), got {tuple(fbuf.shape)}")
+        raise ValueError(f"reftable: fbuf must have shape (>= {off[n]}, 2), got ({fbuf.shape[0]}, {fbuf.shape[1]})")
     if pc.diffusion and hbuf.shape[0] < off[n]:
         raise ValueError(f"reftable: hbuf must hold >= {off[n]} values with delta-SPH, got {hbuf.shape[0]}")
     cdef const floating* xp = &x[0, 0]
@@ -429,14 +490,24 @@ cdef inline void _atomic_add(floating* p, floating val) noexcept nogil:
         sphcore_atomic_add_f(p, val)
 
 
-def atomic(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::1] rho, const floating[::1] mass,
-           const floating[::1] pr, const floating[::1] qm, const floating[::1] mu, const int8_t[::1] kind,
-           const int64_t[::1] off, const int32_t[::1] pj, box, periodic, dict consts,
-           floating[:, ::1] acc, floating[::1] drho, int threads):
+def atomic(x, v, rho, mass, pr, qm, mu, kind, off, pj, box, periodic, consts, acc, drho, threads):
     """Half list, each pair once, the partner's half through `omp atomic` adds.
     IN as reftable (no table, no buffers); OUT acc (N, 3), drho (N,)."""
+    if x is None:
+        none_arg("atomic", "x")
+    return _atomic(x, v, rho, mass, pr, qm, mu, kind, off, pj, box, periodic, consts, acc, drho, threads)
+
+
+def _atomic(const floating[:, ::1] x not None, const floating[:, ::1] v not None, const floating[::1] rho not None,
+            const floating[::1] mass not None, const floating[::1] pr not None, const floating[::1] qm not None,
+            const floating[::1] mu not None, const int8_t[::1] kind not None, const int64_t[::1] off not None,
+            const int32_t[::1] pj not None, box, periodic, dict consts not None, floating[:, ::1] acc not None,
+            floating[::1] drho not None, int threads):
+    """atomic()'s fused kernel (atomic() turns None for x, which picks the specialization, into a named error)."""
+    _check_particles("atomic", x, v, rho, mass, pr, qm, mu, kind, acc, drho, box, periodic, threads)
+    check_offsets("atomic", "off", off, x.shape[0], pj.shape[0], "len(pj)", False)
     cdef Geometry geo = make_geometry(box, periodic, 0.0)
-    cdef PairConst pc = _const(consts)
+    cdef PairConst pc = _const(consts, "atomic")
     cdef MinImage mim = min_image(&geo)
     cdef Py_ssize_t n = x.shape[0], i, j, k
     cdef floating xi, yi, zi, vxi, vyi, vzi, pri, qmi, mui
@@ -498,14 +569,30 @@ def atomic(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::
             _body_force(ap, kp, i, &pc)
 
 
-def private(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::1] rho, const floating[::1] mass,
-            const floating[::1] pr, const floating[::1] qm, const floating[::1] mu, const int8_t[::1] kind,
-            const int64_t[::1] off, const int32_t[::1] pj, box, periodic, dict consts,
-            floating[:, :, ::1] work, floating[:, ::1] acc, floating[::1] drho, int threads):
+def private(x, v, rho, mass, pr, qm, mu, kind, off, pj, box, periodic, consts, work, acc, drho, threads):
     """Half list, each pair once, both halves into thread-private accumulators, then reduced.
-    WORK work (threads, N, 4); OUT acc (N, 3), drho (N,)."""
+    IN as atomic; WORK work (>= threads, N, 4) (thread t accumulates into work[t]); OUT acc (N, 3), drho (N,)."""
+    if x is None:
+        none_arg("private", "x")
+    return _private(x, v, rho, mass, pr, qm, mu, kind, off, pj, box, periodic, consts, work, acc, drho, threads)
+
+
+def _private(const floating[:, ::1] x not None, const floating[:, ::1] v not None, const floating[::1] rho not None,
+             const floating[::1] mass not None, const floating[::1] pr not None, const floating[::1] qm not None,
+             const floating[::1] mu not None, const int8_t[::1] kind not None, const int64_t[::1] off not None,
+             const int32_t[::1] pj not None, box, periodic, dict consts not None,
+             floating[:, :, ::1] work not None, floating[:, ::1] acc not None, floating[::1] drho not None,
+             int threads):
+    """private()'s fused kernel (private() turns None for x, which picks the specialization, into a named
+    error)."""
+    _check_particles("private", x, v, rho, mass, pr, qm, mu, kind, acc, drho, box, periodic, threads)
+    check_offsets("private", "off", off, x.shape[0], pj.shape[0], "len(pj)", False)
+    # each thread writes work[threadid()], threadid() < threads: fewer planes than threads wrote past the block
+    if work.shape[0] < threads or work.shape[1] != x.shape[0] or work.shape[2] != 4:
+        raise ValueError(f"private: work must have shape (>= {threads}, {x.shape[0]}, 4), "
+                         f"got ({work.shape[0]}, {work.shape[1]}, {work.shape[2]})")
     cdef Geometry geo = make_geometry(box, periodic, 0.0)
-    cdef PairConst pc = _const(consts)
+    cdef PairConst pc = _const(consts, "private")
     cdef MinImage mim = min_image(&geo)
     cdef Py_ssize_t n = x.shape[0], i, j, k, t
     cdef int nt = work.shape[0], tid
@@ -585,19 +672,32 @@ def private(const floating[:, ::1] x, const floating[:, ::1] v, const floating[:
             _body_force(ap, kp, i, &pc)
 
 
-def gather(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::1] rho, const floating[::1] mass,
-           const floating[::1] pr, const floating[::1] qm, const floating[::1] mu, const int8_t[::1] kind,
-           const int64_t[::1] ustart, const int32_t[:, ::1] nbr, const int32_t[::1] nnb,
-           const int8_t[:, ::1] nshift, box, periodic, double support, dict consts,
-           floating[:, ::1] acc, floating[::1] drho, int threads):
+def gather(x, v, rho, mass, pr, qm, mu, kind, ustart, nbr, nnb, nshift, box, periodic, support, consts, acc, drho,
+           threads):
     """Every pair computed from both sides, straight from the cell list; no pair storage.
     Per particle the candidates of its 27 (9) cells are first compacted branch-free into a
     thread-private neighbour buffer, then the pair terms run over real neighbours only (a branch
     on r < 2h per candidate mispredicts for most of them).
     IN cells: ustart (M + 1,), nbr (M, 27), nnb (M,), nshift (M, 27) periodic image codes; support = 2h.
     OUT acc (N, 3), drho (N,)."""
+    if x is None:
+        none_arg("gather", "x")
+    return _gather(x, v, rho, mass, pr, qm, mu, kind, ustart, nbr, nnb, nshift, box, periodic, support, consts, acc,
+                   drho, threads)
+
+
+def _gather(const floating[:, ::1] x not None, const floating[:, ::1] v not None, const floating[::1] rho not None,
+            const floating[::1] mass not None, const floating[::1] pr not None, const floating[::1] qm not None,
+            const floating[::1] mu not None, const int8_t[::1] kind not None, const int64_t[::1] ustart not None,
+            const int32_t[:, ::1] nbr not None, const int32_t[::1] nnb not None,
+            const int8_t[:, ::1] nshift not None, box, periodic, double support, dict consts not None,
+            floating[:, ::1] acc not None, floating[::1] drho not None, int threads):
+    """gather()'s fused kernel (gather() turns None for x, which picks the specialization, into a named error)."""
+    _check_particles("gather", x, v, rho, mass, pr, qm, mu, kind, acc, drho, box, periodic, threads)
+    check_cells("gather", nnb.shape[0], ustart, nbr, x.shape[0])
+    check_shape2("gather", "nshift", nshift.shape[0], nshift.shape[1], nnb.shape[0], SPHCORE_NBR_WIDTH)
     cdef Geometry geo = make_geometry(box, periodic, support)
-    cdef PairConst pc = _const(consts)
+    cdef PairConst pc = _const(consts, "gather")
     cdef MinImage mim = min_image(&geo)
     cdef Py_ssize_t n = x.shape[0], m = nnb.shape[0], s, i, j, q, c, t
     cdef floating xi, yi, zi, vxi, vyi, vzi, pri, qmi, mui
@@ -692,12 +792,8 @@ def gather(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::
         raise MemoryError("gather: cannot allocate the per-thread neighbour buffer")
 
 
-def stencil(const floating[:, ::1] x, const floating[:, ::1] v, const floating[::1] rho, const floating[::1] mass,
-            const floating[::1] pr, const floating[::1] qm, const floating[::1] mu, const int8_t[::1] kind,
-            const int64_t[::1] ukeys, int64_t ncx, const int64_t[::1] ustart, const int32_t[:, ::1] nbr,
-            const int32_t[::1] nnb, const int8_t[:, ::1] nshift, box, periodic, double support, double window,
-            dict consts, floating[:, :, ::1] work, floating[:, ::1] acc, floating[::1] drho, int threads, isa=None,
-            floating[::1] scratch=None):
+def stencil(x, v, rho, mass, pr, qm, mu, kind, ukeys, ncx, ustart, nbr, nnb, nshift, box, periodic, support, window,
+            consts, work, acc, drho, threads, isa=None, scratch=None):
     """Half-stencil cell pairs, each pair once, thread-private accumulators, no pair list.
     IN  particles sorted by cell and by x inside each cell (cells.sort_cells_by_x); cells as for
         gather, plus ukeys (M,) the cells' x-fastest keys and ncx the cells along x (to merge the cells
@@ -707,14 +803,35 @@ def stencil(const floating[:, ::1] x, const floating[:, ::1] v, const floating[:
          a fresh block costs its page faults every evaluation).
     isa: None (best available) or one of STENCIL_ISAS (capped at the CPU's).
     OUT acc (N, 3), drho (N,)."""
+    if x is None:
+        none_arg("stencil", "x")
+    return _stencil(x, v, rho, mass, pr, qm, mu, kind, ukeys, ncx, ustart, nbr, nnb, nshift, box, periodic, support,
+                    window, consts, work, acc, drho, threads, isa, scratch)
+
+
+def _stencil(const floating[:, ::1] x not None, const floating[:, ::1] v not None,
+             const floating[::1] rho not None, const floating[::1] mass not None,
+             const floating[::1] pr not None, const floating[::1] qm not None, const floating[::1] mu not None,
+             const int8_t[::1] kind not None, const int64_t[::1] ukeys not None, int64_t ncx,
+             const int64_t[::1] ustart not None, const int32_t[:, ::1] nbr not None,
+             const int32_t[::1] nnb not None, const int8_t[:, ::1] nshift not None, box, periodic, double support,
+             double window, dict consts not None, floating[:, :, ::1] work not None, floating[:, ::1] acc not None,
+             floating[::1] drho not None, int threads, isa=None, floating[::1] scratch=None):
+    """stencil()'s fused kernel (stencil() turns None for x, which picks the specialization, into a named
+    error)."""
     cdef Py_ssize_t n = x.shape[0], m = nnb.shape[0]
     cdef sph_stencil_const c
-    cdef PairConst pc = _const(consts)
     cdef int a, rc, isa_i
-    if ukeys.shape[0] != m or ustart.shape[0] != m + 1 or nbr.shape[0] != m or nshift.shape[0] != m or ncx < 1:
-        raise ValueError(f"stencil: inconsistent cell arrays for {m} cells")
+    _check_particles("stencil", x, v, rho, mass, pr, qm, mu, kind, acc, drho, box, periodic, threads)
+    cdef PairConst pc = _const(consts, "stencil")
+    check_rows("stencil", "ukeys", ukeys.shape[0], m)         # (m: the cells of nnb)
+    check_cells("stencil", m, ustart, nbr, n)
+    if ncx < 1:
+        raise ValueError(f"stencil: ncx (the cells along x) must be >= 1, got {ncx}")
+    check_shape2("stencil", "nshift", nshift.shape[0], nshift.shape[1], m, SPHCORE_NBR_WIDTH)
     if work.shape[0] < threads or work.shape[1] != n or work.shape[2] != 4:
-        raise ValueError(f"stencil: work must have shape (>= {threads}, {n}, 4), got {tuple(work.shape)}")
+        raise ValueError(f"stencil: work must have shape (>= {threads}, {n}, 4), "
+                         f"got ({work.shape[0]}, {work.shape[1]}, {work.shape[2]})")
     cdef floating* scr = NULL
     if scratch is not None:
         if scratch.shape[0] < 6 * n:
@@ -755,10 +872,14 @@ def stencil(const floating[:, ::1] x, const floating[:, ::1] v, const floating[:
         raise MemoryError("stencil: cannot allocate the per-thread work buffers")
 
 
-def kernel_values(const double[::1] r, double h, int dim):
+def kernel_values(const double[::1] r not None, double h, int dim):
     """W(r) and the gradient factor f(r) (grad_i W = f r_ij) from the same inline code the kernels use
-    (for tests and plots).  OUT (W, f) arrays like r."""
-    from math import pi
+    (for tests and plots).  IN r float64 distances, h > 0, dim 2 or 3.  OUT (W, f) arrays like r."""
+    from math import pi, isfinite
+    if not (h > 0 and isfinite(h)):
+        raise ValueError(f"kernel_values: h must be a finite number > 0, got {h}")
+    if dim != 2 and dim != 3:
+        raise ValueError(f"kernel_values: dim must be 2 or 3, got {dim}")
     cdef Py_ssize_t n = r.shape[0], i
     cdef double norm = 21.0 / (16.0 * pi * h ** 3) if dim == 3 else 7.0 / (4.0 * pi * h ** 2)
     cdef double inv2h = 1.0 / (2.0 * h), gradc = 5.0 * norm / (h * h)

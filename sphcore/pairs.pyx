@@ -27,6 +27,18 @@ and wall particles skip wall-only cells.
 
 Pair indices into ``pj``/``rev`` are int32: more than 2^31 - 1 pairs is refused with an error
 before anything is allocated (offsets are int64).
+
+Input checks (_checks.pxd, after scipy's cKDTree): before its parallel loop every function checks
+its thread count (1..1024, or OpenMP's maximum if larger), that no array is None, the shapes -- x
+(N, 3), kind (N,), the cell list of M cells as ukeys (M,), ustart (M + 1,) from 0 to N, nbr and
+nshift (M, 27), nnb (M,); off (n + 1,) from 0 to len(pj); box and periodic of 3 values -- and
+raises a ValueError or TypeError that names the function and the argument.  These are a few
+comparisons a call.  build_half_list and build_reftable run at every rebuild, so they do not
+re-check the contents of their index arrays (the interior of ustart and off, the slots in nbr and
+the counts in nnb, the partners in pj): those must come from sphcore's builders
+(cells.counting_sort, cells.cell_neighbours, build_half_list).  count_pairs, candidate_bound and
+fluid_per_cell, off the per-step path (the guard before a list that may not fit, the benchmark),
+check the cell list in full: slots, counts and starts.
 """
 import numpy as np
 cimport numpy as cnp
@@ -37,6 +49,8 @@ from libc.stdlib cimport malloc, free
 from libc.string cimport memcpy, memset
 
 from .kernel cimport Geometry, make_geometry, lower_bound
+from ._checks cimport (check_threads, check_rows, check_shape2, check_axes, check_offsets, check_cells,
+                       check_starts, check_cell_table, none_arg, SPHCORE_NBR_WIDTH)
 
 cdef extern from "_stencil.h" nogil:
     int sphcore_stencil_isa() noexcept
@@ -102,9 +116,15 @@ cdef inline int64_t _row_count(const floating* x, const int8_t* kind, const int6
     return cnt
 
 
-def fluid_per_cell(const int8_t[::1] kind, const int64_t[::1] ustart, int threads):
-    """OUT (M,) int32: the fluid particles of every cell."""
+def fluid_per_cell(const int8_t[::1] kind not None, const int64_t[::1] ustart not None, int threads):
+    """IN kind (N,), ustart (M + 1,) from 0 to N (checked in full).  OUT (M,) int32: the fluid particles of
+    every cell."""
     cdef Py_ssize_t m = ustart.shape[0] - 1, s, p
+    check_threads("fluid_per_cell", threads)
+    if m < 0:
+        raise ValueError("fluid_per_cell: ustart must have >= 1 entries (M + 1 for M cells), got 0")
+    check_offsets("fluid_per_cell", "ustart", ustart, m, kind.shape[0], "len(kind)", True)
+    check_starts("fluid_per_cell", "ustart", ustart)
     cdef int32_t[::1] out = np.zeros(max(m, 1), dtype=np.int32)
     cdef int32_t f
     with nogil:
@@ -116,12 +136,31 @@ def fluid_per_cell(const int8_t[::1] kind, const int64_t[::1] ustart, int thread
     return np.asarray(out)
 
 
-def count_pairs(const floating[:, ::1] x, const int8_t[::1] kind, const int64_t[::1] ustart,
-                const int32_t[:, ::1] nbr, const int32_t[::1] nnb, const int8_t[:, ::1] nshift, box, periodic,
-                double cutoff, int threads):
-    """Number of half-list pairs, without storing any (the guard before a list that may not fit)."""
-    cdef Geometry geo = make_geometry(box, periodic, cutoff)
+def count_pairs(x, kind, ustart, nbr, nnb, nshift, box, periodic, cutoff, threads):
+    """Number of half-list pairs, without storing any (the guard before a list that may not fit).
+    IN as build_half_list (x need not be x-sorted inside cells); the cell list is checked in full."""
+    if x is None:
+        none_arg("count_pairs", "x")
+    return _count_pairs(x, kind, ustart, nbr, nnb, nshift, box, periodic, cutoff, threads)
+
+
+def _count_pairs(const floating[:, ::1] x not None, const int8_t[::1] kind not None,
+                 const int64_t[::1] ustart not None, const int32_t[:, ::1] nbr not None,
+                 const int32_t[::1] nnb not None, const int8_t[:, ::1] nshift not None, box, periodic,
+                 double cutoff, int threads):
+    """count_pairs()' fused kernel (count_pairs() turns None for x, which picks the specialization, into a
+    named error)."""
     cdef Py_ssize_t n = x.shape[0], m = nnb.shape[0], s, i
+    check_threads("count_pairs", threads)
+    check_shape2("count_pairs", "x", n, x.shape[1], n, 3)
+    check_rows("count_pairs", "kind", kind.shape[0], n)
+    check_cells("count_pairs", m, ustart, nbr, n)
+    check_shape2("count_pairs", "nshift", nshift.shape[0], nshift.shape[1], m, SPHCORE_NBR_WIDTH)
+    check_starts("count_pairs", "ustart", ustart)
+    check_cell_table("count_pairs", nbr, nnb)
+    check_axes("count_pairs", "box", box)
+    check_axes("count_pairs", "periodic", periodic)
+    cdef Geometry geo = make_geometry(box, periodic, cutoff)
     cdef int64_t total = 0
     if n == 0:
         return 0
@@ -140,10 +179,19 @@ def count_pairs(const floating[:, ::1] x, const int8_t[::1] kind, const int64_t[
     return int(total)
 
 
-def candidate_bound(const int64_t[::1] ustart, const int32_t[:, ::1] nbr, const int32_t[::1] nnb):
-    """Upper bound on the half-list candidates: sum over cells of count(s) x (particles in cells >= s)."""
+def candidate_bound(const int64_t[::1] ustart not None, const int32_t[:, ::1] nbr not None,
+                    const int32_t[::1] nnb not None):
+    """Upper bound on the half-list candidates: sum over cells of count(s) x (particles in cells >= s).
+    IN the cell list of M cells: ustart (M + 1,) from 0 (to the particle count), nbr (M, 27), nnb (M,);
+    checked in full (a pass as long as the sum's own: this runs only before a list that may not fit)."""
     cdef Py_ssize_t m = nnb.shape[0], s, q
     cdef int64_t total = 0, b, c
+    if ustart.shape[0] != m + 1:
+        raise ValueError(f"candidate_bound: ustart must have {m + 1} entries (offsets of {m} cells), "
+                         f"got {ustart.shape[0]}")
+    check_cells("candidate_bound", m, ustart, nbr, ustart[m])
+    check_starts("candidate_bound", "ustart", ustart)
+    check_cell_table("candidate_bound", nbr, nnb)
     for s in range(m):
         b = 0
         for q in range(nnb[s]):
@@ -154,10 +202,8 @@ def candidate_bound(const int64_t[::1] ustart, const int32_t[:, ::1] nbr, const 
     return int(total)
 
 
-def build_half_list(const floating[:, ::1] x, const int8_t[::1] kind, const int64_t[::1] ukeys, int64_t ncx,
-                    const int64_t[::1] ustart, const int32_t[:, ::1] nbr, const int32_t[::1] nnb,
-                    const int8_t[:, ::1] nshift, box, periodic, double cutoff, int threads, isa=None,
-                    floating[::1] scratch=None, dict pool=None, staging=None):
+def build_half_list(x, kind, ukeys, ncx, ustart, nbr, nnb, nshift, box, periodic, cutoff, threads, isa=None,
+                    scratch=None, pool=None, staging=None):
     """IN x (N, 3) sorted by cell and by x inside every cell (cells.sort_cells_by_x); kind (N,);
        ukeys (M,) the occupied cells' x-fastest keys, ncx cells along x; ustart (M + 1,), nbr (M, 27),
        nnb (M,), nshift (M, 27) from cells; isa: None (best) or one of ISAS, capped at the CPU's.
@@ -176,16 +222,40 @@ def build_half_list(const floating[:, ::1] x, const int8_t[::1] kind, const int6
     on the x-sorted rows of cells, branch-free / AVX-512 compress filter).  One distance pass: the
     cells are cut into chunks (several per thread, taken dynamically); each chunk's rows go into its
     own growing buffer, then a prefix sum places every chunk and the buffers are copied into pj in
-    parallel."""
-    cdef Geometry geo = make_geometry(box, periodic, cutoff)
+    parallel.
+    Checked (O(1)): the shapes above and the ends of ustart; not the slots in nbr, the counts in nnb or the
+    interior of ustart, which must be cells.counting_sort's and cells.cell_neighbours' (a pass over the
+    cells at every rebuild)."""
+    if x is None:
+        none_arg("build_half_list", "x")
+    return _build_half_list(x, kind, ukeys, ncx, ustart, nbr, nnb, nshift, box, periodic, cutoff, threads, isa,
+                            scratch, pool, staging)
+
+
+def _build_half_list(const floating[:, ::1] x not None, const int8_t[::1] kind not None,
+                     const int64_t[::1] ukeys not None, int64_t ncx, const int64_t[::1] ustart not None,
+                     const int32_t[:, ::1] nbr not None, const int32_t[::1] nnb not None,
+                     const int8_t[:, ::1] nshift not None, box, periodic, double cutoff, int threads, isa=None,
+                     floating[::1] scratch=None, dict pool=None, staging=None):
+    """build_half_list()'s fused kernel (build_half_list() turns None for x, which picks the specialization,
+    into a named error)."""
     cdef Py_ssize_t n = x.shape[0], m = nnb.shape[0], s, i, c, s0, s1
+    check_threads("build_half_list", threads)
+    check_shape2("build_half_list", "x", n, x.shape[1], n, 3)
+    check_rows("build_half_list", "kind", kind.shape[0], n)
+    check_rows("build_half_list", "ukeys", ukeys.shape[0], m)         # (m: the cells of nnb)
+    check_cells("build_half_list", m, ustart, nbr, n)
+    if ncx < 1:
+        raise ValueError(f"build_half_list: ncx (the cells along x) must be >= 1, got {ncx}")
+    check_shape2("build_half_list", "nshift", nshift.shape[0], nshift.shape[1], m, SPHCORE_NBR_WIDTH)
+    check_axes("build_half_list", "box", box)
+    check_axes("build_half_list", "periodic", periodic)
+    cdef Geometry geo = make_geometry(box, periodic, cutoff)
     off_np = np.zeros(n + 1, dtype=np.int64)     # (the arrays kept as objects too: np.asarray of a
     cdef int64_t[::1] off = off_np               # memoryview costs microseconds that small runs feel)
     cdef int32_t[::1] pj
     if n == 0:
         return off_np, np.zeros(0, dtype=np.int32)
-    if ukeys.shape[0] != m or ustart.shape[0] != m + 1 or ncx < 1:
-        raise ValueError(f"pair list: inconsistent cell arrays for {m} cells")
     cdef int isa_i = isa_index(isa, "pair list")
     cdef Py_ssize_t nchunk = max(1, min(m, 32 * threads))
     # per chunk: its row buffer, rows written, whether the buffer is malloc'd (else a share of staging);
@@ -338,6 +408,8 @@ def pool_buffer(dict pool, str name, Py_ssize_t size, dtype=np.int32, Py_ssize_t
     faults of a fresh array, which at 1e6+ particles cost about as much as writing the list.  pool None:
     a fresh array every call.  Used for the pair list (pj, rev), reftable's pair buffers, the half-list
     staging block, and by Simulation for the reorder's scratch block and the predictor's cell keys."""
+    if width < 0 or slack < 0:
+        raise ValueError(f"pool_buffer: width and slack must be >= 0, got width {width}, slack {slack}")
     size = max(size, 1)
     if pool is None:
         return np.empty(_shape(size, width), dtype=dtype)
@@ -364,7 +436,7 @@ cdef extern from *:
 DEF SCATTER_AHEAD = 128
 
 
-def build_reftable(const int64_t[::1] off, const int32_t[::1] pj, int threads, dict pool=None):
+def build_reftable(const int64_t[::1] off not None, const int32_t[::1] pj not None, int threads, dict pool=None):
     """IN off (n + 1,), pj (n_pairs,): the half list (row i holds the pairs (i, pj[k]), k in off[i]..off[i+1]).
     OUT roff (n + 1,) int64, rev (n_pairs,) int32: for each j the pairs k with pj[k] == j, ascending in
     k; own (n_pairs,) int32: the owner i of each pair k (off[i] <= k < off[i + 1]), written in order --
@@ -373,10 +445,15 @@ def build_reftable(const int64_t[::1] off, const int32_t[::1] pj, int threads, d
     A stable parallel counting sort of k by pj[k] over contiguous row ranges of about equal pair counts
     (per-thread counts turned into each thread's absolute write positions, so the scatter loads one
     cursor per pair; the write position SCATTER_AHEAD pairs ahead is prefetched).
-    pool: as for build_half_list (the grow-only "rev" and "own" buffers)."""
+    pool: as for build_half_list (the grow-only "rev" and "own" buffers).
+    Checked (O(1)): off's ends; not its interior nor that pj's partners lie in [0, n) (a pass over the
+    pairs at every rebuild): off and pj must be build_half_list's."""
     cdef Py_ssize_t n = off.shape[0] - 1, np_ = pj.shape[0], k, t, j, i
+    check_threads("build_reftable", threads)
     if n < 0 or off[n] != np_:
         raise ValueError(f"reference table: off[-1] must equal the {np_} pairs of pj")
+    if off[0] != 0:
+        raise ValueError(f"build_reftable: off[0] must be 0, got {off[0]}")
     if np_ > MAX_PAIRS:
         raise ValueError(f"reference table: {np_} pairs, more than the int32 indices hold ({MAX_PAIRS})")
     cdef int nt = max(1, min(threads, <int> (np_ // 65536) + 1))

@@ -28,6 +28,18 @@ Integrators (the paper is silent; both are standard in WCSPH):
               predict-evaluate-correct).  A kick-drift-kick leapfrog was tried first and rejected:
               its density lags the positions by half a step, the pressure response is delayed, and
               the dam break diverged at every CFL number down to 0.2.
+
+Input checks (_checks.pxd, after scipy's cKDTree): before its parallel loop every function checks
+its thread count (1..1024, or OpenMP's maximum if larger), that no array is None, that every
+per-particle array has the N rows of the function's particle count (len(rho), or len(x) where there
+is no rho) -- (N, 3) for x, v, acc, v_n, x_ref, read as rows of three -- and that the per-axis
+vectors (box, periodic, lo_bound, hi_bound, inv_cs, ncell) hold 3 values; the ValueError or
+TypeError names the function and the argument.  That is a few comparisons a call.  Only
+wall_contacts reads an index array (the cell list): it checks the whole list (starts, counts,
+slots), which costs little against its own walk and runs once per output frame, not per step.
+(Each fused function is a def that refuses None for its first array -- which picks the float32 or
+float64 kernel, so Cython's dispatcher would only say 'No matching signature found' -- and calls
+the typed _name kernel, which checks the rest.)
 """
 import numpy as np
 cimport numpy as cnp
@@ -37,6 +49,8 @@ from libc.math cimport pow, sqrt, isfinite, floor
 from libc.stdint cimport int8_t, int64_t, int32_t
 
 from .kernel cimport cell_key
+from ._checks cimport (check_threads, check_rows, check_shape2, check_len3, check_axes, none_arg, check_cells,
+                       check_starts, check_cell_table)
 
 cnp.import_array()
 
@@ -49,10 +63,24 @@ cdef inline floating _tait_ratio(floating r, double gamma) noexcept nogil:
     return <floating> pow(r, gamma)
 
 
-def eos(const floating[::1] rho, const floating[::1] mu, floating[::1] p, floating[::1] pr, floating[::1] qm,
-        double rho0, double c0, double gamma, bint viscous, int threads):
-    """Tait EOS (Eq. 5).  IN rho, mu (N,).  OUT p, pr = P/rho^2, qm = mu/rho (only when viscous)."""
+def eos(rho, mu, p, pr, qm, rho0, c0, gamma, viscous, threads):
+    """Tait EOS (Eq. 5).  IN rho, mu (N,).  OUT p, pr = P/rho^2, qm = mu/rho (only when viscous; qm is
+    (N,) in any case)."""
+    if rho is None:
+        none_arg("eos", "rho")
+    return _eos(rho, mu, p, pr, qm, rho0, c0, gamma, viscous, threads)
+
+
+def _eos(const floating[::1] rho not None, const floating[::1] mu not None, floating[::1] p not None,
+         floating[::1] pr not None, floating[::1] qm not None, double rho0, double c0, double gamma, bint viscous,
+         int threads):
+    """eos()'s fused kernel (eos() turns None for rho, which picks the specialization, into a named error)."""
     cdef Py_ssize_t n = rho.shape[0], i
+    check_threads("eos", threads)
+    check_rows("eos", "mu", mu.shape[0], n)
+    check_rows("eos", "p", p.shape[0], n)
+    check_rows("eos", "pr", pr.shape[0], n)
+    check_rows("eos", "qm", qm.shape[0], n)
     cdef floating b = <floating> (c0 * c0 * rho0 / gamma)
     cdef floating inv_rho0 = <floating> (1.0 / rho0)
     cdef floating r, pi
@@ -215,16 +243,33 @@ cdef dict _blocked_stats(Py_ssize_t n, floating* xp, floating* vp, floating* rp,
             "nonfinite": int(bad), "outside": int(outside), "n_fluid": int(nfluid)}
 
 
-def stats(const floating[:, ::1] v, const floating[:, ::1] acc, const floating[::1] rho,
-          const floating[::1] mass, const floating[:, ::1] x, const int8_t[::1] kind,
-          double[::1] lo_bound, double[::1] hi_bound, int[::1] periodic, int threads):
+def stats(v, acc, rho, mass, x, kind, lo_bound, hi_bound, periodic, threads):
     """Per-step reductions over the particles (nothing is written).
+    IN v, acc, x (N, 3); rho, mass, kind (N,); lo_bound, hi_bound (3,) the domain; periodic (3,).
     OUT dict: vmax2, amax2 (fluid), rho_min, rho_max (fluid), ke (fluid), nonfinite (any particle, any
     field), outside (fluid outside the domain on a non-periodic axis), n_fluid.
     The particles are cut into a fixed number of blocks, each reduced serially, and the blocks are
     combined in order: the result (the sum in ke included) does not depend on the thread count.
     (A max() inside a prange is not a reduction in Cython; only in-place operators are.)"""
+    if v is None:
+        none_arg("stats", "v")
+    return _stats(v, acc, rho, mass, x, kind, lo_bound, hi_bound, periodic, threads)
+
+
+def _stats(const floating[:, ::1] v not None, const floating[:, ::1] acc not None, const floating[::1] rho not None,
+           const floating[::1] mass not None, const floating[:, ::1] x not None, const int8_t[::1] kind not None,
+           double[::1] lo_bound not None, double[::1] hi_bound not None, int[::1] periodic not None, int threads):
+    """stats()' fused kernel (stats() turns None for v, which picks the specialization, into a named error)."""
     cdef Py_ssize_t n = rho.shape[0]
+    check_threads("stats", threads)
+    check_shape2("stats", "v", v.shape[0], v.shape[1], n, 3)
+    check_shape2("stats", "acc", acc.shape[0], acc.shape[1], n, 3)
+    check_shape2("stats", "x", x.shape[0], x.shape[1], n, 3)
+    check_rows("stats", "mass", mass.shape[0], n)
+    check_rows("stats", "kind", kind.shape[0], n)
+    check_len3("stats", "lo_bound", lo_bound.shape[0])
+    check_len3("stats", "hi_bound", hi_bound.shape[0])
+    check_len3("stats", "periodic", periodic.shape[0])
     if n == 0:
         return _blocked_stats(<Py_ssize_t> 0, <floating*> NULL, <floating*> NULL, <floating*> NULL, NULL, NULL,
                               NULL, lo_bound, hi_bound, periodic, threads, False, NULL, NULL, NULL, 0.0, 0.0,
@@ -235,31 +280,65 @@ def stats(const floating[:, ::1] v, const floating[:, ::1] acc, const floating[:
                           0.0, 0.0, False, None)
 
 
-def correct_stats(floating[:, ::1] x, floating[:, ::1] v, floating[::1] rho,
-                  const floating[:, ::1] acc, const floating[::1] drho,
-                  const floating[:, ::1] v_n, const floating[::1] rho_n, const int8_t[::1] kind,
-                  const floating[::1] mass, double[::1] lo_bound, double[::1] hi_bound, box, int[::1] periodic,
-                  double dt, double rho0, bint wall_floor, int threads):
+def correct_stats(x, v, rho, acc, drho, v_n, rho_n, kind, mass, lo_bound, hi_bound, box, periodic, dt, rho0,
+                  wall_floor, threads):
     """symplectic_correct + wrap + stats in one pass: the step's end for `pec`, whose next step starts
     from these same rates (acc, drho), so its stats are those of the corrected state.
-    OUT as stats(), of the state at t + dt."""
+    IN/OUT x, v, rho as symplectic_correct; IN the others as stats() and symplectic_correct (box, periodic
+    both required here).  OUT as stats(), of the state at t + dt."""
+    if x is None:
+        none_arg("correct_stats", "x")
+    return _correct_stats(x, v, rho, acc, drho, v_n, rho_n, kind, mass, lo_bound, hi_bound, box, periodic, dt,
+                          rho0, wall_floor, threads)
+
+
+def _correct_stats(floating[:, ::1] x not None, floating[:, ::1] v not None, floating[::1] rho not None,
+                   const floating[:, ::1] acc not None, const floating[::1] drho not None,
+                   const floating[:, ::1] v_n not None, const floating[::1] rho_n not None,
+                   const int8_t[::1] kind not None, const floating[::1] mass not None, double[::1] lo_bound not None,
+                   double[::1] hi_bound not None, box, int[::1] periodic not None, double dt, double rho0,
+                   bint wall_floor, int threads):
+    """correct_stats()' fused kernel (correct_stats() turns None for x into a named error)."""
     cdef Py_ssize_t n = rho.shape[0]
+    check_threads("correct_stats", threads)
+    check_shape2("correct_stats", "x", x.shape[0], x.shape[1], n, 3)
+    check_shape2("correct_stats", "v", v.shape[0], v.shape[1], n, 3)
+    check_shape2("correct_stats", "acc", acc.shape[0], acc.shape[1], n, 3)
+    check_shape2("correct_stats", "v_n", v_n.shape[0], v_n.shape[1], n, 3)
+    check_rows("correct_stats", "drho", drho.shape[0], n)
+    check_rows("correct_stats", "rho_n", rho_n.shape[0], n)
+    check_rows("correct_stats", "kind", kind.shape[0], n)
+    check_rows("correct_stats", "mass", mass.shape[0], n)
+    check_len3("correct_stats", "lo_bound", lo_bound.shape[0])
+    check_len3("correct_stats", "hi_bound", hi_bound.shape[0])
+    check_axes("correct_stats", "box", box)
+    check_len3("correct_stats", "periodic", periodic.shape[0])
     if n == 0:
-        return stats(v, acc, rho, mass, x, kind, lo_bound, hi_bound, periodic, threads)
+        return _stats(v, acc, rho, mass, x, kind, lo_bound, hi_bound, periodic, threads)
     return _blocked_stats(n, &x[0, 0], &v[0, 0], &rho[0], &acc[0, 0], &mass[0], &kind[0], lo_bound, hi_bound,
                           periodic, threads, True, &drho[0], &v_n[0, 0], &rho_n[0], dt, rho0, wall_floor, box)
 
 
-def symplectic_predict(floating[:, ::1] x, floating[:, ::1] v, floating[::1] rho,
-                       const floating[:, ::1] acc, const floating[::1] drho,
-                       floating[:, ::1] v_n, floating[::1] rho_n, const int8_t[::1] kind,
-                       double dt, double rho0, bint wall_floor, int threads, box=None, periodic=None,
-                       int64_t[::1] keys=None, double[::1] inv_cs=None, int64_t[::1] ncell=None):
-    """IN/OUT x, v, rho at t -> predicted half step; OUT v_n, rho_n copies at t (for the corrector).
-    box, periodic: when given, the periodic axes are wrapped in the same pass (wrap()).
+def symplectic_predict(x, v, rho, acc, drho, v_n, rho_n, kind, dt, rho0, wall_floor, threads, box=None,
+                       periodic=None, keys=None, inv_cs=None, ncell=None):
+    """IN/OUT x, v (N, 3), rho (N,) at t -> predicted half step; IN acc (N, 3), drho, kind (N,); OUT v_n (N, 3),
+    rho_n (N,) copies at t (for the corrector).
+    box, periodic: when given (both), the periodic axes are wrapped in the same pass (wrap()).
     keys (N,) with inv_cs, ncell: OUT the cell key of every predicted position, as cells.cell_keys
     (DualSPHysics' position update computes the particles' cells the same way: the neighbour module
-    then starts from them instead of reading the positions again)."""
+    then starts from them instead of reading the positions again); None: no keys."""
+    if x is None:
+        none_arg("symplectic_predict", "x")
+    return _symplectic_predict(x, v, rho, acc, drho, v_n, rho_n, kind, dt, rho0, wall_floor, threads, box,
+                               periodic, keys, inv_cs, ncell)
+
+
+def _symplectic_predict(floating[:, ::1] x not None, floating[:, ::1] v not None, floating[::1] rho not None,
+                        const floating[:, ::1] acc not None, const floating[::1] drho not None,
+                        floating[:, ::1] v_n not None, floating[::1] rho_n not None, const int8_t[::1] kind not None,
+                        double dt, double rho0, bint wall_floor, int threads, box=None, periodic=None,
+                        int64_t[::1] keys=None, double[::1] inv_cs=None, int64_t[::1] ncell=None):
+    """symplectic_predict()'s fused kernel (symplectic_predict() turns None for x into a named error)."""
     cdef Py_ssize_t n = rho.shape[0], i
     cdef int a
     cdef int per[3]
@@ -269,9 +348,23 @@ def symplectic_predict(floating[:, ::1] x, floating[:, ::1] v, floating[::1] rho
     cdef int64_t* kp = NULL
     cdef const double* icp = NULL
     cdef const int64_t* ncp = NULL
+    check_threads("symplectic_predict", threads)
+    check_shape2("symplectic_predict", "x", x.shape[0], x.shape[1], n, 3)
+    check_shape2("symplectic_predict", "v", v.shape[0], v.shape[1], n, 3)
+    check_shape2("symplectic_predict", "acc", acc.shape[0], acc.shape[1], n, 3)
+    check_shape2("symplectic_predict", "v_n", v_n.shape[0], v_n.shape[1], n, 3)
+    check_rows("symplectic_predict", "drho", drho.shape[0], n)
+    check_rows("symplectic_predict", "rho_n", rho_n.shape[0], n)
+    check_rows("symplectic_predict", "kind", kind.shape[0], n)
+    if periodic is not None:
+        check_axes("symplectic_predict", "box", box)
+        check_axes("symplectic_predict", "periodic", periodic)
     if want_keys:
         if keys.shape[0] != n or inv_cs is None or ncell is None or inv_cs.shape[0] != 3 or ncell.shape[0] != 3:
             raise ValueError(f"predict: keys must have {n} rows, with inv_cs (3,) and ncell (3,)")
+        if ncell[0] < 1 or ncell[1] < 1 or ncell[2] < 1:
+            raise ValueError(f"symplectic_predict: ncell must be >= 1 on every axis, got "
+                             f"({ncell[0]}, {ncell[1]}, {ncell[2]})")
         if n > 0:
             kp = &keys[0]
         icp = &inv_cs[0]
@@ -292,16 +385,38 @@ def symplectic_predict(floating[:, ::1] x, floating[:, ::1] v, floating[::1] rho
                 kp[i] = cell_key(x[i, 0], x[i, 1], x[i, 2], icp, ncp)
 
 
-def symplectic_correct(floating[:, ::1] x, floating[:, ::1] v, floating[::1] rho,
-                       const floating[:, ::1] acc, const floating[::1] drho,
-                       const floating[:, ::1] v_n, const floating[::1] rho_n, const int8_t[::1] kind,
-                       double dt, double rho0, bint wall_floor, int threads, box=None, periodic=None):
-    """IN/OUT x, v, rho at the half step -> t + dt, from the half-step rates acc, drho.
-    box, periodic: when given, the periodic axes are wrapped in the same pass."""
+def symplectic_correct(x, v, rho, acc, drho, v_n, rho_n, kind, dt, rho0, wall_floor, threads, box=None,
+                       periodic=None):
+    """IN/OUT x, v (N, 3), rho (N,) at the half step -> t + dt, from the half-step rates acc (N, 3), drho (N,)
+    and the start-of-step copies v_n (N, 3), rho_n (N,); kind (N,).
+    box, periodic: when given (both), the periodic axes are wrapped in the same pass."""
+    if x is None:
+        none_arg("symplectic_correct", "x")
+    return _symplectic_correct(x, v, rho, acc, drho, v_n, rho_n, kind, dt, rho0, wall_floor, threads, box,
+                               periodic)
+
+
+def _symplectic_correct(floating[:, ::1] x not None, floating[:, ::1] v not None, floating[::1] rho not None,
+                        const floating[:, ::1] acc not None, const floating[::1] drho not None,
+                        const floating[:, ::1] v_n not None, const floating[::1] rho_n not None,
+                        const int8_t[::1] kind not None, double dt, double rho0, bint wall_floor, int threads,
+                        box=None, periodic=None):
+    """symplectic_correct()'s fused kernel (symplectic_correct() turns None for x into a named error)."""
     cdef Py_ssize_t n = rho.shape[0], i
     cdef int per[3]
     cdef floating L[3]
     cdef floating fdt = <floating> dt, hdt = <floating> (0.5 * dt), r0 = <floating> rho0
+    check_threads("symplectic_correct", threads)
+    check_shape2("symplectic_correct", "x", x.shape[0], x.shape[1], n, 3)
+    check_shape2("symplectic_correct", "v", v.shape[0], v.shape[1], n, 3)
+    check_shape2("symplectic_correct", "acc", acc.shape[0], acc.shape[1], n, 3)
+    check_shape2("symplectic_correct", "v_n", v_n.shape[0], v_n.shape[1], n, 3)
+    check_rows("symplectic_correct", "drho", drho.shape[0], n)
+    check_rows("symplectic_correct", "rho_n", rho_n.shape[0], n)
+    check_rows("symplectic_correct", "kind", kind.shape[0], n)
+    if periodic is not None:
+        check_axes("symplectic_correct", "box", box)
+        check_axes("symplectic_correct", "periodic", periodic)
     _periodic_axes(periodic, box, per, L)
     if n == 0:
         return
@@ -318,10 +433,22 @@ def symplectic_correct(floating[:, ::1] x, floating[:, ::1] v, floating[::1] rho
             _correct_row(xp, vp, rp, ap, dp, vnp, rnp, kp, i, fdt, hdt, r0, wall_floor, per, L)
 
 
-def wrap(floating[:, ::1] x, double[::1] box, int[::1] periodic, int threads):
-    """IN/OUT x: coordinates on periodic axes mapped back into [0, L)."""
+def wrap(x, box, periodic, threads):
+    """IN/OUT x (N, 3): coordinates on periodic axes mapped back into [0, L).  box (3,) float64, periodic (3,)
+    int32."""
+    if x is None:
+        none_arg("wrap", "x")
+    return _wrap(x, box, periodic, threads)
+
+
+def _wrap(floating[:, ::1] x not None, double[::1] box not None, int[::1] periodic not None, int threads):
+    """wrap()'s fused kernel (wrap() turns None for x into a named error)."""
     cdef Py_ssize_t n = x.shape[0], i
     cdef int a
+    check_threads("wrap", threads)
+    check_shape2("wrap", "x", n, x.shape[1], n, 3)
+    check_len3("wrap", "box", box.shape[0])
+    check_len3("wrap", "periodic", periodic.shape[0])
     with nogil:
         for i in prange(n, schedule="static", num_threads=threads):
             for a in range(3):
@@ -329,12 +456,30 @@ def wrap(floating[:, ::1] x, double[::1] box, int[::1] periodic, int threads):
                     x[i, a] = _wrap1(x[i, a], <floating> box[a])
 
 
-def wall_contacts(const floating[:, ::1] x, const int8_t[::1] kind, const int64_t[::1] ustart,
-                  const int32_t[:, ::1] nbr, const int32_t[::1] nnb, double[::1] box, int[::1] periodic,
-                  double r_min, int threads):
+def wall_contacts(x, kind, ustart, nbr, nnb, box, periodic, r_min, threads):
     """Fluid particles closer than r_min to a wall particle (wall penetration), from the cell list.
-    OUT flags (N,) uint8, 1 for a penetrating fluid particle."""
+    IN x (N, 3), kind (N,); the cell list of M cells: ustart (M + 1,), nbr (M, 27), nnb (M,) (cells); box (3,)
+    float64, periodic (3,) int32.  OUT flags (N,) uint8, 1 for a penetrating fluid particle.
+    The cell list is checked in full (slots, counts, starts): this runs once per frame, not per step."""
+    if x is None:
+        none_arg("wall_contacts", "x")
+    return _wall_contacts(x, kind, ustart, nbr, nnb, box, periodic, r_min, threads)
+
+
+def _wall_contacts(const floating[:, ::1] x not None, const int8_t[::1] kind not None,
+                   const int64_t[::1] ustart not None, const int32_t[:, ::1] nbr not None,
+                   const int32_t[::1] nnb not None, double[::1] box not None, int[::1] periodic not None,
+                   double r_min, int threads):
+    """wall_contacts()' fused kernel (wall_contacts() turns None for x into a named error)."""
     cdef Py_ssize_t n = x.shape[0], m = nnb.shape[0], s, i, j, q, c
+    check_threads("wall_contacts", threads)
+    check_shape2("wall_contacts", "x", n, x.shape[1], n, 3)
+    check_rows("wall_contacts", "kind", kind.shape[0], n)
+    check_cells("wall_contacts", m, ustart, nbr, n)
+    check_starts("wall_contacts", "ustart", ustart)
+    check_cell_table("wall_contacts", nbr, nnb)
+    check_len3("wall_contacts", "box", box.shape[0])
+    check_len3("wall_contacts", "periodic", periodic.shape[0])
     cdef cnp.uint8_t[::1] flag = np.zeros(n, dtype=np.uint8)
     cdef double d, r2, lim2 = r_min * r_min
     cdef int a
@@ -357,14 +502,27 @@ def wall_contacts(const floating[:, ::1] x, const int8_t[::1] kind, const int64_
     return np.asarray(flag)
 
 
-def max_displacement2(const floating[:, ::1] x, const floating[:, ::1] x_ref, double[::1] box, int[::1] periodic,
-                      int threads):
+def max_displacement2(x, x_ref, box, periodic, threads):
     """Largest squared displacement since x_ref, minimum image on periodic axes (list-reuse test).
+    IN x, x_ref (N, 3); box (3,) float64, periodic (3,) int32.
     Per-block maxima combined afterwards (a max() in a prange is not a reduction)."""
+    if x is None:
+        none_arg("max_displacement2", "x")
+    return _max_displacement2(x, x_ref, box, periodic, threads)
+
+
+def _max_displacement2(const floating[:, ::1] x not None, const floating[:, ::1] x_ref not None,
+                       double[::1] box not None, int[::1] periodic not None, int threads):
+    """max_displacement2()'s fused kernel (max_displacement2() turns None for x into a named error)."""
     cdef Py_ssize_t n = x.shape[0], i, blk, lo, hi
     cdef int a
     cdef double d, d2, best
     cdef double part[NBLOCK]
+    check_threads("max_displacement2", threads)
+    check_shape2("max_displacement2", "x", n, x.shape[1], n, 3)
+    check_shape2("max_displacement2", "x_ref", x_ref.shape[0], x_ref.shape[1], n, 3)
+    check_len3("max_displacement2", "box", box.shape[0])
+    check_len3("max_displacement2", "periodic", periodic.shape[0])
     with nogil:
         for blk in prange(NBLOCK, schedule="static", num_threads=threads):
             lo = n * blk // NBLOCK
