@@ -140,13 +140,12 @@ def run_job(db: str, job_id: str, attempt: int, parent: int, out: str, progress_
         frac = min(1.0, t / t_end) if t_end > 0 else 0.0
         return max(frac, min(1.0, steps / max_steps))
 
-    def live_progress(sim, stopped=False):
-        """The progress report; ``stopped``: the run has ended (done, failed, cancelled or stopped by the
-        server), so there is no ETA (was: the last live estimate, kept by every stopped job)."""
+    def live_progress(sim):
+        """The progress report (a stopped job's ETA is cleared by the store: store.finish / interrupt)."""
         el = time.perf_counter() - state["wall0"]
         frac = fraction(sim.steps, sim.time)
         f0 = state["f0"]  # a resumed attempt starts part-way: rates and ETA count this attempt's work
-        eta = None if stopped else (el * (1.0 - frac) / (frac - f0)) if frac > f0 else None
+        eta = (el * (1.0 - frac) / (frac - f0)) if frac > f0 else None
         return {"step": sim.steps, "time": sim.time, "t_end": t_end, "fraction": frac, "dt": sim.dt,
                 "elapsed": state["el0"] + el, "eta": eta,
                 "steps_per_s": (sim.steps - state["step0"]) / el if el > 0 else None,
@@ -234,16 +233,16 @@ def run_job(db: str, job_id: str, attempt: int, parent: int, out: str, progress_
     except sphcore.Cancelled:
         sim = state["sim"]
         if stop["why"] is not None:  # the server is stopping: it (or the next start) marks the job
-            store.progress(job_id, attempt, live_progress(sim, stopped=True), timings(sim))
+            store.progress(job_id, attempt, live_progress(sim), timings(sim))
             return EXIT_INTERRUPTED
-        store.finish(job_id, attempt, "cancelled", progress=live_progress(sim, stopped=True),
+        store.finish(job_id, attempt, "cancelled", progress=live_progress(sim),
                      timings=timings(sim),
                      note=f"cancelled at step {sim.steps}, t = {sim.time:.6g}; frames so far kept")
         return 0
     except sphcore.SimulationDiverged as exc:
         sim = state["sim"]
         err = {"reason": f"simulation diverged: {exc.reason}", "step": int(exc.step), "time": float(exc.time)}
-        store.finish(job_id, attempt, "failed", progress=live_progress(sim, stopped=True), timings=timings(sim),
+        store.finish(job_id, attempt, "failed", progress=live_progress(sim), timings=timings(sim),
                      error=err)
         return 0
     except Exception as exc:  # any other failure is the job's, reported with its reason
@@ -252,14 +251,14 @@ def run_job(db: str, job_id: str, attempt: int, parent: int, out: str, progress_
         err = {"reason": f"{type(exc).__name__}: {exc}"[:2000],
                "step": None if sim is None else sim.steps, "time": None if sim is None else sim.time}
         store.finish(job_id, attempt, "failed", error=clean(err),
-                     progress=None if sim is None else live_progress(sim, stopped=True),
+                     progress=None if sim is None else live_progress(sim),
                      timings=None if sim is None else timings(sim))
         return 0
     note = None
     if sim.time < t_end:
         note = f"stopped at max_steps = {max_steps} before t_end (t = {sim.time:.6g} of {t_end:.6g})"
     # (done: ETA 0 -- store.finish sets it for every final state: 0 when done, else null)
-    store.finish(job_id, attempt, "done", progress=live_progress(sim, stopped=True), timings=timings(sim),
+    store.finish(job_id, attempt, "done", progress=live_progress(sim), timings=timings(sim),
                  note=note)
     return 0
 

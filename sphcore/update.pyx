@@ -280,6 +280,21 @@ def _stats(const floating[:, ::1] v not None, const floating[:, ::1] acc not Non
                           0.0, 0.0, False, None)
 
 
+cdef int _check_stage(str fn, const floating[:, ::1] x, const floating[:, ::1] v, const floating[:, ::1] acc,
+                      const floating[:, ::1] v_n, const floating[::1] drho, const floating[::1] rho_n,
+                      const int8_t[::1] kind, Py_ssize_t n, int threads) except -1:
+    """The integrator stages' arrays against n rows ((n, 3) for the vectors) and their thread count: one
+    check for symplectic_predict, symplectic_correct and correct_stats."""
+    check_threads(fn, threads)
+    check_shape2(fn, "x", x.shape[0], x.shape[1], n, 3)
+    check_shape2(fn, "v", v.shape[0], v.shape[1], n, 3)
+    check_shape2(fn, "acc", acc.shape[0], acc.shape[1], n, 3)
+    check_shape2(fn, "v_n", v_n.shape[0], v_n.shape[1], n, 3)
+    check_rows(fn, "drho", drho.shape[0], n)
+    check_rows(fn, "rho_n", rho_n.shape[0], n)
+    return check_rows(fn, "kind", kind.shape[0], n)
+
+
 def correct_stats(x, v, rho, acc, drho, v_n, rho_n, kind, mass, lo_bound, hi_bound, box, periodic, dt, rho0,
                   wall_floor, threads):
     """symplectic_correct + wrap + stats in one pass: the step's end for `pec`, whose next step starts
@@ -300,14 +315,7 @@ def _correct_stats(floating[:, ::1] x not None, floating[:, ::1] v not None, flo
                    bint wall_floor, int threads):
     """correct_stats()' fused kernel (correct_stats() turns None for x into a named error)."""
     cdef Py_ssize_t n = rho.shape[0]
-    check_threads("correct_stats", threads)
-    check_shape2("correct_stats", "x", x.shape[0], x.shape[1], n, 3)
-    check_shape2("correct_stats", "v", v.shape[0], v.shape[1], n, 3)
-    check_shape2("correct_stats", "acc", acc.shape[0], acc.shape[1], n, 3)
-    check_shape2("correct_stats", "v_n", v_n.shape[0], v_n.shape[1], n, 3)
-    check_rows("correct_stats", "drho", drho.shape[0], n)
-    check_rows("correct_stats", "rho_n", rho_n.shape[0], n)
-    check_rows("correct_stats", "kind", kind.shape[0], n)
+    _check_stage("correct_stats", x, v, acc, v_n, drho, rho_n, kind, n, threads)
     check_rows("correct_stats", "mass", mass.shape[0], n)
     check_len3("correct_stats", "lo_bound", lo_bound.shape[0])
     check_len3("correct_stats", "hi_bound", hi_bound.shape[0])
@@ -348,14 +356,7 @@ def _symplectic_predict(floating[:, ::1] x not None, floating[:, ::1] v not None
     cdef int64_t* kp = NULL
     cdef const double* icp = NULL
     cdef const int64_t* ncp = NULL
-    check_threads("symplectic_predict", threads)
-    check_shape2("symplectic_predict", "x", x.shape[0], x.shape[1], n, 3)
-    check_shape2("symplectic_predict", "v", v.shape[0], v.shape[1], n, 3)
-    check_shape2("symplectic_predict", "acc", acc.shape[0], acc.shape[1], n, 3)
-    check_shape2("symplectic_predict", "v_n", v_n.shape[0], v_n.shape[1], n, 3)
-    check_rows("symplectic_predict", "drho", drho.shape[0], n)
-    check_rows("symplectic_predict", "rho_n", rho_n.shape[0], n)
-    check_rows("symplectic_predict", "kind", kind.shape[0], n)
+    _check_stage("symplectic_predict", x, v, acc, v_n, drho, rho_n, kind, n, threads)
     if periodic is not None:
         check_axes("symplectic_predict", "box", box)
         check_axes("symplectic_predict", "periodic", periodic)
@@ -406,14 +407,7 @@ def _symplectic_correct(floating[:, ::1] x not None, floating[:, ::1] v not None
     cdef int per[3]
     cdef floating L[3]
     cdef floating fdt = <floating> dt, hdt = <floating> (0.5 * dt), r0 = <floating> rho0
-    check_threads("symplectic_correct", threads)
-    check_shape2("symplectic_correct", "x", x.shape[0], x.shape[1], n, 3)
-    check_shape2("symplectic_correct", "v", v.shape[0], v.shape[1], n, 3)
-    check_shape2("symplectic_correct", "acc", acc.shape[0], acc.shape[1], n, 3)
-    check_shape2("symplectic_correct", "v_n", v_n.shape[0], v_n.shape[1], n, 3)
-    check_rows("symplectic_correct", "drho", drho.shape[0], n)
-    check_rows("symplectic_correct", "rho_n", rho_n.shape[0], n)
-    check_rows("symplectic_correct", "kind", kind.shape[0], n)
+    _check_stage("symplectic_correct", x, v, acc, v_n, drho, rho_n, kind, n, threads)
     if periodic is not None:
         check_axes("symplectic_correct", "box", box)
         check_axes("symplectic_correct", "periodic", periodic)
