@@ -234,6 +234,23 @@ def test_stored_builder_parameters_are_read_as_their_types():
         Scene.model_validate(data)
 
 
+@pytest.mark.parametrize("name", sorted(sphcore.scenes.BUILDERS))
+def test_builder_parameters_refuse_booleans_for_numbers(name):
+    """A boolean is not a number for a builder parameter, as it is not for a Scene's own fields: pydantic's
+    lax mode read jitter=True as 1.0 (then its own limit failed, naming 1.0), dx=True as a 1 m spacing,
+    and a Scene JSON's "seed": true as seed 1."""
+    entry = sphcore.scenes.get(name)
+    for param, default in entry.params.items():
+        if isinstance(default, bool) or not isinstance(default, (int, float)):
+            continue
+        with pytest.raises(ValueError, match=rf"{param}: expected a number, not a boolean \(got True\)"):
+            sphcore.scenes.build(name, **{param: True})
+        data = json.loads(sphcore.scenes.build(name).model_dump_json())
+        data["builder"]["params"][param] = False
+        with pytest.raises(pydantic.ValidationError, match=rf"builder.params: {param}: expected a number"):
+            Scene.model_validate(data)
+
+
 def test_unknown_builder_and_run_parameters_are_refused_by_name():
     with pytest.raises(ValueError, match="unknown parameter"):
         sphcore.scenes.build("couette", nonsense=1)

@@ -73,7 +73,7 @@ def params_message(exc: pydantic.ValidationError) -> str:
         by_param.setdefault(str(e["loc"][0]) if e.get("loc") else "", []).append(e)
     parts = []
     for name, errs in by_param.items():
-        msgs = list(dict.fromkeys(e.get("msg", "") for e in errs))
+        msgs = list(dict.fromkeys(e.get("msg", "").removeprefix("Value error, ") for e in errs))
         got = "" if errs[0].get("type") == "extra_forbidden" else f" (got {errs[0].get('input')!r})"
         parts.append(f"{name}: {' or '.join(msgs)}{got}")
     return "; ".join(parts)
@@ -102,12 +102,14 @@ def _describe(prop: dict) -> str:
 
 def _params_model(make):
     """A pydantic model of the builder's keyword parameters: the annotations (Annotated limits included)
-    and the defaults of its signature, finite numbers only, unknown names refused."""
+    and the defaults of its signature, finite numbers only (not booleans: ``jitter=True`` read 1.0),
+    unknown names refused."""
+    from ..scene import _Strict   # extra="forbid", allow_inf_nan=False, and no boolean read as a number
+
     hints = typing.get_type_hints(make, include_extras=True)
     fields = {k: (hints.get(k, Any), p.default) for k, p in inspect.signature(make).parameters.items()
               if p.kind is inspect.Parameter.POSITIONAL_OR_KEYWORD}
-    config = pydantic.ConfigDict(extra="forbid", allow_inf_nan=False)
-    return pydantic.create_model(f"{make.__name__}_params", __config__=config, **fields)
+    return pydantic.create_model(f"{make.__name__}_params", __base__=_Strict, **fields)
 
 
 def register(make, particles, estimate, check=None):
