@@ -17,6 +17,7 @@ import argparse
 import json
 import math
 import os
+import re
 import signal
 import sys
 import time as _time
@@ -50,11 +51,23 @@ def _check_writable(opt: str, path, special: bool = False, results: bool = False
 
 
 # ---------------------------------------------------------------------------------------------- scenes
+_NONFINITE = re.compile(r"(?<![\w.])([+-]?)(nan|inf|infinity)(?![\w.])", re.IGNORECASE)
+
+
 def _parse_value(text: str):
     try:
         return json.loads(text)
     except ValueError:
-        return text
+        pass
+    if text.lstrip().startswith(("[", "{")):
+        # a list with nan or inf in it ("[0,nan]") is not JSON: read it with JSON's NaN / Infinity, so that the
+        # field's own check names the non-finite entry (it said "Input should be a valid list")
+        try:
+            return json.loads(_NONFINITE.sub(lambda m: m[1] + ("NaN" if m[2].lower() == "nan" else "Infinity"),
+                                             text))
+        except ValueError:
+            pass
+    return text
 
 
 def parse_sets(items) -> dict:
@@ -478,11 +491,15 @@ def cmd_plot(args) -> int:
         if args.series:
             if args.field is not None:
                 raise UsageError("--field: --series draws the diagnostics over time, not a field; drop one")
+            if args.frame is not None:   # was drawn over all frames, the --frame silently dropped
+                raise UsageError("--frame: --series draws the diagnostics over all frames; drop one")
             png = plot_series(res, out=args.output, **({"size": size} if size else {}))
         else:
             n = len(res)
             if n == 0:
                 raise UsageError(f"{args.file}: the file holds no frames")
+            if args.frame is None:
+                args.frame = -1
             if not -n <= args.frame < n:
                 raise UsageError(f"--frame: {args.frame} out of range, the file has {n} frames (0..{n - 1})")
             with warnings.catch_warnings(record=True) as caught:
@@ -652,7 +669,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     pl = sub.add_parser("plot", help="picture of a frame (or of the diagnostics with --series)")
     pl.add_argument("file")
-    pl.add_argument("--frame", type=int, default=-1, help="frame index (default: the last; negative from the end)")
+    pl.add_argument("--frame", type=int, default=None,
+                    help="frame index (default: the last; negative from the end; not with --series)")
     pl.add_argument("--field", default=None,
                     help="p | rho | v (|v|) | vx | vy | vz | x | y | z | kind | id (default p; not with --series)")
     pl.add_argument("--series", action="store_true", help="diagnostics over time instead of a frame")

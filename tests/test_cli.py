@@ -113,6 +113,8 @@ def inputs_dir(tmp_path_factory):
     (["run", "dam_break", "--set", "physics.c0=-3"], "physics.c0: Input should be greater than 0 (got -3)"),
     (["run", "dam_break", "--set", "run.cfl=5"], "run.cfl: Input should be less than or equal to 2 (got 5)"),
     (["run", "dam_break", "--set", "physics.gamma=x"], "(got 'x')"),
+    (["run", "dam_break", "--set", "physics.gravity=[0,nan]"], "physics.gravity.1: Input should be a finite number"),
+    (["run", "dam_break", "--set", "physics.gravity=[-inf, 0]"], "physics.gravity.0: Input should be a finite number"),
     (["run", "dam_break", "--set", 'diagnostics=["enrgy"]'], "diagnostics.0: Input should be 'front' or 'energy'"),
     (["run", "dam_break", "--set", "novalue"], "novalue"),
     (["run", "bad.json"], "bad.json"),
@@ -127,6 +129,7 @@ def inputs_dir(tmp_path_factory):
     (["plot", "ok.h5", "--size", "big"], "size"),
     (["plot", "ok.h5", "--frame", "99"], "--frame"),
     (["plot", "ok.h5", "--series", "--field", "rho"], "--field: --series draws the diagnostics"),
+    (["plot", "ok.h5", "--series", "--frame", "0"], "--frame: --series draws the diagnostics over all frames"),
     (["info", "notresults.h5"], "not a sphcore results file"),
     (["run", *TINY, "-o", "nodir/out.h5"], "-o nodir/out.h5: directory"),   # refused before the run
     (["run", *TINY, "-o", "."], "-o .: is a directory"),
