@@ -743,6 +743,14 @@ def _options(ap, args, nproc):
         ap.error("--plot: draws the --trade study's Pareto front; add --trade")
     if args.quick and args.n is not None and not args.trade:
         ap.error("--quick: runs N = 2000; drop --n (or --quick)")
+    if args.trade:
+        # the sweep runs its own cases (sphcore.tradeoff): these options were accepted and silently ignored
+        for opt, default in (("scene", None), ("dim", "3"), ("n", None), ("strategies", "all"),
+                             ("precision", "float64,float32"), ("steps", 3), ("repeat", 3), ("integrator", "pec"),
+                             ("sweep_rounds", 1)):
+            if getattr(args, opt) != default:
+                ap.error(f"--{opt.replace('_', '-')}: --trade sweeps its own cases and knobs (sphcore.tradeoff; "
+                         f"it takes --threads, --quick, --json and --plot); drop --{opt.replace('_', '-')}")
     if args.physics and args.scene is not None:
         ap.error("--scene: --physics runs its own four cases (periodic box and dam break, with and without viscosity)")
     if args.integrator not in INTEGRATORS:
@@ -856,7 +864,9 @@ def main(argv=None):
     ap.add_argument("--reps", type=int, default=5, help="yardstick repetitions per round")
     ap.add_argument("--reuse", action="store_true", help="neighbour-list reuse study")
     ap.add_argument("--physics", action="store_true", help="inviscid vs viscous, walls vs periodic")
-    ap.add_argument("--trade", action="store_true", help="accuracy vs speed sweep")
+    ap.add_argument("--trade", action="store_true",
+                    help="accuracy vs speed sweep over its own cases and knobs (sphcore.tradeoff); takes --threads "
+                         "(runs at the last), --quick, --json, --plot")
     ap.add_argument("--quick", action="store_true",
                     help="smoke test: the sweep at N = 2000 (seconds); --trade with a quarter of each case's simulated "
                          "time (about 10 s here; the full study takes minutes)")

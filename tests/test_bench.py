@@ -22,6 +22,11 @@ def _bench():
     (["--plot", "p.png"], "--plot: draws the --trade study's Pareto front"),
     (["--trade", "--quick", "--plot", "x.txt"], "--plot x.txt: the picture's format comes from its suffix"),
     (["--quick", "--n", "5e4"], "--quick: runs N = 2000"),
+    (["--trade", "--n", "5e4"], "--n: --trade sweeps its own cases and knobs"),
+    (["--trade", "--quick", "--scene", "dam_break"], "--scene: --trade sweeps its own cases"),
+    (["--trade", "--strategies", "stencil"], "--strategies: --trade sweeps its own cases"),
+    (["--trade", "--precision", "float32"], "--precision: --trade sweeps its own cases"),
+    (["--trade", "--sweep-rounds", "2"], "--sweep-rounds: --trade sweeps its own cases"),
     (["--physics", "--scene", "dam_break"], "--scene: --physics runs its own four cases"),
     (["--physics", "--dim", "2", "--n", "1", "--threads", "1"], "--n 1: scene 'dam_break': builder.params: a = 0.25 "
                                                                  "must be >= dx"),
