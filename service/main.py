@@ -16,7 +16,7 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.openapi.utils import get_openapi
 
 from . import errors
-from .middleware import BodyLimitMiddleware
+from .middleware import BodyLimitMiddleware, HeadMiddleware
 from .models import JobRequest
 from .routers import health, jobs, scenes
 from .settings import Settings
@@ -79,6 +79,7 @@ def create_app(settings: Optional[Settings] = None) -> FastAPI:
     app.include_router(health.router)
     errors.install(app)
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
+    app.add_middleware(HeadMiddleware)
 
     def openapi():
         if app.openapi_schema:

@@ -1,5 +1,5 @@
-"""Pure-ASGI request body limit: 413 before the body is read when Content-Length says it is too big,
-and while reading when a chunked body grows past the limit."""
+"""Pure-ASGI middleware: the request body limit (413 before the body is read when Content-Length says
+it is too big, and while reading when a chunked body grows past the limit), and HEAD answered as GET."""
 from __future__ import annotations
 
 import json
@@ -48,3 +48,32 @@ class BodyLimitMiddleware:
                     "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
                                 (b"connection", b"close")]})
         await send({"type": "http.response.body", "body": body})
+
+
+#: set in a HEAD request's scope by HeadMiddleware (the route sees GET): a handler may skip building a body
+HEAD = "sphcore.head"
+
+
+class HeadMiddleware:
+    """HEAD is answered as GET with the headers only (RFC 9110 9.3.2): FastAPI's routes answered 405, so
+    ``curl -I`` and ``wget --spider`` could not ask a result's size and date.  The routes see GET (and the
+    OpenAPI schema lists GET alone); ``scope[HEAD]`` says it was a HEAD, and every body message is
+    replaced by one empty message, keeping GET's Content-Length."""
+
+    def __init__(self, app):
+        self.app = app
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http" or scope["method"] != "HEAD":
+            return await self.app(scope, receive, send)
+        ended = False
+
+        async def headers_only(msg):
+            nonlocal ended
+            if msg["type"] == "http.response.body":
+                if ended:
+                    return
+                msg, ended = {"type": "http.response.body", "body": b"", "more_body": False}, True
+            await send(msg)
+
+        await self.app({**scope, "method": "GET", HEAD: True}, receive, headers_only)

@@ -50,6 +50,41 @@ def test_submit_run_download(server, tmp_path):
     assert job["id"] in [j["id"] for j in listed["jobs"]] and listed["total"] >= 1
 
 
+def test_get_routes_answer_head_and_the_result_answers_conditional_requests(server):
+    """HEAD was a 405 on every route (curl -I, wget --spider, download managers ask for a result's size and
+    date first), and a download with If-None-Match / If-Modified-Since was sent whole again: now HEAD gives
+    GET's status and headers with no body, and a result that has not changed is a 304."""
+    job = server.submit(dam(t_end=0.01), threads=1)
+    assert server.wait(job["id"], timeout=60)["status"] == "done"
+    c = server.client
+    size = (server.data_dir / "jobs" / job["id"] / "out.h5").stat().st_size
+    for path in ("/health", "/scenes", "/jobs", f"/jobs/{job['id']}", f"/jobs/{job['id']}/result",
+                 f"/jobs/{job['id']}/result.xmf"):
+        get, head = c.get(path), c.head(path)
+        assert head.status_code == get.status_code == 200, (path, head.status_code)
+        assert head.content == b"" and head.headers["content-type"] == get.headers["content-type"], path
+        assert int(head.headers["content-length"]) == len(get.content), path
+    assert int(c.head(f"/jobs/{job['id']}/result").headers["content-length"]) == size
+    assert c.head("/jobs/" + "0" * 32).status_code == 404 and c.head("/nosuch").status_code == 404
+    assert c.request("PUT", f"/jobs/{job['id']}").status_code == 405
+    assert not any("head" in ops for ops in c.get("/openapi.json").json()["paths"].values())   # one GET each
+
+    url = f"/jobs/{job['id']}/result"
+    first = c.get(url)
+    etag, modified = first.headers["etag"], first.headers["last-modified"]
+    for headers in ({"if-none-match": etag}, {"if-none-match": f'"other", W/{etag}'}, {"if-none-match": "*"},
+                    {"if-modified-since": modified}):
+        r = c.get(url, headers=headers)
+        assert r.status_code == 304 and r.content == b"" and r.headers["etag"] == etag, headers
+    for headers in ({"if-none-match": '"other"'}, {"if-modified-since": "Mon, 01 Jan 2001 00:00:00 GMT"},
+                    {"if-none-match": '"other"', "if-modified-since": modified},   # the tag decides
+                    {"if-modified-since": "yesterday"}):
+        r = c.get(url, headers=headers)
+        assert r.status_code == 200 and r.content == first.content, headers
+    part = c.get(url, headers={"range": "bytes=0-7"})
+    assert part.status_code == 206 and part.content == first.content[:8] == b"\x89HDF\r\n\x1a\n"
+
+
 def test_info_endpoints(server):
     h = server.client.get("/health").json()
     assert h["ok"] is True and h["version"] and "openmp" in h["openmp"] and h["queue_length"] == 0

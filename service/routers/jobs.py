@@ -14,6 +14,7 @@ from fastapi.responses import FileResponse, JSONResponse, Response
 from pydantic import ValidationError
 
 from ..dependencies import get_settings, get_store, get_supervisor, job_row
+from ..middleware import HEAD
 from ..models import Gauges, Job, JobList, JobRequest, Message, Status, ValidationMessage
 from ..results import open_error, set_aside, set_aside_unreadable
 from ..settings import Settings
@@ -233,15 +234,43 @@ RESULT_RESPONSES = {
             summary="The HDF5 results file",
             responses={200: {"content": {"application/x-hdf5": {}}, "description": "HDF5 file"},
                        **RESULT_RESPONSES})
-def get_result(job_id: str, settings: Settings = Depends(get_settings), store: JobStore = Depends(get_store)):
+def get_result(job_id: str, settings: Settings = Depends(get_settings), store: JobStore = Depends(get_store),
+               request: Request = None):
     """Streams `out.h5` once the job has stopped.  Failed, cancelled and interrupted jobs serve the frames
     written so far (the writer flushes after each frame and finalises on stop).  A file HDF5 cannot open
-    (damaged on disk after the job stopped) is a 404, as for `/result.xmf` and `/gauges`."""
+    (damaged on disk after the job stopped) is a 404, as for `/result.xmf` and `/gauges`.  The response
+    carries ETag and Last-Modified; a request whose If-None-Match (or, without it, If-Modified-Since) still
+    holds is a 304 with no body (`curl -z`, `wget -N`, a client's cache); byte ranges are served."""
     path = _result_path(job_id, "out.h5", settings, store)
     exc = open_error(path)    # (a quick open: superblock and root group)
     if exc is not None:
         raise _unreadable(job_id, exc)
-    return FileResponse(path, media_type="application/x-hdf5", filename=f"{job_id}.h5")
+    response = FileResponse(path, media_type="application/x-hdf5", filename=f"{job_id}.h5",
+                            stat_result=path.stat())   # (the stat now: its ETag and date are compared below)
+    if request is None:       # (called as a function)
+        return response
+    if _not_modified(request.headers, response.headers):
+        return Response(status_code=304, headers={k: v for k, v in response.headers.items()
+                                                  if k in ("etag", "last-modified", "cache-control")})
+    if request.scope.get(HEAD):   # (HeadMiddleware drops the body; the file need not be read for it)
+        return Response(status_code=200, headers=dict(response.headers))
+    return response
+
+
+def _not_modified(request_headers, response_headers) -> bool:
+    """RFC 9110 13.1: If-None-Match (any listed tag, weak compare) decides when sent; otherwise
+    If-Modified-Since, to the second of Last-Modified."""
+    from email.utils import parsedate_to_datetime
+
+    etag = response_headers.get("etag", "").removeprefix("W/")
+    if (inm := request_headers.get("if-none-match")) is not None:
+        return inm.strip() == "*" or etag in [t.strip().removeprefix("W/") for t in inm.split(",")]
+    if (ims := request_headers.get("if-modified-since")) is not None:
+        try:
+            return parsedate_to_datetime(response_headers["last-modified"]) <= parsedate_to_datetime(ims)
+        except (KeyError, TypeError, ValueError):
+            return False      # (an unparsable date is ignored, as the RFC says)
+    return False
 
 
 def _query_invalid(name: str, msg: str) -> Invalid:
