@@ -319,6 +319,7 @@ def _write_checkpoint_group(f, sim, comp: dict, frames_written: Optional[int] = 
     arrays, attrs = sim.checkpoint_state()
     attrs = dict(attrs)
     attrs["threads"] = int(sim.threads)
+    attrs["threads_used"] = int(sim.threads_used)   # (a stencil resume on another count is warned of)
     attrs["written"] = _now()
     simd = sim._simd_used()
     if simd is not None:         # (a resume on another instruction set is warned of: not bit for bit)

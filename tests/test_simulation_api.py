@@ -202,6 +202,28 @@ def test_a_resume_whose_reftable_rows_differ_is_warned_of(tmp_path, monkeypatch)
     assert f"SPHCORE_SIMD={isa} SPHCORE_SIMD_ROWS={rows}" in said[0] and "written with the" in said[0], said[0]
 
 
+def test_a_stencil_resume_on_another_thread_count_is_warned_of(tmp_path, monkeypatch):
+    """stencil is bitwise reproducible at one thread count only (README): a resume on another count went on
+    without a word, unlike a resume on another instruction set.  The checkpoint records threads_used."""
+    import h5py
+
+    path = str(tmp_path / "s.h5")
+    sim = sphcore.Simulation(dam(), strategy="stencil", threads=1)
+    sim.run(t_end=0.01, output=path, checkpoint_every=5)
+    with h5py.File(path, "r") as f:
+        assert all(g.attrs["threads_used"] == 1 for g in f["checkpoints"].values())
+    reft = str(tmp_path / "r.h5")                                # reftable sums the same at any count
+    sphcore.Simulation(dam(), strategy="reftable", threads=1).run(t_end=0.01, output=reft, checkpoint_every=5)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        sphcore.Simulation.resume(path, threads=1)             # the same count: no word
+        monkeypatch.setattr(sphcore.Simulation, "threads_used", property(lambda self: 2))
+        sphcore.Simulation.resume(reft, threads=1)
+    with pytest.warns(RuntimeWarning, match=r"stencil sums ran on 1 thread\(s\) and this run's on 2: it continues, "
+                                            r"but not bit for bit .*thread count \(threads=1 restores the match\)"):
+        sphcore.Simulation.resume(path, threads=1)
+
+
 def test_the_diagnostics_take_8_bytes_a_value():
     """(Were Python lists of floats, 32 bytes a value: ~250 bytes a step, 0.25 GB per million steps.)"""
     sim = sphcore.Simulation(dam(), threads=1).step(40)
