@@ -139,6 +139,10 @@ def check_settings(settings: dict) -> Settings:
     bad_simd = sphcore.build_info()["simd_env_error"]   # the workers inherit it: every run would refuse it
     if bad_simd:
         raise ServiceConfigError(f"{bad_simd} (every job's run would refuse to start)")
+    from sphcore.io import compression_env_error
+
+    if compression_env_error():   # (every job failed at step 0 writing its file)
+        raise ServiceConfigError(f"{compression_env_error()} (every job's results file would refuse it)")
     return s
 
 

@@ -250,13 +250,18 @@ def cmd_run(args) -> int:
     import sphcore
 
     if args.compress:
-        os.environ["SPHCORE_COMPRESSION"] = args.compress
         from .io import _compression_opts
 
         try:
             _compression_opts(args.compress)
         except ValueError as exc:
             raise UsageError(f"--compress: {exc}") from None
+        os.environ["SPHCORE_COMPRESSION"] = args.compress
+    else:
+        from .io import compression_env_error
+
+        if compression_env_error():     # (was a traceback from the writer, after the run was set up)
+            raise UsageError(f"{compression_env_error()} (or give --compress)")
     for name in ("t_end", "every"):
         v = getattr(args, name)
         if v is not None and not (v > 0 and math.isfinite(v)):

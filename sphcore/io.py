@@ -6,7 +6,8 @@ Layout of ``out.h5``::
                            n_particles and n_fluid (at the start), strategy, precision, integrator,
                            threads (and threads_used: fewer for a small run),
                            provenance (JSON), status, reason, created, finished, steps, time, frames,
-                           resumes (JSON list), compression (of the datasets: kept by a resume)
+                           resumes (JSON list), compression (of the datasets written last: a resume
+                           keeps it unless given another, which it records)
     /frames/000000/        one group per output frame ("%06d", numeric order); attrs time [s], step, hash
                            (sha256), diagnostic (the last state of a diverged run), stop (a cancel's state,
                            off the output grid: a resume drops it)
@@ -205,6 +206,16 @@ def _compression_opts(compression) -> dict:
     if c == "lzf":
         return {"compression": "lzf", "shuffle": True}
     raise ValueError(f"compression: expected 'gzip', 'gzip:N', 'lzf' or 'none', got {compression!r}")
+
+
+def compression_env_error() -> Optional[str]:
+    """The SPHCORE_COMPRESSION variable's error, or None: the CLI and the service check it before a run
+    (every ResultWriter would refuse it, after the run was set up)."""
+    try:
+        _compression_opts(None)
+    except ValueError as exc:
+        return f"{COMPRESSION_ENV}: {exc}"
+    return None
 
 
 def _compression_name(comp: dict) -> str:
@@ -517,6 +528,9 @@ class ResultWriter:
                 if compression is None and not os.environ.get(COMPRESSION_ENV):
                     # a resumed run keeps the file's compression unless told otherwise
                     self.comp = _compression_opts(_plain(self.f.attrs.get("compression", "none")))
+                else:   # told otherwise: the new frames' compression, which a later resume keeps (the
+                    # attribute kept the old one, and the next plain resume went back to it)
+                    self.f.attrs["compression"] = _compression_name(self.comp)
                 self._open_append(sim)
             except Exception:
                 self.f.close()

@@ -264,8 +264,8 @@ class Scene(_Strict):
 
     def _check_particles(self):
         """Explicit particles: the lists' shapes, then every value as the Simulation will check it (finite,
-        rho and mass > 0, mu >= 0, kind 0/1, x inside the domain), so a bad Scene JSON is refused when it
-        is submitted, not when its job starts."""
+        rho and mass > 0, mu >= 0, kind 0/1, x inside the domain, no two at one position), so a bad Scene
+        JSON is refused when it is submitted, not when its job starts."""
         p = self.particles
         n = len(p.x)
         d = self.dim
@@ -277,7 +277,14 @@ class Scene(_Strict):
             arr = getattr(p, field)
             if arr is not None and len(arr) != n:
                 raise ValueError(f"particles.{field} must have {n} entries")
-        validate_particles(self.make_particles(), d, self.domain_lo, self.domain_hi, self.periodic)
+        arrays = validate_particles(self.make_particles(), d, self.domain_lo, self.domain_hi, self.periodic)
+        from .scenes import _check_distinct   # (as from_arrays checks it: a Scene JSON sent to the service or
+        # to `sphcore run` took two particles at one place, and ran on their 0/0 pair)
+
+        try:
+            _check_distinct(arrays["x"], self.domain_lo, self.domain_hi, self.periodic, self.h)
+        except ValueError as exc:
+            raise ValueError(f"particles.{exc}") from None
 
     def estimated_particles(self) -> int:
         if self.particles is not None:

@@ -547,6 +547,23 @@ class Simulation:
                 "simd": self._simd_used(), "simd_rows": self._row_simd_used(),
                 "integrator": self.scene.run.integrator}
 
+    def _isa_setting(name):
+        """stencil_isa / row_isa: None or one of the instruction sets, refused by name when set (a bad name
+        was taken, and failed at the next step or info())."""
+        def get(self):
+            return self.__dict__.get("_" + name)
+
+        def set_(self, value):
+            if value is not None and value not in _inter.STENCIL_ISAS:
+                raise ValueError(f"{name} must be None or one of {tuple(_inter.STENCIL_ISAS)}, got {value!r}")
+            self.__dict__["_" + name] = value
+
+        return property(get, set_)
+
+    stencil_isa = _isa_setting("stencil_isa")
+    row_isa = _isa_setting("row_isa")
+    del _isa_setting
+
     def _simd_used(self):
         """Instruction set of the cell walk (list build and stencil interaction); None for gather."""
         if self.strategy == "gather":
@@ -1175,7 +1192,10 @@ class Simulation:
         (0 without gravity); and their total.  Without viscosity, walls or delta-SPH the paper's equations
         (Eq. 3-5) conserve the total exactly in time-continuous form, so its drift measures the time
         integration (tests/test_stability.py); viscosity can only lower it.  Wall particles are left out
-        (they do not move; the dynamic boundary exchanges energy with the fluid)."""
+        (they do not move; the dynamic boundary exchanges energy with the fluid).  A body force along a
+        periodic axis (a force-driven channel) has no potential there -- a particle that wraps would change
+        it by m g L -- so its components on periodic axes are left out of ``potential``, and the total then
+        grows by the work that force does on the flow.  gamma = 1 takes e's limit B/rho0 (ln s + 1/s - 1)."""
         with self._exclusive("energy", whole=False):
             return self._energy()
 
@@ -1189,13 +1209,17 @@ class Simulation:
         # e(rho) = B [ (rho/rho0)^(g-1) / ((g-1) rho0) + 1/rho ] - B g / ((g-1) rho0), written so that it
         # does not cancel near rho0: B/rho0 [ (s^(g-1) - 1)/(g-1) + (1/s - 1) ], s = rho/rho0
         sr = rho / r0
-        e = B / r0 * (np.expm1((g - 1) * np.log(sr)) / (g - 1) - (sr - 1) / sr)
+        # (gamma = 1, allowed: (s^0 - 1)/0 was NaN; the limit is ln s)
+        grow = np.log(sr) if g == 1 else np.expm1((g - 1) * np.log(sr)) / (g - 1)
+        e = B / r0 * (grow - (sr - 1) / sr)
         kinetic = 0.5 * float(np.sum(m[:, None] * v * v))
         internal = float(np.sum(m * e))
         potential = 0.0
         if ph.gravity is not None:
             x = self.x[fl, :self.dim].astype(np.float64)      # (stored relative to domain_lo)
-            potential = -float(np.sum(m * (x @ np.asarray(ph.gravity, dtype=np.float64))))
+            gv = np.asarray(ph.gravity, dtype=np.float64).copy()
+            gv[list(self.scene.periodic)] = 0.0     # (a wrap made the total jump by m g L: see the docstring)
+            potential = -float(np.sum(m * (x @ gv)))
         return {"kinetic": kinetic, "internal": internal, "potential": potential,
                 "total": kinetic + internal + potential}
 
@@ -1228,19 +1252,22 @@ class Simulation:
 
     def run(self, t_end: Optional[float] = None, output: Optional[str] = None, every: Optional[float] = None,
             progress: Optional[Callable[[dict], Optional[bool]]] = None, max_steps: Optional[int] = None,
-            cancel: Optional[Callable[[], bool]] = None, checkpoint_every: Optional[int] = None):
+            cancel: Optional[Callable[[], bool]] = None, checkpoint_every: Optional[int] = None,
+            compression: Optional[str] = None):
         """Integrate until ``time >= t_end`` (no step is shortened, so runs split anywhere match bitwise)
         or ``max_steps`` more steps.  With ``output`` frames go to an HDF5 file every ``every`` seconds of
         simulated time; a Simulation made by ``resume`` writes into the file it was resumed from unless given
         another ``output``.  ``progress(info)`` is called after each frame; returning False, or ``cancel()``
         returning True, stops the run cleanly (Cancelled is raised after the file is finalised).
+        ``compression`` of the file's datasets: "gzip", "gzip:N" (0..9), "lzf" or "none" (default: the
+        SPHCORE_COMPRESSION variable, else none; a resume keeps its file's unless given another).
         A diverging run raises SimulationDiverged after the frames so far and a last diagnostic frame
         are written.  Returns self."""
         with self._exclusive("run"):
             self._not_inside_run("run")
             self._in_run = True
             try:
-                return self._run(t_end, output, every, progress, max_steps, cancel, checkpoint_every)
+                return self._run(t_end, output, every, progress, max_steps, cancel, checkpoint_every, compression)
             finally:
                 self._in_run = False
 
@@ -1251,7 +1278,7 @@ class Simulation:
             raise RuntimeError(f"Simulation.{what}: called from inside run() (its progress or cancel callback); "
                                f"return False from progress to stop the run, then call {what}")
 
-    def _run(self, t_end, output, every, progress, max_steps, cancel, checkpoint_every):
+    def _run(self, t_end, output, every, progress, max_steps, cancel, checkpoint_every, compression=None):
         # every argument is checked before anything runs or any file is touched
         run = self.scene.run
         t_end = _positive("t_end", run.t_end if t_end is None else t_end)
@@ -1267,6 +1294,12 @@ class Simulation:
             checkpoint_every = run.checkpoint_every
         _callable_or_none("progress", progress)
         _callable_or_none("cancel", cancel)
+        if compression is not None:
+            from .io import _compression_opts
+
+            _compression_opts(compression)      # (a ValueError naming compression and its forms)
+            if output is None and getattr(self, "resumed_from", None) is None:
+                raise ValueError("compression: compresses the results file; give output too")
         if output is None and getattr(self, "resumed_from", None) is not None:
             output = self.resumed_from     # a resumed run goes on in its file (was: in memory only, nothing kept)
         if output is not None and self._wrote and os.path.exists(str(output)):
@@ -1287,7 +1320,8 @@ class Simulation:
         if output is not None:
             from . import io as _io
 
-            writer = _io.ResultWriter.for_simulation(self, output)   # refuses an uncreatable path by name
+            writer = _io.ResultWriter.for_simulation(self, output, compression=compression)   # (refuses an
+            # uncreatable path by name)
             self._wrote = str(output)
         wall0 = _time.perf_counter()
         step0 = self.steps

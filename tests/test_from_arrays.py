@@ -198,6 +198,20 @@ def test_coincident_particles_are_refused_by_index():
         from_arrays(np.full((100_000, 2), 0.5), h=0.05, dx=0.04, domain=D)
 
 
+
+def test_a_scene_json_with_coincident_particles_is_refused_as_from_arrays_refuses_it():
+    """A Scene JSON's explicit particles (POST /jobs, `sphcore run scene.json`) took two particles at one
+    position, and the run went on with their 0/0 pair; the Scene checks what from_arrays checks."""
+    data = json.loads(from_arrays(X, h=0.05, dx=0.04, domain=D).model_dump_json())
+    data["particles"]["x"][3] = data["particles"]["x"][1]
+    with pytest.raises(pydantic.ValidationError, match=r"particles.x: particles 1 and 3 lie at the same position"):
+        sphcore.Scene.model_validate(data)
+    y = json.loads(from_arrays([[0.05, 0.5], [0.3, 0.3]], h=0.05, dx=0.04, domain=D, periodic=(0,)).model_dump_json())
+    y["particles"]["x"][1] = [1.05, 0.5]       # outside [0, 1] on the periodic axis: the image of particle 0
+    with pytest.raises(pydantic.ValidationError, match=r"particles 0 and 1 lie at the same position .* \(as periodic"):
+        sphcore.Scene.model_validate(y)
+
+
 def test_the_default_sound_speed_covers_the_fall_height():
     # still water 0.5 m deep under gravity: c0 = 10 sqrt(2 g H) (was: 10 m/s, 8.6 % compression at rest)
     g = (np.arange(25) + 0.5) * 0.02

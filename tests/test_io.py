@@ -1,6 +1,7 @@
 """Results files: round trip, frame hashes, crash safety (SIGKILL), XDMF in a real reader, compression."""
 import hashlib
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -218,6 +219,58 @@ def test_compression(tmp_path, monkeypatch, how):
         names = sorted(f["frames"])
         assert len(names) == 2 and f["frames"][names[-1]]["x"].compression == "gzip"
         assert f["frames"][names[-1]]["x"].compression_opts == 6
+
+
+def test_run_takes_the_compression(tmp_path, monkeypatch):
+    """Simulation.run(compression=...): the Python API had only the SPHCORE_COMPRESSION variable."""
+    monkeypatch.delenv(sio.COMPRESSION_ENV, raising=False)
+    sim = sphcore.Simulation(box3(), threads=1)
+    for bad, words in (("zstd", "compression: expected 'gzip', 'gzip:N', 'lzf' or 'none', got 'zstd'"),
+                       ("gzip:12", "compression: gzip level must be 0..9, got 12")):
+        with pytest.raises(ValueError, match=re.escape(words)):
+            sim.run(max_steps=1, output=str(tmp_path / "bad.h5"), compression=bad)
+    with pytest.raises(ValueError, match="compression: compresses the results file; give output too"):
+        sim.run(max_steps=1, compression="lzf")
+    assert not (tmp_path / "bad.h5").exists() and sim.steps == 0       # refused before anything ran
+    sim.run(max_steps=1, output=str(tmp_path / "g.h5"), every=1e-9, compression="gzip:3")
+    with h5py.File(tmp_path / "g.h5", "r") as f:
+        assert f.attrs["compression"] == "gzip:3"
+        x = f["frames"][sorted(f["frames"])[-1]]["x"]
+        assert (x.compression, x.compression_opts) == ("gzip", 3)
+
+
+def test_a_resume_told_another_compression_records_it_for_the_next(tmp_path, monkeypatch):
+    """A resume with --compress lzf wrote lzf frames but left the file's attribute at 'none', so the next
+    plain resume went back to uncompressed frames: the attribute now follows the frames written last."""
+    path = tmp_path / "r.h5"
+    monkeypatch.delenv(sio.COMPRESSION_ENV, raising=False)
+    sphcore.Simulation(box3(), threads=1).run(max_steps=2, output=str(path), every=1e-9, checkpoint_every=1)
+
+    def last():
+        with h5py.File(path, "r") as f:
+            return f.attrs["compression"], f["frames"][sorted(f["frames"])[-1]]["x"].compression
+
+    assert last() == ("none", None)
+    monkeypatch.setenv(sio.COMPRESSION_ENV, "lzf")              # what `sphcore run --resume --compress lzf` sets
+    sphcore.Simulation.resume(path, threads=1).run(max_steps=1, output=str(path), every=1e-9)
+    assert last() == ("lzf", "lzf")
+    monkeypatch.delenv(sio.COMPRESSION_ENV)
+    sphcore.Simulation.resume(path, threads=1).run(max_steps=1, output=str(path), every=1e-9)
+    assert last() == ("lzf", "lzf")                              # kept (was 'none' again)
+
+
+def test_a_bad_compression_variable_is_one_line_before_the_run(tmp_path, monkeypatch, capsys):
+    """SPHCORE_COMPRESSION=bogus was a traceback from the writer after the run was set up (exit 1)."""
+    from sphcore import cli
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv(sio.COMPRESSION_ENV, "bogus")
+    assert cli.main(["run", "periodic_box", "--set", "dim=2", "-o", "x.h5", "-q"]) == cli.EXIT_USAGE
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "SPHCORE_COMPRESSION: compression: expected 'gzip'" in err, err
+    assert not (tmp_path / "x.h5").exists()
+    assert cli.main(["run", "periodic_box", "--set", "dim=2", "-o", "x.h5", "-q", "--max-steps", "1",
+                     "--compress", "lzf"]) == 0      # --compress is the one taken
 
 
 CHILD = textwrap.dedent("""

@@ -110,6 +110,8 @@ def test_float_settings_are_finite_and_bounded(tmp_path, monkeypatch, name, valu
     ("SPHCORE_SIMD", "sse9", ["SPHCORE_SIMD must be one of", "'sse9'"], "generic"),
     # SPHCORE_MAX_QUEUED=0 passed the check and made every POST /jobs a 429
     ("SPHCORE_MAX_QUEUED", "0", ["SPHCORE_MAX_QUEUED: ", "greater than or equal to 1"], "1"),
+    # SPHCORE_COMPRESSION=<unknown>: every POST was a 202 and every job failed at step 0 writing its file
+    ("SPHCORE_COMPRESSION", "bogus", ["SPHCORE_COMPRESSION: compression: expected 'gzip'"], "lzf"),
 ])
 def test_a_setting_no_job_could_use_stops_the_service_before_it_starts(tmp_path, monkeypatch, var, bad, words, good):
     from service.main import ServiceConfigError, check_settings

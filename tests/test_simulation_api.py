@@ -4,6 +4,7 @@ Each compares against an uninterrupted run, bit for bit."""
 import copy
 import os
 import pickle
+import re
 import signal
 import subprocess
 import sys
@@ -222,6 +223,21 @@ def test_a_stencil_resume_on_another_thread_count_is_warned_of(tmp_path, monkeyp
     with pytest.warns(RuntimeWarning, match=r"stencil sums ran on 1 thread\(s\) and this run's on 2: it continues, "
                                             r"but not bit for bit .*thread count \(threads=1 restores the match\)"):
         sphcore.Simulation.resume(path, threads=1)
+
+
+def test_instruction_set_settings_are_refused_by_name_when_set():
+    """sim.row_isa = 'foo' (README: names the rows' own set) was taken, and failed at the next step."""
+    sim = sphcore.Simulation(dam(), threads=1)
+    for name in ("stencil_isa", "row_isa"):
+        for bad in ("foo", "AVX2", 2, True):
+            with pytest.raises(ValueError, match=rf"{name} must be None or one of \('generic', 'avx2', 'avx512'\), "
+                                                 rf"got {re.escape(repr(bad))}"):
+                setattr(sim, name, bad)
+        assert getattr(sim, name) is None                   # unchanged
+        setattr(sim, name, "generic")
+        assert getattr(sim, name) == "generic"
+    assert sim.info()["simd"] == "generic" and sim.info()["simd_rows"] == "generic"
+    sim.step(1)
 
 
 def test_the_diagnostics_take_8_bytes_a_value():

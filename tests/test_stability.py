@@ -286,6 +286,50 @@ def test_potential_energy_is_measured_from_the_domain_floor():
     assert e["kinetic"] == 0.0 and e["internal"] > 0           # hydrostatic start: compressed under its head
 
 
+def test_a_body_force_along_a_periodic_axis_adds_its_work_to_the_total():
+    """A force-driven periodic flow: the force's components on periodic axes have no potential (a particle
+    wrapping changed it by m g L, so the total jumped by 0.06 J at each wrap).  The total then grows by the
+    force's work, W(t) = g . P0 t + M |g|^2 t^2 / 2 (the momentum P = P0 + M g t exactly), to the time
+    integration's error (5.5e-5 J of W = 2.5 J at dt = 5e-5; 4.4e-4 at 1e-4)."""
+    b = sphcore.scenes.periodic_box(dim=2, n_side=12, viscosity=0, v_scale=0.2, rho_jitter=0, jitter=0.1)
+    a = b.make_particles()
+    g = np.array([5.0, 0.0])
+    s = sphcore.scenes.from_arrays(a["x"], v=a["v"], rho=a["rho"], mass=a["mass"], h=b.h, dx=b.dx,
+                                   domain=(b.domain_lo, b.domain_hi), periodic=(0, 1), c0=10.0,
+                                   gravity=list(g)).with_run(dt=5e-5)
+    sim = sphcore.Simulation(s, threads=1)
+    e0 = sim.energy()
+    M, P0 = float(sim.state.mass.sum()), (sim.state.mass[:, None] * sim.state.v).sum(0)
+    L = b.domain_hi[0] - b.domain_lo[0]
+    x0 = sim.state.x[:, 0].copy()
+    for t in (0.04, 0.08, 0.12):
+        sim.run(t_end=t)
+        e = sim.energy()
+        W = g @ P0 * sim.time + 0.5 * M * (g @ g) * sim.time ** 2
+        assert e["potential"] == 0.0
+        assert abs(e["total"] - e0["total"] - W) < 1e-4 * W, (sim.time, e["total"] - e0["total"], W)
+    moved = x0 + P0[0] / M * sim.time + 0.5 * g[0] * sim.time ** 2     # (the mean drift: past a period)
+    assert moved.max() > b.domain_hi[0] + 0.2 * L    # particles wrapped during the run
+
+
+def test_the_internal_energy_at_gamma_1_is_the_limit_of_the_tait_integral():
+    """e(rho) = integral of p / rho^2 from rho0, against a quadrature, for gamma = 7 and 1 (allowed: the
+    closed form's (s^(gamma-1) - 1) / (gamma - 1) was 0/0, NaN)."""
+    for gamma in (7.0, 1.0):
+        sc = _box(rho_jitter=0.05)
+        sc = sc.model_copy(update={"physics": sc.physics.model_copy(update={"gamma": gamma})})
+        sim = sphcore.Simulation(sc, threads=1)
+        st, ph = sim.state, sc.physics
+        B = ph.c0 ** 2 * ph.rho0 / gamma
+        want = 0.0
+        for m, rho in zip(st.mass, st.rho):
+            r = np.linspace(ph.rho0, rho, 2001)
+            f = B * ((r / ph.rho0) ** gamma - 1) / r ** 2
+            want += m * float(np.sum((f[1:] + f[:-1]) * np.diff(r)) / 2)
+        got = sim.energy()["internal"]
+        assert np.isfinite(got) and got == pytest.approx(want, rel=1e-6), (gamma, got, want)
+
+
 def test_unknown_diagnostics_are_refused_by_name():
     with pytest.raises(ValueError, match="diagnostics"):
         sphcore.Scene.model_validate({**_box().model_dump(), "diagnostics": ["enrgy"]})
