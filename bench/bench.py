@@ -36,6 +36,7 @@ import os
 import platform
 import re
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -178,13 +179,14 @@ def run_config(scene, strategy, precision, threads, steps, warmup=1, repeat=1):
         for q, sim in enumerate(sims):
             t0 = dict(sim.timings)
             e0 = sim.evaluations
+            b0 = _builds(sim)
             w0 = time.perf_counter()
             sim.step(steps)
             wall = time.perf_counter() - w0
             timed[q] += wall
             tm = {k: sim.timings[k] - t0[k] for k in sim.timings}
             if best[q] is None or sum(tm.values()) < sum(best[q][0].values()):
-                best[q] = (tm, sim.evaluations - e0, wall)
+                best[q] = (tm, sim.evaluations - e0, wall, _builds(sim) - b0)
                 pairs[q] = pairs_in_range(sim)   # (untimed) the pairs of the state this batch reached
         batches += 1
     # process high-water mark over the RSS before this configuration, shared by its simulations in
@@ -215,7 +217,12 @@ def pairs_in_range(sim):
                                      sim.support, sim.threads_used)
 
 
-def _record(scene, sim, strategy, precision, steps, repeat, pairs, tm, evals, wall, peak, rss_peak):
+def _builds(sim) -> int:
+    """Neighbour builds (cell sorts, and pair lists for the list strategies) the simulation has made."""
+    return int(sim._lists.builds) if sim._lists is not None else 0
+
+
+def _record(scene, sim, strategy, precision, steps, repeat, pairs, tm, evals, wall, builds, peak, rss_peak):
     n = sim.n
     info = sim.info()
     total = tm["neighbour"] + tm["interaction"] + tm["update"]
@@ -239,7 +246,9 @@ def _record(scene, sim, strategy, precision, steps, repeat, pairs, tm, evals, wa
         # C-level buffers too (one simulation's share when several ran side by side, see run_config); at
         # small N, where arrays come from malloc's heap rather than their own pages, it can read low
         "rss_peak_bytes_per_particle": rss_peak / max(n, 1),
-        "viscous": viscous, "list_builds": sim._lists.builds, "repeat": repeat,
+        # the builds of the batch the record times (was the count over the warm-up and every batch: 80 beside
+        # steps 3)
+        "viscous": viscous, "list_builds": builds, "repeat": repeat,
         "simd": info["simd"], "simd_rows": info["simd_rows"],
     }
 
@@ -753,6 +762,14 @@ def _options(ap, args, nproc):
                          f"it takes --threads, --quick, --json and --plot); drop --{opt.replace('_', '-')}")
     if args.physics and args.scene is not None:
         ap.error("--scene: --physics runs its own four cases (periodic box and dam break, with and without viscosity)")
+    # options a study would take and silently ignore (each was accepted)
+    if args.quick and modes and modes[0] != "trade":
+        ap.error(f"--quick: the smoke test of the sweep and of --trade; --{modes[0]} takes --n (drop --quick)")
+    for opt, default, owners in (("lattice", 47, ("yardstick",)), ("reps", 5, ("yardstick",)),
+                                 ("rounds", 3, ("yardstick", "pysph"))):
+        if getattr(args, opt) != default and not any(getattr(args, m) for m in owners):
+            whose = " and ".join("--" + m for m in owners) + (" studies'" if len(owners) > 1 else " study's")
+            ap.error(f"--{opt}: sets the {whose} {opt}; add {' or '.join('--' + m for m in owners)}")
     if args.integrator not in INTEGRATORS:
         ap.error(f"--integrator {args.integrator!r}: must be one of {', '.join(INTEGRATORS)}")
     o = argparse.Namespace(
@@ -769,6 +786,12 @@ def _options(ap, args, nproc):
                  if args.threads is not None else list(range(1, nproc + 1))),
         yardstick=[],
     )
+    for mode in ("reuse", "physics"):     # one configuration: the rest of a list was silently dropped
+        if getattr(args, mode):
+            for opt, got in (("--scene", o.scenes), ("--dim", o.dims), ("--n", o.ns)):
+                if len(got) > 1:
+                    what = {"--scene": "scene", "--dim": "dimension", "--n": "particle count"}[opt]
+                    ap.error(f"{opt} {','.join(str(g) for g in got)}: --{mode} runs one {what}; give one")
     if args.yardstick:
         for b in (x.strip() for x in args.yardstick.split(",")):
             if b and not (os.path.isfile(b) and os.access(b, os.X_OK)):
@@ -801,6 +824,16 @@ def _options(ap, args, nproc):
                 _check_writable(f"--{opt}", getattr(args, opt), special=opt == "json")   # (JSON to a pipe)
             except UsageError as exc:
                 ap.error(str(exc))
+    def same(a, b):
+        a, b = os.path.abspath(a), os.path.abspath(b)
+        return a == b or (os.path.exists(a) and os.path.exists(b) and os.path.samefile(a, b))
+
+    if args.json:    # (the JSON replaced the PySPH command or yardstick binary it named, or the plot)
+        for opt, paths in (("--plot", [args.plot] if args.plot else []), ("--pysph", [args.pysph] if args.pysph else []),
+                           ("--yardstick", o.yardstick)):
+            for p in paths:
+                if same(args.json, p):
+                    ap.error(f"--json {args.json}: is the file {opt} names; write the records to another file")
     if args.plot:
         from sphcore.plot import check_image_path
 
@@ -882,10 +915,28 @@ def main(argv=None):
     # min_particles_per_thread particles each) would time N = 2,000 on one thread and table it as T = 2
     rule = sphcore.Simulation.min_particles_per_thread
     sphcore.Simulation.min_particles_per_thread = 0
+    term = _sigterm_as_interrupt()
     try:
         return _main(ap, args, o, nproc)
     finally:
         sphcore.Simulation.min_particles_per_thread = rule
+        if term is not None:
+            signal.signal(signal.SIGTERM, term)
+
+
+def _sigterm_as_interrupt():
+    """SIGTERM (a batch scheduler's time limit) stops a study as Ctrl-C does, keeping what it measured: the
+    sweep, --reuse and --physics died at once and wrote no JSON (a Simulation.run inside a study turns it
+    into Cancelled itself).  Returns the handler to restore (None off the main thread)."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return None
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    return signal.signal(signal.SIGTERM, interrupt)
 
 
 def _main(ap, args, o, nproc) -> int:
@@ -909,12 +960,29 @@ def _main(ap, args, o, nproc) -> int:
     return code
 
 
+def _finite_or_null(x):
+    """The record tree with numpy scalars as Python numbers and inf / NaN as None."""
+    if isinstance(x, dict):
+        return {k: _finite_or_null(v) for k, v in x.items()}
+    if isinstance(x, np.ndarray):
+        x = x.tolist()
+    if isinstance(x, (list, tuple)):
+        return [_finite_or_null(v) for v in x]
+    if isinstance(x, (np.generic,)):
+        x = x.item()
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
 def _write_json(out, path) -> int:
     """--json, written at the end: a regular file (or a new one) atomically, through a temporary file beside
     it, so a failure leaves the old file whole; anything else (a device, a FIFO) directly.  When that fails (a
     full disk: /dev/full passes the check made before the sweep) the records go to a file in the temporary
     directory instead, named on stderr; exit code 1 either way."""
-    text = json.dumps(out, indent=1, default=float) + "\n"     # (to a terminal: no '}wrote' on one line)
+    # (to a terminal: no '}wrote' on one line); a non-finite number is null: JSON has no Infinity or NaN, and
+    # strict parsers (jq, JavaScript) refused the file a failed PySPH run or a diverged trade run left
+    text = json.dumps(_finite_or_null(out), indent=1, allow_nan=False) + "\n"
     try:
         if not os.path.lexists(path) or (os.path.isfile(path) and not os.path.islink(path)):
             tmp = f"{path}.{os.getpid()}.tmp"
@@ -1032,27 +1100,13 @@ def _study(ap, args, o, threads, out) -> int:
                   f"ns/particle/eval  ({r['ns_per_pair']:.1f} ns/pair)")
     elif args.trade:
         rows = out["trade"] = []     # (filled as the runs end: an interrupted study keeps them)
-        trade_study(threads[-1], quick=args.quick, into=rows)
-        for case in sorted({r["case"] for r in rows}):
-            sub = [r for r in rows if r["case"] == case]
-            pts = [(r["wall_s"], r["error"]) for r in sub]
-            front = pareto(pts)
-            k = knee(pts, front)
-            print(f"\n{case}: error vs wall time ({len(sub)} runs)")
-            for i, r in enumerate(sub):
-                mark = "*" if i in front else " "
-                mark += "K" if i == k else " "
-                vs = r.get("front_vs_experiment")
-                print(f" {mark} {r['label']:<40} wall {r['wall_s']:8.2f} s  error {r['error']:.3e}"
-                      + ("" if vs is None else f"  front vs Martin & Moyce {vs:+.1%}"))
-            if k is not None:
-                print(f"  knee: {sub[k]['label']}")
-                for r in sub:
-                    r["knee"] = r is sub[k]
-                    r["pareto"] = sub.index(r) in front
-        if args.plot:
-            _plot_trade(rows, args.plot)
-            print(f"wrote {args.plot}")
+        try:
+            trade_study(threads[-1], quick=args.quick, into=rows)
+        finally:    # (interrupted: the summary, the marks and the plot of the runs measured; they were lost)
+            _trade_summary(rows)
+            if args.plot and rows:
+                _plot_trade(rows, args.plot)
+                print(f"wrote {args.plot}")
     else:
         strategies = o.strategies
         ns = o.ns if not args.quick else [2000]
@@ -1118,6 +1172,25 @@ def _study(ap, args, o, threads, out) -> int:
     if out.get("interrupted"):
         return 130
     return 1 if out.get("failed") else 0
+
+
+def _trade_summary(rows):
+    """Per case: the runs, the Pareto front (*) and the knee (K) printed, and marked on the rows."""
+    for case in sorted({r["case"] for r in rows}):
+        sub = [r for r in rows if r["case"] == case]
+        pts = [(r["wall_s"], r["error"]) for r in sub]
+        front = pareto(pts)
+        k = knee(pts, front)
+        print(f"\n{case}: error vs wall time ({len(sub)} runs)")
+        for i, r in enumerate(sub):
+            mark = ("*" if i in front else " ") + ("K" if i == k else " ")
+            vs = r.get("front_vs_experiment")
+            print(f" {mark} {r['label']:<40} wall {r['wall_s']:8.2f} s  error {r['error']:.3e}"
+                  + ("" if vs is None else f"  front vs Martin & Moyce {vs:+.1%}"))
+            r["pareto"] = i in front          # (was set only where a knee was found)
+            r["knee"] = i == k
+        if k is not None:
+            print(f"  knee: {sub[k]['label']}")
 
 
 def _plot_trade(rows, path):

@@ -43,8 +43,9 @@ def _channel_case(name, t_end):
         ("h/dx=1.7", {"h_over_dx": 1.7}, {}),
         ("c0 x5", {"c0_factor": 5.0}, {}),
         ("c0 x20", {"c0_factor": 20.0}, {}),
-        ("adaptive dt cfl=0.2", {}, {"dt": None, "cfl": 0.2}),
-        ("adaptive dt cfl=0.4", {}, {"dt": None, "cfl": 0.4}),
+        # (the adaptive step of a slow shear flow is its viscous limit, 0.04 h^2/nu, ~50x below the CFL one:
+        # CFL 0.2 and 0.4 were two rows of one run, step for step)
+        ("adaptive dt", {}, {"dt": None}),
         ("skin=0.2", {}, {"skin": 0.2}),
         ("pec integrator", {}, {"integrator": "pec"}),
         ("stencil strategy", {}, {"strategy": "stencil"}),

@@ -1,6 +1,7 @@
 """bench/bench.py: its options, and the figures it derives (threads measured, list-reuse rows, memory, the
 precision and integrator of --physics).  It reports; nothing here times anything against a limit."""
 import json
+import os
 
 import numpy as np
 
@@ -22,6 +23,12 @@ def _bench():
     (["--plot", "p.png"], "--plot: draws the --trade study's Pareto front"),
     (["--trade", "--quick", "--plot", "x.txt"], "--plot x.txt: the picture's format comes from its suffix"),
     (["--quick", "--n", "5e4"], "--quick: runs N = 2000"),
+    (["--reuse", "--quick"], "--quick: the smoke test of the sweep and of --trade; --reuse takes --n"),
+    (["--physics", "--dim", "2,3"], "--dim 2,3: --physics runs one dimension; give one"),
+    (["--reuse", "--n", "1e3,2e3"], "--n 1000,2000: --reuse runs one particle count; give one"),
+    (["--trade", "--rounds", "7"], "--rounds: sets the --yardstick and --pysph studies' rounds"),
+    (["--lattice", "5"], "--lattice: sets the --yardstick study's lattice; add --yardstick"),
+    (["--trade", "--quick", "--json", "same.png", "--plot", "./same.png"], "--json same.png: is the file --plot names"),
     (["--trade", "--n", "5e4"], "--n: --trade sweeps its own cases and knobs"),
     (["--trade", "--quick", "--scene", "dam_break"], "--scene: --trade sweeps its own cases"),
     (["--trade", "--strategies", "stencil"], "--strategies: --trade sweeps its own cases"),
@@ -376,6 +383,68 @@ def test_an_interrupted_physics_or_trade_study_keeps_what_it_measured(tmp_path, 
     d = json.loads(out.read_text())
     assert d["interrupted"] is True and [r["label"] for r in d["trade"]] == ["baseline"]
     assert "Traceback" not in capsys.readouterr().err
+
+    # the summary, its marks and the plot of the runs measured (were skipped: no pareto / knee, no PNG)
+    def sweep2(threads=None, quick=False, into=None):
+        for label, wall, err in (("a", 1.0, 1e-2), ("b", 2.0, 1e-3), ("c", 4.0, 1e-3), ("d", 8.0, 1e-4)):
+            into.append({"case": "couette 2D (L2 vs exact)", "label": label, "wall_s": wall, "error": err,
+                         "steps": 10, "n_particles": 100, "precision": "float64"})
+        into.append({"case": "couette 2D (L2 vs exact)", "label": "diverged", "wall_s": 0.5,
+                     "error": float("inf"), "steps": 3, "n_particles": 100, "precision": "float64"})
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(tradeoff, "sweep", sweep2)
+    png = tmp_path / "t.png"
+    assert bench.main(["--trade", "--quick", "--threads", "1", "--json", str(out), "--plot", str(png)]) == 130
+
+    def strict(c):
+        raise ValueError(f"not JSON: {c}")
+
+    d = json.loads(out.read_text(), parse_constant=strict)       # (Infinity was written: jq refused the file)
+    rows = {r["label"]: r for r in d["trade"]}
+    assert rows["diverged"]["error"] is None
+    assert [k for k, r in rows.items() if r["pareto"]] == ["a", "b", "d"] and rows["b"]["knee"]
+    assert png.stat().st_size > 10_000 and "knee: b" in capsys.readouterr().out
+
+
+def test_the_json_never_replaces_the_programs_it_runs(tmp_path, capsys):
+    """--json naming the --pysph command (or a --yardstick binary) replaced it with the records."""
+    exe = tmp_path / "pysph"
+    exe.write_text("#!/bin/sh\nexit 0\n")
+    exe.chmod(0o755)
+    for args in (["--pysph", str(exe)], ["--yardstick", f"{exe},{exe}"]):
+        with pytest.raises(SystemExit) as e:
+            _bench().main([*args, "--json", str(tmp_path / "." / "pysph"), "--threads", "1"])
+        assert e.value.code == 2
+        opt = args[0]
+        assert f"is the file {opt} names" in capsys.readouterr().err
+    assert exe.read_text() == "#!/bin/sh\nexit 0\n"
+
+
+def test_sigterm_stops_the_sweep_keeping_what_it_measured(tmp_path, monkeypatch):
+    """SIGTERM (a batch scheduler's limit) killed the sweep, --reuse and --physics at once: no JSON.  Now it
+    stops them as Ctrl-C does; each record's list_builds is its own batch's (it counted over the warm-up and
+    every batch: 80 beside steps 3)."""
+    import signal
+
+    bench = _bench()
+    real, calls = bench.run_config, []
+
+    def run_config(*a, **kw):
+        calls.append(1)
+        if len(calls) > 1:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return real(*a, **kw)
+
+    monkeypatch.setattr(bench, "run_config", run_config)
+    before = signal.getsignal(signal.SIGTERM)
+    out = tmp_path / "s.json"
+    assert bench.main(["--quick", "--dim", "2", "--threads", "1", "--strategies", "reftable,gather",
+                       "--precision", "float64", "--steps", "2", "--repeat", "1", "--json", str(out)]) == 130
+    assert signal.getsignal(signal.SIGTERM) is before              # restored
+    d = json.loads(out.read_text())
+    assert d["interrupted"] is True and [r["strategy"] for r in d["records"]] == ["reftable"]
+    assert d["records"][0]["list_builds"] == d["records"][0]["steps"] == 2     # skin 0: one build a step
 
 
 def test_two_n_values_of_one_scene_are_measured_once(capsys):
