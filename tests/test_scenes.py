@@ -9,6 +9,7 @@ import pytest
 
 import sphcore
 from sphcore import Scene
+from sphcore import reference as ref
 from sphcore.scenes._geometry import lattice_shear_factor, lattice_wall_offset, lattice_xi
 
 BUILT = {
@@ -83,6 +84,118 @@ def test_couette_3d_periodic_across_and_xi_choices():
     assert sphcore.scenes.couette(dim=3, n=8, xi=None).xi == pytest.approx(4.96333)
     assert sphcore.scenes.couette(dim=2, n=8, xi=None).xi == pytest.approx(lattice_xi(2, 1.3))  # the 2D default
     assert sphcore.scenes.couette(dim=3, n=8, xi=4.96333).physics.xi == 4.96333
+
+
+def _viscous_rate_max(dim, h_over_dx, xi, nk=9):
+    """lambda_max h^2 / nu of the SPH viscous term (Eq. 3, Wendland, support 2h, harmonic-mean mu) on the
+    square / cubic lattice, by Fourier analysis independent of the builders' constants: a velocity mode
+    e exp(i k.r) decays at the rates of the matrix 2 xi sum_j V_j |F(r_j)| (1 - cos k.r_j) r_j r_j^T / r_j^2
+    (units dx = 1), maximised over k on an nk^dim grid of [0, pi]^dim (at h/dx = 1.3 the maximum is the
+    zone's corner, on the grid)."""
+    import itertools
+
+    h = float(h_over_dx)
+    norm = 21.0 / (16.0 * math.pi * h**3) if dim == 3 else 7.0 / (4.0 * math.pi * h**2)
+    R = int(math.ceil(2 * h))
+    o = np.array(list(itertools.product(range(-R, R + 1), repeat=dim)), dtype=float)
+    r = np.sqrt((o**2).sum(1))
+    o, r = o[(r > 0) & (r < 2 * h)], r[(r > 0) & (r < 2 * h)]
+    absF = -5.0 * norm / h**2 * (r / (2 * h) - 1) ** 3
+    best = 0.0
+    for k in itertools.product(np.linspace(0.0, math.pi, nk), repeat=dim):
+        w = absF * (1.0 - np.cos(o @ np.array(k))) / r**2
+        best = max(best, float(np.linalg.eigvalsh(2.0 * xi * np.einsum("n,ni,nj->ij", w, o, o)).max()))
+    return best * h * h
+
+
+@pytest.mark.parametrize("name", ["couette", "poiseuille"])
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("integrator", ["symplectic", "pec"])
+def test_channel_fixed_step_is_stable_for_the_xi_the_run_uses(name, dim, integrator):
+    """The builders' fixed step is taken with the xi the run uses (Scene.xi): xi=None keeps the Scene
+    default -- in 2D the lattice value, so exactly the 'lattice' scene, time step included; in 3D the
+    paper's 4.96333 -- and every choice is inside the viscous term's stability limit, lambda_max dt <= 2
+    for the symplectic scheme, <= 1 for pec (its predictor reuses the previous midpoint rates).  (xi=None
+    in 2D took dt from xi = 4: lambda_max dt = 2.15 (pec 1.07), and the runs diverged at t = 0.06-0.12 s.)"""
+    make = getattr(sphcore.scenes, name)
+    n = 20 if dim == 2 else 8
+    none = make(dim=dim, n=n, xi=None, integrator=integrator)
+    lattice = make(dim=dim, n=n, xi="lattice", integrator=integrator)
+    limit = 2.0 if integrator == "symplectic" else 1.0
+    for s in (none, lattice, make(dim=dim, n=n, xi=6.5, integrator=integrator)):
+        nu = s.physics.viscosity / s.physics.rho0
+        rate = _viscous_rate_max(dim, s.h / s.dx, s.xi) * nu / s.h**2
+        print(f"xi = {s.physics.xi} (Scene.xi {s.xi:.5f}): lambda_max dt = {rate * s.run.dt:.3f} (limit {limit:g})")
+        assert rate * s.run.dt <= limit, (s.physics.xi, s.xi, rate * s.run.dt)
+    assert none.physics.xi is None                     # the Scene default is kept, not copied
+    if dim == 2:
+        assert none.run.dt == lattice.run.dt and none.xi == lattice.xi
+        assert none == lattice.model_copy(update={"physics": lattice.physics.model_copy(update={"xi": None}),
+                                                  "builder": none.builder})
+    else:
+        assert none.xi == sphcore.scene.XI_3D
+    assert make(dim=dim, n=n, xi=None, dt=1e-4).run.dt == 1e-4      # a given step is kept
+
+
+@pytest.mark.parametrize("name", ["couette", "poiseuille"])
+@pytest.mark.parametrize("dim", [2, 3])
+def test_channel_builds_over_the_whole_supported_h_over_dx_range(name, dim):
+    """wall_gap='auto' resolves to -lattice_wall_offset, which passes -0.5 from h/dx = 3.9 (2D) / 3.8 (3D):
+    the builders refused h/dx = 4 ('wall_gap: Input should be greater than or equal to -0.5 ...', a value
+    the user never gave).  Every h/dx the builder's own parameter check accepts builds, its stored params
+    pass that check again (a Scene JSON), and the effective no-slip planes -- the first wall rows plus the
+    offset -- are the plates y = 0 and y = L."""
+    entry = sphcore.scenes.get(name)
+    props = entry.params_schema["properties"]
+    lo, hi = props["h_over_dx"]["minimum"], props["h_over_dx"]["maximum"]
+    gap_limits = next(a for a in props["wall_gap"]["anyOf"] if a.get("type") == "number")
+    ratios = sorted({lo, 1.3, 2.0, 3.0, 3.8, 3.9, hi})
+    for r in ratios:
+        for layers in ((None, 1) if dim == 2 else (None,)):
+            s = entry.make(dim=dim, n=20 if dim == 2 else 4, h_over_dx=r, layers=layers)
+            p = s.builder.params
+            assert gap_limits["minimum"] <= p["wall_gap"] <= gap_limits["maximum"], (r, p["wall_gap"])
+            assert Scene.model_validate_json(s.model_dump_json()) == s
+            a = s.make_particles()
+            x, kind = a["x"], a["kind"]
+            lower = (kind == 1) & (x[:, 1] < 0.5 * p["L"])
+            upper = (kind == 1) & (x[:, 1] > 0.5 * p["L"])
+            off = lattice_wall_offset(dim, r, p["layers"]) * s.dx
+            assert x[lower, 1].max() - off == pytest.approx(0.0, abs=1e-12 * p["L"]), r
+            assert x[upper, 1].min() + off == pytest.approx(p["L"], rel=1e-12), r
+            assert len(np.unique(np.round(x[lower, 1] / s.dx, 6))) == p["layers"]
+            assert x[kind == 0, 1].min() > x[lower, 1].max() and x[kind == 0, 1].max() < x[upper, 1].min()
+    with pytest.raises(ValueError, match=f"scene {name!r}: h_over_dx:"):
+        entry.make(dim=dim, h_over_dx=hi + 1e-9)
+
+
+def test_dam_break_walls_start_at_the_hydrostatic_density_of_their_depth():
+    """The walls the column rests on and against start as the fluid does, at the Tait-consistent
+    hydrostatic density of their depth below the column's top H (hydrostatic_tank's start; the from_arrays
+    advice): every wall particle within a kernel support (2h) of a fluid particle and below H -- found
+    here by brute force, not by the builder's rule -- has p = rho0 g (H - z); walls above H or out of the
+    column's reach are at rho0 (no fluid on them); every mass is rho dx^dim."""
+    for s in (sphcore.scenes.dam_break(dim=2),
+              sphcore.scenes.dam_break(dim=3, dx=0.025, a=0.1, tank_length=0.3)):
+        a = s.make_particles()
+        p, ph = s.builder.params, s.physics
+        x, rho, kind = a["x"], a["rho"], a["kind"]
+        H, z = p["column_height"], x[:, -1]
+        fluid, wall = x[kind == 0], kind == 1
+        d2 = ((x[wall][:, None, :] - fluid[None, :, :]) ** 2).sum(axis=2)
+        seen = np.zeros(len(x), bool)
+        seen[np.flatnonzero(wall)] = (d2 < (2 * s.h) ** 2).any(axis=1)
+        pressure = ph.c0**2 * ph.rho0 / ph.gamma * ((rho / ph.rho0) ** ph.gamma - 1)
+        wet = seen & (z < H)
+        assert wet.sum() > 0
+        assert np.allclose(pressure[wet], ref.hydrostatic_pressure(z[wet], H, ph.rho0, 9.81),
+                           rtol=1e-9, atol=0)
+        dry = wall & ~seen & ((z > H) | (x[:, 0] > p["a"] + 4 * s.h))   # well out of the column's reach
+        assert dry.sum() > 0 and np.all(rho[dry] == ph.rho0)
+        assert np.all(rho[wall] >= ph.rho0)
+        assert np.allclose(pressure[kind == 0], ref.hydrostatic_pressure(z[kind == 0], H, ph.rho0, 9.81),
+                           rtol=1e-9, atol=0)
+        assert np.allclose(a["mass"], rho * s.dx**s.dim, rtol=1e-14, atol=0)
 
 
 def test_poiseuille_body_force_and_still_walls():

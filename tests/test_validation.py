@@ -36,29 +36,56 @@ VISCOSITY_ERROR = 0.10
 MIN_ORDER = 1.0
 #: dam break: the front may not recede by more than this (front = max x of the fluid) [m]
 FRONT_RECEDE_TOL = 0.0
+#: dam break at t = 0: the fluid on the floor and against the left wall (more than 2h from the free face,
+#: where the column's pressure releases it: 30 g outwards) is at rest up to this fraction of g.  A column at
+#: rest reads ~0.03 g everywhere, its interior too (2D 0.028-0.030 g, the floor row 0.031 g, 3D 0.026 g):
+#: the pressure term's lattice sum at h/dx = 1.3 is 0.974 of the continuum's (hydrostatic_tank's docstring).
+#: With the walls at rho0 the floor row was pulled into the floor at 18 g (3D: 7.7 g)
+DAM_START_ACC_TOL = 0.05
+#: the pressure gauge at (a/2, 1.5 dx) over the first half of the time the free face's release wave takes to
+#: reach it (a / (2 c0) = 4 ms; 2 ms), relative to rho0 g (H - 1.5 dx): measured 0.04 % (was -42 %: the floor
+#: row falling into walls that had no pressure)
+DAM_START_P_TOL = 0.01
 #: dam break against the experiments (Martin & Moyce 1952, Koshizuka & Oka 1996), T = t sqrt(2g/a) in
 #: [0.8, 3.4]: the model's front may lead a measured one by up to 25 % and trail it by up to 5 %.  It leads
 #: because the experiments' gate opened in a finite time and their bed had friction (neither is modelled),
 #: so the lead is largest early and grows towards the inviscid limit with resolution (measured at
-#: a / dx = 12.5 / 25 / 50: at most +13 / +19 / +22 %, least -0.6 / +5 / +7 %); the two Martin & Moyce
+#: a / dx = 12.5 / 25 / 50: at most +13 / +20 / +21 %, least -0.3 / +6 / +7 %; +13 / +19 / +22 % and
+#: -0.6 / +5 / +7 % before the walls started at the column's hydrostatic pressure, which moved them by
+#: under 1 %: the start-up transient it removed lasted ~5 ms of the 0.39 s compared); the two Martin & Moyce
 #: column sizes differ by up to 4.4 % themselves in this window (8.6 % over their whole overlap)
 FRONT_EXP_LEAD_TOL = 0.25
 FRONT_EXP_LAG_TOL = 0.05
 #: the surge's speed dZ/dT over T in [2, 3.35] against Martin & Moyce's larger column (the one least
-#: affected by scale effects), relative; measured -3.7 / -2.5 / +2.4 % at the three resolutions
+#: affected by scale effects), relative; measured -5.9 / +2.5 / +1.2 % at the three resolutions (-3.7 / -2.5 /
+#: +3.0 % with the walls starting at rho0 -- the figure recorded here was +2.4 at a / dx = 50 -- so the
+#: start-up alone moves this fit by 2-5 %: its own scatter is of that order, well inside the tolerance)
 FRONT_EXP_SPEED_TOL = 0.10
 #: dam break against measured far-wall pressure (Buchner 2002 at y = 0.2 H; Lobovsky et al. 2014 at 0.1 H and
 #: 0.267 H), H / dx = 40, delta-SPH 0.1, the gauge 1.5 h in front of the wall (the dynamic boundary keeps the
 #: fluid about h off the wall particles, so a gauge on the wall surface reads the gap).  First arrival (the
-#: smoothed pressure first above 0.2 rho g H) within 10 % of the measured one at each sensor (measured at
-#: H / dx = 20 / 40 / 80: -0.4 / -1.2 / +9.2 % at 0.2 H, -0.8 / -4.0 / +1.6 % at 0.1 H, -11 / +3.4 / +11 % at
-#: 0.267 H -- arrival at a sensor above the bed is the run-up's, the least resolved part of the flow).
+#: smoothed pressure first above 0.2 rho g H) within 10 % of the measured one at the sensor nearest the bed
+#: (y <= WALL_BED_SENSOR: the surge's own arrival), within 15 % at the sensors above it, where it is the
+#: run-up's, the least resolved part of the flow: there the 0.2-wide running mean takes in the impact's raw
+#: spikes (-14 to +11 rho g H, their sign changing from run to run), and the figure scatters more than 10 %
+#: between runs of the same physics.  Over run.cfl = 0.18 / 0.19 / 0.2 / 0.21 / 0.22: at 0.1 H +3.0 % in
+#: all five, at 0.2 H +9.1 / +11.5 / +10.7 / +9.1 / +0.3 %, at 0.267 H -6.1 / +6.9 / +6.2 / +9.6 / -13.7 %;
+#: with the walls starting at rho0 (before their hydrostatic start) -3.3 / -4.1 / -4.1 / +3.0 / +3.0 %,
+#: +5.9 / +7.5 / -1.3 / +6.7 / -2.1 % and +3.5 / +7.6 / +3.5 / +5.5 / -13.7 % -- a 10 % tolerance there
+#: failed at cfl 0.22 already.  The first wet reading above 0.2 rho g H, unsmoothed, puts the run-up's
+#: arrival at 0.2 H 1-3 % (rho0 walls) / 1-7 % (hydrostatic walls) after the measured one.  (At H / dx =
+#: 20 / 40 / 80, rho0 walls, cfl 0.2: -0.4 / -1.2 / +9.2 % at 0.2 H, -0.8 / -4.0 / +1.6 % at 0.1 H,
+#: -11 / +3.4 / +11 % at 0.267 H.)
 WALL_ARRIVAL_TOL = 0.10
+WALL_RUNUP_ARRIVAL_TOL = 0.15
+#: the sensors at or below this height (in H) read the surge's arrival, the ones above it the run-up's
+WALL_BED_SENSOR = 0.1
 #: the mean pressure of the quasi-steady run-up, T = t sqrt(g / H) in [3.3, 5.3], within 15 % at Buchner's
-#: sensor and in the mean of Lobovsky's two (the load on the band 0.1 H - 0.267 H): measured +0.8 % and
-#: +2.7 % (-24 / -23 % at H / dx = 20, -6.9 / -4.1 % at 80).  The model's profile is steeper than
-#: Lobovsky's: +25 % at 0.1 H and -23 % at 0.267 H at H / dx = 40 (+23 / -35 % at 80), so each of Lobovsky's
-#: sensors alone is not held to it.
+#: sensor and in the mean of Lobovsky's two (the load on the band 0.1 H - 0.267 H): measured +3.8 % and
+#: +3.1 % (+3.9 to +7.1 % and +2.2 to +4.5 % over run.cfl = 0.18 - 0.22; with the walls starting at rho0
+#: +1.8 % and +2.5 % -- +0.8 / +2.7 % recorded before on another machine -- and -24 / -23 % at H / dx = 20,
+#: -6.9 / -4.1 % at 80).  The model's profile is steeper than Lobovsky's: +26 % at 0.1 H and -22 % at
+#: 0.267 H at H / dx = 40 (+23 / -35 % at 80), so each of Lobovsky's sensors alone is not held to it.
 WALL_PLATEAU_TOL = 0.15
 #: pressure noise, the rms of the raw reading about its 0.2-wide running mean over the plateau, in rho g H:
 #: measured 0.08-0.11 with delta-SPH 0.1 (1.8-1.9 without it, the reason the run uses it)
@@ -135,6 +162,59 @@ def test_couette_2d(xi):
     the continuum xi = 4 gives nu_eff = 0.81 nu here (8-9 % transient error)."""
     s = sphcore.scenes.couette(dim=2, n=20, xi=xi)
     _check_channel(f"Couette 2D xi={s.xi:.5f} n=20", s, (0.02, 0.1, 0.5), COUETTE_TOL)
+
+
+@pytest.mark.parametrize("name, integrator", [("couette", "symplectic"), ("couette", "pec"),
+                                               ("poiseuille", "symplectic")])
+def test_channel_2d_xi_none_runs_as_lattice(name, integrator):
+    """xi=None in 2D is the Scene default, the lattice value: the same run as xi='lattice', bit for bit, and
+    within the tolerance at t = 0.15 s.  (It took its fixed step from xi = 4, above the viscous stability
+    limit, and diverged at t = 0.06-0.12 s.)"""
+    states = []
+    tol = COUETTE_TOL if name == "couette" else POISEUILLE_TRANSIENT_TOL
+    for xi in (None, "lattice"):
+        s = getattr(sphcore.scenes, name)(dim=2, n=20, xi=xi, integrator=integrator)
+        p = s.builder.params
+        sim = sphcore.Simulation(s, threads=THREADS)
+        sim.run(t_end=0.15)
+        if name == "couette":
+            e = _profile_error(sim, lambda y, t: ref.couette_velocity(y, t, p["L"], p["V0"], p["nu"]))
+        else:
+            e = _profile_error(sim, lambda y, t: ref.poiseuille_velocity(y, t, p["L"], p["F"], p["nu"]))
+        states.append(sim.state.by_id())
+        print(f"{name} 2D xi={xi} {integrator}: t = {sim.time:.4f} s ({sim.steps} steps, dt = {s.run.dt:.4g}) "
+              f"relative L2 error = {e:.4%} (tol {tol:.0%})")
+        assert e <= tol
+    for field in ("x", "v", "rho"):
+        assert np.array_equal(getattr(states[0], field), getattr(states[1], field)), field
+
+
+#: the largest supported h/dx: the no-slip plane of the dynamic boundary is 0.53 dx beyond the first wall row
+H_OVER_DX_MAX = 4.0
+
+
+@pytest.mark.parametrize("name, t", [("couette", 0.02), ("poiseuille", 0.1)])
+def test_channel_2d_at_the_largest_h_over_dx(name, t):
+    """h/dx = 4 ('auto' walls 0.529 dx inside the gap: the builders refused it): the transient error falls at
+    every refinement n = 10, 20, 40 with an observed order above MIN_ORDER, and at n = 40 (the kernel
+    support 2h is 0.19 L) the profile meets the tolerance at every time -- a viscosity 10 % off would not."""
+    make = getattr(sphcore.scenes, name)
+    errs = [_channel_errors(make(dim=2, n=n, h_over_dx=H_OVER_DX_MAX), (t,))[0][1] for n in CONVERGENCE_N]
+    orders = [math.log2(errs[i] / errs[i + 1]) for i in range(len(errs) - 1)]
+    print(f"{name} 2D h/dx = {H_OVER_DX_MAX:g} at t = {t}: n = {CONVERGENCE_N}, errors = "
+          f"{', '.join(f'{e:.3e}' for e in errs)}, observed orders = {', '.join(f'{o:.2f}' for o in orders)}")
+    assert all(errs[i + 1] < errs[i] for i in range(len(errs) - 1)) and min(orders) > MIN_ORDER
+    s = make(dim=2, n=CONVERGENCE_N[-1], h_over_dx=H_OVER_DX_MAX)
+    if name == "couette":
+        _check_channel(f"Couette 2D h/dx = {H_OVER_DX_MAX:g} n = {CONVERGENCE_N[-1]}", s, (0.02, 0.1, 0.5),
+                       COUETTE_TOL)
+    else:
+        (t1, (e1, *off1)), (t2, (e2, *off2)) = _channel_errors(s, (0.1, 1.0), NU_SCALES)
+        print(f"Poiseuille 2D h/dx = {H_OVER_DX_MAX:g} n = {CONVERGENCE_N[-1]}: transient t = {t1:.4f} s error "
+              f"{e1:.4%}, steady t = {t2:.4f} s error {e2:.4%}; nu x {NU_SCALES[1]:g} / x {NU_SCALES[2]:g}: "
+              f"transient {off1[0]:.3%} / {off1[1]:.3%}, steady {off2[0]:.3%} / {off2[1]:.3%}")
+        assert e1 <= POISEUILLE_TRANSIENT_TOL and e2 <= POISEUILLE_STEADY_TOL
+        assert all(a > POISEUILLE_TRANSIENT_TOL or b > POISEUILLE_STEADY_TOL for a, b in zip(off1, off2))
 
 
 def test_error_measures_detect_known_defects():
@@ -264,6 +344,45 @@ def test_taylor_green_decay_rate():
 
 
 # --- 5. dam break ----------------------------------------------------------------------------
+@pytest.mark.parametrize("dim", [2, 3])
+def test_dam_break_starts_at_rest_on_its_walls(dim):
+    """The column starts hydrostatic on walls that carry the pressure of their depth: at t = 0 the fluid on
+    the floor and against the left wall (and, 3D, against the side walls) more than 2h from the free face is
+    at rest to DAM_START_ACC_TOL g; and (2D) the gauge at (a/2, 1.5 dx) reads rho0 g (H - 1.5 dx) to
+    DAM_START_P_TOL until half-way to the release wave's arrival, a / (4 c0) = 2 ms.  (With the walls at rho0
+    the floor row was pulled into the floor at 18 g and the gauge fell to 0.56 rho g H by 1.6 ms.)"""
+    s = (sphcore.scenes.dam_break(dim=2) if dim == 2 else
+         sphcore.scenes.dam_break(dim=3, dx=0.025, a=0.2))
+    p, g = s.builder.params, 9.81
+    a, H, dx, h = p["a"], p["column_height"], s.dx, s.h
+    sim = sphcore.Simulation(s, threads=THREADS)
+    acc, _ = sim.evaluate()
+    x = sim.state.x
+    fluid = (sim.state.kind == 0) & (x[:, 0] < a - 2 * h) & (x[:, -1] < H - 2 * h)
+    groups = {"floor row": fluid & (x[:, -1] < dx), "left wall column": fluid & (x[:, 0] < dx)}
+    if dim == 3:
+        groups["side wall columns"] = fluid & ((x[:, 1] < dx) | (x[:, 1] > p["tank_width"] - dx))
+    interior = fluid & (x[:, 0] > 2 * h) & (x[:, -1] > 2 * h)
+    for label, sel in groups.items():
+        worst = np.abs(acc[sel]).max() / g
+        print(f"dam break {dim}D t = 0: {label} ({sel.sum()} particles) max |a| = {worst:.4f} g "
+              f"(column interior {np.abs(acc[interior]).max() / g:.4f} g; tol {DAM_START_ACC_TOL} g)")
+        assert sel.sum() > 0 and worst <= DAM_START_ACC_TOL
+    if dim == 3:
+        return
+    gauge = [[a / 2, 1.5 * dx]]
+    expect = ref.hydrostatic_pressure(1.5 * dx, H, s.physics.rho0, g)
+    window = 0.5 * (a / 2) / s.physics.c0
+    readings = []
+    while sim.time <= window:
+        readings.append(sim.probe(gauge)["p"][0] / expect - 1)
+        sim.step()
+    dev = np.abs(readings).max()
+    print(f"dam break 2D: gauge at (a/2, 1.5 dx) over t in [0, {window * 1e3:.2f} ms] ({len(readings)} steps): "
+          f"max |p / (rho0 g (H - 1.5 dx)) - 1| = {dev:.4%} (tol {DAM_START_P_TOL:.0%})")
+    assert dev <= DAM_START_P_TOL
+
+
 def test_dam_break_2d(tmp_path):
     """2D, a = 0.25 m, column 2a, tank 4a, dx = 0.02 m, to t = 0.3 s (before the surge reaches the wall)."""
     s = sphcore.scenes.dam_break(dim=2, dx=0.02)
@@ -358,7 +477,7 @@ def test_dam_break_2d_wall_pressure_against_buchner_and_lobovsky(tmp_path):
         print(f"wall pressure vs {src} (y = {y:.3f} H): arrival T = {arrival:.2f} (measured {arrival_exp:.2f}, "
               f"{arrival / arrival_exp - 1:+.1%}), plateau P = {model[src]:.3f} (measured {measured[src]:.3f}, "
               f"{model[src] / measured[src] - 1:+.1%}), noise {noise:.3f}")
-        assert abs(arrival / arrival_exp - 1) <= WALL_ARRIVAL_TOL
+        assert abs(arrival / arrival_exp - 1) <= (WALL_ARRIVAL_TOL if y <= WALL_BED_SENSOR else WALL_RUNUP_ARRIVAL_TOL)
         assert noise <= WALL_NOISE_TOL
     assert abs(model["buchner_2002"] / measured["buchner_2002"] - 1) <= WALL_PLATEAU_TOL
     lob = [s for s in sources if s.startswith("lobovsky")]

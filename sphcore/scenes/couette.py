@@ -17,9 +17,16 @@ from ._params import Count, Dim, HOverDx, Intervals, Positive
 
 #: the viscous constant: a number, 'lattice' or None (see couette)
 Xi = Positive | Literal["lattice"] | None
-#: the first wall row's offset in dx, in [-0.5, 1] (beyond: a fluid row inside the wall, or a gap wider
-#: than a lattice spacing between the fluid and the walls), or 'auto'
-WallGap = Annotated[float, Field(ge=-0.5, le=1.0)] | Literal["auto"]
+#: the first wall row's distance beyond the plate surface in dx, in [-1, 1] -- the surface within one
+#: spacing of the first wall row, either side: past 1 a fluid row would be inside the wall (y < 0), past -1
+#: a second wall row inside the gap (y > 0) -- or 'auto'.  (The lower bound was -0.5, the surface no
+#: further behind the first wall row than midway to the second; but dynamic boundary particles put the
+#: no-slip plane lattice_wall_offset beyond the first row, past midway from h/dx = 3.9 (2D) / 3.8 (3D):
+#: 0.529 / 0.557 dx at h/dx = 4, so 'auto' -- stored as the number it resolves to -- failed its own bound
+#: there.  Clamping it to -0.5 would have put the effective walls 0.03 / 0.06 dx off the exact solution's
+#: (2D Couette at h/dx = 4, n = 20: errors 4.4 / 0.87 / 0.28 % at t = 0.02 / 0.1 / 0.5 instead of
+#: 3.8 / 0.54 / 0.18 %).)
+WallGap = Annotated[float, Field(ge=-1.0, le=1.0)] | Literal["auto"]
 
 #: fixed-step coefficient of the viscous limit dt = VISCOUS_DT (4 / xi) h^2 / nu (symplectic integrator;
 #: half of it for pec).  For dv/dt = -lambda v the symplectic scheme is stable for lambda dt <= 2, pec (the
@@ -75,10 +82,10 @@ def channel_scene(name, *, dim, n, L, nu, rho0, h_over_dx, periodic_cells, c0, x
     gap = resolve_wall_gap(wall_gap, dim, h_over_dx, nl)
     dx = L / (int(n) - 2.0 * gap)
     h = h_over_dx * dx
-    xi_value = resolve_xi(xi, dim, h_over_dx)
-    xi_eff = xi_value if xi_value is not None else (4.96333 if dim == 3 else 4.0)
+    # (h / dx, not h_over_dx: the ratio Scene.xi takes the 2D default at, so that xi=None in 2D is 'lattice'
+    # to the last bit, its time step and its run too)
+    xi_value = resolve_xi(xi, dim, h / dx)
     run = dict(run)
-    run.setdefault("dt", viscous_dt(h, nu, c0, xi_eff, run.get("cfl", 0.2), run.get("integrator", "symplectic")))
     if periodic_cells is None:
         periodic_cells = int(math.ceil(4.0 * h_over_dx - 1e-9)) + 1
     length = periodic_cells * dx
@@ -87,9 +94,15 @@ def channel_scene(name, *, dim, n, L, nu, rho0, h_over_dx, periodic_cells, c0, x
     hi = [length, L + t + 2 * dx] + ([length] if dim == 3 else [])
     params = dict(dim=dim, n=int(n), L=L, nu=nu, rho0=rho0, h_over_dx=h_over_dx, periodic_cells=int(periodic_cells),
                   c0=c0, xi=xi, layers=nl, wall_gap=gap, **extra)
-    return Scene(name=name, dim=dim, domain_lo=lo, domain_hi=hi, periodic=[0] if dim == 2 else [0, 2],
-                 h=h, dx=dx, physics=Physics(rho0=rho0, c0=c0, viscosity=rho0 * nu, xi=xi_value, gravity=gravity),
-                 run=Run(t_end=t_end, **run), builder=Builder(name=name, params=params))
+    scene = Scene(name=name, dim=dim, domain_lo=lo, domain_hi=hi, periodic=[0] if dim == 2 else [0, 2],
+                  h=h, dx=dx, physics=Physics(rho0=rho0, c0=c0, viscosity=rho0 * nu, xi=xi_value, gravity=gravity),
+                  run=Run(t_end=t_end, **run), builder=Builder(name=name, params=params))
+    if "dt" in run:
+        return scene
+    # the fixed step from the xi the run will use: the Scene's (xi=None keeps its default, the paper's
+    # 4.96333 in 3D and the lattice value in 2D).  (Was 4 for None in 2D: 0.1 h^2 / nu against the limit
+    # 0.115 (4 / 4.947) = 0.093 h^2 / nu at h/dx = 1.3, and the runs diverged at t = 0.06-0.12 s.)
+    return scene.with_run(dt=viscous_dt(h, nu, c0, scene.xi, scene.run.cfl, scene.run.integrator))
 
 
 def plate_particles(scene, upper_velocity):
@@ -144,20 +157,23 @@ def couette(dim: Dim = 2, n: Intervals = 20, L: Positive = 1e-3, V0: float = 1.2
                       transient errors of 6 % (the continuum 4 would give 0.81 nu and 9 % in 2D),
                       in 2D the lattice value, as 'lattice'; or a number                      ['lattice']
       layers          wall particle rows per plate; None = ceil(2h/dx) (full kernel support)  [None]
-      wall_gap        distance of the first wall row beyond the plate surface, in dx, in [-0.5, 1]
+      wall_gap        distance of the first wall row beyond the plate surface, in dx, in [-1, 1]
                       (negative = inside the gap; 0 = on the surface; 0.5 = surface midway between
-                      fluid and wall rows); 'auto' = -lattice_wall_offset(dim, h_over_dx, layers) ['auto']
+                      fluid and wall rows); 'auto' = -lattice_wall_offset(dim, h_over_dx, layers),
+                      between -0.56 and 0 over the supported h/dx range [1, 4]                ['auto']
       t_end           end time [s]                                                             [0.5]
       **run           any sphcore.Run field (integrator, strategy, ...); dt defaults to the fixed
-                      step viscous_dt = min(0.1 (4/xi) h^2 / nu, 0.2 h / c0) (0.05 for pec)
+                      step viscous_dt = min(0.1 (4/xi) h^2 / nu, 0.2 h / c0) (0.05 for pec), xi the
+                      one the run uses (Scene.xi: with None, the Scene default)
 
     Wall placement: dynamic boundary particles (velocity prescribed, never integrated) enforce no-slip
     not midway between fluid and wall rows but slightly beyond the first wall row: the steady discrete
     Couette problem puts it lattice_wall_offset = 0.011 dx (h/dx = 1.3), 0.065 (1.7), 0.115 (2.0),
-    0.31 (3.0) dx beyond (2D; 3D within 0.01 dx of that), and SPH runs reproduce this (2D, n = 20:
-    0.011 / 0.066 / 0.118 / 0.323).  With the surface midway (wall_gap = 0.5) the steady profile is
-    2.4 % off at h/dx = 1.3; 'auto' moves the first wall rows inside by that offset so the effective
-    walls are at y = 0 and y = L.  Upper wall particles carry v = (V0, 0[, 0]).
+    0.31 (3.0), 0.53 (4.0) dx beyond (2D; 3D within 0.03 dx of that: 0.557 at 4.0), and SPH runs
+    reproduce this (2D, n = 20: 0.011 / 0.066 / 0.118 / 0.323).  With the surface midway
+    (wall_gap = 0.5) the steady profile is 2.4 % off at h/dx = 1.3; 'auto' moves the first wall rows
+    inside by that offset so the effective walls are at y = 0 and y = L.  Upper wall particles carry
+    v = (V0, 0[, 0]).
     """
     c0 = sound_speed(V0, L, nu, c0_factor=c0_factor) if c0 is None else float(c0)
     return channel_scene("couette", dim=dim, n=n, L=L, nu=nu, rho0=rho0, h_over_dx=h_over_dx,

@@ -21,6 +21,10 @@ def dam_break(dim: Dim = 2, dx: Positive = 0.0125, a: Positive = 0.25, column_he
     """Water column [0, a] x [0, 2a] (x [0, tank_width] in 3D) at rest, released at t = 0 in an open tank
     [0, tank_length] x [0, tank_height] with dynamic boundary walls; the domain reaches 1.5 tank_height
     (DualSPHysics' margin above an open tank).  c0 = c0_factor sqrt(2 g H).
+    The column starts at the Tait-consistent hydrostatic density of its depth below H, and so do the wall
+    particles within a kernel support (2h) of it below H (the floor under it and 2h beyond, the left wall,
+    in 3D the side walls beside it), as hydrostatic_tank's walls; the other walls start at rho0.  Every
+    particle's mass is rho dx^dim.
     Defaults: column_height = 2a, tank_length = 4a, tank_height = 3a, tank_width = a (3D).
     The 'front' diagnostic is the largest x of the fluid."""
     from ..scene import Builder, Physics, Run, Scene
@@ -73,10 +77,29 @@ def particles(scene):
     kind = np.zeros(len(x), np.int8)
     kind[n_f:] = 1
     ph = scene.physics
+    # the hydrostatic density of the depth below the column's top H, for the fluid and for the walls the
+    # column rests on and against: the wall particles within a kernel support (2h) of the column -- those its
+    # particles see at t = 0 (the floor under x in [0, a] and a support beyond, the left wall, in 3D the side
+    # walls beside it), below H.  Walls at rho0 (zero pressure) under the column pulled its bottom row into
+    # the floor at 18 g at t = 0 and emptied the floor's pressure to 0.6 rho g H in 2 ms, before the free
+    # face's release wave could arrive (a / (2 c0) = 4 ms): a start-up transient of the boundary, not the
+    # flow.  The other walls (above H, or beyond the column's reach) start at rho0, as no fluid is on them.
+    depth = np.maximum(p["column_height"] - x[:, -1], 0.0)
+    wet = kind == 0
+    wet[n_f:] = _box_distance(walls, clo, chi) < 2.0 * scene.h
     rho = np.full(len(x), ph.rho0)
-    rho[:n_f] = hydrostatic_density(p["column_height"] - fluid[:, -1], ph.rho0, ph.c0, ph.gamma, G)
-    mass = rho * dx ** scene.dim          # consistent with the initial (hydrostatic) density
+    rho[wet] = hydrostatic_density(depth[wet], ph.rho0, ph.c0, ph.gamma, G)
+    # each particle fills its lattice cell, m / rho = dx^dim, walls too (as hydrostatic_tank's); mass
+    # rho0 dx^dim would make m / rho short by the compression
+    mass = rho * dx ** scene.dim
     return {"x": x, "v": np.zeros_like(x), "rho": rho, "mass": mass, "kind": kind}
+
+
+def _box_distance(x, lo, hi):
+    """Euclidean distance of points (N, dim) to the box [lo, hi] (0 inside)."""
+    below = np.maximum(np.asarray(lo) - x, 0.0)
+    above = np.maximum(x - np.asarray(hi), 0.0)
+    return np.sqrt(((below + above) ** 2).sum(axis=1))
 
 
 def estimate(scene):

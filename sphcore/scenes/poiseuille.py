@@ -29,8 +29,9 @@ def poiseuille(dim: Dim = 2, n: Intervals = 20, L: Positive = 1e-3, F: float = 2
                       V = F L^2 / (8 nu) (Morris' rule)                                        [None]
       c0_factor       see c0                                                                   [10]
       xi              viscous constant; 'lattice' = lattice_xi(dim, h_over_dx) (see couette);
-                      None = Scene default (4.96333 3D, 4 2D: steady profile 23 % too fast in
-                      2D at h/dx = 1.3); or a number                                           ['lattice']
+                      None = the Scene default: in 3D the paper's 4.96333 (nu_eff = 0.86 nu on
+                      the h/dx = 1.3 lattice: the steady profile 16 % too fast, 15 % measured
+                      at n = 8), in 2D the lattice value, as 'lattice'; or a number            ['lattice']
       layers          wall rows per plate; None = ceil(2h/dx)                                  [None]
       wall_gap        first wall row beyond the plate surface, in dx; 'auto' = the effective
                       no-slip offset of dynamic boundary particles (see couette)               ['auto']
@@ -39,7 +40,7 @@ def poiseuille(dim: Dim = 2, n: Intervals = 20, L: Positive = 1e-3, F: float = 2
 
     Geometry as :func:`sphcore.scenes.couette`; both walls at rest.  The steady amplitude is
     proportional to 1 / nu_eff, so unlike Couette flow it shows the viscous term's lattice error
-    directly: with xi = 4 (2D) at h/dx = 1.3 the SPH viscosity is 0.81 nu -> 24 % too fast.
+    directly: with the continuum xi = 4 (2D) at h/dx = 1.3 the SPH viscosity is 0.81 nu -> 24 % too fast.
     """
     V = F * L * L / (8.0 * nu)
     c0 = sound_speed(V, L, nu, F=F, c0_factor=c0_factor, scale="F") if c0 is None else float(c0)
