@@ -318,7 +318,8 @@ class Scene(_Strict):
         setting enters (a periodic length of at least 4h(1 + skin))."""
         run = Run.model_validate({**self.run.model_dump(), **changes})   # unknown names refused too
         self._check_periodic_lengths(run)
-        return self.model_copy(update={"run": run})
+        return self.model_copy(update={"run": run}, deep=True)   # (shallow, it shared physics, builder and
+        # particles with the original: an edit of the copy's physics changed both)
 
     def make_particles(self) -> dict[str, np.ndarray]:
         """Materialise the particle arrays: x (N, dim), v (N, dim), rho, mass, kind (int8)."""

@@ -219,8 +219,24 @@ class Diagnostics:
         return out
 
 
+def _own_copy(scene: Scene) -> Scene:
+    """The Simulation's own copy of its scene, validated anew.  A Scene made by ``model_copy(update=...)``
+    skips every check (physics.eta_over_h = 0 ran and wrote a file no reader would open; h/dx = 0.5 was a
+    ZeroDivisionError), and a scene edited after the Simulation was made (through a copy sharing its
+    physics) changed half the run: the equation of state read it live, the kernel constants did not."""
+    import pydantic
+
+    from .scene import validation_message
+
+    try:
+        return Scene.model_validate(scene.model_dump())
+    except pydantic.ValidationError as exc:
+        raise ValueError(f"scene: {validation_message(exc)}") from None
+
+
 class Simulation:
-    """A WCSPH run of one Scene.
+    """A WCSPH run of one Scene (its own validated copy: ``sim.scene``; later edits of the one given do not
+    reach it).
 
     strategy: reftable | atomic | private | gather | stencil (default: the scene's run.strategy).
     ``reftable`` and ``gather`` sum in a fixed order, so their results are bitwise the same for any thread
@@ -244,6 +260,7 @@ class Simulation:
                  threads: Optional[int] = None):
         if not isinstance(scene, Scene):
             raise TypeError(f"scene must be a sphcore.Scene, got {type(scene).__name__}")
+        scene = _own_copy(scene)
         strategy = scene.run.strategy if strategy is None else strategy
         precision = scene.run.precision if precision is None else precision
         if strategy not in STRATEGIES:

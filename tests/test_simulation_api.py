@@ -240,6 +240,30 @@ def test_instruction_set_settings_are_refused_by_name_when_set():
     sim.step(1)
 
 
+def test_a_simulation_owns_a_validated_copy_of_its_scene():
+    """with_run's copy shared physics with the original (a c0 study's edit doubled both), a Simulation read
+    its scene's physics live for the EOS but not for the kernel constants (after an edit it matched neither
+    physics), and a Scene made by model_copy(update=...) ran unchecked (eta_over_h = 0 wrote a file no
+    reader would open; h/dx = 0.5 was a ZeroDivisionError)."""
+    sc = dam()
+    c0 = sc.physics.c0
+    v = sc.with_run(t_end=2.0)
+    v.physics.c0 *= 2
+    assert sc.physics.c0 == c0 and v.physics.c0 == 2 * c0
+    sim = sphcore.Simulation(sc, threads=1)
+    sc.physics.c0 = 3 * c0                                   # edited after the Simulation was made
+    sim.step(20)
+    sc.physics.c0 = c0
+    assert sim.scene.physics.c0 == c0
+    assert same_state(sim, sphcore.Simulation(dam(), threads=1).step(20))
+    for update, words in (({"physics": sc.physics.model_copy(update={"eta_over_h": 0.0})},
+                           "scene: physics.eta_over_h: Input should be greater than 0"),
+                          ({"h": 0.5 * sc.dx}, "scene: h/dx = 0.5 is outside the supported range"),
+                          ({"periodic": [5]}, "scene: periodic")):
+        with pytest.raises(ValueError, match=re.escape(words)):
+            sphcore.Simulation(sc.model_copy(update=update), threads=1)
+
+
 def test_the_diagnostics_take_8_bytes_a_value():
     """(Were Python lists of floats, 32 bytes a value: ~250 bytes a step, 0.25 GB per million steps.)"""
     sim = sphcore.Simulation(dam(), threads=1).step(40)

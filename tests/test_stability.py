@@ -137,13 +137,15 @@ def test_coincident_particles_give_finite_forces(strategy, gap):
     x[1] = x[0] + gap
     x[2] = x[0]
     v = rng.uniform(-1, 1, x.shape)
-    # (from_arrays refuses coincident input: the kernels' r = 0 guard is for pairs that meet during a run, so the
-    # particles go in unchecked, as a state reached by integration would)
+    # (a Scene refuses coincident input: the kernels' r = 0 guard is for pairs that meet during a run, so the
+    # particles go in as a state reached by integration would, through restore_state; domain_lo is 0)
     far = x.copy()
     far[1:3] += [[0.3, 0, 0], [0.4, 0, 0]]
     s = from_arrays(far, v=v, h=0.02, dx=0.02 / 1.3, domain=([0.0] * 3, [1.0] * 3), c0=10.0, viscosity=1e-3)
-    s = s.model_copy(update={"particles": s.particles.model_copy(update={"x": x.tolist()})})
     sim = sphcore.Simulation(s, strategy=strategy)
+    arrays, attrs = sim.checkpoint_state()
+    arrays["x"] = x[arrays["id"]]
+    sim.restore_state(arrays, attrs)
     assert np.array_equal(sim.state.by_id().x, x)
     a, d = sim.evaluate()
     assert np.isfinite(a).all() and np.isfinite(d).all()
