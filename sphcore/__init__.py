@@ -15,6 +15,23 @@ from .simulation import Cancelled, CompressibilityWarning, Simulation, Simulatio
 from .state import ParticleState  # noqa: E402
 
 
+#: submodules imported on first use (h5py, matplotlib): ``sphcore.io`` after ``import sphcore`` was an
+#: AttributeError until load() had run; and the reader's error, which a caller catches
+_LAZY = {"io": ("sphcore.io", None), "plot": ("sphcore.plot", None), "tradeoff": ("sphcore.tradeoff", None),
+         "cli": ("sphcore.cli", None), "ResultsFileError": ("sphcore.io", "ResultsFileError"),
+         "CheckpointError": ("sphcore.io", "CheckpointError")}
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        import importlib
+
+        module, attr = _LAZY[name]
+        mod = importlib.import_module(module)
+        return mod if attr is None else getattr(mod, attr)
+    raise AttributeError(f"module 'sphcore' has no attribute {name!r}")
+
+
 def load(path):
     """Open a results file written by Simulation.run (lazy: frames are read on demand)."""
     from .io import load as _load
@@ -50,5 +67,6 @@ def build_info() -> dict:
             "simd_env_error": "; ".join(errors) or None}
 
 
-__all__ = ["Cancelled", "CompressibilityWarning", "ParticleState", "Physics", "Run", "Scene", "Simulation", "SimulationDiverged",
-           "build_info", "effective_threads", "load", "openmp_info", "probe", "scenes", "__version__"]
+__all__ = ["Cancelled", "CheckpointError", "CompressibilityWarning", "ParticleState", "Physics", "ResultsFileError", "Run",
+           "Scene", "Simulation", "SimulationDiverged", "build_info", "effective_threads", "load", "openmp_info", "probe",
+           "scenes", "__version__"]

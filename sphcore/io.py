@@ -913,19 +913,30 @@ def write_xdmf(path, xmf_path=None) -> Path:
 class Frame:
     """One output frame; the fields (x, v, rho, p, kind, id) are read from disk on first access."""
 
-    __slots__ = ("_path", "_group", "index", "time", "step", "hash", "diagnostic", "_cache")
+    __slots__ = ("_path", "_group", "index", "time", "step", "hash", "diagnostic", "stop", "_cache")
 
-    def __init__(self, path, group, index, time, step, hash, diagnostic):
+    def __init__(self, path, group, index, time, step, hash, diagnostic, stop=False):
         self._path, self._group, self.index = path, group, index
         self.time, self.step, self.hash, self.diagnostic = time, step, hash, diagnostic
+        #: a cancelled run's last state, off the output grid (a resume drops it); diagnostic: a diverged run's
+        self.stop = stop
         self._cache = {}
+
+    def _group_checked(self, f):
+        """The frame's group, if it is still the frame this object was made for: a file rewritten by another
+        run since load() served the new run's fields under the old frame's time."""
+        g = f[self._group]
+        if _plain(g.attrs.get("hash")) != self.hash:
+            raise ResultsFileError(f"{self._path}: frame {self.index} (t = {self.time:.6g}) changed on disk since "
+                                   f"the file was opened (rewritten by another run?); load() it again")
+        return g
 
     def __getattr__(self, name):
         if name in FIELDS:
             cache = object.__getattribute__(self, "_cache")
             if name not in cache:
                 with _reading(object.__getattribute__(self, "_path")) as f:
-                    cache[name] = f[object.__getattribute__(self, "_group")][name][()]
+                    cache[name] = self._group_checked(f)[name][()]
             return cache[name]
         raise AttributeError(name)
 
@@ -934,7 +945,7 @@ class Frame:
         missing = [k for k in FIELDS if k not in self._cache]
         if missing:
             with _reading(self._path) as f:
-                g = f[self._group]
+                g = self._group_checked(f)
                 for k in missing:
                     self._cache[k] = g[k][()]
         return {k: self._cache[k] for k in FIELDS}
@@ -944,7 +955,8 @@ class Frame:
         return frame_hash(self.fields(), self.time, self.step) == self.hash
 
     def __repr__(self):
-        return f"<Frame {self.index} step={self.step} t={self.time:.6g}{' diagnostic' if self.diagnostic else ''}>"
+        return (f"<Frame {self.index} step={self.step} t={self.time:.6g}{' diagnostic' if self.diagnostic else ''}"
+                f"{' stop' if self.stop else ''}>")
 
 
 class Result:
@@ -963,9 +975,9 @@ class Result:
             self._read_metadata(f)
         except (KeyError, RuntimeError, OSError) as exc:   # h5py on metadata that is mid-write or damaged
             raise _unreadable(self.path, exc) from None
-        self.times = np.array([t for _, t, _, _, _ in self._frames], dtype=np.float64)
-        self.steps = np.array([s for _, _, s, _, _ in self._frames], dtype=np.int64)
-        self.hashes = [h for _, _, _, h, _ in self._frames]
+        self.times = np.array([fr[1] for fr in self._frames], dtype=np.float64)
+        self.steps = np.array([fr[2] for fr in self._frames], dtype=np.int64)
+        self.hashes = [fr[3] for fr in self._frames]
         self._diagnostics = None
         self._scene = None
         self._mass = None
@@ -981,7 +993,7 @@ class Result:
                 if "hash" not in a:   # a frame cut off mid-write
                     continue
                 self._frames.append((f"/frames/{name}", float(a["time"]), int(a["step"]), _plain(a["hash"]),
-                                     bool(a.get("diagnostic", False))))
+                                     bool(a.get("diagnostic", False)), bool(a.get("stop", False))))
             tg = f.get("timings")
             self.timings = {k: float(v) for k, v in tg.attrs.items()} if tg is not None else {}
             cps = f.get("checkpoints")
@@ -998,13 +1010,19 @@ class Result:
     n_particles = property(lambda self: self.attrs.get("n_particles"))
     version = property(lambda self: self.attrs.get("sphcore_version"))
 
+    def _json_attr(self, name: str, default: str):
+        try:
+            return json.loads(self.attrs.get(name) or default)
+        except (TypeError, ValueError) as exc:    # (a damaged attribute was a JSONDecodeError, `info` a traceback)
+            raise ResultsFileError(f"{self.path}: attribute {name!r} is not valid JSON ({exc})") from None
+
     @property
     def provenance(self) -> dict:
-        return json.loads(self.attrs.get("provenance") or "{}")
+        return self._json_attr("provenance", "{}")
 
     @property
     def resumes(self) -> list:
-        return json.loads(self.attrs.get("resumes") or "[]")
+        return self._json_attr("resumes", "[]")
 
     @property
     def scene(self):
@@ -1013,7 +1031,13 @@ class Result:
 
             if "scene_json" not in self.attrs:
                 raise ResultsFileError(f"{self.path}: attribute 'scene_json' missing (a damaged file)")
-            self._scene = Scene.model_validate_json(self.attrs["scene_json"])
+            try:
+                self._scene = Scene.model_validate_json(self.attrs["scene_json"])
+            except ValueError as exc:    # (pydantic's multi-line text reached `sphcore probe`)
+                from .scene import validation_message
+
+                why = validation_message(exc) if hasattr(exc, "errors") else str(exc)
+                raise ResultsFileError(f"{self.path}: attribute 'scene_json' is not a valid scene ({why})") from None
         return self._scene
 
     @property
@@ -1027,7 +1051,11 @@ class Result:
     @property
     def excluded(self) -> dict:
         """The fluid particles removed from the run after leaving the domain (run.max_out_fraction):
-        id (k,), step (k,), t (k,), x (k, dim), v (k, dim) at removal; k = 0 when none left."""
+        id (k,), step (k,), t (k,), x (k, dim), v (k, dim) at removal; k = 0 when none left.  A particle
+        leaves in the step after `step`: (step, t, x, v) is the last state that held it, so the frame of
+        that step (if one was written) still shows it, just outside the domain."""
+        if self.dim not in (2, 3):
+            raise ResultsFileError(f"{self.path}: attribute 'dim' is {self.dim!r}, not 2 or 3 (a damaged file)")
         d = int(self.dim)
         with _reading(self.path) as f:
             eg = f.get("excluded")
@@ -1062,8 +1090,8 @@ class Result:
         if not -n <= k < n:
             raise IndexError(f"frame {k} out of range: the file has {n} frames")
         k %= n
-        group, t, s, h, diag = self._frames[k]
-        return Frame(self.path, group, k, t, s, h, diag)
+        group, t, s, h, diag, stop = self._frames[k]
+        return Frame(self.path, group, k, t, s, h, diag, stop)
 
     def __getitem__(self, k):
         """``result[k]`` one frame (negative counts from the end); ``result[a:b:c]`` a list of frames."""

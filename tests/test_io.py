@@ -685,3 +685,64 @@ def test_a_broken_state_is_written_only_as_the_diagnostic_frame(tmp_path):
     regular = [res[k] for k in range(len(res)) if not res[k].diagnostic]
     assert [f.step for f in regular] == [0] and res[-1].diagnostic and res[-1].step == 2
     assert all(500 <= f.rho.min() and f.rho.max() <= 1500 for f in regular)
+
+
+def test_a_frame_read_after_its_file_was_rewritten_is_refused(tmp_path):
+    """A Result opened before another run rewrote its file served the new run's fields under the old
+    frame's time (518 particles became 218 at t = 0.15, with no word): the frame's hash is compared."""
+    path = str(tmp_path / "rw.h5")
+    sphcore.Simulation(dam2(), threads=1).run(t_end=0.02, output=path, every=0.005)
+    res = sphcore.load(path)
+    kept, later = res[1], res[2]
+    n0 = kept.x.shape[0]                                       # read before: cached, still the old run's
+    sphcore.Simulation(box3(), threads=1).run(max_steps=3, output=path, every=1e-9)
+    assert kept.x.shape[0] == n0
+    for read in (lambda: later.x, later.fields, lambda: kept.rho):
+        with pytest.raises(sio.ResultsFileError, match=r"frame \d .*changed on disk since the file was opened"):
+            read()
+    assert sphcore.load(path)[2].x.shape == (6 ** 3, 3)       # opened again: the new run's
+
+
+def test_damaged_attributes_are_a_results_file_error(tmp_path, capsys):
+    """A damaged scene_json was pydantic's multi-line error (also from `sphcore probe`), a damaged provenance
+    a JSONDecodeError (`sphcore info` a traceback), a file without 'dim' a TypeError in `excluded`."""
+    import shutil
+
+    from sphcore import cli
+
+    good = tmp_path / "good.h5"
+    sphcore.Simulation(dam2(), threads=1).run(t_end=0.01, output=str(good), every=0.005)
+    cases = (("scene_json", '{"name": "dam_br', lambda r: r.scene, "not a valid scene"),
+             ("provenance", '{"cpu": ', lambda r: r.provenance, "attribute 'provenance' is not valid JSON"),
+             ("resumes", "[{", lambda r: r.resumes, "attribute 'resumes' is not valid JSON"),
+             ("dim", None, lambda r: r.excluded, "attribute 'dim' is None, not 2 or 3"))
+    for i, (attr, value, read, words) in enumerate(cases):
+        bad = tmp_path / f"bad{i}.h5"
+        shutil.copy(good, bad)
+        with h5py.File(bad, "r+") as f:
+            if value is None:
+                del f.attrs[attr]
+            else:
+                f.attrs[attr] = value
+        with pytest.raises(sio.ResultsFileError, match=re.escape(words)):
+            read(sphcore.load(bad))
+        cmd = ["probe", str(bad), "--at", "0.1,0.05"] if attr == "scene_json" else ["info", str(bad)]
+        assert cli.main(cmd) == cli.EXIT_USAGE, cmd
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and words in err and "Traceback" not in err, err
+
+
+def test_a_cancelled_runs_stop_frame_is_marked_and_the_reader_is_reachable(tmp_path):
+    """The off-grid frame a cancel writes carried attrs['stop'] that Frame did not expose; sphcore.io and
+    ResultsFileError were not reachable after `import sphcore` alone."""
+    path = str(tmp_path / "c.h5")
+    sim = sphcore.Simulation(dam2(), threads=1)
+    with pytest.raises(sphcore.Cancelled):
+        sim.run(t_end=0.05, output=path, every=0.02, cancel=lambda: sim.steps >= 7)
+    res = sphcore.load(path)
+    assert [fr.stop for fr in res] == [False] * (len(res) - 1) + [True], [repr(fr) for fr in res]
+    assert res[-1].step == 7 and "stop" in repr(res[-1]) and not res[-1].diagnostic
+    out = subprocess.run([sys.executable, "-c", "import sphcore; print(sphcore.io.load is sphcore.io.load, "
+                          "issubclass(sphcore.ResultsFileError, ValueError), callable(sphcore.plot.plot_frame))"],
+                         capture_output=True, text=True)
+    assert out.returncode == 0 and out.stdout.split() == ["True"] * 3, out.stderr
