@@ -1246,7 +1246,8 @@ class Simulation:
         ``support``, the kernel sum (~1 in the fluid, ~1/2 on a free surface, 0 in air: values NaN)."""
         from .probe import Gauges
 
-        st = self.state
+        with self._exclusive("probe", whole=False):    # (a refusal named Simulation.state)
+            st = self.state
         return Gauges(self.scene).read(st.x, st.rho, st.p, st.v, st.mass, st.kind, points, fields, kinds)
 
     def surface_height(self, at, *, axis: Optional[int] = None) -> np.ndarray:
@@ -1255,7 +1256,8 @@ class Simulation:
         >= 1/2.  NaN where the line meets no fluid."""
         from .probe import Gauges
 
-        st = self.state
+        with self._exclusive("surface_height", whole=False):
+            st = self.state
         return Gauges(self.scene).heights(st.x, st.rho, st.mass, st.kind, at, axis)
 
     def front(self) -> float:

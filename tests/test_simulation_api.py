@@ -378,10 +378,12 @@ def test_every_method_and_view_is_refused_from_another_thread_while_one_runs(mon
         calls = {"pairs": sim.pairs, "state": lambda: sim.state, "probe": lambda: sim.probe([[0.1, 0.05]]),
                  "energy": sim.energy, "front": sim.front, "wall_penetrations": sim.wall_penetrations,
                  "frame_fields": sim.frame_fields, "checkpoint_state": sim.checkpoint_state,
-                 "copy": lambda: copy.deepcopy(sim)}
-        for name, call in calls.items():
-            with pytest.raises(RuntimeError, match=r"Simulation\.\w+: another thread is stepping"):
+                 "surface_height": lambda: sim.surface_height([0.1])}
+        for name, call in calls.items():      # (each names itself: probe and surface_height said "state")
+            with pytest.raises(RuntimeError, match=rf"Simulation\.{name}: another thread is stepping"):
                 call()
+        with pytest.raises(RuntimeError, match=r"Simulation\.\w+: another thread is stepping"):
+            copy.deepcopy(sim)
     finally:
         stop.set()
         t.join(60)
