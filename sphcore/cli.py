@@ -683,7 +683,11 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--size", help="WIDTHxHEIGHT in pixels (default 1200x800; series 1200x900)")
     pl.set_defaults(func=cmd_plot)
 
-    pr = sub.add_parser("probe", help="gauges: fields at points and free-surface heights over time, as CSV")
+    pr = sub.add_parser("probe", help="gauges: fields at points and free-surface heights over time, as CSV",
+                        description="CSV columns, SI units: t [s]; p [Pa] (relative to the rho0 state: 0 on a free "
+                                    "surface); rho [kg/m^3]; v_x, v_y, v_z [m/s]; support, the kernel sum (no unit; "
+                                    "~1 in the fluid, 0 in air, where the values are NaN); height [m] (the free "
+                                    "surface's vertical coordinate). Gauge locations (--at, --height) in m.")
     pr.add_argument("file")
     pr.add_argument("--at", action="append", default=[], metavar="X,Y[,Z]",
                     help="a point gauge (repeat for more); reads --field by SPH interpolation of the fluid "

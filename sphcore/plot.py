@@ -8,6 +8,7 @@ shown as they are, 3D runs projected onto the x-z plane (gravity points along th
 """
 from __future__ import annotations
 
+import numbers
 import warnings
 from pathlib import Path
 from typing import Union
@@ -16,6 +17,47 @@ import numpy as np
 
 #: field name (and aliases) -> (label, function of a Frame giving one value per particle)
 FIELD_ALIASES = {"pressure": "p", "density": "rho", "velocity": "v", "speed": "v", "|v|": "v"}
+#: a picture's width and height in pixels, each side (the CLI's --size has the same limits: parse_size)
+SIZE_RANGE = (50, 20000)
+#: dots per inch: the picture is ``size`` pixels whatever the dpi, which scales the text and the lines
+#: against it (a 10-point label is 10 x dpi / 72 pixels high: 1.4 at 10 dpi, 139 at 1000; FreeType
+#: fails below 4, and at 1e5 the renderer ran out of memory)
+DPI_RANGE = (10, 1000)
+
+
+def check_size(size, name: str = "size") -> tuple:
+    """(width, height) in whole pixels, each in SIZE_RANGE, or a one-line ValueError naming ``name``."""
+    lo, hi = SIZE_RANGE
+    try:
+        w, h = size
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: expected (width, height) in pixels, e.g. (1200, 800), got {size!r}") from None
+    for v in (w, h):
+        if isinstance(v, (bool, np.bool_)) or not isinstance(v, numbers.Real) or not float(v).is_integer():
+            raise ValueError(f"{name}: width and height must be whole numbers of pixels in {lo}..{hi}, got {size!r}")
+    w, h = int(w), int(h)
+    if not (lo <= w <= hi and lo <= h <= hi):
+        raise ValueError(f"{name}: {w}x{h} pixels is outside {lo}..{hi}")
+    return w, h
+
+
+def check_dpi(dpi, name: str = "dpi") -> float:
+    """Dots per inch in DPI_RANGE, or a one-line ValueError naming ``name`` (0 was a ZeroDivisionError)."""
+    lo, hi = DPI_RANGE
+    if isinstance(dpi, (bool, np.bool_)) or not isinstance(dpi, numbers.Real) or not lo <= float(dpi) <= hi:
+        raise ValueError(f"{name}: expected a number of dots per inch in {lo}..{hi}, got {dpi!r}")
+    return float(dpi)
+
+
+def _check_out(out: Path, res=None, name: str = "out") -> Path:
+    """The picture's path, before any drawing: not the results file it is drawn from, and a file that can be
+    written (a missing or read-only directory was matplotlib's FileNotFoundError after the drawing)."""
+    from .io import check_writable
+
+    if res is not None:
+        _not_the_results(out, res)
+    check_writable(out, name)
+    return out
 
 
 def check_image_path(path, name: str = "out") -> Path:
@@ -69,9 +111,8 @@ def _figure(size, dpi):
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    w, h = size
-    if not (w > 0 and h > 0):
-        raise ValueError(f"size: width and height must be > 0, got {w}x{h}")
+    w, h = check_size(size)
+    dpi = check_dpi(dpi)
     fig = Figure(figsize=(w / dpi, h / dpi), dpi=dpi)
     FigureCanvasAgg(fig)
     return fig
@@ -91,20 +132,21 @@ def parse_size(text: str) -> tuple:
         w, h = (int(s) for s in str(text).lower().split("x"))
     except ValueError:
         raise ValueError(f"size: expected WIDTHxHEIGHT in pixels (e.g. 1200x800), got {text!r}") from None
-    if w < 50 or h < 50 or w > 20000 or h > 20000:
-        raise ValueError(f"size: {w}x{h} pixels is outside 50..20000")
-    return w, h
+    return check_size((w, h))
 
 
 def plot_frame(result, frame: int = -1, field: str = "p", out: Union[str, Path, None] = None,
                size=(1200, 800), dpi: int = 100, cmap: str = "viridis") -> Path:
     """Particles of one frame coloured by ``field`` (p, rho, v = |v|, vx, vy, vz, kind, id); walls grey.
-    Writes a PNG of exactly ``size`` pixels and returns its path."""
+    Writes a PNG of exactly ``size`` pixels (each side 50..20000) and returns its path; ``dpi`` (10..1000)
+    scales the text and lines against them."""
+    size, dpi = check_size(size), check_dpi(dpi)     # all before any drawing (was: errors after it, or none)
     if out is not None:
-        out = check_image_path(out, "out")      # before any drawing (was: matplotlib's error after it)
+        out = check_image_path(out, "out")
     res = _open(result)
     if len(res) == 0:
         raise ValueError(f"{res.path}: the file holds no frames")
+    out = _check_out(Path(out) if out is not None else Path(res.path).with_suffix(".png"), res)
     fr = res.frame(frame)
     values, label = _field_values(fr, field)
     x = np.asarray(fr.x, dtype=np.float64)
@@ -136,7 +178,11 @@ def plot_frame(result, frame: int = -1, field: str = "p", out: Union[str, Path, 
     pts = max(0.5, 0.9 * dx * min(sx, sy) * 72.0 / dpi)
     s = pts**2
     wall = kind != 0
-    order = np.argsort(x[:, 1]) if dim == 3 else slice(None)   # 3D: draw the far side (large y) first
+    # 3D, the x-z projection: x to the right and z up make y point into the picture (right-handed), so the
+    # viewer looks along +y from y = -inf; the far side (large y) is drawn first and the near side (small y)
+    # over it (was: ascending y, the far side drawn over the near one).  Walls and fluid are drawn in two
+    # layers, each in this order.
+    order = np.argsort(-x[:, 1], kind="stable") if dim == 3 else slice(None)
     xs, vals, walls = x[order], values[order], wall[order]
     if walls.any():
         ax.scatter(xs[walls, 0], xs[walls, ax_h], s=s, c="0.6", marker="s", linewidths=0, label="walls")
@@ -161,7 +207,6 @@ def plot_frame(result, frame: int = -1, field: str = "p", out: Union[str, Path, 
     name = res.attrs.get("scene", "")
     tag = " (diagnostic: last state of a diverged run)" if fr.diagnostic else ""
     ax.set_title(f"{name}  t = {fr.time:.4g} s  step {fr.step}  frame {fr.index}/{len(res) - 1}{tag}")
-    out = _not_the_results(Path(out) if out is not None else Path(res.path).with_suffix(".png"), res)
     fig.savefig(out, dpi=dpi)
     return out
 
@@ -172,13 +217,16 @@ SERIES = (("ke", "kinetic energy [J]"), ("energy", "energy [J]"), ("vmax", "max 
 
 def plot_series(result, out: Union[str, Path, None] = None, size=(1200, 900), dpi: int = 100) -> Path:
     """Diagnostics over simulated time: kinetic energy, the energy budget (if recorded), max |v|, density
-    range, dt, front (if any)."""
+    range, dt, front (if any).  ``size`` in pixels (each side 50..20000), ``dpi`` 10..1000, as plot_frame."""
+    size, dpi = check_size(size), check_dpi(dpi)
     if out is not None:
         out = check_image_path(out, "out")
     res = _open(result)
     d = res.diagnostics
     if "t" not in d or len(d["t"]) == 0:
         raise ValueError(f"{res.path}: the file holds no diagnostics")
+    out = _check_out(Path(out) if out is not None
+                     else Path(res.path).with_name(Path(res.path).stem + "_series.png"), res)
     t = np.asarray(d["t"])
     panels = [(k, lab) for k, lab in SERIES
               if k in d or (k == "rho" and "rho_min" in d) or (k == "energy" and "e_total" in d)]
@@ -205,16 +253,26 @@ def plot_series(result, out: Union[str, Path, None] = None, size=(1200, 900), dp
         ax.grid(True, alpha=0.3)
     axes[-1].set_xlabel("t [s]")
     fig.suptitle(f"{res.attrs.get('scene', '')}: {len(t)} steps, status {res.status}")
-    out = _not_the_results(Path(out) if out is not None
-                           else Path(res.path).with_name(Path(res.path).stem + "_series.png"), res)
     fig.savefig(out, dpi=dpi)
     return out
+
+
+#: a gauge column's quantity -> its axis label, with the unit (see sphcore.probe: SI, as the scene)
+GAUGE_UNITS = {"p": "p [Pa]", "rho": "rho [kg/m^3]", "v_x": "v_x [m/s]", "v_y": "v_y [m/s]", "v_z": "v_z [m/s]",
+               "support": "support (kernel sum)", "height": "height [m]"}
+
+
+def _gauge_label(qty: str) -> str:
+    return GAUGE_UNITS.get(qty, qty)
 
 
 def plot_gauges(columns: list, data: np.ndarray, out: Union[str, Path], title: str = "", size=(1200, 800),
                 dpi: int = 100) -> Path:
     """Gauge series over time (``sphcore probe --plot``): one panel per quantity (p, rho, v_x, ..., support,
-    height), one line per gauge; ``columns`` and ``data`` as sphcore.probe.column_names / table give them."""
+    height), one line per gauge; ``columns`` and ``data`` as sphcore.probe.column_names / table give them.
+    ``size`` and ``dpi`` as plot_frame's."""
+    size, dpi = check_size(size), check_dpi(dpi)
+    out = _check_out(check_image_path(out, "out"))
     data = np.asarray(data, dtype=np.float64)
     t = data[:, 0]
     groups: dict = {}
@@ -226,16 +284,16 @@ def plot_gauges(columns: list, data: np.ndarray, out: Union[str, Path], title: s
     for ax, (qty, cols) in zip(axes, groups.items()):
         for where, k in cols:
             ax.plot(t, data[:, k], label=where)   # NaN (a dry gauge) leaves a gap
-        ax.set_ylabel(qty, fontsize="small")
+        ax.set_ylabel(_gauge_label(qty), fontsize="small")
         ax.grid(True, alpha=0.3)
         if len(cols) > 1:
             ax.legend(loc="best", fontsize="x-small")
     axes[-1].set_xlabel("t [s]")
     if title:
         fig.suptitle(title)
-    out = Path(out)
     fig.savefig(out, dpi=dpi)
     return out
 
 
-__all__ = ["FIELDS", "parse_size", "plot_frame", "plot_gauges", "plot_series"]
+__all__ = ["DPI_RANGE", "FIELDS", "SIZE_RANGE", "check_dpi", "check_size", "parse_size", "plot_frame", "plot_gauges",
+           "plot_series"]

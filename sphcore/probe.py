@@ -22,9 +22,16 @@ meant to average in; ``kinds="all"`` reads them too.  The dynamic boundary also 
 the wall particles, so a gauge on the wall surface reads that gap (S ~ 0.3): read a wall sensor 1.5 h in
 front of the wall, where S ~ 1, as the far-wall pressure validation does.
 
+Units are the scene's, SI: t [s]; p [Pa], the Tait equation's pressure, relative to the reference state (0 at
+rho = rho0: a gauge pressure, 0 on a free surface, negative under tension); rho [kg/m^3]; v [m/s], one
+component per axis; support, the kernel sum, is a pure number (1 in the fluid); height [m], the surface's
+coordinate on the vertical axis (in the domain's coordinates, not a depth above the floor); gauge locations [m].
+``sphcore probe``'s CSV columns (t, p@(x,y), rho@..., v_x@..., support@..., height@(x)) are the same quantities.
+
 The neighbour search is scipy's cKDTree: one sparse distance matrix between the gauges and the particles,
 with the periodic axes as its toroidal box (a non-periodic axis gets a box six kernel supports wider than
-the span of the particles and gauges, so nothing wraps).  It is post-processing, off the step's path, where a well-kept
+the span of the gauges, so nothing wraps, and only the particles within a kernel support of that span go into the
+tree, so a stray one far away changes nothing).  It is post-processing, off the step's path, where a well-kept
 library serves better than the kernels' cell lists, which are built for the particles' own pairs.
 """
 from __future__ import annotations
@@ -51,13 +58,32 @@ def wendland(r, h: float, dim: int):
     return _kernel_norm(dim, h) * t**4 * (4.0 * q + 1.0)
 
 
+def _numbers(value, name: str, what: str) -> np.ndarray:
+    """``value`` as a float64 array, or a ValueError naming ``name``: it is required (None) or must be
+    numbers (a string, a bool, a None inside: numpy read those as numbers or NaN, and the complaint was then
+    about a NaN the caller never gave)."""
+    if value is None:
+        raise ValueError(f"{name} is required: {what}")
+    if isinstance(value, np.ndarray) and value.dtype.kind in "iuf":   # (the usual case, without the scan)
+        return value.astype(np.float64)
+    try:
+        items = np.array(value, dtype=object).reshape(-1)
+        if any(v is None or isinstance(v, (str, bytes, bool, np.bool_)) for v in items):
+            raise TypeError
+        return np.array(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be numbers: {what}, got {_short(value)}") from None
+
+
+def _short(value) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
 def check_points(points, dim: int, domain_lo, domain_hi, periodic=(), name: str = "points") -> np.ndarray:
     """Gauge positions as a (P, dim) float64 array inside the domain (periodic axes wrapped into it), or a
     ValueError naming the entry, its value and the limit."""
-    try:
-        pts = np.array(points, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be numbers, a ({dim},) point or a (P, {dim}) array") from None
+    pts = _numbers(points, name, f"a ({dim},) point or a (P, {dim}) array")
     if pts.ndim == 1 and pts.shape[0] == dim:
         pts = pts[None, :]
     if pts.ndim != 2 or pts.shape[1] != dim:
@@ -84,13 +110,19 @@ def check_points(points, dim: int, domain_lo, domain_hi, periodic=(), name: str 
 
 
 def check_fields(fields) -> tuple:
+    """The fields a gauge reads as a tuple (a single name will do), or a ValueError naming the valid ones."""
     if isinstance(fields, str):
         fields = (fields,)
-    fields = tuple(fields)
-    unknown = [f for f in fields if f not in PROBE_FIELDS]
-    if unknown or not fields:
-        raise ValueError(f"fields: {unknown[0] if unknown else 'none'!r} is not a gauge field; choose from "
-                         f"{list(PROBE_FIELDS)}")
+    try:
+        fields = tuple(fields) if fields is not None else ()
+    except TypeError:
+        raise ValueError(f"fields: expected a field name or a sequence of them from {list(PROBE_FIELDS)}, "
+                         f"got {_short(fields)}") from None
+    if not fields:   # (was: "fields: 'none' is not a gauge field")
+        raise ValueError(f"fields: at least one field is needed; choose from {list(PROBE_FIELDS)}")
+    unknown = [f for f in fields if not isinstance(f, str) or f not in PROBE_FIELDS]
+    if unknown:
+        raise ValueError(f"fields: {unknown[0]!r} is not a gauge field; choose from {list(PROBE_FIELDS)}")
     return fields
 
 
@@ -101,22 +133,36 @@ def check_kinds(kinds) -> str:
 
 
 def _pairs(x, pts, h, domain_lo, domain_hi, periodic):
-    """(gauge index, particle index, distance) of every particle within 2h of a gauge."""
+    """(gauge index, particle index, distance) of every particle within 2h of a gauge.
+
+    Only particles that can be within 2h of a gauge go into the tree: finite positions that lie, on every
+    non-periodic axis, within 2h of the gauges' extent.  The tree's coordinates are then taken relative to
+    that window (periodic axes: to the domain's lower corner), so a stray particle far away -- a diverged
+    run's, at 1e15 -- neither takes part nor costs the others their precision (it was: the tree's origin
+    moved to the smallest particle coordinate, and the readings at every gauge drifted, then went wrong)."""
     from scipy.spatial import cKDTree
 
+    x = np.asarray(x, dtype=np.float64)
+    pts = np.asarray(pts, dtype=np.float64)
     dim = pts.shape[1]
     lo = np.asarray(domain_lo, dtype=np.float64)
     hi = np.asarray(domain_hi, dtype=np.float64)
     support = 2.0 * h
+    near = np.isfinite(x).all(axis=1)
     shift = np.empty(dim)
     box = np.empty(dim)
     for a in range(dim):
         if a in periodic:
             shift[a], box[a] = lo[a], hi[a] - lo[a]
-        else:   # room on both sides, and a wrap-around gap wider than the kernel support
-            span = max(hi[a], float(x[:, a].max(initial=hi[a]))) - min(lo[a], float(x[:, a].min(initial=lo[a])))
-            shift[a] = min(lo[a], float(x[:, a].min(initial=lo[a]))) - 2.0 * support
-            box[a] = span + 6.0 * support
+        else:   # the gauges' extent and a support either side; a wrap-around gap wider than the support
+            g_lo, g_hi = float(pts[:, a].min()), float(pts[:, a].max())
+            near &= (x[:, a] >= g_lo - support) & (x[:, a] <= g_hi + support)
+            shift[a] = g_lo - 2.0 * support
+            box[a] = (g_hi - g_lo) + 6.0 * support
+    idx = np.flatnonzero(near)
+    if len(idx) == 0:
+        z = np.zeros(0, np.int64)
+        return z, z.copy(), np.zeros(0)
 
     def local(y):
         u = y - shift
@@ -126,10 +172,10 @@ def _pairs(x, pts, h, domain_lo, domain_hi, periodic):
         return u
 
     tp = cKDTree(local(pts), boxsize=box)
-    tx = cKDTree(local(np.asarray(x, dtype=np.float64)), boxsize=box)
+    tx = cKDTree(local(x[idx]), boxsize=box)
     m = tp.sparse_distance_matrix(tx, support, output_type="ndarray")
     keep = m["v"] < support
-    return m["i"][keep].astype(np.int64), m["j"][keep].astype(np.int64), m["v"][keep]
+    return m["i"][keep].astype(np.int64), idx[m["j"][keep]].astype(np.int64), m["v"][keep]
 
 
 def interpolate(x, volume, values: dict, points, *, h: float, domain_lo, domain_hi, periodic=()) -> dict:
@@ -143,12 +189,15 @@ def interpolate(x, volume, values: dict, points, *, h: float, domain_lo, domain_
     dim = pts.shape[1]
     n_p = pts.shape[0]
     periodic = tuple(periodic)
+    if not np.isfinite(pts).all():   # (a NaN gauge made the tree's box NaN)
+        k = int(np.flatnonzero(~np.isfinite(pts).all(axis=1))[0])
+        raise ValueError(f"points[{k}] must be finite, got {pts[k].tolist()}")
     ok = np.isfinite(x).all(axis=1) if x.ndim == 2 else np.ones(len(x), bool)
     if not ok.all():   # a diverged run's last frame: particles without a position are nowhere near a gauge
         x = x[ok]
         volume = np.asarray(volume)[ok]
         values = {k: np.asarray(a)[ok] for k, a in values.items()}
-    if len(x) == 0:
+    if len(x) == 0 or n_p == 0:
         gi = gj = np.zeros(0, np.int64)
         r = np.zeros(0)
     else:
@@ -182,10 +231,8 @@ def _column_points(scene, at, axis: int, name: str):
     """Sample points dx/4 apart along the vertical line through each gauge location ``at``."""
     d = scene.dim
     others = [a for a in range(d) if a != axis]
-    try:
-        loc = np.array(at, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be numbers") from None
+    loc = _numbers(at, name, f"the height gauges' horizontal location{'s' if d > 2 else ''}, "
+                             f"{d - 1} coordinate{'s' if d > 2 else ''} (axes {others}) per gauge")
     if d == 2 and loc.ndim == 0:
         loc = loc.reshape(1, 1)
     elif loc.ndim == 1 and (d == 2 or loc.shape[0] == d - 1):
@@ -246,12 +293,17 @@ class Gauges:
         return interpolate(np.asarray(x)[sel], (np.asarray(mass) / np.asarray(rho))[sel], vals, pts,
                            h=sc.h, domain_lo=sc.domain_lo, domain_hi=sc.domain_hi, periodic=sc.periodic)
 
-    def heights(self, x, rho, mass, kind, at, axis: Optional[int] = None) -> np.ndarray:
+    def height_axis(self, axis: Optional[int] = None) -> int:
+        """The axis heights are measured along (default: against gravity), or a ValueError."""
         sc = self.scene
         axis = vertical_axis(sc) if axis is None else axis
         if isinstance(axis, bool) or not isinstance(axis, (int, np.integer)) or not 0 <= axis < sc.dim:
             raise ValueError(f"axis must be an axis index in [0, {sc.dim - 1}], got {axis!r}")
-        pts, z, loc = _column_points(sc, at, int(axis), "at")
+        return int(axis)
+
+    def heights(self, x, rho, mass, kind, at, axis: Optional[int] = None) -> np.ndarray:
+        sc = self.scene
+        pts, z, loc = _column_points(sc, at, self.height_axis(axis), "at")
         fl = np.asarray(kind) == 0
         s = interpolate(np.asarray(x)[fl], (np.asarray(mass) / np.asarray(rho))[fl], {}, pts, h=sc.h,
                         domain_lo=sc.domain_lo, domain_hi=sc.domain_hi, periodic=sc.periodic)["support"]
@@ -259,37 +311,69 @@ class Gauges:
         return np.array([_surface(s[k], z) for k in range(loc.shape[0])])
 
 
+def _frame_indices(frames, n: int):
+    """The frames a series reads: all (None), a slice, an index or a sequence of indices (negative ones from
+    the end).  An index must be an int, as Result.frame takes it: a float, a bool or a string is a TypeError
+    (they were truncated: frames=2.9 read frame 2, True frame 1, "1" frame 1); out of range a ValueError."""
+    if frames is None:
+        return range(n)
+    if isinstance(frames, slice):
+        try:
+            return range(*frames.indices(n))
+        except TypeError:
+            raise TypeError(f"frames: a slice's start, stop and step must be ints or None, got {frames!r}") from None
+        except ValueError as exc:   # a zero step
+            raise ValueError(f"frames: {exc}, got {frames!r}") from None
+    single = isinstance(frames, (str, bytes)) or not np.iterable(frames)
+    items = [frames] if single else list(frames)
+    for k in items:
+        if isinstance(k, (bool, np.bool_)) or not isinstance(k, (int, np.integer)):
+            raise TypeError(f"frames: a frame index must be an int (frames takes an int, a slice or a sequence of "
+                            f"ints), got {type(k).__name__} {_short(k)}")
+    idx = [int(k) for k in items]
+    bad = [k for k in idx if not -n <= k < n]
+    if bad:
+        raise ValueError(f"frames: index {bad[0]} out of range, the file has {n} frames")
+    return idx
+
+
 def series(result, points=None, fields=("p",), *, kinds="fluid", heights=None, axis=None,
            frames: Optional[Iterable[int]] = None) -> dict:
-    """Gauge time series from a results file: {"t": (F,), field: (F, P[, dim]), "support": (F, P),
-    "height": (F, G)} over the frames: all by default (diagnostic frames of a diverged run included), or
-    an index, a slice or a sequence of indices (negative ones count from the end)."""
-    g = Gauges(result.scene)
-    n = len(result)
-    if frames is None:
-        idx = range(n)
-    elif isinstance(frames, slice):
-        idx = range(*frames.indices(n))
-    else:
-        try:
-            idx = [int(k) for k in (frames if np.iterable(frames) else [frames])]
-        except (TypeError, ValueError):
-            raise ValueError(f"frames: expected an index, a slice or a sequence of indices, got {frames!r}") from None
-        bad = [k for k in idx if not -n <= k < n]
-        if bad:
-            raise ValueError(f"frames: index {bad[0]} out of range, the file has {n} frames")
+    """Gauge time series from a results file: {"t": (F,) [s], field: (F, P[, dim]) (p [Pa], rho [kg/m^3],
+    v [m/s]), "support": (F, P) (the kernel sum, a pure number), "height": (F, G) [m]} over the frames: all
+    by default (diagnostic frames of a diverged run included), or an index, a slice or a sequence of indices
+    (negative ones count from the end); an index is an int, as Result.frame takes it.  No frames
+    (``frames=[]``, an empty slice or file): the same keys, with F = 0."""
+    sc = result.scene
+    g = Gauges(sc)
+    idx = _frame_indices(frames, len(result))
     if points is None and heights is None:
         raise ValueError("points or heights: give at least one gauge")
-    if points is not None:   # checked once, before any frame is read
-        check_fields(fields)
-        check_kinds(kinds)
-        check_points(points, result.scene.dim, result.scene.domain_lo, result.scene.domain_hi, result.scene.periodic)
-    mass = result.initial_mass()
     out: dict = {"t": []}
+    empty: dict = {"t": np.zeros(0)}
+    if points is not None:   # checked once, before any frame is read
+        fields = check_fields(fields)
+        check_kinds(kinds)
+        n_p = len(check_points(points, sc.dim, sc.domain_lo, sc.domain_hi, sc.periodic))
+        for f in dict.fromkeys(fields):
+            empty[f] = np.zeros((0, n_p, sc.dim) if f == "v" else (0, n_p))
+        empty["support"] = np.zeros((0, n_p))
+    if heights is not None:
+        n_h = len(_column_points(sc, heights, g.height_axis(axis), "at")[2])
+        empty["height"] = np.zeros((0, n_h))
+    if len(idx) == 0:
+        return empty
+    mass = result.initial_mass()
     for k in idx:
         fr = result.frame(k)
         f = fr.fields()
-        m = mass[f["id"]]
+        ids = np.asarray(f["id"])
+        if ids.size and (ids.min() < 0 or ids.max() >= len(mass)):   # (an IndexError: the service's gauges a 500)
+            from .io import ResultsFileError
+
+            raise ResultsFileError(f"{result.path}: frame {k} holds particle id {int(ids.max())} outside the "
+                                   f"scene's 0..{len(mass) - 1} (a damaged file)")
+        m = mass[ids]
         out["t"].append(fr.time)
         if points is not None:
             r = g.read(f["x"], f["rho"], f["p"], f["v"], m, f["kind"], points, fields, kinds)

@@ -143,9 +143,10 @@ def test_gauges_from_a_results_file_equal_the_live_simulation(tmp_path):
         got = res.probe(pts[:1], ("p",), frames=frames)
         assert np.array_equal(got["t"], res.times[want]), frames
         assert np.allclose(got["p"], s["p"][want, :1], equal_nan=True)
-    for bad, msg in ((n, f"frames: index {n} out of range, the file has {n} frames"), ("a", "frames: expected")):
-        with pytest.raises(ValueError, match=msg):
-            res.probe(pts[:1], frames=bad)
+    with pytest.raises(ValueError, match=f"frames: index {n} out of range, the file has {n} frames"):
+        res.probe(pts[:1], frames=n)
+    with pytest.raises(TypeError, match="frames: a frame index must be an int"):   # as Result.frame("a")
+        res.probe(pts[:1], frames="a")
 
 
 @pytest.mark.parametrize("call,msg", [
@@ -155,7 +156,14 @@ def test_gauges_from_a_results_file_equal_the_live_simulation(tmp_path):
     (lambda s: s.probe([]), "points must be"),
     (lambda s: s.probe("ab"), "points must be numbers"),
     (lambda s: s.probe([0.1, 0.1], fields="T"), "fields: 'T' is not a gauge field"),
-    (lambda s: s.probe([0.1, 0.1], fields=()), "fields: 'none'"),
+    (lambda s: s.probe([0.1, 0.1], fields=()), "fields: at least one field is needed; choose from ['p', 'rho', 'v']"),
+    (lambda s: s.probe([0.1, 0.1], fields=None), "fields: at least one field is needed; choose from ['p', 'rho', 'v']"),
+    (lambda s: s.probe(None), "points is required: a (2,) point or a (P, 2) array"),
+    (lambda s: s.probe([[0.1, None]]), "points must be numbers"),
+    (lambda s: s.probe([["0.1", "0.1"]]), "points must be numbers"),
+    (lambda s: s.surface_height(None), "at is required: the height gauges' horizontal location"),
+    (lambda s: s.surface_height([0.1, None]), "at must be numbers"),
+    (lambda s: s.surface_height(True), "at must be numbers"),
     (lambda s: s.probe([0.1, 0.1], kinds="wall"), "kinds must be 'fluid' or 'all'"),
     (lambda s: s.surface_height([0.1, 9.0]), "at[1] = [9.0] is outside the domain on axis 0"),
     (lambda s: s.surface_height([[0.1, 0.2]]), "at must give 1 coordinate"),
@@ -198,3 +206,135 @@ def test_particles_without_a_finite_position_are_left_out():
     keep[[4, 50, 77]] = False
     ref = probe.interpolate(x[keep], vol[keep], {"f": f[keep]}, pts, **kw)
     assert np.array_equal(got["f"], ref["f"]) and np.array_equal(got["support"], ref["support"])
+
+
+# -- a stray particle far away (P1) ----------------------------------------------------------------------
+@pytest.mark.parametrize("dim,periodic", [(2, ()), (2, (0,)), (3, (1,))])
+@pytest.mark.parametrize("far", [[-1e6], [-1e10], [-1e13], [-1e15], [1e15], [1e300], [-1.7e308, 1.7e308]])
+def test_particles_far_from_every_gauge_change_nothing(dim, periodic, far):
+    """Particles beyond 2h of every gauge take no part in the sum, wherever they are.  Some particles are moved
+    far along the last axis (never periodic here), one each, to the given coordinates (a diverged run's strays;
+    the pair at +-1.7e308 spans more than the largest float).  The readings must equal the brute-force sum over
+    the particles without them, to round-off (1e-12 relative).  (The KD-tree's origin used to follow the
+    smallest particle coordinate: at -1e13 every gauge's pressure was 2 % off, at -1e15 the kernel sum 2.5.)"""
+    rng = np.random.default_rng(11 + dim)
+    L = np.array([1.0, 0.8, 0.6][:dim])
+    h = 0.05
+    x = rng.random((700 if dim == 2 else 1500, dim)) * L
+    vol = rng.uniform(0.5, 1.5, len(x)) * 1e-3
+    f = rng.normal(size=len(x))
+    pts = 0.2 * L + rng.random((12, dim)) * 0.6 * L
+    moved = np.flatnonzero(np.linalg.norm(x - 0.5 * L, axis=1) > 0.45)[:len(far)]   # away from the gauges
+    keep = np.ones(len(x), bool)
+    keep[moved] = False
+    stray = x.copy()
+    stray[moved, dim - 1] = far
+    kw = dict(h=h, domain_lo=[0] * dim, domain_hi=L, periodic=periodic)
+    got = probe.interpolate(stray, vol, {"f": f}, pts, **kw)
+    ref, sup = _brute(x[keep], vol[keep], f[keep], pts, h, dim, L, periodic)
+    assert (sup > 0).all()
+    assert np.allclose(got["support"], sup, rtol=1e-12, atol=0)
+    assert np.allclose(got["f"], ref, rtol=1e-12, atol=1e-12)
+
+
+def test_a_stray_particle_leaves_the_dam_break_gauges_alone():
+    """The QA case: one fluid particle of the dam break at rest moved far off along x; the pressure and the
+    kernel sum at gauges nowhere near it equal the readings without that particle (1e-12 relative)."""
+    sim = sphcore.Simulation(sphcore.scenes.dam_break(dim=2, dx=0.02), threads=1)
+    sc, st = sim.scene, sim.state
+    fl = st.kind == 0
+    x, vol, p = st.x[fl], (st.mass / st.rho)[fl], st.p[fl]
+    a = sc.builder.params["a"]
+    pts = np.array([[0.4 * a, 0.05], [0.9 * a, 0.02], [0.2 * a, 0.3]])
+    k = int(np.argmax(np.linalg.norm(x - pts[0], axis=1)))
+    assert np.linalg.norm(x[k] - pts, axis=1).min() > 2 * sc.h
+    kw = dict(h=sc.h, domain_lo=sc.domain_lo, domain_hi=sc.domain_hi)
+    rest = np.arange(len(x)) != k
+    base = probe.interpolate(x[rest], vol[rest], {"p": p[rest]}, pts, **kw)
+    assert (base["support"] > 0.4).all()
+    for far in (-1e13, -1e15, np.inf):
+        x2 = x.copy()
+        x2[k, 0] = far
+        got = probe.interpolate(x2, vol, {"p": p}, pts, **kw)
+        for key in ("p", "support"):
+            assert np.allclose(got[key], base[key], rtol=1e-12, atol=0), (far, key)
+
+
+def test_a_gauge_must_have_a_finite_position():
+    with pytest.raises(ValueError, match=r"points\[1\] must be finite"):
+        probe.interpolate(np.zeros((3, 2)), np.ones(3), {}, [[0.1, 0.1], [np.nan, 0.1]], h=0.1,
+                          domain_lo=[0, 0], domain_hi=[1, 1])
+
+
+# -- Result.probe's frames (P2) ----------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def tank_file(tmp_path_factory):
+    path = tmp_path_factory.mktemp("probe") / "t.h5"
+    sphcore.Simulation(sphcore.scenes.hydrostatic_tank(dim=2, n=10, c0_factor=20), threads=1).run(
+        t_end=0.02, output=str(path), every=0.005)
+    return sphcore.load(path)
+
+
+@pytest.mark.parametrize("bad", [2.9, 1.0, np.float64(1.0), True, np.True_, "1", b"1", [1.0], [0, True],
+                                 np.array([1.0, 2.0]), np.array([True, False]), slice(0.5, None)])
+def test_frames_are_ints_as_result_frame_takes_them(tank_file, bad):
+    """A float, a bool or a string is not a frame index: Result.frame and result[k] refuse them (TypeError),
+    and so must frames= (they were truncated: 2.9 read frame 2, True frame 1, "1" frame 1)."""
+    res = tank_file
+    assert len(res) >= 4
+    with pytest.raises(TypeError, match="frames"):
+        res.probe([[0.5, 0.3]], frames=bad)
+    with pytest.raises(TypeError, match="frames"):
+        res.probe(None, heights=[0.5], frames=bad)
+    if not np.iterable(bad) and not isinstance(bad, slice):     # the same refusal as Result.frame's
+        with pytest.raises(TypeError):
+            res.frame(bad)
+        with pytest.raises(TypeError):
+            res[bad]
+
+
+def test_frames_that_are_ints_still_read(tank_file):
+    res = tank_file
+    n = len(res)
+    every = res.probe([[0.5, 0.3]])
+    for frames, want in ((np.int64(2), [2]), (np.int32(-1), [n - 1]), (np.array([0, 2]), [0, 2]), (range(1, 3), [1, 2]),
+                         ((np.int8(1),), [1]), (slice(np.int64(1), None), list(range(1, n)))):
+        got = res.probe([[0.5, 0.3]], frames=frames)
+        assert np.array_equal(got["t"], res.times[want]), frames
+        assert np.array_equal(got["p"], every["p"][want]), frames
+
+
+@pytest.mark.parametrize("points,fields,heights", [([[0.5, 0.3], [0.2, 0.1]], ("p", "v", "rho"), None),
+                                                   (None, ("p",), [0.5, 0.1, 0.7]),
+                                                   ([[0.5, 0.3]], ("v",), [0.5])])
+@pytest.mark.parametrize("empty", [[], slice(0, 0), slice(None, None, -1)])
+def test_no_frames_give_the_same_keys_with_no_rows(tank_file, points, fields, heights, empty):
+    """frames=[] (or an empty slice): the keys and the per-frame shapes of a one-frame reading, with F = 0
+    (it gave {"t": []} alone, and callers indexing s["p"] met a KeyError)."""
+    res = tank_file
+    one = res.probe(points, fields, heights=heights, frames=[0])
+    if isinstance(empty, slice) and empty.step == -1:
+        empty = slice(0, 0, -1)
+    none = res.probe(points, fields, heights=heights, frames=empty)
+    assert list(none) == list(one)
+    for k in one:
+        assert none[k].shape == (0,) + one[k].shape[1:], k
+        assert none[k].dtype == np.float64, k
+
+
+def test_a_frame_with_ids_beyond_the_scene_is_a_results_file_error(tmp_path):
+    """A damaged frame whose ids exceed the scene's particles was an IndexError (the service's gauges a 500,
+    `sphcore probe` a traceback)."""
+    import h5py
+
+    path = tmp_path / "bad_id.h5"
+    sim = sphcore.Simulation(sphcore.scenes.dam_break(dim=2, dx=0.05), threads=1)
+    sim.run(t_end=0.01, output=str(path), every=0.005)
+    with h5py.File(path, "r+") as f:
+        ids = f["frames/000001/id"]
+        bad = ids[()]
+        bad[0] = 10 ** 12
+        ids[...] = bad
+    with pytest.raises(sphcore.io.ResultsFileError, match=r"frame 1 holds particle id 1000000000000 outside the "
+                                                          r"scene's 0\.\.\d+ \(a damaged file\)"):
+        sphcore.load(path).probe([[0.1, 0.05]], ("p",))
