@@ -118,7 +118,9 @@ def _reset_peak_rss():
     """Reset the peak RSS to the current RSS (Linux: '5' to /proc/self/clear_refs), so each configuration's
     peak is its own -- a high-water mark that only rises undercounts every configuration after a bigger one.
     The earlier configurations' freed memory goes back to the system first (glibc's malloc_trim), or the next
-    one would reuse it without raising the RSS."""
+    one would reuse it without raising the RSS.  The reset is the process's own high-water mark, the one the
+    kernel reports to a parent too: `/usr/bin/time` or a scheduler then sees the last configuration's peak, not
+    the run's largest (the records' rss_peak_bytes_per_particle hold each one's)."""
     import ctypes
     import gc
 

@@ -223,13 +223,19 @@ def _own_copy(scene: Scene) -> Scene:
     """The Simulation's own copy of its scene, validated anew.  A Scene made by ``model_copy(update=...)``
     skips every check (physics.eta_over_h = 0 ran and wrote a file no reader would open; h/dx = 0.5 was a
     ZeroDivisionError), and a scene edited after the Simulation was made (through a copy sharing its
-    physics) changed half the run: the equation of state read it live, the kernel constants did not."""
+    physics) changed half the run: the equation of state read it live, the kernel constants did not.
+    Explicit particles are validated again but not copied (their Python lists cost ~390 B a particle; the
+    Simulation holds them as arrays from here on, and reads the lists only to write the scene into a results
+    file): replace ``scene.particles`` whole rather than editing its lists in place."""
     import pydantic
 
     from .scene import validation_message
 
+    data = scene.model_dump(exclude={"particles"})
+    if scene.particles is not None:
+        data["particles"] = scene.particles     # (an instance: pydantic takes it as it is, the Scene checks it)
     try:
-        return Scene.model_validate(scene.model_dump())
+        return Scene.model_validate(data)
     except pydantic.ValidationError as exc:
         raise ValueError(f"scene: {validation_message(exc)}") from None
 
@@ -666,9 +672,15 @@ class Simulation:
             # pair buffer, else a kept staging block (fresh chunk buffers fault in every page every build)
             pool = self._list_pool
             stage = self._fbuf if self.strategy == "reftable" else pool.get("stage")
-            L.off, L.pj = _pairs.build_half_list(self.x, self.kind, ukeys, int(self.ncell[0]), ustart, nbr, nnb,
-                                                 nshift, self.box, self.periodic, self.cutoff, T, self.stencil_isa,
-                                                 self._soa_scratch(), pool, stage)
+            try:
+                L.off, L.pj = _pairs.build_half_list(self.x, self.kind, ukeys, int(self.ncell[0]), ustart, nbr,
+                                                     nnb, nshift, self.box, self.periodic, self.cutoff, T,
+                                                     self.stencil_isa, self._soa_scratch(), pool, stage)
+            except MemoryError as exc:    # (name the strategies that need no list: stencil ran such a scene)
+                if str(exc).startswith("pair list:"):
+                    raise MemoryError(f"{exc}, or strategy 'stencil' (or 'gather'), which keeps no pair "
+                                      f"list") from None
+                raise
             del stage
             L.n_pairs = npairs = len(L.pj)
             if self.strategy != "reftable":

@@ -256,6 +256,13 @@ def test_a_simulation_owns_a_validated_copy_of_its_scene():
     sc.physics.c0 = c0
     assert sim.scene.physics.c0 == c0
     assert same_state(sim, sphcore.Simulation(dam(), threads=1).step(20))
+    # explicit particles are checked again but not copied (their lists cost ~390 B a particle)
+    ex = sphcore.scenes.from_arrays([[0.1, 0.1], [0.2, 0.1], [0.1, 0.2]], h=0.013, dx=0.01, domain=((0, 0), (1, 1)))
+    sim = sphcore.Simulation(ex, threads=1)
+    assert sim.scene.particles is ex.particles and sim.scene.physics is not ex.physics and sim.scene == ex
+    coincident = ex.model_copy(update={"particles": ex.particles.model_copy(update={"x": [[0.1, 0.1]] * 2 + [[0.1, 0.2]]})})
+    with pytest.raises(ValueError, match=r"scene: particles.x: particles 0 and 1 lie at the same position"):
+        sphcore.Simulation(coincident, threads=1)
     for update, words in (({"physics": sc.physics.model_copy(update={"eta_over_h": 0.0})},
                            "scene: physics.eta_over_h: Input should be greater than 0"),
                           ({"h": 0.5 * sc.dx}, "scene: h/dx = 0.5 is outside the supported range"),

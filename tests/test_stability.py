@@ -188,7 +188,7 @@ def test_more_than_2_31_pairs_is_a_clear_error_not_an_overflow():
     x = 0.5 + 1e-3 * rng.random((n, 3))
     s = from_arrays(x, h=0.1, dx=0.1 / 1.3, domain=([0.0] * 3, [1.0] * 3), c0=10.0)
     sim = sphcore.Simulation(s)
-    with pytest.raises(MemoryError, match="int32 index limit"):
+    with pytest.raises(MemoryError, match=r"int32 index limit .*, or strategy 'stencil' \(or 'gather'\), which keeps no"):
         sim.evaluate()
     sim_g = sphcore.Simulation(s, strategy="gather")     # no list: gather still works
     assert sim_g.total_cells >= 1

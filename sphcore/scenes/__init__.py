@@ -179,6 +179,9 @@ def from_arrays(x, v=None, rho=None, mass=None, kind=None, *, h, domain, periodi
     ``rho = sphcore.scenes.hydrostatic_density(depth, rho0, c0, gamma, g)``, with mass = rho dx^dim,
     and some viscosity (the hydrostatic_tank builder uses nu = 0.05 h c0, i.e. mu = rho0 nu): with
     rho = rho0 and no viscosity the column rings for seconds.  Particles may not coincide.
+    The Scene stores the particles as Python lists (its JSON form: what a results file and the service
+    keep), about 390 B a particle on top of the run's arrays, for as long as the Scene or a Simulation of it
+    lives; a builder scene stores only its parameters (the memory figures of docs/BENCHMARKS.md are theirs).
     """
     from ..scene import Particles, Physics, Run, Scene, validation_message
 
