@@ -1143,28 +1143,28 @@ class Simulation:
         sim.restore_state(arrays, attrs)
         # one warning for whatever differs: the vector kernels' sums round differently per instruction set,
         # and stencil's sums follow its thread count (README: reproducible at one thread count)
-        differ, fix, cpu = [], [], False
+        differ, fix, why = [], [], []
         was, now = attrs.get("simd"), sim._simd_used()
         if was is not None and was != now and sim.strategy != "gather":
             differ.append(f"the checkpoint was written with the {was} kernels and this run uses {now}")
             fix.append(f"SPHCORE_SIMD={was}")
-            cpu = True
         # (a checkpoint from before the rows had their own choice ran them on its "simd")
         was, now = attrs.get("simd_rows", was), sim._row_simd_used()
         if was is not None and now is not None and was != now:
             differ.append(f"the checkpoint's reftable rows ran the {was} kernels and this run's rows run {now}")
             fix.append(f"SPHCORE_SIMD_ROWS={was}")
-            cpu = True
-        was, now = attrs.get("threads_used"), sim.threads_used    # (not in checkpoints before 0.1's 34th session)
+        if fix:
+            differ[-1] += " (this CPU, SPHCORE_SIMD or SPHCORE_SIMD_ROWS)"
+            why.append("the vector kernels' sums round differently per instruction set")
+            fix = [" ".join(fix) + " on a CPU that has the kernels"]
+        was, now = attrs.get("threads_used"), sim.threads_used    # (not in checkpoints before the 34th session)
         if sim.strategy == "stencil" and was is not None and int(was) != now:
             differ.append(f"the checkpoint's stencil sums ran on {int(was)} thread(s) and this run's on {now}")
+            why.append("stencil adds up per-thread partner sums, so its rounding follows the thread count")
             fix.append(f"threads={int(attrs.get('threads', was))}")
         if differ:
-            why = (["the vector kernels' sums round differently per instruction set"] if cpu else []) + \
-                  (["stencil adds up per-thread partner sums, so its rounding follows the thread count"] if fix[-1].startswith("threads=") else [])
-            warnings.warn(f"resume: {', and '.join(differ)}{' (this CPU, SPHCORE_SIMD or SPHCORE_SIMD_ROWS)' if cpu else ''}"
-                          f": it continues, but not bit for bit -- {' and '.join(why)} ({' '.join(fix)}"
-                          f"{' on a CPU that has the kernels' if cpu else ''} restores the match)",
+            warnings.warn(f"resume: {', and '.join(differ)}: it continues, but not bit for bit -- "
+                          f"{' and '.join(why)} ({', and '.join(fix)} restore{'s' if len(fix) == 1 else ''} the match)",
                           RuntimeWarning, stacklevel=2)
         sim.resumed_from = str(path)
         # the particles excluded before the checkpoint (the file's /excluded rows of earlier steps)
