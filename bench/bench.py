@@ -826,15 +826,13 @@ def _options(ap, args, nproc):
                 _check_writable(f"--{opt}", getattr(args, opt), special=opt == "json")   # (JSON to a pipe)
             except UsageError as exc:
                 ap.error(str(exc))
-    def same(a, b):
-        a, b = os.path.abspath(a), os.path.abspath(b)
-        return a == b or (os.path.exists(a) and os.path.exists(b) and os.path.samefile(a, b))
+    from sphcore.io import _same_path   # (one file: the same inode, or the same real path if not yet made)
 
     if args.json:    # (the JSON replaced the PySPH command or yardstick binary it named, or the plot)
         for opt, paths in (("--plot", [args.plot] if args.plot else []), ("--pysph", [args.pysph] if args.pysph else []),
                            ("--yardstick", o.yardstick)):
             for p in paths:
-                if same(args.json, p):
+                if _same_path(args.json, p):
                     ap.error(f"--json {args.json}: is the file {opt} names; write the records to another file")
     if args.plot:
         from sphcore.plot import check_image_path

@@ -192,11 +192,8 @@ def interpolate(x, volume, values: dict, points, *, h: float, domain_lo, domain_
     if not np.isfinite(pts).all():   # (a NaN gauge made the tree's box NaN)
         k = int(np.flatnonzero(~np.isfinite(pts).all(axis=1))[0])
         raise ValueError(f"points[{k}] must be finite, got {pts[k].tolist()}")
-    ok = np.isfinite(x).all(axis=1) if x.ndim == 2 else np.ones(len(x), bool)
-    if not ok.all():   # a diverged run's last frame: particles without a position are nowhere near a gauge
-        x = x[ok]
-        volume = np.asarray(volume)[ok]
-        values = {k: np.asarray(a)[ok] for k, a in values.items()}
+    # (a diverged run's last frame: particles without a finite position are nowhere near a gauge, and
+    # _pairs leaves them out with the ones beyond every gauge's reach)
     if len(x) == 0 or n_p == 0:
         gi = gj = np.zeros(0, np.int64)
         r = np.zeros(0)
@@ -368,10 +365,11 @@ def series(result, points=None, fields=("p",), *, kinds="fluid", heights=None, a
         fr = result.frame(k)
         f = fr.fields()
         ids = np.asarray(f["id"])
-        if ids.size and (ids.min() < 0 or ids.max() >= len(mass)):   # (an IndexError: the service's gauges a 500)
+        bad = ids[(ids < 0) | (ids >= len(mass))]
+        if bad.size:   # (an IndexError: the service's gauges a 500)
             from .io import ResultsFileError
 
-            raise ResultsFileError(f"{result.path}: frame {k} holds particle id {int(ids.max())} outside the "
+            raise ResultsFileError(f"{result.path}: frame {k} holds particle id {int(bad[0])} outside the "
                                    f"scene's 0..{len(mass) - 1} (a damaged file)")
         m = mass[ids]
         out["t"].append(fr.time)
