@@ -15,7 +15,7 @@ from fastapi import FastAPI
 from fastapi.concurrency import run_in_threadpool
 from fastapi.openapi.utils import get_openapi
 
-from . import errors
+from . import errors, purge
 from .middleware import BodyLimitMiddleware, HeadMiddleware
 from .models import JobRequest
 from .routers import health, jobs, scenes
@@ -55,6 +55,7 @@ def create_app(settings: Optional[Settings] = None) -> FastAPI:
         store = JobStore(settings.db_path)
         supervisor = Supervisor(settings, store)
         await run_in_threadpool(supervisor.recover)
+        await run_in_threadpool(purge.sweep, settings, store)    # purges a crash cut short (service.purge)
         app.state.store = store
         app.state.supervisor = supervisor
         supervisor.start()

@@ -223,6 +223,32 @@ class JobStore:
                           (now(), job_id))
         return self.get(job_id)
 
+    def purge(self, job_id: str, move_files=None, restore_files=None) -> tuple[Optional[dict], bool]:
+        """Forget a job that is not running: its row goes, in one transaction (a supervisor's claim of a queued
+        job comes either before it, and the purge is refused, or never).  ``move_files()`` runs inside the
+        transaction, before the delete (the job's directory is renamed aside there: a crash before the commit
+        leaves the row, and the renamed directory is put back at the next start); ``restore_files()`` undoes it
+        if the delete fails.  Returns (the row as it was, deleted): (None, False) for an unknown id, (row,
+        False) while it runs."""
+        with self.tx() as c:
+            row = c.execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone()
+            if row is None:
+                return None, False
+            if row["status"] == "running":
+                return self._row(row), False
+            if move_files is not None:
+                move_files()
+            try:
+                c.execute("DELETE FROM jobs WHERE id = ?", (job_id,))
+            except BaseException:
+                if restore_files is not None:
+                    restore_files()
+                raise
+        return self._row(row), True
+
+    def ids(self) -> set[str]:
+        return {r[0] for r in self.conn().execute("SELECT id FROM jobs").fetchall()}
+
     # ---------------------------------------------------------------- supervisor side
     def claim_next(self) -> Optional[tuple[str, int]]:
         with self.tx() as c:

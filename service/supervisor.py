@@ -143,6 +143,10 @@ class Supervisor:
     def n_running(self) -> int:
         return len(self._running)
 
+    def has_worker(self, job_id: str) -> bool:
+        """True while this job's worker process has not been reaped (its row may say done already)."""
+        return job_id in self._running
+
     # ---------------------------------------------------------------- loop (one thread owns the workers)
     def _loop(self):
         while not self._stop.is_set():

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import time
 
 import h5py
 import pytest
@@ -230,6 +231,40 @@ def test_cancel_queued_and_running(server, tmp_path):
     assert server.client.get(f"/jobs/{b['id']}/result").status_code == 404
     # idempotent on finished jobs
     assert server.client.delete(f"/jobs/{b['id']}").json()["status"] == "cancelled"
+
+
+def test_purge_forgets_a_stopped_job_and_its_files(server):
+    """DELETE ?purge=true: a queued job is forgotten and never starts; a running one is 409 (cancel first);
+    once stopped, its row and its directory go and every route of its id is a 404."""
+    c = server.client
+    a = server.submit(dam(t_end=20.0), every=0.05, threads=1)
+    server.wait(a["id"], timeout=30, check=lambda j: j["status"] == "running" and j["progress"])
+    b = server.submit(dam(t_end=0.05))
+    r = c.delete(f"/jobs/{b['id']}", params={"purge": "true"})
+    assert r.status_code == 200 and r.json()["id"] == b["id"] and r.json()["status"] == "queued"
+    assert c.get(f"/jobs/{b['id']}").status_code == 404
+    r = c.delete(f"/jobs/{a['id']}", params={"purge": "true"})
+    assert r.status_code == 409 and "cancel it first" in r.json()["detail"], r.text
+    assert server.job(a["id"])["status"] == "running"          # the refused purge changed nothing
+    c.delete(f"/jobs/{a['id']}")
+    assert server.wait(a["id"], timeout=30)["status"] == "cancelled"
+    d = server.data_dir / "jobs" / a["id"]
+    assert (d / "out.h5").is_file()
+    deadline = time.monotonic() + 30
+    while (r := c.delete(f"/jobs/{a['id']}", params={"purge": "true"})).status_code == 409:
+        assert "still ending" in r.json()["detail"] and r.headers["retry-after"] == "1", r.text
+        assert time.monotonic() < deadline
+        time.sleep(0.1)
+    assert r.status_code == 200, r.text
+    assert r.json()["status"] == "cancelled" and r.json()["result"] == {"h5": None, "xmf": None}
+    assert not d.exists() and not d.with_name(d.name + ".purged").exists()
+    for suffix in ("", "/result", "/result.xmf", "/gauges?at=0.1,0.1"):
+        assert c.get(f"/jobs/{a['id']}{suffix}").status_code == 404, suffix
+    assert c.delete(f"/jobs/{a['id']}", params={"purge": "true"}).status_code == 404
+    assert c.get("/jobs").json()["total"] == 0
+    # the server goes on: a new job runs after the purges
+    n = server.submit(dam(t_end=0.02))
+    assert server.wait(n["id"], timeout=60)["status"] == "done"
 
 
 def test_one_server_per_data_dir(server):

@@ -474,3 +474,76 @@ def test_a_bad_frames_query_says_what_is_wrong(text, words):
     assert item["loc"] == ["query", "frames"] and words in item["msg"], item
     assert ("non-zero" in item["msg"]) is (words == "non-zero step"), item
     assert _frame_range("1:8:3", 10) == range(1, 8, 3) and _frame_range("-1", 10) == range(9, 10)
+
+
+# ---------------------------------------------------------------- purge (service.purge)
+def _job_files(s: Settings, job_id: str):
+    d = s.job_dir(job_id)
+    d.mkdir(parents=True)
+    (d / "out.h5").write_bytes(b"results")
+    (d / "worker.log").write_text("log")
+    return d
+
+
+def test_purge_deletes_a_stopped_job_and_refuses_a_running_one(setup):
+    from service.purge import purge_job
+
+    s, store, sup = setup()
+    done, attempt = _running_job(store)
+    store.finish(done, attempt, "done")
+    d = _job_files(s, done)
+    running, _ = _running_job(store)
+    rd = _job_files(s, running)
+    store.submit(scene_name="dam_break", n_particles=1, scene_json="{}", options={}, max_queued=10)
+    queued = store.list(status="queued")[0][0]
+
+    row, deleted = purge_job(s, store, done)
+    assert deleted and row["status"] == "done" and row["id"] == done
+    assert store.get(done) is None and not d.exists() and not d.with_name(d.name + ".purged").exists()
+    assert purge_job(s, store, done) == (None, False)          # a second purge: unknown id
+    row, deleted = purge_job(s, store, running)
+    assert not deleted and row["status"] == "running"
+    assert (rd / "out.h5").read_bytes() == b"results" and store.get(running)["status"] == "running"
+    # a queued job (no files yet) is purged and never claimed
+    row, deleted = purge_job(s, store, queued["id"])
+    assert deleted and row["status"] == "queued" and store.claim_next() is None
+
+
+def test_a_purge_whose_delete_fails_keeps_the_files(setup):
+    """The delete fails inside the transaction (a trigger stands in for a full disk): the row stays and so do
+    its files, under their own name: the failure the rename-inside-the-transaction order exists for."""
+    import sqlite3
+
+    from service.purge import purge_job
+
+    s, store, sup = setup()
+    job_id, attempt = _running_job(store)
+    store.finish(job_id, attempt, "failed")
+    d = _job_files(s, job_id)
+    store.conn().execute("CREATE TRIGGER nodelete BEFORE DELETE ON jobs BEGIN SELECT RAISE(ABORT, 'disk'); END")
+    with pytest.raises(sqlite3.IntegrityError):
+        purge_job(s, store, job_id)
+    assert store.get(job_id)["status"] == "failed"
+    assert (d / "out.h5").read_bytes() == b"results" and not d.with_name(d.name + ".purged").exists()
+
+
+def test_the_next_start_finishes_a_purge_a_crash_cut_short(setup):
+    """A crash after the rename but before the commit: the row is there and the directory comes back.  After
+    the commit but before the removal: no row, and the directory goes.  A results directory without a row
+    that no purge renamed (a database replaced by hand) is left alone."""
+    from service.purge import SUFFIX, sweep
+
+    s, store, sup = setup()
+    kept, attempt = _running_job(store)
+    store.finish(kept, attempt, "done")
+    d = _job_files(s, kept)
+    d.rename(d.with_name(d.name + SUFFIX))                     # crash before the commit
+    gone = "0" * 32
+    g = _job_files(s, gone)
+    g.rename(g.with_name(g.name + SUFFIX))                     # crash after the commit (no row)
+    stray = _job_files(s, "1" * 32)                            # no row, never purged
+    assert sweep(s, store) == (1, 1)
+    assert (d / "out.h5").read_bytes() == b"results"
+    assert not g.exists() and not g.with_name(g.name + SUFFIX).exists()
+    assert (stray / "out.h5").is_file()
+    assert sweep(s, store) == (0, 0)

@@ -6,7 +6,7 @@ import os
 import re
 import uuid
 from pathlib import Path
-from typing import Optional
+from typing import Annotated, Optional
 
 from fastapi import APIRouter, Depends, HTTPException, Query, Request
 from fastapi.concurrency import run_in_threadpool
@@ -16,6 +16,7 @@ from pydantic import ValidationError
 from ..dependencies import get_settings, get_store, get_supervisor, job_row
 from ..middleware import HEAD
 from ..models import Gauges, Job, JobList, JobRequest, Message, Status, ValidationMessage
+from ..purge import purge_job
 from ..results import open_error, set_aside, set_aside_unreadable
 from ..settings import Settings
 from ..store import JobStore
@@ -188,14 +189,24 @@ def get_job(job_id: str, settings: Settings = Depends(get_settings), store: JobS
     return job_out(job_row(job_id, store), settings)
 
 
-@router.delete("/{job_id}", response_model=Job, operation_id="cancel_job", responses=NOT_FOUND,
-               summary="Cancel a job")
+@router.delete("/{job_id}", response_model=Job, operation_id="cancel_job",
+               responses={**NOT_FOUND, 409: {"model": Message, "description": "purge=true on a job that is running"}},
+               summary="Cancel a job, or forget a stopped one (purge=true)")
 def cancel_job(job_id: str, settings: Settings = Depends(get_settings), store: JobStore = Depends(get_store),
-               supervisor=Depends(get_supervisor)):
+               supervisor=Depends(get_supervisor),
+               purge: Annotated[bool, Query(description="forget the job: its row and its files (results, log) "
+                                                        "are deleted and its id becomes a 404.  Refused (409) "
+                                                        "while it runs: cancel it first; a queued job is purged "
+                                                        "without ever starting")] = False):
     """A queued job becomes `cancelled` and never starts.  A running job gets `cancel_requested`; its worker
     stops at the next step, keeps the frames written so far and the job becomes `cancelled`.  Finished
-    jobs are left as they are (the call is idempotent)."""
+    jobs are left as they are (the call is idempotent).
+
+    With `purge=true` a job that is not running is deleted with its files, and the answer is the job as it
+    was (its result links null); a running one is a 409."""
     before = job_row(job_id, store)
+    if purge:
+        return _purge(job_id, before, settings, store, supervisor)
     row = store.cancel(job_id)
     if row is None:
         raise HTTPException(status_code=404, detail=f"no job with id {job_id!r}")
@@ -206,6 +217,24 @@ def cancel_job(job_id: str, settings: Settings = Depends(get_settings), store: J
         row = store.get(job_id) or row
     supervisor.wake()
     return job_out(row, settings)
+
+
+def _purge(job_id: str, before: dict, settings: Settings, store: JobStore, supervisor) -> Job:
+    running = HTTPException(status_code=409, detail=f"job {job_id} is running: cancel it first (DELETE without "
+                                                    "purge), then purge it once it has stopped")
+    if supervisor.has_worker(job_id) and before["status"] != "running":
+        # its row says it stopped, and its worker process is still ending (a moment): retry
+        raise HTTPException(status_code=409, headers={"Retry-After": "1"},
+                            detail=f"job {job_id} ({before['status']}): its worker process is still ending; "
+                                   "retry the purge in a moment")
+    if supervisor.has_worker(job_id):
+        raise running
+    row, deleted = purge_job(settings, store, job_id)
+    if row is None:
+        raise HTTPException(status_code=404, detail=f"no job with id {job_id!r}")
+    if not deleted:
+        raise running
+    return job_out(row, settings)     # (its directory is gone: no result links)
 
 
 def _result_path(job_id: str, name: str, settings: Settings, store: JobStore):
