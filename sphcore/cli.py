@@ -243,7 +243,7 @@ def _picture(out) -> None:
         png = plot_frame(out)
         print(f"  picture: {png}")
     except Exception as exc:  # matplotlib missing / no frames: the run itself succeeded
-        print(f"  (no picture: {exc})", file=sys.stderr)
+        print(f"  (no picture: {exc}; --no-plot skips it)", file=sys.stderr)
 
 
 def cmd_run(args) -> int:

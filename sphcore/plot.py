@@ -55,7 +55,7 @@ def _check_out(out: Path, res=None, name: str = "out") -> Path:
     from .io import check_writable
 
     if res is not None:
-        _not_the_results(out, res)
+        _not_the_results(out, res, name)
     check_writable(out, name)
     return out
 
@@ -73,12 +73,13 @@ def check_image_path(path, name: str = "out") -> Path:
     return path
 
 
-def _not_the_results(out: Path, res) -> Path:
+def _not_the_results(out: Path, res, name: str = "out") -> Path:
     """A picture is never written over the results file it is drawn from (`sphcore run -o pic.png` made the
     picture pic.png too, replacing the results)."""
     src = Path(res.path)
     if out.exists() and src.exists() and out.samefile(src):
-        raise ValueError(f"out {out}: is the results file the picture is drawn from; give the picture another name")
+        raise ValueError(f"{name} {out}: is the results file the picture is drawn from; give the picture another "
+                         "name")
     return out
 
 
@@ -107,15 +108,23 @@ def _field_values(frame, field: str):
 FIELDS = ("p", "rho", "v", "vx", "vy", "vz", "x", "y", "z", "kind", "id")
 
 
-def _figure(size, dpi):
+def _figure(size, dpi, layout=None):
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
     w, h = check_size(size)
     dpi = check_dpi(dpi)
-    fig = Figure(figsize=(w / dpi, h / dpi), dpi=dpi)
+    fig = Figure(figsize=(w / dpi, h / dpi), dpi=dpi, layout=layout)
     FigureCanvasAgg(fig)
     return fig
+
+
+def _save(fig, out, dpi):
+    """savefig; a constrained layout that cannot fit a tiny picture (50 px) keeps matplotlib's default
+    positions without its UserWarning: the picture is still made at the size asked for."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="constrained_layout not applied", category=UserWarning)
+        fig.savefig(out, dpi=dpi)
 
 
 def _open(result):
@@ -146,7 +155,9 @@ def plot_frame(result, frame: int = -1, field: str = "p", out: Union[str, Path, 
     res = _open(result)
     if len(res) == 0:
         raise ValueError(f"{res.path}: the file holds no frames")
-    out = _check_out(Path(out) if out is not None else Path(res.path).with_suffix(".png"), res)
+    # (the default path is named as the picture: "out x.png" named a parameter the CLI's user never set)
+    out = (_check_out(Path(out), res) if out is not None
+           else _check_out(Path(res.path).with_suffix(".png"), res, name="picture"))
     fr = res.frame(frame)
     values, label = _field_values(fr, field)
     x = np.asarray(fr.x, dtype=np.float64)
@@ -159,8 +170,9 @@ def plot_frame(result, frame: int = -1, field: str = "p", out: Union[str, Path, 
     except Exception:  # pragma: no cover - a file with an unreadable scene still plots
         pass
     fig = _figure(size, dpi)
-    ax = fig.add_axes([0.08, 0.1, 0.78, 0.8])
-    cax = fig.add_axes([0.88, 0.1, 0.025, 0.8])
+    ax_box, cax_box = _frame_boxes(size, dpi)
+    ax = fig.add_axes(ax_box)
+    cax = fig.add_axes(cax_box)
     if scene is not None:
         lo, hi = scene.domain_lo, scene.domain_hi
         xlim, ylim = (lo[0], hi[0]), (lo[ax_h], hi[ax_h])
@@ -206,9 +218,50 @@ def plot_frame(result, frame: int = -1, field: str = "p", out: Union[str, Path, 
     ax.set_ylabel("y [m]" if dim == 2 else "z [m] (x-z projection)")
     name = res.attrs.get("scene", "")
     tag = " (diagnostic: last state of a diverged run)" if fr.diagnostic else ""
-    ax.set_title(f"{name}  t = {fr.time:.4g} s  step {fr.step}  frame {fr.index}/{len(res) - 1}{tag}")
-    fig.savefig(out, dpi=dpi)
+    # the title is centred on the figure, in the top margin (over the axes alone it overlapped the colour bar
+    # in small pictures), and shrunk to fit its width
+    title = fig.text(0.5, 1.0 - 0.5 * (1.0 - ax_box[1] - ax_box[3]), f"{name}  t = {fr.time:.4g} s  step {fr.step}"
+                     f"  frame {fr.index}/{len(res) - 1}{tag}", ha="center", va="center", fontsize="large")
+    _fit_title(fig, title)
+    _save(fig, out, dpi)
     return out
+
+
+#: plot_frame's margins in pixels at 100 dpi (text scales with dpi): left (y ticks and label), right (the
+#: colour bar's ticks and label), bottom (x ticks and label), top (title), the bar's width and gap
+_MARGINS = {"left": 80, "right": 90, "bottom": 50, "top": 35, "bar": 15, "gap": 12}
+
+
+def _frame_boxes(size, dpi):
+    """plot_frame's axes and colour-bar boxes (figure fractions) from margins in pixels, so the labels fit at
+    any size (fixed fractions clipped the axis labels and the colour bar's ticks below about 600 px).  At
+    sizes too small for the text the margins shrink in proportion, to at most 60 % of each side."""
+    w, h = size
+    k = dpi / 100.0
+    m = {key: v * k for key, v in _MARGINS.items()}
+    horiz = m["left"] + m["gap"] + m["bar"] + m["right"]
+    vert = m["bottom"] + m["top"]
+    fx = min(1.0, 0.6 * w / horiz)
+    fy = min(1.0, 0.6 * h / vert)
+    left, gap, bar, right = (m[key] * fx / w for key in ("left", "gap", "bar", "right"))
+    bottom, top = m["bottom"] * fy / h, m["top"] * fy / h
+    ax_w = 1.0 - left - gap - bar - right
+    ax_h = 1.0 - bottom - top
+    return [left, bottom, ax_w, ax_h], [left + ax_w + gap, bottom, bar, ax_h]
+
+
+def _fit_title(fig, title, smallest: float = 6.0):
+    """Shrink the title's font until it fits the figure's width (it was clipped at both ends in small
+    pictures), down to ``smallest`` points."""
+    renderer = fig.canvas.get_renderer()
+    width = fig.bbox.width
+
+    def out():
+        ext = title.get_window_extent(renderer)
+        return ext.x0 < 0.01 * width or ext.x1 > 0.99 * width
+
+    while title.get_fontsize() > smallest and out():
+        title.set_fontsize(max(smallest, title.get_fontsize() * 0.9))
 
 
 SERIES = (("ke", "kinetic energy [J]"), ("energy", "energy [J]"), ("vmax", "max |v| [m/s]"),
@@ -230,7 +283,7 @@ def plot_series(result, out: Union[str, Path, None] = None, size=(1200, 900), dp
     t = np.asarray(d["t"])
     panels = [(k, lab) for k, lab in SERIES
               if k in d or (k == "rho" and "rho_min" in d) or (k == "energy" and "e_total" in d)]
-    fig = _figure(size, dpi)
+    fig = _figure(size, dpi, layout="constrained")     # (labels fit at any size: fixed margins clipped them)
     axes = fig.subplots(len(panels), 1, sharex=True, squeeze=False)[:, 0]
     for ax, (k, lab) in zip(axes, panels):
         if k == "rho":
@@ -253,7 +306,7 @@ def plot_series(result, out: Union[str, Path, None] = None, size=(1200, 900), dp
         ax.grid(True, alpha=0.3)
     axes[-1].set_xlabel("t [s]")
     fig.suptitle(f"{res.attrs.get('scene', '')}: {len(t)} steps, status {res.status}")
-    fig.savefig(out, dpi=dpi)
+    _save(fig, out, dpi)
     return out
 
 
@@ -279,7 +332,7 @@ def plot_gauges(columns: list, data: np.ndarray, out: Union[str, Path], title: s
     for k, name in enumerate(columns[1:], start=1):
         qty, _, where = name.partition("@")
         groups.setdefault(qty, []).append((where, k))
-    fig = _figure(size, dpi)
+    fig = _figure(size, dpi, layout="constrained")     # (labels fit at any size: fixed margins clipped them)
     axes = fig.subplots(len(groups), 1, sharex=True, squeeze=False)[:, 0]
     for ax, (qty, cols) in zip(axes, groups.items()):
         for where, k in cols:
@@ -291,7 +344,7 @@ def plot_gauges(columns: list, data: np.ndarray, out: Union[str, Path], title: s
     axes[-1].set_xlabel("t [s]")
     if title:
         fig.suptitle(title)
-    fig.savefig(out, dpi=dpi)
+    _save(fig, out, dpi)
     return out
 
 

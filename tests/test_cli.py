@@ -171,12 +171,21 @@ def test_bad_input_exits_2_naming_the_field(inputs_dir, args, field):
     assert field in err
 
 
+def test_a_default_picture_path_that_cannot_be_written_is_named_as_the_picture(tmp_path):
+    """<out>.png is a directory: the run succeeds and the message names the picture and --no-plot (it named
+    `out`, a parameter the command line's user never set)."""
+    (tmp_path / "x.png").mkdir()
+    r = sphcore_cmd("run", *TINY, "--t-end", "0.01", "-o", "x.h5", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "no picture: picture x.png: is a directory; --no-plot skips it" in r.stderr, r.stderr
+
+
 def test_results_named_like_the_picture_keep_the_results(tmp_path):
     """`-o pic.png`: the run's picture, <out>.png, is the results file itself; it is skipped with a message
     (it was drawn over the results, which could not be read again)."""
     r = sphcore_cmd("run", *TINY, "--t-end", "0.01", "-o", "pic.png", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
-    assert "no picture: out pic.png: is the results file the picture is drawn from" in r.stderr, r.stderr
+    assert "no picture: picture pic.png: is the results file the picture is drawn from" in r.stderr, r.stderr
     res = sphcore.load(tmp_path / "pic.png")
     assert res.status == "done" and len(res) >= 2 and res.verify() == []
     from sphcore.plot import plot_frame, plot_series

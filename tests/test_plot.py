@@ -42,7 +42,8 @@ def test_the_3d_projection_shows_the_near_particle_over_the_far_one(tmp_path, ys
     assert fr.x.shape == (2, 3) and np.allclose(fr.x[np.argsort(fr.id)], x)
     png = plot.plot_frame(res, field="id", out=tmp_path / "two.png", size=(600, 400), cmap="viridis")
     img = imread(png)[..., :3]
-    main = img[:, : int(0.86 * img.shape[1])]            # the axes, not the colour bar (which shows both)
+    bar_left = plot._frame_boxes((600, 400), 100)[1][0]
+    main = img[:, : int(bar_left * img.shape[1]) - 2]     # the axes, not the colour bar (which shows both)
     ids = fr.id[np.argsort(fr.x[:, 1])]                    # near (small y) first
     cmap = colormaps["viridis"]
     colour = {int(i): np.array(cmap(float(i))[:3]) for i in fr.id}   # id 0 -> cmap(0), id 1 -> cmap(1.0)
@@ -147,3 +148,31 @@ def test_gauge_panels_carry_their_units():
             label = plot._gauge_label(q)
             assert label.startswith(q + " ") and ("[" in label or "kernel sum" in label), label
     assert plot._gauge_label("p") == "p [Pa]" and plot._gauge_label("height") == "height [m]"
+
+
+@pytest.mark.parametrize("size,dpi", [((400, 300), 100), ((1200, 800), 100), ((300, 900), 100), ((600, 400), 200)])
+def test_a_frames_text_fits_in_the_picture(small_file, tmp_path, monkeypatch, size, dpi):
+    """Title, tick labels, axis labels and the colour bar's label lie inside the picture (fixed axes fractions
+    clipped the x label, the y label, the bar's ticks and the title at 400 x 300; tolerance 1 px)."""
+    from matplotlib.figure import Figure
+
+    seen = []
+    save = Figure.savefig
+
+    def keep(self, *a, **k):
+        seen.append(self)
+        return save(self, *a, **k)
+
+    monkeypatch.setattr(Figure, "savefig", keep)
+    plot.plot_frame(small_file, out=tmp_path / "f.png", size=size, dpi=dpi)
+    (fig,) = seen
+    renderer = fig.canvas.get_renderer()
+    fig.draw_without_rendering()
+    inside = fig.bbox.padded(1.0)
+    assert len(fig.texts) == 1 and fig.texts[0].get_text().startswith("dam_break")
+    # each axes' tight box: what it draws (ticks in view, labels); and the title
+    boxes = [(ax.get_label() or "axes", ax.get_tightbbox(renderer)) for ax in fig.axes]
+    boxes.append(("title", fig.texts[0].get_window_extent(renderer)))
+    for what, ext in boxes:
+        assert (ext.x0 >= inside.x0 and ext.x1 <= inside.x1 and ext.y0 >= inside.y0 and ext.y1 <= inside.y1), \
+            (what, ext, fig.bbox)
