@@ -11,7 +11,7 @@ __version__ = "0.1.0"
 from . import probe, scenes  # noqa: E402
 from ._openmp import effective_threads, openmp_info  # noqa: E402
 from .scene import Physics, Run, Scene  # noqa: E402
-from .simulation import Cancelled, CompressibilityWarning, Simulation, SimulationDiverged  # noqa: E402
+from .simulation import Cancelled, CompressibilityWarning, PrecisionWarning, Simulation, SimulationDiverged  # noqa: E402
 from .state import ParticleState  # noqa: E402
 
 
@@ -67,6 +67,6 @@ def build_info() -> dict:
             "simd_env_error": "; ".join(errors) or None}
 
 
-__all__ = ["Cancelled", "CheckpointError", "CompressibilityWarning", "ParticleState", "Physics", "ResultsFileError", "Run",
+__all__ = ["Cancelled", "CheckpointError", "CompressibilityWarning", "ParticleState", "PrecisionWarning", "Physics", "ResultsFileError", "Run",
            "Scene", "Simulation", "SimulationDiverged", "build_info", "effective_threads", "load", "openmp_info", "probe",
            "scenes", "__version__"]

@@ -217,11 +217,20 @@ def interpolate(x, volume, values: dict, points, *, h: float, domain_lo, domain_
 
 
 def vertical_axis(scene) -> int:
-    """The axis a height is measured along: against gravity's largest component, else the last axis."""
+    """The axis a height is measured along: gravity's largest component (a tie: the first such axis), else
+    the last axis."""
     g = scene.physics.gravity
     if g is not None and any(c != 0 for c in g):
         return int(np.argmax(np.abs(g)))
     return scene.dim - 1
+
+
+def up_sign(scene, axis: int) -> int:
+    """+1 where "up" (against gravity) is the axis' positive direction, -1 where gravity points along +axis;
+    +1 when gravity has no component on the axis.  A surface is the highest wet point going up (was: always
+    the largest coordinate, so with gravity along +x the gauge read the wetted wall face, not the surface)."""
+    g = scene.physics.gravity
+    return -1 if g is not None and g[axis] > 0 else 1
 
 
 def _column_points(scene, at, axis: int, name: str):
@@ -260,8 +269,11 @@ def _column_points(scene, at, axis: int, name: str):
     return pts, z, loc
 
 
-def _surface(support: np.ndarray, z: np.ndarray) -> float:
-    """Highest crossing of S = 1/2 from below along one column (NaN if the column holds no fluid)."""
+def _surface(support: np.ndarray, z: np.ndarray, up: int = 1) -> float:
+    """Highest crossing of S = 1/2 from below along one column, "highest" going ``up`` (+1: larger z; -1:
+    gravity along +axis, the surface is the smallest such z); NaN if the column holds no fluid."""
+    if up < 0:
+        return _surface(support[::-1], z[::-1])
     wet = np.flatnonzero(support >= SURFACE_SUPPORT)
     if len(wet) == 0:
         return float("nan")
@@ -298,14 +310,16 @@ class Gauges:
             raise ValueError(f"axis must be an axis index in [0, {sc.dim - 1}], got {axis!r}")
         return int(axis)
 
-    def heights(self, x, rho, mass, kind, at, axis: Optional[int] = None) -> np.ndarray:
+    def heights(self, x, rho, mass, kind, at, axis: Optional[int] = None, name: str = "at") -> np.ndarray:
         sc = self.scene
-        pts, z, loc = _column_points(sc, at, self.height_axis(axis), "at")
+        axis = self.height_axis(axis)
+        up = up_sign(sc, axis)
+        pts, z, loc = _column_points(sc, at, axis, name)
         fl = np.asarray(kind) == 0
         s = interpolate(np.asarray(x)[fl], (np.asarray(mass) / np.asarray(rho))[fl], {}, pts, h=sc.h,
                         domain_lo=sc.domain_lo, domain_hi=sc.domain_hi, periodic=sc.periodic)["support"]
         s = s.reshape(loc.shape[0], len(z))
-        return np.array([_surface(s[k], z) for k in range(loc.shape[0])])
+        return np.array([_surface(s[k], z, up) for k in range(loc.shape[0])])
 
 
 def _frame_indices(frames, n: int):
@@ -356,7 +370,7 @@ def series(result, points=None, fields=("p",), *, kinds="fluid", heights=None, a
             empty[f] = np.zeros((0, n_p, sc.dim) if f == "v" else (0, n_p))
         empty["support"] = np.zeros((0, n_p))
     if heights is not None:
-        n_h = len(_column_points(sc, heights, g.height_axis(axis), "at")[2])
+        n_h = len(_column_points(sc, heights, g.height_axis(axis), "heights")[2])
         empty["height"] = np.zeros((0, n_h))
     if len(idx) == 0:
         return empty
@@ -378,7 +392,8 @@ def series(result, points=None, fields=("p",), *, kinds="fluid", heights=None, a
             for name, val in r.items():
                 out.setdefault(name, []).append(val)
         if heights is not None:
-            out.setdefault("height", []).append(g.heights(f["x"], f["rho"], m, f["kind"], heights, axis))
+            out.setdefault("height", []).append(g.heights(f["x"], f["rho"], m, f["kind"], heights, axis,
+                                                             "heights"))
     return {k: np.asarray(v) for k, v in out.items()}
 
 
@@ -421,4 +436,4 @@ def table(s: dict, dim: int, fields: Sequence[str] = ("p",), has_points=True, ha
 
 
 __all__ = ["Gauges", "PROBE_FIELDS", "SURFACE_SUPPORT", "check_fields", "check_kinds", "check_points", "column_names",
-           "interpolate", "series", "table", "vertical_axis", "wendland"]
+           "interpolate", "series", "table", "up_sign", "vertical_axis", "wendland"]

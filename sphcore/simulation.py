@@ -155,6 +155,11 @@ class CompressibilityWarning(UserWarning):
     """physics.c0 is low for the flow: density will vary by more than ~1 % (see Simulation)."""
 
 
+class PrecisionWarning(UserWarning):
+    """float32 positions too coarse for the domain: a step's move is rounded by more than 10 % of it (see
+    Simulation._warn_precision)."""
+
+
 class Cancelled(RuntimeError):
     """run() stopped on request: the progress callback returned False, cancel() returned True, or Ctrl-C
     (after the step under way; the results file is finalised with a checkpoint to resume from)."""
@@ -292,6 +297,7 @@ class Simulation:
                                     scene.periodic)
         self._check_range(arrays)
         self._warn_compressibility(arrays)
+        self._warn_precision(arrays)
         self._load_arrays(arrays)
         self.time = 0.0
         self.steps = 0
@@ -382,26 +388,64 @@ class Simulation:
             "dim": int(d),
         }
 
-    def _warn_compressibility(self, a: dict):
-        """WCSPH keeps density within ~1 % when c0 >= 10 x the flow's velocity scale: the fluid's largest speed,
-        or sqrt(g H) for a column H high under gravity (its hydrostatic compression is g H / c0^2).  Below that
-        the run goes on (it may be meant: a c0 sweep) with a CompressibilityWarning saying so."""
+    def _velocity_scale(self, a: dict) -> tuple[float, float]:
+        """(the fluid's largest speed, sqrt(g H) for its column under gravity) at the start; (0, 0) with no
+        fluid."""
         fl = a["kind"] == 0
         if not fl.any():
-            return
-        ph = self.scene.physics
+            return 0.0, 0.0
         v = a["v"][fl]
         vmax = float(np.sqrt((v * v).sum(axis=1)).max())
         from .scenes._geometry import gravity_column
 
-        gn, H = gravity_column(a["x"], fl, ph.gravity, self.scene.periodic)
-        gH = gn * H
-        scale = max(vmax, math.sqrt(gH))
+        gn, H = gravity_column(a["x"], fl, self.scene.physics.gravity, self.scene.periodic)
+        return vmax, math.sqrt(gn * H)
+
+    def _warn_compressibility(self, a: dict):
+        """WCSPH keeps density within ~1 % when c0 >= 10 x the flow's velocity scale: the fluid's largest speed,
+        or sqrt(g H) for a column H high under gravity (its hydrostatic compression is g H / c0^2).  Below that
+        the run goes on (it may be meant: a c0 sweep) with a CompressibilityWarning saying so."""
+        ph = self.scene.physics
+        vmax, sgh = self._velocity_scale(a)
+        scale = max(vmax, sgh)
         if scale > 0 and ph.c0 < 10.0 * scale * (1 - 1e-9):
-            what = f"max |v| = {vmax:.3g} m/s" if vmax >= math.sqrt(gH) else f"sqrt(g H) = {math.sqrt(gH):.3g} m/s"
+            what = f"max |v| = {vmax:.3g} m/s" if vmax >= sgh else f"sqrt(g H) = {sgh:.3g} m/s"
+            pct = 100 * (scale / ph.c0) ** 2
+            pct = f"{pct:.2g}" if pct < 100 else f"{pct:.0f}"     # (was "1e+02 %")
             warnings.warn(f"physics.c0 = {ph.c0:.4g} m/s is below 10 x the flow's velocity scale ({what}): density "
-                          f"will vary by about {100 * (scale / ph.c0) ** 2:.2g} % or more (WCSPH keeps it near 1 % "
-                          f"with c0 >= {10 * scale:.3g} m/s)", CompressibilityWarning, stacklevel=3)
+                          f"will vary by about {pct} % or more (WCSPH keeps it near "
+                          f"1 % with c0 >= {10 * scale:.3g} m/s)", CompressibilityWarning, stacklevel=3)
+
+    #: PrecisionWarning above this rounding of a typical step's move (a fraction of it)
+    PRECISION_ROUNDING = 0.1
+
+    def _warn_precision(self, a: dict):
+        """float32 holds positions relative to the domain's lower corner, to a spacing of about 6e-8 of the
+        distance from it.  A step moves a particle by about v dt; where that spacing is more than 10 % of the
+        move, the moves are rounded and the flow drifts (measured: a block at the centre of a 1 km domain at
+        dx = 1 cm went 0.19 dx and half its speed astray in 0.02 s; 0.012 dx in a 100 m one; 7e-5 dx in 1 m).
+        The move is estimated at the start: the velocity scale (as CompressibilityWarning's, or c0 / 10 when
+        the start is at rest without gravity) times the first step (run.dt, or the acoustic CFL limit).  The
+        run goes on, with a PrecisionWarning naming the figures and float64."""
+        if self.dtype != np.float32 or not len(a["x"]):
+            return
+        sc = self.scene
+        ph = sc.physics
+        lo = np.asarray(sc.domain_lo, dtype=np.float64)
+        hi = np.asarray(sc.domain_hi, dtype=np.float64)
+        far = float(max(np.abs(np.asarray(a["x"], dtype=np.float64) - lo).max(), (hi - lo).max()))
+        spacing = float(np.spacing(np.float32(far)))
+        scale = max(*self._velocity_scale(a))
+        if scale <= 0:
+            scale = ph.c0 / 10.0
+        dt = sc.run.dt if sc.run.dt is not None else sc.run.cfl * sc.h / ph.c0
+        move = scale * dt
+        if move > 0 and spacing > self.PRECISION_ROUNDING * move:
+            warnings.warn(f"precision float32: positions {far:.3g} m from the domain's lower corner are held to "
+                          f"{spacing:.2g} m ({spacing / sc.dx:.2g} dx), {100 * spacing / move:.2g} % of a step's move "
+                          f"(about {move:.2g} m: {scale:.3g} m/s x dt {dt:.2g} s), so the flow drifts as the moves "
+                          f"are rounded; use precision='float64' (or a smaller domain, or a larger dx)",
+                          PrecisionWarning, stacklevel=3)
 
     def _check_range(self, a: dict):
         """Every particle value and kernel constant must be representable in the run precision: float32
@@ -1265,7 +1309,8 @@ class Simulation:
     def surface_height(self, at, *, axis: Optional[int] = None) -> np.ndarray:
         """Free-surface height above each location ``at`` ((G, dim - 1): x in 2D, (x, y) in 3D): the highest
         point of the vertical line (against gravity; ``axis`` to choose) where the fluid's kernel sum is
-        >= 1/2.  NaN where the line meets no fluid."""
+        >= 1/2: with gravity along +axis, "highest" is the smallest coordinate.  NaN where the line meets no
+        fluid."""
         from .probe import Gauges
 
         with self._exclusive("surface_height", whole=False):

@@ -268,3 +268,35 @@ def test_a_body_force_along_a_periodic_axis_is_no_fall_height():
     x = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
     s = from_arrays(x, h=0.026, dx=0.02, domain=([0, 0], [0.2, 0.2]), periodic=(0,), gravity=[9.81, 0.0])
     assert s.physics.c0 == 10.0
+
+
+def _moving_block(D, dx=0.01):
+    xs = np.arange(dx / 2, 0.2, dx)
+    x0 = np.stack(np.meshgrid(xs, xs, indexing="ij"), -1).reshape(-1, 2)
+    v = np.random.default_rng(1).uniform(-0.1, 0.1, x0.shape)
+    return from_arrays(x0 + D / 2 - 0.1, v=v, h=1.3 * dx, dx=dx, domain=((0, 0), (D, D)), c0=10.0, viscosity=1e-3)
+
+
+def test_float32_positions_too_coarse_for_the_domain_are_warned_of():
+    """A moving block at the centre of a 100 m domain, dx = 1 cm: float32 holds its positions to 7.6e-6 m,
+    21 % of a step's move, and the run drifts from float64's by more than 1e-3 dx in 0.02 s (measured: 0.012 dx;
+    in a 1 m domain 7e-5 dx, and no warning).  The warning names float64."""
+    import warnings
+
+    drift = {}
+    for D in (1.0, 100.0):
+        out = {}
+        for prec in ("float64", "float32"):
+            with warnings.catch_warnings(record=True) as w:
+                warnings.simplefilter("always")
+                sim = sphcore.Simulation(_moving_block(D), threads=1, precision=prec)
+            said = [str(m.message) for m in w if issubclass(m.category, sphcore.PrecisionWarning)]
+            if D == 100.0 and prec == "float32":
+                assert len(said) == 1 and "precision float32" in said[0] and "float64" in said[0], said
+                assert "of a step's move" in said[0] and "21 %" in said[0], said[0]
+            else:
+                assert said == [], (D, prec, said)
+            sim.run(t_end=0.02)
+            out[prec] = sim.state.x
+        drift[D] = np.abs(out["float32"] - out["float64"]).max() / 0.01
+    assert drift[1.0] < 1e-3 < drift[100.0], drift

@@ -338,3 +338,42 @@ def test_a_frame_with_ids_beyond_the_scene_is_a_results_file_error(tmp_path):
     with pytest.raises(sphcore.io.ResultsFileError, match=r"frame 1 holds particle id 1000000000000 outside the "
                                                           r"scene's 0\.\.\d+ \(a damaged file\)"):
         sphcore.load(path).probe([[0.1, 0.05]], ("p",))
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_a_height_is_measured_against_gravity_whichever_way_it_points(dim):
+    """A fluid block lying against the low end of the vertical axis under gravity along -axis, and its
+    mirror image against the high end under gravity along +axis: the surfaces are mirror images, to
+    rounding (with gravity along +axis the gauge read the block's far face, the wall side, instead)."""
+    dx, L, H = 0.02, 0.4, 0.1
+    n = int(round(H / dx))
+    side = np.arange(0.5, int(round(0.2 / dx))) * dx
+    depth = (np.arange(n) + 0.5) * dx
+    ax = dim - 1
+    heights = []
+    for sign in (-1, 1):
+        z = depth if sign < 0 else L - depth
+        grids = np.meshgrid(*([side] * (dim - 1)), z, indexing="ij")
+        x = np.stack([g.ravel() for g in grids], axis=1)
+        g = [0.0] * dim
+        g[ax] = 9.81 * sign
+        lo, hi = [0.0] * dim, [0.2] * (dim - 1) + [L]
+        scene = sphcore.scenes.from_arrays(x, h=1.3 * dx, dx=dx, domain=(lo, hi), gravity=g, c0=10.0,
+                                           periodic=list(range(dim - 1)))
+        sim = sphcore.Simulation(scene, threads=1)
+        at = [[0.1] * (dim - 1)]
+        heights.append((sim.surface_height(at)[0], sim.surface_height(at, axis=ax)[0]))
+    (low, low_ax), (high, high_ax) = heights
+    assert low == low_ax and high == high_ax
+    assert abs(low - H) < 0.5 * dx, low                 # the surface, half a spacing above the top row
+    assert abs((L - high) - low) < 1e-9, (low, high)    # the mirror image
+
+
+def test_a_bad_heights_argument_is_named_heights(tank_file):
+    """Result.probe(heights=...) with points' shape: the message names `heights` (it said `at`, the name
+    surface_height uses)."""
+    res = tank_file
+    with pytest.raises(ValueError, match=r"^heights must give 1 coordinate"):
+        res.probe(heights=[[0.1, 0.1]])
+    with pytest.raises(ValueError, match=r"^heights\[0\] must be finite"):
+        res.probe(heights=[float("nan")])
