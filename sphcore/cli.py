@@ -96,11 +96,49 @@ def _apply_dotted(data: dict, dotted: dict) -> dict:
     return data
 
 
+#: a builder-made scene's fields that come from its params alone (the rest a file may have edited)
+_DERIVED = ("dim", "dx", "h", "domain_lo", "domain_hi", "periodic", "particles", "builder")
+
+
+def _reparameterised(data: dict, plain: dict, dotted: dict) -> dict:
+    """A builder-made Scene JSON with builder parameters in --set (``dx=0.03`` or ``builder.params.dx=0.03``;
+    both are taken out of ``plain`` / ``dotted``): the scene its builder makes of the new parameters, with the
+    file's own edits kept -- every physics, run or scene field whose value differs from what the builder makes
+    of the file's parameters.  (A changed dx was refused: "differs from what builder 'dam_break' makes of
+    its params", and --set builder.params.dx so too, the other way round.)  Other files pass unchanged."""
+    import sphcore
+
+    b = data.get("builder")
+    name = b.get("name") if isinstance(b, dict) else None
+    if name not in sphcore.scenes.BUILDERS or not isinstance(b.get("params"), dict):
+        return data
+    entry = sphcore.scenes.BUILDERS[name]
+    new = {k: plain.pop(k) for k in list(plain) if k in entry.params}
+    prefix = "builder.params."
+    new.update({k[len(prefix):]: dotted.pop(k) for k in list(dotted) if k.startswith(prefix)})
+    if not new:
+        return data
+    old_params = dict(b["params"])
+    before = json.loads(sphcore.scenes.build(name, **old_params).model_dump_json())
+    after = json.loads(sphcore.scenes.build(name, **{**old_params, **new}).model_dump_json())
+    for key, mine in data.items():
+        if key in _DERIVED or key not in before:
+            continue
+        if isinstance(mine, dict) and isinstance(before[key], dict):
+            for k, v in mine.items():
+                if before[key].get(k) != v:
+                    after[key][k] = v
+        elif mine != before[key]:
+            after[key] = mine
+    return after
+
+
 def load_scene(spec: str, sets: dict):
     """A Scene from a builder name or a Scene JSON file, with --set overrides.  Builder parameters, Run
     fields and ``diagnostics`` are plain keys (dim=2, t_end=0.5, diagnostics='["front","energy"]'); any
     scene field can be set by its dotted path (physics.c0=20, run.cfl=0.1).  For a JSON file a plain Run
-    field goes to run.<key>."""
+    field goes to run.<key>; a builder-made file takes its builder's parameters too (dx=0.03, or
+    builder.params.dx=0.03), and is made again from them, its own edits kept."""
     from pydantic import ValidationError
 
     import sphcore
@@ -134,6 +172,7 @@ def load_scene(spec: str, sets: dict):
                 raise UsageError(f"scene: {spec} is not valid JSON ({exc})") from None
             if not isinstance(data, dict):
                 raise UsageError(f"scene: {spec} must hold a JSON object")
+            data = _reparameterised(data, plain, dotted)
             for k, v in plain.items():
                 if k in Run.model_fields:
                     data.setdefault("run", {})[k] = v

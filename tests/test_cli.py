@@ -625,3 +625,34 @@ def test_ctrl_c_outside_a_runs_own_handler_is_one_line_and_exit_130(monkeypatch,
     assert cli.main(["scenes"]) == cli.EXIT_INTERRUPTED == 130
     err = capsys.readouterr().err
     assert err.strip() == "sphcore: interrupted (SIGINT)" and "Traceback" not in err
+
+
+def test_a_builder_made_scene_file_takes_its_builders_parameters(tmp_path):
+    """--set dx=... (or builder.params.dx=...) on a builder-made Scene JSON: the builder makes the scene again
+    from the new parameters and the file's own edits stay (both were refused: 'differs from what builder
+    dam_break makes of its params').  The result equals the builder's scene with the same edits."""
+    import json
+
+    from sphcore.cli import load_scene, parse_sets
+
+    base = sphcore.scenes.dam_break(dim=2, dx=0.05)
+    d = json.loads(base.model_dump_json())
+    d["physics"]["viscosity"] = 1e-3
+    d["run"]["cfl"] = 0.15
+    f = tmp_path / "db.json"
+    f.write_text(json.dumps(d))
+    for sets in (["dx=0.03"], ["builder.params.dx=0.03"], ["dx=0.03", "run.t_end=0.3"]):
+        got = load_scene(str(f), parse_sets(sets))
+        want = sphcore.scenes.dam_break(dim=2, dx=0.03)
+        want = want.model_copy(update={"physics": want.physics.model_copy(update={"viscosity": 1e-3}),
+                                       "run": want.run.model_copy(update={"cfl": 0.15, **(
+                                           {"t_end": 0.3} if "run.t_end=0.3" in sets else {})})})
+        assert json.loads(got.model_dump_json()) == json.loads(want.model_dump_json()), sets
+    # a parameter that changes the physics the builder derives (c0 from the column height) changes it
+    tall = load_scene(str(f), parse_sets(["column_height=0.3"]))
+    assert tall.physics.c0 == sphcore.scenes.dam_break(dim=2, dx=0.05, column_height=0.3).physics.c0 != base.physics.c0
+    r = sphcore_cmd("run", str(f), "--set", "dx=0.04", "--t-end", "0.005", "-o", "x.h5", "--no-plot", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert sphcore.load(tmp_path / "x.h5").scene.dx == 0.04
+    r = sphcore_cmd("run", str(f), "--set", "builder.params.bogus=1", cwd=tmp_path)
+    assert r.returncode == 2 and "unknown parameter(s) ['bogus']" in r.stderr, r.stderr
