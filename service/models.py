@@ -64,7 +64,9 @@ class Progress(BaseModel):
     n_excluded: Optional[int] = Field(None, description="fluid particles removed from the run so far because they "
                                                         "left the domain (the results file's /excluded group)")
     warnings: list[str] = Field(default_factory=list, description="what sphcore warned of as it set the run up, "
-                                                                  "e.g. a c0 low for the flow (CompressibilityWarning)")
+                                                                  "e.g. a c0 low for the flow (CompressibilityWarning), "
+                                                                  "float32 positions too coarse for the domain "
+                                                                  "(PrecisionWarning)")
 
 
 class JobError(BaseModel):

@@ -76,6 +76,12 @@ def file_timings(out: str) -> dict:
         return {} if tg is None else {str(k): float(v) for k, v in tg.attrs.items()}
 
 
+def _setup_warnings(sphcore) -> tuple:
+    """What sphcore warns of about a run as it sets it up, passed on in the job's progress.warnings: a c0 low
+    for the flow, float32 positions too coarse for the domain."""
+    return (sphcore.CompressibilityWarning, sphcore.PrecisionWarning)
+
+
 def resume_or_start(sphcore, out: str, scene, opts: dict):
     """(sim, resumed_from_step, how) for a re-queued job: the run continued from the last usable checkpoint
     in its old ``out``, or (resumed_from_step None) a fresh Simulation when there is none.  A clean stop's
@@ -95,7 +101,7 @@ def resume_or_start(sphcore, out: str, scene, opts: dict):
             warnings.simplefilter("always")
             sim = sphcore.Simulation.resume(out, threads=threads, t_end=t_end, every=every)
         for w in caught:
-            if issubclass(w.category, sphcore.CompressibilityWarning):   # (the caller records these)
+            if issubclass(w.category, _setup_warnings(sphcore)):   # (the caller records these)
                 warnings.warn(w.message)
             else:
                 print(f"resume: {w.message}", file=sys.stderr, flush=True)
@@ -202,10 +208,11 @@ def run_job(db: str, job_id: str, attempt: int, parent: int, out: str, progress_
     try:
         scene = sphcore.Scene.model_validate_json(row["scene_json"])
         scene = scene.with_run(t_end=t_end, every=every)
-        # what the library warns of as it sets the run up (a c0 low for the flow: CompressibilityWarning) goes
+        # what the library warns of as it sets the run up (_setup_warnings: a c0 low for the flow) goes
         # into the job's progress, where a client sees it, as well as into worker.log
         with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always", sphcore.CompressibilityWarning)
+            for cat in _setup_warnings(sphcore):
+                warnings.simplefilter("always", cat)
             if attempt > 1 and checkpoint_every:  # re-queued: continue from the checkpoint in the old file
                 sim, resumed, how = resume_or_start(sphcore, out, scene, opts)
                 print(f"job {job_id} attempt {attempt}: {how}", flush=True)
@@ -222,7 +229,7 @@ def run_job(db: str, job_id: str, attempt: int, parent: int, out: str, progress_
                                          threads=int(opts["threads"]))
         for w in caught:
             print(f"warning: {w.message}", file=sys.stderr, flush=True)
-            if issubclass(w.category, sphcore.CompressibilityWarning):
+            if issubclass(w.category, _setup_warnings(sphcore)):
                 state["warnings"].append(str(w.message))
         state["sim"], state["step0"], state["f0"] = sim, sim.steps, fraction(sim.steps, sim.time)
         store.progress(job_id, attempt, live_progress(sim), timings(sim), n_particles=sim.n_initial)

@@ -602,7 +602,7 @@ def cmd_probe(args) -> int:
         s = res.probe(points, fields, kinds=args.kinds, heights=heights)
     except ValueError as exc:
         msg = str(exc)
-        for arr, opt in (("points", "--at"), ("at", "--height")):
+        for arr, opt in (("points", "--at"), ("heights", "--height")):
             if msg.startswith(arr):
                 msg = opt + msg[len(arr):]
         raise UsageError(msg) from None

@@ -77,7 +77,9 @@ def _whole(name: str, value, minimum: int) -> int:
 
 
 def _positive(name: str, value) -> float:
-    """A finite number > 0, refused by name otherwise."""
+    """A finite number > 0, refused by name otherwise (a string too: t_end='1' was taken as 1.0)."""
+    if isinstance(value, (str, bytes)):
+        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
     try:
         x = float(value)
     except (TypeError, ValueError):
@@ -1358,6 +1360,10 @@ class Simulation:
         # every argument is checked before anything runs or any file is touched
         run = self.scene.run
         t_end = _positive("t_end", run.t_end if t_end is None else t_end)
+        if t_end < self.time * (1 - 1e-12):   # (did nothing: t_end is a time, not a duration)
+            raise ValueError(f"t_end = {t_end:g} s is before the simulation's time, t = {self.time:.6g} s (step "
+                             f"{self.steps}): t_end is the time to run to, not a duration; to go on for T more "
+                             f"seconds give t_end = sim.time + T")
         every = (run.every if run.every is not None else t_end / 20.0) if every is None else every
         every = _positive("every", every)
         # 0 = no step (max_steps: what a resumed service job has left) / no checkpoints

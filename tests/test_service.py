@@ -444,6 +444,18 @@ def test_a_low_sound_speed_warning_reaches_the_job(server):
     assert len(w) == 1 and w[0].startswith("physics.c0 = 3 m/s is below 10 x the flow's velocity scale"), w
     ok = server.wait(server.submit(dam(t_end=0.01), every=0.005, threads=1)["id"], timeout=60)
     assert ok["status"] == "done" and ok["progress"]["warnings"] == [], ok
+    # float32 in a 1 km domain: the PrecisionWarning reaches the job too
+    import numpy as np
+
+    import sphcore
+
+    xs = np.arange(0.005, 0.1, 0.01) + 500.0
+    x = np.stack(np.meshgrid(xs, xs, indexing="ij"), -1).reshape(-1, 2)
+    far = sphcore.scenes.from_arrays(x, v=np.full(x.shape, 0.05), h=0.013, dx=0.01,
+                                     domain=((0, 0), (1000, 1000)), c0=10.0)
+    job = server.submit(json.loads(far.model_dump_json()), t_end=0.001, every=0.001, threads=1, precision="float32")
+    w = server.wait(job["id"], timeout=60)["progress"]["warnings"]
+    assert len(w) == 1 and w[0].startswith("precision float32: positions"), w
 
 
 def test_the_particle_count_is_the_runs_once_it_started(server, tmp_path):

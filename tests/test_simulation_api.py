@@ -561,3 +561,19 @@ def test_run_refuses_a_step_from_its_own_callback_and_still_lets_it_look():
         ref = sphcore.Simulation(dam(integrator=integrator), threads=1).run(t_end=0.004, every=0.001)
         assert same_state(sim, ref)
         sim.step(1)                       # after the run, as before
+
+
+def test_run_refuses_a_t_end_already_passed_and_a_string_t_end():
+    """run(t_end=0.01) at t = 0.02 did nothing, silently (t_end is a time, not a duration); t_end='1' was
+    taken as 1.0 while every other argument is checked strictly.  t_end equal to the time is a no-op."""
+    sim = sphcore.Simulation(sphcore.scenes.dam_break(dim=2, dx=0.05), threads=1)
+    sim.run(t_end=0.002)
+    t, steps = sim.time, sim.steps
+    assert t >= 0.002 and steps > 0
+    with pytest.raises(ValueError, match=r"t_end = 0.001 s is before the simulation's time, t = .* not a duration"):
+        sim.run(t_end=0.001)
+    for bad in ("1", b"1"):
+        with pytest.raises(ValueError, match=r"t_end must be a finite number > 0, got"):
+            sim.run(t_end=bad)
+    sim.run(t_end=t)
+    assert (sim.time, sim.steps) == (t, steps)

@@ -408,7 +408,7 @@ def _gauges(job_id, at, field, height, kinds, frames, settings: Settings, store:
     except (KeyError, OSError, ValidationError) as exc:  # a frame's dataset (or the stored scene) damaged
         raise _unreadable(job_id, exc) from None
     except ValueError as exc:
-        # sphcore.probe's complaint about a gauge names it points[k] / at[k]: a 422 on the query parameter;
+        # sphcore.probe's complaint about a gauge names it points[k] / heights[k]: a 422 on the query parameter;
         # any other is the file's (was: every ValueError a 422 blaming the `at` gauges)
         gauge = _gauge_invalid(exc)
         raise (gauge if gauge is not None else _unreadable(job_id, exc)) from None
@@ -418,9 +418,11 @@ def _gauges(job_id, at, field, height, kinds, frames, settings: Settings, store:
 
 
 def _gauge_invalid(exc: ValueError) -> Optional[Invalid]:
-    """sphcore.probe's complaint about a gauge (it names it points[k] / at[k]) as a 422 naming the query
+    """sphcore.probe's complaint about a gauge (it names it points[k] / heights[k]) as a 422 naming the query
     parameter (at / height), or None for another error (the frame's data)."""
     msg = str(exc)
+    if re.match(r"heights\b", msg):     # (Result.probe names its heights= argument)
+        return _query_invalid("height", "height" + msg[len("heights"):])
     if re.match(r"at\b", msg):
         return _query_invalid("height", "height" + msg[2:])
     if re.match(r"points\b", msg):
