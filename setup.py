@@ -70,7 +70,7 @@ if HAVE_OPENMP:
     link_args.append("-fopenmp")
 compile_args += ["-Wno-unused-function", "-Wno-maybe-uninitialized", "-Wno-unreachable-code"]
 
-macros = [("NPY_NO_DEPRECATED_API", "NPY_1_7_API_VERSION"), ("SPHCORE_HAVE_OPENMP", int(HAVE_OPENMP))]
+macros = [("NPY_NO_DEPRECATED_API", "NPY_1_7_API_VERSION")]
 
 extensions = [
     Extension(
@@ -104,6 +104,28 @@ BUILD_INFO = {
 }
 
 
+#: what a build's switches change in the compiled modules (BUILD_INFO's other keys do not)
+SWITCHES = ("debug", "native", "openmp", "compile_args")
+
+
+def _switches_changed():
+    """True unless sphcore/_build_info.py records a build with these switches.  Cython and setuptools compare
+    file times only, so `SPHCORE_DEBUG=1 python setup.py build_ext --inplace` after a normal build compiled
+    nothing (and --force recompiled the old, unchecked C at -O0) while _build_info.py said "debug"; the
+    sdist's generated C comes from a default build too.  A change (or no record) re-cythonizes and rebuilds."""
+    ns = {}
+    try:
+        with open(os.path.join("sphcore", "_build_info.py")) as f:
+            exec(f.read(), ns)   # noqa: S102 - our own generated file: one dict literal
+    except (OSError, SyntaxError):
+        return True
+    last = ns.get("BUILD_INFO")
+    return not isinstance(last, dict) or any(last.get(k) != BUILD_INFO[k] for k in SWITCHES)
+
+
+FORCE = _switches_changed()
+
+
 def _build_jobs():
     """How many extension modules to compile at once: SPHCORE_BUILD_JOBS, else one per core this process may
     use.  The modules are independent C files: on two cores the compile alone took 108 s against 143 s serial
@@ -126,6 +148,8 @@ class BuildExtWithInfo(build_ext):
 
     def finalize_options(self):
         super().finalize_options()
+        if FORCE:
+            self.force = True
         if self.parallel is None:
             jobs = _build_jobs()
             self.parallel = jobs if jobs > 1 else None
@@ -154,7 +178,7 @@ setup(
     ext_modules=cythonize(
         extensions,
         compiler_directives=directives,
-        compile_time_env={"SPHCORE_HAVE_OPENMP": HAVE_OPENMP},
+        force=FORCE,
     ),
     cmdclass={"build_ext": BuildExtWithInfo, "build_py": BuildPyWithBench},
 )

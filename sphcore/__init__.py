@@ -9,7 +9,19 @@
 __version__ = "0.1.0"
 
 from . import probe, scenes  # noqa: E402
-from ._openmp import effective_threads, openmp_info  # noqa: E402
+
+try:
+    from ._openmp import effective_threads, openmp_info  # noqa: E402
+except ImportError as _exc:   # the source tree, unbuilt, shadowing an installed sphcore (cwd on sys.path)
+    import os as _os
+
+    _here = _os.path.dirname(_os.path.abspath(__file__))
+    if not _os.path.exists(_os.path.join(_os.path.dirname(_here), "setup.py")):
+        raise
+    raise ImportError(f"sphcore is imported from its source tree ({_here}), whose kernels are not built "
+                      f"({_exc}): run from another directory to use the installed sphcore (`pip install .`), or "
+                      f"build the tree in place: `pip install -e .` (or `python setup.py build_ext "
+                      f"--inplace`)") from None
 from .scene import Physics, Run, Scene  # noqa: E402
 from .simulation import Cancelled, CompressibilityWarning, PrecisionWarning, Simulation, SimulationDiverged  # noqa: E402
 from .state import ParticleState  # noqa: E402

@@ -313,7 +313,9 @@ def cmd_run(args) -> int:
         raise UsageError(f"--max-steps: must be >= 1, got {args.max_steps}")
     if args.resume:
         if args.scene is not None or args.set:
-            raise UsageError("--resume: the scene comes from the checkpoint; drop SCENE and --set")
+            raise UsageError("--resume: the scene comes from the checkpoint; drop SCENE and --set (run settings "
+                             "that may change on a resume have their own options: --t-end, --every, --max-steps, "
+                             "--checkpoint-every)")
         if args.precision is not None:
             raise UsageError("--precision: cannot change on resume")
         if not Path(args.resume).exists():

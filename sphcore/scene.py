@@ -269,6 +269,8 @@ class Scene(_Strict):
         p = self.particles
         n = len(p.x)
         d = self.dim
+        if n == 0:   # (it ran: steps of nothing, frames without particles)
+            raise ValueError("particles.x: at least one particle is needed, got none")
         if any(len(row) != d for row in p.x):
             raise ValueError(f"particles.x must be a list of {d}-vectors")
         if p.v is not None and (len(p.v) != n or any(len(row) != d for row in p.v)):

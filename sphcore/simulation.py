@@ -252,9 +252,9 @@ class Simulation:
     reach it).
 
     strategy: reftable | atomic | private | gather | stencil (default: the scene's run.strategy).
-    ``reftable`` and ``gather`` sum in a fixed order, so their results are bitwise the same for any thread
-    count; ``stencil`` is reproducible at a given thread count; ``atomic`` and ``private`` only at 1 thread.
-    All agree to rounding (1e-12 in float64).
+    ``reftable`` and ``gather`` each sum in a fixed order, so each gives bitwise the same result for any
+    thread count (the two differ from each other by rounding); ``stencil`` is reproducible at a given thread
+    count; ``atomic`` and ``private`` only at 1 thread.  All agree to rounding (1e-12 in float64).
     precision: float64 | float32 (default: the scene's).
     threads: None = every thread OpenMP offers; a whole number is capped at that, and OMP_NUM_THREADS
     caps both (``sim.threads``; ``sim.threads_used`` is fewer still below ``sim.particles_per_thread``
@@ -267,6 +267,13 @@ class Simulation:
     One Simulation takes one thread at a time: a call from another thread waits ``lock_wait`` seconds for the
     running one to end, then is refused (a run holds it throughout; read it in the progress callback).
     Ctrl-C in step() or run(), and SIGTERM in run(), stop at the end of the step under way.
+
+    Reading it: ``sim.time`` [s], ``sim.steps``, ``sim.dt`` (the last step's; also in ``info()``);
+    ``sim.state``, a ParticleState copy of the particles in input (id) order and the scene's coordinates;
+    ``frame_fields()``, what a frame writes; ``probe`` / ``surface_height`` / ``energy`` / ``front``.  The
+    arrays ``sim.x``, ``sim.v``, ``sim.rho``, ``sim.p``, ... are the kernels' working set: sorted by cell,
+    positions relative to the domain's lower corner and three columns wide in 2D.  Read ``state`` instead,
+    and do not write them (``restore_state`` sets a state).
     """
 
     def __init__(self, scene: Scene, strategy: Optional[str] = None, precision: Optional[str] = None,
@@ -300,6 +307,7 @@ class Simulation:
         self._check_range(arrays)
         self._warn_compressibility(arrays)
         self._warn_precision(arrays)
+        self._check_start(arrays)
         self._load_arrays(arrays)
         self.time = 0.0
         self.steps = 0
@@ -389,6 +397,35 @@ class Simulation:
             "delta": float(ph.delta), "h": float(h), "c0": float(ph.c0),
             "dim": int(d),
         }
+
+    def _check_start(self, a: dict):
+        """A start the run's own divergence checks would stop at step 0 is refused before anything is written,
+        by the setting's name (it was "diverged at step 0", exit 3, after the file was made): fluid densities
+        outside run.rho_band, a fluid speed above c0, and a run.dt_floor above the first step's acoustic limit
+        (cfl h / (c0 + max |v|): the adaptive step is never larger)."""
+        sc = self.scene
+        run, ph = sc.run, sc.physics
+        fl = a["kind"] == 0
+        if not fl.any():
+            return
+        rho = np.asarray(a["rho"], dtype=np.float64)[fl]
+        band = run.rho_band
+        lo, hi = ph.rho0 * (1 - band), ph.rho0 * (1 + band)
+        if rho.min() < lo or rho.max() > hi:
+            raise ValueError(f"run.rho_band = {band:g}: the start's fluid densities span [{rho.min():.6g}, "
+                             f"{rho.max():.6g}], outside rho0 (1 +- {band:g}) = [{lo:.6g}, {hi:.6g}] that the run "
+                             f"stops at; widen run.rho_band (below 1) or give densities within it")
+        v = np.asarray(a["v"], dtype=np.float64)[fl]
+        vmax = float(np.sqrt((v * v).sum(axis=1)).max())
+        if vmax > ph.c0:
+            raise ValueError(f"physics.c0 = {ph.c0:.6g} m/s: the start's largest fluid speed, {vmax:.6g} m/s, "
+                             f"exceeds it, where the run stops (WCSPH wants c0 >= 10 x the flow's speed)")
+        if run.dt is None:
+            limit = run.cfl * sc.h / (ph.c0 + vmax)
+            if run.dt_floor > limit:
+                raise ValueError(f"run.dt_floor = {run.dt_floor:.3g} s is above the first step's acoustic limit, "
+                                 f"cfl h / (c0 + max |v|) = {limit:.3g} s, so the run would stop at once; the "
+                                 f"floor is a divergence guard (default 1e-12 s): give one below the step")
 
     def _velocity_scale(self, a: dict) -> tuple[float, float]:
         """(the fluid's largest speed, sqrt(g H) for its column under gravity) at the start; (0, 0) with no
@@ -614,7 +651,9 @@ class Simulation:
                 "viscous": self.consts["viscous"], "gravity": self.consts["gravity"], "walls": self.has_walls,
                 "delta_sph": self.consts["delta"] > 0,
                 "simd": self._simd_used(), "simd_rows": self._row_simd_used(),
-                "integrator": self.scene.run.integrator}
+                "integrator": self.scene.run.integrator,
+                "time": float(self.time), "steps": int(self.steps),
+                "dt": None if self.dt is None else float(self.dt)}
 
     def _isa_setting(name):
         """stencil_isa / row_isa: None or one of the instruction sets, refused by name when set (a bad name
@@ -1158,7 +1197,10 @@ class Simulation:
     @classmethod
     def resume(cls, path, threads=None, *, t_end=None, every=None, strategy=None, **run_overrides):
         """Continue a run from the last complete checkpoint in its HDF5 file.  Run settings (t_end,
-        every, max_steps, checkpoint_every) may change; physics may not (the scene comes from the file)."""
+        every, max_steps, checkpoint_every) may change; physics may not (the scene comes from the file).
+        The run goes on with the checkpoint's strategy and precision, as its file records them: ``strategy``
+        is a check (a different one is refused, not silently ignored).  To run another strategy from the
+        same state, seed a new Simulation with ``restore_state(*checkpoint_state())`` and its own output."""
         from . import io as _io
 
         scene_json, arrays, attrs = _io.read_checkpoint(path)
@@ -1360,7 +1402,9 @@ class Simulation:
         # every argument is checked before anything runs or any file is touched
         run = self.scene.run
         t_end = _positive("t_end", run.t_end if t_end is None else t_end)
-        if t_end < self.time * (1 - 1e-12):   # (did nothing: t_end is a time, not a duration)
+        # (did nothing: t_end is a time, not a duration).  A run ends up to one step past its t_end (the last
+        # step is not shortened), so a t_end within the last step is reached already: nothing to do
+        if t_end < self.time - (self.dt or 0.0) * (1 + 1e-9) - 1e-12 * self.time:
             raise ValueError(f"t_end = {t_end:g} s is before the simulation's time, t = {self.time:.6g} s (step "
                              f"{self.steps}): t_end is the time to run to, not a duration; to go on for T more "
                              f"seconds give t_end = sim.time + T")
@@ -1476,6 +1520,9 @@ class Simulation:
                 # a run cut short by max_steps ends off the frame grid, like a cancel: a resume drops that
                 # frame, so the resumed file holds the frames of the continuous run
                 emit(stop=self.time < t_end)
+            if self.time < t_end:   # (status "done", and nothing said it stopped short: the reason says so)
+                reason = (f"stopped at max_steps = {max_steps} at t = {self.time:.6g} s, short of t_end = "
+                          f"{t_end:.6g} s (resume to go on)")
             if reported != self.steps:   # (the last frame's report was made twice, the second one's False ignored)
                 report()
         except SimulationDiverged as exc:

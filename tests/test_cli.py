@@ -124,6 +124,7 @@ def inputs_dir(tmp_path_factory):
     (["run", "dam_break", "--threads", "0"], "--threads"),
     (["run", "--resume", "missing.h5"], "--resume"),
     (["run", "--resume", "nockpt.h5"], "checkpoint"),
+    (["run", "--resume", "ok.h5", "--set", "run.t_end=1"], "have their own options: --t-end, --every"),
     (["plot", "missing.h5"], "missing.h5"),
     (["plot", "ok.h5", "--field", "temperature"], "field"),
     (["plot", "ok.h5", "--size", "big"], "size"),
@@ -228,7 +229,8 @@ def test_set_diagnostics_records_the_energy_budget(tmp_path):
 
 
 def test_divergence_exits_3_with_the_reason(tmp_path):
-    r = sphcore_cmd("run", *TINY, "--set", "rho_band=0.001", "--t-end", "0.05", "-o", "div.h5", cwd=tmp_path)
+    # (a fixed step 10x the acoustic limit: rho_band = 0.001 was the trigger, and its start is now refused)
+    r = sphcore_cmd("run", *TINY, "--set", "run.dt=0.004", "--t-end", "0.3", "-o", "div.h5", cwd=tmp_path)
     assert r.returncode == 3
     assert "diverged" in r.stderr and "density left the band" in r.stderr
     assert "Traceback" not in r.stderr

@@ -300,3 +300,18 @@ def test_float32_positions_too_coarse_for_the_domain_are_warned_of():
             out[prec] = sim.state.x
         drift[D] = np.abs(out["float32"] - out["float64"]).max() / 0.01
     assert drift[1.0] < 1e-3 < drift[100.0], drift
+
+
+def test_a_scene_without_particles_is_refused():
+    """An empty particle set ran (39 steps of nothing, 21 empty frames)."""
+    with pytest.raises(ValueError, match=r"particles.x: at least one particle is needed, got none"):
+        from_arrays(np.zeros((0, 2)), h=0.026, dx=0.02, domain=([0, 0], [1, 1]))
+    import json
+
+    d = json.loads(from_arrays(np.array([[0.5, 0.5]]), h=0.026, dx=0.02, domain=([0, 0], [1, 1])).model_dump_json())
+    d["particles"]["x"] = []
+    for k in ("v", "rho", "mass", "kind", "mu"):
+        if d["particles"].get(k) is not None:
+            d["particles"][k] = []
+    with pytest.raises(ValueError, match=r"at least one particle is needed"):
+        sphcore.Scene.model_validate(d)

@@ -80,7 +80,7 @@ def test_round_trip_every_field(tmp_path, precision):
     assert res.version == sphcore.__version__
     assert (res.strategy, res.precision, res.threads, res.dim, res.n_particles) == \
         (sim.strategy, sim.precision, sim.threads, 2, sim.n)
-    assert res.status == "done" and res.reason is None
+    assert res.status == "done" and res.reason.startswith("stopped at max_steps = 12 at t = "), res.reason
     prov = res.provenance
     assert prov["build"]["openmp"] == sphcore.build_info()["openmp"]
     assert prov["cpu"] and prov["platform"]
@@ -117,9 +117,9 @@ def test_hashes_equal_for_identical_runs_and_differ_for_other_scene(tmp_path):
 
 def test_diverged_run_marks_status_and_diagnostic_frame(tmp_path):
     path = tmp_path / "div.h5"
-    sim = sphcore.Simulation(dam2(rho_band=0.001), threads=1)
+    sim = sphcore.Simulation(dam2(dt=0.004), threads=1)     # (10x the acoustic limit: diverges at step 7)
     with pytest.raises(sphcore.SimulationDiverged) as ei:
-        sim.run(t_end=0.05, output=str(path))
+        sim.run(t_end=0.3, output=str(path))
     res = sphcore.load(path)
     assert res.status == "diverged"
     assert "density" in res.reason and res.reason == str(ei.value)

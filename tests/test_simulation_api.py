@@ -577,3 +577,61 @@ def test_run_refuses_a_t_end_already_passed_and_a_string_t_end():
             sim.run(t_end=bad)
     sim.run(t_end=t)
     assert (sim.time, sim.steps) == (t, steps)
+
+
+def test_an_unbuilt_source_tree_says_why_it_cannot_be_imported(tmp_path):
+    """After `pip install .`, `python -c "import sphcore"` in the checkout imports the unbuilt tree (the
+    current directory comes first on sys.path): it said "No module named 'sphcore._openmp'"; it now says
+    which tree it is and the two ways out."""
+    import shutil
+
+    src = os.path.dirname(sphcore.__file__)
+    pkg = tmp_path / "sphcore"
+    shutil.copytree(src, pkg, ignore=shutil.ignore_patterns("*.so", "*.c", "__pycache__", "_bench"))
+    (tmp_path / "setup.py").write_text("# a checkout\n")
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    # (as after a non-editable install: an editable install's finder would map sphcore to this checkout)
+    code = ("import sys; sys.meta_path[:] = [f for f in sys.meta_path if 'editable' not in repr(f).lower()]; "
+            "sys.path.insert(0, '.'); import sphcore")
+    r = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, env=env)
+    assert r.returncode != 0
+    assert "sphcore is imported from its source tree" in r.stderr and "pip install -e ." in r.stderr, r.stderr
+
+
+@pytest.mark.parametrize("change,words", [
+    ({"rho_band": 0.001}, r"run.rho_band = 0.001: the start's fluid densities span \[1000.*outside rho0"),
+    ({"dt_floor": 1.0}, r"run.dt_floor = 1 s is above the first step's acoustic limit"),
+])
+def test_a_start_the_run_would_stop_at_is_refused_by_name(tmp_path, change, words):
+    """A dam break's hydrostatic start lies outside rho_band = 0.001 (its bottom is 0.5 % dense), and no step
+    reaches dt_floor = 1 s: both were "diverged at step 0" after the file was written.  Now a ValueError
+    naming the setting, before any file."""
+    scene = sphcore.scenes.dam_break(dim=2, dx=0.05).with_run(**change)
+    with pytest.raises(ValueError, match=words):
+        sphcore.Simulation(scene, threads=1)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_start_faster_than_sound_is_refused_by_name():
+    x = (np.arange(5) + 0.5) * 0.02
+    v = np.zeros((5, 2))
+    v[2] = (12.0, 0.0)
+    scene = sphcore.scenes.from_arrays(np.c_[x, np.full(5, 0.05)], v=v, h=0.026, dx=0.02,
+                                       domain=([0, 0], [0.1, 0.1]), c0=10.0)
+    with pytest.raises(ValueError, match=r"physics.c0 = 10 m/s: the start's largest fluid speed, 12 m/s, exceeds"):
+        sphcore.Simulation(scene, threads=1)
+
+
+def test_a_run_cut_short_by_max_steps_says_so_in_its_file(tmp_path):
+    """Status stays "done" (the run did what it was asked), and the file's reason says it stopped at
+    max_steps short of t_end (nothing said so: `sphcore info` showed a plain "done"); a resume to t_end
+    clears it."""
+    out = tmp_path / "ms.h5"
+    sim = sphcore.Simulation(sphcore.scenes.dam_break(dim=2, dx=0.05), threads=1)
+    sim.run(t_end=0.05, output=str(out), max_steps=5)
+    res = sphcore.load(out)
+    assert res.status == "done" and res.reason.startswith("stopped at max_steps = 5 at t = "), res.reason
+    assert "short of t_end = 0.05 s" in res.reason
+    sphcore.Simulation.resume(out, threads=1).run()
+    res = sphcore.load(out)
+    assert res.status == "done" and res.reason is None and res[-1].time >= 0.05
