@@ -520,6 +520,19 @@ def cmd_info(args) -> int:
     return EXIT_OK
 
 
+def _slab(text):
+    """'LO,HI' -> (lo, hi) for plot --slab (checked by plot_frame), or None."""
+    if text is None:
+        return None
+    parts = text.split(",")
+    try:
+        if len(parts) != 2:
+            raise ValueError
+        return tuple(float(p) for p in parts)
+    except ValueError:
+        raise UsageError(f"--slab: expected LO,HI in m (e.g. 0.1,0.2), got {text!r}") from None
+
+
 def cmd_plot(args) -> int:
     from .plot import parse_size, plot_frame, plot_series
 
@@ -539,6 +552,9 @@ def cmd_plot(args) -> int:
                 raise UsageError("--field: --series draws the diagnostics over time, not a field; drop one")
             if args.frame is not None:   # was drawn over all frames, the --frame silently dropped
                 raise UsageError("--frame: --series draws the diagnostics over all frames; drop one")
+            for opt, val in (("--kinds", args.kinds), ("--slab", args.slab)):
+                if val is not None:
+                    raise UsageError(f"{opt}: --series draws the diagnostics over time, not particles; drop one")
             png = plot_series(res, out=args.output, **({"size": size} if size else {}))
         else:
             n = len(res)
@@ -551,6 +567,7 @@ def cmd_plot(args) -> int:
             with warnings.catch_warnings(record=True) as caught:
                 warnings.simplefilter("always", RuntimeWarning)
                 png = plot_frame(res, frame=args.frame, field=args.field or "p", out=args.output,
+                                 kinds=args.kinds or "all", slab=_slab(args.slab),
                                  **({"size": size} if size else {}))
             for w in caught:     # (non-finite values not drawn): one line, not Python's warning format
                 print(f"sphcore: warning: {w.message}", file=sys.stderr)
@@ -719,6 +736,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="frame index (default: the last; negative from the end; not with --series)")
     pl.add_argument("--field", default=None,
                     help="p | rho | v (|v|) | vx | vy | vz | x | y | z | kind | id (default p; not with --series)")
+    pl.add_argument("--kinds", choices=("all", "fluid"), default=None,
+                    help="particles drawn: all (walls grey; the default) or fluid only")
+    pl.add_argument("--slab", metavar="LO,HI", default=None,
+                    help="3D: draw only the particles with LO <= y <= HI [m] (a slice through the x-z view's "
+                         "depth, e.g. to see an obstacle behind the side wall)")
     pl.add_argument("--series", action="store_true", help="diagnostics over time instead of a frame")
     pl.add_argument("-o", "--output", help="PNG file (default <file>.png / <file>_series.png)")
     pl.add_argument("--size", help="WIDTHxHEIGHT in pixels (default 1200x800; series 1200x900)")

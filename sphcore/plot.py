@@ -144,15 +144,36 @@ def parse_size(text: str) -> tuple:
     return check_size((w, h))
 
 
+def _check_slab(slab):
+    """None, or (lo, hi) finite with lo < hi: the depth range (y, the axis the 3D x-z view looks along)."""
+    if slab is None:
+        return None
+    try:
+        lo, hi = (float(v) for v in slab)
+    except (TypeError, ValueError):
+        raise ValueError(f"slab must be two numbers (lo, hi) [m] of y, the depth axis, got {slab!r}") from None
+    if not (np.isfinite(lo) and np.isfinite(hi) and lo < hi):
+        raise ValueError(f"slab must be finite with lo < hi, got ({lo}, {hi})")
+    return lo, hi
+
+
 def plot_frame(result, frame: int = -1, field: str = "p", out: Union[str, Path, None] = None,
-               size=(1200, 800), dpi: int = 100, cmap: str = "viridis") -> Path:
-    """Particles of one frame coloured by ``field`` (p, rho, v = |v|, vx, vy, vz, kind, id); walls grey.
-    Writes a PNG of exactly ``size`` pixels (each side 50..20000) and returns its path; ``dpi`` (10..1000)
-    scales the text and lines against them."""
+               size=(1200, 800), dpi: int = 100, cmap: str = "viridis", *, kinds: str = "all",
+               slab=None) -> Path:
+    """Particles of one frame coloured by ``field`` (p, rho, v = |v|, vx, vy, vz, kind, id); walls grey
+    (``kinds="fluid"``: not drawn).  A 3D frame is drawn as its x-z projection, the far side first; ``slab``
+    = (lo, hi) keeps the particles with lo <= y <= hi [m] (a slice through the depth: an obstacle inside the
+    tank, hidden behind the side wall in the full projection).  Writes a PNG of exactly ``size`` pixels
+    (each side 50..20000) and returns its path; ``dpi`` (10..1000) scales the text and lines against them."""
     size, dpi = check_size(size), check_dpi(dpi)     # all before any drawing (was: errors after it, or none)
+    from .probe import check_kinds      # (the gauges' own: 'fluid' or 'all')
+
+    kinds, slab = check_kinds(kinds), _check_slab(slab)
     if out is not None:
         out = check_image_path(out, "out")
     res = _open(result)
+    if slab is not None and res.dim != 3:
+        raise ValueError(f"slab: a depth range is for a 3D frame's x-z view; this file is {res.dim}D")
     if len(res) == 0:
         raise ValueError(f"{res.path}: the file holds no frames")
     # (the default path is named as the picture: "out x.png" named a parameter the CLI's user never set)
@@ -163,6 +184,17 @@ def plot_frame(result, frame: int = -1, field: str = "p", out: Union[str, Path, 
     x = np.asarray(fr.x, dtype=np.float64)
     kind = np.asarray(fr.kind)
     dim = x.shape[1]
+    keep = np.ones(len(x), bool)
+    if kinds == "fluid":
+        keep &= kind == 0
+    if slab is not None:
+        keep &= (x[:, 1] >= slab[0]) & (x[:, 1] <= slab[1])
+    if not keep.any():
+        raise ValueError(f"{res.path} frame {fr.index}: no particles to draw"
+                         + (f" with y in [{slab[0]:g}, {slab[1]:g}]" if slab is not None else "")
+                         + (" among the fluid" if kinds == "fluid" else ""))
+    if not keep.all():
+        x, kind, values = x[keep], kind[keep], values[keep]
     ax_h = 1 if dim == 2 else 2
     scene = None
     try:
@@ -218,6 +250,8 @@ def plot_frame(result, frame: int = -1, field: str = "p", out: Union[str, Path, 
     ax.set_ylabel("y [m]" if dim == 2 else "z [m] (x-z projection)")
     name = res.attrs.get("scene", "")
     tag = " (diagnostic: last state of a diverged run)" if fr.diagnostic else ""
+    if slab is not None:
+        tag = f"  y in [{slab[0]:g}, {slab[1]:g}] m" + tag
     # the title is centred on the figure, in the top margin (over the axes alone it overlapped the colour bar
     # in small pictures), and shrunk to fit its width
     title = fig.text(0.5, 1.0 - 0.5 * (1.0 - ax_box[1] - ax_box[3]), f"{name}  t = {fr.time:.4g} s  step {fr.step}"

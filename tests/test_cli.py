@@ -658,3 +658,22 @@ def test_a_builder_made_scene_file_takes_its_builders_parameters(tmp_path):
     assert sphcore.load(tmp_path / "x.h5").scene.dx == 0.04
     r = sphcore_cmd("run", str(f), "--set", "builder.params.bogus=1", cwd=tmp_path)
     assert r.returncode == 2 and "unknown parameter(s) ['bogus']" in r.stderr, r.stderr
+
+
+def test_plot_slab_and_kinds_options(tmp_path):
+    """`sphcore plot --slab LO,HI --kinds fluid` reach plot_frame; a bad slab, a 2D file's slab and either
+    option with --series are refused by name (exit 2)."""
+    r = sphcore_cmd("run", "periodic_box", "--set", "n_side=6", "--t-end", "0.001", "-o", "b.h5", "--no-plot",
+                    cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    r = sphcore_cmd("plot", "b.h5", "--slab", "0.01,0.03", "--kinds", "fluid", "-o", "s.png", cwd=tmp_path)
+    assert r.returncode == 0 and (tmp_path / "s.png").is_file(), r.stderr
+    r = sphcore_cmd("run", *TINY, "--t-end", "0.005", "-o", "d.h5", "--no-plot", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    for args, words in ((["b.h5", "--slab", "1"], "--slab: expected LO,HI"),
+                        (["b.h5", "--slab", "0.3,0.1"], "slab must be finite with lo < hi"),
+                        (["d.h5", "--slab", "0,1"], "slab: a depth range is for a 3D frame"),
+                        (["d.h5", "--series", "--kinds", "fluid"], "--kinds: --series draws"),
+                        (["d.h5", "--kinds", "walls"], "--kinds")):
+        r = sphcore_cmd("plot", *args, cwd=tmp_path)
+        assert r.returncode == 2 and words in r.stderr, (args, r.stderr)

@@ -176,3 +176,43 @@ def test_a_frames_text_fits_in_the_picture(small_file, tmp_path, monkeypatch, si
     for what, ext in boxes:
         assert (ext.x0 >= inside.x0 and ext.x1 <= inside.x1 and ext.y0 >= inside.y0 and ext.y1 <= inside.y1), \
             (what, ext, fig.bbox)
+
+
+def _box3d_with_post(tmp_path):
+    """A 3D block of fluid in front of (small y) and behind (large y) a wall post at y in [0.4, 0.6]."""
+    dx = 0.1
+    g = (np.arange(10) + 0.5) * dx
+    X, Y, Z = np.meshgrid(g, g, g[:3], indexing="ij")
+    x = np.c_[X.ravel(), Y.ravel(), Z.ravel()]
+    post = (np.abs(x[:, 0] - 0.5) < 0.1) & (x[:, 1] > 0.4) & (x[:, 1] < 0.6)
+    kind = post.astype(int)
+    scene = sphcore.scenes.from_arrays(x, kind=kind, h=0.13, dx=dx, domain=([0, 0, 0], [1, 1, 1]), c0=20.0)
+    sphcore.Simulation(scene, threads=1).run(t_end=1.0, output=str(tmp_path / "post.h5"), max_steps=0)
+    return sphcore.load(tmp_path / "post.h5")
+
+
+def _grey_pixels(png):
+    from matplotlib.image import imread
+
+    img = imread(png)[..., :3]
+    return int(np.all(np.abs(img - 0.6) < 0.02, axis=-1).sum())      # the walls' colour, "0.6"
+
+
+def test_a_3d_slab_shows_what_the_projection_hides_and_kinds_fluid_drops_walls(tmp_path):
+    """The x-z view of the full block hides the post behind the fluid in front of it (walls are drawn
+    under the fluid); a slab through the post's depth shows it; kinds="fluid" draws no wall at all."""
+    res = _box3d_with_post(tmp_path)
+    full = plot.plot_frame(res, out=tmp_path / "full.png", size=(600, 400))
+    cut = plot.plot_frame(res, out=tmp_path / "cut.png", size=(600, 400), slab=(0.4, 0.6))
+    fluid = plot.plot_frame(res, out=tmp_path / "fluid.png", size=(600, 400), slab=(0.4, 0.6), kinds="fluid")
+    # (between the fluid's discs, 0.9 dx across, the full view shows slivers of the post: measured 872 px
+    # against 4872 for the slab)
+    assert 3 * _grey_pixels(full) < _grey_pixels(cut), (_grey_pixels(full), _grey_pixels(cut))
+    assert _grey_pixels(fluid) < 0.1 * _grey_pixels(cut)     # (the text's anti-aliased edges: ~170 px)
+    with pytest.raises(ValueError, match=r"no particles to draw with y in \[2, 3\]"):
+        plot.plot_frame(res, out=tmp_path / "none.png", slab=(2, 3))
+    for bad in ((1, 0), (0, float("nan")), "ab", (1,)):
+        with pytest.raises(ValueError, match="slab"):
+            plot.plot_frame(res, out=tmp_path / "bad.png", slab=bad)
+    with pytest.raises(ValueError, match="kinds must be 'fluid' or 'all'"):
+        plot.plot_frame(res, out=tmp_path / "bad.png", kinds="walls")
