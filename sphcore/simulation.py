@@ -886,7 +886,7 @@ class Simulation:
         amax = math.sqrt(st["amax2"])
         if amax > 0:
             dt = min(dt, run.cfl * math.sqrt(h / amax))
-        if self.consts["viscous"]:
+        if self.consts["viscous"] and self._mu_max > 0:   # (0 once every particle has left: no limit)
             nu_max = self._mu_max / ph.rho0
             dt = min(dt, VISCOUS_DT_FACTOR * min(1.0, 4.0 * XI_3D / self.consts["xi4"]) * h * h / nu_max)
         return dt

@@ -478,10 +478,15 @@ def test_wall_penetrations_match_brute_force():
 # ----------------------------------------------------------------------------- degenerate inputs
 @pytest.mark.parametrize("strategy", STRATEGIES)
 def test_empty_and_single_particle(strategy):
+    """One particle, and none: a scene must have one (Scene refuses an empty set), but a run can lose its
+    last fluid particle out of the domain (run.max_out_fraction = 1), so the kernels run on none."""
     for n in (0, 1):
-        x = np.full((n, 3), 0.5)
-        s = _scene(x, 0.05, 1.0)
+        x = np.full((1, 3), 0.5)
+        s = _scene(x, 0.05, 1.0, max_out_fraction=1.0)
         sim = sphcore.Simulation(s, strategy=strategy)
+        if n == 0:
+            sim._exclude(np.ones(1, bool))      # (as the run removes fluid that left the domain)
+            assert sim.n == 0
         a, d = sim.evaluate()
         assert a.shape == (n, 3) and d.shape == (n,)
         assert np.all(a == 0) and np.all(d == 0)
