@@ -33,7 +33,8 @@ __all__ = [
     "couette_velocity", "couette_steady", "poiseuille_velocity", "poiseuille_steady", "taylor_green_velocity",
     "taylor_green_pressure", "taylor_green_kinetic_energy", "taylor_green_decay_rate", "hydrostatic_pressure",
     "ritter_front", "dam_break_front_experiment", "DAM_BREAK_EXPERIMENTS", "dam_break_wall_pressure_experiment",
-    "DAM_BREAK_WALL_PRESSURE_EXPERIMENTS", "DAM_BREAK_WALL_GEOMETRY", "relative_l2",
+    "DAM_BREAK_WALL_PRESSURE_EXPERIMENTS", "DAM_BREAK_WALL_GEOMETRY", "relative_l2", "wave_number",
+    "piston_wave_height",
 ]
 
 
@@ -122,6 +123,31 @@ def taylor_green_kinetic_energy(t, U=1.0, L=1.0, nu=0.01, rho0=1000.0):
 def hydrostatic_pressure(z, H, rho0=1000.0, g=9.81):
     """p = rho0 g (H - z): pressure at height z below a free surface at z = H (zero above it)."""
     return rho0 * g * np.maximum(H - np.asarray(z, dtype=float), 0.0)
+
+
+def wave_number(period, depth, g=9.81):
+    """k [1/m] of linear water waves of ``period`` [s] on ``depth`` [m]: the root of the dispersion relation
+    (2 pi / period)^2 = g k tanh(k depth), by Newton's method from the deep-water guess."""
+    w2 = (2.0 * math.pi / period) ** 2
+    k = max(w2 / g, math.sqrt(w2 / (g * depth)))
+    for _ in range(100):
+        th = math.tanh(k * depth)
+        f = g * k * th - w2
+        df = g * th + g * k * depth * (1.0 - th * th)
+        step = f / df
+        k -= step
+        if abs(step) < 1e-15 * k:
+            break
+    return k
+
+
+def piston_wave_height(stroke, period, depth, g=9.81):
+    """Height H [m] of the progressive wave a piston wavemaker of ``stroke`` (peak to peak) makes: Biesel's
+    linear transfer function H / S = 2 (cosh 2kd - 1) / (sinh 2kd + 2kd) (Dean & Dalrymple, Water Wave
+    Mechanics, section 6.2), k from :func:`wave_number`."""
+    x = 2.0 * wave_number(period, depth, g) * depth
+    e = math.exp(-x)      # (cosh x - 1) / (sinh x + x), scaled by 2 e^-x: no overflow in deep water
+    return stroke * 2.0 * (1.0 - e) ** 2 / (1.0 - e * e + 2.0 * x * e)
 
 
 def ritter_front(t, a, H, g=9.81):

@@ -141,6 +141,63 @@ class Particles(_Strict):
     mu: Optional[list[float]] = Field(None, description="per-particle dynamic viscosity [Pa s]; None = physics.viscosity")
 
 
+class Motion(_Strict):
+    """Prescribed motion of a group of wall particles: a piston or flap wavemaker, a shaken or pitching tank
+    (DualSPHysics' mvrectsinu / mvrotsinu).  The group is the wall particles whose *initial* positions lie
+    in the box [select_lo, select_hi]; fluid in the box does not move with it.  With tau = max(t - start, 0)
+    the motion's coordinate is
+
+        s(t) = amplitude * (sin(2 pi tau / period + phase) - sin(phase)),
+
+    zero at the start: phase = -pi/2 starts at rest (s = amplitude (1 - cos): a stroke of 2 amplitude),
+    phase = 0 with the largest speed.  'translate' moves the group by s(t) along ``direction`` (a unit
+    vector is made of it) [m]; 'rotate' turns it by the angle s(t) [rad] about ``center`` (2D: about z; 3D:
+    about ``axis``, right-handed).  Each step moves the group exactly to where the law puts it at the step's
+    end, at the chord velocity, which the viscous term and the dynamic boundary see."""
+
+    kind: Literal["translate", "rotate"] = "translate"
+    select_lo: list[float] = Field(..., description="the moving group: wall particles starting inside this box [m]")
+    select_hi: list[float]
+    amplitude: float = Field(..., description="m (translate) or rad (rotate); its sign sets the first way")
+    period: float = Field(..., gt=0, description="s")
+    phase: float = Field(0.0, description="rad: -pi/2 starts at rest, 0 at the largest speed")
+    start: float = Field(0.0, ge=0, description="s: the group is still before this time")
+    direction: Optional[list[float]] = Field(None, description="translate: the axis of motion (normalised)")
+    center: Optional[list[float]] = Field(None, description="rotate: the centre of rotation [m]")
+    axis: Optional[list[float]] = Field(None, description="rotate in 3D: the rotation axis (normalised); 2D: "
+                                                           "leave None (about z)")
+
+    def check_dim(self, d: int, where: str):
+        for name in ("select_lo", "select_hi"):
+            if len(getattr(self, name)) != d:
+                raise ValueError(f"{where}.{name} must have {d} entries (dim={d})")
+        if not all(lo <= hi for lo, hi in zip(self.select_lo, self.select_hi)):
+            raise ValueError(f"{where}: select_lo must be <= select_hi on every axis")
+        if self.kind == "translate":
+            if self.direction is None or len(self.direction) != d or not any(self.direction):
+                raise ValueError(f"{where}.direction: a translation needs a non-zero direction of {d} entries")
+            if self.center is not None or self.axis is not None:
+                raise ValueError(f"{where}: center and axis are for kind 'rotate'")
+        else:
+            if self.center is None or len(self.center) != d:
+                raise ValueError(f"{where}.center: a rotation needs its centre, {d} entries")
+            if d == 3 and (self.axis is None or len(self.axis) != 3 or not any(self.axis)):
+                raise ValueError(f"{where}.axis: a 3D rotation needs a non-zero axis of 3 entries")
+            if d == 2 and self.axis is not None:
+                raise ValueError(f"{where}.axis: a 2D rotation is about z; leave axis None")
+            if self.direction is not None:
+                raise ValueError(f"{where}.direction is for kind 'translate'")
+
+    def coordinate(self, t: float) -> float:
+        """s(t): the displacement [m] or angle [rad] at time t."""
+        tau = max(float(t) - self.start, 0.0)
+        return self.amplitude * (math.sin(2.0 * math.pi * tau / self.period + self.phase) - math.sin(self.phase))
+
+    def peak_rate(self) -> float:
+        """The largest |ds/dt|: amplitude 2 pi / period."""
+        return abs(self.amplitude) * 2.0 * math.pi / self.period
+
+
 class Builder(_Strict):
     name: str
     params: dict[str, Any] = Field(default_factory=dict)
@@ -171,6 +228,8 @@ class Scene(_Strict):
     run: Run = Field(default_factory=Run)
     builder: Optional[Builder] = None
     particles: Optional[Particles] = None
+    motion: list[Motion] = Field(default_factory=list, description="prescribed motion of wall particle groups "
+                                 "(Motion: a wavemaker, a shaken or pitching tank); none: walls keep their velocity")
     diagnostics: list[Literal["front", "energy"]] = Field(
         default_factory=list, description="extra per-step diagnostics: 'front' (largest x of the fluid, the dam "
         "break's), 'energy' (the fluid's internal, potential and total energy beside the kinetic: "
@@ -198,6 +257,8 @@ class Scene(_Strict):
         self._check_periodic_lengths(self.run)
         if self.physics.gravity is not None and len(self.physics.gravity) != d:
             raise ValueError(f"physics.gravity must have {d} entries (dim={d})")
+        for k, m in enumerate(self.motion):
+            m.check_dim(d, f"motion[{k}]")
         if (self.builder is None) == (self.particles is None):
             raise ValueError("exactly one of 'builder' and 'particles' must be given")
         if self.builder is not None:

@@ -269,8 +269,9 @@ class Simulation:
     Ctrl-C in step() or run(), and SIGTERM in run(), stop at the end of the step under way.
 
     Reading it: ``sim.time`` [s], ``sim.steps``, ``sim.dt`` (the last step's; also in ``info()``);
-    ``sim.state``, a ParticleState copy of the particles in input (id) order and the scene's coordinates;
-    ``frame_fields()``, what a frame writes; ``probe`` / ``surface_height`` / ``energy`` / ``front``.  The
+    ``sim.state``, a ParticleState copy of the particles in the scene's coordinates, in the current cell
+    order with their ids (``state.id``: sort by it for the input order); ``frame_fields()``, what a frame
+    writes, in id order; ``probe`` / ``surface_height`` / ``energy`` / ``front``.  The
     arrays ``sim.x``, ``sim.v``, ``sim.rho``, ``sim.p``, ... are the kernels' working set: sorted by cell,
     positions relative to the domain's lower corner and three columns wide in 2D.  Read ``state`` instead,
     and do not write them (``restore_state`` sets a state).
@@ -309,6 +310,7 @@ class Simulation:
         self._warn_precision(arrays)
         self._check_start(arrays)
         self._load_arrays(arrays)
+        self._setup_motion(arrays)
         self.time = 0.0
         self.steps = 0
         self.dt = None
@@ -398,6 +400,83 @@ class Simulation:
             "dim": int(d),
         }
 
+    # ------------------------------------------------------------------ prescribed wall motion
+    def _setup_motion(self, a: dict):
+        """The groups of scene.motion: the ids of the wall particles that start in each box, their start
+        positions in the kernels' frame (relative to the domain's corner), and the law's unit vectors.  A box
+        without a wall particle, or a particle in two groups, is refused by name."""
+        self._motion = []
+        d = self.dim
+        x0 = np.asarray(a["x"], dtype=np.float64)
+        wall = np.asarray(a["kind"]) != 0
+        taken = np.zeros(len(x0), bool)
+        for k, m in enumerate(self.scene.motion):
+            lo, hi = np.asarray(m.select_lo, float), np.asarray(m.select_hi, float)
+            sel = wall & np.all((x0 >= lo) & (x0 <= hi), axis=1)
+            if not sel.any():
+                raise ValueError(f"motion[{k}]: no wall particle starts inside select_lo {m.select_lo} .. select_hi "
+                                 f"{m.select_hi} (fluid in the box does not move with a group)")
+            if (sel & taken).any():
+                j = int(np.flatnonzero(sel & taken)[0])
+                raise ValueError(f"motion[{k}]: wall particle {j} at {x0[j].tolist()} is in an earlier group too")
+            taken |= sel
+            ids = np.flatnonzero(sel)
+            p0 = np.zeros((len(ids), 3))
+            p0[:, :d] = x0[ids] - self.origin[:d]
+            g = {"law": m, "ids": ids, "p0": p0}
+            if m.kind == "translate":
+                u = np.zeros(3)
+                u[:d] = m.direction
+                g["u"] = u / np.linalg.norm(u)
+            else:
+                c = np.zeros(3)
+                c[:d] = np.asarray(m.center, float) - self.origin[:d]
+                axis = np.array([0.0, 0.0, 1.0]) if d == 2 else np.asarray(m.axis, float)
+                g["c"], g["axis"] = c, axis / np.linalg.norm(axis)
+            self._motion.append(g)
+        if self._motion:   # the start's velocities: the law's at t = 0 (one-sided: the group is still before)
+            for g in self._motion:
+                self.v[g["ids"]] = self._motion_velocity(g, 0.0, 1e-9 * g["law"].period).astype(self.dtype)
+
+    @staticmethod
+    def _motion_positions(g, t: float) -> np.ndarray:
+        s = g["law"].coordinate(t)
+        if g["law"].kind == "translate":
+            return g["p0"] + s * g["u"]
+        # Rodrigues: r' = r cos s + (k x r) sin s + k (k . r)(1 - cos s), r about the centre
+        r = g["p0"] - g["c"]
+        k = g["axis"]
+        cs, sn = math.cos(s), math.sin(s)
+        return g["c"] + r * cs + np.cross(k, r) * sn + np.outer(r @ k, k) * (1.0 - cs)
+
+    def _motion_velocity(self, g, t: float, dt: float) -> np.ndarray:
+        """The chord velocity over [t, t + dt]: the kernels move walls by v dt in a step, so they land exactly
+        where the law puts them at its end."""
+        if g["law"].kind == "translate":
+            return np.broadcast_to((g["law"].coordinate(t + dt) - g["law"].coordinate(t)) / dt * g["u"],
+                                   g["p0"].shape)
+        return (self._motion_positions(g, t + dt) - self._motion_positions(g, t)) / dt
+
+    def _move_walls(self, dt: float):
+        """Before a step: each moving group's velocity, the chord over [t, t + dt] (positions follow it in the
+        update kernels).  The particles are found by id (the arrays are in cell order)."""
+        where = np.empty(self.n_initial, dtype=np.int64)
+        where[self.id] = np.arange(self.n)
+        for g in self._motion:
+            self.v[where[g["ids"]]] = self._motion_velocity(g, self.time, dt)
+
+    def _motion_speed(self) -> float:
+        """An upper bound of the wall speed the motions reach (for the compressibility check): a rotation's
+        angular rate times the farthest corner of its selection box from the centre."""
+        top = 0.0
+        for m in self.scene.motion:
+            r = 1.0
+            if m.kind == "rotate":
+                corners = np.array(np.meshgrid(*zip(m.select_lo, m.select_hi), indexing="ij")).reshape(self.dim, -1).T
+                r = float(np.sqrt(((corners - np.asarray(m.center)) ** 2).sum(axis=1)).max())
+            top = max(top, m.peak_rate() * r)
+        return top
+
     def _check_start(self, a: dict):
         """A start the run's own divergence checks would stop at step 0 is refused before anything is written,
         by the setting's name (it was "diverged at step 0", exit 3, after the file was made): fluid densities
@@ -438,7 +517,8 @@ class Simulation:
         from .scenes._geometry import gravity_column
 
         gn, H = gravity_column(a["x"], fl, self.scene.physics.gravity, self.scene.periodic)
-        return vmax, math.sqrt(gn * H)
+        # a wall driven by scene.motion drives the fluid at its speed
+        return max(vmax, self._motion_speed()), math.sqrt(gn * H)
 
     def _warn_compressibility(self, a: dict):
         """WCSPH keeps density within ~1 % when c0 >= 10 x the flow's velocity scale: the fluid's largest speed,
@@ -448,7 +528,8 @@ class Simulation:
         vmax, sgh = self._velocity_scale(a)
         scale = max(vmax, sgh)
         if scale > 0 and ph.c0 < 10.0 * scale * (1 - 1e-9):
-            what = f"max |v| = {vmax:.3g} m/s" if vmax >= sgh else f"sqrt(g H) = {sgh:.3g} m/s"
+            what = (f"max |v| = {vmax:.3g} m/s, the moving walls' included" if vmax >= sgh and self.scene.motion
+                    else f"max |v| = {vmax:.3g} m/s" if vmax >= sgh else f"sqrt(g H) = {sgh:.3g} m/s")
             pct = 100 * (scale / ph.c0) ** 2
             pct = f"{pct:.2g}" if pct < 100 else f"{pct:.0f}"     # (was "1e+02 %")
             warnings.warn(f"physics.c0 = {ph.c0:.4g} m/s is below 10 x the flow's velocity scale ({what}): density "
@@ -1034,6 +1115,8 @@ class Simulation:
         keys = (_pairs.pool_buffer(self._list_pool, "keys", self.n, np.int64)[: self.n]
                 if self.skin <= 0.0 and self.fuse_keys else None)
         self._diverged_before_change = False
+        if self._motion:     # prescribed wall motion (scene.motion): off the path of a scene without any
+            self._move_walls(dt)
         _update.symplectic_predict(self.x, self.v, self.rho, self.acc, self.drho, self.v_n, self.rho_n,
                                    self.kind, dt, ph.rho0, floor, T, self.box, per, keys, self.inv_cs, self.ncell)
         self._pending_keys = keys

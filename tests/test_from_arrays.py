@@ -297,7 +297,7 @@ def test_float32_positions_too_coarse_for_the_domain_are_warned_of():
             else:
                 assert said == [], (D, prec, said)
             sim.run(t_end=0.02)
-            out[prec] = sim.state.x
+            out[prec] = sim.frame_fields()["x"]     # (id order)
         drift[D] = np.abs(out["float32"] - out["float64"]).max() / 0.01
     assert drift[1.0] < 1e-3 < drift[100.0], drift
 

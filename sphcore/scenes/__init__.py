@@ -375,6 +375,7 @@ from . import couette as _couette  # noqa: E402,F401
 from . import poiseuille as _poiseuille  # noqa: E402,F401
 from . import hydrostatic_tank as _hydrostatic_tank  # noqa: E402,F401
 from . import taylor_green as _taylor_green  # noqa: E402,F401
+from . import wave_tank as _wave_tank  # noqa: E402,F401
 
 # the registered (parameter-checking) builders
 dam_break = BUILDERS["dam_break"].make
@@ -383,6 +384,7 @@ couette = BUILDERS["couette"].make
 poiseuille = BUILDERS["poiseuille"].make
 hydrostatic_tank = BUILDERS["hydrostatic_tank"].make
 taylor_green = BUILDERS["taylor_green"].make
+wave_tank = BUILDERS["wave_tank"].make
 
 from ._geometry import hydrostatic_density, wall_layers  # noqa: E402  (public: for scenes made by from_arrays)
 

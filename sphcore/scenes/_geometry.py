@@ -51,6 +51,27 @@ def hydrostatic_density(depth, rho0, c0, gamma, g):
     return rho0 * (1.0 + rho0 * g * np.maximum(depth, 0.0) / b) ** (1.0 / gamma)
 
 
+def still_water_in_open_tank(fluid_box, tank_box, dx, h, physics, depth, g):
+    """Fluid filling ``fluid_box`` at rest in an open tank with ``tank_box`` inside its walls (ceil(2h/dx)
+    rows): every particle at the Tait-consistent hydrostatic density of its depth below ``depth`` (walls
+    below the floor too), mass rho dx^dim (each fills its lattice cell).  The arrays of a builder's
+    ``particles`` (hydrostatic_tank, wave_tank)."""
+    (flo, fhi), (tlo, thi) = fluid_box, tank_box
+    fluid = lattice(flo, fhi, dx)
+    walls = tank_walls(tlo, thi, dx, wall_layers(h, dx), open_top=True)
+    x = np.concatenate([fluid, walls])
+    kind = np.zeros(len(x), np.int8)
+    kind[len(fluid):] = 1
+    rho = hydrostatic_density(depth - x[:, -1], physics.rho0, physics.c0, physics.gamma, g)
+    return {"x": x, "v": np.zeros_like(x), "rho": rho, "mass": rho * dx ** len(flo), "kind": kind}
+
+
+def count_still_water_in_open_tank(fluid_box, tank_box, dx, h):
+    """The particle count of :func:`still_water_in_open_tank`, without making them."""
+    (flo, fhi), (tlo, thi) = fluid_box, tank_box
+    return count_lattice(flo, fhi, dx) + count_tank_walls(tlo, thi, dx, wall_layers(h, dx))
+
+
 def gravity_column(x, fluid, gravity, periodic=()):
     """(|g|, H): gravity's magnitude and the fluid's height H along it (the extent of the fluid particles
     ``x[fluid]`` projected on g), with g's components along periodic axes left out (a channel's driving

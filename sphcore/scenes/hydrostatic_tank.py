@@ -5,10 +5,9 @@ from __future__ import annotations
 import math
 from typing import Optional
 
-import numpy as np
 
 from . import register
-from ._geometry import count_lattice, count_tank_walls, hydrostatic_density, lattice, tank_walls, wall_layers
+from ._geometry import count_still_water_in_open_tank, still_water_in_open_tank, wall_layers
 from ._params import Count, Dim, HOverDx, NonNegative, Positive
 
 G = 9.81
@@ -81,24 +80,13 @@ def _boxes(p):
 
 def particles(scene):
     p = scene.builder.params
-    dx = p["H"] / p["n"]
-    (flo, fhi), (tlo, thi) = _boxes(p)
-    fluid = lattice(flo, fhi, dx)
-    walls = tank_walls(tlo, thi, dx, wall_layers(scene.h, dx), open_top=True)
-    x = np.concatenate([fluid, walls])
-    kind = np.zeros(len(x), np.int8)
-    kind[len(fluid):] = 1
-    ph = scene.physics
-    rho = hydrostatic_density(p["H"] - x[:, -1], ph.rho0, ph.c0, ph.gamma, p["g"])
-    mass = rho * dx ** scene.dim  # each particle fills its lattice cell: m / rho = dx^dim exactly
-    return {"x": x, "v": np.zeros_like(x), "rho": rho, "mass": mass, "kind": kind}
+    # each particle fills its lattice cell: m / rho = dx^dim exactly (see the builder's docstring)
+    return still_water_in_open_tank(*_boxes(p), p["H"] / p["n"], scene.h, scene.physics, p["H"], p["g"])
 
 
 def estimate(scene):
     p = scene.builder.params
-    dx = p["H"] / p["n"]
-    (flo, fhi), (tlo, thi) = _boxes(p)
-    return count_lattice(flo, fhi, dx) + count_tank_walls(tlo, thi, dx, wall_layers(scene.h, dx))
+    return count_still_water_in_open_tank(*_boxes(p), p["H"] / p["n"], scene.h)
 
 
 def check(p):

@@ -1,0 +1,201 @@
+"""Prescribed wall motion (Scene.motion, sphcore.Motion): the groups land exactly where the law puts them,
+a resume continues bit for bit, bad motions are refused by name; the wave tank's piston makes Biesel's
+wave (slow)."""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+import sphcore
+from sphcore.scenes import from_arrays
+
+DX = 0.02
+
+
+def _block_and_wall(dim=2):
+    """A fluid block away from a row of wall particles (which the motion moves): (scene, wall start)."""
+    g = (np.arange(8) + 0.5) * DX
+    fl = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2) + 0.5
+    wall = np.c_[(np.arange(10) + 0.5) * DX + 0.1, np.full(10, 0.2)]
+    x = np.r_[fl, wall]
+    if dim == 3:
+        x = np.c_[x, np.full(len(x), 0.5)]
+        wall = np.c_[wall, np.full(10, 0.5)]
+    kind = np.r_[np.zeros(len(fl)), np.ones(len(wall))].astype(int)
+    scene = from_arrays(x, kind=kind, h=1.3 * DX, dx=DX, domain=([0] * dim, [1] * dim), c0=20.0)
+    return scene, wall
+
+
+def _by_id(sim):
+    st = sim.state      # (in cell order, with ids)
+    o = np.argsort(st.id)
+    return st.x[o], st.v[o], st.kind[o]
+
+
+def _walls(sim):
+    x, _, kind = _by_id(sim)
+    return x[kind != 0]
+
+
+def _with(scene, *motions):
+    return sphcore.Scene.model_validate({**json.loads(scene.model_dump_json()),
+                                         "motion": [json.loads(m.model_dump_json()) for m in motions]})
+
+
+def _rotate(r, axis, th):
+    k = np.asarray(axis, float) / np.linalg.norm(axis)
+    return r * math.cos(th) + np.cross(k, r) * math.sin(th) + np.outer(r @ k, k) * (1 - math.cos(th))
+
+
+@pytest.mark.parametrize("integrator", ["symplectic", "pec"])
+def test_a_translated_group_is_where_its_law_puts_it(integrator):
+    scene, wall = _block_and_wall()
+    m = sphcore.Motion(kind="translate", select_lo=[0.0, 0.15], select_hi=[0.4, 0.25], amplitude=0.05, period=0.5,
+                       direction=[0.0, 2.0], start=0.02)
+    sim = sphcore.Simulation(_with(scene.with_run(integrator=integrator), m), threads=1)
+    for t_end in (0.01, 0.13, 0.3):
+        sim.run(t_end=t_end)
+        want = wall + [0.0, m.coordinate(sim.time)]
+        assert np.abs(_walls(sim) - want).max() < 1e-12, (t_end, np.abs(_walls(sim) - want).max())
+    assert m.coordinate(0.01) == 0.0                       # still before its start
+    _, v, kind = _by_id(sim)     # the walls' velocity: the last step's chord
+    v = v[kind != 0]
+    chord = (m.coordinate(sim.time) - m.coordinate(sim.time - sim.dt)) / sim.dt
+    assert np.allclose(v[:, 1], chord, rtol=1e-9, atol=1e-12) and np.all(v[:, 0] == 0)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_a_rotated_group_is_where_its_law_puts_it(dim):
+    scene, wall = _block_and_wall(dim)
+    c = [0.1, 0.2] + ([0.5] if dim == 3 else [])
+    m = sphcore.Motion(kind="rotate", select_lo=[0.0, 0.15] + ([0.4] if dim == 3 else []),
+                       select_hi=[0.4, 0.25] + ([0.6] if dim == 3 else []), amplitude=0.3, period=0.5,
+                       phase=-math.pi / 2, center=c, axis=[0.0, 0.0, 2.0] if dim == 3 else None)
+    sim = sphcore.Simulation(_with(scene, m), threads=1)
+    sim.run(t_end=0.2)
+    th = m.coordinate(sim.time)
+    r = np.zeros((10, 3))
+    r[:, :dim] = wall - c
+    want = _rotate(r, [0, 0, 1], th)[:, :dim] + c
+    assert th > 0.2 and np.abs(_walls(sim) - want).max() < 1e-12
+
+
+def test_a_resumed_run_with_motion_is_the_uninterrupted_one(tmp_path):
+    scene, _ = _block_and_wall()
+    m = sphcore.Motion(select_lo=[0.0, 0.15], select_hi=[0.4, 0.25], amplitude=0.05, period=0.3,
+                       direction=[1.0, 0.0])
+    s = _with(scene, m)
+    a = tmp_path / "a.h5"
+    sphcore.Simulation(s, threads=1).run(t_end=0.1, every=0.02, output=str(a))
+    b = tmp_path / "b.h5"
+    sphcore.Simulation(s, threads=1).run(t_end=0.1, every=0.02, output=str(b), max_steps=37)
+    sphcore.Simulation.resume(b, threads=1).run()
+    ra, rb = sphcore.load(a), sphcore.load(b)
+    assert ra.hashes == rb.hashes and len(ra) == 6
+    assert ra.scene.motion == [m]        # the motion is part of the file's scene
+
+
+def test_no_motion_means_no_motion_work(monkeypatch):
+    """A scene without motion never calls the wall mover (models only what a scene requires)."""
+    scene, wall = _block_and_wall()
+    sim = sphcore.Simulation(scene, threads=1)
+    monkeypatch.setattr(sphcore.Simulation, "_move_walls", lambda self, dt: pytest.fail("moved walls"))
+    sim.step(3)
+    assert np.array_equal(_walls(sim), wall)
+
+
+@pytest.mark.parametrize("change,words", [
+    ({"select_lo": [0.9, 0.9], "select_hi": [1.0, 1.0]}, r"motion\[0\]: no wall particle starts inside"),
+    ({"select_lo": [0.0]}, r"motion\[0\].select_lo must have 2 entries"),
+    ({"select_lo": [0.5, 0.5], "select_hi": [0.4, 0.6]}, r"select_lo must be <= select_hi"),
+    ({"direction": None}, r"motion\[0\].direction: a translation needs a non-zero direction"),
+    ({"direction": [0.0, 0.0]}, r"non-zero direction"),
+    ({"kind": "rotate", "direction": None}, r"motion\[0\].center: a rotation needs its centre"),
+    ({"kind": "rotate", "direction": None, "center": [0, 0], "axis": [0, 0, 1]}, r"a 2D rotation is about z"),
+    ({"period": 0.0}, r"period"),
+    ({"amplitude": float("nan")}, r"amplitude"),
+    ({"start": -1.0}, r"start"),
+])
+def test_a_bad_motion_is_refused_by_name(change, words):
+    scene, _ = _block_and_wall()
+    m = {"kind": "translate", "select_lo": [0.0, 0.15], "select_hi": [0.4, 0.25], "amplitude": 0.05,
+         "period": 0.5, "direction": [1.0, 0.0], **change}
+    with pytest.raises(ValueError, match=words):
+        sphcore.Simulation(sphcore.Scene.model_validate({**json.loads(scene.model_dump_json()), "motion": [m]}),
+                           threads=1)
+
+
+def test_two_groups_may_not_share_a_particle():
+    scene, _ = _block_and_wall()
+    m = sphcore.Motion(select_lo=[0.0, 0.15], select_hi=[0.4, 0.25], amplitude=0.05, period=0.5, direction=[1, 0])
+    n = m.model_copy(update={"select_lo": [0.2, 0.15]})
+    with pytest.raises(ValueError, match=r"motion\[1\]: wall particle \d+ at .* is in an earlier group too"):
+        sphcore.Simulation(_with(scene, m, n), threads=1)
+
+
+def test_a_fast_motion_is_in_the_compressibility_check():
+    """The walls' peak speed counts as the flow's velocity scale: 0.05 m x 2 pi / 0.05 s = 6.3 m/s against
+    c0 = 20 m/s warns (a fluid at rest did not)."""
+    scene, _ = _block_and_wall()
+    m = sphcore.Motion(select_lo=[0.0, 0.15], select_hi=[0.4, 0.25], amplitude=0.05, period=0.05, direction=[1, 0])
+    with pytest.warns(sphcore.CompressibilityWarning, match=r"max \|v\| = 6.28 m/s, the moving walls' included"):
+        sphcore.Simulation(_with(scene, m), threads=1)
+
+
+def test_wave_number_and_the_wavemakers_limits():
+    """The dispersion relation holds at the root, and Biesel's H / S tends to k d in shallow water and to 2 in
+    deep water (Dean & Dalrymple, Fig. 6.4)."""
+    from sphcore.reference import piston_wave_height, wave_number
+
+    for period, depth in ((1.0, 0.2), (10.0, 1.0), (0.5, 5.0)):
+        k = wave_number(period, depth)
+        assert abs(9.81 * k * math.tanh(k * depth) - (2 * math.pi / period) ** 2) < 1e-10 * (2 * math.pi / period) ** 2
+    kd = wave_number(100.0, 0.01) * 0.01
+    assert piston_wave_height(1.0, 100.0, 0.01) == pytest.approx(kd, rel=1e-3)
+    assert piston_wave_height(1.0, 0.3, 10.0) == pytest.approx(2.0, rel=1e-9)
+
+
+def test_the_wave_tank_builds_its_piston():
+    sc = sphcore.scenes.wave_tank(dim=2, n=10, length=1.0, t_end=0.05)
+    (m,) = sc.motion
+    sim = sphcore.Simulation(sc, threads=1)
+    x0, _, kind = _by_id(sim)
+    moving = (kind != 0) & (x0[:, 0] < 0) & (x0[:, 1] > 0)
+    sim.run(t_end=0.05)
+    x1, _, _ = _by_id(sim)
+    assert moving.sum() == 3 * 15 and m.coordinate(sim.time) > 0      # 3 layers x 15 rows up to 1.5 depth
+    assert np.allclose(x1[moving, 0] - x0[moving, 0], m.coordinate(sim.time), atol=1e-12)
+    assert np.array_equal(x1[(kind != 0) & ~moving], x0[(kind != 0) & ~moving])   # the other walls stay
+    with pytest.raises(ValueError, match="stroke"):
+        sphcore.scenes.wave_tank(stroke=2.0, length=3.0)
+
+
+@pytest.mark.slow
+def test_the_piston_makes_biesels_wave():
+    """2D wave tank, depth 0.2 m, period 1 s, stroke 0.04 m, dx = depth / 20 (7,098 particles, 4 s): the wave
+    height 0.6 and 0.8 m from the piston over t = 2.5-4 s, before the far wall's reflection returns, is
+    Biesel's 0.0406 m within 15 % (measured 0.897 and 0.896 of it; the SPH wave loses height along the
+    tank, 0.78 of it at 1.4 m), and its zero-up-crossing period the piston's within 5 % (0.97-0.985 s)."""
+    from sphcore.reference import piston_wave_height
+
+    sim = sphcore.Simulation(sphcore.scenes.wave_tank(dim=2, n=20, t_end=4.0), strategy="stencil")
+    xs = [0.6, 0.8]
+    rows = []
+    while sim.time < 4.0:
+        sim.run(t_end=min(4.0, sim.time + 0.02))
+        rows.append([sim.time, *sim.surface_height(xs)])
+    rows = np.array(rows)
+    t = rows[:, 0]
+    late = t > 2.5
+    H = piston_wave_height(0.04, 1.0, 0.2)
+    for k in (1, 2):
+        y = rows[late, k]
+        assert abs((y.max() - y.min()) / H - 1) < 0.15, (xs[k - 1], (y.max() - y.min()) / H)
+        z = y - y.mean()
+        up = np.flatnonzero((z[:-1] < 0) & (z[1:] >= 0))
+        tt = t[late]
+        tc = tt[up] - z[up] * (tt[up + 1] - tt[up]) / (z[up + 1] - z[up])
+        assert len(tc) >= 2 and abs(np.diff(tc).mean() - 1.0) < 0.05, np.diff(tc)
