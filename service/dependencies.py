@@ -20,6 +20,11 @@ def get_supervisor(request: Request) -> Supervisor:
     return request.app.state.supervisor
 
 
+def get_readers(request: Request):
+    """The requests reading job files now (service.purge.Readers): a purge waits for them."""
+    return request.app.state.readers
+
+
 def job_row(job_id: str, store: JobStore) -> dict:
     """The job's row, or 404.  Ids are server-made uuid4 hex: anything else (path tricks included) is 404
     before it gets near the database or the file system."""

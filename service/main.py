@@ -75,6 +75,7 @@ def create_app(settings: Optional[Settings] = None) -> FastAPI:
         lifespan=lifespan,
     )
     app.state.settings = settings
+    app.state.readers = purge.Readers()
     app.include_router(jobs.router)
     app.include_router(scenes.router)
     app.include_router(health.router)
@@ -154,9 +155,40 @@ def serve(host: str = "127.0.0.1", port: int = 8000, data_dir=None, **settings) 
 
     if data_dir is not None:
         settings["data_dir"] = Path(data_dir)
-    app = create_app(check_settings(settings))
+    checked = check_settings(settings)
+    # the socket is bound before the app starts: a port in use stopped uvicorn after the lifespan had started
+    # the supervisor, which launched queued jobs and then killed them, each failed start using up an attempt
+    sock = _listen(host, port)
+    app = create_app(checked)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    uvicorn.run(app, host=host, port=int(port), log_level="info")
+    server = uvicorn.Server(uvicorn.Config(app, host=host, port=int(port), log_level="info"))
+    log.info("sphcore service: listening on http://%s:%s", host, sock.getsockname()[1])
+    server.run(sockets=[sock])
+
+
+def _listen(host: str, port) -> "socket.socket":
+    """A listening TCP socket on host:port, or a ServiceConfigError naming them (a port out of range, in
+    use, an address this machine does not have)."""
+    import socket
+
+    if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
+        raise ServiceConfigError(f"--port: must be a whole number in [0, 65535], got {port!r}")
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+        family, kind, proto, _, addr = infos[0]
+        sock = socket.socket(family, kind, proto)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            sock.bind(addr)
+            sock.listen(2048)
+        except OSError:
+            sock.close()
+            raise
+    except OSError as exc:
+        raise ServiceConfigError(f"--host {host} --port {port}: cannot listen there "
+                                 f"({exc.strerror or exc})") from None
+    sock.set_inheritable(False)
+    return sock
 
 
 def main(argv=None) -> None:

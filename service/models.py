@@ -4,7 +4,7 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Any, Literal, Optional
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from sphcore import Scene
 
@@ -22,13 +22,26 @@ def _example() -> dict:
             "every": 0.01, "threads": 1}
 
 
+class BuilderRequest(BaseModel):
+    """A scene made on the server by one of `GET /scenes`' builders (as `sphcore run NAME --set ...`)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    name: str = Field(description="a builder of GET /scenes, e.g. dam_break")
+    params: dict[str, Any] = Field(default_factory=dict, description="its parameters (GET /scenes: names, limits, "
+                                                                     "defaults) and any Run field")
+
+
 class JobRequest(BaseModel):
-    """A run: a Scene (the same JSON `sphcore run scene.json` takes) and optional run overrides."""
+    """A run: a Scene (the same JSON `sphcore run scene.json` takes), or a builder's name and parameters (the
+    server makes the scene: no sphcore needed on the client), and optional run overrides."""
 
     # (the run overrides are strict: `true` or "5" for a number is a 422, not 1 / 5)
-    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [_example()]})
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
+        _example(), {"builder": {"name": "dam_break", "params": {"dim": 2, "dx": 0.05}}, "t_end": 0.02}]})
 
-    scene: Scene
+    scene: Optional[Scene] = Field(None, description="the scene; or give builder")
+    builder: Optional[BuilderRequest] = Field(None, description="a builder and its parameters, instead of scene")
     t_end: Optional[float] = Field(None, gt=0, allow_inf_nan=False, strict=True,
                                    description="end time [s]; default scene.run.t_end")
     strategy: Optional[Strategy] = Field(None, description="interaction strategy; default scene.run.strategy")
@@ -38,6 +51,12 @@ class JobRequest(BaseModel):
     every: Optional[float] = Field(None, gt=0, allow_inf_nan=False, strict=True,
                                    description="output interval [s]; default scene.run.every or t_end / 20")
     max_steps: Optional[int] = Field(None, ge=1, le=2**62, strict=True, description="stop after this many steps")
+
+    @model_validator(mode="after")
+    def _one_scene(self):
+        if (self.scene is None) == (self.builder is None):
+            raise ValueError("give exactly one of scene (a Scene JSON) and builder ({name, params})")
+        return self
 
 
 class JobOptions(BaseModel):

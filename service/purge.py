@@ -22,11 +22,52 @@ import shutil
 from pathlib import Path
 from typing import Optional
 
+import threading
+from contextlib import contextmanager
+
 from .store import JobStore, valid_id
 
 log = logging.getLogger("sphcore.service")
 
 SUFFIX = ".purged"
+
+
+class Readers:
+    """The requests reading a job's files now: a download streaming (until its last byte is sent), a gauges
+    or XDMF request (while it reads).  A purge is refused (409, Retry-After) while a job has one; the lock
+    makes "find the file and count the reader" and "see no reader and rename the directory" exclusive (a
+    download whose file vanished between the two was a 500 from FileResponse, and one that found the
+    directory renamed a 404 naming the server's path).  One server per data directory: one process."""
+
+    def __init__(self):
+        self.lock = threading.Lock()
+        self._n: dict[str, int] = {}
+
+    def count(self, job_id: str) -> int:
+        return self._n.get(job_id, 0)
+
+    def begin(self, job_id: str):
+        """Count a reader (call with ``lock`` held, after finding the file)."""
+        self._n[job_id] = self._n.get(job_id, 0) + 1
+
+    def end(self, job_id: str):
+        with self.lock:
+            n = self._n.get(job_id, 0) - 1
+            if n > 0:
+                self._n[job_id] = n
+            else:
+                self._n.pop(job_id, None)
+
+    @contextmanager
+    def reading(self, job_id: str, find):
+        """``find()`` (the file's checks) under the lock, then the block counted as a reader."""
+        with self.lock:
+            found = find()
+            self.begin(job_id)
+        try:
+            yield found
+        finally:
+            self.end(job_id)
 
 
 def purge_job(settings, store: JobStore, job_id: str) -> tuple[Optional[dict], bool]:
@@ -43,12 +84,20 @@ def purge_job(settings, store: JobStore, job_id: str) -> tuple[Optional[dict], b
                 shutil.rmtree(trash)
             os.replace(d, trash)
             moved.append(True)
+        elif trash.exists():        # this job's files, set aside by an earlier purge that failed: removed too
+            moved.append(False)
 
     def restore_files():
-        if moved:
+        if moved and moved[0] and trash.exists() and not d.exists():
             os.replace(trash, d)
 
-    row, deleted = store.purge(job_id, move_files, restore_files)
+    try:
+        row, deleted = store.purge(job_id, move_files, restore_files)
+    except BaseException:
+        # the delete or its commit failed (a full disk: 507): the row stays, and so do its files, under
+        # their own name (was: left renamed, so the job said done with no results until a restart)
+        restore_files()
+        raise
     if deleted and moved:
         _remove(trash, job_id)
     return row, deleted

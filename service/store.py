@@ -165,7 +165,12 @@ class JobStore:
                 c.execute("ROLLBACK")
                 raise
             else:
-                c.execute("COMMIT")
+                try:
+                    c.execute("COMMIT")
+                except BaseException:   # (a full disk at the commit: the transaction is undone, not left open)
+                    if c.in_transaction:
+                        c.execute("ROLLBACK")
+                    raise
 
     # ---------------------------------------------------------------- API side
     def submit(self, *, scene_name: str, n_particles: int, scene_json: str, options: dict, max_queued: int) -> dict:

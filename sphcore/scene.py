@@ -22,6 +22,9 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validat
 
 import contextvars
 
+#: the cell list's cells (its keys are int64): a domain reaching this many for its h is refused
+MAX_TOTAL_CELLS = 2**62
+
 from .state import validate_particles
 
 #: set while a Scene's validator rebuilds its builder's scene (which validates a Scene of its own)
@@ -259,6 +262,7 @@ class Scene(_Strict):
             raise ValueError(f"physics.gravity must have {d} entries (dim={d})")
         for k, m in enumerate(self.motion):
             m.check_dim(d, f"motion[{k}]")
+        self.cell_counts()      # (a domain too large for h: refused here, where a service job is submitted)
         if (self.builder is None) == (self.particles is None):
             raise ValueError("exactly one of 'builder' and 'particles' must be given")
         if self.builder is not None:
@@ -284,6 +288,25 @@ class Scene(_Strict):
         if self.builder is not None and not _REBUILDING.get():
             self._check_builder_geometry()       # after the limit: it may build the particles
         return self
+
+    def cell_counts(self) -> list[int]:
+        """Cells per axis of the cell list (side >= the cutoff 2h (1 + run.skin)), or a ValueError naming the
+        domain when their product reaches 2^62 or an extent overflows (domain_hi = 1e308 was an OverflowError
+        when the job started)."""
+        cutoff = 2.0 * self.h * (1.0 + self.run.skin)
+        counts, total = [], 1
+        for a in range(self.dim):
+            extent = self.domain_hi[a] - self.domain_lo[a]
+            ratio = extent / cutoff
+            if not math.isfinite(ratio) or ratio >= MAX_TOTAL_CELLS:
+                raise ValueError(f"domain: its extent along axis {a}, {extent:g} m, is too large for h = {self.h:g} "
+                                 f"({ratio:g} cells of the cutoff {cutoff:g} m)")
+            counts.append(max(1, int(math.floor(ratio))))
+            total *= counts[-1]
+        if total >= MAX_TOTAL_CELLS:
+            raise ValueError(f"domain: {total:,} potential cells reach the limit of 2^62 = {MAX_TOTAL_CELLS:,}; "
+                             f"the domain is too large for h = {self.h}")
+        return counts
 
     def _check_builder_geometry(self):
         """A built scene's geometry is what its builder makes of builder.params (the particles come from

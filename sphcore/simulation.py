@@ -29,14 +29,13 @@ from . import interaction as _inter
 from . import pairs as _pairs
 from . import update as _update
 from ._openmp import effective_threads
-from .scene import INTEGRATORS, PRECISIONS, STRATEGIES, XI_3D, Scene
+from .scene import INTEGRATORS, MAX_TOTAL_CELLS, PRECISIONS, STRATEGIES, XI_3D, Scene  # noqa: F401 (the cell limit)
 from .state import ParticleState, validate_particles
 
 MODULES = ("neighbour", "interaction", "update", "output")
 #: dense cell grids up to this many cells per particle (plus a constant); sparser boxes use the
 #: compact occupied-cell list with binary search
 DENSE_CELLS_PER_PARTICLE = 4
-MAX_TOTAL_CELLS = 2**62
 #: viscous time-step condition dt <= VISCOUS_DT_FACTOR h^2 / nu_max.  Morris et al. (1997) give 0.125 for
 #: their form; with the paper's Cleary form (xi, harmonic mean) the creeping-flow dam break (Re ~ 0.08)
 #: diverged at 0.125 and was stable at 0.08 (symplectic) / 0.05 (pec), so 0.04 keeps a margin.  That is at
@@ -359,11 +358,8 @@ class Simulation:
         self._per_thread = (None, 0)     # (min_particles_per_thread, the count it gives here)
         self.skin = sc.run.skin * self.support
         self.cutoff = self.support + self.skin
-        counts = [max(1, int(math.floor(box[a] / self.cutoff))) if a < d else 1 for a in range(3)]
+        counts = sc.cell_counts() + [1] * (3 - d)       # (the scene refused a domain too large for h)
         total = counts[0] * counts[1] * counts[2]
-        if total >= MAX_TOTAL_CELLS:
-            raise ValueError(f"domain: {total:,} potential cells reach the limit of 2^62 = {MAX_TOTAL_CELLS:,}; "
-                             f"the domain is too large for h = {sc.h}")
         ncell = np.asarray(counts, dtype=np.int64)
         self.ncell = ncell
         self.total_cells = total

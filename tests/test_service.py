@@ -338,6 +338,7 @@ def test_gauges_are_served_as_the_file_reads_them(server, tmp_path):
         r = server.client.get(url, params=params)
         assert r.status_code == 422, (params, r.text)
         assert r.json()["detail"][0]["loc"] == ["query", name], (params, r.text)
+        assert r.json()["detail"][0]["msg"].startswith(name) or name in ("at", "frames", "height"), r.text
     assert server.client.get("/jobs/nope/gauges", params={"at": "0.1,0.1"}).status_code == 404
     # a frame with non-finite positions (as a diverged run's last frame has): the gauges read its other
     # particles (sphcore.probe leaves those out), the other frames as before (was: 422 blaming the `at`
@@ -472,3 +473,56 @@ def test_the_particle_count_is_the_runs_once_it_started(server, tmp_path):
     path.write_bytes(server.client.get(done["result"]["h5"]).content)
     with h5py.File(path, "r") as f:
         assert f["frames"][sorted(f["frames"])[-1]]["x"].shape[0] == exact
+
+
+def test_a_port_in_use_stops_the_server_before_any_job_starts(server, tmp_path):
+    """A second server on the first one's port: one line and exit 2, and its own queued job is still queued
+    with no attempt used (the supervisor started before uvicorn failed to bind: it launched the job, then
+    killed it, one attempt used per failed start)."""
+    import subprocess
+    import sys
+
+    from service.store import JobStore
+
+    data = tmp_path / "other"
+    store = JobStore(data / "jobs.sqlite")
+    job = store.submit(scene_name="dam_break", n_particles=1, scene_json=json.dumps(dam()),
+                       options={"t_end": 0.05, "every": 0.01, "threads": 1, "strategy": "reftable",
+                                "precision": "float64"}, max_queued=10)
+    r = subprocess.run([sys.executable, "-m", "service", "--port", str(server.port), "--data-dir", str(data)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "cannot listen there" in r.stderr and str(server.port) in r.stderr, r.stderr
+    row = store.get(job["id"])
+    assert row["status"] == "queued" and row["attempt"] == 0 and row["started"] is None, row
+    r = subprocess.run([sys.executable, "-m", "service", "--port", "99999", "--data-dir", str(data)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "--port: must be a whole number in [0, 65535]" in r.stderr, r.stderr
+
+
+def test_a_job_from_a_builders_name_and_parameters(server):
+    """POST /jobs {"builder": {"name", "params"}}: the server makes the scene (a client without sphcore can
+    run the builders GET /scenes lists; a {"scene": {"builder": ...}} was a 422 for the missing domain, h, dx
+    and physics).  Bad names and parameters are 422s naming them; the particle limit holds."""
+    import sphcore
+
+    c = server.client
+    r = c.post("/jobs", json={"builder": {"name": "dam_break", "params": {"dim": 2, "dx": 0.05}}, "t_end": 0.02,
+                              "every": 0.01, "threads": 1})
+    assert r.status_code == 202, r.text
+    done = server.wait(r.json()["id"], timeout=60)
+    assert done["status"] == "done" and done["scene_name"] == "dam_break", done
+    got = sphcore.load(server.data_dir / "jobs" / done["id"] / "out.h5").scene.model_dump()
+    want = sphcore.scenes.dam_break(dim=2, dx=0.05).model_dump()
+    assert {k: v for k, v in got.items() if k != "run"} == {k: v for k, v in want.items() if k != "run"}
+    for body, loc, words in (
+            ({"builder": {"name": "dam_brake"}}, ["body", "builder", "name"], "unknown scene 'dam_brake'"),
+            ({"builder": {"name": "dam_break", "params": {"dx": -1}}}, ["body", "builder", "params"],
+             "dx: Input should be greater than 0"),
+            ({"builder": {"name": "dam_break", "params": {"dim": 3, "dx": 0.002}}}, ["body", "builder", "params"],
+             "exceed the limit max_particles="),
+            ({"builder": {"name": "dam_break"}, "scene": dam()}, ["body"], "exactly one of scene"),
+            ({"t_end": 1.0}, ["body"], "exactly one of scene")):
+        r = c.post("/jobs", json=body)
+        assert r.status_code == 422, (body, r.text)
+        items = r.json()["detail"]
+        assert any(it["loc"][:len(loc)] == loc and words in it["msg"] for it in items), (body, items)

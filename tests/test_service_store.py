@@ -547,3 +547,56 @@ def test_the_next_start_finishes_a_purge_a_crash_cut_short(setup):
     assert not g.exists() and not g.with_name(g.name + SUFFIX).exists()
     assert (stray / "out.h5").is_file()
     assert sweep(s, store) == (0, 0)
+
+
+def test_a_purge_whose_commit_fails_restores_the_files_and_a_retry_finishes(setup, monkeypatch):
+    """A full disk at the commit (507): the job keeps its row and its files under their own name (they were
+    left renamed: the job said done with no results until a restart, and a retry left the renamed
+    directory behind).  A leftover <id>.purged of this job is removed by the next purge."""
+    import sqlite3
+
+    from service.purge import SUFFIX, purge_job
+
+    s, store, sup = setup()
+    job_id, attempt = _running_job(store)
+    store.finish(job_id, attempt, "done")
+    d = _job_files(s, job_id)
+    real = store.purge
+
+    def full_disk(job_id, move_files=None, restore_files=None):
+        move_files()
+        raise sqlite3.OperationalError("database or disk is full")
+
+    monkeypatch.setattr(store, "purge", full_disk)
+    with pytest.raises(sqlite3.OperationalError):
+        purge_job(s, store, job_id)
+    assert (d / "out.h5").read_bytes() == b"results" and not d.with_name(d.name + SUFFIX).exists()
+    assert store.get(job_id)["status"] == "done"
+    monkeypatch.setattr(store, "purge", real)
+    d.rename(d.with_name(d.name + SUFFIX))       # (as an older failure left it)
+    row, deleted = purge_job(s, store, job_id)
+    assert deleted and not d.exists() and not d.with_name(d.name + SUFFIX).exists()
+
+
+def test_a_purge_waits_for_a_reader_of_the_jobs_files(setup):
+    """A download streaming (or a gauges read) counts as a reader: the purge is a 409 with Retry-After,
+    and goes through once the reader has ended."""
+    from fastapi import HTTPException
+
+    from service.purge import Readers
+    from service.routers import jobs
+
+    s, store, sup = setup()
+    job_id, attempt = _running_job(store, options=_OPTIONS)
+    store.finish(job_id, attempt, "done")
+    _job_files(s, job_id)
+    readers = Readers()
+    with readers.lock:
+        readers.begin(job_id)
+    with pytest.raises(HTTPException) as ei:
+        jobs.cancel_job(job_id, s, store, sup, readers, purge=True)
+    assert ei.value.status_code == 409 and ei.value.headers == {"Retry-After": "1"}
+    assert "in progress" in ei.value.detail and store.get(job_id) is not None
+    readers.end(job_id)
+    assert jobs.cancel_job(job_id, s, store, sup, readers, purge=True).id == job_id
+    assert store.get(job_id) is None and not s.job_dir(job_id).exists()

@@ -13,10 +13,10 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, JSONResponse, Response
 from pydantic import ValidationError
 
-from ..dependencies import get_settings, get_store, get_supervisor, job_row
+from ..dependencies import get_readers, get_settings, get_store, get_supervisor, job_row
 from ..middleware import HEAD
 from ..models import Gauges, Job, JobList, JobRequest, Message, Status, ValidationMessage
-from ..purge import purge_job
+from ..purge import Readers, purge_job
 from ..results import open_error, set_aside, set_aside_unreadable
 from ..settings import Settings
 from ..store import JobStore
@@ -96,6 +96,30 @@ def _named_limit(e: dict, settings: Settings) -> dict:
     return item
 
 
+def _built_scene(b, settings: Settings):
+    """The Scene a request's builder makes: the builder's own checks by name (422 at builder.params), then
+    the Scene's, with the server's particle limit, as for a posted Scene (the particles are made only within
+    it)."""
+    import sphcore
+    from sphcore.scene import _REBUILDING
+
+    if b.name not in sphcore.scenes.BUILDERS:
+        raise _invalid(["builder", "name"], f"unknown scene {b.name!r}; known: {sorted(sphcore.scenes.BUILDERS)}")
+    token = _REBUILDING.set(True)     # (the geometry check, which makes the particles, comes below)
+    try:
+        made = sphcore.scenes.build(b.name, **b.params)
+    except (TypeError, ValueError) as exc:
+        raise _invalid(["builder", "params"], str(exc)[:500]) from None
+    finally:
+        _REBUILDING.reset(token)
+    try:
+        return sphcore.Scene.model_validate_json(made.model_dump_json(), context={
+            "max_particles": settings.max_particles, "max_particles_name": "max_particles"})
+    except ValidationError as exc:
+        raise Invalid([{**_named_limit(e, settings), "loc": ["body", "builder", "params"]}
+                       for e in exc.errors(include_url=False, include_context=False, include_input=False)])
+
+
 def validate_request(body: bytes, settings: Settings) -> tuple[JobRequest, dict]:
     try:
         req = JobRequest.model_validate_json(body, context={"max_particles": settings.max_particles,
@@ -105,6 +129,8 @@ def validate_request(body: bytes, settings: Settings) -> tuple[JobRequest, dict]
                        for e in exc.errors(include_url=False, include_context=False, include_input=False)])
     except Exception as exc:  # e.g. a builder's estimate choking on parameters it does not know
         raise _invalid(["scene", "builder", "params"], f"invalid scene: {type(exc).__name__}: {exc}"[:500])
+    if req.builder is not None:
+        req = req.model_copy(update={"scene": _built_scene(req.builder, settings)})
     scene = req.scene
     run = scene.run
     t_end = req.t_end if req.t_end is not None else run.t_end
@@ -190,10 +216,14 @@ def get_job(job_id: str, settings: Settings = Depends(get_settings), store: JobS
 
 
 @router.delete("/{job_id}", response_model=Job, operation_id="cancel_job",
-               responses={**NOT_FOUND, 409: {"model": Message, "description": "purge=true on a job that is running"}},
+               responses={**NOT_FOUND, 409: {"model": Message, "description": "purge=true on a job that is running "
+                                             "(cancel it first), or, with a Retry-After header, one whose cancel "
+                                             "is pending, whose worker is still ending, or whose results are "
+                                             "being read (a download, gauges)"}},
                summary="Cancel a job, or forget a stopped one (purge=true)")
 def cancel_job(job_id: str, settings: Settings = Depends(get_settings), store: JobStore = Depends(get_store),
                supervisor=Depends(get_supervisor),
+               readers=Depends(get_readers),
                purge: Annotated[bool, Query(description="forget the job: its row and its files (results, log) "
                                                         "are deleted and its id becomes a 404.  Refused (409) "
                                                         "while it runs: cancel it first; a queued job is purged "
@@ -206,7 +236,7 @@ def cancel_job(job_id: str, settings: Settings = Depends(get_settings), store: J
     was (its result links null); a running one is a 409."""
     before = job_row(job_id, store)
     if purge:
-        return _purge(job_id, before, settings, store, supervisor)
+        return _purge(job_id, before, settings, store, supervisor, _readers(readers))
     row = store.cancel(job_id)
     if row is None:
         raise HTTPException(status_code=404, detail=f"no job with id {job_id!r}")
@@ -219,7 +249,16 @@ def cancel_job(job_id: str, settings: Settings = Depends(get_settings), store: J
     return job_out(row, settings)
 
 
-def _purge(job_id: str, before: dict, settings: Settings, store: JobStore, supervisor) -> Job:
+def _readers(readers) -> Readers:
+    """The app's readers; a private one when a route is called as a function (the store tests)."""
+    return readers if isinstance(readers, Readers) else Readers()
+
+
+def _purge(job_id: str, before: dict, settings: Settings, store: JobStore, supervisor, readers: Readers) -> Job:
+    if before["status"] == "running" and before.get("cancel_requested"):
+        raise HTTPException(status_code=409, headers={"Retry-After": "1"},
+                            detail=f"job {job_id} is stopping (its cancel is pending): retry the purge once it "
+                                   "has stopped")
     running = HTTPException(status_code=409, detail=f"job {job_id} is running: cancel it first (DELETE without "
                                                     "purge), then purge it once it has stopped")
     if supervisor.has_worker(job_id) and before["status"] != "running":
@@ -229,7 +268,12 @@ def _purge(job_id: str, before: dict, settings: Settings, store: JobStore, super
                                    "retry the purge in a moment")
     if supervisor.has_worker(job_id):
         raise running
-    row, deleted = purge_job(settings, store, job_id)
+    with readers.lock:     # (no download can find the file between this check and the rename)
+        if readers.count(job_id):
+            raise HTTPException(status_code=409, headers={"Retry-After": "1"},
+                                detail=f"job {job_id}: a download or gauges read of its results is in progress; "
+                                       "retry the purge when it has ended")
+        row, deleted = purge_job(settings, store, job_id)
     if row is None:
         raise HTTPException(status_code=404, detail=f"no job with id {job_id!r}")
     if not deleted:
@@ -264,26 +308,50 @@ RESULT_RESPONSES = {
             responses={200: {"content": {"application/x-hdf5": {}}, "description": "HDF5 file"},
                        **RESULT_RESPONSES})
 def get_result(job_id: str, settings: Settings = Depends(get_settings), store: JobStore = Depends(get_store),
-               request: Request = None):
+               request: Request = None, readers=Depends(get_readers)):
     """Streams `out.h5` once the job has stopped.  Failed, cancelled and interrupted jobs serve the frames
     written so far (the writer flushes after each frame and finalises on stop).  A file HDF5 cannot open
     (damaged on disk after the job stopped) is a 404, as for `/result.xmf` and `/gauges`.  The response
     carries ETag and Last-Modified; a request whose If-None-Match (or, without it, If-Modified-Since) still
     holds is a 304 with no body (`curl -z`, `wget -N`, a client's cache); byte ranges are served."""
-    path = _result_path(job_id, "out.h5", settings, store)
-    exc = open_error(path)    # (a quick open: superblock and root group)
-    if exc is not None:
-        raise _unreadable(job_id, exc)
-    response = FileResponse(path, media_type="application/x-hdf5", filename=f"{job_id}.h5",
-                            stat_result=path.stat())   # (the stat now: its ETag and date are compared below)
-    if request is None:       # (called as a function)
+    readers = _readers(readers)
+    with readers.lock:    # the file found and the download counted, with no purge in between
+        path = _result_path(job_id, "out.h5", settings, store)
+        readers.begin(job_id)
+    done = False
+    try:
+        exc = open_error(path)    # (a quick open: superblock and root group)
+        if exc is not None:
+            raise _unreadable(job_id, exc)
+        response = _ReaderFileResponse(path, on_done=lambda: readers.end(job_id), media_type="application/x-hdf5",
+                                       filename=f"{job_id}.h5",
+                                       stat_result=path.stat())   # (the stat now: ETag and date compared below)
+        if request is None:       # (called as a function)
+            return response
+        if _not_modified(request.headers, response.headers):
+            return Response(status_code=304, headers={k: v for k, v in response.headers.items()
+                                                      if k in ("etag", "last-modified", "cache-control")})
+        if request.scope.get(HEAD):   # (HeadMiddleware drops the body; the file need not be read for it)
+            return Response(status_code=200, headers=dict(response.headers))
+        done = True               # (the response ends the count once its last byte is sent)
         return response
-    if _not_modified(request.headers, response.headers):
-        return Response(status_code=304, headers={k: v for k, v in response.headers.items()
-                                                  if k in ("etag", "last-modified", "cache-control")})
-    if request.scope.get(HEAD):   # (HeadMiddleware drops the body; the file need not be read for it)
-        return Response(status_code=200, headers=dict(response.headers))
-    return response
+    finally:
+        if not done:
+            readers.end(job_id)
+
+
+class _ReaderFileResponse(FileResponse):
+    """A FileResponse that ends its reader's count when it has been sent, or its client went away."""
+
+    def __init__(self, *args, on_done, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._on_done = on_done
+
+    async def __call__(self, scope, receive, send):
+        try:
+            await super().__call__(scope, receive, send)
+        finally:
+            self._on_done()
 
 
 def _not_modified(request_headers, response_headers) -> bool:
@@ -351,13 +419,14 @@ def get_gauges(job_id: str,
                kinds: str = Query("fluid", description="particles the point gauges read: fluid or all"),
                frames: Optional[str] = Query(None, description="frames to read: an index or start:stop:step "
                                                                "(default all)"),
-               settings: Settings = Depends(get_settings), store: JobStore = Depends(get_store)):
+               settings: Settings = Depends(get_settings), store: JobStore = Depends(get_store),
+               readers=Depends(get_readers)):
     """What `sphcore probe` writes, as JSON: each frame's gauge readings (see sphcore.probe: the Shepard-
     normalised SPH interpolant of the fluid, and the height where the fluid's kernel sum falls below 1/2).
     Served once the job has stopped, as its result is; the work is bounded by `max_gauges` and
     `max_gauge_work` (particles x frames)."""
     try:
-        return _gauges(job_id, at, field, height, kinds, frames, settings, store)
+        return _gauges(job_id, at, field, height, kinds, frames, settings, store, _readers(readers))
     except Invalid as exc:
         return JSONResponse(status_code=422, content={"detail": exc.items})
 
@@ -365,16 +434,23 @@ def get_gauges(job_id: str,
 def _unreadable(job_id: str, exc: Exception) -> HTTPException:
     """404 for a results file that exists but cannot be read (truncated, garbage, a dataset missing)."""
     why = f"{type(exc).__name__}: {exc}" if isinstance(exc, KeyError) else str(exc)
+    why = re.sub(r"[^\s'\"]*/jobs/" + re.escape(job_id) + r"(\.purged)?/", "", why)   # (no server paths)
     return HTTPException(status_code=404, detail=f"job {job_id} has no readable results ({why[:300]})")
 
 
-def _gauges(job_id, at, field, height, kinds, frames, settings: Settings, store: JobStore) -> Gauges:
+def _gauges(job_id, at, field, height, kinds, frames, settings: Settings, store: JobStore,
+            readers: Optional[Readers] = None) -> Gauges:
+    readers = _readers(readers)
+    with readers.reading(job_id, lambda: _result_path(job_id, "out.h5", settings, store)) as path:
+        return _read_gauges(job_id, path, at, field, height, kinds, frames, settings)
+
+
+def _read_gauges(job_id, path, at, field, height, kinds, frames, settings: Settings) -> Gauges:
     import numpy as np
 
     import sphcore
     from sphcore.probe import check_fields, check_kinds, column_names, table
 
-    path = _result_path(job_id, "out.h5", settings, store)
     if not at and not height:
         raise _query_invalid("at", "give at least one gauge: at=x,y[,z] (a point) or height=x[,y]")
     if len(at) + len(height) > settings.max_gauges:
@@ -384,7 +460,8 @@ def _gauges(job_id, at, field, height, kinds, frames, settings: Settings, store:
         try:    # sphcore.probe's own checks, reported under the query parameter's name
             check(value)
         except ValueError as exc:
-            raise _query_invalid(name, str(exc)) from None
+            msg = str(exc)   # (sphcore names its argument `fields`; the query parameter is `field`)
+            raise _query_invalid(name, "field" + msg[len("fields"):] if msg.startswith("fields") else msg) from None
     points, heights = _coords("at", at) or None, _coords("height", height) or None
     try:
         res = sphcore.load(path)
@@ -456,10 +533,12 @@ def _xmf(job_id: str, h5: Path) -> Path:
 @router.get("/{job_id}/result.xmf", operation_id="get_result_xmf", summary="The XDMF sidecar (ParaView)",
             response_class=Response,   # XML only (was also documented as application/json)
             responses={200: {"content": {"application/xml": {}}, "description": "XDMF file"}, **RESULT_RESPONSES})
-def get_result_xmf(job_id: str, settings: Settings = Depends(get_settings), store: JobStore = Depends(get_store)):
+def get_result_xmf(job_id: str, settings: Settings = Depends(get_settings), store: JobStore = Depends(get_store),
+                   readers=Depends(get_readers)):
     """The XDMF sidecar, with its references to `out.h5` renamed to `<id>.h5` (the download name of
     `/jobs/{id}/result`), so both files saved side by side open in ParaView."""
-    path = _xmf(job_id, _result_path(job_id, "out.h5", settings, store))
-    text = path.read_text(encoding="utf-8", errors="replace").replace("out.h5:", f"{job_id}.h5:")
+    with _readers(readers).reading(job_id, lambda: _result_path(job_id, "out.h5", settings, store)) as h5:
+        path = _xmf(job_id, h5)
+        text = path.read_text(encoding="utf-8", errors="replace").replace("out.h5:", f"{job_id}.h5:")
     return Response(text, media_type="application/xml",
                     headers={"content-disposition": f'attachment; filename="{job_id}.xmf"'})

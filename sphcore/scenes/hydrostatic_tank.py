@@ -5,7 +5,6 @@ from __future__ import annotations
 import math
 from typing import Optional
 
-
 from . import register
 from ._geometry import count_still_water_in_open_tank, still_water_in_open_tank, wall_layers
 from ._params import Count, Dim, HOverDx, NonNegative, Positive
