@@ -521,10 +521,13 @@ def test_sparse_box_with_a_billion_potential_cells():
 
 
 def test_absurd_domain_is_refused_clearly():
+    """Refused when the scene is made (a job service's submission), not when its run starts: per axis, and
+    over the product of the axes."""
     x = np.array([[0.0, 0.0, 0.0]])
-    s = _scene(x, 1e-9, 1e12)
-    with pytest.raises(ValueError, match="potential cells"):
-        sphcore.Simulation(s)
+    with pytest.raises(ValueError, match=r"domain: its extent along axis 0, 1e\+12 m, is too large for h = 1e-09"):
+        _scene(x, 1e-9, 1e12)
+    with pytest.raises(ValueError, match=r"domain: .* potential cells reach the limit of 2\^62"):
+        _scene(x, 1e-3, 1e13)
 
 
 def test_bad_inputs_name_the_field():
