@@ -95,6 +95,22 @@ def _wait_gone(pid: int, timeout: float) -> bool:
     return False
 
 
+def _last_frame(path: Path) -> Optional[tuple[int, float]]:
+    """(step, time) of the last frame of a dead worker's results file, or None (no file, none readable)."""
+    if not path.is_file():
+        return None
+    try:
+        import sphcore
+
+        res = sphcore.load(path)
+        if len(res) == 0:
+            return None
+        fr = res.frame(-1)
+        return int(fr.step), float(fr.time)
+    except Exception:   # (a file the kill left unreadable: the results check sets it aside)
+        return None
+
+
 class Supervisor:
     def __init__(self, settings: Settings, store: JobStore):
         self.settings = settings
@@ -231,8 +247,13 @@ class Supervisor:
                 reason += f"; log tail: {tail}"
         row = self.store.get(job_id)
         prog = (row or {}).get("progress") or {}
+        step, time_ = prog.get("step"), prog.get("time")
+        last = _last_frame(self.settings.job_dir(job_id) / "out.h5")
+        if last is not None and (step is None or last[0] > step):
+            # the file's last frame is later than the last progress report (made every progress_interval)
+            step, time_ = last
         wrote = self.store.finish(job_id, r.attempt, "failed",
-                                  error={"reason": reason, "step": prog.get("step"), "time": prog.get("time")})
+                                  error={"reason": reason, "step": step, "time": time_})
         if wrote or rc != 0:    # (an exit 0 whose worker recorded its own final state is a normal end)
             self._check_results(job_id, retry=True)
 

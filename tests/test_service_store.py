@@ -600,3 +600,24 @@ def test_a_purge_waits_for_a_reader_of_the_jobs_files(setup):
     readers.end(job_id)
     assert jobs.cancel_job(job_id, s, store, sup, readers, purge=True).id == job_id
     assert store.get(job_id) is None and not s.job_dir(job_id).exists()
+
+
+def test_a_killed_workers_error_names_its_files_last_frame(setup):
+    """error.step / time of a worker killed between progress reports: its results file's last frame (it was
+    the last report's, earlier than frames the file holds)."""
+    import sphcore
+    from service_fixtures import dam
+
+    s, store, sup = setup()
+    job_id, attempt = _running_job(store, step=1, time=1e-4, options=_OPTIONS)
+    out = s.job_dir(job_id) / "out.h5"
+    out.parent.mkdir(parents=True)
+    sphcore.Simulation(sphcore.Scene.model_validate(dam(t_end=0.01)), threads=1).run(
+        t_end=0.01, every=0.005, output=str(out), checkpoint_every=0)
+    last = sphcore.load(out).frame(-1)
+    proc = subprocess.Popen([sys.executable, "-c", "import os, signal; os.kill(os.getpid(), signal.SIGKILL)"])
+    proc.wait(timeout=30)
+    sup._running[job_id] = _Running(job_id, attempt, proc, s.data_dir / "worker.log")
+    sup._reap()
+    err = store.get(job_id)["error"]
+    assert "SIGKILL" in err["reason"] and (err["step"], err["time"]) == (last.step, last.time) != (1, 1e-4), err
