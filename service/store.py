@@ -254,6 +254,30 @@ class JobStore:
     def ids(self) -> set[str]:
         return {r[0] for r in self.conn().execute("SELECT id FROM jobs").fetchall()}
 
+    RESUMABLE = ("interrupted", "cancelled")
+
+    def requeue(self, job_id: str, max_queued: int) -> tuple[Optional[dict], bool]:
+        """A user's resume of an interrupted or cancelled job: queued again, its next attempt continuing from
+        the last checkpoint in its results file (or from t = 0 when there is none).  Returns (row, queued):
+        (None, False) for an unknown id, (row, False) for a job in another state."""
+        with self.tx() as c:
+            row = c.execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone()
+            if row is None:
+                return None, False
+            if row["status"] not in self.RESUMABLE:
+                return self._row(row), False
+            (n,) = c.execute("SELECT COUNT(*) FROM jobs WHERE status = 'queued'").fetchone()
+            if n >= max_queued:
+                raise QueueFull(max_queued)
+            prog = json.loads(row["progress_json"]) if row["progress_json"] else {}
+            said = f"queued again by a resume ({row['status']} after attempt {row['attempt']})"
+            c.execute("UPDATE jobs SET status = 'queued', updated = ?, finished = NULL, worker_pid = NULL,"
+                      " cancel = NULL, error_json = NULL, elapsed_before = COALESCE(?, elapsed_before),"
+                      f" note = ?, {NO_ETA} WHERE id = ?",
+                      (now(), finite(prog.get("elapsed")), f"{row['note']}; {said}" if row["note"] else said,
+                       job_id))
+        return self.get(job_id), True
+
     # ---------------------------------------------------------------- supervisor side
     def claim_next(self) -> Optional[tuple[str, int]]:
         with self.tx() as c:

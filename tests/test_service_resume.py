@@ -196,3 +196,26 @@ def test_a_resumed_attempt_reports_cumulative_timings_and_elapsed(tmp_path):
     assert 1000.0 < job["progress"]["elapsed"] < 1000.0 + 120
     assert job["progress"]["steps_per_s"] > 1e-3 * (job["progress"]["step"] - 40)  # this attempt's rate
     store.close()
+
+
+@pytest.mark.slow
+def test_a_cancelled_job_resumed_by_the_user_is_the_uninterrupted_run(make_server, tmp_path):
+    """DELETE a running job, then POST /jobs/{id}/resume: it continues from the checkpoint its stop wrote
+    and its file ends with the uninterrupted run's frames (hashes, steps)."""
+    s = make_server(checkpoint_every=CK)
+    job = s.submit(dam(t_end=2.0), every=EVERY, threads=1)
+    s.wait(job["id"], timeout=60, check=lambda j: j["status"] == "running" and j["progress"]
+           and j["progress"]["step"] >= CK + 5)
+    s.client.delete(f"/jobs/{job['id']}")
+    stopped = s.wait(job["id"], timeout=60)
+    assert stopped["status"] == "cancelled", stopped
+    assert s.client.post(f"/jobs/{job['id']}/resume").json()["status"] == "queued"
+    end = s.wait(job["id"], timeout=120)
+    assert end["status"] == "done" and end["attempt"] == 2 and end["resumed_from_step"] >= CK, end
+    assert "queued again by a resume (cancelled after attempt 1)" in end["note"], end["note"]
+    r = s.client.post(f"/jobs/{job['id']}/resume")
+    assert r.status_code == 409 and "only an interrupted or cancelled job" in r.json()["detail"]
+    got_path = tmp_path / "resumed.h5"
+    got_path.write_bytes(s.client.get(f"/jobs/{job['id']}/result").content)
+    got, ref = sphcore.load(got_path), _uninterrupted(tmp_path / "ref.h5", end["options"])
+    assert list(got.steps) == list(ref.steps) and got.hashes == ref.hashes

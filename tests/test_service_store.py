@@ -621,3 +621,29 @@ def test_a_killed_workers_error_names_its_files_last_frame(setup):
     sup._reap()
     err = store.get(job_id)["error"]
     assert "SIGKILL" in err["reason"] and (err["step"], err["time"]) == (last.step, last.time) != (1, 1e-4), err
+
+
+def test_a_resume_queues_an_interrupted_or_cancelled_job_again(setup):
+    """POST /jobs/{id}/resume (store.requeue): interrupted and cancelled jobs go back to queued, with a note,
+    no error and no finish time, and the next claim is their next attempt; other states are refused; the
+    queue limit holds."""
+    from service.store import QueueFull
+
+    s, store, sup = setup()
+    job_id, attempt = _running_job(store, options=_OPTIONS)
+    store.interrupt(job_id, attempt, "server stopped", requeue=False)
+    assert store.get(job_id)["status"] == "interrupted"
+    row, queued = store.requeue(job_id, max_queued=10)
+    assert queued and row["status"] == "queued" and row["error"] is None and row["finished"] is None
+    assert "queued again by a resume (interrupted after attempt 1)" in row["note"], row["note"]
+    assert store.claim_next() == (job_id, 2)
+    store.finish(job_id, 2, "done")
+    row, queued = store.requeue(job_id, max_queued=10)
+    assert not queued and row["status"] == "done"
+    assert store.requeue("0" * 32, max_queued=10) == (None, False)
+    other, a2 = _running_job(store, options=_OPTIONS)
+    store.finish(other, a2, "cancelled")
+    store.submit(scene_name="x", n_particles=1, scene_json="{}", options={}, max_queued=1)
+    with pytest.raises(QueueFull):
+        store.requeue(other, max_queued=1)
+    assert store.get(other)["status"] == "cancelled"

@@ -249,6 +249,27 @@ def cancel_job(job_id: str, settings: Settings = Depends(get_settings), store: J
     return job_out(row, settings)
 
 
+@router.post("/{job_id}/resume", response_model=Job, operation_id="resume_job",
+             responses={**NOT_FOUND, 409: {"model": Message, "description": "the job is not interrupted or cancelled"},
+                        429: {"model": Message, "description": "queue full (max_queued)"}},
+             summary="Queue an interrupted or cancelled job again, to continue from its checkpoint")
+def resume_job(job_id: str, settings: Settings = Depends(get_settings), store: JobStore = Depends(get_store),
+               supervisor=Depends(get_supervisor)):
+    """An `interrupted` job (a server stop without `requeue_interrupted`) or a `cancelled` one goes back to
+    `queued`; its next attempt continues from the last checkpoint in its `out.h5` (`resumed_from_step`), so
+    its frames are those of an uninterrupted run, or starts again from t = 0 when the file has none.  Its
+    t_end, output interval and step limit are the job's."""
+    job_row(job_id, store)
+    row, queued = store.requeue(job_id, settings.max_queued)
+    if row is None:
+        raise HTTPException(status_code=404, detail=f"no job with id {job_id!r}")
+    if not queued:
+        raise HTTPException(status_code=409, detail=f"job {job_id} is {row['status']}: only an interrupted or "
+                                                    "cancelled job can be resumed")
+    supervisor.wake()
+    return job_out(row, settings)
+
+
 def _readers(readers) -> Readers:
     """The app's readers; a private one when a route is called as a function (the store tests)."""
     return readers if isinstance(readers, Readers) else Readers()
