@@ -85,14 +85,28 @@ def parse_sets(items) -> dict:
 
 
 def _apply_dotted(data: dict, dotted: dict) -> dict:
+    """physics.c0=30 sets data["physics"]["c0"]; a list's items by index, motion.0.amplitude=0.03."""
     for key, value in dotted.items():
         parts = key.split(".")
         node = data
         for p in parts[:-1]:
-            if not isinstance(node.get(p), dict):
+            if isinstance(node, list):
+                if not (p.isdecimal() and int(p) < len(node)):
+                    raise UsageError(f"--set {key}: {p!r} is not an index of its list (0..{len(node) - 1})")
+                node = node[int(p)]
+            elif isinstance(node.get(p), (dict, list)):
+                node = node[p]
+            else:
                 raise UsageError(f"--set {key}: {p!r} is not a section of the scene")
-            node = node[p]
-        node[parts[-1]] = value
+            if not isinstance(node, (dict, list)):
+                raise UsageError(f"--set {key}: {p!r} is not a section of the scene")
+        last = parts[-1]
+        if isinstance(node, list):
+            if not (last.isdecimal() and int(last) < len(node)):
+                raise UsageError(f"--set {key}: {last!r} is not an index of its list (0..{len(node) - 1})")
+            node[int(last)] = value
+        else:
+            node[last] = value
     return data
 
 
@@ -121,6 +135,11 @@ def _reparameterised(data: dict, plain: dict, dotted: dict) -> dict:
     old_params = dict(b["params"])
     before = json.loads(sphcore.scenes.build(name, **old_params).model_dump_json())
     after = json.loads(sphcore.scenes.build(name, **{**old_params, **new}).model_dump_json())
+    if data.get("motion", []) != before.get("motion", []):
+        # (kept, it ran the old params' motion: the new period, the new wall rows of a finer dx, not moved)
+        raise UsageError(f"--set {', '.join(sorted(new))}: the file's motion is not the one builder {name!r} makes "
+                         f"of its params, and new params make the motion again; edit the motion with "
+                         f"--set motion.K.<field>=..., or change the params in the file")
     for key, mine in data.items():
         if key in _DERIVED or key not in before:
             continue

@@ -128,6 +128,10 @@ def hydrostatic_pressure(z, H, rho0=1000.0, g=9.81):
 def wave_number(period, depth, g=9.81):
     """k [1/m] of linear water waves of ``period`` [s] on ``depth`` [m]: the root of the dispersion relation
     (2 pi / period)^2 = g k tanh(k depth), by Newton's method from the deep-water guess."""
+    for name, value in (("period", period), ("depth", depth), ("g", g)):
+        if not (isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+                and value > 0):
+            raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
     w2 = (2.0 * math.pi / period) ** 2
     k = max(w2 / g, math.sqrt(w2 / (g * depth)))
     for _ in range(100):
@@ -145,6 +149,9 @@ def piston_wave_height(stroke, period, depth, g=9.81):
     """Height H [m] of the progressive wave a piston wavemaker of ``stroke`` (peak to peak) makes: Biesel's
     linear transfer function H / S = 2 (cosh 2kd - 1) / (sinh 2kd + 2kd) (Dean & Dalrymple, Water Wave
     Mechanics, section 6.2), k from :func:`wave_number`."""
+    if not (isinstance(stroke, (int, float)) and not isinstance(stroke, bool) and math.isfinite(stroke)
+            and stroke >= 0):
+        raise ValueError(f"stroke must be a finite number >= 0, got {stroke!r}")
     x = 2.0 * wave_number(period, depth, g) * depth
     e = math.exp(-x)      # (cosh x - 1) / (sinh x + x), scaled by 2 e^-x: no overflow in deep water
     return stroke * 2.0 * (1.0 - e) ** 2 / (1.0 - e * e + 2.0 * x * e)

@@ -161,14 +161,22 @@ class Motion(_Strict):
     kind: Literal["translate", "rotate"] = "translate"
     select_lo: list[float] = Field(..., description="the moving group: wall particles starting inside this box [m]")
     select_hi: list[float]
-    amplitude: float = Field(..., description="m (translate) or rad (rotate); its sign sets the first way")
-    period: float = Field(..., gt=0, description="s")
+    amplitude: float = Field(..., ge=-1e9, le=1e9, description="m (translate) or rad (rotate); its sign sets the "
+                                                                "first way")
+    period: float = Field(..., ge=1e-12, le=1e12, description="s")
     phase: float = Field(0.0, description="rad: -pi/2 starts at rest, 0 at the largest speed")
     start: float = Field(0.0, ge=0, description="s: the group is still before this time")
     direction: Optional[list[float]] = Field(None, description="translate: the axis of motion (normalised)")
     center: Optional[list[float]] = Field(None, description="rotate: the centre of rotation [m]")
     axis: Optional[list[float]] = Field(None, description="rotate in 3D: the rotation axis (normalised); 2D: "
                                                            "leave None (about z)")
+
+    @field_validator("select_lo", "select_hi", "direction", "center", "axis", mode="before")
+    @classmethod
+    def _no_booleans(cls, value):
+        if isinstance(value, (list, tuple)) and any(isinstance(v, (bool, np.bool_)) for v in value):
+            raise ValueError("expected numbers, not booleans")
+        return value
 
     def check_dim(self, d: int, where: str):
         for name in ("select_lo", "select_hi"):
@@ -190,6 +198,18 @@ class Motion(_Strict):
                 raise ValueError(f"{where}.axis: a 2D rotation is about z; leave axis None")
             if self.direction is not None:
                 raise ValueError(f"{where}.direction is for kind 'translate'")
+
+    def extremes(self) -> tuple[float, float]:
+        """The least and largest s(t) over all t: amplitude (+-1 - sin(phase)), in order."""
+        a, b = self.amplitude * (-1.0 - math.sin(self.phase)), self.amplitude * (1.0 - math.sin(self.phase))
+        return (a, b) if a <= b else (b, a)
+
+    @staticmethod
+    def unit(vector) -> np.ndarray:
+        """``vector`` normalised, scaled first so that a norm of 1e200 or 1e-200 neither overflows nor vanishes."""
+        v = np.asarray(vector, dtype=np.float64)
+        v = v / np.abs(v).max()
+        return v / np.linalg.norm(v)
 
     def coordinate(self, t: float) -> float:
         """s(t): the displacement [m] or angle [rad] at time t."""
@@ -289,6 +309,56 @@ class Scene(_Strict):
             self._check_builder_geometry()       # after the limit: it may build the particles
         return self
 
+    def check_motion(self, arrays: dict) -> list[np.ndarray]:
+        """The particles of each motion group (indices into ``arrays``, the scene's particles): the wall
+        particles starting in its box.  Refused by name: a box holding no wall particle, a particle in two
+        groups, and a law that takes its group out of the domain on a non-periodic axis (DualSPHysics stops
+        a run there; here the walls would go on outside it unchecked)."""
+        x0 = np.asarray(arrays["x"], dtype=np.float64)
+        wall = np.asarray(arrays["kind"]) != 0
+        taken = np.zeros(len(x0), bool)
+        groups = []
+        lo_d, hi_d = np.asarray(self.domain_lo, float), np.asarray(self.domain_hi, float)
+        for k, m in enumerate(self.motion):
+            sel = wall & np.all((x0 >= np.asarray(m.select_lo, float)) & (x0 <= np.asarray(m.select_hi, float)), axis=1)
+            if not sel.any():
+                raise ValueError(f"motion[{k}]: no wall particle starts inside select_lo {m.select_lo} .. select_hi "
+                                 f"{m.select_hi} (fluid in the box does not move with a group)")
+            if (sel & taken).any():
+                j = int(np.flatnonzero(sel & taken)[0])
+                raise ValueError(f"motion[{k}]: wall particle {j} at {x0[j].tolist()} is in an earlier group too")
+            taken |= sel
+            ids = np.flatnonzero(sel)
+            swept = self._swept(m, x0[ids])
+            for a in range(self.dim):
+                if a in self.periodic:
+                    continue
+                low, high = float(swept[:, a].min()), float(swept[:, a].max())
+                if low < lo_d[a] or high > hi_d[a]:
+                    raise ValueError(f"motion[{k}]: its walls reach {'xyz'[a]} = {low if low < lo_d[a] else high:.6g}, "
+                                     f"beyond the domain [{lo_d[a]:g}, {hi_d[a]:g}] on axis {a}; widen the domain or "
+                                     f"make the amplitude smaller")
+            groups.append(ids)
+        return groups
+
+    def _swept(self, m: "Motion", p0: np.ndarray) -> np.ndarray:
+        """The group's positions at the law's extremes (translate) or at 65 angles over its range (rotate)."""
+        s_lo, s_hi = m.extremes()
+        d = self.dim
+        if m.kind == "translate":
+            u = m.unit(m.direction)
+            return np.concatenate([p0 + s_lo * u, p0 + s_hi * u])
+        c = np.zeros(3)
+        c[:d] = m.center
+        k = np.array([0.0, 0.0, 1.0]) if d == 2 else m.unit(m.axis)
+        r = np.zeros((len(p0), 3))
+        r[:, :d] = p0 - c[:d]
+        out = []
+        for th in np.linspace(s_lo, s_hi, 65):
+            cs, sn = math.cos(th), math.sin(th)
+            out.append((c + r * cs + np.cross(k, r) * sn + np.outer(r @ k, k) * (1.0 - cs))[:, :d])
+        return np.concatenate(out)
+
     def cell_counts(self) -> list[int]:
         """Cells per axis of the cell list (side >= the cutoff 2h (1 + run.skin)), or a ValueError naming the
         domain when their product reaches 2^62 or an extent overflows (domain_hi = 1e308 was an OverflowError
@@ -337,6 +407,8 @@ class Scene(_Strict):
             if not math.isclose(mine, theirs, rel_tol=1e-12, abs_tol=0.0):
                 raise ValueError(f"periodic axis {a}: length {mine:.6g} differs from the period {theirs:.6g} builder "
                                  f"{self.builder.name!r} lays its particles out with; {how}")
+        if self.motion and self.motion != ref.motion:   # (the builder's own is right by construction)
+            self.check_motion(self.make_particles())
         inside = all(lo <= rlo and hi >= rhi for lo, hi, rlo, rhi in
                      zip(self.domain_lo, self.domain_hi, ref.domain_lo, ref.domain_hi))
         if not inside:       # a smaller domain: the particles themselves must fit
@@ -371,6 +443,8 @@ class Scene(_Strict):
             _check_distinct(arrays["x"], self.domain_lo, self.domain_hi, self.periodic, self.h)
         except ValueError as exc:
             raise ValueError(f"particles.{exc}") from None
+        if self.motion:    # (so a job service refuses a bad motion at submission, not when its job starts)
+            self.check_motion(arrays)
 
     def estimated_particles(self) -> int:
         if self.particles is not None:

@@ -305,6 +305,7 @@ class Simulation:
         arrays = validate_particles(scene.make_particles(), scene.dim, scene.domain_lo, scene.domain_hi,
                                     scene.periodic)
         self._check_range(arrays)
+        self._motion_ids = scene.check_motion(arrays) if scene.motion else []
         self._warn_compressibility(arrays)
         self._warn_precision(arrays)
         self._check_start(arrays)
@@ -398,37 +399,24 @@ class Simulation:
 
     # ------------------------------------------------------------------ prescribed wall motion
     def _setup_motion(self, a: dict):
-        """The groups of scene.motion: the ids of the wall particles that start in each box, their start
-        positions in the kernels' frame (relative to the domain's corner), and the law's unit vectors.  A box
-        without a wall particle, or a particle in two groups, is refused by name."""
+        """The groups of scene.motion (Scene.check_motion: the wall particles that start in each box; a box
+        without one, a particle in two groups, a law leaving the domain refused by name): their ids, start
+        positions in the kernels' frame (relative to the domain's corner) and the law's unit vectors."""
         self._motion = []
         d = self.dim
         x0 = np.asarray(a["x"], dtype=np.float64)
-        wall = np.asarray(a["kind"]) != 0
-        taken = np.zeros(len(x0), bool)
-        for k, m in enumerate(self.scene.motion):
-            lo, hi = np.asarray(m.select_lo, float), np.asarray(m.select_hi, float)
-            sel = wall & np.all((x0 >= lo) & (x0 <= hi), axis=1)
-            if not sel.any():
-                raise ValueError(f"motion[{k}]: no wall particle starts inside select_lo {m.select_lo} .. select_hi "
-                                 f"{m.select_hi} (fluid in the box does not move with a group)")
-            if (sel & taken).any():
-                j = int(np.flatnonzero(sel & taken)[0])
-                raise ValueError(f"motion[{k}]: wall particle {j} at {x0[j].tolist()} is in an earlier group too")
-            taken |= sel
-            ids = np.flatnonzero(sel)
+        for m, ids in zip(self.scene.motion, self._motion_ids):
             p0 = np.zeros((len(ids), 3))
             p0[:, :d] = x0[ids] - self.origin[:d]
             g = {"law": m, "ids": ids, "p0": p0}
             if m.kind == "translate":
                 u = np.zeros(3)
-                u[:d] = m.direction
-                g["u"] = u / np.linalg.norm(u)
+                u[:d] = m.unit(m.direction)
+                g["u"] = u
             else:
                 c = np.zeros(3)
                 c[:d] = np.asarray(m.center, float) - self.origin[:d]
-                axis = np.array([0.0, 0.0, 1.0]) if d == 2 else np.asarray(m.axis, float)
-                g["c"], g["axis"] = c, axis / np.linalg.norm(axis)
+                g["c"], g["axis"] = c, (np.array([0.0, 0.0, 1.0]) if d == 2 else m.unit(m.axis))
             self._motion.append(g)
         if self._motion:   # the start's velocities: the law's at t = 0 (one-sided: the group is still before)
             for g in self._motion:
@@ -461,15 +449,18 @@ class Simulation:
         for g in self._motion:
             self.v[where[g["ids"]]] = self._motion_velocity(g, self.time, dt)
 
-    def _motion_speed(self) -> float:
-        """An upper bound of the wall speed the motions reach (for the compressibility check): a rotation's
-        angular rate times the farthest corner of its selection box from the centre."""
+    def _motion_speed(self, a: dict) -> float:
+        """The largest wall speed the motions reach (for the compressibility check): a translation's peak
+        rate; a rotation's times its farthest particle's distance from the axis."""
         top = 0.0
-        for m in self.scene.motion:
+        x0 = np.asarray(a["x"], dtype=np.float64)
+        for m, ids in zip(self.scene.motion, self._motion_ids):
             r = 1.0
             if m.kind == "rotate":
-                corners = np.array(np.meshgrid(*zip(m.select_lo, m.select_hi), indexing="ij")).reshape(self.dim, -1).T
-                r = float(np.sqrt(((corners - np.asarray(m.center)) ** 2).sum(axis=1)).max())
+                rr = np.zeros((len(ids), 3))
+                rr[:, :self.dim] = x0[ids] - np.asarray(m.center, float)
+                k = np.array([0.0, 0.0, 1.0]) if self.dim == 2 else m.unit(m.axis)
+                r = float(np.linalg.norm(rr - np.outer(rr @ k, k), axis=1).max())
             top = max(top, m.peak_rate() * r)
         return top
 
@@ -514,7 +505,7 @@ class Simulation:
 
         gn, H = gravity_column(a["x"], fl, self.scene.physics.gravity, self.scene.periodic)
         # a wall driven by scene.motion drives the fluid at its speed
-        return max(vmax, self._motion_speed()), math.sqrt(gn * H)
+        return max(vmax, self._motion_speed(a)), math.sqrt(gn * H)
 
     def _warn_compressibility(self, a: dict):
         """WCSPH keeps density within ~1 % when c0 >= 10 x the flow's velocity scale: the fluid's largest speed,

@@ -199,3 +199,81 @@ def test_the_piston_makes_biesels_wave():
         tt = t[late]
         tc = tt[up] - z[up] * (tt[up + 1] - tt[up]) / (z[up + 1] - z[up])
         assert len(tc) >= 2 and abs(np.diff(tc).mean() - 1.0) < 0.05, np.diff(tc)
+
+
+@pytest.mark.parametrize("change,words", [
+    ({"amplitude": 0.5}, r"motion\[0\]: its walls reach y = -0.3, beyond the domain \[0, 1\] on axis 1"),
+    ({"amplitude": 1e300}, r"amplitude"),
+    ({"period": 1e-300}, r"period"),
+    ({"direction": [True, False]}, r"direction\n.*not booleans"),
+])
+def test_a_motion_out_of_the_domain_or_out_of_range_is_refused_when_the_scene_is_made(change, words):
+    """Checked by the Scene (a job service refuses it at submission; an empty box was refused only when the
+    run started): a law leaving the domain on a non-periodic axis (the walls went on outside it, unchecked),
+    an amplitude or period that overflowed the law (an OverflowError), booleans in a vector."""
+    scene, _ = _block_and_wall()
+    m = {"kind": "translate", "select_lo": [0.0, 0.15], "select_hi": [0.4, 0.25], "amplitude": 0.05,
+         "period": 0.5, "direction": [0.0, 1.0], **change}
+    with pytest.raises(ValueError, match=words):
+        sphcore.Scene.model_validate({**json.loads(scene.model_dump_json()), "motion": [m]})
+
+
+def test_an_empty_box_is_refused_when_the_scene_is_made():
+    scene, _ = _block_and_wall()
+    m = {"select_lo": [0.9, 0.9], "select_hi": [1.0, 1.0], "amplitude": 0.05, "period": 0.5, "direction": [1, 0]}
+    with pytest.raises(ValueError, match=r"motion\[0\]: no wall particle starts inside"):
+        sphcore.Scene.model_validate({**json.loads(scene.model_dump_json()), "motion": [m]})
+
+
+@pytest.mark.parametrize("direction", [[1e200, 1e200], [1e-200, 0.0]])
+def test_a_huge_or_tiny_direction_is_normalised(direction):
+    """|direction| of 1e200 overflowed to inf (the group did not move), 1e-200 underflowed (NaN)."""
+    scene, wall = _block_and_wall()
+    m = sphcore.Motion(select_lo=[0.0, 0.15], select_hi=[0.4, 0.25], amplitude=0.05, period=0.5,
+                       direction=direction)
+    sim = sphcore.Simulation(_with(scene, m), threads=1)
+    sim.run(t_end=0.05)
+    u = np.array([1.0, 1.0]) / math.sqrt(2) if direction[1] else np.array([1.0, 0.0])
+    assert np.abs(_walls(sim) - (wall + m.coordinate(sim.time) * u)).max() < 1e-12
+
+
+def test_a_rotations_speed_in_the_compressibility_check_is_its_particles():
+    """The farthest selected particle's distance from the axis (it was the selection box's far corner: a
+    box around a whole tank made a pitching tank's walls 7x too fast)."""
+    scene, wall = _block_and_wall()
+    m = sphcore.Motion(kind="rotate", select_lo=[-5.0, -5.0], select_hi=[5.0, 5.0], amplitude=0.3, period=0.03,
+                       center=[0.1, 0.2])
+    r = np.linalg.norm(wall - [0.1, 0.2], axis=1).max()
+    want = 0.3 * 2 * math.pi / 0.03 * r
+    with pytest.warns(sphcore.CompressibilityWarning, match=rf"max \|v\| = {want:.3g} m/s"):
+        sphcore.Simulation(_with(scene, m), threads=1)
+
+
+def test_the_cli_sets_a_motions_field_and_refuses_to_remake_an_edited_one(tmp_path):
+    """--set motion.0.amplitude=... reaches the list; a builder-made file whose motion was edited is not
+    re-parameterised (its old-params motion was kept: a new period not run, a finer dx's wall rows not
+    moved)."""
+    from sphcore.cli import UsageError, load_scene, parse_sets
+
+    d = json.loads(sphcore.scenes.wave_tank(n=10, length=1.0).model_dump_json())
+    f = tmp_path / "w.json"
+    f.write_text(json.dumps(d))
+    got = load_scene(str(f), parse_sets(["motion.0.amplitude=0.01"]))
+    assert got.motion[0].amplitude == 0.01 and got.motion[0].period == 1.0
+    assert load_scene(str(f), parse_sets(["period=0.5"])).motion[0].period == 0.5     # an unedited file: remade
+    d["motion"][0]["amplitude"] = 0.01
+    f.write_text(json.dumps(d))
+    with pytest.raises(UsageError, match=r"the file's motion is not the one builder 'wave_tank' makes"):
+        load_scene(str(f), parse_sets(["period=0.5"]))
+    with pytest.raises(UsageError, match=r"'3' is not an index of its list \(0..0\)"):
+        load_scene(str(f), parse_sets(["motion.3.amplitude=0.01"]))
+
+
+@pytest.mark.parametrize("args,words", [((1.0, 0.0), "depth"), ((0.0, 0.2), "period"), ((1.0, -1.0), "depth")])
+def test_the_wave_references_check_their_input(args, words):
+    from sphcore.reference import piston_wave_height, wave_number
+
+    with pytest.raises(ValueError, match=words):
+        wave_number(*args)
+    with pytest.raises(ValueError, match="stroke"):
+        piston_wave_height(-1.0, 1.0, 0.2)

@@ -23,14 +23,15 @@ def wave_tank(dim: Dim = 2, depth: Positive = 0.2, n: Count = 20, length: Positi
               width: Optional[Positive] = None, tank_height: Optional[Positive] = None, period: Positive = 1.0,
               stroke: Positive = 0.04, rho0: Positive = 1000.0, g: Positive = G, h_over_dx: HOverDx = 1.3,
               c0_factor: Positive = 10.0, alpha: NonNegative = 0.01, t_end: Positive = 4.0, **run):
-    """Water of depth ``depth`` in a tank [0, length] (x [0, width] in 3D) with a piston wavemaker at x = 0.
+    """Water of depth ``depth`` in a tank [0, length] (by [0, width] along y in 3D) with a piston wavemaker at
+    x = 0.
 
     Parameters:
       dim          2 or 3
       depth        still-water depth [m]                                                      [0.2]
       n            fluid particles over the depth (dx = depth / n)                             [20]
       length       tank length from the piston's rest position to the far wall [m], whole dx   [3.0]
-      width        flume width along y in 3D [m], whole dx; None = 0.25 depth (a few rows)     [None]
+      width        flume width along y in 3D [m], whole dx; None = 0.25 depth (n / 4 rows)     [None]
       tank_height  side walls' height [m], whole rows; None = 1.5 depth                        [None]
       period       wave (piston) period [s]                                                    [1.0]
       stroke       piston stroke, peak to peak [m]                                             [0.04]
