@@ -144,6 +144,14 @@ class Particles(_Strict):
     mu: Optional[list[float]] = Field(None, description="per-particle dynamic viscosity [Pa s]; None = physics.viscosity")
 
 
+def rotate_about(p: np.ndarray, c: np.ndarray, k: np.ndarray, angle: float) -> np.ndarray:
+    """Points p (N, 3) turned by ``angle`` [rad] about the unit axis k through c (Rodrigues' formula,
+    right-handed)."""
+    r = p - c
+    cs, sn = math.cos(angle), math.sin(angle)
+    return c + r * cs + np.cross(k, r) * sn + np.outer(r @ k, k) * (1.0 - cs)
+
+
 class Motion(_Strict):
     """Prescribed motion of a group of wall particles: a piston or flap wavemaker, a shaken or pitching tank
     (DualSPHysics' mvrectsinu / mvrotsinu).  The group is the wall particles whose *initial* positions lie
@@ -351,13 +359,9 @@ class Scene(_Strict):
         c = np.zeros(3)
         c[:d] = m.center
         k = np.array([0.0, 0.0, 1.0]) if d == 2 else m.unit(m.axis)
-        r = np.zeros((len(p0), 3))
-        r[:, :d] = p0 - c[:d]
-        out = []
-        for th in np.linspace(s_lo, s_hi, 65):
-            cs, sn = math.cos(th), math.sin(th)
-            out.append((c + r * cs + np.cross(k, r) * sn + np.outer(r @ k, k) * (1.0 - cs))[:, :d])
-        return np.concatenate(out)
+        p = np.zeros((len(p0), 3))
+        p[:, :d] = p0
+        return np.concatenate([rotate_about(p, c, k, th)[:, :d] for th in np.linspace(s_lo, s_hi, 65)])
 
     def cell_counts(self) -> list[int]:
         """Cells per axis of the cell list (side >= the cutoff 2h (1 + run.skin)), or a ValueError naming the

@@ -29,7 +29,7 @@ from . import interaction as _inter
 from . import pairs as _pairs
 from . import update as _update
 from ._openmp import effective_threads
-from .scene import INTEGRATORS, MAX_TOTAL_CELLS, PRECISIONS, STRATEGIES, XI_3D, Scene  # noqa: F401 (the cell limit)
+from .scene import INTEGRATORS, MAX_TOTAL_CELLS, PRECISIONS, STRATEGIES, XI_3D, Scene, rotate_about  # noqa: F401
 from .state import ParticleState, validate_particles
 
 MODULES = ("neighbour", "interaction", "update", "output")
@@ -306,8 +306,9 @@ class Simulation:
                                     scene.periodic)
         self._check_range(arrays)
         self._motion_ids = scene.check_motion(arrays) if scene.motion else []
-        self._warn_compressibility(arrays)
-        self._warn_precision(arrays)
+        scale = self._velocity_scale(arrays)       # (the start's: both warnings read it)
+        self._warn_compressibility(scale)
+        self._warn_precision(arrays, scale)
         self._check_start(arrays)
         self._load_arrays(arrays)
         self._setup_motion(arrays)
@@ -427,11 +428,7 @@ class Simulation:
         s = g["law"].coordinate(t)
         if g["law"].kind == "translate":
             return g["p0"] + s * g["u"]
-        # Rodrigues: r' = r cos s + (k x r) sin s + k (k . r)(1 - cos s), r about the centre
-        r = g["p0"] - g["c"]
-        k = g["axis"]
-        cs, sn = math.cos(s), math.sin(s)
-        return g["c"] + r * cs + np.cross(k, r) * sn + np.outer(r @ k, k) * (1.0 - cs)
+        return rotate_about(g["p0"], g["c"], g["axis"], s)
 
     def _motion_velocity(self, g, t: float, dt: float) -> np.ndarray:
         """The chord velocity over [t, t + dt]: the kernels move walls by v dt in a step, so they land exactly
@@ -507,12 +504,12 @@ class Simulation:
         # a wall driven by scene.motion drives the fluid at its speed
         return max(vmax, self._motion_speed(a)), math.sqrt(gn * H)
 
-    def _warn_compressibility(self, a: dict):
+    def _warn_compressibility(self, scale: tuple[float, float]):
         """WCSPH keeps density within ~1 % when c0 >= 10 x the flow's velocity scale: the fluid's largest speed,
         or sqrt(g H) for a column H high under gravity (its hydrostatic compression is g H / c0^2).  Below that
         the run goes on (it may be meant: a c0 sweep) with a CompressibilityWarning saying so."""
         ph = self.scene.physics
-        vmax, sgh = self._velocity_scale(a)
+        vmax, sgh = scale
         scale = max(vmax, sgh)
         if scale > 0 and ph.c0 < 10.0 * scale * (1 - 1e-9):
             what = (f"max |v| = {vmax:.3g} m/s, the moving walls' included" if vmax >= sgh and self.scene.motion
@@ -526,7 +523,7 @@ class Simulation:
     #: PrecisionWarning above this rounding of a typical step's move (a fraction of it)
     PRECISION_ROUNDING = 0.1
 
-    def _warn_precision(self, a: dict):
+    def _warn_precision(self, a: dict, scale: tuple[float, float]):
         """float32 holds positions relative to the domain's lower corner, to a spacing of about 6e-8 of the
         distance from it.  A step moves a particle by about v dt; where that spacing is more than 10 % of the
         move, the moves are rounded and the flow drifts (measured: a block at the centre of a 1 km domain at
@@ -542,7 +539,7 @@ class Simulation:
         hi = np.asarray(sc.domain_hi, dtype=np.float64)
         far = float(max(np.abs(np.asarray(a["x"], dtype=np.float64) - lo).max(), (hi - lo).max()))
         spacing = float(np.spacing(np.float32(far)))
-        scale = max(*self._velocity_scale(a))
+        scale = max(*scale)
         if scale <= 0:
             scale = ph.c0 / 10.0
         dt = sc.run.dt if sc.run.dt is not None else sc.run.cfl * sc.h / ph.c0
