@@ -677,3 +677,12 @@ def test_plot_slab_and_kinds_options(tmp_path):
                         (["d.h5", "--kinds", "walls"], "--kinds")):
         r = sphcore_cmd("plot", *args, cwd=tmp_path)
         assert r.returncode == 2 and words in r.stderr, (args, r.stderr)
+
+
+def test_info_shows_a_scenes_motion(tmp_path):
+    r = sphcore_cmd("run", "wave_tank", "--set", "n=5", "--set", "length=0.5", "--t-end", "0.01", "-o", "w.h5",
+                    "--no-plot", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    r = sphcore_cmd("info", "w.h5", cwd=tmp_path)
+    assert r.returncode == 0 and "motion[0]: translate along [1.0, 0.0], amplitude 0.02 m, period 1 s" in r.stdout, \
+        r.stdout
