@@ -19,11 +19,10 @@ from __future__ import annotations
 import logging
 import os
 import shutil
-from pathlib import Path
-from typing import Optional
-
 import threading
 from contextlib import contextmanager
+from pathlib import Path
+from typing import Optional
 
 from .store import JobStore, valid_id
 
@@ -46,9 +45,13 @@ class Readers:
     def count(self, job_id: str) -> int:
         return self._n.get(job_id, 0)
 
-    def begin(self, job_id: str):
-        """Count a reader (call with ``lock`` held, after finding the file)."""
-        self._n[job_id] = self._n.get(job_id, 0) + 1
+    def enter(self, job_id: str, find):
+        """``find()`` (the file's checks) and the reader counted, under the lock; returns what find gave.
+        The caller calls ``end`` when it has done reading."""
+        with self.lock:
+            found = find()
+            self._n[job_id] = self._n.get(job_id, 0) + 1
+        return found
 
     def end(self, job_id: str):
         with self.lock:
@@ -60,10 +63,8 @@ class Readers:
 
     @contextmanager
     def reading(self, job_id: str, find):
-        """``find()`` (the file's checks) under the lock, then the block counted as a reader."""
-        with self.lock:
-            found = find()
-            self.begin(job_id)
+        """``enter``, then the block counted as a reader until it ends."""
+        found = self.enter(job_id, find)
         try:
             yield found
         finally:
@@ -92,7 +93,7 @@ def purge_job(settings, store: JobStore, job_id: str) -> tuple[Optional[dict], b
             os.replace(trash, d)
 
     try:
-        row, deleted = store.purge(job_id, move_files, restore_files)
+        row, deleted = store.purge(job_id, move_files)
     except BaseException:
         # the delete or its commit failed (a full disk: 507): the row stays, and so do its files, under
         # their own name (was: left renamed, so the job said done with no results until a restart)

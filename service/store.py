@@ -228,13 +228,13 @@ class JobStore:
                           (now(), job_id))
         return self.get(job_id)
 
-    def purge(self, job_id: str, move_files=None, restore_files=None) -> tuple[Optional[dict], bool]:
+    def purge(self, job_id: str, move_files=None) -> tuple[Optional[dict], bool]:
         """Forget a job that is not running: its row goes, in one transaction (a supervisor's claim of a queued
         job comes either before it, and the purge is refused, or never).  ``move_files()`` runs inside the
         transaction, before the delete (the job's directory is renamed aside there: a crash before the commit
-        leaves the row, and the renamed directory is put back at the next start); ``restore_files()`` undoes it
-        if the delete fails.  Returns (the row as it was, deleted): (None, False) for an unknown id, (row,
-        False) while it runs."""
+        leaves the row, and the renamed directory is put back at the next start; a delete or commit that
+        fails is undone, and the caller puts the directory back).  Returns (the row as it was, deleted):
+        (None, False) for an unknown id, (row, False) while it runs."""
         with self.tx() as c:
             row = c.execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone()
             if row is None:
@@ -243,12 +243,7 @@ class JobStore:
                 return self._row(row), False
             if move_files is not None:
                 move_files()
-            try:
-                c.execute("DELETE FROM jobs WHERE id = ?", (job_id,))
-            except BaseException:
-                if restore_files is not None:
-                    restore_files()
-                raise
+            c.execute("DELETE FROM jobs WHERE id = ?", (job_id,))
         return self._row(row), True
 
     def ids(self) -> set[str]:

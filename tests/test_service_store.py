@@ -563,7 +563,7 @@ def test_a_purge_whose_commit_fails_restores_the_files_and_a_retry_finishes(setu
     d = _job_files(s, job_id)
     real = store.purge
 
-    def full_disk(job_id, move_files=None, restore_files=None):
+    def full_disk(job_id, move_files=None):
         move_files()
         raise sqlite3.OperationalError("database or disk is full")
 
@@ -591,8 +591,7 @@ def test_a_purge_waits_for_a_reader_of_the_jobs_files(setup):
     store.finish(job_id, attempt, "done")
     _job_files(s, job_id)
     readers = Readers()
-    with readers.lock:
-        readers.begin(job_id)
+    readers.enter(job_id, lambda: None)
     with pytest.raises(HTTPException) as ei:
         jobs.cancel_job(job_id, s, store, sup, readers, purge=True)
     assert ei.value.status_code == 409 and ei.value.headers == {"Retry-After": "1"}

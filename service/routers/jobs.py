@@ -287,8 +287,6 @@ def _purge(job_id: str, before: dict, settings: Settings, store: JobStore, super
         raise HTTPException(status_code=409, headers={"Retry-After": "1"},
                             detail=f"job {job_id} ({before['status']}): its worker process is still ending; "
                                    "retry the purge in a moment")
-    if supervisor.has_worker(job_id):
-        raise running
     with readers.lock:     # (no download can find the file between this check and the rename)
         if readers.count(job_id):
             raise HTTPException(status_code=409, headers={"Retry-After": "1"},
@@ -335,10 +333,8 @@ def get_result(job_id: str, settings: Settings = Depends(get_settings), store: J
     (damaged on disk after the job stopped) is a 404, as for `/result.xmf` and `/gauges`.  The response
     carries ETag and Last-Modified; a request whose If-None-Match (or, without it, If-Modified-Since) still
     holds is a 304 with no body (`curl -z`, `wget -N`, a client's cache); byte ranges are served."""
-    readers = _readers(readers)
-    with readers.lock:    # the file found and the download counted, with no purge in between
-        path = _result_path(job_id, "out.h5", settings, store)
-        readers.begin(job_id)
+    readers = _readers(readers)   # the file found and the download counted, with no purge in between
+    path = readers.enter(job_id, lambda: _result_path(job_id, "out.h5", settings, store))
     done = False
     try:
         exc = open_error(path)    # (a quick open: superblock and root group)
