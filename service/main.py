@@ -107,6 +107,12 @@ def check_settings(settings: dict) -> Settings:
     lock -- or a ServiceConfigError naming the variable (not a traceback from uvicorn's startup)."""
     from pydantic import ValidationError
 
+    from .settings import unknown_env
+
+    unknown = unknown_env(os.environ)
+    if unknown:
+        raise ServiceConfigError(f"unknown variable{'s' if len(unknown) > 1 else ''} {', '.join(unknown)}: not a "
+                                 f"setting (service/README.md lists them); unset or correct it")
     try:
         s = Settings(**settings)
     except ValidationError as exc:

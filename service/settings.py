@@ -10,6 +10,14 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 MAX_GRACE = 86_400.0   # s: the longest cancel_grace / shutdown_grace (a day)
 
+# SPHCORE_* variables that are not service settings: read by the package, its build and its benchmark
+# (the server passes them on to its workers).  Any other SPHCORE_* name is a misspelt setting.
+PACKAGE_ENV = frozenset({
+    "SPHCORE_COMPRESSION", "SPHCORE_SIMD", "SPHCORE_SIMD_ROWS", "SPHCORE_FINAL_CHECKPOINT",   # the package
+    "SPHCORE_DEBUG", "SPHCORE_NATIVE", "SPHCORE_NO_OPENMP", "SPHCORE_BUILD_JOBS",             # setup.py
+    "SPHCORE_BENCH_PROG", "SPHCORE_BENCH_SCRIPT",                                             # sphcore bench
+})
+
 
 class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="SPHCORE_", extra="ignore")
@@ -62,3 +70,19 @@ class Settings(BaseSettings):
         cores = os.cpu_count() or 1
         cap = min(self.threads_per_job or cores, cores)
         return max(1, min(requested or cap, cap))
+
+
+def unknown_env(environ) -> list[str]:
+    """'SPHCORE_X (did you mean SPHCORE_Y?)' for each SPHCORE_* variable that is neither a setting nor one of
+    the package's own: pydantic-settings ignores such names, so a misspelt limit would silently keep its
+    default (SPHCORE_MAX_PARTICLE=1000000 left the limit at 200000)."""
+    import difflib
+
+    known = {f"SPHCORE_{name.upper()}" for name in Settings.model_fields} | PACKAGE_ENV
+    out = []
+    for key in sorted(environ):
+        if key.upper().startswith("SPHCORE_") and key.upper() not in known:
+            near = difflib.get_close_matches(key.upper(), sorted(known), n=1, cutoff=0.7)
+            out.append(f"{key} (did you mean {near[0]}?)" if near else key)
+    return out
+

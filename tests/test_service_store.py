@@ -6,6 +6,7 @@ from __future__ import annotations
 import signal
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -123,6 +124,33 @@ def test_a_setting_no_job_could_use_stops_the_service_before_it_starts(tmp_path,
     assert msg.startswith(words[0]) and all(w in msg for w in words) and "\n" not in msg, msg
     monkeypatch.setenv(var, good)
     check_settings({"data_dir": tmp_path / "data"})
+
+
+def test_a_misspelt_setting_stops_the_service_naming_it_and_the_setting_meant(tmp_path, monkeypatch):
+    """pydantic-settings ignores unknown SPHCORE_* names: SPHCORE_MAX_PARTICLE=1000000 left the limit at
+    200000 without a word."""
+    from service.main import ServiceConfigError, check_settings
+
+    monkeypatch.setenv("SPHCORE_MAX_PARTICLE", "1000000")
+    with pytest.raises(ServiceConfigError) as exc:
+        check_settings({"data_dir": tmp_path / "data"})
+    msg = str(exc.value)
+    assert "SPHCORE_MAX_PARTICLE (did you mean SPHCORE_MAX_PARTICLES?)" in msg and "\n" not in msg, msg
+    monkeypatch.delenv("SPHCORE_MAX_PARTICLE")
+    monkeypatch.setenv("SPHCORE_MAX_PARTICLES", "1000000")
+    monkeypatch.setenv("SPHCORE_COMPRESSION", "lzf")          # the package's own variables are not settings
+    assert check_settings({"data_dir": tmp_path / "data"}).max_particles == 1_000_000
+
+
+def test_the_package_variables_the_service_accepts_are_read_somewhere():
+    """service.settings.PACKAGE_ENV lists the SPHCORE_* names that are not settings: each must be read by the
+    package, its build or its benchmark (else a stale name would pass the misspelling check)."""
+    from service.settings import PACKAGE_ENV
+
+    root = Path(__file__).resolve().parents[1]
+    text = "".join(p.read_text() for d in ("sphcore", "bench") for p in (root / d).rglob("*.py"))
+    text += (root / "setup.py").read_text()
+    assert [name for name in sorted(PACKAGE_ENV) if name not in text] == []
 
 
 @pytest.mark.parametrize("t_end, every, frames", [(0.05, 0.01, 6), (0.04, 0.01, 5), (0.05, 0.0125, 5),
