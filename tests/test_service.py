@@ -84,6 +84,8 @@ def test_get_routes_answer_head_and_the_result_answers_conditional_requests(serv
         assert r.status_code == 200 and r.content == first.content, headers
     part = c.get(url, headers={"range": "bytes=0-7"})
     assert part.status_code == 206 and part.content == first.content[:8] == b"\x89HDF\r\n\x1a\n"
+    outside = c.get(url, headers={"range": f"bytes={size + 10}-{size + 20}"})
+    assert outside.status_code == 416                                          # (documented: test_info_endpoints)
 
 
 def test_info_endpoints(server):
@@ -110,6 +112,11 @@ def test_info_endpoints(server):
         if path.startswith("/jobs"):
             for op in ops.values():
                 assert {"503", "507"} <= set(op["responses"]), (path, op["responses"].keys())
+    # the statuses a client must handle are documented, and a retryable one with its Retry-After header
+    assert {"200", "206", "304", "416"} <= set(paths["/jobs/{job_id}/result"]["get"]["responses"])
+    for path, method, status in (("/jobs", "post", "429"), ("/jobs", "post", "503"),
+                                 ("/jobs/{job_id}", "delete", "409"), ("/jobs/{job_id}", "get", "503")):
+        assert "Retry-After" in paths[path][method]["responses"][status].get("headers", {}), (path, method, status)
     comps = server.client.get("/openapi.json").json()["components"]["schemas"]
     assert {"n_excluded", "n_particles"} <= set(comps["Job"]["properties"])
     assert "n_excluded" in comps["Progress"]["properties"]

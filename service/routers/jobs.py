@@ -21,8 +21,11 @@ from ..results import open_error, set_aside, set_aside_unreadable
 from ..settings import Settings
 from ..store import JobStore
 
+#: the header a 429, a 503 and a retryable 409 carry (whole seconds to wait)
+RETRY_AFTER = {"Retry-After": {"description": "seconds to wait before trying again", "schema": {"type": "integer"}}}
 #: every job route reads or writes the job store (service/errors.py)
-STORE_ERRORS = {503: {"model": Message, "description": "job store busy (locked): retry after Retry-After s"},
+STORE_ERRORS = {503: {"model": Message, "description": "job store busy (locked): retry after Retry-After s",
+                      "headers": RETRY_AFTER},
                 507: {"model": Message, "description": "job store cannot write: the data directory's disk is full"}}
 router = APIRouter(prefix="/jobs", tags=["jobs"], responses=STORE_ERRORS)
 
@@ -186,7 +189,8 @@ def _submit(body: bytes, settings: Settings, store: JobStore) -> Job:
         202: {"description": "the job, queued", "links": LINKS},
         413: {"model": Message, "description": "body over max_body_bytes"},
         422: {"model": ValidationMessage, "description": "invalid scene or options, or over a limit (named)"},
-        429: {"model": Message, "description": "queue full (max_queued); retry later"},
+        429: {"model": Message, "description": "queue full (max_queued); retry after Retry-After s",
+              "headers": RETRY_AFTER},
     },
 )
 async def submit_job(request: Request, settings: Settings = Depends(get_settings),
@@ -219,7 +223,7 @@ def get_job(job_id: str, settings: Settings = Depends(get_settings), store: JobS
                responses={**NOT_FOUND, 409: {"model": Message, "description": "purge=true on a job that is running "
                                              "(cancel it first), or, with a Retry-After header, one whose cancel "
                                              "is pending, whose worker is still ending, or whose results are "
-                                             "being read (a download, gauges)"}},
+                                             "being read (a download, gauges)", "headers": RETRY_AFTER}},
                summary="Cancel a job, or forget a stopped one (purge=true)")
 def cancel_job(job_id: str, settings: Settings = Depends(get_settings), store: JobStore = Depends(get_store),
                supervisor=Depends(get_supervisor),
@@ -324,7 +328,14 @@ RESULT_RESPONSES = {
 
 @router.get("/{job_id}/result", response_class=FileResponse, operation_id="get_result",
             summary="The HDF5 results file",
-            responses={200: {"content": {"application/x-hdf5": {}}, "description": "HDF5 file"},
+            responses={200: {"content": {"application/x-hdf5": {}}, "description": "HDF5 file",
+                             "headers": {"ETag": {"schema": {"type": "string"}},
+                                         "Last-Modified": {"schema": {"type": "string"}},
+                                         "Accept-Ranges": {"schema": {"type": "string"}}}},
+                       206: {"content": {"application/x-hdf5": {}}, "description": "the byte range asked for "
+                                                                                   "(Range: bytes=a-b)"},
+                       304: {"description": "not modified: the If-None-Match / If-Modified-Since still holds"},
+                       416: {"description": "the Range asked for lies outside the file"},
                        **RESULT_RESPONSES})
 def get_result(job_id: str, settings: Settings = Depends(get_settings), store: JobStore = Depends(get_store),
                request: Request = None, readers=Depends(get_readers)):
