@@ -535,11 +535,10 @@ def cmd_info(args) -> int:
     except Exception:   # (a scene this version cannot read: the rest of the summary still prints)
         motion = []
     for k, m in enumerate(motion):
-        unit = "m" if m.kind == "translate" else "rad"
         where = (f"along {m.direction}" if m.kind == "translate"
                  else f"about {m.center}" + (f", axis {m.axis}" if m.axis is not None else ""))
-        print(f"  motion[{k}]: {m.kind} {where}, amplitude {m.amplitude:g} {unit}, period {m.period:g} s, phase "
-              f"{m.phase:g} rad, from t = {m.start:g} s; the walls starting in {m.select_lo} .. {m.select_hi}")
+        print(f"  motion[{k}]: {m.kind} {where}, {m.describe()}, from t = {m.start:g} s; the walls starting in "
+              f"{m.select_lo} .. {m.select_hi}")
     from .io import MODULES
 
     t = {k: s["timings"][k] for k in MODULES if k in s["timings"]}

@@ -24,6 +24,8 @@ import contextvars
 
 #: the cell list's cells (its keys are int64): a domain reaching this many for its h is refused
 MAX_TOTAL_CELLS = 2**62
+#: the most points of a Motion table (law 'table')
+MAX_TABLE = 1_000_000
 
 from .state import validate_particles
 
@@ -154,32 +156,75 @@ def rotate_about(p: np.ndarray, c: np.ndarray, k: np.ndarray, angle: float) -> n
 
 class Motion(_Strict):
     """Prescribed motion of a group of wall particles: a piston or flap wavemaker, a shaken or pitching tank
-    (DualSPHysics' mvrectsinu / mvrotsinu).  The group is the wall particles whose *initial* positions lie
-    in the box [select_lo, select_hi]; fluid in the box does not move with it.  With tau = max(t - start, 0)
-    the motion's coordinate is
+    (DualSPHysics' mvrectsinu / mvrotsinu, and mvpredef for a table).  The group is the wall particles whose
+    *initial* positions lie in the box [select_lo, select_hi]; fluid in the box does not move with it.  With
+    tau = max(t - start, 0) the motion's coordinate s(t) follows one of two laws:
 
-        s(t) = amplitude * (sin(2 pi tau / period + phase) - sin(phase)),
+    * ``law='sine'`` (the default): s(t) = amplitude * (sin(2 pi tau / period + phase) - sin(phase)), zero at
+      the start: phase = -pi/2 starts at rest (s = amplitude (1 - cos): a stroke of 2 amplitude), phase = 0
+      with the largest speed;
+    * ``law='table'``: s is interpolated linearly in tau between the pairs (``times``, ``values``), held at its
+      last value after the last time (the group stops) and at 0 before the first; ``values[0]`` must be 0 (the
+      group starts where its particles are).  A ramp at constant speed U for D seconds is ``times=[0, D]``,
+      ``values=[0, U D]``; a piston signal measured in a flume is its samples (``np.loadtxt`` them).
 
-    zero at the start: phase = -pi/2 starts at rest (s = amplitude (1 - cos): a stroke of 2 amplitude),
-    phase = 0 with the largest speed.  'translate' moves the group by s(t) along ``direction`` (a unit
-    vector is made of it) [m]; 'rotate' turns it by the angle s(t) [rad] about ``center`` (2D: about z; 3D:
-    about ``axis``, right-handed).  Each step moves the group exactly to where the law puts it at the step's
-    end, at the chord velocity, which the viscous term and the dynamic boundary see."""
+    'translate' moves the group by s(t) along ``direction`` (a unit vector is made of it) [m]; 'rotate' turns
+    it by the angle s(t) [rad] about ``center`` (2D: about z; 3D: about ``axis``, right-handed).  Each step
+    moves the group exactly to where the law puts it at the step's end, at the chord velocity, which the
+    viscous term and the dynamic boundary see."""
 
     kind: Literal["translate", "rotate"] = "translate"
     select_lo: list[float] = Field(..., description="the moving group: wall particles starting inside this box [m]")
     select_hi: list[float]
-    amplitude: float = Field(..., ge=-1e9, le=1e9, description="m (translate) or rad (rotate); its sign sets the "
-                                                                "first way")
-    period: float = Field(..., ge=1e-12, le=1e12, description="s")
-    phase: float = Field(0.0, description="rad: -pi/2 starts at rest, 0 at the largest speed")
-    start: float = Field(0.0, ge=0, description="s: the group is still before this time")
+    law: Literal["sine", "table"] = Field("sine", description="'sine': amplitude, period, phase; 'table': times, "
+                                                                "values (linear between them)")
+    amplitude: Optional[float] = Field(None, ge=-1e9, le=1e9, description="sine: m (translate) or rad (rotate); its "
+                                                                          "sign sets the first way")
+    period: Optional[float] = Field(None, ge=1e-12, le=1e12, description="sine: s")
+    phase: float = Field(0.0, ge=-1e3, le=1e3, description="sine: rad: -pi/2 starts at rest, 0 at the largest "
+                                                            "speed")
+    times: Optional[list[float]] = Field(None, min_length=2, max_length=MAX_TABLE,
+                                         description="table: the times after start [s], increasing, from >= 0")
+    values: Optional[list[float]] = Field(None, min_length=2, max_length=MAX_TABLE,
+                                          description="table: s at those times, m (translate) or rad (rotate); "
+                                                      "values[0] = 0")
+    start: float = Field(0.0, ge=0, le=1e12, description="s: the group is still before this time")
     direction: Optional[list[float]] = Field(None, description="translate: the axis of motion (normalised)")
     center: Optional[list[float]] = Field(None, description="rotate: the centre of rotation [m]")
     axis: Optional[list[float]] = Field(None, description="rotate in 3D: the rotation axis (normalised); 2D: "
                                                            "leave None (about z)")
 
-    @field_validator("select_lo", "select_hi", "direction", "center", "axis", mode="before")
+    @model_validator(mode="after")
+    def _check_law(self):
+        if self.law == "sine":
+            missing = [n for n in ("amplitude", "period") if getattr(self, n) is None]
+            if missing:
+                raise ValueError(f"law 'sine' needs {' and '.join(missing)}")
+            if self.times is not None or self.values is not None:
+                raise ValueError("times and values are for law 'table'")
+            return self
+        given = [n for n in ("amplitude", "period") if getattr(self, n) is not None]
+        if given or self.phase != 0.0:
+            raise ValueError(f"{', '.join(given) or 'phase'} is for law 'sine'; law 'table' takes times and values")
+        if self.times is None or self.values is None:
+            raise ValueError("law 'table' needs times and values (at least 2 of each)")
+        t, v = self.times, self.values
+        if len(t) != len(v):
+            raise ValueError(f"times and values must have the same length, got {len(t)} and {len(v)}")
+        if t[0] < 0:
+            raise ValueError(f"times[0] must be >= 0 (times are counted from start), got {t[0]:g}")
+        bad = next((k for k in range(1, len(t)) if not t[k] > t[k - 1]), None)
+        if bad is not None:
+            raise ValueError(f"times must increase: times[{bad}] = {t[bad]:g} after times[{bad - 1}] = {t[bad - 1]:g}")
+        if t[-1] > 1e12:
+            raise ValueError(f"times must be <= 1e12 s, got {t[-1]:g}")
+        if v[0] != 0.0:
+            raise ValueError(f"values[0] must be 0 (the group starts where its particles are), got {v[0]:g}")
+        if max(abs(x) for x in v) > 1e9:
+            raise ValueError("values must lie in [-1e9, 1e9]")
+        return self
+
+    @field_validator("select_lo", "select_hi", "direction", "center", "axis", "times", "values", mode="before")
     @classmethod
     def _no_booleans(cls, value):
         if isinstance(value, (list, tuple)) and any(isinstance(v, (bool, np.bool_)) for v in value):
@@ -208,7 +253,10 @@ class Motion(_Strict):
                 raise ValueError(f"{where}.direction is for kind 'translate'")
 
     def extremes(self) -> tuple[float, float]:
-        """The least and largest s(t) over all t: amplitude (+-1 - sin(phase)), in order."""
+        """The least and largest s(t) over all t, in order: sine, amplitude (+-1 - sin(phase)); table, the
+        least and largest value (0 among them)."""
+        if self.law == "table":
+            return float(min(self.values)), float(max(self.values))
         a, b = self.amplitude * (-1.0 - math.sin(self.phase)), self.amplitude * (1.0 - math.sin(self.phase))
         return (a, b) if a <= b else (b, a)
 
@@ -222,11 +270,28 @@ class Motion(_Strict):
     def coordinate(self, t: float) -> float:
         """s(t): the displacement [m] or angle [rad] at time t."""
         tau = max(float(t) - self.start, 0.0)
+        if self.law == "table":
+            return float(np.interp(tau, self.times, self.values, left=0.0))
         return self.amplitude * (math.sin(2.0 * math.pi * tau / self.period + self.phase) - math.sin(self.phase))
 
     def peak_rate(self) -> float:
-        """The largest |ds/dt|: amplitude 2 pi / period."""
+        """The largest |ds/dt|: sine, amplitude 2 pi / period; table, its steepest segment."""
+        if self.law == "table":
+            return float(np.max(np.abs(np.diff(self.values) / np.diff(self.times))))
         return abs(self.amplitude) * 2.0 * math.pi / self.period
+
+    def time_scale(self) -> float:
+        """The law's shortest time [s]: the period, or the table's shortest interval."""
+        return self.period if self.law == "sine" else float(np.min(np.diff(self.times)))
+
+    def describe(self) -> str:
+        """The law in words (``sphcore info``)."""
+        unit = "m" if self.kind == "translate" else "rad"
+        if self.law == "table":
+            lo, hi = self.extremes()
+            return (f"table of {len(self.times)} points over {self.times[-1]:g} s, s in [{lo:g}, {hi:g}] {unit}, "
+                    f"peak rate {self.peak_rate():g} {unit}/s")
+        return f"amplitude {self.amplitude:g} {unit}, period {self.period:g} s, phase {self.phase:g} rad"
 
 
 class Builder(_Strict):

@@ -421,7 +421,7 @@ class Simulation:
             self._motion.append(g)
         if self._motion:   # the start's velocities: the law's at t = 0 (one-sided: the group is still before)
             for g in self._motion:
-                self.v[g["ids"]] = self._motion_velocity(g, 0.0, 1e-9 * g["law"].period).astype(self.dtype)
+                self.v[g["ids"]] = self._motion_velocity(g, 0.0, 1e-9 * g["law"].time_scale()).astype(self.dtype)
 
     @staticmethod
     def _motion_positions(g, t: float) -> np.ndarray:

@@ -277,3 +277,97 @@ def test_the_wave_references_check_their_input(args, words):
         wave_number(*args)
     with pytest.raises(ValueError, match="stroke"):
         piston_wave_height(-1.0, 1.0, 0.2)
+
+
+# ---- law 'table' (DualSPHysics' mvpredef): s interpolated linearly between (times, values) ----------------
+def _table(**kw):
+    base = {"kind": "translate", "select_lo": [0.0, 0.15], "select_hi": [0.4, 0.25], "law": "table",
+            "direction": [1.0, 0.0]}
+    return sphcore.Motion(**{**base, **kw})
+
+
+@pytest.mark.parametrize("integrator", ["symplectic", "pec"])
+def test_a_tabled_group_lands_on_the_interpolated_table_and_stops_after_it(integrator):
+    """Nodes fall inside steps (not on their ends): the chord over a step that holds a kink still lands on
+    the piecewise-linear s(t); after the last time the group is held there, with zero velocity."""
+    scene, wall = _block_and_wall()
+    times, values = [0.0, 0.0337, 0.071, 0.1234], [0.0, 0.01, -0.004, 0.02]
+    m = _table(times=times, values=values, start=0.005)
+    sim = sphcore.Simulation(_with(scene.with_run(integrator=integrator), m), threads=1)
+    for t_end in (0.004, 0.03, 0.05, 0.1, 0.16):
+        sim.run(t_end=t_end)
+        s = float(np.interp(sim.time - 0.005, times, values, left=0.0))   # (an independent interpolation)
+        assert np.abs(_walls(sim) - (wall + [s, 0.0])).max() < 1e-12, (t_end, sim.time)
+    assert sim.time > 0.1234 + 0.005 + sim.dt
+    _, v, kind = _by_id(sim)
+    assert np.all(v[kind != 0] == 0.0)            # held: the chord of a constant is zero
+    assert m.coordinate(1e6) == 0.02 and m.coordinate(0.001) == 0.0
+
+
+def test_a_tabled_ramp_moves_at_its_constant_speed():
+    """A ramp of 0.5 m/s for 0.1 s: mid-ramp the walls' velocity is the slope, to round-off."""
+    scene, wall = _block_and_wall()
+    m = _table(times=[0.0, 0.1], values=[0.0, 0.05], direction=[0.0, -3.0])
+    sim = sphcore.Simulation(_with(scene, m), threads=1)
+    sim.run(t_end=0.05)
+    _, v, kind = _by_id(sim)
+    assert np.allclose(v[kind != 0], [0.0, -0.5], rtol=0, atol=1e-12)
+    assert np.abs(_walls(sim) - (wall + [0.0, -0.5 * sim.time])).max() < 1e-12
+    assert m.peak_rate() == pytest.approx(0.5) and m.extremes() == (0.0, 0.05)
+
+
+def test_a_tabled_rotation_lands_on_its_angle():
+    scene, wall = _block_and_wall()
+    m = sphcore.Motion(kind="rotate", law="table", select_lo=[0.0, 0.15], select_hi=[0.4, 0.25],
+                       center=[0.1, 0.2], times=[0.0, 0.05, 0.2], values=[0.0, 0.1, 0.25])
+    sim = sphcore.Simulation(_with(scene, m), threads=1)
+    sim.run(t_end=0.12)
+    th = float(np.interp(sim.time, [0.0, 0.05, 0.2], [0.0, 0.1, 0.25]))
+    r = np.c_[wall - [0.1, 0.2], np.zeros(10)]
+    assert np.abs(_walls(sim) - (_rotate(r, [0, 0, 1], th)[:, :2] + [0.1, 0.2])).max() < 1e-12
+
+
+def test_a_table_that_leaves_the_domain_is_refused_by_its_extremes():
+    scene, _ = _block_and_wall()      # the walls span x = 0.11 .. 0.29 in a unit box
+    with pytest.raises(ValueError, match=r"motion\[0\]: its walls reach x = 1\.0"):
+        _with(scene, _table(times=[0.0, 1.0, 2.0], values=[0.0, 0.3, 0.72]))
+    _with(scene, _table(times=[0.0, 1.0, 2.0], values=[0.0, 0.3, 0.7]))   # 0.99: inside
+
+
+@pytest.mark.parametrize("change,words", [
+    ({}, r"law 'table' needs times and values"),
+    ({"times": [0.0, 1.0]}, r"law 'table' needs times and values"),
+    ({"times": [0.0, 1.0], "values": [0.0, 1.0, 2.0]}, r"same length, got 2 and 3"),
+    ({"times": [0.0, 1.0, 1.0], "values": [0.0, 0.1, 0.2]}, r"times must increase: times\[2\] = 1 after"),
+    ({"times": [-1.0, 1.0], "values": [0.0, 0.1]}, r"times\[0\] must be >= 0"),
+    ({"times": [0.0, 1.0], "values": [0.01, 0.1]}, r"values\[0\] must be 0"),
+    ({"times": [0.0], "values": [0.0]}, r"times\n.*at least 2"),
+    ({"times": [0.0, 1.0], "values": [0.0, float("inf")]}, r"values"),
+    ({"times": [0.0, True], "values": [0.0, 0.1]}, r"times\n.*booleans"),
+    ({"times": [0.0, 1.0], "values": [0.0, 0.1], "amplitude": 0.1}, r"amplitude is for law 'sine'"),
+    ({"times": [0.0, 1.0], "values": [0.0, 0.1], "phase": 0.1}, r"phase is for law 'sine'"),
+])
+def test_a_bad_table_is_refused_by_name(change, words):
+    with pytest.raises(ValueError, match=words):
+        _table(**change)
+
+
+def test_a_sine_law_needs_its_amplitude_and_period_and_no_table():
+    with pytest.raises(ValueError, match=r"law 'sine' needs amplitude and period"):
+        sphcore.Motion(select_lo=[0, 0], select_hi=[1, 1], direction=[1, 0])
+    with pytest.raises(ValueError, match=r"times and values are for law 'table'"):
+        sphcore.Motion(select_lo=[0, 0], select_hi=[1, 1], direction=[1, 0], amplitude=0.1, period=1.0,
+                       times=[0.0, 1.0], values=[0.0, 0.1])
+
+
+def test_sphcore_info_describes_a_tabled_motion(tmp_path, capsys):
+    from sphcore.cli import main
+
+    scene, _ = _block_and_wall()
+    out = tmp_path / "t.h5"
+    sphcore.Simulation(_with(scene, _table(times=[0.0, 0.1], values=[0.0, 0.05])), threads=1).run(
+        t_end=0.01, output=str(out))
+    main(["info", str(out)])
+    text = capsys.readouterr().out
+    assert "motion[0]: translate along [1.0, 0.0], table of 2 points over 0.1 s, s in [0, 0.05] m, peak rate 0.5 m/s" \
+        in text, text
