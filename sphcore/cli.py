@@ -531,9 +531,13 @@ def cmd_info(args) -> int:
     if s["excluded"]:
         print(f"  {_excluded_text(s['excluded'], int(res.attrs.get('n_fluid', 0)), s['excluded_first_t'])}")
     try:
-        motion = res.scene.motion
+        motion, damping = res.scene.motion, res.scene.damping
     except Exception:   # (a scene this version cannot read: the rest of the summary still prints)
-        motion = []
+        motion, damping = [], []
+    for k, z in enumerate(damping):
+        beyond = "everywhere beyond" if z.overlimit is None else f"{z.overlimit:g} m beyond"
+        print(f"  damping[{k}]: from {z.start} to {z.end} ({z.length():g} m, full {beyond}), redumax "
+              f"{z.redumax:g} 1/s" + (f", factor {z.factor}" if z.factor is not None else ""))
     for k, m in enumerate(motion):
         where = (f"along {m.direction}" if m.kind == "translate"
                  else f"about {m.center}" + (f", axis {m.axis}" if m.axis is not None else ""))

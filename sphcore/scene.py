@@ -154,6 +154,13 @@ def rotate_about(p: np.ndarray, c: np.ndarray, k: np.ndarray, angle: float) -> n
     return c + r * cs + np.cross(k, r) * sn + np.outer(r @ k, k) * (1.0 - cs)
 
 
+def _no_boolean_items(cls, value):
+    """A list field's validator: JSON true / false are not coordinates (lax mode read them as 1 and 0)."""
+    if isinstance(value, (list, tuple)) and any(isinstance(v, (bool, np.bool_)) for v in value):
+        raise ValueError("expected numbers, not booleans")
+    return value
+
+
 class Motion(_Strict):
     """Prescribed motion of a group of wall particles: a piston or flap wavemaker, a shaken or pitching tank
     (DualSPHysics' mvrectsinu / mvrotsinu, and mvpredef for a table).  The group is the wall particles whose
@@ -224,12 +231,8 @@ class Motion(_Strict):
             raise ValueError("values must lie in [-1e9, 1e9]")
         return self
 
-    @field_validator("select_lo", "select_hi", "direction", "center", "axis", "times", "values", mode="before")
-    @classmethod
-    def _no_booleans(cls, value):
-        if isinstance(value, (list, tuple)) and any(isinstance(v, (bool, np.bool_)) for v in value):
-            raise ValueError("expected numbers, not booleans")
-        return value
+    _no_booleans = field_validator("select_lo", "select_hi", "direction", "center", "axis", "times", "values",
+                                   mode="before")(_no_boolean_items)
 
     def check_dim(self, d: int, where: str):
         for name in ("select_lo", "select_hi"):
@@ -294,6 +297,43 @@ class Motion(_Strict):
         return f"amplitude {self.amplitude:g} {unit}, period {self.period:g} s, phase {self.phase:g} rad"
 
 
+class Damping(_Strict):
+    """A damping zone (DualSPHysics' <damping> plane; a numerical beach that absorbs waves at a tank's end).
+    The zone starts at the plane through ``start`` normal to ``end - start``; a fluid particle at a distance
+    d beyond it has its velocity multiplied, after each step of length dt, by
+
+        max(0, 1 - dt * redumax * f^2 * factor),    f = min(d / |end - start|, 1),
+
+    componentwise (``factor`` per axis), up to ``overlimit`` beyond ``end`` (None: the whole half-space past
+    ``end``).  The reduction grows smoothly from 0 at ``start`` to full at ``end``, so a wave entering it is
+    damped over the zone's length with little reflection; a zone of one to two wavelengths is the usual
+    choice (Altomare et al. 2017).  Wall particles are not touched; nor is anything when a scene has no zone."""
+
+    start: list[float] = Field(..., description="a point on the plane where the damping starts [m]")
+    end: list[float] = Field(..., description="where the damping reaches its full strength [m]; end - start is "
+                                              "the zone's direction")
+    overlimit: Optional[float] = Field(None, ge=0, le=1e12, description="m: how far beyond end the full damping "
+                                                                        "goes on; None: everywhere beyond")
+    redumax: float = Field(10.0, ge=0, le=1e9, description="1/s: the largest velocity reduction rate")
+    factor: Optional[list[float]] = Field(None, description="per axis, in [0, 1], multiplying the reduction "
+                                                            "(None: 1 on every axis)")
+
+    _no_booleans = field_validator("start", "end", "factor", mode="before")(_no_boolean_items)
+
+    def check_dim(self, d: int, where: str):
+        for name in ("start", "end") + (("factor",) if self.factor is not None else ()):
+            if len(getattr(self, name)) != d:
+                raise ValueError(f"{where}.{name} must have {d} entries (dim={d})")
+        if self.factor is not None and not all(0.0 <= f <= 1.0 for f in self.factor):
+            raise ValueError(f"{where}.factor: each entry must lie in [0, 1], got {self.factor}")
+        if not any(b != a for a, b in zip(self.start, self.end)):
+            raise ValueError(f"{where}: end must differ from start (end - start is the zone's direction)")
+
+    def length(self) -> float:
+        """|end - start| [m]."""
+        return float(np.linalg.norm(np.subtract(self.end, self.start, dtype=np.float64)))
+
+
 class Builder(_Strict):
     name: str
     params: dict[str, Any] = Field(default_factory=dict)
@@ -326,6 +366,8 @@ class Scene(_Strict):
     particles: Optional[Particles] = None
     motion: list[Motion] = Field(default_factory=list, description="prescribed motion of wall particle groups "
                                  "(Motion: a wavemaker, a shaken or pitching tank); none: walls keep their velocity")
+    damping: list[Damping] = Field(default_factory=list, description="damping zones (Damping: a numerical beach "
+                                   "that absorbs waves); none: no damping work")
     diagnostics: list[Literal["front", "energy"]] = Field(
         default_factory=list, description="extra per-step diagnostics: 'front' (largest x of the fluid, the dam "
         "break's), 'energy' (the fluid's internal, potential and total energy beside the kinetic: "
@@ -355,6 +397,8 @@ class Scene(_Strict):
             raise ValueError(f"physics.gravity must have {d} entries (dim={d})")
         for k, m in enumerate(self.motion):
             m.check_dim(d, f"motion[{k}]")
+        for k, z in enumerate(self.damping):
+            z.check_dim(d, f"damping[{k}]")
         self.cell_counts()      # (a domain too large for h: refused here, where a service job is submitted)
         if (self.builder is None) == (self.particles is None):
             raise ValueError("exactly one of 'builder' and 'particles' must be given")

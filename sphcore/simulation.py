@@ -29,7 +29,7 @@ from . import interaction as _inter
 from . import pairs as _pairs
 from . import update as _update
 from ._openmp import effective_threads
-from .scene import INTEGRATORS, MAX_TOTAL_CELLS, PRECISIONS, STRATEGIES, XI_3D, Scene, rotate_about  # noqa: F401
+from .scene import INTEGRATORS, MAX_TOTAL_CELLS, PRECISIONS, STRATEGIES, XI_3D, Motion, Scene, rotate_about  # noqa: F401
 from .state import ParticleState, validate_particles
 
 MODULES = ("neighbour", "interaction", "update", "output")
@@ -311,7 +311,9 @@ class Simulation:
         self._warn_precision(arrays, scale)
         self._check_start(arrays)
         self._load_arrays(arrays)
+        self._check_dt_floor()
         self._setup_motion(arrays)
+        self._setup_damping()
         self.time = 0.0
         self.steps = 0
         self.dt = None
@@ -446,6 +448,36 @@ class Simulation:
         for g in self._motion:
             self.v[where[g["ids"]]] = self._motion_velocity(g, self.time, dt)
 
+    # ------------------------------------------------------------------ damping zones
+    def _setup_damping(self):
+        """scene.damping in the kernels' frame: each zone's start point, unit normal, length, reach beyond
+        its start and per-axis factor."""
+        d = self.dim
+        self._damping = []
+        for z in self.scene.damping:
+            p0, n, f = np.zeros(3), np.zeros(3), np.zeros(3)
+            p0[:d] = np.asarray(z.start, float) - self.origin[:d]
+            n[:d] = Motion.unit(np.subtract(z.end, z.start, dtype=np.float64))
+            f[:d] = 1.0 if z.factor is None else z.factor
+            L = z.length()
+            self._damping.append({"p0": p0, "n": n, "L": L, "reach": math.inf if z.overlimit is None
+                                  else L + z.overlimit, "redumax": z.redumax, "factor": f})
+
+    def _damp(self, dt: float):
+        """After a step: the fluid in each damping zone has its velocity multiplied by
+        max(0, 1 - dt redumax f^2 factor), f the depth into the zone over its length, capped at 1
+        (DualSPHysics' damping plane).  Positions are the step's own; the next step starts from these
+        velocities."""
+        fluid = self.kind == 0
+        for z in self._damping:
+            depth = (self.x - z["p0"]) @ z["n"]            # (float64: the zone's offset is)
+            sel = np.flatnonzero(fluid & (depth > 0.0) & (depth <= z["reach"]))
+            if not len(sel):
+                continue
+            f = np.minimum(depth[sel] / z["L"], 1.0)
+            keep = np.maximum(1.0 - (dt * z["redumax"] * f * f)[:, None] * z["factor"], 0.0)
+            self.v[sel] *= keep.astype(self.dtype)
+
     def _motion_speed(self, a: dict) -> float:
         """The largest wall speed the motions reach (for the compressibility check): a translation's peak
         rate; a rotation's times its farthest particle's distance from the axis."""
@@ -469,6 +501,7 @@ class Simulation:
         sc = self.scene
         run, ph = sc.run, sc.physics
         fl = a["kind"] == 0
+        self._start_vmax = None
         if not fl.any():
             return
         rho = np.asarray(a["rho"], dtype=np.float64)[fl]
@@ -483,12 +516,29 @@ class Simulation:
         if vmax > ph.c0:
             raise ValueError(f"physics.c0 = {ph.c0:.6g} m/s: the start's largest fluid speed, {vmax:.6g} m/s, "
                              f"exceeds it, where the run stops (WCSPH wants c0 >= 10 x the flow's speed)")
-        if run.dt is None:
-            limit = run.cfl * sc.h / (ph.c0 + vmax)
-            if run.dt_floor > limit:
-                raise ValueError(f"run.dt_floor = {run.dt_floor:.3g} s is above the first step's acoustic limit, "
-                                 f"cfl h / (c0 + max |v|) = {limit:.3g} s, so the run would stop at once; the "
-                                 f"floor is a divergence guard (default 1e-12 s): give one below the step")
+        self._start_vmax = vmax   # (the step-floor check, once the viscosity is loaded: _check_dt_floor)
+
+    def _check_dt_floor(self):
+        """A run.dt_floor above the first step's limit from the start's speeds or its viscosity is refused
+        by the setting's name: the acoustic cfl h / (c0 + max |v|) and the viscous 0.04 h^2 / nu_max bound
+        the adaptive step from above, so the run would stop at once ("time step collapsed" at step 0, exit
+        3, after the file was made: the viscous case at dx = 1e-9 m with water's viscosity).  The force limit
+        needs the first evaluation's accelerations; its run stops by the divergence check."""
+        sc = self.scene
+        run, ph = sc.run, sc.physics
+        vmax = self._start_vmax
+        if run.dt is not None or vmax is None:
+            return
+        limits = [(run.cfl * sc.h / (ph.c0 + vmax), "acoustic limit, cfl h / (c0 + max |v|)")]
+        if self.consts["viscous"] and self._mu_max > 0:
+            nu = self._mu_max / ph.rho0
+            limits.append((VISCOUS_DT_FACTOR * min(1.0, 4.0 * XI_3D / self.consts["xi4"]) * sc.h ** 2 / nu,
+                           f"viscous limit, {VISCOUS_DT_FACTOR:g} h^2 / nu (nu = {nu:.3g} m^2/s)"))
+        limit, what = min(limits)
+        if run.dt_floor > limit:
+            raise ValueError(f"run.dt_floor = {run.dt_floor:.3g} s is above the first step's {what} = {limit:.3g} "
+                             f"s, so the run would stop at once; the floor is a divergence guard (default 1e-12 "
+                             f"s): give one below the step")
 
     def _velocity_scale(self, a: dict) -> tuple[float, float]:
         """(the fluid's largest speed, sqrt(g H) for its column under gravity) at the start; (0, 0) with no
@@ -587,6 +637,12 @@ class Simulation:
         ph = self.scene.physics
         with np.errstate(all="ignore"):
             check("Tait stiffness B = rho0 c0^2 / gamma", np.float64(ph.rho0) * ph.c0 * ph.c0 / ph.gamma)
+            rho = np.asarray(a["rho"], dtype=np.float64)
+            mu = np.asarray(a["mu"], dtype=np.float64)
+            if len(mu) and mu.max() > 0:   # the viscous pair product, before its division (the run stops at
+                qm = float((mu / rho).max())   # a speed above c0, so |v_ij| <= 2 c0, and |r_ij| <= 2h)
+                check("the viscous pair product xi4 (mu / rho)^2 |v_ij| |r_ij| at |v_ij| = 2 c0, |r_ij| = 2h",
+                      c["xi4"] * qm * qm * 2.0 * ph.c0 * 2.0 * self.scene.h, underflow=False)
 
     def _load_arrays(self, a: dict):
         n = a["x"].shape[0]
@@ -1116,6 +1172,9 @@ class Simulation:
             _update.symplectic_correct(self.x, self.v, self.rho, self.acc, self.drho, self.v_n, self.rho_n,
                                        self.kind, dt, ph.rho0, floor, T, self.box, per)
         self._rates_valid = integ == "pec"
+        if self._damping:    # damping zones (scene.damping): off the path of a scene without any
+            self._damp(dt)
+            fused = None     # (the corrector's speeds are the undamped ones: the next step reduces its own)
         tm["update"] += _time.perf_counter() - t0
         self.dt = dt
         self.time += dt

@@ -95,6 +95,11 @@ def test_builder_errors_from_run_fields_are_one_line():
     (lambda: from_arrays(X * 1e-100, h=1e-100, dx=1e-100 / 1.3, domain=([0, 0], [1e-100, 1e-100])), "float64",
      "kernel gradient constant 5 norm / h^2 = inf exceeds float64's range (magnitudes up to 1.8e+308): use units"),
     (lambda: from_arrays(X, h=0.05, dx=0.04, domain=D, c0=1e200), "float64", "Tait stiffness B = rho0 c0^2 / gamma = inf"),
+    # dx = 1e9 m with the periodic box's dynamics scaled up (v, c0 x 1e11, mu x 1e22): every value fits float32
+    # but the viscous pair product ~1e55 before its division, and step 0 was NaN ("diverged")
+    (lambda: sphcore.scenes.periodic_box(dim=2, n_side=10, dx=1e9, v_scale=1e10, c0=1e12, viscosity=1e19),
+     "float32", "the viscous pair product xi4 (mu / rho)^2 |v_ij| |r_ij| at |v_ij| = 2 c0, |r_ij| = 2h = 1.05e+55 "
+                "exceeds float32's range"),
 ])
 def test_values_beyond_the_run_precision_are_refused_by_name(make, precision, words):
     scene = make()

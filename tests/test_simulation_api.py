@@ -612,6 +612,20 @@ def test_a_start_the_run_would_stop_at_is_refused_by_name(tmp_path, change, word
     assert list(tmp_path.iterdir()) == []
 
 
+def test_a_floor_above_the_viscous_step_is_refused_by_name():
+    """dx = 1e-9 m with water's viscosity: the viscous limit 0.04 h^2 / nu = 6.8e-14 s is below the default
+    floor 1e-12 s (the acoustic one is not), which was "time step collapsed" at step 0, exit 3, with the file
+    written.  A floor below it runs."""
+    scene = sphcore.scenes.periodic_box(dim=2, n_side=10, dx=1e-9, c0=10.0)
+    assert scene.physics.viscosity == 1e-3
+    with pytest.raises(ValueError, match=r"run.dt_floor = 1e-12 s is above the first step's viscous limit, "
+                                         r"0.04 h\^2 / nu \(nu = 1e-06 m\^2/s\) = 6.76e-14 s"):
+        sphcore.Simulation(scene, threads=1)
+    sim = sphcore.Simulation(scene.with_run(dt_floor=1e-16), threads=1)
+    sim.step(2)
+    assert sim.dt == pytest.approx(6.76e-14, rel=1e-3)
+
+
 def test_a_start_faster_than_sound_is_refused_by_name():
     x = (np.arange(5) + 0.5) * 0.02
     v = np.zeros((5, 2))

@@ -22,7 +22,8 @@ G = 9.81
 def wave_tank(dim: Dim = 2, depth: Positive = 0.2, n: Count = 20, length: Positive = 3.0,
               width: Optional[Positive] = None, tank_height: Optional[Positive] = None, period: Positive = 1.0,
               stroke: Positive = 0.04, rho0: Positive = 1000.0, g: Positive = G, h_over_dx: HOverDx = 1.3,
-              c0_factor: Positive = 10.0, alpha: NonNegative = 0.01, t_end: Positive = 4.0, **run):
+              c0_factor: Positive = 10.0, alpha: NonNegative = 0.01, absorber: NonNegative = 0.0,
+              redumax: NonNegative = 10.0, t_end: Positive = 4.0, **run):
     """Water of depth ``depth`` in a tank [0, length] (by [0, width] along y in 3D) with a piston wavemaker at
     x = 0.
 
@@ -40,15 +41,19 @@ def wave_tank(dim: Dim = 2, depth: Positive = 0.2, n: Count = 20, length: Positi
       h_over_dx    smoothing length / spacing                                                  [1.3]
       c0_factor    c0 = c0_factor sqrt(g depth)                                                [10]
       alpha        the viscosity as an artificial-viscosity alpha: nu = alpha h c0 / (2 (dim + 2)) [0.01]
+      absorber     length of a damping zone (sphcore.Damping, a numerical beach) ending at the far wall
+                   [m]; 0 = none, the far wall reflects.  One to two wavelengths absorb most of a wave     [0]
+      redumax      the damping zone's largest velocity reduction rate [1/s]                      [10]
       t_end        end time [s]                                                                [4.0]
       **run        any sphcore.Run field
 
     The waves' height along the tank comes from ``surface_height`` (or ``sphcore probe --height X``).  Until
     the first wave reflected by the far wall returns (about 2 length / group speed), the far field is
     Biesel's progressive wave: H = stroke * 2 (cosh 2kd - 1) / (sinh 2kd + 2kd), with k from the dispersion
-    relation (2 pi / period)^2 = g k tanh(k d).
+    relation (2 pi / period)^2 = g k tanh(k d).  With an ``absorber`` the reflection stays small after that
+    (sphcore.reference.wave_number gives the wavelength 2 pi / k to size it).
     """
-    from ..scene import Builder, Motion, Physics, Run, Scene
+    from ..scene import Builder, Damping, Motion, Physics, Run, Scene
 
     dx = depth / int(n)
     L = dx * max(1, round(length / dx))
@@ -70,11 +75,15 @@ def wave_tank(dim: Dim = 2, depth: Positive = 0.2, n: Count = 20, length: Positi
         direction = [1.0, 0.0, 0.0]
     piston = Motion(kind="translate", select_lo=sel_lo, select_hi=sel_hi, amplitude=0.5 * stroke, period=period,
                     phase=-0.5 * math.pi, direction=direction)
+    zero = [0.0] * (dim - 1)
+    damping = [Damping(start=[L - float(absorber)] + zero, end=[L] + zero, redumax=redumax)] if absorber > 0 else []
     params = dict(dim=dim, depth=depth, n=int(n), length=L, width=W, tank_height=top, period=period, stroke=stroke,
-                  rho0=rho0, g=g, h_over_dx=h_over_dx, c0_factor=c0_factor, alpha=alpha)
+                  rho0=rho0, g=g, h_over_dx=h_over_dx, c0_factor=c0_factor, alpha=alpha, absorber=absorber,
+                  redumax=redumax)
     return Scene(name="wave_tank", dim=dim, domain_lo=lo, domain_hi=hi, h=h, dx=dx,
                  physics=Physics(rho0=rho0, c0=c0, viscosity=rho0 * nu, gravity=grav),
-                 run=Run(t_end=t_end, **run), motion=[piston], builder=Builder(name="wave_tank", params=params))
+                 run=Run(t_end=t_end, **run), motion=[piston], damping=damping,
+                 builder=Builder(name="wave_tank", params=params))
 
 
 def _boxes(p):
@@ -100,6 +109,9 @@ def check(p):
         raise ValueError(f"builder.params: tank_height = {p['tank_height']:g} must be > depth = {p['depth']:g}")
     if p["stroke"] >= 0.5 * p["length"]:
         raise ValueError(f"builder.params: stroke = {p['stroke']:g} must be < length / 2 = {0.5 * p['length']:g}")
+    if p.get("absorber", 0.0) > p["length"] - p["stroke"]:
+        raise ValueError(f"builder.params: absorber = {p['absorber']:g} must be <= length - stroke = "
+                         f"{p['length'] - p['stroke']:g} (the zone would reach the piston)")
 
 
 register(wave_tank, particles, estimate, check)
