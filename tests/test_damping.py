@@ -162,3 +162,29 @@ def test_the_wave_tank_ends_in_its_absorber_and_info_shows_it(tmp_path, capsys):
     main(["info", str(out)])
     text = capsys.readouterr().out
     assert "damping[0]: from [0.6, 0.0] to [1.0, 0.0] (0.4 m, full everywhere beyond), redumax 5 1/s" in text, text
+
+
+def _reflection(absorber):
+    """Healy's reflection coefficient (Hmax - Hmin) / (Hmax + Hmin) of the wave-height envelope over
+    x = 0.3 .. 1.3 m (most of a wavelength, 1.21 m) in t = 5-7 s, in a 2 m tank (depth 0.2 m, T = 1 s,
+    depth / dx = 16): the far wall's reflection is back at the gauges from t = 2.5 s on."""
+    sim = sphcore.Simulation(sphcore.scenes.wave_tank(dim=2, n=16, length=2.0, absorber=absorber, t_end=7.0),
+                             strategy="stencil")
+    xs = list(np.arange(0.3, 1.3001, 0.05))
+    rows = []
+    while sim.time < 7.0:
+        sim.run(t_end=min(7.0, sim.time + 0.02))
+        if sim.time > 5.0:
+            rows.append(sim.surface_height(xs))
+    rows = np.array(rows)
+    H = rows.max(axis=0) - rows.min(axis=0)
+    return (H.max() - H.min()) / (H.max() + H.min())
+
+
+@pytest.mark.slow
+def test_the_wave_tanks_absorber_takes_out_most_of_the_reflection():
+    """A reflecting far wall makes a partial standing wave (measured Kr 0.49-0.60 over t = 4-8 s); an
+    absorber one wavelength long (1.2 m, redumax 10 1/s) brings it to 0.14-0.15.  Tolerances: Kr <= 0.22 with
+    the absorber, >= 0.35 without, so the check fails if the zone does nothing (or the wall stops reflecting)."""
+    wall, beach = _reflection(0.0), _reflection(1.2)
+    assert wall >= 0.35 and beach <= 0.22, (wall, beach)
