@@ -18,7 +18,9 @@ import math
 from typing import Any, Literal, Optional
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
+from pydantic import (BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, ValidationInfo, field_validator,
+                      model_validator)
+from pydantic._internal._model_construction import ModelMetaclass
 
 import contextvars
 
@@ -66,8 +68,81 @@ def validation_message(exc) -> str:
     return "; ".join(parts)
 
 
-class _Strict(BaseModel):
+class FieldError(ValueError):
+    """A model made or changed directly (``sphcore.Physics(c0=-1)``, ``run.cfl = 0``) with bad fields: one
+    line naming each field and its limit, after the model's name (pydantic's own text ran to several lines
+    with a web address).  ``detail`` is the line without the model's name."""
+
+    def __init__(self, model: str, detail: str):
+        super().__init__(f"{model}: {detail}")
+        self.detail = detail
+
+
+def field_message(exc: ValueError) -> str:
+    """The one-line ``field: limit (got value)`` text of a pydantic ValidationError or a FieldError."""
+    return exc.detail if isinstance(exc, FieldError) else validation_message(exc)
+
+
+class _OneLineErrors(ModelMetaclass):
+    """``Physics(c0=-1)`` called directly raises a FieldError; pydantic's own validation (model_validate,
+    nested models, the service's JSON) does not call the class, so its located errors stay as they are (an
+    overridden __init__ would be called there too, and its errors lose their locations)."""
+
+    def __call__(cls, *args, **kwargs):
+        try:
+            return super().__call__(*args, **kwargs)
+        except ValidationError as exc:
+            raise FieldError(cls.__name__, validation_message(exc)) from None
+
+
+class _Strict(BaseModel, metaclass=_OneLineErrors):
     model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)
+    #: why this object may not change (set by freeze() on a Simulation's own scene), or None
+    _frozen_by: Optional[str] = PrivateAttr(None)
+
+    def __setattr__(self, name, value):
+        if not name.startswith("_"):
+            why = (self.__pydantic_private__ or {}).get("_frozen_by")
+            if why:
+                raise AttributeError(f"{type(self).__name__}.{name}: {why}")
+        try:
+            super().__setattr__(name, value)
+        except ValidationError as exc:
+            raise FieldError(type(self).__name__, validation_message(exc)) from None
+
+    def __eq__(self, other):
+        """Equal fields (pydantic's own also compared the private freeze flag: a Simulation's scene differed
+        from the one it was made of)."""
+        if not isinstance(other, BaseModel):
+            return NotImplemented
+        return type(self) is type(other) and self.__dict__ == other.__dict__
+
+    __hash__ = None
+
+    def __delattr__(self, name):
+        why = (self.__pydantic_private__ or {}).get("_frozen_by")
+        if why and not name.startswith("_"):
+            raise AttributeError(f"{type(self).__name__}.{name}: {why}")
+        super().__delattr__(name)
+
+    def model_copy(self, *, update=None, deep: bool = False):
+        """pydantic's copy, which may be changed: a deep copy throughout, a shallow one at its top (the parts
+        it shares with a frozen original stay frozen).  ``update``'s values are not validated (Scene.replace
+        validates), but its names are, and a dict is refused where a model goes: pydantic took a mistyped
+        name silently, and ``{"physics": {"c0": 50}}`` became a whole Physics of defaults (the dam break
+        lost its gravity)."""
+        fields = type(self).model_fields
+        for key, value in (update or {}).items():
+            if key not in fields:
+                raise ValueError(f"{type(self).__name__}.model_copy(update=): {key!r} is not a field; known: "
+                                 f"{sorted(fields)}")
+            if isinstance(self.__dict__.get(key), BaseModel) and isinstance(value, dict):
+                raise ValueError(f"{type(self).__name__}.model_copy(update={{{key!r}: dict}}) would replace the whole "
+                                 f"{type(self.__dict__[key]).__name__} with an unchecked dict (fields left out lose "
+                                 f"their values); change single fields with Scene.replace({{'{key}.<field>': value}})")
+        out = super().model_copy(update=update, deep=deep)
+        freeze(out, None, deep)
+        return out
 
     @field_validator("*", mode="before")
     @classmethod
@@ -77,6 +152,33 @@ class _Strict(BaseModel):
         if isinstance(value, bool) and cls.model_fields[info.field_name].annotation is not bool:
             raise ValueError("expected a number, not a boolean")
         return value
+
+
+def freeze(model: BaseModel, why: Optional[str], deep: bool = True) -> None:
+    """Refuse (AttributeError, with ``why``) every later assignment to ``model``'s fields -- and, with
+    ``deep``, its sub-models' (lists of them too); ``why = None`` allows them again."""
+    if not isinstance(model, _Strict):
+        return
+    model.__pydantic_private__ = {**(model.__pydantic_private__ or {}), "_frozen_by": why}
+    if not deep:
+        return
+    for name in type(model).model_fields:
+        value = model.__dict__.get(name)
+        for item in (value if isinstance(value, list) else [value]):
+            if isinstance(item, _Strict):
+                freeze(item, why, True)
+
+
+def _path_step(node, key: str, where: str):
+    """node[key] for a dotted path's step: a list takes an index, a dict a name it has."""
+    if isinstance(node, list):
+        if not (key.isdecimal() and int(key) < len(node)):
+            raise ValueError(f"replace: {where}: {key!r} is not an index of its list (0..{len(node) - 1})")
+        return node[int(key)]
+    if not isinstance(node, dict) or key not in node:
+        raise ValueError(f"replace: {where!r} is not a field" + (f"; known there: {sorted(node)}"
+                                                                  if isinstance(node, dict) else ""))
+    return node[key]
 
 
 class Physics(_Strict):
@@ -407,7 +509,7 @@ class Scene(_Strict):
 
             if self.builder.name not in _scenes.BUILDERS:
                 raise ValueError(f"builder.name: unknown scene {self.builder.name!r}; known: {sorted(_scenes.BUILDERS)}")
-            self.builder.params = _scenes.BUILDERS[self.builder.name].check_params(self.builder.params)
+            self.builder.__dict__["params"] = _scenes.BUILDERS[self.builder.name].check_params(self.builder.params)
         else:
             self._check_particles()
         limit, limit_name = DEFAULT_MAX_PARTICLES, None
@@ -586,10 +688,45 @@ class Scene(_Strict):
                     f"(4h(1+skin) = {4 * self.h * (1 + run.skin):.6g})"
                 )
 
+    def replace(self, changes: Optional[dict] = None, /, **fields) -> "Scene":
+        """A validated copy with fields changed, by name (``scene.replace(h=0.02, diagnostics=["front"])``)
+        or by dotted path, as the CLI's --set (``scene.replace({"physics.c0": 30, "run.cfl": 0.2,
+        "motion.0.amplitude": 0.03})``).  Unknown names and bad values are a ValueError naming them; the
+        original is not changed.  A builder-made scene keeps its builder's rules (a changed dx is refused:
+        ``sphcore.scenes.build(name, **params)`` makes it again)."""
+        import pydantic
+
+        data = self.model_dump(exclude={"particles"})
+        for path, value in {**(changes or {}), **fields}.items():
+            parts = str(path).split(".")
+            node, where = data, []
+            for p in parts[:-1]:
+                where.append(p)
+                node = _path_step(node, p, ".".join(where))
+                if not isinstance(node, (dict, list)):
+                    raise ValueError(f"replace: {'.'.join(where)} is a value, not a section (in {path!r})")
+            last = parts[-1]
+            if isinstance(node, list):
+                _path_step(node, last, path)
+                node[int(last)] = value
+            elif last not in node:
+                raise ValueError(f"replace: {path!r} is not a field; known there: {sorted(node)}")
+            else:
+                node[last] = value
+        if self.particles is not None and "particles" not in fields:
+            data["particles"] = self.particles   # (an instance: validated, not copied; see Simulation)
+        try:
+            return Scene.model_validate(data)
+        except pydantic.ValidationError as exc:
+            raise ValueError(f"replace: {validation_message(exc)}") from None
+
     def with_run(self, **changes) -> "Scene":
         """A copy with run settings changed, validated: the Run fields, and the one scene rule a run
         setting enters (a periodic length of at least 4h(1 + skin))."""
-        run = Run.model_validate({**self.run.model_dump(), **changes})   # unknown names refused too
+        try:
+            run = Run.model_validate({**self.run.model_dump(), **changes})   # unknown names refused too
+        except ValidationError as exc:
+            raise FieldError("with_run", validation_message(exc)) from None
         self._check_periodic_lengths(run)
         return self.model_copy(update={"run": run}, deep=True)   # (shallow, it shared physics, builder and
         # particles with the original: an edit of the copy's physics changed both)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import array
 import contextlib
+import json
 import math
 import os
 import signal
@@ -29,7 +30,7 @@ from . import interaction as _inter
 from . import pairs as _pairs
 from . import update as _update
 from ._openmp import effective_threads
-from .scene import INTEGRATORS, MAX_TOTAL_CELLS, PRECISIONS, STRATEGIES, XI_3D, Motion, Scene, rotate_about  # noqa: F401
+from .scene import INTEGRATORS, MAX_TOTAL_CELLS, PRECISIONS, STRATEGIES, XI_3D, Motion, Run, Scene, freeze, rotate_about  # noqa: F401
 from .state import ParticleState, validate_particles
 
 MODULES = ("neighbour", "interaction", "update", "output")
@@ -225,6 +226,12 @@ class Diagnostics:
         return out
 
 
+#: why a Simulation's scene may not change (scene.freeze)
+SCENE_FROZEN = ("this is part of a Simulation's scene (sim.scene), fixed for its run: an edit reached half of the "
+                "run (c0 did, gravity and viscosity did not) and the results file recorded it as run.  Edit a copy "
+                "(scene.replace({'physics.c0': 30}), or scene.model_copy(deep=True)) and make a new Simulation")
+
+
 def _own_copy(scene: Scene) -> Scene:
     """The Simulation's own copy of its scene, validated anew.  A Scene made by ``model_copy(update=...)``
     skips every check (physics.eta_over_h = 0 ran and wrote a file no reader would open; h/dx = 0.5 was a
@@ -289,6 +296,12 @@ class Simulation:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
         if scene.run.integrator not in INTEGRATORS:
             raise ValueError(f"run.integrator must be one of {INTEGRATORS}")
+        if (strategy, precision) != (scene.run.strategy, scene.run.precision):
+            # the scene records what runs (its file's scene said reftable / float64 of a stencil / float32 run,
+            # so Simulation(load(f).scene) ran another one); (set on the own copy: its run is validated)
+            scene.__dict__["run"] = Run.model_validate({**scene.run.model_dump(), "strategy": strategy,
+                                                        "precision": precision})
+        freeze(scene, SCENE_FROZEN)
         self.scene = scene
         self.strategy = strategy
         self.precision = precision
@@ -314,11 +327,11 @@ class Simulation:
         self._check_dt_floor()
         self._setup_motion(arrays)
         self._setup_damping()
-        self.time = 0.0
-        self.steps = 0
-        self.dt = None
+        self._time = 0.0
+        self._steps = 0
+        self._dt = None
         self.evaluations = 0
-        self.timings = {k: 0.0 for k in MODULES}
+        self._timings = {k: 0.0 for k in MODULES}
         self.last_timings = {k: 0.0 for k in MODULES}
         self.diagnostics = Diagnostics()
         #: particles at the start, and its fluid ones (the base of run.max_out_fraction)
@@ -763,6 +776,9 @@ class Simulation:
         the rule is off."""
         m = self.min_particles_per_thread
         if m != self._per_thread[0]:      # (kept: the kernels ask for threads_used several times a step)
+            if isinstance(m, bool) or not isinstance(m, (int, np.integer)) or m < 0:
+                raise ValueError(f"min_particles_per_thread must be a whole number >= 0 (0: the rule off), got "
+                                 f"{m!r}")       # (was "TypeError: '>' not supported" in the next step)
             self._per_thread = (m, max(1, round(m / self._work_scale)) if m > 0 else 0)
         return self._per_thread[1]
 
@@ -1176,9 +1192,9 @@ class Simulation:
             self._damp(dt)
             fused = None     # (the corrector's speeds are the undamped ones: the next step reduces its own)
         tm["update"] += _time.perf_counter() - t0
-        self.dt = dt
-        self.time += dt
-        self.steps += 1
+        self._dt = dt
+        self._time += dt
+        self._steps += 1
         if fused is not None:
             self._pending_stats = ((self.steps, self.evaluations), fused)
         self._add_timings(tm)
@@ -1255,6 +1271,28 @@ class Simulation:
                 f"{self.strategy}/{self.precision}, {self.threads_used} thread{'s' if self.threads_used != 1 else ''}, "
                 f"{self.scene.run.integrator}, step {self.steps}, t = {self.time:.6g} s>")
 
+    # ------------------------------------------------------------------ the run's clock (read-only)
+    def _read_only(self, name: str):
+        raise AttributeError(f"Simulation.{name} is read-only: the run's own record, which the motion laws, the "
+                             f"frames and t_end read; start again with a new Simulation, or set a state with "
+                             f"restore_state")
+
+    def _clock(name, doc):
+        """A read-only view of the run's own ``_<name>`` (assigning it is refused by name)."""
+        def get(self):
+            return self.__dict__["_" + name]
+
+        def set_(self, value):
+            self._read_only(name)
+
+        return property(get, set_, doc=doc)
+
+    time = _clock("time", "The simulation time [s].")
+    steps = _clock("steps", "Time steps taken.")
+    dt = _clock("dt", "The last step's time step [s] (None before the first).")
+    timings = _clock("timings", 'Cumulative seconds per module: {"neighbour", "interaction", "update", "output"}.')
+    del _clock
+
     # ------------------------------------------------------------------ checkpoint / restart
     def checkpoint_state(self):
         """(arrays, attrs): everything needed to continue bit for bit -- all particle arrays in their
@@ -1282,9 +1320,31 @@ class Simulation:
             self._not_inside_run("restore_state")
             self._restore_state(arrays, attrs)
 
-    def _restore_state(self, arrays: dict, attrs: dict):
+    #: the checkpoint attributes restore_state reads
+    _STATE_ATTRS = ("time", "steps", "dt", "evaluations", "rates_valid")
+
+    def _check_checkpoint(self, arrays: dict, attrs: dict) -> int:
+        """A checkpoint this Simulation can continue, or a ValueError naming what is wrong with it: its
+        arrays and attributes all there (a KeyError was all one got), its scene this one (but for run
+        settings: a checkpoint of a dx = 0.025 dam break ran on in a dx = 0.02 one, its scene saying 0.02),
+        its precision, finite values, and ids of this scene's particles.  Returns the particle count."""
+        if not isinstance(arrays, dict) or not isinstance(attrs, dict):
+            raise TypeError("restore_state(arrays, attrs): two dicts, as checkpoint_state() returns")
+        missing = [k for k in self._STATE if k not in arrays] + [k for k in self._STATE_ATTRS if k not in attrs]
+        if missing:
+            raise ValueError(f"checkpoint: missing {missing} (restore_state takes checkpoint_state()'s two dicts)")
         if attrs.get("precision", self.precision) != self.precision:
             raise ValueError(f"checkpoint precision {attrs['precision']} != {self.precision}")
+        if "scene_json" in attrs:
+            theirs = json.loads(attrs["scene_json"])
+            mine = json.loads(self.scene.model_dump_json())
+            for d in (theirs, mine):
+                d.pop("run", None)      # (run settings may differ, as for a resume)
+            if theirs != mine:
+                diff = sorted(k for k in set(theirs) | set(mine) if theirs.get(k) != mine.get(k))
+                raise ValueError(f"checkpoint: its scene differs from this Simulation's in {diff}; a checkpoint "
+                                 f"continues the scene it was taken of (Simulation(Scene.model_validate_json("
+                                 f"attrs['scene_json'])) makes that one)")
         n = np.asarray(arrays["x"]).shape[0]     # fewer than at the start when particles were excluded
         if n > self.n_initial:
             raise ValueError(f"checkpoint holds {n} particles, more than the scene's {self.n_initial}")
@@ -1293,6 +1353,18 @@ class Simulation:
             cur = getattr(self, name)
             if a.shape != (n,) + cur.shape[1:]:
                 raise ValueError(f"checkpoint field {name}: shape {a.shape} != {(n,) + cur.shape[1:]}")
+            if a.dtype.kind == "f" and not np.isfinite(a).all():
+                raise ValueError(f"checkpoint field {name}: holds NaN or Inf")
+        ids = np.asarray(arrays["id"])
+        if n and (ids.min() < 0 or ids.max() >= self.n_initial or len(np.unique(ids)) != n):
+            raise ValueError(f"checkpoint field id: must be distinct particle ids in [0, {self.n_initial})")
+        return n
+
+    def _restore_state(self, arrays: dict, attrs: dict):
+        n = self._check_checkpoint(arrays, attrs)
+        for name in self._STATE:
+            a = np.asarray(arrays[name])
+            cur = getattr(self, name)
             # a copy, always (was ascontiguousarray: the caller's arrays became the run's, so stepping one
             # restored Simulation moved every other one seeded from the same checkpoint, and a read-only
             # array failed in the next step's reorder)
@@ -1303,9 +1375,9 @@ class Simulation:
             self.n = n
             self._reset_buffers()
         self.n_excluded = int(attrs.get("n_excluded", 0))
-        self.time = float(attrs["time"])
-        self.steps = int(attrs["steps"])
-        self.dt = None if float(attrs["dt"]) < 0 else float(attrs["dt"])
+        self._time = float(attrs["time"])
+        self._steps = int(attrs["steps"])
+        self._dt = None if float(attrs["dt"]) < 0 else float(attrs["dt"])
         self.evaluations = int(attrs["evaluations"])
         self._rates_valid = bool(attrs["rates_valid"])
         self._pending_stats = None
@@ -1341,14 +1413,12 @@ class Simulation:
         if every is not None:
             changes["every"] = every
         if changes:
-            import pydantic
-
-            from .scene import validation_message
+            from .scene import FieldError
 
             try:
                 scene = scene.with_run(**changes)
-            except pydantic.ValidationError as exc:   # (was pydantic's multi-line text with its URL)
-                raise ValueError(f"resume: {validation_message(exc)}") from None
+            except FieldError as exc:   # (was pydantic's multi-line text with its URL)
+                raise ValueError(f"resume: {exc.detail}") from None
         if strategy is not None and strategy not in STRATEGIES:
             raise ValueError(f"resume: strategy must be one of {STRATEGIES}, got {strategy!r}")
         if strategy is not None and strategy != attrs["strategy"]:
@@ -1523,6 +1593,7 @@ class Simulation:
         if getattr(self, "_in_run", False):
             raise RuntimeError(f"Simulation.{what}: called from inside run() (its progress or cancel callback); "
                                f"return False from progress to stop the run, then call {what}")
+        self.particles_per_thread     # (a bad min_particles_per_thread refused here, before a step begins)
 
     def _run(self, t_end, output, every, progress, max_steps, cancel, checkpoint_every, compression=None):
         # every argument is checked before anything runs or any file is touched
@@ -1568,6 +1639,7 @@ class Simulation:
         ck_store = checkpoint_every if checkpoint_every else None
         if (t_end, every, ck_store) != (run.t_end, run.every, run.checkpoint_every):
             self.scene = self.scene.with_run(t_end=t_end, every=every, checkpoint_every=ck_store)
+            freeze(self.scene, SCENE_FROZEN)
         writer = None
         if output is not None:
             from . import io as _io

@@ -320,3 +320,25 @@ def test_a_scene_without_particles_is_refused():
             d["particles"][k] = []
     with pytest.raises(ValueError, match=r"at least one particle is needed"):
         sphcore.Scene.model_validate(d)
+
+
+@pytest.mark.parametrize("call, words", [
+    (lambda: sphcore.scenes.wall_layers(-1, 0.01), "h must be a finite number > 0, got -1"),      # was -200
+    (lambda: sphcore.scenes.wall_layers(0.013, 0.0), "dx must be a finite number > 0, got 0.0"),
+    (lambda: sphcore.scenes.wall_layers(0.013, float("nan")), "dx must be a finite number > 0"),
+    (lambda: sphcore.scenes.hydrostatic_density(0.1, 1000.0, -10.0, 7.0, 9.81), "c0 must be a finite number > 0"),
+    (lambda: sphcore.scenes.hydrostatic_density(0.1, 1000.0, 10.0, 0.5, 9.81), "gamma must be >= 1"),
+    (lambda: sphcore.scenes.hydrostatic_density(0.1, 1000.0, 10.0, 7.0, -9.81), "g must be a finite number > 0"),
+    (lambda: sphcore.scenes.hydrostatic_density([0.1, np.nan], 1000.0, 10.0, 7.0, 9.81), "depth must be finite"),
+])
+def test_the_public_geometry_helpers_check_their_arguments(call, words):
+    with pytest.raises(ValueError, match=words):
+        call()
+
+
+def test_hydrostatic_density_is_taits_and_rho0_above_the_surface_or_without_gravity():
+    rho = sphcore.scenes.hydrostatic_density(np.array([-0.1, 0.0, 0.5]), 1000.0, 20.0, 7.0, 9.81)
+    b = 20.0 ** 2 * 1000.0 / 7.0
+    assert rho[0] == rho[1] == 1000.0 and rho[2] == pytest.approx(1000.0 * (1 + 1000.0 * 9.81 * 0.5 / b) ** (1 / 7))
+    assert sphcore.scenes.hydrostatic_density(0.5, 1000.0, 20.0, 7.0, 0.0) == 1000.0
+    assert sphcore.scenes.wall_layers(0.013, 0.01) == 3

@@ -341,9 +341,9 @@ def test_a_table_that_leaves_the_domain_is_refused_by_its_extremes():
     ({"times": [0.0, 1.0, 1.0], "values": [0.0, 0.1, 0.2]}, r"times must increase: times\[2\] = 1 after"),
     ({"times": [-1.0, 1.0], "values": [0.0, 0.1]}, r"times\[0\] must be >= 0"),
     ({"times": [0.0, 1.0], "values": [0.01, 0.1]}, r"values\[0\] must be 0"),
-    ({"times": [0.0], "values": [0.0]}, r"times\n.*at least 2"),
+    ({"times": [0.0], "values": [0.0]}, r"^Motion: times: .*at least 2"),
     ({"times": [0.0, 1.0], "values": [0.0, float("inf")]}, r"values"),
-    ({"times": [0.0, True], "values": [0.0, 0.1]}, r"times\n.*booleans"),
+    ({"times": [0.0, True], "values": [0.0, 0.1]}, r"^Motion: times: .*booleans"),
     ({"times": [0.0, 1.0], "values": [0.0, 0.1], "amplitude": 0.1}, r"amplitude is for law 'sine'"),
     ({"times": [0.0, 1.0], "values": [0.0, 0.1], "phase": 0.1}, r"phase is for law 'sine'"),
 ])

@@ -371,10 +371,10 @@ def test_unknown_builder_and_run_parameters_are_refused_by_name():
         sphcore.scenes.couette(nonsense=1)        # the builder's **run goes to Run, which knows no such field
     data = json.loads(sphcore.scenes.build("couette").model_dump_json())
     data["builder"]["params"]["nonsense"] = 1
-    with pytest.raises(pydantic.ValidationError, match="builder.params: nonsense: Extra inputs"):
+    with pytest.raises(pydantic.ValidationError, match=r"builder.params: nonsense: not a parameter of this scene; known: \[.L., .V0.,"):
         Scene.model_validate(data)
     s = sphcore.scenes.build("couette")
-    with pytest.raises(pydantic.ValidationError, match="nonsense"):
+    with pytest.raises(ValueError, match="with_run: nonsense: Extra inputs"):
         s.with_run(nonsense=1)
     assert s.with_run(cfl=0.1).run.cfl == 0.1
 

@@ -649,3 +649,158 @@ def test_a_run_cut_short_by_max_steps_says_so_in_its_file(tmp_path):
     sphcore.Simulation.resume(out, threads=1).run()
     res = sphcore.load(out)
     assert res.status == "done" and res.reason is None and res[-1].time >= 0.05
+
+
+# ---- the Simulation's own record: its scene, its clock ------------------------------------------------
+def test_a_simulations_scene_is_fixed_for_its_run(tmp_path):
+    """sim.scene.physics.gravity = [0, 0] was accepted: gravity still acted (the kernels' constants were
+    set) while the results file recorded none, and a resume of that file ran another flow (4e-3 m off).
+    Every field of the Simulation's scene, nested ones too, now refuses a change; copies may be edited."""
+    sim = sphcore.Simulation(sphcore.scenes.dam_break(dim=2, dx=0.05), threads=1)
+    for obj, name, value in ((sim.scene.physics, "gravity", [0.0, 0.0]), (sim.scene.physics, "c0", 5.0),
+                             (sim.scene.run, "cfl", 0.1), (sim.scene, "h", 0.07), (sim.scene.builder, "params", {})):
+        with pytest.raises(AttributeError, match=r"part of a Simulation's scene \(sim.scene\), fixed for its run"):
+            setattr(obj, name, value)
+    sim.run(t_end=0.01, output=str(tmp_path / "a.h5"))          # (run's own with_run copy is fixed too)
+    with pytest.raises(AttributeError, match="fixed for its run"):
+        sim.scene.physics.c0 = 5.0
+    assert sphcore.load(tmp_path / "a.h5").scene.physics.gravity == [0.0, -9.81]
+    deep = sim.scene.model_copy(deep=True)
+    deep.physics.c0 = 5.0                                       # a deep copy is the user's own
+    assert deep.physics.c0 == 5.0 and sim.scene.physics.c0 != 5.0
+    shallow = sim.scene.model_copy()
+    shallow.name = "other"                                      # its top is its own; what it shares is not
+    with pytest.raises(AttributeError, match="fixed for its run"):
+        shallow.physics.c0 = 5.0
+    import copy
+    import pickle
+
+    for other in (copy.deepcopy(sim), pickle.loads(pickle.dumps(sim))):
+        with pytest.raises(AttributeError, match="fixed for its run"):
+            other.scene.physics.c0 = 5.0
+
+
+def test_the_scene_records_the_strategy_and_precision_that_ran(tmp_path):
+    """Simulation(strategy=, precision=) overrode the scene's, but sim.scene and the file's scene still said
+    reftable / float64, so Simulation(load(f).scene) ran another strategy and precision."""
+    scene = sphcore.scenes.dam_break(dim=2, dx=0.05)
+    assert (scene.run.strategy, scene.run.precision) == ("reftable", "float64")
+    sim = sphcore.Simulation(scene, strategy="stencil", precision="float32", threads=1)
+    assert (sim.scene.run.strategy, sim.scene.run.precision) == ("stencil", "float32")
+    assert (scene.run.strategy, scene.run.precision) == ("reftable", "float64")     # the caller's is not touched
+    sim.run(t_end=0.005, output=str(tmp_path / "s.h5"))
+    again = sphcore.Simulation(sphcore.load(tmp_path / "s.h5").scene, threads=1)
+    assert (again.strategy, again.precision) == ("stencil", "float32")
+
+
+@pytest.mark.parametrize("name, value", [("time", 0.0), ("steps", 0), ("dt", 1e-3), ("timings", {})])
+def test_the_clock_is_read_only(name, value):
+    """sim.time = 5 made the motion laws, frames and t_end read another clock; sim.timings = {} failed in
+    the next step with KeyError: 'neighbour'."""
+    sim = sphcore.Simulation(sphcore.scenes.dam_break(dim=2, dx=0.05), threads=1)
+    sim.step(2)
+    before = (sim.time, sim.steps, sim.dt, dict(sim.timings))
+    with pytest.raises(AttributeError, match=rf"Simulation.{name} is read-only"):
+        setattr(sim, name, value)
+    assert (sim.time, sim.steps, sim.dt, dict(sim.timings)) == before
+    sim.step(1)
+    assert sim.steps == 3 and sim.time > before[0]
+
+
+def test_a_checkpoint_of_another_scene_is_refused_by_name():
+    """A dx = 0.025 dam break's checkpoint ran on in a dx = 0.02 Simulation, whose scene still said 0.02."""
+    a = sphcore.Simulation(sphcore.scenes.dam_break(dim=2, dx=0.05), threads=1)
+    a.step(3)
+    arrays, attrs = a.checkpoint_state()
+    b = sphcore.Simulation(sphcore.scenes.dam_break(dim=2, dx=0.04), threads=1)
+    with pytest.raises(ValueError, match=r"checkpoint: its scene differs from this Simulation's in \['builder', "
+                                         r"'domain_hi', 'domain_lo', 'dx', 'h'\]"):
+        b.restore_state(arrays, attrs)
+    assert b.steps == 0
+    c = sphcore.Simulation(sphcore.scenes.dam_break(dim=2, dx=0.05, cfl=0.1), strategy="gather", threads=1)
+    c.restore_state(arrays, attrs)          # run settings and the strategy may differ
+    assert c.steps == 3
+
+
+@pytest.mark.parametrize("spoil, words", [
+    (lambda ar, at: ar.pop("x"), r"checkpoint: missing \['x'\]"),
+    (lambda ar, at: at.pop("time"), r"checkpoint: missing \['time'\]"),
+    (lambda ar, at: ar["x"].__setitem__((0, 0), np.nan), "checkpoint field x: holds NaN or Inf"),
+    (lambda ar, at: ar["id"].__setitem__(1, ar["id"][0]), r"checkpoint field id: must be distinct particle ids"),
+])
+def test_a_damaged_checkpoint_is_refused_by_name(spoil, words):
+    """restore_state({}, {}) was KeyError: 'x'; a NaN position ran to the next step's divergence check."""
+    a = sphcore.Simulation(sphcore.scenes.dam_break(dim=2, dx=0.05), threads=1)
+    a.step(2)
+    arrays, attrs = a.checkpoint_state()
+    spoil(arrays, attrs)
+    with pytest.raises(ValueError, match=words):
+        sphcore.Simulation(sphcore.scenes.dam_break(dim=2, dx=0.05), threads=1).restore_state(arrays, attrs)
+
+
+def test_replace_changes_fields_by_path_and_validates():
+    s = sphcore.scenes.dam_break(dim=2, dx=0.05)
+    r = s.replace({"physics.c0": 50.0, "run.cfl": 0.1, "physics.gravity.1": -5.0}, diagnostics=["front"])
+    assert (r.physics.c0, r.run.cfl, r.physics.gravity, r.diagnostics) == (50.0, 0.1, [0.0, -5.0], ["front"])
+    assert s.physics.c0 != 50.0 and s.physics.gravity == [0.0, -9.81]       # the original as it was
+    for changes, words in (({"Physics.c0": 1}, r"replace: 'Physics' is not a field; known there: \['builder'"),
+                           ({"physics.c00": 1}, r"replace: 'physics.c00' is not a field; known there: \['c0'"),
+                           ({"physics.c0": -1}, r"replace: physics.c0: Input should be greater than 0 \(got -1\)"),
+                           ({"physics.gravity.5": 1}, r"'5' is not an index of its list \(0..1\)"),
+                           ({"physics.c0.x": 1}, r"replace: physics.c0 is a value, not a section")):
+        with pytest.raises(ValueError, match=words):
+            s.replace(changes)
+
+
+def test_model_copy_refuses_a_mistyped_name_and_a_dict_for_a_model():
+    """model_copy(update={"Physics": ...}) was accepted and changed nothing; {"physics": {"c0": 50}} made a
+    whole Physics of defaults (the dam break lost its gravity) with a pydantic serialisation warning."""
+    s = sphcore.scenes.dam_break(dim=2, dx=0.05)
+    with pytest.raises(ValueError, match=r"Scene.model_copy\(update=\): 'Physics' is not a field"):
+        s.model_copy(update={"Physics": s.physics})
+    with pytest.raises(ValueError, match=r"would replace the whole Physics with an unchecked dict"):
+        s.model_copy(update={"physics": {"c0": 50}})
+    with pytest.raises(ValueError, match=r"Motion.model_copy\(update=\): 'amplitud' is not a field"):
+        sphcore.scenes.wave_tank(dim=2).motion[0].model_copy(update={"amplitud": 0.03})
+    assert s.model_copy(update={"physics": s.physics.model_copy(update={"c0": 50.0})}).physics.gravity == [0.0, -9.81]
+
+
+@pytest.mark.parametrize("make, words", [
+    (lambda: sphcore.Physics(c0=-1), r"^Physics: c0: Input should be greater than 0 \(got -1\)$"),
+    (lambda: sphcore.Run(cfl=0), r"^Run: cfl: Input should be greater than 0 \(got 0\)$"),
+    (lambda: setattr(sphcore.Run(), "cfl", -1), r"^Run: cfl: Input should be greater than 0 \(got -1\)$"),
+    (lambda: sphcore.scenes.dam_break(dim=2).with_run(cfl=-1), r"^with_run: cfl: Input should be greater than 0"),
+    (lambda: sphcore.Motion(select_lo=[0, 0], select_hi=[1, 1], direction=[1, 0]),
+     r"^Motion: law 'sine' needs amplitude and period$"),
+])
+def test_models_made_directly_say_what_is_wrong_in_one_line(make, words):
+    """Physics(c0=-1) was pydantic's several lines with a web address (the builders' and from_arrays'
+    errors were one line already); JSON validation keeps pydantic's located errors (the service's 422)."""
+    import pydantic
+
+    with pytest.raises(ValueError, match=words) as e:
+        make()
+    assert "\n" not in str(e.value) and "errors.pydantic.dev" not in str(e.value)
+    with pytest.raises(pydantic.ValidationError):
+        sphcore.Run.model_validate({"cfl": -1})
+
+
+@pytest.mark.parametrize("make, words", [
+    (lambda: sphcore.scenes.periodic_box(dim=2, n_side=3), r"n_side = 3: .* n_side >= 6"),     # was a length
+    (lambda: sphcore.scenes.periodic_box(dim=2, n_side=6, skin=0.2), r"n_side >= 7"),
+    (lambda: sphcore.scenes.dam_break(dim=2, dxx=0.1), r"unknown parameter\(s\) \['dxx'\]; known: \['a',"),
+])
+def test_builder_calls_name_the_parameter(make, words):
+    with pytest.raises(ValueError, match=words):
+        make()
+    sphcore.scenes.periodic_box(dim=2, n_side=6)
+
+
+@pytest.mark.parametrize("value", ["abc", -1, 2.5, True])
+def test_a_bad_thread_rule_is_refused_by_name(value):
+    sim = sphcore.Simulation(sphcore.scenes.dam_break(dim=2, dx=0.05), threads=1)
+    sim.min_particles_per_thread = value
+    with pytest.raises(ValueError, match=r"min_particles_per_thread must be a whole number >= 0"):
+        sim.step(1)
+    sim.min_particles_per_thread = 0
+    sim.step(1)

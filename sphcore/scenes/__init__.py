@@ -54,7 +54,7 @@ class Entry:
         try:
             model = self.params_model.model_validate(params)
         except pydantic.ValidationError as exc:
-            raise ValueError(f"builder.params: {params_message(exc)}") from None
+            raise ValueError(f"builder.params: {params_message(exc, sorted(self.params_model.model_fields))}") from None
         # the values as the model reads them ("0.02" -> 0.02, as a Scene's own fields are read): the checks,
         # the particle estimate and the build compared a string with a float (a TypeError naming no field)
         params = {k: getattr(model, k) for k in params}
@@ -66,15 +66,19 @@ class Entry:
         return params
 
 
-def params_message(exc: pydantic.ValidationError) -> str:
-    """``name: limit (got value)`` for each failing parameter (a union's alternatives joined by 'or')."""
+def params_message(exc: pydantic.ValidationError, known=None) -> str:
+    """``name: limit (got value)`` for each failing parameter (a union's alternatives joined by 'or'); an
+    unknown name with the ``known`` ones."""
     by_param: dict[str, list] = {}
     for e in exc.errors():
         by_param.setdefault(str(e["loc"][0]) if e.get("loc") else "", []).append(e)
     parts = []
     for name, errs in by_param.items():
         msgs = list(dict.fromkeys(e.get("msg", "").removeprefix("Value error, ") for e in errs))
-        got = "" if errs[0].get("type") == "extra_forbidden" else f" (got {errs[0].get('input')!r})"
+        if errs[0].get("type") == "extra_forbidden":     # (was pydantic's "Extra inputs are not permitted")
+            parts.append(f"{name}: not a parameter of this scene" + (f"; known: {known}" if known else ""))
+            continue
+        got = f" (got {errs[0].get('input')!r})"
         parts.append(f"{name}: {' or '.join(msgs)}{got}")
     return "; ".join(parts)
 
@@ -125,16 +129,23 @@ def register(make, particles, estimate, check=None):
     def checked(*args, **kwargs):
         named = sig.bind(*args, **kwargs).arguments
         run = named.pop(var_kw, {}) if var_kw else {}    # the Run fields: checked by Run itself
+        from ..scene import Run
+
+        unknown = sorted(set(run) - set(Run.model_fields))
+        if unknown:     # (a typo was "dxx: Extra inputs are not permitted", where build() lists the names)
+            known = sorted(set(model.model_fields) | set(Run.model_fields))
+            raise ValueError(f"scene {make.__name__!r}: unknown parameter(s) {unknown}; known: {known}")
         try:
             values = model.model_validate(named)
         except pydantic.ValidationError as exc:
-            raise ValueError(f"scene {make.__name__!r}: {params_message(exc)}") from None
+            known = sorted(set(model.model_fields) | (set(Run.model_fields) if var_kw else set()))
+            raise ValueError(f"scene {make.__name__!r}: {params_message(exc, known)}") from None
+        from ..scene import FieldError, field_message
+
         try:
             return make(**{k: getattr(values, k) for k in named}, **run)
-        except pydantic.ValidationError as exc:   # a Run field, or the Scene's own checks: one line, by name
-            from ..scene import validation_message
-
-            raise ValueError(f"scene {make.__name__!r}: {validation_message(exc)}") from None
+        except (pydantic.ValidationError, FieldError) as exc:   # a Run field, or the Scene's own checks: one
+            raise ValueError(f"scene {make.__name__!r}: {field_message(exc)}") from None   # line, by name
 
     entry = Entry(make.__name__, checked, particles, estimate, inspect.getdoc(make) or "", model, check)
     BUILDERS[entry.name] = entry
@@ -183,7 +194,7 @@ def from_arrays(x, v=None, rho=None, mass=None, kind=None, *, h, domain, periodi
     keep), about 390 B a particle on top of the run's arrays, for as long as the Scene or a Simulation of it
     lives; a builder scene stores only its parameters (the memory figures of docs/BENCHMARKS.md are theirs).
     """
-    from ..scene import Particles, Physics, Run, Scene, validation_message
+    from ..scene import FieldError, Particles, Physics, Run, Scene, field_message
 
     x = _numbers(x, "x")
     if x.ndim != 2 or x.shape[1] not in (2, 3):
@@ -248,8 +259,8 @@ def from_arrays(x, v=None, rho=None, mass=None, kind=None, *, h, domain, periodi
         physics = Physics(rho0=rho0, c0=c0, gamma=gamma, viscosity=mu_scalar, delta=delta, gravity=gravity)
         return Scene(name=name, dim=dim, domain_lo=lo, domain_hi=hi, periodic=periodic, h=h, dx=dx,
                      physics=physics, run=Run(**run), particles=particles)
-    except pydantic.ValidationError as exc:   # one line naming the field, as the builders' messages
-        raise ValueError(f"from_arrays: {validation_message(exc)}") from None
+    except (pydantic.ValidationError, FieldError) as exc:   # one line naming the field, as the builders'
+        raise ValueError(f"from_arrays: {field_message(exc)}") from None
 
 
 def _implied_dx(mass, rho, rho0, kinds, n, dim, h) -> float:

@@ -1,6 +1,8 @@
 """Lattice helpers shared by the scene builders."""
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -45,8 +47,24 @@ def count_tank_walls(inner_lo, inner_hi, dx, layers, open_top=True):
     return count_lattice(outer_lo, outer_hi, dx) - count_lattice(inner_lo, inner_hi, dx)
 
 
+def _positive(**values):
+    """Each value a finite number > 0, or a ValueError naming it (public helpers: wall_layers(h=-1) was -200)."""
+    for name, v in values.items():
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not (
+                math.isfinite(v) and v > 0):
+            raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+
+
 def hydrostatic_density(depth, rho0, c0, gamma, g):
-    """Tait-consistent density at a depth below a free surface: p = rho0 g depth."""
+    """Tait-consistent density at a depth [m] below a free surface: p = rho0 g depth.  ``depth`` may be an
+    array; a point above the surface (depth < 0) gets rho0.  rho0 and c0 must be > 0, gamma >= 1, g >= 0."""
+    _positive(rho0=rho0, c0=c0, gamma=gamma)
+    if gamma < 1:
+        raise ValueError(f"gamma must be >= 1 (Tait; the paper's 7), got {gamma!r}")
+    if g != 0:
+        _positive(g=g)
+    if not np.all(np.isfinite(depth)):
+        raise ValueError("depth must be finite")
     b = c0 * c0 * rho0 / gamma
     return rho0 * (1.0 + rho0 * g * np.maximum(depth, 0.0) / b) ** (1.0 / gamma)
 
@@ -88,7 +106,9 @@ def gravity_column(x, fluid, gravity, periodic=()):
 
 
 def wall_layers(h, dx):
-    """Layers of boundary particles so a fluid particle at the wall sees a full support (2h)."""
+    """Layers of boundary particles so a fluid particle at the wall sees a full support (2h): ceil(2h / dx),
+    for h and dx finite and > 0."""
+    _positive(h=h, dx=dx)
     return int(np.ceil(2.0 * h / dx))
 
 

@@ -2,6 +2,8 @@
 cube (square in 2D).  The benchmark's input (the yardstick's set-up); no walls, no gravity."""
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from . import register
@@ -17,6 +19,12 @@ def periodic_box(dim: Dim = 3, n_side: Count = 20, dx: Positive = 0.01, h_over_d
     from ..scene import Builder, Physics, Run, Scene
 
     L = n_side * dx
+    skin = float(run.get("skin", Run.model_fields["skin"].default) or 0.0)
+    need = math.ceil(4.0 * h_over_dx * (1.0 + skin) - 1e-9)    # the box's side >= 4h (1 + skin)
+    if n_side < need:
+        raise ValueError(f"scene 'periodic_box': n_side = {n_side}: the periodic box's side, n_side dx, must be at least 4h (1 + skin) "
+                         f"= {4.0 * h_over_dx * (1.0 + skin):.4g} dx at h/dx = {h_over_dx:g}, skin = {skin:g}: "
+                         f"n_side >= {need}")
     params = dict(dim=dim, n_side=n_side, dx=dx, h_over_dx=h_over_dx, jitter=jitter, v_scale=v_scale,
                   rho_jitter=rho_jitter, viscosity=viscosity, c0=c0, seed=seed)
     return Scene(name="periodic_box", dim=dim, domain_lo=[0.0] * dim, domain_hi=[L] * dim,
