@@ -720,6 +720,33 @@ class Scene(_Strict):
         except pydantic.ValidationError as exc:
             raise ValueError(f"replace: {validation_message(exc)}") from None
 
+    def save(self, path) -> None:
+        """Write the scene as JSON (what ``sphcore run scene.json``, the job service and ``Scene.read``
+        take).  The file is written whole or not at all."""
+        import os
+        from pathlib import Path
+
+        path = Path(path)
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(self.model_dump_json(indent=1) + "\n")
+        os.replace(tmp, path)
+
+    @classmethod
+    def read(cls, path) -> "Scene":
+        """A Scene from a JSON file (``Scene.save``; a results file holds its own: ``sphcore.load(f).scene``),
+        validated: a ValueError naming the file and the field."""
+        import pydantic
+        from pathlib import Path
+
+        try:
+            text = Path(path).read_text()
+        except OSError as exc:
+            raise ValueError(f"{path}: cannot be read ({exc.strerror or exc})") from None
+        try:
+            return cls.model_validate_json(text)
+        except pydantic.ValidationError as exc:
+            raise ValueError(f"{path}: {validation_message(exc)}") from None
+
     def with_run(self, **changes) -> "Scene":
         """A copy with run settings changed, validated: the Run fields, and the one scene rule a run
         setting enters (a periodic length of at least 4h(1 + skin))."""

@@ -324,9 +324,9 @@ class Simulation:
         self._warn_precision(arrays, scale)
         self._check_start(arrays)
         self._load_arrays(arrays)
-        self._check_dt_floor()
         self._setup_motion(arrays)
         self._setup_damping()
+        self._check_dt_floor()
         self._time = 0.0
         self._steps = 0
         self._dt = None
@@ -414,11 +414,18 @@ class Simulation:
         }
 
     # ------------------------------------------------------------------ prescribed wall motion
+    #: the adaptive step resolves a sinusoidal wall motion with at least this many steps a period (at a
+    #: period of 1e-4 s the acoustic step, 4e-4 s, sampled the piston 0.24 times a period: aliased); a
+    #: table's kinks need no resolving, the chord velocity lands on them
+    STEPS_PER_MOTION_PERIOD = 20
+
     def _setup_motion(self, a: dict):
         """The groups of scene.motion (Scene.check_motion: the wall particles that start in each box; a box
         without one, a particle in two groups, a law leaving the domain refused by name): their ids, start
         positions in the kernels' frame (relative to the domain's corner) and the law's unit vectors."""
         self._motion = []
+        periods = [m.period for m in self.scene.motion if m.law == "sine"]
+        self._motion_dt = min(periods) / self.STEPS_PER_MOTION_PERIOD if periods else math.inf
         d = self.dim
         x0 = np.asarray(a["x"], dtype=np.float64)
         for m, ids in zip(self.scene.motion, self._motion_ids):
@@ -547,6 +554,9 @@ class Simulation:
             nu = self._mu_max / ph.rho0
             limits.append((VISCOUS_DT_FACTOR * min(1.0, 4.0 * XI_3D / self.consts["xi4"]) * sc.h ** 2 / nu,
                            f"viscous limit, {VISCOUS_DT_FACTOR:g} h^2 / nu (nu = {nu:.3g} m^2/s)"))
+        if math.isfinite(self._motion_dt):
+            limits.append((self._motion_dt, f"motion limit, the shortest motion period / "
+                                            f"{self.STEPS_PER_MOTION_PERIOD}"))
         limit, what = min(limits)
         if run.dt_floor > limit:
             raise ValueError(f"run.dt_floor = {run.dt_floor:.3g} s is above the first step's {what} = {limit:.3g} "
@@ -1026,7 +1036,7 @@ class Simulation:
         if self.consts["viscous"] and self._mu_max > 0:   # (0 once every particle has left: no limit)
             nu_max = self._mu_max / ph.rho0
             dt = min(dt, VISCOUS_DT_FACTOR * min(1.0, 4.0 * XI_3D / self.consts["xi4"]) * h * h / nu_max)
-        return dt
+        return min(dt, self._motion_dt)
 
     def _check_health(self, st, dt):
         run = self.scene.run

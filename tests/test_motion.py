@@ -371,3 +371,25 @@ def test_sphcore_info_describes_a_tabled_motion(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "motion[0]: translate along [1.0, 0.0], table of 2 points over 0.1 s, s in [0, 0.05] m, peak rate 0.5 m/s" \
         in text, text
+
+
+def test_the_step_resolves_a_fast_motion():
+    """A piston of period 1e-4 s: the acoustic step (4e-4 s here) sampled it 0.24 times a period, so the
+    chord velocities aliased; the adaptive step is now at most period / 20, and the group still lands on
+    its law.  A table needs no such limit (its kinks are landed on exactly)."""
+    scene, wall = _block_and_wall()
+    m = sphcore.Motion(select_lo=[0.0, 0.15], select_hi=[0.4, 0.25], amplitude=1e-5, period=1e-4,
+                       direction=[1.0, 0.0])
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", sphcore.CompressibilityWarning)
+        sim = sphcore.Simulation(_with(scene, m), threads=1)
+        sim.step(40)
+    assert sim.dt == pytest.approx(1e-4 / 20, rel=1e-12)
+    assert np.abs(_walls(sim) - (wall + [m.coordinate(sim.time), 0.0])).max() < 1e-15
+    free = sphcore.Simulation(scene, threads=1)
+    free.step(1)
+    assert free.dt > 5 * 1e-4 / 20          # (without the motion the step is the acoustic one)
+    tab = sphcore.Simulation(_with(scene, _table(times=[0.0, 1e-4, 2e-4], values=[0.0, 1e-6, 0.0])), threads=1)
+    tab.step(1)
+    assert tab.dt == free.dt

@@ -804,3 +804,15 @@ def test_a_bad_thread_rule_is_refused_by_name(value):
         sim.step(1)
     sim.min_particles_per_thread = 0
     sim.step(1)
+
+
+def test_a_scene_saved_reads_back_equal_and_a_bad_file_is_named(tmp_path):
+    s = sphcore.scenes.wave_tank(dim=2, n=8, absorber=0.5).replace({"physics.c0": 20.0})
+    s.save(tmp_path / "s.json")
+    assert sphcore.Scene.read(tmp_path / "s.json") == s
+    assert not (tmp_path / "s.json.tmp").exists()
+    (tmp_path / "bad.json").write_text((tmp_path / "s.json").read_text().replace('"c0": 20.0', '"c0": -1'))
+    with pytest.raises(ValueError, match=r"bad.json: physics.c0: Input should be greater than 0 \(got -1"):
+        sphcore.Scene.read(tmp_path / "bad.json")
+    with pytest.raises(ValueError, match=r"none.json: cannot be read"):
+        sphcore.Scene.read(tmp_path / "none.json")
