@@ -22,7 +22,7 @@ except ImportError as _exc:   # the source tree, unbuilt, shadowing an installed
                       f"({_exc}): run from another directory to use the installed sphcore (`pip install .`), or "
                       f"build the tree in place: `pip install -e .` (or `python setup.py build_ext "
                       f"--inplace`)") from None
-from .scene import Damping, Motion, Physics, Run, Scene  # noqa: E402
+from .scene import Damping, FieldError, Motion, Physics, Run, Scene  # noqa: E402
 from .simulation import Cancelled, CompressibilityWarning, PrecisionWarning, Simulation, SimulationDiverged  # noqa: E402
 from .state import ParticleState  # noqa: E402
 
@@ -79,6 +79,6 @@ def build_info() -> dict:
             "simd_env_error": "; ".join(errors) or None}
 
 
-__all__ = ["Cancelled", "CheckpointError", "CompressibilityWarning", "Damping", "Motion", "ParticleState", "PrecisionWarning", "Physics", "ResultsFileError", "Run",
+__all__ = ["Cancelled", "CheckpointError", "CompressibilityWarning", "Damping", "FieldError", "Motion", "ParticleState", "PrecisionWarning", "Physics", "ResultsFileError", "Run",
            "Scene", "Simulation", "SimulationDiverged", "build_info", "effective_threads", "load", "openmp_info", "probe",
            "scenes", "__version__"]

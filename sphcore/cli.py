@@ -257,6 +257,10 @@ class _Progress:
             self.bar = None
 
 
+#: `sphcore info`'s word on an LZF file (sphcore.io.LZF_NOTE, shorter)
+LZF_TEXT = "readable with h5py (sphcore.load) only: not by ParaView/VTK's XDMF reader, HDFView, h5dump, C or MATLAB"
+
+
 def _threads_text(sim):
     text = f"{sim.threads} thread{'s' if sim.threads != 1 else ''}"
     if sim.threads_used != sim.threads:
@@ -290,8 +294,57 @@ def _summary(sim, out, wall, steps0, status):
         lines.append(f"  {_excluded_text(sim.n_excluded, sim.n_fluid_initial, sim.excluded['t'][0])}")
     if out:
         xmf = Path(out).with_suffix(".xmf")
-        lines.append(f"  results: {out}" + (f" (ParaView: {xmf})" if xmf.exists() else ""))
+        if not xmf.exists():
+            lines.append(f"  results: {out}")
+        elif _compression(out) == "lzf":   # (the sidecar points ParaView at datasets it cannot decompress)
+            lines.append(f"  results: {out} (XDMF sidecar {xmf}; LZF-compressed: readable with h5py only, not "
+                         f"in ParaView, HDFView or h5dump -- use --compress gzip for them)")
+        else:
+            lines.append(f"  results: {out} (ParaView: {xmf})")
     return "\n".join(lines)
+
+
+def _compression(path) -> str:
+    """The results file's compression attribute ('none', 'lzf', 'gzip:N'; 'none' if it cannot be read)."""
+    from .io import ResultsFileError, load
+
+    try:
+        return str(load(path).attrs.get("compression", "none"))
+    except (ResultsFileError, OSError):
+        return "none"
+
+
+def _interrupted_text(out, sim) -> str:
+    """What an interrupted run left in ``out``, read back from the file: a stop comes with a checkpoint (and a
+    stop frame, unless a grid frame holds the state already) at the step it stopped at, but a second Ctrl-C
+    while they were being written, or one that cut a step off half-way, skips them (it said "finalised"
+    with a checkpoint that was an older one)."""
+    import warnings as _w
+
+    from .io import CheckpointError, ResultsFileError, load, read_checkpoint
+
+    try:
+        with _w.catch_warnings():
+            _w.simplefilter("ignore")
+            attrs = read_checkpoint(out)[2]
+        ck = (int(attrs.get("steps", -1)), float(attrs.get("time", math.nan)))
+    except (CheckpointError, OSError, ValueError):
+        ck = None
+    try:
+        res = load(out)
+        framed = len(res) > 0 and int(res.steps[-1]) == sim.steps
+    except (ResultsFileError, OSError):
+        framed = False
+    if ck is not None and ck[0] == sim.steps:
+        return f"{out} finalised with a checkpoint at this step (continue with: sphcore run --resume {out})"
+    skipped = "its final checkpoint " + ("was" if framed else "and stop frame were")
+    why = ("the step under way was cut off half-way" if getattr(sim, "_mid_step", False)
+           else f"a second interrupt came before {'it was' if framed else 'they were'} written")
+    if ck is None:
+        return (f"{out} finalised, but {skipped} skipped ({why}): it holds no checkpoint, so it cannot be "
+                f"resumed; its frames are kept")
+    return (f"{out} finalised, but {skipped} skipped ({why}); its newest checkpoint is at step {ck[0]}, "
+            f"t = {ck[1]:.6g} s (continue with: sphcore run --resume {out}, which recomputes the steps after it)")
 
 
 def _picture(out) -> None:
@@ -419,14 +472,7 @@ def cmd_run(args) -> int:
         raise UsageError(f"{opt}: {exc}") from None
     except (KeyboardInterrupt, sphcore.Cancelled):
         bar.close()
-        from .io import CheckpointError, read_checkpoint
-
-        try:
-            read_checkpoint(out)
-            how = f"continue with: sphcore run --resume {out}"
-        except (CheckpointError, OSError, ValueError):
-            how = "no checkpoint was written, so it cannot be resumed; its frames are kept"
-        print(f"\nsphcore: interrupted at step {sim.steps}, t = {sim.time:.6g} s; {out} finalised ({how})",
+        print(f"\nsphcore: interrupted at step {sim.steps}, t = {sim.time:.6g} s; {_interrupted_text(out, sim)}",
               file=sys.stderr)
         code, status = EXIT_INTERRUPTED, "interrupted"
     finally:
@@ -513,8 +559,16 @@ def cmd_info(args) -> int:
     count = f"{s['n_particles']} particles"
     if s["excluded"] and len(res):
         count += f", {len(res[-1].id)} in the last frame"
+    if s.get("n_fluid") is not None:
+        count += f", {s['n_fluid']} fluid"
+    threads = s["threads"]
     print(f"{s['path']}: {s['scene']} ({s['dim']}D, {count}), {s['strategy']}/{s['precision']}, "
-          f"{s['threads']} threads{_used(s)}, sphcore {s['version']}")
+          f"{threads} thread{'' if threads == 1 else 's'}{_used(s)}, sphcore {s['version']}")
+    if s.get("h") is not None:
+        print(f"  h = {s['h']:.6g} m, dx = {s['dx']:.6g} m, c0 = {s['c0']:.6g} m/s, rho0 = {s['rho0']:.6g} kg/m^3; "
+              f"{s['integrator'] or '?'} integrator; a frame every {s['every']:.6g} s to t_end = {s['t_end']:.6g} s")
+    comp = s.get("compression") or "none"
+    print(f"  compression: {comp}" + (f" ({LZF_TEXT})" if comp == "lzf" else ""))
     status = s["status"]
     if status == "running":
         status += " (not finalised: the writer was killed or is still running)"
@@ -527,7 +581,12 @@ def cmd_info(args) -> int:
     if s["checkpoints"]:
         print("  checkpoints: " + ", ".join(f"step {c['step']} (t = {c['time']:.6g})" for c in s["checkpoints"]))
     if s["resumes"]:
-        print("  resumed at steps: " + ", ".join(str(r["step"]) for r in s["resumes"]))
+        def resumed(r):   # (a resume into a new file names its source: its first frame repeats that state)
+            src = r.get("from")
+            return str(r["step"]) + (f" (from {src}: frame 0, flagged resume_start, is that file's state)" if src
+                                     else "")
+
+        print("  resumed at steps: " + ", ".join(resumed(r) for r in s["resumes"]))
     if s["excluded"]:
         print(f"  {_excluded_text(s['excluded'], int(res.attrs.get('n_fluid', 0)), s['excluded_first_t'])}")
     try:
@@ -657,13 +716,17 @@ def cmd_probe(args) -> int:
             if msg.startswith(arr):
                 msg = opt + msg[len(arr):]
         raise UsageError(msg) from None
-    cols = ["t"] + column_names(dim, points, fields, heights)
+    # CSV: names without commas (numpy.genfromtxt(names=True) reads no quoted field: "p@(0.1,0.05)" made 9
+    # columns of 5), locations and values as the shortest text that reads back as the same float64 (%.9g and
+    # :g did not), and each frame's flags: a diverged run's last (diagnostic) frame, a cancel's stop frame
+    cols = ["t"] + column_names(dim, points, fields, heights, sep=";")
     data = table(s, dim, fields, has_points=points is not None, has_heights=heights is not None)
+    flags = [(int(fr.diagnostic), int(fr.stop)) for fr in res]
     out = open(args.output, "w") if args.output else sys.stdout
     try:
-        out.write(",".join(f'"{c}"' if "," in c else c for c in cols) + "\n")
-        for row in data:
-            out.write(",".join(f"{v:.9g}" for v in row) + "\n")
+        out.write(",".join(cols + ["diagnostic", "stop"]) + "\n")
+        for row, (diag, stop) in zip(data, flags):
+            out.write(",".join(repr(float(v)) for v in row) + f",{diag},{stop}\n")
     finally:
         if args.output:
             out.close()
@@ -747,7 +810,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("-o", "--output", help="results file (default <scene>.h5; with --resume the resumed file)")
     r.add_argument("--resume", metavar="OUT.H5", help="continue from the last checkpoint in this file")
     r.add_argument("--checkpoint-every", type=int, metavar="K", help="write a restart checkpoint every K steps")
-    r.add_argument("--compress", metavar="gzip[:N]|lzf", help="compress the datasets")
+    r.add_argument("--compress", metavar="gzip[:N]|lzf",
+                   help="compress the datasets: gzip (level N 0..9, default 4) is read by every HDF5 reader; "
+                        "lzf is faster but readable with h5py (sphcore.load) only -- ParaView/VTK's XDMF reader, "
+                        "HDFView, h5dump and C or MATLAB readers cannot open it")
     r.add_argument("--no-plot", action="store_true", help="do not write <out>.png")
     r.add_argument("-q", "--quiet", action="store_true", help="no progress output")
     r.set_defaults(func=cmd_run)
@@ -759,7 +825,9 @@ def build_parser() -> argparse.ArgumentParser:
     i = sub.add_parser("info", help="summary of a results file (without one: build information)")
     i.add_argument("file", nargs="?")
     i.add_argument("--json", action="store_true")
-    i.add_argument("--xdmf", action="store_true", help="(re)write the XDMF sidecar, e.g. after a crash")
+    i.add_argument("--xdmf", action="store_true",
+                   help="(re)write the XDMF sidecar, e.g. after a crash, or for the frames so far of a file a run "
+                        "is still writing (read without locking, as sphcore.load reads it)")
     i.set_defaults(func=cmd_info)
 
     pl = sub.add_parser("plot", help="picture of a frame (or of the diagnostics with --series)")
@@ -782,7 +850,11 @@ def build_parser() -> argparse.ArgumentParser:
                         description="CSV columns, SI units: t [s]; p [Pa] (relative to the rho0 state: 0 on a free "
                                     "surface); rho [kg/m^3]; v_x, v_y, v_z [m/s]; support, the kernel sum (no unit; "
                                     "~1 in the fluid, 0 in air, where the values are NaN); height [m] (the free "
-                                    "surface's vertical coordinate). Gauge locations (--at, --height) in m.")
+                                    "surface's vertical coordinate). Gauge locations (--at, --height) in m. A "
+                                    "column is named QUANTITY@(X;Y[;Z]), the gauge's coordinates as given, joined "
+                                    "by ';' (no comma: numpy.genfromtxt(names=True) reads it); the last two "
+                                    "columns, diagnostic and stop, are 1 on a diverged run's last frame and on a "
+                                    "cancel's stop frame, else 0. Values read back as the same float64.")
     pr.add_argument("file")
     pr.add_argument("--at", action="append", default=[], metavar="X,Y[,Z]",
                     help="a point gauge (repeat for more); reads --field by SPH interpolation of the fluid "

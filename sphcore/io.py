@@ -6,24 +6,38 @@ Layout of ``out.h5``::
                            n_particles and n_fluid (at the start), strategy, precision, integrator,
                            threads (and threads_used: fewer for a small run),
                            provenance (JSON), status, reason, created, finished, steps, time, frames,
-                           resumes (JSON list), compression (of the datasets written last: a resume
+                           resumes (JSON list: step, time, threads, at; a resume into a new file also "from",
+                           the source's absolute path), compression (of the datasets written last: a resume
                            keeps it unless given another, which it records)
     /frames/000000/        one group per output frame ("%06d", numeric order); attrs time [s], step, hash
                            (sha256), diagnostic (the last state of a diverged run), stop (a cancel's state,
-                           off the output grid: a resume drops it)
+                           off the output grid: a resume drops it), resume_start (only in the first frame of
+                           a resume into a new file: the checkpoint's state, which the source file holds
+                           already -- as its stop frame, as a grid frame, or not at all when the checkpoint
+                           fell between frames -- so a concatenation leaves it out)
         x (N, dim) float64 absolute positions [m]; v (N, dim) [m/s], rho (N,) [kg/m^3], p (N,) [Pa] in the
         run precision; kind (N,) int8 (0 fluid, 1 wall); id (N,) int64 -- all in input (id) order (fewer
         rows than n_particles, and gaps in id, after particles were excluded)
     /diagnostics/<col>     1-D series, resizable, attr per = "step" or "frame": per step t [s], dt [s], step,
-                           ke [J], vmax [m/s], rho_min, rho_max [kg/m^3] (NaN with no fluid left)[, front [m]]
-                           [, e_internal, e_potential, e_total [J]]; per frame frame_t, frame_step,
-                           wall_penetrations (fluid particles closer than dx/2 to a wall particle)
+                           ke [E], vmax [m/s], rho_min, rho_max [kg/m^3] (NaN with no fluid left)[, front [m]]
+                           [, e_internal, e_potential, e_total [E]]; per frame frame_t, frame_step,
+                           wall_penetrations (fluid particles closer than dx/2 to a wall particle).
+                           A per-step row describes the state at its t, after `step` steps (the frame of
+                           that step has the same ke), and dt is the step taken from there -- except front,
+                           recorded after that step: the state at t + dt, step + 1 (attr time = "t + dt")
     /timings               attrs: seconds per module (neighbour, interaction, update, output)
     /checkpoints/000000/   the arrays of Simulation.checkpoint_state(), its attrs, and a sha256 checksum
     /excluded/             fluid particles removed after leaving the domain (run.max_out_fraction), one row
                            each: id, step, t, x (k, dim), v (k, dim) at removal; absent when none left
     /xdmf/connectivity     (N, 1) int64 0..N-1, the Polyvertex topology the sidecar points at (and
                            connectivity_<n> for frames of n < N particles, after exclusions)
+
+Units are SI, and every dataset of a physical quantity the writer creates says its own in an attribute
+``units`` ("m", "m/s", "kg/m^3", "Pa", "s", "J" or "J/m"; counts, kind and id have none).  In 2D a particle
+stands for a column of unit depth: its mass rho dx^2 is in kg per metre of depth, so the energies ([E]
+above: ke, e_internal, e_potential, e_total) are in J/m in 2D and J in 3D; densities and pressures are the
+same in both.  e_potential is measured from the domain's lower corner (-sum m g . (x - domain_lo), see
+Simulation.energy), not from the origin.
 
 Crash safety: the file uses the HDF5 default (earliest) format -- with ``libver="latest"`` a file whose
 writer was killed refuses to open ("file is already open for write ... h5clear") -- and it is flushed
@@ -33,15 +47,24 @@ without a gap in the series.  Reading a file while a run writes it is not safe (
 may fail, with ResultsFileError; the writer is not harmed.
 Space freed by deleting an old checkpoint is flushed out of the metadata at once, before anything
 new can reuse it.
+The XDMF sidecar is written when the writer closes the file; a killed run has none (``sphcore info --xdmf``
+writes it, also for a file a run is still writing: the frames complete so far).  It is not refreshed at
+every frame: each rewrite walks every frame group (1.3 s for a 1,000-frame file on the development host), so
+a run's sidecars would cost the square of its frame count (10 min over those 1,000 frames), and a reader of
+stock HDF5 (ParaView) cannot open a file a run holds open anyway (the writer's lock).
 
 Compression: ``ResultWriter(..., compression="gzip")`` / ``"gzip:4"`` / ``"lzf"``, or the environment
-variable ``SPHCORE_COMPRESSION`` (what the CLI's ``--compress`` sets).
+variable ``SPHCORE_COMPRESSION`` (what the CLI's ``--compress`` sets).  gzip (deflate) is in every HDF5
+build; LZF is h5py's own filter, which stock HDF5 does not have: an LZF file is readable with h5py
+(sphcore.load, Python) only -- not by ParaView / VTK's XDMF reader, HDFView, h5dump, or C, Fortran and
+MATLAB readers (see LZF_NOTE).
 """
 from __future__ import annotations
 
 import contextlib
 import hashlib
 import json
+import math
 import os
 import platform
 import signal
@@ -65,6 +88,37 @@ STATUSES = ("running", "done", "diverged", "cancelled", "failed", "checkpoint")
 KEEP_CHECKPOINTS = 2
 COMPRESSION_ENV = "SPHCORE_COMPRESSION"
 FINAL_CHECKPOINT_ENV = "SPHCORE_FINAL_CHECKPOINT"
+#: what an LZF file means for its readers (the CLI's --compress help, its closing line and `sphcore info`)
+LZF_NOTE = ("LZF is h5py's own filter: only h5py (sphcore.load, Python) reads LZF datasets -- ParaView / VTK's "
+            "XDMF reader, HDFView, h5dump and C, Fortran or MATLAB readers cannot (use gzip for them)")
+
+#: the ``units`` attribute of each dataset of a physical quantity ("E": energy, J in 3D and J per metre of
+#: depth in 2D, where a particle's mass rho dx^2 is per metre of depth); counts, kind and id have none
+_UNITS = {"x": "m", "v": "m/s", "rho": "kg/m^3", "p": "Pa", "t": "s", "dt": "s", "ke": "E", "vmax": "m/s",
+          "rho_min": "kg/m^3", "rho_max": "kg/m^3", "front": "m", "e_internal": "E", "e_potential": "E",
+          "e_total": "E", "frame_t": "s"}
+
+
+def units(name: str, dim: int) -> Optional[str]:
+    """The SI unit of a frame field or a diagnostics column (None: a count, kind, id, or a column not known
+    here): energies are J in 3D and J/m (per metre of depth) in 2D."""
+    u = _UNITS.get(name)
+    if u == "E":
+        return "J" if int(dim) == 3 else "J/m"
+    return u
+
+
+def _series_attrs(col: str, per: str, dim: int) -> dict:
+    """The attributes of a /diagnostics dataset: per, units, and when a column is not of its row's state."""
+    a = {"per": per}
+    u = units(col, dim)
+    if u is not None:
+        a["units"] = u
+    if col == "front":   # (Simulation records it after the step; the row's other columns are before it)
+        a["time"] = "t + dt"
+        a["about"] = ("the fluid's largest x after the row's step: the state at t + dt (step + 1), one step after "
+                      "the row's other columns")
+    return a
 
 
 class CheckpointError(RuntimeError):
@@ -101,6 +155,12 @@ def check_writable(path, name: str = "output", special: bool = False, results: b
     # a FIFO blocks, or ends its reader's input; creating through a link would leave its target behind)
     if os.path.exists(p) and not os.path.isfile(p) and not special:
         raise ValueError(f"{name} {path}: not a regular file (a FIFO or a device): give a file's path")
+    if results:
+        for target, what in ((p, "a sphcore results file"), (p.with_suffix(".xmf"), "a sphcore XDMF sidecar")):
+            other = _foreign(target, sidecar=target is not p)
+            if other:    # (a user's CSV, script or own HDF5 was replaced without a word, and the .xmf beside it)
+                raise ResultsFileError(f"{name} {path}: {target} exists and is not {what} ({other}); sphcore "
+                                       f"writes over only its own kind of file: remove it or give another path")
     try:
         if not os.path.lexists(p):
             fd = os.open(p, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
@@ -114,6 +174,31 @@ def check_writable(path, name: str = "output", special: bool = False, results: b
     except OSError as exc:
         raise ValueError(f"{name} {path}: cannot be written ({exc.strerror or exc})") from None
     return str(path)
+
+
+def _foreign(path: Path, sidecar: bool) -> Optional[str]:
+    """What ``path`` is, when it is a non-empty file a run must not replace -- not a sphcore results file
+    (``sidecar``: not an XDMF file of sphcore's layout) --, else None (no file, an empty one, or ours)."""
+    try:
+        if not path.is_file() or path.stat().st_size == 0:
+            return None
+        with open(path, "rb") as fh:
+            head = fh.read(4096)
+    except OSError:
+        return None             # (unreadable: the writability check names it)
+    if sidecar:
+        ours = head.lstrip().startswith(b"<?xml") and b"<Xdmf" in head and b'Name="particles"' in head
+        return None if ours else "not an XDMF file of sphcore's"
+    if not head.startswith(b"\x89HDF\r\n\x1a\n"):
+        return "not an HDF5 file"
+    try:
+        with h5py.File(str(path), "r") as f:
+            fmt = f.attrs.get("format")
+    except OSError as exc:
+        if _is_lock_error(exc):
+            return None   # (a process writes it: the writer's own check names that, ResultWriter._check_not_locked)
+        return "an HDF5 file that cannot be read"
+    return None if fmt == FORMAT else "an HDF5 file without sphcore's format attribute"
 
 
 # ---------------------------------------------------------------------------------------------- helpers
@@ -225,11 +310,15 @@ def _compression_name(comp: dict) -> str:
     return "lzf" if comp["compression"] == "lzf" else f"gzip:{comp['compression_opts']}"
 
 
-def _create(group, name, data, comp: dict):
+def _create(group, name, data, comp: dict, unit: Optional[str] = None):
     data = np.ascontiguousarray(data)
     if comp and data.size:
-        return group.create_dataset(name, data=data, chunks=data.shape, **comp)
-    return group.create_dataset(name, data=data)
+        ds = group.create_dataset(name, data=data, chunks=data.shape, **comp)
+    else:
+        ds = group.create_dataset(name, data=data)
+    if unit is not None:
+        ds.attrs["units"] = unit
+    return ds
 
 
 @contextlib.contextmanager
@@ -522,6 +611,7 @@ class ResultWriter:
         self._diag_sim = {}       # rows of sim.diagnostics already written, per column
         self._timings_base = {k: 0.0 for k in MODULES}
         self._excl_sim = 0        # rows of sim.excluded already in the file
+        self._resume_start = False    # the next frame is a new file's first of a resume (its checkpoint's state)
         if append:
             self.f = self._open(self.path, "a")
             try:
@@ -541,8 +631,13 @@ class ResultWriter:
             _init_file_attrs(self.f, sim, "running")
             src = getattr(sim, "resumed_from", None)
             if src is not None:   # a resume into a new file: its frames start at the checkpoint; say from where
+                # (absolute: the path as given named another file from any other directory)
                 self.f.attrs["resumes"] = json.dumps([{"step": int(sim.steps), "time": float(sim.time),
-                                                       "threads": int(sim.threads), "at": _now(), "from": str(src)}])
+                                                       "threads": int(sim.threads), "at": _now(),
+                                                       "from": os.path.abspath(str(src))}])
+                # its first frame is the checkpoint's state, which the source holds already (as its stop frame,
+                # or a grid frame): flagged, or a concatenation of the two files held it twice
+                self._resume_start = True
             self.f.attrs["compression"] = _compression_name(self.comp)
             self.f.create_group("frames")
             self.f.create_group("diagnostics")
@@ -563,7 +658,7 @@ class ResultWriter:
             if _is_lock_error(exc):
                 raise ResultsFileError(f"{path}: open in another process that writes it (a run or a resume "
                                        f"still going?); wait for it to end, or write to another file") from None
-            # not HDF5, or damaged: mode "w" replaces it, as it replaces any earlier results
+            # not HDF5, or damaged: check_writable refused it already unless it is an empty or a results file
 
     @staticmethod
     def _open(path, mode):
@@ -573,6 +668,10 @@ class ResultWriter:
             if _is_lock_error(exc):
                 raise ResultsFileError(f"{path}: open in another process that writes it (a run or a resume "
                                        f"still going?); wait for it to end, or write to another file") from None
+            if "already open" in str(exc).lower():   # (this process: h5py's raw "unable to truncate a file
+                # which is already open" for two Simulations in two threads writing one file)
+                raise ResultsFileError(f"{path}: open in this process (another Simulation's run writes it, or "
+                                       f"an h5py handle holds it); write to another file") from None
             raise
 
     @classmethod
@@ -645,7 +744,8 @@ class ResultWriter:
                 data = ds[:m]
                 del dg[col]
                 ds = dg.create_dataset(col, data=data, maxshape=(None,), chunks=(1024,))
-                ds.attrs["per"] = per
+                for k, v in _series_attrs(col, per, int(f.attrs["dim"])).items():
+                    ds.attrs[k] = v
             n_in = len(frames_mem.get(col, ())) if per == "frame" else min(step_in, len(cols_mem.get(col, ())))
             self._diag_base[col] = m - n_in      # (negative when some of them are not this file's: skipped)
             self._diag_sim[col] = n_in
@@ -695,17 +795,20 @@ class ResultWriter:
             self.f.flush()
         g = frames.create_group(name)
         for k in FIELDS:
-            _create(g, k, fields[k], self.comp)
+            _create(g, k, fields[k], self.comp, units(k, sim.dim))
         g.attrs["time"] = float(sim.time)
         g.attrs["step"] = int(sim.steps)
         g.attrs["diagnostic"] = bool(diagnostic)
         g.attrs["stop"] = bool(stop)
+        if self._resume_start and self.frames_written == 0:
+            g.attrs["resume_start"] = True
         g.attrs["hash"] = frame_hash(fields, sim.time, sim.steps)
         conn = _connectivity_name(sim.n, int(self.f.attrs["n_particles"]))
         if conn not in self.f.get("xdmf", {}):
             self.f.require_group("xdmf").create_dataset(
                 conn, data=np.arange(sim.n, dtype=np.int64).reshape(-1, 1))
         self.frames_written += 1
+        self._resume_start = False
         self.last_frame_step = int(sim.steps)
         self.f.flush()
         self._write_series(sim)
@@ -740,7 +843,8 @@ class ResultWriter:
             if col not in dg:
                 ds = dg.create_dataset(col, shape=(max(base, 0),), maxshape=(None,), chunks=(1024,),
                                        dtype=np.int64 if new.dtype.kind in "iub" else np.float64)
-                ds.attrs["per"] = "frame" if col in per_frame else "step"
+                for k, v in _series_attrs(col, "frame" if col in per_frame else "step", sim.dim).items():
+                    ds.attrs[k] = v
             ds = dg[col]
             ds.resize((base + len(rows),))
             ds[base + done:] = new
@@ -763,8 +867,10 @@ class ResultWriter:
                "v": np.asarray(ex["v"][self._excl_sim:], np.float64).reshape(-1, d)}
         for col, data in new.items():
             if col not in eg:
-                eg.create_dataset(col, shape=(0,) + data.shape[1:], maxshape=(None,) + data.shape[1:],
-                                  chunks=(256,) + data.shape[1:], dtype=data.dtype)
+                ds = eg.create_dataset(col, shape=(0,) + data.shape[1:], maxshape=(None,) + data.shape[1:],
+                                       chunks=(256,) + data.shape[1:], dtype=data.dtype)
+                if units(col, d) is not None:
+                    ds.attrs["units"] = units(col, d)
             ds = eg[col]
             m = ds.shape[0]
             ds.resize((m + len(data),) + data.shape[1:])
@@ -864,7 +970,10 @@ def _data_item(parent, h5name, path, ds):
 
 def write_xdmf(path, xmf_path=None) -> Path:
     """Write the XDMF 3 sidecar (``out.h5`` -> ``out.xmf``): a temporal collection of Polyvertex grids,
-    one per frame, whose geometry and attributes point at the HDF5 datasets.  Written atomically."""
+    one per frame, whose geometry and attributes point at the HDF5 datasets.  Written atomically.
+    The file is read as sphcore.load reads it: one a run is still writing (whose lock refused a plain open)
+    without locking, its frames cut off mid-write (no hash yet) left out; such a read may meet half-written
+    metadata and fail (ResultsFileError: try again, or once the run has ended, which rewrites the sidecar)."""
     path = Path(path)
     xmf = _xmf_path(path) if xmf_path is None else Path(xmf_path)
     rel = os.path.relpath(path.resolve(), xmf.resolve().parent)
@@ -874,13 +983,13 @@ def write_xdmf(path, xmf_path=None) -> Path:
     root = ET.Element("Xdmf", Version="3.0")
     dom = ET.SubElement(root, "Domain")
     coll = ET.SubElement(dom, "Grid", Name="particles", GridType="Collection", CollectionType="Temporal")
-    with h5py.File(path, "r") as f:
+    with _reading(path) as f:
         dim = int(f.attrs["dim"])
         frames = f.get("frames")
         n0 = int(f.attrs.get("n_particles", 0))
         for name in _sorted_groups(frames):
             g = frames[name]
-            if "x" not in g:
+            if "x" not in g or "hash" not in g.attrs:   # (a frame cut off mid-write: its hash goes last)
                 continue
             n = g["x"].shape[0]
             grid = ET.SubElement(coll, "Grid", Name=f"frame_{name}", GridType="Uniform")
@@ -900,12 +1009,18 @@ def write_xdmf(path, xmf_path=None) -> Path:
                                     AttributeType="Vector" if ds.ndim == 2 else "Scalar")
                 _data_item(att, rel, f"/frames/{name}/{fld}", ds)
     ET.indent(root)
-    tmp = xmf.with_name(xmf.name + ".tmp")
-    with open(tmp, "w") as fh:
-        fh.write('<?xml version="1.0" ?>\n')
-        fh.write(ET.tostring(root, encoding="unicode"))
-        fh.write("\n")
-    os.replace(tmp, xmf)
+    # (a name of this process's own: `sphcore info --xdmf` and the run's writer may write it at once)
+    tmp = xmf.with_name(f"{xmf.stem}.{os.getpid()}.xmf.tmp")
+    try:
+        with open(tmp, "w") as fh:
+            fh.write('<?xml version="1.0" ?>\n')
+            fh.write(ET.tostring(root, encoding="unicode"))
+            fh.write("\n")
+        os.replace(tmp, xmf)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.remove(tmp)
+        raise
     return xmf
 
 
@@ -913,13 +1028,16 @@ def write_xdmf(path, xmf_path=None) -> Path:
 class Frame:
     """One output frame; the fields (x, v, rho, p, kind, id) are read from disk on first access."""
 
-    __slots__ = ("_path", "_group", "index", "time", "step", "hash", "diagnostic", "stop", "_cache")
+    __slots__ = ("_path", "_group", "index", "time", "step", "hash", "diagnostic", "stop", "resume_start", "_cache")
 
-    def __init__(self, path, group, index, time, step, hash, diagnostic, stop=False):
+    def __init__(self, path, group, index, time, step, hash, diagnostic, stop=False, resume_start=False):
         self._path, self._group, self.index = path, group, index
         self.time, self.step, self.hash, self.diagnostic = time, step, hash, diagnostic
         #: a cancelled run's last state, off the output grid (a resume drops it); diagnostic: a diverged run's
         self.stop = stop
+        #: the first frame of a resume into a new file: the checkpoint's state, which the source file holds
+        #: already (its stop frame or a grid frame) -- leave it out when joining the two files
+        self.resume_start = resume_start
         self._cache = {}
 
     def _group_checked(self, f):
@@ -938,7 +1056,9 @@ class Frame:
                 with _reading(object.__getattribute__(self, "_path")) as f:
                     cache[name] = self._group_checked(f)[name][()]
             return cache[name]
-        raise AttributeError(name)
+        raise AttributeError(f"Frame has no attribute {name!r}: a frame has the fields {', '.join(FIELDS)} (read "
+                             f"from disk), time [s], step, index, hash, diagnostic, stop and resume_start; masses "
+                             f"are Result.initial_mass()")
 
     def fields(self) -> dict:
         """All fields at once (one file open)."""
@@ -956,12 +1076,15 @@ class Frame:
 
     def __repr__(self):
         return (f"<Frame {self.index} step={self.step} t={self.time:.6g}{' diagnostic' if self.diagnostic else ''}"
-                f"{' stop' if self.stop else ''}>")
+                f"{' stop' if self.stop else ''}{' resume_start' if self.resume_start else ''}>")
 
 
 class Result:
     """A results file opened for reading.  Small metadata is read at once; frames, diagnostics and
-    checkpoints stay on disk until asked for.  The file is not held open between accesses."""
+    checkpoints stay on disk until asked for.  The file is not held open between accesses (``with
+    sphcore.load(p) as res`` and ``res.close()`` work as with h5py, and release nothing).  ``res[k]`` a frame,
+    ``res[a:b]`` / ``res[[i, j]]`` a list of them, ``res.at(t)`` the frame nearest a time.  A read after another
+    run rewrote the file (a frame's fields, the diagnostics, the excluded rows) is a ResultsFileError."""
 
     def __init__(self, path):
         self.path = str(path)
@@ -993,7 +1116,8 @@ class Result:
                 if "hash" not in a:   # a frame cut off mid-write
                     continue
                 self._frames.append((f"/frames/{name}", float(a["time"]), int(a["step"]), _plain(a["hash"]),
-                                     bool(a.get("diagnostic", False)), bool(a.get("stop", False))))
+                                     bool(a.get("diagnostic", False)), bool(a.get("stop", False)),
+                                     bool(a.get("resume_start", False))))
             tg = f.get("timings")
             self.timings = {k: float(v) for k, v in tg.attrs.items()} if tg is not None else {}
             cps = f.get("checkpoints")
@@ -1040,10 +1164,30 @@ class Result:
                 raise ResultsFileError(f"{self.path}: attribute 'scene_json' is not a valid scene ({why})") from None
         return self._scene
 
+    def _check_same_run(self, f, what: str):
+        """The file ``f`` still holds the run this Result was opened on: its ``created`` stamp and its last frame
+        (the frames' own check: that frame's hash) are the ones load() read.  A file rewritten by another run
+        since served that run's series under this Result's frames and times (a frame read was refused, the
+        diagnostics and excluded rows were not).  A run that appends (a resume) keeps both, unless it
+        recomputed that frame."""
+        created = self.attrs.get("created")
+        now = _plain(f.attrs.get("created"))
+        changed = created is not None and now != created
+        if not changed and self._frames:
+            group, *_rest = self._frames[-1]
+            g = f.get(group)
+            changed = g is None or _plain(g.attrs.get("hash")) != self.hashes[-1]
+        if changed:
+            raise ResultsFileError(f"{self.path}: changed on disk since the file was opened (rewritten by another "
+                                   f"run?), so its {what} are not this Result's frames'; load() it again")
+
     @property
     def diagnostics(self) -> dict:
+        """The /diagnostics series as arrays (see the module docstring: a row's front is one step later than
+        its other columns); read once, then kept.  ResultsFileError if the file changed since load()."""
         if self._diagnostics is None:
             with _reading(self.path) as f:
+                self._check_same_run(f, "diagnostics")
                 dg = f.get("diagnostics")
                 self._diagnostics = {k: dg[k][()] for k in dg.keys()} if dg is not None else {}
         return self._diagnostics
@@ -1058,6 +1202,7 @@ class Result:
             raise ResultsFileError(f"{self.path}: attribute 'dim' is {self.dim!r}, not 2 or 3 (a damaged file)")
         d = int(self.dim)
         with _reading(self.path) as f:
+            self._check_same_run(f, "excluded particles")
             eg = f.get("excluded")
             if eg is not None and "id" in eg:
                 return {k: eg[k][()] for k in ("id", "step", "t", "x", "v")}
@@ -1090,14 +1235,39 @@ class Result:
         if not -n <= k < n:
             raise IndexError(f"frame {k} out of range: the file has {n} frames")
         k %= n
-        group, t, s, h, diag, stop = self._frames[k]
-        return Frame(self.path, group, k, t, s, h, diag, stop)
+        group, t, s, h, diag, stop, start = self._frames[k]
+        return Frame(self.path, group, k, t, s, h, diag, stop, start)
 
     def __getitem__(self, k):
-        """``result[k]`` one frame (negative counts from the end); ``result[a:b:c]`` a list of frames."""
+        """``result[k]`` one frame (negative counts from the end); ``result[a:b:c]``, ``result[[1, 2]]`` or
+        ``result[np.array([...])]`` (integers; probe's ``frames`` takes the same) a list of frames."""
         if isinstance(k, slice):
             return [self.frame(i) for i in range(*k.indices(len(self)))]
+        if isinstance(k, (list, tuple)) or (isinstance(k, np.ndarray) and k.ndim == 1):
+            items = list(k)
+            for i in items:   # (each checked before any Frame is made: a bool mask is not an index list)
+                if isinstance(i, (bool, np.bool_)) or not isinstance(i, (int, np.integer)):
+                    raise TypeError(f"frame indices must be ints, got {type(i).__name__} {i!r} in the list")
+            return [self.frame(i) for i in items]
         return self.frame(k)
+
+    def at(self, t: float) -> Frame:
+        """The frame nearest to time ``t`` [s] (the earlier one of two equally near): frame times sit just off the
+        output grid (0.100019, not 0.1), which an exact lookup would miss.  ValueError for a t that is not a
+        finite number or lies outside the file's frames, t_first .. t_last (by more than half the largest gap
+        between two frames); IndexError for a file without frames."""
+        n = len(self)
+        if n == 0:
+            raise IndexError(f"{self.path}: the file holds no frames")
+        if isinstance(t, (bool, np.bool_)) or not isinstance(t, (int, float, np.integer, np.floating)):
+            raise ValueError(f"t must be a time in s, got {type(t).__name__} {t!r}")
+        t = float(t)
+        lo, hi = float(self.times[0]), float(self.times[-1])
+        slack = 0.5 * float(np.max(np.diff(self.times))) if n > 1 else 0.0
+        if not (math.isfinite(t) and lo - slack <= t <= hi + slack):
+            raise ValueError(f"t = {t!r} s is outside the file's frames: t = {lo:.6g} .. {hi:.6g} s ({n} frame"
+                             f"{'s' if n != 1 else ''})")
+        return self.frame(int(np.argmin(np.abs(self.times - t))))
 
     def __iter__(self):
         return (self.frame(k) for k in range(len(self)))
@@ -1119,8 +1289,23 @@ class Result:
             "timings": self.timings, "version": self.version, "created": self.attrs.get("created"),
             "finished": self.attrs.get("finished"), "resumes": self.resumes,
             "cpu": self.provenance.get("cpu"),
+            "n_fluid": self.attrs.get("n_fluid"), "integrator": self.attrs.get("integrator"),
+            "compression": self.attrs.get("compression", "none"),
+            **self._scene_summary(),
             **self._excluded_summary(),
         }
+
+    def _scene_summary(self) -> dict:
+        """The stored scene's h, dx, c0, rho0 and output interval (None each where the scene cannot be read:
+        the rest of the summary still holds)."""
+        try:
+            sc = self.scene
+        except ResultsFileError:
+            return {"h": None, "dx": None, "c0": None, "rho0": None, "every": None, "t_end": None}
+        run = sc.run
+        every = run.every if run.every is not None else run.t_end / 20.0    # (Simulation.run's default)
+        return {"h": sc.h, "dx": sc.dx, "c0": sc.physics.c0, "rho0": sc.physics.rho0, "every": every,
+                "t_end": run.t_end}
 
     def _excluded_summary(self) -> dict:
         ex = self.excluded
@@ -1128,6 +1313,19 @@ class Result:
 
     def __repr__(self):
         return f"<sphcore.Result {self.path!r}: {len(self)} frames, status {self.status}>"
+
+    # (h5py users write `with h5py.File(...)`: the same works here.  The file is opened for each read and
+    # closed after it, so there is nothing to release; close() is there for code written against h5py)
+    def close(self) -> None:
+        """Nothing to do: the file is not held open between reads (each read opens and closes it).  The
+        Result stays usable after it."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, et, ev, tb):
+        self.close()
+        return False
 
 
 def load(path) -> Result:

@@ -298,13 +298,17 @@ def _fit_title(fig, title, smallest: float = 6.0):
         title.set_fontsize(max(smallest, title.get_fontsize() * 0.9))
 
 
-SERIES = (("ke", "kinetic energy [J]"), ("energy", "energy [J]"), ("vmax", "max |v| [m/s]"),
+#: the panels of plot_series: column, axis label ("{E}": the energy unit, J in 3D and J/m in 2D, where a
+#: particle's mass is per metre of depth -- sphcore.io.units)
+SERIES = (("ke", "kinetic energy [{E}]"), ("energy", "energy [{E}]"), ("vmax", "max |v| [m/s]"),
           ("rho", "density [kg/m^3]"), ("dt", "dt [s]"), ("front", "front x [m]"))
 
 
 def plot_series(result, out: Union[str, Path, None] = None, size=(1200, 900), dpi: int = 100) -> Path:
-    """Diagnostics over simulated time: kinetic energy, the energy budget (if recorded), max |v|, density
-    range, dt, front (if any).  ``size`` in pixels (each side 50..20000), ``dpi`` 10..1000, as plot_frame."""
+    """Diagnostics over simulated time: kinetic energy, the energy budget (if recorded; potential energy from
+    the domain's lower corner), max |v|, density range, dt, front (if any; drawn at t + dt, when it was
+    recorded).  Energies are in J in 3D and J/m (per metre of depth) in 2D.  ``size`` in pixels (each side
+    50..20000), ``dpi`` 10..1000, as plot_frame."""
     size, dpi = check_size(size), check_dpi(dpi)
     if out is not None:
         out = check_image_path(out, "out")
@@ -315,7 +319,10 @@ def plot_series(result, out: Union[str, Path, None] = None, size=(1200, 900), dp
     out = _check_out(Path(out) if out is not None
                      else Path(res.path).with_name(Path(res.path).stem + "_series.png"), res)
     t = np.asarray(d["t"])
-    panels = [(k, lab) for k, lab in SERIES
+    from .io import units
+
+    energy = units("ke", res.dim if res.dim in (2, 3) else 3)
+    panels = [(k, lab.format(E=energy)) for k, lab in SERIES
               if k in d or (k == "rho" and "rho_min" in d) or (k == "energy" and "e_total" in d)]
     fig = _figure(size, dpi, layout="constrained")     # (labels fit at any size: fixed margins clipped them)
     axes = fig.subplots(len(panels), 1, sharex=True, squeeze=False)[:, 0]
@@ -326,7 +333,7 @@ def plot_series(result, out: Union[str, Path, None] = None, size=(1200, 900), dp
             ax.legend(loc="best", fontsize="small")
         elif k == "energy":   # Scene.diagnostics 'energy': the budget's terms and their total
             for col, name in (("e_total", "total"), ("ke", "kinetic"), ("e_internal", "internal"),
-                              ("e_potential", "potential")):
+                              ("e_potential", "potential (from domain_lo)")):
                 ax.plot(t, d[col], label=name)
             ax.legend(loc="best", fontsize="small")
         elif k == "front":

@@ -16,6 +16,17 @@ and a caller may mask them below any threshold.  The same sum defines a free sur
 highest point on a vertical line where S >= 1/2 (the half-kernel level, where a flat lattice's surface
 sits half a spacing above its top particle row), interpolated linearly between samples dx/4 apart.
 
+Height gauges near a wall read low.  S counts the fluid only, and within about 2h of a wall the wall's side
+of the kernel holds no fluid (wall particles, and the dynamic boundary's gap in front of them), so S falls to
+1/2 below the surface there.  Measured in the 2D ``hydrostatic_tank`` at rest (H = 1 m, dx = 0.05 m,
+h = 1.5 dx, the wall surface half a spacing from the first fluid column; the reading is the same from t = 0
+to 0.3 s), the height reads low by, at a distance d from the wall surface: 1.0 dx at d = 0.1 dx, 0.72 dx
+at 0.2 dx, 0.41 dx at 0.4 dx, 0.16 dx at 0.8 dx, 0.10 dx at 1 dx, 0.04 dx at 1.3 dx (0.87 h), 0.01 dx at
+1.6 dx (1.07 h), and < 0.005 dx from 2 dx (1.33 h) on, 0.003 dx in mid-tank.  So a run-up gauge at a
+wall reads up to a spacing low: read it about h or more from the wall, or correct it by the figures above.
+(Counting the wall particles in S is no cure: they stand above the water too, so the column's S there
+would stay >= 1/2 up to the wall's top.)
+
 Only fluid particles are read by default.  Dynamic-boundary wall particles carry a pressure and a density
 of their own (DualSPHysics' walls, and ours, keep rho >= rho0), which a pressure sensor on the wall is not
 meant to average in; ``kinds="all"`` reads them too.  The dynamic boundary also keeps the fluid about h off
@@ -26,7 +37,9 @@ Units are the scene's, SI: t [s]; p [Pa], the Tait equation's pressure, relative
 rho = rho0: a gauge pressure, 0 on a free surface, negative under tension); rho [kg/m^3]; v [m/s], one
 component per axis; support, the kernel sum, is a pure number (1 in the fluid); height [m], the surface's
 coordinate on the vertical axis (in the domain's coordinates, not a depth above the floor); gauge locations [m].
-``sphcore probe``'s CSV columns (t, p@(x,y), rho@..., v_x@..., support@..., height@(x)) are the same quantities.
+``sphcore probe``'s CSV columns (t, p@(x;y), rho@..., v_x@..., support@..., height@(x), then diagnostic and
+stop, 1 on a diverged run's last frame and on a cancel's stop frame) are the same quantities; its values are
+written as the shortest text that reads back as the same float64.
 
 The neighbour search is scipy's cKDTree: one sparse distance matrix between the gauges and the particles,
 with the periodic axes as its toroidal box (a non-periodic axis gets a box six kernel supports wider than
@@ -311,6 +324,9 @@ class Gauges:
         return int(axis)
 
     def heights(self, x, rho, mass, kind, at, axis: Optional[int] = None, name: str = "at") -> np.ndarray:
+        """The free surface's height [m] above each location ``at``: the highest point where the fluid's kernel
+        sum is >= 1/2 (NaN where dry).  Within about 2h of a wall it reads low, by up to a spacing at the wall
+        (the fluid-only sum misses the wall's side: figures in the module docstring)."""
         sc = self.scene
         axis = self.height_axis(axis)
         up = up_sign(sc, axis)
@@ -397,10 +413,21 @@ def series(result, points=None, fields=("p",), *, kinds="fluid", heights=None, a
     return {k: np.asarray(v) for k, v in out.items()}
 
 
-def column_names(dim: int, points=None, fields: Sequence[str] = ("p",), heights=None) -> list:
-    """Column headings of a gauge table (``p@(0.5,0.1)``, ``v_x@(...)``, ``height@(0.2)``)."""
+def _coord(c: float) -> str:
+    """A gauge coordinate as the shortest text that reads back as the same float64 (repr; "1" for 1.0): the
+    name gives back the location the caller gave (``:g`` kept 6 digits, so gauges at 0.1234567 and 0.1234568
+    had one name)."""
+    text = repr(float(c))
+    return text[:-2] if text.endswith(".0") else text
+
+
+def column_names(dim: int, points=None, fields: Sequence[str] = ("p",), heights=None, sep: str = ",") -> list:
+    """Column headings of a gauge table (``p@(0.5,0.1)``, ``v_x@(...)``, ``height@(0.2)``): the quantity, ``@``
+    and the gauge's location, its coordinates in m as the shortest text that reads back exactly, joined by
+    ``sep``.  ``sphcore probe``'s CSV takes ``sep=";"`` (``p@(0.5;0.1)``): a comma inside a name split it in
+    two for numpy.genfromtxt(names=True), which does not read quoted fields."""
     def at(q):
-        return "(" + ",".join(f"{c:g}" for c in np.atleast_1d(q)) + ")"
+        return "(" + sep.join(_coord(c) for c in np.atleast_1d(q)) + ")"
 
     names = []
     if points is not None:

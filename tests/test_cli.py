@@ -198,7 +198,7 @@ def test_results_named_like_the_picture_keep_the_results(tmp_path):
 
 
 def test_probe_writes_the_gauge_series_as_csv(inputs_dir, tmp_path):
-    """`sphcore probe` gives, frame by frame, what Result.probe gives (9 significant digits)."""
+    """`sphcore probe` gives, frame by frame, what Result.probe gives (every value to the last bit)."""
     r = sphcore_cmd("probe", str(inputs_dir / "ok.h5"), "--at", "0.1,0.05", "--at", "0.2,0.1", "--field", "p",
                     "--field", "v", "--height", "0.1", "-o", "g.csv", "--plot", "g.png", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
@@ -207,14 +207,15 @@ def test_probe_writes_the_gauge_series_as_csv(inputs_dir, tmp_path):
 
     with open(tmp_path / "g.csv") as fh:
         rows = list(csv.reader(fh))
-    assert rows[0] == ["t", "p@(0.1,0.05)", "p@(0.2,0.1)", "v_x@(0.1,0.05)", "v_y@(0.1,0.05)", "v_x@(0.2,0.1)",
-                       "v_y@(0.2,0.1)", "support@(0.1,0.05)", "support@(0.2,0.1)", "height@(0.1)"]
+    assert rows[0] == ["t", "p@(0.1;0.05)", "p@(0.2;0.1)", "v_x@(0.1;0.05)", "v_y@(0.1;0.05)", "v_x@(0.2;0.1)",
+                       "v_y@(0.2;0.1)", "support@(0.1;0.05)", "support@(0.2;0.1)", "height@(0.1)", "diagnostic", "stop"]
     got = np.array(rows[1:], dtype=float)
     res = sphcore.load(inputs_dir / "ok.h5")
     s = res.probe([[0.1, 0.05], [0.2, 0.1]], ("p", "v"), heights=[0.1])
-    assert got.shape == (len(res), 10)
-    want = np.column_stack([s["t"], s["p"], s["v"].reshape(len(res), -1), s["support"], s["height"]])
-    assert np.allclose(got, want, rtol=1e-8, atol=1e-12, equal_nan=True)
+    assert got.shape == (len(res), 12)
+    want = np.column_stack([s["t"], s["p"], s["v"].reshape(len(res), -1), s["support"], s["height"],
+                            [fr.diagnostic for fr in res], [fr.stop for fr in res]])
+    assert np.array_equal(got, want, equal_nan=True)
 
 
 def test_set_diagnostics_records_the_energy_budget(tmp_path):
@@ -615,7 +616,7 @@ def test_probe_repeated_field_is_one_column(inputs_dir, tmp_path):
     r = sphcore_cmd("probe", str(inputs_dir / "ok.h5"), "--at", "0.1,0.05", "--field", "p", "--field", "p",
                     "-o", "g.csv", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
-    assert (tmp_path / "g.csv").read_text().splitlines()[0] == 't,"p@(0.1,0.05)","support@(0.1,0.05)"'
+    assert (tmp_path / "g.csv").read_text().splitlines()[0] == "t,p@(0.1;0.05),support@(0.1;0.05),diagnostic,stop"
 
 
 def test_ctrl_c_outside_a_runs_own_handler_is_one_line_and_exit_130(monkeypatch, capsys):

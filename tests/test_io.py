@@ -603,13 +603,15 @@ def test_a_run_refused_over_a_file_another_process_writes_leaves_it_intact(small
         assert os.path.getsize(d / "held.h5") == size
     with h5py.File(d / "held.h5", "r") as f:
         assert np.array_equal(f["data"][()], np.arange(1000.0))
-    # a file nobody holds is replaced, as before: HDF5 or not
+    # a file nobody holds is not replaced either when it is not a results file (it was: HDF5 or not)
     (d / "junk.h5").write_bytes(b"not hdf5")
-    for name in ("held.h5", "junk.h5"):
+    for name, what in (("held.h5", "an HDF5 file without sphcore's format attribute"), ("junk.h5", "not an HDF5 file")):
         r = _cli("run", "dam_break", "--set", "dim=2", "--set", "dx=0.05", "--t-end", "0.01", "-o", name,
                  "--no-plot", cwd=d)
-        assert r.returncode == 0, r.stderr
-        assert sphcore.load(d / name).status == "done"
+        assert r.returncode == 2 and f"exists and is not a sphcore results file ({what})" in r.stderr, r.stderr
+    assert (d / "junk.h5").read_bytes() == b"not hdf5"
+    with h5py.File(d / "held.h5", "r") as f:
+        assert np.array_equal(f["data"][()], np.arange(1000.0))
 
 
 def test_a_checkpoint_into_another_runs_file_is_refused(small_file):
@@ -746,3 +748,55 @@ def test_a_cancelled_runs_stop_frame_is_marked_and_the_reader_is_reachable(tmp_p
                           "issubclass(sphcore.ResultsFileError, ValueError), callable(sphcore.plot.plot_frame))"],
                          capture_output=True, text=True)
     assert out.returncode == 0 and out.stdout.split() == ["True"] * 3, out.stderr
+
+
+@pytest.mark.parametrize("make, words", [
+    (lambda p: p.write_text("a,b\n1,2\n"), "not an HDF5 file"),
+    (lambda p: h5py.File(p, "w").close(), "an HDF5 file without sphcore's format attribute"),
+])
+def test_a_run_does_not_replace_a_file_that_is_not_its_own(tmp_path, make, words):
+    """run(output="notes.csv") made the user's CSV an HDF5 file (a .py or one's own HDF5 likewise), and
+    wrote notes.xmf over whatever was there; the file and its neighbour are kept now."""
+    s = sphcore.scenes.dam_break(dim=2, dx=0.05)
+    target = tmp_path / "mine.h5"
+    make(target)
+    before = target.read_bytes()
+    with pytest.raises(ValueError, match=rf"output .*mine.h5: .*mine.h5 exists and is not a sphcore results file "
+                                         rf"\({words}\)"):
+        sphcore.Simulation(s, threads=1).run(t_end=0.001, output=str(target))
+    assert target.read_bytes() == before and not (tmp_path / "mine.xmf").exists()
+    (tmp_path / "user.xmf").write_text("<my data/>")
+    with pytest.raises(ValueError, match=r"user.xmf exists and is not a sphcore XDMF sidecar"):
+        sphcore.Simulation(s, threads=1).run(t_end=0.001, output=str(tmp_path / "user.h5"))
+    assert (tmp_path / "user.xmf").read_text() == "<my data/>" and not (tmp_path / "user.h5").exists()
+    own = tmp_path / "own.h5"                       # a results file (and its sidecar) is replaced, as before
+    for _ in range(2):
+        sphcore.Simulation(s, threads=1).run(t_end=0.001, output=str(own))
+    (tmp_path / "empty.h5").write_bytes(b"")          # an empty file holds nothing to lose
+    sphcore.Simulation(s, threads=1).run(t_end=0.001, output=str(tmp_path / "empty.h5"))
+    assert sphcore.load(own).status == "done" and sphcore.load(tmp_path / "empty.h5").status == "done"
+
+
+def test_a_file_held_open_in_this_process_is_refused_by_name(tmp_path):
+    """Two Simulations in two threads writing one file got h5py's raw 'unable to truncate a file which is
+    already open'; an h5py handle holding it is the same case."""
+    path = tmp_path / "held.h5"
+    s = sphcore.scenes.dam_break(dim=2, dx=0.05)
+    sphcore.Simulation(s, threads=1).run(t_end=0.001, output=str(path))
+    with h5py.File(path, "r"):
+        with pytest.raises(sphcore.ResultsFileError, match=r"held.h5: open in this process"):
+            sphcore.Simulation(s, threads=1).run(t_end=0.001, output=str(path))
+
+
+def test_an_unknown_frame_attribute_says_what_a_frame_has(tmp_path):
+    path = tmp_path / "st.h5"
+    s = sphcore.scenes.dam_break(dim=2, dx=0.05)
+    sphcore.Simulation(s, threads=1).run(t_end=0.02, every=0.0025, output=str(path))
+    res = sphcore.load(path)
+    sphcore.Simulation(s, threads=1).run(t_end=0.005, every=0.0025, output=str(path))    # a shorter run
+    with pytest.raises(sphcore.ResultsFileError, match=r"cannot be read"):
+        res[7].x                # (gone: as a damaged file's)
+    with pytest.raises(AttributeError, match=r"Frame has no attribute 't': a frame has the fields x, v, rho, p, "
+                                             r"kind, id .* time \[s\]"):
+        res[0].t
+    assert not hasattr(res[0], "mass")
