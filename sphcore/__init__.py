@@ -8,7 +8,7 @@
 """
 __version__ = "0.1.0"
 
-from . import probe, scenes  # noqa: E402
+from . import probe, reference, scenes  # noqa: E402
 
 try:
     from ._openmp import effective_threads, openmp_info  # noqa: E402
@@ -81,4 +81,4 @@ def build_info() -> dict:
 
 __all__ = ["Cancelled", "CheckpointError", "CompressibilityWarning", "Damping", "FieldError", "Motion", "ParticleState", "PrecisionWarning", "Physics", "ResultsFileError", "Run",
            "Scene", "Simulation", "SimulationDiverged", "build_info", "effective_threads", "load", "openmp_info", "probe",
-           "scenes", "__version__"]
+           "reference", "scenes", "__version__"]

@@ -110,17 +110,14 @@ def _apply_dotted(data: dict, dotted: dict) -> dict:
     return data
 
 
-#: a builder-made scene's fields that come from its params alone (the rest a file may have edited)
-_DERIVED = ("dim", "dx", "h", "domain_lo", "domain_hi", "periodic", "particles", "builder")
-
-
 def _reparameterised(data: dict, plain: dict, dotted: dict) -> dict:
     """A builder-made Scene JSON with builder parameters in --set (``dx=0.03`` or ``builder.params.dx=0.03``;
     both are taken out of ``plain`` / ``dotted``): the scene its builder makes of the new parameters, with the
-    file's own edits kept -- every physics, run or scene field whose value differs from what the builder makes
-    of the file's parameters.  (A changed dx was refused: "differs from what builder 'dam_break' makes of
-    its params", and --set builder.params.dx so too, the other way round.)  Other files pass unchanged."""
+    file's own edits kept (sphcore.scene.remade_with_params).  (A changed dx was refused: "differs from what
+    builder 'dam_break' makes of its params", and --set builder.params.dx so too, the other way round.)
+    Other files pass unchanged."""
     import sphcore
+    from .scene import remade_with_params
 
     b = data.get("builder")
     name = b.get("name") if isinstance(b, dict) else None
@@ -132,24 +129,11 @@ def _reparameterised(data: dict, plain: dict, dotted: dict) -> dict:
     new.update({k[len(prefix):]: dotted.pop(k) for k in list(dotted) if k.startswith(prefix)})
     if not new:
         return data
-    old_params = dict(b["params"])
-    before = json.loads(sphcore.scenes.build(name, **old_params).model_dump_json())
-    after = json.loads(sphcore.scenes.build(name, **{**old_params, **new}).model_dump_json())
-    if data.get("motion", []) != before.get("motion", []):
-        # (kept, it ran the old params' motion: the new period, the new wall rows of a finer dx, not moved)
-        raise UsageError(f"--set {', '.join(sorted(new))}: the file's motion is not the one builder {name!r} makes "
-                         f"of its params, and new params make the motion again; edit the motion with "
-                         f"--set motion.K.<field>=..., or change the params in the file")
-    for key, mine in data.items():
-        if key in _DERIVED or key not in before:
-            continue
-        if isinstance(mine, dict) and isinstance(before[key], dict):
-            for k, v in mine.items():
-                if before[key].get(k) != v:
-                    after[key][k] = v
-        elif mine != before[key]:
-            after[key] = mine
-    return after
+    try:
+        return remade_with_params(data, new)
+    except ValueError as exc:
+        msg = str(exc).replace("edit the motion (motion.K.<field>)", "edit the motion with --set motion.K.<field>=...")
+        raise UsageError(f"--set {msg}") from None
 
 
 def load_scene(spec: str, sets: dict):

@@ -14,6 +14,7 @@ service allows fewer particles than a workstation) come through the validation c
 """
 from __future__ import annotations
 
+import json
 import math
 from typing import Any, Literal, Optional
 
@@ -167,6 +168,57 @@ def freeze(model: BaseModel, why: Optional[str], deep: bool = True) -> None:
         for item in (value if isinstance(value, list) else [value]):
             if isinstance(item, _Strict):
                 freeze(item, why, True)
+
+
+#: a builder-made scene's fields that come from its params alone (the rest a file or a replace may have edited)
+BUILDER_DERIVED = ("dim", "dx", "h", "domain_lo", "domain_hi", "periodic", "particles", "builder")
+
+
+def remade_with_params(data: dict, new: dict) -> dict:
+    """A builder-made scene's JSON data (a dict) made again by its builder with the params ``new`` changed:
+    the scene the builder makes of them, with the data's own edits kept -- every physics, run or scene field
+    whose value differs from what the builder makes of the data's params.  A param the builder resolved from
+    its default (None: a width of n / 4 rows, a tank height of 1.5 depth) is resolved again from the new
+    params, not kept at the old value (--set H=0.5 kept a 1 m tank's width 1.0 and its viscosity).  A
+    ValueError when the data's motion is not the builder's (it was edited: new params would make it again)."""
+    from . import scenes as _scenes
+
+    b = data["builder"]
+    name, old = b["name"], dict(b["params"])
+    entry = _scenes.BUILDERS[name]
+    defaults = entry.params
+    passed = dict(old)
+    for k, default in defaults.items():   # (params stored resolved from None: pass None again, unless set)
+        if default is None and old.get(k) is not None and k not in new:
+            try:
+                again = _scenes.build(name, **{**old, k: None}).builder.params.get(k)
+            except (TypeError, ValueError):
+                continue
+            if again == old[k]:
+                passed[k] = None
+    before = json.loads(_scenes.build(name, **old).model_dump_json())
+    after = json.loads(_scenes.build(name, **{**passed, **new}).model_dump_json())
+    if data.get("motion", []) != before.get("motion", []):
+        # (kept, it ran the old params' motion: the new period, the new wall rows of a finer dx, not moved)
+        raise ValueError(f"{', '.join(sorted(new))}: the scene's motion is not the one builder {name!r} makes of "
+                         f"its params, and new params make the motion again; edit the motion (motion.K.<field>), "
+                         f"or change the params where the scene was made")
+    for key, mine in data.items():
+        if key in BUILDER_DERIVED or key not in before:
+            continue
+        if isinstance(mine, dict) and isinstance(before[key], dict):
+            for k, v in mine.items():
+                if before[key].get(k) != v:
+                    after[key][k] = v
+        elif mine != before[key]:
+            after[key] = mine
+    return after
+
+
+def _builder_entry(name: str):
+    from . import scenes as _scenes
+
+    return _scenes.BUILDERS[name]
 
 
 def _path_step(node, key: str, where: str):
@@ -697,7 +749,23 @@ class Scene(_Strict):
         import pydantic
 
         data = self.model_dump(exclude={"particles"})
-        for path, value in {**(changes or {}), **fields}.items():
+        changes = {**(changes or {}), **fields}
+        prefix = "builder.params."
+        params = {k[len(prefix):]: changes.pop(k) for k in list(changes) if str(k).startswith(prefix)}
+        if params:     # (they were recorded, and the run used the old ones: the builder makes the scene again)
+            if self.builder is None:
+                raise ValueError(f"replace: {sorted(prefix + k for k in params)}: this scene has no builder")
+            if "builder" in changes:
+                raise ValueError("replace: give the builder whole or builder.params.<name>, not both")
+            unknown = sorted(set(params) - set(_builder_entry(self.builder.name).params))
+            if unknown:
+                raise ValueError(f"replace: {[prefix + k for k in unknown]}: not parameters of builder "
+                                 f"{self.builder.name!r}; known: {sorted(_builder_entry(self.builder.name).params)}")
+            try:
+                data = remade_with_params(json.loads(self.model_dump_json(exclude={"particles"})), params)
+            except ValueError as exc:
+                raise ValueError(f"replace: {exc}") from None
+        for path, value in changes.items():
             parts = str(path).split(".")
             node, where = data, []
             for p in parts[:-1]:

@@ -521,8 +521,12 @@ class Simulation:
         sc = self.scene
         run, ph = sc.run, sc.physics
         fl = a["kind"] == 0
+        self._warn_walls_leaving(a, fl)
         self._start_vmax = None
         if not fl.any():
+            if len(fl):   # (an all-wall particle set ran its steps and wrote its frames without a word)
+                warnings.warn("the scene has no fluid particles (every particle is a wall): the run only moves "
+                              "walls by their prescribed velocities", UserWarning, stacklevel=4)
             return
         rho = np.asarray(a["rho"], dtype=np.float64)[fl]
         band = run.rho_band
@@ -563,6 +567,32 @@ class Simulation:
                              f"s, so the run would stop at once; the floor is a divergence guard (default 1e-12 "
                              f"s): give one below the step")
 
+    def _warn_walls_leaving(self, a: dict, fluid: np.ndarray):
+        """Wall particles given a velocity of their own (in no motion group) move at it for good: warned of
+        when that takes one out of the domain (a non-periodic axis) before run.t_end, where it went on
+        outside unchecked (a motion law's excursion is checked by Scene.check_motion)."""
+        wall = ~fluid
+        for ids in self._motion_ids:
+            wall[ids] = False
+        v = np.asarray(a["v"], dtype=np.float64)[wall]
+        if not v.any():
+            return
+        x = np.asarray(a["x"], dtype=np.float64)[wall]
+        sc = self.scene
+        first = math.inf
+        with np.errstate(divide="ignore", invalid="ignore"):
+            for ax in range(sc.dim):
+                if ax in sc.periodic:
+                    continue
+                t_hi = np.where(v[:, ax] > 0, (sc.domain_hi[ax] - x[:, ax]) / v[:, ax], np.inf)
+                t_lo = np.where(v[:, ax] < 0, (sc.domain_lo[ax] - x[:, ax]) / v[:, ax], np.inf)
+                first = min(first, float(np.min(t_hi)), float(np.min(t_lo)))
+        if first < sc.run.t_end:
+            warnings.warn(f"wall particles with a velocity of their own (in no scene.motion group) leave the domain "
+                          f"at t = {first:.4g} s, before run.t_end = {sc.run.t_end:g} s, and go on outside it "
+                          f"unchecked: widen the domain, or give them a motion (a Motion law 'table' for a ramp)",
+                          UserWarning, stacklevel=5)
+
     def _velocity_scale(self, a: dict) -> tuple[float, float]:
         """(the fluid's largest speed, sqrt(g H) for its column under gravity) at the start; (0, 0) with no
         fluid."""
@@ -573,7 +603,7 @@ class Simulation:
         vmax = float(np.sqrt((v * v).sum(axis=1)).max())
         from .scenes._geometry import gravity_column
 
-        gn, H = gravity_column(a["x"], fl, self.scene.physics.gravity, self.scene.periodic)
+        gn, H = gravity_column(a["x"], fl, self.scene.physics.gravity, self.scene.periodic, self.scene.dx)
         # a wall driven by scene.motion drives the fluid at its speed
         return max(vmax, self._motion_speed(a)), math.sqrt(gn * H)
 

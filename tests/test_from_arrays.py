@@ -218,16 +218,18 @@ def test_a_scene_json_with_coincident_particles_is_refused_as_from_arrays_refuse
 
 
 def test_the_default_sound_speed_covers_the_fall_height():
-    # still water 0.5 m deep under gravity: c0 = 10 sqrt(2 g H) (was: 10 m/s, 8.6 % compression at rest)
+    # still water 0.5 m deep under gravity: c0 = 10 sqrt(2 g H) (was: 10 m/s, 8.6 % compression at rest);
+    # H is the 25 rows' height, 25 dx (the centres' spread and one dx: each particle fills its cell)
     g = (np.arange(25) + 0.5) * 0.02
     x = np.stack(np.meshgrid(g[:10], g, indexing="ij"), -1).reshape(-1, 2)
-    H = x[:, 1].max() - x[:, 1].min()
+    H = x[:, 1].max() - x[:, 1].min() + 0.02
+    assert H == pytest.approx(0.5)
     s = from_arrays(x, h=0.026, dx=0.02, domain=([0, 0], [0.2, 1.0]), gravity=[0, -9.81])
     assert s.physics.c0 == pytest.approx(10 * np.sqrt(2 * 9.81 * H), rel=1e-12)
     kind = np.zeros(len(x), int)
     kind[x[:, 1] < 0.06] = 1                     # walls do not count in the height
     s = from_arrays(x, kind=kind, h=0.026, dx=0.02, domain=([0, 0], [0.2, 1.0]), gravity=[0, -9.81])
-    Hf = x[kind == 0, 1].max() - x[kind == 0, 1].min()
+    Hf = x[kind == 0, 1].max() - x[kind == 0, 1].min() + 0.02
     assert s.physics.c0 == pytest.approx(10 * np.sqrt(2 * 9.81 * Hf), rel=1e-12)
     v = np.zeros_like(x)
     v[0] = [30.0, 40.0]                          # a faster particle: 10 |v|max = 500
@@ -247,12 +249,12 @@ def test_a_low_sound_speed_is_warned_of_with_the_expected_density_variation():
     g = (np.arange(25) + 0.5) * 0.02
     x = np.stack(np.meshgrid(g[:10], g, indexing="ij"), -1).reshape(-1, 2)
     s = from_arrays(x, h=0.026, dx=0.02, domain=([0, 0], [0.2, 1.0]), gravity=[0, -9.81], c0=3.0)
-    gH = 9.81 * (x[:, 1].max() - x[:, 1].min())
+    gH = 9.81 * (x[:, 1].max() - x[:, 1].min() + 0.02)     # (the column: 25 rows, 0.5 m)
     with pytest.warns(sphcore.CompressibilityWarning, match=r"physics.c0 = 3 m/s is below 10 x the flow's velocity "
-                                                            r"scale \(sqrt\(g H\) = 2.17 m/s\): density will vary by "
-                                                            r"about 52 %"):
+                                                            r"scale \(sqrt\(g H\) = 2.21 m/s\): density will vary by "
+                                                            r"about 55 %"):
         sphcore.Simulation(s)
-    assert 100 * gH / 9 == pytest.approx(52.3, abs=0.5)
+    assert 100 * gH / 9 == pytest.approx(54.5, abs=0.5)
     import warnings
 
     with warnings.catch_warnings():

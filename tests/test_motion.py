@@ -263,7 +263,7 @@ def test_the_cli_sets_a_motions_field_and_refuses_to_remake_an_edited_one(tmp_pa
     assert load_scene(str(f), parse_sets(["period=0.5"])).motion[0].period == 0.5     # an unedited file: remade
     d["motion"][0]["amplitude"] = 0.01
     f.write_text(json.dumps(d))
-    with pytest.raises(UsageError, match=r"the file's motion is not the one builder 'wave_tank' makes"):
+    with pytest.raises(UsageError, match=r"--set period: the scene's motion is not the one builder 'wave_tank' makes"):
         load_scene(str(f), parse_sets(["period=0.5"]))
     with pytest.raises(UsageError, match=r"'3' is not an index of its list \(0..0\)"):
         load_scene(str(f), parse_sets(["motion.3.amplitude=0.01"]))
@@ -393,3 +393,31 @@ def test_the_step_resolves_a_fast_motion():
     tab = sphcore.Simulation(_with(scene, _table(times=[0.0, 1e-4, 2e-4], values=[0.0, 1e-6, 0.0])), threads=1)
     tab.step(1)
     assert tab.dt == free.dt
+
+
+def test_replace_remakes_a_builders_scene_from_new_params():
+    """scene.replace({"builder.params.stroke": 0.08}) recorded the new stroke and ran the old one (the
+    motion, the damping zone, c0 come from the params); now the builder makes the scene again, the
+    scene's own edits kept, as the CLI's --set stroke=... does."""
+    s = sphcore.scenes.wave_tank(dim=2, n=8, length=2.0).replace({"physics.viscosity": 0.5})
+    r = s.replace({"builder.params.stroke": 0.08, "builder.params.absorber": 0.8,
+                   "builder.params.c0_factor": 20.0})
+    assert r.motion[0].amplitude == pytest.approx(0.04) and s.motion[0].amplitude == pytest.approx(0.02)
+    assert r.damping == [sphcore.Damping(start=[1.2, 0.0], end=[2.0, 0.0])]
+    assert r.physics.c0 == pytest.approx(2 * s.physics.c0)
+    assert r.physics.viscosity == 0.5                                  # the scene's own edit kept
+    assert r == sphcore.scenes.wave_tank(dim=2, n=8, length=2.0, stroke=0.08, absorber=0.8,
+                                         c0_factor=20.0).replace({"physics.viscosity": 0.5})
+    with pytest.raises(ValueError, match=r"replace: \['builder.params.strok'\]: not parameters of builder"):
+        s.replace({"builder.params.strok": 0.08})
+
+
+def test_a_default_the_builder_resolved_is_resolved_again_for_new_params():
+    """A 3D wave tank's width defaults to 3n / 4 rows and its side walls to 1.5 depth: remade with a new
+    depth, they follow it (they were kept at the old values: --set depth=0.3 failed on a tank_height the
+    user never set)."""
+    s = sphcore.scenes.wave_tank(dim=3, n=8)
+    r = s.replace({"builder.params.depth": 0.4})
+    assert r == sphcore.scenes.wave_tank(dim=3, n=8, depth=0.4)
+    kept = sphcore.scenes.wave_tank(dim=3, n=8, width=0.3).replace({"builder.params.depth": 0.4})
+    assert kept.builder.params["width"] == pytest.approx(0.3)          # a width the user gave stays

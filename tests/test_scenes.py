@@ -521,3 +521,15 @@ def test_builder_inputs_that_left_no_scale_or_no_geometry_are_refused_by_name(na
     for w in words:
         assert w in str(exc.value), str(exc.value)
     assert sphcore.scenes.build("poiseuille", F=0.0, c0=0.01).physics.c0 == 0.01     # at rest, c0 given
+
+
+@pytest.mark.parametrize("name, param, value", [("dam_break", "tank_width", 5.0), ("hydrostatic_tank", "depth", 3.0),
+                                                ("wave_tank", "width", 1.0)])
+def test_a_3d_only_parameter_given_for_a_2d_scene_is_refused(name, param, value):
+    """dam_break(dim=2, tank_width=5) was taken, stored and ignored (a 2D tank has no width)."""
+    with pytest.raises(ValueError, match=rf"{param} = {value:g} is the .* extent along y, which a 2D scene does not "
+                                         rf"have \(dim=2\)"):
+        sphcore.scenes.build(name, dim=2, **{param: value})
+    s = sphcore.scenes.build(name, dim=2)
+    assert sphcore.Scene.model_validate_json(s.model_dump_json()) == s     # (its stored default passes)
+    sphcore.scenes.build(name, dim=3, **{param: value})

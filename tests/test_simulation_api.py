@@ -816,3 +816,46 @@ def test_a_scene_saved_reads_back_equal_and_a_bad_file_is_named(tmp_path):
         sphcore.Scene.read(tmp_path / "bad.json")
     with pytest.raises(ValueError, match=r"none.json: cannot be read"):
         sphcore.Scene.read(tmp_path / "none.json")
+
+
+def test_a_scene_of_walls_only_is_warned_of():
+    x = np.array([[0.1, 0.1], [0.2, 0.1]])
+    s = sphcore.scenes.from_arrays(x, kind=[1, 1], h=0.013, dx=0.01, domain=([0, 0], [1, 1]), c0=10.0)
+    with pytest.warns(UserWarning, match="the scene has no fluid particles"):
+        sphcore.Simulation(s, threads=1)
+
+
+def test_walls_that_drive_out_of_the_domain_on_their_own_velocity_are_warned_of():
+    """A wall row at 1 m/s in a unit box, from x = 0.45 .. 0.55: it leaves at t = 0.45 s, before t_end = 1."""
+    x = np.c_[np.linspace(0.45, 0.55, 6), np.full(6, 0.1)]
+    v = np.tile([1.0, 0.0], (6, 1))
+    s = sphcore.scenes.from_arrays(np.r_[x, [[0.5, 0.5]]], v=np.r_[v, [[0.0, 0.0]]], kind=[1] * 6 + [0], h=0.026,
+                                   dx=0.02, domain=([0, 0], [1, 1]), c0=20.0, t_end=1.0)
+    with pytest.warns(UserWarning, match=r"leave the domain at t = 0.45 s, before run.t_end = 1 s"):
+        sphcore.Simulation(s, threads=1)
+    import warnings as _w
+
+    with _w.catch_warnings():
+        _w.simplefilter("error")
+        sphcore.Simulation(s.with_run(t_end=0.4), threads=1)            # gone only after the run's end
+        sphcore.Simulation(s.replace(periodic=[0], domain_hi=[1.0, 1.0]), threads=1)   # periodic: it wraps
+
+
+def test_from_arrays_takes_motion_and_damping_and_reference_comes_with_the_package():
+    """from_arrays(motion=...) was "Extra inputs are not permitted"; sphcore.reference (which the README and
+    wave_tank's docstring use) was an AttributeError after a plain `import sphcore`."""
+    x = np.c_[np.linspace(0.45, 0.55, 6), np.full(6, 0.1)]
+    m = sphcore.Motion(select_lo=[0.4, 0.0], select_hi=[0.6, 0.2], direction=[1, 0], amplitude=0.01, period=1.0)
+    z = sphcore.Damping(start=[0.7, 0.0], end=[0.9, 0.0])
+    s = sphcore.scenes.from_arrays(np.r_[x, [[0.5, 0.5]]], kind=[1] * 6 + [0], h=0.026, dx=0.02,
+                                   domain=([0, 0], [1, 1]), c0=20.0, motion=[m], damping=[z])
+    assert s.motion == [m] and s.damping == [z]
+    assert sphcore.reference.wave_number(1.0, 0.2) > 0
+
+
+def test_the_compressibility_scale_counts_the_whole_column():
+    """A 1 m deep 3D tank at 6 rows: the column is 6 dx = 1 m high, sqrt(g H) = 3.13 m/s (was 5 dx, 2.86 m/s,
+    so c0 = 30 m/s, below 10 sqrt(g H) = 31.3, was not warned of)."""
+    sc = sphcore.scenes.hydrostatic_tank(dim=3, n=6, H=1.0)
+    with pytest.warns(sphcore.CompressibilityWarning, match=r"sqrt\(g H\) = 3.13 m/s"):
+        sphcore.Simulation(sc.replace({"physics.c0": 30.0}), threads=1)

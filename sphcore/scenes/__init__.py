@@ -172,7 +172,8 @@ def build(name: str, **params):
 
 
 def from_arrays(x, v=None, rho=None, mass=None, kind=None, *, h, domain, periodic=(), rho0=1000.0, c0=None,
-                gamma=7.0, viscosity=0.0, gravity=None, delta=0.0, dx=None, name="custom", **run):
+                gamma=7.0, viscosity=0.0, gravity=None, delta=0.0, dx=None, name="custom", motion=(), damping=(),
+                **run):
     """A Scene for any particle set.
 
     x: (N, dim) positions; v: (N, dim); rho, mass: (N,) (defaults rho0 and rho0 dx^dim);
@@ -181,7 +182,8 @@ def from_arrays(x, v=None, rho=None, mass=None, kind=None, *, h, domain, periodi
     were laid out at -- needed unless mass is given (the default mass is rho0 dx^dim; with mass given, dx
     defaults to the spacing the masses imply, dx^dim = m / rho, the median over the fluid: it sets the
     2D viscous constant xi and the h/dx range check, so give dx when the masses are not rho dx^dim); c0 default 10 x the flow's velocity scale: the largest of max |v|, sqrt(2 |g| H)
-    (H the fluid's height along gravity) and 1 m/s, so that density varies by ~1 %; run: Run fields.
+    (H the fluid's height along gravity) and 1 m/s, so that density varies by ~1 %; motion: sphcore.Motion
+    groups of the walls, damping: sphcore.Damping zones (both also by ``Scene.replace``); run: Run fields.
 
     Walls are dynamic boundary particles (DualSPHysics' DBC): give them kind 1 and lay out
     ceil(2h / dx) rows (``sphcore.scenes.wall_layers(h, dx)``) on the fluid's lattice continued past the
@@ -252,13 +254,14 @@ def from_arrays(x, v=None, rho=None, mass=None, kind=None, *, h, domain, periodi
             i = int(np.argmax(~np.isfinite(va).all(axis=-1)))
             raise ValueError(f"particles.v must be finite (particle {i} is {va[i]})")
         vmax = float(np.sqrt((va * va).sum(axis=-1)).max(initial=0.0)) if va.size else 0.0
-        c0 = 10.0 * max(vmax, _gravity_speed(x, kinds, gravity, periodic), 1.0)
+        c0 = 10.0 * max(vmax, _gravity_speed(x, kinds, gravity, periodic, dx), 1.0)
     try:
         particles = Particles(x=x.tolist(), v=_opt(v, (n, dim), "v"), rho=_opt(rho, (n,), "rho"),
                               mass=_opt(mass, (n,), "mass"), kind=kinds, mu=mu_list)
         physics = Physics(rho0=rho0, c0=c0, gamma=gamma, viscosity=mu_scalar, delta=delta, gravity=gravity)
         return Scene(name=name, dim=dim, domain_lo=lo, domain_hi=hi, periodic=periodic, h=h, dx=dx,
-                     physics=physics, run=Run(**run), particles=particles)
+                     physics=physics, run=Run(**run), particles=particles, motion=list(motion),
+                     damping=list(damping))
     except (pydantic.ValidationError, FieldError) as exc:   # one line naming the field, as the builders'
         raise ValueError(f"from_arrays: {field_message(exc)}") from None
 
@@ -306,13 +309,13 @@ def _check_distinct(x, lo, hi, periodic, h):
                          f"({k} coincident pair{'s' if k > 1 else ''} of neighbours in sorted order)")
 
 
-def _gravity_speed(x, kind, gravity, periodic=()) -> float:
+def _gravity_speed(x, kind, gravity, periodic=(), dx=0.0) -> float:
     """sqrt(2 |g| H): the speed of fluid falling its own height H along gravity (the dam break's front),
     the velocity scale a still or sloshing fluid column sets for c0."""
     from ._geometry import gravity_column
 
     fluid = np.ones(len(x), bool) if kind is None else (np.asarray(kind) == 0)
-    gn, H = gravity_column(x, fluid, gravity, periodic)
+    gn, H = gravity_column(x, fluid, gravity, periodic, dx)
     return float(np.sqrt(2.0 * gn * H))
 
 

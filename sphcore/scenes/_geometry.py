@@ -90,10 +90,11 @@ def count_still_water_in_open_tank(fluid_box, tank_box, dx, h):
     return count_lattice(flo, fhi, dx) + count_tank_walls(tlo, thi, dx, wall_layers(h, dx))
 
 
-def gravity_column(x, fluid, gravity, periodic=()):
+def gravity_column(x, fluid, gravity, periodic=(), dx=0.0):
     """(|g|, H): gravity's magnitude and the fluid's height H along it (the extent of the fluid particles
-    ``x[fluid]`` projected on g), with g's components along periodic axes left out (a channel's driving
-    force makes no column).  (0, 0) without gravity or fluid."""
+    ``x[fluid]`` projected on g, plus ``dx``: each particle fills its lattice cell, so a column of n rows
+    is n dx high, not (n - 1) dx -- a 1 m tank at 6 rows read 0.83 m), with g's components along periodic
+    axes left out (a channel's driving force makes no column).  (0, 0) without gravity or fluid."""
     if gravity is None or not np.any(fluid):
         return 0.0, 0.0
     g = np.array(gravity, dtype=np.float64)
@@ -102,7 +103,7 @@ def gravity_column(x, fluid, gravity, periodic=()):
     if gn == 0.0 or not np.isfinite(gn):
         return 0.0, 0.0
     z = np.asarray(x, dtype=np.float64)[np.asarray(fluid)] @ (g / gn)
-    return gn, float(z.max() - z.min())
+    return gn, float(z.max() - z.min()) + float(dx or 0.0)
 
 
 def wall_layers(h, dx):

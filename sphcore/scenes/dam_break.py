@@ -33,6 +33,9 @@ def dam_break(dim: Dim = 2, dx: Positive = 0.0125, a: Positive = 0.25, column_he
     L = 4 * a if tank_length is None else tank_length
     top = 3 * a if tank_height is None else tank_height
     W = a if tank_width is None else tank_width
+    if dim == 2 and W != a:     # (taken and ignored: a 2D tank has no width)
+        raise ValueError(f"scene 'dam_break': tank_width = {W:g} is the tank's extent along y, which a 2D scene "
+                         f"does not have (dim=2): leave it out")
     h = h_over_dx * dx
     layers = wall_layers(h, dx)
     t = layers * dx

@@ -48,6 +48,9 @@ def hydrostatic_tank(dim: Dim = 2, n: Count = 20, H: Positive = 1.0, width: Opti
 
     W = H if width is None else float(width)
     D = W if depth is None else float(depth)
+    if dim == 2 and D != W:     # (taken and ignored: a 2D tank has no depth along y)
+        raise ValueError(f"scene 'hydrostatic_tank': depth = {D:g} is the tank's extent along y, which a 2D scene "
+                         f"does not have (dim=2): leave it out")
     top = 1.25 * H if tank_height is None else float(tank_height)
     dx = H / int(n)
     top = dx * math.ceil(top / dx - 1e-9)  # whole lattice rows

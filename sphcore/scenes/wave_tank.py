@@ -32,7 +32,8 @@ def wave_tank(dim: Dim = 2, depth: Positive = 0.2, n: Count = 20, length: Positi
       depth        still-water depth [m]                                                      [0.2]
       n            fluid particles over the depth (dx = depth / n)                             [20]
       length       tank length from the piston's rest position to the far wall [m], whole dx   [3.0]
-      width        flume width along y in 3D [m], whole dx; None = 0.25 depth (n / 4 rows)     [None]
+      width        flume width along y in 3D [m], whole dx; None = 0.75 depth (3n / 4 rows)    [None]
+                   (side walls slow the wave: 2 rows at n = 8 gave 0.42 of Biesel's height, 6 rows 0.95)
       tank_height  side walls' height [m], whole rows; None = 1.5 depth                        [None]
       period       wave (piston) period [s]                                                    [1.0]
       stroke       piston stroke, peak to peak [m]                                             [0.04]
@@ -57,7 +58,12 @@ def wave_tank(dim: Dim = 2, depth: Positive = 0.2, n: Count = 20, length: Positi
 
     dx = depth / int(n)
     L = dx * max(1, round(length / dx))
-    W = dx * max(1, round((0.25 * depth if width is None else float(width)) / dx))
+    W = dx * max(1, round((0.75 * depth if width is None else float(width)) / dx))
+    # (taken and ignored: a 2D flume has no width; 0.25 depth was the default of files written before 0.1.0's
+    # side-wall finding, which stored it)
+    if dim == 2 and W not in (dx * max(1, round(f * depth / dx)) for f in (0.75, 0.25)):
+        raise ValueError(f"scene 'wave_tank': width = {W:g} is the flume's extent along y, which a 2D scene does "
+                         f"not have (dim=2): leave it out")
     top = dx * math.ceil((1.5 * depth if tank_height is None else float(tank_height)) / dx - 1e-9)
     h = h_over_dx * dx
     c0 = c0_factor * math.sqrt(g * depth)
