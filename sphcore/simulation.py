@@ -521,7 +521,6 @@ class Simulation:
         sc = self.scene
         run, ph = sc.run, sc.physics
         fl = a["kind"] == 0
-        self._warn_walls_leaving(a, fl)
         self._start_vmax = None
         if not fl.any():
             if len(fl):   # (an all-wall particle set ran its steps and wrote its frames without a word)
@@ -567,31 +566,37 @@ class Simulation:
                              f"s, so the run would stop at once; the floor is a divergence guard (default 1e-12 "
                              f"s): give one below the step")
 
-    def _warn_walls_leaving(self, a: dict, fluid: np.ndarray):
-        """Wall particles given a velocity of their own (in no motion group) move at it for good: warned of
-        when that takes one out of the domain (a non-periodic axis) before run.t_end, where it went on
-        outside unchecked (a motion law's excursion is checked by Scene.check_motion)."""
-        wall = ~fluid
-        for ids in self._motion_ids:
-            wall[ids] = False
-        v = np.asarray(a["v"], dtype=np.float64)[wall]
+    def _warn_walls_leaving(self, t_end: float):
+        """Wall particles given a velocity of their own (in no motion group) move at it for good: warned of,
+        once, when a run would take one out of the domain (a non-periodic axis) before its t_end, where it
+        went on outside unchecked (a motion law's excursion is checked by Scene.check_motion).  At run()
+        and not at the start: a particle set made only to evaluate() is not warned of a run it never does."""
+        if getattr(self, "_warned_walls", False):
+            return
+        wall = self.kind != 0
+        if self._motion:
+            moved = np.zeros(self.n_initial, bool)
+            for g in self._motion:
+                moved[g["ids"]] = True
+            wall &= ~moved[self.id]
+        v = np.asarray(self.v[wall], dtype=np.float64)
         if not v.any():
             return
-        x = np.asarray(a["x"], dtype=np.float64)[wall]
-        sc = self.scene
+        x = np.asarray(self.x[wall], dtype=np.float64)       # (relative to domain_lo)
         first = math.inf
         with np.errstate(divide="ignore", invalid="ignore"):
-            for ax in range(sc.dim):
-                if ax in sc.periodic:
+            for ax in range(self.dim):
+                if self.periodic[ax]:
                     continue
-                t_hi = np.where(v[:, ax] > 0, (sc.domain_hi[ax] - x[:, ax]) / v[:, ax], np.inf)
-                t_lo = np.where(v[:, ax] < 0, (sc.domain_lo[ax] - x[:, ax]) / v[:, ax], np.inf)
+                t_hi = np.where(v[:, ax] > 0, (self.box[ax] - x[:, ax]) / v[:, ax], np.inf)
+                t_lo = np.where(v[:, ax] < 0, -x[:, ax] / v[:, ax], np.inf)
                 first = min(first, float(np.min(t_hi)), float(np.min(t_lo)))
-        if first < sc.run.t_end:
+        if self.time + first < t_end:
+            self._warned_walls = True
             warnings.warn(f"wall particles with a velocity of their own (in no scene.motion group) leave the domain "
-                          f"at t = {first:.4g} s, before run.t_end = {sc.run.t_end:g} s, and go on outside it "
-                          f"unchecked: widen the domain, or give them a motion (a Motion law 'table' for a ramp)",
-                          UserWarning, stacklevel=5)
+                          f"at t = {self.time + first:.4g} s, before this run's t_end = {t_end:g} s, and go on "
+                          f"outside it unchecked: widen the domain, or give them a motion (a Motion law 'table' "
+                          f"for a ramp)", UserWarning, stacklevel=4)
 
     def _velocity_scale(self, a: dict) -> tuple[float, float]:
         """(the fluid's largest speed, sqrt(g H) for its column under gravity) at the start; (0, 0) with no
@@ -1647,6 +1652,7 @@ class Simulation:
                              f"seconds give t_end = sim.time + T")
         every = (run.every if run.every is not None else t_end / 20.0) if every is None else every
         every = _positive("every", every)
+        self._warn_walls_leaving(t_end)
         # 0 = no step (max_steps: what a resumed service job has left) / no checkpoints
         max_steps = run.max_steps if max_steps is None else _whole("max_steps", max_steps, 0)
         if checkpoint_every is not None:

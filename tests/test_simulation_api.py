@@ -826,19 +826,26 @@ def test_a_scene_of_walls_only_is_warned_of():
 
 
 def test_walls_that_drive_out_of_the_domain_on_their_own_velocity_are_warned_of():
-    """A wall row at 1 m/s in a unit box, from x = 0.45 .. 0.55: it leaves at t = 0.45 s, before t_end = 1."""
+    """A wall row at 1 m/s in a unit box, from x = 0.45 .. 0.55: a run to t = 1 takes it out at t = 0.45 s
+    (it went on outside the domain unchecked).  Warned of at run(), once; not at the start (a particle set
+    made to evaluate() runs nothing), nor for a run that ends before, nor on a periodic axis."""
+    import warnings as _w
+
     x = np.c_[np.linspace(0.45, 0.55, 6), np.full(6, 0.1)]
     v = np.tile([1.0, 0.0], (6, 1))
     s = sphcore.scenes.from_arrays(np.r_[x, [[0.5, 0.5]]], v=np.r_[v, [[0.0, 0.0]]], kind=[1] * 6 + [0], h=0.026,
                                    dx=0.02, domain=([0, 0], [1, 1]), c0=20.0, t_end=1.0)
-    with pytest.warns(UserWarning, match=r"leave the domain at t = 0.45 s, before run.t_end = 1 s"):
-        sphcore.Simulation(s, threads=1)
-    import warnings as _w
-
     with _w.catch_warnings():
         _w.simplefilter("error")
-        sphcore.Simulation(s.with_run(t_end=0.4), threads=1)            # gone only after the run's end
-        sphcore.Simulation(s.replace(periodic=[0], domain_hi=[1.0, 1.0]), threads=1)   # periodic: it wraps
+        sim = sphcore.Simulation(s, threads=1)
+        sim.evaluate()
+        sim.run(t_end=0.01)                                         # gone only after this run's end
+        sphcore.Simulation(s.replace(periodic=[0]), threads=1).run(t_end=0.5)     # periodic: it wraps
+    with pytest.warns(UserWarning, match=r"leave the domain at t = 0.45 s, before this run's t_end = 0.5 s"):
+        sim.run(t_end=0.5)
+    with _w.catch_warnings():
+        _w.simplefilter("error")
+        sim.run(t_end=0.52)                                         # (once)
 
 
 def test_from_arrays_takes_motion_and_damping_and_reference_comes_with_the_package():
