@@ -327,6 +327,13 @@ class Simulation:
         self._setup_motion(arrays)
         self._setup_damping()
         self._check_dt_floor()
+        # walls that move at a velocity of their own, outside any motion group (constant for good: only the
+        # groups' velocities change), which a run may take out of the domain (_warn_walls_leaving)
+        free = np.asarray(arrays["kind"]) != 0
+        for ids in self._motion_ids:
+            free[ids] = False
+        self._walls_move_freely = bool(np.asarray(arrays["v"])[free].any())
+        self._warned_walls = False
         self._time = 0.0
         self._steps = 0
         self._dt = None
@@ -516,8 +523,8 @@ class Simulation:
     def _check_start(self, a: dict):
         """A start the run's own divergence checks would stop at step 0 is refused before anything is written,
         by the setting's name (it was "diverged at step 0", exit 3, after the file was made): fluid densities
-        outside run.rho_band, a fluid speed above c0, and a run.dt_floor above the first step's acoustic limit
-        (cfl h / (c0 + max |v|): the adaptive step is never larger)."""
+        outside run.rho_band and a fluid speed above c0 (and, once the arrays are loaded, a run.dt_floor above
+        the first step's limits: _check_dt_floor)."""
         sc = self.scene
         run, ph = sc.run, sc.physics
         fl = a["kind"] == 0
@@ -571,7 +578,7 @@ class Simulation:
         once, when a run would take one out of the domain (a non-periodic axis) before its t_end, where it
         went on outside unchecked (a motion law's excursion is checked by Scene.check_motion).  At run()
         and not at the start: a particle set made only to evaluate() is not warned of a run it never does."""
-        if getattr(self, "_warned_walls", False):
+        if self._warned_walls or not self._walls_move_freely:
             return
         wall = self.kind != 0
         if self._motion:
