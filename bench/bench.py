@@ -163,18 +163,21 @@ def run_config(scene, strategy, precision, threads, steps, warmup=1, repeat=1):
     been timed for less than MIN_TIMED_S (at most MAX_BATCHES), so a small one is sampled as long as a large
     one.  `threads` and `precision` may be lists: then one simulation per (precision, thread count), their
     batches interleaved round by round, so the parallel efficiency and the float32 / float64 ratio are ratios
-    of batches run side by side.  Returns one record, or a list (precision-major, then threads) when either is a list."""
+    of batches run side by side.  Returns one record, or a list (precision-major, then threads) when either is a list.
+
+    The per-pair figures of every record of the call come from one pair count, of one state (see
+    pairs_in_range): each simulation's best batch is another batch, and counting after each one gave T = 1 and
+    T = 2 records of one configuration different pair counts (GF/s ratio 1.31 beside a time ratio of 1.26).
+    The memory figures are measured afterwards, one simulation at a time with the timed ones freed
+    (_memory_alone), so a record's RSS is its own configuration's, whatever else the sweep ran beside it."""
     many = isinstance(threads, (list, tuple)) or isinstance(precision, (list, tuple))
     tlist = list(threads) if isinstance(threads, (list, tuple)) else [threads]
     plist = list(precision) if isinstance(precision, (list, tuple)) else [precision]
     combos = [(p, T) for p in plist for T in tlist]
-    _reset_peak_rss()
-    rss0 = _rss_bytes()
     sims = [sphcore.Simulation(scene, strategy=strategy, precision=p, threads=T) for p, T in combos]
     for sim in sims:
         sim.step(warmup)
     best = [None] * len(sims)
-    pairs = [0] * len(sims)
     timed = [0.0] * len(sims)
     batches = 0
     while batches < max(1, repeat) or (min(timed) < MIN_TIMED_S and batches < MAX_BATCHES):
@@ -189,19 +192,38 @@ def run_config(scene, strategy, precision, threads, steps, warmup=1, repeat=1):
             tm = {k: sim.timings[k] - t0[k] for k in sim.timings}
             if best[q] is None or sum(tm.values()) < sum(best[q][0].values()):
                 best[q] = (tm, sim.evaluations - e0, wall, _builds(sim) - b0)
-                pairs[q] = pairs_in_range(sim)   # (untimed) the pairs of the state this batch reached
         batches += 1
-    # process high-water mark over the RSS before this configuration, shared by its simulations in
-    # proportion to their tracemalloc peaks (each thread count its own: per-thread buffers)
-    rss_total = max(_maxrss_bytes() - rss0, 0)
-    peak = {}
-    for p, T in combos:
-        peak[p, T] = _peak_bytes(scene, strategy, p, T, warmup)
-    weight = sum(peak.values())
-    recs = [_record(scene, sim, strategy, p, steps, batches, npairs, *bq, peak[p, T],
-                    rss_total * (peak[p, T] / weight if weight > 0 else 1.0 / len(sims)))
-            for sim, npairs, bq, (p, T) in zip(sims, pairs, best, combos)]
+    # (untimed) every simulation ran the same batches in lockstep: one state, counted once, for all records
+    npairs = pairs_in_range(sims[0])
+    at_step = sims[0].steps
+    recs = [_record(scene, sim, strategy, p, steps, batches, npairs, *bq, 0.0, 0.0)
+            for sim, bq, (p, T) in zip(sims, best, combos)]
+    for rec in recs:
+        rec["pairs_step"] = at_step
+        rec["pairs_state"] = (f"after step {at_step} (the end of the last of {batches} batches), one count for "
+                              f"the {len(recs)} record(s) of this configuration")
+    del sims, sim                    # (the timed simulations freed: the memory passes measure one at a time)
+    for rec, (p, T) in zip(recs, combos):
+        rss, peak = _memory_alone(scene, strategy, p, T, warmup)
+        rec["peak_bytes_per_particle"] = peak / max(rec["n_particles"], 1)
+        rec["rss_peak_bytes_per_particle"] = rss / max(rec["n_particles"], 1)
     return recs if many else recs[0]
+
+
+def _memory_alone(scene, strategy, precision, threads, warmup):
+    """(RSS growth, tracemalloc peak) of building one simulation and stepping it warmup + 1 steps, with no
+    other simulation alive: the RSS pass first, with the freed memory returned and the high-water mark reset
+    (_reset_peak_rss), then the tracemalloc pass (whose own bookkeeping would inflate the RSS).  Was the
+    group's RSS shared out in proportion to the tracemalloc peaks: every record of a group had the same ratio,
+    and one simulation read 495 B alone and 300 B beside three others."""
+    _reset_peak_rss()
+    rss0 = _rss_bytes()
+    sim = sphcore.Simulation(scene, strategy=strategy, precision=precision, threads=threads)
+    sim.step(warmup + 1)
+    rss = max(_maxrss_bytes() - rss0, 0)
+    del sim
+    _reset_peak_rss()
+    return rss, _peak_bytes(scene, strategy, precision, threads, warmup)
 
 
 def pairs_in_range(sim):
@@ -209,9 +231,11 @@ def pairs_in_range(sim):
     every strategy, from the cells of its last neighbour build (cells of >= 2h + skin; the particles have moved
     at most one update since, or less than skin / 2 with a skin).  gather and stencil keep no pair list, and a
     list strategy's own count is of its last build, with a skin of every pair within reach.  The per-pair
-    figures of a record (ns per pair, neighbours, GFLOP/s) use the count after its best batch: a fixed count
-    after the warm-up, as before, read 2 % from the list strategies' own after the 50 batches of a 1e4 box
-    (78.4 against 80.0 neighbours)."""
+    figures of a record (ns per pair, neighbours, GFLOP/s) use the count of the state its configuration's
+    simulations reached together, after their last batch (run_config; the record's pairs_step and
+    pairs_state say which): a fixed count after the warm-up read 2 % from the list strategies' own after the 50
+    batches of a 1e4 box (78.4 against 80.0 neighbours).  Configurations that ran different numbers of
+    batches (the small-run rule, MIN_TIMED_S) count different states: compare their pairs_step."""
     L = sim._lists
     if L is None or sim.n == 0:
         return 0
@@ -244,9 +268,9 @@ def _record(scene, sim, strategy, precision, steps, repeat, pairs, tm, evals, wa
         "gflops": FLOP_PER_PAIR[viscous] * pairs * evals / max(tm["interaction"], 1e-12) / 1e9,
         # tracemalloc high-water mark of one simulation at this precision and thread count
         "peak_bytes_per_particle": peak / max(n, 1),
-        # the process's peak RSS over this configuration (reset before it) above its start: counts the
-        # C-level buffers too (one simulation's share when several ran side by side, see run_config); at
-        # small N, where arrays come from malloc's heap rather than their own pages, it can read low
+        # the process's peak RSS over building and stepping this one simulation alone (run_config, _memory_alone;
+        # reset before it) above the RSS before it: counts the C-level buffers too; at small N, where arrays
+        # come from malloc's heap rather than their own pages, it can read low
         "rss_peak_bytes_per_particle": rss_peak / max(n, 1),
         # the builds of the batch the record times (was the count over the warm-up and every batch: 80 beside
         # steps 3)
@@ -302,7 +326,8 @@ def print_table(records, file=sys.stdout):
         for (k, fmt) in cols:
             v = r.get(k)
             if k == "parallel_efficiency_interaction":   # (! above 1.05: the host's speed changed between
-                out.append("-" if v is None else f"{v:.2f}" + ("!" if v > 1.05 else ""))   # the batches)
+                # the batches; ? below 0.5: a loaded host?  A T = 1 row is its own reference: '-', not 1.00)
+                out.append("-" if v is None or r.get("threads") == 1 else f"{v:.2f}" + _eff_mark(v))
             elif k == "precision":
                 out.append(fmt.format(v.replace("float", "f")).strip())
             elif v is None:
@@ -319,11 +344,26 @@ def print_table(records, file=sys.stdout):
     for row in rows:
         print(line(row), file=file)
     print("(nb / int / upd ns/pe: neighbour / interaction / update ns per particle per force evaluation; eff: "
-          "parallel efficiency of the interaction vs 1 thread;\n ns/pr, nbrs, GF/s: from the pairs of the state "
-          "the fastest batch reached)", file=file)
-    if any((r.get("parallel_efficiency_interaction") or 0) > 1.05 for r in records):
+          "parallel efficiency of the interaction vs 1 thread;\n ns/pr, nbrs, GF/s: from one pair count per "
+          "configuration, of the state its simulations reached after their last batch: pairs_step in --json)",
+          file=file)
+    effs = [r["parallel_efficiency_interaction"] for r in records
+            if r.get("threads") != 1 and r.get("parallel_efficiency_interaction") is not None]
+    if any(v > EFF_HIGH for v in effs):
         print("(eff!: above 1, so the machine's speed changed between the batches -- another process, a clock "
               "change: rerun with more --repeat or --sweep-rounds)", file=file)
+    if any(v < EFF_LOW for v in effs):
+        print(f"(eff?: below {EFF_LOW:g}: a loaded host? other processes on the cores stall every parallel region "
+              f"(see the load average above; OMP_WAIT_POLICY=passive, fewer --threads, or rerun when idle)", file=file)
+
+
+#: parallel efficiencies the table flags: above EFF_HIGH the host's speed changed between the batches, below
+#: EFF_LOW other processes likely held the cores (0.22-0.69 appeared under load with no word)
+EFF_HIGH, EFF_LOW = 1.05, 0.5
+
+
+def _eff_mark(v) -> str:
+    return "!" if v > EFF_HIGH else "?" if v < EFF_LOW else ""
 
 
 # ----------------------------------------------------------------------------- yardstick side by side
@@ -389,19 +429,11 @@ def yardstick(binaries, lattice, threads, reps, precision, rounds=3):
     g = [float(s) for s in meta["g"].split()]
     scene = from_arrays(x, v=v, rho=rho, mass=m, h=h, domain=([0.0] * 3, [L] * 3), c0=float(meta["c0"]),
                         rho0=float(meta["rho0"]), viscosity=mu, gravity=g, precision=precision)
-    isas = sphcore.interaction.STENCIL_ISAS
     best_isa = sphcore.interaction.stencil_isa()
     res = {"yardsticks": {}, "n": n, "stencil_isa": best_isa, "rounds": rounds}
     # the cell walk (list build, stencil) picks its instruction set at run time; compare like with like:
     # the generic variant against the portable yardstick build, the best one against -march=native
-    variants = [(s, None) for s in STRATEGIES]
-    if best_isa != "generic":
-        variants += [(s, "generic") for s in STRATEGIES if s != "gather"]
-        variants += [("stencil", i) for i in isas[1: isas.index(best_isa)]]
-        # reftable's rows on the vector sets this CPU does not prefer for them (row_isa(): AVX2 on AMD's
-        # AVX-512 cores), beside the best cell walk: the measure of that rule
-        variants += [("reftable", f"rows={i}") for i in isas[1: isas.index(best_isa) + 1]
-                     if i != sphcore.interaction.row_isa()]
+    variants = _yardstick_variants()
     res["row_isa"] = sphcore.interaction.row_isa()
     sims = {}
     for strategy, isa in variants:
@@ -562,43 +594,63 @@ def print_pysph(res, file=sys.stdout):
 
 # ----------------------------------------------------------------------------- list reuse
 def reuse_study(scene, threads, steps, skins=(0.0, 0.1, 0.2, 0.4), strategy="reftable", precision="float64",
-                rows=None):
+                rows=None, rounds=1):
     """One row per skin: the timed steps' list builds, evaluations and module times (the set-up evaluation
     and the force check after them excluded), the saving of the step time against skin 0, and the largest
-    force difference against an exact-cutoff list on the final state.  Rows are appended to `rows`."""
+    force difference against an exact-cutoff list on the final state.  Rows are appended to `rows`.
+
+    `rounds` (--sweep-rounds): the skins run again, interleaved, each time from the set-up, and each row keeps
+    its fastest round (one unrepeated run each read +32 %, -605 %, +22 % for three skins of a small box); the
+    force check is the first round's (the same steps give the same state).  Its `rounds` field says how many."""
     rows = [] if rows is None else rows
-    base = None
-    for skin in skins:
-        sc = scene.with_run(skin=skin)
-        sim = sphcore.Simulation(sc, strategy=strategy, precision=precision, threads=threads)
-        sim.step(1)                      # set-up: the first build and evaluation are not timed
-        b0 = sim._lists.builds if sim._lists is not None else 0
-        e0, t_0 = sim.evaluations, dict(sim.timings)
-        t0 = time.perf_counter()
-        sim.step(steps)
-        wall = time.perf_counter() - t0
-        builds, evals = (sim._lists.builds if sim._lists is not None else 0) - b0, sim.evaluations - e0
-        tm = {k: sim.timings[k] - t_0[k] for k in ("neighbour", "interaction", "update")}
-        pairs = None if strategy in ("gather", "stencil") else sim.n_pairs
-        a_list, d_list = sim.evaluate()
-        # the same state with an exact-cutoff list: forces must match to rounding
-        exact = sphcore.Simulation(sc.with_run(skin=0.0), strategy=strategy, precision=precision, threads=threads)
-        exact.restore_state(*_state_without_list(sim))
-        a_ex, d_ex = exact.evaluate()
-        oa, ob = np.argsort(sim.state.id), np.argsort(exact.state.id)
-        diff = max(float(np.abs(a_list[oa] - a_ex[ob]).max() / max(np.abs(a_ex).max(), 1e-300)),
-                   float(np.abs(d_list[oa] - d_ex[ob]).max() / max(np.abs(d_ex).max(), 1e-300)))
-        total = sum(tm.values())
-        base = total if base is None else base
-        rows.append({"scene": scene.name, "dim": scene.dim, "n_particles": sim.n, "strategy": strategy,
-                     "precision": precision, "threads": sim.threads, "steps": steps, "skin": skin,
-                     "builds": builds, "evaluations": evals, "neighbour_s": tm["neighbour"],
-                     "interaction_s": tm["interaction"], "update_s": tm["update"], "total_s": total,
-                     "wall_s": wall, "ns_per_particle_step": 1e9 * total / max(sim.n * steps, 1),
-                     "saving_vs_skin0": 1.0 - total / base if base > 0 else 0.0,
-                     "n_pairs": pairs, "force_rel_diff_vs_exact_cutoff": diff,
-                     "forces_match": diff <= REUSE_TOLERANCE[precision]})
+    mine = {}
+    for rnd in range(max(1, rounds)):
+        for skin in skins:
+            sc = scene.with_run(skin=skin)
+            sim = sphcore.Simulation(sc, strategy=strategy, precision=precision, threads=threads)
+            sim.step(1)                      # set-up: the first build and evaluation are not timed
+            b0 = sim._lists.builds if sim._lists is not None else 0
+            e0, t_0 = sim.evaluations, dict(sim.timings)
+            t0 = time.perf_counter()
+            sim.step(steps)
+            wall = time.perf_counter() - t0
+            builds, evals = (sim._lists.builds if sim._lists is not None else 0) - b0, sim.evaluations - e0
+            tm = {k: sim.timings[k] - t_0[k] for k in ("neighbour", "interaction", "update")}
+            total = sum(tm.values())
+            times = {"neighbour_s": tm["neighbour"], "interaction_s": tm["interaction"], "update_s": tm["update"],
+                     "total_s": total, "wall_s": wall, "ns_per_particle_step": 1e9 * total / max(sim.n * steps, 1)}
+            if skin in mine:                 # a later round: the fastest counts
+                row = mine[skin]
+                row["rounds"] = rnd + 1
+                if total < row["total_s"]:
+                    row.update(times, builds=builds, evaluations=evals)
+                continue
+            pairs = None if strategy in ("gather", "stencil") else sim.n_pairs
+            a_list, d_list = sim.evaluate()
+            # the same state with an exact-cutoff list: forces must match to rounding
+            exact = sphcore.Simulation(sc.with_run(skin=0.0), strategy=strategy, precision=precision, threads=threads)
+            exact.restore_state(*_state_without_list(sim))
+            a_ex, d_ex = exact.evaluate()
+            oa, ob = np.argsort(sim.state.id), np.argsort(exact.state.id)
+            diff = max(float(np.abs(a_list[oa] - a_ex[ob]).max() / max(np.abs(a_ex).max(), 1e-300)),
+                       float(np.abs(d_list[oa] - d_ex[ob]).max() / max(np.abs(d_ex).max(), 1e-300)))
+            del exact
+            mine[skin] = row = {"scene": scene.name, "dim": scene.dim, "n_particles": sim.n, "strategy": strategy,
+                                "precision": precision, "threads": sim.threads, "steps": steps, "skin": skin,
+                                "builds": builds, "evaluations": evals, **times, "saving_vs_skin0": 0.0,
+                                "n_pairs": pairs, "force_rel_diff_vs_exact_cutoff": diff,
+                                "forces_match": diff <= REUSE_TOLERANCE[precision], "rounds": 1}
+            rows.append(row)
+            del sim
+        base = mine[skins[0]]["total_s"]     # (after every round: an interrupted study's rows are whole)
+        for row in mine.values():
+            row["saving_vs_skin0"] = 1.0 - row["total_s"] / base if base > 0 else 0.0
     return rows
+
+
+def _secs(x: float) -> str:
+    """A module time for the --reuse table: 3 significant digits (3 decimals showed a small run as 0.000)."""
+    return f"{x:.3g}" if x < 1 else f"{x:.3f}"
 
 
 #: the list-reuse check: dv/dt and drho/dt on the reused list against an exact-cutoff list, the largest
@@ -634,10 +686,30 @@ def physics_study(scenes, threads, steps, strategies=("reftable", "stencil"), re
 # ----------------------------------------------------------------------------- accuracy trade
 def trade_study(threads, quick=False, into=None):
     """Error against exact or fine references vs wall time; see sphcore.tradeoff for the cases (the rows go
-    into ``into`` as they are measured)."""
+    into ``into`` as they are measured).  A run's CompressibilityWarning (filtered for the rest of the bench:
+    the sweep lowers c0 on purpose) is recorded on its row (compressibility_warning), so the row is flagged
+    (_not_accuracy); other warnings are shown as before."""
     from sphcore import tradeoff
 
-    return tradeoff.sweep(threads=threads, quick=quick, into=into)
+    rows = [] if into is None else into
+    seen = []          # (index of the row the run will append, message)
+    with warnings.catch_warnings():
+        warnings.simplefilter("always", sphcore.CompressibilityWarning)
+        show = warnings.showwarning
+
+        def hook(message, category, *a, **kw):
+            if issubclass(category, sphcore.CompressibilityWarning):
+                seen.append((len(rows), str(message)))
+            else:
+                show(message, category, *a, **kw)
+
+        warnings.showwarning = hook
+        try:
+            return tradeoff.sweep(threads=threads, quick=quick, into=rows)
+        finally:     # (a warning raised during a run belongs to the row it appends next)
+            for i, msg in seen:
+                if i < len(rows):
+                    rows[i].setdefault("compressibility_warning", msg)
 
 
 #: the rows docs/BENCHMARKS.md section 6 shows of a --trade run, per case: groups of knobs, one table row each
@@ -704,11 +776,57 @@ def knee(points, front):
 # ----------------------------------------------------------------------------- main
 
 
+JSON_LAYOUT = """\
+JSON layout (--json): "machine" (cpu, nproc, python, sphcore, build, omp_wait_policy, omp_num_threads,
+loadavg_start, loadavg_end), "command" (as invoked), and the rows under one key per study:
+  the sweep   "records": one per configuration (scene, dim, n_particles, n_pairs, strategy, precision,
+              threads, steps, neighbour_s, interaction_s, update_s, total_s, ns_per_particle_step,
+              peak_bytes_per_particle, rss_peak_bytes_per_particle, pairs_step, pairs_state, ...);
+              "failed" for the configurations that could not run
+  --physics   "physics": the sweep's record fields plus "case", one per case and strategy ("records" is [])
+  --pysph     "pysph": {"pysph": PySPH's runs, "sphcore": {strategy: a sweep record + speedup_vs_pysph}}
+  --reuse     "reuse": one per strategy and skin: scene, dim, n_particles, strategy, precision, threads,
+              steps, skin, builds, evaluations, neighbour_s, interaction_s, update_s, total_s, wall_s,
+              ns_per_particle_step, saving_vs_skin0, n_pairs, force_rel_diff_vs_exact_cutoff, forces_match,
+              rounds (no memory figures)
+  --trade     "trade": one per run: case, label, wall_s, error, steps, n_particles, precision,
+              front_vs_experiment (dam break), pareto, knee, not_accuracy (why its error is none, or null),
+              wall_noisy, compressibility_warning (when it got one)
+  --yardstick "yardstick": one per precision and thread count: n, rounds, yardsticks (per binary: build,
+              variants), per sphcore variant neighbour/interaction_ns_per_particle, pairs and
+              max_rel_diff_vs_yardstick, ratios
+"""
+
+
 class _Parser(argparse.ArgumentParser):
     """Bad input: one line naming the option and its limit, exit code 2, before anything runs."""
 
     def error(self, message):
         self.exit(2, f"bench: error: {message} (see {self.prog} --help)\n")
+
+
+#: the defaults of the options a study may refuse: None in the parser, so "given" means typed (a study that
+#: would ignore an option refuses it by name, and a typed value equal to the default is no exception)
+OPTION_DEFAULTS = {"dim": "3", "strategies": "all", "precision": "float64,float32", "steps": "3", "repeat": "3",
+                   "integrator": "pec", "sweep_rounds": "1", "rounds": "3", "reps": "5", "lattice": "47"}
+#: the whole-number options (e-notation accepted, like --n: 1e3) and their upper limits
+WHOLE_OPTIONS = {"steps": 10 ** 9, "repeat": 10 ** 6, "rounds": 10 ** 6, "sweep_rounds": 10 ** 6, "reps": 10 ** 6,
+                 "lattice": None}
+#: the yardstick lattice's largest side: lattice^3 particles within sphcore's particle limit
+MAX_LATTICE = int(round(DEFAULT_MAX_PARTICLES ** (1.0 / 3.0)))
+while MAX_LATTICE ** 3 > DEFAULT_MAX_PARTICLES:
+    MAX_LATTICE -= 1
+#: the options a study would take and silently ignore: refused by name (the sweep's own knobs)
+IGNORED_BY = {
+    "yardstick": (("scene", "dim", "n", "strategies", "steps", "repeat", "integrator", "sweep_rounds"),
+                  "--yardstick times the yardstick's own input (it takes --lattice, --reps, --rounds, --threads, "
+                  "--precision, --json)"),
+    "pysph": (("sweep_rounds",), "--pysph alternates --rounds rounds"),
+    "reuse": (("repeat",), "--reuse times each skin's --steps once a round from the same start (a second batch would "
+                           "start from another state); give --sweep-rounds for the best of several rounds"),
+}
+#: the studies that run one thread count
+ONE_THREAD_COUNT = ("reuse", "physics", "trade", "pysph")
 
 
 def _options(ap, args, nproc):
@@ -741,9 +859,28 @@ def _options(ap, args, nproc):
             ap.error(f"{opt}: empty list")
         return list(dict.fromkeys(got))
 
-    for opt in ("steps", "repeat", "rounds", "sweep_rounds", "reps", "lattice"):
-        if getattr(args, opt) < 1:
-            ap.error(f"--{opt.replace('_', '-')} {getattr(args, opt)}: must be >= 1")
+    given = {k for k in OPTION_DEFAULTS if getattr(args, k) is not None}
+    for opt, hi in WHOLE_OPTIONS.items():       # (1e3 is a whole number, as --n takes it; was "invalid int value")
+        flag = f"--{opt.replace('_', '-')}"
+        text = getattr(args, opt) if getattr(args, opt) is not None else OPTION_DEFAULTS[opt]
+        if not text.strip() or "," in text:
+            ap.error(f"{flag} {text!r}: one whole number")
+        try:
+            v = float(text)
+        except ValueError:
+            ap.error(f"{flag} {text!r}: not a number")
+        if not math.isfinite(v) or v != int(v):
+            ap.error(f"{flag} {text}: must be a whole number")
+        if v < 1:
+            ap.error(f"{flag} {text}: must be >= 1")
+        hi = MAX_LATTICE if opt == "lattice" else hi
+        if v > hi:
+            ap.error(f"{flag} {text}: must be <= {hi}" + (f" ({hi}^3 particles: sphcore's limit is "
+                                                          f"{DEFAULT_MAX_PARTICLES:,})" if opt == "lattice" else ""))
+        setattr(args, opt, int(v))
+    for opt in ("dim", "strategies", "precision", "integrator"):
+        if getattr(args, opt) is None:
+            setattr(args, opt, OPTION_DEFAULTS[opt])
     modes = [m for m in ("yardstick", "pysph", "reuse", "physics", "trade") if getattr(args, m) not in (None, False)]
     if len(modes) > 1:
         ap.error(f"--{modes[0]} and --{modes[1]}: one study per run")
@@ -756,10 +893,8 @@ def _options(ap, args, nproc):
         ap.error("--quick: runs N = 2000; drop --n (or --quick)")
     if args.trade:
         # the sweep runs its own cases (sphcore.tradeoff): these options were accepted and silently ignored
-        for opt, default in (("scene", None), ("dim", "3"), ("n", None), ("strategies", "all"),
-                             ("precision", "float64,float32"), ("steps", 3), ("repeat", 3), ("integrator", "pec"),
-                             ("sweep_rounds", 1)):
-            if getattr(args, opt) != default:
+        for opt in ("scene", "dim", "n", "strategies", "precision", "steps", "repeat", "integrator", "sweep_rounds"):
+            if opt in given or (opt in ("scene", "n") and getattr(args, opt) is not None):
                 ap.error(f"--{opt.replace('_', '-')}: --trade sweeps its own cases and knobs (sphcore.tradeoff; "
                          f"it takes --threads, --quick, --json and --plot); drop --{opt.replace('_', '-')}")
     if args.physics and args.scene is not None:
@@ -767,18 +902,24 @@ def _options(ap, args, nproc):
     # options a study would take and silently ignore (each was accepted)
     if args.quick and modes and modes[0] != "trade":
         ap.error(f"--quick: the smoke test of the sweep and of --trade; --{modes[0]} takes --n (drop --quick)")
-    for opt, default, owners in (("lattice", 47, ("yardstick",)), ("reps", 5, ("yardstick",)),
-                                 ("rounds", 3, ("yardstick", "pysph"))):
-        if getattr(args, opt) != default and not any(getattr(args, m) for m in owners):
+    for opt, owners in (("lattice", ("yardstick",)), ("reps", ("yardstick",)), ("rounds", ("yardstick", "pysph"))):
+        if opt in given and not any(getattr(args, m) for m in owners):
             whose = " and ".join("--" + m for m in owners) + (" studies'" if len(owners) > 1 else " study's")
             ap.error(f"--{opt}: sets the {whose} {opt}; add {' or '.join('--' + m for m in owners)}")
+    if modes and modes[0] in IGNORED_BY:
+        opts, why = IGNORED_BY[modes[0]]
+        for opt in opts:
+            if opt in given or (opt in ("scene", "n") and getattr(args, opt) is not None):
+                ap.error(f"--{opt.replace('_', '-')}: {why}; drop --{opt.replace('_', '-')}")
     if args.integrator not in INTEGRATORS:
         ap.error(f"--integrator {args.integrator!r}: must be one of {', '.join(INTEGRATORS)}")
     o = argparse.Namespace(
         scenes=names("--scene", args.scene or ("dam_break" if args.pysph else "periodic_box"), SCENES),
         dims=ints("--dim", args.dim, 2, 3),
-        # (--pysph: 52,000 fluid particles make 148,728 with the walls, against PySPH's 143,051)
-        ns=ints("--n", args.n or ("5.2e4" if args.pysph else "1e4,1e5"), 1, DEFAULT_MAX_PARTICLES),
+        # (--pysph: 52,000 fluid particles make 148,728 with the walls, against PySPH's 143,051; --reuse and
+        # --physics run one count: the sweep's default list made them fail bare, blaming an --n not typed)
+        ns=ints("--n", args.n or ("5.2e4" if args.pysph else "1e4" if args.reuse or args.physics else "1e4,1e5"),
+                1, DEFAULT_MAX_PARTICLES),
         strategies=(list(STRATEGIES) if args.strategies == "all"
                     else names("--strategies", args.strategies, STRATEGIES)),
         precisions=names("--precision", args.precision, PRECISIONS),
@@ -788,12 +929,25 @@ def _options(ap, args, nproc):
                  if args.threads is not None else list(range(1, nproc + 1))),
         yardstick=[],
     )
+    if modes and modes[0] in ONE_THREAD_COUNT and args.threads is not None and len(o.threads) > 1:
+        # (it ran the last and tabled that alone)
+        ap.error(f"--threads {args.threads}: --{modes[0]} runs one thread count; give one (default: {nproc}, "
+                 f"the threads available)")
     for mode in ("reuse", "physics"):     # one configuration: the rest of a list was silently dropped
         if getattr(args, mode):
             for opt, got in (("--scene", o.scenes), ("--dim", o.dims), ("--n", o.ns)):
                 if len(got) > 1:
                     what = {"--scene": "scene", "--dim": "dimension", "--n": "particle count"}[opt]
                     ap.error(f"{opt} {','.join(str(g) for g in got)}: --{mode} runs one {what}; give one")
+    for name in (SCENES if args.physics else o.scenes):   # (the smallest --n named, not the builder's dx; no
+        # 1.8-neighbour scene)
+        for dim in o.dims:
+            low = min_n(name, dim)
+            for n in ([2000] if args.quick and not args.trade else o.ns):
+                if n < low:
+                    ap.error(f"--n {n}: the {dim}D {name}'s fluid column would be {_across(dim, n):.1f} particles "
+                             f"across; the bench needs at least {DAM_BREAK_ACROSS} (a kernel support, 2h = 2.6 dx, "
+                             f"and more than 2 neighbours a particle): --n >= {low}")
     if args.yardstick:
         for b in (x.strip() for x in args.yardstick.split(",")):
             if b and not (os.path.isfile(b) and os.access(b, os.X_OK)):
@@ -802,6 +956,7 @@ def _options(ap, args, nproc):
                 o.yardstick.append(b)
         if not o.yardstick:
             ap.error("--yardstick: empty list")
+        o.precisions = _yardstick_precisions(ap, o.yardstick, o.precisions, "precision" in given)
     if args.pysph_dx is not None:
         if not args.pysph:
             ap.error("--pysph-dx: sets the spacing of PySPH's dam break; add --pysph")
@@ -841,7 +996,140 @@ def _options(ap, args, nproc):
             check_image_path(args.plot, "--plot")     # before the study runs (matplotlib takes the suffix)
         except ValueError as exc:
             ap.error(str(exc))
+    if args.yardstick:
+        n = args.lattice ** 3
+        alive = _yardstick_variants()
+        _check_memory(ap, f"--lattice {args.lattice}", n,
+                      [(s, 3, o.precisions[0]) for s, _ in alive] + [("reftable", 3, o.precisions[0])],
+                      f"the yardstick's {n:,} particles, {len(alive)} sphcore variants alive at once and the C "
+                      f"yardstick's own", "give a smaller --lattice")
     return o
+
+
+#: the dam break's fluid column at least this many particles across its width a (--n >= 2 x this^dim): --n 10
+#: ran a 95-particle 2D scene with 1.8 neighbours a particle, --n 1 failed naming the builder's dx
+DAM_BREAK_ACROSS = 4
+
+
+def min_n(name: str, dim: int) -> int:
+    """The smallest --n the bench takes for a scene (make_scene's rules): the dam break's column at least
+    DAM_BREAK_ACROSS particles across (fluid a x 2a (x a): n = 2 across^dim); the periodic box rounds up to its
+    6-a-side lattice itself."""
+    return 2 * DAM_BREAK_ACROSS ** dim if name == "dam_break" else 1
+
+
+def _across(dim: int, n: float) -> float:
+    """Fluid particles across the dam break's column for --n n (a / dx of make_scene)."""
+    return (n / 2.0) ** (1.0 / dim)
+
+
+#: the memory a simulation takes, bytes per particle (float64, float32), by strategy and dimension: the
+#: recorded peaks of docs/BENCHMARKS.md at >= 1e5 particles (tracemalloc; 3D periodic box, 80 neighbours:
+#: reftable 1,424-1,479, gather 291-299, stencil 317-361, atomic 402, private 466; float32 1,036 / 186 / 196 /
+#: 298 / 330; 2D reftable 582, gather 291, stencil 343; 2D atomic / private as 3D), before MEMORY_MARGIN
+BYTES_PER_PARTICLE = {
+    ("reftable", 3): (1480, 1040), ("atomic", 3): (410, 300), ("private", 3): (470, 330), ("gather", 3): (300, 190),
+    ("stencil", 3): (360, 200),
+    ("reftable", 2): (590, 450), ("atomic", 2): (410, 300), ("private", 2): (470, 330), ("gather", 2): (300, 230),
+    ("stencil", 2): (350, 270),
+}
+#: what the RSS adds to those (C buffers, the heap's slack: 1.0-1.15x by the records' own rss_peak at 1e5-2e6)
+MEMORY_MARGIN = 1.25
+
+
+def bytes_per_particle(strategy: str, dim: int, precision: str) -> float:
+    """The estimated RSS of one simulation per particle (BYTES_PER_PARTICLE x MEMORY_MARGIN)."""
+    f64, f32 = BYTES_PER_PARTICLE[strategy, dim]
+    return MEMORY_MARGIN * (f64 if precision == "float64" else f32)
+
+
+def _mem_available():
+    """MemAvailable of /proc/meminfo in bytes (what can be allocated without swapping), or None off Linux."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def _check_memory(ap, opt, n, alive, what, fix):
+    """Refuse (exit 2, before anything runs) a configuration whose estimated memory exceeds MemAvailable:
+    `alive` lists the (strategy, dim, precision) of the simulations of n particles alive at once.  A 2e7
+    particle box was accepted whatever the RAM, and on a host with no swap it risks the OOM killer."""
+    avail = _mem_available()
+    if avail is None:
+        return
+    need = sum(bytes_per_particle(s, d, p) for s, d, p in alive) * n
+    if need > avail:
+        ap.error(f"{opt}: needs ~{need / 1e9:.1f} GB ({what}; ~{need / max(n, 1) / len(alive):.0f} B a particle "
+                 f"each), {avail / 1e9:.1f} GB available (MemAvailable): {fix}")
+
+
+def _check_sweep_memory(ap, scenes, strategies, precisions, threads, alive_each=None, what=None):
+    """_check_memory for every built scene: a configuration keeps one simulation per (precision, thread count)
+    alive at once (run_config), of its largest strategy."""
+    for (name, dim, n), sc in scenes.items():
+        N = sc.estimated_particles()
+        k = alive_each or len(precisions) * len(threads)
+        worst = max(strategies, key=lambda s: max(bytes_per_particle(s, dim, p) for p in precisions))
+        prec = max(precisions, key=lambda p: bytes_per_particle(worst, dim, p))
+        _check_memory(ap, f"--n {n}", N, [(worst, dim, prec)] * k,
+                      what or f"the {dim}D {name}'s {N:,} particles, {worst} {prec}, {k} simulation(s) alive at once "
+                               f"({len(precisions)} precision(s) x {len(threads)} thread count(s))",
+                      "give a smaller --n" + (" (or fewer --precision / --threads)" if k > 1 and alive_each is None else ""))
+
+
+def _yardstick_precision(binary):
+    """A yardstick build's precision ('float64' or 'float32'), from a tiny run's RESULT line (6^3 particles,
+    milliseconds); None when it cannot tell (the full run then reports)."""
+    try:
+        out = subprocess.run([binary, "-l", "6", "-t", "1", "-r", "1", "-v", "8"], capture_output=True, text=True,
+                             timeout=60).stdout
+    except (OSError, subprocess.SubprocessError):
+        return None
+    for line in out.splitlines():
+        if line.startswith("RESULT,"):
+            return YS_PRECISION.get(line.split(",")[1])
+    return None
+
+
+def _yardstick_precisions(ap, binaries, precisions, given):
+    """The precisions a --yardstick run measures, checked against its builds before anything runs: a double
+    build with the default float64,float32 measured every float64 thread count, then exited 2 on float32 and
+    wrote no --json.  Not given: the builds' own (they must agree); given: each must be every build's."""
+    have = {b: _yardstick_precision(b) for b in binaries}
+    known = {p for p in have.values() if p is not None}
+    if not given:
+        if len(known) > 1:
+            ap.error(f"--yardstick: {', '.join(f'{os.path.basename(b)} is {p}' for b, p in have.items() if p)}: "
+                     f"give the builds of one precision (one run each)")
+        return sorted(known) if known else precisions[:1]
+    for b, p in have.items():
+        bad = [q for q in precisions if p is not None and q != p]
+        if bad:
+            ap.error(f"--yardstick {b}: a {p} build, but --precision {','.join(precisions)} has {','.join(bad)}: "
+                     f"pick the {'_d_' if bad[0] == 'float64' else '_f_'} build (or --precision {p})")
+    return precisions
+
+
+def _yardstick_variants():
+    """The sphcore variants a --yardstick run times side by side, all alive at once: (strategy, instruction
+    set or None) for every strategy, and on a CPU with a vector set above generic, the generic cell walks, the
+    lower stencil sets and reftable's rows on the sets this CPU does not prefer for them."""
+    isas = sphcore.interaction.STENCIL_ISAS
+    best_isa = sphcore.interaction.stencil_isa()
+    variants = [(s, None) for s in STRATEGIES]
+    if best_isa != "generic":
+        variants += [(s, "generic") for s in STRATEGIES if s != "gather"]
+        variants += [("stencil", i) for i in isas[1: isas.index(best_isa)]]
+        # reftable's rows on the vector sets this CPU does not prefer for them (row_isa(): AVX2 on AMD's
+        # AVX-512 cores), beside the best cell walk: the measure of that rule
+        variants += [("reftable", f"rows={i}") for i in isas[1: isas.index(best_isa) + 1]
+                     if i != sphcore.interaction.row_isa()]
+    return variants
 
 
 def _scene_or_error(ap, name, dim, n, **kw):
@@ -860,49 +1148,60 @@ def _scene_or_error(ap, name, dim, n, **kw):
 
 def main(argv=None):
     # `sphcore bench` runs this script with SPHCORE_BENCH_PROG set: its messages name that command
-    ap = _Parser(prog=os.environ.get("SPHCORE_BENCH_PROG") or None, description=__doc__,
+    ap = _Parser(prog=os.environ.get("SPHCORE_BENCH_PROG") or None, description=__doc__, epilog=JSON_LAYOUT,
                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scene", default=None, help="periodic_box | dam_break (comma list; default periodic_box)")
-    ap.add_argument("--dim", default="3", help="dimensions, comma list")
-    ap.add_argument("--n", default=None, help="particle counts, comma list (default 1e4,1e5; e.g. 1e4,1e5,2e6): "
-                                              "the periodic box's particles (rounded to a lattice side, at least "
-                                              "6 per side), the dam break's fluid particles (walls come on top)")
-    ap.add_argument("--strategies", default="all",
+    ap.add_argument("--dim", default=None, help="dimensions, comma list (default 3)")
+    ap.add_argument("--n", default=None, help="particle counts, comma list (default 1e4,1e5; --reuse and --physics "
+                                              "1e4, --pysph 5.2e4; e.g. 1e4,1e5,2e6): the periodic box's particles "
+                                              "(rounded to a lattice side, at least 6 per side), the dam break's "
+                                              f"fluid particles (walls come on top; at least {DAM_BREAK_ACROSS} across "
+                                              "its column: 32 in 2D, 128 in 3D).  A configuration whose estimated "
+                                              "memory exceeds MemAvailable is refused before anything runs")
+    ap.add_argument("--strategies", default=None,
                     help="comma list or 'all' (--pysph, --reuse, --physics: 'all' is reftable and stencil)")
-    ap.add_argument("--threads", default=None, help="comma list (default 1..nproc)")
-    ap.add_argument("--precision", default="float64,float32", help="comma list (--reuse, --physics: the first)")
-    ap.add_argument("--steps", type=int, default=3, help="timed steps per batch")
-    ap.add_argument("--repeat", type=int, default=3,
-                    help="timed batches of --steps per configuration (the precisions and thread counts of one "
+    ap.add_argument("--threads", default=None, help="comma list (default 1..nproc); --reuse, --physics, --trade and "
+                                                    "--pysph run one count (default: nproc)")
+    ap.add_argument("--precision", default=None,
+                    help="comma list (default float64,float32; --reuse, --physics: the first; --yardstick: the "
+                         "builds' own)")
+    ap.add_argument("--steps", default=None, help="timed steps per batch (default 3; 1e3 is a whole number)")
+    ap.add_argument("--repeat", default=None,
+                    help="(default 3) timed batches of --steps per configuration (the precisions and thread counts of one "
                          "configuration interleaved batch by batch); the fastest batch counts.  A small "
                          f"configuration takes more, until each simulation has been timed {MIN_TIMED_S:g} s "
                          f"(at most {MAX_BATCHES}); its records' 'repeat' says how many")
-    ap.add_argument("--integrator", default="pec", help="pec (1 evaluation/step) or symplectic (2)")
-    ap.add_argument("--json", default=None, help="write one record per configuration to this file")
+    ap.add_argument("--integrator", default=None, help="pec (1 evaluation/step, the default) or symplectic (2)")
+    ap.add_argument("--json", default=None, help="write one record per configuration to this file (the studies' "
+                                                 "rows: see the JSON layout below)")
     ap.add_argument("--yardstick", default=None,
                     help="built yardstick binaries, comma list (side-by-side run; e.g. the _x86-64 and _native builds)")
     ap.add_argument("--pysph", default=None,
                     help="PySPH's `pysph` command (e.g. a venv's bin/pysph): its dam_break_3d beside sphcore's 3D "
-                         "dam break, float64, the last --threads, --rounds alternating rounds")
+                         "dam break, float64, one --threads count, --rounds alternating rounds")
     ap.add_argument("--pysph-dx", type=float, default=None,
                     help="PySPH's dam_break_3d particle spacing (--pysph; default 0.02: 143,051 particles; sphcore's "
                          "side is --n, default 5.2e4 fluid particles, 148,728 with its walls)")
-    ap.add_argument("--rounds", type=int, default=3,
-                    help="alternating yardstick/sphcore (or PySPH/sphcore) rounds (best round counts)")
-    ap.add_argument("--sweep-rounds", type=int, default=1,
-                    help="rounds over the whole configuration sweep, each configuration's fastest round counts "
+    ap.add_argument("--rounds", default=None,
+                    help="alternating yardstick/sphcore (or PySPH/sphcore) rounds (best round counts; default 3)")
+    ap.add_argument("--sweep-rounds", default=None,
+                    help="(default 1) rounds over the whole configuration sweep (--physics: its cases, --reuse: "
+                         "its skins), each configuration's fastest round counts "
                          "(the host's speed drifts over minutes: a sweep in increasing N would show the drift "
                          "as a trend in N)")
-    ap.add_argument("--lattice", type=int, default=47, help="yardstick lattice side (47 -> 103,823 particles)")
-    ap.add_argument("--reps", type=int, default=5, help="yardstick repetitions per round")
+    ap.add_argument("--lattice", default=None, help=f"yardstick lattice side (default 47 -> 103,823 particles; at "
+                                                    f"most {MAX_LATTICE})")
+    ap.add_argument("--reps", default=None, help="yardstick repetitions per round (default 5)")
     ap.add_argument("--reuse", action="store_true", help="neighbour-list reuse study")
     ap.add_argument("--physics", action="store_true", help="inviscid vs viscous, walls vs periodic")
     ap.add_argument("--trade", action="store_true",
-                    help="accuracy vs speed sweep over its own cases and knobs (sphcore.tradeoff); takes --threads "
-                         "(runs at the last), --quick, --json, --plot")
+                    help="accuracy vs speed sweep over its own cases and knobs (sphcore.tradeoff); takes one --threads "
+                         "count, --quick, --json, --plot.  The c0 rows of the dam break and the energy drift (and any "
+                         "run below the WCSPH sound-speed rule) are flagged and kept out of the front and the knee")
     ap.add_argument("--quick", action="store_true",
                     help="smoke test: the sweep at N = 2000 (seconds); --trade with a quarter of each case's simulated "
-                         "time (about 10 s here; the full study takes minutes)")
+                         "time (about 10 s on the recorded 2-core hosts; the full study about 30 s to a minute, "
+                         "BENCHMARKS section 6)")
     ap.add_argument("--plot", default=None, help="PNG for the --trade Pareto plot")
     args = ap.parse_args(argv)
 
@@ -917,7 +1216,7 @@ def main(argv=None):
     sphcore.Simulation.min_particles_per_thread = 0
     term = _sigterm_as_interrupt()
     try:
-        return _main(ap, args, o, nproc)
+        return _main(ap, args, o, nproc, sys.argv[1:] if argv is None else list(argv))
     finally:
         sphcore.Simulation.min_particles_per_thread = rule
         if term is not None:
@@ -939,13 +1238,39 @@ def _sigterm_as_interrupt():
     return signal.signal(signal.SIGTERM, interrupt)
 
 
-def _main(ap, args, o, nproc) -> int:
+def _command(argv) -> str:
+    """The command as invoked: `sphcore bench ...` when run through it (SPHCORE_BENCH_PROG set; sys.argv[0] is
+    then the script's path, which the field recorded), else the script as called; arguments shell-quoted."""
+    import shlex
+
+    prog = os.environ.get("SPHCORE_BENCH_PROG") or sys.argv[0]
+    return " ".join([prog] + [shlex.quote(a) for a in argv])
+
+
+def _loadavg():
+    """The 1, 5 and 15 minute load averages (None where the OS has none): a loaded host's threads wait."""
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except (OSError, AttributeError):
+        return None
+
+
+def _main(ap, args, o, nproc, argv=()) -> int:
     threads = o.threads
+    # the host's state behind the timings: OpenMP's wait policy and the load change 2-thread times 3-8x (README)
     out = {"machine": {"cpu": cpu_model(), "nproc": os.cpu_count(), "python": platform.python_version(),
-                       "sphcore": sphcore.__version__, "build": sphcore.build_info()},
-           "command": " ".join(sys.argv), "records": []}
+                       "sphcore": sphcore.__version__, "build": sphcore.build_info(),
+                       "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
+                       "omp_num_threads": os.environ.get("OMP_NUM_THREADS"), "loadavg_start": _loadavg()},
+           "command": _command(argv), "records": []}
+    load = out["machine"]["loadavg_start"]
     print(f"sphcore {sphcore.__version__} on {out['machine']['cpu']} ({nproc} threads available), "
-          f"OpenMP {'on' if sphcore.build_info()['openmp'] else 'off'}")
+          f"OpenMP {'on' if sphcore.build_info()['openmp'] else 'off'}, OMP_WAIT_POLICY="
+          f"{out['machine']['omp_wait_policy'] or '(unset)'}, load average "
+          + ("n/a" if load is None else " / ".join(f"{x:.2f}" for x in load)))
+    if load is not None and load[0] > 0.5:
+        print(f"(the load average is {load[0]:.2f} before the run: other processes share the cores, so multi-thread "
+              f"times can read slow; OMP_WAIT_POLICY=passive helps, README)")
 
     try:
         code = _study(ap, args, o, threads, out)
@@ -954,6 +1279,7 @@ def _main(ap, args, o, nproc) -> int:
         out["interrupted"] = True
         print("\nbench: interrupted; what was measured so far is kept", file=sys.stderr)
         code = 130
+    out["machine"]["loadavg_end"] = _loadavg()
     if args.json:
         wrote = _write_json(out, args.json)
         code = code or wrote          # (an interrupted sweep keeps its 130, a failed check its 1)
@@ -1018,7 +1344,13 @@ def _exited(opt, exc) -> str:
     """The one line for a measuring stick's command that failed: its exit code and its last word (stderr's
     last line, else stdout's)."""
     last = ((exc.stderr or "").strip() or (exc.stdout or "").strip()).splitlines()[-1:] or [""]
-    return f"bench: error: {opt} {exc.cmd[0]}: exited with code {exc.returncode}" + (f": {last[0]}" if last[0] else "")
+    code = f"{exc.returncode}"
+    if exc.returncode < 0:      # (-11 said nothing: it is the signal that killed it)
+        try:
+            code += f" (killed by {signal.Signals(-exc.returncode).name})"
+        except ValueError:
+            code += f" (killed by signal {-exc.returncode})"
+    return f"bench: error: {opt} {exc.cmd[0]}: exited with code {code}" + (f": {last[0]}" if last[0] else "")
 
 
 def _study_strategies(args, o):
@@ -1037,7 +1369,10 @@ def _study(ap, args, o, threads, out) -> int:
                     print(_exited("--yardstick", exc), file=sys.stderr)
                     return 1
                 except YardstickError as exc:
-                    ap.error(str(exc))
+                    # (after a measured configuration: exit 2 here lost its --json; the precision is checked
+                    # before anything runs, _yardstick_precisions)
+                    print(f"bench: error: {exc}", file=sys.stderr)
+                    return 1
                 res.update(precision=prec, threads=T)
                 print(f"\n[{prec}, {T} thread(s)]")
                 print_yardstick(res)
@@ -1045,6 +1380,7 @@ def _study(ap, args, o, threads, out) -> int:
     elif args.pysph:
         sc = _scene_or_error(ap, "dam_break", 3, o.ns[0], integrator=args.integrator)
         strategies = _study_strategies(args, o)
+        _check_sweep_memory(ap, {("dam_break", 3, o.ns[0]): sc}, strategies, ["float64"], [threads[-1]])
         out["pysph"] = res = {}      # (filled round by round: Ctrl-C keeps the rounds measured)
         try:
             pysph_study(args.pysph, sc, strategies, threads[-1], args.steps, args.repeat, args.rounds,
@@ -1064,16 +1400,24 @@ def _study(ap, args, o, threads, out) -> int:
             except ValueError as exc:
                 ap.error(f"--reuse --scene {o.scenes[0]} --dim {o.dims[0]} --n {o.ns[0]}: skin {skin}: {exc}")
         strategies = _study_strategies(args, o)
+        _check_sweep_memory(ap, {(o.scenes[0], o.dims[0], o.ns[0]): sc}, strategies, o.precisions[:1], [threads[-1]],
+                            alive_each=2, what=f"the {o.dims[0]}D {o.scenes[0]}'s {sc.estimated_particles():,} "
+                                               f"particles, the skinned and the exact-cutoff simulation alive at once")
         out["reuse"] = rows = []
         for strategy in strategies:
-            reuse_study(sc, threads[-1], args.steps, strategy=strategy, precision=o.precisions[0], rows=rows)
-        print("strategy  skin  builds/evals  neighbour_s  interaction_s  total_s  saving   pairs  force diff vs exact cutoff")
+            reuse_study(sc, threads[-1], args.steps, strategy=strategy, precision=o.precisions[0], rows=rows,
+                        rounds=args.sweep_rounds)
+        print("strategy  skin  builds/evals  neighbour_s  interaction_s   total_s  saving      pairs  force diff vs "
+              "exact cutoff")
         for r in rows:
             pairs = "(no list)" if r["n_pairs"] is None else r["n_pairs"]
-            print(f"{r['strategy']:<9} {r['skin']:4.2f}  {r['builds']:>3}/{r['evaluations']:<5} {r['neighbour_s']:10.3f}  "
-                  f"{r['interaction_s']:12.3f}  {r['total_s']:7.3f}  {r['saving_vs_skin0']:+6.0%}  {pairs:>9}  "
-                  f"{r['force_rel_diff_vs_exact_cutoff']:.1e}")
-        print("(timed steps only; saving: the step time against skin 0)")
+            print(f"{r['strategy']:<9} {r['skin']:4.2f}  {r['builds']:>3}/{r['evaluations']:<5}  "
+                  f"{_secs(r['neighbour_s']):>11}  {_secs(r['interaction_s']):>13}  {_secs(r['total_s']):>8}  "
+                  f"{r['saving_vs_skin0']:+6.0%}  {pairs:>9}  {r['force_rel_diff_vs_exact_cutoff']:.1e}")
+        rounds = args.sweep_rounds
+        print(f"(timed steps only, seconds; saving: the step time against skin 0; "
+              + (f"each row the fastest of {rounds} rounds)" if rounds > 1 else
+                 "one run each: add --sweep-rounds for the best of several, a small run's saving is noise)"))
         bad = [r for r in rows if not r["forces_match"]]
         for r in bad:
             print(f"bench: error: --reuse {r['strategy']} skin {r['skin']:g}: the forces on the reused list differ "
@@ -1085,6 +1429,8 @@ def _study(ap, args, o, threads, out) -> int:
         strategies = _study_strategies(args, o)
         scenes = {label: _scene_or_error(ap, name, o.dims[0], o.ns[0], integrator=args.integrator, **kw)
                   for name, label, kw in PHYSICS_CASES}
+        _check_sweep_memory(ap, {(sc.name, o.dims[0], o.ns[0]): sc for sc in scenes.values()}, strategies,
+                            o.precisions[:1], [threads[-1]])
         rows = None
         for _ in range(args.sweep_rounds):   # each case's fastest round counts (see --sweep-rounds)
             got = []
@@ -1125,6 +1471,7 @@ def _study(ap, args, o, threads, out) -> int:
                               file=sys.stderr)
                         continue
                     scenes[(name, dim, n)] = sc
+        _check_sweep_memory(ap, scenes, strategies, o.precisions, threads)    # (before the first timed step)
         best = {}     # configuration -> fastest record over the rounds
         ran = {}      # configuration -> rounds it completed
         failed = {}   # configuration -> why it could not run (reported, the others go on)
@@ -1174,48 +1521,136 @@ def _study(ap, args, o, threads, out) -> int:
     return 1 if out.get("failed") else 0
 
 
-def _trade_summary(rows):
-    """Per case: the runs, the Pareto front (*) and the knee (K) printed, and marked on the rows."""
+#: --trade rows whose error is no measure of accuracy, by case: the c0 knobs.  The dam break's c0 rows move the
+#: front by about the discretisation error itself, in either direction (BENCHMARKS section 6: a slower sound
+#: speed lets the column compress and the toe run ahead, which happens to offset the coarse run's lag); the
+#: energy case's change the model whose drift is measured (c0 sets the acoustic waves the step resolves).  The
+#: channel flows' c0 rows are inert (their fixed viscous dt has no c0): their errors are the baseline's.
+TRADE_NOT_ACCURACY = {
+    "dam break 2D (front vs fine run)": "c0 row: error cancellation, not accuracy (the sound speed moves the front by "
+                                        "about the discretisation error; BENCHMARKS section 6)",
+    "periodic box 2D (energy drift)": "c0 row: another model (c0 sets the acoustic waves the step resolves), not an "
+                                      "accuracy setting",
+}
+#: a --trade run shorter than this is start-up and timer noise (the quick channel and energy runs: 0.00-0.05 s)
+TRADE_NOISE_S = 0.05
+
+
+def _not_accuracy(row):
+    """Why a --trade row's error is no accuracy (a string), or None: a c0 knob of TRADE_NOT_ACCURACY's cases, or
+    any run that got a CompressibilityWarning (bench filters it: the sweep lowers c0 on purpose)."""
+    if row.get("label", "").startswith("c0 ") and row.get("case") in TRADE_NOT_ACCURACY:
+        return TRADE_NOT_ACCURACY[row["case"]]
+    if row.get("compressibility_warning"):
+        return "below the WCSPH sound-speed rule (CompressibilityWarning): " + row["compressibility_warning"][:80]
+    return None
+
+
+def _trade_marks(rows):
+    """Per case: the flags (not_accuracy, wall_noisy), then the Pareto front and the knee of the rows that
+    measure accuracy, marked on the rows.  Returns {case: (rows, front rows, knee row or None)}."""
+    by = {}
     for case in sorted({r["case"] for r in rows}):
         sub = [r for r in rows if r["case"] == case]
-        pts = [(r["wall_s"], r["error"]) for r in sub]
+        for r in sub:
+            r["not_accuracy"] = _not_accuracy(r)
+            r["wall_noisy"] = bool(r["wall_s"] < TRADE_NOISE_S)
+        ok = [r for r in sub if r["not_accuracy"] is None]
+        pts = [(r["wall_s"], r["error"]) for r in ok]
         front = pareto(pts)
         k = knee(pts, front)
+        for r in sub:
+            r["pareto"] = False          # (was set only where a knee was found)
+            r["knee"] = False
+        for i in front:
+            ok[i]["pareto"] = True
+        if k is not None:
+            ok[k]["knee"] = True
+        by[case] = (sub, [ok[i] for i in front], ok[k] if k is not None else None)
+    return by
+
+
+def _trade_summary(rows):
+    """Per case: the runs, the Pareto front (*) and the knee (K) printed, and marked on the rows; rows whose
+    error is no accuracy (!) kept out of both, and a caveat where the wall times are noise."""
+    for case, (sub, front, k) in _trade_marks(rows).items():
         print(f"\n{case}: error vs wall time ({len(sub)} runs)")
-        for i, r in enumerate(sub):
-            mark = ("*" if i in front else " ") + ("K" if i == k else " ")
+        for r in sub:
+            mark = ("*" if r["pareto"] else "!" if r["not_accuracy"] else " ") + ("K" if r["knee"] else " ")
             vs = r.get("front_vs_experiment")
             print(f" {mark} {r['label']:<40} wall {r['wall_s']:8.2f} s  error {r['error']:.3e}"
                   + ("" if vs is None else f"  front vs Martin & Moyce {vs:+.1%}"))
-            r["pareto"] = i in front          # (was set only where a knee was found)
-            r["knee"] = i == k
         if k is not None:
-            print(f"  knee: {sub[k]['label']}")
+            print(f"  knee: {k['label']}")
+        flagged = [r for r in sub if r["not_accuracy"]]
+        for r in flagged:
+            print(f"  ! {r['label']}: {r['not_accuracy']}; kept out of the front and the knee")
+        noisy = [r for r in sub if r["wall_noisy"]]
+        if noisy:
+            print(f"  (noise: {len(noisy)} of the {len(sub)} runs took under {TRADE_NOISE_S:g} s, below the useful "
+                  f"resolution of a wall time (start-up, the timer, the host): this front and knee are noise there; "
+                  f"read the errors)")
 
 
-def _plot_trade(rows, path):
+def _log_ticks(axis, lo, hi):
+    """Log-axis ticks that do not overlap: labelled majors at 1, 2, 5 x 10^k (1 and 10^k only over more than
+    two decades), unlabelled minors (matplotlib's '3x10^-1' minor labels ran into each other)."""
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
+
+    decades = math.log10(max(hi, 1e-300) / max(lo, 1e-300)) if hi > 0 and lo > 0 else 3
+    axis.set_major_locator(LogLocator(base=10.0, subs=(1.0,) if decades > 2 else (1.0, 2.0, 5.0)))
+    axis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+    axis.set_minor_locator(LogLocator(base=10.0, subs=tuple(np.arange(2, 10, dtype=float))))
+    axis.set_minor_formatter(NullFormatter())
+
+
+def _trade_figure(rows):
+    """The --trade Pareto plot (a matplotlib Figure): per case the runs (grey), the front numbered point by
+    point with the numbers in the legend (only the knee was named: a grey point could not be told from
+    another), the knee (star) and the rows that measure no accuracy (x, named, off the front)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    cases = sorted({r["case"] for r in rows})
-    fig, axes = plt.subplots(1, len(cases), figsize=(5 * len(cases), 4), squeeze=False)
-    for ax, case in zip(axes[0], cases):
-        sub = [r for r in rows if r["case"] == case]
-        pts = [(r["wall_s"], r["error"]) for r in sub]
-        front = pareto(pts)
-        ax.loglog([p[0] for p in pts], [p[1] for p in pts], "o", color="0.6", label="runs")
-        ax.loglog([pts[i][0] for i in front], [pts[i][1] for i in front], "-o", color="C0", label="Pareto front")
-        k = knee(pts, front)
+    marks = _trade_marks(rows)
+    fig, axes = plt.subplots(1, len(marks), figsize=(5.5 * len(marks), 4.6), squeeze=False)
+    for ax, (case, (sub, front, k)) in zip(axes[0], marks.items()):
+        fin = [r for r in sub if math.isfinite(r["error"]) and r["error"] > 0 and r["wall_s"] > 0]
+        ok = [r for r in fin if not r["not_accuracy"] and not r["pareto"]]
+        bad = [r for r in fin if r["not_accuracy"]]
+        ax.loglog([r["wall_s"] for r in ok], [r["error"] for r in ok], "o", color="0.6", label="runs")
+        ax.loglog([r["wall_s"] for r in front], [r["error"] for r in front], "-o", color="C0", label="Pareto front")
+        for j, r in enumerate(front, 1):
+            ax.annotate(str(j), (r["wall_s"], r["error"]), textcoords="offset points", xytext=(4, 4), fontsize=7,
+                        color="C0")
+            ax.plot([], [], " ", label=f"{j}: {r['label']}")
+        if bad:
+            ax.loglog([r["wall_s"] for r in bad], [r["error"] for r in bad], "x", ms=8, color="C1",
+                      label="not accuracy (c0): off the front")
+            for r in bad:
+                ax.annotate(r["label"], (r["wall_s"], r["error"]), textcoords="offset points", xytext=(4, -9),
+                            fontsize=6, color="C1")
         if k is not None:
-            ax.loglog([pts[k][0]], [pts[k][1]], "*", ms=16, color="C3", label=f"knee: {sub[k]['label']}")
+            ax.loglog([k["wall_s"]], [k["error"]], "*", ms=16, color="C3", label=f"knee: {k['label']}")
+        if fin:
+            _log_ticks(ax.xaxis, min(r["wall_s"] for r in fin), max(r["wall_s"] for r in fin))
+            _log_ticks(ax.yaxis, min(r["error"] for r in fin), max(r["error"] for r in fin))
         ax.set_xlabel("wall time [s]")
         ax.set_ylabel("error")
-        ax.set_title(case)
-        ax.legend(fontsize=7)
+        noisy = any(r["wall_noisy"] for r in sub)
+        ax.set_title(case + (f"\n(walls under {TRADE_NOISE_S:g} s: timer noise)" if noisy else ""), fontsize=9)
+        ax.legend(fontsize=6)
     fig.tight_layout()
+    return fig
+
+
+def _plot_trade(rows, path):
+    import matplotlib.pyplot as plt
+
+    fig = _trade_figure(rows)
     fig.savefig(path, dpi=100)
+    plt.close(fig)
 
 
 if __name__ == "__main__":

@@ -21,7 +21,6 @@ from typing import Any, Literal, Optional
 import numpy as np
 from pydantic import (BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, ValidationInfo, field_validator,
                       model_validator)
-from pydantic._internal._model_construction import ModelMetaclass
 
 import contextvars
 
@@ -84,7 +83,7 @@ def field_message(exc: ValueError) -> str:
     return exc.detail if isinstance(exc, FieldError) else validation_message(exc)
 
 
-class _OneLineErrors(ModelMetaclass):
+class _OneLineErrors(type(BaseModel)):    # (pydantic's model metaclass, not imported from its private module)
     """``Physics(c0=-1)`` called directly raises a FieldError; pydantic's own validation (model_validate,
     nested models, the service's JSON) does not call the class, so its located errors stay as they are (an
     overridden __init__ would be called there too, and its errors lose their locations)."""

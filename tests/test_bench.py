@@ -35,8 +35,8 @@ def _bench():
     (["--trade", "--precision", "float32"], "--precision: --trade sweeps its own cases"),
     (["--trade", "--sweep-rounds", "2"], "--sweep-rounds: --trade sweeps its own cases"),
     (["--physics", "--scene", "dam_break"], "--scene: --physics runs its own four cases"),
-    (["--physics", "--dim", "2", "--n", "1", "--threads", "1"], "--n 1: scene 'dam_break': builder.params: a = 0.25 "
-                                                                 "must be >= dx"),
+    (["--physics", "--dim", "2", "--n", "1", "--threads", "1"], "--n 1: the 2D dam_break's fluid column would be 0.7 "
+                                                                 "particles across; the bench needs at least 4"),
     (["--reuse", "--dim", "2", "--n", "36", "--threads", "1"], "skin 0.2: periodic axis 0: domain length 0.06"),
     (["--pysph", "/nonexistent/pysph"], "--pysph /nonexistent/pysph: not an executable file"),
     (["--pysph", "/bin/sh", "--precision", "float32"], "--pysph: PySPH runs in float64"),
