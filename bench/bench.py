@@ -22,7 +22,8 @@ choice of records: the others do not redo them), so `gather`'s doubled arithmeti
 effective rate and `stencil`'s saving as a higher one.
 
 Bad options are one line naming the option and its limit, exit code 2, before anything runs (every
-scene of the sweep is built and validated first).  A configuration that cannot run (too many pairs
+scene of the sweep is built and validated first, its memory estimated against MemAvailable, a yardstick
+build's precision probed; an option the chosen study would ignore is refused by name).  A configuration that cannot run (too many pairs
 for the int32 index, say) is reported and skipped, the others go on, and the exit code is 1; Ctrl-C
 keeps the configurations measured so far (table and --json, "interrupted": true; exit code 130).
 """

@@ -6,7 +6,7 @@ model's own distance from the experiment.
 
 Knobs: precision, resolution, CFL number, h/dx, sound-speed factor, neighbour-list reuse (skin), the
 stencil strategy (same forces, less time), integrator and, for the dam break, delta-SPH's density
-diffusion.  Each case is small enough that the whole sweep takes minutes on two cores.
+diffusion.  Each case is small enough that the whole sweep takes about 30 s to a minute on two cores.
 """
 from __future__ import annotations
 

@@ -515,9 +515,9 @@ def test_bench_runs_precisions_and_thread_counts_of_a_configuration_side_by_side
         assert r["n_particles"] == 1000 and r["steps"] == 1 and r["interaction_s"] > 0
         # the same lattice in both precisions (float32 may round a pair at the cutoff either way)
         assert abs(r["n_pairs"] - recs[0]["n_pairs"]) <= 1e-3 * recs[0]["n_pairs"]
-    # the RSS high-water mark is shared out in proportion to the tracemalloc peaks (each thread count its own)
-    assert (recs[0]["rss_peak_bytes_per_particle"] * recs[1]["peak_bytes_per_particle"]
-            == pytest.approx(recs[1]["rss_peak_bytes_per_particle"] * recs[0]["peak_bytes_per_particle"]))
+    # each configuration's RSS is measured with it alone (tests/test_bench_qa.py: independent of the others;
+    # it was the group's RSS shared out in proportion to the tracemalloc peaks)
+    assert all(r["rss_peak_bytes_per_particle"] > 0 for r in recs)
     single = bench.run_config(sc, "reftable", "float32", 1, steps=1)
     assert isinstance(single, dict) and single["precision"] == "float32"
 
@@ -537,7 +537,7 @@ def _bench_module(name):
     (["--n", "2e7,3e7"], ["--n 3e7", "1..20000000"]),
     (["--n", "abc"], ["--n 'abc'", "not a number"]),
     (["--n", "1.5"], ["--n 1.5", "whole number"]),
-    (["--scene", "dam_break", "--n", "1"], ["--n 1", "must be >= dx"]),   # the scene's own check, named with the option
+    (["--scene", "dam_break", "--n", "1"], ["--n 1", "--n >= 128"]),   # too small a scene, named with the option
     (["--threads", "0"], ["--threads 0", "threads available"]),
     (["--threads", "1,999"], ["--threads 999", "threads available"]),
     (["--strategies", "reftable,foo"], ["--strategies 'foo'", "stencil"]),
