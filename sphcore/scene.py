@@ -164,9 +164,12 @@ def freeze(model: BaseModel, why: Optional[str], deep: bool = True) -> None:
         return
     for name in type(model).model_fields:
         value = model.__dict__.get(name)
-        for item in (value if isinstance(value, list) else [value]):
-            if isinstance(item, _Strict):
-                freeze(item, why, True)
+        if isinstance(value, list):     # (a list of models: motion, damping; not a particle array's rows, which
+            if value and isinstance(value[0], _Strict):    # a per-item walk made O(N) at every copy)
+                for item in value:
+                    freeze(item, why, True)
+        elif isinstance(value, _Strict):
+            freeze(value, why, True)
 
 
 #: a builder-made scene's fields that come from its params alone (the rest a file or a replace may have edited)
