@@ -281,20 +281,22 @@ def _summary(sim, out, wall, steps0, status):
         if not xmf.exists():
             lines.append(f"  results: {out}")
         elif _compression(out) == "lzf":   # (the sidecar points ParaView at datasets it cannot decompress)
-            lines.append(f"  results: {out} (XDMF sidecar {xmf}; LZF-compressed: readable with h5py only, not "
-                         f"in ParaView, HDFView or h5dump -- use --compress gzip for them)")
+            lines.append(f"  results: {out} (XDMF sidecar {xmf}; LZF-compressed: {LZF_TEXT}; use --compress "
+                         f"gzip for them)")
         else:
             lines.append(f"  results: {out} (ParaView: {xmf})")
     return "\n".join(lines)
 
 
 def _compression(path) -> str:
-    """The results file's compression attribute ('none', 'lzf', 'gzip:N'; 'none' if it cannot be read)."""
-    from .io import ResultsFileError, load
+    """The results file's compression attribute ('none', 'lzf', 'gzip:N'; 'none' if it cannot be read): the
+    one attribute (load() would read every frame's metadata for it)."""
+    from .io import _open_read, _plain
 
     try:
-        return str(load(path).attrs.get("compression", "none"))
-    except (ResultsFileError, OSError):
+        with _open_read(path) as f:
+            return str(_plain(f.attrs.get("compression", "none")))
+    except OSError:
         return "none"
 
 
@@ -796,8 +798,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--checkpoint-every", type=int, metavar="K", help="write a restart checkpoint every K steps")
     r.add_argument("--compress", metavar="gzip[:N]|lzf",
                    help="compress the datasets: gzip (level N 0..9, default 4) is read by every HDF5 reader; "
-                        "lzf is faster but readable with h5py (sphcore.load) only -- ParaView/VTK's XDMF reader, "
-                        "HDFView, h5dump and C or MATLAB readers cannot open it")
+                        f"lzf is faster but {LZF_TEXT}")
     r.add_argument("--no-plot", action="store_true", help="do not write <out>.png")
     r.add_argument("-q", "--quiet", action="store_true", help="no progress output")
     r.set_defaults(func=cmd_run)

@@ -44,7 +44,7 @@ def test_lzf_is_said_to_be_h5py_only_where_the_sidecar_is_pointed_at(tmp_path, c
     assert cli.main(["run", "dam_break", "--set", "dim=2", "--set", "dx=0.05", "--t-end", "0.01", "-q", "--no-plot",
                      "--threads", "1", "--compress", "lzf", "-o", str(tmp_path / "l.h5")]) == 0
     out = capsys.readouterr().out
-    assert "(ParaView:" not in out and "LZF-compressed: readable with h5py only" in out, out
+    assert "(ParaView:" not in out and "LZF-compressed: readable with h5py (sphcore.load) only" in out, out
     assert cli.main(["info", str(tmp_path / "l.h5")]) == 0
     info = capsys.readouterr().out
     assert "compression: lzf (readable with h5py (sphcore.load) only: not by ParaView" in info, info
