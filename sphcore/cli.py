@@ -553,6 +553,8 @@ def cmd_info(args) -> int:
     if s.get("h") is not None:
         print(f"  h = {s['h']:.6g} m, dx = {s['dx']:.6g} m, c0 = {s['c0']:.6g} m/s, rho0 = {s['rho0']:.6g} kg/m^3; "
               f"{s['integrator'] or '?'} integrator; a frame every {s['every']:.6g} s to t_end = {s['t_end']:.6g} s")
+        if s.get("wall_model") == "adami":
+            print("  walls: Adami's pressure from the fluid (physics.wall_model = adami)")
     comp = s.get("compression") or "none"
     print(f"  compression: {comp}" + (f" ({LZF_TEXT})" if comp == "lzf" else ""))
     status = s["status"]

@@ -1301,11 +1301,12 @@ class Result:
         try:
             sc = self.scene
         except ResultsFileError:
-            return {"h": None, "dx": None, "c0": None, "rho0": None, "every": None, "t_end": None}
+            return {"h": None, "dx": None, "c0": None, "rho0": None, "every": None, "t_end": None,
+                    "wall_model": None}
         run = sc.run
         every = run.every if run.every is not None else run.t_end / 20.0    # (Simulation.run's default)
         return {"h": sc.h, "dx": sc.dx, "c0": sc.physics.c0, "rho0": sc.physics.rho0, "every": every,
-                "t_end": run.t_end}
+                "t_end": run.t_end, "wall_model": sc.physics.wall_model}
 
     def _excluded_summary(self) -> dict:
         ex = self.excluded

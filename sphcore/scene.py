@@ -248,7 +248,12 @@ class Physics(_Strict):
     eta_over_h: float = Field(0.01, gt=0, le=1.0, description="eta / h, singularity smoothing of Eq. 3 (paper: 0.01)")
     delta: float = Field(0.0, ge=0.0, le=1.0, description="delta-SPH density diffusion coefficient (Molteni & "
                          "Colagrossi 2009; 0.1 is usual); 0 = off")
-    wall_rho_floor: bool = Field(True, description="dynamic boundary particles keep rho >= rho0 (DualSPHysics)")
+    wall_rho_floor: bool = Field(True, description="wall particles keep rho >= rho0, p >= 0 (DualSPHysics)")
+    wall_model: Literal["dynamic", "adami"] = Field(
+        "dynamic", description="wall particles' pressure: dynamic = their density by continuity (Crespo et al. "
+        "2007, DualSPHysics' DBC: a dry wall the fluid rises along is compressed and pushes it back); adami = "
+        "the fluid's pressure around them plus the hydrostatic head (Adami, Hu & Adams 2012, PySPH), set at "
+        "every evaluation")
 
     @field_validator("gravity")
     @classmethod

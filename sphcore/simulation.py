@@ -473,7 +473,12 @@ class Simulation:
         where = np.empty(self.n_initial, dtype=np.int64)
         where[self.id] = np.arange(self.n)
         for g in self._motion:
-            self.v[where[g["ids"]]] = self._motion_velocity(g, self.time, dt)
+            v = self._motion_velocity(g, self.time, dt)
+            self.v[where[g["ids"]]] = v
+            if self._adami:
+                # the wall's acceleration for its pressure (Adami's (g - a_w) term): the change of the chord
+                # velocity, (s(t + dt) - 2 s(t) + s(t - dt)) / dt^2 (the law is at rest before its start)
+                g["acc"] = (v - self._motion_velocity(g, self.time - dt, dt)) / dt
 
     # ------------------------------------------------------------------ damping zones
     def _setup_damping(self):
@@ -737,6 +742,7 @@ class Simulation:
         self._reset_buffers()                          # (and _note_uniform: the largest mu)
         self.consts["viscous"] = self._mu_max > 0.0
         self.has_walls = bool(n and (self.kind != 0).any())
+        self._adami = self.has_walls and self.scene.physics.wall_model == "adami"
         self.consts["walls"] = self.has_walls
 
     def _reset_buffers(self):
@@ -997,6 +1003,43 @@ class Simulation:
             _inter.gather(*args, L.ustart, L.nbr, L.nnb, L.nshift, self.box, self.periodic, self.support, self.consts,
                           self.acc, self.drho, T)
 
+    def _adami_walls(self):
+        """Before an evaluation outside a step (check(), evaluate()): the walls' density, which Adami's
+        pressure overwrites (the state is the steps' alone: a resume, a frame after it, a hash, see the
+        same walls whether or not the state was looked at)."""
+        return (self.id.copy(), self.rho.copy()) if self._adami else None
+
+    def _adami_restore(self, kept):
+        if kept is None:
+            return
+        ids, rho = kept
+        if np.array_equal(ids, self.id):
+            self.rho[:] = rho
+        else:     # (the evaluation's neighbour search re-sorted the particles)
+            where = np.empty(self.n_initial, dtype=np.int64)
+            where[ids] = np.arange(len(ids))
+            self.rho[:] = rho[where[self.id]]
+        self._eos()
+
+    def _wall_pressure(self):
+        """physics.wall_model = "adami": the wall particles' pressure from the fluid around them (Adami, Hu &
+        Adams 2012), with the body force and each moving group's acceleration; their density from the EOS."""
+        L = self._lists
+        ph = self.scene.physics
+        gw = None
+        if self._motion:
+            gw = np.empty((self.n, 3))
+            gw[:] = self.consts["g"]
+            where = np.empty(self.n_initial, dtype=np.int64)
+            where[self.id] = np.arange(self.n)
+            for g in self._motion:
+                if "acc" in g:
+                    gw[where[g["ids"]]] -= g["acc"]
+        _update.wall_pressure(self.x, self.rho, self.p, self.pr, self.qm, self.mu, self.kind, L.ustart, L.nbr,
+                              L.nnb, self.box, self.periodic, float(self.scene.h), ph.rho0, ph.c0, ph.gamma,
+                              bool(ph.wall_rho_floor), self.consts["viscous"],
+                              np.asarray(self.consts["g"], dtype=np.float64), gw, self.threads_used)
+
     def _private_work(self):
         """Thread-private accumulators (threads, N, 4) of the private and stencil strategies."""
         T = self.threads_used
@@ -1023,7 +1066,13 @@ class Simulation:
         self._eos()
         t2 = _time.perf_counter()
         if self.n:
+            if self._adami:
+                self._wall_pressure()
             self._interaction()
+            if self._adami:
+                # the walls' density is set from the fluid at each evaluation, not integrated: a zero rate
+                # keeps the step's wall density the last evaluation's (frames show Adami's pressure)
+                self.drho[self.kind != 0] = 0
         t3 = _time.perf_counter()
         tm["neighbour"] += t1 - t0
         tm["update"] += t2 - t1
@@ -1041,7 +1090,9 @@ class Simulation:
         with self._exclusive("evaluate"):
             keep = self.checkpoint_state() if self.scene.run.integrator == "pec" and self._rates_valid else None
             tm = {k: 0.0 for k in MODULES}
+            walls = self._adami_walls() if keep is None else None
             self._evaluate_rates(tm)
+            self._adami_restore(walls)
             self._add_timings(tm)
             a, d = self.acc[:, : self.dim].astype(np.float64), self.drho.astype(np.float64)
             if keep is None:
@@ -1295,7 +1346,9 @@ class Simulation:
         with self._exclusive("check"):
             if not self._rates_valid:
                 tm = {k: 0.0 for k in MODULES}
+                walls = self._adami_walls()
                 self._evaluate_rates(tm)
+                self._adami_restore(walls)
                 for k in MODULES:        # (counted in sim.evaluations, so its time is in sim.timings)
                     self.timings[k] += tm[k]
             st = self._stats()

@@ -48,7 +48,7 @@ from cython cimport floating
 from libc.math cimport pow, sqrt, isfinite, floor
 from libc.stdint cimport int8_t, int64_t, int32_t
 
-from .kernel cimport cell_key
+from .kernel cimport cell_key, wendland_w
 from ._checks cimport (check_threads, check_rows, check_shape2, check_len3, check_axes, none_arg, check_cells,
                        check_starts, check_cell_table)
 
@@ -494,6 +494,109 @@ def _wall_contacts(const floating[:, ::1] x not None, const int8_t[::1] kind not
                         if r2 < lim2:
                             flag[i] = 1
     return np.asarray(flag)
+
+
+def wall_pressure(x, rho, p, pr, qm, mu, kind, ustart, nbr, nnb, box, periodic, h, rho0, c0, gamma, floor_on,
+                  viscous, g, gw, threads):
+    """Adami, Hu & Adams (2012) wall pressure: each wall particle's pressure is the fluid's around it,
+    Shepard-weighted, plus the hydrostatic head (and the wall's own acceleration) across the gap,
+        p_w = (sum_f p_f W_wf + (g - a_w) . sum_f rho_f r_wf W_wf) / sum_f W_wf,   r_wf = x_w - x_f,
+    0 with no fluid within 2h (a dry wall pushes nothing), >= 0 when `floor_on` (wall_rho_floor); its density
+    from the inverse Tait EOS, so the pressure and viscous sums read it as any particle's.
+    IN x (N, 3) local coordinates (the positions the cell list was built for, or within its skin); kind (N,);
+    mu (N,); the fluid's rho and p (after eos); the cell list of M cells: ustart (M + 1,), nbr (M, 27),
+    nnb (M,); box (3,) float64, periodic (3,) int32 (minimum image); h; rho0, c0, gamma (Eq. 5); g (3,) the
+    body force; gw (N, 3) float64 g - a_w per particle, or None (g everywhere: no moving walls).
+    OUT rho, p, pr = p / rho^2 and (when viscous) qm = mu / rho of the wall rows; fluid rows are not touched.
+    Each wall row is written by the one thread that owns its cell.  O(1) checks (shapes): this runs at every
+    evaluation of a scene that asks for it."""
+    if x is None:
+        none_arg("wall_pressure", "x")
+    return _wall_pressure(x, rho, p, pr, qm, mu, kind, ustart, nbr, nnb, box, periodic, h, rho0, c0, gamma,
+                          floor_on, viscous, g, gw, threads)
+
+
+def _wall_pressure(const floating[:, ::1] x not None, floating[::1] rho not None, floating[::1] p not None,
+                   floating[::1] pr not None, floating[::1] qm not None, const floating[::1] mu not None,
+                   const int8_t[::1] kind not None, const int64_t[::1] ustart not None,
+                   const int32_t[:, ::1] nbr not None, const int32_t[::1] nnb not None, double[::1] box not None,
+                   int[::1] periodic not None, double h, double rho0, double c0, double gamma, bint floor_on,
+                   bint viscous, double[::1] g not None, gw, int threads):
+    """wall_pressure()'s fused kernel (wall_pressure() turns None for x into a named error)."""
+    cdef Py_ssize_t n = x.shape[0], m = max(ustart.shape[0] - 1, 0), s, i, j, q, c
+    check_threads("wall_pressure", threads)
+    check_shape2("wall_pressure", "x", n, x.shape[1], n, 3)
+    check_rows("wall_pressure", "rho", rho.shape[0], n)
+    check_rows("wall_pressure", "p", p.shape[0], n)
+    check_rows("wall_pressure", "pr", pr.shape[0], n)
+    check_rows("wall_pressure", "qm", qm.shape[0], n)
+    check_rows("wall_pressure", "mu", mu.shape[0], n)
+    check_rows("wall_pressure", "kind", kind.shape[0], n)
+    check_cells("wall_pressure", m, ustart, nbr, n)
+    check_rows("wall_pressure", "nnb", nnb.shape[0], m)
+    check_len3("wall_pressure", "box", box.shape[0])
+    check_len3("wall_pressure", "periodic", periodic.shape[0])
+    check_len3("wall_pressure", "g", g.shape[0])
+    if not (h > 0 and rho0 > 0 and c0 > 0 and gamma >= 1):
+        raise ValueError(f"wall_pressure: h, rho0, c0 must be > 0 and gamma >= 1, got {h}, {rho0}, {c0}, {gamma}")
+    cdef const double[:, ::1] gwv
+    cdef bint per_row = gw is not None
+    if per_row:
+        gwv = gw
+        check_shape2("wall_pressure", "gw", gwv.shape[0], gwv.shape[1], n, 3)
+    else:
+        gwv = np.zeros((1, 3))
+    cdef double inv2h = 0.5 / h, lim2 = 4.0 * h * h
+    cdef double b = c0 * c0 * rho0 / gamma, inv_gamma = 1.0 / gamma
+    cdef double sw, sp, sr, w, r2, d0, d1, d2, ga0, ga1, ga2, pw, ratio
+    with nogil:
+        for s in prange(m, schedule="guided", num_threads=threads):
+            for i in range(ustart[s], ustart[s + 1]):
+                if kind[i] == 0:
+                    continue
+                if per_row:
+                    ga0 = gwv[i, 0]
+                    ga1 = gwv[i, 1]
+                    ga2 = gwv[i, 2]
+                else:
+                    ga0 = g[0]
+                    ga1 = g[1]
+                    ga2 = g[2]
+                sw = 0
+                sp = 0
+                sr = 0
+                for q in range(nnb[s]):
+                    c = nbr[s, q]
+                    # the minimum image counts each neighbour once: skip a cell listed again (with < 3
+                    # cells on a periodic axis it comes twice, directly and across the face; entries are
+                    # sorted by slot, so the copies are adjacent)
+                    if q > 0 and nbr[s, q - 1] == c:
+                        continue
+                    for j in range(ustart[c], ustart[c + 1]):
+                        if kind[j] != 0:
+                            continue
+                        d0 = _min_image1(x[i, 0] - x[j, 0], box[0], periodic[0])
+                        d1 = _min_image1(x[i, 1] - x[j, 1], box[1], periodic[1])
+                        d2 = _min_image1(x[i, 2] - x[j, 2], box[2], periodic[2])
+                        r2 = d0 * d0 + d1 * d1 + d2 * d2
+                        if r2 >= lim2:
+                            continue
+                        w = wendland_w(sqrt(r2), inv2h, 1.0)
+                        sw = sw + w
+                        sp = sp + w * p[j]
+                        sr = sr + w * rho[j] * (ga0 * d0 + ga1 * d1 + ga2 * d2)
+                pw = (sp + sr) / sw if sw > 0 else 0.0
+                if floor_on and pw < 0:
+                    pw = 0
+                ratio = 1 + pw / b
+                if ratio < 1e-3:        # (no floor: tension down to ~ -B, where the inverse EOS ends)
+                    ratio = 1e-3
+                    pw = b * (ratio - 1)
+                rho[i] = <floating> (rho0 * pow(ratio, inv_gamma))
+                p[i] = <floating> pw
+                pr[i] = <floating> (pw / (rho[i] * <double> rho[i]))
+                if viscous:
+                    qm[i] = mu[i] / rho[i]
 
 
 def max_displacement2(x, x_ref, box, periodic, threads):

@@ -53,6 +53,10 @@ SPECS = {
     "update.wall_contacts": dict(args="x kind ustart nbr nnb box periodic r_min threads",
                                  none="x kind ustart nbr nnb box periodic", short="kind ustart nbr box",
                                  cols2="x nbr"),
+    "update.wall_pressure": dict(args="x rho p pr qm mu kind ustart nbr nnb box periodic h rho0 c0 gamma floor_on "
+                                      "viscous g gw threads",
+                                 none="x rho p pr qm mu kind ustart nbr nnb box periodic g",
+                                 short="rho p pr qm mu kind ustart nnb box periodic g", cols2="x nbr"),
     "update.max_displacement2": dict(args="x x_ref box periodic threads", none="x x_ref box periodic",
                                      short="x_ref box periodic", cols2="x x_ref"),
     # ---- cells
@@ -136,6 +140,10 @@ CUSTOM = [
     ("update.symplectic_predict", "keys_short", _with("keys", lambda a: a[:-1].copy()), ["predict: keys"]),
     ("update.symplectic_predict", "inv_cs_none", _set(inv_cs=None), ["inv_cs"]),
     ("update.symplectic_predict", "box_none_with_periodic", _set(box=None), ["symplectic_predict", "box"]),
+    ("update.wall_pressure", "gw_2_columns", _set(gw=lambda P: np.zeros((len(P["x"]), 2))), ["wall_pressure", "gw"]),
+    ("update.wall_pressure", "gw_short", _set(gw=lambda P: np.zeros((len(P["x"]) - 1, 3))), ["wall_pressure", "gw"]),
+    ("update.wall_pressure", "h_negative", _set(h=-1.0), ["wall_pressure", "h"]),
+    ("update.wall_pressure", "c0_nan", _set(c0=float("nan")), ["wall_pressure", "c0"]),
     ("update.symplectic_correct", "periodic_short", _set(periodic=np.zeros(2, np.int32)),
      ["symplectic_correct", "periodic"]),
     ("update.wall_contacts", "nbr_slot_out_of_range", _with("nbr", _at((0, 0), 10**6)), ["wall_contacts", "nbr[0, 0]"]),
@@ -256,7 +264,7 @@ def _values():
         scratch=np.empty(6 * n), threads=1, dt=1e-4, rho0=sim.scene.physics.rho0, c0=sim.scene.physics.c0,
         gamma=sim.scene.physics.gamma, viscous=True, wall_floor=True, r_min=0.5 * sim.scene.dx, use_dense=True,
         isa=None, same_mass=None, same_mu=None, reach=-1.0, pool=None, staging=None, r=np.linspace(0.0, 0.2, 11),
-        h=sim.scene.h, dim=2, name="b", size=10, dtype=np.int32, width=0, slack=0, moved=cells.moved_rows(perm),
+        h=sim.scene.h, dim=2, floor_on=True, g=np.array([0.0, -9.81, 0.0]), gw=None, name="b", size=10, dtype=np.int32, width=0, slack=0, moved=cells.moved_rows(perm),
     )
     # per function, parameters that differ from (or are not in) the table above
     V["per_function"] = {
