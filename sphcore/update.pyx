@@ -15,7 +15,15 @@ reftable at 2e6 particles with the other changes of the day, the update module p
 23-27 to 14-16 ns per particle.  Wall particles (kind != 0) are dynamic boundary particles as in DualSPHysics: they
 move only with their prescribed velocity (``v`` of a wall is its motion, never integrated), their
 density follows the continuity equation and, by default, never drops below rho0, so they repel
-the fluid and cannot suck it in.
+the fluid and cannot suck it in.  That density counts how much fluid has come into a wall particle's
+support since the start, not the fluid's pressure: a dry wall the water climbs is compressed as if the
+water were squeezed into it and pushes it back (a sloshing tank's period 8 % short in 2D, 23 % between
+close 3D side walls).  wall_pressure is the alternative (physics.wall_model = "adami"): before each
+interaction every wall particle takes the Shepard-weighted pressure of the fluid around it plus the
+head across the gap (Adami, Hu & Adams 2012).  It is a gather over the cell list -- each wall row
+written by the thread that owns its cell, as the reference table's rule asks -- that skips cells with
+no fluid (a tank's deep and dry wall cells, most of them); it does not use a strategy's pair list, so
+every strategy gets the same walls.
 
 Integrators (the paper is silent; both are standard in WCSPH):
   symplectic  DualSPHysics' symplectic position-Verlet (Leimkuhler 1996; Monaghan 2005), second
@@ -549,8 +557,21 @@ def _wall_pressure(const floating[:, ::1] x not None, floating[::1] rho not None
     cdef double inv2h = 0.5 / h, lim2 = 4.0 * h * h
     cdef double b = c0 * c0 * rho0 / gamma, inv_gamma = 1.0 / gamma
     cdef double sw, sp, sr, w, r2, d0, d1, d2, ga0, ga1, ga2, pw, ratio
+    # the fluid of every cell: most of a tank's wall cells have none near them (dry, or deep in the wall),
+    # and their candidates are all walls -- skipped by the cell, not tested one by one
+    cdef int32_t[::1] nfl = np.zeros(max(m, 1), dtype=np.int32)
+    cdef bint any_per = periodic[0] != 0 or periodic[1] != 0 or periodic[2] != 0
+    cdef int32_t f
+    with nogil:
+        for s in prange(m, schedule="static", num_threads=threads):
+            f = 0
+            for i in range(ustart[s], ustart[s + 1]):
+                f = f + (kind[i] == 0)
+            nfl[s] = f
     with nogil:
         for s in prange(m, schedule="guided", num_threads=threads):
+            if nfl[s] == ustart[s + 1] - ustart[s]:
+                continue            # (no wall in the cell)
             for i in range(ustart[s], ustart[s + 1]):
                 if kind[i] == 0:
                     continue
@@ -570,14 +591,18 @@ def _wall_pressure(const floating[:, ::1] x not None, floating[::1] rho not None
                     # the minimum image counts each neighbour once: skip a cell listed again (with < 3
                     # cells on a periodic axis it comes twice, directly and across the face; entries are
                     # sorted by slot, so the copies are adjacent)
-                    if q > 0 and nbr[s, q - 1] == c:
+                    if (q > 0 and nbr[s, q - 1] == c) or nfl[c] == 0:
                         continue
                     for j in range(ustart[c], ustart[c + 1]):
                         if kind[j] != 0:
                             continue
-                        d0 = _min_image1(x[i, 0] - x[j, 0], box[0], periodic[0])
-                        d1 = _min_image1(x[i, 1] - x[j, 1], box[1], periodic[1])
-                        d2 = _min_image1(x[i, 2] - x[j, 2], box[2], periodic[2])
+                        d0 = x[i, 0] - x[j, 0]
+                        d1 = x[i, 1] - x[j, 1]
+                        d2 = x[i, 2] - x[j, 2]
+                        if any_per:
+                            d0 = _min_image1(d0, box[0], periodic[0])
+                            d1 = _min_image1(d1, box[1], periodic[1])
+                            d2 = _min_image1(d2, box[2], periodic[2])
                         r2 = d0 * d0 + d1 * d1 + d2 * d2
                         if r2 >= lim2:
                             continue

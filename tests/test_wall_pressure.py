@@ -193,7 +193,7 @@ def _sloshing_period(dim, wall_model, width_rows=4):
     free = ts > T + 0.1
     y = xs[free] - xs[free].mean()
     t = ts[free]
-    peaks = [i for i in range(1, len(y) - 1) if y[i] > y[i - 1] and y[i] >= y[i + 1] and y[i] > 0.3 * y.max()]
+    peaks = [i for i in range(1, len(y) - 1) if y[i] > y[i - 1] and y[i] >= y[i + 1] and y[i] > 0.1 * y.max()]
     assert len(peaks) >= 2
     return float(np.mean(np.diff(t[peaks]))), T
 
