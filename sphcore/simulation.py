@@ -1007,18 +1007,19 @@ class Simulation:
         """Before an evaluation outside a step (check(), evaluate()): the walls' density, which Adami's
         pressure overwrites (the state is the steps' alone: a resume, a frame after it, a hash, see the
         same walls whether or not the state was looked at)."""
-        return (self.id.copy(), self.rho.copy()) if self._adami else None
+        return (self.id.copy(), self.rho.copy(), self.rho_n.copy()) if self._adami else None
 
     def _adami_restore(self, kept):
         if kept is None:
             return
-        ids, rho = kept
-        if np.array_equal(ids, self.id):
-            self.rho[:] = rho
-        else:     # (the evaluation's neighbour search re-sorted the particles)
+        ids, rho, rho_n = kept
+        at = slice(None)
+        if not np.array_equal(ids, self.id):     # (the evaluation's neighbour search re-sorted the particles)
             where = np.empty(self.n_initial, dtype=np.int64)
             where[ids] = np.arange(len(ids))
-            self.rho[:] = rho[where[self.id]]
+            at = where[self.id]
+        self.rho[:] = rho[at]
+        self.rho_n[:] = rho_n[at]
         self._eos()
 
     def _wall_pressure(self):
@@ -1070,9 +1071,12 @@ class Simulation:
                 self._wall_pressure()
             self._interaction()
             if self._adami:
-                # the walls' density is set from the fluid at each evaluation, not integrated: a zero rate
-                # keeps the step's wall density the last evaluation's (frames show Adami's pressure)
-                self.drho[self.kind != 0] = 0
+                # the walls' density is set from the fluid at each evaluation, not integrated: with a zero
+                # rate and this as the corrector's start value the step ends with the last evaluation's
+                # (frames show Adami's pressure at the step's midpoint; pec kept the start's for ever)
+                walls = self.kind != 0
+                self.drho[walls] = 0
+                self.rho_n[walls] = self.rho[walls]
         t3 = _time.perf_counter()
         tm["neighbour"] += t1 - t0
         tm["update"] += t2 - t1

@@ -272,11 +272,13 @@ def test_the_walls_rates_are_zero_and_float32_runs():
     assert np.abs(a["p"] - b["p"]).max() < 0.02 * np.abs(a["p"]).max()
 
 
-def test_a_moving_walls_acceleration_enters_its_pressure(monkeypatch):
+@pytest.mark.parametrize("integrator", ["symplectic", "pec"])
+def test_a_moving_walls_acceleration_enters_its_pressure(integrator):
     # a 2D tank accelerated upwards at g / 2 (a table law s = a t^2 / 2) carries its water, whose effective
     # gravity is then 1.5 g: the floor's pressure, averaged over the column's ringing (t = 0.2-0.5 s), is
     # 1.5 rho g (H + dx / 2) to 5 % (measured +1.6 %; the dynamic boundary's +5 %)
-    sc = _with(sphcore.scenes.hydrostatic_tank(dim=2, n=10, t_end=1.0))
+    # (the state's wall pressure is the step's last evaluation's: pec's frames kept the start's before)
+    sc = _with(sphcore.scenes.hydrostatic_tank(dim=2, n=10, t_end=1.0, integrator=integrator))
     H, a = sc.builder.params["H"], 9.81 / 2
     tt = np.linspace(0.0, 0.6, 601)
     hi = list(sc.domain_hi)
