@@ -67,7 +67,13 @@ STUDY_STRATEGIES = ("reftable", "stencil")   # the studies' default (_study_stra
 
 
 # ----------------------------------------------------------------------------- scenes of a given size
-def make_scene(name: str, dim: int, n: float, **kw):
+def make_scene(name: str, dim: int, n: float, physics=None, **kw):
+    """The bench's scene of about n fluid particles; physics: {Physics field: value} set on it afterwards."""
+    sc = _make_scene(name, dim, n, **kw)
+    return sc if not physics else sc.replace({f"physics.{k}": v for k, v in physics.items()})
+
+
+def _make_scene(name: str, dim: int, n: float, **kw):
     n = int(n)
     if name == "periodic_box":
         side = max(6, int(round(n ** (1.0 / dim))))    # (the periodic length must hold 2 kernel supports)
@@ -669,7 +675,8 @@ def _state_without_list(sim):
 PHYSICS_CASES = [("periodic_box", "inviscid periodic", dict(viscosity=0.0)),
                  ("periodic_box", "viscous periodic", dict(viscosity=1e-3)),
                  ("dam_break", "dam break inviscid", dict(viscosity=0.0)),
-                 ("dam_break", "dam break viscous", dict(viscosity=1e-3))]
+                 ("dam_break", "dam break viscous", dict(viscosity=1e-3)),
+                 ("dam_break", "dam break Adami walls", dict(viscosity=0.0, physics={"wall_model": "adami"}))]
 
 
 def physics_study(scenes, threads, steps, strategies=("reftable", "stencil"), repeat=1, precision="float64",
@@ -899,7 +906,7 @@ def _options(ap, args, nproc):
                 ap.error(f"--{opt.replace('_', '-')}: --trade sweeps its own cases and knobs (sphcore.tradeoff; "
                          f"it takes --threads, --quick, --json and --plot); drop --{opt.replace('_', '-')}")
     if args.physics and args.scene is not None:
-        ap.error("--scene: --physics runs its own four cases (periodic box and dam break, with and without viscosity)")
+        ap.error("--scene: --physics runs its own five cases (periodic box and dam break, with and without viscosity; the dam break with Adami walls)")
     # options a study would take and silently ignore (each was accepted)
     if args.quick and modes and modes[0] != "trade":
         ap.error(f"--quick: the smoke test of the sweep and of --trade; --{modes[0]} takes --n (drop --quick)")
@@ -1194,7 +1201,7 @@ def main(argv=None):
                                                     f"most {MAX_LATTICE})")
     ap.add_argument("--reps", default=None, help="yardstick repetitions per round (default 5)")
     ap.add_argument("--reuse", action="store_true", help="neighbour-list reuse study")
-    ap.add_argument("--physics", action="store_true", help="inviscid vs viscous, walls vs periodic")
+    ap.add_argument("--physics", action="store_true", help="inviscid vs viscous, walls vs periodic, dynamic vs Adami walls")
     ap.add_argument("--trade", action="store_true",
                     help="accuracy vs speed sweep over its own cases and knobs (sphcore.tradeoff); takes one --threads "
                          "count, --quick, --json, --plot.  The c0 rows of the dam break and the energy drift (and any "

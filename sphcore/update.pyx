@@ -617,7 +617,8 @@ def _wall_pressure(const floating[:, ::1] x not None, floating[::1] rho not None
                 if ratio < 1e-3:        # (no floor: tension down to ~ -B, where the inverse EOS ends)
                     ratio = 1e-3
                     pw = b * (ratio - 1)
-                rho[i] = <floating> (rho0 * pow(ratio, inv_gamma))
+                # (a dry wall, p = 0, is rho0 exactly, without a pow: most of a tank's walls are dry)
+                rho[i] = <floating> (rho0 * pow(ratio, inv_gamma) if pw != 0 else rho0)
                 p[i] = <floating> pw
                 pr[i] = <floating> (pw / (rho[i] * <double> rho[i]))
                 if viscous:

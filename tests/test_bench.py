@@ -34,7 +34,7 @@ def _bench():
     (["--trade", "--strategies", "stencil"], "--strategies: --trade sweeps its own cases"),
     (["--trade", "--precision", "float32"], "--precision: --trade sweeps its own cases"),
     (["--trade", "--sweep-rounds", "2"], "--sweep-rounds: --trade sweeps its own cases"),
-    (["--physics", "--scene", "dam_break"], "--scene: --physics runs its own four cases"),
+    (["--physics", "--scene", "dam_break"], "--scene: --physics runs its own five cases"),
     (["--physics", "--dim", "2", "--n", "1", "--threads", "1"], "--n 1: the 2D dam_break's fluid column would be 0.7 "
                                                                  "particles across; the bench needs at least 4"),
     (["--reuse", "--dim", "2", "--n", "36", "--threads", "1"], "skin 0.2: periodic axis 0: domain length 0.06"),
@@ -216,7 +216,10 @@ def test_physics_study_runs_the_precision_and_integrator_asked_for(tmp_path):
                           "--strategies", "stencil", "--precision", "float32", "--integrator", "symplectic",
                           "--json", str(out)]) == 0
     rows = json.loads(out.read_text())["physics"]
-    assert len(rows) == 4
+    assert [r["case"] for r in rows] == [f"{label} (stencil)" for _, label, _ in _bench().PHYSICS_CASES]
+    assert len(rows) == 5 and rows[-1]["case"] == "dam break Adami walls (stencil)"
+    adami = _bench().make_scene("dam_break", 2, 2000, **_bench().PHYSICS_CASES[-1][2])
+    assert adami.physics.wall_model == "adami" and adami.physics.viscosity == 0.0
     assert {(r["precision"], r["integrator"], r["evaluations"]) for r in rows} == {("float32", "symplectic", 4)}
 
 
