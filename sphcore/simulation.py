@@ -1036,10 +1036,13 @@ class Simulation:
             for g in self._motion:
                 if "acc" in g:
                     gw[where[g["ids"]]] -= g["acc"]
-        _update.wall_pressure(self.x, self.rho, self.p, self.pr, self.qm, self.mu, self.kind, L.ustart, L.nbr,
-                              L.nnb, self.box, self.periodic, float(self.scene.h), ph.rho0, ph.c0, ph.gamma,
-                              bool(ph.wall_rho_floor), self.consts["viscous"],
-                              np.asarray(self.consts["g"], dtype=np.float64), gw, self.threads_used)
+        model = (float(self.scene.h), ph.rho0, ph.c0, ph.gamma, bool(ph.wall_rho_floor), self.consts["viscous"],
+                 np.asarray(self.consts["g"], dtype=np.float64), gw, self.threads_used)
+        state = (self.x, self.rho, self.p, self.pr, self.qm, self.mu, self.kind)
+        if self.strategy == "reftable":     # a wall's pairs in the reference table: ~10x fewer candidates
+            _update.wall_pressure_table(*state, L.off, L.pj, L.roff, L.rev, L.own, self.box, self.periodic, *model)
+        else:
+            _update.wall_pressure(*state, L.ustart, L.nbr, L.nnb, self.box, self.periodic, *model)
 
     def _private_work(self):
         """Thread-private accumulators (threads, N, 4) of the private and stencil strategies."""

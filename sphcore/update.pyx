@@ -20,10 +20,12 @@ support since the start, not the fluid's pressure: a dry wall the water climbs i
 water were squeezed into it and pushes it back (a sloshing tank's period 8 % short in 2D, 23 % between
 close 3D side walls).  wall_pressure is the alternative (physics.wall_model = "adami"): before each
 interaction every wall particle takes the Shepard-weighted pressure of the fluid around it plus the
-head across the gap (Adami, Hu & Adams 2012).  It is a gather over the cell list -- each wall row
-written by the thread that owns its cell, as the reference table's rule asks -- that skips cells with
-no fluid (a tank's deep and dry wall cells, most of them); it does not use a strategy's pair list, so
-every strategy gets the same walls.
+head across the gap (Adami, Hu & Adams 2012).  Each wall row is written by one thread, as the
+reference table's rule asks, summing its fluid neighbours in a fixed order (the result does not depend
+on the thread count).  With the reftable strategy the neighbours are the wall's pairs in the reference
+table (wall_pressure_table); the others keep no table, and wall_pressure gathers over the cell list's 27
+cells, skipping those with no fluid (a tank's deep and dry wall cells, most of them) -- about ten
+candidates a pair, so 3-4x the table's time (3D dam break, one thread).
 
 Integrators (the paper is silent; both are standard in WCSPH):
   symplectic  DualSPHysics' symplectic position-Verlet (Leimkuhler 1996; Monaghan 2005), second
@@ -58,7 +60,7 @@ from libc.stdint cimport int8_t, int64_t, int32_t
 
 from .kernel cimport cell_key, wendland_w
 from ._checks cimport (check_threads, check_rows, check_shape2, check_len3, check_axes, none_arg, check_cells,
-                       check_starts, check_cell_table)
+                       check_offsets, check_starts, check_cell_table)
 
 cnp.import_array()
 
@@ -504,6 +506,84 @@ def _wall_contacts(const floating[:, ::1] x not None, const int8_t[::1] kind not
     return np.asarray(flag)
 
 
+ctypedef struct WallSums:
+    double w             # sum_f W_wf
+    double p             # sum_f W_wf p_f
+    double r             # sum_f W_wf rho_f (g - a_w) . r_wf
+
+
+cdef inline WallSums _wall_add(WallSums acc, const floating* x, const floating* p, const floating* rho, Py_ssize_t i,
+                               Py_ssize_t j, const double* ga, bint any_per, const double* box, const int* periodic,
+                               double inv2h, double lim2) noexcept nogil:
+    """acc plus fluid particle j's terms for wall i (nothing beyond 2h: a skin pair, a far candidate).  x is the
+    raw (N, 3) block, ga wall i's g - a_w (by value: a struct, not an array shared between threads)."""
+    cdef double d0 = x[3 * i] - x[3 * j], d1 = x[3 * i + 1] - x[3 * j + 1], d2 = x[3 * i + 2] - x[3 * j + 2]
+    cdef double r2, w
+    if any_per:
+        d0 = _min_image1(d0, box[0], periodic[0])
+        d1 = _min_image1(d1, box[1], periodic[1])
+        d2 = _min_image1(d2, box[2], periodic[2])
+    r2 = d0 * d0 + d1 * d1 + d2 * d2
+    if r2 < lim2:
+        w = wendland_w(sqrt(r2), inv2h, 1.0)
+        acc.w = acc.w + w
+        acc.p = acc.p + w * p[j]
+        acc.r = acc.r + w * rho[j] * (ga[0] * d0 + ga[1] * d1 + ga[2] * d2)
+    return acc
+
+
+cdef inline void _set_wall(floating* rho, floating* p, floating* pr, floating* qm, const floating* mu, Py_ssize_t i,
+                           WallSums acc, double b, double rho0, double inv_gamma, bint floor_on,
+                           bint viscous) noexcept nogil:
+    """Wall row i from its Shepard sums (sum W, sum W p_f, sum W rho_f (g - a_w) . r_wf): p, rho by the
+    inverse Tait EOS, pr = p / rho^2 and (viscous) qm = mu / rho."""
+    cdef double pw = (acc.p + acc.r) / acc.w if acc.w > 0 else 0.0
+    cdef double ratio
+    if floor_on and pw < 0:
+        pw = 0
+    ratio = 1 + pw / b
+    if ratio < 1e-3:        # (no floor: tension down to ~ -B, where the inverse EOS ends)
+        ratio = 1e-3
+        pw = b * (ratio - 1)
+    # (a dry wall, p = 0, is rho0 exactly, without a pow: most of a tank's walls are dry)
+    rho[i] = <floating> (rho0 * pow(ratio, inv_gamma) if pw != 0 else rho0)
+    p[i] = <floating> pw
+    pr[i] = <floating> (pw / (rho[i] * <double> rho[i]))
+    if viscous:
+        qm[i] = mu[i] / rho[i]
+
+
+cdef int _wall_common(str fn, Py_ssize_t n, Py_ssize_t nrho, Py_ssize_t np_, Py_ssize_t npr, Py_ssize_t nqm,
+                      Py_ssize_t nmu, Py_ssize_t nkind, double[::1] box, int[::1] periodic, double[::1] g,
+                      double h, double rho0, double c0, double gamma, int threads) except -1:
+    """The checks both wall-pressure kernels make (O(1))."""
+    check_threads(fn, threads)
+    check_rows(fn, "rho", nrho, n)
+    check_rows(fn, "p", np_, n)
+    check_rows(fn, "pr", npr, n)
+    check_rows(fn, "qm", nqm, n)
+    check_rows(fn, "mu", nmu, n)
+    check_rows(fn, "kind", nkind, n)
+    check_len3(fn, "box", box.shape[0])
+    check_len3(fn, "periodic", periodic.shape[0])
+    check_len3(fn, "g", g.shape[0])
+    if not (h > 0 and rho0 > 0 and c0 > 0 and gamma >= 1):
+        raise ValueError(f"{fn}: h, rho0, c0 must be > 0 and gamma >= 1, got {h}, {rho0}, {c0}, {gamma}")
+    return 0
+
+
+cdef const double[:, :] _wall_gw(str fn, gw, double[::1] g, Py_ssize_t n) except *:
+    """g - a_w per row: gw (N, 3) float64, or g on every row when None (no moving walls; a stride-0 view)."""
+    cdef const double[:, :] v
+    if gw is None:
+        return np.broadcast_to(np.asarray(g), (max(n, 1), 3))
+    v = gw
+    check_shape2(fn, "gw", v.shape[0], v.shape[1], n, 3)
+    if v.strides[1] != sizeof(double):      # (the kernels read a row's three values from its first)
+        v = np.ascontiguousarray(gw)
+    return v
+
+
 def wall_pressure(x, rho, p, pr, qm, mu, kind, ustart, nbr, nnb, box, periodic, h, rho0, c0, gamma, floor_on,
                   viscous, g, gw, threads):
     """Adami, Hu & Adams (2012) wall pressure: each wall particle's pressure is the fluid's around it,
@@ -532,36 +612,23 @@ def _wall_pressure(const floating[:, ::1] x not None, floating[::1] rho not None
                    bint viscous, double[::1] g not None, gw, int threads):
     """wall_pressure()'s fused kernel (wall_pressure() turns None for x into a named error)."""
     cdef Py_ssize_t n = x.shape[0], m = max(ustart.shape[0] - 1, 0), s, i, j, q, c
-    check_threads("wall_pressure", threads)
     check_shape2("wall_pressure", "x", n, x.shape[1], n, 3)
-    check_rows("wall_pressure", "rho", rho.shape[0], n)
-    check_rows("wall_pressure", "p", p.shape[0], n)
-    check_rows("wall_pressure", "pr", pr.shape[0], n)
-    check_rows("wall_pressure", "qm", qm.shape[0], n)
-    check_rows("wall_pressure", "mu", mu.shape[0], n)
-    check_rows("wall_pressure", "kind", kind.shape[0], n)
+    _wall_common("wall_pressure", n, rho.shape[0], p.shape[0], pr.shape[0], qm.shape[0], mu.shape[0], kind.shape[0],
+                 box, periodic, g, h, rho0, c0, gamma, threads)
     check_cells("wall_pressure", m, ustart, nbr, n)
     check_rows("wall_pressure", "nnb", nnb.shape[0], m)
-    check_len3("wall_pressure", "box", box.shape[0])
-    check_len3("wall_pressure", "periodic", periodic.shape[0])
-    check_len3("wall_pressure", "g", g.shape[0])
-    if not (h > 0 and rho0 > 0 and c0 > 0 and gamma >= 1):
-        raise ValueError(f"wall_pressure: h, rho0, c0 must be > 0 and gamma >= 1, got {h}, {rho0}, {c0}, {gamma}")
-    cdef const double[:, ::1] gwv
-    cdef bint per_row = gw is not None
-    if per_row:
-        gwv = gw
-        check_shape2("wall_pressure", "gw", gwv.shape[0], gwv.shape[1], n, 3)
-    else:
-        gwv = np.zeros((1, 3))
+    cdef const double[:, :] gwv = _wall_gw("wall_pressure", gw, g, n)
     cdef double inv2h = 0.5 / h, lim2 = 4.0 * h * h
     cdef double b = c0 * c0 * rho0 / gamma, inv_gamma = 1.0 / gamma
-    cdef double sw, sp, sr, w, r2, d0, d1, d2, ga0, ga1, ga2, pw, ratio
+    cdef WallSums acc
     # the fluid of every cell: most of a tank's wall cells have none near them (dry, or deep in the wall),
     # and their candidates are all walls -- skipped by the cell, not tested one by one
     cdef int32_t[::1] nfl = np.zeros(max(m, 1), dtype=np.int32)
     cdef bint any_per = periodic[0] != 0 or periodic[1] != 0 or periodic[2] != 0
     cdef int32_t f
+    if n == 0:
+        return
+    cdef const floating* xp = &x[0, 0]
     with nogil:
         for s in prange(m, schedule="static", num_threads=threads):
             f = 0
@@ -575,17 +642,9 @@ def _wall_pressure(const floating[:, ::1] x not None, floating[::1] rho not None
             for i in range(ustart[s], ustart[s + 1]):
                 if kind[i] == 0:
                     continue
-                if per_row:
-                    ga0 = gwv[i, 0]
-                    ga1 = gwv[i, 1]
-                    ga2 = gwv[i, 2]
-                else:
-                    ga0 = g[0]
-                    ga1 = g[1]
-                    ga2 = g[2]
-                sw = 0
-                sp = 0
-                sr = 0
+                acc.w = 0
+                acc.p = 0
+                acc.r = 0
                 for q in range(nnb[s]):
                     c = nbr[s, q]
                     # the minimum image counts each neighbour once: skip a cell listed again (with < 3
@@ -594,35 +653,69 @@ def _wall_pressure(const floating[:, ::1] x not None, floating[::1] rho not None
                     if (q > 0 and nbr[s, q - 1] == c) or nfl[c] == 0:
                         continue
                     for j in range(ustart[c], ustart[c + 1]):
-                        if kind[j] != 0:
-                            continue
-                        d0 = x[i, 0] - x[j, 0]
-                        d1 = x[i, 1] - x[j, 1]
-                        d2 = x[i, 2] - x[j, 2]
-                        if any_per:
-                            d0 = _min_image1(d0, box[0], periodic[0])
-                            d1 = _min_image1(d1, box[1], periodic[1])
-                            d2 = _min_image1(d2, box[2], periodic[2])
-                        r2 = d0 * d0 + d1 * d1 + d2 * d2
-                        if r2 >= lim2:
-                            continue
-                        w = wendland_w(sqrt(r2), inv2h, 1.0)
-                        sw = sw + w
-                        sp = sp + w * p[j]
-                        sr = sr + w * rho[j] * (ga0 * d0 + ga1 * d1 + ga2 * d2)
-                pw = (sp + sr) / sw if sw > 0 else 0.0
-                if floor_on and pw < 0:
-                    pw = 0
-                ratio = 1 + pw / b
-                if ratio < 1e-3:        # (no floor: tension down to ~ -B, where the inverse EOS ends)
-                    ratio = 1e-3
-                    pw = b * (ratio - 1)
-                # (a dry wall, p = 0, is rho0 exactly, without a pow: most of a tank's walls are dry)
-                rho[i] = <floating> (rho0 * pow(ratio, inv_gamma) if pw != 0 else rho0)
-                p[i] = <floating> pw
-                pr[i] = <floating> (pw / (rho[i] * <double> rho[i]))
-                if viscous:
-                    qm[i] = mu[i] / rho[i]
+                        if kind[j] == 0:
+                            acc = _wall_add(acc, xp, &p[0], &rho[0], i, j, &gwv[i, 0], any_per, &box[0],
+                                            &periodic[0], inv2h, lim2)
+                _set_wall(&rho[0], &p[0], &pr[0], &qm[0], &mu[0], i, acc, b, rho0, inv_gamma, floor_on, viscous)
+
+
+def wall_pressure_table(x, rho, p, pr, qm, mu, kind, off, pj, roff, rev, own, box, periodic, h, rho0, c0, gamma,
+                        floor_on, viscous, g, gw, threads):
+    """wall_pressure's sums over the reference table's pairs instead of the cell list (the reftable strategy
+    has them: a wall's pairs are its fluid neighbours, within the list's reach, where the cell list's 27 cells
+    offer about ten candidates a pair).  IN as wall_pressure, with the half list off (N + 1,), pj (P,) and
+    the reference table roff (N + 1,), rev (P,), own (P,) of pairs.build_reftable in place of the cell list:
+    wall i's pairs are k in off[i]..off[i+1] (partner pj[k]) and rev[e], e in roff[i]..roff[i+1] (partner
+    own[rev[e]]).  OUT as wall_pressure (the same values to round-off: another summation order).  O(1)
+    checks: the offsets' ends and lengths, not the partners (build_half_list's and build_reftable's)."""
+    if x is None:
+        none_arg("wall_pressure_table", "x")
+    return _wall_pressure_table(x, rho, p, pr, qm, mu, kind, off, pj, roff, rev, own, box, periodic, h, rho0, c0,
+                                gamma, floor_on, viscous, g, gw, threads)
+
+
+def _wall_pressure_table(const floating[:, ::1] x not None, floating[::1] rho not None, floating[::1] p not None,
+                         floating[::1] pr not None, floating[::1] qm not None, const floating[::1] mu not None,
+                         const int8_t[::1] kind not None, const int64_t[::1] off not None,
+                         const int32_t[::1] pj not None, const int64_t[::1] roff not None,
+                         const int32_t[::1] rev not None, const int32_t[::1] own not None, double[::1] box not None,
+                         int[::1] periodic not None, double h, double rho0, double c0, double gamma, bint floor_on,
+                         bint viscous, double[::1] g not None, gw, int threads):
+    """wall_pressure_table()'s fused kernel (wall_pressure_table() turns None for x into a named error)."""
+    cdef Py_ssize_t n = x.shape[0], npairs = pj.shape[0], i, k, e
+    cdef str fn = "wall_pressure_table"
+    check_shape2(fn, "x", n, x.shape[1], n, 3)
+    _wall_common(fn, n, rho.shape[0], p.shape[0], pr.shape[0], qm.shape[0], mu.shape[0], kind.shape[0], box,
+                 periodic, g, h, rho0, c0, gamma, threads)
+    check_offsets(fn, "off", off, n, npairs, "len(pj)", True)
+    check_offsets(fn, "roff", roff, n, npairs, "len(pj)", True)
+    check_rows(fn, "rev", rev.shape[0], npairs)
+    check_rows(fn, "own", own.shape[0], npairs)
+    cdef const double[:, :] gwv = _wall_gw(fn, gw, g, n)
+    cdef bint any_per = periodic[0] != 0 or periodic[1] != 0 or periodic[2] != 0
+    cdef double inv2h = 0.5 / h, lim2 = 4.0 * h * h
+    cdef double b = c0 * c0 * rho0 / gamma, inv_gamma = 1.0 / gamma
+    cdef WallSums acc
+    if n == 0:
+        return
+    cdef const floating* xp = &x[0, 0]
+    with nogil:
+        for i in prange(n, schedule="guided", num_threads=threads):
+            if kind[i] == 0:
+                continue
+            acc.w = 0
+            acc.p = 0
+            acc.r = 0
+            for e in range(off[i], off[i + 1]):             # the pairs wall i owns ...
+                if kind[pj[e]] == 0:
+                    acc = _wall_add(acc, xp, &p[0], &rho[0], i, pj[e], &gwv[i, 0], any_per, &box[0], &periodic[0],
+                                    inv2h, lim2)
+            for e in range(roff[i], roff[i + 1]):           # ... and those it is the partner of
+                k = own[rev[e]]
+                if kind[k] == 0:
+                    acc = _wall_add(acc, xp, &p[0], &rho[0], i, k, &gwv[i, 0], any_per, &box[0], &periodic[0],
+                                    inv2h, lim2)
+            _set_wall(&rho[0], &p[0], &pr[0], &qm[0], &mu[0], i, acc, b, rho0, inv_gamma, floor_on, viscous)
 
 
 def max_displacement2(x, x_ref, box, periodic, threads):

@@ -57,6 +57,10 @@ SPECS = {
                                       "viscous g gw threads",
                                  none="x rho p pr qm mu kind ustart nbr nnb box periodic g",
                                  short="rho p pr qm mu kind ustart nnb box periodic g", cols2="x nbr"),
+    "update.wall_pressure_table": dict(args="x rho p pr qm mu kind off pj roff rev own box periodic h rho0 c0 gamma "
+                                            "floor_on viscous g gw threads",
+                                       none="x rho p pr qm mu kind off pj roff rev own box periodic g",
+                                       short="rho p pr qm mu kind off roff rev own box periodic g", cols2="x"),
     "update.max_displacement2": dict(args="x x_ref box periodic threads", none="x x_ref box periodic",
                                      short="x_ref box periodic", cols2="x x_ref"),
     # ---- cells
@@ -144,6 +148,9 @@ CUSTOM = [
     ("update.wall_pressure", "gw_short", _set(gw=lambda P: np.zeros((len(P["x"]) - 1, 3))), ["wall_pressure", "gw"]),
     ("update.wall_pressure", "h_negative", _set(h=-1.0), ["wall_pressure", "h"]),
     ("update.wall_pressure", "c0_nan", _set(c0=float("nan")), ["wall_pressure", "c0"]),
+    ("update.wall_pressure_table", "gw_2_columns", _set(gw=lambda P: np.zeros((len(P["x"]), 2))),
+     ["wall_pressure_table", "gw"]),
+    ("update.wall_pressure_table", "h_negative", _set(h=-1.0), ["wall_pressure_table", "h"]),
     ("update.symplectic_correct", "periodic_short", _set(periodic=np.zeros(2, np.int32)),
      ["symplectic_correct", "periodic"]),
     ("update.wall_contacts", "nbr_slot_out_of_range", _with("nbr", _at((0, 0), 10**6)), ["wall_contacts", "nbr[0, 0]"]),

@@ -48,7 +48,8 @@ def _lists(sim):
 @pytest.mark.parametrize("periodic", [False, True])
 @pytest.mark.parametrize("moving", [False, True])
 @pytest.mark.parametrize("floor", [True, False])
-def test_the_wall_pressure_kernel_is_the_formula(dim, periodic, moving, floor):
+@pytest.mark.parametrize("path", ["cells", "table"])
+def test_the_wall_pressure_kernel_is_the_formula(dim, periodic, moving, floor, path):
     rng = np.random.default_rng(7 + dim)
     n, dx = 400 if dim == 2 else 900, 0.1
     L = 1.0
@@ -76,9 +77,12 @@ def test_the_wall_pressure_kernel_is_the_formula(dim, periodic, moving, floor):
     per = [0] if periodic else []
     want = _want(xs[:, :dim], rho_f, p_f, kd, sim.scene.h, g3[:dim], None if gw is None else gw[:, :dim],
                   box, per, floor, B)
-    _update.wall_pressure(sim.x, sim.rho, sim.p, sim.pr, sim.qm, sim.mu, sim.kind, lists.ustart, lists.nbr,
-                          lists.nnb, sim.box, sim.periodic, float(sim.scene.h), 1000.0, 20.0, 7.0, floor,
-                          True, g3, gw, 2)
+    state = (sim.x, sim.rho, sim.p, sim.pr, sim.qm, sim.mu, sim.kind)
+    model = (sim.box, sim.periodic, float(sim.scene.h), 1000.0, 20.0, 7.0, floor, True, g3, gw, 2)
+    if path == "cells":
+        _update.wall_pressure(*state, lists.ustart, lists.nbr, lists.nnb, *model)
+    else:
+        _update.wall_pressure_table(*state, lists.off, lists.pj, lists.roff, lists.rev, lists.own, *model)
     got = {w: float(sim.p[w]) for w in want}
     assert len(want) > 50
     assert any(v > 0 for v in want.values()) and (floor or any(v < 0 for v in want.values()))
@@ -108,11 +112,15 @@ def test_a_periodic_axis_of_two_cells_counts_each_fluid_neighbour_once():
     sim._eos()
     want = _want(sim.x[:, :2].astype(float), sim.rho.astype(float), sim.p.astype(float), sim.kind, h,
                   np.array([0.0, -9.81]), None, sim.box[:2], [0], True, 1000.0 * 400 / 7)
-    _update.wall_pressure(sim.x, sim.rho, sim.p, sim.pr, sim.qm, sim.mu, sim.kind, lists.ustart, lists.nbr,
-                          lists.nnb, sim.box, sim.periodic, h, 1000.0, 20.0, 7.0, True, False,
-                          np.array([0.0, -9.81, 0.0]), None, 1)
-    for w, v in want.items():
-        assert sim.p[w] == pytest.approx(v, rel=1e-10, abs=1e-9)
+    model = (sim.box, sim.periodic, h, 1000.0, 20.0, 7.0, True, False, np.array([0.0, -9.81, 0.0]), None, 1)
+    state = (sim.x, sim.rho, sim.p, sim.pr, sim.qm, sim.mu, sim.kind)
+    for call in (lambda: _update.wall_pressure(*state, lists.ustart, lists.nbr, lists.nnb, *model),
+                 lambda: _update.wall_pressure_table(*state, lists.off, lists.pj, lists.roff, lists.rev, lists.own,
+                                                     *model)):
+        sim.p[sim.kind != 0] = -1.0
+        call()
+        for w, v in want.items():
+            assert sim.p[w] == pytest.approx(v, rel=1e-10, abs=1e-9)
 
 
 def test_the_kernel_refuses_bad_arguments_by_name():
@@ -226,8 +234,10 @@ def test_a_dry_wall_is_left_without_pressure_and_no_wall_means_no_work(monkeypat
     # without walls the Adami pass is never called
     calls = []
     monkeypatch.setattr(_update, "wall_pressure", lambda *a: calls.append(a))
+    monkeypatch.setattr(_update, "wall_pressure_table", lambda *a: calls.append(a))
     box = _with(sphcore.scenes.periodic_box(dim=2, n_side=8))
-    sphcore.Simulation(box, threads=1).step(3)
+    for strategy in ("reftable", "stencil"):
+        sphcore.Simulation(box, strategy=strategy, threads=1).step(3)
     assert calls == []
 
 
@@ -310,12 +320,14 @@ def test_the_wall_pressure_sees_each_groups_acceleration(monkeypatch):
                        amplitude=A, period=T)
     sim = sphcore.Simulation(sc.replace(domain_lo=lo, domain_hi=hi, motion=[m]), threads=1)
     got = []
-    real = _update.wall_pressure
-    monkeypatch.setattr(_update, "wall_pressure", lambda *args: (got.append((args[6].copy(), args[19].copy())),
-                                                                   real(*args))[1])
+    for name in ("wall_pressure", "wall_pressure_table"):      # (gw is the last but one argument of both)
+        real = getattr(_update, name)
+        monkeypatch.setattr(_update, name, lambda *args, real=real: (got.append((name, args[-2].copy())),
+                                                                     real(*args))[1])
     sim.step(40)
     t = sim.time - sim.dt       # the last step began here
-    kind, gw = got[-1]
+    _, gw = got[-1]
+    assert len(got) == 80
     moving = np.isin(sim.id, sim._motion[0]["ids"])
     ax = -A * w * w * math.sin(w * t)
     assert np.allclose(gw[moving, 0], -ax, rtol=1e-3, atol=1e-6 * A * w * w)
