@@ -516,7 +516,8 @@ cdef inline WallSums _wall_add(WallSums acc, const floating* x, const floating* 
                                Py_ssize_t j, const double* ga, bint any_per, const double* box, const int* periodic,
                                double inv2h, double lim2) noexcept nogil:
     """acc plus fluid particle j's terms for wall i (nothing beyond 2h: a skin pair, a far candidate).  x is the
-    raw (N, 3) block, ga wall i's g - a_w (by value: a struct, not an array shared between threads)."""
+    raw (N, 3) block, ga wall i's three values of g - a_w.  The sums travel by value, a struct the caller
+    assigns, so each thread keeps its own (an array declared outside the prange would be shared)."""
     cdef double d0 = x[3 * i] - x[3 * j], d1 = x[3 * i + 1] - x[3 * j + 1], d2 = x[3 * i + 2] - x[3 * j + 2]
     cdef double r2, w
     if any_per:
