@@ -30,6 +30,9 @@ class BuilderRequest(BaseModel):
     name: str = Field(description="a builder of GET /scenes, e.g. dam_break")
     params: dict[str, Any] = Field(default_factory=dict, description="its parameters (GET /scenes: names, limits, "
                                                                      "defaults) and any Run field")
+    set: dict[str, Any] = Field(default_factory=dict, description="Scene fields by dotted path, set on the built "
+                                "scene as `sphcore run NAME --set` does for what is not a builder parameter, e.g. "
+                                "{\"physics.wall_model\": \"adami\", \"physics.delta\": 0.1}")
 
 
 class JobRequest(BaseModel):

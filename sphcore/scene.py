@@ -438,6 +438,27 @@ class Motion(_Strict):
             return float(np.interp(tau, self.times, self.values, left=0.0))
         return self.amplitude * (math.sin(2.0 * math.pi * tau / self.period + self.phase) - math.sin(self.phase))
 
+    def acceleration(self, t: float) -> float:
+        """s''(t) [m/s^2 or rad/s^2]: a sine's -A w^2 sin(w (t - start) + phase) from its start (0 before); a
+        table's 0 (piecewise linear: its kinks are impulses, which the walls' chord velocities carry)."""
+        tau = float(t) - self.start
+        if self.law == "table" or tau < 0.0:
+            return 0.0
+        w = 2.0 * math.pi / self.period
+        return -self.amplitude * w * w * math.sin(w * tau + self.phase)
+
+    def rate(self, t: float) -> float:
+        """s'(t): a sine's A w cos(w (t - start) + phase) from its start (0 before); a table's slope there."""
+        tau = float(t) - self.start
+        if tau < 0.0:
+            return 0.0
+        if self.law == "table":
+            k = int(np.clip(np.searchsorted(self.times, tau, side="right") - 1, 0, len(self.times) - 2))
+            return 0.0 if tau >= self.times[-1] else float((self.values[k + 1] - self.values[k]) /
+                                                           (self.times[k + 1] - self.times[k]))
+        w = 2.0 * math.pi / self.period
+        return self.amplitude * w * math.cos(w * tau + self.phase)
+
     def peak_rate(self) -> float:
         """The largest |ds/dt|: sine, amplitude 2 pi / period; table, its steepest segment."""
         if self.law == "table":

@@ -360,6 +360,16 @@ class Simulation:
         #: one thread at a time in the methods and views (the kernels share this Simulation's buffers: two
         #: threads in them crashed the process); re-entrant, so a progress callback may use them
         self._lock = threading.RLock()
+        if self._adami:
+            if not scene.physics.wall_rho_floor:
+                warnings.warn("physics.wall_model = 'adami' with wall_rho_floor = False: the walls take the fluid's "
+                              "tension, which pulls it in; a 2D dam break at dx = 0.01 reached 2.4x the speed and "
+                              "put fluid inside the wall (keep the floor for free-surface flows)", stacklevel=2)
+            # the start's walls are Adami's (frame 0 showed the scene's own wall densities, the builders'
+            # hydrostatic ones, which the first evaluation replaces)
+            self._neighbour()
+            self._eos()
+            self._wall_pressure()
 
     # ------------------------------------------------------------------ set-up
     def _setup_geometry(self):
@@ -452,6 +462,19 @@ class Simulation:
             for g in self._motion:
                 self.v[g["ids"]] = self._motion_velocity(g, 0.0, 1e-9 * g["law"].time_scale()).astype(self.dtype)
 
+    def _motion_acceleration(self, g, rows) -> np.ndarray:
+        """A moving group's acceleration at the evaluation's time (Adami's (g - a_w) term), from its law: a
+        translation's s'' u; a rotation's s'' k x r - s'^2 r_perp about its axis k (r from the centre, at the
+        particles' positions now).  Exact and stateless: a resumed run sees what the uninterrupted one did."""
+        law = g["law"]
+        t = self.time if self._t_eval is None else self._t_eval
+        if law.kind == "translate":
+            return law.acceleration(t) * g["u"]
+        k = g["axis"]
+        r = self.x[rows].astype(np.float64) - g["c"]
+        r_perp = r - np.outer(r @ k, k)
+        return law.acceleration(t) * np.cross(k, r) - law.rate(t) ** 2 * r_perp
+
     @staticmethod
     def _motion_positions(g, t: float) -> np.ndarray:
         s = g["law"].coordinate(t)
@@ -473,12 +496,7 @@ class Simulation:
         where = np.empty(self.n_initial, dtype=np.int64)
         where[self.id] = np.arange(self.n)
         for g in self._motion:
-            v = self._motion_velocity(g, self.time, dt)
-            self.v[where[g["ids"]]] = v
-            if self._adami:
-                # the wall's acceleration for its pressure (Adami's (g - a_w) term): the change of the chord
-                # velocity, (s(t + dt) - 2 s(t) + s(t - dt)) / dt^2 (the law is at rest before its start)
-                g["acc"] = (v - self._motion_velocity(g, self.time - dt, dt)) / dt
+            self.v[where[g["ids"]]] = self._motion_velocity(g, self.time, dt)
 
     # ------------------------------------------------------------------ damping zones
     def _setup_damping(self):
@@ -743,6 +761,7 @@ class Simulation:
         self.consts["viscous"] = self._mu_max > 0.0
         self.has_walls = bool(n and (self.kind != 0).any())
         self._adami = self.has_walls and self.scene.physics.wall_model == "adami"
+        self._t_eval = None
         self.consts["walls"] = self.has_walls
 
     def _reset_buffers(self):
@@ -1034,8 +1053,8 @@ class Simulation:
             where = np.empty(self.n_initial, dtype=np.int64)
             where[self.id] = np.arange(self.n)
             for g in self._motion:
-                if "acc" in g:
-                    gw[where[g["ids"]]] -= g["acc"]
+                rows = where[g["ids"]]
+                gw[rows] -= self._motion_acceleration(g, rows)
         model = (float(self.scene.h), ph.rho0, ph.c0, ph.gamma, bool(ph.wall_rho_floor), self.consts["viscous"],
                  np.asarray(self.consts["g"], dtype=np.float64), gw, self.threads_used)
         state = (self.x, self.rho, self.p, self.pr, self.qm, self.mu, self.kind)
@@ -1287,7 +1306,11 @@ class Simulation:
                                    self.kind, dt, ph.rho0, floor, T, self.box, per, keys, self.inv_cs, self.ncell)
         self._pending_keys = keys
         tm["update"] += _time.perf_counter() - t0
-        self._evaluate_rates(tm)
+        self._t_eval = self.time + 0.5 * dt      # (the midpoint: Adami's moving walls read their law there)
+        try:
+            self._evaluate_rates(tm)
+        finally:
+            self._t_eval = None
         t0 = _time.perf_counter()
         fused = None
         if integ == "pec" and self.fuse_stats:

@@ -521,6 +521,14 @@ def test_a_job_from_a_builders_name_and_parameters(server):
     got = sphcore.load(server.data_dir / "jobs" / done["id"] / "out.h5").scene.model_dump()
     want = sphcore.scenes.dam_break(dim=2, dx=0.05).model_dump()
     assert {k: v for k, v in got.items() if k != "run"} == {k: v for k, v in want.items() if k != "run"}
+    # Scene fields that are not builder parameters, by dotted path (the CLI's --set physics.wall_model=adami)
+    r = c.post("/jobs", json={"builder": {"name": "dam_break", "params": {"dim": 2, "dx": 0.05},
+                                          "set": {"physics.wall_model": "adami", "physics.delta": 0.1}},
+                              "t_end": 0.01, "every": 0.01, "threads": 1})
+    assert r.status_code == 202, r.text
+    done = server.wait(r.json()["id"], timeout=60)
+    ph = sphcore.load(server.data_dir / "jobs" / done["id"] / "out.h5").scene.physics
+    assert done["status"] == "done" and ph.wall_model == "adami" and ph.delta == 0.1, done
     for body, loc, words in (
             ({"builder": {"name": "dam_brake"}}, ["body", "builder", "name"], "unknown scene 'dam_brake'"),
             ({"builder": {"name": "dam_break", "params": {"dx": -1}}}, ["body", "builder", "params"],
@@ -528,6 +536,12 @@ def test_a_job_from_a_builders_name_and_parameters(server):
             ({"builder": {"name": "dam_break", "params": {"dim": 3, "dx": 0.002}}}, ["body", "builder", "params"],
              "exceed the limit max_particles="),
             ({"builder": {"name": "dam_break"}, "scene": dam()}, ["body"], "exactly one of scene"),
+            ({"builder": {"name": "dam_break", "params": {"physics.wall_model": "adami"}}},
+             ["body", "builder", "params"], "unknown parameter"),
+            ({"builder": {"name": "dam_break", "set": {"physics.wall_model": "adamy"}}}, ["body", "builder", "set"],
+             "physics.wall_model: Input should be 'dynamic' or 'adami'"),
+            ({"builder": {"name": "dam_break", "set": {"physics.wall_modle": "adami"}}}, ["body", "builder", "set"],
+             "is not a field"),
             ({"t_end": 1.0}, ["body"], "exactly one of scene")):
         r = c.post("/jobs", json=body)
         assert r.status_code == 422, (body, r.text)

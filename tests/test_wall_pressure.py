@@ -1,6 +1,7 @@
 """physics.wall_model = "adami": the wall particles' pressure from the fluid around them (Adami, Hu & Adams
 2012), against a numpy evaluation of the formula, at rest (hydrostatics) and in free sloshing (linear
 theory), where the dynamic boundary's dry walls push the rising fluid back."""
+import contextlib
 import math
 
 import numpy as np
@@ -60,7 +61,8 @@ def test_the_wall_pressure_kernel_is_the_formula(dim, periodic, moving, floor, p
     scene = _with(sphcore.scenes.from_arrays(x, kind=kind, rho=rho, dx=dx, h=1.3 * dx, c0=20.0, gravity=g,
                                              domain=([0.0] * dim, [L] * dim), periodic=(0,) if periodic else ()),
                   wall_rho_floor=floor)
-    sim = sphcore.Simulation(scene, threads=2)
+    with pytest.warns(UserWarning, match="wall_rho_floor = False") if not floor else contextlib.nullcontext():
+        sim = sphcore.Simulation(scene, threads=2)
     lists = _lists(sim)
     sim._eos()
     xs = sim.x.astype(np.float64)
@@ -254,9 +256,45 @@ def test_every_strategy_and_thread_count_gives_the_reftable_result(strategy):
         assert np.array_equal(a[k], two[k]), k      # each wall row is summed by one thread, in a fixed order
 
 
+def test_a_rotating_groups_acceleration_is_its_laws(monkeypatch):
+    # a tank pitching about an axis through its floor's middle: each wall row gets s'' k x r - s'^2 r_perp,
+    # against the second difference of the law's positions at the midpoint (to the chord's O(dt^2))
+    sc = _with(sphcore.scenes.hydrostatic_tank(dim=2, n=8, t_end=1.0))
+    lo, hi = list(sc.domain_lo), list(sc.domain_hi)
+    lo = [v - 0.3 for v in lo]
+    hi = [v + 0.3 for v in hi]
+    m = sphcore.Motion(kind="rotate", select_lo=sc.domain_lo, select_hi=sc.domain_hi, center=[0.5, 0.0],
+                       amplitude=0.1, period=0.5, phase=0.7)
+    sim = sphcore.Simulation(sc.replace(domain_lo=lo, domain_hi=hi, motion=[m]), threads=1)
+    got = []
+    real = _update.wall_pressure_table
+    monkeypatch.setattr(_update, "wall_pressure_table",
+                        lambda *args: (got.append((args[0].astype(float).copy(), args[-2].copy(), args[6].copy())),
+                                       real(*args))[1])
+    sim.step(25)
+    x, gw, kind = got[-1]
+    t, e = sim.time - 0.5 * sim.dt, 1e-4
+    th = [m.coordinate(t + k * e) for k in (-1, 0, 1)]
+    c = np.array([0.5, 0.0]) - np.asarray(sim.origin[:2])
+    r = x[:, :2] - c
+    rot = lambda a: np.c_[np.cos(a - th[1]) * r[:, 0] - np.sin(a - th[1]) * r[:, 1],
+                          np.sin(a - th[1]) * r[:, 0] + np.cos(a - th[1]) * r[:, 1]]
+    want = (rot(th[2]) - 2 * rot(th[1]) + rot(th[0])) / e**2
+    walls = kind != 0
+    a = np.array([0.0, -9.81]) - gw[walls, :2]
+    assert np.abs(a).max() > 1.0
+    assert np.allclose(a, want[walls], rtol=1e-3, atol=1e-3 * np.abs(want).max())
+
+
 @pytest.mark.parametrize("integrator", ["symplectic", "pec"])
-def test_a_resumed_or_looked_at_run_is_the_uninterrupted_one(tmp_path, integrator):
+@pytest.mark.parametrize("moving", [False, True])
+def test_a_resumed_or_looked_at_run_is_the_uninterrupted_one(tmp_path, integrator, moving):
+    # (moving walls: their acceleration was the state of the last step, lost in a checkpoint: 1.7e-8 m apart)
     sc = _with(sphcore.scenes.dam_break(dim=2, dx=0.04, integrator=integrator))
+    if moving:
+        lo, hi = list(sc.domain_lo), list(sc.domain_hi)
+        sc = sc.replace(domain_lo=[lo[0] - 0.1, lo[1]], domain_hi=[hi[0] + 0.1, hi[1]], motion=[sphcore.Motion(
+            kind="translate", select_lo=lo, select_hi=hi, direction=[1, 0], amplitude=0.02, period=0.2)])
     ref = sphcore.Simulation(sc, threads=1).step(24)
     sim = sphcore.Simulation(sc, threads=1).step(12)
     sim.check()                # an evaluation outside a step (also evaluate()) leaves the state as it was
@@ -325,12 +363,15 @@ def test_the_wall_pressure_sees_each_groups_acceleration(monkeypatch):
         monkeypatch.setattr(_update, name, lambda *args, real=real: (got.append((name, args[-2].copy())),
                                                                      real(*args))[1])
     sim.step(40)
-    t = sim.time - sim.dt       # the last step began here
+    t = sim.time - 0.5 * sim.dt       # the last evaluation: the last step's midpoint
     _, gw = got[-1]
     assert len(got) == 80
     moving = np.isin(sim.id, sim._motion[0]["ids"])
     ax = -A * w * w * math.sin(w * t)
-    assert np.allclose(gw[moving, 0], -ax, rtol=1e-3, atol=1e-6 * A * w * w)
+    assert np.allclose(gw[moving, 0], -ax, rtol=1e-12, atol=1e-12 * A * w * w)   # the law's own s''
+    got.clear()
+    sphcore.Simulation(sc.replace(domain_lo=lo, domain_hi=hi, motion=[m]), threads=1).step(1)
+    assert np.all(got[0][1][:, 0] == 0.0)   # at t = 0 a sine from rest has s'' = 0 (was v(0) / dt: a spike)
     assert np.allclose(gw[moving, 1], -9.81) and np.allclose(gw[~moving], [0.0, -9.81, 0.0])
     assert abs(ax) > 0.3 * A * w * w
 
@@ -348,3 +389,31 @@ def test_the_cli_runs_adamis_walls_and_info_says_so(tmp_path, capsys):
     assert cli.main(["run", "hydrostatic_tank", "--set", "physics.wall_model=adamy", "-o",
                      str(tmp_path / "b.h5")]) != 0
     assert "physics.wall_model: Input should be 'dynamic' or 'adami'" in capsys.readouterr().err
+
+
+def test_the_start_shows_adamis_walls_and_tension_is_warned_of():
+    # frame 0 (the state before a step) showed the builder's hydrostatic wall densities: the deepest floor
+    # row, with no fluid within 2h, read 3.3 kPa
+    sc = _with(sphcore.scenes.hydrostatic_tank(dim=2, n=8, t_end=1.0))
+    st = sphcore.Simulation(sc, threads=1).state
+    walls, fluid = st.kind != 0, st.kind == 0
+    d = np.sqrt(((st.x[walls][:, None, :] - st.x[fluid][None, :, :]) ** 2).sum(-1)).min(axis=1)
+    dry = d >= 2 * sc.h
+    assert dry.sum() > 10 and np.all(st.p[walls][dry] == 0.0)
+    assert np.median(st.p[walls][~dry]) > 0.0
+    ref = sphcore.Simulation(sc.replace({"physics.wall_model": "dynamic"}), threads=1).state
+    assert np.any(ref.p[ref.kind != 0] > 1000.0)       # (the builder's own, which the dynamic boundary keeps)
+    with pytest.warns(UserWarning, match="tension"):
+        sphcore.Simulation(_with(sc, wall_rho_floor=False), threads=1)
+
+
+def test_the_laws_rate_and_acceleration_are_its_derivatives():
+    e = 1e-5
+    for m in (sphcore.Motion(select_lo=[0, 0], select_hi=[1, 1], direction=[1, 0], amplitude=0.03, period=0.7,
+                             phase=0.4, start=0.1),
+              sphcore.Motion(select_lo=[0, 0], select_hi=[1, 1], direction=[1, 0], law="table",
+                             times=[0.0, 0.3, 0.5, 1.0], values=[0.0, 0.06, 0.02, 0.02])):
+        for t in (0.05, 0.2, 0.37, 0.61, 0.9, 1.4):
+            s = [m.coordinate(t + k * e) for k in (-1, 0, 1)]
+            assert m.rate(t) == pytest.approx((s[2] - s[0]) / (2 * e), rel=1e-6, abs=1e-9)
+            assert m.acceleration(t) == pytest.approx((s[2] - 2 * s[1] + s[0]) / e**2, rel=1e-4, abs=1e-4)

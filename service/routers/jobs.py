@@ -115,6 +115,11 @@ def _built_scene(b, settings: Settings):
         raise _invalid(["builder", "params"], str(exc)[:500]) from None
     finally:
         _REBUILDING.reset(token)
+    if b.set:
+        try:
+            made = made.replace(b.set)
+        except (TypeError, ValueError) as exc:
+            raise _invalid(["builder", "set"], str(exc)[:500]) from None
     try:
         return sphcore.Scene.model_validate_json(made.model_dump_json(), context={
             "max_particles": settings.max_particles, "max_particles_name": "max_particles"})
