@@ -33,7 +33,9 @@ def wave_tank(dim: Dim = 2, depth: Positive = 0.2, n: Count = 20, length: Positi
       n            fluid particles over the depth (dx = depth / n)                             [20]
       length       tank length from the piston's rest position to the far wall [m], whole dx   [3.0]
       width        flume width along y in 3D [m], whole dx; None = 0.75 depth (3n / 4 rows)    [None]
-                   (side walls slow the wave: 2 rows at n = 8 gave 0.42 of Biesel's height, 6 rows 0.95)
+                   (the dynamic boundary's side walls slow the wave: 2 rows at n = 8 gave 0.42 of Biesel's
+                   height, 6 rows 0.95; with physics.wall_model = "adami" 2 rows at n = 10 gave 0.67 against
+                   the dynamic boundary's 0.27: README, Validation)
       tank_height  side walls' height [m], whole rows; None = 1.5 depth                        [None]
       period       wave (piston) period [s]                                                    [1.0]
       stroke       piston stroke, peak to peak [m]                                             [0.04]
