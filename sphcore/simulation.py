@@ -462,6 +462,12 @@ class Simulation:
             for g in self._motion:
                 self.v[g["ids"]] = self._motion_velocity(g, 0.0, 1e-9 * g["law"].time_scale()).astype(self.dtype)
 
+    def _rows_of(self, ids) -> np.ndarray:
+        """id -> row of an order given by its ids (the arrays are in cell order; a rebuild re-sorts them)."""
+        where = np.empty(self.n_initial, dtype=np.int64)
+        where[ids] = np.arange(len(ids))
+        return where
+
     def _motion_acceleration(self, g, rows) -> np.ndarray:
         """A moving group's acceleration at the evaluation's time (Adami's (g - a_w) term), from its law: a
         translation's s'' u; a rotation's s'' k x r - s'^2 r_perp about its axis k (r from the centre, at the
@@ -493,8 +499,7 @@ class Simulation:
     def _move_walls(self, dt: float):
         """Before a step: each moving group's velocity, the chord over [t, t + dt] (positions follow it in the
         update kernels).  The particles are found by id (the arrays are in cell order)."""
-        where = np.empty(self.n_initial, dtype=np.int64)
-        where[self.id] = np.arange(self.n)
+        where = self._rows_of(self.id)
         for g in self._motion:
             self.v[where[g["ids"]]] = self._motion_velocity(g, self.time, dt)
 
@@ -822,9 +827,7 @@ class Simulation:
                 if ids is not None and not np.array_equal(ids, self.id):
                     # the build sorted the particles: the rates pec's next predictor reads (the last
                     # evaluation's) follow them (were left in the old order, and the run went another way)
-                    where = np.empty(self.n_initial, dtype=np.int64)
-                    where[ids] = np.arange(len(ids))
-                    at = where[self.id]
+                    at = self._rows_of(ids)[self.id]
                     self.acc[:] = self.acc[at]
                     self.drho[:] = self.drho[at]
             L = self._lists
@@ -1034,9 +1037,7 @@ class Simulation:
         ids, rho, rho_n = kept
         at = slice(None)
         if not np.array_equal(ids, self.id):     # (the evaluation's neighbour search re-sorted the particles)
-            where = np.empty(self.n_initial, dtype=np.int64)
-            where[ids] = np.arange(len(ids))
-            at = where[self.id]
+            at = self._rows_of(ids)[self.id]
         self.rho[:] = rho[at]
         self.rho_n[:] = rho_n[at]
         self._eos()
@@ -1050,8 +1051,7 @@ class Simulation:
         if self._motion:
             gw = np.empty((self.n, 3))
             gw[:] = self.consts["g"]
-            where = np.empty(self.n_initial, dtype=np.int64)
-            where[self.id] = np.arange(self.n)
+            where = self._rows_of(self.id)
             for g in self._motion:
                 rows = where[g["ids"]]
                 gw[rows] -= self._motion_acceleration(g, rows)
@@ -1127,9 +1127,7 @@ class Simulation:
             evaluations, ids = self.evaluations, self.id.copy()
             self._restore_state(*keep)            # the arrays' order too: the evaluation may have sorted them
             self.evaluations = evaluations
-            where = np.empty(self.n_initial, dtype=np.int64)
-            where[ids] = np.arange(len(ids))
-            at = where[self.id]
+            at = self._rows_of(ids)[self.id]
             return a[at], d[at]
 
     # ------------------------------------------------------------------ module 3
