@@ -26,10 +26,36 @@ def pair_set(x, cutoff, box, periodic, kind=None):
     return out
 
 
+def adami_wall_rho(x, rho, kind, *, h, dim, rho0, c0, gamma, gravity=None, box=None, periodic=(), floor=True):
+    """The walls' density under physics.wall_model = "adami" (walls at rest), every wall from scratch:
+    p_w = (sum_f p_f W + sum_f rho_f g . (x_w - x_f) W) / sum_f W over the fluid within 2h (0 if dry, >= 0 with
+    the floor), rho_w by the inverse Tait equation; the fluid's rho is returned unchanged."""
+    box = np.ones(dim) if box is None else np.asarray(box)
+    B = c0**2 * rho0 / gamma
+    p = B * ((rho / rho0) ** gamma - 1)
+    g = np.zeros(dim) if gravity is None else np.asarray(gravity, dtype=float)
+    out = rho.astype(np.float64).copy()
+    fl = np.flatnonzero(kind == 0)
+    for w in np.flatnonzero(kind != 0):
+        d = min_image(x[w] - x[fl], box, periodic)
+        q = np.sqrt((d * d).sum(1)) / h
+        sel = q < 2
+        W = (1 - q[sel] / 2) ** 4 * (2 * q[sel] + 1)
+        pw = (W @ p[fl][sel] + (W * rho[fl][sel]) @ (d[sel] @ g)) / W.sum() if W.sum() > 0 else 0.0
+        if floor:
+            pw = max(pw, 0.0)
+        out[w] = rho0 * (1 + pw / B) ** (1 / gamma)
+    return out
+
+
 def rates(x, v, rho, mass, mu, kind, *, h, dim, rho0, c0, gamma, xi, eta_over_h=0.01, gravity=None,
-          box=None, periodic=(), delta=0.0):
-    """dv/dt, drho/dt by the paper's equations, every ordered pair from i's side (float64)."""
+          box=None, periodic=(), delta=0.0, wall_model="dynamic"):
+    """dv/dt, drho/dt by the paper's equations, every ordered pair from i's side (float64). wall_model =
+    "adami": the walls' density from adami_wall_rho first, and their drho/dt 0 (it is set, not integrated)."""
     n = len(x)
+    if wall_model == "adami":
+        rho = adami_wall_rho(x, rho, kind, h=h, dim=dim, rho0=rho0, c0=c0, gamma=gamma, gravity=gravity, box=box,
+                             periodic=periodic)
     norm = 21 / (16 * math.pi * h**3) if dim == 3 else 7 / (4 * math.pi * h**2)
     gradc = 5 * norm / h**2
     eta2 = (eta_over_h * h) ** 2
@@ -62,4 +88,6 @@ def rates(x, v, rho, mass, mu, kind, *, h, dim, rho0, c0, gamma, xi, eta_over_h=
             drho[i] += delta * h * c0 * (mass[j] / rho[j] * psi * f).sum()
         if gravity is not None and kind[i] == 0:
             acc[i] += gravity
+    if wall_model == "adami":
+        drho[kind != 0] = 0.0
     return acc, drho

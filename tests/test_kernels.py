@@ -322,15 +322,22 @@ def _rel(a, b):
     return np.abs(a - b).max() / np.abs(b).max()
 
 
-@pytest.fixture(scope="module", params=["3d", "3d_odd_n", "2d", "3d_walls_gravity_periodic", "2d_walls_delta_sph"])
+@pytest.fixture(scope="module", params=["3d", "3d_odd_n", "2d", "3d_walls_gravity_periodic", "2d_walls_delta_sph",
+                                        "3d_adami_walls_gravity_periodic", "2d_adami_walls_delta_sph"])
 def random_scene(request):
-    if request.param == "3d":
+    """The scenes with walls come in both wall models, each named (whichever is the default)."""
+    model = "adami" if "adami" in request.param else "dynamic"
+    return _random_scene(request.param.replace("adami_", "")).replace({"physics.wall_model": model})
+
+
+def _random_scene(name):
+    if name == "3d":
         return _scene(_random_set(600, 3, 11), 0.07, 1.0)
-    if request.param == "3d_odd_n":          # reftable runs rows in pairs (i, i + 1): the last one alone
+    if name == "3d_odd_n":          # reftable runs rows in pairs (i, i + 1): the last one alone
         return _scene(_random_set(601, 3, 15), 0.07, 1.0)
-    if request.param == "2d":
+    if name == "2d":
         return _scene(_random_set(600, 2, 12), 0.05, 1.0)
-    if request.param == "2d_walls_delta_sph":
+    if name == "2d_walls_delta_sph":
         x = _random_set(600, 2, 14)
         return _scene(x, 0.05, 1.0, periodic=(0,), kind=(x[:, 1] < 0.2).astype(int), delta=0.1)
     x = _random_set(600, 3, 13)
@@ -347,7 +354,8 @@ def test_reftable_matches_brute_force_equations(random_scene, simd, monkeypatch)
     box = np.asarray(s.domain_hi) - np.asarray(s.domain_lo)
     want_a, want_d = bf.rates(arr["x"], arr["v"], arr["rho"], arr["mass"], arr["mu"], arr["kind"], h=s.h, dim=s.dim,
                               rho0=s.physics.rho0, c0=s.physics.c0, gamma=s.physics.gamma, xi=s.xi,
-                              gravity=s.physics.gravity, box=box, periodic=s.periodic, delta=s.physics.delta)
+                              gravity=s.physics.gravity, box=box, periodic=s.periodic, delta=s.physics.delta,
+                              wall_model=s.physics.wall_model)
     a, d = _rates_by_id(s, "reftable")
     print(f"{simd} vs brute force: dv/dt {_rel(a, want_a):.2e}, drho/dt {_rel(d, want_d):.2e}")
     assert _rel(a, want_a) < BRUTE_TOL and _rel(d, want_d) < BRUTE_TOL

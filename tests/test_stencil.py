@@ -16,8 +16,10 @@ ISAS = interaction.STENCIL_ISAS[: interaction.STENCIL_ISAS.index(interaction.ste
 SCENES = {
     "3d": lambda: _scene(_random_set(700, 3, 61), 0.07, 1.0),
     "2d": lambda: _scene(_random_set(700, 2, 62), 0.05, 1.0),
-    "3d_walls_gravity_periodic": lambda: _walls3d(),
-    "2d_walls_delta_periodic": lambda: _walls2d(),
+    "3d_walls_gravity_periodic": lambda: _walls3d("dynamic"),
+    "2d_walls_delta_periodic": lambda: _walls2d("dynamic"),
+    "3d_adami_walls_gravity_periodic": lambda: _walls3d("adami"),
+    "2d_adami_walls_delta_periodic": lambda: _walls2d("adami"),
     "3d_clustered": lambda: _scene(_random_set(700, 3, 63, clustered=True), 0.03, 1.0),
     "3d_inviscid_periodic_small_box": lambda: _scene(_random_set(300, 3, 64), 0.12, 0.5, periodic=(0, 1, 2),
                                                      viscous=False),
@@ -33,14 +35,16 @@ def _uniform3d():
                        periodic=(0, 1, 2), c0=10.0, viscosity=2e-2)
 
 
-def _walls3d():
+def _walls3d(model):
     x = _random_set(700, 3, 65)
-    return _scene(x, 0.07, 1.0, periodic=(0, 1), kind=(x[:, 2] < 0.25).astype(int), gravity=[0.0, 0.0, -9.81])
+    return _scene(x, 0.07, 1.0, periodic=(0, 1), kind=(x[:, 2] < 0.25).astype(int),
+                  gravity=[0.0, 0.0, -9.81]).replace({"physics.wall_model": model})
 
 
-def _walls2d():
+def _walls2d(model):
     x = _random_set(700, 2, 66)
-    return _scene(x, 0.05, 1.0, periodic=(0,), kind=(x[:, 1] < 0.25).astype(int), delta=0.1)
+    return _scene(x, 0.05, 1.0, periodic=(0,), kind=(x[:, 1] < 0.25).astype(int),
+                  delta=0.1).replace({"physics.wall_model": model})
 
 
 def _brute(s):
@@ -48,7 +52,8 @@ def _brute(s):
     box = np.asarray(s.domain_hi) - np.asarray(s.domain_lo)
     return bf.rates(arr["x"], arr["v"], arr["rho"], arr["mass"], arr["mu"], arr["kind"], h=s.h, dim=s.dim,
                     rho0=s.physics.rho0, c0=s.physics.c0, gamma=s.physics.gamma, xi=s.xi,
-                    gravity=s.physics.gravity, box=box, periodic=s.periodic, delta=s.physics.delta)
+                    gravity=s.physics.gravity, box=box, periodic=s.periodic, delta=s.physics.delta,
+                    wall_model=s.physics.wall_model)
 
 
 def _stencil_rates(s, isa, precision="float64", threads=2, strategy="stencil"):
