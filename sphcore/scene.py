@@ -253,7 +253,8 @@ class Physics(_Strict):
         "dynamic", description="wall particles' pressure: dynamic = their density by continuity (Crespo et al. "
         "2007, DualSPHysics' DBC: a dry wall the fluid rises along is compressed and pushes it back); adami = "
         "the fluid's pressure around them plus the hydrostatic head (Adami, Hu & Adams 2012, PySPH), set at "
-        "every evaluation")
+        "every evaluation: for water that climbs dry walls (sloshing, run-up), 2.5-4x the dynamic boundary's "
+        "pressure noise in an impact (README, Validation)")
 
     @field_validator("gravity")
     @classmethod
