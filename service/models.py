@@ -88,7 +88,8 @@ class Progress(BaseModel):
     warnings: list[str] = Field(default_factory=list, description="what sphcore warned of as it set the run up, "
                                                                   "e.g. a c0 low for the flow (CompressibilityWarning), "
                                                                   "float32 positions too coarse for the domain "
-                                                                  "(PrecisionWarning)")
+                                                                  "(PrecisionWarning), a fixed run.dt above the "
+                                                                  "start's bounds (TimeStepWarning)")
 
 
 class JobError(BaseModel):

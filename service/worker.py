@@ -78,8 +78,8 @@ def file_timings(out: str) -> dict:
 
 def _setup_warnings(sphcore) -> tuple:
     """What sphcore warns of about a run as it sets it up, passed on in the job's progress.warnings: a c0 low
-    for the flow, float32 positions too coarse for the domain."""
-    return (sphcore.CompressibilityWarning, sphcore.PrecisionWarning)
+    for the flow, float32 positions too coarse for the domain, a fixed run.dt above the start's bounds."""
+    return (sphcore.CompressibilityWarning, sphcore.PrecisionWarning, sphcore.TimeStepWarning)
 
 
 def resume_or_start(sphcore, out: str, scene, opts: dict):

@@ -23,7 +23,7 @@ except ImportError as _exc:   # the source tree, unbuilt, shadowing an installed
                       f"build the tree in place: `pip install -e .` (or `python setup.py build_ext "
                       f"--inplace`)") from None
 from .scene import Damping, FieldError, Motion, Physics, Run, Scene  # noqa: E402
-from .simulation import Cancelled, CompressibilityWarning, PrecisionWarning, Simulation, SimulationDiverged  # noqa: E402
+from .simulation import Cancelled, CompressibilityWarning, PrecisionWarning, Simulation, SimulationDiverged, TimeStepWarning  # noqa: E402
 from .state import ParticleState  # noqa: E402
 
 
@@ -80,5 +80,5 @@ def build_info() -> dict:
 
 
 __all__ = ["Cancelled", "CheckpointError", "CompressibilityWarning", "Damping", "FieldError", "Motion", "ParticleState", "PrecisionWarning", "Physics", "ResultsFileError", "Run",
-           "Scene", "Simulation", "SimulationDiverged", "build_info", "effective_threads", "load", "openmp_info", "probe",
+           "Scene", "Simulation", "SimulationDiverged", "TimeStepWarning", "build_info", "effective_threads", "load", "openmp_info", "probe",
            "reference", "scenes", "__version__"]

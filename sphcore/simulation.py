@@ -46,6 +46,11 @@ DENSE_CELLS_PER_PARTICLE = 4
 #: h/dx 1.0-1.3 (7.14-4.95) and the 3D lattice value of the channel builders (5.76 at 1.3) shorten it to
 #: 0.69-1 and 0.86 of what it was (those builders run on their own fixed step unless run.dt = None)
 VISCOUS_DT_FACTOR = 0.04
+#: the viscous term's stability limit for dv/dt = -lambda v, lambda_max h^2 / nu = 17.4 (2D, xi = 4) on the
+#: lattice, in proportion to xi: dt <= 0.115 (4 / xi) h^2 / nu for the symplectic scheme, half of it for pec
+#: (scenes/couette.py, which runs its fixed step at 87 % of it; measured: diverges at 0.125, stable at 0.107).
+#: A fixed run.dt above it is warned of (TimeStepWarning); the adaptive step keeps VISCOUS_DT_FACTOR
+VISCOUS_DT_STABLE = 0.115
 
 
 def expected_neighbours(dim: int, h_over_dx: float) -> float:
@@ -155,6 +160,11 @@ class _DeferredSignals:
 
 class CompressibilityWarning(UserWarning):
     """physics.c0 is low for the flow: density will vary by more than ~1 % (see Simulation)."""
+
+
+class TimeStepWarning(UserWarning):
+    """A fixed run.dt above what the start allows: the adaptive step's acoustic bound, the viscous stability
+    limit or the motion bound (see Simulation._warn_fixed_dt)."""
 
 
 class PrecisionWarning(UserWarning):
@@ -327,6 +337,7 @@ class Simulation:
         self._setup_motion(arrays)
         self._setup_damping()
         self._check_dt_floor()
+        self._warn_fixed_dt()
         # walls that move at a velocity of their own, outside any motion group (constant for good: only the
         # groups' velocities change), which a run may take out of the domain (_warn_walls_leaving)
         free = np.asarray(arrays["kind"]) != 0
@@ -600,6 +611,52 @@ class Simulation:
             raise ValueError(f"run.dt_floor = {run.dt_floor:.3g} s is above the first step's {what} = {limit:.3g} "
                              f"s, so the run would stop at once; the floor is a divergence guard (default 1e-12 "
                              f"s): give one below the step")
+
+    def _warn_fixed_dt(self):
+        """A fixed run.dt runs as given (a time-step study means it), but one above what the start allows is
+        warned of (TimeStepWarning), each bound by name: the adaptive step's acoustic bound run.cfl h / (c0 +
+        max |v|), the viscous stability limit VISCOUS_DT_STABLE (4 / xi) h^2 / nu (half for pec) and the
+        motion bound.  Measured with fixed steps in 2D: the dam break at dt = 0.3 h / c0 diverged after 4,177
+        symplectic steps and at 0.2 after 5,916 pec steps, the inviscid periodic box at 0.3 after 3,377
+        symplectic steps, so the acoustic bound is the adaptive step's own, not a stability limit with a margin.
+        Only the start is known here: a flow that speeds up (a dam break) needs a smaller step later, which
+        the adaptive step takes and a fixed one does not (the run then stops with the fixed run.dt named)."""
+        sc = self.scene
+        run, ph = sc.run, sc.physics
+        vmax = self._start_vmax
+        if run.dt is None or vmax is None:
+            return
+        over = [(run.cfl * sc.h / (ph.c0 + vmax), f"the adaptive step's acoustic bound run.cfl h / (c0 + max |v|) "
+                                                  f"= {run.cfl:g} x {sc.h:.4g} / ({ph.c0:.4g} + {vmax:.3g})")]
+        if self.consts["viscous"] and self._mu_max > 0:
+            nu = self._mu_max / ph.rho0
+            f = VISCOUS_DT_STABLE * (0.5 if run.integrator == "pec" else 1.0)
+            over.append((f * min(1.0, 16.0 / self.consts["xi4"]) * sc.h ** 2 / nu,
+                         f"the viscous stability limit {f:g} (4 / xi) h^2 / nu ({run.integrator}, nu = {nu:.3g} "
+                         f"m^2/s)"))
+        if math.isfinite(self._motion_dt):
+            over.append((self._motion_dt, f"the motion bound, the shortest motion period / "
+                                          f"{self.STEPS_PER_MOTION_PERIOD}"))
+        over = [(lim, what) for lim, what in over if run.dt > lim * (1 + 1e-9)]
+        if over:
+            hint = ""
+            if sc.builder is not None and self._builders_own_dt():
+                # (couette / poiseuille derive their fixed step from the integrator given to them)
+                hint = (f"; a builder's fixed step is made for the run settings passed to it: pass them there "
+                        f"(sphcore run {sc.builder.name} --set integrator={run.integrator}, not run.integrator)")
+            warnings.warn(f"run.dt = {run.dt:.4g} s is above " + "; and above ".join(
+                f"{what} = {lim:.4g} s ({run.dt / lim:.3g}x)" for lim, what in over)
+                + f": the run may diverge (run.dt = None steps adaptively){hint}", TimeStepWarning, stacklevel=3)
+
+    def _builders_own_dt(self) -> bool:
+        """Whether run.dt is the one the scene's builder made of its params (not one set afterwards)."""
+        from . import scenes as _scenes
+
+        sc = self.scene
+        try:
+            return _scenes.build(sc.builder.name, **sc.builder.params).run.dt == sc.run.dt
+        except Exception:   # (a hand-edited builder block: no hint, the warning stands)
+            return False
 
     def _warn_walls_leaving(self, t_end: float):
         """Wall particles given a velocity of their own (in no motion group) move at it for good: warned of,

@@ -464,6 +464,11 @@ def test_a_low_sound_speed_warning_reaches_the_job(server):
     job = server.submit(json.loads(far.model_dump_json()), t_end=0.001, every=0.001, threads=1, precision="float32")
     w = server.wait(job["id"], timeout=60)["progress"]["warnings"]
     assert len(w) == 1 and w[0].startswith("precision float32: positions"), w
+    # a fixed run.dt above the adaptive step's acoustic bound: the TimeStepWarning too
+    coarse = dam(t_end=0.01)
+    coarse["run"]["dt"] = 4.0 * coarse["run"]["cfl"] * coarse["h"] / coarse["physics"]["c0"]
+    w = server.wait(server.submit(coarse, every=0.005, threads=1)["id"], timeout=60)["progress"]["warnings"]
+    assert len(w) == 1 and w[0].startswith("run.dt = ") and "acoustic bound" in w[0], w
 
 
 def test_the_particle_count_is_the_runs_once_it_started(server, tmp_path):

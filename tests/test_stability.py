@@ -2,6 +2,7 @@
 import math
 import os
 import sys
+import warnings
 
 import numpy as np
 import pytest
@@ -335,3 +336,45 @@ def test_the_internal_energy_at_gamma_1_is_the_limit_of_the_tait_integral():
 def test_unknown_diagnostics_are_refused_by_name():
     with pytest.raises(ValueError, match="diagnostics"):
         sphcore.Scene.model_validate({**_box().model_dump(), "diagnostics": ["enrgy"]})
+
+
+# ----------------------------------------------------------------------------- a fixed run.dt
+def test_a_fixed_step_above_the_viscous_limit_is_warned_of_and_does_diverge():
+    """couette builds its fixed step for its integrator (0.1 (4 / xi) h^2 / nu symplectic, half for pec);
+    a copy switched to pec keeps the symplectic step, 1.74x the pec stability limit: warned of by name at
+    the start, and it diverges (measured within 33 steps), where the builder's own pec step runs."""
+    sym = sphcore.scenes.couette(dim=2)
+    switched = sym.with_run(integrator="pec")
+    with pytest.warns(sphcore.TimeStepWarning, match=r"run.dt = .* above the viscous stability limit 0.0575 "
+                                                     r"\(4 / xi\) h\^2 / nu \(pec.*\(1.7\dx\).*--set integrator=pec"):
+        sim = sphcore.Simulation(switched, threads=1)
+    with pytest.raises(sphcore.SimulationDiverged):
+        sim.step(300)
+    for scene in (sym, sphcore.scenes.couette(dim=2, integrator="pec")):
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", sphcore.TimeStepWarning)
+            ok = sphcore.Simulation(scene, threads=1)
+        ok.step(300)
+        assert np.isfinite(ok.state.v).all()
+
+
+@pytest.mark.parametrize("factor, warned", [(0.9, False), (1.0, False), (2.0, True)])
+def test_a_fixed_step_is_warned_of_above_the_adaptive_acoustic_bound(factor, warned):
+    s = sphcore.scenes.periodic_box(dim=2, n_side=10, viscosity=0.0, v_scale=0.5)
+    sim = sphcore.Simulation(s, threads=1)
+    vmax = float(np.sqrt((sim.state.v.astype(float) ** 2).sum(1)).max())
+    bound = s.run.cfl * s.h / (s.physics.c0 + vmax)
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        sphcore.Simulation(s.with_run(dt=factor * bound), threads=1)
+    got = [str(x.message) for x in w if issubclass(x.category, sphcore.TimeStepWarning)]
+    assert len(got) == int(warned), got
+    if warned:
+        assert "the adaptive step's acoustic bound run.cfl h / (c0 + max |v|)" in got[0] and "(2x)" in got[0]
+
+
+def test_a_fixed_step_coarser_than_a_motion_law_is_warned_of():
+    s = sphcore.scenes.wave_tank(dim=2)
+    period = min(m.period for m in s.motion if getattr(m, "period", None))
+    with pytest.warns(sphcore.TimeStepWarning, match="the motion bound"):
+        sphcore.Simulation(s.with_run(dt=period / 10), threads=1)
