@@ -593,24 +593,43 @@ class Simulation:
         the adaptive step from above, so the run would stop at once ("time step collapsed" at step 0, exit
         3, after the file was made: the viscous case at dx = 1e-9 m with water's viscosity).  The force limit
         needs the first evaluation's accelerations; its run stops by the divergence check."""
-        sc = self.scene
-        run, ph = sc.run, sc.physics
-        vmax = self._start_vmax
-        if run.dt is not None or vmax is None:
+        run = self.scene.run
+        limits = [] if run.dt is not None else self._start_dt_limits(fixed=False)
+        if not limits:
             return
-        limits = [(run.cfl * sc.h / (ph.c0 + vmax), "acoustic limit, cfl h / (c0 + max |v|)")]
-        if self.consts["viscous"] and self._mu_max > 0:
-            nu = self._mu_max / ph.rho0
-            limits.append((VISCOUS_DT_FACTOR * min(1.0, 4.0 * XI_3D / self.consts["xi4"]) * sc.h ** 2 / nu,
-                           f"viscous limit, {VISCOUS_DT_FACTOR:g} h^2 / nu (nu = {nu:.3g} m^2/s)"))
-        if math.isfinite(self._motion_dt):
-            limits.append((self._motion_dt, f"motion limit, the shortest motion period / "
-                                            f"{self.STEPS_PER_MOTION_PERIOD}"))
         limit, what = min(limits)
         if run.dt_floor > limit:
             raise ValueError(f"run.dt_floor = {run.dt_floor:.3g} s is above the first step's {what} = {limit:.3g} "
                              f"s, so the run would stop at once; the floor is a divergence guard (default 1e-12 "
                              f"s): give one below the step")
+
+    def _start_dt_limits(self, fixed: bool) -> list:
+        """The start's bounds on a step, (seconds, name): the adaptive step's acoustic bound; its viscous bound
+        VISCOUS_DT_FACTOR h^2 / nu (fixed=False: what the adaptive step takes) or the viscous stability limit
+        VISCOUS_DT_STABLE (4 / xi) h^2 / nu, half for pec (fixed=True: what a fixed step is held to); the
+        motion bound.  [] until the start's speeds are known."""
+        sc = self.scene
+        run, ph = sc.run, sc.physics
+        vmax = self._start_vmax
+        if vmax is None:
+            return []
+        limits = [(run.cfl * sc.h / (ph.c0 + vmax),
+                   f"the adaptive step's acoustic bound run.cfl h / (c0 + max |v|) = {run.cfl:g} x {sc.h:.4g} / "
+                   f"({ph.c0:.4g} + {vmax:.3g})" if fixed else "acoustic limit, cfl h / (c0 + max |v|)")]
+        if self.consts["viscous"] and self._mu_max > 0:
+            nu = self._mu_max / ph.rho0
+            if fixed:
+                f = VISCOUS_DT_STABLE * (0.5 if run.integrator == "pec" else 1.0)
+                limits.append((f * min(1.0, 16.0 / self.consts["xi4"]) * sc.h ** 2 / nu,
+                               f"the viscous stability limit {f:g} (4 / xi) h^2 / nu ({run.integrator}, nu = "
+                               f"{nu:.3g} m^2/s)"))
+            else:
+                limits.append((VISCOUS_DT_FACTOR * min(1.0, 4.0 * XI_3D / self.consts["xi4"]) * sc.h ** 2 / nu,
+                               f"viscous limit, {VISCOUS_DT_FACTOR:g} h^2 / nu (nu = {nu:.3g} m^2/s)"))
+        if math.isfinite(self._motion_dt):
+            limits.append((self._motion_dt, f"{'the motion bound' if fixed else 'motion limit'}, the shortest "
+                                            f"motion period / {self.STEPS_PER_MOTION_PERIOD}"))
+        return limits
 
     def _warn_fixed_dt(self):
         """A fixed run.dt runs as given (a time-step study means it), but one above what the start allows is
@@ -622,22 +641,10 @@ class Simulation:
         Only the start is known here: a flow that speeds up (a dam break) needs a smaller step later, which
         the adaptive step takes and a fixed one does not (the run then stops with the fixed run.dt named)."""
         sc = self.scene
-        run, ph = sc.run, sc.physics
-        vmax = self._start_vmax
-        if run.dt is None or vmax is None:
+        run = sc.run
+        if run.dt is None:
             return
-        over = [(run.cfl * sc.h / (ph.c0 + vmax), f"the adaptive step's acoustic bound run.cfl h / (c0 + max |v|) "
-                                                  f"= {run.cfl:g} x {sc.h:.4g} / ({ph.c0:.4g} + {vmax:.3g})")]
-        if self.consts["viscous"] and self._mu_max > 0:
-            nu = self._mu_max / ph.rho0
-            f = VISCOUS_DT_STABLE * (0.5 if run.integrator == "pec" else 1.0)
-            over.append((f * min(1.0, 16.0 / self.consts["xi4"]) * sc.h ** 2 / nu,
-                         f"the viscous stability limit {f:g} (4 / xi) h^2 / nu ({run.integrator}, nu = {nu:.3g} "
-                         f"m^2/s)"))
-        if math.isfinite(self._motion_dt):
-            over.append((self._motion_dt, f"the motion bound, the shortest motion period / "
-                                          f"{self.STEPS_PER_MOTION_PERIOD}"))
-        over = [(lim, what) for lim, what in over if run.dt > lim * (1 + 1e-9)]
+        over = [(lim, what) for lim, what in self._start_dt_limits(fixed=True) if run.dt > lim * (1 + 1e-9)]
         if over:
             hint = ""
             if sc.builder is not None and self._builders_own_dt():
