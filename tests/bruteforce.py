@@ -26,24 +26,32 @@ def pair_set(x, cutoff, box, periodic, kind=None):
     return out
 
 
-def adami_wall_rho(x, rho, kind, *, h, dim, rho0, c0, gamma, gravity=None, box=None, periodic=(), floor=True):
-    """The walls' density under physics.wall_model = "adami" (walls at rest), every wall from scratch:
-    p_w = (sum_f p_f W + sum_f rho_f g . (x_w - x_f) W) / sum_f W over the fluid within 2h (0 if dry, >= 0 with
-    the floor), rho_w by the inverse Tait equation; the fluid's rho is returned unchanged."""
-    box = np.ones(dim) if box is None else np.asarray(box)
-    B = c0**2 * rho0 / gamma
-    p = B * ((rho / rho0) ** gamma - 1)
-    g = np.zeros(dim) if gravity is None else np.asarray(gravity, dtype=float)
-    out = rho.astype(np.float64).copy()
+def adami_wall_pressure(x, rho, p, kind, h, g, gw, box, periodic, floor):
+    """Adami's wall pressure, every wall from scratch: p_w = (sum_f p_f W + sum_f rho_f (g - a_w) . (x_w - x_f)
+    W) / sum_f W over the fluid within 2h (gw: each row's g - a_w, or None for g everywhere), 0 if dry, >= 0
+    with the floor.  {wall row: p_w}."""
+    out = {}
     fl = np.flatnonzero(kind == 0)
     for w in np.flatnonzero(kind != 0):
         d = min_image(x[w] - x[fl], box, periodic)
         q = np.sqrt((d * d).sum(1)) / h
         sel = q < 2
         W = (1 - q[sel] / 2) ** 4 * (2 * q[sel] + 1)
-        pw = (W @ p[fl][sel] + (W * rho[fl][sel]) @ (d[sel] @ g)) / W.sum() if W.sum() > 0 else 0.0
-        if floor:
-            pw = max(pw, 0.0)
+        ga = g if gw is None else gw[w]
+        pw = (W @ p[fl][sel] + (W * rho[fl][sel]) @ (d[sel] @ ga)) / W.sum() if W.sum() > 0 else 0.0
+        out[w] = max(pw, 0.0) if floor else pw
+    return out
+
+
+def adami_wall_rho(x, rho, kind, *, h, dim, rho0, c0, gamma, gravity=None, box=None, periodic=(), floor=True):
+    """The walls' density under physics.wall_model = "adami" (walls at rest): adami_wall_pressure, then the
+    inverse Tait equation; the fluid's rho is returned unchanged."""
+    box = np.ones(dim) if box is None else np.asarray(box)
+    B = c0**2 * rho0 / gamma
+    p = B * ((rho / rho0) ** gamma - 1)
+    g = np.zeros(dim) if gravity is None else np.asarray(gravity, dtype=float)
+    out = rho.astype(np.float64).copy()
+    for w, pw in adami_wall_pressure(x, rho, p, kind, h, g, None, box, periodic, floor).items():
         out[w] = rho0 * (1 + pw / B) ** (1 / gamma)
     return out
 

@@ -9,31 +9,7 @@ import pytest
 
 import sphcore
 from sphcore import update as _update
-from bruteforce import min_image
-
-
-def _wendland(q):
-    q = np.clip(q, 0.0, 2.0)
-    return (1 - q / 2) ** 4 * (2 * q + 1)
-
-
-def _want(x, rho, p, kind, h, g, gw, box, periodic, floor, B):
-    """p_w = (sum_f p_f W + sum_f rho_f (g - a_w) . (x_w - x_f) W) / sum_f W, every wall from scratch."""
-    out = {}
-    fl = np.flatnonzero(kind == 0)
-    for w in np.flatnonzero(kind != 0):
-        d = min_image(x[w] - x[fl], box, periodic)
-        r = np.sqrt((d * d).sum(1))
-        sel = r < 2 * h
-        W = _wendland(r[sel] / h)
-        ga = g if gw is None else gw[w]
-        pw = 0.0
-        if W.sum() > 0:
-            pw = (W @ p[fl][sel] + (W * rho[fl][sel]) @ (d[sel] @ ga)) / W.sum()
-        if floor:
-            pw = max(pw, 0.0)
-        out[w] = pw
-    return out
+from bruteforce import adami_wall_pressure as _want
 
 
 def _with(scene, **physics):
@@ -78,7 +54,7 @@ def test_the_wall_pressure_kernel_is_the_formula(dim, periodic, moving, floor, p
     box = sim.box[:dim]
     per = [0] if periodic else []
     want = _want(xs[:, :dim], rho_f, p_f, kd, sim.scene.h, g3[:dim], None if gw is None else gw[:, :dim],
-                  box, per, floor, B)
+                  box, per, floor)
     state = (sim.x, sim.rho, sim.p, sim.pr, sim.qm, sim.mu, sim.kind)
     model = (sim.box, sim.periodic, float(sim.scene.h), 1000.0, 20.0, 7.0, floor, True, g3, gw, 2)
     if path == "cells":
@@ -113,7 +89,7 @@ def test_a_periodic_axis_of_two_cells_counts_each_fluid_neighbour_once():
     assert sim.ncell[0] == 2
     sim._eos()
     want = _want(sim.x[:, :2].astype(float), sim.rho.astype(float), sim.p.astype(float), sim.kind, h,
-                  np.array([0.0, -9.81]), None, sim.box[:2], [0], True, 1000.0 * 400 / 7)
+                  np.array([0.0, -9.81]), None, sim.box[:2], [0], True)
     model = (sim.box, sim.periodic, h, 1000.0, 20.0, 7.0, True, False, np.array([0.0, -9.81, 0.0]), None, 1)
     state = (sim.x, sim.rho, sim.p, sim.pr, sim.qm, sim.mu, sim.kind)
     for call in (lambda: _update.wall_pressure(*state, lists.ustart, lists.nbr, lists.nnb, *model),
