@@ -160,6 +160,17 @@ def load_scene(spec: str, sets: dict):
                                  f"{', '.join(sorted(allowed))}")
             dotted = {**{k: plain.pop(k) for k in scene_level & set(plain)}, **dotted}
             scene = sphcore.scenes.build(spec, **plain)
+            # run.<field> also goes to the builder as the plain Run field, which it may derive from (couette
+            # and poiseuille make their fixed step for the integrator given: a run.integrator edit afterwards
+            # kept the symplectic step, 1.74x pec's viscous limit); checked first by its dotted path, so that
+            # a bad value is named as it was given
+            run_keys = {k[4:]: dotted[k] for k in dotted
+                        if k.count(".") == 1 and k.startswith("run.") and k[4:] in Run.model_fields
+                        and k[4:] not in plain}
+            if run_keys:
+                Scene.model_validate(_apply_dotted(json.loads(scene.model_dump_json()), dotted))
+                scene = sphcore.scenes.build(spec, **plain, **run_keys)
+                dotted = {k: v for k, v in dotted.items() if not (k.startswith("run.") and k[4:] in run_keys)}
         else:
             p = Path(spec)
             if p.is_dir():

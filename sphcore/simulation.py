@@ -650,7 +650,8 @@ class Simulation:
             if sc.builder is not None and self._builders_own_dt():
                 # (couette / poiseuille derive their fixed step from the integrator given to them)
                 hint = (f"; a builder's fixed step is made for the run settings passed to it: pass them there "
-                        f"(sphcore run {sc.builder.name} --set integrator={run.integrator}, not run.integrator)")
+                        f"(scenes.{sc.builder.name}(integrator={run.integrator!r}), sphcore run {sc.builder.name} "
+                        f"--set integrator={run.integrator}), not to with_run or replace afterwards")
             warnings.warn(f"run.dt = {run.dt:.4g} s is above " + "; and above ".join(
                 f"{what} = {lim:.4g} s ({run.dt / lim:.3g}x)" for lim, what in over)
                 + f": the run may diverge (run.dt = None steps adaptively){hint}", TimeStepWarning, stacklevel=3)

@@ -7,6 +7,7 @@ import subprocess
 import sys
 import time
 import types
+import warnings
 
 import numpy as np
 import pytest
@@ -453,6 +454,20 @@ def test_set_values_are_json_literals():
         {"dim": 2, "dx": 0.01, "name": "abc", "gravity": [0, -9.81], "skin": None}
     scene = cli.load_scene("dam_break", cli.parse_sets(["dim=2", "dx=0.05", "run.cfl=0.1", "t_end=0.3"]))
     assert scene == sphcore.scenes.dam_break(dim=2, dx=0.05, cfl=0.1, t_end=0.3)
+
+
+def test_a_run_field_by_its_dotted_path_goes_through_the_builder():
+    # couette makes its fixed step for the integrator it is given; --set run.integrator=pec applied after the
+    # builder kept the symplectic step (1.74x pec's viscous limit: the run diverged within 33 steps)
+    scene = cli.load_scene("couette", cli.parse_sets(["run.integrator=pec", "run.cfl=0.1"]))
+    want = sphcore.scenes.couette(integrator="pec", cfl=0.1)
+    assert scene == want and scene.run.dt == pytest.approx(0.5 * sphcore.scenes.couette().run.dt)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", sphcore.TimeStepWarning)
+        sphcore.Simulation(scene, threads=1)
+    # a given step is kept, through the builder as before
+    assert cli.load_scene("dam_break", cli.parse_sets(["dim=2", "run.dt=1e-5"])).run.dt == 1e-5
+    assert cli.load_scene("couette", cli.parse_sets(["run.dt=1e-5"])).run.dt == 1e-5
 
 
 def test_progress_bar_on_a_tty_and_log_lines_otherwise():
