@@ -164,9 +164,7 @@ def load_scene(spec: str, sets: dict):
             # and poiseuille make their fixed step for the integrator given: a run.integrator edit afterwards
             # kept the symplectic step, 1.74x pec's viscous limit); checked first by its dotted path, so that
             # a bad value is named as it was given
-            run_keys = {k[4:]: dotted[k] for k in dotted
-                        if k.count(".") == 1 and k.startswith("run.") and k[4:] in Run.model_fields
-                        and k[4:] not in plain}
+            run_keys = sphcore.scenes.run_fields_of(dotted, plain)
             if run_keys:
                 Scene.model_validate(_apply_dotted(json.loads(scene.model_dump_json()), dotted))
                 scene = sphcore.scenes.build(spec, **plain, **run_keys)

@@ -534,6 +534,16 @@ def test_a_job_from_a_builders_name_and_parameters(server):
     done = server.wait(r.json()["id"], timeout=60)
     ph = sphcore.load(server.data_dir / "jobs" / done["id"] / "out.h5").scene.physics
     assert done["status"] == "done" and ph.wall_model == "adami" and ph.delta == 0.1, done
+    # a run.<field> goes through the builder, as the CLI's --set: couette's fixed step is made for pec
+    r = c.post("/jobs", json={"builder": {"name": "couette", "params": {"n": 8},
+                                          "set": {"run.integrator": "pec", "physics.delta": 0.05}},
+                              "t_end": 1e-3, "every": 1e-3, "threads": 1})
+    assert r.status_code == 202, r.text
+    done = server.wait(r.json()["id"], timeout=60)
+    sc = sphcore.load(server.data_dir / "jobs" / done["id"] / "out.h5").scene
+    want = sphcore.scenes.couette(n=8, integrator="pec")
+    assert done["status"] == "done" and done["progress"]["warnings"] == [], done
+    assert sc.run.integrator == "pec" and sc.run.dt == want.run.dt and sc.physics.delta == 0.05
     for body, loc, words in (
             ({"builder": {"name": "dam_brake"}}, ["body", "builder", "name"], "unknown scene 'dam_brake'"),
             ({"builder": {"name": "dam_break", "params": {"dx": -1}}}, ["body", "builder", "params"],

@@ -117,7 +117,16 @@ def _built_scene(b, settings: Settings):
         _REBUILDING.reset(token)
     if b.set:
         try:
-            made = made.replace(b.set)
+            made = made.replace(b.set)      # (checked by the paths as given: a 422 names them)
+            run = sphcore.scenes.run_fields_of(b.set, b.params)
+            if run:                          # through the builder, as the CLI's --set run.<field>
+                token = _REBUILDING.set(True)
+                try:
+                    made = sphcore.scenes.build(b.name, **b.params, **run)
+                finally:
+                    _REBUILDING.reset(token)
+                rest = {k: v for k, v in b.set.items() if not (k.startswith("run.") and k[4:] in run)}
+                made = made.replace(rest) if rest else made
         except (TypeError, ValueError) as exc:
             raise _invalid(["builder", "set"], str(exc)[:500]) from None
     try:

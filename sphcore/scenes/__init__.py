@@ -171,6 +171,18 @@ def build(name: str, **params):
     return entry.make(**params)
 
 
+def run_fields_of(dotted: dict, params: dict) -> dict:
+    """The ``run.<field>`` entries of a dotted-path edit that a builder takes as its plain Run field (every
+    builder does, build() above), less those ``params`` give already: {field: value}.  The CLI's --set and
+    the service's builder.set pass them to the builder, which may derive from them (couette and poiseuille
+    make their fixed step for the integrator given: a run.integrator edit after the builder kept the
+    symplectic step, 1.74x pec's viscous limit)."""
+    from ..scene import Run
+
+    return {k[4:]: v for k, v in dotted.items()
+            if k.count(".") == 1 and k.startswith("run.") and k[4:] in Run.model_fields and k[4:] not in params}
+
+
 def from_arrays(x, v=None, rho=None, mass=None, kind=None, *, h, domain, periodic=(), rho0=1000.0, c0=None,
                 gamma=7.0, viscosity=0.0, gravity=None, delta=0.0, dx=None, name="custom", motion=(), damping=(),
                 **run):
