@@ -48,7 +48,8 @@ DENSE_CELLS_PER_PARTICLE = 4
 VISCOUS_DT_FACTOR = 0.04
 #: the viscous term's stability limit for dv/dt = -lambda v, lambda_max h^2 / nu = 17.4 (2D, xi = 4) on the
 #: lattice, in proportion to xi: dt <= 0.115 (4 / xi) h^2 / nu for the symplectic scheme, half of it for pec
-#: (scenes/couette.py, which runs its fixed step at 87 % of it; measured: diverges at 0.125, stable at 0.107).
+#: (the analysis is in scenes/couette.py, whose VISCOUS_DT = 0.1 runs the channel builders' fixed step at 87 %
+#: of it; measured: diverges at 0.125, stable at 0.107).
 #: A fixed run.dt above it is warned of (TimeStepWarning); the adaptive step keeps VISCOUS_DT_FACTOR
 VISCOUS_DT_STABLE = 0.115
 

@@ -34,7 +34,8 @@ WallGap = Annotated[float, Field(ge=-1.0, le=1.0)] | Literal["auto"]
 #: Wendland, h = 1.3 dx, Fourier analysis on the lattice) has lambda_max h^2 / nu = 17.4 (2D, xi = 4) /
 #: 17.9 (3D, xi = 4.96333), growing in proportion to xi: symplectic dt <= 0.115 (4 / xi) h^2 / nu.  Measured:
 #: 2D Couette n = 20, xi = 4: diverges at dt = 0.125 h^2/nu, stable at 0.107.  A fixed step keeps these
-#: viscosity-dominated runs at 87 % of the limit (the core's adaptive factor is a general-purpose 0.04).
+#: viscosity-dominated runs at 87 % of the limit (the core's adaptive factor is a general-purpose 0.04).  The
+#: limit itself, 0.115, is sphcore.simulation.VISCOUS_DT_STABLE, which a fixed run.dt is warned of above.
 VISCOUS_DT = 0.1
 
 
